@@ -1,0 +1,401 @@
+//! Round trips and bad input for the scene container.
+
+mod common;
+
+use std::path::Path;
+
+use common::{full_scene, minimal_scene, temp_dir};
+use sago_datasets::container::{encode_scene, ALIGN, HEADER_LEN};
+use sago_datasets::{write_scene, Error, MaskRef, ReadOptions, SceneFile};
+
+fn open_bytes(bytes: &[u8]) -> Result<SceneFile, Error> {
+    SceneFile::from_bytes("mem.sago", bytes, ReadOptions::default())
+}
+
+#[test]
+fn round_trip_every_section() {
+    let dir = temp_dir("round_trip");
+    let path = dir.join("a.sago");
+    let scene = full_scene();
+    write_scene(&path, &scene).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    assert_eq!(f.num_views(), 3);
+    assert_eq!((f.width(), f.height()), (6, 5));
+    assert_eq!(f.num_instances(), 2);
+    assert_eq!(f.instance_names(), ["mug", "ball"]);
+    assert_eq!(f.camera(1), scene.cameras[1]);
+    assert_eq!(f.image(2), scene.image(2));
+    match f.mask(1).unwrap() {
+        MaskRef::U16(m) => assert_eq!(m[..4], [0, 1, 2, 0]),
+        MaskRef::U8(_) => panic!("u16 masks read back as u8"),
+    }
+    let sup = f.supervision().unwrap();
+    assert_eq!(sup.producer, "test-model");
+    assert_eq!((sup.k, sup.c, sup.d), (2, 3, 4));
+    assert_eq!(f.to_scene(), scene);
+    for s in f.sections() {
+        assert_eq!(s.offset % ALIGN, 0, "section {} is not aligned", s.name);
+    }
+    // Zero-copy: the image slice points into the mapped file at its section's offset.
+    let images = f.sections().iter().find(|s| s.name == "images").unwrap();
+    let base = f.images().as_ptr() as usize - images.offset as usize;
+    assert_eq!(
+        f.cameras_raw().as_ptr() as usize - base,
+        f.sections()[0].offset as usize
+    );
+    // No temporary files are left behind.
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names, ["a.sago"]);
+}
+
+#[test]
+fn minimal_scene_and_overwrite() {
+    let dir = temp_dir("minimal");
+    let path = dir.join("m.sago");
+    write_scene(&path, &full_scene()).unwrap();
+    write_scene(&path, &minimal_scene()).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    assert_eq!(f.to_scene(), minimal_scene());
+    assert!(f.mask(0).is_none() && f.depth(0).is_none() && f.points().is_none());
+    assert!(f.supervision().is_none());
+}
+
+#[test]
+fn u8_masks() {
+    let mut s = full_scene();
+    s.masks = Some(sago_datasets::Masks::U8(
+        (0..3 * 30).map(|i| (i % 3) as u8).collect(),
+    ));
+    let bytes = encode_scene(Path::new("u8.sago"), &s).unwrap();
+    let f = open_bytes(&bytes).unwrap();
+    assert!(matches!(f.mask(0), Some(MaskRef::U8(_))));
+    assert_eq!(f.to_scene(), s);
+}
+
+/// Which region of the file a byte belongs to, to check that errors name it.
+fn region_of(f: &SceneFile, i: u64) -> String {
+    if i < HEADER_LEN as u64 {
+        return "header".into();
+    }
+    for s in f.sections() {
+        if i >= s.offset && i < s.offset + s.length {
+            return s.name.clone();
+        }
+    }
+    let m_off = u64::from_le_bytes(f_bytes_header(f)[16..24].try_into().unwrap());
+    if i >= m_off {
+        "manifest".into()
+    } else {
+        "padding".into()
+    }
+}
+
+fn f_bytes_header(f: &SceneFile) -> Vec<u8> {
+    std::fs::read(f.path()).unwrap()[..HEADER_LEN].to_vec()
+}
+
+/// Flip every byte of a real written file, one at a time: each corruption must be reported
+/// as an error (never a panic, never accepted), and the error must name the damaged region.
+#[test]
+fn every_corrupted_byte_is_detected() {
+    let dir = temp_dir("corrupt");
+    let path = dir.join("c.sago");
+    write_scene(&path, &full_scene()).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    let mut counts = std::collections::BTreeMap::<String, usize>::new();
+    let mut bytes = good.clone();
+    for i in 0..good.len() {
+        bytes[i] ^= 0x5a;
+        let err = match open_bytes(&bytes) {
+            Ok(_) => panic!(
+                "flipping byte {i} ({}) went undetected",
+                region_of(&f, i as u64)
+            ),
+            Err(e) => e,
+        };
+        bytes[i] = good[i];
+        let region = region_of(&f, i as u64);
+        let msg = err.to_string();
+        let named = match region.as_str() {
+            "header" => {
+                matches!(err, Error::BadMagic { .. } | Error::UnknownVersion { .. })
+                    || msg.contains("header")
+            }
+            "padding" => msg.contains("padding"),
+            name => msg.contains(name),
+        };
+        assert!(named, "byte {i} in {region}: error does not name it: {msg}");
+        *counts.entry(region).or_default() += 1;
+    }
+    for name in [
+        "header",
+        "manifest",
+        "padding",
+        "cameras",
+        "images",
+        "masks",
+        "instance_classes",
+        "depth",
+        "points_xyz",
+        "points_rgb",
+        "sup_masks",
+        "sup_logits",
+        "sup_codebook",
+    ] {
+        assert!(
+            counts.get(name).copied().unwrap_or(0) > 0,
+            "no byte of {name} was corrupted"
+        );
+    }
+}
+
+#[test]
+fn every_truncation_is_detected() {
+    let bytes = encode_scene(Path::new("t.sago"), &full_scene()).unwrap();
+    for len in 0..bytes.len() {
+        let err = open_bytes(&bytes[..len])
+            .err()
+            .unwrap_or_else(|| panic!("prefix of {len} bytes accepted"));
+        let msg = err.to_string();
+        assert!(
+            matches!(err, Error::Truncated { .. } | Error::BadMagic { .. }),
+            "prefix of {len} bytes: unexpected error {msg}"
+        );
+    }
+    let mut longer = bytes.clone();
+    longer.push(0);
+    let msg = open_bytes(&longer).err().unwrap().to_string();
+    assert!(msg.contains("file") && msg.contains("length"), "{msg}");
+}
+
+/// Corruption on disk goes through the memory-mapped path and names the file.
+#[test]
+fn corrupted_files_on_disk() {
+    let dir = temp_dir("corrupt_disk");
+    let path = dir.join("d.sago");
+    write_scene(&path, &full_scene()).unwrap();
+    let good = std::fs::read(&path).unwrap();
+    let sections = SceneFile::open(&path).unwrap().sections().to_vec();
+    for s in &sections {
+        if s.length == 0 {
+            continue;
+        }
+        let mut bad = good.clone();
+        bad[(s.offset + s.length / 2) as usize] ^= 1;
+        let p = dir.join(format!("bad_{}.sago", s.name));
+        std::fs::write(&p, &bad).unwrap();
+        let err = SceneFile::open(&p).err().unwrap();
+        assert!(
+            matches!(&err, Error::Checksum { section, .. } if section == &s.name),
+            "{err}"
+        );
+        assert!(err.to_string().contains(&format!("bad_{}.sago", s.name)));
+        assert_eq!(err.path(), p);
+        // Without verification the file opens; check_all still finds the problem.
+        let f = SceneFile::open_with(&p, ReadOptions { verify: false }).unwrap();
+        assert_eq!(f.check_all().len(), 1);
+    }
+    let empty = dir.join("empty.sago");
+    std::fs::write(&empty, b"").unwrap();
+    assert!(matches!(
+        SceneFile::open(&empty),
+        Err(Error::Truncated { .. })
+    ));
+    let text = dir.join("text.sago");
+    std::fs::write(&text, b"hello").unwrap();
+    assert!(matches!(
+        SceneFile::open(&text),
+        Err(Error::BadMagic { .. })
+    ));
+    assert!(matches!(
+        SceneFile::open(dir.join("absent.sago")),
+        Err(Error::Io { .. })
+    ));
+}
+
+/// Rewrites the manifest of a container (fixing the header's length and checksums), to craft
+/// files whose checksums are right but whose contents are wrong.
+fn with_manifest(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let m_off = u64::from_le_bytes(bytes[16..24].try_into().unwrap()) as usize;
+    let mut v: serde_json::Value = serde_json::from_slice(&bytes[m_off..]).unwrap();
+    edit(&mut v);
+    let json = serde_json::to_vec(&v).unwrap();
+    let mut out = bytes[..m_off].to_vec();
+    out.extend_from_slice(&json);
+    out[24..32].copy_from_slice(&(json.len() as u64).to_le_bytes());
+    out[32..36].copy_from_slice(&crc32fast::hash(&json).to_le_bytes());
+    let crc = crc32fast::hash(&out[..60]);
+    out[60..64].copy_from_slice(&crc.to_le_bytes());
+    out
+}
+
+/// Rewrites the bytes of one section and its manifest checksum.
+fn with_section(bytes: &[u8], name: &str, edit: impl FnOnce(&mut [u8])) -> Vec<u8> {
+    let f = open_bytes(bytes).unwrap();
+    let s = f
+        .sections()
+        .iter()
+        .find(|s| s.name == name)
+        .unwrap()
+        .clone();
+    let mut out = bytes.to_vec();
+    edit(&mut out[s.offset as usize..(s.offset + s.length) as usize]);
+    let crc = crc32fast::hash(&out[s.offset as usize..(s.offset + s.length) as usize]);
+    with_manifest(&out, |v| {
+        for e in v["sections"].as_array_mut().unwrap() {
+            if e["name"] == name {
+                e["crc32"] = crc.into();
+            }
+        }
+    })
+}
+
+fn expect_err(bytes: &[u8], needles: &[&str]) {
+    let msg = match open_bytes(bytes) {
+        Ok(_) => panic!("accepted; expected an error mentioning {needles:?}"),
+        Err(e) => e.to_string(),
+    };
+    for n in needles {
+        assert!(msg.contains(n), "error {msg:?} does not mention {n:?}");
+    }
+}
+
+#[test]
+fn crafted_bad_contents_are_rejected() {
+    let good = encode_scene(Path::new("x.sago"), &full_scene()).unwrap();
+    assert!(open_bytes(&with_manifest(&good, |_| {})).is_ok());
+
+    let mut v2 = good.clone();
+    v2[8] = 2;
+    expect_err(&v2, &["unknown version 2"]);
+
+    expect_err(
+        &with_manifest(&good, |v| v["scene"]["width"] = 0.into()),
+        &["width", "1..=16384"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["scene"]["views"] = 100000000.into()),
+        &["views"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["scene"]["height"] = 6.into()),
+        &["images", "shape"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["bogus"] = 1.into()),
+        &["manifest", "bogus"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["offset"] = 4096.into()),
+        &["overlap", "cameras", "images"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["offset"] = 4097.into()),
+        &["images", "offset"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["offset"] = (1u64 << 40).into()),
+        &["images", "truncated"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["dtype"] = "f32".into()),
+        &["images", "dtype"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["name"] = "pictures".into()),
+        &["section name"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["sections"][1]["name"] = "cameras".into()),
+        &["cameras", "once"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| {
+            v["sections"].as_array_mut().unwrap().remove(1);
+        }),
+        &["images section"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| {
+            v["sections"]
+                .as_array_mut()
+                .unwrap()
+                .retain(|e| e["name"] != "instance_classes");
+        }),
+        &["masks", "instance_classes"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["scene"]["num_classes"] = 3.into()),
+        &["instance_classes", "instance 0"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| {
+            v["scene"]["instance_names"] = serde_json::json!(["a"])
+        }),
+        &["instance_names"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["scene"]["width"] = serde_json::json!(-1)),
+        &["manifest"],
+    );
+
+    // Contents with correct checksums.
+    let nan_camera = with_section(&good, "cameras", |b| {
+        b[0..4].copy_from_slice(&f32::NAN.to_le_bytes())
+    });
+    expect_err(&nan_camera, &["cameras", "view 0", "fx", "finite"]);
+    let skew = with_section(&good, "cameras", |b| {
+        // Scale R's first row by 1.1 in view 1.
+        for k in 0..3 {
+            let at = 80 + 16 + 4 * k;
+            let x = f32::from_le_bytes(b[at..at + 4].try_into().unwrap()) * 1.1;
+            b[at..at + 4].copy_from_slice(&x.to_le_bytes());
+        }
+    });
+    expect_err(&skew, &["cameras", "view 1", "orthonormal"]);
+    let neg_focal = with_section(&good, "cameras", |b| {
+        b[4..8].copy_from_slice(&(-1.0f32).to_le_bytes())
+    });
+    expect_err(&neg_focal, &["fy", "positive"]);
+    let mask = with_section(&good, "masks", |b| {
+        b[2 * 31..2 * 31 + 2].copy_from_slice(&7u16.to_le_bytes())
+    });
+    expect_err(&mask, &["masks", "view 1 pixel 1", "0..=2", "found 7"]);
+    let depth = with_section(&good, "depth", |b| {
+        b[8..12].copy_from_slice(&f32::INFINITY.to_le_bytes())
+    });
+    expect_err(&depth, &["depth", "element 2"]);
+    let logits = with_section(&good, "sup_logits", |b| {
+        b[0..4].copy_from_slice(&f32::NAN.to_le_bytes())
+    });
+    expect_err(&logits, &["sup_logits"]);
+}
+
+#[test]
+fn writer_rejects_bad_scenes() {
+    let dir = temp_dir("writer_rejects");
+    let path = dir.join("w.sago");
+    let mut s = full_scene();
+    s.cameras[2].world_to_camera[0][0] = f32::NAN;
+    let msg = write_scene(&path, &s).unwrap_err().to_string();
+    assert!(msg.contains("cameras") && msg.contains("view 2"), "{msg}");
+    let mut s = full_scene();
+    s.images.pop();
+    let msg = write_scene(&path, &s).unwrap_err().to_string();
+    assert!(msg.contains("images") && msg.contains("length"), "{msg}");
+    let mut s = full_scene();
+    s.instance_classes.pop();
+    s.instance_names.pop();
+    let msg = write_scene(&path, &s).unwrap_err().to_string();
+    assert!(msg.contains("masks"), "{msg}");
+    assert!(!path.exists());
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        0,
+        "a temporary file was left behind"
+    );
+}
