@@ -1,0 +1,5 @@
+//! CPU twins of the GPU kernels, written in the kernels' structure (same passes, same
+//! tables) so a divergence can be located pass by pass. They are the tests' oracles.
+
+pub mod scan;
+pub mod sort;

@@ -1,0 +1,130 @@
+#version 450
+// Radix sort, pass 2 of each digit: one workgroup moves one block of pc.block_keys
+// key-value pairs to their stable positions for the current 8-bit digit.
+// Each subgroup owns a contiguous slice of the block (the whole block when the workgroup
+// is one subgroup) and walks it in rounds of gl_SubgroupSize keys, one per lane. Lanes
+// with equal digits are matched with ballots; a lane's rank among its peers (lower lanes
+// first) plus the subgroup's running counter for that digit gives its destination, and
+// the last peer advances the counter. Counters start at the scanned histogram entry of
+// (digit, block); with several subgroups a counting pre-pass offsets each subgroup by the
+// digits of the slices before it, so order is preserved across subgroups too.
+// Shared memory: 256 counters per subgroup, at most 8 subgroups per workgroup.
+#extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#include "common.glsl"
+#include "radix.glsl"
+// @variant key64: KEY64=1
+
+layout(local_size_x_id = 0) in;
+
+layout(push_constant) uniform Push {
+    uint shift;       // first key bit of this digit (0..63)
+    uint bits;        // digit width, 1..8
+    uint capacity;    // element count is clamped to this
+    uint count_index; // element count is count_buf.v[count_index]
+    uint block_keys;  // keys per workgroup
+} pc;
+
+layout(set = 0, binding = 0) readonly buffer CountBuf { uint v[]; } count_buf;
+layout(set = 0, binding = 1) readonly buffer Offsets { uint v[]; } offsets;   // [256][num_blocks] scanned hist
+layout(set = 0, binding = 2) readonly buffer KeysIn { uint v[]; } keys_in;    // [n]
+layout(set = 0, binding = 3) readonly buffer ValsIn { uint v[]; } vals_in;    // [n]
+layout(set = 0, binding = 4) writeonly buffer KeysOut { uint v[]; } keys_out; // [n]
+layout(set = 0, binding = 5) writeonly buffer ValsOut { uint v[]; } vals_out; // [n]
+#ifdef KEY64
+layout(set = 0, binding = 6) readonly buffer KeysHiIn { uint v[]; } keys_hi_in;    // [n]
+layout(set = 0, binding = 7) writeonly buffer KeysHiOut { uint v[]; } keys_hi_out; // [n]
+#endif
+
+const uint MAX_SUBGROUPS = 8u;
+shared uint s_count[RADIX * MAX_SUBGROUPS];
+
+uint digit_of(uint lo, uint hi) {
+    uint word = pc.shift < 32u ? lo : hi;
+    return (word >> (pc.shift & 31u)) & ((1u << pc.bits) - 1u);
+}
+
+uint hi_key(uint idx) {
+#ifdef KEY64
+    return keys_hi_in.v[idx];
+#else
+    return 0u;
+#endif
+}
+
+void main() {
+    uint n = min(count_buf.v[pc.count_index], pc.capacity);
+    uint num_blocks = ceil_div(n, pc.block_keys);
+    uint block = flat_workgroup_id();
+    if (block >= num_blocks) {
+        return;
+    }
+    uint wg = gl_WorkGroupSize.x;
+    uint t = gl_LocalInvocationID.x;
+    uint nsg = gl_NumSubgroups;
+    uint sg = gl_SubgroupID;
+    uint lane = gl_SubgroupInvocationID;
+    uint sgsize = gl_SubgroupSize;
+    bool need_hi = pc.shift >= 32u;
+
+    uint start = block * pc.block_keys;
+    uint end = min(start + pc.block_keys, n);
+    uint slice = ceil_div(ceil_div(pc.block_keys, nsg), sgsize) * sgsize;
+    uint my_start = min(start + sg * slice, end);
+    uint my_end = min(my_start + slice, end);
+    uint counters = sg * RADIX;
+
+    if (nsg == 1u) {
+        for (uint d = t; d < RADIX; d += wg) {
+            s_count[d] = offsets.v[d * num_blocks + block];
+        }
+    } else {
+        for (uint i = t; i < RADIX * nsg; i += wg) {
+            s_count[i] = 0u;
+        }
+        barrier();
+        for (uint base = my_start; base < my_end; base += sgsize) {
+            uint idx = base + lane;
+            bool valid = idx < my_end;
+            uint d = valid ? digit_of(keys_in.v[idx], need_hi ? hi_key(idx) : 0u) : 0u;
+            uvec4 peers = match_digit(d, valid, pc.bits);
+            if (valid && subgroupBallotExclusiveBitCount(peers) == 0u) {
+                atomicAdd(s_count[counters + d], subgroupBallotBitCount(peers));
+            }
+        }
+        barrier();
+        for (uint d = t; d < RADIX; d += wg) {
+            uint run = offsets.v[d * num_blocks + block];
+            for (uint s = 0u; s < nsg; s++) {
+                uint c = s_count[s * RADIX + d];
+                s_count[s * RADIX + d] = run;
+                run += c;
+            }
+        }
+    }
+    barrier();
+
+    for (uint base = my_start; base < my_end; base += sgsize) {
+        uint idx = base + lane;
+        bool valid = idx < my_end;
+        uint key = valid ? keys_in.v[idx] : 0u;
+        uint key_hi = valid ? hi_key(idx) : 0u;
+        uint d = valid ? digit_of(key, key_hi) : 0u;
+        uvec4 peers = match_digit(d, valid, pc.bits);
+        uint rank = subgroupBallotExclusiveBitCount(peers);
+        uint dst = valid ? s_count[counters + d] + rank : 0u;
+        subgroupBarrier();
+        if (valid && rank + 1u == subgroupBallotBitCount(peers)) {
+            s_count[counters + d] = dst + 1u;
+        }
+        subgroupBarrier();
+        if (valid) {
+            keys_out.v[dst] = key;
+            vals_out.v[dst] = vals_in.v[idx];
+#ifdef KEY64
+            keys_hi_out.v[dst] = key_hi;
+#endif
+        }
+    }
+}
