@@ -1,15 +1,27 @@
 //! Scene containers, dataset directories, importers and the synthetic dataset generator.
 //!
 //! - [`container`]: the `.sago` scene file (SPEC §6.1, `FORMAT.md`): [`write_scene`],
-//!   [`SceneFile`] (memory-mapped, zero-copy slices).
+//!   [`SceneFile`] (memory-mapped, validated, zero-copy slices).
+//! - [`dataset`]: `DATASET/{train,test}/*.sago` + `dataset.json`.
+//! - [`synth`]: the synthetic multi-object generator behind `sago-gen`.
+//! - [`import`]: NeRF / instant-ngp, COLMAP, Kubric and OCTScenes importers behind `sago-import`.
+//! - [`image_io`], [`geom`], [`rng`]: helpers (decoding, resampling, undistortion, camera
+//!   conventions, a seedable generator).
+
+// Index loops over pixels and channels read more clearly than iterator chains here.
+#![allow(clippy::needless_range_loop)]
 
 pub mod container;
+pub mod dataset;
 pub mod error;
 pub mod geom;
 pub mod image_io;
+pub mod rng;
+pub mod synth;
 
 pub use container::{
     write_scene, Camera, MaskRef, Masks, Points, PointsRef, ReadOptions, Scene, SceneFile,
     SectionInfo, Supervision, SupervisionRef,
 };
+pub use dataset::{Dataset, DatasetMeta, Split};
 pub use error::{Error, Result};

@@ -61,6 +61,19 @@ pub struct SceneFile {
     by_name: [Option<usize>; section::ALL.len()],
 }
 
+impl std::fmt::Debug for SceneFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SceneFile")
+            .field("path", &self.path)
+            .field("name", &self.name())
+            .field("views", &self.num_views())
+            .field("width", &self.width())
+            .field("height", &self.height())
+            .field("sections", &self.sections.len())
+            .finish()
+    }
+}
+
 /// A view's instance mask, borrowed from the file.
 #[derive(Clone, Copy, Debug)]
 pub enum MaskRef<'a> {
