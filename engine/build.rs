@@ -143,7 +143,9 @@ fn decorations_of(module: &Module, id: u32) -> Vec<&Instruction> {
     module
         .annotations
         .iter()
-        .filter(|i| i.class.opcode == Op::Decorate && i.operands.first() == Some(&Operand::IdRef(id)))
+        .filter(|i| {
+            i.class.opcode == Op::Decorate && i.operands.first() == Some(&Operand::IdRef(id))
+        })
         .collect()
 }
 
@@ -178,7 +180,9 @@ fn type_size(module: &Module, ty: u32) -> Result<u32, String> {
             _ => Err("bad scalar".into()),
         },
         Op::TypeVector => match (i.operands.first(), i.operands.get(1)) {
-            (Some(Operand::IdRef(c)), Some(Operand::LiteralBit32(n))) => Ok(type_size(module, *c)? * n),
+            (Some(Operand::IdRef(c)), Some(Operand::LiteralBit32(n))) => {
+                Ok(type_size(module, *c)? * n)
+            }
             _ => Err("bad vector".into()),
         },
         Op::TypeArray => {
@@ -192,9 +196,10 @@ fn type_size(module: &Module, ty: u32) -> Result<u32, String> {
             let stride = decorations_of(module, ty)
                 .iter()
                 .find_map(|d| match (d.operands.get(1), d.operands.get(2)) {
-                    (Some(Operand::Decoration(Decoration::ArrayStride)), Some(Operand::LiteralBit32(s))) => {
-                        Some(*s)
-                    }
+                    (
+                        Some(Operand::Decoration(Decoration::ArrayStride)),
+                        Some(Operand::LiteralBit32(s)),
+                    ) => Some(*s),
                     _ => None,
                 })
                 .ok_or("array without ArrayStride")?;
@@ -223,12 +228,14 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
         let (mut set, mut binding) = (None, None);
         for d in decorations_of(&module, id) {
             match (d.operands.get(1), d.operands.get(2)) {
-                (Some(Operand::Decoration(Decoration::DescriptorSet)), Some(Operand::LiteralBit32(v))) => {
-                    set = Some(*v)
-                }
-                (Some(Operand::Decoration(Decoration::Binding)), Some(Operand::LiteralBit32(v))) => {
-                    binding = Some(*v)
-                }
+                (
+                    Some(Operand::Decoration(Decoration::DescriptorSet)),
+                    Some(Operand::LiteralBit32(v)),
+                ) => set = Some(*v),
+                (
+                    Some(Operand::Decoration(Decoration::Binding)),
+                    Some(Operand::LiteralBit32(v)),
+                ) => binding = Some(*v),
                 _ => {}
             }
         }
@@ -257,7 +264,9 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                     _ => None,
                 })
                 .ok_or(format!("binding {name}: cannot resolve its type"))?;
-            let nmembers = def(&module, block).map(|b| b.operands.len() as u32).unwrap_or(0);
+            let nmembers = def(&module, block)
+                .map(|b| b.operands.len() as u32)
+                .unwrap_or(0);
             let var_decos: Vec<_> = decorations_of(&module, var)
                 .iter()
                 .filter_map(|d| match d.operands.get(1) {
@@ -267,9 +276,13 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                 .collect();
             let nw = member_decorations(&module, block, Decoration::NonWritable).len() as u32;
             let nr = member_decorations(&module, block, Decoration::NonReadable).len() as u32;
-            let access = if var_decos.contains(&Decoration::NonWritable) || (nmembers > 0 && nw == nmembers) {
+            let access = if var_decos.contains(&Decoration::NonWritable)
+                || (nmembers > 0 && nw == nmembers)
+            {
                 "Access::Read"
-            } else if var_decos.contains(&Decoration::NonReadable) || (nmembers > 0 && nr == nmembers) {
+            } else if var_decos.contains(&Decoration::NonReadable)
+                || (nmembers > 0 && nr == nmembers)
+            {
                 "Access::Write"
             } else {
                 "Access::ReadWrite"
@@ -306,8 +319,11 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                         _ => return Err(format!("push constant member {idx} has no offset")),
                     };
                     let size = type_size(&module, *mty)?;
-                    out.push_fields
-                        .push((mnames.get(&idx).cloned().unwrap_or_default(), off, size));
+                    out.push_fields.push((
+                        mnames.get(&idx).cloned().unwrap_or_default(),
+                        off,
+                        size,
+                    ));
                 }
             }
         }
@@ -322,8 +338,11 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
     let mut spec_ids = BTreeMap::new();
     let mut spec_default = BTreeMap::new();
     for a in &module.annotations {
-        if let (Some(Operand::IdRef(id)), Some(Operand::Decoration(Decoration::SpecId)), Some(Operand::LiteralBit32(sid))) =
-            (a.operands.first(), a.operands.get(1), a.operands.get(2))
+        if let (
+            Some(Operand::IdRef(id)),
+            Some(Operand::Decoration(Decoration::SpecId)),
+            Some(Operand::LiteralBit32(sid)),
+        ) = (a.operands.first(), a.operands.get(1), a.operands.get(2))
         {
             spec_ids.insert(*id, *sid);
         }
@@ -339,7 +358,8 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                 Op::SpecConstantTrue => 1,
                 _ => 0,
             };
-            out.spec.push((names.get(&id).cloned().unwrap_or_default(), *sid, default));
+            out.spec
+                .push((names.get(&id).cloned().unwrap_or_default(), *sid, default));
             spec_default.insert(id, out.spec.len() - 1);
         }
         if i.class.opcode == Op::SpecConstantComposite
@@ -354,7 +374,8 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                     // `layout(local_size_x_id = N)` makes an unnamed constant: name it.
                     if let Some(&j) = spec_default.get(c) {
                         if out.spec[j].0.is_empty() {
-                            out.spec[j].0 = ["local_size_x", "local_size_y", "local_size_z"][k].into();
+                            out.spec[j].0 =
+                                ["local_size_x", "local_size_y", "local_size_z"][k].into();
                         }
                     }
                 }
@@ -484,7 +505,8 @@ fn compile(
     )
     .map_err(|e| vec![format!("kernels/{file}: {e}")])?;
     let shader = compiler.create_shader(input).map_err(|e| match e {
-        glslang::error::GlslangError::ParseError(log) | glslang::error::GlslangError::PreprocessError(log) => {
+        glslang::error::GlslangError::ParseError(log)
+        | glslang::error::GlslangError::PreprocessError(log) => {
             let v = locate_errors(&log.log, file);
             if v.is_empty() {
                 vec![format!("kernels/{file}: {}", log.log.trim())]
@@ -494,13 +516,28 @@ fn compile(
         }
         other => vec![format!("kernels/{file}: {other}")],
     })?;
-    shader.compile().map_err(|e| vec![format!("kernels/{file}: link: {e}")])
+    shader
+        .compile()
+        .map_err(|e| vec![format!("kernels/{file}: link: {e}")])
 }
 
 fn emit(out: &mut String, name: &str, file: &str, r: &Reflected, v: &Variant) {
     let upper = name.to_uppercase();
-    let defines: Vec<String> = v.defines.iter().map(|(k, val)| format!("{k}={val}")).collect();
-    writeln!(out, "/// `kernels/{file}`{}.", if defines.is_empty() { String::new() } else { format!(" with {}", defines.join(" ")) }).unwrap();
+    let defines: Vec<String> = v
+        .defines
+        .iter()
+        .map(|(k, val)| format!("{k}={val}"))
+        .collect();
+    writeln!(
+        out,
+        "/// `kernels/{file}`{}.",
+        if defines.is_empty() {
+            String::new()
+        } else {
+            format!(" with {}", defines.join(" "))
+        }
+    )
+    .unwrap();
     writeln!(out, "pub static {upper}: KernelInfo = KernelInfo {{").unwrap();
     writeln!(out, "    name: {name:?},").unwrap();
     writeln!(out, "    file: {file:?},").unwrap();
@@ -521,12 +558,20 @@ fn emit(out: &mut String, name: &str, file: &str, r: &Reflected, v: &Variant) {
     writeln!(out, "    push_constant_size: {},", r.push_size).unwrap();
     writeln!(out, "    push_fields: &[").unwrap();
     for (n, off, size) in &r.push_fields {
-        writeln!(out, "        PushField {{ name: {n:?}, offset: {off}, size: {size} }},").unwrap();
+        writeln!(
+            out,
+            "        PushField {{ name: {n:?}, offset: {off}, size: {size} }},"
+        )
+        .unwrap();
     }
     writeln!(out, "    ],").unwrap();
     writeln!(out, "    spec_constants: &[").unwrap();
     for (n, id, d) in &r.spec {
-        writeln!(out, "        SpecConstant {{ name: {n:?}, id: {id}, default: {d} }},").unwrap();
+        writeln!(
+            out,
+            "        SpecConstant {{ name: {n:?}, id: {id}, default: {d} }},"
+        )
+        .unwrap();
     }
     writeln!(out, "    ],").unwrap();
     writeln!(out, "    local_size: {:?},", r.local_size).unwrap();

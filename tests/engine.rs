@@ -24,9 +24,13 @@ fn push_constant_mirrors_match_reflection() {
         k.check_push_layout(size, &fields).unwrap();
     }
     let (size, fields) = DispatchArgsPush::layout();
-    kernels::DISPATCH_ARGS.check_push_layout(size, &fields).unwrap();
+    kernels::DISPATCH_ARGS
+        .check_push_layout(size, &fields)
+        .unwrap();
     // A wrong mirror is caught.
-    assert!(kernels::SCAN_REDUCE.check_push_layout(size, &fields).is_err());
+    assert!(kernels::SCAN_REDUCE
+        .check_push_layout(size, &fields)
+        .is_err());
     // Entry is read as std430 uint[8].
     assert_eq!(std::mem::size_of::<ArgsEntry>(), 32);
 }
@@ -37,11 +41,17 @@ fn reflection_reads_names_access_and_workgroup() {
     assert_eq!(k.binding("keys_in").unwrap().access, Access::Read);
     assert_eq!(k.binding("keys_out").unwrap().access, Access::Write);
     assert_eq!(k.binding("keys_hi_out").unwrap().binding, 7);
-    assert!(kernels::SORT_SCATTER.binding("keys_hi_in").is_none(), "variant without KEY64");
+    assert!(
+        kernels::SORT_SCATTER.binding("keys_hi_in").is_none(),
+        "variant without KEY64"
+    );
     assert_eq!(k.local_size_spec[0], Some(0));
     assert_eq!(k.spec_constant("local_size_x").unwrap().id, 0);
     assert_eq!(kernels::SCAN_REDUCE.local_size, [256, 1, 1]);
-    assert_eq!(kernels::SCAN_REDUCE.spec_constant("ITEMS").unwrap().default, 16);
+    assert_eq!(
+        kernels::SCAN_REDUCE.spec_constant("ITEMS").unwrap().default,
+        16
+    );
     for k in kernels::ALL {
         assert!(!k.bindings.is_empty(), "{} has no bindings", k.name);
         for b in k.bindings {
@@ -81,7 +91,9 @@ fn bad_bindings_are_named() {
     assert!(e.contains("push constants are 8 bytes"), "{e}");
     let big = ctx.info().max_storage_buffer_range + 4;
     if big <= ctx.info().max_allocation_size {
-        let huge = ctx.buffer("test.huge", big, MemoryLocation::Device).unwrap();
+        let huge = ctx
+            .buffer("test.huge", big, MemoryLocation::Device)
+            .unwrap();
         let e = build_err(base().bind("counts_out", &huge)).to_string();
         assert!(e.contains("maxStorageBufferRange"), "{e}");
     }
@@ -92,7 +104,9 @@ fn bad_bindings_are_named() {
 #[test]
 fn leaks_are_reported_by_name() {
     let ctx = context();
-    let kept = ctx.buffer("test.leaky", 16, MemoryLocation::Device).unwrap();
+    let kept = ctx
+        .buffer("test.leaky", 16, MemoryLocation::Device)
+        .unwrap();
     match ctx.clone().close() {
         Err(Error::Leak { count, names }) => {
             assert_eq!(count, 1);
@@ -112,17 +126,29 @@ fn perf_counters_record_labelled_dispatches() {
         return finish(ctx);
     }
     let scan = sago_engine::ops::Scan::new(&ctx, 100_000).unwrap();
-    let buf = ctx.buffer("test.data", 400_000, MemoryLocation::Device).unwrap();
+    let buf = ctx
+        .buffer("test.data", 400_000, MemoryLocation::Device)
+        .unwrap();
     let mut rec = Recording::new();
     rec.fill(&buf, 1);
-    scan.record(&mut rec, &buf.all(), &buf.all(), &sago_engine::ops::Count::Host(100_000), None).unwrap();
+    scan.record(
+        &mut rec,
+        &buf.all(),
+        &buf.all(),
+        &sago_engine::ops::Count::Host(100_000),
+        None,
+    )
+    .unwrap();
     let prog = ctx.build(&rec).unwrap();
     ctx.reset_perf();
     ctx.run(&prog).unwrap();
     ctx.run(&prog).unwrap();
     let perf = ctx.perf();
     let rows = perf.rows();
-    let reduce = rows.iter().find(|r| r.kernel == "scan_reduce").expect("scan_reduce counted");
+    let reduce = rows
+        .iter()
+        .find(|r| r.kernel == "scan_reduce")
+        .expect("scan_reduce counted");
     assert_eq!(reduce.calls, 2);
     assert!(reduce.total_ms > 0.0);
     let share: f64 = rows.iter().map(|r| r.share).sum();
@@ -130,7 +156,10 @@ fn perf_counters_record_labelled_dispatches() {
     assert!(perf.table().contains("scan_downsweep"));
     assert!(perf.json()["kernels"].as_array().unwrap().len() >= 2);
     let last = prog.last_timings();
-    assert_eq!(last.len(), rows.iter().map(|r| r.calls).sum::<u64>() as usize / 2);
+    assert_eq!(
+        last.len(),
+        rows.iter().map(|r| r.calls).sum::<u64>() as usize / 2
+    );
     drop((prog, rec));
     drop(scan);
     drop(buf);

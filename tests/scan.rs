@@ -15,22 +15,35 @@ fn gpu_scan(ctx: &Context, data: &[u32], count: Option<u32>, in_place: bool) -> 
     let dst = if in_place {
         src.clone()
     } else {
-        let d = ctx.buffer("test.dst", data.len() as u64 * 4, MemoryLocation::Device).unwrap();
+        let d = ctx
+            .buffer("test.dst", data.len() as u64 * 4, MemoryLocation::Device)
+            .unwrap();
         ctx.upload(&d, 0, &vec![0xAB; data.len() * 4]).unwrap();
         d
     };
-    let total = ctx.buffer("test.total", 16, MemoryLocation::Device).unwrap();
+    let total = ctx
+        .buffer("test.total", 16, MemoryLocation::Device)
+        .unwrap();
     let mut rec = Recording::new();
     rec.fill(&total, 0xDEAD);
     let count = match count {
         None => Count::Host(cap),
         Some(n) => {
             let cb = ctx.buffer_from("test.count", &[0u32, n]).unwrap();
-            Count::Device { buffer: cb, index: 1 }
+            Count::Device {
+                buffer: cb,
+                index: 1,
+            }
         }
     };
-    scan.record(&mut rec, &src.slice(..cap as u64 * 4), &dst.slice(..cap as u64 * 4), &count, Some((&total, 2)))
-        .unwrap();
+    scan.record(
+        &mut rec,
+        &src.slice(..cap as u64 * 4),
+        &dst.slice(..cap as u64 * 4),
+        &count,
+        Some((&total, 2)),
+    )
+    .unwrap();
     let prog = ctx.build(&rec).unwrap();
     ctx.run(&prog).unwrap();
     drop(prog);
@@ -44,7 +57,18 @@ fn awkward_sizes_match_reference() {
     let ctx = context();
     let b = scan_block() as usize;
     let mut r = rng(1);
-    for n in [0usize, 1, 255, 256, 257, b - 1, b, b + 1, 3 * b + 17, (1 << 20) + 3] {
+    for n in [
+        0usize,
+        1,
+        255,
+        256,
+        257,
+        b - 1,
+        b,
+        b + 1,
+        3 * b + 17,
+        (1 << 20) + 3,
+    ] {
         let data: Vec<u32> = (0..n).map(|_| r.gen_range(0..1000)).collect();
         let (want, want_total) = exclusive_scan(&data, b);
         let (got, total) = gpu_scan(&ctx, &data, None, false);
@@ -68,7 +92,11 @@ fn adversarial_values() {
     ] {
         let (want, want_total) = exclusive_scan(&data, b);
         let (got, total) = gpu_scan(&ctx, &data, None, false);
-        assert!(got == want, "{name}: first mismatch at {:?}", got.iter().zip(&want).position(|(a, b)| a != b));
+        assert!(
+            got == want,
+            "{name}: first mismatch at {:?}",
+            got.iter().zip(&want).position(|(a, b)| a != b)
+        );
         assert_eq!(total, want_total, "{name}");
     }
     finish(ctx);
@@ -81,16 +109,31 @@ fn device_count_and_in_place() {
     let mut r = rng(2);
     let cap = 5 * b + 3;
     let data: Vec<u32> = (0..cap).map(|_| r.gen_range(0..50)).collect();
-    for count in [0u32, 1, (b - 1) as u32, b as u32, (2 * b + 1) as u32, cap as u32, (cap + 100) as u32] {
+    for count in [
+        0u32,
+        1,
+        (b - 1) as u32,
+        b as u32,
+        (2 * b + 1) as u32,
+        cap as u32,
+        (cap + 100) as u32,
+    ] {
         let used = (count as usize).min(cap);
         let (want, want_total) = exclusive_scan(&data[..used], b);
         let (got, total) = gpu_scan(&ctx, &data, Some(count), false);
         assert_eq!(&got[..used], &want[..], "count {count}");
-        assert!(got[used..].iter().all(|&x| x == 0xABABABAB), "count {count}: wrote past the count");
+        assert!(
+            got[used..].iter().all(|&x| x == 0xABABABAB),
+            "count {count}: wrote past the count"
+        );
         assert_eq!(total, want_total, "count {count}");
         let (got, total) = gpu_scan(&ctx, &data, Some(count), true);
         assert_eq!(&got[..used], &want[..], "in place, count {count}");
-        assert_eq!(&got[used..], &data[used..], "in place, count {count}: past the count");
+        assert_eq!(
+            &got[used..],
+            &data[used..],
+            "in place, count {count}: past the count"
+        );
         assert_eq!(total, want_total);
     }
     finish(ctx);
@@ -106,7 +149,9 @@ fn beyond_one_binding_range() {
     if n * 4 <= range {
         eprintln!("device binding range {range} holds 2^27 u32; windowing is not exercised here");
     }
-    let data: Vec<u32> = (0..n as u32).map(|i| (i.wrapping_mul(2654435761) >> 28) & 7).collect();
+    let data: Vec<u32> = (0..n as u32)
+        .map(|i| (i.wrapping_mul(2654435761) >> 28) & 7)
+        .collect();
     let (got, total) = gpu_scan(&ctx, &data, None, true);
     let mut run = 0u32;
     for (i, &x) in data.iter().enumerate() {

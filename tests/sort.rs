@@ -26,7 +26,8 @@ fn gpu_sort(ctx: &Context, c: &Case) -> Pairs {
     let pad = |v: &[u32]| if v.is_empty() { vec![0] } else { v.to_vec() };
     let keys = ctx.buffer_from("test.keys", &pad(c.keys)).unwrap();
     let vals = ctx.buffer_from("test.values", &pad(&values)).unwrap();
-    let hi = c.hi.map(|h| ctx.buffer_from("test.keys_hi", &pad(h)).unwrap());
+    let hi =
+        c.hi.map(|h| ctx.buffer_from("test.keys_hi", &pad(h)).unwrap());
     let count = match c.device_count {
         None => Count::Host(n as u32),
         Some(k) => Count::Device {
@@ -35,8 +36,17 @@ fn gpu_sort(ctx: &Context, c: &Case) -> Pairs {
         },
     };
     let mut rec = Recording::new();
-    sort.record(&mut rec, &SortBuffers { keys: &keys, keys_hi: hi.as_ref(), values: &vals }, &count, c.key_bits)
-        .unwrap();
+    sort.record(
+        &mut rec,
+        &SortBuffers {
+            keys: &keys,
+            keys_hi: hi.as_ref(),
+            values: &vals,
+        },
+        &count,
+        c.key_bits,
+    )
+    .unwrap();
     let prog = ctx.build(&rec).unwrap();
     ctx.run(&prog).unwrap();
     drop(prog);
@@ -69,15 +79,33 @@ fn check(ctx: &Context, what: &str, c: &Case) {
     let got = gpu_sort(ctx, c);
     let want = reference(c);
     if got != want {
-        let first = got.values.iter().zip(&want.values).position(|(a, b)| a != b);
-        panic!("{what}: n = {}, key_bits = {}: first differing value at {first:?}", c.keys.len(), c.key_bits);
+        let first = got
+            .values
+            .iter()
+            .zip(&want.values)
+            .position(|(a, b)| a != b);
+        panic!(
+            "{what}: n = {}, key_bits = {}: first differing value at {first:?}",
+            c.keys.len(),
+            c.key_bits
+        );
     }
 }
 
 fn sizes(ctx: &Context) -> Vec<usize> {
     let sg = ctx.info().subgroup_size as usize;
     let block = SortConfig::for_device(ctx).block_keys as usize;
-    vec![0, 1, sg - 1, sg, sg + 1, block - 1, block, block + 1, (1 << 20) + 3]
+    vec![
+        0,
+        1,
+        sg - 1,
+        sg,
+        sg + 1,
+        block - 1,
+        block,
+        block + 1,
+        (1 << 20) + 3,
+    ]
 }
 
 #[test]
@@ -86,7 +114,17 @@ fn keys32_awkward_sizes() {
     let mut r = rng(11);
     for n in sizes(&ctx) {
         let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
-        check(&ctx, "random 32-bit", &Case { keys: &keys, hi: None, key_bits: 32, device_count: None, cfg: None });
+        check(
+            &ctx,
+            "random 32-bit",
+            &Case {
+                keys: &keys,
+                hi: None,
+                key_bits: 32,
+                device_count: None,
+                cfg: None,
+            },
+        );
     }
     finish(ctx);
 }
@@ -96,7 +134,9 @@ fn keys32_adversarial() {
     let ctx = context();
     let n = (1 << 20) + 3;
     let mut r = rng(12);
-    let few: Vec<u32> = (0..n).map(|_| [0, 1, u32::MAX][r.gen_range(0..3)]).collect();
+    let few: Vec<u32> = (0..n)
+        .map(|_| [0, 1, u32::MAX][r.gen_range(0..3)])
+        .collect();
     let sets: Vec<(&str, Vec<u32>)> = vec![
         ("all equal", vec![42; n]),
         ("sorted", (0..n as u32).collect()),
@@ -105,7 +145,17 @@ fn keys32_adversarial() {
         ("0 / 1 / max", few),
     ];
     for (name, keys) in &sets {
-        check(&ctx, name, &Case { keys, hi: None, key_bits: 32, device_count: None, cfg: None });
+        check(
+            &ctx,
+            name,
+            &Case {
+                keys,
+                hi: None,
+                key_bits: 32,
+                device_count: None,
+                cfg: None,
+            },
+        );
     }
     finish(ctx);
 }
@@ -119,7 +169,17 @@ fn partial_key_bits_are_stable() {
     let n = 100_003;
     let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
     for bits in [1, 7, 8, 9, 13, 16, 31] {
-        check(&ctx, "partial bits", &Case { keys: &keys, hi: None, key_bits: bits, device_count: None, cfg: None });
+        check(
+            &ctx,
+            "partial bits",
+            &Case {
+                keys: &keys,
+                hi: None,
+                key_bits: bits,
+                device_count: None,
+                cfg: None,
+            },
+        );
     }
     finish(ctx);
 }
@@ -132,14 +192,44 @@ fn keys64() {
         let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
         // Tile ids in the high word, as the rasterizer's 32 + 13-bit keys.
         let hi: Vec<u32> = (0..n).map(|_| r.gen_range(0..8160)).collect();
-        check(&ctx, "64-bit, 45 bits", &Case { keys: &keys, hi: Some(&hi), key_bits: 45, device_count: None, cfg: None });
+        check(
+            &ctx,
+            "64-bit, 45 bits",
+            &Case {
+                keys: &keys,
+                hi: Some(&hi),
+                key_bits: 45,
+                device_count: None,
+                cfg: None,
+            },
+        );
     }
     let n = 50_001;
     let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
     let hi: Vec<u32> = (0..n).map(|_| r.gen()).collect();
-    check(&ctx, "64-bit, all bits", &Case { keys: &keys, hi: Some(&hi), key_bits: 64, device_count: None, cfg: None });
+    check(
+        &ctx,
+        "64-bit, all bits",
+        &Case {
+            keys: &keys,
+            hi: Some(&hi),
+            key_bits: 64,
+            device_count: None,
+            cfg: None,
+        },
+    );
     let max = vec![u32::MAX; n];
-    check(&ctx, "64-bit, all max", &Case { keys: &max, hi: Some(&max), key_bits: 64, device_count: None, cfg: None });
+    check(
+        &ctx,
+        "64-bit, all max",
+        &Case {
+            keys: &max,
+            hi: Some(&max),
+            key_bits: 64,
+            device_count: None,
+            cfg: None,
+        },
+    );
     finish(ctx);
 }
 
@@ -151,8 +241,28 @@ fn device_count() {
     let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
     let hi: Vec<u32> = (0..n).map(|_| r.gen_range(0..100)).collect();
     for k in [0u32, 1, 4095, 4097, n as u32, n as u32 + 9] {
-        check(&ctx, "device count", &Case { keys: &keys, hi: None, key_bits: 32, device_count: Some(k), cfg: None });
-        check(&ctx, "device count, 64-bit", &Case { keys: &keys, hi: Some(&hi), key_bits: 39, device_count: Some(k), cfg: None });
+        check(
+            &ctx,
+            "device count",
+            &Case {
+                keys: &keys,
+                hi: None,
+                key_bits: 32,
+                device_count: Some(k),
+                cfg: None,
+            },
+        );
+        check(
+            &ctx,
+            "device count, 64-bit",
+            &Case {
+                keys: &keys,
+                hi: Some(&hi),
+                key_bits: 39,
+                device_count: Some(k),
+                cfg: None,
+            },
+        );
     }
     finish(ctx);
 }
@@ -166,11 +276,24 @@ fn several_subgroups_per_workgroup() {
     let n = 200_001;
     let keys: Vec<u32> = (0..n).map(|_| r.gen_range(0..1000)).collect();
     for (spw, block) in [(2, 1000), (4, 4096), (8, 777)] {
-        let cfg = SortConfig { block_keys: block, subgroups_per_group: spw };
+        let cfg = SortConfig {
+            block_keys: block,
+            subgroups_per_group: spw,
+        };
         if ctx.info().subgroup_size * spw > ctx.info().max_workgroup_invocations {
             continue;
         }
-        check(&ctx, "several subgroups", &Case { keys: &keys, hi: None, key_bits: 32, device_count: None, cfg: Some(cfg) });
+        check(
+            &ctx,
+            "several subgroups",
+            &Case {
+                keys: &keys,
+                hi: None,
+                key_bits: 32,
+                device_count: None,
+                cfg: Some(cfg),
+            },
+        );
     }
     finish(ctx);
 }

@@ -21,7 +21,10 @@ pub enum Error {
     )]
     NoValidationLayer,
     #[error("{call} failed: {result}")]
-    Vk { call: &'static str, result: vk::Result },
+    Vk {
+        call: &'static str,
+        result: vk::Result,
+    },
     #[error("allocating buffer `{name}` ({size} bytes): {source}")]
     Alloc {
         name: String,

@@ -58,12 +58,21 @@ impl PerfCounters {
                 kernel: k.clone(),
                 calls: c.calls,
                 total_ms: c.total_ns / 1e6,
-                mean_us: if c.calls > 0 { c.total_ns / c.calls as f64 / 1e3 } else { 0.0 },
+                mean_us: if c.calls > 0 {
+                    c.total_ns / c.calls as f64 / 1e3
+                } else {
+                    0.0
+                },
                 share: if total > 0.0 { c.total_ns / total } else { 0.0 },
-                items_per_s: (c.items > 0 && c.total_ns > 0.0).then(|| c.items as f64 / (c.total_ns * 1e-9)),
+                items_per_s: (c.items > 0 && c.total_ns > 0.0)
+                    .then(|| c.items as f64 / (c.total_ns * 1e-9)),
             })
             .collect();
-        rows.sort_by(|a, b| b.total_ms.total_cmp(&a.total_ms).then(a.kernel.cmp(&b.kernel)));
+        rows.sort_by(|a, b| {
+            b.total_ms
+                .total_cmp(&a.total_ms)
+                .then(a.kernel.cmp(&b.kernel))
+        });
         rows
     }
 
@@ -80,10 +89,17 @@ impl PerfCounters {
                 r.total_ms,
                 r.mean_us,
                 r.share * 100.0,
-                r.items_per_s.map(|v| format!("{v:.3e}")).unwrap_or_else(|| "-".into())
+                r.items_per_s
+                    .map(|v| format!("{v:.3e}"))
+                    .unwrap_or_else(|| "-".into())
             );
         }
-        s += &format!("{:<28} {:>8} {:>12.3}\n", "total", "", self.total_ns() / 1e6);
+        s += &format!(
+            "{:<28} {:>8} {:>12.3}\n",
+            "total",
+            "",
+            self.total_ns() / 1e6
+        );
         s
     }
 

@@ -64,7 +64,10 @@ pub enum Count {
 
 /// Elements per scan block, from the reflected workgroup size and ITEMS.
 pub fn scan_block() -> u32 {
-    let items = SCAN_REDUCE.spec_constant("ITEMS").map(|s| s.default).unwrap_or(1);
+    let items = SCAN_REDUCE
+        .spec_constant("ITEMS")
+        .map(|s| s.default)
+        .unwrap_or(1);
     SCAN_REDUCE.local_size[0] * items
 }
 
@@ -105,7 +108,11 @@ impl Scan {
         let mut level = 1;
         while cap > block {
             cap = cap.div_ceil(block);
-            sums.push(ctx.buffer(&format!("scan.level{level}"), cap as u64 * 4, MemoryLocation::Device)?);
+            sums.push(ctx.buffer(
+                &format!("scan.level{level}"),
+                cap as u64 * 4,
+                MemoryLocation::Device,
+            )?);
             level += 1;
         }
         Ok(Scan {
@@ -125,7 +132,8 @@ impl Scan {
 
     /// The passes of a scan of level `level` with capacity `cap`, in execution order.
     fn passes(&self, level: u32, cap: u32, out: &mut Vec<Pass>) {
-        let windows = |cap: u32| (0..cap.div_ceil(self.window).max(1)).map(move |w| w * self.window);
+        let windows =
+            |cap: u32| (0..cap.div_ceil(self.window).max(1)).map(move |w| w * self.window);
         if cap <= self.block {
             out.push(Pass {
                 level,
@@ -215,12 +223,22 @@ impl Scan {
                     mul: 0,
                 })
                 .collect();
-            let entries_buf = self.ctx.buffer("scan.args_entries", (entries.len() * 32) as u64, MemoryLocation::Device)?;
+            let entries_buf = self.ctx.buffer(
+                "scan.args_entries",
+                (entries.len() * 32) as u64,
+                MemoryLocation::Device,
+            )?;
             rec.write(&entries_buf, 0, bytemuck::cast_slice(&entries));
-            let args = self.ctx.buffer("scan.args", (entries.len() * 12) as u64, MemoryLocation::Device)?;
+            let args = self.ctx.buffer(
+                "scan.args",
+                (entries.len() * 12) as u64,
+                MemoryLocation::Device,
+            )?;
             rec.dispatch(
                 Dispatch::new(&DISPATCH_ARGS)
-                    .groups(grid((entries.len() as u32).div_ceil(DISPATCH_ARGS.local_size[0])))
+                    .groups(grid(
+                        (entries.len() as u32).div_ceil(DISPATCH_ARGS.local_size[0]),
+                    ))
                     .bind("count_buf", &count_buf)
                     .bind("entries", &entries_buf)
                     .bind("args", &args)
@@ -254,7 +272,11 @@ impl Scan {
         for (i, p) in passes.iter().enumerate() {
             let cap = level_cap(p.level);
             // Level 0 reads the caller's source until its downsweep; higher levels are in place.
-            let input = if p.level == 0 { src.clone() } else { level_buf(p.level) };
+            let input = if p.level == 0 {
+                src.clone()
+            } else {
+                level_buf(p.level)
+            };
             let window = |s: &BufferSlice| -> BufferSlice {
                 let start = s.offset + p.elem_base as u64 * 4;
                 let end = (s.offset + cap.min(p.elem_base.saturating_add(self.window)) as u64 * 4)
@@ -302,8 +324,15 @@ impl Scan {
                     for _ in 0..p.level {
                         nk = nk.div_ceil(self.block);
                     }
-                    let blocks = nk.div_ceil(self.block).saturating_sub(p.block_base).min(p.max_blocks);
-                    let blocks = if p.flags & WRITE_TOTAL != 0 { 1 } else { blocks };
+                    let blocks = nk
+                        .div_ceil(self.block)
+                        .saturating_sub(p.block_base)
+                        .min(p.max_blocks);
+                    let blocks = if p.flags & WRITE_TOTAL != 0 {
+                        1
+                    } else {
+                        blocks
+                    };
                     if blocks == 0 {
                         continue;
                     }
@@ -313,7 +342,9 @@ impl Scan {
                     if p.flags & WRITE_TOTAL != 0 {
                         d = d.groups([1, 1, 1]);
                     } else {
-                        let args = args_buf.as_ref().expect("device counts record their arguments above");
+                        let args = args_buf
+                            .as_ref()
+                            .expect("device counts record their arguments above");
                         d = d.indirect(args.slice(i as u64 * 12..i as u64 * 12 + 12));
                     }
                 }

@@ -97,7 +97,9 @@ impl RadixSort {
             )));
         }
         let wg = info.subgroup_size * cfg.subgroups_per_group.max(1);
-        if wg > info.max_workgroup_invocations || wg / info.min_subgroup_size.max(1) > MAX_SUBGROUPS_PER_GROUP {
+        if wg > info.max_workgroup_invocations
+            || wg / info.min_subgroup_size.max(1) > MAX_SUBGROUPS_PER_GROUP
+        {
             return Err(Error::Invalid(format!(
                 "radix sort workgroup of {wg} invocations: at most {MAX_SUBGROUPS_PER_GROUP} subgroups of \
                  {}..{} lanes and {} invocations allowed",
@@ -105,12 +107,16 @@ impl RadixSort {
             )));
         }
         if cfg.block_keys == 0 {
-            return Err(Error::Invalid("radix sort block_keys must be positive".into()));
+            return Err(Error::Invalid(
+                "radix sort block_keys must be positive".into(),
+            ));
         }
         let max_blocks = capacity.div_ceil(cfg.block_keys).max(1);
         let hist_len = 256u64 * max_blocks as u64;
         if hist_len > u32::MAX as u64 {
-            return Err(Error::Invalid(format!("radix sort histogram of {hist_len} entries is too large")));
+            return Err(Error::Invalid(format!(
+                "radix sort histogram of {hist_len} entries is too large"
+            )));
         }
         let bytes = capacity as u64 * 4;
         Ok(RadixSort {
@@ -138,10 +144,18 @@ impl RadixSort {
     }
 
     /// Records a stable sort of the first `count` pairs by the low `key_bits` key bits.
-    pub fn record(&self, rec: &mut Recording, bufs: &SortBuffers, count: &Count, key_bits: u32) -> Result<()> {
+    pub fn record(
+        &self,
+        rec: &mut Recording,
+        bufs: &SortBuffers,
+        count: &Count,
+        key_bits: u32,
+    ) -> Result<()> {
         let max_bits = if self.key64 { 64 } else { 32 };
         if key_bits == 0 || key_bits > max_bits {
-            return Err(Error::Invalid(format!("key_bits must be in 1..={max_bits}, got {key_bits}")));
+            return Err(Error::Invalid(format!(
+                "key_bits must be in 1..={max_bits}, got {key_bits}"
+            )));
         }
         if bufs.keys_hi.is_some() != self.key64 {
             return Err(Error::Invalid(format!(
@@ -151,7 +165,10 @@ impl RadixSort {
             )));
         }
         let need = self.capacity as u64 * 4;
-        for b in [Some(bufs.keys), bufs.keys_hi, Some(bufs.values)].into_iter().flatten() {
+        for b in [Some(bufs.keys), bufs.keys_hi, Some(bufs.values)]
+            .into_iter()
+            .flatten()
+        {
             if b.size() < need {
                 return Err(Error::Invalid(format!(
                     "sort buffer `{}` holds {} bytes; capacity {} needs {need}",
@@ -186,7 +203,9 @@ impl RadixSort {
                 out_index: 1,
                 mul: 256,
             };
-            let entries = self.ctx.buffer("sort.args_entries", 32, MemoryLocation::Device)?;
+            let entries = self
+                .ctx
+                .buffer("sort.args_entries", 32, MemoryLocation::Device)?;
             rec.write(&entries, 0, bytemuck::bytes_of(&entry));
             let args = self.ctx.buffer("sort.args", 12, MemoryLocation::Device)?;
             rec.dispatch(
@@ -220,8 +239,16 @@ impl RadixSort {
         } else {
             (&SORT_HISTOGRAM, &SORT_SCATTER)
         };
-        let user = (bufs.keys.clone(), bufs.keys_hi.cloned(), bufs.values.clone());
-        let tmp = (self.tmp_keys.clone(), self.tmp_hi.clone(), self.tmp_vals.clone());
+        let user = (
+            bufs.keys.clone(),
+            bufs.keys_hi.cloned(),
+            bufs.values.clone(),
+        );
+        let tmp = (
+            self.tmp_keys.clone(),
+            self.tmp_hi.clone(),
+            self.tmp_vals.clone(),
+        );
         let n_passes = passes(key_bits);
         let items = host_n.unwrap_or(0) as u64;
         // With an odd number of passes, start from a copy in scratch so that the last pass
@@ -236,7 +263,11 @@ impl RadixSort {
             }
         }
         for p in 0..n_passes {
-            let (src, dst) = if (p % 2 == 0) != start_in_tmp { (&user, &tmp) } else { (&tmp, &user) };
+            let (src, dst) = if (p % 2 == 0) != start_in_tmp {
+                (&user, &tmp)
+            } else {
+                (&tmp, &user)
+            };
             let push = SortPush {
                 shift: p * DIGIT_BITS,
                 bits: (key_bits - p * DIGIT_BITS).min(DIGIT_BITS),

@@ -79,7 +79,14 @@ mod tests {
     #[test]
     fn matches_std_stable_sort() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
-        for &(n, bits, key64) in &[(0usize, 32u32, false), (1, 32, false), (1000, 32, false), (5000, 13, false), (3000, 45, true), (777, 64, true)] {
+        for &(n, bits, key64) in &[
+            (0usize, 32u32, false),
+            (1, 32, false),
+            (1000, 32, false),
+            (5000, 13, false),
+            (3000, 45, true),
+            (777, 64, true),
+        ] {
             let keys: Vec<u32> = (0..n).map(|_| rng.gen()).collect();
             let hi: Vec<u32> = (0..n).map(|_| rng.gen_range(0..64)).collect();
             let p = Pairs {
@@ -88,8 +95,13 @@ mod tests {
                 values: (0..n as u32).collect(),
             };
             let got = radix_sort(&p, bits, 256);
-            let mask: u64 = if bits == 64 { u64::MAX } else { (1u64 << bits) - 1 };
-            let full = |i: usize| (keys[i] as u64 | if key64 { (hi[i] as u64) << 32 } else { 0 }) & mask;
+            let mask: u64 = if bits == 64 {
+                u64::MAX
+            } else {
+                (1u64 << bits) - 1
+            };
+            let full =
+                |i: usize| (keys[i] as u64 | if key64 { (hi[i] as u64) << 32 } else { 0 }) & mask;
             let mut idx: Vec<usize> = (0..n).collect();
             idx.sort_by_key(|&i| full(i)); // stable
             let want: Vec<u32> = idx.iter().map(|&i| i as u32).collect();
@@ -99,7 +111,9 @@ mod tests {
 
     #[test]
     fn scan_matches_serial() {
-        let data: Vec<u32> = (0..10_000u32).map(|i| i.wrapping_mul(2654435761) >> 20).collect();
+        let data: Vec<u32> = (0..10_000u32)
+            .map(|i| i.wrapping_mul(2654435761) >> 20)
+            .collect();
         let (got, total) = exclusive_scan(&data, 64);
         let mut run = 0u32;
         for (i, &x) in data.iter().enumerate() {

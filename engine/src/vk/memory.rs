@@ -59,7 +59,11 @@ pub struct Buffer {
 
 impl std::fmt::Debug for Buffer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Buffer({:?}, {} bytes)", self.inner.name, self.inner.size)
+        write!(
+            f,
+            "Buffer({:?}, {} bytes)",
+            self.inner.name, self.inner.size
+        )
     }
 }
 
@@ -124,11 +128,14 @@ impl Buffer {
 
     /// Writes bytes into a host-visible buffer (Upload or Download location).
     pub fn write_mapped(&self, offset: u64, data: &[u8]) -> Result<()> {
-        let a = self.inner.allocation.lock().map_err(|_| Error::Invalid("poisoned".into()))?;
-        let slice = a
-            .as_ref()
-            .and_then(|a| a.mapped_ptr())
-            .ok_or_else(|| Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name)))?;
+        let a = self
+            .inner
+            .allocation
+            .lock()
+            .map_err(|_| Error::Invalid("poisoned".into()))?;
+        let slice = a.as_ref().and_then(|a| a.mapped_ptr()).ok_or_else(|| {
+            Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name))
+        })?;
         if offset + data.len() as u64 > self.inner.size {
             return Err(Error::Invalid(format!(
                 "write of {} bytes at {offset} overflows buffer `{}` of {} bytes",
@@ -149,11 +156,14 @@ impl Buffer {
 
     /// Reads bytes from a host-visible buffer.
     pub fn read_mapped(&self, offset: u64, len: u64) -> Result<Vec<u8>> {
-        let a = self.inner.allocation.lock().map_err(|_| Error::Invalid("poisoned".into()))?;
-        let ptr = a
-            .as_ref()
-            .and_then(|a| a.mapped_ptr())
-            .ok_or_else(|| Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name)))?;
+        let a = self
+            .inner
+            .allocation
+            .lock()
+            .map_err(|_| Error::Invalid("poisoned".into()))?;
+        let ptr = a.as_ref().and_then(|a| a.mapped_ptr()).ok_or_else(|| {
+            Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name))
+        })?;
         if offset + len > self.inner.size {
             return Err(Error::Invalid(format!(
                 "read of {len} bytes at {offset} overflows buffer `{}` of {} bytes",
@@ -229,7 +239,10 @@ impl Context {
                     });
                 }
             };
-            if let Err(e) = sh.device.bind_buffer_memory(raw, alloc.memory(), alloc.offset()) {
+            if let Err(e) = sh
+                .device
+                .bind_buffer_memory(raw, alloc.memory(), alloc.offset())
+            {
                 if let Ok(mut a) = sh.allocator.lock() {
                     let _ = a.free(alloc);
                 }

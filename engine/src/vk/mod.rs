@@ -78,7 +78,9 @@ unsafe extern "system" fn debug_callback(
     let msg = if data.is_null() || (*data).p_message.is_null() {
         String::from("(no message)")
     } else {
-        CStr::from_ptr((*data).p_message).to_string_lossy().into_owned()
+        CStr::from_ptr((*data).p_message)
+            .to_string_lossy()
+            .into_owned()
     };
     if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
         let log = &*(user as *const ValidationLog);
@@ -148,7 +150,9 @@ pub struct Context {
 }
 
 fn env_flag(name: &str) -> bool {
-    std::env::var(name).map(|v| !v.is_empty() && v != "0").unwrap_or(false)
+    std::env::var(name)
+        .map(|v| !v.is_empty() && v != "0")
+        .unwrap_or(false)
 }
 
 fn version_string(v: u32) -> String {
@@ -195,9 +199,17 @@ unsafe fn has_ext(instance: &ash::Instance, pd: vk::PhysicalDevice, name: &CStr)
         .unwrap_or(false)
 }
 
-unsafe fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> Option<Candidate> {
+unsafe fn describe(
+    instance: &ash::Instance,
+    pd: vk::PhysicalDevice,
+    index: usize,
+) -> Option<Candidate> {
     let props = instance.get_physical_device_properties(pd);
-    let name = props.device_name_as_c_str().ok()?.to_string_lossy().into_owned();
+    let name = props
+        .device_name_as_c_str()
+        .ok()?
+        .to_string_lossy()
+        .into_owned();
     let api = props.api_version;
     let families = instance.get_physical_device_queue_family_properties(pd);
     // Prefer a compute queue without graphics (async compute), else any compute queue.
@@ -226,7 +238,9 @@ unsafe fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usiz
     let mut f13 = vk::PhysicalDeviceVulkan13Features::default();
     let mut fatomic = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
     let has_atomic = has_ext(instance, pd, ash::ext::shader_atomic_float::NAME);
-    let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f11).push_next(&mut f12);
+    let mut f2 = vk::PhysicalDeviceFeatures2::default()
+        .push_next(&mut f11)
+        .push_next(&mut f12);
     if is13 {
         f2 = f2.push_next(&mut f13);
     }
@@ -237,9 +251,13 @@ unsafe fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usiz
     let base = f2.features;
 
     let limits = props.limits;
-    let stages_ok = subgroup.supported_stages.contains(vk::ShaderStageFlags::COMPUTE);
+    let stages_ok = subgroup
+        .supported_stages
+        .contains(vk::ShaderStageFlags::COMPUTE);
     let ops_ok = subgroup.supported_operations.contains(
-        vk::SubgroupFeatureFlags::BASIC | vk::SubgroupFeatureFlags::BALLOT | vk::SubgroupFeatureFlags::ARITHMETIC,
+        vk::SubgroupFeatureFlags::BASIC
+            | vk::SubgroupFeatureFlags::BALLOT
+            | vk::SubgroupFeatureFlags::ARITHMETIC,
     );
     let features_ok = if api < vk::API_VERSION_1_2 {
         Err(format!("Vulkan {} < 1.2", version_string(api)))
@@ -256,14 +274,28 @@ unsafe fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usiz
         api_version: version_string(api),
         driver: format!(
             "{} {}",
-            driver.driver_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-            driver.driver_info_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+            driver
+                .driver_name_as_c_str()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            driver
+                .driver_info_as_c_str()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
         )
         .trim()
         .to_string(),
         subgroup_size: subgroup.subgroup_size,
-        min_subgroup_size: if size_control { size_ctl.min_subgroup_size } else { subgroup.subgroup_size },
-        max_subgroup_size: if size_control { size_ctl.max_subgroup_size } else { subgroup.subgroup_size },
+        min_subgroup_size: if size_control {
+            size_ctl.min_subgroup_size
+        } else {
+            subgroup.subgroup_size
+        },
+        max_subgroup_size: if size_control {
+            size_ctl.max_subgroup_size
+        } else {
+            subgroup.subgroup_size
+        },
         subgroup_size_control: size_control,
         full_subgroups: is13 && f13.compute_full_subgroups == vk::TRUE,
         max_shared_memory: limits.max_compute_shared_memory_size,
@@ -281,8 +313,10 @@ unsafe fn describe(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usiz
         shader_float16: f12.shader_float16 == vk::TRUE,
         storage_16bit: f11.storage_buffer16_bit_access == vk::TRUE,
         shader_int64: base.shader_int64 == vk::TRUE,
-        buffer_float32_atomic_add: has_atomic && fatomic.shader_buffer_float32_atomic_add == vk::TRUE,
-        shared_float32_atomic_add: has_atomic && fatomic.shader_shared_float32_atomic_add == vk::TRUE,
+        buffer_float32_atomic_add: has_atomic
+            && fatomic.shader_buffer_float32_atomic_add == vk::TRUE,
+        shared_float32_atomic_add: has_atomic
+            && fatomic.shader_shared_float32_atomic_add == vk::TRUE,
         buffer_device_address: f12.buffer_device_address == vk::TRUE,
         timestamps: timestamp_bits > 0 && limits.timestamp_period > 0.0,
         timestamp_period_ns: limits.timestamp_period,
@@ -309,8 +343,13 @@ impl Instance {
         let mut layers = vec![];
         let mut exts = vec![];
         if validate {
-            let available = entry.enumerate_instance_layer_properties().vk("vkEnumerateInstanceLayerProperties")?;
-            if !available.iter().any(|l| l.layer_name_as_c_str() == Ok(VALIDATION_LAYER)) {
+            let available = entry
+                .enumerate_instance_layer_properties()
+                .vk("vkEnumerateInstanceLayerProperties")?;
+            if !available
+                .iter()
+                .any(|l| l.layer_name_as_c_str() == Ok(VALIDATION_LAYER))
+            {
                 return Err(Error::NoValidationLayer);
             }
             layers.push(VALIDATION_LAYER.as_ptr());
@@ -330,7 +369,8 @@ impl Instance {
             let d = ash::ext::debug_utils::Instance::new(&entry, &instance);
             let ci = vk::DebugUtilsMessengerCreateInfoEXT::default()
                 .message_severity(
-                    vk::DebugUtilsMessageSeverityFlagsEXT::ERROR | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
+                    vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
+                        | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
                 )
                 .message_type(
                     vk::DebugUtilsMessageTypeFlagsEXT::GENERAL
@@ -339,7 +379,9 @@ impl Instance {
                 )
                 .pfn_user_callback(Some(debug_callback))
                 .user_data(&*validation as *const ValidationLog as *mut c_void);
-            let m = d.create_debug_utils_messenger(&ci, None).vk("vkCreateDebugUtilsMessengerEXT")?;
+            let m = d
+                .create_debug_utils_messenger(&ci, None)
+                .vk("vkCreateDebugUtilsMessengerEXT")?;
             Some((d, m))
         } else {
             None
@@ -389,7 +431,10 @@ impl Context {
     /// substring). `SAGO_VALIDATE=1` turns on the Khronos validation layer; its errors
     /// make [`Context::run`] and [`Context::close`] fail.
     pub fn new() -> Result<Self> {
-        Self::with_options(std::env::var("SAGO_DEVICE").ok().as_deref(), env_flag("SAGO_VALIDATE"))
+        Self::with_options(
+            std::env::var("SAGO_DEVICE").ok().as_deref(),
+            env_flag("SAGO_VALIDATE"),
+        )
     }
 
     pub fn with_options(device: Option<&str>, validate: bool) -> Result<Self> {
@@ -405,7 +450,10 @@ impl Context {
         }
     }
 
-    unsafe fn open(inst: &Instance, wanted: Option<&str>) -> Result<(vk::PhysicalDevice, DeviceInfo, u32)> {
+    unsafe fn open(
+        inst: &Instance,
+        wanted: Option<&str>,
+    ) -> Result<(vk::PhysicalDevice, DeviceInfo, u32)> {
         let mut c = inst.candidates()?;
         let available = c
             .iter()
@@ -417,20 +465,34 @@ impl Context {
             let lw = w.to_lowercase();
             let chosen = match w.parse::<usize>() {
                 Ok(i) => c.into_iter().find(|c| c.info.index == i),
-                Err(_) => c.into_iter().find(|c| c.info.name.to_lowercase().contains(&lw)),
+                Err(_) => c
+                    .into_iter()
+                    .find(|c| c.info.name.to_lowercase().contains(&lw)),
             };
             let chosen = chosen.ok_or_else(|| Error::DeviceNotFound {
                 wanted: w.to_string(),
-                available: if available.is_empty() { "none".into() } else { available.clone() },
+                available: if available.is_empty() {
+                    "none".into()
+                } else {
+                    available.clone()
+                },
             })?;
             if let Err(why) = &chosen.features_ok {
-                return Err(Error::NoDevice(format!(": {} lacks {why}", chosen.info.name)));
+                return Err(Error::NoDevice(format!(
+                    ": {} lacks {why}",
+                    chosen.info.name
+                )));
             }
             return Ok((chosen.pd, chosen.info, chosen.queue_family));
         }
         let reasons: Vec<String> = c
             .iter()
-            .filter_map(|c| c.features_ok.as_ref().err().map(|e| format!("{} lacks {e}", c.info.name)))
+            .filter_map(|c| {
+                c.features_ok
+                    .as_ref()
+                    .err()
+                    .map(|e| format!("{} lacks {e}", c.info.name))
+            })
             .collect();
         c.retain(|c| c.features_ok.is_ok());
         c.sort_by_key(|c| (c.rank, c.info.index));
@@ -444,17 +506,25 @@ impl Context {
         }
     }
 
-    unsafe fn create(inst: Instance, pd: vk::PhysicalDevice, info: DeviceInfo, qf: u32) -> Result<Self> {
+    unsafe fn create(
+        inst: Instance,
+        pd: vk::PhysicalDevice,
+        info: DeviceInfo,
+        qf: u32,
+    ) -> Result<Self> {
         let instance = &inst.instance;
         let prio = [1.0f32];
-        let queues = [vk::DeviceQueueCreateInfo::default().queue_family_index(qf).queue_priorities(&prio)];
+        let queues = [vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(qf)
+            .queue_priorities(&prio)];
         let mut exts = vec![];
         let has_atomic = info.buffer_float32_atomic_add || info.shared_float32_atomic_add;
         if has_atomic {
             exts.push(ash::ext::shader_atomic_float::NAME.as_ptr());
         }
         let base = vk::PhysicalDeviceFeatures::default().shader_int64(info.shader_int64);
-        let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(info.storage_16bit);
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default()
+            .storage_buffer16_bit_access(info.storage_16bit);
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
             .shader_float16(info.shader_float16)
             .host_query_reset(false);
@@ -492,7 +562,9 @@ impl Context {
         let pool_ci = vk::CommandPoolCreateInfo::default()
             .queue_family_index(qf)
             .flags(vk::CommandPoolCreateFlags::RESET_COMMAND_BUFFER);
-        let pool = device.create_command_pool(&pool_ci, None).vk("vkCreateCommandPool")?;
+        let pool = device
+            .create_command_pool(&pool_ci, None)
+            .vk("vkCreateCommandPool")?;
         let allocator = Allocator::new(&AllocatorCreateDesc {
             instance: instance.clone(),
             device: device.clone(),
@@ -508,7 +580,11 @@ impl Context {
         })?;
         let families = instance.get_physical_device_queue_family_properties(pd);
         let bits = families[qf as usize].timestamp_valid_bits;
-        let timestamp_mask = if bits >= 64 { u64::MAX } else { (1u64 << bits) - 1 };
+        let timestamp_mask = if bits >= 64 {
+            u64::MAX
+        } else {
+            (1u64 << bits) - 1
+        };
         let Instance {
             entry,
             instance,
@@ -559,12 +635,20 @@ impl Context {
 
     /// Names of the buffers alive now.
     pub fn live_buffers(&self) -> Vec<String> {
-        self.shared.live.lock().map(|l| l.values().cloned().collect()).unwrap_or_default()
+        self.shared
+            .live
+            .lock()
+            .map(|l| l.values().cloned().collect())
+            .unwrap_or_default()
     }
 
     /// Timing of every labelled dispatch run so far on this context.
     pub fn perf(&self) -> PerfCounters {
-        self.shared.perf.lock().map(|p| p.clone()).unwrap_or_default()
+        self.shared
+            .perf
+            .lock()
+            .map(|p| p.clone())
+            .unwrap_or_default()
     }
 
     pub fn reset_perf(&self) {

@@ -39,7 +39,10 @@ fn kernel_err(k: &KernelInfo, msg: impl Into<String>) -> Error {
 }
 
 /// Resolves specialization constants given by name to (id, value), rejecting unknown names.
-pub(crate) fn resolve_spec(k: &'static KernelInfo, spec: &[(String, u32)]) -> Result<Vec<(u32, u32)>> {
+pub(crate) fn resolve_spec(
+    k: &'static KernelInfo,
+    spec: &[(String, u32)],
+) -> Result<Vec<(u32, u32)>> {
     let mut out = vec![];
     for (name, v) in spec {
         let sc = k
@@ -56,7 +59,10 @@ pub(crate) fn descriptor_type(k: &KernelInfo, t: u32) -> Result<vk::DescriptorTy
     let t = vk::DescriptorType::from_raw(t as i32);
     match t {
         vk::DescriptorType::STORAGE_BUFFER | vk::DescriptorType::UNIFORM_BUFFER => Ok(t),
-        other => Err(kernel_err(k, format!("descriptor type {other:?} is not supported"))),
+        other => Err(kernel_err(
+            k,
+            format!("descriptor type {other:?} is not supported"),
+        )),
     }
 }
 
@@ -75,7 +81,13 @@ impl Shared {
     unsafe fn create_pipeline(&self, k: &'static KernelInfo, key: &Key) -> Result<Pipeline> {
         let d = &self.device;
         if let Some(b) = k.bindings.iter().find(|b| b.set != 0) {
-            return Err(kernel_err(k, format!("binding `{}` is in set {}; only set 0 is used", b.name, b.set)));
+            return Err(kernel_err(
+                k,
+                format!(
+                    "binding `{}` is in set {}; only set 0 is used",
+                    b.name, b.set
+                ),
+            ));
         }
         let mut lb = vec![];
         for b in k.bindings {
@@ -88,7 +100,10 @@ impl Shared {
             );
         }
         let set_layout = d
-            .create_descriptor_set_layout(&vk::DescriptorSetLayoutCreateInfo::default().bindings(&lb), None)
+            .create_descriptor_set_layout(
+                &vk::DescriptorSetLayoutCreateInfo::default().bindings(&lb),
+                None,
+            )
             .vk("vkCreateDescriptorSetLayout")?;
         if k.push_constant_size > self.info.max_push_constants {
             d.destroy_descriptor_set_layout(set_layout, None);
@@ -135,7 +150,9 @@ impl Shared {
             })
             .collect();
         let data: Vec<u8> = key.spec.iter().flat_map(|(_, v)| v.to_le_bytes()).collect();
-        let spec = vk::SpecializationInfo::default().map_entries(&entries).data(&data);
+        let spec = vk::SpecializationInfo::default()
+            .map_entries(&entries)
+            .data(&data);
         let mut stage = vk::PipelineShaderStageCreateInfo::default()
             .stage(vk::ShaderStageFlags::COMPUTE)
             .module(module)
@@ -146,7 +163,9 @@ impl Shared {
         if key.full_subgroups && self.info.full_subgroups {
             stage = stage.flags(vk::PipelineShaderStageCreateFlags::REQUIRE_FULL_SUBGROUPS);
         }
-        let ci = [vk::ComputePipelineCreateInfo::default().stage(stage).layout(layout)];
+        let ci = [vk::ComputePipelineCreateInfo::default()
+            .stage(stage)
+            .layout(layout)];
         let res = d.create_compute_pipelines(vk::PipelineCache::null(), &ci, None);
         d.destroy_shader_module(module, None);
         match res {
@@ -158,7 +177,10 @@ impl Shared {
             Err((_, e)) => {
                 d.destroy_pipeline_layout(layout, None);
                 d.destroy_descriptor_set_layout(set_layout, None);
-                Err(kernel_err(k, format!("vkCreateComputePipelines failed: {e}")))
+                Err(kernel_err(
+                    k,
+                    format!("vkCreateComputePipelines failed: {e}"),
+                ))
             }
         }
     }

@@ -44,7 +44,14 @@ struct Tracker {
 
 impl Tracker {
     /// The barrier needed before `uses`, if any; then records `uses` as pending.
-    fn before(&mut self, uses: &[Use]) -> Option<(vk::PipelineStageFlags, vk::PipelineStageFlags, vk::MemoryBarrier<'static>)> {
+    fn before(
+        &mut self,
+        uses: &[Use],
+    ) -> Option<(
+        vk::PipelineStageFlags,
+        vk::PipelineStageFlags,
+        vk::MemoryBarrier<'static>,
+    )> {
         let hazard = uses.iter().any(|u| {
             self.pending.get(&u.id).is_some_and(|p| {
                 (u.read && !p.write_stage.is_empty())
@@ -69,7 +76,9 @@ impl Tracker {
             out = Some((
                 src,
                 dst,
-                vk::MemoryBarrier::default().src_access_mask(src_access).dst_access_mask(dst_access),
+                vk::MemoryBarrier::default()
+                    .src_access_mask(src_access)
+                    .dst_access_mask(dst_access),
             ));
         }
         for u in uses {
@@ -92,7 +101,11 @@ fn transfer(id: u64, write: bool) -> Use {
         read: !write,
         write,
         stage: vk::PipelineStageFlags::TRANSFER,
-        access: if write { vk::AccessFlags::TRANSFER_WRITE } else { vk::AccessFlags::TRANSFER_READ },
+        access: if write {
+            vk::AccessFlags::TRANSFER_WRITE
+        } else {
+            vk::AccessFlags::TRANSFER_READ
+        },
     }
 }
 
@@ -112,10 +125,9 @@ pub struct Program {
 impl Program {
     /// Bytes copied by read-back `rb` in the last run.
     pub fn read(&self, rb: ReadBack) -> Result<Vec<u8>> {
-        let (buf, len) = self
-            .readbacks
-            .get(rb.0)
-            .ok_or_else(|| Error::Invalid(format!("read-back {} is not part of this program", rb.0)))?;
+        let (buf, len) = self.readbacks.get(rb.0).ok_or_else(|| {
+            Error::Invalid(format!("read-back {} is not part of this program", rb.0))
+        })?;
         buf.read_mapped(0, *len)
     }
 
@@ -176,7 +188,10 @@ impl Context {
         for c in &rec.cmds {
             let Command::Dispatch(disp) = c else { continue };
             let k = disp.kernel;
-            let kerr = |msg: String| Error::Kernel { kernel: k.name, msg };
+            let kerr = |msg: String| Error::Kernel {
+                kernel: k.name,
+                msg,
+            };
             let key = Key {
                 name: k.name,
                 spec: resolve_spec(k, &disp.spec)?,
@@ -185,7 +200,10 @@ impl Context {
             for (name, _) in &disp.bindings {
                 if k.binding(name).is_none() {
                     let known: Vec<&str> = k.bindings.iter().map(|b| b.name).collect();
-                    return Err(kerr(format!("no binding named `{name}` (bindings: {})", known.join(", "))));
+                    return Err(kerr(format!(
+                        "no binding named `{name}` (bindings: {})",
+                        known.join(", ")
+                    )));
                 }
             }
             for b in k.bindings {
@@ -193,10 +211,19 @@ impl Context {
                 let slice = match given.as_slice() {
                     [one] => &one.1,
                     [] => return Err(kerr(format!("binding `{}` was not bound", b.name))),
-                    _ => return Err(kerr(format!("binding `{}` was bound more than once", b.name))),
+                    _ => {
+                        return Err(kerr(format!(
+                            "binding `{}` was bound more than once",
+                            b.name
+                        )))
+                    }
                 };
                 if slice.size == 0 {
-                    return Err(kerr(format!("binding `{}`: empty slice of `{}`", b.name, slice.buffer.name())));
+                    return Err(kerr(format!(
+                        "binding `{}`: empty slice of `{}`",
+                        b.name,
+                        slice.buffer.name()
+                    )));
                 }
                 if slice.size > info.max_storage_buffer_range {
                     return Err(kerr(format!(
@@ -228,11 +255,10 @@ impl Context {
             }
             match &disp.groups {
                 Groups::Direct(g) => {
-                    for a in 0..3 {
-                        if g[a] > info.max_workgroup_count[a] {
+                    for (a, (&n, &max)) in g.iter().zip(&info.max_workgroup_count).enumerate() {
+                        if n > max {
                             return Err(kerr(format!(
-                                "{} workgroups along axis {a} exceed the device's {}",
-                                g[a], info.max_workgroup_count[a]
+                                "{n} workgroups along axis {a} exceed the device's {max}"
                             )));
                         }
                     }
@@ -272,11 +298,15 @@ impl Context {
             }
             let desc_pool = d
                 .create_descriptor_pool(
-                    &vk::DescriptorPoolCreateInfo::default().max_sets(n_sets).pool_sizes(&sizes),
+                    &vk::DescriptorPoolCreateInfo::default()
+                        .max_sets(n_sets)
+                        .pool_sizes(&sizes),
                     None,
                 )
                 .vk("vkCreateDescriptorPool")?;
-            let fence = d.create_fence(&vk::FenceCreateInfo::default(), None).vk("vkCreateFence");
+            let fence = d
+                .create_fence(&vk::FenceCreateInfo::default(), None)
+                .vk("vkCreateFence");
             let fence = match fence {
                 Ok(f) => f,
                 Err(e) => {
@@ -285,7 +315,10 @@ impl Context {
                 }
             };
             let cmd = {
-                let pool = sh.command_pool.lock().map_err(|_| Error::Invalid("command pool lock poisoned".into()))?;
+                let pool = sh
+                    .command_pool
+                    .lock()
+                    .map_err(|_| Error::Invalid("command pool lock poisoned".into()))?;
                 d.allocate_command_buffers(
                     &vk::CommandBufferAllocateInfo::default()
                         .command_pool(*pool)
@@ -332,7 +365,12 @@ impl Context {
         }
     }
 
-    unsafe fn record(&self, rec: &Recording, pipelines: &[pipeline::Pipeline], prog: &mut Program) -> Result<()> {
+    unsafe fn record(
+        &self,
+        rec: &Recording,
+        pipelines: &[pipeline::Pipeline],
+        prog: &mut Program,
+    ) -> Result<()> {
         let sh = &self.shared;
         let d = &sh.device;
         let cmd = prog.cmd;
@@ -357,7 +395,15 @@ impl Context {
         let mut tracker = Tracker::default();
         let barrier = |tracker: &mut Tracker, uses: &[Use]| {
             if let Some((src, dst, mb)) = tracker.before(uses) {
-                d.cmd_pipeline_barrier(cmd, src, dst, vk::DependencyFlags::empty(), &[mb], &[], &[]);
+                d.cmd_pipeline_barrier(
+                    cmd,
+                    src,
+                    dst,
+                    vk::DependencyFlags::empty(),
+                    &[mb],
+                    &[],
+                    &[],
+                );
             }
         };
         let mut next_pipeline = 0usize;
@@ -398,7 +444,10 @@ impl Context {
                     let size = src.size.min(dst.size);
                     barrier(
                         &mut tracker,
-                        &[transfer(src.buffer.id(), false), transfer(dst.buffer.id(), true)],
+                        &[
+                            transfer(src.buffer.id(), false),
+                            transfer(dst.buffer.id(), true),
+                        ],
                     );
                     let region = vk::BufferCopy {
                         src_offset: src.offset,
@@ -434,14 +483,26 @@ impl Context {
                     let mut uses = vec![];
                     let mut infos = vec![];
                     for b in k.bindings {
-                        let slice = &disp.bindings.iter().find(|(n, _)| n == b.name).expect("validated").1;
+                        let slice = &disp
+                            .bindings
+                            .iter()
+                            .find(|(n, _)| n == b.name)
+                            .expect("validated")
+                            .1;
                         uses.push(Use {
                             id: slice.buffer.id(),
                             read: b.access.reads(),
                             write: b.access.writes(),
                             stage: vk::PipelineStageFlags::COMPUTE_SHADER,
-                            access: (if b.access.reads() { vk::AccessFlags::SHADER_READ } else { vk::AccessFlags::empty() })
-                                | (if b.access.writes() { vk::AccessFlags::SHADER_WRITE } else { vk::AccessFlags::empty() }),
+                            access: (if b.access.reads() {
+                                vk::AccessFlags::SHADER_READ
+                            } else {
+                                vk::AccessFlags::empty()
+                            }) | (if b.access.writes() {
+                                vk::AccessFlags::SHADER_WRITE
+                            } else {
+                                vk::AccessFlags::empty()
+                            }),
                         });
                         infos.push((
                             b,
@@ -478,25 +539,52 @@ impl Context {
                             vk::WriteDescriptorSet::default()
                                 .dst_set(set)
                                 .dst_binding(b.binding)
-                                .descriptor_type(vk::DescriptorType::from_raw(b.descriptor_type as i32))
+                                .descriptor_type(vk::DescriptorType::from_raw(
+                                    b.descriptor_type as i32,
+                                ))
                                 .buffer_info(info)
                         })
                         .collect();
                     d.update_descriptor_sets(&writes, &[]);
                     d.cmd_bind_pipeline(cmd, vk::PipelineBindPoint::COMPUTE, p.pipeline);
-                    d.cmd_bind_descriptor_sets(cmd, vk::PipelineBindPoint::COMPUTE, p.layout, 0, &[set], &[]);
+                    d.cmd_bind_descriptor_sets(
+                        cmd,
+                        vk::PipelineBindPoint::COMPUTE,
+                        p.layout,
+                        0,
+                        &[set],
+                        &[],
+                    );
                     if !disp.push.is_empty() {
-                        d.cmd_push_constants(cmd, p.layout, vk::ShaderStageFlags::COMPUTE, 0, &disp.push);
+                        d.cmd_push_constants(
+                            cmd,
+                            p.layout,
+                            vk::ShaderStageFlags::COMPUTE,
+                            0,
+                            &disp.push,
+                        );
                     }
                     if prog.query_pool != vk::QueryPool::null() {
-                        d.cmd_write_timestamp(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, prog.query_pool, qi);
+                        d.cmd_write_timestamp(
+                            cmd,
+                            vk::PipelineStageFlags::COMPUTE_SHADER,
+                            prog.query_pool,
+                            qi,
+                        );
                     }
                     match &disp.groups {
                         Groups::Direct(g) => d.cmd_dispatch(cmd, g[0], g[1], g[2]),
-                        Groups::Indirect(a) => d.cmd_dispatch_indirect(cmd, a.buffer.inner.raw, a.offset),
+                        Groups::Indirect(a) => {
+                            d.cmd_dispatch_indirect(cmd, a.buffer.inner.raw, a.offset)
+                        }
                     }
                     if prog.query_pool != vk::QueryPool::null() {
-                        d.cmd_write_timestamp(cmd, vk::PipelineStageFlags::COMPUTE_SHADER, prog.query_pool, qi + 1);
+                        d.cmd_write_timestamp(
+                            cmd,
+                            vk::PipelineStageFlags::COMPUTE_SHADER,
+                            prog.query_pool,
+                            qi + 1,
+                        );
                     }
                     prog.labels.push((disp.label.clone(), disp.items));
                 }
@@ -530,10 +618,15 @@ impl Context {
             let cmds = [prog.cmd];
             let submit = [vk::SubmitInfo::default().command_buffers(&cmds)];
             {
-                let q = sh.queue.lock().map_err(|_| Error::Invalid("queue lock poisoned".into()))?;
+                let q = sh
+                    .queue
+                    .lock()
+                    .map_err(|_| Error::Invalid("queue lock poisoned".into()))?;
                 match d.queue_submit(*q, &submit, prog.fence) {
                     Ok(()) => {}
-                    Err(vk::Result::ERROR_DEVICE_LOST) => return Err(Error::DeviceLost(prog.pass_names())),
+                    Err(vk::Result::ERROR_DEVICE_LOST) => {
+                        return Err(Error::DeviceLost(prog.pass_names()))
+                    }
                     Err(e) => {
                         return Err(Error::Vk {
                             call: "vkQueueSubmit",
@@ -550,7 +643,9 @@ impl Context {
                         passes: prog.pass_names(),
                     })
                 }
-                Err(vk::Result::ERROR_DEVICE_LOST) => return Err(Error::DeviceLost(prog.pass_names())),
+                Err(vk::Result::ERROR_DEVICE_LOST) => {
+                    return Err(Error::DeviceLost(prog.pass_names()))
+                }
                 Err(e) => {
                     return Err(Error::Vk {
                         call: "vkWaitForFences",
@@ -561,12 +656,20 @@ impl Context {
             if prog.query_pool != vk::QueryPool::null() {
                 let n = prog.labels.len();
                 let mut ts = vec![0u64; 2 * n];
-                d.get_query_pool_results(prog.query_pool, 0, &mut ts, vk::QueryResultFlags::TYPE_64)
-                    .vk("vkGetQueryPoolResults")?;
+                d.get_query_pool_results(
+                    prog.query_pool,
+                    0,
+                    &mut ts,
+                    vk::QueryResultFlags::TYPE_64,
+                )
+                .vk("vkGetQueryPoolResults")?;
                 let period = sh.info.timestamp_period_ns as f64;
                 let mask = sh.timestamp_mask;
                 let ns: Vec<f64> = (0..n)
-                    .map(|i| ((ts[2 * i + 1] & mask).wrapping_sub(ts[2 * i] & mask) & mask) as f64 * period)
+                    .map(|i| {
+                        ((ts[2 * i + 1] & mask).wrapping_sub(ts[2 * i] & mask) & mask) as f64
+                            * period
+                    })
                     .collect();
                 if let Ok(mut perf) = sh.perf.lock() {
                     for ((label, items), t) in prog.labels.iter().zip(&ns) {

@@ -1,0 +1,443 @@
+//! sago-bench: device listing and kernel benchmarks. GPU times come from timestamp queries
+//! around each dispatch (uploads excluded); CPU baselines run in the same process on the
+//! same data. Every benchmark checks its GPU result before reporting it.
+
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use rand::{Rng, SeedableRng};
+use rdst::{RadixKey, RadixSort as _};
+use sago_engine::ops::scan::{Count, Scan};
+use sago_engine::ops::sort::{passes, RadixSort, SortBuffers, SortConfig};
+use sago_engine::{Context, MemoryLocation, Recording};
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
+#[command(
+    after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// List Vulkan devices with the limits that matter to sago.
+    Devices {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Radix sort of key-value pairs against std's sort_unstable and rdst (all cores).
+    Sort {
+        /// Sizes, comma separated; K and M are binary (4M = 4194304).
+        #[arg(long, default_value = "1M,4M,16M", value_parser = parse_sizes)]
+        n: Sizes,
+        /// Key bits to sort (≤ 32, or ≤ 64 with --key64).
+        #[arg(long, default_value_t = 32)]
+        key_bits: u32,
+        /// 64-bit keys (low and high words).
+        #[arg(long)]
+        key64: bool,
+        /// Timed repetitions (median reported), after one warm-up.
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Exclusive scan of u32 against a serial CPU loop.
+    Scan {
+        #[arg(long, default_value = "1M,16M", value_parser = parse_sizes)]
+        n: Sizes,
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Debug)]
+struct Sizes(Vec<usize>);
+
+fn parse_sizes(s: &str) -> Result<Sizes, String> {
+    let mut out = vec![];
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (num, mul) = match part.chars().last() {
+            Some('K' | 'k') => (&part[..part.len() - 1], 1usize << 10),
+            Some('M' | 'm') => (&part[..part.len() - 1], 1 << 20),
+            Some('G' | 'g') => (&part[..part.len() - 1], 1 << 30),
+            _ => (part, 1),
+        };
+        let v: f64 = num
+            .parse()
+            .map_err(|_| format!("size `{part}` is not a number with an optional K/M/G suffix"))?;
+        if v.is_nan() || v < 0.0 || v * mul as f64 > u32::MAX as f64 {
+            return Err(format!("size `{part}` must be between 0 and 2^32 - 1"));
+        }
+        out.push((v * mul as f64) as usize);
+    }
+    if out.is_empty() {
+        return Err("give at least one size".into());
+    }
+    Ok(Sizes(out))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.cmd {
+        Cmd::Devices { json } => devices(json),
+        Cmd::Sort {
+            n,
+            key_bits,
+            key64,
+            reps,
+            json,
+        } => sort(&n.0, key_bits, key64, reps.max(1), json),
+        Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
+    };
+    if let Err(e) = result {
+        eprintln!("sago-bench: {e}");
+        std::process::exit(1);
+    }
+}
+
+type Res = Result<(), Box<dyn std::error::Error>>;
+
+fn devices(as_json: bool) -> Res {
+    let list = sago_engine::list_devices()?;
+    if list.is_empty() {
+        return Err(Box::new(sago_engine::Error::NoDevice(String::new())));
+    }
+    if as_json {
+        for (d, ok) in &list {
+            let mut v = serde_json::to_value(d)?;
+            v["usable"] = json!(ok.is_ok());
+            if let Err(why) = ok {
+                v["unusable_because"] = json!(why);
+            }
+            println!("{v}");
+        }
+        return Ok(());
+    }
+    for (d, ok) in &list {
+        println!(
+            "[{}] {} ({}, Vulkan {}, {})",
+            d.index, d.name, d.kind, d.api_version, d.driver
+        );
+        if let Err(why) = ok {
+            println!("    not usable: lacks {why}");
+        }
+        println!(
+            "    subgroup {} (min {}, max {}, size control {}), shared memory {} KiB, {} invocations/group",
+            d.subgroup_size,
+            d.min_subgroup_size,
+            d.max_subgroup_size,
+            d.subgroup_size_control,
+            d.max_shared_memory / 1024,
+            d.max_workgroup_invocations
+        );
+        println!(
+            "    max storage range {} MiB, max allocation {} MiB, push constants {} B",
+            d.max_storage_buffer_range >> 20,
+            d.max_allocation_size >> 20,
+            d.max_push_constants
+        );
+        println!(
+            "    fp16 arithmetic {}, 16-bit storage {}, int64 {}, f32 atomic add buffer/shared {}/{}, \
+             buffer device address {}, timestamps {}",
+            d.shader_float16,
+            d.storage_16bit,
+            d.shader_int64,
+            d.buffer_float32_atomic_add,
+            d.shared_float32_atomic_add,
+            d.buffer_device_address,
+            d.timestamps
+        );
+    }
+    Ok(())
+}
+
+// The value rides along with the key, as in the GPU sort; only the key is read.
+#[derive(Clone, Copy)]
+#[allow(dead_code)]
+struct Pair32<const L: usize> {
+    key: u32,
+    val: u32,
+}
+impl<const L: usize> RadixKey for Pair32<L> {
+    const LEVELS: usize = L;
+    #[inline]
+    fn get_level(&self, level: usize) -> u8 {
+        (self.key >> (level * 8)) as u8
+    }
+}
+
+#[derive(Clone, Copy)]
+#[allow(dead_code)]
+struct Pair64<const L: usize> {
+    key: u64,
+    val: u32,
+}
+impl<const L: usize> RadixKey for Pair64<L> {
+    const LEVELS: usize = L;
+    #[inline]
+    fn get_level(&self, level: usize) -> u8 {
+        (self.key >> (level * 8)) as u8
+    }
+}
+
+/// Median seconds of `reps` runs of `f` on fresh copies of `data` (copy not timed).
+fn time_cpu<T: Clone>(data: &[T], reps: usize, f: impl Fn(&mut Vec<T>)) -> f64 {
+    let mut times = vec![];
+    for _ in 0..reps + 1 {
+        let mut v = data.to_vec();
+        let t = Instant::now();
+        f(&mut v);
+        times.push(t.elapsed().as_secs_f64());
+        std::hint::black_box(&v);
+    }
+    times.remove(0);
+    median(times)
+}
+
+/// rdst with the fewest byte levels covering `key_bits` (all cores through rayon).
+fn rdst_seconds(keys: &[u64], key_bits: u32, key64: bool, reps: usize) -> f64 {
+    macro_rules! run {
+        ($ty:ident, $kt:ty, $($l:literal),*) => {
+            match passes(key_bits) as usize {
+                $($l => {
+                    let v: Vec<$ty<$l>> = keys.iter().enumerate().map(|(i, &k)| $ty { key: k as $kt, val: i as u32 }).collect();
+                    time_cpu(&v, reps, |v| v.radix_sort_unstable())
+                })*
+                _ => unreachable!("key bits validated"),
+            }
+        };
+    }
+    if key64 {
+        run!(Pair64, u64, 1, 2, 3, 4, 5, 6, 7, 8)
+    } else {
+        run!(Pair32, u32, 1, 2, 3, 4)
+    }
+}
+
+fn sort(sizes: &[usize], key_bits: u32, key64: bool, reps: usize, as_json: bool) -> Res {
+    let max_bits = if key64 { 64 } else { 32 };
+    if key_bits == 0 || key_bits > max_bits {
+        return Err(format!(
+            "--key-bits must be in 1..={max_bits}{}",
+            if key64 { "" } else { " (use --key64 for more)" }
+        )
+        .into());
+    }
+    let ctx = Context::new()?;
+    let info = ctx.info().clone();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let mask = if key_bits == 64 {
+        u64::MAX
+    } else {
+        (1u64 << key_bits) - 1
+    };
+    let n_passes = passes(key_bits);
+    // Bytes per pair per pass: histogram reads one key word; scatter reads and writes the
+    // key word(s) and the value. The scanned histogram adds a little on top (measured below).
+    let words = if key64 { 2 } else { 1 };
+    let pass_bytes = 4.0 + 2.0 * (4.0 * words as f64 + 4.0);
+    let cfg = SortConfig::for_device(&ctx);
+    if !as_json {
+        println!(
+            "device: {} ({}); CPU baselines on {threads} threads; {} key bits, {n_passes} passes",
+            info.name, info.kind, key_bits
+        );
+    }
+    for &n in sizes {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(n as u64);
+        let keys: Vec<u64> = (0..n).map(|_| rng.gen::<u64>() & mask).collect();
+        let lo: Vec<u32> = keys.iter().map(|&k| k as u32).collect();
+        let hi: Vec<u32> = keys.iter().map(|&k| (k >> 32) as u32).collect();
+        let vals: Vec<u32> = (0..n as u32).collect();
+        let pad = |v: &[u32]| if v.is_empty() { vec![0] } else { v.to_vec() };
+
+        let sorter = RadixSort::with_config(&ctx, n as u32, key64, cfg)?;
+        let orig_lo = ctx.buffer_from("bench.orig_keys", &pad(&lo))?;
+        let orig_hi = ctx.buffer_from("bench.orig_keys_hi", &pad(&hi))?;
+        let orig_vals = ctx.buffer_from("bench.orig_values", &pad(&vals))?;
+        let bytes = (n.max(1) * 4) as u64;
+        let k = ctx.buffer("bench.keys", bytes, MemoryLocation::Device)?;
+        let kh = ctx.buffer("bench.keys_hi", bytes, MemoryLocation::Device)?;
+        let v = ctx.buffer("bench.values", bytes, MemoryLocation::Device)?;
+        let mut rec = Recording::new();
+        rec.copy(&orig_lo, &k);
+        rec.copy(&orig_vals, &v);
+        if key64 {
+            rec.copy(&orig_hi, &kh);
+        }
+        let sb = SortBuffers {
+            keys: &k,
+            keys_hi: key64.then_some(&kh),
+            values: &v,
+        };
+        sorter.record(&mut rec, &sb, &Count::Host(n as u32), key_bits)?;
+        let prog = ctx.build(&rec)?;
+        ctx.run(&prog)?; // warm-up (pipeline creation, first touch)
+                         // Check the result: keys ascending and values a permutation consistent with them.
+        let got_v: Vec<u32> = ctx.download_vec(&v, n)?;
+        let got_k: Vec<u32> = ctx.download_vec(&k, n)?;
+        for i in 0..n {
+            let src = got_v[i] as usize;
+            if src >= n || got_k[i] != lo[src] || (i > 0 && keys[got_v[i - 1] as usize] > keys[src])
+            {
+                return Err(format!("GPU sort of {n} pairs is wrong at position {i}").into());
+            }
+        }
+        ctx.reset_perf();
+        let mut gpu = vec![];
+        for _ in 0..reps {
+            ctx.run(&prog)?;
+            gpu.push(prog.last_gpu_ns() * 1e-9);
+        }
+        let gpu_s = median(gpu);
+        let perf = ctx.perf();
+        drop((prog, rec, sorter, orig_lo, orig_hi, orig_vals, k, kh, v));
+
+        let std_s = if key64 {
+            let v: Vec<(u64, u32)> = keys.iter().copied().zip(0..).collect();
+            time_cpu(&v, reps, |v| v.sort_unstable_by_key(|p| p.0))
+        } else {
+            let v: Vec<(u32, u32)> = lo.iter().copied().zip(0..).collect();
+            time_cpu(&v, reps, |v| v.sort_unstable_by_key(|p| p.0))
+        };
+        let rdst_s = rdst_seconds(&keys, key_bits, key64, reps);
+        let rate = |s: f64| if s > 0.0 { n as f64 / s } else { f64::INFINITY };
+        let best_cpu = rate(std_s).max(rate(rdst_s));
+        let blocks = (n as u64).div_ceil(cfg.block_keys as u64);
+        let hist_bytes = blocks as f64 * 256.0 * 4.0 * 4.0 / n.max(1) as f64;
+        let moved = pass_bytes + hist_bytes;
+        let line = json!({
+            "bench": "sort",
+            "n": n,
+            "key_bits": key_bits,
+            "key64": key64,
+            "device": info.name,
+            "device_kind": info.kind,
+            "gpu_pairs_per_s": rate(gpu_s),
+            "gpu_ms": gpu_s * 1e3,
+            "cpu_threads": threads,
+            "cpu_baselines": {
+                "std_sort_unstable": rate(std_s),
+                "rdst": rate(rdst_s),
+            },
+            "ratio_vs_best_cpu": rate(gpu_s) / best_cpu,
+            "passes": n_passes,
+            "bytes_per_pair_per_pass": moved,
+            "lower_bound_bytes_per_pair_per_pass": if key64 { 32 } else { 20 },
+            "effective_gb_per_s": moved * n_passes as f64 * n as f64 / gpu_s / 1e9,
+            "per_kernel": perf.json()["kernels"],
+        });
+        if as_json {
+            println!("{line}");
+        } else {
+            println!(
+                "sort n={n:>10}: GPU {:>9.3} ms = {:>8.2} Mpairs/s | std sort_unstable {:>8.2} | rdst ({threads} threads) {:>8.2} Mpairs/s | GPU/best CPU {:.2}x",
+                gpu_s * 1e3,
+                rate(gpu_s) / 1e6,
+                rate(std_s) / 1e6,
+                rate(rdst_s) / 1e6,
+                rate(gpu_s) / best_cpu
+            );
+            println!(
+                "    {moved:.2} B/pair/pass moved (reduce-then-scan lower bound {} B), {:.2} GB/s effective",
+                if key64 { 32 } else { 20 },
+                moved * n_passes as f64 * n as f64 / gpu_s / 1e9
+            );
+            print!("{}", indent(&perf.table()));
+        }
+    }
+    ctx.close()?;
+    Ok(())
+}
+
+fn indent(s: &str) -> String {
+    s.lines().map(|l| format!("    {l}\n")).collect()
+}
+
+fn scan(sizes: &[usize], reps: usize, as_json: bool) -> Res {
+    let ctx = Context::new()?;
+    let info = ctx.info().clone();
+    if !as_json {
+        println!("device: {} ({})", info.name, info.kind);
+    }
+    for &n in sizes {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(n as u64);
+        let data: Vec<u32> = (0..n).map(|_| rng.gen_range(0..16)).collect();
+        let src = ctx.buffer_from("bench.src", if n == 0 { &[0u32][..] } else { &data })?;
+        let dst = ctx.buffer("bench.dst", (n.max(1) * 4) as u64, MemoryLocation::Device)?;
+        let scan = Scan::new(&ctx, n as u32)?;
+        let mut rec = Recording::new();
+        scan.record(
+            &mut rec,
+            &src.all(),
+            &dst.all(),
+            &Count::Host(n as u32),
+            None,
+        )?;
+        let prog = ctx.build(&rec)?;
+        ctx.run(&prog)?;
+        let got: Vec<u32> = ctx.download_vec(&dst, n)?;
+        let mut run = 0u32;
+        for (i, &x) in data.iter().enumerate() {
+            if got[i] != run {
+                return Err(format!("GPU scan of {n} is wrong at {i}").into());
+            }
+            run = run.wrapping_add(x);
+        }
+        ctx.reset_perf();
+        let mut gpu = vec![];
+        for _ in 0..reps {
+            ctx.run(&prog)?;
+            gpu.push(prog.last_gpu_ns() * 1e-9);
+        }
+        let gpu_s = median(gpu);
+        let perf = ctx.perf();
+        drop((prog, rec, scan, src, dst));
+        let cpu_s = time_cpu(&data, reps, |v| {
+            let mut run = 0u32;
+            for x in v.iter_mut() {
+                let t = *x;
+                *x = run;
+                run = run.wrapping_add(t);
+            }
+        });
+        let rate = |s: f64| if s > 0.0 { n as f64 / s } else { f64::INFINITY };
+        let line = json!({
+            "bench": "scan",
+            "n": n,
+            "device": info.name,
+            "gpu_elems_per_s": rate(gpu_s),
+            "gpu_ms": gpu_s * 1e3,
+            "cpu_baselines": { "serial_loop": rate(cpu_s) },
+            "per_kernel": perf.json()["kernels"],
+        });
+        if as_json {
+            println!("{line}");
+        } else {
+            println!(
+                "scan n={n:>10}: GPU {:>9.3} ms = {:>9.2} Melem/s | serial CPU loop {:>9.2} Melem/s",
+                gpu_s * 1e3,
+                rate(gpu_s) / 1e6,
+                rate(cpu_s) / 1e6
+            );
+            print!("{}", indent(&perf.table()));
+        }
+    }
+    ctx.close()?;
+    Ok(())
+}
