@@ -16,6 +16,7 @@ pub mod dataset;
 pub mod error;
 pub mod geom;
 pub mod image_io;
+pub mod import;
 pub mod rng;
 pub mod synth;
 

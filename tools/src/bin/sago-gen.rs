@@ -1,0 +1,135 @@
+//! `sago-gen`: generate the synthetic multi-object dataset (SPEC §6.3).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::Parser;
+use sago_datasets::dataset::Split;
+use sago_datasets::synth::{self, DatasetSpec, SynthConfig};
+
+/// Generate a synthetic multi-object dataset: DIR/{train,test}/*.sago and DIR/dataset.json.
+///
+/// Eleven object prototypes of distinct shape and texture, 1–7 per scene on a textured table,
+/// views on a 360° orbit with elevation jitter, 2×2 supersampling, GT instance masks, class ids,
+/// depth and initial points. The output depends only on the seed and the options.
+///
+/// Examples:
+///   sago-gen --out data/synth --train 3100 --test 100
+///   sago-gen --out /tmp/tiny --train 4 --test 1 --views 24 --res 64 --preview
+#[derive(Parser, Debug)]
+#[command(version, verbatim_doc_comment)]
+struct Args {
+    /// Output dataset directory (created if needed).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of training scenes.
+    #[arg(long, default_value_t = 100)]
+    train: u32,
+    /// Number of test scenes.
+    #[arg(long, default_value_t = 10)]
+    test: u32,
+    /// Views per scene.
+    #[arg(long, default_value_t = 60)]
+    views: u32,
+    /// Image side in pixels (square), unless --width / --height are given.
+    #[arg(long, default_value_t = 128)]
+    res: u32,
+    #[arg(long)]
+    width: Option<u32>,
+    #[arg(long)]
+    height: Option<u32>,
+    /// Dataset seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Sub-samples per pixel side.
+    #[arg(long, default_value_t = 2)]
+    supersample: u32,
+    /// Initial points per scene.
+    #[arg(long, default_value_t = 10_000)]
+    points: u32,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Also write DIR/preview.png, a contact sheet of the first training scene (views, masks,
+    /// depth).
+    #[arg(long)]
+    preview: bool,
+    /// Print a machine-readable summary (JSON) instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let a = Args::parse();
+    let scene = SynthConfig {
+        views: a.views,
+        width: a.width.unwrap_or(a.res),
+        height: a.height.unwrap_or(a.res),
+        supersample: a.supersample,
+        points: a.points,
+        threads: a.threads,
+        ..SynthConfig::default()
+    };
+    if scene.views == 0 || scene.width == 0 || scene.height == 0 {
+        eprintln!("error: --views, --res, --width and --height must be at least 1");
+        return ExitCode::FAILURE;
+    }
+    let spec = DatasetSpec { seed: a.seed, train: a.train, test: a.test, scene };
+    let total = (a.train + a.test) as u64;
+    let bar = if a.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(total)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} scenes  {per_sec}  eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let start = Instant::now();
+    if let Err(e) = synth::write_dataset(&a.out, &spec, |done, _| bar.set_position(done as u64)) {
+        bar.abandon();
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
+    bar.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    let per_min = if secs > 0.0 { total as f64 * 60.0 / secs } else { 0.0 };
+    if a.preview && a.train + a.test > 0 {
+        let (split, name) = if a.train > 0 {
+            (Split::Train, synth::scene_name(Split::Train, 0))
+        } else {
+            (Split::Test, synth::scene_name(Split::Test, 0))
+        };
+        let path = a.out.join(split.dir_name()).join(format!("{name}.sago"));
+        let result = sago_datasets::SceneFile::open(&path)
+            .and_then(|f| synth::write_preview(&a.out.join("preview.png"), &f.to_scene(), 8));
+        if let Err(e) = result {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "out": a.out, "train": a.train, "test": a.test, "views": a.views,
+                "width": spec.scene.width, "height": spec.scene.height,
+                "seconds": secs, "scenes_per_minute": per_min,
+            })
+        );
+    } else {
+        println!(
+            "wrote {} train + {} test scenes ({} views of {}x{}) to {} in {:.1} s ({:.1} scenes/min)",
+            a.train,
+            a.test,
+            a.views,
+            spec.scene.width,
+            spec.scene.height,
+            a.out.display(),
+            secs,
+            per_min
+        );
+    }
+    ExitCode::SUCCESS
+}
