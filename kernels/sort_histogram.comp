@@ -12,6 +12,13 @@
 #include "common.glsl"
 #include "radix.glsl"
 // @variant key64: KEY64=1
+// @variant lanes: LANE_COUNTERS=1
+// @variant key64_lanes: KEY64=1 LANE_COUNTERS=1
+//
+// LANE_COUNTERS (for CPU devices, where a workgroup runs on one core as SIMD lanes):
+// invocation t instead counts a contiguous chunk of the block serially into its own
+// column of a 256 × WG counter table (no ballots, no atomics), and the columns are summed.
+// Shared memory: 256 × WG u32 (WG ≤ 16).
 
 layout(local_size_x_id = 0) in;
 
@@ -30,7 +37,12 @@ layout(set = 0, binding = 2) readonly buffer KeysHi { uint v[]; } keys_hi;  // [
 #endif
 layout(set = 0, binding = 3) writeonly buffer Hist { uint v[]; } hist;      // [256][num_blocks]
 
+#ifdef LANE_COUNTERS
+const uint MAX_LANES = 16u;
+shared uint s_hist[RADIX * MAX_LANES];
+#else
 shared uint s_hist[RADIX];
+#endif
 
 uint key_digit(uint idx) {
 #ifdef KEY64
@@ -50,6 +62,27 @@ void main() {
     }
     uint wg = gl_WorkGroupSize.x;
     uint t = gl_LocalInvocationID.x;
+#ifdef LANE_COUNTERS
+    for (uint i = t; i < RADIX * wg; i += wg) {
+        s_hist[i] = 0u;
+    }
+    barrier();
+    uint start = block * pc.block_keys;
+    uint end = min(start + pc.block_keys, n);
+    uint chunk = ceil_div(end - start, wg);
+    uint my_end = min(start + (t + 1u) * chunk, end);
+    for (uint idx = start + t * chunk; idx < my_end; idx++) {
+        s_hist[key_digit(idx) * wg + t] += 1u;
+    }
+    barrier();
+    for (uint d = t; d < RADIX; d += wg) {
+        uint sum = 0u;
+        for (uint l = 0u; l < wg; l++) {
+            sum += s_hist[d * wg + l];
+        }
+        hist.v[d * num_blocks + block] = sum;
+    }
+#else
     for (uint i = t; i < RADIX; i += wg) {
         s_hist[i] = 0u;
     }
@@ -69,4 +102,5 @@ void main() {
     for (uint i = t; i < RADIX; i += wg) {
         hist.v[i * num_blocks + block] = s_hist[i];
     }
+#endif
 }

@@ -15,6 +15,13 @@
 #include "common.glsl"
 #include "radix.glsl"
 // @variant key64: KEY64=1
+// @variant lanes: LANE_COUNTERS=1
+// @variant key64_lanes: KEY64=1 LANE_COUNTERS=1
+//
+// LANE_COUNTERS (for CPU devices): invocation t owns a contiguous chunk of the block and a
+// column of a 256 × WG counter table. It counts its chunk's digits, the table is scanned in
+// (digit, invocation) order on top of the block's scatter bases, and it then places its
+// pairs serially: stable, with no ballots and no atomics. Shared memory: 256 × WG u32.
 
 layout(local_size_x_id = 0) in;
 
@@ -38,7 +45,12 @@ layout(set = 0, binding = 7) writeonly buffer KeysHiOut { uint v[]; } keys_hi_ou
 #endif
 
 const uint MAX_SUBGROUPS = 8u;
+#ifdef LANE_COUNTERS
+const uint MAX_LANES = 16u;
+shared uint s_count[RADIX * MAX_LANES];
+#else
 shared uint s_count[RADIX * MAX_SUBGROUPS];
+#endif
 
 uint digit_of(uint lo, uint hi) {
     uint word = pc.shift < 32u ? lo : hi;
@@ -62,14 +74,47 @@ void main() {
     }
     uint wg = gl_WorkGroupSize.x;
     uint t = gl_LocalInvocationID.x;
+    bool need_hi = pc.shift >= 32u;
+    uint start = block * pc.block_keys;
+    uint end = min(start + pc.block_keys, n);
+#ifdef LANE_COUNTERS
+    for (uint i = t; i < RADIX * wg; i += wg) {
+        s_count[i] = 0u;
+    }
+    barrier();
+    uint chunk = ceil_div(end - start, wg);
+    uint my_start = min(start + t * chunk, end);
+    uint my_end = min(my_start + chunk, end);
+    for (uint idx = my_start; idx < my_end; idx++) {
+        s_count[digit_of(keys_in.v[idx], need_hi ? hi_key(idx) : 0u) * wg + t] += 1u;
+    }
+    barrier();
+    for (uint d = t; d < RADIX; d += wg) {
+        uint run = offsets.v[d * num_blocks + block];
+        for (uint l = 0u; l < wg; l++) {
+            uint c = s_count[d * wg + l];
+            s_count[d * wg + l] = run;
+            run += c;
+        }
+    }
+    barrier();
+    for (uint idx = my_start; idx < my_end; idx++) {
+        uint key = keys_in.v[idx];
+        uint key_hi = hi_key(idx);
+        uint slot = digit_of(key, key_hi) * wg + t;
+        uint dst = s_count[slot];
+        s_count[slot] = dst + 1u;
+        keys_out.v[dst] = key;
+        vals_out.v[dst] = vals_in.v[idx];
+#ifdef KEY64
+        keys_hi_out.v[dst] = key_hi;
+#endif
+    }
+#else
     uint nsg = gl_NumSubgroups;
     uint sg = gl_SubgroupID;
     uint lane = gl_SubgroupInvocationID;
     uint sgsize = gl_SubgroupSize;
-    bool need_hi = pc.shift >= 32u;
-
-    uint start = block * pc.block_keys;
-    uint end = min(start + pc.block_keys, n);
     uint slice = ceil_div(ceil_div(pc.block_keys, nsg), sgsize) * sgsize;
     uint my_start = min(start + sg * slice, end);
     uint my_end = min(my_start + slice, end);
@@ -127,4 +172,5 @@ void main() {
 #endif
         }
     }
+#endif
 }

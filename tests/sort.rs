@@ -2,7 +2,7 @@
 //! 64-bit keys with partial key bits, device counts, several subgroups per workgroup.
 
 use rand::Rng;
-use sago_engine::ops::sort::{RadixSort, SortBuffers, SortConfig};
+use sago_engine::ops::sort::{RadixSort, Ranking, SortBuffers, SortConfig};
 use sago_engine::ops::Count;
 use sago_engine::reference::sort::{radix_sort, Pairs};
 use sago_engine::{Context, Recording};
@@ -279,6 +279,7 @@ fn several_subgroups_per_workgroup() {
         let cfg = SortConfig {
             block_keys: block,
             subgroups_per_group: spw,
+            ranking: Ranking::Ballot,
         };
         if ctx.info().subgroup_size * spw > ctx.info().max_workgroup_invocations {
             continue;
@@ -294,6 +295,77 @@ fn several_subgroups_per_workgroup() {
                 cfg: Some(cfg),
             },
         );
+    }
+    finish(ctx);
+}
+
+/// The ballot ranking (the GPU default) on this device, one subgroup per workgroup, and the
+/// lane-counter ranking (the CPU default) with small odd blocks and two subgroups' worth of
+/// lanes; whichever is not this device's default is exercised here.
+#[test]
+fn both_rankings() {
+    let ctx = context();
+    let mut r = rng(17);
+    let sg = ctx.info().subgroup_size as usize;
+    let cfgs = [
+        SortConfig {
+            block_keys: 1024,
+            subgroups_per_group: 1,
+            ranking: Ranking::Ballot,
+        },
+        SortConfig {
+            block_keys: 333,
+            subgroups_per_group: 1,
+            ranking: Ranking::LaneCounters,
+        },
+        SortConfig {
+            block_keys: 5000,
+            subgroups_per_group: 2,
+            ranking: Ranking::LaneCounters,
+        },
+    ];
+    for cfg in cfgs {
+        if cfg.ranking == Ranking::LaneCounters && sg as u32 * cfg.subgroups_per_group > 16 {
+            continue;
+        }
+        for n in [0usize, 1, sg - 1, sg, sg + 1, 1023, 1024, 1025, 100_003] {
+            let keys: Vec<u32> = (0..n).map(|_| r.gen()).collect();
+            let hi: Vec<u32> = (0..n).map(|_| r.gen_range(0..5000)).collect();
+            let what = format!("{cfg:?}");
+            check(
+                &ctx,
+                &what,
+                &Case {
+                    keys: &keys,
+                    hi: None,
+                    key_bits: 32,
+                    device_count: None,
+                    cfg: Some(cfg),
+                },
+            );
+            check(
+                &ctx,
+                &what,
+                &Case {
+                    keys: &keys,
+                    hi: Some(&hi),
+                    key_bits: 45,
+                    device_count: None,
+                    cfg: Some(cfg),
+                },
+            );
+            check(
+                &ctx,
+                &what,
+                &Case {
+                    keys: &keys,
+                    hi: None,
+                    key_bits: 32,
+                    device_count: Some(n as u32 / 2),
+                    cfg: Some(cfg),
+                },
+            );
+        }
     }
     finish(ctx);
 }

@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use rand::{Rng, SeedableRng};
 use rdst::{RadixKey, RadixSort as _};
 use sago_engine::ops::scan::{Count, Scan};
-use sago_engine::ops::sort::{passes, RadixSort, SortBuffers, SortConfig};
+use sago_engine::ops::sort::{passes, RadixSort, Ranking, SortBuffers, SortConfig};
 use sago_engine::{Context, MemoryLocation, Recording};
 use serde_json::json;
 
@@ -44,6 +44,15 @@ enum Cmd {
         /// Timed repetitions (median reported), after one warm-up.
         #[arg(long, default_value_t = 5)]
         reps: usize,
+        /// Keys per workgroup (default: the device's tuned value).
+        #[arg(long)]
+        block_keys: Option<u32>,
+        /// Workgroup size in subgroups (default 1).
+        #[arg(long)]
+        subgroups_per_group: Option<u32>,
+        /// Ranking: `ballot` or `lanes` (default: lanes on CPU devices, ballot on GPUs).
+        #[arg(long)]
+        ranking: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -98,8 +107,22 @@ fn main() {
             key_bits,
             key64,
             reps,
+            block_keys,
+            subgroups_per_group,
+            ranking,
             json,
-        } => sort(&n.0, key_bits, key64, reps.max(1), json),
+        } => sort(
+            &n.0,
+            key_bits,
+            key64,
+            reps.max(1),
+            Tuning {
+                block_keys,
+                subgroups_per_group,
+                ranking,
+            },
+            json,
+        ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
     };
     if let Err(e) = result {
@@ -227,7 +250,20 @@ fn rdst_seconds(keys: &[u64], key_bits: u32, key64: bool, reps: usize) -> f64 {
     }
 }
 
-fn sort(sizes: &[usize], key_bits: u32, key64: bool, reps: usize, as_json: bool) -> Res {
+struct Tuning {
+    block_keys: Option<u32>,
+    subgroups_per_group: Option<u32>,
+    ranking: Option<String>,
+}
+
+fn sort(
+    sizes: &[usize],
+    key_bits: u32,
+    key64: bool,
+    reps: usize,
+    tuning: Tuning,
+    as_json: bool,
+) -> Res {
     let max_bits = if key64 { 64 } else { 32 };
     if key_bits == 0 || key_bits > max_bits {
         return Err(format!(
@@ -247,11 +283,31 @@ fn sort(sizes: &[usize], key_bits: u32, key64: bool, reps: usize, as_json: bool)
         (1u64 << key_bits) - 1
     };
     let n_passes = passes(key_bits);
+    let mut cfg = SortConfig::for_device(&ctx);
+    if let Some(b) = tuning.block_keys {
+        cfg.block_keys = b;
+    }
+    if let Some(s) = tuning.subgroups_per_group {
+        cfg.subgroups_per_group = s;
+    }
+    match tuning.ranking.as_deref() {
+        None => {}
+        Some("ballot") => cfg.ranking = Ranking::Ballot,
+        Some("lanes") => cfg.ranking = Ranking::LaneCounters,
+        Some(other) => {
+            return Err(format!("--ranking must be `ballot` or `lanes`, got `{other}`").into())
+        }
+    }
     // Bytes per pair per pass: histogram reads one key word; scatter reads and writes the
-    // key word(s) and the value. The scanned histogram adds a little on top (measured below).
+    // key word(s) and the value (lane counters read the digit's key word once more to
+    // count). The scanned histogram adds a little on top (computed below).
     let words = if key64 { 2 } else { 1 };
-    let pass_bytes = 4.0 + 2.0 * (4.0 * words as f64 + 4.0);
-    let cfg = SortConfig::for_device(&ctx);
+    let lanes_extra = if cfg.ranking == Ranking::LaneCounters {
+        4.0
+    } else {
+        0.0
+    };
+    let pass_bytes = 4.0 + lanes_extra + 2.0 * (4.0 * words as f64 + 4.0);
     if !as_json {
         println!(
             "device: {} ({}); CPU baselines on {threads} threads; {} key bits, {n_passes} passes",
@@ -328,6 +384,8 @@ fn sort(sizes: &[usize], key_bits: u32, key64: bool, reps: usize, as_json: bool)
             "key64": key64,
             "device": info.name,
             "device_kind": info.kind,
+            "ranking": format!("{:?}", cfg.ranking),
+            "block_keys": cfg.block_keys,
             "gpu_pairs_per_s": rate(gpu_s),
             "gpu_ms": gpu_s * 1e3,
             "cpu_threads": threads,

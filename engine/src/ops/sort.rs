@@ -9,8 +9,11 @@
 //! passes the pairs are first copied to scratch, so the last pass writes the caller's buffers. The element count may live on the device.
 
 use crate::error::{Error, Result};
+use crate::kernel::KernelInfo;
 use crate::kernels::{
-    DISPATCH_ARGS, SORT_HISTOGRAM, SORT_HISTOGRAM_KEY64, SORT_SCATTER, SORT_SCATTER_KEY64,
+    DISPATCH_ARGS, SORT_HISTOGRAM, SORT_HISTOGRAM_KEY64, SORT_HISTOGRAM_KEY64_LANES,
+    SORT_HISTOGRAM_LANES, SORT_SCATTER, SORT_SCATTER_KEY64, SORT_SCATTER_KEY64_LANES,
+    SORT_SCATTER_LANES,
 };
 use crate::ops::scan::{ArgsEntry, Count, DispatchArgsPush, Scan};
 use crate::recording::{grid, Dispatch, Recording};
@@ -33,21 +36,59 @@ pub const DIGIT_BITS: u32 = 8;
 /// Most subgroups one scatter workgroup may hold (`MAX_SUBGROUPS` in sort_scatter.comp).
 pub const MAX_SUBGROUPS_PER_GROUP: u32 = 8;
 
+/// Most invocations of a lane-counter workgroup (`MAX_LANES` in the sort kernels).
+pub const MAX_LANES: u32 = 16;
+
+/// How a workgroup ranks the digits of its block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ranking {
+    /// Lanes of a subgroup match equal digits with ballots and place one key each per round
+    /// (the GPU path).
+    Ballot,
+    /// Each invocation ranks a contiguous chunk serially in its own counter column (the
+    /// path for CPU devices, whose invocations are SIMD lanes of one core).
+    LaneCounters,
+}
+
 #[derive(Clone, Copy, Debug)]
 pub struct SortConfig {
     /// Keys per workgroup and block of the histogram table.
     pub block_keys: u32,
     /// Workgroup size in units of the device's subgroup size.
     pub subgroups_per_group: u32,
+    pub ranking: Ranking,
 }
 
 impl SortConfig {
-    /// Large blocks on CPU devices (fewer, longer workgroups); smaller on GPUs to fill them.
+    /// CPU devices: lane counters over large blocks (fewer, longer workgroups). GPUs: ballots
+    /// over smaller blocks to fill the machine.
     pub fn for_device(ctx: &Context) -> Self {
         let info = ctx.info();
-        SortConfig {
-            block_keys: if info.is_cpu() { 4096 } else { 1024 },
-            subgroups_per_group: 1,
+        if info.is_cpu() {
+            // Measured with sago-bench on lavapipe (2 cores, 4M pairs): 4096 keys per block
+            // gave 13 Mpairs/s, 16384 gave 19, 32768 gave 20, 65536 gave 17.
+            SortConfig {
+                block_keys: 16384,
+                subgroups_per_group: 1,
+                ranking: Ranking::LaneCounters,
+            }
+        } else {
+            SortConfig {
+                block_keys: 1024,
+                subgroups_per_group: 1,
+                ranking: Ranking::Ballot,
+            }
+        }
+    }
+
+    fn kernels(&self, key64: bool) -> (&'static KernelInfo, &'static KernelInfo) {
+        match (self.ranking, key64) {
+            (Ranking::Ballot, false) => (&SORT_HISTOGRAM, &SORT_SCATTER),
+            (Ranking::Ballot, true) => (&SORT_HISTOGRAM_KEY64, &SORT_SCATTER_KEY64),
+            (Ranking::LaneCounters, false) => (&SORT_HISTOGRAM_LANES, &SORT_SCATTER_LANES),
+            (Ranking::LaneCounters, true) => {
+                (&SORT_HISTOGRAM_KEY64_LANES, &SORT_SCATTER_KEY64_LANES)
+            }
         }
     }
 }
@@ -104,6 +145,11 @@ impl RadixSort {
                 "radix sort workgroup of {wg} invocations: at most {MAX_SUBGROUPS_PER_GROUP} subgroups of \
                  {}..{} lanes and {} invocations allowed",
                 info.min_subgroup_size, info.max_subgroup_size, info.max_workgroup_invocations
+            )));
+        }
+        if cfg.ranking == Ranking::LaneCounters && wg > MAX_LANES {
+            return Err(Error::Invalid(format!(
+                "lane-counter radix sort needs workgroups of at most {MAX_LANES} invocations, got {wg}"
             )));
         }
         if cfg.block_keys == 0 {
@@ -234,11 +280,7 @@ impl RadixSort {
             (None, Some(n)) => d.groups(grid(n.div_ceil(self.cfg.block_keys))),
             (None, None) => unreachable!("device counts always have arguments"),
         };
-        let (hist_k, scatter_k) = if self.key64 {
-            (&SORT_HISTOGRAM_KEY64, &SORT_SCATTER_KEY64)
-        } else {
-            (&SORT_HISTOGRAM, &SORT_SCATTER)
-        };
+        let (hist_k, scatter_k) = self.cfg.kernels(self.key64);
         let user = (
             bufs.keys.clone(),
             bufs.keys_hi.cloned(),
@@ -277,6 +319,7 @@ impl RadixSort {
             };
             let mut h = Dispatch::new(hist_k)
                 .spec("local_size_x", self.wg)
+                .label(hist_k.name)
                 .full_subgroups()
                 .bind("count_buf", &count_buf)
                 .bind("keys", &src.0)
