@@ -165,3 +165,14 @@ fn perf_counters_record_labelled_dispatches() {
     drop(buf);
     finish(ctx);
 }
+
+/// CI sets SAGO_VALIDATE=1: make sure the layer really is on, so a clean run means something.
+#[test]
+fn validation_layer_is_on_when_asked() {
+    let ctx = context();
+    let asked = std::env::var("SAGO_VALIDATE")
+        .map(|v| !v.is_empty() && v != "0")
+        .unwrap_or(false);
+    assert_eq!(ctx.validating(), asked);
+    finish(ctx);
+}

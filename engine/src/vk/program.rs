@@ -684,3 +684,70 @@ impl Context {
         self.check_validation()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn compute(id: u64, read: bool, write: bool) -> Use {
+        Use {
+            id,
+            read,
+            write,
+            stage: vk::PipelineStageFlags::COMPUTE_SHADER,
+            access: vk::AccessFlags::SHADER_READ | vk::AccessFlags::SHADER_WRITE,
+        }
+    }
+
+    #[test]
+    fn barriers_follow_hazards() {
+        let mut t = Tracker::default();
+        assert!(
+            t.before(&[compute(1, false, true)]).is_none(),
+            "first write"
+        );
+        assert!(
+            t.before(&[compute(2, true, false)]).is_none(),
+            "independent read"
+        );
+        let (src, dst, _) = t
+            .before(&[compute(1, true, false)])
+            .expect("read after write");
+        assert!(
+            src.contains(vk::PipelineStageFlags::COMPUTE_SHADER)
+                && dst.contains(vk::PipelineStageFlags::COMPUTE_SHADER)
+        );
+        assert!(
+            t.before(&[compute(1, true, false)]).is_none(),
+            "read after read"
+        );
+        assert!(
+            t.before(&[compute(1, false, true)]).is_some(),
+            "write after read"
+        );
+        assert!(
+            t.before(&[compute(1, false, true)]).is_some(),
+            "write after write"
+        );
+        let (src, _, mb) = t
+            .before(&[transfer(1, false)])
+            .expect("copy after a dispatch's write");
+        assert!(src.contains(vk::PipelineStageFlags::COMPUTE_SHADER));
+        assert!(mb.src_access_mask.contains(vk::AccessFlags::SHADER_WRITE));
+        let indirect = Use {
+            id: 3,
+            read: true,
+            write: false,
+            stage: vk::PipelineStageFlags::DRAW_INDIRECT,
+            access: vk::AccessFlags::INDIRECT_COMMAND_READ,
+        };
+        assert!(t.before(&[compute(3, false, true)]).is_none());
+        let (_, dst, mb) = t
+            .before(&[indirect])
+            .expect("indirect arguments after they are written");
+        assert!(dst.contains(vk::PipelineStageFlags::DRAW_INDIRECT));
+        assert!(mb
+            .dst_access_mask
+            .contains(vk::AccessFlags::INDIRECT_COMMAND_READ));
+    }
+}
