@@ -62,6 +62,34 @@ pub enum Count {
     Device { buffer: Buffer, index: u32 },
 }
 
+impl Count {
+    /// The buffer and index kernels read the count from, and the count when the host knows
+    /// it (clamped to `capacity`). A host count is first written to `host_buf[0]`.
+    pub(crate) fn resolve(
+        &self,
+        rec: &mut Recording,
+        host_buf: &Buffer,
+        capacity: u32,
+    ) -> (Buffer, u32, Option<u32>) {
+        match self {
+            Count::Host(n) => {
+                rec.write(host_buf, 0, &n.to_le_bytes());
+                (host_buf.clone(), 0, Some((*n).min(capacity)))
+            }
+            Count::Device { buffer, index } => (buffer.clone(), *index, None),
+        }
+    }
+}
+
+/// Element count of scan level `level` for a level-0 count `n` (as `level_count` in
+/// kernels/shared/common.glsl).
+pub fn level_count(mut n: u32, level: u32, block: u32) -> u32 {
+    for _ in 0..level {
+        n = n.div_ceil(block);
+    }
+    n
+}
+
 /// Elements per scan block, from the reflected workgroup size and ITEMS.
 pub fn scan_block() -> u32 {
     let items = SCAN_REDUCE
@@ -200,13 +228,7 @@ impl Scan {
         let mut passes = vec![];
         self.passes(0, self.capacity, &mut passes);
 
-        let (count_buf, count_index, host_n) = match count {
-            Count::Host(n) => {
-                rec.write(&self.host_count, 0, &n.to_le_bytes());
-                (self.host_count.clone(), 0, Some((*n).min(self.capacity)))
-            }
-            Count::Device { buffer, index } => (buffer.clone(), *index, None),
-        };
+        let (count_buf, count_index, host_n) = count.resolve(rec, &self.host_count, self.capacity);
         let mut args_buf = None;
         // Device counts: one dispatch_args entry per windowed pass.
         if host_n.is_none() {
@@ -262,15 +284,8 @@ impl Scan {
                 self.sums[level as usize - 1].all()
             }
         };
-        let level_cap = |level: u32| -> u32 {
-            let mut c = self.capacity;
-            for _ in 0..level {
-                c = c.div_ceil(self.block);
-            }
-            c
-        };
         for (i, p) in passes.iter().enumerate() {
-            let cap = level_cap(p.level);
+            let cap = level_count(self.capacity, p.level, self.block);
             // Level 0 reads the caller's source until its downsweep; higher levels are in place.
             let input = if p.level == 0 {
                 src.clone()

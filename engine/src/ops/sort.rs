@@ -227,13 +227,7 @@ impl RadixSort {
         if self.capacity == 0 {
             return Ok(());
         }
-        let (count_buf, count_index, host_n) = match count {
-            Count::Host(n) => {
-                rec.write(&self.counts, 0, &n.to_le_bytes());
-                (self.counts.clone(), 0, Some((*n).min(self.capacity)))
-            }
-            Count::Device { buffer, index } => (buffer.clone(), *index, None),
-        };
+        let (count_buf, count_index, host_n) = count.resolve(rec, &self.counts, self.capacity);
         if host_n == Some(0) {
             return Ok(());
         }
