@@ -210,6 +210,16 @@ impl Dataset {
         Ok(f)
     }
 
+    /// Streams the scenes of `split`, each opened, verified and passed to `prepare` on a
+    /// background thread one scene ahead of use (see [`crate::stream::SceneStream`]).
+    pub fn stream<T: Send + 'static>(
+        &self,
+        split: Split,
+        prepare: impl FnMut(&SceneFile) -> T + Send + 'static,
+    ) -> crate::stream::SceneStream<T> {
+        crate::stream::SceneStream::new(self.scenes(split).to_vec(), Default::default(), prepare)
+    }
+
     /// Checks that a scene matches the dataset: resolution, class ids within C.
     pub fn check_scene(&self, f: &SceneFile) -> Result<()> {
         let [w, h] = self.meta.resolution;

@@ -4,6 +4,7 @@
 //!   [`SceneFile`] (memory-mapped, validated, zero-copy slices).
 //! - [`dataset`]: `DATASET/{train,test}/*.sago` + `dataset.json`.
 //! - [`synth`]: the synthetic multi-object generator behind `sago-gen`.
+//! - [`stream`]: [`stream::SceneStream`], scenes mapped and prepared one ahead of use.
 //! - [`import`]: NeRF / instant-ngp, COLMAP, Kubric and OCTScenes importers behind `sago-import`.
 //! - [`image_io`], [`geom`], [`rng`]: helpers (decoding, resampling, undistortion, camera
 //!   conventions, a seedable generator).
@@ -18,6 +19,7 @@ pub mod geom;
 pub mod image_io;
 pub mod import;
 pub mod rng;
+pub mod stream;
 pub mod synth;
 
 pub use container::{

@@ -291,6 +291,14 @@ impl SceneFile {
         Some(&self.data.bytes()[s.offset as usize..(s.offset + s.length) as usize])
     }
 
+    /// Asks the kernel to read the whole mapped file ahead (no-op for in-memory scenes).
+    pub fn prefetch(&self) {
+        #[cfg(unix)]
+        if let Backing::Map(m) = &self.data {
+            let _ = m.advise(memmap2::Advice::WillNeed);
+        }
+    }
+
     /// The file this scene was read from.
     pub fn path(&self) -> &Path {
         &self.path

@@ -301,12 +301,12 @@ fn hsv(h: f32, s: f32, v: f32) -> (f32, f32, f32) {
 }
 
 /// Writes a contact sheet PNG: up to `max_views` evenly spaced views in columns, RGB on the
-/// first row, instance masks (palette colours) on the second, depth on the third.
+/// first row, then instance masks (palette colours) and depth when the scene has them.
 pub fn write_preview(path: &Path, scene: &Scene, max_views: usize) -> Result<()> {
     let (w, h) = (scene.width as usize, scene.height as usize);
     let nv = scene.num_views();
     let cols = nv.min(max_views.max(1));
-    let rows = 3;
+    let rows = 1 + scene.masks.is_some() as usize + scene.depth.is_some() as usize;
     let (sw, sh) = (cols * w, rows * h);
     let mut sheet = vec![0u8; sw * sh * 3];
     let px = w * h;
@@ -332,7 +332,14 @@ pub fn write_preview(path: &Path, scene: &Scene, max_views: usize) -> Result<()>
                         0
                     }
                 });
-                for (r, val) in [rgb, m, [d, d, d]].iter().enumerate() {
+                let mut tiles = vec![rgb];
+                if scene.masks.is_some() {
+                    tiles.push(m);
+                }
+                if scene.depth.is_some() {
+                    tiles.push([d, d, d]);
+                }
+                for (r, val) in tiles.iter().enumerate() {
                     let o = ((r * h + i) * sw + c * w + j) * 3;
                     sheet[o..o + 3].copy_from_slice(val);
                 }

@@ -75,7 +75,12 @@ fn main() -> ExitCode {
         eprintln!("error: --views, --res, --width and --height must be at least 1");
         return ExitCode::FAILURE;
     }
-    let spec = DatasetSpec { seed: a.seed, train: a.train, test: a.test, scene };
+    let spec = DatasetSpec {
+        seed: a.seed,
+        train: a.train,
+        test: a.test,
+        scene,
+    };
     let total = (a.train + a.test) as u64;
     let bar = if a.json {
         indicatif::ProgressBar::hidden()
@@ -83,8 +88,10 @@ fn main() -> ExitCode {
         indicatif::ProgressBar::new(total)
     };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} scenes  {per_sec}  eta {eta}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} scenes  {per_sec}  eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let start = Instant::now();
     if let Err(e) = synth::write_dataset(&a.out, &spec, |done, _| bar.set_position(done as u64)) {
@@ -94,7 +101,11 @@ fn main() -> ExitCode {
     }
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
-    let per_min = if secs > 0.0 { total as f64 * 60.0 / secs } else { 0.0 };
+    let per_min = if secs > 0.0 {
+        total as f64 * 60.0 / secs
+    } else {
+        0.0
+    };
     if a.preview && a.train + a.test > 0 {
         let (split, name) = if a.train > 0 {
             (Split::Train, synth::scene_name(Split::Train, 0))
