@@ -5,7 +5,7 @@
 // subgroupExclusiveAdd plus one shared slot per subgroup, and the block's prefix (the
 // scanned level-k+1 sum, when SCAN_HAS_PREFIX) is added. src and dst may be the same
 // buffer: each workgroup reads its whole block before it writes any of it.
-// Shared memory: WG * ITEMS u32 (16 KiB by default) + 128 subgroup slots.
+// Shared memory: SCAN_MAX_BLOCK u32 (16 KiB) + 128 subgroup slots.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "scan.glsl"
@@ -15,7 +15,7 @@ layout(set = 0, binding = 2) writeonly buffer Dst { uint v[]; } dst;      // [wi
 layout(set = 0, binding = 3) readonly buffer Prefix { uint v[]; } prefix; // [blocks] scanned level k+1
 layout(set = 0, binding = 4) writeonly buffer TotalBuf { uint v[]; } total_buf;
 
-shared uint s_data[256 * ITEMS];
+shared uint s_data[SCAN_MAX_BLOCK];
 
 void main() {
     uint n = window_count();

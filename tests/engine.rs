@@ -47,7 +47,7 @@ fn reflection_reads_names_access_and_workgroup() {
     );
     assert_eq!(k.local_size_spec[0], Some(0));
     assert_eq!(k.spec_constant("local_size_x").unwrap().id, 0);
-    assert_eq!(kernels::SCAN_REDUCE.local_size, [256, 1, 1]);
+    assert_eq!(kernels::SCAN_REDUCE.local_size_spec, [Some(0), None, None]);
     assert_eq!(
         kernels::SCAN_REDUCE.spec_constant("ITEMS").unwrap().default,
         16

@@ -2,15 +2,25 @@
 //! counts, in place, and beyond one binding's range.
 
 use rand::Rng;
-use sago_engine::ops::scan::{scan_block, Count, Scan};
+use sago_engine::ops::scan::{Count, Scan};
 use sago_engine::reference::scan::exclusive_scan;
 use sago_engine::{Context, MemoryLocation, Recording};
 use sago_tests::{context, finish, rng};
 
 /// Runs a scan of `data` (capacity = data.len()) and returns (output, total).
 fn gpu_scan(ctx: &Context, data: &[u32], count: Option<u32>, in_place: bool) -> (Vec<u32>, u32) {
+    let scan = Scan::new(ctx, data.len() as u32).unwrap();
+    gpu_scan_with(ctx, &scan, data, count, in_place)
+}
+
+fn gpu_scan_with(
+    ctx: &Context,
+    scan: &Scan,
+    data: &[u32],
+    count: Option<u32>,
+    in_place: bool,
+) -> (Vec<u32>, u32) {
     let cap = data.len() as u32;
-    let scan = Scan::new(ctx, cap).unwrap();
     let src = ctx.buffer_from("test.src", data).unwrap();
     let dst = if in_place {
         src.clone()
@@ -55,7 +65,7 @@ fn gpu_scan(ctx: &Context, data: &[u32], count: Option<u32>, in_place: bool) -> 
 #[test]
 fn awkward_sizes_match_reference() {
     let ctx = context();
-    let b = scan_block() as usize;
+    let b = Scan::new(&ctx, 1).unwrap().block() as usize;
     let mut r = rng(1);
     for n in [
         0usize,
@@ -82,7 +92,7 @@ fn awkward_sizes_match_reference() {
 fn adversarial_values() {
     let ctx = context();
     let n = (1 << 20) + 3;
-    let b = scan_block() as usize;
+    let b = Scan::new(&ctx, 1).unwrap().block() as usize;
     for (name, data) in [
         ("zeros", vec![0u32; n]),
         ("ones", vec![1u32; n]),
@@ -105,7 +115,7 @@ fn adversarial_values() {
 #[test]
 fn device_count_and_in_place() {
     let ctx = context();
-    let b = scan_block() as usize;
+    let b = Scan::new(&ctx, 1).unwrap().block() as usize;
     let mut r = rng(2);
     let cap = 5 * b + 3;
     let data: Vec<u32> = (0..cap).map(|_| r.gen_range(0..50)).collect();
@@ -159,5 +169,47 @@ fn beyond_one_binding_range() {
         run = run.wrapping_add(x);
     }
     assert_eq!(total, run);
+    finish(ctx);
+}
+
+/// The GPU shape (256 × 16) and an intermediate one run on this device too, whichever shape
+/// it uses by default; with several subgroups per workgroup the cross-subgroup path runs.
+#[test]
+fn other_shapes() {
+    let ctx = context();
+    let mut r = rng(3);
+    for (wg, items) in [(256u32, 16u32), (64, 64), (32, 3)] {
+        let b = (wg * items) as usize;
+        for n in [
+            0usize,
+            1,
+            wg as usize - 1,
+            wg as usize + 1,
+            b - 1,
+            b,
+            b + 1,
+            5 * b * b / 4 + 7,
+        ] {
+            let data: Vec<u32> = (0..n).map(|_| r.gen_range(0..100)).collect();
+            let scan = Scan::with_shape(&ctx, n as u32, wg, items).unwrap();
+            let (want, want_total) = exclusive_scan(&data, b);
+            let (got, total) = gpu_scan_with(&ctx, &scan, &data, None, false);
+            assert_eq!(got, want, "{wg} x {items}, n = {n}");
+            assert_eq!(total, want_total, "{wg} x {items}, n = {n}");
+            let (got, total) = gpu_scan_with(&ctx, &scan, &data, Some(n as u32 / 3), true);
+            let used = n / 3;
+            let (want, want_total) = exclusive_scan(&data[..used], b);
+            assert_eq!(
+                &got[..used],
+                &want[..],
+                "{wg} x {items}, device count {used}"
+            );
+            assert_eq!(total, want_total);
+        }
+    }
+    assert!(
+        Scan::with_shape(&ctx, 10, 256, 17).is_err(),
+        "block over SCAN_MAX_BLOCK accepted"
+    );
     finish(ctx);
 }

@@ -1,14 +1,16 @@
 // Bindings and block reduction shared by the scan kernels.
 //
-// A scan block is gl_WorkGroupSize.x * ITEMS consecutive u32 (4096 by default). Level 0 is
+// A scan block is gl_WorkGroupSize.x * ITEMS consecutive u32 (both specialization
+// constants, chosen per device; at most SCAN_MAX_BLOCK). Level 0 is
 // the user's array; level k+1 holds one sum per block of level k. The element count of
 // level 0 is read from `count_buf.v[pc.count_index]` (clamped to pc.capacity), so the same
 // kernels serve a host-known count and a count produced on the device.
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
 
-layout(local_size_x = 256) in;
+layout(local_size_x_id = 0) in;
 layout(constant_id = 1) const uint ITEMS = 16u;
+const uint SCAN_MAX_BLOCK = 4096u;
 
 layout(push_constant) uniform Push {
     uint count_index; // index of the level-0 count in count_buf

@@ -90,18 +90,28 @@ pub fn level_count(mut n: u32, level: u32, block: u32) -> u32 {
     n
 }
 
-/// Elements per scan block, from the reflected workgroup size and ITEMS.
-pub fn scan_block() -> u32 {
-    let items = SCAN_REDUCE
-        .spec_constant("ITEMS")
-        .map(|s| s.default)
-        .unwrap_or(1);
-    SCAN_REDUCE.local_size[0] * items
+/// Most elements of one scan block (`SCAN_MAX_BLOCK` in kernels/shared/scan.glsl).
+pub const SCAN_MAX_BLOCK: u32 = 4096;
+
+/// Workgroup size and elements per invocation of the scan kernels on this device.
+/// Measured with `sago-bench scan` on lavapipe (2 cores): 256 × 16 gave 38 Melem/s at 16M,
+/// 64 × 64 gave 56, 8 × 512 (one subgroup per workgroup, no cross-subgroup barriers) 75.
+/// GPUs keep 256 × 16, a common choice for reduce-then-scan.
+pub fn scan_shape(ctx: &Context) -> (u32, u32) {
+    let info = ctx.info();
+    if info.is_cpu() {
+        let wg = info.subgroup_size.clamp(1, SCAN_MAX_BLOCK);
+        (wg, SCAN_MAX_BLOCK / wg)
+    } else {
+        (256, 16)
+    }
 }
 
 /// A scan of up to `capacity` elements, with its scratch buffers.
 pub struct Scan {
     capacity: u32,
+    wg: u32,
+    items: u32,
     block: u32,
     /// Elements per window (whole blocks within one binding range).
     window: u32,
@@ -123,7 +133,24 @@ struct Pass {
 
 impl Scan {
     pub fn new(ctx: &Context, capacity: u32) -> Result<Scan> {
-        let block = scan_block();
+        let (wg, items) = scan_shape(ctx);
+        Self::with_shape(ctx, capacity, wg, items)
+    }
+
+    /// A scan with workgroups of `wg` invocations scanning `items` elements each.
+    pub fn with_shape(ctx: &Context, capacity: u32, wg: u32, items: u32) -> Result<Scan> {
+        let block = wg.saturating_mul(items);
+        if wg == 0
+            || items == 0
+            || block > SCAN_MAX_BLOCK
+            || wg > ctx.info().max_workgroup_invocations
+        {
+            return Err(Error::Invalid(format!(
+                "scan shape {wg} x {items}: need a workgroup of at most {} invocations and a block of at most \
+                 {SCAN_MAX_BLOCK} elements",
+                ctx.info().max_workgroup_invocations
+            )));
+        }
         let range = ctx.info().max_storage_buffer_range;
         let window = ((range / 4) / block as u64 * block as u64).min(u32::MAX as u64) as u32;
         if window == 0 {
@@ -145,6 +172,8 @@ impl Scan {
         }
         Ok(Scan {
             capacity,
+            wg,
+            items,
             block,
             window,
             host_count: ctx.buffer("scan.count", 4, MemoryLocation::Device)?,
@@ -156,6 +185,11 @@ impl Scan {
 
     pub fn capacity(&self) -> u32 {
         self.capacity
+    }
+
+    /// Elements per block (one workgroup's share) on this device.
+    pub fn block(&self) -> u32 {
+        self.block
     }
 
     /// The passes of a scan of level `level` with capacity `cap`, in execution order.
@@ -326,7 +360,11 @@ impl Scan {
                     .bind("total_buf", &total_buf)
                     .label("scan_downsweep")
             };
-            d = d.bind("count_buf", &count_buf).push(&push);
+            d = d
+                .spec("local_size_x", self.wg)
+                .spec("ITEMS", self.items)
+                .bind("count_buf", &count_buf)
+                .push(&push);
             if p.level == 0 {
                 d = d.items(match host_n {
                     Some(n) => (n.saturating_sub(p.elem_base)).min(self.window) as u64,
