@@ -23,8 +23,8 @@ pub mod stream;
 pub mod synth;
 
 pub use container::{
-    write_scene, Camera, MaskRef, Masks, Points, PointsRef, ReadOptions, Scene, SceneFile,
-    SectionInfo, Supervision, SupervisionRef,
+    update_scene, write_scene, Camera, MaskRef, Masks, Points, PointsRef, ReadOptions, Scene,
+    SceneFile, SectionInfo, Supervision, SupervisionRef,
 };
 pub use dataset::{Dataset, DatasetMeta, Split};
 pub use error::{Error, Result};

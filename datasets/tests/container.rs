@@ -399,3 +399,24 @@ fn writer_rejects_bad_scenes() {
         "a temporary file was left behind"
     );
 }
+
+#[test]
+fn attach_supervision_in_place() {
+    let dir = temp_dir("update");
+    let path = dir.join("u.sago");
+    let mut s = full_scene();
+    let sup = s.supervision.take().unwrap();
+    write_scene(&path, &s).unwrap();
+    assert!(SceneFile::open(&path).unwrap().supervision().is_none());
+    sago_datasets::update_scene(&path, |scene| scene.supervision = Some(sup.clone())).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    let got = f.supervision().unwrap();
+    assert_eq!((got.k, got.c, got.d, got.producer), (2, 3, 4, "test-model"));
+    assert_eq!(got.logits, &sup.logits[..]);
+    // A bad edit leaves the original intact.
+    let err = sago_datasets::update_scene(&path, |scene| {
+        scene.supervision.as_mut().unwrap().logits[0] = f32::NAN
+    });
+    assert!(err.unwrap_err().to_string().contains("sup_logits"));
+    assert!(SceneFile::open(&path).unwrap().supervision().is_some());
+}

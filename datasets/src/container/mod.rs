@@ -16,7 +16,7 @@ mod validate;
 mod write;
 
 pub use read::{MaskRef, PointsRef, ReadOptions, SceneFile, SectionInfo, SupervisionRef};
-pub use write::{encode_scene, write_scene};
+pub use write::{encode_scene, update_scene, write_scene};
 
 use serde::{Deserialize, Serialize};
 

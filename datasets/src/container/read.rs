@@ -640,7 +640,7 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<(Manifest, Vec<SectionInfo>)> {
         if end > len {
             return Err(truncated(path, &sec, e.offset, end, len));
         }
-        if end > m_off && e.length > 0 {
+        if end > m_off || e.offset > m_off {
             return Err(Error::Overlap {
                 path: path.to_path_buf(),
                 first: e.name.clone(),

@@ -260,3 +260,11 @@ fn emit<W: Write + Seek>(path: &Path, w: &mut W, s: &Scene, plan: &Plan) -> Resu
     w.flush().map_err(io)?;
     Ok(())
 }
+
+/// Reads the container at `path`, lets `edit` change the scene (e.g. attach supervision), and
+/// writes it back atomically. The original stays intact if anything fails.
+pub fn update_scene(path: &Path, edit: impl FnOnce(&mut Scene)) -> Result<()> {
+    let mut scene = super::SceneFile::open(path)?.to_scene();
+    edit(&mut scene);
+    write_scene(path, &scene)
+}

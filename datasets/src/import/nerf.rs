@@ -105,8 +105,16 @@ pub fn load_transforms(path: &Path) -> Result<(PathBuf, Vec<PoseFrame>)> {
         path.to_path_buf()
     };
     let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, "read", e))?;
+    let frames = parse_transforms(&path, &bytes)?;
+    Ok((path, frames))
+}
+
+/// Parses the bytes of a transforms.json located at `path` (image paths are resolved relative
+/// to its folder) and checks every pose.
+pub fn parse_transforms(path: &Path, bytes: &[u8]) -> Result<Vec<PoseFrame>> {
+    let path = path.to_path_buf();
     let t: TransformsJson =
-        serde_json::from_slice(&bytes).map_err(|e| Error::parse(&path, "transforms.json", e))?;
+        serde_json::from_slice(bytes).map_err(|e| Error::parse(&path, "transforms.json", e))?;
     if t.frames.is_empty() {
         return Err(Error::invalid(
             &path,
@@ -186,7 +194,7 @@ pub fn load_transforms(path: &Path) -> Result<(PathBuf, Vec<PoseFrame>)> {
             dist,
         });
     }
-    Ok((path, out))
+    Ok(out)
 }
 
 impl PoseFrame {
