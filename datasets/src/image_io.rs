@@ -392,3 +392,65 @@ pub fn undistort_resize(
     });
     (img, out_k)
 }
+
+/// Reads a single-channel TIFF of depth values (f32, f64, u16 or u32 samples) as f32.
+/// Returns (width, height, values).
+pub fn read_depth_tiff(path: &Path) -> Result<(u32, u32, Vec<f32>)> {
+    use tiff::decoder::{Decoder, DecodingResult};
+    let file = File::open(path).map_err(|e| Error::io(path, "open depth image", e))?;
+    let mut dec =
+        Decoder::new(BufReader::new(file)).map_err(|e| Error::image(path, format!("TIFF: {e}")))?;
+    let (w, h) = dec
+        .dimensions()
+        .map_err(|e| Error::image(path, format!("TIFF: {e}")))?;
+    let n = w as usize * h as usize;
+    let values: Vec<f32> = match dec
+        .read_image()
+        .map_err(|e| Error::image(path, format!("TIFF: {e}")))?
+    {
+        DecodingResult::F32(v) => v,
+        DecodingResult::F64(v) => v.into_iter().map(|x| x as f32).collect(),
+        DecodingResult::U16(v) => v.into_iter().map(|x| x as f32).collect(),
+        DecodingResult::U32(v) => v.into_iter().map(|x| x as f32).collect(),
+        _ => {
+            return Err(Error::image(
+                path,
+                "TIFF: expected f32, f64, u16 or u32 samples",
+            ))
+        }
+    };
+    if values.len() != n {
+        return Err(Error::image(
+            path,
+            format!(
+                "TIFF: expected one channel ({n} samples for {w}x{h}), found {} samples",
+                values.len()
+            ),
+        ));
+    }
+    Ok((w, h, values))
+}
+
+/// Writes a single-channel f32 TIFF (for depth fixtures).
+pub fn write_depth_tiff(path: &Path, width: u32, height: u32, data: &[f32]) -> Result<()> {
+    use tiff::encoder::{colortype::Gray32Float, TiffEncoder};
+    let file = File::create(path).map_err(|e| Error::io(path, "create", e))?;
+    let mut enc = TiffEncoder::new(std::io::BufWriter::new(file))
+        .map_err(|e| Error::image(path, format!("TIFF: {e}")))?;
+    enc.write_image::<Gray32Float>(width, height, data)
+        .map_err(|e| Error::image(path, format!("TIFF: {e}")))
+}
+
+/// Nearest-neighbour resampling of a float image (depth must not be blended across edges).
+pub fn remap_nearest_f32(src: &[f32], sw: u32, sh: u32, out_w: u32, out_h: u32) -> Vec<f32> {
+    let (fx, fy) = (sw as f64 / out_w as f64, sh as f64 / out_h as f64);
+    let mut out = vec![0f32; out_w as usize * out_h as usize];
+    for i in 0..out_h as usize {
+        let v = (((i as f64 + 0.5) * fy) as usize).min(sh as usize - 1);
+        for j in 0..out_w as usize {
+            let u = (((j as f64 + 0.5) * fx) as usize).min(sw as usize - 1);
+            out[i * out_w as usize + j] = src[v * sw as usize + u];
+        }
+    }
+    out
+}

@@ -496,3 +496,50 @@ fn octscenes_with_transforms_and_colmap_poses() {
         .to_string();
     assert!(msg.contains("7_1.png") && msg.contains("12x8"), "{msg}");
 }
+
+/// Kubric depth is the distance along each pixel's ray; the container holds z-depth.
+#[test]
+fn kubric_depth_becomes_z_depth() {
+    let a = temp_dir("kubric_depth");
+    write_kubric(&a, &["mug"], |_, _, _| 0);
+    let (w, h) = (10u32, 8u32);
+    let f = 35.0 / 32.0 * 10.0;
+    // Frame 0 looks straight down at the table plane z = 0 from height 5: z-depth 5 everywhere.
+    let range: Vec<f32> = (0..w * h)
+        .map(|p| {
+            let (x, y) = (
+                ((p % w) as f64 + 0.5 - 5.0) / f,
+                ((p / w) as f64 + 0.5 - 4.0) / f,
+            );
+            (5.0 * (x * x + y * y + 1.0).sqrt()) as f32
+        })
+        .collect();
+    sago_datasets::image_io::write_depth_tiff(&a.join("depth_00000.tiff"), w, h, &range).unwrap();
+    sago_datasets::image_io::write_depth_tiff(&a.join("depth_00001.tiff"), w, h, &vec![2.0; 80])
+        .unwrap();
+    let (s, _) = kubric::import(&a, &ImportOptions::default()).unwrap();
+    let d = s.depth.as_ref().unwrap();
+    assert!(
+        d[..80].iter().all(|&z| (z - 5.0).abs() < 1e-4),
+        "{:?}",
+        &d[..10]
+    );
+    assert!(d[80..].iter().all(|&z| z <= 2.0 && z > 1.5));
+    // Without every frame's depth, none is imported.
+    std::fs::remove_file(a.join("depth_00001.tiff")).unwrap();
+    assert!(kubric::import(&a, &ImportOptions::default())
+        .unwrap()
+        .0
+        .depth
+        .is_none());
+    // A depth image of the wrong size is named.
+    sago_datasets::image_io::write_depth_tiff(&a.join("depth_00001.tiff"), 5, 4, &[1.0; 20])
+        .unwrap();
+    let msg = kubric::import(&a, &ImportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("depth_00001.tiff") && msg.contains("10x8"),
+        "{msg}"
+    );
+}

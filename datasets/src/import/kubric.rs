@@ -3,7 +3,8 @@
 //! Blender camera (positions, quaternions (w, x, y, z) of camera-to-world, looking along −z
 //! with +y up; focal length and sensor width in mm). `asset_id`s become instance names, so
 //! that [`super::add_to_dataset`] gives the same object the same class across scenes.
-//! Depth (`depth_*.tiff`) is not imported.
+//! Depth (`depth_*.tiff`, Kubric's distance from the camera centre along each pixel's ray) is
+//! imported when every frame has one, converted to z-depth along the camera axis.
 
 use std::path::Path;
 
@@ -14,7 +15,9 @@ use super::{check_rotation, par_map, scene_name_of, ImportOptions, ImportReport}
 use crate::container::{Camera, Masks, Scene};
 use crate::error::{Error, Result};
 use crate::geom;
-use crate::image_io::{fit_size, read_label_png, remap_labels, Intrinsics};
+use crate::image_io::{
+    fit_size, read_depth_tiff, read_label_png, remap_labels, remap_nearest_f32, Intrinsics,
+};
 
 #[derive(Debug, Deserialize)]
 struct Meta {
@@ -148,6 +151,8 @@ pub fn import(src: &Path, opts: &ImportOptions) -> Result<(Scene, ImportReport)>
         .filter(|&i| src.join(&names[i].0).is_file())
         .collect();
     let has_seg = keep.iter().all(|&i| src.join(&names[i].1).is_file());
+    let depth_name = |i: usize| format!("depth_{i:05}.tiff");
+    let has_depth = keep.iter().all(|&i| src.join(depth_name(i)).is_file());
     let (ow, oh) = fit_size(w, h, opts.max_size);
     let n_inst = m.metadata.num_instances;
     let frames = par_map(&keep, opts.threads, |&i| -> Result<_> {
@@ -185,12 +190,44 @@ pub fn import(src: &Path, opts: &ImportOptions) -> Result<(Scene, ImportReport)>
         } else {
             None
         };
-        Ok((fr, seg))
+        let depth = if has_depth {
+            let dp = src.join(depth_name(i));
+            let (dw, dh, range) = read_depth_tiff(&dp)?;
+            if (dw, dh) != (w, h) {
+                return Err(Error::invalid(
+                    &dp,
+                    "image",
+                    "size",
+                    format!("{w}x{h} (metadata)"),
+                    format!("{dw}x{dh}"),
+                ));
+            }
+            // Distance along the ray → z-depth: divide by the length of (x/z, y/z, 1).
+            let mut z = range;
+            for (p, d) in z.iter_mut().enumerate() {
+                let (u, v) = ((p % w as usize) as f64 + 0.5, (p / w as usize) as f64 + 0.5);
+                let (x, y) = ((u - k.cx) / k.fx, (v - k.cy) / k.fy);
+                let zd = *d as f64 / (x * x + y * y + 1.0).sqrt();
+                *d = if zd.is_finite() && zd > 0.0 {
+                    zd as f32
+                } else {
+                    0.0
+                };
+            }
+            Some(remap_nearest_f32(&z, w, h, ow, oh))
+        } else {
+            None
+        };
+        Ok((fr, seg, depth))
     });
     let mut scene = Scene::new(scene_name_of(src), ow, oh);
     let mut masks = Vec::new();
+    let mut depth = Vec::new();
     for (r, &i) in frames.into_iter().zip(&keep) {
-        let (fr, seg) = r?;
+        let (fr, seg, dep) = r?;
+        if let Some(d) = dep {
+            depth.extend(d);
+        }
         scene.cameras.push(Camera {
             fx: fr.k.fx as f32,
             fy: fr.k.fy as f32,
@@ -202,6 +239,9 @@ pub fn import(src: &Path, opts: &ImportOptions) -> Result<(Scene, ImportReport)>
         if let Some(s) = seg {
             masks.extend(s);
         }
+    }
+    if has_depth {
+        scene.depth = Some(depth);
     }
     if has_seg {
         scene.masks = Some(if n_inst <= 255 {
