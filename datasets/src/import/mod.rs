@@ -118,11 +118,8 @@ pub fn add_to_dataset(
             })
             .collect();
     }
-    scene.num_classes = if meta.num_classes > 0 {
-        Some(meta.num_classes)
-    } else {
-        None
-    };
+    // The dataset's class list grows as scenes are added: dataset.json, not the scene, holds C.
+    scene.num_classes = None;
     let path = dir
         .join(split.dir_name())
         .join(format!("{}.sago", scene.name));
