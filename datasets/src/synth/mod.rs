@@ -62,6 +62,19 @@ impl Default for SynthConfig {
     }
 }
 
+impl SynthConfig {
+    /// A small configuration for demos and tests: 8 views of 64×64, 2000 points.
+    pub fn small() -> SynthConfig {
+        SynthConfig {
+            views: 8,
+            width: 64,
+            height: 64,
+            points: 2000,
+            ..SynthConfig::default()
+        }
+    }
+}
+
 fn view_cams(rng: &mut Rng, cfg: &SynthConfig) -> Vec<(ViewCam, Camera)> {
     let radius = rng.range(2.3, 2.7);
     let base_el = rng.range(25f64, 40.0).to_radians();
