@@ -13,7 +13,7 @@ fn fixup(data: &[u8]) -> Option<Vec<u8>> {
         return None;
     }
     let m_off = u64::from_le_bytes(data[16..24].try_into().ok()?) as usize;
-    if m_off > data.len() {
+    if m_off < 64 || m_off > data.len() {
         return None;
     }
     let mut v: serde_json::Value = serde_json::from_slice(&data[m_off..]).ok()?;
