@@ -5,6 +5,7 @@ use sago_engine::kernel::Access;
 use sago_engine::kernels;
 use sago_engine::ops::scan::{ArgsEntry, DispatchArgsPush, ScanPush};
 use sago_engine::ops::sort::SortPush;
+use sago_engine::raster::{BinPush, ProjectPush, RasterPush, TileRangesPush};
 use sago_engine::{Dispatch, Error, MemoryLocation, Recording};
 use sago_tests::{context, finish};
 
@@ -27,6 +28,14 @@ fn push_constant_mirrors_match_reflection() {
     kernels::DISPATCH_ARGS
         .check_push_layout(size, &fields)
         .unwrap();
+    let (s, f) = ProjectPush::layout();
+    kernels::PROJECT.check_push_layout(s, &f).unwrap();
+    let (s, f) = BinPush::layout();
+    kernels::BIN.check_push_layout(s, &f).unwrap();
+    let (s, f) = TileRangesPush::layout();
+    kernels::TILE_RANGES.check_push_layout(s, &f).unwrap();
+    let (s, f) = RasterPush::layout();
+    kernels::RASTER_FWD.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

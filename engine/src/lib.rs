@@ -5,6 +5,7 @@ pub mod error;
 pub mod kernel;
 pub mod ops;
 pub mod perf;
+pub mod raster;
 pub mod recording;
 pub mod reference;
 mod vk;

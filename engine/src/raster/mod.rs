@@ -1,0 +1,559 @@
+//! The Gaussian rasterizer, forward pass: `project` → scan of tile counts → `bin` → radix
+//! sort of (tile | depth) keys → `tile_ranges` → `raster_fwd`, all on the device. Counts
+//! produced on the device stay there (indirect dispatch); the host reads back only the
+//! overflow flag and the intersection total, to grow the buffers and redo a frame.
+
+use crate::error::{Error, Result};
+use crate::kernels::{BIN, DISPATCH_ARGS, PROJECT, RASTER_FWD, TILE_RANGES};
+use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
+use crate::ops::sort::{RadixSort, SortBuffers};
+use crate::ops::{Count, Scan};
+use crate::recording::{grid, Dispatch, ReadBack, Recording};
+use crate::vk::{Buffer, Context, MemoryLocation};
+
+/// Tile edge in pixels (`TILE` in kernels/shared/gaussian.glsl).
+pub const TILE: u32 = 16;
+/// Most identity channels per Gaussian.
+pub const MAX_CHANNELS: usize = 128;
+/// Most SH degree.
+pub const MAX_SH_DEGREE: u32 = 3;
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/project.comp.
+    pub struct ProjectPush {
+        pub view0: [f32; 4],
+        pub view1: [f32; 4],
+        pub view2: [f32; 4],
+        pub intrinsics: [f32; 4],
+        pub width: u32,
+        pub height: u32,
+        pub num_gaussians: u32,
+        pub sh_degree: u32,
+        pub sh_coeffs: u32,
+        pub tiles_x: u32,
+        pub tiles_y: u32,
+        pub near_plane: f32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/bin.comp.
+    pub struct BinPush {
+        pub num_gaussians: u32,
+        pub tiles_x: u32,
+        pub capacity: u32,
+        pub overflow_index: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/tile_ranges.comp.
+    pub struct TileRangesPush {
+        pub capacity: u32,
+        pub count_index: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/raster_fwd.comp.
+    pub struct RasterPush {
+        pub background: [f32; 4],
+        pub width: u32,
+        pub height: u32,
+        pub tiles_x: u32,
+        pub channels: u32,
+    }
+}
+
+/// A pinhole camera: world-to-camera `viewmat` (row-major, OpenCV axes), intrinsics in
+/// pixels with pixel centres at (j + 0.5, i + 0.5).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    pub viewmat: [[f32; 4]; 4],
+    pub near: f32,
+}
+
+impl Camera {
+    pub fn tiles_x(&self) -> u32 {
+        self.width.div_ceil(TILE)
+    }
+    pub fn tiles_y(&self) -> u32 {
+        self.height.div_ceil(TILE)
+    }
+    pub fn num_tiles(&self) -> u32 {
+        self.tiles_x() * self.tiles_y()
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Invalid(format!("camera: {m}")));
+        if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
+            return bad(format!(
+                "width and height must be in 1..=16384, got {}x{}",
+                self.width, self.height
+            ));
+        }
+        for (name, v) in [("fx", self.fx), ("fy", self.fy)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} must be finite and positive, got {v}"));
+            }
+        }
+        for (name, v) in [("cx", self.cx), ("cy", self.cy), ("near", self.near)] {
+            if !v.is_finite() {
+                return bad(format!("{name} must be finite, got {v}"));
+            }
+        }
+        if self.viewmat.iter().flatten().any(|v| !v.is_finite()) {
+            return bad("viewmat has non-finite entries".into());
+        }
+        Ok(())
+    }
+}
+
+/// Gaussians on the host, structure of arrays.
+#[derive(Clone, Debug, Default)]
+pub struct GaussiansHost {
+    pub means: Vec<[f32; 3]>,
+    pub log_scales: Vec<[f32; 3]>,
+    /// (w, x, y, z); need not be normalised.
+    pub quats: Vec<[f32; 4]>,
+    pub opacity_logits: Vec<f32>,
+    pub sh_degree: u32,
+    /// [N][(degree + 1)²][3]
+    pub sh: Vec<f32>,
+    pub channels: usize,
+    /// [N][channels]
+    pub features: Vec<f32>,
+}
+
+impl GaussiansHost {
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+    pub fn sh_coeffs(&self) -> usize {
+        ((self.sh_degree + 1) * (self.sh_degree + 1)) as usize
+    }
+
+    /// Checks that every array has the shape the count implies.
+    pub fn validate(&self) -> Result<()> {
+        let n = self.len();
+        let check = |name: &str, got: usize, want: usize, shape: &str| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(Error::Invalid(format!(
+                    "gaussians: {name} must have shape {shape} = {want} values, got {got}"
+                )))
+            }
+        };
+        check(
+            "log_scales",
+            self.log_scales.len(),
+            n,
+            &format!("[{n}, 3] ([N, 3])"),
+        )?;
+        check("quats", self.quats.len(), n, &format!("[{n}, 4]"))?;
+        check(
+            "opacity_logits",
+            self.opacity_logits.len(),
+            n,
+            &format!("[{n}]"),
+        )?;
+        if self.sh_degree > MAX_SH_DEGREE {
+            return Err(Error::Invalid(format!(
+                "gaussians: sh_degree must be ≤ {MAX_SH_DEGREE}, got {}",
+                self.sh_degree
+            )));
+        }
+        let k = self.sh_coeffs();
+        check("sh", self.sh.len(), n * k * 3, &format!("[{n}, {k}, 3]"))?;
+        if self.channels > MAX_CHANNELS {
+            return Err(Error::Invalid(format!(
+                "gaussians: at most {MAX_CHANNELS} feature channels, got {}",
+                self.channels
+            )));
+        }
+        check(
+            "features",
+            self.features.len(),
+            n * self.channels,
+            &format!("[{n}, {}]", self.channels),
+        )?;
+        if n > u32::MAX as usize / 64 {
+            return Err(Error::Invalid(format!("gaussians: {n} is too many")));
+        }
+        Ok(())
+    }
+}
+
+/// Gaussians on the device, structure of arrays (f32).
+pub struct GaussianBuffers {
+    pub len: u32,
+    pub sh_degree: u32,
+    pub channels: u32,
+    pub means: Buffer,
+    pub log_scales: Buffer,
+    pub quats: Buffer,
+    pub opacity_logits: Buffer,
+    pub sh: Buffer,
+    pub features: Buffer,
+}
+
+fn upload_or_word(ctx: &Context, name: &str, data: &[f32]) -> Result<Buffer> {
+    if data.is_empty() {
+        ctx.buffer(name, 4, MemoryLocation::Device)
+    } else {
+        ctx.buffer_from(name, data)
+    }
+}
+
+impl GaussianBuffers {
+    pub fn upload(ctx: &Context, g: &GaussiansHost) -> Result<Self> {
+        g.validate()?;
+        let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        let quats: Vec<f32> = g.quats.iter().flatten().copied().collect();
+        Ok(GaussianBuffers {
+            len: g.len() as u32,
+            sh_degree: g.sh_degree,
+            channels: g.channels as u32,
+            means: upload_or_word(ctx, "gaussians.means", &flat3(&g.means))?,
+            log_scales: upload_or_word(ctx, "gaussians.log_scales", &flat3(&g.log_scales))?,
+            quats: upload_or_word(ctx, "gaussians.quats", &quats)?,
+            opacity_logits: upload_or_word(ctx, "gaussians.opacity_logits", &g.opacity_logits)?,
+            sh: upload_or_word(ctx, "gaussians.sh", &g.sh)?,
+            features: upload_or_word(ctx, "gaussians.features", &g.features)?,
+        })
+    }
+}
+
+/// A rendered frame, downloaded.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub channels: usize,
+    /// [H][W][3]
+    pub rgb: Vec<f32>,
+    /// [H][W]
+    pub t: Vec<f32>,
+    /// [H][W] one past the last contributing intersection
+    pub last: Vec<u32>,
+    /// [H][W][D]
+    pub features: Vec<f32>,
+    /// [tiles] (first, one past last) intersection of each tile
+    pub ranges: Vec<[u32; 2]>,
+    /// Tile intersections of the frame.
+    pub intersections: u32,
+}
+
+/// Per-Gaussian projection outputs and the intersection lists, sized by capacities.
+pub struct Rasterizer {
+    ctx: Context,
+    gaussian_capacity: u32,
+    isect_capacity: u32,
+    xy: Buffer,
+    conic: Buffer,
+    rgb: Buffer,
+    opacity: Buffer,
+    depth: Buffer,
+    radius: Buffer,
+    tile_rect: Buffer,
+    tile_count: Buffer,
+    offsets: Buffer,
+    /// [0] intersection total, [1] overflow flag
+    totals: Buffer,
+    keys_lo: Buffer,
+    keys_hi: Buffer,
+    values: Buffer,
+    args_entries: Buffer,
+    args: Buffer,
+    scan: Scan,
+    sort: RadixSort,
+}
+
+fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
+    ctx.buffer(name, bytes.max(4), MemoryLocation::Device)
+}
+
+impl Rasterizer {
+    pub fn new(ctx: &Context, gaussian_capacity: u32, isect_capacity: u32) -> Result<Self> {
+        let n = gaussian_capacity as u64;
+        let m = isect_capacity.max(1) as u64;
+        Ok(Rasterizer {
+            ctx: ctx.clone(),
+            gaussian_capacity,
+            isect_capacity: m as u32,
+            xy: dev(ctx, "raster.xy", n * 8)?,
+            conic: dev(ctx, "raster.conic", n * 12)?,
+            rgb: dev(ctx, "raster.rgb", n * 12)?,
+            opacity: dev(ctx, "raster.opacity", n * 4)?,
+            depth: dev(ctx, "raster.depth", n * 4)?,
+            radius: dev(ctx, "raster.radius", n * 4)?,
+            tile_rect: dev(ctx, "raster.tile_rect", n * 16)?,
+            tile_count: dev(ctx, "raster.tile_count", n * 4)?,
+            offsets: dev(ctx, "raster.offsets", n * 4)?,
+            totals: dev(ctx, "raster.totals", 8)?,
+            keys_lo: dev(ctx, "raster.keys_lo", m * 4)?,
+            keys_hi: dev(ctx, "raster.keys_hi", m * 4)?,
+            values: dev(ctx, "raster.values", m * 4)?,
+            args_entries: dev(ctx, "raster.args_entries", 32)?,
+            args: dev(ctx, "raster.args", 12)?,
+            scan: Scan::new(ctx, gaussian_capacity)?,
+            sort: RadixSort::new(ctx, m as u32, true)?,
+        })
+    }
+
+    pub fn isect_capacity(&self) -> u32 {
+        self.isect_capacity
+    }
+
+    /// Records the forward pass into `rec`, writing the frame into `out`.
+    pub fn record_forward(
+        &self,
+        rec: &mut Recording,
+        g: &GaussianBuffers,
+        cam: &Camera,
+        sh_degree: u32,
+        background: [f32; 3],
+        out: &FrameBuffers,
+    ) -> Result<()> {
+        cam.validate()?;
+        if g.len > self.gaussian_capacity {
+            return Err(Error::Invalid(format!(
+                "{} Gaussians exceed the rasterizer's capacity of {}",
+                g.len, self.gaussian_capacity
+            )));
+        }
+        if out.width != cam.width || out.height != cam.height || out.channels != g.channels {
+            return Err(Error::Invalid(format!(
+                "frame buffers are {}x{} with {} channels; the camera and Gaussians need {}x{} with {}",
+                out.width, out.height, out.channels, cam.width, cam.height, g.channels
+            )));
+        }
+        let v = &cam.viewmat;
+        let push = ProjectPush {
+            view0: v[0],
+            view1: v[1],
+            view2: v[2],
+            intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy],
+            width: cam.width,
+            height: cam.height,
+            num_gaussians: g.len,
+            sh_degree: sh_degree.min(g.sh_degree),
+            sh_coeffs: (g.sh_degree + 1) * (g.sh_degree + 1),
+            tiles_x: cam.tiles_x(),
+            tiles_y: cam.tiles_y(),
+            near_plane: cam.near,
+        };
+        let groups = grid(g.len.div_ceil(64));
+        rec.dispatch(
+            Dispatch::new(&PROJECT)
+                .groups(groups)
+                .bind("means", &g.means)
+                .bind("log_scales", &g.log_scales)
+                .bind("quats", &g.quats)
+                .bind("opacity_logits", &g.opacity_logits)
+                .bind("sh", &g.sh)
+                .bind("xy", &self.xy)
+                .bind("conic", &self.conic)
+                .bind("rgb", &self.rgb)
+                .bind("opacity", &self.opacity)
+                .bind("depth", &self.depth)
+                .bind("radius", &self.radius)
+                .bind("tile_rect", &self.tile_rect)
+                .bind("tile_count", &self.tile_count)
+                .push(&push)
+                .items(g.len as u64),
+        );
+        rec.fill(&self.totals, 0);
+        self.scan.record(
+            rec,
+            &self.tile_count.all(),
+            &self.offsets.all(),
+            &Count::Host(g.len),
+            Some((&self.totals, 0)),
+        )?;
+        rec.dispatch(
+            Dispatch::new(&BIN)
+                .groups(groups)
+                .bind("tile_rect", &self.tile_rect)
+                .bind("tile_count", &self.tile_count)
+                .bind("offsets", &self.offsets)
+                .bind("depth", &self.depth)
+                .bind("keys_lo", &self.keys_lo)
+                .bind("keys_hi", &self.keys_hi)
+                .bind("values", &self.values)
+                .bind("flags", &self.totals)
+                .push(&BinPush {
+                    num_gaussians: g.len,
+                    tiles_x: cam.tiles_x(),
+                    capacity: self.isect_capacity,
+                    overflow_index: 1,
+                })
+                .items(g.len as u64),
+        );
+        let tile_bits = 32 - (cam.num_tiles().max(1) - 1).leading_zeros();
+        let count = Count::Device {
+            buffer: self.totals.clone(),
+            index: 0,
+        };
+        self.sort.record(
+            rec,
+            &SortBuffers {
+                keys: &self.keys_lo,
+                keys_hi: Some(&self.keys_hi),
+                values: &self.values,
+            },
+            &count,
+            32 + tile_bits,
+        )?;
+        let entry = ArgsEntry {
+            count_index: 0,
+            capacity: self.isect_capacity,
+            divisor: TILE_RANGES.local_size[0],
+            repeats: 1,
+            base: 0,
+            max_groups: u32::MAX,
+            out_index: NO_OUTPUT,
+            mul: 0,
+        };
+        rec.write(&self.args_entries, 0, bytemuck::bytes_of(&entry));
+        rec.dispatch(
+            Dispatch::new(&DISPATCH_ARGS)
+                .groups([1, 1, 1])
+                .bind("count_buf", &self.totals)
+                .bind("entries", &self.args_entries)
+                .bind("args", &self.args)
+                .bind("counts_out", &self.args_entries)
+                .push(&DispatchArgsPush { num_entries: 1 })
+                .label("raster_dispatch_args"),
+        );
+        rec.fill(&out.ranges, 0);
+        rec.dispatch(
+            Dispatch::new(&TILE_RANGES)
+                .indirect(self.args.all())
+                .bind("count_buf", &self.totals)
+                .bind("keys_hi", &self.keys_hi)
+                .bind("ranges", &out.ranges)
+                .push(&TileRangesPush {
+                    capacity: self.isect_capacity,
+                    count_index: 0,
+                }),
+        );
+        rec.dispatch(
+            Dispatch::new(&RASTER_FWD)
+                .groups([cam.tiles_x(), cam.tiles_y(), 1])
+                .bind("ranges", &out.ranges)
+                .bind("values", &self.values)
+                .bind("xy", &self.xy)
+                .bind("conic", &self.conic)
+                .bind("opacity", &self.opacity)
+                .bind("rgb", &self.rgb)
+                .bind("features", &g.features)
+                .bind("out_rgb", &out.rgb)
+                .bind("out_t", &out.t)
+                .bind("out_last", &out.last)
+                .bind("out_features", &out.features)
+                .push(&RasterPush {
+                    background: [background[0], background[1], background[2], 0.0],
+                    width: cam.width,
+                    height: cam.height,
+                    tiles_x: cam.tiles_x(),
+                    channels: g.channels,
+                })
+                .items(cam.width as u64 * cam.height as u64),
+        );
+        Ok(())
+    }
+
+    /// Renders one frame and downloads it. When the intersections overflow the capacity,
+    /// the lists grow to fit and the frame is rendered again.
+    pub fn render(
+        &mut self,
+        g: &GaussianBuffers,
+        cam: &Camera,
+        sh_degree: u32,
+        background: [f32; 3],
+    ) -> Result<Frame> {
+        let out = FrameBuffers::new(&self.ctx, cam.width, cam.height, g.channels)?;
+        loop {
+            let mut rec = Recording::new();
+            self.record_forward(&mut rec, g, cam, sh_degree, background, &out)?;
+            let totals: ReadBack = rec.read_back(&self.totals.all());
+            let prog = self.ctx.build(&rec)?;
+            self.ctx.run(&prog)?;
+            let t: Vec<u32> = prog.read_vec(totals)?;
+            if t[1] != 0 {
+                let want = (t[0] as u64 * 5 / 4).max(1024);
+                let max = (self.ctx.info().max_storage_buffer_range / 4).min(u32::MAX as u64);
+                if t[0] as u64 > max {
+                    return Err(Error::Invalid(format!(
+                        "{} tile intersections exceed the {max} one binding can hold",
+                        t[0]
+                    )));
+                }
+                drop((prog, rec));
+                let ctx = self.ctx.clone();
+                *self = Rasterizer::new(&ctx, self.gaussian_capacity, want.min(max) as u32)?;
+                continue;
+            }
+            drop((prog, rec));
+            return out.download(&self.ctx, t[0]);
+        }
+    }
+}
+
+/// The per-pixel outputs of a frame, on the device.
+pub struct FrameBuffers {
+    pub width: u32,
+    pub height: u32,
+    pub channels: u32,
+    pub ranges: Buffer,
+    pub rgb: Buffer,
+    pub t: Buffer,
+    pub last: Buffer,
+    pub features: Buffer,
+}
+
+impl FrameBuffers {
+    pub fn new(ctx: &Context, width: u32, height: u32, channels: u32) -> Result<Self> {
+        let px = width as u64 * height as u64;
+        let tiles = width.div_ceil(TILE) as u64 * height.div_ceil(TILE) as u64;
+        Ok(FrameBuffers {
+            width,
+            height,
+            channels,
+            ranges: dev(ctx, "frame.ranges", tiles * 8)?,
+            rgb: dev(ctx, "frame.rgb", px * 12)?,
+            t: dev(ctx, "frame.t", px * 4)?,
+            last: dev(ctx, "frame.last", px * 4)?,
+            features: dev(ctx, "frame.features", px * 4 * channels as u64)?,
+        })
+    }
+
+    pub fn download(&self, ctx: &Context, intersections: u32) -> Result<Frame> {
+        let px = (self.width * self.height) as usize;
+        Ok(Frame {
+            width: self.width,
+            height: self.height,
+            channels: self.channels as usize,
+            rgb: ctx.download_vec(&self.rgb, px * 3)?,
+            t: ctx.download_vec(&self.t, px)?,
+            last: ctx.download_vec(&self.last, px)?,
+            features: ctx.download_vec(&self.features, px * self.channels as usize)?,
+            ranges: ctx.download_vec(
+                &self.ranges,
+                (self.width.div_ceil(TILE) * self.height.div_ceil(TILE)) as usize,
+            )?,
+            intersections,
+        })
+    }
+}

@@ -1,0 +1,266 @@
+//! GPU forward rasterizer against the f64 CPU reference on random scenes: projection,
+//! binning, sorting, tile ranges and blending, with the boundary-band rule at the alpha
+//! and transmittance thresholds; degenerate Gaussians give no NaN.
+
+use rand::Rng;
+use sago_engine::raster::{Camera, GaussianBuffers, GaussiansHost, Rasterizer};
+use sago_engine::reference::project::project;
+use sago_engine::reference::raster::{bin, raster_fwd, tile_ranges};
+use sago_engine::Context;
+use sago_tests::{context, finish, rng};
+
+/// Colour and feature tolerance outside the boundary band: f32 blending against f64. The
+/// worst case measured on these scenes (lavapipe) was 4.5e-6 (features, N = 1000, D = 16);
+/// 2e-5 leaves a margin of about 4.
+const ATOL: f64 = 2e-5;
+/// Transmittance tolerance outside the band: worst measured 8.8e-7, margin about 6.
+const T_ATOL: f64 = 5e-6;
+/// At most this share of pixels may fall in the boundary band, so that the comparison
+/// stays meaningful.
+const MAX_BAND_SHARE: f64 = 0.05;
+/// Share of compared pixels whose last contributor (position in its tile's list) may
+/// differ: an f32 alpha landing on the other side of 1/255 just outside the band. None seen
+/// on these scenes; the allowance keeps the test from hinging on one pixel.
+const MAX_LAST_MISMATCH_SHARE: f64 = 1e-3;
+
+fn camera(w: u32, h: u32) -> Camera {
+    Camera {
+        width: w,
+        height: h,
+        fx: 0.9 * w.max(h) as f32,
+        fy: 0.9 * w.max(h) as f32,
+        cx: 0.5 * w as f32,
+        cy: 0.5 * h as f32,
+        viewmat: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        near: 0.01,
+    }
+}
+
+fn scene(n: usize, channels: usize, sh_degree: u32, seed: u64) -> GaussiansHost {
+    let mut r = rng(seed);
+    let k = ((sh_degree + 1) * (sh_degree + 1)) as usize;
+    let mut g = GaussiansHost {
+        sh_degree,
+        channels,
+        ..Default::default()
+    };
+    for _ in 0..n {
+        let z: f32 = r.gen_range(1.5..6.0);
+        g.means
+            .push([r.gen_range(-0.6..0.6) * z, r.gen_range(-0.6..0.6) * z, z]);
+        let base: f32 = r.gen_range(-4.5..-1.5);
+        g.log_scales.push([
+            base + r.gen_range(-0.5..0.5),
+            base + r.gen_range(-0.5..0.5),
+            base + r.gen_range(-0.5..0.5),
+        ]);
+        g.quats.push([
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+        ]);
+        g.opacity_logits.push(r.gen_range(-2.0..4.0));
+        for j in 0..k * 3 {
+            g.sh.push(if j < 3 {
+                r.gen_range(-1.5..1.5)
+            } else {
+                r.gen_range(-0.3..0.3)
+            });
+        }
+        for _ in 0..channels {
+            g.features.push(r.gen_range(-1.0..1.0));
+        }
+    }
+    g
+}
+
+struct Diff {
+    max_rgb: f64,
+    max_feat: f64,
+    max_t: f64,
+    band: usize,
+    pixels: usize,
+    /// Pixels outside the band whose last contributor differs.
+    last_mismatch: usize,
+}
+
+fn compare(ctx: &Context, g: &GaussiansHost, cam: &Camera, sh_degree: u32) -> Diff {
+    let bg = [0.1f32, 0.2, 0.3];
+    let buffers = GaussianBuffers::upload(ctx, g).unwrap();
+    let mut raster = Rasterizer::new(ctx, g.len() as u32, 1024).unwrap();
+    let frame = raster.render(&buffers, cam, sh_degree, bg).unwrap();
+    drop((raster, buffers));
+    let proj = project(g, cam, sh_degree);
+    let want = raster_fwd(&proj, &g.features, g.channels, cam, bg.map(|x| x as f64));
+    let want_ranges = tile_ranges(&bin(&proj, cam), cam.num_tiles() as usize);
+    let d = g.channels;
+    let mut out = Diff {
+        max_rgb: 0.0,
+        max_feat: 0.0,
+        max_t: 0.0,
+        band: 0,
+        pixels: (cam.width * cam.height) as usize,
+        last_mismatch: 0,
+    };
+    for p in 0..out.pixels {
+        assert!(
+            frame.rgb[3 * p..3 * p + 3].iter().all(|x| x.is_finite()),
+            "pixel {p}: non-finite colour"
+        );
+        assert!(
+            frame.features[d * p..d * (p + 1)]
+                .iter()
+                .all(|x| x.is_finite()),
+            "pixel {p}: non-finite feature"
+        );
+        if want.band[p] {
+            out.band += 1;
+            continue;
+        }
+        for c in 0..3 {
+            out.max_rgb = out
+                .max_rgb
+                .max((frame.rgb[3 * p + c] as f64 - want.rgb[3 * p + c]).abs());
+        }
+        for c in 0..d {
+            out.max_feat = out
+                .max_feat
+                .max((frame.features[d * p + c] as f64 - want.features[d * p + c]).abs());
+        }
+        out.max_t = out.max_t.max((frame.t[p] as f64 - want.t[p]).abs());
+        // Compare positions within the tile's list: one extra intersection in an earlier
+        // tile would shift every later global index.
+        let (px, py) = (p as u32 % cam.width, p as u32 / cam.width);
+        let tile = ((py / 16) * cam.tiles_x() + px / 16) as usize;
+        let got_rel = frame.last[p] - frame.ranges[tile][0];
+        let want_rel = want.last[p] - want_ranges[tile][0];
+        out.last_mismatch += (got_rel != want_rel) as usize;
+    }
+    out
+}
+
+fn check(ctx: &Context, n: usize, w: u32, h: u32, d: usize, sh_degree: u32, seed: u64) {
+    let g = scene(n, d, 3, seed);
+    let cam = camera(w, h);
+    let diff = compare(ctx, &g, &cam, sh_degree);
+    let what = format!("N={n} {w}x{h} D={d} sh={sh_degree}");
+    eprintln!(
+        "{what}: max |Δrgb| {:.2e}, |Δfeat| {:.2e}, |ΔT| {:.2e}, band {}/{}, last differs at {}",
+        diff.max_rgb, diff.max_feat, diff.max_t, diff.band, diff.pixels, diff.last_mismatch
+    );
+    assert!(
+        diff.last_mismatch as f64 <= MAX_LAST_MISMATCH_SHARE * (diff.pixels - diff.band) as f64,
+        "{what}: last contributor differs at {} pixels",
+        diff.last_mismatch
+    );
+    assert!(
+        diff.max_rgb <= ATOL,
+        "{what}: colour differs by {}",
+        diff.max_rgb
+    );
+    assert!(
+        diff.max_feat <= ATOL,
+        "{what}: features differ by {}",
+        diff.max_feat
+    );
+    assert!(
+        diff.max_t <= T_ATOL,
+        "{what}: transmittance differs by {}",
+        diff.max_t
+    );
+    assert!(
+        diff.band as f64 <= MAX_BAND_SHARE * diff.pixels as f64,
+        "{what}: {} of {} pixels in the boundary band",
+        diff.band,
+        diff.pixels
+    );
+}
+
+#[test]
+fn small_scenes_match_reference() {
+    let ctx = context();
+    check(&ctx, 1, 1, 1, 0, 0, 1);
+    check(&ctx, 1, 15, 17, 3, 3, 2);
+    check(&ctx, 17, 15, 17, 3, 1, 3);
+    check(&ctx, 1000, 128, 128, 16, 3, 4);
+    finish(ctx);
+}
+
+#[test]
+fn paper_channel_count_matches_reference() {
+    let ctx = context();
+    check(&ctx, 1000, 128, 128, 122, 2, 5);
+    finish(ctx);
+}
+
+#[test]
+fn large_scene_matches_reference() {
+    let ctx = context();
+    check(&ctx, 50_000, 648, 420, 3, 3, 6);
+    finish(ctx);
+}
+
+/// NaN, Inf, zero quaternions, zero and huge scales, Gaussians behind the camera and on
+/// the near plane: no NaN anywhere, and the same picture as the reference.
+#[test]
+fn degenerate_gaussians_are_harmless() {
+    let ctx = context();
+    let mut g = scene(200, 4, 1, 7);
+    let nan = f32::NAN;
+    let inf = f32::INFINITY;
+    let bad: [(usize, &dyn Fn(&mut GaussiansHost, usize)); 10] = [
+        (0, &|g, i| g.means[i][0] = nan),
+        (1, &|g, i| g.means[i][2] = -2.0),
+        (2, &|g, i| g.means[i][2] = 0.0),
+        (3, &|g, i| g.quats[i] = [0.0; 4]),
+        (4, &|g, i| g.log_scales[i] = [inf, 0.0, 0.0]),
+        (5, &|g, i| g.log_scales[i] = [-inf; 3]),
+        (6, &|g, i| g.log_scales[i] = [20.0; 3]),
+        (7, &|g, i| g.opacity_logits[i] = nan),
+        (8, &|g, i| g.opacity_logits[i] = inf),
+        (9, &|g, i| g.sh[i * 12] = nan),
+    ];
+    for (k, f) in bad {
+        for rep in 0..5 {
+            f(&mut g, k * 5 + rep);
+        }
+    }
+    let cam = camera(64, 48);
+    let diff = compare(&ctx, &g, &cam, 1);
+    assert!(
+        diff.max_rgb <= ATOL && diff.max_feat <= ATOL,
+        "max diff {} / {}",
+        diff.max_rgb,
+        diff.max_feat
+    );
+    finish(ctx);
+}
+
+#[test]
+fn intersections_overflow_and_grow() {
+    let ctx = context();
+    let g = scene(3000, 0, 0, 8);
+    let cam = camera(96, 96);
+    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let mut raster = Rasterizer::new(&ctx, g.len() as u32, 16).unwrap();
+    let frame = raster.render(&buffers, &cam, 0, [0.0; 3]).unwrap();
+    assert!(
+        raster.isect_capacity() >= frame.intersections,
+        "capacity did not grow"
+    );
+    assert!(frame.intersections > 16);
+    let proj = project(&g, &cam, 0);
+    let want: u32 = proj
+        .iter()
+        .map(|p| if p.radius > 0 { p.tile_count() } else { 0 })
+        .sum();
+    assert_eq!(frame.intersections, want);
+    drop((raster, buffers));
+    finish(ctx);
+}
