@@ -3,5 +3,6 @@
 
 pub mod project;
 pub mod raster;
+pub mod raster_bwd;
 pub mod scan;
 pub mod sort;
