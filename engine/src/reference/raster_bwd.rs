@@ -88,10 +88,7 @@ pub fn raster_bwd(
             let dc = &d_rgb[3 * pidx..3 * pidx + 3];
             let df = &d_features[d * pidx..d * (pidx + 1)];
             // Suffix sums S_after(i) of colour and features, starting from the background.
-            let mut s_rgb = [0.0; 3];
-            for ch in 0..3 {
-                s_rgb[ch] = t_final * background[ch];
-            }
+            let mut s_rgb = background.map(|b| t_final * b);
             let mut s_feat = vec![0.0; d];
             for h in hits.iter().rev() {
                 let p = &proj[h.g];
@@ -107,8 +104,8 @@ pub fn raster_bwd(
                     d_feat[fbase + ch] += w * df[ch];
                     d_alpha += (f * h.t - s_feat[ch] / (1.0 - h.alpha)) * df[ch];
                 }
-                for ch in 0..3 {
-                    s_rgb[ch] += p.rgb[ch] * w;
+                for (acc, c) in s_rgb.iter_mut().zip(p.rgb) {
+                    *acc += c * w;
                 }
                 for ch in 0..d {
                     s_feat[ch] += features[fbase + ch] as f64 * w;
@@ -172,8 +169,8 @@ mod tests {
         let cam = cam();
         let mut proj = vec![];
         for i in 0..6 {
-            let (a, c) = (r.gen_range(0.02..0.1), r.gen_range(0.02..0.1));
-            let b = r.gen_range(-0.5..0.5) * (a * c as f64).sqrt();
+            let (a, c): (f64, f64) = (r.gen_range(0.02..0.1), r.gen_range(0.02..0.1));
+            let b = r.gen_range(-0.5..0.5) * (a * c).sqrt();
             let xy = [r.gen_range(2.0..18.0), r.gen_range(2.0..16.0)];
             let rad = 3.0 * (1.0f64 / a.min(c)).sqrt();
             let rect = [
