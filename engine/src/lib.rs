@@ -3,6 +3,7 @@
 
 pub mod error;
 pub mod kernel;
+pub mod metrics;
 pub mod ops;
 pub mod perf;
 pub mod raster;
