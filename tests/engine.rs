@@ -36,6 +36,8 @@ fn push_constant_mirrors_match_reflection() {
     kernels::TILE_RANGES.check_push_layout(s, &f).unwrap();
     let (s, f) = RasterPush::layout();
     kernels::RASTER_FWD.check_push_layout(s, &f).unwrap();
+    kernels::RASTER_BWD.check_push_layout(s, &f).unwrap();
+    kernels::RASTER_BWD_CAS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

@@ -18,6 +18,10 @@ const T_ATOL: f64 = 5e-6;
 /// At most this share of pixels may fall in the boundary band, so that the comparison
 /// stays meaningful.
 const MAX_BAND_SHARE: f64 = 0.05;
+/// Gradient tolerance, relative to the largest reference gradient of each group (f32 sums
+/// in a nondeterministic atomic order against f64). Worst measured on lavapipe: 6.0e-6
+/// (mean2D, both atomic paths); 5e-5 leaves a margin of about 8.
+const GRAD_RTOL: f64 = 5e-5;
 /// Share of compared pixels whose last contributor (position in its tile's list) may
 /// differ: an f32 alpha landing on the other side of 1/255 just outside the band. None seen
 /// on these scenes; the allowance keeps the test from hinging on one pixel.
@@ -262,5 +266,98 @@ fn intersections_overflow_and_grow() {
         .sum();
     assert_eq!(frame.intersections, want);
     drop((raster, buffers));
+    finish(ctx);
+}
+
+/// Backward gradients against the f64 reference, for the f32-atomic and the
+/// compare-and-swap paths. Each gradient group is compared relative to its largest value.
+#[test]
+fn backward_matches_reference() {
+    use sago_engine::raster::{FrameBuffers, GradBuffers};
+    use sago_engine::reference::raster_bwd::raster_bwd;
+    use sago_engine::Recording;
+    let ctx = context();
+    let (n, d) = (300usize, 5usize);
+    let g = scene(n, d, 2, 21);
+    let cam = camera(48, 40);
+    let bg = [0.3f32, 0.1, 0.2];
+    let mut r = rng(22);
+    let npix = (cam.width * cam.height) as usize;
+    let d_rgb: Vec<f32> = (0..npix * 3).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let d_feat: Vec<f32> = (0..npix * d).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let proj = project(&g, &cam, 2);
+    let (want, want_feat) = raster_bwd(
+        &proj,
+        &g.features,
+        d,
+        &cam,
+        bg.map(|x| x as f64),
+        &d_rgb.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+        &d_feat.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+    );
+    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let raster = Rasterizer::new(&ctx, n as u32, 1 << 16).unwrap();
+    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32).unwrap();
+    let grads = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
+    let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
+    let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
+    for cas in [false, true] {
+        let mut rec = Recording::new();
+        raster
+            .record_forward(&mut rec, &buffers, &cam, 2, bg, &out)
+            .unwrap();
+        grads.record_zero(&mut rec);
+        raster
+            .record_backward(
+                &mut rec,
+                &buffers,
+                &cam,
+                bg,
+                &out,
+                &d_rgb_buf,
+                &d_feat_buf,
+                &grads,
+                cas,
+            )
+            .unwrap();
+        let prog = ctx.build(&rec).unwrap();
+        ctx.run(&prog).unwrap();
+        drop((prog, rec));
+        let got = grads.download(&ctx).unwrap();
+        let groups: [(&str, &[f32], Vec<f64>); 6] = [
+            ("xy", &got.xy, want.iter().flat_map(|w| w.xy).collect()),
+            (
+                "conic",
+                &got.conic,
+                want.iter().flat_map(|w| w.conic).collect(),
+            ),
+            (
+                "opacity",
+                &got.opacity,
+                want.iter().map(|w| w.opacity).collect(),
+            ),
+            ("rgb", &got.rgb, want.iter().flat_map(|w| w.rgb).collect()),
+            (
+                "xy_abs",
+                &got.xy_abs,
+                want.iter().flat_map(|w| w.xy_abs).collect(),
+            ),
+            ("features", &got.features, want_feat.clone()),
+        ];
+        for (name, got, want) in groups {
+            let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
+            eprintln!("cas={cas} {name}: max |Δ| {err:.3e} of scale {scale:.3e}");
+            assert!(scale > 0.0, "{name}: reference gradient is all zero");
+            assert!(
+                err <= GRAD_RTOL * scale,
+                "cas={cas} {name}: max error {err} vs scale {scale}"
+            );
+        }
+    }
+    drop((raster, out, grads, buffers, d_rgb_buf, d_feat_buf));
     finish(ctx);
 }

@@ -4,7 +4,9 @@
 //! overflow flag and the intersection total, to grow the buffers and redo a frame.
 
 use crate::error::{Error, Result};
-use crate::kernels::{BIN, DISPATCH_ARGS, PROJECT, RASTER_FWD, TILE_RANGES};
+use crate::kernels::{
+    BIN, DISPATCH_ARGS, PROJECT, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, TILE_RANGES,
+};
 use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
 use crate::ops::sort::{RadixSort, SortBuffers};
 use crate::ops::{Count, Scan};
@@ -508,6 +510,139 @@ impl Rasterizer {
             drop((prog, rec));
             return out.download(&self.ctx, t[0]);
         }
+    }
+}
+
+/// Gradients of the projected (2D) Gaussians and of their features, on the device.
+pub struct GradBuffers {
+    pub len: u32,
+    pub channels: u32,
+    /// [N][2]
+    pub xy: Buffer,
+    /// [N][3]
+    pub conic: Buffer,
+    /// [N] with respect to σ(opacity logit)
+    pub opacity: Buffer,
+    /// [N][3]
+    pub rgb: Buffer,
+    /// [N][2] Σ over pixels of |∂L/∂mean2D|
+    pub xy_abs: Buffer,
+    /// [N][D]
+    pub features: Buffer,
+}
+
+/// Downloaded [`GradBuffers`].
+#[derive(Clone, Debug)]
+pub struct Grads2d {
+    pub xy: Vec<f32>,
+    pub conic: Vec<f32>,
+    pub opacity: Vec<f32>,
+    pub rgb: Vec<f32>,
+    pub xy_abs: Vec<f32>,
+    pub features: Vec<f32>,
+}
+
+impl GradBuffers {
+    pub fn new(ctx: &Context, len: u32, channels: u32) -> Result<Self> {
+        let n = len as u64;
+        Ok(GradBuffers {
+            len,
+            channels,
+            xy: dev(ctx, "grad.xy", n * 8)?,
+            conic: dev(ctx, "grad.conic", n * 12)?,
+            opacity: dev(ctx, "grad.opacity", n * 4)?,
+            rgb: dev(ctx, "grad.rgb", n * 12)?,
+            xy_abs: dev(ctx, "grad.xy_abs", n * 8)?,
+            features: dev(ctx, "grad.features", n * 4 * channels as u64)?,
+        })
+    }
+
+    pub fn record_zero(&self, rec: &mut Recording) {
+        for b in [
+            &self.xy,
+            &self.conic,
+            &self.opacity,
+            &self.rgb,
+            &self.xy_abs,
+            &self.features,
+        ] {
+            rec.fill(b, 0);
+        }
+    }
+
+    pub fn download(&self, ctx: &Context) -> Result<Grads2d> {
+        let n = self.len as usize;
+        Ok(Grads2d {
+            xy: ctx.download_vec(&self.xy, n * 2)?,
+            conic: ctx.download_vec(&self.conic, n * 3)?,
+            opacity: ctx.download_vec(&self.opacity, n)?,
+            rgb: ctx.download_vec(&self.rgb, n * 3)?,
+            xy_abs: ctx.download_vec(&self.xy_abs, n * 2)?,
+            features: ctx.download_vec(&self.features, n * self.channels as usize)?,
+        })
+    }
+}
+
+impl Rasterizer {
+    /// Records the backward pass of the frame last recorded by [`Rasterizer::record_forward`]
+    /// into `out`: `d_rgb` ([H][W][3]) and `d_features` ([H][W][D]) are ∂L/∂ of the rendered
+    /// maps; gradients are added to `grads` (zero them first). `cas` forces the
+    /// compare-and-swap path even where f32 atomic add exists.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_backward(
+        &self,
+        rec: &mut Recording,
+        g: &GaussianBuffers,
+        cam: &Camera,
+        background: [f32; 3],
+        out: &FrameBuffers,
+        d_rgb: &Buffer,
+        d_features: &Buffer,
+        grads: &GradBuffers,
+        cas: bool,
+    ) -> Result<()> {
+        if grads.len < g.len || grads.channels != g.channels {
+            return Err(Error::Invalid(format!(
+                "gradient buffers hold {} Gaussians with {} channels; need {} with {}",
+                grads.len, grads.channels, g.len, g.channels
+            )));
+        }
+        let kernel = if cas || !self.ctx.info().buffer_float32_atomic_add {
+            &RASTER_BWD_CAS
+        } else {
+            &RASTER_BWD
+        };
+        rec.dispatch(
+            Dispatch::new(kernel)
+                .groups([cam.tiles_x(), cam.tiles_y(), 1])
+                .bind("ranges", &out.ranges)
+                .bind("values", &self.values)
+                .bind("xy", &self.xy)
+                .bind("conic", &self.conic)
+                .bind("opacity", &self.opacity)
+                .bind("rgb", &self.rgb)
+                .bind("features", &g.features)
+                .bind("out_t", &out.t)
+                .bind("out_last", &out.last)
+                .bind("d_rgb", d_rgb)
+                .bind("d_features", d_features)
+                .bind("g_xy", &grads.xy)
+                .bind("g_conic", &grads.conic)
+                .bind("g_opacity", &grads.opacity)
+                .bind("g_rgb", &grads.rgb)
+                .bind("g_xy_abs", &grads.xy_abs)
+                .bind("g_features", &grads.features)
+                .push(&RasterPush {
+                    background: [background[0], background[1], background[2], 0.0],
+                    width: cam.width,
+                    height: cam.height,
+                    tiles_x: cam.tiles_x(),
+                    channels: g.channels,
+                })
+                .label(kernel.name)
+                .items(cam.width as u64 * cam.height as u64),
+        );
+        Ok(())
     }
 }
 

@@ -1,0 +1,165 @@
+#version 450
+// Backward rasterization: one workgroup per 16×16 tile, one invocation per pixel.
+// The tile's list is walked back to front in batches of 256 (staged in shared memory as in
+// raster_fwd). Each pixel starts from its final transmittance and its last contributor,
+// and for each Gaussian it had blended recovers Tᵢ = T / (1 − αᵢ) and forms
+// ∂L/∂αᵢ = Σ_ch (cᵢ Tᵢ − S_ch / (1 − αᵢ)) ∂L/∂C_ch + (fᵢ·∂L/∂F) Tᵢ − q / (1 − αᵢ),
+// where S is the colour blended behind Gaussian i (plus T_final · background) and q the
+// same for features, kept as the single scalar Σ_c S_feat,c ∂L/∂F_c: no per-pixel array of
+// D accumulators. Gradients of the 2D mean, conic, opacity, colour, |∂L/∂mean2D| and the
+// D features are summed over the subgroup (subgroupAdd) and one lane adds them to global
+// memory: f32 atomic add where the device has it, a compare-and-swap loop otherwise
+// (variant `cas`). Subgroups with no contributing pixel skip the reductions.
+#extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_arithmetic : require
+#extension GL_KHR_shader_subgroup_vote : require
+#include "common.glsl"
+#include "gaussian.glsl"
+// @variant cas: ATOMIC_CAS=1
+
+#ifndef ATOMIC_CAS
+#extension GL_EXT_shader_atomic_float : require
+#define GRAD_T float
+#define ATOMIC_ADD(buf, i, val) atomicAdd(buf.v[i], (val))
+#else
+#define GRAD_T uint
+#define ATOMIC_ADD(buf, i, val)                                                          \
+    {                                                                                    \
+        uint old_ = buf.v[i];                                                            \
+        for (;;) {                                                                       \
+            uint prev_ = atomicCompSwap(buf.v[i], old_, floatBitsToUint(uintBitsToFloat(old_) + (val))); \
+            if (prev_ == old_) break;                                                    \
+            old_ = prev_;                                                                \
+        }                                                                                \
+    }
+#endif
+
+layout(local_size_x = 16, local_size_y = 16) in;
+
+const uint BATCH = 256u;
+
+layout(push_constant) uniform Push {
+    vec4 background;
+    uint width;
+    uint height;
+    uint tiles_x;
+    uint channels;
+} pc;
+
+layout(set = 0, binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;        // [tiles]
+layout(set = 0, binding = 1) readonly buffer Values { uint v[]; } values;         // [isects]
+layout(set = 0, binding = 2) readonly buffer Xy { float v[]; } xy;                // [N][2]
+layout(set = 0, binding = 3) readonly buffer Conic { float v[]; } conic;          // [N][3]
+layout(set = 0, binding = 4) readonly buffer Opacity { float v[]; } opacity;      // [N]
+layout(set = 0, binding = 5) readonly buffer Rgb { float v[]; } rgb;              // [N][3]
+layout(set = 0, binding = 6) readonly buffer Features { float v[]; } features;    // [N][D]
+layout(set = 0, binding = 7) readonly buffer OutT { float v[]; } out_t;           // [H][W]
+layout(set = 0, binding = 8) readonly buffer OutLast { uint v[]; } out_last;      // [H][W]
+layout(set = 0, binding = 9) readonly buffer DRgb { float v[]; } d_rgb;           // [H][W][3]
+layout(set = 0, binding = 10) readonly buffer DFeatures { float v[]; } d_features; // [H][W][D]
+layout(set = 0, binding = 11) buffer GXy { GRAD_T v[]; } g_xy;                    // [N][2]
+layout(set = 0, binding = 12) buffer GConic { GRAD_T v[]; } g_conic;              // [N][3]
+layout(set = 0, binding = 13) buffer GOpacity { GRAD_T v[]; } g_opacity;          // [N]
+layout(set = 0, binding = 14) buffer GRgb { GRAD_T v[]; } g_rgb;                  // [N][3]
+layout(set = 0, binding = 15) buffer GXyAbs { GRAD_T v[]; } g_xy_abs;             // [N][2]
+layout(set = 0, binding = 16) buffer GFeatures { GRAD_T v[]; } g_features;        // [N][D]
+
+shared uint s_id[BATCH];
+shared vec2 s_xy[BATCH];
+shared vec4 s_conic_op[BATCH];
+shared vec3 s_rgb[BATCH];
+
+void main() {
+    uvec2 tile = gl_WorkGroupID.xy;
+    uint lid = gl_LocalInvocationIndex;
+    uvec2 pix = tile * TILE + gl_LocalInvocationID.xy;
+    bool inside = pix.x < pc.width && pix.y < pc.height;
+    vec2 p = vec2(pix) + 0.5;
+    uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
+    uint pidx = pix.y * pc.width + pix.x;
+    uint D = pc.channels;
+
+    float T = inside ? out_t.v[pidx] : 1.0;
+    uint last = inside ? out_last.v[pidx] : range.x;
+    vec3 dC = inside ? vec3(d_rgb.v[3u * pidx], d_rgb.v[3u * pidx + 1u], d_rgb.v[3u * pidx + 2u]) : vec3(0.0);
+    vec3 S = T * pc.background.rgb;
+    float q = 0.0;
+
+    uint count = range.y - range.x;
+    for (uint done = 0u; done < count; done += BATCH) {
+        uint hi = range.y - done;               // batch covers [lo, hi)
+        uint lo = hi - min(BATCH, count - done);
+        barrier();
+        uint j = lo + lid;
+        if (j < hi) {
+            uint g = values.v[j];
+            s_id[lid] = g;
+            s_xy[lid] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
+            s_conic_op[lid] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
+            s_rgb[lid] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
+        }
+        barrier();
+        for (uint kk = hi - lo; kk > 0u; kk--) {
+            uint k = kk - 1u;
+            uint idx = lo + k;
+            vec4 co = s_conic_op[k];
+            vec2 d = s_xy[k] - p;
+            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;
+            float G = exp(-sigma);
+            float raw = co.w * G;
+            float alpha = min(ALPHA_MAX, raw);
+            bool contrib = inside && idx < last && sigma >= 0.0 && alpha >= ALPHA_MIN;
+            if (!subgroupAny(contrib)) {
+                continue;
+            }
+            uint g = s_id[k];
+            float Ti = 0.0, w = 0.0, d_alpha = 0.0;
+            if (contrib) {
+                Ti = T / (1.0 - alpha);
+                w = alpha * Ti;
+                float dot_f = 0.0;
+                for (uint c = 0u; c < D; c++) {
+                    dot_f += features.v[g * D + c] * d_features.v[pidx * D + c];
+                }
+                vec3 col = s_rgb[k];
+                float inv = 1.0 / (1.0 - alpha);
+                d_alpha = dot((col * Ti - S * inv), dC) + dot_f * Ti - q * inv;
+                S += col * w;
+                q += w * dot_f;
+                T = Ti;
+            }
+            bool live = contrib && raw <= ALPHA_MAX;
+            float d_sigma = live ? -d_alpha * co.w * G : 0.0;
+            vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;
+            vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;
+            float go = live ? d_alpha * G : 0.0;
+            vec3 grgb = w * dC;
+
+            vec2 sxy = subgroupAdd(gxy);
+            vec2 sabs = subgroupAdd(abs(gxy));
+            vec3 sconic = subgroupAdd(gc);
+            float sop = subgroupAdd(go);
+            vec3 srgb = subgroupAdd(grgb);
+            if (subgroupElect()) {
+                ATOMIC_ADD(g_xy, 2u * g, sxy.x);
+                ATOMIC_ADD(g_xy, 2u * g + 1u, sxy.y);
+                ATOMIC_ADD(g_xy_abs, 2u * g, sabs.x);
+                ATOMIC_ADD(g_xy_abs, 2u * g + 1u, sabs.y);
+                ATOMIC_ADD(g_conic, 3u * g, sconic.x);
+                ATOMIC_ADD(g_conic, 3u * g + 1u, sconic.y);
+                ATOMIC_ADD(g_conic, 3u * g + 2u, sconic.z);
+                ATOMIC_ADD(g_opacity, g, sop);
+                ATOMIC_ADD(g_rgb, 3u * g, srgb.x);
+                ATOMIC_ADD(g_rgb, 3u * g + 1u, srgb.y);
+                ATOMIC_ADD(g_rgb, 3u * g + 2u, srgb.z);
+            }
+            for (uint c = 0u; c < D; c++) {
+                float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
+                if (subgroupElect()) {
+                    ATOMIC_ADD(g_features, g * D + c, gf);
+                }
+            }
+        }
+    }
+}
