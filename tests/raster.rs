@@ -212,13 +212,15 @@ fn large_scene_matches_reference() {
 
 /// NaN, Inf, zero quaternions, zero and huge scales, Gaussians behind the camera and on
 /// the near plane: no NaN anywhere, and the same picture as the reference.
+type Corrupt = dyn Fn(&mut GaussiansHost, usize);
+
 #[test]
 fn degenerate_gaussians_are_harmless() {
     let ctx = context();
     let mut g = scene(200, 4, 1, 7);
     let nan = f32::NAN;
     let inf = f32::INFINITY;
-    let bad: [(usize, &dyn Fn(&mut GaussiansHost, usize)); 10] = [
+    let bad: [(usize, &Corrupt); 10] = [
         (0, &|g, i| g.means[i][0] = nan),
         (1, &|g, i| g.means[i][2] = -2.0),
         (2, &|g, i| g.means[i][2] = 0.0),
