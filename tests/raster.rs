@@ -218,19 +218,19 @@ type Corrupt = dyn Fn(&mut GaussiansHost, usize);
 fn degenerate_gaussians_are_harmless() {
     let ctx = context();
     let mut g = scene(200, 4, 1, 7);
-    let nan = f32::NAN;
-    let inf = f32::INFINITY;
+    const NAN: f32 = f32::NAN;
+    const INF: f32 = f32::INFINITY;
     let bad: [(usize, &Corrupt); 10] = [
-        (0, &|g, i| g.means[i][0] = nan),
+        (0, &|g, i| g.means[i][0] = NAN),
         (1, &|g, i| g.means[i][2] = -2.0),
         (2, &|g, i| g.means[i][2] = 0.0),
         (3, &|g, i| g.quats[i] = [0.0; 4]),
-        (4, &|g, i| g.log_scales[i] = [inf, 0.0, 0.0]),
-        (5, &|g, i| g.log_scales[i] = [-inf; 3]),
+        (4, &|g, i| g.log_scales[i] = [INF, 0.0, 0.0]),
+        (5, &|g, i| g.log_scales[i] = [-INF; 3]),
         (6, &|g, i| g.log_scales[i] = [20.0; 3]),
-        (7, &|g, i| g.opacity_logits[i] = nan),
-        (8, &|g, i| g.opacity_logits[i] = inf),
-        (9, &|g, i| g.sh[i * 12] = nan),
+        (7, &|g, i| g.opacity_logits[i] = NAN),
+        (8, &|g, i| g.opacity_logits[i] = INF),
+        (9, &|g, i| g.sh[i * 12] = NAN),
     ];
     for (k, f) in bad {
         for rep in 0..5 {
