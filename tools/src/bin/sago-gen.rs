@@ -58,6 +58,42 @@ struct Args {
     /// Print a machine-readable summary (JSON) instead of text.
     #[arg(long)]
     json: bool,
+    /// Replace an existing dataset in --out (its dataset.json and train/test scenes are
+    /// deleted first); without it, a folder that already holds a dataset is refused.
+    #[arg(long)]
+    overwrite: bool,
+}
+
+/// Refuses to mix a new dataset with an old one, or clears the old one with --overwrite.
+fn prepare_out(out: &std::path::Path, overwrite: bool) -> Result<(), String> {
+    let old_json = out.join(sago_datasets::dataset::DATASET_JSON);
+    let mut old_scenes = Vec::new();
+    for split in [Split::Train, Split::Test] {
+        if let Ok(entries) = std::fs::read_dir(out.join(split.dir_name())) {
+            for e in entries.flatten() {
+                if e.path().extension().is_some_and(|x| x == "sago") {
+                    old_scenes.push(e.path());
+                }
+            }
+        }
+    }
+    if !old_json.exists() && old_scenes.is_empty() {
+        return Ok(());
+    }
+    if !overwrite {
+        return Err(format!(
+            "{}: already holds a dataset ({} scenes); pass --overwrite to replace it",
+            out.display(),
+            old_scenes.len()
+        ));
+    }
+    for p in old_scenes
+        .iter()
+        .chain(old_json.exists().then_some(&old_json))
+    {
+        std::fs::remove_file(p).map_err(|e| format!("{}: remove: {e}", p.display()))?;
+    }
+    Ok(())
 }
 
 fn main() -> ExitCode {
@@ -73,6 +109,10 @@ fn main() -> ExitCode {
     };
     if scene.views == 0 || scene.width == 0 || scene.height == 0 {
         eprintln!("error: --views, --res, --width and --height must be at least 1");
+        return ExitCode::FAILURE;
+    }
+    if let Err(e) = prepare_out(&a.out, a.overwrite) {
+        eprintln!("error: {e}");
         return ExitCode::FAILURE;
     }
     let spec = DatasetSpec {
