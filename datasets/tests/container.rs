@@ -420,3 +420,45 @@ fn attach_supervision_in_place() {
     assert!(err.unwrap_err().to_string().contains("sup_logits"));
     assert!(SceneFile::open(&path).unwrap().supervision().is_some());
 }
+
+#[test]
+fn inspect_reports_every_problem() {
+    let dir = temp_dir("inspect");
+    let path = dir.join("i.sago");
+    write_scene(&path, &full_scene()).unwrap();
+    let good = sago_datasets::container::inspect(&path, None);
+    assert!(good.ok() && good.bad_sections().is_empty());
+    let text = good.to_text();
+    assert!(
+        text.contains("views       3 at 6x5") && text.contains("all checks passed"),
+        "{text}"
+    );
+    assert!(
+        text.contains("instances   2 (instance:class) 1:4(mug) 2:1(ball)"),
+        "{text}"
+    );
+    assert_eq!(good.to_json()["sections"].as_array().unwrap().len(), 10);
+
+    // Two damaged sections: both are reported, not just the first.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    for name in ["images", "depth"] {
+        let s = f.sections().iter().find(|s| s.name == name).unwrap();
+        bytes[s.offset as usize] ^= 0x10;
+    }
+    drop(f);
+    std::fs::write(&path, &bytes).unwrap();
+    let bad = sago_datasets::container::inspect(&path, None);
+    assert!(!bad.ok());
+    assert_eq!(bad.bad_sections(), ["images", "depth"]);
+    let text = bad.to_text();
+    assert_eq!(text.matches(" BAD").count(), 2, "{text}");
+    assert!(text.contains("PROBLEMS FOUND"));
+    assert_eq!(bad.to_json()["ok"], false);
+
+    // A structural problem is reported alone.
+    std::fs::write(&path, &bytes[..100]).unwrap();
+    let cut = sago_datasets::container::inspect(&path, None);
+    assert!(cut.file.is_none() && cut.errors.len() == 1);
+    assert!(cut.to_text().contains("truncated"));
+}

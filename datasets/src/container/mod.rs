@@ -11,10 +11,12 @@
 //! The header gives the manifest's offset, length and CRC-32 and carries its own CRC-32. The
 //! manifest lists every section with its dtype, shape, offset, length and CRC-32.
 
+mod inspect;
 mod read;
 mod validate;
 mod write;
 
+pub use inspect::{inspect, Inspection};
 pub use read::{MaskRef, PointsRef, ReadOptions, SceneFile, SectionInfo, SupervisionRef};
 pub use write::{encode_scene, update_scene, write_scene};
 

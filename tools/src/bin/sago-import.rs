@@ -8,7 +8,7 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand};
 use sago_datasets::dataset::{Dataset, Split};
 use sago_datasets::import::{self, ImportOptions, ImportReport};
-use sago_datasets::{ReadOptions, Scene, SceneFile};
+use sago_datasets::{Scene, SceneFile};
 
 /// Convert NeRF / instant-ngp, COLMAP, Kubric and OCTScenes data into `.sago` scene containers,
 /// and inspect containers.
@@ -106,146 +106,15 @@ struct Common {
     threads: usize,
 }
 
-fn human(n: u64) -> String {
-    match n {
-        n if n >= 1 << 30 => format!("{:.2} GiB", n as f64 / (1u64 << 30) as f64),
-        n if n >= 1 << 20 => format!("{:.2} MiB", n as f64 / (1u64 << 20) as f64),
-        n if n >= 1 << 10 => format!("{:.1} KiB", n as f64 / 1024.0),
-        n => format!("{n} B"),
-    }
-}
-
 /// Inspects one file; returns whether it is sound.
 fn inspect_file(path: &Path, json: bool, dataset: Option<&Dataset>) -> bool {
-    let f = match SceneFile::open_with(path, ReadOptions { verify: false }) {
-        Ok(f) => f,
-        Err(e) => {
-            if json {
-                println!(
-                    "{}",
-                    serde_json::json!({"file": path, "ok": false, "errors": [e.to_string()]})
-                );
-            } else {
-                eprintln!("error: {e}");
-            }
-            return false;
-        }
-    };
-    let mut found = f.check_all();
-    if let Some(d) = dataset {
-        if let Err(e) = d.check_scene(&f) {
-            found.push(e);
-        }
-    }
-    let bad_sections: Vec<&str> = found
-        .iter()
-        .filter_map(|e| match e {
-            sago_datasets::Error::Checksum { section, .. } => Some(section.as_str()),
-            _ => None,
-        })
-        .collect();
-    let errors: Vec<String> = found.iter().map(|e| e.to_string()).collect();
+    let report = sago_datasets::container::inspect(path, dataset);
     if json {
-        let sections: Vec<_> = f
-            .sections()
-            .iter()
-            .map(|s| {
-                serde_json::json!({
-                    "name": s.name, "dtype": s.dtype.name(), "shape": s.shape, "offset": s.offset,
-                    "length": s.length, "crc32": format!("{:08x}", s.crc32),
-                    "checksum_ok": !bad_sections.contains(&s.name.as_str()),
-                })
-            })
-            .collect();
-        println!(
-            "{}",
-            serde_json::json!({
-                "file": path, "ok": errors.is_empty(), "name": f.name(), "views": f.num_views(),
-                "width": f.width(), "height": f.height(), "instances": f.num_instances(),
-                "instance_classes": f.instance_classes(), "instance_names": f.instance_names(),
-                "num_classes": f.num_classes(), "points": f.points().map_or(0, |p| p.xyz.len()),
-                "supervision": f.supervision().map(|s| serde_json::json!({"k": s.k, "c": s.c, "d": s.d, "producer": s.producer})),
-                "file_bytes": f.file_len(), "sections": sections, "errors": errors,
-            })
-        );
+        println!("{}", report.to_json());
     } else {
-        println!("{}", path.display());
-        println!("  scene       {}", f.name());
-        println!(
-            "  views       {} at {}x{}",
-            f.num_views(),
-            f.width(),
-            f.height()
-        );
-        if let Some(c) = f.instance_classes() {
-            let names = f.instance_names();
-            let list: Vec<String> = c
-                .iter()
-                .enumerate()
-                .map(|(i, &id)| {
-                    let id = if id == u32::MAX {
-                        "?".to_string()
-                    } else {
-                        id.to_string()
-                    };
-                    match names.get(i) {
-                        Some(n) if !n.is_empty() => format!("{}:{id}({n})", i + 1),
-                        _ => format!("{}:{id}", i + 1),
-                    }
-                })
-                .collect();
-            println!(
-                "  instances   {} (instance:class) {}",
-                c.len(),
-                list.join(" ")
-            );
-        }
-        if let Some(n) = f.num_classes() {
-            println!("  classes     {n}");
-        }
-        if let Some(p) = f.points() {
-            println!("  points      {}", p.xyz.len());
-        }
-        if let Some(s) = f.supervision() {
-            println!(
-                "  supervision K={} C={} D={} from {:?}",
-                s.k, s.c, s.d, s.producer
-            );
-        }
-        println!("  file        {}", human(f.file_len()));
-        println!(
-            "  {:<17} {:<5} {:<22} {:>10} {:>12}  {:<8}  check",
-            "section", "dtype", "shape", "offset", "size", "crc32"
-        );
-        for s in f.sections() {
-            let ok = if bad_sections.contains(&s.name.as_str()) {
-                "BAD"
-            } else {
-                "ok"
-            };
-            println!(
-                "  {:<17} {:<5} {:<22} {:>10} {:>12}  {:08x}  {ok}",
-                s.name,
-                s.dtype.name(),
-                format!("{:?}", s.shape),
-                s.offset,
-                human(s.length),
-                s.crc32
-            );
-        }
-        for e in &errors {
-            eprintln!("error: {e}");
-        }
-        println!(
-            "  {}",
-            if errors.is_empty() {
-                "all checks passed"
-            } else {
-                "PROBLEMS FOUND"
-            }
-        );
+        print!("{}", report.to_text());
     }
-    errors.is_empty()
+    report.ok()
 }
 
 fn inspect(paths: &[PathBuf], json: bool) -> bool {
