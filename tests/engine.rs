@@ -30,6 +30,7 @@ fn push_constant_mirrors_match_reflection() {
         .unwrap();
     let (s, f) = ProjectPush::layout();
     kernels::PROJECT.check_push_layout(s, &f).unwrap();
+    kernels::PROJECT_BWD.check_push_layout(s, &f).unwrap();
     let (s, f) = BinPush::layout();
     kernels::BIN.check_push_layout(s, &f).unwrap();
     let (s, f) = TileRangesPush::layout();

@@ -363,3 +363,130 @@ fn backward_matches_reference() {
     drop((raster, out, grads, buffers, d_rgb_buf, d_feat_buf));
     finish(ctx);
 }
+
+/// Finite-difference step for the end-to-end gradient check. The quotient divides by the
+/// difference of the two f32 parameter values as actually stored, so f32 rounding of the
+/// step costs nothing. Larger steps move pixels across the 1/255 alpha cutoff: h = 1e-3
+/// already gave a 0.5% error on a mean, h = 1e-2 7%; h = 1e-4 converges.
+const E2E_FD_STEP: f32 = 1e-4;
+/// Tolerance relative to max(|analytic|, |fd|, 1% of the group's largest gradient): the
+/// f32 device pipeline against f64 differences. Worst measured on lavapipe 4.3e-5
+/// (quaternions); 2e-4 leaves a margin of about 5.
+const E2E_FD_RTOL: f64 = 2e-4;
+
+/// Every parameter group (means, log-scales, quaternions, opacity, every SH band up to 3,
+/// identity features): device forward + raster_bwd + project_bwd against central
+/// differences of the f64 reference forward.
+#[test]
+fn gradients_match_finite_differences() {
+    use sago_engine::raster::{FrameBuffers, GradBuffers, ParamGrads};
+    use sago_engine::Recording;
+    let ctx = context();
+    let (n, d, deg) = (5usize, 2usize, 3u32);
+    let mut g = scene(n, d, deg, 31);
+    // Larger, fairly opaque Gaussians well inside a small image.
+    for i in 0..n {
+        g.means[i] = [
+            (i as f32 - 2.0) * 0.15,
+            0.1 * (i as f32 % 3.0) - 0.1,
+            2.0 + 0.3 * i as f32,
+        ];
+        g.log_scales[i] = [-1.6, -1.9, -1.7];
+        g.opacity_logits[i] = 0.5;
+    }
+    let cam = camera(24, 20);
+    let bg = [0.2f32, 0.3, 0.1];
+    let mut r = rng(32);
+    let npix = (cam.width * cam.height) as usize;
+    let w_rgb: Vec<f32> = (0..npix * 3).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let w_feat: Vec<f32> = (0..npix * d).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let loss = |g: &GaussiansHost| -> f64 {
+        let proj = project(g, &cam, deg);
+        let img = raster_fwd(&proj, &g.features, d, &cam, bg.map(|x| x as f64));
+        img.rgb
+            .iter()
+            .zip(&w_rgb)
+            .map(|(a, b)| a * *b as f64)
+            .sum::<f64>()
+            + img
+                .features
+                .iter()
+                .zip(&w_feat)
+                .map(|(a, b)| a * *b as f64)
+                .sum::<f64>()
+    };
+
+    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let raster = Rasterizer::new(&ctx, n as u32, 1 << 12).unwrap();
+    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32).unwrap();
+    let g2 = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
+    let g3 = ParamGrads::new(&ctx, n as u32, deg).unwrap();
+    let d_rgb = ctx.buffer_from("test.d_rgb", &w_rgb).unwrap();
+    let d_feat = ctx.buffer_from("test.d_features", &w_feat).unwrap();
+    let mut rec = Recording::new();
+    raster
+        .record_forward(&mut rec, &buffers, &cam, deg, bg, &out)
+        .unwrap();
+    g2.record_zero(&mut rec);
+    raster
+        .record_backward(
+            &mut rec, &buffers, &cam, bg, &out, &d_rgb, &d_feat, &g2, false,
+        )
+        .unwrap();
+    raster
+        .record_project_backward(&mut rec, &buffers, &cam, deg, &g2, &g3)
+        .unwrap();
+    let prog = ctx.build(&rec).unwrap();
+    ctx.run(&prog).unwrap();
+    drop((prog, rec));
+    let got = g3.download(&ctx).unwrap();
+    let got_feat = g2.download(&ctx).unwrap().features;
+
+    type Field = fn(&mut GaussiansHost) -> &mut [f32];
+    let groups: [(&str, Field, &[f32]); 6] = [
+        ("means", |g| g.means.as_flattened_mut(), &got.means),
+        (
+            "log_scales",
+            |g| g.log_scales.as_flattened_mut(),
+            &got.log_scales,
+        ),
+        ("quats", |g| g.quats.as_flattened_mut(), &got.quats),
+        (
+            "opacity_logits",
+            |g| &mut g.opacity_logits[..],
+            &got.opacity_logits,
+        ),
+        ("sh", |g| &mut g.sh[..], &got.sh),
+        ("features", |g| &mut g.features[..], &got_feat),
+    ];
+    for (name, field, analytic) in groups {
+        let count = field(&mut g.clone()).len();
+        let mut fds = vec![];
+        for j in 0..count {
+            let mut plus = g.clone();
+            field(&mut plus)[j] += E2E_FD_STEP;
+            let mut minus = g.clone();
+            field(&mut minus)[j] -= E2E_FD_STEP;
+            let h = (field(&mut plus)[j] as f64 - field(&mut minus)[j] as f64) / 2.0;
+            fds.push((loss(&plus) - loss(&minus)) / (2.0 * h));
+        }
+        let scale = fds.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        assert!(
+            scale > 0.0,
+            "{name}: the loss does not depend on this group"
+        );
+        let mut worst = 0.0f64;
+        for j in 0..count {
+            let (a, f) = (analytic[j] as f64, fds[j]);
+            let rel = (a - f).abs() / a.abs().max(f.abs()).max(0.01 * scale);
+            worst = worst.max(rel);
+            assert!(
+                rel <= E2E_FD_RTOL,
+                "{name}[{j}]: analytic {a} vs finite difference {f}"
+            );
+        }
+        eprintln!("{name}: {count} parameters, worst relative error {worst:.2e}");
+    }
+    drop((raster, out, g2, g3, buffers, d_rgb, d_feat));
+    finish(ctx);
+}

@@ -5,7 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    BIN, DISPATCH_ARGS, PROJECT, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, TILE_RANGES,
+    BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, TILE_RANGES,
 };
 use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
 use crate::ops::sort::{RadixSort, SortBuffers};
@@ -340,21 +340,7 @@ impl Rasterizer {
                 out.width, out.height, out.channels, cam.width, cam.height, g.channels
             )));
         }
-        let v = &cam.viewmat;
-        let push = ProjectPush {
-            view0: v[0],
-            view1: v[1],
-            view2: v[2],
-            intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy],
-            width: cam.width,
-            height: cam.height,
-            num_gaussians: g.len,
-            sh_degree: sh_degree.min(g.sh_degree),
-            sh_coeffs: (g.sh_degree + 1) * (g.sh_degree + 1),
-            tiles_x: cam.tiles_x(),
-            tiles_y: cam.tiles_y(),
-            near_plane: cam.near,
-        };
+        let push = self.project_push(g, cam, sh_degree);
         let groups = grid(g.len.div_ceil(64));
         rec.dispatch(
             Dispatch::new(&PROJECT)
@@ -643,6 +629,123 @@ impl Rasterizer {
                 .items(cam.width as u64 * cam.height as u64),
         );
         Ok(())
+    }
+}
+
+/// Gradients of the 3D Gaussian parameters of one frame, on the device.
+pub struct ParamGrads {
+    pub len: u32,
+    pub sh_coeffs: u32,
+    /// [N][3]
+    pub means: Buffer,
+    /// [N][3]
+    pub log_scales: Buffer,
+    /// [N][4]
+    pub quats: Buffer,
+    /// [N]
+    pub opacity_logits: Buffer,
+    /// [N][K][3]
+    pub sh: Buffer,
+}
+
+/// Downloaded [`ParamGrads`].
+#[derive(Clone, Debug)]
+pub struct ParamGradsHost {
+    pub means: Vec<f32>,
+    pub log_scales: Vec<f32>,
+    pub quats: Vec<f32>,
+    pub opacity_logits: Vec<f32>,
+    pub sh: Vec<f32>,
+}
+
+impl ParamGrads {
+    pub fn new(ctx: &Context, len: u32, sh_degree: u32) -> Result<Self> {
+        let n = len as u64;
+        let k = (sh_degree + 1) * (sh_degree + 1);
+        Ok(ParamGrads {
+            len,
+            sh_coeffs: k,
+            means: dev(ctx, "grad.means", n * 12)?,
+            log_scales: dev(ctx, "grad.log_scales", n * 12)?,
+            quats: dev(ctx, "grad.quats", n * 16)?,
+            opacity_logits: dev(ctx, "grad.opacity_logits", n * 4)?,
+            sh: dev(ctx, "grad.sh", n * 12 * k as u64)?,
+        })
+    }
+
+    pub fn download(&self, ctx: &Context) -> Result<ParamGradsHost> {
+        let n = self.len as usize;
+        Ok(ParamGradsHost {
+            means: ctx.download_vec(&self.means, n * 3)?,
+            log_scales: ctx.download_vec(&self.log_scales, n * 3)?,
+            quats: ctx.download_vec(&self.quats, n * 4)?,
+            opacity_logits: ctx.download_vec(&self.opacity_logits, n)?,
+            sh: ctx.download_vec(&self.sh, n * 3 * self.sh_coeffs as usize)?,
+        })
+    }
+}
+
+impl Rasterizer {
+    /// Records the projection backward: 2D gradients `grads` (from
+    /// [`Rasterizer::record_backward`]) to the 3D parameters in `out` (overwritten).
+    pub fn record_project_backward(
+        &self,
+        rec: &mut Recording,
+        g: &GaussianBuffers,
+        cam: &Camera,
+        sh_degree: u32,
+        grads: &GradBuffers,
+        out: &ParamGrads,
+    ) -> Result<()> {
+        if out.len < g.len || out.sh_coeffs != (g.sh_degree + 1) * (g.sh_degree + 1) {
+            return Err(Error::Invalid(format!(
+                "parameter gradient buffers hold {} Gaussians with {} SH coefficients; need {} with {}",
+                out.len,
+                out.sh_coeffs,
+                g.len,
+                (g.sh_degree + 1) * (g.sh_degree + 1)
+            )));
+        }
+        rec.dispatch(
+            Dispatch::new(&PROJECT_BWD)
+                .groups(grid(g.len.div_ceil(64)))
+                .bind("means", &g.means)
+                .bind("log_scales", &g.log_scales)
+                .bind("quats", &g.quats)
+                .bind("opacity_logits", &g.opacity_logits)
+                .bind("sh", &g.sh)
+                .bind("radius", &self.radius)
+                .bind("g_xy", &grads.xy)
+                .bind("g_conic", &grads.conic)
+                .bind("g_opacity", &grads.opacity)
+                .bind("g_rgb", &grads.rgb)
+                .bind("g_means", &out.means)
+                .bind("g_log_scales", &out.log_scales)
+                .bind("g_quats", &out.quats)
+                .bind("g_opacity_logits", &out.opacity_logits)
+                .bind("g_sh", &out.sh)
+                .push(&self.project_push(g, cam, sh_degree))
+                .items(g.len as u64),
+        );
+        Ok(())
+    }
+
+    fn project_push(&self, g: &GaussianBuffers, cam: &Camera, sh_degree: u32) -> ProjectPush {
+        let v = &cam.viewmat;
+        ProjectPush {
+            view0: v[0],
+            view1: v[1],
+            view2: v[2],
+            intrinsics: [cam.fx, cam.fy, cam.cx, cam.cy],
+            width: cam.width,
+            height: cam.height,
+            num_gaussians: g.len,
+            sh_degree: sh_degree.min(g.sh_degree),
+            sh_coeffs: (g.sh_degree + 1) * (g.sh_degree + 1),
+            tiles_x: cam.tiles_x(),
+            tiles_y: cam.tiles_y(),
+            near_plane: cam.near,
+        }
     }
 }
 
