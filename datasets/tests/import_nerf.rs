@@ -357,3 +357,32 @@ fn fox_capture() {
     sago_datasets::write_scene(&dir.join("fox.sago"), &scene).unwrap();
     assert!(SceneFile::open(dir.join("fox.sago")).is_ok());
 }
+
+/// NeRF-synthetic folders have one transforms file per split.
+#[test]
+fn nerf_synthetic_split_files() {
+    let dir = temp_dir("nerf_splits");
+    write_png(&dir.join("a.png"), 4, 4, 3, &[50; 48]).unwrap();
+    write_png(&dir.join("b.png"), 4, 4, 3, &[60; 48]).unwrap();
+    let t = |f: &str| serde_json::json!({"camera_angle_x": 0.7, "frames": [{"file_path": f, "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]});
+    let msg = nerf::import(&dir, &ImportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("transforms_train.json"), "{msg}");
+    std::fs::write(
+        dir.join("transforms_train.json"),
+        serde_json::to_vec(&t("a.png")).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("transforms_test.json"),
+        serde_json::to_vec(&t("b.png")).unwrap(),
+    )
+    .unwrap();
+    let (train, _) = nerf::import(&dir, &ImportOptions::default()).unwrap();
+    assert_eq!(train.images[0], 50);
+    let (test, _) =
+        nerf::import(&dir.join("transforms_test.json"), &ImportOptions::default()).unwrap();
+    assert_eq!(test.images[0], 60);
+    assert_eq!(test.name, "nerf_splits");
+}

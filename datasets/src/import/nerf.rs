@@ -97,10 +97,19 @@ fn resolve_image(base: &Path, file_path: &str) -> Option<PathBuf> {
     None
 }
 
-/// Parses `transforms.json` at `path` (or `path/transforms.json`) and checks every pose.
+/// Parses `transforms.json` at `path` (or, for a folder, its `transforms.json` or else
+/// `transforms_train.json`) and checks every pose.
 pub fn load_transforms(path: &Path) -> Result<(PathBuf, Vec<PoseFrame>)> {
     let path = if path.is_dir() {
-        path.join("transforms.json")
+        // instant-ngp writes transforms.json; NeRF-synthetic has one file per split.
+        ["transforms.json", "transforms_train.json"]
+            .iter()
+            .map(|n| path.join(n))
+            .find(|p| p.is_file())
+            .ok_or_else(|| Error::Missing {
+                path: path.to_path_buf(),
+                what: "transforms.json or transforms_train.json (or pass the file itself)".into(),
+            })?
     } else {
         path.to_path_buf()
     };
