@@ -5,7 +5,7 @@ use sago_engine::kernel::Access;
 use sago_engine::kernels;
 use sago_engine::ops::scan::{ArgsEntry, DispatchArgsPush, ScanPush};
 use sago_engine::ops::sort::SortPush;
-use sago_engine::raster::{BinPush, ProjectPush, RasterPush, TileRangesPush};
+use sago_engine::raster::{BinPush, ProjectPush, RasterPush, RenderIdsPush, TileRangesPush};
 use sago_engine::{Dispatch, Error, MemoryLocation, Recording};
 use sago_tests::{context, finish};
 
@@ -39,6 +39,8 @@ fn push_constant_mirrors_match_reflection() {
     kernels::RASTER_FWD.check_push_layout(s, &f).unwrap();
     kernels::RASTER_BWD.check_push_layout(s, &f).unwrap();
     kernels::RASTER_BWD_CAS.check_push_layout(s, &f).unwrap();
+    let (s, f) = RenderIdsPush::layout();
+    kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

@@ -490,3 +490,54 @@ fn gradients_match_finite_differences() {
     drop((raster, out, g2, g3, buffers, d_rgb, d_feat));
     finish(ctx);
 }
+
+/// Identity maps against the reference, computed from the same rendered features.
+#[test]
+fn identity_maps_match_reference() {
+    use sago_engine::raster::{record_render_ids, FrameBuffers, BACKGROUND_ID};
+    use sago_engine::reference::render_ids::render_ids;
+    use sago_engine::{MemoryLocation, Recording};
+    let ctx = context();
+    let (d, codes) = (8usize, 11usize);
+    let mut r = rng(41);
+    let g = scene(150, d, 0, 42);
+    let codebook: Vec<f32> = (0..codes * d).map(|_| r.gen_range(-0.8..0.8)).collect();
+    for (w, h) in [(1, 1), (15, 17), (96, 64)] {
+        let cam = camera(w, h);
+        let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+        let raster = Rasterizer::new(&ctx, g.len() as u32, 1 << 16).unwrap();
+        let out = FrameBuffers::new(&ctx, w, h, d as u32).unwrap();
+        let cb = ctx.buffer_from("test.codebook", &codebook).unwrap();
+        let ids = ctx
+            .buffer("test.ids", (w * h) as u64 * 4, MemoryLocation::Device)
+            .unwrap();
+        let mut rec = Recording::new();
+        raster
+            .record_forward(&mut rec, &buffers, &cam, 0, [0.0; 3], &out)
+            .unwrap();
+        record_render_ids(&mut rec, &out, &cb, codes as u32, &ids).unwrap();
+        let prog = ctx.build(&rec).unwrap();
+        ctx.run(&prog).unwrap();
+        drop((prog, rec));
+        let frame = out.download(&ctx, 0).unwrap();
+        let got: Vec<u32> = ctx.download_vec(&ids, (w * h) as usize).unwrap();
+        let want = render_ids(&frame.features, &frame.t, &codebook, d);
+        let mut fg = 0;
+        for (p, (&gid, &(wid, best, second))) in got.iter().zip(&want).enumerate() {
+            let near_tie = second - best <= 1e-5 * best.max(1e-6);
+            assert!(
+                gid == wid || near_tie,
+                "{w}x{h} pixel {p}: id {gid}, reference {wid}"
+            );
+            fg += (wid != BACKGROUND_ID) as usize;
+        }
+        if w * h > 1000 {
+            assert!(
+                fg > 0 && fg < got.len(),
+                "{w}x{h}: want both background and objects, got {fg} foreground"
+            );
+        }
+        drop((raster, out, buffers, cb, ids));
+    }
+    finish(ctx);
+}

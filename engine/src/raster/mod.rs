@@ -5,7 +5,8 @@
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, TILE_RANGES,
+    BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, RENDER_IDS,
+    TILE_RANGES,
 };
 use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
 use crate::ops::sort::{RadixSort, SortBuffers};
@@ -747,6 +748,57 @@ impl Rasterizer {
             near_plane: cam.near,
         }
     }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/render_ids.comp.
+    pub struct RenderIdsPush {
+        pub num_pixels: u32,
+        pub channels: u32,
+        pub codes: u32,
+    }
+}
+
+/// Id of background pixels in identity maps (`BACKGROUND` in kernels/render_ids.comp).
+pub const BACKGROUND_ID: u32 = u32::MAX;
+
+/// Records the identity map of a rendered frame: per pixel the nearest row of `codebook`
+/// ([C][D], f32) to its feature, or [`BACKGROUND_ID`] where 1 − T < 0.5. `ids` holds
+/// [H][W] u32.
+pub fn record_render_ids(
+    rec: &mut Recording,
+    out: &FrameBuffers,
+    codebook: &Buffer,
+    codes: u32,
+    ids: &Buffer,
+) -> Result<()> {
+    let px = out.width * out.height;
+    if out.channels == 0 && codes > 0 {
+        return Err(Error::Invalid("identity maps need feature channels".into()));
+    }
+    if codebook.size() < codes as u64 * out.channels as u64 * 4 || ids.size() < px as u64 * 4 {
+        return Err(Error::Invalid(format!(
+            "render_ids: codebook `{}` needs {codes}×{} f32 and ids `{}` {px} u32",
+            codebook.name(),
+            out.channels,
+            ids.name()
+        )));
+    }
+    rec.dispatch(
+        Dispatch::new(&RENDER_IDS)
+            .groups(grid(px.div_ceil(64)))
+            .bind("features", &out.features)
+            .bind("out_t", &out.t)
+            .bind("codebook", codebook)
+            .bind("ids", ids)
+            .push(&RenderIdsPush {
+                num_pixels: px,
+                channels: out.channels,
+                codes,
+            })
+            .items(px as u64),
+    );
+    Ok(())
 }
 
 /// The per-pixel outputs of a frame, on the device.

@@ -4,5 +4,6 @@
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;
+pub mod render_ids;
 pub mod scan;
 pub mod sort;

@@ -1,0 +1,43 @@
+//! CPU twin of `render_ids.comp` (f64): nearest codebook row per foreground pixel.
+
+/// Id of background pixels (accumulated opacity below 0.5).
+pub const BACKGROUND: u32 = u32::MAX;
+
+/// Per pixel: the nearest codebook row, with the squared distances to the best and the
+/// second-best row (to tell near-ties), or BACKGROUND.
+pub fn render_ids(
+    features: &[f32],
+    t: &[f32],
+    codebook: &[f32],
+    channels: usize,
+) -> Vec<(u32, f64, f64)> {
+    let codes = if channels == 0 {
+        0
+    } else {
+        codebook.len() / channels
+    };
+    t.iter()
+        .enumerate()
+        .map(|(p, &tp)| {
+            if 1.0 - (tp as f64) < 0.5 || codes == 0 {
+                return (BACKGROUND, 0.0, 0.0);
+            }
+            let f = &features[p * channels..(p + 1) * channels];
+            let mut best = (0u32, f64::INFINITY, f64::INFINITY);
+            for c in 0..codes {
+                let e = &codebook[c * channels..(c + 1) * channels];
+                let d: f64 = f
+                    .iter()
+                    .zip(e)
+                    .map(|(a, b)| (*a as f64 - *b as f64).powi(2))
+                    .sum();
+                if d < best.1 {
+                    best = (c as u32, d, best.1);
+                } else if d < best.2 {
+                    best.2 = d;
+                }
+            }
+            best
+        })
+        .collect()
+}
