@@ -11,11 +11,7 @@ pub fn render_ids(
     codebook: &[f32],
     channels: usize,
 ) -> Vec<(u32, f64, f64)> {
-    let codes = if channels == 0 {
-        0
-    } else {
-        codebook.len() / channels
-    };
+    let codes = codebook.len().checked_div(channels).unwrap_or(0);
     t.iter()
         .enumerate()
         .map(|(p, &tp)| {
