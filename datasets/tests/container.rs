@@ -32,6 +32,10 @@ fn round_trip_every_section() {
     let sup = f.supervision().unwrap();
     assert_eq!(sup.producer, "test-model");
     assert_eq!((sup.k, sup.c, sup.d), (2, 3, 4));
+    let (m2, l2) = f.supervision_view(2).unwrap();
+    let want = scene.supervision.as_ref().unwrap();
+    assert_eq!(m2, &want.masks[2 * 60..3 * 60]);
+    assert_eq!(l2, &want.logits[12..18]);
     assert_eq!(f.to_scene(), scene);
     for s in f.sections() {
         assert_eq!(s.offset % ALIGN, 0, "section {} is not aligned", s.name);

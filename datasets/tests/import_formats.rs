@@ -243,6 +243,21 @@ fn colmap_bad_input() {
         Err(Error::Truncated { .. })
     ));
 
+    // Cameras of different sizes cannot share a scene.
+    let two = "1 PINHOLE 12 8 10 11 6 4\n2 PINHOLE 24 16 10 11 6 4\n";
+    std::fs::write(dir.join("cameras.txt"), two).unwrap();
+    let imgs = std::fs::read_to_string(dir.join("images.txt")).unwrap();
+    let mut lines: Vec<String> = imgs.lines().map(String::from).collect();
+    let last = lines.iter().rposition(|l| l.contains("img_0.png")).unwrap();
+    lines[last] = lines[last].replace(" 1 img_0.png", " 2 img_0.png");
+    std::fs::write(dir.join("images.txt"), lines.join("\n") + "\n").unwrap();
+    write_png(&root.join("images/img_0.png"), 24, 16, 3, &image(24, 16, 0)).unwrap();
+    let msg = colmap::import(&root, None, &ImportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("all views of a scene share one size"), "{msg}");
+    write_png(&root.join("images/img_0.png"), 12, 8, 3, &image(12, 8, 0)).unwrap();
+
     // Missing images are named.
     write_colmap_txt(&dir, "PINHOLE", &PARAMS[..4]);
     std::fs::remove_file(root.join("images/img_1.png")).unwrap();

@@ -401,6 +401,15 @@ impl SceneFile {
         })
     }
 
+    /// Supervision of view `v`: its K masks [K, H, W] (value / 255) and logits [K, C]
+    /// (panics if `v >= num_views()`).
+    pub fn supervision_view(&self, v: usize) -> Option<(&[u8], &[f32])> {
+        let s = self.supervision()?;
+        let m = s.k as usize * self.width() as usize * self.height() as usize;
+        let l = s.k as usize * s.c as usize;
+        Some((&s.masks[v * m..(v + 1) * m], &s.logits[v * l..(v + 1) * l]))
+    }
+
     /// Copies everything into an owned [`Scene`].
     pub fn to_scene(&self) -> Scene {
         let mut s = Scene::new(self.name(), self.width(), self.height());
