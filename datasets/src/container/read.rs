@@ -149,7 +149,13 @@ impl SceneFile {
             .len();
         if len < HEADER_LEN as u64 {
             // Report what the few bytes there are say before calling it truncated.
-            let bytes = std::fs::read(path).map_err(|e| Error::io(path, "read", e))?;
+            // Read at most the header's worth (a special file may report length 0 and never end).
+            let mut bytes = Vec::new();
+            std::io::Read::read_to_end(
+                &mut std::io::Read::take(&file, HEADER_LEN as u64),
+                &mut bytes,
+            )
+            .map_err(|e| Error::io(path, "read", e))?;
             check_magic(path, &bytes)?;
             return Err(truncated(path, "header", 0, HEADER_LEN as u64, len));
         }
