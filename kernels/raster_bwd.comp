@@ -16,7 +16,10 @@
 #extension GL_KHR_shader_subgroup_vote : require
 #include "common.glsl"
 #include "gaussian.glsl"
+#include "features.glsl"
 // @variant cas: ATOMIC_CAS=1
+// @variant f16: FEAT_F16=1
+// @variant cas_f16: ATOMIC_CAS=1 FEAT_F16=1
 
 #ifndef ATOMIC_CAS
 #extension GL_EXT_shader_atomic_float : require
@@ -53,7 +56,7 @@ layout(set = 0, binding = 2) readonly buffer Xy { float v[]; } xy;              
 layout(set = 0, binding = 3) readonly buffer Conic { float v[]; } conic;          // [N][3]
 layout(set = 0, binding = 4) readonly buffer Opacity { float v[]; } opacity;      // [N]
 layout(set = 0, binding = 5) readonly buffer Rgb { float v[]; } rgb;              // [N][3]
-layout(set = 0, binding = 6) readonly buffer Features { float v[]; } features;    // [N][D]
+layout(set = 0, binding = 6) readonly buffer Features { FEAT_T v[]; } features;   // [N][D]
 layout(set = 0, binding = 7) readonly buffer OutT { float v[]; } out_t;           // [H][W]
 layout(set = 0, binding = 8) readonly buffer OutLast { uint v[]; } out_last;      // [H][W]
 layout(set = 0, binding = 9) readonly buffer DRgb { float v[]; } d_rgb;           // [H][W][3]
@@ -120,7 +123,7 @@ void main() {
                 w = alpha * Ti;
                 float dot_f = 0.0;
                 for (uint c = 0u; c < D; c++) {
-                    dot_f += features.v[g * D + c] * d_features.v[pidx * D + c];
+                    dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
                 }
                 vec3 col = s_rgb[k];
                 float inv = 1.0 / (1.0 - alpha);

@@ -6,7 +6,7 @@
 // alpha = min(0.99, o · exp(-½ dᵀ Σ⁻¹ d)), skipped below 1/255; a pixel stops before its
 // transmittance would fall below 1e-4; the workgroup leaves the list when all its pixels
 // have stopped. Identity features are read from global memory (never staged) and
-// accumulated in registers, FEAT_CHUNK channels per walk of the list: D channels take
+// accumulated in registers (f16 with FEAT_F16), FEAT_CHUNK channels per walk of the list: D channels take
 // ceil(D / FEAT_CHUNK) walks, colour and alpha are written by the first. Outputs per
 // pixel: colour (+ T · background), final transmittance, the end of its contributing
 // list (one past the last intersection that contributed; the list start when none), and
@@ -14,6 +14,8 @@
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "gaussian.glsl"
+#include "features.glsl"
+// @variant f16: FEAT_F16=1
 
 layout(local_size_x = 16, local_size_y = 16) in;
 
@@ -34,11 +36,11 @@ layout(set = 0, binding = 2) readonly buffer Xy { float v[]; } xy;              
 layout(set = 0, binding = 3) readonly buffer Conic { float v[]; } conic;          // [N][3]
 layout(set = 0, binding = 4) readonly buffer Opacity { float v[]; } opacity;      // [N]
 layout(set = 0, binding = 5) readonly buffer Rgb { float v[]; } rgb;              // [N][3]
-layout(set = 0, binding = 6) readonly buffer Features { float v[]; } features;    // [N][D]
+layout(set = 0, binding = 6) readonly buffer Features { FEAT_T v[]; } features;   // [N][D]
 layout(set = 0, binding = 7) writeonly buffer OutRgb { float v[]; } out_rgb;      // [H][W][3]
 layout(set = 0, binding = 8) writeonly buffer OutT { float v[]; } out_t;          // [H][W]
 layout(set = 0, binding = 9) writeonly buffer OutLast { uint v[]; } out_last;     // [H][W]
-layout(set = 0, binding = 10) writeonly buffer OutFeatures { float v[]; } out_features; // [H][W][D]
+layout(set = 0, binding = 10) writeonly buffer OutFeatures { FEAT_T v[]; } out_features; // [H][W][D]
 
 shared uint s_id[BATCH];
 shared vec2 s_xy[BATCH];
@@ -61,9 +63,9 @@ void main() {
         uint c0 = walk * FEAT_CHUNK;
         float T = 1.0;
         vec3 C = vec3(0.0);
-        float F[FEAT_CHUNK];
+        FEAT_T F[FEAT_CHUNK];
         for (uint c = 0u; c < FEAT_CHUNK; c++) {
-            F[c] = 0.0;
+            F[c] = FEAT_T(0.0);
         }
         uint last = range.x;
         bool done = !inside;
@@ -112,7 +114,7 @@ void main() {
                 uint fb = s_id[k] * D + c0;
                 for (uint c = 0u; c < FEAT_CHUNK; c++) {
                     if (c0 + c < D) {
-                        F[c] += w * features.v[fb + c];
+                        F[c] += FEAT_T(w) * features.v[fb + c];
                     }
                 }
                 T = next_T;

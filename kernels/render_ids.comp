@@ -5,6 +5,8 @@
 // codebook is read from global memory (C × D floats, shared by every pixel, cache-resident).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
+#include "features.glsl"
+// @variant f16: FEAT_F16=1
 
 layout(local_size_x = 64) in;
 
@@ -16,7 +18,7 @@ layout(push_constant) uniform Push {
     uint codes;      // C
 } pc;
 
-layout(set = 0, binding = 0) readonly buffer Features { float v[]; } features;  // [P][D]
+layout(set = 0, binding = 0) readonly buffer Features { FEAT_T v[]; } features; // [P][D]
 layout(set = 0, binding = 1) readonly buffer OutT { float v[]; } out_t;         // [P]
 layout(set = 0, binding = 2) readonly buffer Codebook { float v[]; } codebook;  // [C][D]
 layout(set = 0, binding = 3) writeonly buffer Ids { uint v[]; } ids;            // [P]
@@ -36,7 +38,7 @@ void main() {
     for (uint c = 0u; c < pc.codes; c++) {
         float dist = 0.0;
         for (uint k = 0u; k < D; k++) {
-            float e = features.v[p * D + k] - codebook.v[c * D + k];
+            float e = float(features.v[p * D + k]) - codebook.v[c * D + k];
             dist += e * e;
         }
         if (dist < best_d) {

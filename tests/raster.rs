@@ -3,7 +3,7 @@
 //! and transmittance thresholds; degenerate Gaussians give no NaN.
 
 use rand::Rng;
-use sago_engine::raster::{Camera, GaussianBuffers, GaussiansHost, Rasterizer};
+use sago_engine::raster::{Camera, GaussianBuffers, GaussiansHost, Precision, Rasterizer};
 use sago_engine::reference::project::project;
 use sago_engine::reference::raster::{bin, raster_fwd, tile_ranges};
 use sago_engine::Context;
@@ -22,6 +22,14 @@ const MAX_BAND_SHARE: f64 = 0.05;
 /// in a nondeterministic atomic order against f64). Worst measured on lavapipe: 6.0e-6
 /// (mean2D, both atomic paths); 5e-5 leaves a margin of about 8.
 const GRAD_RTOL: f64 = 5e-5;
+/// f16 features against f32 (features in [-1, 1], |F| ≤ 1): f16 rounding of the inputs
+/// (2^-11 relative) plus f16 accumulation over a pixel's blend. Worst measured on lavapipe
+/// 2.85e-3 (D = 122, 1000 Gaussians, 128×128); 1e-2 leaves a margin of about 3.5.
+const F16_FEATURE_ATOL: f32 = 1e-2;
+/// Gradients (features, mean2D, conic, opacity) with f16 features, relative to the largest
+/// gradient; the f16 values enter through ∂L/∂α, accumulated in f32. Worst measured 2.3e-7;
+/// 2e-6 leaves a margin of about 9.
+const F16_GRAD_RTOL: f32 = 2e-6;
 /// Share of compared pixels whose last contributor (position in its tile's list) may
 /// differ: an f32 alpha landing on the other side of 1/255 just outside the band. None seen
 /// on these scenes; the allowance keeps the test from hinging on one pixel.
@@ -96,7 +104,7 @@ struct Diff {
 
 fn compare(ctx: &Context, g: &GaussiansHost, cam: &Camera, sh_degree: u32) -> Diff {
     let bg = [0.1f32, 0.2, 0.3];
-    let buffers = GaussianBuffers::upload(ctx, g).unwrap();
+    let buffers = GaussianBuffers::upload_with(ctx, g, Precision::F32).unwrap();
     let mut raster = Rasterizer::new(ctx, g.len() as u32, 1024).unwrap();
     let frame = raster.render(&buffers, cam, sh_degree, bg).unwrap();
     drop((raster, buffers));
@@ -253,7 +261,7 @@ fn intersections_overflow_and_grow() {
     let ctx = context();
     let g = scene(3000, 0, 0, 8);
     let cam = camera(96, 96);
-    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let buffers = GaussianBuffers::upload_with(&ctx, &g, Precision::F32).unwrap();
     let mut raster = Rasterizer::new(&ctx, g.len() as u32, 16).unwrap();
     let frame = raster.render(&buffers, &cam, 0, [0.0; 3]).unwrap();
     assert!(
@@ -297,9 +305,9 @@ fn backward_matches_reference() {
         &d_rgb.iter().map(|&x| x as f64).collect::<Vec<_>>(),
         &d_feat.iter().map(|&x| x as f64).collect::<Vec<_>>(),
     );
-    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let buffers = GaussianBuffers::upload_with(&ctx, &g, Precision::F32).unwrap();
     let raster = Rasterizer::new(&ctx, n as u32, 1 << 16).unwrap();
-    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32).unwrap();
+    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
     let grads = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
     let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
     let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
@@ -416,9 +424,9 @@ fn gradients_match_finite_differences() {
                 .sum::<f64>()
     };
 
-    let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+    let buffers = GaussianBuffers::upload_with(&ctx, &g, Precision::F32).unwrap();
     let raster = Rasterizer::new(&ctx, n as u32, 1 << 12).unwrap();
-    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32).unwrap();
+    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
     let g2 = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
     let g3 = ParamGrads::new(&ctx, n as u32, deg).unwrap();
     let d_rgb = ctx.buffer_from("test.d_rgb", &w_rgb).unwrap();
@@ -504,9 +512,9 @@ fn identity_maps_match_reference() {
     let codebook: Vec<f32> = (0..codes * d).map(|_| r.gen_range(-0.8..0.8)).collect();
     for (w, h) in [(1, 1), (15, 17), (96, 64)] {
         let cam = camera(w, h);
-        let buffers = GaussianBuffers::upload(&ctx, &g).unwrap();
+        let buffers = GaussianBuffers::upload_with(&ctx, &g, Precision::F32).unwrap();
         let raster = Rasterizer::new(&ctx, g.len() as u32, 1 << 16).unwrap();
-        let out = FrameBuffers::new(&ctx, w, h, d as u32).unwrap();
+        let out = FrameBuffers::new(&ctx, w, h, d as u32, Precision::F32).unwrap();
         let cb = ctx.buffer_from("test.codebook", &codebook).unwrap();
         let ids = ctx
             .buffer("test.ids", (w * h) as u64 * 4, MemoryLocation::Device)
@@ -538,6 +546,78 @@ fn identity_maps_match_reference() {
             );
         }
         drop((raster, out, buffers, cb, ids));
+    }
+    finish(ctx);
+}
+
+/// f16 feature storage and accumulation against the f32 path on the same scene: forward
+/// features and backward feature gradients. Skipped where the device lacks f16.
+#[test]
+fn f16_features_stay_close_to_f32() {
+    use sago_engine::raster::{FrameBuffers, GradBuffers};
+    use sago_engine::Recording;
+    let ctx = context();
+    if Precision::for_device(&ctx) != Precision::F16 {
+        eprintln!("device has no shaderFloat16 / 16-bit storage; f16 path not exercised");
+        return finish(ctx);
+    }
+    let cam = camera(128, 128);
+    for d in [16usize, 122] {
+        let g = scene(1000, d, 1, 50 + d as u64);
+        let mut r = rng(51);
+        let npix = (cam.width * cam.height) as usize;
+        let d_feat: Vec<f32> = (0..npix * d).map(|_| r.gen_range(-1.0..1.0)).collect();
+        let d_rgb = vec![0.0f32; npix * 3];
+        let dr = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
+        let df = ctx.buffer_from("test.d_features", &d_feat).unwrap();
+        let mut results = vec![];
+        for precision in [Precision::F32, Precision::F16] {
+            let buffers = GaussianBuffers::upload_with(&ctx, &g, precision).unwrap();
+            let raster = Rasterizer::new(&ctx, g.len() as u32, 1 << 17).unwrap();
+            let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32, precision).unwrap();
+            let grads = GradBuffers::new(&ctx, g.len() as u32, d as u32).unwrap();
+            let mut rec = Recording::new();
+            raster
+                .record_forward(&mut rec, &buffers, &cam, 1, [0.0; 3], &out)
+                .unwrap();
+            grads.record_zero(&mut rec);
+            raster
+                .record_backward(
+                    &mut rec, &buffers, &cam, [0.0; 3], &out, &dr, &df, &grads, false,
+                )
+                .unwrap();
+            let prog = ctx.build(&rec).unwrap();
+            ctx.run(&prog).unwrap();
+            drop((prog, rec));
+            results.push((
+                out.download(&ctx, 0).unwrap().features,
+                grads.download(&ctx).unwrap().features,
+            ));
+            drop((raster, out, grads, buffers));
+        }
+        let fwd = results[0]
+            .0
+            .iter()
+            .zip(&results[1].0)
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        let scale = results[0].1.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let bwd = results[0]
+            .1
+            .iter()
+            .zip(&results[1].1)
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        eprintln!(
+            "D={d}: f16 forward max |Δ| {fwd:.3e}; backward max |Δ| {bwd:.3e} of scale {scale:.3e}"
+        );
+        assert!(
+            fwd <= F16_FEATURE_ATOL,
+            "D={d}: f16 features differ from f32 by {fwd}"
+        );
+        assert!(
+            bwd <= F16_GRAD_RTOL * scale,
+            "D={d}: f16 feature gradients differ by {bwd} of {scale}"
+        );
+        drop((dr, df));
     }
     finish(ctx);
 }

@@ -5,8 +5,8 @@
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_FWD, RENDER_IDS,
-    TILE_RANGES,
+    BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_BWD_CAS_F16,
+    RASTER_BWD_F16, RASTER_FWD, RASTER_FWD_F16, RENDER_IDS, RENDER_IDS_F16, TILE_RANGES,
 };
 use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
 use crate::ops::sort::{RadixSort, SortBuffers};
@@ -197,11 +197,48 @@ impl GaussiansHost {
     }
 }
 
-/// Gaussians on the device, structure of arrays (f32).
+/// Storage and accumulation type of identity features on the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum Precision {
+    F16,
+    F32,
+}
+
+impl Precision {
+    /// f16 where the device has shaderFloat16 and 16-bit storage, f32 otherwise.
+    pub fn for_device(ctx: &Context) -> Self {
+        let i = ctx.info();
+        if i.shader_float16 && i.storage_16bit {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
+    }
+
+    pub fn bytes(self) -> u64 {
+        match self {
+            Precision::F16 => 2,
+            Precision::F32 => 4,
+        }
+    }
+
+    fn check(self, ctx: &Context) -> Result<()> {
+        if self == Precision::F16 && Precision::for_device(ctx) != Precision::F16 {
+            return Err(Error::Invalid(format!(
+                "device {} lacks shaderFloat16 or 16-bit storage; use f32 features",
+                ctx.info().name
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Gaussians on the device, structure of arrays (f32; features f16 or f32).
 pub struct GaussianBuffers {
     pub len: u32,
     pub sh_degree: u32,
     pub channels: u32,
+    pub precision: Precision,
     pub means: Buffer,
     pub log_scales: Buffer,
     pub quats: Buffer,
@@ -219,20 +256,38 @@ fn upload_or_word(ctx: &Context, name: &str, data: &[f32]) -> Result<Buffer> {
 }
 
 impl GaussianBuffers {
+    /// Uploads with the device's feature precision ([`Precision::for_device`]).
     pub fn upload(ctx: &Context, g: &GaussiansHost) -> Result<Self> {
+        Self::upload_with(ctx, g, Precision::for_device(ctx))
+    }
+
+    pub fn upload_with(ctx: &Context, g: &GaussiansHost, precision: Precision) -> Result<Self> {
         g.validate()?;
+        precision.check(ctx)?;
         let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
         let quats: Vec<f32> = g.quats.iter().flatten().copied().collect();
         Ok(GaussianBuffers {
             len: g.len() as u32,
             sh_degree: g.sh_degree,
             channels: g.channels as u32,
+            precision,
             means: upload_or_word(ctx, "gaussians.means", &flat3(&g.means))?,
             log_scales: upload_or_word(ctx, "gaussians.log_scales", &flat3(&g.log_scales))?,
             quats: upload_or_word(ctx, "gaussians.quats", &quats)?,
             opacity_logits: upload_or_word(ctx, "gaussians.opacity_logits", &g.opacity_logits)?,
             sh: upload_or_word(ctx, "gaussians.sh", &g.sh)?,
-            features: upload_or_word(ctx, "gaussians.features", &g.features)?,
+            features: match precision {
+                Precision::F32 => upload_or_word(ctx, "gaussians.features", &g.features)?,
+                Precision::F16 => {
+                    let h: Vec<half::f16> =
+                        g.features.iter().map(|&x| half::f16::from_f32(x)).collect();
+                    if h.is_empty() {
+                        ctx.buffer("gaussians.features", 4, MemoryLocation::Device)?
+                    } else {
+                        ctx.buffer_from("gaussians.features", &h)?
+                    }
+                }
+            },
         })
     }
 }
@@ -335,10 +390,14 @@ impl Rasterizer {
                 g.len, self.gaussian_capacity
             )));
         }
-        if out.width != cam.width || out.height != cam.height || out.channels != g.channels {
+        if out.width != cam.width
+            || out.height != cam.height
+            || out.channels != g.channels
+            || out.precision != g.precision
+        {
             return Err(Error::Invalid(format!(
-                "frame buffers are {}x{} with {} channels; the camera and Gaussians need {}x{} with {}",
-                out.width, out.height, out.channels, cam.width, cam.height, g.channels
+                "frame buffers are {}x{} with {} {:?} channels; the camera and Gaussians need {}x{} with {} {:?}",
+                out.width, out.height, out.channels, out.precision, cam.width, cam.height, g.channels, g.precision
             )));
         }
         let push = self.project_push(g, cam, sh_degree);
@@ -438,27 +497,30 @@ impl Rasterizer {
                 }),
         );
         rec.dispatch(
-            Dispatch::new(&RASTER_FWD)
-                .groups([cam.tiles_x(), cam.tiles_y(), 1])
-                .bind("ranges", &out.ranges)
-                .bind("values", &self.values)
-                .bind("xy", &self.xy)
-                .bind("conic", &self.conic)
-                .bind("opacity", &self.opacity)
-                .bind("rgb", &self.rgb)
-                .bind("features", &g.features)
-                .bind("out_rgb", &out.rgb)
-                .bind("out_t", &out.t)
-                .bind("out_last", &out.last)
-                .bind("out_features", &out.features)
-                .push(&RasterPush {
-                    background: [background[0], background[1], background[2], 0.0],
-                    width: cam.width,
-                    height: cam.height,
-                    tiles_x: cam.tiles_x(),
-                    channels: g.channels,
-                })
-                .items(cam.width as u64 * cam.height as u64),
+            Dispatch::new(match g.precision {
+                Precision::F32 => &RASTER_FWD,
+                Precision::F16 => &RASTER_FWD_F16,
+            })
+            .groups([cam.tiles_x(), cam.tiles_y(), 1])
+            .bind("ranges", &out.ranges)
+            .bind("values", &self.values)
+            .bind("xy", &self.xy)
+            .bind("conic", &self.conic)
+            .bind("opacity", &self.opacity)
+            .bind("rgb", &self.rgb)
+            .bind("features", &g.features)
+            .bind("out_rgb", &out.rgb)
+            .bind("out_t", &out.t)
+            .bind("out_last", &out.last)
+            .bind("out_features", &out.features)
+            .push(&RasterPush {
+                background: [background[0], background[1], background[2], 0.0],
+                width: cam.width,
+                height: cam.height,
+                tiles_x: cam.tiles_x(),
+                channels: g.channels,
+            })
+            .items(cam.width as u64 * cam.height as u64),
         );
         Ok(())
     }
@@ -472,7 +534,7 @@ impl Rasterizer {
         sh_degree: u32,
         background: [f32; 3],
     ) -> Result<Frame> {
-        let out = FrameBuffers::new(&self.ctx, cam.width, cam.height, g.channels)?;
+        let out = FrameBuffers::new(&self.ctx, cam.width, cam.height, g.channels, g.precision)?;
         loop {
             let mut rec = Recording::new();
             self.record_forward(&mut rec, g, cam, sh_degree, background, &out)?;
@@ -594,10 +656,12 @@ impl Rasterizer {
                 grads.len, grads.channels, g.len, g.channels
             )));
         }
-        let kernel = if cas || !self.ctx.info().buffer_float32_atomic_add {
-            &RASTER_BWD_CAS
-        } else {
-            &RASTER_BWD
+        let cas = cas || !self.ctx.info().buffer_float32_atomic_add;
+        let kernel = match (cas, g.precision) {
+            (false, Precision::F32) => &RASTER_BWD,
+            (true, Precision::F32) => &RASTER_BWD_CAS,
+            (false, Precision::F16) => &RASTER_BWD_F16,
+            (true, Precision::F16) => &RASTER_BWD_CAS_F16,
         };
         rec.dispatch(
             Dispatch::new(kernel)
@@ -785,18 +849,21 @@ pub fn record_render_ids(
         )));
     }
     rec.dispatch(
-        Dispatch::new(&RENDER_IDS)
-            .groups(grid(px.div_ceil(64)))
-            .bind("features", &out.features)
-            .bind("out_t", &out.t)
-            .bind("codebook", codebook)
-            .bind("ids", ids)
-            .push(&RenderIdsPush {
-                num_pixels: px,
-                channels: out.channels,
-                codes,
-            })
-            .items(px as u64),
+        Dispatch::new(match out.precision {
+            Precision::F32 => &RENDER_IDS,
+            Precision::F16 => &RENDER_IDS_F16,
+        })
+        .groups(grid(px.div_ceil(64)))
+        .bind("features", &out.features)
+        .bind("out_t", &out.t)
+        .bind("codebook", codebook)
+        .bind("ids", ids)
+        .push(&RenderIdsPush {
+            num_pixels: px,
+            channels: out.channels,
+            codes,
+        })
+        .items(px as u64),
     );
     Ok(())
 }
@@ -806,6 +873,7 @@ pub struct FrameBuffers {
     pub width: u32,
     pub height: u32,
     pub channels: u32,
+    pub precision: Precision,
     pub ranges: Buffer,
     pub rgb: Buffer,
     pub t: Buffer,
@@ -814,18 +882,30 @@ pub struct FrameBuffers {
 }
 
 impl FrameBuffers {
-    pub fn new(ctx: &Context, width: u32, height: u32, channels: u32) -> Result<Self> {
+    pub fn new(
+        ctx: &Context,
+        width: u32,
+        height: u32,
+        channels: u32,
+        precision: Precision,
+    ) -> Result<Self> {
+        precision.check(ctx)?;
         let px = width as u64 * height as u64;
         let tiles = width.div_ceil(TILE) as u64 * height.div_ceil(TILE) as u64;
         Ok(FrameBuffers {
             width,
             height,
             channels,
+            precision,
             ranges: dev(ctx, "frame.ranges", tiles * 8)?,
             rgb: dev(ctx, "frame.rgb", px * 12)?,
             t: dev(ctx, "frame.t", px * 4)?,
             last: dev(ctx, "frame.last", px * 4)?,
-            features: dev(ctx, "frame.features", px * 4 * channels as u64)?,
+            features: dev(
+                ctx,
+                "frame.features",
+                px * precision.bytes() * channels as u64,
+            )?,
         })
     }
 
@@ -838,7 +918,14 @@ impl FrameBuffers {
             rgb: ctx.download_vec(&self.rgb, px * 3)?,
             t: ctx.download_vec(&self.t, px)?,
             last: ctx.download_vec(&self.last, px)?,
-            features: ctx.download_vec(&self.features, px * self.channels as usize)?,
+            features: match self.precision {
+                Precision::F32 => ctx.download_vec(&self.features, px * self.channels as usize)?,
+                Precision::F16 => ctx
+                    .download_vec::<half::f16>(&self.features, px * self.channels as usize)?
+                    .into_iter()
+                    .map(f32::from)
+                    .collect(),
+            },
             ranges: ctx.download_vec(
                 &self.ranges,
                 (self.width.div_ceil(TILE) * self.height.div_ceil(TILE)) as usize,
