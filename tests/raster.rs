@@ -22,6 +22,11 @@ const MAX_BAND_SHARE: f64 = 0.05;
 /// in a nondeterministic atomic order against f64). Worst measured on lavapipe: 6.0e-6
 /// (mean2D, both atomic paths); 5e-5 leaves a margin of about 8.
 const GRAD_RTOL: f64 = 5e-5;
+/// Colour / feature tolerance on the real garden scene, denser than the synthetic ones
+/// (longer blends, so more f32 rounding): worst measured 5.2e-5 (features); margin ~4.
+const GARDEN_ATOL: f64 = 2e-4;
+/// Transmittance tolerance on the garden scene: worst measured 1.8e-5; margin ~5.
+const GARDEN_T_ATOL: f64 = 1e-4;
 /// f16 features against f32 (features in [-1, 1], |F| ≤ 1): f16 rounding of the inputs
 /// (2^-11 relative) plus f16 accumulation over a pixel's blend. Worst measured on lavapipe
 /// 2.85e-3 (D = 122, 1000 Gaussians, 128×128); 1e-2 leaves a margin of about 3.5.
@@ -619,5 +624,103 @@ fn f16_features_stay_close_to_f32() {
         );
         drop((dr, df));
     }
+    finish(ctx);
+}
+
+/// The real gsplat test scene (a crop of Mip-NeRF 360 "garden", 648×420), completed as
+/// gsplat's tests do (crop to [-2, 2]³, scales U[1e-4, 0.02], random unit quaternions,
+/// random opacities, fixed seed): the device render equals the f64 reference.
+#[test]
+fn gsplat_garden_scene_matches_reference() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/gsplat_test_garden/test_garden.npz");
+    if !path.exists() {
+        eprintln!("skipping: {} is absent", path.display());
+        return;
+    }
+    let arrays = sago_tests::read_npz(&path).unwrap();
+    let get = |n: &str| {
+        arrays
+            .iter()
+            .find(|a| a.0 == n)
+            .unwrap_or_else(|| panic!("test_garden.npz has no {n}"))
+    };
+    let f32s = |b: &[u8]| {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect::<Vec<f32>>()
+    };
+    let i64s = |b: &[u8]| i64::from_le_bytes(b[..8].try_into().unwrap());
+    let means = f32s(&get("means3d").3);
+    let colors = &get("colors").3;
+    let viewmats = f32s(&get("viewmats").3);
+    let ks = f32s(&get("Ks").3);
+    let (h, w) = (i64s(&get("height").3) as u32, i64s(&get("width").3) as u32);
+    assert_eq!(get("means3d").1, "<f4");
+    let mut r = rng(42);
+    let mut g = GaussiansHost {
+        sh_degree: 0,
+        channels: 3,
+        ..Default::default()
+    };
+    let c0 = 0.282_094_8f32;
+    for (i, m) in means.chunks_exact(3).enumerate() {
+        if m.iter().any(|v| v.abs() > 2.0) {
+            continue;
+        }
+        g.means.push([m[0], m[1], m[2]]);
+        let s: [f32; 3] = std::array::from_fn(|_| r.gen_range(1e-4f32..0.02).ln());
+        g.log_scales.push(s);
+        g.quats
+            .push(std::array::from_fn(|_| r.gen_range(-1.0..1.0)));
+        let o: f32 = r.gen_range(0.01..0.99);
+        g.opacity_logits.push((o / (1.0 - o)).ln());
+        for c in 0..3 {
+            g.sh.push((colors[3 * i + c] as f32 / 255.0 - 0.5) / c0);
+            g.features.push(r.gen_range(-1.0..1.0));
+        }
+    }
+    let view: [[f32; 4]; 4] =
+        std::array::from_fn(|row| std::array::from_fn(|col| viewmats[row * 4 + col]));
+    let cam = Camera {
+        width: w,
+        height: h,
+        fx: ks[0],
+        fy: ks[4],
+        cx: ks[2],
+        cy: ks[5],
+        viewmat: view,
+        near: 0.01,
+    };
+    eprintln!(
+        "garden: {} of {} Gaussians inside [-2, 2]^3, {w}x{h}",
+        g.len(),
+        means.len() / 3
+    );
+    let ctx = context();
+    let diff = compare(&ctx, &g, &cam, 0);
+    eprintln!(
+        "garden: max |Δrgb| {:.2e}, |Δfeat| {:.2e}, |ΔT| {:.2e}, band {}/{}, last differs at {}",
+        diff.max_rgb, diff.max_feat, diff.max_t, diff.band, diff.pixels, diff.last_mismatch
+    );
+    assert!(
+        diff.max_rgb <= GARDEN_ATOL,
+        "colour differs by {}",
+        diff.max_rgb
+    );
+    assert!(
+        diff.max_feat <= GARDEN_ATOL,
+        "features differ by {}",
+        diff.max_feat
+    );
+    assert!(
+        diff.max_t <= GARDEN_T_ATOL,
+        "transmittance differs by {}",
+        diff.max_t
+    );
+    assert!(diff.band as f64 <= MAX_BAND_SHARE * diff.pixels as f64);
+    assert!(
+        diff.last_mismatch as f64 <= MAX_LAST_MISMATCH_SHARE * (diff.pixels - diff.band) as f64
+    );
     finish(ctx);
 }
