@@ -23,11 +23,12 @@ pub fn rng(seed: u64) -> rand_pcg::Pcg64 {
     rand_pcg::Pcg64::seed_from_u64(seed)
 }
 
+/// One array of an `.npz`: name without `.npy`, dtype descr (e.g. `<f4`), shape, raw bytes.
+pub type NpyArray = (String, String, Vec<usize>, Vec<u8>);
+
 /// Arrays of a NumPy `.npz` whose members are stored uncompressed (`np.savez`), as the
-/// gsplat test scene is. Returns (name without `.npy`, dtype descr, shape, raw bytes).
-pub fn read_npz(
-    path: &std::path::Path,
-) -> Result<Vec<(String, String, Vec<usize>, Vec<u8>)>, String> {
+/// gsplat test scene is.
+pub fn read_npz(path: &std::path::Path) -> Result<Vec<NpyArray>, String> {
     let data = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let u16_at = |o: usize| {
         data.get(o..o + 2)
