@@ -154,6 +154,8 @@ fn load_cameras(path: &Path) -> Result<Vec<Camera>, String> {
 
 /// The first three principal directions of the Gaussians' features (power iteration with
 /// deflation on the D×D covariance), with the range of the projections for colouring.
+// Index loops over a D×D matrix and its columns read more clearly than iterator chains.
+#[allow(clippy::needless_range_loop)]
 fn feature_pca(g: &GaussiansHost) -> (Vec<[f64; 3]>, [f64; 3], [f64; 3], Vec<f64>) {
     let d = g.channels;
     let n = g.len().max(1);
