@@ -93,19 +93,27 @@ pub fn ssim_kernel() -> [f64; SSIM_WINDOW] {
     g
 }
 
-/// Blurs `src` [h, w] with the separable window, zero padding; `tmp` is scratch of the same size.
-fn blur(src: &[f64], dst: &mut [f64], tmp: &mut [f64], w: usize, h: usize, g: &[f64; 11]) {
+/// Blurs `src` [h, w] with the separable window, zero padding; `tmp` is scratch of the same
+/// size and `pad` of w + 10. Both passes are written as shifted multiply-adds over whole rows
+/// so that they vectorise.
+fn blur(
+    src: &[f64],
+    dst: &mut [f64],
+    tmp: &mut [f64],
+    pad: &mut [f64],
+    w: usize,
+    h: usize,
+    g: &[f64; SSIM_WINDOW],
+) {
     let r = SSIM_WINDOW / 2;
     for y in 0..h {
-        let row = &src[y * w..(y + 1) * w];
-        for x in 0..w {
-            let lo = x.saturating_sub(r);
-            let hi = (x + r).min(w - 1);
-            let mut s = 0.0;
-            for xx in lo..=hi {
-                s += g[xx + r - x] * row[xx];
+        pad[r..r + w].copy_from_slice(&src[y * w..(y + 1) * w]);
+        let out = &mut tmp[y * w..(y + 1) * w];
+        out.iter_mut().for_each(|v| *v = 0.0);
+        for (t, &k) in g.iter().enumerate() {
+            for (o, s) in out.iter_mut().zip(&pad[t..t + w]) {
+                *o += k * s;
             }
-            tmp[y * w + x] = s;
         }
     }
     for y in 0..h {
@@ -137,6 +145,8 @@ pub fn ssim<A: Sample, B: Sample>(
     let mut planes: Vec<Vec<f64>> = vec![vec![0.0; n]; 5];
     let mut blurred: Vec<Vec<f64>> = vec![vec![0.0; n]; 5];
     let mut tmp = vec![0.0; n];
+    // Zero borders of SSIM_WINDOW / 2 on each side of one row.
+    let mut pad = vec![0.0; width + SSIM_WINDOW - 1];
     let mut total = 0.0;
     for ch in 0..channels {
         for p in 0..n {
@@ -149,7 +159,7 @@ pub fn ssim<A: Sample, B: Sample>(
             planes[4][p] = x * y;
         }
         for (src, dst) in planes.iter().zip(blurred.iter_mut()) {
-            blur(src, dst, &mut tmp, width, height, &g);
+            blur(src, dst, &mut tmp, &mut pad, width, height, &g);
         }
         let (bx, by, bxx, byy, bxy) = (
             &blurred[0],
