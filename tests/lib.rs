@@ -3,6 +3,7 @@
 //! on leaked buffers and validation errors.
 
 use rand::SeedableRng;
+use sago_engine::raster::{Camera, GaussiansHost};
 use sago_engine::Context;
 
 pub fn context() -> Context {
@@ -23,78 +24,94 @@ pub fn rng(seed: u64) -> rand_pcg::Pcg64 {
     rand_pcg::Pcg64::seed_from_u64(seed)
 }
 
-/// One array of an `.npz`: name without `.npy`, dtype descr (e.g. `<f4`), shape, raw bytes.
-pub type NpyArray = (String, String, Vec<usize>, Vec<u8>);
+/// Where the gsplat garden scene is kept, beside the checkout.
+pub fn garden_path() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/gsplat_test_garden/test_garden.npz")
+}
 
-/// Arrays of a NumPy `.npz` whose members are stored uncompressed (`np.savez`), as the
-/// gsplat test scene is.
-pub fn read_npz(path: &std::path::Path) -> Result<Vec<NpyArray>, String> {
-    let data = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let u16_at = |o: usize| {
-        data.get(o..o + 2)
-            .map(|b| u16::from_le_bytes([b[0], b[1]]) as usize)
+/// The gsplat test scene (Mip-NeRF 360 "garden" crop) completed as gsplat's own tests do:
+/// cropped to [-2, 2]³, log of scales drawn from U[1e-4, 0.02], random quaternions,
+/// opacities from U[0.01, 0.99], colours as SH DC, three random identity channels (fixed
+/// seed). Returns the Gaussians, camera 0, and the Gaussian count before cropping.
+pub fn garden_scene(path: &std::path::Path) -> Result<(GaussiansHost, Camera, usize), String> {
+    use rand::Rng;
+    let arrays = sago_datasets::npz::read_npz(path)?;
+    let get = |n: &str| {
+        arrays
+            .iter()
+            .find(|a| a.0 == n)
+            .ok_or_else(|| format!("{}: no array `{n}`", path.display()))
     };
-    let u32_at = |o: usize| {
-        data.get(o..o + 4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    let f32s = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
     };
-    let mut out = vec![];
-    let mut o = 0;
-    while u32_at(o) == Some(0x0403_4b50) {
-        let bad = || format!("{}: truncated zip member at byte {o}", path.display());
-        let method = u16_at(o + 8).ok_or_else(bad)?;
-        let size = u32_at(o + 18).ok_or_else(bad)?;
-        let name_len = u16_at(o + 26).ok_or_else(bad)?;
-        let extra_len = u16_at(o + 28).ok_or_else(bad)?;
-        let name = String::from_utf8_lossy(data.get(o + 30..o + 30 + name_len).ok_or_else(bad)?)
-            .into_owned();
-        let start = o + 30 + name_len + extra_len;
-        if method != 0 {
+    let i64_of = |b: &[u8]| -> Result<i64, String> {
+        let head: [u8; 8] = b
+            .get(..8)
+            .and_then(|s| s.try_into().ok())
+            .ok_or("short scalar")?;
+        Ok(i64::from_le_bytes(head))
+    };
+    for (n, want) in [
+        ("means3d", "<f4"),
+        ("viewmats", "<f4"),
+        ("Ks", "<f4"),
+        ("colors", "|u1"),
+    ] {
+        let got = &get(n)?.1;
+        if got != want {
             return Err(format!(
-                "{}: member {name} is compressed (method {method}); only stored members are read",
+                "{}: `{n}` has dtype {got}, expected {want}",
                 path.display()
             ));
         }
-        let body = data.get(start..start + size).ok_or_else(bad)?;
-        out.push(parse_npy(&name, body)?);
-        o = start + size;
     }
-    Ok(out)
-}
-
-fn parse_npy(name: &str, b: &[u8]) -> Result<NpyArray, String> {
-    if b.len() < 10 || &b[..6] != b"\x93NUMPY" {
-        return Err(format!("{name}: not a .npy array"));
+    let means = f32s(&get("means3d")?.3);
+    let colors = &get("colors")?.3;
+    let viewmats = f32s(&get("viewmats")?.3);
+    let ks = f32s(&get("Ks")?.3);
+    let (h, w) = (
+        i64_of(&get("height")?.3)? as u32,
+        i64_of(&get("width")?.3)? as u32,
+    );
+    if colors.len() != means.len() || viewmats.len() < 16 || ks.len() < 9 {
+        return Err(format!("{}: array sizes do not match", path.display()));
     }
-    let (hlen, hstart) = if b[6] == 1 {
-        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
-    } else {
-        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    let mut r = rng(42);
+    let mut g = GaussiansHost {
+        sh_degree: 0,
+        channels: 3,
+        ..Default::default()
     };
-    let header = std::str::from_utf8(
-        b.get(hstart..hstart + hlen)
-            .ok_or(format!("{name}: truncated header"))?,
-    )
-    .map_err(|e| format!("{name}: {e}"))?;
-    let field = |key: &str| -> Option<String> {
-        let i = header.find(&format!("'{key}':"))? + key.len() + 3;
-        Some(header[i..].trim_start().to_string())
-    };
-    let descr = field("descr")
-        .and_then(|s| s.split('\'').nth(1).map(str::to_string))
-        .ok_or(format!("{name}: no descr"))?;
-    if field("fortran_order").is_some_and(|s| s.starts_with("True")) {
-        return Err(format!("{name}: Fortran order is not supported"));
+    let c0 = 0.282_094_8f32;
+    for (i, m) in means.chunks_exact(3).enumerate() {
+        if m.iter().any(|v| v.abs() > 2.0) {
+            continue;
+        }
+        g.means.push([m[0], m[1], m[2]]);
+        g.log_scales
+            .push(std::array::from_fn(|_| r.gen_range(1e-4f32..0.02).ln()));
+        g.quats
+            .push(std::array::from_fn(|_| r.gen_range(-1.0..1.0)));
+        let o: f32 = r.gen_range(0.01..0.99);
+        g.opacity_logits.push((o / (1.0 - o)).ln());
+        for c in 0..3 {
+            g.sh.push((colors[3 * i + c] as f32 / 255.0 - 0.5) / c0);
+            g.features.push(r.gen_range(-1.0..1.0));
+        }
     }
-    let shape_s = field("shape").ok_or(format!("{name}: no shape"))?;
-    let inner =
-        &shape_s[shape_s.find('(').ok_or("shape")? + 1..shape_s.find(')').ok_or("shape")?];
-    let shape: Vec<usize> = inner
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse().map_err(|_| format!("{name}: bad shape {inner}")))
-        .collect::<Result<_, _>>()?;
-    let n = name.trim_end_matches(".npy").to_string();
-    Ok((n, descr, shape, b[hstart + hlen..].to_vec()))
+    let cam = Camera {
+        width: w,
+        height: h,
+        fx: ks[0],
+        fy: ks[4],
+        cx: ks[2],
+        cy: ks[5],
+        viewmat: std::array::from_fn(|row| std::array::from_fn(|col| viewmats[row * 4 + col])),
+        near: 0.01,
+    };
+    Ok((g, cam, means.len() / 3))
 }

@@ -632,70 +632,17 @@ fn f16_features_stay_close_to_f32() {
 /// random opacities, fixed seed): the device render equals the f64 reference.
 #[test]
 fn gsplat_garden_scene_matches_reference() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/gsplat_test_garden/test_garden.npz");
+    let path = sago_tests::garden_path();
     if !path.exists() {
         eprintln!("skipping: {} is absent", path.display());
         return;
     }
-    let arrays = sago_tests::read_npz(&path).unwrap();
-    let get = |n: &str| {
-        arrays
-            .iter()
-            .find(|a| a.0 == n)
-            .unwrap_or_else(|| panic!("test_garden.npz has no {n}"))
-    };
-    let f32s = |b: &[u8]| {
-        b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect::<Vec<f32>>()
-    };
-    let i64s = |b: &[u8]| i64::from_le_bytes(b[..8].try_into().unwrap());
-    let means = f32s(&get("means3d").3);
-    let colors = &get("colors").3;
-    let viewmats = f32s(&get("viewmats").3);
-    let ks = f32s(&get("Ks").3);
-    let (h, w) = (i64s(&get("height").3) as u32, i64s(&get("width").3) as u32);
-    assert_eq!(get("means3d").1, "<f4");
-    let mut r = rng(42);
-    let mut g = GaussiansHost {
-        sh_degree: 0,
-        channels: 3,
-        ..Default::default()
-    };
-    let c0 = 0.282_094_8f32;
-    for (i, m) in means.chunks_exact(3).enumerate() {
-        if m.iter().any(|v| v.abs() > 2.0) {
-            continue;
-        }
-        g.means.push([m[0], m[1], m[2]]);
-        let s: [f32; 3] = std::array::from_fn(|_| r.gen_range(1e-4f32..0.02).ln());
-        g.log_scales.push(s);
-        g.quats
-            .push(std::array::from_fn(|_| r.gen_range(-1.0..1.0)));
-        let o: f32 = r.gen_range(0.01..0.99);
-        g.opacity_logits.push((o / (1.0 - o)).ln());
-        for c in 0..3 {
-            g.sh.push((colors[3 * i + c] as f32 / 255.0 - 0.5) / c0);
-            g.features.push(r.gen_range(-1.0..1.0));
-        }
-    }
-    let view: [[f32; 4]; 4] =
-        std::array::from_fn(|row| std::array::from_fn(|col| viewmats[row * 4 + col]));
-    let cam = Camera {
-        width: w,
-        height: h,
-        fx: ks[0],
-        fy: ks[4],
-        cx: ks[2],
-        cy: ks[5],
-        viewmat: view,
-        near: 0.01,
-    };
+    let (g, cam, total) = sago_tests::garden_scene(&path).unwrap();
     eprintln!(
-        "garden: {} of {} Gaussians inside [-2, 2]^3, {w}x{h}",
+        "garden: {} of {total} Gaussians inside [-2, 2]^3, {}x{}",
         g.len(),
-        means.len() / 3
+        cam.width,
+        cam.height
     );
     let ctx = context();
     let diff = compare(&ctx, &g, &cam, 0);

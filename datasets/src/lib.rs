@@ -18,6 +18,7 @@ pub mod error;
 pub mod geom;
 pub mod image_io;
 pub mod import;
+pub mod npz;
 pub mod rng;
 pub mod stream;
 pub mod synth;
