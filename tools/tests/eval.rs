@@ -278,6 +278,9 @@ fn run_directory_tables_aggregate_and_identity() {
     assert_eq!(id["scores"]["pixels"], s.pixels);
     assert!((num(&id["scores"]["purity"]).unwrap() - s.purity).abs() < 1e-15);
     assert!((num(&id["scores"]["nmi"]).unwrap() - s.nmi).abs() < 1e-15);
+    // Five objects over the views, each matched to the segment of its class's code.
+    assert_eq!(id["objects"], 5);
+    assert_eq!(id["identification_accuracy"], 1.0);
     assert_eq!(id["class_to_code"]["0"], "c4");
     assert_eq!(id["class_to_code"]["3"], "c1");
     let (classes, codes, _) = c.matrix();
@@ -320,6 +323,11 @@ fn run_directory_tables_aggregate_and_identity() {
     // ...and the prediction below shows code 1 in that colour.
     let pred_a = px(4 + 12 * 10 + 5, 4 + 120 + 4 + 4 * 10 + 5);
     assert_eq!(pred_a, in_a);
+    assert_eq!(
+        pred_a,
+        sago_tools::palette(1),
+        "the fixed identity palette, code 1"
+    );
 
     // A scene directory alone is a run of one scene.
     let out = eval()

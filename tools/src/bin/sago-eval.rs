@@ -19,11 +19,10 @@ use std::time::Instant;
 
 use clap::{Parser, Subcommand};
 use sago_datasets::image_io::{read_label_png, write_png};
-use sago_datasets::synth::palette;
 use sago_engine::metrics::run::{GT_SUFFIX, LABELS_DIR, PRED_SUFFIX, RUN_FILE};
 use sago_engine::metrics::{
-    label_metrics, mean_std, psnr, ssim, AverageMethod, IdentityConfusion, LabelMetrics,
-    LabelOptions, MeanStd, SceneRecord,
+    label_metrics, mean_std, psnr, ssim, AverageMethod, IdentificationTally, IdentityConfusion,
+    LabelMetrics, LabelOptions, MeanStd, SceneRecord,
 };
 use serde_json::{json, Value};
 
@@ -347,11 +346,16 @@ fn load_scene(dir: &Path, average: AverageMethod) -> Result<SceneResult, String>
 /// Cross-scene identity over every scene with label pairs and instance classes.
 struct Identity {
     confusion: IdentityConfusion,
+    /// GOLD's object-level identification accuracy (SPEC §5), each distinct value of the
+    /// predicted ID map taken as a slot: objects matched to segments by IoU, then classes to
+    /// codes.
+    objects: IdentificationTally,
     scenes: usize,
 }
 
 fn identity(scenes: &[SceneResult]) -> Result<Option<Identity>, String> {
     let mut confusion = IdentityConfusion::new();
+    let mut objects = IdentificationTally::new();
     let mut used = 0;
     for s in scenes {
         if s.pairs.is_empty() || s.record.instance_classes.is_none() {
@@ -369,10 +373,20 @@ fn identity(scenes: &[SceneResult]) -> Result<Option<Identity>, String> {
                 }
             });
             confusion.add_view(classes, &p.values);
+            objects
+                .add_view(
+                    &g.values,
+                    &p.values,
+                    0,
+                    |v| s.record.class_of(v),
+                    |v| v.checked_sub(1),
+                )
+                .map_err(|e| format!("{}: {e}", gt.display()))?;
         }
     }
     Ok((used > 0).then_some(Identity {
         confusion,
+        objects,
         scenes: used,
     }))
 }
@@ -530,8 +544,16 @@ fn cmd_run(
             let _ = writeln!(
                 md,
                 "\nCross-scene identity over {} scene(s), {} object pixels: purity {:.4}, \
-                 inverse purity {:.4}, NMI {:.4}, matched accuracy {:.4} (see identity.md).",
-                id.scenes, s.pixels, s.purity, s.inverse_purity, s.nmi, s.matched_accuracy
+                 inverse purity {:.4}, NMI {:.4}, matched accuracy {:.4}; identification \
+                 accuracy {} over {} objects (see identity.md).",
+                id.scenes,
+                s.pixels,
+                s.purity,
+                s.inverse_purity,
+                s.nmi,
+                s.matched_accuracy,
+                fmt_opt(id.objects.accuracy(), 4),
+                id.objects.objects()
             );
         }
     }
@@ -589,6 +611,13 @@ fn write_identity(
             s.pixels, s.purity, s.inverse_purity, s.nmi, s.matched_accuracy
         );
     }
+    let _ = writeln!(
+        md,
+        "Identification accuracy (SPEC §5; objects matched to predicted segments by IoU, then \
+         classes to codes): {} over {} objects.\n",
+        fmt_opt(id.objects.accuracy(), 4),
+        id.objects.objects()
+    );
     let names: Vec<String> = codes.iter().map(|&c| code_name(c)).collect();
     let _ = writeln!(md, "| class | matched | {} |", names.join(" | "));
     let _ = writeln!(md, "|---|---|{}", "---:|".repeat(nc));
@@ -624,15 +653,21 @@ fn write_identity(
         "class_to_code": matching.iter().map(|(k, v)| (k.to_string(), json!(code_name(*v))))
             .collect::<serde_json::Map<_, _>>(),
         "scores": scores,
+        "identification_accuracy": id.objects.accuracy(),
+        "objects": id.objects.objects(),
         "heatmap": "identity_heatmap.png",
         "figure": figure.then_some("identity_figure.png"),
     }))
 }
 
-/// Colour of a predicted ID-map value in the shared palette (keyed by code, so a code has
-/// the same colour in every scene); 0, the background, is black.
+/// Colour of a predicted ID-map value in the fixed identity palette of `sago_tools::palette`
+/// (keyed by code, so a code has the same colour in every scene and tool); 0, the
+/// background, is black.
 fn code_colour(v: u32) -> [u8; 3] {
-    palette(v.min(u16::MAX as u32) as u16)
+    match v {
+        0 => [0, 0, 0],
+        v => sago_tools::palette(v - 1),
+    }
 }
 
 /// Heat map of the row-normalised confusion: one CELL×CELL square per (class, code), white
@@ -655,11 +690,7 @@ fn write_heatmap(
         img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
     };
     for (j, &code) in codes.iter().enumerate() {
-        let c = if code == 0 {
-            [0, 0, 0]
-        } else {
-            code_colour(code)
-        };
+        let c = code_colour(code);
         for y in 0..STRIP {
             for x in 0..CELL - 1 {
                 put(STRIP + 1 + j * CELL + x, y, c);
