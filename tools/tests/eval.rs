@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use sago_datasets::image_io::{read_image, write_png, write_png_u16};
-use sago_engine::metrics::{label_metrics, IdentityConfusion, LabelOptions};
+use sago_engine::metrics::{label_metrics, psnr, ssim, IdentityConfusion, LabelOptions};
 use serde_json::Value;
 
 fn eval() -> Command {
@@ -191,6 +191,28 @@ fn run_directory_tables_aggregate_and_identity() {
         r#"{"scene":"scene_b","psnr":28.0,"ssim":0.8,"instance_classes":{"1":3}}"#,
         &b,
     );
+    // Scene b also has a ground-truth view and its render: PSNR and SSIM come from them.
+    let gt_rgb: Vec<u8> = (0..W * H * 3).map(|i| (i * 37 % 251) as u8).collect();
+    let render: Vec<u8> = gt_rgb.iter().map(|&v| v.saturating_add(9)).collect();
+    std::fs::create_dir_all(root.join("scene_b/images")).unwrap();
+    write_png(
+        &root.join("scene_b/images/v0.gt.png"),
+        W as u32,
+        H as u32,
+        3,
+        &gt_rgb,
+    )
+    .unwrap();
+    write_png(
+        &root.join("scene_b/images/v0.render.png"),
+        W as u32,
+        H as u32,
+        3,
+        &render,
+    )
+    .unwrap();
+    let psnr_b = psnr(&gt_rgb, &render).unwrap();
+    let ssim_b = ssim(&gt_rgb, &render, W, H, 3).unwrap();
     // Scene c: no label images; scores as recorded.
     write_scene(
         &root,
@@ -229,7 +251,11 @@ fn run_directory_tables_aggregate_and_identity() {
     let scenes = v["scenes"].as_array().unwrap();
     assert_eq!(scenes.len(), 3);
     assert_eq!(scenes[0]["scene"], "scene_a");
-    assert_eq!(scenes[0]["source"], "labels");
+    assert_eq!(scenes[0]["source"], "labels+run.json");
+    assert_eq!(scenes[1]["source"], "labels+images");
+    assert_eq!(scenes[1]["image_views"], 1);
+    assert!((num(&scenes[1]["psnr"]).unwrap() - psnr_b).abs() < 1e-12);
+    assert!((num(&scenes[1]["ssim"]).unwrap() - ssim_b).abs() < 1e-15);
     assert_eq!(scenes[0]["views"], 2);
     let fg_a = (ma[0].fg_ari.unwrap() + ma[1].fg_ari.unwrap()) / 2.0;
     assert!((num(&scenes[0]["fg_ari"]).unwrap() - fg_a).abs() < 1e-15);
@@ -251,7 +277,7 @@ fn run_directory_tables_aggregate_and_identity() {
     let std = (fg.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
     assert!((num(&agg["fg_ari"]["mean"]).unwrap() - mean).abs() < 1e-15);
     assert!((num(&agg["fg_ari"]["std"]).unwrap() - std).abs() < 1e-15);
-    assert_eq!(agg["psnr"]["mean"], 28.0);
+    assert!((num(&agg["psnr"]["mean"]).unwrap() - (30.0 + psnr_b + 26.0) / 3.0).abs() < 1e-12);
     assert_eq!(agg["ssim"]["count"], 2);
     assert!(agg["fps"].is_null());
     assert!(v["fps_measurement"]

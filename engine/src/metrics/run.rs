@@ -11,6 +11,8 @@
 //!   SCENE/labels/VIEW.pred.png  optional: predicted ID map of the same view
 //!                               (0 = background, i.e. accumulated opacity < 0.5;
 //!                               c + 1 = identity code c)
+//!   SCENE/images/VIEW.gt.png    optional: ground-truth RGB(A) view (8-bit)
+//!   SCENE/images/VIEW.render.png  optional: the fitted scene's render of that view
 //! ```
 //!
 //! RUN_DIR may also be a single scene directory (it then holds `run.json` itself).
@@ -28,7 +30,8 @@
 //! `instance_classes` maps a ground-truth instance value of this scene to its object class
 //! (0-based, shared by the dataset); cross-scene identity needs it. When a scene has label
 //! pairs, `sago-eval run` recomputes FG-ARI, ARI-A, FG-AMI, AMI-A and mIoU from them (mean
-//! over the views that define each score) and uses those instead of the recorded ones.
+//! over the views that define each score) and uses those instead of the recorded ones; with
+//! image pairs it does the same for PSNR (mean of per-view PSNRs) and SSIM.
 
 use std::collections::BTreeMap;
 
@@ -38,10 +41,14 @@ use serde::{Deserialize, Serialize};
 pub const RUN_FILE: &str = "run.json";
 /// Sub-directory of a scene directory with the per-view label images.
 pub const LABELS_DIR: &str = "labels";
-/// Suffix of a ground-truth instance mask in [`LABELS_DIR`].
+/// Suffix of ground-truth files: instance masks in [`LABELS_DIR`], views in [`IMAGES_DIR`].
 pub const GT_SUFFIX: &str = ".gt.png";
 /// Suffix of a predicted ID map in [`LABELS_DIR`].
 pub const PRED_SUFFIX: &str = ".pred.png";
+/// Sub-directory of a scene directory with ground-truth views ([`GT_SUFFIX`]) and renders.
+pub const IMAGES_DIR: &str = "images";
+/// Suffix of a render in [`IMAGES_DIR`].
+pub const RENDER_SUFFIX: &str = ".render.png";
 
 /// One scene's `run.json`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

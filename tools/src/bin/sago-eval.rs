@@ -18,8 +18,10 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
-use sago_datasets::image_io::{read_label_png, write_png};
-use sago_engine::metrics::run::{GT_SUFFIX, LABELS_DIR, PRED_SUFFIX, RUN_FILE};
+use sago_datasets::image_io::{read_image, read_label_png, write_png};
+use sago_engine::metrics::run::{
+    GT_SUFFIX, IMAGES_DIR, LABELS_DIR, PRED_SUFFIX, RENDER_SUFFIX, RUN_FILE,
+};
 use sago_engine::metrics::{
     label_metrics, mean_std, psnr, ssim, AverageMethod, IdentificationTally, IdentityConfusion,
     LabelMetrics, LabelOptions, MeanStd, SceneRecord,
@@ -243,9 +245,13 @@ const COLUMNS: [(&str, &str, usize); 8] = [
 struct SceneResult {
     dir: PathBuf,
     record: SceneRecord,
-    /// Where the object-centric scores come from: "labels" (recomputed) or "run.json".
-    source: &'static str,
+    /// Where the scores come from: "labels" (object-centric scores recomputed from label
+    /// pairs), "images" (PSNR and SSIM recomputed from renders), "run.json" (the rest),
+    /// joined by "+".
+    source: String,
     views: usize,
+    /// Render / ground-truth view pairs used for PSNR and SSIM.
+    image_views: usize,
     scores: BTreeMap<&'static str, Option<f64>>,
     /// (view name, GT path, prediction path) of the label pairs.
     pairs: Vec<(String, PathBuf, PathBuf)>,
@@ -272,32 +278,62 @@ fn scene_dirs(run_dir: &Path) -> Result<Vec<PathBuf>, String> {
     Ok(dirs)
 }
 
-fn label_pairs(scene_dir: &Path) -> Result<Vec<(String, PathBuf, PathBuf)>, String> {
-    let dir = scene_dir.join(LABELS_DIR);
+/// The (view, ground truth, other) file pairs of `scene_dir/sub`: every `VIEW{gt_suffix}`
+/// must have its `VIEW{other_suffix}`.
+fn view_pairs(
+    scene_dir: &Path,
+    sub: &str,
+    gt_suffix: &str,
+    other_suffix: &str,
+    what: &str,
+) -> Result<Vec<(String, PathBuf, PathBuf)>, String> {
+    let dir = scene_dir.join(sub);
     if !dir.is_dir() {
         return Ok(Vec::new());
     }
     let entries =
-        std::fs::read_dir(&dir).map_err(|e| format!("{}: read labels: {e}", dir.display()))?;
+        std::fs::read_dir(&dir).map_err(|e| format!("{}: read directory: {e}", dir.display()))?;
     let mut pairs = Vec::new();
     for path in entries.filter_map(|e| e.ok().map(|e| e.path())) {
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
         };
-        if let Some(view) = name.strip_suffix(GT_SUFFIX) {
-            let pred = dir.join(format!("{view}{PRED_SUFFIX}"));
-            if !pred.is_file() {
+        if let Some(view) = name.strip_suffix(gt_suffix) {
+            let other = dir.join(format!("{view}{other_suffix}"));
+            if !other.is_file() {
                 return Err(format!(
-                    "{}: no predicted ID map for this view: expected {}",
+                    "{}: no {what} for this view: expected {}",
                     path.display(),
-                    pred.display()
+                    other.display()
                 ));
             }
-            pairs.push((view.to_string(), path.clone(), pred));
+            pairs.push((view.to_string(), path.clone(), other));
         }
     }
     pairs.sort();
     Ok(pairs)
+}
+
+/// PSNR and SSIM of a render against its ground-truth view (RGB; alpha is dropped).
+fn image_pair_scores(gt_path: &Path, render_path: &Path) -> Result<(f64, f64), String> {
+    let gt = read_image(gt_path).map_err(|e| e.to_string())?;
+    let render = read_image(render_path).map_err(|e| e.to_string())?;
+    if (gt.width, gt.height) != (render.width, render.height) {
+        return Err(format!(
+            "{}: size {}x{} differs from the ground truth {} ({}x{}); expected the same size",
+            render_path.display(),
+            render.width,
+            render.height,
+            gt_path.display(),
+            gt.width,
+            gt.height
+        ));
+    }
+    let (a, b) = (gt.to_rgb(), render.to_rgb());
+    let e = |e: sago_engine::metrics::MetricsError| format!("{}: {e}", gt_path.display());
+    let p = psnr(&a, &b).map_err(e)?;
+    let s = ssim(&a, &b, gt.width as usize, gt.height as usize, 3).map_err(e)?;
+    Ok((p, s))
 }
 
 fn load_scene(dir: &Path, average: AverageMethod) -> Result<SceneResult, String> {
@@ -305,18 +341,18 @@ fn load_scene(dir: &Path, average: AverageMethod) -> Result<SceneResult, String>
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     let record: SceneRecord = serde_json::from_str(&text)
         .map_err(|e| format!("{}: not a scene record: {e}", path.display()))?;
-    let pairs = label_pairs(dir)?;
+    let pairs = view_pairs(dir, LABELS_DIR, GT_SUFFIX, PRED_SUFFIX, "predicted ID map")?;
+    let images = view_pairs(dir, IMAGES_DIR, GT_SUFFIX, RENDER_SUFFIX, "render")?;
     let mut scores: BTreeMap<&'static str, Option<f64>> = BTreeMap::new();
-    let source;
+    let mut source = Vec::new();
     if pairs.is_empty() {
-        source = "run.json";
         scores.insert("fg_ari", record.fg_ari);
         scores.insert("ari_a", record.ari_a);
         scores.insert("fg_ami", record.fg_ami);
         scores.insert("ami_a", record.ami_a);
         scores.insert("miou", record.miou);
     } else {
-        source = "labels";
+        source.push("labels");
         let mut per_view: Vec<LabelMetrics> = Vec::new();
         for (_, gt, pred) in &pairs {
             per_view.push(pair_metrics(gt, pred, average)?.2);
@@ -330,14 +366,35 @@ fn load_scene(dir: &Path, average: AverageMethod) -> Result<SceneResult, String>
         scores.insert("ami_a", mean(&|m| Some(m.ami_a)));
         scores.insert("miou", mean(&|m| m.miou));
     }
-    scores.insert("psnr", record.psnr);
-    scores.insert("ssim", record.ssim);
+    if images.is_empty() {
+        scores.insert("psnr", record.psnr);
+        scores.insert("ssim", record.ssim);
+    } else {
+        source.push("images");
+        let mut per_view = Vec::new();
+        for (_, gt, render) in &images {
+            per_view.push(image_pair_scores(gt, render)?);
+        }
+        // Mean of the per-view PSNRs (as 3DGS reports it); identical views give +inf.
+        scores.insert(
+            "psnr",
+            mean_std(per_view.iter().map(|v| Some(v.0))).map(|m| m.mean),
+        );
+        scores.insert(
+            "ssim",
+            mean_std(per_view.iter().map(|v| Some(v.1))).map(|m| m.mean),
+        );
+    }
+    if source.len() < 2 {
+        source.push("run.json");
+    }
     scores.insert("fps", record.fps);
     Ok(SceneResult {
         dir: dir.to_path_buf(),
         views: pairs.len(),
+        image_views: images.len(),
         record,
-        source,
+        source: source.join("+"),
         scores,
         pairs,
     })
@@ -504,6 +561,7 @@ fn cmd_run(
                 "dir": s.dir.file_name().map(|n| n.to_string_lossy().into_owned()),
                 "source": s.source,
                 "views": s.views,
+                "image_views": s.image_views,
                 "supervision": s.record.supervision,
                 "iterations": s.record.iterations,
                 "num_gaussians": s.record.num_gaussians,
