@@ -538,3 +538,49 @@ fn run_record_round_trips_with_missing_fields() {
     let back: SceneRecord = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
     assert_eq!(back, r);
 }
+
+#[test]
+fn contingency_paths_agree() {
+    // Large label values take the sorted-index path, small ones the lookup table; both must
+    // give the same table up to the label values.
+    let mut g = SplitMix64(23);
+    let a = random_labels(&mut g, 3000, 9);
+    let b = random_labels(&mut g, 3000, 5);
+    let big_a: Vec<u32> = a.iter().map(|&x| u32::MAX - 1000 * x).collect();
+    let big_b: Vec<u32> = b.iter().map(|&x| (1 << 24) + x).collect();
+    let small = Contingency::from_labels(&a, &b).unwrap();
+    let big = Contingency::from_labels(&big_a, &big_b).unwrap();
+    // u32::MAX - 1000 x reverses the order of the rows.
+    let mut rows_small = small.dense();
+    let cols = small.col_sums().len();
+    let rows: Vec<Vec<u64>> = rows_small.chunks(cols).rev().map(|r| r.to_vec()).collect();
+    rows_small = rows.concat();
+    assert_eq!(big.dense(), rows_small);
+    assert_eq!(adjusted_rand_index(&small), adjusted_rand_index(&big));
+    assert!((mutual_info(&small) - mutual_info(&big)).abs() < 1e-15);
+
+    // More than DENSE_LIMIT cells (all singletons on both sides) take the hash-map path.
+    let n = 2100u32;
+    let x: Vec<u32> = (0..n).collect();
+    // A permutation of 0..n (11 is coprime to 2100).
+    let y: Vec<u32> = (0..n).map(|i| (i * 11 + 3) % n).collect();
+    let t = Contingency::from_labels(&x, &y).unwrap();
+    assert_eq!(t.cells().len(), n as usize);
+    assert!(t.cells().windows(2).all(|w| w[0] < w[1]), "cells sorted");
+    assert_eq!(adjusted_rand_index(&t), 1.0);
+    assert!((mutual_info(&t) - (n as f64).ln()).abs() < 1e-12);
+}
+
+#[test]
+fn foreground_restriction_equals_counting_foreground_only() {
+    let mut g = SplitMix64(31);
+    for _ in 0..20 {
+        let a = random_labels(&mut g, 700, 5);
+        let b = random_labels(&mut g, 700, 6);
+        let restricted = Contingency::from_labels(&a, &b)
+            .unwrap()
+            .restrict_rows(|l| l != 0);
+        let counted = Contingency::from_labels_where(&a, &b, |l| l != 0).unwrap();
+        assert_eq!(restricted, counted);
+    }
+}

@@ -29,7 +29,7 @@ use sago_engine::metrics::{
 use serde_json::{json, Value};
 
 /// Evaluate label images and finished runs: object-centric metrics (ARI, AMI, mIoU),
-/// reconstruction metrics as recorded by the fitter, cross-scene identity.
+/// reconstruction metrics (PSNR, SSIM), cross-scene identity.
 ///
 /// AMI uses scikit-learn's arithmetic averaging of the entropies unless --average says
 /// otherwise; undefined scores (FG scores without foreground, mIoU without objects) are
@@ -68,13 +68,22 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Per-scene table and dataset aggregate of a run directory (see the layout in
-    /// `sago_engine::metrics::run`); writes metrics.md, metrics.csv, metrics.json into it.
+    /// Per-scene table and dataset aggregate of a run directory; writes metrics.md,
+    /// metrics.csv, metrics.json into it (and identity.md, identity.csv, identity_heatmap.png,
+    /// identity_figure.png when scenes have label pairs and instance classes).
+    ///
+    /// Layout (full description: sago_engine::metrics::run):
+    ///   RUN_DIR/SCENE/run.json                 scene record (scores, instance_classes, ...)
+    ///   RUN_DIR/SCENE/labels/VIEW.gt.png       GT instances, 0 = background (optional)
+    ///   RUN_DIR/SCENE/labels/VIEW.pred.png     predicted IDs, 0 = background, code + 1
+    ///   RUN_DIR/SCENE/images/VIEW.gt.png       GT view (optional)
+    ///   RUN_DIR/SCENE/images/VIEW.render.png   render of that view
     ///
     /// Example:
     ///   sago-eval run runs/synth-gold --figure-scenes 6
     #[command(verbatim_doc_comment)]
     Run {
+        /// A batch directory (one sub-directory per scene) or a single scene directory.
         run_dir: PathBuf,
         /// AMI normalisation: arithmetic (default), max, min or geometric.
         #[arg(long, default_value = "arithmetic")]
