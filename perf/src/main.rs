@@ -2,6 +2,8 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod raster;
+
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
@@ -16,7 +18,7 @@ use serde_json::json;
 #[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
-                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M"
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -53,6 +55,17 @@ enum Cmd {
         /// Ranking: `ballot` or `lanes` (default: lanes on CPU devices, ballot on GPUs).
         #[arg(long)]
         ranking: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Forward and backward rasterization at D = 0, 16, 122 (f16 and f32) with the device
+    /// FMA ceiling and the host CPU peak measured in the same run.
+    Raster {
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// Only the 128×128 synthetic scene.
+        #[arg(long)]
+        quick: bool,
         #[arg(long)]
         json: bool,
     },
@@ -124,6 +137,7 @@ fn main() {
             json,
         ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
+        Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
     };
     if let Err(e) = result {
         eprintln!("sago-bench: {e}");
