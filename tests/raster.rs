@@ -206,6 +206,7 @@ fn small_scenes_match_reference() {
     check(&ctx, 1, 15, 17, 3, 3, 2);
     check(&ctx, 17, 15, 17, 3, 1, 3);
     check(&ctx, 1000, 128, 128, 16, 3, 4);
+    check(&ctx, 1000, 128, 128, 0, 1, 9);
     finish(ctx);
 }
 
