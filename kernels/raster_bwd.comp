@@ -6,10 +6,14 @@
 // ∂L/∂αᵢ = Σ_ch (cᵢ Tᵢ − S_ch / (1 − αᵢ)) ∂L/∂C_ch + (fᵢ·∂L/∂F) Tᵢ − q / (1 − αᵢ),
 // where S is the colour blended behind Gaussian i (plus T_final · background) and q the
 // same for features, kept as the single scalar Σ_c S_feat,c ∂L/∂F_c: no per-pixel array of
-// D accumulators. Gradients of the 2D mean, conic, opacity, colour, |∂L/∂mean2D| and the
-// D features are summed over the subgroup (subgroupAdd) and one lane adds them to global
-// memory: f32 atomic add where the device has it, a compare-and-swap loop otherwise
-// (variant `cas`). Subgroups with no contributing pixel skip the reductions.
+// D accumulators. Gradients of the 2D mean, conic, opacity, colour and |∂L/∂mean2D| are
+// summed over the subgroup (subgroupAdd), then over the workgroup in shared memory
+// (11 floats per staged Gaussian, 11 KiB), and added to global memory once per Gaussian and
+// workgroup after each batch; the D feature gradients go from the subgroup sum straight to
+// global memory. Adds are f32 atomics where the device has them, compare-and-swap loops
+// otherwise (variant `cas`). Subgroups with no contributing pixel skip the reductions.
+// (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
+// feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
@@ -25,7 +29,21 @@
 #extension GL_EXT_shader_atomic_float : require
 #define GRAD_T float
 #define ATOMIC_ADD(buf, i, val) atomicAdd(buf.v[i], (val))
+#define SHARED_T float
+#define SHARED_ADD(i, val) atomicAdd(s_grad[i], (val))
+#define SHARED_GET(i) s_grad[i]
 #else
+#define SHARED_T uint
+#define SHARED_GET(i) uintBitsToFloat(s_grad[i])
+#define SHARED_ADD(i, val)                                                               \
+    {                                                                                    \
+        uint sold_ = s_grad[i];                                                          \
+        for (;;) {                                                                       \
+            uint sprev_ = atomicCompSwap(s_grad[i], sold_, floatBitsToUint(uintBitsToFloat(sold_) + (val))); \
+            if (sprev_ == sold_) break;                                                  \
+            sold_ = sprev_;                                                              \
+        }                                                                                \
+    }
 #define GRAD_T uint
 #define ATOMIC_ADD(buf, i, val)                                                          \
     {                                                                                    \
@@ -72,6 +90,10 @@ shared uint s_id[BATCH];
 shared vec2 s_xy[BATCH];
 shared vec4 s_conic_op[BATCH];
 shared vec3 s_rgb[BATCH];
+// Per-batch geometry gradients (mean2D 2, |mean2D| 2, conic 3, opacity 1, colour 3), summed
+// over the workgroup's subgroups before one global add per Gaussian and workgroup.
+const uint NGEO = 11u;
+shared SHARED_T s_grad[BATCH * NGEO];
 
 void main() {
     uvec2 tile = gl_WorkGroupID.xy;
@@ -101,6 +123,13 @@ void main() {
             s_xy[lid] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
             s_conic_op[lid] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
             s_rgb[lid] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
+        }
+        for (uint c = 0u; c < NGEO; c++) {
+#ifdef ATOMIC_CAS
+            s_grad[lid * NGEO + c] = 0u;
+#else
+            s_grad[lid * NGEO + c] = 0.0;
+#endif
         }
         barrier();
         for (uint kk = hi - lo; kk > 0u; kk--) {
@@ -145,23 +174,52 @@ void main() {
             float sop = subgroupAdd(go);
             vec3 srgb = subgroupAdd(grgb);
             if (subgroupElect()) {
-                ATOMIC_ADD(g_xy, 2u * g, sxy.x);
-                ATOMIC_ADD(g_xy, 2u * g + 1u, sxy.y);
-                ATOMIC_ADD(g_xy_abs, 2u * g, sabs.x);
-                ATOMIC_ADD(g_xy_abs, 2u * g + 1u, sabs.y);
-                ATOMIC_ADD(g_conic, 3u * g, sconic.x);
-                ATOMIC_ADD(g_conic, 3u * g + 1u, sconic.y);
-                ATOMIC_ADD(g_conic, 3u * g + 2u, sconic.z);
-                ATOMIC_ADD(g_opacity, g, sop);
-                ATOMIC_ADD(g_rgb, 3u * g, srgb.x);
-                ATOMIC_ADD(g_rgb, 3u * g + 1u, srgb.y);
-                ATOMIC_ADD(g_rgb, 3u * g + 2u, srgb.z);
+                uint b0 = k * NGEO;
+                SHARED_ADD(b0 + 0u, sxy.x);
+                SHARED_ADD(b0 + 1u, sxy.y);
+                SHARED_ADD(b0 + 2u, sabs.x);
+                SHARED_ADD(b0 + 3u, sabs.y);
+                SHARED_ADD(b0 + 4u, sconic.x);
+                SHARED_ADD(b0 + 5u, sconic.y);
+                SHARED_ADD(b0 + 6u, sconic.z);
+                SHARED_ADD(b0 + 7u, sop);
+                SHARED_ADD(b0 + 8u, srgb.x);
+                SHARED_ADD(b0 + 9u, srgb.y);
+                SHARED_ADD(b0 + 10u, srgb.z);
             }
             for (uint c = 0u; c < D; c++) {
                 float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
                 if (subgroupElect()) {
                     ATOMIC_ADD(g_features, g * D + c, gf);
                 }
+            }
+        }
+        barrier();
+        if (lid < hi - lo) {
+            uint g = s_id[lid];
+            uint b0 = lid * NGEO;
+            float v[NGEO];
+            for (uint c = 0u; c < NGEO; c++) {
+                v[c] = SHARED_GET(b0 + c);
+            }
+            if (v[0] != 0.0 || v[1] != 0.0) {
+                ATOMIC_ADD(g_xy, 2u * g, v[0]);
+                ATOMIC_ADD(g_xy, 2u * g + 1u, v[1]);
+                ATOMIC_ADD(g_xy_abs, 2u * g, v[2]);
+                ATOMIC_ADD(g_xy_abs, 2u * g + 1u, v[3]);
+            }
+            if (v[4] != 0.0 || v[5] != 0.0 || v[6] != 0.0) {
+                ATOMIC_ADD(g_conic, 3u * g, v[4]);
+                ATOMIC_ADD(g_conic, 3u * g + 1u, v[5]);
+                ATOMIC_ADD(g_conic, 3u * g + 2u, v[6]);
+            }
+            if (v[7] != 0.0) {
+                ATOMIC_ADD(g_opacity, g, v[7]);
+            }
+            if (v[8] != 0.0 || v[9] != 0.0 || v[10] != 0.0) {
+                ATOMIC_ADD(g_rgb, 3u * g, v[8]);
+                ATOMIC_ADD(g_rgb, 3u * g + 1u, v[9]);
+                ATOMIC_ADD(g_rgb, 3u * g + 2u, v[10]);
             }
         }
     }
