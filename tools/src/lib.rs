@@ -1,6 +1,8 @@
 //! Shared helpers of the sago command-line tools: point-cloud files, `.npy` arrays, the
 //! identity palette, atomic writes.
 
+pub mod cameras;
+pub mod fps;
 pub mod npy;
 pub mod ply;
 

@@ -280,10 +280,10 @@ fn run_directory_tables_aggregate_and_identity() {
     assert!((num(&agg["psnr"]["mean"]).unwrap() - (30.0 + psnr_b + 26.0) / 3.0).abs() < 1e-12);
     assert_eq!(agg["ssim"]["count"], 2);
     assert!(agg["fps"].is_null());
-    assert!(v["fps_measurement"]
-        .as_str()
-        .unwrap()
-        .contains("unavailable"));
+    assert!(
+        v["fps_measured_on"].is_null(),
+        "FPS is only measured when asked"
+    );
 
     // Cross-scene identity: the same confusion built directly.
     let mut c = IdentityConfusion::new();
@@ -400,7 +400,8 @@ fn run_errors_name_the_file() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("FPS is unavailable"));
+    // The broken run.json is reported before any rendering is attempted.
+    assert!(String::from_utf8_lossy(&out.stderr).contains("run.json"));
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -418,4 +419,55 @@ fn bench_runs() {
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(num(&v["label_metrics_us"]["mean"]).unwrap() > 0.0);
     assert!(v["machine"].as_str().is_some());
+}
+
+/// `run --measure-fps` renders RGB + features + IDs of every view on the device and
+/// reports frames per second per scene; a scene without a point cloud is an error naming it.
+#[test]
+fn run_measures_fps_on_the_device() {
+    use sago_engine::raster::GaussiansHost;
+    let root = fresh_dir("fps");
+    let dir = root.join("scene0");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("run.json"), r#"{"scene": "scene0", "psnr": 30.0}"#).unwrap();
+    let g = GaussiansHost {
+        means: vec![[0.0, 0.0, 0.0], [0.3, 0.2, 0.1]],
+        log_scales: vec![[-1.5; 3]; 2],
+        quats: vec![[1.0, 0.0, 0.0, 0.0]; 2],
+        opacity_logits: vec![3.0, 2.0],
+        sh_degree: 0,
+        sh: vec![1.0, 0.0, -1.0, 0.0, 1.0, 0.0],
+        channels: 2,
+        features: vec![1.0, 0.0, 0.0, 1.0],
+    };
+    sago_tools::ply::write_ply(&dir.join("point_cloud.ply"), &g).unwrap();
+    sago_tools::npy::write_f32(&dir.join("codebook.npy"), &[2, 2], &[1.0, 0.0, 0.0, 1.0]).unwrap();
+    std::fs::write(
+        dir.join("transforms.json"),
+        r#"{"camera_angle_x": 0.8, "w": 32, "h": 24, "frames": [
+            {"file_path": "a", "transform_matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,3],[0,0,0,1]]},
+            {"file_path": "b", "transform_matrix": [[1,0,0,0.2],[0,1,0,0],[0,0,1,3],[0,0,0,1]]}]}"#,
+    )
+    .unwrap();
+    let out = eval()
+        .args(["run", root.to_str().unwrap(), "--measure-fps", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let fps = num(&v["scenes"][0]["fps"]).expect("fps measured");
+    assert!(fps > 0.0 && fps.is_finite(), "fps {fps}");
+    assert!(v["fps_measured_on"].is_string());
+    std::fs::remove_file(dir.join("point_cloud.ply")).unwrap();
+    let out = eval()
+        .args(["run", root.to_str().unwrap(), "--measure-fps"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("point_cloud.ply"));
+    std::fs::remove_dir_all(&root).ok();
 }

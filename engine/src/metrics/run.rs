@@ -77,7 +77,7 @@ pub struct SceneRecord {
     #[serde(default)]
     pub miou: Option<f64>,
     /// Frames per second of RGB + features + IDs, measured on the device by whoever wrote the
-    /// record; `sago-eval` does not measure it.
+    /// record, or by `sago-eval run --measure-fps`.
     #[serde(default)]
     pub fps: Option<f64>,
     /// Ground-truth instance value (as a decimal string) → object class.

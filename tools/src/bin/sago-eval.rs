@@ -7,9 +7,9 @@
 //!   `identity_heatmap.png`) and `identity_figure.png`.
 //! - `bench`: time of the label metrics of one image pair.
 //!
-//! The run directory layout is documented in `sago_engine::metrics::run`. FPS is not measured
-//! here: it needs the device rasterizer, which does not exist yet ([`measure_fps`] says so);
-//! an `fps` recorded in `run.json` is reported as is.
+//! The run directory layout is documented in `sago_engine::metrics::run`. FPS: an `fps`
+//! recorded in `run.json` is reported as is; `run --measure-fps` measures it on the device
+//! for every scene that has `point_cloud.ply` and cameras ([`scene_fps`]).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -91,7 +91,10 @@ enum Cmd {
         /// Scenes shown side by side in identity_figure.png.
         #[arg(long, default_value_t = 4)]
         figure_scenes: usize,
-        /// Measure FPS on the device (not available yet: exits with an error saying so).
+        /// Measure FPS on the device: RGB + features + IDs of every view of each scene, from
+        /// SCENE/point_cloud.ply, SCENE/codebook.npy (optional) and the cameras of the
+        /// container named by run.json's `scene_file` (relative to SCENE) or of
+        /// SCENE/transforms.json.
         #[arg(long)]
         measure_fps: bool,
         /// Print the results as JSON (the content of metrics.json) instead of tables.
@@ -134,10 +137,7 @@ fn main() -> ExitCode {
             figure_scenes,
             measure_fps: fps,
             json,
-        } => match fps.then(|| measure_fps(&run_dir)) {
-            Some(Err(FpsUnavailable(why))) => Err(format!("--measure-fps: {why}")),
-            _ => cmd_run(&run_dir, average, figure_scenes, json),
-        },
+        } => cmd_run(&run_dir, average, figure_scenes, fps, json),
         Cmd::Bench {
             size,
             reps,
@@ -154,19 +154,46 @@ fn main() -> ExitCode {
     }
 }
 
-/// Why FPS cannot be measured.
-#[derive(Debug)]
-struct FpsUnavailable(String);
-
-/// FPS of rendering RGB + features + IDs for every view of a fitted scene, timed on the device
-/// with timestamp queries. Unavailable: the engine has no rasterizer yet, and a number made
-/// up on the CPU would not be that measurement.
-fn measure_fps(_scene_dir: &Path) -> Result<f64, FpsUnavailable> {
-    Err(FpsUnavailable(
-        "FPS is unavailable: it needs the device rasterizer (raster_fwd), which the engine does \
-         not have yet; an `fps` value recorded in run.json is reported as is"
-            .into(),
-    ))
+/// FPS of rendering RGB + features + IDs for every view of the fitted scene in `dir`, timed
+/// on the device with timestamp queries.
+fn scene_fps(ctx: &sago_engine::Context, dir: &Path) -> Result<f64, String> {
+    let ply = dir.join("point_cloud.ply");
+    if !ply.is_file() {
+        return Err(format!("{}: no point_cloud.ply to render", dir.display()));
+    }
+    let run_json: serde_json::Value = std::fs::read(dir.join(RUN_FILE))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .unwrap_or(Value::Null);
+    let cams_path = match run_json.get("scene_file").and_then(Value::as_str) {
+        Some(f) => dir.join(f),
+        None => dir.join("transforms.json"),
+    };
+    if !cams_path.exists() {
+        return Err(format!(
+            "{}: no cameras (run.json has no `scene_file` and there is no transforms.json)",
+            dir.display()
+        ));
+    }
+    let g = sago_tools::ply::read_ply(&ply).map_err(|e| e.to_string())?;
+    let cams = sago_tools::cameras::load_cameras(&cams_path)?;
+    let cb_path = dir.join("codebook.npy");
+    let codebook = if cb_path.is_file() {
+        let (shape, v) = sago_tools::npy::read_f32(&cb_path)?;
+        if shape.len() != 2 || shape[1] != g.channels {
+            return Err(format!(
+                "{}: codebook must have shape [C, {}], got {shape:?}",
+                cb_path.display(),
+                g.channels
+            ));
+        }
+        Some((shape[0] as u32, v))
+    } else {
+        None
+    };
+    let (fps, _) =
+        sago_tools::fps::measure_fps(ctx, &g, &cams, codebook.as_ref().map(|(c, v)| (*c, &v[..])))?;
+    Ok(fps)
 }
 
 /// A label image: width, height, values.
@@ -470,6 +497,7 @@ fn cmd_run(
     run_dir: &Path,
     average: AverageMethod,
     figure_scenes: usize,
+    measure_fps: bool,
     as_json: bool,
 ) -> Result<(), String> {
     let dirs = scene_dirs(run_dir)?;
@@ -484,6 +512,17 @@ fn cmd_run(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let mut fps_device = None;
+    if measure_fps {
+        let ctx = sago_engine::Context::new().map_err(|e| format!("--measure-fps: {e}"))?;
+        for (s, d) in scenes.iter_mut().zip(&dirs) {
+            let fps = scene_fps(&ctx, d).map_err(|e| format!("--measure-fps: {e}"))?;
+            s.record.fps = Some(fps);
+            s.scores.insert("fps", Some(fps));
+        }
+        fps_device = Some(ctx.info().name.clone());
+        ctx.close().map_err(|e| e.to_string())?;
+    }
 
     let aggregate: BTreeMap<&str, Option<MeanStd>> = COLUMNS
         .iter()
@@ -501,10 +540,10 @@ fn cmd_run(
         run_dir.display(),
         scenes.len(),
         average.name(),
-        if scenes.iter().any(|s| s.record.fps.is_some()) {
-            "as recorded in run.json"
-        } else {
-            "not measured (needs the device rasterizer)"
+        match (&fps_device, scenes.iter().any(|s| s.record.fps.is_some())) {
+            (Some(d), _) => format!("measured on {d} (RGB + features + IDs, timestamp queries)"),
+            (None, true) => "as recorded in run.json".to_string(),
+            (None, false) => "not measured (use --measure-fps)".to_string(),
         }
     );
     let header: Vec<&str> = COLUMNS.iter().map(|c| c.1).collect();
@@ -601,7 +640,7 @@ fn cmd_run(
         "columns": keys,
         "scenes": scene_json,
         "aggregate": agg_json,
-        "fps_measurement": measure_fps(run_dir).err().map(|e| e.0),
+        "fps_measured_on": fps_device,
         "identity": Value::Null,
     });
 

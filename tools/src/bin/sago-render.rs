@@ -4,7 +4,7 @@
 //! three principal components of the Gaussians' features) and, given a codebook,
 //! `id_NNNN.png` (nearest code per pixel, in the fixed identity palette).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -74,84 +74,6 @@ fn main() -> ExitCode {
     }
 }
 
-fn scaled(cam: Camera, max_size: Option<u32>) -> Camera {
-    let Some(m) = max_size else { return cam };
-    let long = cam.width.max(cam.height);
-    if long <= m || m == 0 {
-        return cam;
-    }
-    let s = m as f32 / long as f32;
-    let (w, h) = (
-        ((cam.width as f32 * s).round() as u32).max(1),
-        ((cam.height as f32 * s).round() as u32).max(1),
-    );
-    Camera {
-        width: w,
-        height: h,
-        fx: cam.fx * w as f32 / cam.width as f32,
-        fy: cam.fy * h as f32 / cam.height as f32,
-        cx: cam.cx * w as f32 / cam.width as f32,
-        cy: cam.cy * h as f32 / cam.height as f32,
-        ..cam
-    }
-}
-
-/// Cameras in file order, from a transforms.json or a .sago container.
-fn load_cameras(path: &Path) -> Result<Vec<Camera>, String> {
-    if path.extension().is_some_and(|e| e == "sago") {
-        let scene = sago_datasets::SceneFile::open(path).map_err(|e| e.to_string())?;
-        let (w, h) = (scene.width(), scene.height());
-        return Ok(scene
-            .cameras()
-            .into_iter()
-            .map(|c| Camera {
-                width: w,
-                height: h,
-                fx: c.fx,
-                fy: c.fy,
-                cx: c.cx,
-                cy: c.cy,
-                viewmat: c.world_to_camera,
-                near: 0.01,
-            })
-            .collect());
-    }
-    let (file, frames) =
-        sago_datasets::import::nerf::load_transforms(path).map_err(|e| e.to_string())?;
-    let mut out = vec![];
-    for f in &frames {
-        let (w, h) = match f.size {
-            (Some(w), Some(h)) if w >= 1.0 && h >= 1.0 => (w as u32, h as u32),
-            _ => {
-                let img = f.image.as_ref().ok_or_else(|| {
-                    format!(
-                        "{}: frame `{}` gives no w/h and its image is missing, so its size is unknown",
-                        file.display(),
-                        f.file_path
-                    )
-                })?;
-                let im = sago_datasets::image_io::read_image(img).map_err(|e| e.to_string())?;
-                (im.width, im.height)
-            }
-        };
-        let k = f.intrinsics(&file, w, h).map_err(|e| e.to_string())?;
-        out.push(Camera {
-            width: w,
-            height: h,
-            fx: k.fx as f32,
-            fy: k.fy as f32,
-            cx: k.cx as f32,
-            cy: k.cy as f32,
-            viewmat: f.world_to_camera(),
-            near: 0.01,
-        });
-    }
-    if out.is_empty() {
-        return Err(format!("{}: no frames", file.display()));
-    }
-    Ok(out)
-}
-
 /// The first three principal directions of the Gaussians' features (power iteration with
 /// deflation on the D×D covariance), with the range of the projections for colouring.
 // Index loops over a D×D matrix and its columns read more clearly than iterator chains.
@@ -210,9 +132,9 @@ fn feature_pca(g: &GaussiansHost) -> (Vec<[f64; 3]>, [f64; 3], [f64; 3], Vec<f64
 fn run(cli: &Cli) -> Result<(), String> {
     let t0 = Instant::now();
     let g = sago_tools::ply::read_ply(&cli.ply).map_err(|e| e.to_string())?;
-    let cams: Vec<Camera> = load_cameras(&cli.cameras)?
+    let cams: Vec<Camera> = sago_tools::cameras::load_cameras(&cli.cameras)?
         .into_iter()
-        .map(|c| scaled(c, cli.max_size))
+        .map(|c| sago_tools::cameras::scaled(c, cli.max_size))
         .collect();
     let codebook = match &cli.codebook {
         None => None,
