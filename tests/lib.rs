@@ -115,3 +115,64 @@ pub fn garden_scene(path: &std::path::Path) -> Result<(GaussiansHost, Camera, us
     };
     Ok((g, cam, means.len() / 3))
 }
+
+/// A pinhole camera at the origin looking down +z, focal length 0.9 × the longer side.
+pub fn camera(w: u32, h: u32) -> Camera {
+    Camera {
+        width: w,
+        height: h,
+        fx: 0.9 * w.max(h) as f32,
+        fy: 0.9 * w.max(h) as f32,
+        cx: 0.5 * w as f32,
+        cy: 0.5 * h as f32,
+        viewmat: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        near: 0.01,
+    }
+}
+
+/// `n` random Gaussians in front of [`camera`] (depth 1.5..6, scales e^-4.5..e^-1.5, random
+/// rotations, opacities, SH up to `sh_degree`, features in [-1, 1]), deterministic by seed.
+pub fn scene(n: usize, channels: usize, sh_degree: u32, seed: u64) -> GaussiansHost {
+    use rand::Rng;
+    let mut r = rng(seed);
+    let k = ((sh_degree + 1) * (sh_degree + 1)) as usize;
+    let mut g = GaussiansHost {
+        sh_degree,
+        channels,
+        ..Default::default()
+    };
+    for _ in 0..n {
+        let z: f32 = r.gen_range(1.5..6.0);
+        g.means
+            .push([r.gen_range(-0.6..0.6) * z, r.gen_range(-0.6..0.6) * z, z]);
+        let base: f32 = r.gen_range(-4.5..-1.5);
+        g.log_scales.push([
+            base + r.gen_range(-0.5..0.5),
+            base + r.gen_range(-0.5..0.5),
+            base + r.gen_range(-0.5..0.5),
+        ]);
+        g.quats.push([
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-1.0..1.0),
+        ]);
+        g.opacity_logits.push(r.gen_range(-2.0..4.0));
+        for j in 0..k * 3 {
+            g.sh.push(if j < 3 {
+                r.gen_range(-1.5..1.5)
+            } else {
+                r.gen_range(-0.3..0.3)
+            });
+        }
+        for _ in 0..channels {
+            g.features.push(r.gen_range(-1.0..1.0));
+        }
+    }
+    g
+}

@@ -40,62 +40,7 @@ const F16_GRAD_RTOL: f32 = 2e-6;
 /// on these scenes; the allowance keeps the test from hinging on one pixel.
 const MAX_LAST_MISMATCH_SHARE: f64 = 1e-3;
 
-fn camera(w: u32, h: u32) -> Camera {
-    Camera {
-        width: w,
-        height: h,
-        fx: 0.9 * w.max(h) as f32,
-        fy: 0.9 * w.max(h) as f32,
-        cx: 0.5 * w as f32,
-        cy: 0.5 * h as f32,
-        viewmat: [
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        near: 0.01,
-    }
-}
-
-fn scene(n: usize, channels: usize, sh_degree: u32, seed: u64) -> GaussiansHost {
-    let mut r = rng(seed);
-    let k = ((sh_degree + 1) * (sh_degree + 1)) as usize;
-    let mut g = GaussiansHost {
-        sh_degree,
-        channels,
-        ..Default::default()
-    };
-    for _ in 0..n {
-        let z: f32 = r.gen_range(1.5..6.0);
-        g.means
-            .push([r.gen_range(-0.6..0.6) * z, r.gen_range(-0.6..0.6) * z, z]);
-        let base: f32 = r.gen_range(-4.5..-1.5);
-        g.log_scales.push([
-            base + r.gen_range(-0.5..0.5),
-            base + r.gen_range(-0.5..0.5),
-            base + r.gen_range(-0.5..0.5),
-        ]);
-        g.quats.push([
-            r.gen_range(-1.0..1.0),
-            r.gen_range(-1.0..1.0),
-            r.gen_range(-1.0..1.0),
-            r.gen_range(-1.0..1.0),
-        ]);
-        g.opacity_logits.push(r.gen_range(-2.0..4.0));
-        for j in 0..k * 3 {
-            g.sh.push(if j < 3 {
-                r.gen_range(-1.5..1.5)
-            } else {
-                r.gen_range(-0.3..0.3)
-            });
-        }
-        for _ in 0..channels {
-            g.features.push(r.gen_range(-1.0..1.0));
-        }
-    }
-    g
-}
+use sago_tests::{camera, scene};
 
 struct Diff {
     max_rgb: f64,

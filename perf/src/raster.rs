@@ -128,53 +128,6 @@ pub fn cpu_peak() -> (f64, &'static str) {
     )
 }
 
-fn synthetic(n: usize, d: usize, seed: u64) -> GaussiansHost {
-    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
-    let mut g = GaussiansHost {
-        sh_degree: 1,
-        channels: d,
-        ..Default::default()
-    };
-    for _ in 0..n {
-        let z: f32 = r.gen_range(2.0..6.0);
-        g.means
-            .push([r.gen_range(-0.6..0.6) * z, r.gen_range(-0.6..0.6) * z, z]);
-        let base: f32 = r.gen_range(-4.0..-2.0);
-        g.log_scales
-            .push(std::array::from_fn(|_| base + r.gen_range(-0.4..0.4)));
-        g.quats
-            .push(std::array::from_fn(|_| r.gen_range(-1.0..1.0)));
-        g.opacity_logits.push(r.gen_range(-1.0..3.0));
-        for j in 0..12 {
-            g.sh.push(if j < 3 {
-                r.gen_range(-1.0..1.0)
-            } else {
-                r.gen_range(-0.2..0.2)
-            });
-        }
-    }
-    g.features = (0..n * d).map(|_| r.gen_range(-1.0..1.0)).collect();
-    g
-}
-
-fn pinhole(w: u32, h: u32) -> Camera {
-    Camera {
-        width: w,
-        height: h,
-        fx: 0.9 * w.max(h) as f32,
-        fy: 0.9 * w.max(h) as f32,
-        cx: 0.5 * w as f32,
-        cy: 0.5 * h as f32,
-        viewmat: [
-            [1.0, 0.0, 0.0, 0.0],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        near: 0.01,
-    }
-}
-
 fn with_channels(g: &GaussiansHost, d: usize, seed: u64) -> GaussiansHost {
     let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
     GaussiansHost {
@@ -211,8 +164,8 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
     for (res, n) in [(128u32, 20_000usize), (256, 60_000)] {
         scenes.push((
             format!("synthetic{res}"),
-            synthetic(n, 0, res as u64),
-            pinhole(res, res),
+            sago_tests::scene(n, 0, 1, res as u64),
+            sago_tests::camera(res, res),
         ));
     }
     if quick {
