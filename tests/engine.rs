@@ -39,6 +39,9 @@ fn push_constant_mirrors_match_reflection() {
     kernels::RASTER_FWD.check_push_layout(s, &f).unwrap();
     kernels::RASTER_BWD.check_push_layout(s, &f).unwrap();
     kernels::RASTER_BWD_CAS.check_push_layout(s, &f).unwrap();
+    let (s, f) = sago_engine::optim::AdamPush::layout();
+    kernels::ADAM.check_push_layout(s, &f).unwrap();
+    kernels::ADAM_F16.check_push_layout(s, &f).unwrap();
     let (s, f) = RenderIdsPush::layout();
     kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.

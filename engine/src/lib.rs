@@ -5,6 +5,7 @@ pub mod error;
 pub mod kernel;
 pub mod metrics;
 pub mod ops;
+pub mod optim;
 pub mod perf;
 pub mod raster;
 pub mod recording;

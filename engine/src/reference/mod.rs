@@ -1,6 +1,7 @@
 //! CPU twins of the GPU kernels, written in the kernels' structure (same passes, same
 //! tables) so a divergence can be located pass by pass. They are the tests' oracles.
 
+pub mod adam;
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;
