@@ -42,6 +42,14 @@ fn push_constant_mirrors_match_reflection() {
     let (s, f) = sago_engine::optim::AdamPush::layout();
     kernels::ADAM.check_push_layout(s, &f).unwrap();
     kernels::ADAM_F16.check_push_layout(s, &f).unwrap();
+    use sago_engine::loss::{BlurPush, LossGradPush, PixelsPush};
+    let (s, f) = PixelsPush::layout();
+    kernels::LOSS_TERMS.check_push_layout(s, &f).unwrap();
+    kernels::LOSS_SSIM.check_push_layout(s, &f).unwrap();
+    let (s, f) = BlurPush::layout();
+    kernels::BLUR.check_push_layout(s, &f).unwrap();
+    let (s, f) = LossGradPush::layout();
+    kernels::LOSS_GRAD.check_push_layout(s, &f).unwrap();
     let (s, f) = RenderIdsPush::layout();
     kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.

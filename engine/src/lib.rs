@@ -3,6 +3,7 @@
 
 pub mod error;
 pub mod kernel;
+pub mod loss;
 pub mod metrics;
 pub mod ops;
 pub mod optim;
