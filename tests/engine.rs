@@ -50,6 +50,9 @@ fn push_constant_mirrors_match_reflection() {
     kernels::BLUR.check_push_layout(s, &f).unwrap();
     let (s, f) = LossGradPush::layout();
     kernels::LOSS_GRAD.check_push_layout(s, &f).unwrap();
+    let (s, f) = sago_engine::loss::FeatureLossPush::layout();
+    kernels::LOSS_FEATURES.check_push_layout(s, &f).unwrap();
+    kernels::LOSS_FEATURES_F16.check_push_layout(s, &f).unwrap();
     let (s, f) = RenderIdsPush::layout();
     kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.

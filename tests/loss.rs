@@ -10,6 +10,11 @@ use sago_tests::{context, finish, rng};
 /// f32 window sums against f64; gradient entries are ~1/M, so compare relative to the
 /// largest. Worst measured on lavapipe 6.7e-7 (15×17); 5e-6 leaves a margin of about 7.
 const LOSS_GRAD_RTOL: f64 = 5e-6;
+/// Feature loss against f64 with f32 features: one subtraction and a sum of ≤ 7 terms.
+const FEATURE_LOSS_RTOL: f64 = 1e-5;
+/// With f16 rendered features the inputs are rounded to 11 bits (2^-11 ≈ 4.9e-4 relative)
+/// before the difference; the gradient is compared relative to its largest entry.
+const FEATURE_LOSS_F16_RTOL: f64 = 2e-3;
 /// Loss value from f32 per-workgroup sums, absolute.
 const LOSS_ATOL: f64 = 1e-5;
 
@@ -61,6 +66,87 @@ fn matches_reference() {
             (value.l1 - want_l1).abs() <= LOSS_ATOL && (value.ssim - want_ssim).abs() <= LOSS_ATOL
         );
         drop((loss, xb, yb, g));
+    }
+    finish(ctx);
+}
+
+/// Identity feature loss with soft masks against the reference, f32 and f16 features.
+#[test]
+fn feature_loss_matches_reference() {
+    use sago_engine::loss::FeatureLoss;
+    use sago_engine::reference::loss::feature_loss;
+    let ctx = context();
+    let mut r = rng(72);
+    for (pixels, d, k, c) in [
+        (1usize, 1usize, 1usize, 1usize),
+        (257, 16, 3, 5),
+        (4096, 122, 7, 11),
+    ] {
+        let rendered: Vec<f32> = (0..pixels * d).map(|_| r.gen_range(-1.0..1.0)).collect();
+        let masks: Vec<f32> = (0..k * pixels)
+            .map(|_| {
+                if r.gen_bool(0.3) {
+                    0.0
+                } else {
+                    r.gen_range(0.0..0.5)
+                }
+            })
+            .collect();
+        let codes: Vec<u32> = (0..k).map(|_| r.gen_range(0..c as u32)).collect();
+        let codebook: Vec<f32> = (0..c * d).map(|_| r.gen_range(-1.0..1.0)).collect();
+        let (want_loss, want) = feature_loss(&rendered, &masks, &codes, &codebook, pixels, d, 1.5);
+        let scale = want.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        for f16 in [false, true] {
+            if f16
+                && sago_engine::raster::Precision::for_device(&ctx)
+                    != sago_engine::raster::Precision::F16
+            {
+                continue;
+            }
+            let rb = if f16 {
+                let h: Vec<half::f16> = rendered.iter().map(|&x| half::f16::from_f32(x)).collect();
+                ctx.buffer_from("test.rendered", &h).unwrap()
+            } else {
+                ctx.buffer_from("test.rendered", &rendered).unwrap()
+            };
+            let mb = ctx.buffer_from("test.masks", &masks).unwrap();
+            let cb = ctx.buffer_from("test.codes", &codes).unwrap();
+            let eb = ctx.buffer_from("test.codebook", &codebook).unwrap();
+            let gb = ctx
+                .buffer(
+                    "test.d_features",
+                    (pixels * d) as u64 * 4,
+                    MemoryLocation::Device,
+                )
+                .unwrap();
+            let fl = FeatureLoss::new(&ctx, pixels as u32, d as u32).unwrap();
+            let mut rec = Recording::new();
+            fl.record(&mut rec, &rb, f16, &mb, &cb, k as u32, &eb, &gb, 1.5)
+                .unwrap();
+            let prog = ctx.build(&rec).unwrap();
+            ctx.run(&prog).unwrap();
+            drop((prog, rec));
+            let got: Vec<f32> = ctx.download_vec(&gb, pixels * d).unwrap();
+            let value = fl.read(&ctx, 1.5).unwrap();
+            let tol = if f16 {
+                FEATURE_LOSS_F16_RTOL
+            } else {
+                FEATURE_LOSS_RTOL
+            };
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0.0f64, |a, (g, w)| a.max((*g as f64 - w).abs()));
+            assert!(
+                err <= tol * scale,
+                "P={pixels} D={d} f16={f16}: gradient error {err} of {scale}"
+            );
+            assert!(
+                (value - want_loss).abs() <= tol * want_loss.max(1e-6),
+                "loss {value} vs {want_loss}"
+            );
+            drop((rb, mb, cb, eb, gb, fl));
+        }
     }
     finish(ctx);
 }

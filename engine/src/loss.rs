@@ -181,3 +181,96 @@ impl PhotometricLoss {
         })
     }
 }
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/loss_features.comp.
+    pub struct FeatureLossPush {
+        pub pixels: u32,
+        pub channels: u32,
+        pub masks: u32,
+        pub weight: f32,
+    }
+}
+
+/// The identity feature loss λ · (1/P) Σ_u ||F_u − F*_u||², F* = Σ_k M_k e[code_k], on the
+/// device; ∂L/∂F goes into the feature-gradient image the raster backward reads.
+pub struct FeatureLoss {
+    pixels: u32,
+    channels: u32,
+    sums: Buffer,
+    groups: u32,
+}
+
+impl FeatureLoss {
+    pub fn new(ctx: &Context, pixels: u32, channels: u32) -> Result<Self> {
+        let groups = (pixels as u64 * channels as u64).div_ceil(256).max(1) as u32;
+        Ok(FeatureLoss {
+            pixels,
+            channels,
+            sums: ctx.buffer(
+                "feature_loss.sums",
+                groups as u64 * 4,
+                MemoryLocation::Device,
+            )?,
+            groups,
+        })
+    }
+
+    /// `rendered` [P][D] (f16 or f32 as `f16`), `masks` [K][P] f32, `codes` [K] u32,
+    /// `codebook` [C][D] f32, `d_features` [P][D] f32.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        rec: &mut Recording,
+        rendered: &Buffer,
+        f16: bool,
+        masks: &Buffer,
+        codes: &Buffer,
+        num_masks: u32,
+        codebook: &Buffer,
+        d_features: &Buffer,
+        weight: f32,
+    ) -> Result<()> {
+        let n = self.pixels as u64 * self.channels as u64;
+        if n == 0 {
+            return Ok(());
+        }
+        if d_features.size() < n * 4 || masks.size() < num_masks as u64 * self.pixels as u64 * 4 {
+            return Err(Error::Invalid(format!(
+                "feature loss: `{}` or `{}` is smaller than {} pixels × {} channels / {num_masks} masks need",
+                d_features.name(),
+                masks.name(),
+                self.pixels,
+                self.channels
+            )));
+        }
+        rec.dispatch(
+            Dispatch::new(if f16 {
+                &crate::kernels::LOSS_FEATURES_F16
+            } else {
+                &crate::kernels::LOSS_FEATURES
+            })
+            .groups(grid(n.div_ceil(256) as u32))
+            .bind("rendered", rendered)
+            .bind("masks", masks)
+            .bind("codes", codes)
+            .bind("codebook", codebook)
+            .bind("d_features", d_features)
+            .bind("sums", &self.sums)
+            .push(&FeatureLossPush {
+                pixels: self.pixels,
+                channels: self.channels,
+                masks: num_masks,
+                weight,
+            })
+            .items(n),
+        );
+        Ok(())
+    }
+
+    /// λ-weighted loss value of the last run.
+    pub fn read(&self, ctx: &Context, weight: f32) -> Result<f64> {
+        let s: Vec<f32> = ctx.download_vec(&self.sums, self.groups as usize)?;
+        Ok(weight as f64 * s.iter().map(|&v| v as f64).sum::<f64>() / self.pixels.max(1) as f64)
+    }
+}

@@ -156,3 +156,32 @@ mod tests {
         assert!((ssim - 1.0).abs() < 1e-12 && l1 == 0.0 && loss.abs() < 1e-12);
     }
 }
+
+/// Identity feature loss (f64): F* = Σ_k M_k e[code_k]; returns (λ-weighted loss, ∂L/∂F).
+pub fn feature_loss(
+    rendered: &[f32],
+    masks: &[f32],
+    codes: &[u32],
+    codebook: &[f32],
+    pixels: usize,
+    d: usize,
+    weight: f64,
+) -> (f64, Vec<f64>) {
+    let mut loss = 0.0;
+    let mut grad = vec![0.0; pixels * d];
+    for p in 0..pixels {
+        for c in 0..d {
+            let target: f64 = codes
+                .iter()
+                .enumerate()
+                .map(|(k, &code)| {
+                    masks[k * pixels + p] as f64 * codebook[code as usize * d + c] as f64
+                })
+                .sum();
+            let diff = rendered[p * d + c] as f64 - target;
+            loss += diff * diff;
+            grad[p * d + c] = 2.0 * weight * diff / pixels as f64;
+        }
+    }
+    (weight * loss / pixels as f64, grad)
+}
