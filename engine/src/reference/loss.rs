@@ -158,6 +158,7 @@ mod tests {
 }
 
 /// Identity feature loss (f64): F* = Σ_k M_k e[code_k]; returns (λ-weighted loss, ∂L/∂F).
+#[allow(clippy::too_many_arguments)]
 pub fn feature_loss(
     rendered: &[f32],
     masks: &[f32],
