@@ -119,6 +119,36 @@ pub fn ssim_partials(mx: f64, my: f64, exx: f64, eyy: f64, exy: f64) -> (f64, f6
     (s, a, ds_d2, 2.0 * ds_n2)
 }
 
+/// Identity feature loss (f64): F* = Σ_k M_k e[code_k]; returns (λ-weighted loss, ∂L/∂F).
+#[allow(clippy::too_many_arguments)]
+pub fn feature_loss(
+    rendered: &[f32],
+    masks: &[f32],
+    codes: &[u32],
+    codebook: &[f32],
+    pixels: usize,
+    d: usize,
+    weight: f64,
+) -> (f64, Vec<f64>) {
+    let mut loss = 0.0;
+    let mut grad = vec![0.0; pixels * d];
+    for p in 0..pixels {
+        for c in 0..d {
+            let target: f64 = codes
+                .iter()
+                .enumerate()
+                .map(|(k, &code)| {
+                    masks[k * pixels + p] as f64 * codebook[code as usize * d + c] as f64
+                })
+                .sum();
+            let diff = rendered[p * d + c] as f64 - target;
+            loss += diff * diff;
+            grad[p * d + c] = 2.0 * weight * diff / pixels as f64;
+        }
+    }
+    (weight * loss / pixels as f64, grad)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -155,34 +185,4 @@ mod tests {
         let (loss, l1, ssim, _) = photometric_loss(&x, &x, 8, 8, 0.8, 0.2);
         assert!((ssim - 1.0).abs() < 1e-12 && l1 == 0.0 && loss.abs() < 1e-12);
     }
-}
-
-/// Identity feature loss (f64): F* = Σ_k M_k e[code_k]; returns (λ-weighted loss, ∂L/∂F).
-#[allow(clippy::too_many_arguments)]
-pub fn feature_loss(
-    rendered: &[f32],
-    masks: &[f32],
-    codes: &[u32],
-    codebook: &[f32],
-    pixels: usize,
-    d: usize,
-    weight: f64,
-) -> (f64, Vec<f64>) {
-    let mut loss = 0.0;
-    let mut grad = vec![0.0; pixels * d];
-    for p in 0..pixels {
-        for c in 0..d {
-            let target: f64 = codes
-                .iter()
-                .enumerate()
-                .map(|(k, &code)| {
-                    masks[k * pixels + p] as f64 * codebook[code as usize * d + c] as f64
-                })
-                .sum();
-            let diff = rendered[p * d + c] as f64 - target;
-            loss += diff * diff;
-            grad[p * d + c] = 2.0 * weight * diff / pixels as f64;
-        }
-    }
-    (weight * loss / pixels as f64, grad)
 }
