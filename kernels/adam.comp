@@ -7,6 +7,7 @@
 // this view (radius 0), leaving their moments untouched. A parameter that becomes NaN or
 // infinite is not written; it sets bit 0 of flags[pc.flag_index] so the host can stop the
 // fit naming the group. Variant `f16`: also writes an f16 copy (features rendered in f16).
+// `split` gives two learning rates within one interleaved group (SH: DC and the rest).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 // @variant f16: OUT_F16=1
@@ -26,6 +27,7 @@ layout(push_constant) uniform Push {
     uint stride;       // scalars per Gaussian (for selective mode)
     uint selective;    // 1: skip Gaussians with radius 0
     uint flag_index;
+    uint split;        // scalars i with i % stride ≥ split use the next hyper entry
 } pc;
 
 layout(set = 0, binding = 0) buffer Params { float v[]; } params;       // [count]
@@ -47,9 +49,10 @@ void main() {
     if (pc.selective != 0u && radius.v[i / pc.stride] == 0u) {
         return;
     }
-    float lr = hyper.v[3u * pc.hyper_index];
-    float bias1 = hyper.v[3u * pc.hyper_index + 1u];
-    float bias2 = hyper.v[3u * pc.hyper_index + 2u];
+    uint h = pc.hyper_index + ((i % pc.stride) >= pc.split ? 1u : 0u);
+    float lr = hyper.v[3u * h];
+    float bias1 = hyper.v[3u * h + 1u];
+    float bias2 = hyper.v[3u * h + 2u];
     float g = grads.v[i];
     float m = pc.beta1 * m1.v[i] + (1.0 - pc.beta1) * g;
     float v = pc.beta2 * m2.v[i] + (1.0 - pc.beta2) * g * g;

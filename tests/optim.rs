@@ -38,6 +38,7 @@ fn matches_reference_over_steps() {
             selective: None,
             flags: (&flags, 1),
             f16_copy: Some(&f16),
+            split: None,
             label: "test",
         };
         record_adam(&mut rec, &step, &cfg).unwrap();
@@ -110,6 +111,7 @@ fn selective_and_nan() {
         selective: Some((&rad, stride)),
         flags: (&flags, 2),
         f16_copy: None,
+        split: None,
         label: "test",
     };
     record_adam(&mut rec, &step, &cfg).unwrap();
@@ -147,5 +149,66 @@ fn selective_and_nan() {
         "NaN flag"
     );
     drop((prog, rec, params, grads, rad, flags, state, hyper));
+    finish(ctx);
+}
+
+/// Two learning rates in one interleaved group (as SH DC and rest).
+#[test]
+fn split_learning_rates() {
+    let ctx = context();
+    let cfg = AdamConfig::default();
+    let (n, stride, split) = (4800usize, 48u32, 3u32);
+    let mut r = rng(63);
+    let p0: Vec<f32> = (0..n).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let g: Vec<f32> = (0..n).map(|_| r.gen_range(-1.0..1.0)).collect();
+    let params = ctx.buffer_from("test.params", &p0).unwrap();
+    let grads = ctx.buffer_from("test.grads", &g).unwrap();
+    let flags = ctx.buffer_from("test.flags", &[0u32]).unwrap();
+    let state = AdamState::new(&ctx, "test", n as u32).unwrap();
+    let hyper = AdamHyper::new(&ctx, 2).unwrap();
+    hyper.set(0, 0.05, 1, &cfg).unwrap();
+    hyper.set(1, 0.001, 1, &cfg).unwrap();
+    let mut rec = Recording::new();
+    let step = AdamStep {
+        params: &params,
+        grads: &grads,
+        state: &state,
+        hyper: &hyper,
+        group: 0,
+        selective: None,
+        flags: (&flags, 0),
+        f16_copy: None,
+        split: Some((stride, split)),
+        label: "test",
+    };
+    record_adam(&mut rec, &step, &cfg).unwrap();
+    let prog = ctx.build(&rec).unwrap();
+    ctx.run(&prog).unwrap();
+    let got: Vec<f32> = ctx.download_vec(&params, n).unwrap();
+    for lr_first in [true, false] {
+        let mut want = p0.clone();
+        let (mut m, mut v) = (vec![0.0; n], vec![0.0; n]);
+        let lr = if lr_first { 0.05 } else { 0.001 };
+        let sel = |i: usize| ((i as u32 % stride) < split) == lr_first;
+        adam_step(
+            &mut want,
+            &g,
+            &mut m,
+            &mut v,
+            lr,
+            1,
+            (0.9, 0.999, 1e-15),
+            Some(&sel),
+        );
+        for i in (0..n).filter(|&i| sel(i)) {
+            assert!(
+                (got[i] - want[i]).abs() <= ADAM_RTOL * want[i].abs().max(1.0),
+                "[{i}] {} vs {}",
+                got[i],
+                want[i]
+            );
+        }
+    }
+    drop((prog, rec, params, grads, flags, state, hyper));
     finish(ctx);
 }

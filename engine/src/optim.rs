@@ -18,6 +18,7 @@ crate::push_constants! {
         pub stride: u32,
         pub selective: u32,
         pub flag_index: u32,
+        pub split: u32,
     }
 }
 
@@ -110,6 +111,9 @@ pub struct AdamStep<'a> {
     pub flags: (&'a Buffer, u32),
     /// An f16 copy of the parameters to refresh (f16 feature storage).
     pub f16_copy: Option<&'a Buffer>,
+    /// (scalars per Gaussian, first scalar using hyper entry `group + 1`): two learning rates
+    /// in one interleaved group, e.g. SH DC and rest. `None`: one rate.
+    pub split: Option<(u32, u32)>,
     pub label: &'a str,
 }
 
@@ -126,9 +130,19 @@ pub fn record_adam(rec: &mut Recording, s: &AdamStep, cfg: &AdamConfig) -> Resul
             s.grads.name()
         )));
     }
-    let (radius, stride) = match s.selective {
+    let (radius, sel_stride) = match s.selective {
         Some((r, st)) if st > 0 => (r, st),
         _ => (s.flags.0, 1),
+    };
+    let (stride, split) = match (s.split, s.selective) {
+        (Some((st, _)), Some((_, sel))) if st != sel => {
+            return Err(Error::Invalid(format!(
+                "adam {}: split stride {st} differs from the selective stride {sel}",
+                s.label
+            )))
+        }
+        (Some((st, sp)), _) if st > 0 => (st, sp),
+        _ => (sel_stride, u32::MAX),
     };
     let mut d = Dispatch::new(if s.f16_copy.is_some() {
         &ADAM_F16
@@ -152,6 +166,7 @@ pub fn record_adam(rec: &mut Recording, s: &AdamStep, cfg: &AdamConfig) -> Resul
         stride,
         selective: s.selective.is_some() as u32,
         flag_index: s.flags.1,
+        split,
     })
     .label(format!("adam.{}", s.label))
     .items(n as u64);
