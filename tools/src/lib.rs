@@ -2,6 +2,7 @@
 //! identity palette, atomic writes.
 
 pub mod cameras;
+pub mod fit;
 pub mod fps;
 pub mod npy;
 pub mod ply;

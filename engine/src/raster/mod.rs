@@ -373,6 +373,11 @@ impl Rasterizer {
         self.isect_capacity
     }
 
+    /// [0] the last frame's intersection total, [1] its overflow flag (u32 each).
+    pub fn totals(&self) -> &Buffer {
+        &self.totals
+    }
+
     /// Records the forward pass into `rec`, writing the frame into `out`.
     pub fn record_forward(
         &self,

@@ -1,0 +1,205 @@
+//! sago-fit: fits one scene container's Gaussians with identity features on the device, or
+//! with `--demo` a small synthetic scene (generated once and cached), and writes the run:
+//! `point_cloud.ply`, `codebook.npy`, `config.json`, `run.json`, `renders/rgb_*.png` and
+//! `renders/id_*.png`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::Parser;
+use sago_tools::fit::{fit, FitConfig, FitScene, Identity};
+
+#[derive(Parser)]
+#[command(
+    name = "sago-fit",
+    about = "Fit a scene's Gaussians with global-codebook identity features"
+)]
+#[command(
+    after_help = "Examples:\n  sago-fit --demo\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
+                        sago-fit scene.sago --out runs/span --identity span"
+)]
+struct Cli {
+    /// The scene container (.sago). Not needed with --demo.
+    scene: Option<PathBuf>,
+    /// Output folder of the run.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Iterations (default: 30000; 600 with --demo).
+    #[arg(long)]
+    iterations: Option<u32>,
+    /// `oracle`: GT instance masks and class ids with a fixed random codebook (for testing the
+    /// engine; labelled "oracle" in every output). `gold`: the scene's supervision section.
+    #[arg(long, default_value = "oracle")]
+    supervision: String,
+    /// Identity parameterisation: `full` (D channels, the paper's) or `span` (C channels).
+    #[arg(long)]
+    identity: Option<String>,
+    /// Identity feature width D.
+    #[arg(long)]
+    feature_dim: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Fit the cached small synthetic demo scene (generated on first use).
+    #[arg(long)]
+    demo: bool,
+    /// Print run.json on stdout instead of progress.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(&cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sago-fit: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// The demo scene, generated once into the cache folder.
+fn demo_scene() -> Result<PathBuf, String> {
+    let dir = std::env::var_os("SAGO_CACHE")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/sago")))
+        .unwrap_or_else(|| PathBuf::from(".sago-cache"));
+    let path = dir.join("demo_scene_v1.sago");
+    if sago_datasets::SceneFile::open(&path).is_ok() {
+        return Ok(path);
+    }
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let cfg = sago_datasets::synth::SynthConfig {
+        views: 16,
+        width: 64,
+        height: 64,
+        points: 3000,
+        ..sago_datasets::synth::SynthConfig::default()
+    };
+    let scene = sago_datasets::synth::generate_scene(7, &cfg);
+    sago_datasets::write_scene(&path, &scene).map_err(|e| e.to_string())?;
+    Ok(path)
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
+    sago_tools::write_atomic(path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn run(cli: &Cli) -> Result<(), String> {
+    let scene_path = match (&cli.scene, cli.demo) {
+        (Some(p), false) => p.clone(),
+        (None, true) => demo_scene()?,
+        (Some(_), true) => return Err("give either a scene or --demo, not both".into()),
+        (None, false) => return Err("give a scene container (SCENE.sago) or --demo".into()),
+    };
+    let out = cli
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
+    match cli.supervision.as_str() {
+        "oracle" => {}
+        "gold" => {
+            return Err(match file.supervision() {
+                None => format!(
+                    "{}: has no supervision section; write one with `sago-gold label`, or use --supervision oracle",
+                    scene_path.display()
+                ),
+                Some(_) => "GOLD supervision is not supported by this fitter yet; use --supervision oracle".into(),
+            })
+        }
+        other => return Err(format!("--supervision must be `gold` or `oracle`, got `{other}`")),
+    }
+    let name = scene_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let scene = FitScene::from_file(&file, &name)?;
+    let mut cfg = FitConfig {
+        seed: cli.seed,
+        ..FitConfig::default()
+    };
+    if cli.demo {
+        // Small enough to finish in a few minutes on a CPU Vulkan device.
+        cfg.iterations = 600;
+        cfg.identity = Identity::Span;
+        cfg.sh_degree_max = 1;
+        cfg.sh_degree_interval = 300;
+    }
+    if let Some(i) = cli.iterations {
+        cfg.iterations = i;
+    }
+    if let Some(d) = cli.feature_dim {
+        if d == 0 || d > sago_engine::raster::MAX_CHANNELS {
+            return Err(format!(
+                "--feature-dim must be in 1..={}, got {d}",
+                sago_engine::raster::MAX_CHANNELS
+            ));
+        }
+        cfg.feature_dim = d;
+    }
+    match cli.identity.as_deref() {
+        None => {}
+        Some("full") => cfg.identity = Identity::Full,
+        Some("span") => cfg.identity = Identity::Span,
+        Some(o) => return Err(format!("--identity must be `full` or `span`, got `{o}`")),
+    }
+    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    write_json(
+        &out.join("config.json"),
+        &serde_json::to_value(&cfg).map_err(|e| e.to_string())?,
+    )?;
+    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let bar = if cli.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(cfg.iterations as u64)
+    };
+    let summary = fit(&ctx, &scene, &cfg, &out, |it, loss| {
+        bar.set_position(it as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    })?;
+    bar.finish_and_clear();
+    let device = ctx.info().name.clone();
+    ctx.close().map_err(|e| e.to_string())?;
+    let record = serde_json::json!({
+        "scene": name,
+        "scene_file": std::fs::canonicalize(&scene_path).unwrap_or(scene_path.clone()).display().to_string(),
+        "supervision": "oracle",
+        "identity": cfg.identity,
+        "iterations": summary.iterations,
+        "num_gaussians": summary.num_gaussians,
+        "seconds": summary.seconds,
+        "iters_per_s": summary.iters_per_s,
+        "psnr": summary.psnr,
+        "ssim": summary.ssim,
+        "fg_ari": summary.fg_ari,
+        "ari_a": summary.ari_a,
+        "fg_ami": summary.fg_ami,
+        "ami_a": summary.ami_a,
+        "miou": summary.miou,
+        "final_loss": summary.final_loss,
+        "device": device,
+    });
+    write_json(&out.join("run.json"), &record)?;
+    if cli.json {
+        println!("{record}");
+    } else {
+        let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
+        println!(
+            "fitted {} ({} views, {} Gaussians, oracle supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
+            name,
+            scene.cameras.len(),
+            summary.num_gaussians,
+            summary.seconds,
+            summary.iters_per_s,
+            summary.psnr,
+            summary.ssim,
+            f(summary.fg_ari),
+            f(summary.miou)
+        );
+        println!("outputs in {}", out.display());
+    }
+    Ok(())
+}

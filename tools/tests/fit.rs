@@ -1,0 +1,82 @@
+//! sago-fit end to end on a small generated scene with oracle supervision: it must learn
+//! the views and the identities within a CI-sized number of iterations, and write the
+//! run's outputs; bad requests fail with clear errors.
+
+use std::process::Command;
+
+/// Thresholds for this small fit (8 views of 48×48, 300 iterations, span identity; measured
+/// on lavapipe: PSNR 21.3 dB, FG-ARI 0.945). The full-size targets of the fit issue
+/// (PSNR ≥ 28 dB, FG-ARI ≥ 0.9 on 60 views of 128×128) need densification and longer runs.
+const MIN_PSNR: f64 = 19.0;
+const MIN_FG_ARI: f64 = 0.8;
+
+#[test]
+fn fits_a_small_scene_and_writes_the_run() {
+    let dir = std::env::temp_dir().join(format!("sago-fit-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = sago_datasets::synth::SynthConfig {
+        views: 8,
+        width: 48,
+        height: 48,
+        points: 1500,
+        ..Default::default()
+    };
+    let scene = sago_datasets::synth::generate_scene(3, &cfg);
+    let path = dir.join("scene.sago");
+    sago_datasets::write_scene(&path, &scene).unwrap();
+    let out = dir.join("run");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--iterations",
+            "300",
+            "--identity",
+            "span",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "sago-fit: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let psnr = run["psnr"].as_f64().unwrap();
+    let fg_ari = run["fg_ari"].as_f64().unwrap();
+    eprintln!(
+        "small fit: PSNR {psnr:.2} dB, FG-ARI {fg_ari:.3}, {} it/s",
+        run["iters_per_s"]
+    );
+    assert!(psnr >= MIN_PSNR, "PSNR {psnr}");
+    assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
+    assert_eq!(run["supervision"], "oracle");
+    for f in [
+        "point_cloud.ply",
+        "codebook.npy",
+        "run.json",
+        "config.json",
+        "renders/rgb_0000.png",
+        "renders/id_0007.png",
+    ] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    // The exported point cloud carries D = 122 identity features and renders again.
+    let g = sago_tools::ply::read_ply(&out.join("point_cloud.ply")).unwrap();
+    assert_eq!(g.channels, 122);
+    let (shape, _) = sago_tools::npy::read_f32(&out.join("codebook.npy")).unwrap();
+    assert_eq!(shape[1], 122);
+
+    // GOLD supervision on a scene without a supervision section is a clear error.
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args(["--out", out.to_str().unwrap(), "--supervision", "gold"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no supervision section"));
+    std::fs::remove_dir_all(&dir).ok();
+}
