@@ -6,7 +6,8 @@
 // alpha = min(0.99, o · exp(-½ dᵀ Σ⁻¹ d)), skipped below 1/255; a pixel stops before its
 // transmittance would fall below 1e-4; the workgroup leaves the list when all its pixels
 // have stopped. Identity features are read from global memory (never staged) and
-// accumulated in registers (f16 with FEAT_F16), FEAT_CHUNK channels per walk of the list: D channels take
+// accumulated in registers (f16 with FEAT_F16), FEAT_CHUNK channels per walk of the list
+// (a specialization constant: 16 on GPUs, all D on CPU devices): D channels take
 // ceil(D / FEAT_CHUNK) walks, colour and alpha are written by the first. Outputs per
 // pixel: colour (+ T · background), final transmittance, the end of its contributing
 // list (one past the last intersection that contributed; the list start when none), and
@@ -20,7 +21,7 @@
 layout(local_size_x = 16, local_size_y = 16) in;
 
 const uint BATCH = 256u;
-const uint FEAT_CHUNK = 16u;
+layout(constant_id = 0) const uint FEAT_CHUNK = 16u; // channels per walk, set per device
 
 layout(push_constant) uniform Push {
     vec4 background;  // rgb, unused w

@@ -53,9 +53,20 @@ struct Diff {
 }
 
 fn compare(ctx: &Context, g: &GaussiansHost, cam: &Camera, sh_degree: u32) -> Diff {
+    compare_chunked(ctx, g, cam, sh_degree, None)
+}
+
+fn compare_chunked(
+    ctx: &Context,
+    g: &GaussiansHost,
+    cam: &Camera,
+    sh_degree: u32,
+    chunk: Option<u32>,
+) -> Diff {
     let bg = [0.1f32, 0.2, 0.3];
     let buffers = GaussianBuffers::upload_with(ctx, g, Precision::F32).unwrap();
     let mut raster = Rasterizer::new(ctx, g.len() as u32, 1024).unwrap();
+    raster.set_feature_chunk(chunk);
     let frame = raster.render(&buffers, cam, sh_degree, bg).unwrap();
     drop((raster, buffers));
     let proj = project(g, cam, sh_degree);
@@ -159,6 +170,17 @@ fn small_scenes_match_reference() {
 fn paper_channel_count_matches_reference() {
     let ctx = context();
     check(&ctx, 1000, 128, 128, 122, 2, 5);
+    // Channel chunks per walk of the lists, as GPUs use them (16), and an odd one.
+    for chunk in [16, 7] {
+        let g = scene(300, 122, 1, 8);
+        let diff = compare_chunked(&ctx, &g, &camera(48, 40), 1, Some(chunk));
+        assert!(
+            diff.max_feat <= ATOL && diff.max_rgb <= ATOL,
+            "chunk {chunk}: {} / {}",
+            diff.max_feat,
+            diff.max_rgb
+        );
+    }
     finish(ctx);
 }
 

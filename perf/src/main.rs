@@ -2,6 +2,7 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod fit;
 mod raster;
 
 use std::time::Instant;
@@ -66,6 +67,21 @@ enum Cmd {
         /// Only the 128×128 synthetic scene.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Iterations per second of sago-fit on the standard scene (60 views of 128×128, ~30k
+    /// Gaussians, D = 122), full and span identity, with the per-kernel breakdown.
+    Fit {
+        #[arg(long, default_value_t = 20)]
+        iterations: u32,
+        /// `full`, `span` or `both`.
+        #[arg(long, default_value = "both")]
+        identity: String,
+        #[arg(long, default_value_t = 60)]
+        views: u32,
+        #[arg(long, default_value_t = 128)]
+        res: u32,
         #[arg(long)]
         json: bool,
     },
@@ -138,6 +154,27 @@ fn main() {
         ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
+        Cmd::Fit {
+            iterations,
+            identity,
+            views,
+            res,
+            json,
+        } => {
+            use sago_tools::fit::Identity;
+            match identity.as_str() {
+                "full" => fit::run(iterations, &[Identity::Full], views, res, json),
+                "span" => fit::run(iterations, &[Identity::Span], views, res, json),
+                "both" => fit::run(
+                    iterations,
+                    &[Identity::Full, Identity::Span],
+                    views,
+                    res,
+                    json,
+                ),
+                o => Err(format!("--identity must be full, span or both, got `{o}`").into()),
+            }
+        }
     };
     if let Err(e) = result {
         eprintln!("sago-bench: {e}");

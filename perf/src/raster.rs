@@ -4,8 +4,8 @@
 //! rate (`fma_peak`) and the host CPU's native FMA peak on all cores.
 //!
 //! FLOP model (per Gaussian–pixel evaluation, i.e. per list entry a pixel walks before it
-//! stops): forward 20 + 2·D per walk of the list (geometry recomputed on each of the
-//! ceil(D / 16) walks), backward 44 + 4·D. Evaluations are counted exactly from the frame:
+//! stops): forward 20 per walk of the list (geometry is recomputed on each of the
+//! ceil(D / chunk) walks, `raster::feature_chunk`) + 2·D, backward 44 + 4·D. Evaluations are counted exactly from the frame:
 //! Σ over pixels of (last contributor − tile start).
 
 use std::time::Instant;
@@ -182,7 +182,10 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             let g = with_channels(base, d, 7 + d as u64);
             for &precision in &precisions {
                 let r = bench_one(&ctx, &g, cam, precision, reps)?;
-                let fwd_flops = r.evals * (20.0 + 2.0 * d as f64) * (d.div_ceil(16).max(1)) as f64;
+                let walks = (d as u32)
+                    .div_ceil(sago_engine::raster::feature_chunk(&ctx, d as u32))
+                    .max(1) as f64;
+                let fwd_flops = r.evals * (20.0 * walks + 2.0 * d as f64);
                 let bwd_flops = r.evals * (44.0 + 4.0 * d as f64);
                 let raster_s = (r.raster_fwd_ms + r.raster_bwd_ms) * 1e-3;
                 let gflops = (fwd_flops + bwd_flops) / raster_s / 1e9;
@@ -208,7 +211,7 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
                     "gflops": gflops,
                     "share_of_device_fma": gflops / fma,
                     "time_ratio_vs_d0": d0_ms.map(|t0| total_ms / t0),
-                    "flop_ratio_vs_d0": ((20.0 + 2.0 * d as f64) * (d.div_ceil(16).max(1)) as f64 + 44.0 + 4.0 * d as f64) / 64.0,
+                    "flop_ratio_vs_d0": (20.0 * walks + 2.0 * d as f64 + 44.0 + 4.0 * d as f64) / 64.0,
                     "device": info.name,
                 });
                 if as_json {

@@ -118,6 +118,23 @@ impl Camera {
     }
 }
 
+/// Identity channels `raster_fwd` accumulates per walk of a tile's list. CPU devices keep
+/// all channels of a pixel at once (one walk; registers are stack there); GPUs walk in
+/// chunks of 16 so that the accumulators stay in registers. `SAGO_FEATURE_CHUNK` overrides.
+pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
+    if let Some(c) = std::env::var("SAGO_FEATURE_CHUNK")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+    {
+        return c.clamp(1, MAX_CHANNELS as u32);
+    }
+    if ctx.info().is_cpu() {
+        channels.clamp(1, MAX_CHANNELS as u32)
+    } else {
+        16
+    }
+}
+
 /// Gaussians on the host, structure of arrays.
 #[derive(Clone, Debug, Default)]
 pub struct GaussiansHost {
@@ -335,6 +352,7 @@ pub struct Rasterizer {
     args: Buffer,
     scan: Scan,
     sort: RadixSort,
+    feature_chunk: Option<u32>,
 }
 
 fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
@@ -366,11 +384,17 @@ impl Rasterizer {
             args: dev(ctx, "raster.args", 12)?,
             scan: Scan::new(ctx, gaussian_capacity)?,
             sort: RadixSort::new(ctx, m as u32, true)?,
+            feature_chunk: None,
         })
     }
 
     pub fn isect_capacity(&self) -> u32 {
         self.isect_capacity
+    }
+
+    /// Forces the identity channels per walk of `raster_fwd` (default [`feature_chunk`]).
+    pub fn set_feature_chunk(&mut self, chunk: Option<u32>) {
+        self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
     }
 
     /// [0] the last frame's intersection total, [1] its overflow flag (u32 each).
@@ -506,6 +530,11 @@ impl Rasterizer {
                 Precision::F32 => &RASTER_FWD,
                 Precision::F16 => &RASTER_FWD_F16,
             })
+            .spec(
+                "FEAT_CHUNK",
+                self.feature_chunk
+                    .unwrap_or_else(|| feature_chunk(&self.ctx, g.channels)),
+            )
             .groups([cam.tiles_x(), cam.tiles_y(), 1])
             .bind("ranges", &out.ranges)
             .bind("values", &self.values)
