@@ -37,6 +37,7 @@ crate::push_constants! {
 
 /// Loss weights (3DGS: 0.8 L1 + 0.2 (1 − SSIM)).
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LossWeights {
     pub l1: f32,
     pub ssim: f32,

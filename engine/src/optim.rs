@@ -24,6 +24,7 @@ crate::push_constants! {
 
 /// Adam constants (the original 3DGS uses β = (0.9, 0.999) and ε = 1e-15).
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AdamConfig {
     pub beta1: f32,
     pub beta2: f32,

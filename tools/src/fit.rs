@@ -35,8 +35,10 @@ pub enum Identity {
     Span,
 }
 
-/// Every fit setting, with SPEC §4 defaults; saved with each run.
+/// Every fit setting, with SPEC §4 defaults; saved with each run. A TOML file may set any
+/// subset; unknown keys are refused.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FitConfig {
     pub iterations: u32,
     pub seed: u64,
@@ -61,6 +63,18 @@ pub struct FitConfig {
     pub random_init_points: usize,
     pub init_opacity: f32,
     pub feature_init_std: f32,
+}
+
+impl FitConfig {
+    /// Reads a TOML configuration (any subset of the fields; the rest keep their defaults).
+    pub fn from_toml_file(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
 }
 
 impl Default for FitConfig {

@@ -58,7 +58,7 @@ fn fits_a_small_scene_and_writes_the_run() {
         "point_cloud.ply",
         "codebook.npy",
         "run.json",
-        "config.json",
+        "config.toml",
         "renders/rgb_0000.png",
         "renders/id_0007.png",
     ] {
@@ -69,6 +69,28 @@ fn fits_a_small_scene_and_writes_the_run() {
     assert_eq!(g.channels, 122);
     let (shape, _) = sago_tools::npy::read_f32(&out.join("codebook.npy")).unwrap();
     assert_eq!(shape[1], 122);
+
+    // The saved configuration reads back as a configuration, and a bad key is named.
+    let saved = sago_tools::fit::FitConfig::from_toml_file(&out.join("config.toml")).unwrap();
+    assert_eq!(saved.iterations, 300);
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "iterations = 5\nlearning_rate_typo = 1.0\n").unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--config",
+            bad.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("bad.toml") && err.contains("learning_rate_typo"),
+        "{err}"
+    );
 
     // GOLD supervision on a scene without a supervision section is a clear error.
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))

@@ -1,6 +1,6 @@
 //! sago-fit: fits one scene container's Gaussians with identity features on the device, or
 //! with `--demo` a small synthetic scene (generated once and cached), and writes the run:
-//! `point_cloud.ply`, `codebook.npy`, `config.json`, `run.json`, `renders/rgb_*.png` and
+//! `point_cloud.ply`, `codebook.npy`, `config.toml` (the effective configuration), `run.json`, `renders/rgb_*.png` and
 //! `renders/id_*.png`.
 
 use std::path::{Path, PathBuf};
@@ -39,6 +39,10 @@ struct Cli {
     feature_dim: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// TOML configuration: any subset of the fit settings (written back in full as
+    /// RUN/config.toml); command-line options override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Fit the cached small synthetic demo scene (generated on first use).
     #[arg(long)]
     demo: bool,
@@ -116,11 +120,14 @@ fn run(cli: &Cli) -> Result<(), String> {
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
     let scene = FitScene::from_file(&file, &name)?;
-    let mut cfg = FitConfig {
-        seed: cli.seed,
-        ..FitConfig::default()
+    let mut cfg = match &cli.config {
+        Some(p) => FitConfig::from_toml_file(p)?,
+        None => FitConfig::default(),
     };
-    if cli.demo {
+    if cli.seed != 0 {
+        cfg.seed = cli.seed;
+    }
+    if cli.demo && cli.config.is_none() {
         // Small enough to finish in a few minutes on a CPU Vulkan device.
         cfg.iterations = 600;
         cfg.identity = Identity::Span;
@@ -146,10 +153,8 @@ fn run(cli: &Cli) -> Result<(), String> {
         Some(o) => return Err(format!("--identity must be `full` or `span`, got `{o}`")),
     }
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
-    write_json(
-        &out.join("config.json"),
-        &serde_json::to_value(&cfg).map_err(|e| e.to_string())?,
-    )?;
+    sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(|e| format!("{}: {e}", out.display()))?;
     let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
     let bar = if cli.json {
         indicatif::ProgressBar::hidden()
