@@ -22,3 +22,12 @@ pub use vk::{list_devices, Buffer, BufferSlice, Context, DeviceInfo, MemoryLocat
 pub mod kernels {
     include!(concat!(env!("OUT_DIR"), "/kernels.rs"));
 }
+
+/// Serialises an f32 as the shortest decimal that reads back to it (0.8, not
+/// 0.800000011920929), for configuration files people read.
+pub fn serde_f32_short<S: serde::Serializer>(
+    v: &f32,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_f64(v.to_string().parse::<f64>().unwrap_or(*v as f64))
+}

@@ -39,7 +39,9 @@ crate::push_constants! {
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossWeights {
+    #[serde(serialize_with = "crate::serde_f32_short")]
     pub l1: f32,
+    #[serde(serialize_with = "crate::serde_f32_short")]
     pub ssim: f32,
 }
 

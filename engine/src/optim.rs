@@ -10,9 +10,9 @@ use crate::vk::{Buffer, Context, MemoryLocation};
 crate::push_constants! {
     /// Mirror of `Push` in kernels/adam.comp.
     pub struct AdamPush {
-        pub beta1: f32,
-        pub beta2: f32,
-        pub eps: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
         pub hyper_index: u32,
         pub count: u32,
         pub stride: u32,
@@ -26,8 +26,11 @@ crate::push_constants! {
 #[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AdamConfig {
+    #[serde(serialize_with = "crate::serde_f32_short")]
     pub beta1: f32,
+    #[serde(serialize_with = "crate::serde_f32_short")]
     pub beta2: f32,
+    #[serde(serialize_with = "crate::serde_f32_short")]
     pub eps: f32,
 }
 

@@ -47,22 +47,22 @@ pub struct FitConfig {
     pub feature_dim: usize,
     /// C for the oracle codebook (at least the number of classes in the scene).
     pub codes: usize,
-    pub lambda_feature: f32,
+    pub lambda_feature: f64,
     pub loss: LossWeights,
     pub adam: AdamConfig,
-    pub lr_position_init: f32,
-    pub lr_position_final: f32,
-    pub lr_sh_dc: f32,
-    pub lr_sh_rest: f32,
-    pub lr_opacity: f32,
-    pub lr_scaling: f32,
-    pub lr_rotation: f32,
-    pub lr_feature: f32,
+    pub lr_position_init: f64,
+    pub lr_position_final: f64,
+    pub lr_sh_dc: f64,
+    pub lr_sh_rest: f64,
+    pub lr_opacity: f64,
+    pub lr_scaling: f64,
+    pub lr_rotation: f64,
+    pub lr_feature: f64,
     pub sh_degree_max: u32,
     pub sh_degree_interval: u32,
     pub random_init_points: usize,
-    pub init_opacity: f32,
-    pub feature_init_std: f32,
+    pub init_opacity: f64,
+    pub feature_init_std: f64,
 }
 
 impl FitConfig {
@@ -368,12 +368,12 @@ pub fn fit(
         means: xyz,
         log_scales: dists.iter().map(|d| [d.ln(); 3]).collect(),
         quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
-        opacity_logits: vec![(cfg.init_opacity / (1.0 - cfg.init_opacity)).ln(); n],
+        opacity_logits: vec![(cfg.init_opacity / (1.0 - cfg.init_opacity)).ln() as f32; n],
         sh_degree: deg,
         sh: vec![0.0; n * k * 3],
         channels,
         features: (0..n * channels)
-            .map(|_| rng.gen_range(-1.0f32..1.0) * cfg.feature_init_std)
+            .map(|_| rng.gen_range(-1.0f32..1.0) * cfg.feature_init_std as f32)
             .collect(),
     };
     for (i, c) in rgb.iter().enumerate() {
@@ -527,7 +527,7 @@ pub fn fit(
                 code_list.len() as u32,
                 &cb_buf,
                 &dev.d_feat,
-                cfg.lambda_feature,
+                cfg.lambda_feature as f32,
             )
             .map_err(e)?;
         dev.g2.record_zero(&mut rec);
@@ -567,9 +567,9 @@ pub fn fit(
         }
         let v = order.pop().expect("refilled above");
         // Learning rates: position decays log-linearly over the run, scaled by the extent.
-        let s = (it - 1) as f32 / cfg.iterations.max(1) as f32;
-        let lr_pos =
-            (cfg.lr_position_init.ln() * (1.0 - s) + cfg.lr_position_final.ln() * s).exp() * extent;
+        let s = (it - 1) as f64 / cfg.iterations.max(1) as f64;
+        let lr_pos = (cfg.lr_position_init.ln() * (1.0 - s) + cfg.lr_position_final.ln() * s).exp()
+            * extent as f64;
         let lrs = [
             lr_pos,
             cfg.lr_scaling,
@@ -578,7 +578,8 @@ pub fn fit(
             cfg.lr_sh_dc,
             cfg.lr_sh_rest,
             cfg.lr_feature,
-        ];
+        ]
+        .map(|x| x as f32);
         for (i, lr) in lrs.iter().enumerate() {
             hyper.set(i as u32, *lr, it, &cfg.adam).map_err(e)?;
         }
@@ -608,7 +609,7 @@ pub fn fit(
         }
         if it % 50 == 0 || it == cfg.iterations {
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
-            let fl = dev.feat.read(ctx, cfg.lambda_feature).map_err(e)?;
+            let fl = dev.feat.read(ctx, cfg.lambda_feature as f32).map_err(e)?;
             last_loss = pl.loss + fl;
             if !last_loss.is_finite() {
                 return Err(format!("iteration {it}: the loss is {last_loss}; stopping"));
