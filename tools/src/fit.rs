@@ -35,12 +35,23 @@ pub enum Identity {
     Span,
 }
 
+/// What supervises the identity features.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Supervision {
+    /// GT instance masks and class ids with a fixed random codebook (testing the engine only).
+    Oracle,
+    /// None: colour only, no identity features (e.g. real photos without masks).
+    None,
+}
+
 /// Every fit setting, with SPEC §4 defaults; saved with each run. A TOML file may set any
 /// subset; unknown keys are refused.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FitConfig {
     pub iterations: u32,
+    pub supervision: Supervision,
     pub seed: u64,
     pub identity: Identity,
     /// D, the identity feature width (the codebook's width).
@@ -81,6 +92,7 @@ impl Default for FitConfig {
     fn default() -> Self {
         FitConfig {
             iterations: 30_000,
+            supervision: Supervision::Oracle,
             seed: 0,
             identity: Identity::Full,
             feature_dim: 122,
@@ -292,12 +304,20 @@ pub fn fit(
     }
     let (w, h) = (scene.width, scene.height);
     let px = (w * h) as usize;
-    let instances = scene.instances.as_ref().ok_or_else(|| {
-        format!(
-            "scene {}: oracle supervision needs GT instance masks, and it has none",
-            scene.name
-        )
-    })?;
+    let rgb_only = cfg.supervision == Supervision::None;
+    let no_instances: Vec<Vec<u32>>;
+    let instances = if rgb_only {
+        no_instances = vec![vec![0; px]; views];
+        &no_instances
+    } else {
+        scene.instances.as_ref().ok_or_else(|| {
+            format!(
+                "scene {}: oracle supervision needs GT instance masks, and it has none \
+                 (use supervision none for colour only)",
+                scene.name
+            )
+        })?
+    };
     let k_inst = scene.instance_classes.len();
     let max_class = scene.instance_classes.iter().copied().max().unwrap_or(0) as usize;
     let codes = cfg.codes.max(max_class + 1);
@@ -312,6 +332,7 @@ pub fn fit(
     };
     let basis = span_basis(&codebook, codes, d_full);
     let (channels, render_codebook): (usize, Vec<f32>) = match cfg.identity {
+        _ if rgb_only => (0, vec![0.0]),
         Identity::Full => (d_full, codebook.clone()),
         Identity::Span => {
             let r = basis.len();
@@ -633,7 +654,9 @@ pub fn fit(
         dev.raster
             .record_forward(&mut rec, &buffers, cam, sh, [0.0; 3], &dev.out)
             .map_err(e)?;
-        record_render_ids(&mut rec, &dev.out, &cb_buf, codes as u32, &ids).map_err(e)?;
+        if !rgb_only {
+            record_render_ids(&mut rec, &dev.out, &cb_buf, codes as u32, &ids).map_err(e)?;
+        }
         let prog = ctx.build(&rec).map_err(e)?;
         ctx.run(&prog).map_err(e)?;
         drop((prog, rec));
@@ -645,6 +668,14 @@ pub fn fit(
         psnr_sum += psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
         ssim_sum +=
             ssim(&rgb8, &scene.images[v], w as usize, h as usize, 3).map_err(|x| x.to_string())?;
+        let png = |name: String, data: &[u8]| {
+            sago_datasets::image_io::write_png(&out.join("renders").join(name), w, h, 3, data)
+                .map_err(|x| x.to_string())
+        };
+        png(format!("rgb_{v:04}.png"), &rgb8)?;
+        if rgb_only {
+            continue;
+        }
         let id: Vec<u32> = ctx.download_vec(&ids, px).map_err(e)?;
         let pred: Vec<u32> = id
             .iter()
@@ -654,11 +685,6 @@ pub fn fit(
             label_metrics(&instances[v], &pred, &LabelOptions::default())
                 .map_err(|x| x.to_string())?,
         );
-        let png = |name: String, data: &[u8]| {
-            sago_datasets::image_io::write_png(&out.join("renders").join(name), w, h, 3, data)
-                .map_err(|x| x.to_string())
-        };
-        png(format!("rgb_{v:04}.png"), &rgb8)?;
         let idc: Vec<u8> = id.iter().flat_map(|&c| crate::palette(c)).collect();
         png(format!("id_{v:04}.png"), &idc)?;
     }
@@ -698,8 +724,9 @@ pub fn fit(
     outg.opacity_logits = dl(&buffers.opacity_logits, n)?;
     outg.sh = dl(&buffers.sh, 3 * k * n)?;
     let feats = dl(feat_params, channels * n)?;
-    outg.channels = d_full;
+    outg.channels = if rgb_only { 0 } else { d_full };
     outg.features = match cfg.identity {
+        _ if rgb_only => vec![],
         Identity::Full => feats,
         Identity::Span => {
             let mut f = vec![0f32; n * d_full];
@@ -715,8 +742,10 @@ pub fn fit(
         }
     };
     crate::ply::write_ply(&out.join("point_cloud.ply"), &outg).map_err(|x| x.to_string())?;
-    crate::npy::write_f32(&out.join("codebook.npy"), &[codes, d_full], &codebook)
-        .map_err(|x| x.to_string())?;
+    if !rgb_only {
+        crate::npy::write_f32(&out.join("codebook.npy"), &[codes, d_full], &codebook)
+            .map_err(|x| x.to_string())?;
+    }
     drop((
         dev, adam_prog, ids, targets, mask_bufs, codes_buf, cb_buf, states, hyper, flags, master,
         buffers,

@@ -102,3 +102,73 @@ fn fits_a_small_scene_and_writes_the_run() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("no supervision section"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Colour-only fit of the real fox photos (no masks): imported small, fitted briefly from
+/// random points; it must run, improve on the initial render and write no identity outputs.
+/// Skipped when the shared reference data is absent.
+#[test]
+fn colour_only_fit_of_the_fox_photos() {
+    let fox = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/fox");
+    if !fox.join("transforms.json").is_file() {
+        eprintln!("skipping: {} is absent", fox.display());
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("sago-fit-fox-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let scene = dir.join("fox.sago");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-import"))
+        .args([
+            "nerf",
+            fox.to_str().unwrap(),
+            scene.to_str().unwrap(),
+            "--skip-missing",
+            "--max-size",
+            "40",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "import: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let cfg = dir.join("fit.toml");
+    std::fs::write(&cfg, "random_init_points = 4000\nsh_degree_max = 0\n").unwrap();
+    let run = |iters: &str, out: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+            .arg(&scene)
+            .args([
+                "--out",
+                dir.join(out).to_str().unwrap(),
+                "--supervision",
+                "none",
+                "--iterations",
+                iters,
+            ])
+            .args(["--config", cfg.to_str().unwrap(), "--json"])
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "sago-fit: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let before = run("1", "r1")["psnr"].as_f64().unwrap();
+    let after = run("150", "r150");
+    let psnr = after["psnr"].as_f64().unwrap();
+    eprintln!("fox, colour only: PSNR {before:.2} dB after 1 iteration, {psnr:.2} dB after 150");
+    assert!(psnr > before + 2.0, "PSNR {before} -> {psnr}");
+    assert_eq!(after["supervision"], "none");
+    assert!(after["fg_ari"].is_null());
+    assert!(!dir.join("r150/codebook.npy").exists());
+    assert_eq!(
+        sago_tools::ply::read_ply(&dir.join("r150/point_cloud.ply"))
+            .unwrap()
+            .channels,
+        0
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -29,6 +29,7 @@ struct Cli {
     iterations: Option<u32>,
     /// `oracle`: GT instance masks and class ids with a fixed random codebook (for testing the
     /// engine; labelled "oracle" in every output). `gold`: the scene's supervision section.
+    /// `none`: colour only (scenes without masks, e.g. real photos).
     #[arg(long, default_value = "oracle")]
     supervision: String,
     /// Identity parameterisation: `full` (D channels, the paper's) or `span` (C channels).
@@ -102,8 +103,9 @@ fn run(cli: &Cli) -> Result<(), String> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
     let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
-    match cli.supervision.as_str() {
-        "oracle" => {}
+    let supervision = match cli.supervision.as_str() {
+        "oracle" => sago_tools::fit::Supervision::Oracle,
+        "none" => sago_tools::fit::Supervision::None,
         "gold" => {
             return Err(match file.supervision() {
                 None => format!(
@@ -113,8 +115,8 @@ fn run(cli: &Cli) -> Result<(), String> {
                 Some(_) => "GOLD supervision is not supported by this fitter yet; use --supervision oracle".into(),
             })
         }
-        other => return Err(format!("--supervision must be `gold` or `oracle`, got `{other}`")),
-    }
+        other => return Err(format!("--supervision must be `gold`, `oracle` or `none`, got `{other}`")),
+    };
     let name = scene_path
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
@@ -127,6 +129,7 @@ fn run(cli: &Cli) -> Result<(), String> {
     if cli.seed != 0 {
         cfg.seed = cli.seed;
     }
+    cfg.supervision = supervision;
     if cli.demo && cli.config.is_none() {
         // Small enough to finish in a few minutes on a CPU Vulkan device.
         cfg.iterations = 600;
@@ -171,7 +174,7 @@ fn run(cli: &Cli) -> Result<(), String> {
     let record = serde_json::json!({
         "scene": name,
         "scene_file": std::fs::canonicalize(&scene_path).unwrap_or(scene_path.clone()).display().to_string(),
-        "supervision": "oracle",
+        "supervision": cfg.supervision,
         "identity": cfg.identity,
         "iterations": summary.iterations,
         "num_gaussians": summary.num_gaussians,
@@ -193,10 +196,11 @@ fn run(cli: &Cli) -> Result<(), String> {
     } else {
         let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
-            "fitted {} ({} views, {} Gaussians, oracle supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
+            "fitted {} ({} views, {} Gaussians, {:?} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
             name,
             scene.cameras.len(),
             summary.num_gaussians,
+            cfg.supervision,
             summary.seconds,
             summary.iters_per_s,
             summary.psnr,
