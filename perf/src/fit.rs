@@ -41,11 +41,14 @@ pub fn run(
             ..FitConfig::default()
         };
         ctx.reset_perf();
+        let never = std::sync::atomic::AtomicBool::new(false);
         let s = fit(
             &ctx,
             &fs,
             &fc,
             &dir.join(format!("{identity:?}")),
+            None,
+            &never,
             |_, _| {},
         )?;
         let perf = ctx.perf();

@@ -72,6 +72,8 @@ pub struct FitConfig {
     pub sh_degree_max: u32,
     pub sh_degree_interval: u32,
     pub random_init_points: usize,
+    /// Iterations between checkpoints (0: only at the end and on interruption).
+    pub checkpoint_interval: u32,
     pub init_opacity: f64,
     pub feature_init_std: f64,
 }
@@ -111,6 +113,7 @@ impl Default for FitConfig {
             sh_degree_max: 3,
             sh_degree_interval: 1000,
             random_init_points: 100_000,
+            checkpoint_interval: 1000,
             init_opacity: 0.1,
             feature_init_std: 0.1,
         }
@@ -276,6 +279,99 @@ fn span_basis(codebook: &[f32], c: usize, d: usize) -> Vec<Vec<f64>> {
     basis
 }
 
+/// The state a fit can continue from: parameters and Adam moments of every group, at the
+/// end of `iteration`. Stored as `SAGOCKPT`, a u32 version, a u32 JSON header length, the
+/// header (iteration, sizes, array names and lengths) and the f32 arrays, little-endian;
+/// written atomically.
+#[derive(Clone, Debug, Default)]
+pub struct Checkpoint {
+    pub iteration: u32,
+    pub gaussians: usize,
+    pub channels: usize,
+    pub sh_degree: u32,
+    /// (name, values): the six parameter groups, then `m.GROUP` and `v.GROUP`.
+    pub arrays: Vec<(String, Vec<f32>)>,
+}
+
+const CHECKPOINT_MAGIC: &[u8; 8] = b"SAGOCKPT";
+pub const CHECKPOINT_FILE: &str = "checkpoint.sagockpt";
+
+impl Checkpoint {
+    fn array(&self, name: &str) -> Result<&[f32], String> {
+        self.arrays
+            .iter()
+            .find(|a| a.0 == name)
+            .map(|a| &a.1[..])
+            .ok_or_else(|| format!("checkpoint has no array `{name}`"))
+    }
+
+    pub fn write(&self, path: &Path) -> Result<(), String> {
+        let header = serde_json::json!({
+            "iteration": self.iteration,
+            "gaussians": self.gaussians,
+            "channels": self.channels,
+            "sh_degree": self.sh_degree,
+            "arrays": self.arrays.iter().map(|(n, v)| serde_json::json!({"name": n, "len": v.len()})).collect::<Vec<_>>(),
+        })
+        .to_string();
+        let mut out = CHECKPOINT_MAGIC.to_vec();
+        out.extend_from_slice(&1u32.to_le_bytes());
+        out.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        out.extend_from_slice(header.as_bytes());
+        for (_, v) in &self.arrays {
+            out.extend_from_slice(bytemuck::cast_slice(v));
+        }
+        crate::write_atomic(path, &out).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    pub fn read(path: &Path) -> Result<Self, String> {
+        let b = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let bad = |m: &str| format!("{}: not a readable checkpoint ({m})", path.display());
+        if b.len() < 16 || &b[..8] != CHECKPOINT_MAGIC {
+            return Err(bad("bad magic"));
+        }
+        let version = u32::from_le_bytes(b[8..12].try_into().unwrap());
+        if version != 1 {
+            return Err(bad(&format!("version {version}, expected 1")));
+        }
+        let hlen = u32::from_le_bytes(b[12..16].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(
+            b.get(16..16 + hlen)
+                .ok_or_else(|| bad("truncated header"))?,
+        )
+        .map_err(|e| bad(&e.to_string()))?;
+        let num = |k: &str| {
+            header[k]
+                .as_u64()
+                .ok_or_else(|| bad(&format!("header field `{k}`")))
+        };
+        let mut ck = Checkpoint {
+            iteration: num("iteration")? as u32,
+            gaussians: num("gaussians")? as usize,
+            channels: num("channels")? as usize,
+            sh_degree: num("sh_degree")? as u32,
+            arrays: vec![],
+        };
+        let mut o = 16 + hlen;
+        for a in header["arrays"]
+            .as_array()
+            .ok_or_else(|| bad("no arrays"))?
+        {
+            let name = a["name"]
+                .as_str()
+                .ok_or_else(|| bad("array name"))?
+                .to_string();
+            let len = a["len"].as_u64().ok_or_else(|| bad("array length"))? as usize;
+            let bytes = b
+                .get(o..o + 4 * len)
+                .ok_or_else(|| bad(&format!("array `{name}` is truncated")))?;
+            ck.arrays.push((name, bytemuck::pod_collect_to_vec(bytes)));
+            o += 4 * len;
+        }
+        Ok(ck)
+    }
+}
+
 struct Device {
     raster: Rasterizer,
     out: FrameBuffers,
@@ -294,6 +390,8 @@ pub fn fit(
     scene: &FitScene,
     cfg: &FitConfig,
     out: &Path,
+    resume: Option<&Checkpoint>,
+    stop: &std::sync::atomic::AtomicBool,
     mut progress: impl FnMut(u32, f64),
 ) -> Result<FitSummary, String> {
     let e = |e: sago_engine::Error| e.to_string();
@@ -402,6 +500,43 @@ pub fn fit(
             g.sh[i * k * 3 + ch] = (v as f32 / 255.0 - 0.5) / SH_C0;
         }
     }
+    let groups = ["means", "log_scales", "quats", "opacity", "sh", "features"];
+    let start = match resume {
+        None => 1,
+        Some(ck) => {
+            if ck.channels != channels || ck.sh_degree != deg {
+                return Err(format!(
+                    "checkpoint has {} identity channels and SH degree {}; this configuration needs {channels} and {deg}",
+                    ck.channels, ck.sh_degree
+                ));
+            }
+            let nn = ck.gaussians;
+            let v3 = |a: &[f32]| {
+                a.chunks_exact(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect::<Vec<_>>()
+            };
+            g.means = v3(ck.array("means")?);
+            g.log_scales = v3(ck.array("log_scales")?);
+            g.quats = ck
+                .array("quats")?
+                .chunks_exact(4)
+                .map(|c| [c[0], c[1], c[2], c[3]])
+                .collect();
+            g.opacity_logits = ck.array("opacity")?.to_vec();
+            g.sh = ck.array("sh")?.to_vec();
+            g.features = ck.array("features")?.to_vec();
+            if g.means.len() != nn {
+                return Err(format!(
+                    "checkpoint holds {} means for {nn} Gaussians",
+                    g.means.len()
+                ));
+            }
+            g.validate().map_err(|x| format!("checkpoint: {x}"))?;
+            ck.iteration + 1
+        }
+    };
+    let n = g.len();
 
     // Device state.
     let precision = Precision::for_device(ctx);
@@ -472,7 +607,6 @@ pub fn fit(
             )
             .map_err(e)?,
     };
-    let groups = ["means", "log_scales", "quats", "opacity", "sh", "features"];
     let counts = [3 * n, 3 * n, 4 * n, n, 3 * k * n, channels * n];
     let states: Vec<AdamState> = groups
         .iter()
@@ -480,6 +614,23 @@ pub fn fit(
         .map(|(name, c)| AdamState::new(ctx, name, c as u32))
         .collect::<Result<_, _>>()
         .map_err(e)?;
+    if let Some(ck) = resume {
+        for (st, name) in states.iter().zip(groups) {
+            let (m, v) = (
+                ck.array(&format!("m.{name}"))?,
+                ck.array(&format!("v.{name}"))?,
+            );
+            if m.len() != st.count as usize || v.len() != st.count as usize {
+                return Err(format!(
+                    "checkpoint moments of `{name}` have the wrong size"
+                ));
+            }
+            if !m.is_empty() {
+                ctx.upload(&st.m, 0, bytemuck::cast_slice(m)).map_err(e)?;
+                ctx.upload(&st.v, 0, bytemuck::cast_slice(v)).map_err(e)?;
+            }
+        }
+    }
     let hyper = AdamHyper::new(ctx, 7).map_err(e)?;
     let flags = ctx.buffer_from("fit.flags", &[0u32; 6]).map_err(e)?;
 
@@ -576,7 +727,43 @@ pub fn fit(
     let mut programs: Vec<Option<(Program, ReadBack)>> = (0..views).map(|_| None).collect();
     let mut order: Vec<usize> = vec![];
     let mut last_loss = f64::NAN;
-    for it in 1..=cfg.iterations {
+    let feat_params_ref = feat_params;
+    let save = |it: u32| -> Result<(), String> {
+        let dl = |b: &Buffer, len: usize| -> Result<Vec<f32>, String> {
+            ctx.download_vec(b, len).map_err(e)
+        };
+        let params = [
+            &buffers.means,
+            &buffers.log_scales,
+            &buffers.quats,
+            &buffers.opacity_logits,
+            &buffers.sh,
+            feat_params_ref,
+        ];
+        let mut ck = Checkpoint {
+            iteration: it,
+            gaussians: n,
+            channels,
+            sh_degree: deg,
+            arrays: vec![],
+        };
+        for ((name, p), c) in groups.iter().zip(params).zip(counts) {
+            ck.arrays.push((name.to_string(), dl(p, c)?));
+        }
+        for (st, name) in states.iter().zip(groups) {
+            ck.arrays
+                .push((format!("m.{name}"), dl(&st.m, st.count as usize)?));
+            ck.arrays
+                .push((format!("v.{name}"), dl(&st.v, st.count as usize)?));
+        }
+        ck.write(&out.join(CHECKPOINT_FILE))
+    };
+    std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
+    let mut last_it = start.saturating_sub(1);
+    for it in start..=cfg.iterations {
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
         let want_sh = (it / cfg.sh_degree_interval.max(1)).min(deg);
         if want_sh != sh {
             sh = want_sh;
@@ -628,6 +815,10 @@ pub fn fit(
                 groups[bad]
             ));
         }
+        last_it = it;
+        if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
+            save(it)?;
+        }
         if it % 50 == 0 || it == cfg.iterations {
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
             let fl = dev.feat.read(ctx, cfg.lambda_feature as f32).map_err(e)?;
@@ -637,6 +828,13 @@ pub fn fit(
             }
             progress(it, last_loss);
         }
+    }
+    save(last_it)?;
+    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(format!(
+            "interrupted after iteration {last_it}; the checkpoint in {} continues it (--resume)",
+            out.display()
+        ));
     }
     let train_s = t0.elapsed().as_secs_f64();
     drop(programs);
@@ -696,7 +894,7 @@ pub fn fit(
         iterations: cfg.iterations,
         num_gaussians: n,
         seconds: t0.elapsed().as_secs_f64(),
-        iters_per_s: cfg.iterations as f64 / train_s.max(1e-9),
+        iters_per_s: (cfg.iterations + 1).saturating_sub(start) as f64 / train_s.max(1e-9),
         psnr: psnr_sum / views as f64,
         ssim: ssim_sum / views as f64,
         fg_ari: mean_opt(&|m| m.fg_ari),

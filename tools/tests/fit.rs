@@ -92,6 +92,83 @@ fn fits_a_small_scene_and_writes_the_run() {
         "{err}"
     );
 
+    // --resume continues from the checkpoint written at the end.
+    assert!(out.join("checkpoint.sagockpt").is_file());
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--resume",
+            "--iterations",
+            "320",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "resume: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let resumed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(resumed["resumed_from"], 300);
+    assert_eq!(resumed["iterations"], 320);
+    assert!(
+        resumed["psnr"].as_f64().unwrap() >= psnr - 1.0,
+        "resuming lost the fit"
+    );
+    // A damaged checkpoint is refused, naming the file.
+    let ck = out.join("checkpoint.sagockpt");
+    let bytes = std::fs::read(&ck).unwrap();
+    std::fs::write(&ck, &bytes[..bytes.len() / 2]).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--resume",
+            "--iterations",
+            "340",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("checkpoint.sagockpt") && err.contains("truncated"),
+        "{err}"
+    );
+
+    // Ctrl-C (SIGINT) stops the fit with a checkpoint that --resume continues.
+    let intr = dir.join("interrupted");
+    let child = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args([
+            "--out",
+            intr.to_str().unwrap(),
+            "--iterations",
+            "100000",
+            "--identity",
+            "span",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    let o = child.wait_with_output().unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("interrupted"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(intr.join("checkpoint.sagockpt").is_file());
+
     // GOLD supervision on a scene without a supervision section is a clear error.
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
         .arg(&path)

@@ -1,6 +1,7 @@
 //! sago-fit: fits one scene container's Gaussians with identity features on the device, or
 //! with `--demo` a small synthetic scene (generated once and cached), and writes the run:
-//! `point_cloud.ply`, `codebook.npy`, `config.toml` (the effective configuration), `run.json`, `renders/rgb_*.png` and
+//! `point_cloud.ply`, `codebook.npy`, `config.toml` (the effective configuration),
+//! `checkpoint.sagockpt` (what `--resume` continues; also written on Ctrl-C), `run.json`, `renders/rgb_*.png` and
 //! `renders/id_*.png`.
 
 use std::path::{Path, PathBuf};
@@ -44,6 +45,9 @@ struct Cli {
     /// RUN/config.toml); command-line options override it.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Continue the fit in --out from its checkpoint (and its config.toml unless --config).
+    #[arg(long)]
+    resume: bool,
     /// Fit the cached small synthetic demo scene (generated on first use).
     #[arg(long)]
     demo: bool,
@@ -122,15 +126,16 @@ fn run(cli: &Cli) -> Result<(), String> {
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
     let scene = FitScene::from_file(&file, &name)?;
-    let mut cfg = match &cli.config {
-        Some(p) => FitConfig::from_toml_file(p)?,
-        None => FitConfig::default(),
+    let mut cfg = match (&cli.config, cli.resume) {
+        (Some(p), _) => FitConfig::from_toml_file(p)?,
+        (None, true) => FitConfig::from_toml_file(&out.join("config.toml"))?,
+        (None, false) => FitConfig::default(),
     };
     if cli.seed != 0 {
         cfg.seed = cli.seed;
     }
     cfg.supervision = supervision;
-    if cli.demo && cli.config.is_none() {
+    if cli.demo && cli.config.is_none() && !cli.resume {
         // Small enough to finish in a few minutes on a CPU Vulkan device.
         cfg.iterations = 600;
         cfg.identity = Identity::Span;
@@ -158,16 +163,34 @@ fn run(cli: &Cli) -> Result<(), String> {
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| format!("{}: {e}", out.display()))?;
+    let resume = if cli.resume {
+        Some(sago_tools::fit::Checkpoint::read(
+            &out.join(sago_tools::fit::CHECKPOINT_FILE),
+        )?)
+    } else {
+        None
+    };
+    // Ctrl-C stops after the current iteration and writes a checkpoint.
+    static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
     let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
     let bar = if cli.json {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(cfg.iterations as u64)
     };
-    let summary = fit(&ctx, &scene, &cfg, &out, |it, loss| {
-        bar.set_position(it as u64);
-        bar.set_message(format!("loss {loss:.4}"));
-    })?;
+    let summary = fit(
+        &ctx,
+        &scene,
+        &cfg,
+        &out,
+        resume.as_ref(),
+        &STOP,
+        |it, loss| {
+            bar.set_position(it as u64);
+            bar.set_message(format!("loss {loss:.4}"));
+        },
+    )?;
     bar.finish_and_clear();
     let device = ctx.info().name.clone();
     ctx.close().map_err(|e| e.to_string())?;
@@ -175,6 +198,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         "scene": name,
         "scene_file": std::fs::canonicalize(&scene_path).unwrap_or(scene_path.clone()).display().to_string(),
         "supervision": cfg.supervision,
+        "resumed_from": resume.as_ref().map(|c| c.iteration),
         "identity": cfg.identity,
         "iterations": summary.iterations,
         "num_gaussians": summary.num_gaussians,
