@@ -65,7 +65,11 @@ pub fn run(
             "fg_ari": s.fg_ari,
             "gaussians": s.num_gaussians,
             "device": ctx.info().name,
-            "kernels": perf.json()["kernels"],
+            "kernels": perf
+                .rows()
+                .into_iter()
+                .map(|r| (r.kernel.clone(), serde_json::to_value(&r).unwrap_or_default()))
+                .collect::<serde_json::Map<String, serde_json::Value>>(),
         });
         if as_json {
             println!("{line}");
