@@ -72,6 +72,8 @@ pub struct FitConfig {
     pub sh_degree_max: u32,
     pub sh_degree_interval: u32,
     pub random_init_points: usize,
+    /// Skip the Adam update of Gaussians not visible in the iteration's view.
+    pub selective_adam: bool,
     /// Iterations between checkpoints (0: only at the end and on interruption).
     pub checkpoint_interval: u32,
     pub init_opacity: f64,
@@ -113,6 +115,7 @@ impl Default for FitConfig {
             sh_degree_max: 3,
             sh_degree_interval: 1000,
             random_init_points: 100_000,
+            selective_adam: false,
             checkpoint_interval: 1000,
             init_opacity: 0.1,
             feature_init_std: 0.1,
@@ -634,8 +637,9 @@ pub fn fit(
     let hyper = AdamHyper::new(ctx, 7).map_err(e)?;
     let flags = ctx.buffer_from("fit.flags", &[0u32; 6]).map_err(e)?;
 
-    // Adam program (the same for every view).
-    let adam_prog = {
+    // Adam program (the same for every view; rebuilt when the lists grow, for the
+    // visibility that selective Adam reads).
+    let build_adam = |dev: &Device| -> Result<Program, String> {
         let mut rec = Recording::new();
         let params = [
             &buffers.means,
@@ -654,6 +658,7 @@ pub fn fit(
             &dev.g2.features,
         ];
         let hyper_index = [0u32, 1, 2, 3, 4, 6];
+        let strides = [3u32, 3, 4, 1, 3 * k as u32, channels.max(1) as u32];
         for i in 0..6 {
             let step = AdamStep {
                 params: params[i],
@@ -661,7 +666,9 @@ pub fn fit(
                 state: &states[i],
                 hyper: &hyper,
                 group: hyper_index[i],
-                selective: None,
+                selective: cfg
+                    .selective_adam
+                    .then_some((dev.raster.radius(), strides[i])),
                 flags: (&flags, i as u32),
                 f16_copy: if i == 5 && master.is_some() {
                     Some(&buffers.features)
@@ -677,8 +684,9 @@ pub fn fit(
             };
             record_adam(&mut rec, &step, &cfg.adam).map_err(e)?;
         }
-        ctx.build(&rec).map_err(e)?
+        ctx.build(&rec).map_err(e)
     };
+    let mut adam_prog = build_adam(&dev)?;
 
     let build_view = |dev: &Device, v: usize, sh: u32| -> Result<(Program, ReadBack), String> {
         let mut rec = Recording::new();
@@ -806,6 +814,7 @@ pub fn fit(
             programs.iter_mut().for_each(|p| *p = None);
             dev.raster = Rasterizer::new(ctx, n as u32, want.max(dev.raster.isect_capacity() * 2))
                 .map_err(e)?;
+            adam_prog = build_adam(&dev)?;
         }
         ctx.run(&adam_prog).map_err(e)?;
         let f: Vec<u32> = ctx.download_vec(&flags, 6).map_err(e)?;

@@ -211,7 +211,11 @@ fn colour_only_fit_of_the_fox_photos() {
         String::from_utf8_lossy(&o.stderr)
     );
     let cfg = dir.join("fit.toml");
-    std::fs::write(&cfg, "random_init_points = 4000\nsh_degree_max = 0\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "random_init_points = 4000\nsh_degree_max = 0\nselective_adam = true\n",
+    )
+    .unwrap();
     let run = |iters: &str, out: &str| {
         let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
             .arg(&scene)

@@ -397,6 +397,11 @@ impl Rasterizer {
         self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
     }
 
+    /// Per-Gaussian screen radius of the last projection (0: culled), [N] u32.
+    pub fn radius(&self) -> &Buffer {
+        &self.radius
+    }
+
     /// [0] the last frame's intersection total, [1] its overflow flag (u32 each).
     pub fn totals(&self) -> &Buffer {
         &self.totals

@@ -220,11 +220,11 @@ fn run(cli: &Cli) -> Result<(), String> {
     } else {
         let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
-            "fitted {} ({} views, {} Gaussians, {:?} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
+            "fitted {} ({} views, {} Gaussians, {} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
             name,
             scene.cameras.len(),
             summary.num_gaussians,
-            cfg.supervision,
+            format!("{:?}", cfg.supervision).to_lowercase(),
             summary.seconds,
             summary.iters_per_s,
             summary.psnr,
