@@ -28,25 +28,30 @@ pub fn scaled(cam: Camera, max_size: Option<u32>) -> Camera {
     }
 }
 
+/// The cameras of an open scene container, with its image size and near plane 0.01.
+pub fn scene_cameras(scene: &sago_datasets::SceneFile) -> Vec<Camera> {
+    let (w, h) = (scene.width(), scene.height());
+    scene
+        .cameras()
+        .into_iter()
+        .map(|c| Camera {
+            width: w,
+            height: h,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            viewmat: c.world_to_camera,
+            near: 0.01,
+        })
+        .collect()
+}
+
 /// Cameras in file order, from a transforms.json or a .sago container.
 pub fn load_cameras(path: &Path) -> Result<Vec<Camera>, String> {
     if path.extension().is_some_and(|e| e == "sago") {
         let scene = sago_datasets::SceneFile::open(path).map_err(|e| e.to_string())?;
-        let (w, h) = (scene.width(), scene.height());
-        return Ok(scene
-            .cameras()
-            .into_iter()
-            .map(|c| Camera {
-                width: w,
-                height: h,
-                fx: c.fx,
-                fy: c.fy,
-                cx: c.cx,
-                cy: c.cy,
-                viewmat: c.world_to_camera,
-                near: 0.01,
-            })
-            .collect());
+        return Ok(scene_cameras(&scene));
     }
     let (file, frames) =
         sago_datasets::import::nerf::load_transforms(path).map_err(|e| e.to_string())?;

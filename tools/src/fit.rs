@@ -161,20 +161,7 @@ pub struct FitScene {
 impl FitScene {
     pub fn from_file(s: &sago_datasets::SceneFile, name: &str) -> Result<Self, String> {
         let (w, h) = (s.width(), s.height());
-        let cameras = s
-            .cameras()
-            .into_iter()
-            .map(|c| Camera {
-                width: w,
-                height: h,
-                fx: c.fx,
-                fy: c.fy,
-                cx: c.cx,
-                cy: c.cy,
-                viewmat: c.world_to_camera,
-                near: 0.01,
-            })
-            .collect();
+        let cameras = crate::cameras::scene_cameras(s);
         let images = (0..s.num_views()).map(|v| s.image(v).to_vec()).collect();
         let instances = (0..s.num_views())
             .map(|v| {
