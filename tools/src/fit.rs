@@ -470,7 +470,12 @@ pub fn fit(
         }
     };
     let n = xyz.len();
-    let dists = knn3_mean_dist(&xyz);
+    // A resumed fit replaces these initial values with the checkpoint's.
+    let dists = if resume.is_some() {
+        vec![1.0; xyz.len()]
+    } else {
+        knn3_mean_dist(&xyz)
+    };
     let deg = cfg.sh_degree_max.min(3);
     let k = ((deg + 1) * (deg + 1)) as usize;
     let mut g = GaussiansHost {
@@ -843,17 +848,15 @@ pub fn fit(
     let (mut psnr_sum, mut ssim_sum) = (0.0, 0.0);
     let mut lm = vec![];
     for (v, cam) in scene.cameras.iter().enumerate() {
-        dev.raster.render(&buffers, cam, sh, [0.0; 3]).map_err(e)?; // sizes the lists
-        let mut rec = Recording::new();
         dev.raster
-            .record_forward(&mut rec, &buffers, cam, sh, [0.0; 3], &dev.out)
+            .render_into(&buffers, cam, sh, [0.0; 3], &dev.out)
             .map_err(e)?;
         if !rgb_only {
+            let mut rec = Recording::new();
             record_render_ids(&mut rec, &dev.out, &cb_buf, codes as u32, &ids).map_err(e)?;
+            let prog = ctx.build(&rec).map_err(e)?;
+            ctx.run(&prog).map_err(e)?;
         }
-        let prog = ctx.build(&rec).map_err(e)?;
-        ctx.run(&prog).map_err(e)?;
-        drop((prog, rec));
         let rgb: Vec<f32> = ctx.download_vec(&dev.out.rgb, px * 3).map_err(e)?;
         let rgb8: Vec<u8> = rgb
             .iter()

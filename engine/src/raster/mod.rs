@@ -564,8 +564,43 @@ impl Rasterizer {
         Ok(())
     }
 
-    /// Renders one frame and downloads it. When the intersections overflow the capacity,
-    /// the lists grow to fit and the frame is rendered again.
+    /// Renders one frame into `out` and returns its intersection count. When the
+    /// intersections overflow the capacity, the lists grow to fit and the frame is rendered
+    /// again, so `out` always holds a complete frame.
+    pub fn render_into(
+        &mut self,
+        g: &GaussianBuffers,
+        cam: &Camera,
+        sh_degree: u32,
+        background: [f32; 3],
+        out: &FrameBuffers,
+    ) -> Result<u32> {
+        loop {
+            let mut rec = Recording::new();
+            self.record_forward(&mut rec, g, cam, sh_degree, background, out)?;
+            let totals: ReadBack = rec.read_back(&self.totals.all());
+            let prog = self.ctx.build(&rec)?;
+            self.ctx.run(&prog)?;
+            let t: Vec<u32> = prog.read_vec(totals)?;
+            if t[1] == 0 {
+                return Ok(t[0]);
+            }
+            let want = (t[0] as u64 * 5 / 4).max(1024);
+            let max = (self.ctx.info().max_storage_buffer_range / 4).min(u32::MAX as u64);
+            if t[0] as u64 > max {
+                return Err(Error::Invalid(format!(
+                    "{} tile intersections exceed the {max} one binding can hold",
+                    t[0]
+                )));
+            }
+            drop((prog, rec));
+            let (ctx, chunk) = (self.ctx.clone(), self.feature_chunk);
+            *self = Rasterizer::new(&ctx, self.gaussian_capacity, want.min(max) as u32)?;
+            self.feature_chunk = chunk;
+        }
+    }
+
+    /// [`Rasterizer::render_into`] fresh frame buffers, downloaded.
     pub fn render(
         &mut self,
         g: &GaussianBuffers,
@@ -574,30 +609,8 @@ impl Rasterizer {
         background: [f32; 3],
     ) -> Result<Frame> {
         let out = FrameBuffers::new(&self.ctx, cam.width, cam.height, g.channels, g.precision)?;
-        loop {
-            let mut rec = Recording::new();
-            self.record_forward(&mut rec, g, cam, sh_degree, background, &out)?;
-            let totals: ReadBack = rec.read_back(&self.totals.all());
-            let prog = self.ctx.build(&rec)?;
-            self.ctx.run(&prog)?;
-            let t: Vec<u32> = prog.read_vec(totals)?;
-            if t[1] != 0 {
-                let want = (t[0] as u64 * 5 / 4).max(1024);
-                let max = (self.ctx.info().max_storage_buffer_range / 4).min(u32::MAX as u64);
-                if t[0] as u64 > max {
-                    return Err(Error::Invalid(format!(
-                        "{} tile intersections exceed the {max} one binding can hold",
-                        t[0]
-                    )));
-                }
-                drop((prog, rec));
-                let ctx = self.ctx.clone();
-                *self = Rasterizer::new(&ctx, self.gaussian_capacity, want.min(max) as u32)?;
-                continue;
-            }
-            drop((prog, rec));
-            return out.download(&self.ctx, t[0]);
-        }
+        let n = self.render_into(g, cam, sh_degree, background, &out)?;
+        out.download(&self.ctx, n)
     }
 }
 

@@ -177,9 +177,18 @@ fn run(cli: &Cli) -> Result<(), String> {
     let mut outputs = vec![];
     for (i, cam) in cams.iter().enumerate() {
         bar.set_message(format!("camera {i}"));
-        let frame = raster
-            .render(&buffers, cam, sh_degree, cli.background)
+        let out = FrameBuffers::new(
+            &ctx,
+            cam.width,
+            cam.height,
+            g.channels as u32,
+            buffers.precision,
+        )
+        .map_err(|e| e.to_string())?;
+        let n = raster
+            .render_into(&buffers, cam, sh_degree, cli.background, &out)
             .map_err(|e| format!("camera {i}: {e}"))?;
+        let frame = out.download(&ctx, n).map_err(|e| e.to_string())?;
         let px = (cam.width * cam.height) as usize;
         let rgb: Vec<u8> = frame
             .rgb
@@ -212,16 +221,7 @@ fn run(cli: &Cli) -> Result<(), String> {
             outputs.push(name);
         }
         if let (Some((codes, _)), Some(cb)) = (&codebook, &cb_buf) {
-            let ids = ids_for(
-                &ctx,
-                &mut raster,
-                &buffers,
-                cam,
-                sh_degree,
-                cli.background,
-                cb,
-                *codes,
-            )?;
+            let ids = ids_for(&ctx, &out, cb, *codes)?;
             let img: Vec<u8> = ids.iter().flat_map(|&id| sago_tools::palette(id)).collect();
             let name = cli.out.join(format!("id_{i:04}.png"));
             sago_datasets::image_io::write_png(&name, cam.width, cam.height, 3, &img)
@@ -257,38 +257,24 @@ fn run(cli: &Cli) -> Result<(), String> {
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Identity map of the frame in `out`: nearest code per pixel, or BACKGROUND_ID.
 fn ids_for(
     ctx: &Context,
-    raster: &mut Rasterizer,
-    g: &GaussianBuffers,
-    cam: &Camera,
-    sh_degree: u32,
-    bg: [f32; 3],
+    out: &FrameBuffers,
     codebook: &sago_engine::Buffer,
     codes: u32,
 ) -> Result<Vec<u32>, String> {
     let e = |e: sago_engine::Error| e.to_string();
-    let out = FrameBuffers::new(ctx, cam.width, cam.height, g.channels, g.precision).map_err(e)?;
+    let px = (out.width * out.height) as usize;
     let ids = ctx
-        .buffer(
-            "render.ids",
-            (cam.width * cam.height) as u64 * 4,
-            MemoryLocation::Device,
-        )
+        .buffer("render.ids", px as u64 * 4, MemoryLocation::Device)
         .map_err(e)?;
-    // The frame was just rendered by `render`, so the intersection capacity fits.
     let mut rec = Recording::new();
-    raster
-        .record_forward(&mut rec, g, cam, sh_degree, bg, &out)
-        .map_err(e)?;
-    record_render_ids(&mut rec, &out, codebook, codes, &ids).map_err(e)?;
+    record_render_ids(&mut rec, out, codebook, codes, &ids).map_err(e)?;
     let prog = ctx.build(&rec).map_err(e)?;
     ctx.run(&prog).map_err(e)?;
     drop((prog, rec));
-    let v: Vec<u32> = ctx
-        .download_vec(&ids, (cam.width * cam.height) as usize)
-        .map_err(e)?;
+    let v: Vec<u32> = ctx.download_vec(&ids, px).map_err(e)?;
     debug_assert!(v.iter().all(|&x| x == BACKGROUND_ID || x < codes));
     Ok(v)
 }
