@@ -55,6 +55,23 @@ fn push_constant_mirrors_match_reflection() {
     kernels::LOSS_FEATURES_F16.check_push_layout(s, &f).unwrap();
     let (s, f) = RenderIdsPush::layout();
     kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
+    use sago_engine::densify::{
+        DensifyApplyPush, DensifyMarkPush, DensifyStatsPush, OpacityResetPush,
+    };
+    let (s, f) = DensifyStatsPush::layout();
+    kernels::DENSIFY_STATS.check_push_layout(s, &f).unwrap();
+    let (s, f) = DensifyMarkPush::layout();
+    kernels::DENSIFY_MARK.check_push_layout(s, &f).unwrap();
+    let (s, f) = DensifyApplyPush::layout();
+    for k in [
+        &kernels::DENSIFY_APPLY,
+        &kernels::DENSIFY_APPLY_MEANS,
+        &kernels::DENSIFY_APPLY_F16,
+    ] {
+        k.check_push_layout(s, &f).unwrap();
+    }
+    let (s, f) = OpacityResetPush::layout();
+    kernels::OPACITY_RESET.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

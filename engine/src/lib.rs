@@ -1,6 +1,7 @@
 //! sago's Vulkan compute engine: device, memory, recordings, reflected kernels, and the
 //! GPU primitives built on them, each with a CPU reference in [`reference`].
 
+pub mod densify;
 pub mod error;
 pub mod kernel;
 pub mod loss;
