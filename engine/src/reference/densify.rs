@@ -50,7 +50,9 @@ pub fn mark(
             let ls = log_scales[3 * i..3 * i + 3]
                 .iter()
                 .fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64));
-            let low = !(opacity_logits[i] as f64 >= min_logit);
+            // NaN opacity counts as low, as in the kernel.
+            let o = opacity_logits[i] as f64;
+            let low = o.is_nan() || o < min_logit;
             let (too_big, too_wide, child_big) = match p.size_tests {
                 Some((r, s)) => (
                     ls > (s as f64).ln(),
