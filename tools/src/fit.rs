@@ -6,14 +6,19 @@
 //! intersection lists overflowed, in which case they grow and the view is redone), then
 //! the Adam updates (their NaN flags stop the fit naming the group).
 //!
-//! Not yet here (see the issue notes): densification, opacity reset, the 3D regulariser,
-//! GOLD supervision, checkpoints and `--resume`, TOML configuration.
+//! Every `densify_interval` iterations the Gaussians are cloned, split and pruned on the
+//! device and every array is compacted (`sago_engine::densify`).
+//!
+//! Not yet here (see the issue notes): the 3D regulariser and GOLD supervision.
 
 use std::path::Path;
 use std::time::Instant;
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
+use sago_engine::densify::{
+    record_opacity_reset, Densifier, DensifyParams, DensifyStats, GroupKind,
+};
 use sago_engine::loss::{FeatureLoss, LossWeights, PhotometricLoss};
 use sago_engine::metrics::{label_metrics, psnr, ssim, LabelOptions};
 use sago_engine::optim::{record_adam, AdamConfig, AdamHyper, AdamState, AdamStep};
@@ -24,6 +29,9 @@ use sago_engine::raster::{
 use sago_engine::{Buffer, Context, MemoryLocation, Program, ReadBack, Recording};
 
 const SH_C0: f32 = 0.282_094_8;
+
+/// The parameter groups, as named in checkpoints and NaN reports.
+const GROUPS: [&str; 6] = ["means", "log_scales", "quats", "opacity", "sh", "features"];
 
 /// How identity features are parameterised (SPEC §1.4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -78,6 +86,26 @@ pub struct FitConfig {
     pub checkpoint_interval: u32,
     pub init_opacity: f64,
     pub feature_init_std: f64,
+    /// Densify (clone / split / prune) every `densify_interval` iterations after
+    /// `densify_from` and before `densify_until` (0: never).
+    pub densify_interval: u32,
+    pub densify_from: u32,
+    pub densify_until: u32,
+    /// Mean view-space (NDC) position-gradient norm that triggers clone or split.
+    pub densify_grad_threshold: f64,
+    /// Clone when the largest scale is at most this × extent, else split.
+    pub percent_dense: f64,
+    /// Prune Gaussians whose opacity falls below this.
+    pub prune_opacity: f64,
+    /// After this iteration also prune by screen radius and world size.
+    pub prune_size_after: u32,
+    pub prune_screen_radius: u32,
+    /// Prune when the largest scale exceeds this × extent (with the size tests).
+    pub prune_world_scale: f64,
+    /// Every this many iterations (before `densify_until`), σ(o) ← min(σ(o), 0.01); 0: never.
+    pub opacity_reset_interval: u32,
+    /// Stop growing beyond this many Gaussians (0: no limit); pruning goes on.
+    pub max_gaussians: usize,
 }
 
 impl FitConfig {
@@ -85,6 +113,42 @@ impl FitConfig {
     pub fn from_toml_file(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
         toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Applies `KEY=VALUE` overrides (TOML values; dotted keys reach nested tables, e.g.
+    /// `adam.beta1=0.95`), checked like the file: unknown keys and wrong types are refused.
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Self, String> {
+        if sets.is_empty() {
+            return Ok(self.clone());
+        }
+        let mut root: toml::Table =
+            toml::from_str(&self.to_toml()).map_err(|e| format!("configuration: {e}"))?;
+        for s in sets {
+            let (key, value) = s
+                .split_once('=')
+                .ok_or_else(|| format!("--set {s}: expected KEY=VALUE"))?;
+            let (key, value) = (key.trim(), value.trim());
+            // A bare word that is not a TOML value is taken as a string (e.g. identity=span).
+            let v: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            let mut table = &mut root;
+            let parts: Vec<&str> = key.split('.').collect();
+            for part in &parts[..parts.len() - 1] {
+                table = table
+                    .get_mut(*part)
+                    .and_then(|t| t.as_table_mut())
+                    .ok_or_else(|| format!("--set {s}: `{part}` is not a table of settings"))?;
+            }
+            let last = parts[parts.len() - 1];
+            if !table.contains_key(last) {
+                return Err(format!("--set {s}: unknown setting `{key}`"));
+            }
+            table.insert(last.to_string(), v);
+        }
+        toml::from_str(&toml::to_string(&root).map_err(|e| e.to_string())?)
+            .map_err(|e| format!("--set: {e}"))
     }
 
     pub fn to_toml(&self) -> String {
@@ -119,6 +183,17 @@ impl Default for FitConfig {
             checkpoint_interval: 1000,
             init_opacity: 0.1,
             feature_init_std: 0.1,
+            densify_interval: 100,
+            densify_from: 500,
+            densify_until: 15_000,
+            densify_grad_threshold: 2e-4,
+            percent_dense: 0.01,
+            prune_opacity: 0.005,
+            prune_size_after: 3000,
+            prune_screen_radius: 20,
+            prune_world_scale: 0.1,
+            opacity_reset_interval: 3000,
+            max_gaussians: 0,
         }
     }
 }
@@ -132,6 +207,9 @@ pub struct FitSummary {
     pub iters_per_s: f64,
     pub psnr: f64,
     pub ssim: f64,
+    /// Gaussians at the start (after initialisation or the checkpoint).
+    pub initial_gaussians: usize,
+    pub densifications: u32,
     pub fg_ari: Option<f64>,
     pub ari_a: Option<f64>,
     pub fg_ami: Option<f64>,
@@ -373,6 +451,196 @@ struct Device {
     d_feat: Buffer,
 }
 
+/// The parameters, Adam moments and densification statistics on the device, for `n`
+/// Gaussians; densification replaces them with compacted arrays.
+struct Model {
+    n: usize,
+    buffers: GaussianBuffers,
+    /// f32 master features when they are rendered from an f16 copy.
+    master: Option<Buffer>,
+    states: Vec<AdamState>,
+    stats: DensifyStats,
+}
+
+impl Model {
+    fn feat_params(&self) -> &Buffer {
+        self.master.as_ref().unwrap_or(&self.buffers.features)
+    }
+
+    /// The six groups Adam updates, in the order of `GROUPS`.
+    fn params(&self) -> [&Buffer; 6] {
+        let b = &self.buffers;
+        [
+            &b.means,
+            &b.log_scales,
+            &b.quats,
+            &b.opacity_logits,
+            &b.sh,
+            self.feat_params(),
+        ]
+    }
+}
+
+impl Device {
+    /// Gaussian capacity of the rasterizer's per-Gaussian arrays for `n` Gaussians, with
+    /// headroom so that densification does not reallocate them every time.
+    fn raster_capacity(&self, n: usize) -> u32 {
+        (n + n / 4).max(1) as u32
+    }
+}
+
+/// One densification step: decision and scan on the device, then (once the new count is
+/// known, a 4-byte read-back) every group and moment compacted into new arrays. Beyond
+/// `max_gaussians` the step is redone as prune-only.
+fn densify_model(
+    ctx: &Context,
+    model: &mut Model,
+    dev: &mut Device,
+    p: &DensifyParams,
+    cfg: &FitConfig,
+    stride: &[usize; 6],
+    deg: u32,
+) -> Result<(), String> {
+    let e = |e: sago_engine::Error| e.to_string();
+    let n = model.n as u32;
+    let den = Densifier::new(ctx, n).map_err(e)?;
+    let mark = |p: &DensifyParams| -> Result<u32, String> {
+        let mut rec = Recording::new();
+        den.record_mark(
+            &mut rec,
+            &model.stats,
+            &model.buffers.log_scales,
+            &model.buffers.opacity_logits,
+            p,
+        )
+        .map_err(e)?;
+        ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
+        Ok(ctx.download_vec::<u32>(&den.total, 1).map_err(e)?[0])
+    };
+    let mut total = mark(p)?;
+    if cfg.max_gaussians > 0 && total as usize > cfg.max_gaussians.max(model.n) {
+        total = mark(&DensifyParams { grow: false, ..*p })?;
+    }
+    let m = total as usize;
+    let alloc = |name: &str, scalars: usize, bytes: usize| {
+        ctx.buffer(
+            name,
+            (scalars * bytes).max(4) as u64,
+            MemoryLocation::Device,
+        )
+        .map_err(e)
+    };
+    let b = &model.buffers;
+    let f16 = model.master.is_some();
+    let names = [
+        "means",
+        "log_scales",
+        "quats",
+        "opacity_logits",
+        "sh",
+        "features",
+    ];
+    let new: Vec<Buffer> = (0..6)
+        .map(|i| {
+            let bytes = if i == 5 && f16 { 2 } else { 4 };
+            alloc(&format!("gaussians.{}", names[i]), stride[i] * m, bytes)
+        })
+        .collect::<Result<_, _>>()?;
+    let new_master = match f16 {
+        true => Some(alloc("fit.features_f32", stride[5] * m, 4)?),
+        false => None,
+    };
+    let mut rec = Recording::new();
+    let src = model.params();
+    for i in 0..6 {
+        let kind = match i {
+            0 => GroupKind::Means {
+                log_scales: &b.log_scales,
+                quats: &b.quats,
+            },
+            1 => GroupKind::LogScale,
+            _ => GroupKind::Param,
+        };
+        let st = stride[i] as u32;
+        if i == 5 {
+            if let Some(nm) = &new_master {
+                den.record_apply(
+                    &mut rec,
+                    src[5],
+                    nm,
+                    st,
+                    kind,
+                    false,
+                    p.seed,
+                    "features_f32",
+                )
+                .map_err(e)?;
+            }
+        }
+        den.record_apply(
+            &mut rec,
+            src[i],
+            &new[i],
+            st,
+            kind,
+            i == 5 && f16,
+            p.seed,
+            names[i],
+        )
+        .map_err(e)?;
+    }
+    let mut states = vec![];
+    for (i, old) in model.states.iter().enumerate() {
+        let count = stride[i] * m;
+        let st = AdamState {
+            m: alloc(&format!("adam.{}.m", GROUPS[i]), count, 4)?,
+            v: alloc(&format!("adam.{}.v", GROUPS[i]), count, 4)?,
+            count: count as u32,
+        };
+        for (from, to) in [(&old.m, &st.m), (&old.v, &st.v)] {
+            den.record_apply(
+                &mut rec,
+                from,
+                to,
+                stride[i] as u32,
+                GroupKind::Moment,
+                false,
+                p.seed,
+                "moments",
+            )
+            .map_err(e)?;
+        }
+        states.push(st);
+    }
+    ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
+    drop(rec);
+    let mut it = new.into_iter();
+    let mut next = || it.next().expect("six groups");
+    model.buffers = GaussianBuffers {
+        len: total,
+        sh_degree: b.sh_degree,
+        channels: b.channels,
+        precision: b.precision,
+        means: next(),
+        log_scales: next(),
+        quats: next(),
+        opacity_logits: next(),
+        sh: next(),
+        features: next(),
+    };
+    model.master = new_master;
+    model.states = states;
+    model.n = m;
+    model.stats = DensifyStats::new(ctx, total).map_err(e)?;
+    dev.g2 = GradBuffers::new(ctx, total, stride[5] as u32).map_err(e)?;
+    dev.g3 = ParamGrads::new(ctx, total, deg).map_err(e)?;
+    if dev.raster.gaussian_capacity() < total {
+        dev.raster =
+            Rasterizer::new(ctx, dev.raster_capacity(m), dev.raster.isect_capacity()).map_err(e)?;
+    }
+    Ok(())
+}
+
 /// Fits `scene` and writes the run into `out`. `progress(iteration, loss)` is called now and
 /// then.
 pub fn fit(
@@ -495,7 +763,7 @@ pub fn fit(
             g.sh[i * k * 3 + ch] = (v as f32 / 255.0 - 0.5) / SH_C0;
         }
     }
-    let groups = ["means", "log_scales", "quats", "opacity", "sh", "features"];
+    let groups = GROUPS;
     let start = match resume {
         None => 1,
         Some(ck) => {
@@ -535,6 +803,7 @@ pub fn fit(
 
     // Device state.
     let precision = Precision::for_device(ctx);
+    let stride = [3usize, 3, 4, 1, 3 * k, channels];
     let buffers = GaussianBuffers::upload_with(ctx, &g, precision).map_err(e)?;
     let master = match precision {
         Precision::F32 => None,
@@ -550,7 +819,19 @@ pub fn fit(
             .map_err(e)?,
         ),
     };
-    let feat_params = master.as_ref().unwrap_or(&buffers.features);
+    let states: Vec<AdamState> = groups
+        .iter()
+        .zip(stride)
+        .map(|(name, st)| AdamState::new(ctx, name, (st * n) as u32))
+        .collect::<Result<_, _>>()
+        .map_err(e)?;
+    let mut model = Model {
+        n,
+        buffers,
+        master,
+        states,
+        stats: DensifyStats::new(ctx, n as u32).map_err(e)?,
+    };
     let targets: Vec<Buffer> = scene
         .images
         .iter()
@@ -602,15 +883,8 @@ pub fn fit(
             )
             .map_err(e)?,
     };
-    let counts = [3 * n, 3 * n, 4 * n, n, 3 * k * n, channels * n];
-    let states: Vec<AdamState> = groups
-        .iter()
-        .zip(counts)
-        .map(|(name, c)| AdamState::new(ctx, name, c as u32))
-        .collect::<Result<_, _>>()
-        .map_err(e)?;
     if let Some(ck) = resume {
-        for (st, name) in states.iter().zip(groups) {
+        for (st, name) in model.states.iter().zip(groups) {
             let (m, v) = (
                 ck.array(&format!("m.{name}"))?,
                 ck.array(&format!("v.{name}"))?,
@@ -625,22 +899,38 @@ pub fn fit(
                 ctx.upload(&st.v, 0, bytemuck::cast_slice(v)).map_err(e)?;
             }
         }
+        // Densification statistics (absent from older checkpoints: they start afresh).
+        let st = &model.stats;
+        for (name, buf, as_u32) in [
+            ("densify.grad_sum", &st.grad_sum, false),
+            ("densify.seen", &st.seen, true),
+            ("densify.max_radius", &st.max_radius, true),
+        ] {
+            if let Ok(a) = ck.array(name) {
+                if a.len() != n {
+                    return Err(format!("checkpoint array `{name}` has the wrong size"));
+                }
+                if n > 0 {
+                    let bytes: Vec<u8> = if as_u32 {
+                        let u: Vec<u32> = a.iter().map(|&x| x as u32).collect();
+                        bytemuck::cast_slice(&u).to_vec()
+                    } else {
+                        bytemuck::cast_slice(a).to_vec()
+                    };
+                    ctx.upload(buf, 0, &bytes).map_err(e)?;
+                }
+            }
+        }
     }
     let hyper = AdamHyper::new(ctx, 7).map_err(e)?;
     let flags = ctx.buffer_from("fit.flags", &[0u32; 6]).map_err(e)?;
+    let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
 
     // Adam program (the same for every view; rebuilt when the lists grow, for the
-    // visibility that selective Adam reads).
-    let build_adam = |dev: &Device| -> Result<Program, String> {
+    // visibility that selective Adam reads, and after densification).
+    let build_adam = |dev: &Device, model: &Model| -> Result<Program, String> {
         let mut rec = Recording::new();
-        let params = [
-            &buffers.means,
-            &buffers.log_scales,
-            &buffers.quats,
-            &buffers.opacity_logits,
-            &buffers.sh,
-            feat_params,
-        ];
+        let params = model.params();
         let grads = [
             &dev.g3.means,
             &dev.g3.log_scales,
@@ -650,20 +940,19 @@ pub fn fit(
             &dev.g2.features,
         ];
         let hyper_index = [0u32, 1, 2, 3, 4, 6];
-        let strides = [3u32, 3, 4, 1, 3 * k as u32, channels.max(1) as u32];
         for i in 0..6 {
             let step = AdamStep {
                 params: params[i],
                 grads: grads[i],
-                state: &states[i],
+                state: &model.states[i],
                 hyper: &hyper,
                 group: hyper_index[i],
                 selective: cfg
                     .selective_adam
-                    .then_some((dev.raster.radius(), strides[i])),
+                    .then_some((dev.raster.radius(), stride[i].max(1) as u32)),
                 flags: (&flags, i as u32),
-                f16_copy: if i == 5 && master.is_some() {
-                    Some(&buffers.features)
+                f16_copy: if i == 5 && model.master.is_some() {
+                    Some(&model.buffers.features)
                 } else {
                     None
                 },
@@ -678,68 +967,69 @@ pub fn fit(
         }
         ctx.build(&rec).map_err(e)
     };
-    let mut adam_prog = build_adam(&dev)?;
+    let mut adam_prog = build_adam(&dev, &model)?;
 
-    let build_view = |dev: &Device, v: usize, sh: u32| -> Result<(Program, ReadBack), String> {
-        let mut rec = Recording::new();
-        let cam = &scene.cameras[v];
-        dev.raster
-            .record_forward(&mut rec, &buffers, cam, sh, [0.0; 3], &dev.out)
-            .map_err(e)?;
-        dev.photo
-            .record(&mut rec, &dev.out.rgb, &targets[v], &dev.d_rgb, cfg.loss)
-            .map_err(e)?;
-        dev.feat
-            .record(
-                &mut rec,
-                &dev.out.features,
-                precision == Precision::F16,
-                &mask_bufs[v],
-                &codes_buf,
-                code_list.len() as u32,
-                &cb_buf,
-                &dev.d_feat,
-                cfg.lambda_feature as f32,
-            )
-            .map_err(e)?;
-        dev.g2.record_zero(&mut rec);
-        dev.raster
-            .record_backward(
-                &mut rec,
-                &buffers,
-                cam,
-                [0.0; 3],
-                &dev.out,
-                &dev.d_rgb,
-                &dev.d_feat,
-                &dev.g2,
-                false,
-            )
-            .map_err(e)?;
-        dev.raster
-            .record_project_backward(&mut rec, &buffers, cam, sh, &dev.g2, &dev.g3)
-            .map_err(e)?;
-        let rb = rec.read_back(&dev.raster.totals().all());
-        Ok((ctx.build(&rec).map_err(e)?, rb))
-    };
+    let build_view =
+        |dev: &Device, model: &Model, v: usize, sh: u32| -> Result<(Program, ReadBack), String> {
+            let mut rec = Recording::new();
+            let cam = &scene.cameras[v];
+            let buffers = &model.buffers;
+            dev.raster
+                .record_forward(&mut rec, buffers, cam, sh, [0.0; 3], &dev.out)
+                .map_err(e)?;
+            dev.photo
+                .record(&mut rec, &dev.out.rgb, &targets[v], &dev.d_rgb, cfg.loss)
+                .map_err(e)?;
+            dev.feat
+                .record(
+                    &mut rec,
+                    &dev.out.features,
+                    precision == Precision::F16,
+                    &mask_bufs[v],
+                    &codes_buf,
+                    code_list.len() as u32,
+                    &cb_buf,
+                    &dev.d_feat,
+                    cfg.lambda_feature as f32,
+                )
+                .map_err(e)?;
+            dev.g2.record_zero(&mut rec);
+            dev.raster
+                .record_backward(
+                    &mut rec,
+                    buffers,
+                    cam,
+                    [0.0; 3],
+                    &dev.out,
+                    &dev.d_rgb,
+                    &dev.d_feat,
+                    &dev.g2,
+                    false,
+                )
+                .map_err(e)?;
+            dev.raster
+                .record_project_backward(&mut rec, buffers, cam, sh, &dev.g2, &dev.g3)
+                .map_err(e)?;
+            if densify_on {
+                model
+                    .stats
+                    .record_update(&mut rec, dev.raster.radius(), &dev.g2.xy, w, h)
+                    .map_err(e)?;
+            }
+            let rb = rec.read_back(&dev.raster.totals().all());
+            Ok((ctx.build(&rec).map_err(e)?, rb))
+        };
 
     let mut sh = 0u32;
     let mut programs: Vec<Option<(Program, ReadBack)>> = (0..views).map(|_| None).collect();
     let mut order: Vec<usize> = vec![];
     let mut last_loss = f64::NAN;
-    let feat_params_ref = feat_params;
-    let save = |it: u32| -> Result<(), String> {
+    let mut densifications = 0u32;
+    let save = |model: &Model, it: u32| -> Result<(), String> {
         let dl = |b: &Buffer, len: usize| -> Result<Vec<f32>, String> {
             ctx.download_vec(b, len).map_err(e)
         };
-        let params = [
-            &buffers.means,
-            &buffers.log_scales,
-            &buffers.quats,
-            &buffers.opacity_logits,
-            &buffers.sh,
-            feat_params_ref,
-        ];
+        let n = model.n;
         let mut ck = Checkpoint {
             iteration: it,
             gaussians: n,
@@ -747,18 +1037,30 @@ pub fn fit(
             sh_degree: deg,
             arrays: vec![],
         };
-        for ((name, p), c) in groups.iter().zip(params).zip(counts) {
-            ck.arrays.push((name.to_string(), dl(p, c)?));
+        for ((name, p), st) in groups.iter().zip(model.params()).zip(stride) {
+            ck.arrays.push((name.to_string(), dl(p, st * n)?));
         }
-        for (st, name) in states.iter().zip(groups) {
+        for (st, name) in model.states.iter().zip(groups) {
             ck.arrays
                 .push((format!("m.{name}"), dl(&st.m, st.count as usize)?));
             ck.arrays
                 .push((format!("v.{name}"), dl(&st.v, st.count as usize)?));
         }
+        let s = &model.stats;
+        ck.arrays
+            .push(("densify.grad_sum".into(), dl(&s.grad_sum, n)?));
+        for (name, b) in [
+            ("densify.seen", &s.seen),
+            ("densify.max_radius", &s.max_radius),
+        ] {
+            let u: Vec<u32> = ctx.download_vec(b, n).map_err(e)?;
+            ck.arrays
+                .push((name.into(), u.iter().map(|&x| x as f32).collect()));
+        }
         ck.write(&out.join(CHECKPOINT_FILE))
     };
     std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
+    let initial_gaussians = n;
     let mut last_it = start.saturating_sub(1);
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -793,7 +1095,7 @@ pub fn fit(
         }
         loop {
             if programs[v].is_none() {
-                programs[v] = Some(build_view(&dev, v, sh)?);
+                programs[v] = Some(build_view(&dev, &model, v, sh)?);
             }
             let (prog, rb) = programs[v].as_ref().expect("built above");
             ctx.run(prog).map_err(e)?;
@@ -804,9 +1106,13 @@ pub fn fit(
             // The lists overflowed: grow them (all views' programs are rebuilt) and redo.
             let want = (t[0] as u64 * 5 / 4).min(ctx.info().max_storage_buffer_range / 4) as u32;
             programs.iter_mut().for_each(|p| *p = None);
-            dev.raster = Rasterizer::new(ctx, n as u32, want.max(dev.raster.isect_capacity() * 2))
-                .map_err(e)?;
-            adam_prog = build_adam(&dev)?;
+            dev.raster = Rasterizer::new(
+                ctx,
+                dev.raster_capacity(model.n),
+                want.max(dev.raster.isect_capacity() * 2),
+            )
+            .map_err(e)?;
+            adam_prog = build_adam(&dev, &model)?;
         }
         ctx.run(&adam_prog).map_err(e)?;
         let f: Vec<u32> = ctx.download_vec(&flags, 6).map_err(e)?;
@@ -816,9 +1122,47 @@ pub fn fit(
                 groups[bad]
             ));
         }
+        // Adaptive density control and opacity reset (SPEC §4), both before densify_until.
+        if densify_on && it < cfg.densify_until {
+            let mut changed = false;
+            if it > cfg.densify_from && it % cfg.densify_interval == 0 {
+                let p = DensifyParams {
+                    grad_threshold: cfg.densify_grad_threshold as f32,
+                    clone_scale: (cfg.percent_dense * extent as f64) as f32,
+                    min_opacity: cfg.prune_opacity as f32,
+                    size_tests: (it > cfg.prune_size_after).then_some((
+                        cfg.prune_screen_radius,
+                        (cfg.prune_world_scale * extent as f64) as f32,
+                    )),
+                    grow: true,
+                    seed: (cfg.seed as u32) ^ it.wrapping_mul(0x9e37_79b9),
+                };
+                densify_model(ctx, &mut model, &mut dev, &p, cfg, &stride, deg)?;
+                densifications += 1;
+                changed = true;
+            }
+            if cfg.opacity_reset_interval > 0 && it % cfg.opacity_reset_interval == 0 {
+                let mut rec = Recording::new();
+                let st = &model.states[3];
+                record_opacity_reset(
+                    &mut rec,
+                    &model.buffers.opacity_logits,
+                    &st.m,
+                    &st.v,
+                    model.n as u32,
+                    0.01,
+                )
+                .map_err(e)?;
+                ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
+            }
+            if changed {
+                programs.iter_mut().for_each(|p| *p = None);
+                adam_prog = build_adam(&dev, &model)?;
+            }
+        }
         last_it = it;
         if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
-            save(it)?;
+            save(&model, it)?;
         }
         if it % 50 == 0 || it == cfg.iterations {
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
@@ -830,13 +1174,16 @@ pub fn fit(
             progress(it, last_loss);
         }
     }
-    save(last_it)?;
+    save(&model, last_it)?;
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(format!(
             "interrupted after iteration {last_it}; the checkpoint in {} continues it (--resume)",
             out.display()
         ));
     }
+    let n = model.n;
+    let buffers = &model.buffers;
+    let feat_params = model.feat_params();
     let train_s = t0.elapsed().as_secs_f64();
     drop(programs);
 
@@ -849,7 +1196,7 @@ pub fn fit(
     let mut lm = vec![];
     for (v, cam) in scene.cameras.iter().enumerate() {
         dev.raster
-            .render_into(&buffers, cam, sh, [0.0; 3], &dev.out)
+            .render_into(buffers, cam, sh, [0.0; 3], &dev.out)
             .map_err(e)?;
         if !rgb_only {
             let mut rec = Recording::new();
@@ -892,6 +1239,8 @@ pub fn fit(
     let summary = FitSummary {
         iterations: cfg.iterations,
         num_gaussians: n,
+        initial_gaussians,
+        densifications,
         seconds: t0.elapsed().as_secs_f64(),
         iters_per_s: (cfg.iterations + 1).saturating_sub(start) as f64 / train_s.max(1e-9),
         psnr: psnr_sum / views as f64,
@@ -944,8 +1293,8 @@ pub fn fit(
             .map_err(|x| x.to_string())?;
     }
     drop((
-        dev, adam_prog, ids, targets, mask_bufs, codes_buf, cb_buf, states, hyper, flags, master,
-        buffers,
+        dev, adam_prog, ids, targets, mask_bufs, codes_buf, cb_buf, hyper, flags,
     ));
+    drop(model);
     Ok(summary)
 }

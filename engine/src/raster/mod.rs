@@ -388,6 +388,10 @@ impl Rasterizer {
         })
     }
 
+    pub fn gaussian_capacity(&self) -> u32 {
+        self.gaussian_capacity
+    }
+
     pub fn isect_capacity(&self) -> u32 {
         self.isect_capacity
     }

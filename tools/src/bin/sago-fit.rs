@@ -45,6 +45,10 @@ struct Cli {
     /// RUN/config.toml); command-line options override it.
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Override one setting, KEY=VALUE in TOML (repeatable; after --config and the other
+    /// options), e.g. `--set densify_until=3000 --set loss.ssim_weight=0.2`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
     /// Continue the fit in --out from its checkpoint (and its config.toml unless --config).
     #[arg(long)]
     resume: bool,
@@ -160,6 +164,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         Some("span") => cfg.identity = Identity::Span,
         Some(o) => return Err(format!("--identity must be `full` or `span`, got `{o}`")),
     }
+    let cfg = cfg.with_overrides(&cli.set)?;
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| format!("{}: {e}", out.display()))?;
@@ -202,6 +207,8 @@ fn run(cli: &Cli) -> Result<(), String> {
         "identity": cfg.identity,
         "iterations": summary.iterations,
         "num_gaussians": summary.num_gaussians,
+        "initial_gaussians": summary.initial_gaussians,
+        "densifications": summary.densifications,
         "seconds": summary.seconds,
         "iters_per_s": summary.iters_per_s,
         "psnr": summary.psnr,
