@@ -25,10 +25,8 @@
 // @variant f16: FEAT_F16=1
 // @variant cas_f16: ATOMIC_CAS=1 FEAT_F16=1
 
+#include "atomics.glsl"
 #ifndef ATOMIC_CAS
-#extension GL_EXT_shader_atomic_float : require
-#define GRAD_T float
-#define ATOMIC_ADD(buf, i, val) atomicAdd(buf.v[i], (val))
 #define SHARED_T float
 #define SHARED_ADD(i, val) atomicAdd(s_grad[i], (val))
 #define SHARED_GET(i) s_grad[i]
@@ -42,16 +40,6 @@
             uint sprev_ = atomicCompSwap(s_grad[i], sold_, floatBitsToUint(uintBitsToFloat(sold_) + (val))); \
             if (sprev_ == sold_) break;                                                  \
             sold_ = sprev_;                                                              \
-        }                                                                                \
-    }
-#define GRAD_T uint
-#define ATOMIC_ADD(buf, i, val)                                                          \
-    {                                                                                    \
-        uint old_ = buf.v[i];                                                            \
-        for (;;) {                                                                       \
-            uint prev_ = atomicCompSwap(buf.v[i], old_, floatBitsToUint(uintBitsToFloat(old_) + (val))); \
-            if (prev_ == old_) break;                                                    \
-            old_ = prev_;                                                                \
         }                                                                                \
     }
 #endif

@@ -72,6 +72,9 @@ fn push_constant_mirrors_match_reflection() {
     }
     let (s, f) = OpacityResetPush::layout();
     kernels::OPACITY_RESET.check_push_layout(s, &f).unwrap();
+    let (s, f) = sago_engine::reg3d::Reg3dPush::layout();
+    kernels::REG3D.check_push_layout(s, &f).unwrap();
+    kernels::REG3D_CAS.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

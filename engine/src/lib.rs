@@ -12,6 +12,7 @@ pub mod perf;
 pub mod raster;
 pub mod recording;
 pub mod reference;
+pub mod reg3d;
 mod vk;
 
 pub use error::{Error, Result};

@@ -9,7 +9,10 @@
 //! Every `densify_interval` iterations the Gaussians are cloned, split and pruned on the
 //! device and every array is compacted (`sago_engine::densify`).
 //!
-//! Not yet here (see the issue notes): the 3D regulariser and GOLD supervision.
+//! Every `reg3d_interval` iterations the 3D regulariser (kd-tree neighbours on the host,
+//! loss and gradient on the device, `sago_engine::reg3d`) adds to the feature gradients.
+//!
+//! Not yet here (see the issue notes): GOLD supervision.
 
 use std::path::Path;
 use std::time::Instant;
@@ -26,6 +29,7 @@ use sago_engine::raster::{
     record_render_ids, Camera, FrameBuffers, GaussianBuffers, GaussiansHost, GradBuffers,
     ParamGrads, Precision, Rasterizer, BACKGROUND_ID,
 };
+use sago_engine::reg3d::Reg3d;
 use sago_engine::{Buffer, Context, MemoryLocation, Program, ReadBack, Recording};
 
 const SH_C0: f32 = 0.282_094_8;
@@ -106,6 +110,16 @@ pub struct FitConfig {
     pub opacity_reset_interval: u32,
     /// Stop growing beyond this many Gaussians (0: no limit); pruning goes on.
     pub max_gaussians: usize,
+    /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off).
+    pub lambda_3d: f64,
+    /// Iterations between regularised iterations.
+    pub reg3d_interval: u32,
+    /// m, the Gaussians sampled per regularised iteration.
+    pub reg3d_samples: usize,
+    /// k, the neighbours of each sample (at most 10).
+    pub reg3d_k: usize,
+    /// The kd-tree is built over at most this many Gaussians (a random subset beyond).
+    pub reg3d_max_points: usize,
 }
 
 impl FitConfig {
@@ -194,6 +208,11 @@ impl Default for FitConfig {
             prune_world_scale: 0.1,
             opacity_reset_interval: 3000,
             max_gaussians: 0,
+            lambda_3d: 2.0,
+            reg3d_interval: 5,
+            reg3d_samples: 1000,
+            reg3d_k: 5,
+            reg3d_max_points: 200_000,
         }
     }
 }
@@ -325,6 +344,64 @@ fn knn3_mean_dist(pts: &[[f32; 3]]) -> Vec<f32> {
             }
         })
         .collect()
+}
+
+/// Neighbour lists for the 3D regulariser: `samples` Gaussians drawn from a pool of at most
+/// `max_points`, each followed by its `k` nearest other pool members (kd-tree on the
+/// positions, which the regulariser treats as constants). `[samples][1 + k]`.
+pub fn reg3d_neighbours(
+    means: &[f32],
+    samples: usize,
+    k: usize,
+    max_points: usize,
+    rng: &mut impl Rng,
+) -> Result<Vec<u32>, String> {
+    let n = means.len() / 3;
+    let mut pool: Vec<u32> = (0..n as u32).collect();
+    if n > max_points {
+        pool.partial_shuffle(rng, max_points);
+        pool.truncate(max_points);
+    }
+    if pool.len() < k + 1 || samples == 0 {
+        return Ok(vec![]);
+    }
+    let pts: Vec<[f32; 3]> = pool
+        .iter()
+        .map(|&i| {
+            let p = &means[3 * i as usize..3 * i as usize + 3];
+            // Non-finite positions would poison the tree; they stand far away instead.
+            std::array::from_fn(|c| if p[c].is_finite() { p[c] } else { 1e30 })
+        })
+        .collect();
+    let tree = std::panic::catch_unwind(|| {
+        kiddo::immutable::float::kdtree::ImmutableKdTree::<f32, u32, 3, 32>::new_from_slice(&pts)
+    })
+    .map_err(|_| {
+        format!(
+            "3D regulariser: the kd-tree over {} positions failed",
+            pts.len()
+        )
+    })?;
+    let chosen: Vec<usize> =
+        rand::seq::index::sample(rng, pool.len(), samples.min(pool.len())).into_vec();
+    let mut out = Vec::with_capacity(chosen.len() * (k + 1));
+    for s in chosen {
+        let near = tree.nearest_n::<kiddo::SquaredEuclidean>(&pts[s], k + 1);
+        out.push(pool[s]);
+        let mut got = 0;
+        for nb in near {
+            if nb.item as usize != s && got < k {
+                out.push(pool[nb.item as usize]);
+                got += 1;
+            }
+        }
+        // Ties at distance zero may leave out another point rather than the sample itself.
+        while got < k {
+            out.push(pool[(s + 1 + got) % pool.len()]);
+            got += 1;
+        }
+    }
+    Ok(out)
 }
 
 /// Orthonormal basis (rows) of the span of the codebook's rows, by Gram–Schmidt.
@@ -925,6 +1002,16 @@ pub fn fit(
     let hyper = AdamHyper::new(ctx, 7).map_err(e)?;
     let flags = ctx.buffer_from("fit.flags", &[0u32; 6]).map_err(e)?;
     let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
+    let reg_on = channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0;
+    if reg_on && !(1..=sago_engine::reg3d::MAX_NEIGHBOURS as usize).contains(&cfg.reg3d_k) {
+        return Err(format!(
+            "reg3d_k is {}; the 3D regulariser takes 1 to {} neighbours",
+            cfg.reg3d_k,
+            sago_engine::reg3d::MAX_NEIGHBOURS
+        ));
+    }
+    let mut reg: Option<(Reg3d, Program)> = None;
+    let mut reg_ran = false;
 
     // Adam program (the same for every view; rebuilt when the lists grow, for the
     // visibility that selective Adam reads, and after densification).
@@ -1114,6 +1201,50 @@ pub fn fit(
             .map_err(e)?;
             adam_prog = build_adam(&dev, &model)?;
         }
+        // The 3D regulariser adds its feature gradients before the update.
+        if reg_on && it % cfg.reg3d_interval == 0 {
+            let means: Vec<f32> = ctx
+                .download_vec(&model.buffers.means, 3 * model.n)
+                .map_err(e)?;
+            let mut r = rand_pcg::Pcg64::seed_from_u64(
+                cfg.seed ^ (it as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            );
+            let idx = reg3d_neighbours(
+                &means,
+                cfg.reg3d_samples,
+                cfg.reg3d_k,
+                cfg.reg3d_max_points,
+                &mut r,
+            )?;
+            let m = (idx.len() / (cfg.reg3d_k + 1)) as u32;
+            if m > 0 {
+                if reg.as_ref().map(|(r, _)| r.samples) != Some(m) {
+                    reg = None;
+                }
+                if reg.is_none() {
+                    let r = Reg3d::new(ctx, m, cfg.reg3d_k as u32).map_err(e)?;
+                    let mut rec = Recording::new();
+                    r.record(
+                        &mut rec,
+                        ctx,
+                        model.feat_params(),
+                        &cb_buf,
+                        codes as u32,
+                        channels as u32,
+                        &dev.g2.features,
+                        cfg.lambda_3d as f32,
+                        false,
+                    )
+                    .map_err(e)?;
+                    let prog = ctx.build(&rec).map_err(e)?;
+                    reg = Some((r, prog));
+                }
+                let (r, prog) = reg.as_ref().expect("built above");
+                r.set_indices(&idx).map_err(e)?;
+                ctx.run(prog).map_err(e)?;
+                reg_ran = true;
+            }
+        }
         ctx.run(&adam_prog).map_err(e)?;
         let f: Vec<u32> = ctx.download_vec(&flags, 6).map_err(e)?;
         if let Some(bad) = f.iter().position(|&x| x != 0) {
@@ -1158,6 +1289,7 @@ pub fn fit(
             if changed {
                 programs.iter_mut().for_each(|p| *p = None);
                 adam_prog = build_adam(&dev, &model)?;
+                reg = None;
             }
         }
         last_it = it;
@@ -1167,7 +1299,11 @@ pub fn fit(
         if it % 50 == 0 || it == cfg.iterations {
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
             let fl = dev.feat.read(ctx, cfg.lambda_feature as f32).map_err(e)?;
-            last_loss = pl.loss + fl;
+            let l3 = match (&reg, reg_ran) {
+                (Some((r, _)), true) => cfg.lambda_3d * r.read(ctx).map_err(e)?,
+                _ => 0.0,
+            };
+            last_loss = pl.loss + fl + l3;
             if !last_loss.is_finite() {
                 return Err(format!("iteration {it}: the loss is {last_loss}; stopping"));
             }
@@ -1293,7 +1429,7 @@ pub fn fit(
             .map_err(|x| x.to_string())?;
     }
     drop((
-        dev, adam_prog, ids, targets, mask_bufs, codes_buf, cb_buf, hyper, flags,
+        dev, adam_prog, reg, ids, targets, mask_bufs, codes_buf, cb_buf, hyper, flags,
     ));
     drop(model);
     Ok(summary)

@@ -7,6 +7,7 @@ pub mod loss;
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;
+pub mod reg3d;
 pub mod render_ids;
 pub mod scan;
 pub mod sort;
