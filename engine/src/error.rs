@@ -25,10 +25,14 @@ pub enum Error {
         call: &'static str,
         result: vk::Result,
     },
-    #[error("allocating buffer `{name}` ({size} bytes): {source}")]
+    #[error(
+        "allocating buffer `{name}` ({size} bytes) with {in_use} bytes already held by {count} buffers: {source}"
+    )]
     Alloc {
         name: String,
         size: u64,
+        in_use: u64,
+        count: usize,
         source: gpu_allocator::AllocationError,
     },
     #[error("kernel `{kernel}`: {msg}")]

@@ -1149,6 +1149,14 @@ pub fn fit(
     std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
     let initial_gaussians = n;
     let mut last_it = start.saturating_sub(1);
+    let mut last_saved: Option<u32> = resume.map(|c| c.iteration);
+    let kept = |at: Option<u32>| match at {
+        Some(i) => format!(
+            "the last good checkpoint, iteration {i}, is kept in {}",
+            out.join(CHECKPOINT_FILE).display()
+        ),
+        None => "no checkpoint was written yet".to_string(),
+    };
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
@@ -1249,8 +1257,9 @@ pub fn fit(
         let f: Vec<u32> = ctx.download_vec(&flags, 6).map_err(e)?;
         if let Some(bad) = f.iter().position(|&x| x != 0) {
             return Err(format!(
-                "iteration {it}: the Adam update of `{}` produced NaN or Inf; stopping",
-                groups[bad]
+                "iteration {it}: the Adam update of `{}` produced NaN or Inf; stopping ({})",
+                groups[bad],
+                kept(last_saved)
             ));
         }
         // Adaptive density control and opacity reset (SPEC §4), both before densify_until.
@@ -1268,7 +1277,9 @@ pub fn fit(
                     grow: true,
                     seed: (cfg.seed as u32) ^ it.wrapping_mul(0x9e37_79b9),
                 };
-                densify_model(ctx, &mut model, &mut dev, &p, cfg, &stride, deg)?;
+                let before = model.n;
+                densify_model(ctx, &mut model, &mut dev, &p, cfg, &stride, deg)
+                    .map_err(|x| format!("iteration {it}: densifying {before} Gaussians: {x}"))?;
                 densifications += 1;
                 changed = true;
             }
@@ -1295,6 +1306,7 @@ pub fn fit(
         last_it = it;
         if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
             save(&model, it)?;
+            last_saved = Some(it);
         }
         if it % 50 == 0 || it == cfg.iterations {
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
@@ -1305,7 +1317,10 @@ pub fn fit(
             };
             last_loss = pl.loss + fl + l3;
             if !last_loss.is_finite() {
-                return Err(format!("iteration {it}: the loss is {last_loss}; stopping"));
+                return Err(format!(
+                    "iteration {it}: the loss is {last_loss}; stopping ({})",
+                    kept(last_saved)
+                ));
             }
             progress(it, last_loss);
         }

@@ -35,6 +35,12 @@ fn fits_a_small_scene_and_writes_the_run() {
             "300",
             "--identity",
             "span",
+            "--set",
+            "densify_from=50",
+            "--set",
+            "densify_until=250",
+            "--set",
+            "densify_interval=50",
             "--json",
         ])
         .output()
@@ -52,6 +58,10 @@ fn fits_a_small_scene_and_writes_the_run() {
         run["iters_per_s"]
     );
     assert!(psnr >= MIN_PSNR, "PSNR {psnr}");
+    // Densified at iterations 100, 150 and 200: the count changed from the initial points.
+    assert_eq!(run["densifications"], 3);
+    assert_eq!(run["initial_gaussians"], 1500);
+    assert_ne!(run["num_gaussians"], 1500, "densification changed nothing");
     assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
     assert_eq!(run["supervision"], "oracle");
     for f in [
@@ -91,6 +101,16 @@ fn fits_a_small_scene_and_writes_the_run() {
         err.contains("bad.toml") && err.contains("learning_rate_typo"),
         "{err}"
     );
+
+    // An unknown --set key is refused, naming it.
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args(["--out", out.to_str().unwrap(), "--set", "densify_untill=5"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("densify_untill"), "{err}");
 
     // --resume continues from the checkpoint written at the end.
     assert!(out.join("checkpoint.sagockpt").is_file());

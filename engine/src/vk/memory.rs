@@ -232,9 +232,16 @@ impl Context {
                 Ok(a) => a,
                 Err(e) => {
                     sh.device.destroy_buffer(raw, None);
+                    let (in_use, count) = sh
+                        .live
+                        .lock()
+                        .map(|l| (l.values().map(|v| v.1).sum(), l.len()))
+                        .unwrap_or_default();
                     return Err(Error::Alloc {
                         name: name.into(),
                         size,
+                        in_use,
+                        count,
                         source: e,
                     });
                 }
@@ -254,7 +261,7 @@ impl Context {
             }
             let id = sh.next_id.fetch_add(1, Ordering::Relaxed);
             if let Ok(mut live) = sh.live.lock() {
-                live.insert(id, name.to_string());
+                live.insert(id, (name.to_string(), size));
             }
             Ok(Buffer {
                 inner: Arc::new(BufferInner {

@@ -105,7 +105,8 @@ pub(crate) struct Shared {
     pub(crate) info: DeviceInfo,
     pub(crate) timestamp_mask: u64,
     pub(crate) pipelines: Mutex<HashMap<pipeline::Key, pipeline::Pipeline>>,
-    pub(crate) live: Mutex<BTreeMap<u64, String>>,
+    /// Live buffers: id → (name, bytes).
+    pub(crate) live: Mutex<BTreeMap<u64, (String, u64)>>,
     pub(crate) next_id: std::sync::atomic::AtomicU64,
     pub(crate) perf: Mutex<PerfCounters>,
 }
@@ -576,6 +577,8 @@ impl Context {
         .map_err(|e| Error::Alloc {
             name: "allocator".into(),
             size: 0,
+            in_use: 0,
+            count: 0,
             source: e,
         })?;
         let families = instance.get_physical_device_queue_family_properties(pd);
@@ -638,7 +641,16 @@ impl Context {
         self.shared
             .live
             .lock()
-            .map(|l| l.values().cloned().collect())
+            .map(|l| l.values().map(|v| v.0.clone()).collect())
+            .unwrap_or_default()
+    }
+
+    /// Bytes held by live buffers, and their count.
+    pub fn live_bytes(&self) -> (u64, usize) {
+        self.shared
+            .live
+            .lock()
+            .map(|l| (l.values().map(|v| v.1).sum(), l.len()))
             .unwrap_or_default()
     }
 
