@@ -55,6 +55,29 @@ fn push_constant_mirrors_match_reflection() {
     kernels::LOSS_FEATURES_F16.check_push_layout(s, &f).unwrap();
     let (s, f) = RenderIdsPush::layout();
     kernels::RENDER_IDS.check_push_layout(s, &f).unwrap();
+    use sago_engine::nn;
+    let (s, f) = nn::GemmPush::layout();
+    for k in [
+        &kernels::NN_GEMM,
+        &kernels::NN_GEMM_F16,
+        &kernels::NN_GEMM_WF16,
+    ] {
+        k.check_push_layout(s, &f).unwrap();
+    }
+    let (s, f) = nn::LayerNormPush::layout();
+    kernels::NN_LAYERNORM.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::SoftmaxPush::layout();
+    kernels::NN_SOFTMAX.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::EltwisePush::layout();
+    kernels::NN_ELTWISE.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::Im2colPush::layout();
+    kernels::NN_IM2COL.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::GruPush::layout();
+    kernels::NN_GRU.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::ReducePush::layout();
+    kernels::NN_REDUCE.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::ResizePush::layout();
+    kernels::NN_RESIZE.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

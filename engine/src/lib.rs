@@ -5,6 +5,7 @@ pub mod error;
 pub mod kernel;
 pub mod loss;
 pub mod metrics;
+pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod perf;

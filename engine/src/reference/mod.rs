@@ -3,6 +3,7 @@
 
 pub mod adam;
 pub mod loss;
+pub mod nn;
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;

@@ -1,0 +1,1268 @@
+//! Neural-network layers on the device, without a framework: [`Tensor`]s are named buffers
+//! with a shape, and every op of a [`Graph`] allocates its output tensor and appends
+//! `nn_*` dispatches to the graph's [`Recording`]. The GEMM (`nn_gemm`) is the workhorse:
+//! linear layers, convolutions (im2col + GEMM) and attention are all GEMMs. CPU twins of
+//! every op are in [`crate::reference::nn`].
+//!
+//! Forward functions built on these ops keep each layer's inputs and outputs as named
+//! tensors, so that a backward pass can be written per layer against them.
+
+use crate::error::{Error, Result};
+use crate::kernels::{
+    NN_ELTWISE, NN_GEMM, NN_GEMM_F16, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE,
+    NN_RESIZE, NN_SOFTMAX,
+};
+use crate::recording::{grid, Dispatch, Recording};
+use crate::vk::{Buffer, Context, MemoryLocation};
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_gemm.comp.
+    pub struct GemmPush {
+        pub m: u32,
+        pub n: u32,
+        pub k: u32,
+        pub lda: u32,
+        pub ldb: u32,
+        pub ldc: u32,
+        pub stride_a: u32,
+        pub stride_b: u32,
+        pub stride_c: u32,
+        pub off_a: u32,
+        pub off_b: u32,
+        pub off_c: u32,
+        pub off_bias: u32,
+        pub flags: u32,
+        pub act: u32,
+        pub alpha: f32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_layernorm.comp.
+    pub struct LayerNormPush {
+        pub rows: u32,
+        pub n: u32,
+        pub eps: f32,
+        pub affine: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_softmax.comp.
+    pub struct SoftmaxPush {
+        pub outer: u32,
+        pub axis: u32,
+        pub inner: u32,
+        pub mode: u32,
+        pub scale: f32,
+        pub eps: f32,
+        pub gumbel: u32,
+        pub seed: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_eltwise.comp.
+    pub struct EltwisePush {
+        pub n: u32,
+        pub off_y: u32,
+        pub a_div: u32,
+        pub a_stride: u32,
+        pub a_mod: u32,
+        pub a_mstride: u32,
+        pub a_off: u32,
+        pub b_div: u32,
+        pub b_stride: u32,
+        pub b_mod: u32,
+        pub b_mstride: u32,
+        pub b_off: u32,
+        pub sa: f32,
+        pub sb: f32,
+        pub act: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_im2col.comp.
+    pub struct Im2colPush {
+        pub batch: u32,
+        pub channels: u32,
+        pub height: u32,
+        pub width: u32,
+        pub kh: u32,
+        pub kw: u32,
+        pub stride: u32,
+        pub pad: u32,
+        pub out_h: u32,
+        pub out_w: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_gru.comp.
+    pub struct GruPush {
+        pub rows: u32,
+        pub hidden: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_reduce.comp.
+    pub struct ReducePush {
+        pub outer: u32,
+        pub axis: u32,
+        pub inner: u32,
+        pub op: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_resize.comp.
+    pub struct ResizePush {
+        pub planes: u32,
+        pub height: u32,
+        pub width: u32,
+        pub out_h: u32,
+        pub out_w: u32,
+    }
+}
+
+/// Storage type of a tensor's elements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    F16,
+}
+
+impl DType {
+    pub fn size(self) -> u64 {
+        match self {
+            DType::F32 => 4,
+            DType::F16 => 2,
+        }
+    }
+}
+
+/// A named device buffer read as a row-major array of `shape`.
+#[derive(Clone, Debug)]
+pub struct Tensor {
+    pub name: String,
+    pub buf: Buffer,
+    pub shape: Vec<usize>,
+    pub dtype: DType,
+}
+
+impl Tensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// The last dimension (1 for a scalar).
+    pub fn cols(&self) -> usize {
+        self.shape.last().copied().unwrap_or(1)
+    }
+
+    /// Product of all but the last dimension.
+    pub fn rows(&self) -> usize {
+        self.numel() / self.cols().max(1)
+    }
+
+    /// The same buffer under another shape of the same element count.
+    pub fn reshape(&self, shape: &[usize]) -> Result<Tensor> {
+        if shape.iter().product::<usize>() != self.numel() {
+            return Err(Error::Invalid(format!(
+                "reshape of `{}` {:?} to {shape:?}: element counts differ",
+                self.name, self.shape
+            )));
+        }
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            ..self.clone()
+        })
+    }
+
+    /// Reads the tensor back (f32 tensors; f16 ones are widened).
+    pub fn download(&self, ctx: &Context) -> Result<Vec<f32>> {
+        match self.dtype {
+            DType::F32 => ctx.download_vec(&self.buf, self.numel()),
+            DType::F16 => Ok(ctx
+                .download_vec::<half::f16>(&self.buf, self.numel())?
+                .into_iter()
+                .map(f32::from)
+                .collect()),
+        }
+    }
+}
+
+/// Activation fused into the GEMM or an element-wise op.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Act {
+    #[default]
+    None,
+    Relu,
+    /// x · Φ(x) with the exact erf (Hugging Face ViT's "gelu").
+    Gelu,
+}
+
+impl Act {
+    fn code(self) -> u32 {
+        match self {
+            Act::None => 0,
+            Act::Relu => 1,
+            Act::Gelu => 2,
+        }
+    }
+}
+
+/// Where a GEMM's bias vector is added.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BiasAxis {
+    /// bias[n] to every row (a linear layer).
+    Cols,
+    /// bias[m] to every column (a convolution's output channels).
+    Rows,
+}
+
+/// One batched GEMM: C[b] = act(alpha · op(A[b]) · op(B[b]) + bias (+ C[b])), row-major
+/// operands with leading dimensions, batch strides and offsets in elements.
+#[derive(Clone, Copy, Debug)]
+pub struct GemmShape {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub batch: usize,
+    pub trans_a: bool,
+    pub trans_b: bool,
+    pub lda: usize,
+    pub ldb: usize,
+    pub ldc: usize,
+    pub stride_a: usize,
+    pub stride_b: usize,
+    pub stride_c: usize,
+    pub off_a: usize,
+    pub off_b: usize,
+    pub off_c: usize,
+    pub off_bias: usize,
+    pub bias: Option<BiasAxis>,
+    pub accumulate: bool,
+    pub act: Act,
+    pub alpha: f32,
+}
+
+impl GemmShape {
+    /// A single dense product op(A) [m×k] · op(B) [k×n] → C [m×n] with packed leading
+    /// dimensions.
+    pub fn dense(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool) -> Self {
+        GemmShape {
+            m,
+            n,
+            k,
+            batch: 1,
+            trans_a,
+            trans_b,
+            lda: if trans_a { m } else { k },
+            ldb: if trans_b { k } else { n },
+            ldc: n,
+            stride_a: m * k,
+            stride_b: k * n,
+            stride_c: m * n,
+            off_a: 0,
+            off_b: 0,
+            off_c: 0,
+            off_bias: 0,
+            bias: None,
+            accumulate: false,
+            act: Act::None,
+            alpha: 1.0,
+        }
+    }
+
+    /// One past the largest element index each operand touches: (A, B, C), 0 when empty.
+    pub fn extents(&self) -> (usize, usize, usize) {
+        if self.m == 0 || self.n == 0 || self.batch == 0 {
+            return (0, 0, 0);
+        }
+        let last = |off: usize, stride: usize, rows: usize, ld: usize, cols: usize| {
+            if rows == 0 || cols == 0 {
+                0
+            } else {
+                off + (self.batch - 1) * stride + (rows - 1) * ld + cols
+            }
+        };
+        let (ar, ac) = if self.trans_a {
+            (self.k, self.m)
+        } else {
+            (self.m, self.k)
+        };
+        let (br, bc) = if self.trans_b {
+            (self.n, self.k)
+        } else {
+            (self.k, self.n)
+        };
+        (
+            last(self.off_a, self.stride_a, ar, self.lda, ac),
+            last(self.off_b, self.stride_b, br, self.ldb, bc),
+            last(self.off_c, self.stride_c, self.m, self.ldc, self.n),
+        )
+    }
+
+    /// Multiply-adds of the product.
+    pub fn macs(&self) -> u64 {
+        (self.m * self.n * self.k * self.batch) as u64
+    }
+}
+
+/// Index map of one input of `nn_eltwise`: element i reads
+/// `(i / div) · stride + (i % modulo) · mstride + off`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Gather {
+    pub div: usize,
+    pub stride: usize,
+    pub modulo: usize,
+    pub mstride: usize,
+    pub off: usize,
+}
+
+impl Gather {
+    /// Element i reads element i.
+    pub fn identity() -> Self {
+        Gather {
+            div: usize::MAX / 2,
+            stride: 0,
+            modulo: usize::MAX / 2,
+            mstride: 1,
+            off: 0,
+        }
+    }
+
+    /// Element i reads element i % period (a row vector broadcast over rows).
+    pub fn periodic(period: usize) -> Self {
+        Gather {
+            modulo: period.max(1),
+            ..Self::identity()
+        }
+    }
+
+    /// Reading [rows][cols] column-major: the output is the transpose [cols][rows].
+    pub fn transpose(rows: usize, cols: usize) -> Self {
+        Gather {
+            div: rows.max(1),
+            stride: 1,
+            modulo: rows.max(1),
+            mstride: cols,
+            off: 0,
+        }
+    }
+
+    pub fn index(&self, i: usize) -> usize {
+        (i / self.div) * self.stride + (i % self.modulo) * self.mstride + self.off
+    }
+
+    fn clamp_u32(v: usize) -> u32 {
+        v.min(u32::MAX as usize) as u32
+    }
+
+    /// One past the largest index read for outputs 0..n (0 when n = 0).
+    pub fn extent(&self, n: usize) -> usize {
+        if n == 0 {
+            return 0;
+        }
+        // The index is monotone in neither term alone; bound it by the two maxima.
+        let q = (n - 1) / self.div;
+        let r = (n - 1).min(self.modulo - 1);
+        q * self.stride + r * self.mstride + self.off + 1
+    }
+}
+
+/// Softmax variants of `nn_softmax`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum SoftmaxMode {
+    /// softmax(x / τ); `gumbel = Some(seed)` adds standard Gumbel noise first
+    /// (Gumbel-softmax); `None` is the deterministic mode.
+    Softmax { tau: f32, gumbel: Option<u32> },
+    /// (x + eps) / Σ (x + eps).
+    Normalize { eps: f32 },
+}
+
+/// Reductions of `nn_reduce`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReduceOp {
+    Sum,
+    Mean,
+    Max,
+    /// First index of the largest value, as an exact f32.
+    Argmax,
+}
+
+/// A linear layer y = x Wᵀ + b, PyTorch layout W [out][in]. Large weights are held as
+/// several row blocks, each within one storage binding.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub name: String,
+    pub in_features: usize,
+    pub out_features: usize,
+    /// Row blocks of W: (first output row, [rows][in]).
+    pub chunks: Vec<(usize, Tensor)>,
+    pub bias: Option<Tensor>,
+}
+
+/// A 2D convolution, PyTorch layout W [out][in][kh][kw] (held as [out][in·kh·kw]).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    pub name: String,
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Conv2d {
+    pub fn out_size(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        let (hp, wp) = (h + 2 * self.pad, w + 2 * self.pad);
+        if hp < self.kernel || wp < self.kernel || self.stride == 0 {
+            return Err(Error::Invalid(format!(
+                "conv `{}`: a {h}x{w} input with padding {} is smaller than the {}x{} kernel",
+                self.name, self.pad, self.kernel, self.kernel
+            )));
+        }
+        Ok((
+            (hp - self.kernel) / self.stride + 1,
+            (wp - self.kernel) / self.stride + 1,
+        ))
+    }
+}
+
+/// A LayerNorm's affine parameters.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    pub name: String,
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f32,
+}
+
+/// A GRU cell (PyTorch GRUCell): W_ih [3H][in], W_hh [3H][H], biases [3H].
+#[derive(Clone, Debug)]
+pub struct Gru {
+    pub name: String,
+    pub ih: Linear,
+    pub hh: Linear,
+    pub hidden: usize,
+}
+
+/// A LayerNorm output with the per-row (mean, 1/σ) the backward pass needs.
+#[derive(Clone, Debug)]
+pub struct NormOut {
+    pub y: Tensor,
+    pub stats: Tensor,
+}
+
+/// Activations of one GRU step: the two affine terms and the new state.
+#[derive(Clone, Debug)]
+pub struct GruOut {
+    pub gi: Tensor,
+    pub gh: Tensor,
+    pub h: Tensor,
+}
+
+/// Activations of one multi-head self-attention: Q, K, V [T][H·dh], probabilities
+/// [heads][T][T], the merged heads [T][H·dh] (before the output projection).
+#[derive(Clone, Debug)]
+pub struct AttentionOut {
+    pub q: Tensor,
+    pub k: Tensor,
+    pub v: Tensor,
+    pub probs: Tensor,
+    pub context: Tensor,
+}
+
+fn u32_of(what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::Invalid(format!("{what} = {v} does not fit in 32 bits")))
+}
+
+/// Builds a recording of nn ops, allocating every output as a named device tensor.
+pub struct Graph<'c> {
+    ctx: &'c Context,
+    pub rec: Recording,
+    dummy: Buffer,
+}
+
+impl<'c> Graph<'c> {
+    pub fn new(ctx: &'c Context) -> Result<Self> {
+        Ok(Graph {
+            ctx,
+            rec: Recording::new(),
+            dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
+        })
+    }
+
+    pub fn ctx(&self) -> &'c Context {
+        self.ctx
+    }
+
+    /// A new f32 device tensor (contents undefined until written).
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        Ok(Tensor {
+            name: name.to_string(),
+            buf: self
+                .ctx
+                .buffer(name, n as u64 * 4, MemoryLocation::Device)?,
+            shape: shape.to_vec(),
+            dtype: DType::F32,
+        })
+    }
+
+    /// A device tensor holding `data` (uploaded now).
+    pub fn input(&self, name: &str, shape: &[usize], data: &[f32]) -> Result<Tensor> {
+        upload(self.ctx, name, shape, data, DType::F32)
+    }
+
+    fn check_f32(t: &Tensor, op: &str) -> Result<()> {
+        if t.dtype != DType::F32 {
+            return Err(Error::Invalid(format!(
+                "{op}: `{}` is {:?}, this op takes f32",
+                t.name, t.dtype
+            )));
+        }
+        Ok(())
+    }
+
+    fn check_len(t: &Tensor, need: usize, op: &str) -> Result<()> {
+        if t.numel() < need {
+            return Err(Error::Invalid(format!(
+                "{op}: `{}` {:?} holds {} elements, {need} needed",
+                t.name,
+                t.shape,
+                t.numel()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Records one batched GEMM into existing tensors.
+    pub fn gemm(
+        &mut self,
+        s: &GemmShape,
+        a: &Tensor,
+        b: &Tensor,
+        bias: Option<&Tensor>,
+        c: &Tensor,
+        label: &str,
+    ) -> Result<()> {
+        let op = format!("gemm `{label}`");
+        let (ea, eb, ec) = s.extents();
+        if ec == 0 {
+            return Ok(());
+        }
+        Self::check_len(a, ea, &op)?;
+        Self::check_len(b, eb, &op)?;
+        Self::check_len(c, ec, &op)?;
+        Self::check_f32(c, &op)?;
+        let kernel = match (a.dtype, b.dtype) {
+            (DType::F32, DType::F32) => &NN_GEMM,
+            (DType::F16, DType::F16) => &NN_GEMM_F16,
+            (DType::F32, DType::F16) => &NN_GEMM_WF16,
+            (DType::F16, DType::F32) => {
+                return Err(Error::Invalid(format!(
+                    "{op}: f16 A with f32 B is not a supported storage pair (f32/f32, f16/f16, f32/f16)"
+                )))
+            }
+        };
+        if s.bias.is_some() != bias.is_some() {
+            return Err(Error::Invalid(format!(
+                "{op}: a bias axis needs a bias tensor and the reverse"
+            )));
+        }
+        if let (Some(axis), Some(t)) = (s.bias, bias) {
+            Self::check_f32(t, &op)?;
+            let need = s.off_bias
+                + match axis {
+                    BiasAxis::Cols => s.n,
+                    BiasAxis::Rows => s.m,
+                };
+            Self::check_len(t, need, &op)?;
+        }
+        let batch = u32_of("GEMM batch", s.batch)?;
+        if batch > self.ctx.info().max_workgroup_count[2] {
+            return Err(Error::Invalid(format!(
+                "{op}: batch {batch} exceeds the device's workgroup count limit along z"
+            )));
+        }
+        let flags = (s.trans_a as u32)
+            | (s.trans_b as u32) << 1
+            | match s.bias {
+                Some(BiasAxis::Cols) => 4,
+                Some(BiasAxis::Rows) => 8,
+                None => 0,
+            }
+            | (s.accumulate as u32) << 4;
+        let push = GemmPush {
+            m: u32_of("m", s.m)?,
+            n: u32_of("n", s.n)?,
+            k: u32_of("k", s.k)?,
+            lda: u32_of("lda", s.lda)?,
+            ldb: u32_of("ldb", s.ldb)?,
+            ldc: u32_of("ldc", s.ldc)?,
+            stride_a: u32_of("stride_a", s.stride_a)?,
+            stride_b: u32_of("stride_b", s.stride_b)?,
+            stride_c: u32_of("stride_c", s.stride_c)?,
+            off_a: u32_of("off_a", s.off_a)?,
+            off_b: u32_of("off_b", s.off_b)?,
+            off_c: u32_of("off_c", s.off_c)?,
+            off_bias: u32_of("off_bias", s.off_bias)?,
+            flags,
+            act: s.act.code(),
+            alpha: s.alpha,
+        };
+        u32_of("A extent", ea)?;
+        u32_of("B extent", eb)?;
+        u32_of("C extent", ec)?;
+        let tiles = |v: usize| v.div_ceil(64) as u32;
+        let (gx, gy) = (tiles(s.n), tiles(s.m));
+        let lim = self.ctx.info().max_workgroup_count;
+        if gx > lim[0] || gy > lim[1] {
+            return Err(Error::Invalid(format!(
+                "{op}: a {}x{} output needs {gx}x{gy} tiles, beyond the device's grid limits",
+                s.m, s.n
+            )));
+        }
+        let bias_buf = bias.map(|t| &t.buf).unwrap_or(&self.dummy);
+        self.rec.dispatch(
+            Dispatch::new(kernel)
+                .groups([gx, gy, batch])
+                .bind("a", &a.buf)
+                .bind("b", &b.buf)
+                .bind("bias", bias_buf)
+                .bind("c", &c.buf)
+                .push(&push)
+                .label(format!("nn_gemm {label}"))
+                .items(2 * s.macs()),
+        );
+        Ok(())
+    }
+
+    /// y = act(x Wᵀ + b) for x [.., in] into a new tensor [.., out].
+    pub fn linear(&mut self, name: &str, x: &Tensor, l: &Linear, act: Act) -> Result<Tensor> {
+        let mut shape = x.shape.clone();
+        if shape.is_empty() {
+            shape.push(1);
+        }
+        *shape.last_mut().unwrap_or(&mut 0) = l.out_features;
+        let y = self.tensor(name, &shape)?;
+        self.linear_into(x, l, act, &y, false)?;
+        Ok(y)
+    }
+
+    /// y (+)= act(x Wᵀ + b) into an existing tensor; `accumulate` adds to y (residuals).
+    pub fn linear_into(
+        &mut self,
+        x: &Tensor,
+        l: &Linear,
+        act: Act,
+        y: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        if x.cols() != l.in_features {
+            return Err(Error::Invalid(format!(
+                "linear `{}`: input `{}` {:?} has {} features, the layer takes {}",
+                l.name,
+                x.name,
+                x.shape,
+                x.cols(),
+                l.in_features
+            )));
+        }
+        let m = x.rows();
+        if y.cols() != l.out_features || y.rows() != m {
+            return Err(Error::Invalid(format!(
+                "linear `{}`: output `{}` {:?} should be [{m}, {}]",
+                l.name, y.name, y.shape, l.out_features
+            )));
+        }
+        for (row0, w) in &l.chunks {
+            let rows = w.shape[0];
+            let mut s = GemmShape::dense(m, rows, l.in_features, false, true);
+            s.ldc = l.out_features;
+            s.off_c = *row0;
+            s.off_bias = *row0;
+            s.bias = l.bias.as_ref().map(|_| BiasAxis::Cols);
+            s.act = act;
+            s.accumulate = accumulate;
+            self.gemm(&s, x, w, l.bias.as_ref(), y, &l.name)?;
+        }
+        Ok(())
+    }
+
+    /// Records the element-wise map y[off_y + i] = act(sa · a[ga(i)] + sb · b[gb(i)]),
+    /// i < n (b unused when sb = 0).
+    #[allow(clippy::too_many_arguments)]
+    pub fn eltwise(
+        &mut self,
+        label: &str,
+        n: usize,
+        a: (&Tensor, Gather, f32),
+        b: Option<(&Tensor, Gather, f32)>,
+        act: Act,
+        y: &Tensor,
+        off_y: usize,
+    ) -> Result<()> {
+        if n == 0 {
+            return Ok(());
+        }
+        let op = format!("eltwise `{label}`");
+        Self::check_f32(a.0, &op)?;
+        Self::check_len(a.0, a.1.extent(n), &op)?;
+        Self::check_len(y, off_y + n, &op)?;
+        let (bt, gb, sb) = match b {
+            Some((t, g, s)) => {
+                Self::check_f32(t, &op)?;
+                Self::check_len(t, g.extent(n), &op)?;
+                (&t.buf, g, s)
+            }
+            None => (&self.dummy, Gather::identity(), 0.0),
+        };
+        let c = Gather::clamp_u32;
+        let push = EltwisePush {
+            n: u32_of("n", n)?,
+            off_y: u32_of("off_y", off_y)?,
+            a_div: c(a.1.div),
+            a_stride: c(a.1.stride),
+            a_mod: c(a.1.modulo),
+            a_mstride: c(a.1.mstride),
+            a_off: c(a.1.off),
+            b_div: c(gb.div),
+            b_stride: c(gb.stride),
+            b_mod: c(gb.modulo),
+            b_mstride: c(gb.mstride),
+            b_off: c(gb.off),
+            sa: a.2,
+            sb,
+            act: act.code(),
+        };
+        self.rec.dispatch(
+            Dispatch::new(&NN_ELTWISE)
+                .groups(grid(n.div_ceil(256) as u32))
+                .bind("a", &a.0.buf)
+                .bind("b", bt)
+                .bind("y", &y.buf)
+                .push(&push)
+                .label(format!("nn_eltwise {label}"))
+                .items(n as u64),
+        );
+        Ok(())
+    }
+
+    /// a + b (same shape) into a new tensor.
+    pub fn add(&mut self, name: &str, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        if a.numel() != b.numel() {
+            return Err(Error::Invalid(format!(
+                "add `{name}`: `{}` {:?} and `{}` {:?} differ in size",
+                a.name, a.shape, b.name, b.shape
+            )));
+        }
+        let y = self.tensor(name, &a.shape)?;
+        let g = Gather::identity();
+        self.eltwise(
+            name,
+            a.numel(),
+            (a, g, 1.0),
+            Some((b, g, 1.0)),
+            Act::None,
+            &y,
+            0,
+        )?;
+        Ok(y)
+    }
+
+    /// Transpose of the last two axes of x [.., R, C] → [.., C, R].
+    pub fn transpose(&mut self, name: &str, x: &Tensor) -> Result<Tensor> {
+        let nd = x.shape.len();
+        if nd < 2 {
+            return Err(Error::Invalid(format!(
+                "transpose `{name}`: `{}` {:?} has fewer than 2 axes",
+                x.name, x.shape
+            )));
+        }
+        let (r, c) = (x.shape[nd - 2], x.shape[nd - 1]);
+        let batch = x.numel() / (r * c).max(1);
+        let mut shape = x.shape.clone();
+        shape.swap(nd - 2, nd - 1);
+        let y = self.tensor(name, &shape)?;
+        for b in 0..batch {
+            let mut g = Gather::transpose(r, c);
+            g.off = b * r * c;
+            self.eltwise(name, r * c, (x, g, 1.0), None, Act::None, &y, b * r * c)?;
+        }
+        Ok(y)
+    }
+
+    /// LayerNorm over the last axis.
+    pub fn layer_norm(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        ln: Option<&LayerNorm>,
+        eps: f32,
+    ) -> Result<NormOut> {
+        let op = format!("layer_norm `{name}`");
+        Self::check_f32(x, &op)?;
+        let n = x.cols();
+        if let Some(ln) = ln {
+            if ln.weight.numel() != n || ln.bias.numel() != n {
+                return Err(Error::Invalid(format!(
+                    "{op}: `{}` normalises {} features, `{}` {:?} has {n}",
+                    ln.name,
+                    ln.weight.numel(),
+                    x.name,
+                    x.shape
+                )));
+            }
+        }
+        let rows = x.rows();
+        let y = self.tensor(name, &x.shape)?;
+        let stats = self.tensor(&format!("{name}.stats"), &[rows, 2])?;
+        if rows > 0 && n > 0 {
+            let eps = ln.map(|l| l.eps).unwrap_or(eps);
+            self.rec.dispatch(
+                Dispatch::new(&NN_LAYERNORM)
+                    .groups(grid(u32_of("rows", rows)?))
+                    .bind("x", &x.buf)
+                    .bind("gamma", ln.map(|l| &l.weight.buf).unwrap_or(&self.dummy))
+                    .bind("beta", ln.map(|l| &l.bias.buf).unwrap_or(&self.dummy))
+                    .bind("y", &y.buf)
+                    .bind("stats", &stats.buf)
+                    .push(&LayerNormPush {
+                        rows: rows as u32,
+                        n: u32_of("n", n)?,
+                        eps,
+                        affine: ln.is_some() as u32,
+                    })
+                    .label(format!("nn_layernorm {name}"))
+                    .items((rows * n) as u64),
+            );
+        }
+        Ok(NormOut { y, stats })
+    }
+
+    /// Softmax (or normalisation) of x along `axis`, into a new tensor.
+    pub fn softmax(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        axis: usize,
+        mode: SoftmaxMode,
+    ) -> Result<Tensor> {
+        let y = self.tensor(name, &x.shape)?;
+        self.softmax_into(name, x, axis, mode, &y)?;
+        Ok(y)
+    }
+
+    pub fn softmax_into(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        axis: usize,
+        mode: SoftmaxMode,
+        y: &Tensor,
+    ) -> Result<()> {
+        let op = format!("softmax `{name}`");
+        Self::check_f32(x, &op)?;
+        let (outer, len, inner) = axis_view(x, axis, &op)?;
+        Self::check_len(y, x.numel(), &op)?;
+        let (mode_code, scale, eps, gumbel, seed) = match mode {
+            SoftmaxMode::Softmax { tau, gumbel } => {
+                if !(tau > 0.0 && tau.is_finite()) {
+                    return Err(Error::Invalid(format!(
+                        "{op}: temperature {tau} is not positive"
+                    )));
+                }
+                (
+                    0,
+                    1.0 / tau,
+                    0.0,
+                    gumbel.is_some() as u32,
+                    gumbel.unwrap_or(0),
+                )
+            }
+            SoftmaxMode::Normalize { eps } => (1, 1.0, eps, 0, 0),
+        };
+        let lines = outer * inner;
+        if lines == 0 || len == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_SOFTMAX)
+                .groups(grid(u32_of("lines", lines.div_ceil(64))?))
+                .bind("x", &x.buf)
+                .bind("y", &y.buf)
+                .push(&SoftmaxPush {
+                    outer: u32_of("outer", outer)?,
+                    axis: u32_of("axis", len)?,
+                    inner: u32_of("inner", inner)?,
+                    mode: mode_code,
+                    scale,
+                    eps,
+                    gumbel,
+                    seed,
+                })
+                .label(format!("nn_softmax {name}"))
+                .items(x.numel() as u64),
+        );
+        Ok(())
+    }
+
+    /// Reduction of x along `axis` (the axis is removed from the shape).
+    pub fn reduce(&mut self, name: &str, x: &Tensor, axis: usize, op: ReduceOp) -> Result<Tensor> {
+        let what = format!("reduce `{name}`");
+        Self::check_f32(x, &what)?;
+        let (outer, len, inner) = axis_view(x, axis, &what)?;
+        if len == 0 && matches!(op, ReduceOp::Max | ReduceOp::Argmax) {
+            return Err(Error::Invalid(format!(
+                "{what}: max/argmax over an empty axis"
+            )));
+        }
+        let mut shape = x.shape.clone();
+        shape.remove(axis);
+        let y = self.tensor(name, &shape)?;
+        let lines = outer * inner;
+        if lines > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_REDUCE)
+                    .groups(grid(u32_of("lines", lines.div_ceil(64))?))
+                    .bind("x", &x.buf)
+                    .bind("y", &y.buf)
+                    .push(&ReducePush {
+                        outer: u32_of("outer", outer)?,
+                        axis: u32_of("axis", len)?,
+                        inner: u32_of("inner", inner)?,
+                        op: op as u32,
+                    })
+                    .label(format!("nn_reduce {name}"))
+                    .items(x.numel() as u64),
+            );
+        }
+        Ok(y)
+    }
+
+    /// Bilinear resize (half-pixel centres) of x [.., H, W] to [.., out_h, out_w].
+    pub fn resize(&mut self, name: &str, x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
+        let op = format!("resize `{name}`");
+        Self::check_f32(x, &op)?;
+        let nd = x.shape.len();
+        if nd < 2 {
+            return Err(Error::Invalid(format!(
+                "{op}: `{}` {:?} is not [.., H, W]",
+                x.name, x.shape
+            )));
+        }
+        let (h, w) = (x.shape[nd - 2], x.shape[nd - 1]);
+        let planes = x.numel() / (h * w).max(1);
+        let mut shape = x.shape.clone();
+        shape[nd - 2] = out_h;
+        shape[nd - 1] = out_w;
+        let y = self.tensor(name, &shape)?;
+        let n = planes * out_h * out_w;
+        if n > 0 {
+            if h == 0 || w == 0 {
+                return Err(Error::Invalid(format!("{op}: empty source image {h}x{w}")));
+            }
+            self.rec.dispatch(
+                Dispatch::new(&NN_RESIZE)
+                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .bind("src", &x.buf)
+                    .bind("dst", &y.buf)
+                    .push(&ResizePush {
+                        planes: planes as u32,
+                        height: h as u32,
+                        width: w as u32,
+                        out_h: out_h as u32,
+                        out_w: out_w as u32,
+                    })
+                    .label(format!("nn_resize {name}"))
+                    .items(n as u64),
+            );
+        }
+        Ok(y)
+    }
+
+    /// im2col of images x [B, C, H, W] for a kernel × kernel window: [B, C·k·k, Ho·Wo].
+    pub fn im2col(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        kernel: usize,
+        stride: usize,
+        pad: usize,
+        out: (usize, usize),
+    ) -> Result<Tensor> {
+        let op = format!("im2col `{name}`");
+        Self::check_f32(x, &op)?;
+        if x.shape.len() != 4 {
+            return Err(Error::Invalid(format!(
+                "{op}: `{}` {:?} is not [B, C, H, W]",
+                x.name, x.shape
+            )));
+        }
+        let (b, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+        let y = self.tensor(name, &[b, c * kernel * kernel, out.0 * out.1])?;
+        let n = y.numel();
+        if n > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_IM2COL)
+                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .bind("src", &x.buf)
+                    .bind("cols", &y.buf)
+                    .push(&Im2colPush {
+                        batch: u32_of("batch", b)?,
+                        channels: u32_of("channels", c)?,
+                        height: u32_of("height", h)?,
+                        width: u32_of("width", w)?,
+                        kh: kernel as u32,
+                        kw: kernel as u32,
+                        stride: stride as u32,
+                        pad: pad as u32,
+                        out_h: out.0 as u32,
+                        out_w: out.1 as u32,
+                    })
+                    .label(format!("nn_im2col {name}"))
+                    .items(n as u64),
+            );
+        }
+        Ok(y)
+    }
+
+    /// 2D convolution of x [B, Cin, H, W] → [B, Cout, Ho, Wo] as im2col + one batched GEMM
+    /// (W [Cout][Cin·k·k] · cols, bias per output row). Returns (columns, output).
+    pub fn conv2d(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        conv: &Conv2d,
+        act: Act,
+    ) -> Result<(Tensor, Tensor)> {
+        if x.shape.len() != 4 || x.shape[1] != conv.in_channels {
+            return Err(Error::Invalid(format!(
+                "conv `{}`: input `{}` {:?} should be [B, {}, H, W]",
+                conv.name, x.name, x.shape, conv.in_channels
+            )));
+        }
+        let (b, h, w) = (x.shape[0], x.shape[2], x.shape[3]);
+        let (oh, ow) = conv.out_size(h, w)?;
+        let cols = self.im2col(
+            &format!("{name}.cols"),
+            x,
+            conv.kernel,
+            conv.stride,
+            conv.pad,
+            (oh, ow),
+        )?;
+        let y = self.tensor(name, &[b, conv.out_channels, oh, ow])?;
+        let kk = conv.in_channels * conv.kernel * conv.kernel;
+        let mut s = GemmShape::dense(conv.out_channels, oh * ow, kk, false, false);
+        s.batch = b;
+        s.stride_a = 0;
+        s.bias = conv.bias.as_ref().map(|_| BiasAxis::Rows);
+        s.act = act;
+        self.gemm(&s, &conv.weight, &cols, conv.bias.as_ref(), &y, &conv.name)?;
+        Ok((cols, y))
+    }
+
+    /// One GRU step h' = GRU(x, h) for rows of x [N, in] and h [N, H].
+    pub fn gru(&mut self, name: &str, x: &Tensor, h: &Tensor, g: &Gru) -> Result<GruOut> {
+        if h.cols() != g.hidden || h.rows() != x.rows() {
+            return Err(Error::Invalid(format!(
+                "gru `{}`: state `{}` {:?} should be [{}, {}]",
+                g.name,
+                h.name,
+                h.shape,
+                x.rows(),
+                g.hidden
+            )));
+        }
+        let gi = self.linear(&format!("{name}.gi"), x, &g.ih, Act::None)?;
+        let gh = self.linear(&format!("{name}.gh"), h, &g.hh, Act::None)?;
+        let out = self.tensor(name, &h.shape)?;
+        let n = h.numel();
+        if n > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_GRU)
+                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .bind("gi", &gi.buf)
+                    .bind("gh", &gh.buf)
+                    .bind("h", &h.buf)
+                    .bind("out_h", &out.buf)
+                    .push(&GruPush {
+                        rows: u32_of("rows", h.rows())?,
+                        hidden: u32_of("hidden", g.hidden)?,
+                    })
+                    .label(format!("nn_gru {name}"))
+                    .items(n as u64),
+            );
+        }
+        Ok(GruOut { gi, gh, h: out })
+    }
+
+    /// Multi-head self-attention core on projected Q, K, V [T][heads·dh]: per head
+    /// softmax(Q_h K_hᵀ / √dh) V_h, heads merged back to [T][heads·dh].
+    pub fn attention(
+        &mut self,
+        name: &str,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        heads: usize,
+    ) -> Result<AttentionOut> {
+        let (t, width) = (q.rows(), q.cols());
+        if heads == 0 || width % heads != 0 || k.shape != q.shape || v.shape != q.shape {
+            return Err(Error::Invalid(format!(
+                "attention `{name}`: Q {:?}, K {:?}, V {:?} must be equal [T, heads·dh] with {heads} heads",
+                q.shape, k.shape, v.shape
+            )));
+        }
+        let dh = width / heads;
+        let scores = self.tensor(&format!("{name}.scores"), &[heads, t, t])?;
+        let mut s = GemmShape::dense(t, t, dh, false, true);
+        s.batch = heads;
+        s.lda = width;
+        s.ldb = width;
+        s.stride_a = dh;
+        s.stride_b = dh;
+        s.alpha = 1.0 / (dh as f32).sqrt();
+        self.gemm(&s, q, k, None, &scores, &format!("{name}.scores"))?;
+        let probs = self.softmax(
+            &format!("{name}.probs"),
+            &scores,
+            2,
+            SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            },
+        )?;
+        let context = self.tensor(&format!("{name}.context"), &[t, width])?;
+        let mut s = GemmShape::dense(t, dh, t, false, false);
+        s.batch = heads;
+        s.ldb = width;
+        s.ldc = width;
+        s.stride_b = dh;
+        s.stride_c = dh;
+        self.gemm(&s, &probs, v, None, &context, &format!("{name}.mix"))?;
+        Ok(AttentionOut {
+            q: q.clone(),
+            k: k.clone(),
+            v: v.clone(),
+            probs,
+            context,
+        })
+    }
+}
+
+/// (outer, axis length, inner) of x viewed around `axis`.
+fn axis_view(x: &Tensor, axis: usize, op: &str) -> Result<(usize, usize, usize)> {
+    if axis >= x.shape.len() {
+        return Err(Error::Invalid(format!(
+            "{op}: axis {axis} of `{}` {:?} does not exist",
+            x.name, x.shape
+        )));
+    }
+    let outer = x.shape[..axis].iter().product();
+    let inner = x.shape[axis + 1..].iter().product();
+    Ok((outer, x.shape[axis], inner))
+}
+
+/// Uploads host data as a device tensor of the given storage type.
+pub fn upload(
+    ctx: &Context,
+    name: &str,
+    shape: &[usize],
+    data: &[f32],
+    dtype: DType,
+) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    if data.len() != n {
+        return Err(Error::Invalid(format!(
+            "tensor `{name}`: {} values for shape {shape:?} ({n} elements)",
+            data.len()
+        )));
+    }
+    let buf = match dtype {
+        DType::F32 => ctx.buffer_from(name, data)?,
+        DType::F16 => {
+            let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
+            ctx.buffer_from(name, &h)?
+        }
+    };
+    Ok(Tensor {
+        name: name.to_string(),
+        buf,
+        shape: shape.to_vec(),
+        dtype,
+    })
+}
+
+/// Rows per block so that one block of `cols` elements of `elem` bytes fits `range` bytes.
+pub fn rows_per_binding(cols: usize, elem: u64, range: u64) -> usize {
+    let row = (cols as u64 * elem).max(1);
+    ((range / row).max(1)) as usize
+}
+
+/// Uploads a linear layer's weight W [out][in] (and bias), split into row blocks that each
+/// fit `max_binding` bytes.
+#[allow(clippy::too_many_arguments)]
+pub fn upload_linear(
+    ctx: &Context,
+    name: &str,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    out_features: usize,
+    in_features: usize,
+    dtype: DType,
+    max_binding: u64,
+) -> Result<Linear> {
+    if weight.len() != out_features * in_features {
+        return Err(Error::Invalid(format!(
+            "linear `{name}`: weight has {} values, [{out_features}, {in_features}] expected",
+            weight.len()
+        )));
+    }
+    let per = rows_per_binding(in_features, dtype.size(), max_binding);
+    let mut chunks = vec![];
+    let mut row0 = 0;
+    while row0 < out_features || (out_features == 0 && chunks.is_empty()) {
+        let rows = per.min(out_features - row0);
+        let cname = if per >= out_features {
+            format!("{name}.weight")
+        } else {
+            format!("{name}.weight[{row0}..{}]", row0 + rows)
+        };
+        let data = &weight[row0 * in_features..(row0 + rows) * in_features];
+        chunks.push((
+            row0,
+            upload(ctx, &cname, &[rows, in_features], data, dtype)?,
+        ));
+        row0 += rows;
+        if rows == 0 {
+            break;
+        }
+    }
+    let bias = match bias {
+        Some(b) => Some(upload(
+            ctx,
+            &format!("{name}.bias"),
+            &[out_features],
+            b,
+            DType::F32,
+        )?),
+        None => None,
+    };
+    Ok(Linear {
+        name: name.to_string(),
+        in_features,
+        out_features,
+        chunks,
+        bias,
+    })
+}

@@ -1,0 +1,67 @@
+#version 450
+// Softmax along one axis of a tensor viewed as [outer][axis][inner] (inner contiguous):
+// one invocation per line (outer × inner lines, 64 per workgroup), three sweeps along the
+// axis (max, sum of exponentials, write). Modes: 0 softmax(scale · (x + g)), with g
+// standard Gumbel noise from the counter hash of (seed, element index) when `gumbel` is
+// set (Gumbel-softmax with τ = 1/scale; g = 0 gives the deterministic softmax(x/τ));
+// 1 normalisation (x + eps) / Σ (x + eps) (slot attention's weighted mean). No shared memory.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#include "nn.glsl"
+
+layout(local_size_x = 64) in;
+
+layout(push_constant) uniform Push {
+    uint outer;
+    uint axis;
+    uint inner;
+    uint mode;
+    float scale;
+    float eps;
+    uint gumbel;
+    uint seed;
+} pc;
+
+layout(set = 0, binding = 0) readonly buffer X { float v[]; } x;   // [outer][axis][inner]
+layout(set = 0, binding = 1) writeonly buffer Y { float v[]; } y;  // same shape
+
+float value(uint i) {
+    float v = x.v[i];
+    if (pc.gumbel != 0u) {
+        v += nn_gumbel(pc.seed, i);
+    }
+    return pc.scale * v;
+}
+
+void main() {
+    uint line = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
+    if (line >= pc.outer * pc.inner) {
+        return;
+    }
+    uint o = line / pc.inner, in_ = line - o * pc.inner;
+    uint base = o * pc.axis * pc.inner + in_;
+    if (pc.mode == 1u) {
+        float s = 0.0;
+        for (uint a = 0u; a < pc.axis; a++) {
+            s += x.v[base + a * pc.inner] + pc.eps;
+        }
+        for (uint a = 0u; a < pc.axis; a++) {
+            uint i = base + a * pc.inner;
+            y.v[i] = (x.v[i] + pc.eps) / s;
+        }
+        return;
+    }
+    float mx = -3.402823466e38;
+    for (uint a = 0u; a < pc.axis; a++) {
+        mx = max(mx, value(base + a * pc.inner));
+    }
+    float s = 0.0;
+    for (uint a = 0u; a < pc.axis; a++) {
+        s += exp(value(base + a * pc.inner) - mx);
+    }
+    float inv = 1.0 / s;
+    for (uint a = 0u; a < pc.axis; a++) {
+        uint i = base + a * pc.inner;
+        y.v[i] = exp(value(i) - mx) * inv;
+    }
+}

@@ -1,0 +1,594 @@
+//! Neural-network kernels on the device against their CPU twins (f64 accumulation) at
+//! awkward sizes: 0 where meaningful, 1, the GEMM tile (64) ± 1, and a large size.
+
+use rand::Rng;
+use sago_engine::nn::{
+    upload, upload_linear, Act, BiasAxis, Conv2d, DType, Gather, GemmShape, Graph, Gru, ReduceOp,
+    SoftmaxMode, Tensor,
+};
+use sago_engine::reference::nn as r;
+use sago_engine::Context;
+use sago_tests::{context, finish, rng};
+
+/// f32 GEMM against f64: errors grow like √k · 2^-24 · Σ|a b|; compared relative to
+/// max(1, max |C|). Worst measured on lavapipe 6.4e-7 (k = 257); ×3.
+const GEMM_RTOL: f64 = 2e-6;
+/// f16 operands are rounded to 11 bits before the product (the reference gets the same
+/// rounded inputs), so only f32 accumulation remains: same bound as f32 (measured 4.5e-7).
+const GEMM_F16_RTOL: f64 = 2e-6;
+/// LayerNorm: two f32 sums over ≤ 768 values then one scale. Worst measured 1.9e-7; ×10.
+const LAYERNORM_TOL: f64 = 2e-6;
+/// Softmax: exp and one f32 sum per line. Worst measured 1.2e-7; ×8.
+const SOFTMAX_TOL: f64 = 1e-6;
+/// Gumbel-softmax: the noise −log(−log u) in f32 (inner log by a series near u = 1; the outer
+/// log is accurate to 2^-21 absolute on [0.5, 2]), amplified by 1/τ = 2. Worst measured
+/// 2.0e-6; ×5.
+const GUMBEL_TOL: f64 = 1e-5;
+/// Element-wise: one f32 multiply-add and the A&S erf (|error| ≤ 1.5e-7) for GELU.
+const ELTWISE_TOL: f64 = 5e-7;
+/// Convolution as im2col + GEMM against the direct f64 loop; k up to 1600. Worst measured
+/// 1.3e-6 (64 channels, 5×5); ×4.
+const CONV_TOL: f64 = 5e-6;
+/// GRU: two GEMMs (k = 122, pre-activations up to ~6) then σ/tanh in f32. Worst measured
+/// 2.0e-6 (8×122); ×2.5.
+const GRU_TOL: f64 = 5e-6;
+/// Bilinear weights in f32: two lerps. Worst measured 1.2e-7; ×4.
+const RESIZE_TOL: f64 = 5e-7;
+/// Attention: two GEMMs and a softmax, T ≤ 130. Worst measured 1.2e-7; ×16.
+const ATTENTION_TOL: f64 = 2e-6;
+
+fn randv(r: &mut impl Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
+}
+
+/// max |got − want| / max(1, max |want|).
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len(), "lengths differ");
+    let scale = want.iter().fold(1.0f64, |a, &b| a.max((b as f64).abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
+        / scale
+}
+
+fn run(ctx: &Context, g: Graph) {
+    let prog = ctx.build(&g.rec).unwrap();
+    ctx.run(&prog).unwrap();
+}
+
+fn round_f16(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
+}
+
+fn check_gemm(ctx: &Context, s: &GemmShape, dtype: (DType, DType), seed: u64) -> f64 {
+    let mut rr = rng(seed);
+    let (ea, eb, ec) = s.extents();
+    let mut a = randv(&mut rr, ea.max(1));
+    let mut b = randv(&mut rr, eb.max(1));
+    let bias = randv(&mut rr, s.m.max(s.n) + s.off_bias + 1);
+    let c0 = randv(&mut rr, ec.max(1));
+    if dtype.0 == DType::F16 {
+        a = round_f16(&a);
+    }
+    if dtype.1 == DType::F16 {
+        b = round_f16(&b);
+    }
+    let mut g = Graph::new(ctx).unwrap();
+    let ta = upload(ctx, "test.a", &[a.len()], &a, dtype.0).unwrap();
+    let tb = upload(ctx, "test.b", &[b.len()], &b, dtype.1).unwrap();
+    let tbias = g.input("test.bias", &[bias.len()], &bias).unwrap();
+    let tc = g.input("test.c", &[c0.len()], &c0).unwrap();
+    let bias_t = s.bias.map(|_| &tbias);
+    g.gemm(s, &ta, &tb, bias_t, &tc, "test").unwrap();
+    run(ctx, g);
+    let got = tc.download(ctx).unwrap();
+    let mut want = c0.clone();
+    r::gemm(s, &a, &b, s.bias.map(|_| bias.as_slice()), &mut want);
+    rel_err(&got, &want)
+}
+
+#[test]
+fn gemm_matches_reference() {
+    let ctx = context();
+    let mut worst = 0.0f64;
+    let mut case = 0u64;
+    for (m, n, k) in [
+        (0, 5, 3),
+        (4, 0, 3),
+        (3, 4, 0),
+        (1, 1, 1),
+        (63, 65, 64),
+        (64, 64, 65),
+        (65, 63, 17),
+        (130, 200, 257),
+    ] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            for (bias, acc, act) in [
+                (None, false, Act::None),
+                (Some(BiasAxis::Cols), true, Act::Relu),
+                (Some(BiasAxis::Rows), false, Act::Gelu),
+            ] {
+                let mut s = GemmShape::dense(m, n, k, ta, tb);
+                s.bias = bias;
+                s.accumulate = acc;
+                s.act = act;
+                s.alpha = 0.75;
+                case += 1;
+                let e = check_gemm(&ctx, &s, (DType::F32, DType::F32), case);
+                assert!(
+                    e <= GEMM_RTOL,
+                    "{m}x{n}x{k} ta={ta} tb={tb} {bias:?}: {e:.2e}"
+                );
+                worst = worst.max(e);
+            }
+        }
+    }
+    eprintln!("gemm f32 worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn gemm_batched_strided_and_f16() {
+    let ctx = context();
+    // Three heads of a [T][3·dh] matrix: column blocks, like the ViT attention scores.
+    let (t, dh, heads) = (33, 8, 3);
+    let mut s = GemmShape::dense(t, t, dh, false, true);
+    s.batch = heads;
+    s.lda = heads * dh;
+    s.ldb = heads * dh;
+    s.stride_a = dh;
+    s.stride_b = dh;
+    s.off_a = 5;
+    s.off_c = 7;
+    let e = check_gemm(&ctx, &s, (DType::F32, DType::F32), 900);
+    assert!(e <= GEMM_RTOL, "strided batch: {e:.2e}");
+    let mut worst = 0.0f64;
+    for (m, n, k) in [(1, 1, 1), (65, 63, 64), (100, 130, 129)] {
+        for (ta, tb) in [(false, false), (true, true), (false, true)] {
+            let mut s = GemmShape::dense(m, n, k, ta, tb);
+            s.bias = Some(BiasAxis::Cols);
+            for dt in [(DType::F16, DType::F16), (DType::F32, DType::F16)] {
+                let e = check_gemm(&ctx, &s, dt, (m * n + k) as u64);
+                assert!(e <= GEMM_F16_RTOL, "{m}x{n}x{k} {dt:?}: {e:.2e}");
+                worst = worst.max(e);
+            }
+        }
+    }
+    eprintln!("gemm f16 storage worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn linear_split_into_row_blocks() {
+    let ctx = context();
+    let mut rr = rng(3);
+    let (m, inp, out) = (7, 37, 101);
+    let x = randv(&mut rr, m * inp);
+    let w = randv(&mut rr, out * inp);
+    let b = randv(&mut rr, out);
+    // 16 rows per binding: 7 blocks, the last one short.
+    let l = upload_linear(
+        &ctx,
+        "test.lin",
+        &w,
+        Some(&b),
+        out,
+        inp,
+        DType::F32,
+        16 * inp as u64 * 4,
+    )
+    .unwrap();
+    assert_eq!(l.chunks.len(), 7);
+    let mut g = Graph::new(&ctx).unwrap();
+    let tx = g.input("test.x", &[m, inp], &x).unwrap();
+    let y = g.linear("test.y", &tx, &l, Act::Relu).unwrap();
+    run(&ctx, g);
+    let got = y.download(&ctx).unwrap();
+    let want = r::linear(&x, &w, Some(&b), out, Act::Relu);
+    let e = rel_err(&got, &want);
+    assert!(e <= GEMM_RTOL, "split linear: {e:.2e}");
+    drop((l, tx, y));
+    finish(ctx);
+}
+
+#[test]
+fn layer_norm_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(5);
+    for (rows, n) in [(0, 8), (1, 1), (3, 63), (5, 64), (2, 65), (100, 768)] {
+        let x: Vec<f32> = (0..rows * n).map(|_| rr.gen_range(-3.0f32..5.0)).collect();
+        let gm = randv(&mut rr, n);
+        let bt = randv(&mut rr, n);
+        let mut g = Graph::new(&ctx).unwrap();
+        let tx = g.input("test.x", &[rows, n], &x).unwrap();
+        let ln = sago_engine::nn::LayerNorm {
+            name: "test.ln".into(),
+            weight: g.input("test.ln.weight", &[n], &gm).unwrap(),
+            bias: g.input("test.ln.bias", &[n], &bt).unwrap(),
+            eps: 1e-5,
+        };
+        let out = g.layer_norm("test.y", &tx, Some(&ln), 0.0).unwrap();
+        let plain = g.layer_norm("test.plain", &tx, None, 1e-12).unwrap();
+        run(&ctx, g);
+        let (want, stats) = r::layer_norm(&x, n, Some((&gm, &bt)), 1e-5);
+        let e = rel_err(&out.y.download(&ctx).unwrap(), &want);
+        let es = rel_err(&out.stats.download(&ctx).unwrap(), &stats);
+        let (want_plain, _) = r::layer_norm(&x, n, None, 1e-12);
+        let ep = if n == 1 {
+            0.0 // a single value normalises to 0 with any eps; 1e-12 makes 1/σ overflow-prone
+        } else {
+            rel_err(&plain.y.download(&ctx).unwrap(), &want_plain)
+        };
+        eprintln!("layernorm {rows}x{n}: {e:.2e} stats {es:.2e} plain {ep:.2e}");
+        assert!(
+            e <= LAYERNORM_TOL && es <= LAYERNORM_TOL && ep <= LAYERNORM_TOL,
+            "{rows}x{n}"
+        );
+    }
+    finish(ctx);
+}
+
+#[test]
+fn softmax_over_slots_and_tokens() {
+    let ctx = context();
+    let mut rr = rng(7);
+    // [tokens][slots] over slots (axis 1), over tokens (axis 0), a middle axis, and sizes
+    // around the workgroup of 64 lines.
+    let cases: Vec<(Vec<usize>, usize)> = vec![
+        (vec![0, 8], 1),
+        (vec![1, 1], 1),
+        (vec![784, 8], 1),
+        (vec![784, 8], 0),
+        (vec![3, 65, 5], 1),
+        (vec![63, 64], 1),
+        (vec![2, 785, 785], 2),
+    ];
+    for (shape, axis) in cases {
+        let n: usize = shape.iter().product();
+        let x: Vec<f32> = (0..n).map(|_| rr.gen_range(-4.0f32..4.0)).collect();
+        let outer: usize = shape[..axis].iter().product();
+        let inner: usize = shape[axis + 1..].iter().product();
+        let modes = [
+            SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            },
+            SoftmaxMode::Softmax {
+                tau: 0.1,
+                gumbel: None,
+            },
+            SoftmaxMode::Softmax {
+                tau: 0.5,
+                gumbel: Some(1234),
+            },
+            SoftmaxMode::Normalize { eps: 1e-8 },
+        ];
+        let xp: Vec<f32> = x.iter().map(|v| v.abs()).collect();
+        for mode in modes {
+            let src = if matches!(mode, SoftmaxMode::Normalize { .. }) {
+                &xp
+            } else {
+                &x
+            };
+            let mut g = Graph::new(&ctx).unwrap();
+            let tx = g.input("test.x", &shape, src).unwrap();
+            let y = g.softmax("test.y", &tx, axis, mode).unwrap();
+            run(&ctx, g);
+            let want = r::softmax(src, outer, shape[axis], inner, mode);
+            let e = rel_err(&y.download(&ctx).unwrap(), &want);
+            let tol = match mode {
+                SoftmaxMode::Softmax {
+                    gumbel: Some(_), ..
+                } => GUMBEL_TOL,
+                _ => SOFTMAX_TOL,
+            };
+            assert!(e <= tol, "{shape:?} axis {axis} {mode:?}: {e:.2e}");
+        }
+    }
+    finish(ctx);
+}
+
+#[test]
+fn gumbel_noise_is_standard_gumbel() {
+    // Mean of the standard Gumbel is the Euler–Mascheroni constant, variance π²/6.
+    let n = 200_000;
+    let s: Vec<f64> = (0..n).map(|i| r::gumbel(99, i)).collect();
+    let mean = s.iter().sum::<f64>() / n as f64;
+    let var = s.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+    assert!((mean - 0.5772).abs() < 0.01, "mean {mean}");
+    assert!(
+        (var - std::f64::consts::PI.powi(2) / 6.0).abs() < 0.03,
+        "variance {var}"
+    );
+}
+
+#[test]
+fn eltwise_gathers() {
+    let ctx = context();
+    let mut rr = rng(11);
+    let (rows, cols) = (37, 65);
+    let a = randv(&mut rr, rows * cols);
+    let b = randv(&mut rr, cols);
+    let mut g = Graph::new(&ctx).unwrap();
+    let ta = g.input("test.a", &[rows, cols], &a).unwrap();
+    let tb = g.input("test.b", &[cols], &b).unwrap();
+    let tt = g.transpose("test.t", &ta).unwrap();
+    let y = g.tensor("test.y", &[rows, cols]).unwrap();
+    g.eltwise(
+        "bias-gelu",
+        rows * cols,
+        (&ta, Gather::identity(), 2.0),
+        Some((&tb, Gather::periodic(cols), -1.0)),
+        Act::Gelu,
+        &y,
+        0,
+    )
+    .unwrap();
+    run(&ctx, g);
+    let mut want_t = vec![0.0; rows * cols];
+    for i in 0..rows {
+        for j in 0..cols {
+            want_t[j * rows + i] = a[i * cols + j];
+        }
+    }
+    assert_eq!(tt.shape, vec![cols, rows]);
+    assert_eq!(tt.download(&ctx).unwrap(), want_t);
+    let mut want = vec![0.0; rows * cols];
+    r::eltwise(
+        rows * cols,
+        (&a, Gather::identity(), 2.0),
+        Some((&b, Gather::periodic(cols), -1.0)),
+        Act::Gelu,
+        &mut want,
+        0,
+    );
+    let e = rel_err(&y.download(&ctx).unwrap(), &want);
+    assert!(e <= ELTWISE_TOL, "bias + gelu: {e:.2e}");
+    // The erf behind GELU: A&S on the device vs the f64 series/continued fraction.
+    assert!((r::erf(0.5) - 0.520_499_877_813_046_5).abs() < 1e-13);
+    assert!((r::erf(3.5) - 0.999_999_256_901_627_7).abs() < 1e-13);
+    drop((ta, tb, tt, y));
+    finish(ctx);
+}
+
+fn conv_case(
+    ctx: &Context,
+    (b, cin, h, w): (usize, usize, usize, usize),
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    seed: u64,
+) -> f64 {
+    let mut rr = rng(seed);
+    let x = randv(&mut rr, b * cin * h * w);
+    let wt = randv(&mut rr, cout * cin * k * k);
+    let bias = randv(&mut rr, cout);
+    let mut g = Graph::new(ctx).unwrap();
+    let conv = Conv2d {
+        name: "test.conv".into(),
+        in_channels: cin,
+        out_channels: cout,
+        kernel: k,
+        stride,
+        pad,
+        weight: g
+            .input("test.conv.weight", &[cout, cin * k * k], &wt)
+            .unwrap(),
+        bias: Some(g.input("test.conv.bias", &[cout], &bias).unwrap()),
+    };
+    let tx = g.input("test.x", &[b, cin, h, w], &x).unwrap();
+    let (_cols, y) = g.conv2d("test.y", &tx, &conv, Act::Relu).unwrap();
+    run(ctx, g);
+    let (want, oh, ow) = r::conv2d(
+        &x,
+        (b, cin, h, w),
+        &wt,
+        Some(&bias),
+        cout,
+        k,
+        stride,
+        pad,
+        Act::Relu,
+    );
+    assert_eq!(y.shape, vec![b, cout, oh, ow]);
+    rel_err(&y.download(ctx).unwrap(), &want)
+}
+
+#[test]
+fn conv2d_matches_direct_convolution() {
+    let ctx = context();
+    // GOLD's CNN (5×5, strides 2 and 1, pad 2 and the last unpadded), the ViT patch
+    // embedding (8×8 stride 8), and edge sizes.
+    for (i, (dims, cout, k, s, p)) in [
+        ((1, 1, 5, 5), 1, 5, 1, 0),
+        ((1, 3, 33, 31), 8, 5, 2, 2),
+        ((2, 8, 17, 17), 65, 5, 1, 2),
+        ((1, 16, 12, 12), 5, 5, 1, 0),
+        ((1, 3, 32, 24), 12, 8, 8, 0),
+        ((1, 64, 20, 20), 64, 5, 1, 2),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let e = conv_case(&ctx, dims, cout, k, s, p, i as u64);
+        eprintln!("conv {dims:?} → {cout}, k{k} s{s} p{p}: {e:.2e}");
+        assert!(e <= CONV_TOL, "conv {dims:?}: {e:.2e}");
+    }
+    finish(ctx);
+}
+
+#[test]
+fn gru_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(13);
+    for (rows, inp, hid) in [(1, 1, 1), (8, 122, 122), (8, 6, 6), (65, 33, 64)] {
+        let x = randv(&mut rr, rows * inp);
+        let h = randv(&mut rr, rows * hid);
+        let wih = randv(&mut rr, 3 * hid * inp);
+        let whh = randv(&mut rr, 3 * hid * hid);
+        let bih = randv(&mut rr, 3 * hid);
+        let bhh = randv(&mut rr, 3 * hid);
+        let cell = Gru {
+            name: "test.gru".into(),
+            ih: upload_linear(
+                &ctx,
+                "test.gru.ih",
+                &wih,
+                Some(&bih),
+                3 * hid,
+                inp,
+                DType::F32,
+                u64::MAX,
+            )
+            .unwrap(),
+            hh: upload_linear(
+                &ctx,
+                "test.gru.hh",
+                &whh,
+                Some(&bhh),
+                3 * hid,
+                hid,
+                DType::F32,
+                u64::MAX,
+            )
+            .unwrap(),
+            hidden: hid,
+        };
+        let mut g = Graph::new(&ctx).unwrap();
+        let tx = g.input("test.x", &[rows, inp], &x).unwrap();
+        let th = g.input("test.h", &[rows, hid], &h).unwrap();
+        let out = g.gru("test.out", &tx, &th, &cell).unwrap();
+        run(&ctx, g);
+        let want = r::gru(&x, &h, &wih, &whh, &bih, &bhh, hid);
+        let e = rel_err(&out.h.download(&ctx).unwrap(), &want);
+        eprintln!("gru {rows}x{inp}→{hid}: {e:.2e}");
+        assert!(e <= GRU_TOL, "gru {rows}x{inp}→{hid}: {e:.2e}");
+    }
+    finish(ctx);
+}
+
+#[test]
+fn reductions_match_reference() {
+    let ctx = context();
+    let mut rr = rng(17);
+    for (shape, axis) in [
+        (vec![4, 0, 3], 2),
+        (vec![1, 1], 0),
+        (vec![7, 65, 3], 1),
+        (vec![784, 10], 1),
+        (vec![3000, 2], 0),
+    ] {
+        let n: usize = shape.iter().product();
+        let x = randv(&mut rr, n);
+        let outer: usize = shape[..axis].iter().product();
+        let inner: usize = shape[axis + 1..].iter().product();
+        for op in [
+            ReduceOp::Sum,
+            ReduceOp::Mean,
+            ReduceOp::Max,
+            ReduceOp::Argmax,
+        ] {
+            let mut g = Graph::new(&ctx).unwrap();
+            let tx = g.input("test.x", &shape, &x).unwrap();
+            let res = g.reduce("test.y", &tx, axis, op);
+            if shape[axis] == 0 && matches!(op, ReduceOp::Max | ReduceOp::Argmax) {
+                assert!(res.is_err());
+                continue;
+            }
+            let y = res.unwrap();
+            run(&ctx, g);
+            let want = r::reduce(&x, outer, shape[axis], inner, op);
+            // Sums of ≤ 3000 values in [-1, 1] in f32: ≤ 3000 · 2^-24 · 1 ≈ 2e-4 absolute.
+            let e = rel_err(&y.download(&ctx).unwrap(), &want);
+            assert!(e <= 2e-4, "{shape:?} axis {axis} {op:?}: {e:.2e}");
+            if op == ReduceOp::Argmax {
+                assert_eq!(y.download(&ctx).unwrap(), want);
+            }
+        }
+    }
+    finish(ctx);
+}
+
+#[test]
+fn bilinear_resize_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(19);
+    for (planes, h, w, oh, ow) in [
+        (1, 1, 1, 5, 3),
+        (8, 28, 28, 128, 128),
+        (3, 128, 128, 112, 112),
+        (2, 28, 28, 1, 1),
+        (1, 7, 9, 65, 63),
+        (0, 4, 4, 8, 8),
+    ] {
+        let x = randv(&mut rr, planes * h * w);
+        let mut g = Graph::new(&ctx).unwrap();
+        let tx = g.input("test.x", &[planes, h, w], &x).unwrap();
+        let y = g.resize("test.y", &tx, oh, ow).unwrap();
+        run(&ctx, g);
+        let want = r::resize(&x, planes, h, w, oh, ow);
+        let e = rel_err(&y.download(&ctx).unwrap(), &want);
+        assert!(e <= RESIZE_TOL, "{planes}x{h}x{w} → {oh}x{ow}: {e:.2e}");
+    }
+    finish(ctx);
+}
+
+#[test]
+fn attention_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(23);
+    for (t, heads, dh) in [(1, 1, 1), (17, 2, 8), (65, 3, 16), (130, 4, 16)] {
+        let w = heads * dh;
+        let q = randv(&mut rr, t * w);
+        let k = randv(&mut rr, t * w);
+        let v = randv(&mut rr, t * w);
+        let mut g = Graph::new(&ctx).unwrap();
+        let tq = g.input("test.q", &[t, w], &q).unwrap();
+        let tk = g.input("test.k", &[t, w], &k).unwrap();
+        let tv = g.input("test.v", &[t, w], &v).unwrap();
+        let out = g.attention("test.attn", &tq, &tk, &tv, heads).unwrap();
+        run(&ctx, g);
+        let want = r::attention(&q, &k, &v, t, heads);
+        let e = rel_err(&out.context.download(&ctx).unwrap(), &want);
+        eprintln!("attention T={t} heads={heads} dh={dh}: {e:.2e}");
+        assert!(e <= ATTENTION_TOL, "attention T={t}: {e:.2e}");
+    }
+    finish(ctx);
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let ctx = context();
+    let mut g = Graph::new(&ctx).unwrap();
+    let x: Tensor = g.input("test.x", &[3, 4], &[0.0; 12]).unwrap();
+    let l = upload_linear(
+        &ctx,
+        "test.lin",
+        &[0.0; 10],
+        None,
+        2,
+        5,
+        DType::F32,
+        u64::MAX,
+    )
+    .unwrap();
+    let e = g
+        .linear("test.y", &x, &l, Act::None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("test.lin") && e.contains("5"), "{e}");
+    let e = g
+        .softmax("test.s", &x, 2, SoftmaxMode::Normalize { eps: 0.0 })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("axis 2"), "{e}");
+    let s = GemmShape::dense(4, 4, 4, false, false);
+    let e = g
+        .gemm(&s, &x, &x, None, &x, "small")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("test.x") && e.contains("16"), "{e}");
+    drop((g, x, l));
+    finish(ctx);
+}
