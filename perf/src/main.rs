@@ -3,6 +3,7 @@
 //! same data. Every benchmark checks its GPU result before reporting it.
 
 mod fit;
+mod gemm;
 mod raster;
 
 use std::time::Instant;
@@ -19,7 +20,7 @@ use serde_json::json;
 #[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
-                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json"
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -65,6 +66,17 @@ enum Cmd {
         #[arg(long, default_value_t = 3)]
         reps: usize,
         /// Only the 128×128 synthetic scene.
+        #[arg(long)]
+        quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The nn GEMM (f32, f16 storage, f16 weights) at GOLD's shapes against the device FMA
+    /// ceiling, the host CPU peak and a blocked CPU GEMM, measured in the same run.
+    Gemm {
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
         #[arg(long)]
@@ -154,6 +166,7 @@ fn main() {
         ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
+        Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
         Cmd::Fit {
             iterations,
             identity,
