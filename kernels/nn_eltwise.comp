@@ -1,9 +1,10 @@
 #version 450
-// Element-wise map with strided gathers: y[off_y + i] = act(sa · a[ia(i)] + sb · b[ib(i)])
-// for i < n, where each input's index is (i / div) · stride + (i % mod) · mstride + off.
-// That one form covers a copy, a transpose ([R][C] → [C][R]), adding a bias or a
-// positional embedding broadcast over rows, residual sums, and picking one channel out of
-// interleaved rows. One invocation per output element, 256 per workgroup, 2D grid.
+// Element-wise map with strided gathers: y[iy(i)] = act(sa · a[ia(i)] + sb · b[ib(i)])
+// for i < n, where each input's index is (i / div) · stride + (i % mod) · mstride + off and
+// the output's (i / y_div) · y_stride + i % y_div + off_y. That one form covers a copy, a
+// transpose ([R][C] → [C][R]), adding a bias or a positional embedding broadcast over
+// rows, residual sums, picking one channel out of interleaved rows, and writing a block of
+// columns of a wider matrix. One invocation per output element, 256 per workgroup, 2D grid.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -13,6 +14,8 @@ layout(local_size_x = 256) in;
 layout(push_constant) uniform Push {
     uint n;
     uint off_y;
+    uint y_div;
+    uint y_stride;
     uint a_div;
     uint a_stride;
     uint a_mod;
@@ -43,5 +46,5 @@ void main() {
         uint ib = (i / pc.b_div) * pc.b_stride + (i % pc.b_mod) * pc.b_mstride + pc.b_off;
         v += pc.sb * b.v[ib];
     }
-    y.v[pc.off_y + i] = nn_act(v, pc.act);
+    y.v[(i / pc.y_div) * pc.y_stride + i % pc.y_div + pc.off_y] = nn_act(v, pc.act);
 }

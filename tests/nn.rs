@@ -4,7 +4,7 @@
 use rand::Rng;
 use sago_engine::nn::{
     upload, upload_linear, Act, BiasAxis, Conv2d, DType, Gather, GemmShape, Graph, Gru, ReduceOp,
-    SoftmaxMode, Tensor,
+    Scatter, SoftmaxMode, Tensor,
 };
 use sago_engine::reference::nn as r;
 use sago_engine::Context;
@@ -324,7 +324,33 @@ fn eltwise_gathers() {
         0,
     )
     .unwrap();
+    // Columns 3..8 of `a` written into columns 2..7 of a [rows][9] matrix.
+    let cols5 = g.columns("test.c5", &ta, 3, 5).unwrap();
+    let wide = g
+        .input("test.wide", &[rows, 9], &vec![7.0; rows * 9])
+        .unwrap();
+    g.eltwise_to(
+        "scatter",
+        rows * 5,
+        (&cols5, Gather::identity(), 1.0),
+        None,
+        Act::None,
+        &wide,
+        Scatter::columns(5, 9, 2),
+    )
+    .unwrap();
     run(&ctx, g);
+    let got_wide = wide.download(&ctx).unwrap();
+    for i in 0..rows {
+        for j in 0..9 {
+            let want = if (2..7).contains(&j) {
+                a[i * cols + j + 1]
+            } else {
+                7.0
+            };
+            assert_eq!(got_wide[i * 9 + j], want, "scatter [{i}][{j}]");
+        }
+    }
     let mut want_t = vec![0.0; rows * cols];
     for i in 0..rows {
         for j in 0..cols {
@@ -347,7 +373,7 @@ fn eltwise_gathers() {
     // The erf behind GELU: A&S on the device vs the f64 series/continued fraction.
     assert!((r::erf(0.5) - 0.520_499_877_813_046_5).abs() < 1e-13);
     assert!((r::erf(3.5) - 0.999_999_256_901_627_7).abs() < 1e-13);
-    drop((ta, tb, tt, y));
+    drop((ta, tb, tt, y, cols5, wide));
     finish(ctx);
 }
 

@@ -2,6 +2,7 @@
 //! GPU primitives built on them, each with a CPU reference in [`reference`].
 
 pub mod error;
+pub mod gold;
 pub mod kernel;
 pub mod loss;
 pub mod metrics;

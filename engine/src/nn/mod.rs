@@ -66,6 +66,8 @@ crate::push_constants! {
     pub struct EltwisePush {
         pub n: u32,
         pub off_y: u32,
+        pub y_div: u32,
+        pub y_stride: u32,
         pub a_div: u32,
         pub a_stride: u32,
         pub a_mod: u32,
@@ -371,6 +373,48 @@ impl Gather {
         let q = (n - 1) / self.div;
         let r = (n - 1).min(self.modulo - 1);
         q * self.stride + r * self.mstride + self.off + 1
+    }
+}
+
+/// Index map of the output of `nn_eltwise`: element i goes to
+/// `(i / div) · stride + i % div + off` (a block of `div` columns of rows `stride` wide).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Scatter {
+    pub div: usize,
+    pub stride: usize,
+    pub off: usize,
+}
+
+impl Scatter {
+    /// Element i goes to off + i.
+    pub fn contiguous(off: usize) -> Self {
+        Scatter {
+            div: usize::MAX / 2,
+            stride: 0,
+            off,
+        }
+    }
+
+    /// Columns off.. off + cols of rows `width` wide.
+    pub fn columns(cols: usize, width: usize, off: usize) -> Self {
+        Scatter {
+            div: cols.max(1),
+            stride: width,
+            off,
+        }
+    }
+
+    pub fn index(&self, i: usize) -> usize {
+        (i / self.div) * self.stride + i % self.div + self.off
+    }
+
+    /// One past the largest index written for outputs 0..n.
+    pub fn extent(&self, n: usize) -> usize {
+        if n == 0 {
+            0
+        } else {
+            self.index(n - 1) + 1
+        }
     }
 }
 
@@ -710,13 +754,28 @@ impl<'c> Graph<'c> {
         y: &Tensor,
         off_y: usize,
     ) -> Result<()> {
+        self.eltwise_to(label, n, a, b, act, y, Scatter::contiguous(off_y))
+    }
+
+    /// As [`Graph::eltwise`] with a strided output map.
+    #[allow(clippy::too_many_arguments)]
+    pub fn eltwise_to(
+        &mut self,
+        label: &str,
+        n: usize,
+        a: (&Tensor, Gather, f32),
+        b: Option<(&Tensor, Gather, f32)>,
+        act: Act,
+        y: &Tensor,
+        ys: Scatter,
+    ) -> Result<()> {
         if n == 0 {
             return Ok(());
         }
         let op = format!("eltwise `{label}`");
         Self::check_f32(a.0, &op)?;
         Self::check_len(a.0, a.1.extent(n), &op)?;
-        Self::check_len(y, off_y + n, &op)?;
+        Self::check_len(y, ys.extent(n), &op)?;
         let (bt, gb, sb) = match b {
             Some((t, g, s)) => {
                 Self::check_f32(t, &op)?;
@@ -728,7 +787,9 @@ impl<'c> Graph<'c> {
         let c = Gather::clamp_u32;
         let push = EltwisePush {
             n: u32_of("n", n)?,
-            off_y: u32_of("off_y", off_y)?,
+            off_y: u32_of("off_y", ys.off)?,
+            y_div: c(ys.div),
+            y_stride: u32_of("y_stride", ys.stride)?,
             a_div: c(a.1.div),
             a_stride: c(a.1.stride),
             a_mod: c(a.1.modulo),
@@ -754,6 +815,30 @@ impl<'c> Graph<'c> {
                 .items(n as u64),
         );
         Ok(())
+    }
+
+    /// Copies x's columns [c0, c0 + cols) into a new tensor [rows, cols] (rows of x as
+    /// [rows, width]).
+    pub fn columns(&mut self, name: &str, x: &Tensor, c0: usize, cols: usize) -> Result<Tensor> {
+        let (rows, width) = (x.rows(), x.cols());
+        if c0 + cols > width {
+            return Err(Error::Invalid(format!(
+                "columns `{name}`: [{c0}, {}) outside `{}` {:?}",
+                c0 + cols,
+                x.name,
+                x.shape
+            )));
+        }
+        let y = self.tensor(name, &[rows, cols])?;
+        let g = Gather {
+            div: cols.max(1),
+            stride: width,
+            modulo: cols.max(1),
+            mstride: 1,
+            off: c0,
+        };
+        self.eltwise(name, rows * cols, (x, g, 1.0), None, Act::None, &y, 0)?;
+        Ok(y)
     }
 
     /// a + b (same shape) into a new tensor.

@@ -2,7 +2,7 @@
 //! shapes and index maps as the ops in [`crate::nn`]. The tests' oracles, and the building
 //! blocks of the GOLD reference forward ([`super::gold`]).
 
-use crate::nn::{Act, BiasAxis, Gather, GemmShape, ReduceOp, SoftmaxMode};
+use crate::nn::{Act, BiasAxis, Gather, GemmShape, ReduceOp, Scatter, SoftmaxMode};
 
 /// erf in f64: the Maclaurin series below 3 (terms shrink past n ≈ 9; error < 1e-13) and
 /// the continued fraction of erfc above.
@@ -176,6 +176,18 @@ pub fn eltwise(
     y: &mut [f32],
     off_y: usize,
 ) {
+    eltwise_to(n, a, b, act_, y, Scatter::contiguous(off_y))
+}
+
+/// `nn_eltwise` with a strided output map.
+pub fn eltwise_to(
+    n: usize,
+    a: (&[f32], Gather, f32),
+    b: Option<(&[f32], Gather, f32)>,
+    act_: Act,
+    y: &mut [f32],
+    ys: Scatter,
+) {
     for i in 0..n {
         let mut v = a.2 as f64 * a.0[a.1.index(i)] as f64;
         if let Some((t, g, s)) = b {
@@ -183,7 +195,7 @@ pub fn eltwise(
                 v += s as f64 * t[g.index(i)] as f64;
             }
         }
-        y[off_y + i] = act(v, act_) as f32;
+        y[ys.index(i)] = act(v, act_) as f32;
     }
 }
 

@@ -1,0 +1,948 @@
+//! GOLD (global object-centric slot attention), stage 1, on the nn ops: configuration,
+//! weights under the official code's state_dict names (safetensors), and the forward pass
+//! of one image. CPU twin: [`crate::reference::gold`].
+//!
+//! Data flow (SPEC §5; N = grid² patches, F feature width, K slots with slot 0 the
+//! background):
+//!
+//! ```text
+//! image [3, S, S] ─► CNN (5×5 convs) + positional embedding ─► feat [F, N]
+//!   ├─► enc_bck (flatten, MLP) ─► s_bck_raw [bck] ─► bck_proj ─► background query
+//!   └─► LN, MLP ─► X [N, F] ─► slot attention (iterations × {π = softmax(γ/τ),
+//!         s_int = π ê, slots, softmax over slots, weighted mean, GRUs, γ = h êᵀ/√int})
+//!         ─► γ [K−1, C], s_ext [K−1, ext], attention masks [N, K]
+//! π ─► s_int = π e_glo (raw codebook); enc_ext / bck2lat means ─► decoder MLPs
+//!   ─► alpha logits ─► decoder masks = softmax over slots [K, N]; F̂ = Σ_k m_k f_k
+//! ```
+//!
+//! Inference is deterministic: c_k = argmax γ_k, π = softmax(γ/τ) without Gumbel noise,
+//! and means instead of samples for s_ext⁰, γ⁰ and the two posteriors.
+
+pub mod safetensors;
+
+use std::collections::BTreeMap;
+
+use crate::error::{Error, Result};
+use crate::nn::{
+    upload, upload_linear, Act, Conv2d, DType, Gather, GemmShape, Graph, Gru, LayerNorm, Linear,
+    ReduceOp, Scatter, SoftmaxMode, Tensor,
+};
+use crate::vk::Context;
+pub use safetensors::HostTensor;
+
+/// Feature extractor in front of the slot attention.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backbone {
+    /// Offline default: the trained CNN slot-attention encoder; targets are 4×4 RGB patches
+    /// of the image resized to 4·grid (48 features).
+    Patch,
+    /// Frozen DINO ViT-B/8 features (not built yet in this module).
+    DinoVitb8,
+}
+
+/// Every size of the model (defaults: the official GSO configuration with the `patch`
+/// backbone).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GoldConfig {
+    pub backbone: Backbone,
+    /// Input image side S (the view is resized to S×S).
+    pub image_size: usize,
+    /// K_tot: slot 0 is the background.
+    pub num_slots: usize,
+    /// C: codebook size.
+    pub num_cls: usize,
+    pub int_size: usize,
+    pub ext_size: usize,
+    pub bck_size: usize,
+    /// Hidden width of the small MLPs and the background encoder/decoder (H).
+    pub mlp_hidden: usize,
+    /// Channels of the CNN encoder.
+    pub cnn_hidden: usize,
+    /// Feature width F (48 for `patch`, 768 for DINO).
+    pub feat: usize,
+    pub decoder_hidden: Vec<usize>,
+    pub num_iterations: usize,
+    /// Gumbel-softmax temperature (the end of the official schedule).
+    pub tau: f32,
+    /// eps of GOLD's LayerNorms (PyTorch default).
+    pub ln_eps: f32,
+}
+
+impl Default for GoldConfig {
+    fn default() -> Self {
+        GoldConfig {
+            backbone: Backbone::Patch,
+            image_size: 128,
+            num_slots: 8,
+            num_cls: 11,
+            int_size: 122,
+            ext_size: 6,
+            bck_size: 8,
+            mlp_hidden: 512,
+            cnn_hidden: 64,
+            feat: 48,
+            decoder_hidden: vec![1024, 1024, 1024],
+            num_iterations: 2,
+            tau: 0.1,
+            ln_eps: 1e-5,
+        }
+    }
+}
+
+/// (stride, padding) of the six 5×5 convolutions of the CNN encoder.
+pub const CNN_LAYERS: [(usize, usize); 6] = [(2, 2), (1, 2), (1, 2), (1, 2), (2, 2), (1, 0)];
+/// Layers of the CNN followed by a ReLU (the official `Conv2dBlock`s).
+pub const CNN_RELU: usize = 3;
+
+pub const ENC: &str = "ocl_encoder";
+pub const DEC: &str = "ocl_decoder";
+
+impl GoldConfig {
+    pub fn slot_size(&self) -> usize {
+        self.int_size + self.ext_size
+    }
+
+    /// Side of the feature grid the CNN produces from an S×S image.
+    pub fn grid(&self) -> Result<usize> {
+        let mut s = self.image_size;
+        for (i, (stride, pad)) in CNN_LAYERS.iter().enumerate() {
+            if s + 2 * pad < 5 {
+                return Err(Error::Invalid(format!(
+                    "GOLD config: image_size {} is too small for CNN layer {i}",
+                    self.image_size
+                )));
+            }
+            s = (s + 2 * pad - 5) / stride + 1;
+        }
+        Ok(s)
+    }
+
+    pub fn patches(&self) -> Result<usize> {
+        Ok(self.grid()?.pow(2))
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let bad = |f: &str, msg: &str| Err(Error::Invalid(format!("GOLD config: {f} {msg}")));
+        if self.backbone != Backbone::Patch {
+            return bad(
+                "backbone",
+                "dino-vitb8 is not supported by this build (use `patch`)",
+            );
+        }
+        if self.num_slots < 2 {
+            return bad("num_slots", "must be at least 2 (background + one object)");
+        }
+        for (f, v) in [
+            ("num_cls", self.num_cls),
+            ("int_size", self.int_size),
+            ("ext_size", self.ext_size),
+            ("bck_size", self.bck_size),
+            ("mlp_hidden", self.mlp_hidden),
+            ("cnn_hidden", self.cnn_hidden),
+            ("feat", self.feat),
+            ("num_iterations", self.num_iterations),
+        ] {
+            if v == 0 {
+                return bad(f, "must be positive");
+            }
+        }
+        if !(self.tau > 0.0 && self.tau.is_finite()) {
+            return bad("tau", "must be positive");
+        }
+        self.grid().map(|_| ())
+    }
+
+    /// Every tensor the forward pass reads: official state_dict name and shape.
+    pub fn expected_tensors(&self) -> Result<Vec<(String, Vec<usize>)>> {
+        self.check()?;
+        let (f, h, c, int, ext, bck, slot) = (
+            self.feat,
+            self.mlp_hidden,
+            self.num_cls,
+            self.int_size,
+            self.ext_size,
+            self.bck_size,
+            self.slot_size(),
+        );
+        let n = self.patches()?;
+        let mut t: Vec<(String, Vec<usize>)> = vec![];
+        let mut add = |name: String, shape: &[usize]| t.push((name, shape.to_vec()));
+        let ch = self.cnn_hidden;
+        for (i, _) in CNN_LAYERS.iter().enumerate() {
+            let cin = if i == 0 { 3 } else { ch };
+            let cout = if i == CNN_LAYERS.len() - 1 { f } else { ch };
+            let base = if i < CNN_RELU {
+                format!("{ENC}.cnn.{i}.m")
+            } else {
+                format!("{ENC}.cnn.{i}")
+            };
+            add(format!("{base}.weight"), &[cout, cin, 5, 5]);
+            add(format!("{base}.bias"), &[cout]);
+        }
+        add(format!("{ENC}.pos.projection.weight"), &[f, 4, 1, 1]);
+        add(format!("{ENC}.pos.projection.bias"), &[f]);
+        add(format!("{ENC}.layer_norm.weight"), &[f]);
+        add(format!("{ENC}.layer_norm.bias"), &[f]);
+        for i in [0, 2] {
+            add(format!("{ENC}.mlp.{i}.weight"), &[f, f]);
+            add(format!("{ENC}.mlp.{i}.bias"), &[f]);
+        }
+        let sa = format!("{ENC}.savi");
+        add(format!("{sa}.ext_mu"), &[1, 1, ext]);
+        add(format!("{sa}.ext_log_sigma"), &[1, 1, ext]);
+        add(format!("{sa}.int_mu"), &[1, 1, c]);
+        add(format!("{sa}.int_log_sigma"), &[1, 1, c]);
+        for (ln, w) in [
+            ("norm_inputs", f),
+            ("norm_mlp_int", int),
+            ("norm_mlp_ext", ext),
+            ("norm_protos", int),
+        ] {
+            add(format!("{sa}.{ln}.weight"), &[w]);
+            add(format!("{sa}.{ln}.bias"), &[w]);
+        }
+        add(format!("{sa}.project_q.weight"), &[slot, slot]);
+        add(format!("{sa}.project_k.weight"), &[slot, f]);
+        add(format!("{sa}.project_v.weight"), &[slot, f]);
+        add(format!("{sa}.project_p.weight"), &[int, int]);
+        for (g, w) in [("gru_int", int), ("gru_ext", ext)] {
+            add(format!("{sa}.{g}.weight_ih"), &[3 * w, w]);
+            add(format!("{sa}.{g}.weight_hh"), &[3 * w, w]);
+            add(format!("{sa}.{g}.bias_ih"), &[3 * w]);
+            add(format!("{sa}.{g}.bias_hh"), &[3 * w]);
+        }
+        for (m, w) in [("mlp_int", int), ("mlp_ext", ext)] {
+            add(format!("{sa}.{m}.0.weight"), &[h, w]);
+            add(format!("{sa}.{m}.0.bias"), &[h]);
+            add(format!("{sa}.{m}.2.weight"), &[w, h]);
+            add(format!("{sa}.{m}.2.bias"), &[w]);
+        }
+        add(format!("{ENC}.enc_bck.0.weight"), &[h, f * n]);
+        add(format!("{ENC}.enc_bck.0.bias"), &[h]);
+        add(format!("{ENC}.enc_bck.2.weight"), &[bck, h]);
+        add(format!("{ENC}.enc_bck.2.bias"), &[bck]);
+        add(format!("{ENC}.bck_proj.weight"), &[slot, bck]);
+        add(format!("{ENC}.protos"), &[c, int]);
+        for (m, inp, out) in [("bck2lat", bck, 2 * bck), ("enc_ext", ext, 2 * ext)] {
+            add(format!("{ENC}.{m}.0.weight"), &[h, inp]);
+            add(format!("{ENC}.{m}.0.bias"), &[h]);
+            add(format!("{ENC}.{m}.2.weight"), &[out, h]);
+            add(format!("{ENC}.{m}.2.bias"), &[out]);
+        }
+        add(format!("{DEC}.slot_proj.weight"), &[f, slot]);
+        add(format!("{DEC}.slot_proj.bias"), &[f]);
+        add(format!("{DEC}.pos_embed"), &[1, n, f]);
+        let mut inp = f;
+        for (i, &w) in self.decoder_hidden.iter().chain([f + 1].iter()).enumerate() {
+            add(format!("{DEC}.decoder_obj.{}.weight", 2 * i), &[w, inp]);
+            add(format!("{DEC}.decoder_obj.{}.bias", 2 * i), &[w]);
+            inp = w;
+        }
+        add(format!("{DEC}.decoder_bck.0.weight"), &[h, bck]);
+        add(format!("{DEC}.decoder_bck.0.bias"), &[h]);
+        add(format!("{DEC}.decoder_bck.2.weight"), &[n * (f + 1), h]);
+        add(format!("{DEC}.decoder_bck.2.bias"), &[n * (f + 1)]);
+        Ok(t)
+    }
+}
+
+/// GOLD weights on the host, checked against a configuration.
+#[derive(Clone, Debug)]
+pub struct GoldWeights {
+    pub config: GoldConfig,
+    pub tensors: BTreeMap<String, HostTensor>,
+}
+
+/// Metadata key under which `sago-gold import` records the configuration.
+pub const CONFIG_KEY: &str = "sago_gold_config";
+
+impl GoldWeights {
+    /// Checks that every expected tensor is present with its shape; the error lists all
+    /// missing and mis-shaped tensors. Extra tensors (the DINO encoder, unused norms,
+    /// buffers) are ignored.
+    pub fn new(
+        config: GoldConfig,
+        tensors: BTreeMap<String, HostTensor>,
+        what: &str,
+    ) -> Result<Self> {
+        let mut missing = vec![];
+        let mut wrong = vec![];
+        for (name, shape) in config.expected_tensors()? {
+            match tensors.get(&name) {
+                None => missing.push(format!("{name} {shape:?}")),
+                Some(t) if t.shape != shape => {
+                    wrong.push(format!("{name}: {:?}, expected {shape:?}", t.shape))
+                }
+                _ => {}
+            }
+        }
+        if !missing.is_empty() || !wrong.is_empty() {
+            let mut msg = format!("{what}: weights do not match the GOLD configuration");
+            if !missing.is_empty() {
+                msg += &format!("\n  missing ({}): {}", missing.len(), missing.join(", "));
+            }
+            if !wrong.is_empty() {
+                msg += &format!("\n  mis-shaped ({}): {}", wrong.len(), wrong.join("; "));
+            }
+            return Err(Error::Invalid(msg));
+        }
+        Ok(GoldWeights { config, tensors })
+    }
+
+    /// Reads a safetensors file; the configuration comes from its metadata
+    /// ([`CONFIG_KEY`]) unless given.
+    pub fn read(path: &std::path::Path, config: Option<GoldConfig>) -> Result<Self> {
+        let (tensors, meta) = safetensors::read(path)?;
+        let what = path.display().to_string();
+        let config = match config {
+            Some(c) => c,
+            None => {
+                let s = meta.get(CONFIG_KEY).ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "{what}: no `{CONFIG_KEY}` metadata; import the checkpoint with `sago-gold import` first"
+                    ))
+                })?;
+                serde_json::from_str(s)
+                    .map_err(|e| Error::Invalid(format!("{what}: metadata `{CONFIG_KEY}`: {e}")))?
+            }
+        };
+        Self::new(config, tensors, &what)
+    }
+
+    pub fn get(&self, name: &str) -> &[f32] {
+        self.tensors
+            .get(name)
+            .map(|t| t.data.as_slice())
+            .unwrap_or(&[])
+    }
+
+    /// Safetensors bytes with the configuration in the metadata.
+    pub fn to_safetensors(&self, extra_meta: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+        let mut meta = extra_meta.clone();
+        meta.insert(
+            CONFIG_KEY.into(),
+            serde_json::to_string(&self.config).map_err(|e| Error::Invalid(e.to_string()))?,
+        );
+        Ok(safetensors::serialize(&self.tensors, &meta))
+    }
+}
+
+/// The (x, y, 1 − x, 1 − y) grid at cell centres, [4][g][g].
+pub fn position_grid(g: usize) -> Vec<f32> {
+    let mut out = vec![0.0; 4 * g * g];
+    for y in 0..g {
+        for x in 0..g {
+            let (fx, fy) = ((x as f32 + 0.5) / g as f32, (y as f32 + 0.5) / g as f32);
+            let i = y * g + x;
+            out[i] = fx;
+            out[g * g + i] = fy;
+            out[2 * g * g + i] = 1.0 - fx;
+            out[3 * g * g + i] = 1.0 - fy;
+        }
+    }
+    out
+}
+
+/// Every layer of the model on the device.
+pub struct GoldModel {
+    pub config: GoldConfig,
+    pub cnn: Vec<Conv2d>,
+    /// Positional embedding projected once at upload: [F][N].
+    pub pos: Tensor,
+    pub layer_norm: LayerNorm,
+    pub mlp: [Linear; 2],
+    pub ext_mu: Tensor,
+    pub int_mu: Tensor,
+    pub norm_inputs: LayerNorm,
+    pub norm_mlp_int: LayerNorm,
+    pub norm_mlp_ext: LayerNorm,
+    pub norm_protos: LayerNorm,
+    pub project_q: Linear,
+    pub project_k: Linear,
+    pub project_v: Linear,
+    pub project_p: Linear,
+    pub gru_int: Gru,
+    pub gru_ext: Gru,
+    pub mlp_int: [Linear; 2],
+    pub mlp_ext: [Linear; 2],
+    pub enc_bck: [Linear; 2],
+    pub bck_proj: Linear,
+    pub protos: Tensor,
+    pub bck2lat: [Linear; 2],
+    pub enc_ext: [Linear; 2],
+    pub slot_proj: Linear,
+    pub pos_embed: Tensor,
+    pub decoder_obj: Vec<Linear>,
+    pub decoder_bck: [Linear; 2],
+}
+
+/// Activations of one forward pass, by layer (what a backward pass needs is kept).
+pub struct GoldForward {
+    /// The image resized to S×S, [1, 3, S, S].
+    pub image: Tensor,
+    /// CNN outputs, one per layer, [1, C, h, w].
+    pub cnn: Vec<Tensor>,
+    /// CNN features plus positional embedding, [F, N] (the background encoder's input).
+    pub feat: Tensor,
+    /// Slot-attention input X = MLP(LN(feat)), [N, F].
+    pub emb: Tensor,
+    pub s_bck_raw: Tensor,
+    /// Attention masks of the last iteration, softmax over slots, [N, K].
+    pub attn: Tensor,
+    /// Identity logits γ of the object slots, [K−1, C].
+    pub logits: Tensor,
+    /// argmax γ per object slot, as exact f32, [K−1].
+    pub codes: Tensor,
+    /// π e_glo, [K−1, int].
+    pub s_int: Tensor,
+    /// Extrinsic posterior means, [K−1, ext].
+    pub s_ext: Tensor,
+    /// Background posterior mean, [1, bck].
+    pub s_bck: Tensor,
+    /// Decoder outputs: background [N, F+1] and objects [(K−1)·N, F+1].
+    pub out_bck: Tensor,
+    pub out_obj: Tensor,
+    /// Decoder masks, softmax over slots of the alpha logits, [K, N].
+    pub masks: Tensor,
+    /// Reconstruction Σ_k m_k f_k, [N, F].
+    pub recon: Tensor,
+    /// Reconstruction target (4×4 RGB patches of the image at 4·grid), [N, 48].
+    pub target: Tensor,
+}
+
+impl GoldModel {
+    /// Uploads the weights; linear layers wider than one storage binding are split.
+    pub fn upload(ctx: &Context, w: &GoldWeights, dtype: DType) -> Result<Self> {
+        Self::upload_with_range(ctx, w, dtype, ctx.info().max_storage_buffer_range)
+    }
+
+    /// As [`GoldModel::upload`], splitting weights at `range` bytes per binding.
+    pub fn upload_with_range(
+        ctx: &Context,
+        w: &GoldWeights,
+        dtype: DType,
+        range: u64,
+    ) -> Result<Self> {
+        let cfg = w.config.clone();
+        let shape = |n: &str| {
+            w.tensors
+                .get(n)
+                .map(|t| t.shape.clone())
+                .unwrap_or_default()
+        };
+        let lin = |name: &str, bias: bool| -> Result<Linear> {
+            let s = shape(&format!("{name}.weight"));
+            let b = format!("{name}.bias");
+            upload_linear(
+                ctx,
+                name,
+                w.get(&format!("{name}.weight")),
+                if bias { Some(w.get(&b)) } else { None },
+                s[0],
+                s[1],
+                dtype,
+                range,
+            )
+        };
+        let f32t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
+        let ln = |name: &str| -> Result<LayerNorm> {
+            let n = shape(&format!("{name}.weight"))[0];
+            Ok(LayerNorm {
+                name: name.into(),
+                weight: f32t(&format!("{name}.weight"), &[n])?,
+                bias: f32t(&format!("{name}.bias"), &[n])?,
+                eps: cfg.ln_eps,
+            })
+        };
+        let gru = |name: &str, hidden: usize| -> Result<Gru> {
+            let l = |part: &str| {
+                upload_linear(
+                    ctx,
+                    &format!("{name}.{part}"),
+                    w.get(&format!("{name}.weight_{part}")),
+                    Some(w.get(&format!("{name}.bias_{part}"))),
+                    3 * hidden,
+                    hidden,
+                    DType::F32,
+                    range,
+                )
+            };
+            Ok(Gru {
+                name: name.into(),
+                ih: l("ih")?,
+                hh: l("hh")?,
+                hidden,
+            })
+        };
+        let mut cnn = vec![];
+        for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
+            let base = if i < CNN_RELU {
+                format!("{ENC}.cnn.{i}.m")
+            } else {
+                format!("{ENC}.cnn.{i}")
+            };
+            let s = shape(&format!("{base}.weight"));
+            cnn.push(Conv2d {
+                name: base.clone(),
+                in_channels: s[1],
+                out_channels: s[0],
+                kernel: 5,
+                stride,
+                pad,
+                weight: f32t(&format!("{base}.weight"), &[s[0], s[1] * 25])?,
+                bias: Some(f32t(&format!("{base}.bias"), &[s[0]])?),
+            });
+        }
+        // The positional embedding does not depend on the image: W_pos · grid + b, once.
+        let g = cfg.grid()?;
+        let n = g * g;
+        let pos_host = crate::reference::nn::linear(
+            &transpose_host(&position_grid(g), 4, n),
+            w.get(&format!("{ENC}.pos.projection.weight")),
+            Some(w.get(&format!("{ENC}.pos.projection.bias"))),
+            cfg.feat,
+            Act::None,
+        );
+        let pos = upload(
+            ctx,
+            "gold.pos",
+            &[cfg.feat, n],
+            &transpose_host(&pos_host, n, cfg.feat),
+            DType::F32,
+        )?;
+        let sa = format!("{ENC}.savi");
+        let two = |name: &str| -> Result<[Linear; 2]> {
+            Ok([
+                lin(&format!("{name}.0"), true)?,
+                lin(&format!("{name}.2"), true)?,
+            ])
+        };
+        let mut decoder_obj = vec![];
+        for i in 0..=cfg.decoder_hidden.len() {
+            decoder_obj.push(lin(&format!("{DEC}.decoder_obj.{}", 2 * i), true)?);
+        }
+        Ok(GoldModel {
+            cnn,
+            pos,
+            layer_norm: ln(&format!("{ENC}.layer_norm"))?,
+            mlp: two(&format!("{ENC}.mlp"))?,
+            ext_mu: f32t(&format!("{sa}.ext_mu"), &[cfg.ext_size])?,
+            int_mu: f32t(&format!("{sa}.int_mu"), &[cfg.num_cls])?,
+            norm_inputs: ln(&format!("{sa}.norm_inputs"))?,
+            norm_mlp_int: ln(&format!("{sa}.norm_mlp_int"))?,
+            norm_mlp_ext: ln(&format!("{sa}.norm_mlp_ext"))?,
+            norm_protos: ln(&format!("{sa}.norm_protos"))?,
+            project_q: lin(&format!("{sa}.project_q"), false)?,
+            project_k: lin(&format!("{sa}.project_k"), false)?,
+            project_v: lin(&format!("{sa}.project_v"), false)?,
+            project_p: lin(&format!("{sa}.project_p"), false)?,
+            gru_int: gru(&format!("{sa}.gru_int"), cfg.int_size)?,
+            gru_ext: gru(&format!("{sa}.gru_ext"), cfg.ext_size)?,
+            mlp_int: two(&format!("{sa}.mlp_int"))?,
+            mlp_ext: two(&format!("{sa}.mlp_ext"))?,
+            enc_bck: two(&format!("{ENC}.enc_bck"))?,
+            bck_proj: lin(&format!("{ENC}.bck_proj"), false)?,
+            protos: f32t(&format!("{ENC}.protos"), &[cfg.num_cls, cfg.int_size])?,
+            bck2lat: two(&format!("{ENC}.bck2lat"))?,
+            enc_ext: two(&format!("{ENC}.enc_ext"))?,
+            slot_proj: lin(&format!("{DEC}.slot_proj"), true)?,
+            pos_embed: f32t(&format!("{DEC}.pos_embed"), &[n, cfg.feat])?,
+            decoder_obj,
+            decoder_bck: two(&format!("{DEC}.decoder_bck"))?,
+            config: cfg,
+        })
+    }
+
+    fn mlp2(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Tensor> {
+        let h = g.linear(&format!("{name}.0"), x, &l[0], Act::Relu)?;
+        g.linear(&format!("{name}.2"), &h, &l[1], Act::None)
+    }
+
+    /// Records the deterministic forward pass of one image [1, 3, H, W] (RGB in [0, 1]).
+    pub fn forward(&self, g: &mut Graph, image: &Tensor) -> Result<GoldForward> {
+        let cfg = &self.config;
+        let (k, c, int, ext, slot) = (
+            cfg.num_slots,
+            cfg.num_cls,
+            cfg.int_size,
+            cfg.ext_size,
+            cfg.slot_size(),
+        );
+        let grid = cfg.grid()?;
+        let n = grid * grid;
+        let f = cfg.feat;
+        if image.shape.len() != 4 || image.shape[0] != 1 || image.shape[1] != 3 {
+            return Err(Error::Invalid(format!(
+                "GOLD forward: image `{}` {:?} should be [1, 3, H, W]",
+                image.name, image.shape
+            )));
+        }
+        let s = cfg.image_size;
+        let img = g.resize("gold.image", image, s, s)?;
+        // Reconstruction target of the patch backbone: 4×4 patches of the image at 4·grid.
+        let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
+        let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
+        let target = g.transpose("gold.target", &cols.reshape(&[48, n])?)?;
+
+        let mut x = img.clone();
+        let mut cnn = vec![];
+        for (i, conv) in self.cnn.iter().enumerate() {
+            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+            let (_cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
+            cnn.push(y.clone());
+            x = y;
+        }
+        let feat = g.add("gold.feat", &x.reshape(&[f, n])?, &self.pos)?;
+        // Background: flatten in PyTorch's [C, H, W] order.
+        let flat = feat.reshape(&[1, f * n])?;
+        let s_bck_raw = Self::mlp2(g, "gold.enc_bck", &flat, &self.enc_bck)?;
+        let tokens = g.transpose("gold.tokens", &feat)?;
+        let ln = g.layer_norm("gold.layer_norm", &tokens, Some(&self.layer_norm), 0.0)?;
+        let emb = Self::mlp2(g, "gold.mlp", &ln.y, &self.mlp)?;
+        let bck_q = g.linear("gold.bck_proj", &s_bck_raw, &self.bck_proj, Act::None)?;
+
+        // Slot attention.
+        let inputs = g.layer_norm("gold.sa.norm_inputs", &emb, Some(&self.norm_inputs), 0.0)?;
+        let kk = g.linear("gold.sa.k", &inputs.y, &self.project_k, Act::None)?;
+        let ks = g.tensor("gold.sa.k_scaled", &kk.shape)?;
+        g.eltwise(
+            "gold.sa.k_scaled",
+            kk.numel(),
+            (&kk, Gather::identity(), 1.0 / (slot as f32).sqrt()),
+            None,
+            Act::None,
+            &ks,
+            0,
+        )?;
+        let v = g.linear("gold.sa.v", &inputs.y, &self.project_v, Act::None)?;
+        let pn = g.layer_norm(
+            "gold.sa.norm_protos",
+            &self.protos,
+            Some(&self.norm_protos),
+            0.0,
+        )?;
+        let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &self.project_p, Act::None)?;
+        // Means of the Gaussian initialisations.
+        let mut s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
+        g.eltwise(
+            "gold.sa.ext0",
+            k * ext,
+            (&self.ext_mu, Gather::periodic(ext), 1.0),
+            None,
+            Act::None,
+            &s_ext,
+            0,
+        )?;
+        let mut logits = g.tensor("gold.sa.logits0", &[k, c])?;
+        g.eltwise(
+            "gold.sa.logits0",
+            k * c,
+            (&self.int_mu, Gather::periodic(c), 1.0),
+            None,
+            Act::None,
+            &logits,
+            0,
+        )?;
+        let mut attn = None;
+        for it in 0..cfg.num_iterations {
+            let p = |s: &str| format!("gold.sa.{it}.{s}");
+            let pi = g.softmax(
+                &p("pi"),
+                &logits,
+                1,
+                SoftmaxMode::Softmax {
+                    tau: cfg.tau,
+                    gumbel: None,
+                },
+            )?;
+            let s_int = g.tensor(&p("s_int"), &[k, int])?;
+            g.gemm(
+                &GemmShape::dense(k, int, c, false, false),
+                &pi,
+                &protos_hat,
+                None,
+                &s_int,
+                &p("s_int"),
+            )?;
+            // slots = [background query; (s_int | s_ext) of slots 1..].
+            let slots = g.tensor(&p("slots"), &[k, slot])?;
+            g.eltwise(
+                &p("slots.bck"),
+                slot,
+                (&bck_q, Gather::identity(), 1.0),
+                None,
+                Act::None,
+                &slots,
+                0,
+            )?;
+            let tail = |off: usize| Gather {
+                off,
+                ..Gather::identity()
+            };
+            g.eltwise_to(
+                &p("slots.int"),
+                (k - 1) * int,
+                (&s_int, tail(int), 1.0),
+                None,
+                Act::None,
+                &slots,
+                Scatter::columns(int, slot, slot),
+            )?;
+            g.eltwise_to(
+                &p("slots.ext"),
+                (k - 1) * ext,
+                (&s_ext, tail(ext), 1.0),
+                None,
+                Act::None,
+                &slots,
+                Scatter::columns(ext, slot, slot + int),
+            )?;
+            let q = g.linear(&p("q"), &slots, &self.project_q, Act::None)?;
+            let a_logits = g.tensor(&p("attn_logits"), &[n, k])?;
+            g.gemm(
+                &GemmShape::dense(n, k, slot, false, true),
+                &ks,
+                &q,
+                None,
+                &a_logits,
+                &p("attn_logits"),
+            )?;
+            let a = g.softmax(
+                &p("attn"),
+                &a_logits,
+                1,
+                SoftmaxMode::Softmax {
+                    tau: 1.0,
+                    gumbel: None,
+                },
+            )?;
+            let w = g.softmax(&p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
+            let upd = g.tensor(&p("updates"), &[k, slot])?;
+            g.gemm(
+                &GemmShape::dense(k, slot, n, true, false),
+                &w,
+                &v,
+                None,
+                &upd,
+                &p("updates"),
+            )?;
+            let u_int = g.columns(&p("u_int"), &upd, 0, int)?;
+            let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
+            let last = it + 1 == cfg.num_iterations;
+            let ge = g.gru(&p("gru_ext"), &u_ext, &s_ext, &self.gru_ext)?;
+            s_ext = ge.h;
+            if !last {
+                let l = g.layer_norm(&p("norm_mlp_ext"), &s_ext, Some(&self.norm_mlp_ext), 0.0)?;
+                let r = Self::mlp2(g, &p("mlp_ext"), &l.y, &self.mlp_ext)?;
+                s_ext = g.add(&p("ext"), &s_ext, &r)?;
+            }
+            let gi = g.gru(&p("gru_int"), &u_int, &s_int, &self.gru_int)?;
+            let mut h = gi.h;
+            if !last {
+                let l = g.layer_norm(&p("norm_mlp_int"), &h, Some(&self.norm_mlp_int), 0.0)?;
+                let r = Self::mlp2(g, &p("mlp_int"), &l.y, &self.mlp_int)?;
+                h = g.add(&p("h"), &h, &r)?;
+            }
+            logits = g.tensor(&p("logits"), &[k, c])?;
+            let mut sh = GemmShape::dense(k, c, int, false, true);
+            sh.alpha = 1.0 / (int as f32).sqrt();
+            g.gemm(&sh, &h, &protos_hat, None, &logits, &p("logits"))?;
+            attn = Some(a);
+        }
+        let attn = attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
+        let ko = k - 1;
+        // Object slots 1.. only.
+        let gamma = g.tensor("gold.logits", &[ko, c])?;
+        g.eltwise(
+            "gold.logits",
+            ko * c,
+            (
+                &logits,
+                Gather {
+                    off: c,
+                    ..Gather::identity()
+                },
+                1.0,
+            ),
+            None,
+            Act::None,
+            &gamma,
+            0,
+        )?;
+        let codes = g.reduce("gold.codes", &gamma, 1, ReduceOp::Argmax)?;
+        let pi = g.softmax(
+            "gold.pi",
+            &gamma,
+            1,
+            SoftmaxMode::Softmax {
+                tau: cfg.tau,
+                gumbel: None,
+            },
+        )?;
+        let s_int = g.tensor("gold.s_int", &[ko, int])?;
+        g.gemm(
+            &GemmShape::dense(ko, int, c, false, false),
+            &pi,
+            &self.protos,
+            None,
+            &s_int,
+            "gold.s_int",
+        )?;
+        let ext_obj = g.tensor("gold.ext_obj", &[ko, ext])?;
+        g.eltwise(
+            "gold.ext_obj",
+            ko * ext,
+            (
+                &s_ext,
+                Gather {
+                    off: ext,
+                    ..Gather::identity()
+                },
+                1.0,
+            ),
+            None,
+            Act::None,
+            &ext_obj,
+            0,
+        )?;
+        let ext_post = Self::mlp2(g, "gold.enc_ext", &ext_obj, &self.enc_ext)?;
+        let s_ext_mu = g.columns("gold.s_ext", &ext_post, 0, ext)?;
+        let bck_post = Self::mlp2(g, "gold.bck2lat", &s_bck_raw, &self.bck2lat)?;
+        let s_bck = g.columns("gold.s_bck", &bck_post, 0, cfg.bck_size)?;
+
+        // Decoder.
+        let z = g.tensor("gold.z", &[ko, slot])?;
+        g.eltwise_to(
+            "gold.z.int",
+            ko * int,
+            (&s_int, Gather::identity(), 1.0),
+            None,
+            Act::None,
+            &z,
+            Scatter::columns(int, slot, 0),
+        )?;
+        g.eltwise_to(
+            "gold.z.ext",
+            ko * ext,
+            (&s_ext_mu, Gather::identity(), 1.0),
+            None,
+            Act::None,
+            &z,
+            Scatter::columns(ext, slot, int),
+        )?;
+        let zp = g.linear("gold.slot_proj", &z, &self.slot_proj, Act::None)?;
+        let bcast = g.tensor("gold.dec.in", &[ko * n, f])?;
+        g.eltwise(
+            "gold.dec.in",
+            ko * n * f,
+            (
+                &zp,
+                Gather {
+                    div: n * f,
+                    stride: f,
+                    modulo: f,
+                    mstride: 1,
+                    off: 0,
+                },
+                1.0,
+            ),
+            Some((&self.pos_embed, Gather::periodic(n * f), 1.0)),
+            Act::None,
+            &bcast,
+            0,
+        )?;
+        let mut hcur = bcast;
+        let layers = self.decoder_obj.len();
+        for (i, l) in self.decoder_obj.iter().enumerate() {
+            let act = if i + 1 < layers { Act::Relu } else { Act::None };
+            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act)?;
+        }
+        let out_obj = hcur;
+        let out_bck =
+            Self::mlp2(g, "gold.decoder_bck", &s_bck, &self.decoder_bck)?.reshape(&[n, f + 1])?;
+        let alpha = g.tensor("gold.alpha", &[k, n])?;
+        let alpha_of = Gather {
+            mstride: f + 1,
+            off: f,
+            ..Gather::identity()
+        };
+        g.eltwise(
+            "gold.alpha.bck",
+            n,
+            (&out_bck, alpha_of, 1.0),
+            None,
+            Act::None,
+            &alpha,
+            0,
+        )?;
+        g.eltwise(
+            "gold.alpha.obj",
+            ko * n,
+            (&out_obj, alpha_of, 1.0),
+            None,
+            Act::None,
+            &alpha,
+            n,
+        )?;
+        let masks = g.softmax(
+            "gold.masks",
+            &alpha,
+            0,
+            SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            },
+        )?;
+        // F̂[p] = Σ_k m[k, p] f_k[p]: one 1×F product per patch (batch N).
+        let recon = g.tensor("gold.recon", &[n, f])?;
+        let mut sb = GemmShape::dense(1, f, 1, true, false);
+        sb.batch = n;
+        sb.lda = n;
+        sb.stride_a = 1;
+        sb.ldb = f + 1;
+        sb.stride_b = f + 1;
+        sb.stride_c = f;
+        g.gemm(&sb, &masks, &out_bck, None, &recon, "gold.recon.bck")?;
+        let mut so = GemmShape::dense(1, f, ko, true, false);
+        so.batch = n;
+        so.lda = n;
+        so.off_a = n;
+        so.stride_a = 1;
+        so.ldb = n * (f + 1);
+        so.stride_b = f + 1;
+        so.stride_c = f;
+        so.accumulate = true;
+        g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
+        Ok(GoldForward {
+            image: img,
+            cnn,
+            feat,
+            emb,
+            s_bck_raw,
+            attn,
+            logits: gamma,
+            codes,
+            s_int,
+            s_ext: s_ext_mu,
+            s_bck,
+            out_bck,
+            out_obj,
+            masks,
+            recon,
+            target,
+        })
+    }
+}
+
+/// [r][c] → [c][r] on the host.
+pub fn transpose_host(x: &[f32], r: usize, c: usize) -> Vec<f32> {
+    let mut y = vec![0.0; r * c];
+    for i in 0..r {
+        for j in 0..c {
+            y[j * r + i] = x[i * c + j];
+        }
+    }
+    y
+}

@@ -1,0 +1,371 @@
+//! CPU twin of the GOLD forward pass ([`crate::gold::GoldModel::forward`]), written
+//! directly from SPEC §5 with plain indexing (no index maps), on the nn references
+//! (f64 accumulation). Deterministic mode only.
+
+use super::nn as r;
+use crate::gold::{position_grid, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC};
+use crate::nn::{Act, SoftmaxMode};
+
+/// Outputs of the reference forward, same shapes as [`crate::gold::GoldForward`].
+#[derive(Clone, Debug)]
+pub struct GoldOutputs {
+    pub feat: Vec<f32>,
+    pub attn: Vec<f32>,
+    pub logits: Vec<f32>,
+    pub codes: Vec<usize>,
+    pub s_int: Vec<f32>,
+    pub s_ext: Vec<f32>,
+    pub s_bck: Vec<f32>,
+    pub masks: Vec<f32>,
+    pub recon: Vec<f32>,
+    pub target: Vec<f32>,
+}
+
+fn mlp2(w: &GoldWeights, name: &str, x: &[f32]) -> Vec<f32> {
+    let get = |s: &str| w.get(&format!("{name}.{s}"));
+    let h0 = w.tensors[&format!("{name}.0.weight")].shape[0];
+    let h1 = w.tensors[&format!("{name}.2.weight")].shape[0];
+    let h = r::linear(x, get("0.weight"), Some(get("0.bias")), h0, Act::Relu);
+    r::linear(&h, get("2.weight"), Some(get("2.bias")), h1, Act::None)
+}
+
+fn ln(w: &GoldWeights, name: &str, x: &[f32], n: usize) -> Vec<f32> {
+    let g = w.get(&format!("{name}.weight"));
+    let b = w.get(&format!("{name}.bias"));
+    r::layer_norm(x, n, Some((g, b)), w.config.ln_eps).0
+}
+
+fn softmax_rows(x: &[f32], cols: usize, tau: f32) -> Vec<f32> {
+    r::softmax(
+        x,
+        x.len() / cols,
+        cols,
+        1,
+        SoftmaxMode::Softmax { tau, gumbel: None },
+    )
+}
+
+fn matmul(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut c = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let s: f64 = (0..k)
+                .map(|t| a[i * k + t] as f64 * b[t * n + j] as f64)
+                .sum();
+            c[i * n + j] = s as f32;
+        }
+    }
+    c
+}
+
+/// Deterministic forward of one image [3][H][W] (RGB in [0, 1]).
+pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutputs {
+    let cfg = &w.config;
+    let (k, c, int, ext, slot, f) = (
+        cfg.num_slots,
+        cfg.num_cls,
+        cfg.int_size,
+        cfg.ext_size,
+        cfg.slot_size(),
+        cfg.feat,
+    );
+    let grid = cfg.grid().unwrap_or(0);
+    let n = grid * grid;
+    let s = cfg.image_size;
+    let img = r::resize(image, 3, h, wd, s, s);
+    let small = r::resize(image, 3, h, wd, 4 * grid, 4 * grid);
+    let mut target = vec![0.0; n * 48];
+    for py in 0..grid {
+        for px in 0..grid {
+            for ch in 0..3 {
+                for dy in 0..4 {
+                    for dx in 0..4 {
+                        target[(py * grid + px) * 48 + (ch * 4 + dy) * 4 + dx] =
+                            small[(ch * 4 * grid + py * 4 + dy) * 4 * grid + px * 4 + dx];
+                    }
+                }
+            }
+        }
+    }
+    // CNN.
+    let (mut x, mut ch, mut side) = (img, 3usize, s);
+    for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
+        let base = if i < CNN_RELU {
+            format!("{ENC}.cnn.{i}.m")
+        } else {
+            format!("{ENC}.cnn.{i}")
+        };
+        let wt = &w.tensors[&format!("{base}.weight")];
+        let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+        let (y, oh, _) = r::conv2d(
+            &x,
+            (1, ch, side, side),
+            &wt.data,
+            Some(w.get(&format!("{base}.bias"))),
+            wt.shape[0],
+            5,
+            stride,
+            pad,
+            act,
+        );
+        x = y;
+        ch = wt.shape[0];
+        side = oh;
+    }
+    // Positional embedding: 1×1 conv of the (x, y, 1−x, 1−y) grid.
+    let pe = position_grid(grid);
+    let pw = w.get(&format!("{ENC}.pos.projection.weight"));
+    let pb = w.get(&format!("{ENC}.pos.projection.bias"));
+    let mut feat = x;
+    for o in 0..f {
+        for p in 0..n {
+            let v: f64 = (0..4)
+                .map(|j| pw[o * 4 + j] as f64 * pe[j * n + p] as f64)
+                .sum::<f64>()
+                + pb[o] as f64;
+            feat[o * n + p] = (feat[o * n + p] as f64 + v) as f32;
+        }
+    }
+    let s_bck_raw = mlp2(w, &format!("{ENC}.enc_bck"), &feat);
+    let mut tokens = vec![0.0; n * f];
+    for o in 0..f {
+        for p in 0..n {
+            tokens[p * f + o] = feat[o * n + p];
+        }
+    }
+    let emb = mlp2(
+        w,
+        &format!("{ENC}.mlp"),
+        &ln(w, &format!("{ENC}.layer_norm"), &tokens, f),
+    );
+    let bck_q = r::linear(
+        &s_bck_raw,
+        w.get(&format!("{ENC}.bck_proj.weight")),
+        None,
+        slot,
+        Act::None,
+    );
+
+    let sa = format!("{ENC}.savi");
+    let inputs = ln(w, &format!("{sa}.norm_inputs"), &emb, f);
+    let kmat: Vec<f32> = r::linear(
+        &inputs,
+        w.get(&format!("{sa}.project_k.weight")),
+        None,
+        slot,
+        Act::None,
+    )
+    .iter()
+    .map(|&v| (v as f64 / (slot as f64).sqrt()) as f32)
+    .collect();
+    let vmat = r::linear(
+        &inputs,
+        w.get(&format!("{sa}.project_v.weight")),
+        None,
+        slot,
+        Act::None,
+    );
+    let protos = w.get(&format!("{ENC}.protos"));
+    let protos_hat = r::linear(
+        &ln(w, &format!("{sa}.norm_protos"), protos, int),
+        w.get(&format!("{sa}.project_p.weight")),
+        None,
+        int,
+        Act::None,
+    );
+    let ext_mu = w.get(&format!("{sa}.ext_mu"));
+    let int_mu = w.get(&format!("{sa}.int_mu"));
+    let mut s_ext: Vec<f32> = (0..k * ext).map(|i| ext_mu[i % ext]).collect();
+    let mut logits: Vec<f32> = (0..k * c).map(|i| int_mu[i % c]).collect();
+    let mut attn = vec![];
+    // protos_hat transposed, for h · êᵀ.
+    let mut ph_t = vec![0.0; int * c];
+    for j in 0..c {
+        for t in 0..int {
+            ph_t[t * c + j] = protos_hat[j * int + t];
+        }
+    }
+    let gw = |g: &str, p: &str| w.get(&format!("{sa}.{g}.{p}"));
+    for it in 0..cfg.num_iterations {
+        let pi = softmax_rows(&logits, c, cfg.tau);
+        let s_int = matmul(&pi, &protos_hat, k, c, int);
+        let mut slots = vec![0.0; k * slot];
+        slots[..slot].copy_from_slice(&bck_q);
+        for kk in 1..k {
+            slots[kk * slot..kk * slot + int].copy_from_slice(&s_int[kk * int..(kk + 1) * int]);
+            slots[kk * slot + int..(kk + 1) * slot]
+                .copy_from_slice(&s_ext[kk * ext..(kk + 1) * ext]);
+        }
+        let q = r::linear(
+            &slots,
+            w.get(&format!("{sa}.project_q.weight")),
+            None,
+            slot,
+            Act::None,
+        );
+        // logits [N][K] = k qᵀ, softmax over slots.
+        let mut al = vec![0.0; n * k];
+        for p in 0..n {
+            for kk in 0..k {
+                al[p * k + kk] = (0..slot)
+                    .map(|t| kmat[p * slot + t] as f64 * q[kk * slot + t] as f64)
+                    .sum::<f64>() as f32;
+            }
+        }
+        let a = softmax_rows(&al, k, 1.0);
+        let mut upd = vec![0.0f32; k * slot];
+        for kk in 0..k {
+            let z: f64 = (0..n).map(|p| a[p * k + kk] as f64 + 1e-8).sum();
+            for t in 0..slot {
+                let v: f64 = (0..n)
+                    .map(|p| {
+                        ((a[p * k + kk] as f64 + 1e-8) / z) as f32 as f64
+                            * vmat[p * slot + t] as f64
+                    })
+                    .sum();
+                upd[kk * slot + t] = v as f32;
+            }
+        }
+        let u_int: Vec<f32> = (0..k)
+            .flat_map(|kk| upd[kk * slot..kk * slot + int].to_vec())
+            .collect();
+        let u_ext: Vec<f32> = (0..k)
+            .flat_map(|kk| upd[kk * slot + int..(kk + 1) * slot].to_vec())
+            .collect();
+        let last = it + 1 == cfg.num_iterations;
+        s_ext = r::gru(
+            &u_ext,
+            &s_ext,
+            gw("gru_ext", "weight_ih"),
+            gw("gru_ext", "weight_hh"),
+            gw("gru_ext", "bias_ih"),
+            gw("gru_ext", "bias_hh"),
+            ext,
+        );
+        if !last {
+            let res = mlp2(
+                w,
+                &format!("{sa}.mlp_ext"),
+                &ln(w, &format!("{sa}.norm_mlp_ext"), &s_ext, ext),
+            );
+            s_ext = s_ext.iter().zip(&res).map(|(a, b)| a + b).collect();
+        }
+        let mut hst = r::gru(
+            &u_int,
+            &s_int,
+            gw("gru_int", "weight_ih"),
+            gw("gru_int", "weight_hh"),
+            gw("gru_int", "bias_ih"),
+            gw("gru_int", "bias_hh"),
+            int,
+        );
+        if !last {
+            let res = mlp2(
+                w,
+                &format!("{sa}.mlp_int"),
+                &ln(w, &format!("{sa}.norm_mlp_int"), &hst, int),
+            );
+            hst = hst.iter().zip(&res).map(|(a, b)| a + b).collect();
+        }
+        logits = matmul(&hst, &ph_t, k, int, c)
+            .iter()
+            .map(|&v| (v as f64 / (int as f64).sqrt()) as f32)
+            .collect();
+        attn = a;
+    }
+    let ko = k - 1;
+    let gamma = logits[c..].to_vec();
+    let codes: Vec<usize> = (0..ko)
+        .map(|kk| {
+            let row = &gamma[kk * c..(kk + 1) * c];
+            let mut best = 0;
+            for j in 1..c {
+                if row[j] > row[best] {
+                    best = j;
+                }
+            }
+            best
+        })
+        .collect();
+    let pi = softmax_rows(&gamma, c, cfg.tau);
+    let s_int = matmul(&pi, protos, ko, c, int);
+    let ext_post = mlp2(w, &format!("{ENC}.enc_ext"), &s_ext[ext..]);
+    let s_ext_mu: Vec<f32> = (0..ko)
+        .flat_map(|kk| ext_post[kk * 2 * ext..kk * 2 * ext + ext].to_vec())
+        .collect();
+    let bck_post = mlp2(w, &format!("{ENC}.bck2lat"), &s_bck_raw);
+    let s_bck = bck_post[..cfg.bck_size].to_vec();
+    // Decoder.
+    let mut z = vec![0.0; ko * slot];
+    for kk in 0..ko {
+        z[kk * slot..kk * slot + int].copy_from_slice(&s_int[kk * int..(kk + 1) * int]);
+        z[kk * slot + int..(kk + 1) * slot].copy_from_slice(&s_ext_mu[kk * ext..(kk + 1) * ext]);
+    }
+    let zp = r::linear(
+        &z,
+        w.get(&format!("{DEC}.slot_proj.weight")),
+        Some(w.get(&format!("{DEC}.slot_proj.bias"))),
+        f,
+        Act::None,
+    );
+    let pos = w.get(&format!("{DEC}.pos_embed"));
+    let mut hcur = vec![0.0; ko * n * f];
+    for kk in 0..ko {
+        for p in 0..n {
+            for t in 0..f {
+                hcur[(kk * n + p) * f + t] = zp[kk * f + t] + pos[p * f + t];
+            }
+        }
+    }
+    let layers = cfg.decoder_hidden.len() + 1;
+    for i in 0..layers {
+        let name = format!("{DEC}.decoder_obj.{}", 2 * i);
+        let out = w.tensors[&format!("{name}.weight")].shape[0];
+        let act = if i + 1 < layers { Act::Relu } else { Act::None };
+        hcur = r::linear(
+            &hcur,
+            w.get(&format!("{name}.weight")),
+            Some(w.get(&format!("{name}.bias"))),
+            out,
+            act,
+        );
+    }
+    let out_obj = hcur;
+    let out_bck = mlp2(w, &format!("{DEC}.decoder_bck"), &s_bck);
+    let mut masks = vec![0.0; k * n];
+    let mut recon = vec![0.0; n * f];
+    for p in 0..n {
+        let feat_of = |kk: usize| -> &[f32] {
+            if kk == 0 {
+                &out_bck[p * (f + 1)..(p + 1) * (f + 1)]
+            } else {
+                let b = ((kk - 1) * n + p) * (f + 1);
+                &out_obj[b..b + f + 1]
+            }
+        };
+        let al: Vec<f64> = (0..k).map(|kk| feat_of(kk)[f] as f64).collect();
+        let mx = al.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: f64 = al.iter().map(|a| (a - mx).exp()).sum();
+        for kk in 0..k {
+            masks[kk * n + p] = ((al[kk] - mx).exp() / z) as f32;
+        }
+        for t in 0..f {
+            let v: f64 = (0..k)
+                .map(|kk| masks[kk * n + p] as f64 * feat_of(kk)[t] as f64)
+                .sum();
+            recon[p * f + t] = v as f32;
+        }
+    }
+    GoldOutputs {
+        feat,
+        attn,
+        logits: gamma,
+        codes,
+        s_int,
+        s_ext: s_ext_mu,
+        s_bck,
+        masks,
+        recon,
+        target,
+    }
+}

@@ -1,0 +1,171 @@
+//! GOLD forward on the device against the CPU reference at a tiny configuration with random
+//! weights under the official state_dict names, plus weight-file validation.
+
+use std::collections::BTreeMap;
+
+use rand::Rng;
+use sago_engine::gold::{safetensors, GoldConfig, GoldModel, GoldWeights, HostTensor};
+use sago_engine::nn::{DType, Graph};
+use sago_engine::reference::gold as rg;
+use sago_tests::{context, finish, rng};
+
+/// Device vs reference on masks, γ, slots and the reconstruction: ~30 f32 layers deep
+/// (6 convolutions, MLPs, 2 attention iterations with GRUs), each within ~1e-6 relative.
+/// Worst measured on lavapipe 9.3e-7 (γ); ×20.
+const GOLD_TOL: f64 = 2e-5;
+
+pub fn tiny_config() -> GoldConfig {
+    GoldConfig {
+        image_size: 32,
+        num_slots: 3,
+        num_cls: 4,
+        int_size: 5,
+        ext_size: 3,
+        bck_size: 2,
+        mlp_hidden: 9,
+        cnn_hidden: 4,
+        feat: 6,
+        decoder_hidden: vec![7, 5],
+        num_iterations: 2,
+        tau: 0.5,
+        ..GoldConfig::default()
+    }
+}
+
+/// A state dict with the official names and shapes (and the extras a real checkpoint
+/// carries), random values scaled by 1/√fan-in.
+pub fn synthetic_state_dict(cfg: &GoldConfig, seed: u64) -> BTreeMap<String, HostTensor> {
+    let mut r = rng(seed);
+    let mut out = BTreeMap::new();
+    let mut tensors = cfg.expected_tensors().unwrap();
+    tensors.push((
+        "ocl_encoder.savi.norm_slots.weight".into(),
+        vec![cfg.slot_size()],
+    ));
+    tensors.push(("prior_logits_pi".into(), vec![cfg.num_cls]));
+    tensors.push(("dino_encoder.dino.layernorm.weight".into(), vec![768]));
+    for (name, shape) in tensors {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let scale = if shape.len() >= 2 && shape[0] > 1 {
+            1.5 / (fan as f32).sqrt()
+        } else {
+            0.5
+        };
+        let base = if name.ends_with("norm_inputs.weight")
+            || name.contains("norm_") && name.ends_with(".weight")
+        {
+            1.0
+        } else {
+            0.0
+        };
+        let data = (0..n)
+            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
+            .collect();
+        out.insert(name, HostTensor { shape, data });
+    }
+    out
+}
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(1e-3f64, |a, &b| a.max((b as f64).abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
+        / scale
+}
+
+#[test]
+fn forward_matches_reference() {
+    let ctx = context();
+    let cfg = tiny_config();
+    let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(&cfg, 1), "synthetic").unwrap();
+    let mut r = rng(2);
+    let (h, wd) = (40, 36);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    let want = rg::forward(&w, &image, h, wd);
+    for (dtype, range) in [(DType::F32, u64::MAX), (DType::F32, 64 * 4 * 6)] {
+        let model = GoldModel::upload_with_range(&ctx, &w, dtype, range).unwrap();
+        let mut g = Graph::new(&ctx).unwrap();
+        let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+        let out = model.forward(&mut g, &img).unwrap();
+        let prog = ctx.build(&g.rec).unwrap();
+        ctx.run(&prog).unwrap();
+        let d = |t: &sago_engine::nn::Tensor| t.download(&ctx).unwrap();
+        let codes: Vec<usize> = d(&out.codes).iter().map(|&c| c as usize).collect();
+        let mut worst = 0.0f64;
+        for (what, got, exp) in [
+            ("feat", d(&out.feat), &want.feat),
+            ("attn", d(&out.attn), &want.attn),
+            ("logits", d(&out.logits), &want.logits),
+            ("s_int", d(&out.s_int), &want.s_int),
+            ("s_ext", d(&out.s_ext), &want.s_ext),
+            ("s_bck", d(&out.s_bck), &want.s_bck),
+            ("masks", d(&out.masks), &want.masks),
+            ("recon", d(&out.recon), &want.recon),
+            ("target", d(&out.target), &want.target),
+        ] {
+            let e = rel_err(&got, exp);
+            eprintln!("range {range}: {what} {e:.2e}");
+            assert!(e <= GOLD_TOL, "{what}: {e:.2e}");
+            worst = worst.max(e);
+        }
+        assert_eq!(codes, want.codes);
+        eprintln!("gold forward worst {worst:.2e}, codes {codes:?}");
+        if range < u64::MAX {
+            // enc_bck.0 is 9 × 96: split into blocks of 4 rows.
+            assert!(model.enc_bck[0].chunks.len() > 1);
+        }
+        drop((prog, g, img, out, model));
+    }
+    finish(ctx);
+}
+
+#[test]
+fn weight_files_are_validated() {
+    let cfg = tiny_config();
+    let mut sd = synthetic_state_dict(&cfg, 3);
+    // Round trip through safetensors bytes, config in the metadata, with a DDP prefix.
+    let w = GoldWeights::new(cfg.clone(), sd.clone(), "synthetic").unwrap();
+    let bytes = w.to_safetensors(&BTreeMap::new()).unwrap();
+    let dir = std::env::temp_dir().join(format!("sago-gold-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.safetensors");
+    std::fs::write(&path, &bytes).unwrap();
+    let back = GoldWeights::read(&path, None).unwrap();
+    assert_eq!(back.config, cfg);
+    assert_eq!(back.tensors, w.tensors);
+    let mut prefixed = BTreeMap::new();
+    for (k, v) in &sd {
+        prefixed.insert(format!("module.{k}"), v.clone());
+    }
+    let (parsed, _) =
+        safetensors::parse(&safetensors::serialize(&prefixed, &BTreeMap::new()), "p").unwrap();
+    assert_eq!(parsed, sd);
+    // Missing and mis-shaped tensors are all listed.
+    sd.remove("ocl_encoder.protos");
+    sd.remove("ocl_decoder.pos_embed");
+    sd.get_mut("ocl_encoder.savi.project_q.weight")
+        .unwrap()
+        .shape = vec![8, 7];
+    let e = GoldWeights::new(cfg, sd, "bad.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bad.safetensors"), "{e}");
+    assert!(
+        e.contains("missing (2)")
+            && e.contains("ocl_encoder.protos")
+            && e.contains("ocl_decoder.pos_embed"),
+        "{e}"
+    );
+    assert!(
+        e.contains("mis-shaped (1)") && e.contains("project_q.weight: [8, 7], expected [8, 8]"),
+        "{e}"
+    );
+    // Truncated files are errors naming the file.
+    std::fs::write(&path, &bytes[..bytes.len() - 5]).unwrap();
+    let e = GoldWeights::read(&path, None).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
