@@ -4,6 +4,7 @@
 pub mod cameras;
 pub mod fit;
 pub mod fps;
+pub mod gold;
 pub mod npy;
 pub mod ply;
 

@@ -1,0 +1,292 @@
+//! sago-gold: GOLD models on the engine. `import` checks a converted official checkpoint
+//! (safetensors from tools/convert_gold_checkpoint.py) against a configuration and records
+//! it; `init` writes a random-weight model of a configuration (smoke tests, benchmarks);
+//! `label` writes supervision into every view of every scene; `infer` shows one image's
+//! masks and codes.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use rand::{Rng, SeedableRng};
+use sago_engine::gold::{safetensors, GoldConfig, GoldWeights, HostTensor, ENC};
+use sago_engine::Context;
+use sago_tools::gold::{
+    label_scene, load_model, scene_paths, upload, write_model, Labelled, Runner,
+};
+
+#[derive(Parser)]
+#[command(
+    name = "sago-gold",
+    about = "GOLD global object-centric models: import, label, infer"
+)]
+#[command(
+    after_help = "Examples:\n  python tools/convert_gold_checkpoint.py best_model.pt gold.safetensors\n  \
+                  sago-gold import --checkpoint gold.safetensors --out model.safetensors\n  \
+                  sago-gold label --model model.safetensors --data datasets/octa\n  \
+                  sago-gold infer --model model.safetensors --image view.png --out inspect"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Validate a converted checkpoint's tensor names and shapes and record its configuration.
+    Import {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Configuration JSON (GoldConfig fields; missing ones take the defaults). C and the
+        /// feature width are read from the checkpoint when not given.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a random-weight model of a configuration.
+    Init {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Label every view of every scene (deterministic inference) and write the supervision
+    /// into each container; scenes already labelled by this model are skipped.
+    Label {
+        #[arg(long)]
+        model: PathBuf,
+        /// A dataset root (both splits), a split folder, or one .sago file.
+        #[arg(long)]
+        data: PathBuf,
+        /// Print the per-kernel time table (device timestamps) after labelling.
+        #[arg(long)]
+        perf: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Masks and codes of one image: overlay.png, mask_K.png per slot, codes.json.
+    Infer {
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn read_config(path: Option<&Path>) -> Result<Option<GoldConfig>, String> {
+    let Some(p) = path else { return Ok(None) };
+    let s = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    serde_json::from_str(&s)
+        .map(Some)
+        .map_err(|e| format!("{}: {e}", p.display()))
+}
+
+fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> Result<(), String> {
+    let (tensors, _) = safetensors::read(checkpoint).map_err(|e| e.to_string())?;
+    let explicit = config.is_some();
+    let mut cfg = read_config(config)?.unwrap_or_default();
+    if !explicit {
+        // C and the feature width follow the checkpoint.
+        if let Some(t) = tensors.get(&format!("{ENC}.protos")) {
+            if t.shape.len() == 2 {
+                cfg.num_cls = t.shape[0];
+            }
+        }
+        if let Some(t) = tensors.get(&format!("{ENC}.layer_norm.weight")) {
+            cfg.feat = t.shape.first().copied().unwrap_or(cfg.feat);
+        }
+    }
+    let expected: std::collections::BTreeSet<String> = cfg
+        .expected_tensors()
+        .map_err(|e| e.to_string())?
+        .into_iter()
+        .map(|t| t.0)
+        .collect();
+    let ignored = tensors.keys().filter(|k| !expected.contains(*k)).count();
+    let w = GoldWeights::new(cfg, tensors, &checkpoint.display().to_string())
+        .map_err(|e| e.to_string())?;
+    let id = write_model(out, &w)?;
+    let params: usize = expected.iter().map(|k| w.tensors[k].data.len()).sum();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"model_id": id, "out": out, "tensors": expected.len(), "parameters": params,
+                "ignored_tensors": ignored, "config": w.config})
+        );
+    } else {
+        println!(
+            "{}: {} tensors ({params} parameters) checked, {ignored} not used by the forward pass ignored; model {id} → {}",
+            checkpoint.display(),
+            expected.len(),
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+fn init(out: &Path, config: Option<&Path>, seed: u64) -> Result<(), String> {
+    let cfg = read_config(config)?.unwrap_or_default();
+    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut tensors = BTreeMap::new();
+    for (name, shape) in cfg.expected_tensors().map_err(|e| e.to_string())? {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let is_norm_weight = name.contains("norm") && name.ends_with(".weight");
+        let data = (0..n)
+            .map(|_| {
+                if is_norm_weight {
+                    1.0
+                } else if shape.len() >= 2 && shape[0] > 1 {
+                    r.gen_range(-1.0f32..1.0) * (3.0 / fan as f32).sqrt()
+                } else {
+                    r.gen_range(-0.5f32..0.5)
+                }
+            })
+            .collect();
+        tensors.insert(name, HostTensor { shape, data });
+    }
+    let w = GoldWeights::new(cfg, tensors, "init").map_err(|e| e.to_string())?;
+    let id = write_model(out, &w)?;
+    println!("random model {id} → {}", out.display());
+    Ok(())
+}
+
+fn label(model: &Path, data: &Path, show_perf: bool, json: bool) -> Result<(), String> {
+    let m = load_model(model)?;
+    let scenes = scene_paths(data)?;
+    let ctx = Context::new().map_err(|e| e.to_string())?;
+    let gm = upload(&ctx, &m)?;
+    let mut runners = BTreeMap::new();
+    let bar = if json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(scenes.len() as u64)
+    };
+    let t = Instant::now();
+    let (mut written, mut skipped, mut views) = (0, 0, 0usize);
+    for p in &scenes {
+        bar.set_message(
+            p.file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default(),
+        );
+        match label_scene(&ctx, &gm, &mut runners, &m.id, p, || {})? {
+            Labelled::Unchanged => skipped += 1,
+            Labelled::Written { views: v } => {
+                written += 1;
+                views += v;
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let secs = t.elapsed().as_secs_f64();
+    let perf = ctx.perf();
+    drop((runners, gm));
+    ctx.close().map_err(|e| e.to_string())?;
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"model_id": m.id, "scenes_written": written, "scenes_unchanged": skipped,
+                "views": views, "seconds": secs, "views_per_second": views as f64 / secs.max(1e-9),
+                "kernels": perf.json()})
+        );
+    } else {
+        println!(
+            "labelled {written} scene(s) ({views} views, {:.2} views/s), {skipped} already labelled by {}",
+            views as f64 / secs.max(1e-9),
+            m.id
+        );
+        if show_perf {
+            println!("{}", perf.table());
+        }
+    }
+    Ok(())
+}
+
+fn infer(model: &Path, image: &Path, out: &Path) -> Result<(), String> {
+    let m = load_model(model)?;
+    let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
+    let rgb = img.to_rgb();
+    let ctx = Context::new().map_err(|e| e.to_string())?;
+    let gm = upload(&ctx, &m)?;
+    let runner = Runner::new(&ctx, &gm, img.width, img.height)?;
+    let r = runner.run(&ctx, &rgb)?;
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let p = (img.width * img.height) as usize;
+    let k = gm.config.num_slots;
+    let mut overlay = vec![0u8; 3 * p];
+    for i in 0..p {
+        let best = (0..k)
+            .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
+            .unwrap_or(0);
+        let colour = if best == 0 {
+            [0, 0, 0]
+        } else {
+            sago_tools::palette(r.codes[best - 1])
+        };
+        for c in 0..3 {
+            overlay[3 * i + c] = ((rgb[3 * i + c] as u32 + colour[c] as u32) / 2) as u8;
+        }
+    }
+    let png = |name: String, ch: u8, data: &[u8]| {
+        sago_datasets::image_io::write_png(&out.join(&name), img.width, img.height, ch, data)
+            .map_err(|e| e.to_string())
+    };
+    png("overlay.png".into(), 3, &overlay)?;
+    for s in 0..k {
+        let m8: Vec<u8> = r.masks[s * p..(s + 1) * p]
+            .iter()
+            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect();
+        png(format!("mask_{s}.png"), 1, &m8)?;
+    }
+    let c = gm.config.num_cls;
+    let gammas: Vec<&[f32]> = r.logits.chunks(c).collect();
+    let codes = serde_json::json!({"model_id": m.id, "codes": r.codes, "logits": gammas});
+    std::fs::write(
+        out.join("codes.json"),
+        serde_json::to_string_pretty(&codes).unwrap_or_default(),
+    )
+    .map_err(|e| format!("{}: {e}", out.display()))?;
+    drop((runner, gm));
+    ctx.close().map_err(|e| e.to_string())?;
+    println!("codes {:?} → {}", r.codes, out.display());
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let res = match &cli.cmd {
+        Cmd::Import {
+            checkpoint,
+            out,
+            config,
+            json,
+        } => import(checkpoint, out, config.as_deref(), *json),
+        Cmd::Init { out, config, seed } => init(out, config.as_deref(), *seed),
+        Cmd::Label {
+            model,
+            data,
+            perf,
+            json,
+        } => label(model, data, *perf, *json),
+        Cmd::Infer { model, image, out } => infer(model, image, out),
+    };
+    match res {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sago-gold: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

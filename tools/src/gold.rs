@@ -1,0 +1,253 @@
+//! GOLD inference for `sago-gold`: one recorded forward program per image size, reused for
+//! every view, and the scene labelling that writes supervision (object-slot decoder masks
+//! upsampled to the view, γ, codebook, model id) into containers atomically.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use sago_datasets::container::{update_scene, SceneFile, Supervision};
+use sago_engine::gold::{GoldConfig, GoldModel, GoldWeights, CONFIG_KEY};
+use sago_engine::nn::{DType, Graph, Tensor};
+use sago_engine::{Context, Program};
+
+/// Metadata key of the model id recorded by `sago-gold import`.
+pub const MODEL_ID_KEY: &str = "sago_gold_model_id";
+
+type Res<T> = Result<T, String>;
+
+/// FNV-1a 64 of bytes, as 16 hex digits: the id of a model file's contents.
+pub fn content_id(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// A model file read and checked: weights, configuration and its id.
+pub struct LoadedModel {
+    pub weights: GoldWeights,
+    pub id: String,
+}
+
+/// Reads a model written by `sago-gold import`.
+pub fn load_model(path: &Path) -> Res<LoadedModel> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
+    let what = path.display().to_string();
+    let (tensors, meta) =
+        sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
+    let cfg_json = meta.get(CONFIG_KEY).ok_or_else(|| {
+        format!("{what}: no `{CONFIG_KEY}` metadata; convert the checkpoint with `sago-gold import` first")
+    })?;
+    let config: GoldConfig = serde_json::from_str(cfg_json)
+        .map_err(|e| format!("{what}: metadata `{CONFIG_KEY}`: {e}"))?;
+    let weights = GoldWeights::new(config, tensors, &what).map_err(|e| e.to_string())?;
+    let id = meta
+        .get(MODEL_ID_KEY)
+        .cloned()
+        .unwrap_or_else(|| content_id(&bytes));
+    Ok(LoadedModel { weights, id })
+}
+
+/// Writes an imported model: the weights with the configuration and model id in the
+/// metadata (the id is the content hash of the weights and configuration).
+pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
+    let bytes = w
+        .to_safetensors(&BTreeMap::new())
+        .map_err(|e| e.to_string())?;
+    let id = format!("gold-patch-{}", content_id(&bytes));
+    let mut meta = BTreeMap::new();
+    meta.insert(MODEL_ID_KEY.to_string(), id.clone());
+    let bytes = w.to_safetensors(&meta).map_err(|e| e.to_string())?;
+    crate::write_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(id)
+}
+
+/// One image's results, masks at the requested resolution.
+pub struct Inference {
+    /// All K slots' decoder masks [K][H][W] (slot 0 background).
+    pub masks: Vec<f32>,
+    /// γ of the object slots [K−1][C].
+    pub logits: Vec<f32>,
+    /// argmax γ per object slot.
+    pub codes: Vec<u32>,
+}
+
+/// A forward program for one input size, reused across images.
+pub struct Runner {
+    width: u32,
+    height: u32,
+    input: Tensor,
+    masks: Tensor,
+    logits: Tensor,
+    codes: Tensor,
+    prog: Program,
+}
+
+impl Runner {
+    pub fn new(ctx: &Context, model: &GoldModel, width: u32, height: u32) -> Res<Runner> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let (w, h) = (width as usize, height as usize);
+        let mut g = Graph::new(ctx).map_err(e)?;
+        let input = g.tensor("gold.input", &[1, 3, h, w]).map_err(e)?;
+        let out = model.forward(&mut g, &input).map_err(e)?;
+        let grid = model.config.grid().map_err(e)?;
+        let k = model.config.num_slots;
+        let m = out.masks.reshape(&[k, grid, grid]).map_err(e)?;
+        let masks = g.resize("gold.masks.view", &m, h, w).map_err(e)?;
+        let prog = ctx.build(&g.rec).map_err(e)?;
+        Ok(Runner {
+            width,
+            height,
+            input,
+            masks,
+            logits: out.logits,
+            codes: out.codes,
+            prog,
+        })
+    }
+
+    /// Runs on an RGB8 image [H][W][3].
+    pub fn run(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let p = (self.width * self.height) as usize;
+        if rgb.len() != 3 * p {
+            return Err(format!(
+                "image has {} bytes, {}x{} RGB needs {}",
+                rgb.len(),
+                self.width,
+                self.height,
+                3 * p
+            ));
+        }
+        let mut chw = vec![0.0f32; 3 * p];
+        for (i, px) in rgb.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                chw[c * p + i] = px[c] as f32 / 255.0;
+            }
+        }
+        ctx.upload(&self.input.buf, 0, bytemuck::cast_slice(&chw))
+            .map_err(e)?;
+        ctx.run(&self.prog).map_err(e)?;
+        Ok(Inference {
+            masks: self.masks.download(ctx).map_err(e)?,
+            logits: self.logits.download(ctx).map_err(e)?,
+            codes: self
+                .codes
+                .download(ctx)
+                .map_err(e)?
+                .iter()
+                .map(|&c| c as u32)
+                .collect(),
+        })
+    }
+}
+
+/// The scene containers DATASET_OR_SPLIT names: a dataset root (both splits), a split
+/// folder, or one `.sago` file.
+pub fn scene_paths(data: &Path) -> Res<Vec<PathBuf>> {
+    if data.is_file() {
+        return Ok(vec![data.to_path_buf()]);
+    }
+    let mut dirs = vec![];
+    if data.join("dataset.json").is_file() {
+        for s in ["train", "test"] {
+            if data.join(s).is_dir() {
+                dirs.push(data.join(s));
+            }
+        }
+    } else if data.is_dir() {
+        dirs.push(data.to_path_buf());
+    } else {
+        return Err(format!(
+            "{}: no such dataset, split folder or scene file",
+            data.display()
+        ));
+    }
+    let mut out = vec![];
+    for d in dirs {
+        let rd = std::fs::read_dir(&d).map_err(|e| format!("{}: {e}", d.display()))?;
+        for entry in rd.flatten() {
+            let p = entry.path();
+            if p.extension().is_some_and(|x| x == "sago") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(format!(
+            "{}: no .sago scene containers found",
+            data.display()
+        ));
+    }
+    Ok(out)
+}
+
+/// What labelling one scene did.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Labelled {
+    /// Already labelled by this model: nothing written.
+    Unchanged,
+    Written {
+        views: usize,
+    },
+}
+
+/// Labels every view of one scene with `model` (id `id`) and writes the supervision into
+/// the container atomically; a container already labelled by `id` is left alone.
+pub fn label_scene(
+    ctx: &Context,
+    model: &GoldModel,
+    runners: &mut BTreeMap<(u32, u32), Runner>,
+    id: &str,
+    path: &Path,
+    mut on_view: impl FnMut(),
+) -> Res<Labelled> {
+    let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+    if f.supervision().is_some_and(|s| s.producer == id) {
+        return Ok(Labelled::Unchanged);
+    }
+    let (w, h) = (f.width(), f.height());
+    let runner = match runners.entry((w, h)) {
+        std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::btree_map::Entry::Vacant(e) => e.insert(Runner::new(ctx, model, w, h)?),
+    };
+    let cfg = &model.config;
+    let ko = cfg.num_slots - 1;
+    let p = (w * h) as usize;
+    let mut masks = Vec::with_capacity(f.num_views() * ko * p);
+    let mut logits = Vec::with_capacity(f.num_views() * ko * cfg.num_cls);
+    for v in 0..f.num_views() {
+        let r = runner
+            .run(ctx, f.image(v))
+            .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
+        masks.extend(
+            r.masks[p..]
+                .iter()
+                .map(|&m| (m.clamp(0.0, 1.0) * 255.0).round() as u8),
+        );
+        logits.extend_from_slice(&r.logits);
+        on_view();
+    }
+    let codebook = model.protos.download(ctx).map_err(|e| e.to_string())?;
+    let views = f.num_views();
+    drop(f);
+    let sup = Supervision {
+        k: ko as u32,
+        c: cfg.num_cls as u32,
+        d: cfg.int_size as u32,
+        producer: id.to_string(),
+        masks,
+        logits,
+        codebook,
+    };
+    update_scene(path, |s| s.supervision = Some(sup)).map_err(|e| e.to_string())?;
+    Ok(Labelled::Written { views })
+}
+
+/// Uploads a loaded model (f32 weights).
+pub fn upload(ctx: &Context, m: &LoadedModel) -> Res<GoldModel> {
+    GoldModel::upload(ctx, &m.weights, DType::F32).map_err(|e| e.to_string())
+}

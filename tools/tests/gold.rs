@@ -1,0 +1,191 @@
+//! sago-gold end to end: a random tiny model, imported, labels a generated dataset (every
+//! view of every scene gets supervision), a rerun is a no-op, infer writes the overlay, and
+//! a checkpoint with missing or mis-shaped tensors is refused with the list.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use sago_datasets::container::SceneFile;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sago-gold-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn run(bin: &str, args: &[&str]) -> Output {
+    let o = Command::new(bin).args(args).output().unwrap();
+    assert!(
+        o.status.success(),
+        "{bin} {args:?}: {}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn init_import_label_rerun_infer() {
+    let dir = tmp("e2e");
+    let data = dir.join("data");
+    run(
+        env!("CARGO_BIN_EXE_sago-gen"),
+        &[
+            "--out",
+            s(&data),
+            "--train",
+            "2",
+            "--test",
+            "1",
+            "--views",
+            "2",
+            "--res",
+            "40",
+            "--points",
+            "200",
+            "--seed",
+            "3",
+        ],
+    );
+    let cfg = dir.join("config.json");
+    std::fs::write(
+        &cfg,
+        r#"{"image_size": 32, "num_slots": 3, "num_cls": 4, "int_size": 5, "ext_size": 3,
+            "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4, "feat": 6, "decoder_hidden": [7, 5]}"#,
+    )
+    .unwrap();
+    let raw = dir.join("raw.safetensors");
+    let model = dir.join("model.safetensors");
+    run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &["init", "--out", s(&raw), "--config", s(&cfg), "--seed", "1"],
+    );
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "import",
+            "--checkpoint",
+            s(&raw),
+            "--out",
+            s(&model),
+            "--config",
+            s(&cfg),
+            "--json",
+        ],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let id = j["model_id"].as_str().unwrap().to_string();
+    assert!(id.starts_with("gold-patch-"), "{j}");
+
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &["label", "--model", s(&model), "--data", s(&data), "--json"],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["scenes_written"], 3, "{j}");
+    assert_eq!(j["views"], 6, "{j}");
+    let scene = std::fs::read_dir(data.join("train"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let before = std::fs::read(&scene).unwrap();
+    {
+        let f = SceneFile::open(&scene).unwrap();
+        let sup = f.supervision().unwrap();
+        assert_eq!((sup.k, sup.c, sup.d), (2, 4, 5));
+        assert_eq!(sup.producer, id);
+        let (masks, logits) = f.supervision_view(1).unwrap();
+        assert_eq!(masks.len(), 2 * 40 * 40);
+        assert_eq!(logits.len(), 2 * 4);
+        assert!(f.check_all().is_empty());
+    }
+    // Same model again: nothing is rewritten.
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "label",
+            "--model",
+            s(&model),
+            "--data",
+            s(&data.join("train")),
+            "--json",
+        ],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (j["scenes_written"].as_u64(), j["scenes_unchanged"].as_u64()),
+        (Some(0), Some(2)),
+        "{j}"
+    );
+    assert_eq!(std::fs::read(&scene).unwrap(), before);
+
+    // infer on one view written as PNG.
+    let png = dir.join("view.png");
+    {
+        let f = SceneFile::open(&scene).unwrap();
+        sago_datasets::image_io::write_png(&png, f.width(), f.height(), 3, f.image(0)).unwrap();
+    }
+    let out = dir.join("inspect");
+    run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "infer",
+            "--model",
+            s(&model),
+            "--image",
+            s(&png),
+            "--out",
+            s(&out),
+        ],
+    );
+    for name in ["overlay.png", "mask_0.png", "mask_2.png", "codes.json"] {
+        assert!(out.join(name).is_file(), "{name}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn import_lists_missing_and_misshaped_tensors() {
+    let dir = tmp("bad");
+    let cfg = dir.join("config.json");
+    std::fs::write(&cfg, r#"{"image_size": 32, "num_slots": 3, "num_cls": 4, "int_size": 5, "ext_size": 3, "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4, "feat": 6, "decoder_hidden": [7]}"#).unwrap();
+    let raw = dir.join("raw.safetensors");
+    run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &["init", "--out", s(&raw), "--config", s(&cfg)],
+    );
+    // Read with a deeper, wider decoder: layers 0 and 2 are mis-shaped, layer 4 is missing.
+    std::fs::write(&cfg, r#"{"image_size": 32, "num_slots": 3, "num_cls": 4, "int_size": 5, "ext_size": 3, "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4, "feat": 6, "decoder_hidden": [8, 7]}"#).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+        .args([
+            "import",
+            "--checkpoint",
+            s(&raw),
+            "--out",
+            s(&dir.join("m.safetensors")),
+            "--config",
+            s(&cfg),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("raw.safetensors")
+            && e.contains("missing")
+            && e.contains("decoder_obj.4.weight"),
+        "{e}"
+    );
+    assert!(
+        e.contains("mis-shaped") && e.contains("decoder_obj.0.weight: [7, 6], expected [8, 6]"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
