@@ -169,3 +169,81 @@ fn weight_files_are_validated() {
     assert!(e.contains("model.safetensors"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// ViT (tiny random configuration) on the device vs the CPU reference: 2 pre-LN blocks with
+/// attention and GELU MLPs, each layer within ~1e-6. Worst measured on lavapipe 1.1e-6; ×20.
+const VIT_TOL: f64 = 2e-5;
+
+#[test]
+fn vit_matches_reference_and_checks_names() {
+    use sago_engine::gold::vit::{Vit, VitConfig, VitWeights};
+    let ctx = context();
+    let cfg = VitConfig {
+        image_size: 24,
+        patch: 8,
+        hidden: 16,
+        layers: 2,
+        heads: 2,
+        mlp: 40,
+        ln_eps: 1e-12,
+    };
+    let mut r = rng(9);
+    let mut all = BTreeMap::new();
+    for (name, shape) in cfg.expected_tensors() {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let scale = if shape.len() == 2 && shape[0] > 1 {
+            1.5 / (fan as f32).sqrt()
+        } else {
+            0.5
+        };
+        let base = if name.contains("layernorm") && name.ends_with("weight") {
+            1.0
+        } else {
+            0.0
+        };
+        let data = (0..n)
+            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
+            .collect();
+        // As they sit inside a GOLD checkpoint.
+        all.insert(
+            format!("dino_encoder.dino.{name}"),
+            HostTensor { shape, data },
+        );
+    }
+    let w = VitWeights::new(cfg.clone(), &all, "vit.safetensors").unwrap();
+    let (h, wd) = (20, 28);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    let want = rg::vit_forward(&w, &image, h, wd);
+    let vit = Vit::upload(&ctx, &w, DType::F32).unwrap();
+    let mut g = Graph::new(&ctx).unwrap();
+    let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+    let out = vit.forward(&mut g, &img).unwrap();
+    let prog = ctx.build(&g.rec).unwrap();
+    ctx.run(&prog).unwrap();
+    let got = out.features.download(&ctx).unwrap();
+    assert_eq!(out.features.shape, vec![9, 16]);
+    let e = rel_err(&got, &want);
+    eprintln!("vit features {e:.2e}");
+    assert!(e <= VIT_TOL, "vit: {e:.2e}");
+    drop((prog, g, img, out, vit));
+    // Missing and mis-shaped tensors are listed.
+    all.remove("dino_encoder.dino.encoder.layer.1.output.dense.bias");
+    all.get_mut("dino_encoder.dino.layernorm.weight")
+        .unwrap()
+        .shape = vec![17];
+    let e = VitWeights::new(cfg, &all, "vit.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("vit.safetensors")
+            && e.contains("missing (1)")
+            && e.contains("encoder.layer.1.output.dense.bias"),
+        "{e}"
+    );
+    assert!(
+        e.contains("mis-shaped (1)") && e.contains("layernorm.weight: [17], expected [16]"),
+        "{e}"
+    );
+    finish(ctx);
+}

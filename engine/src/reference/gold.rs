@@ -369,3 +369,77 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
         target,
     }
 }
+
+/// ViT forward of an image [3][H][W] (RGB in [0, 1]): last hidden state after the final
+/// LayerNorm, CLS dropped, [N][D].
+pub fn vit_forward(
+    w: &crate::gold::vit::VitWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+) -> Vec<f32> {
+    let cfg = &w.config;
+    let (s, d, p) = (cfg.image_size, cfg.hidden, cfg.patch);
+    let (grid, t) = (cfg.grid(), cfg.tokens());
+    let n = grid * grid;
+    let x: Vec<f32> = r::resize(image, 3, h, wd, s, s)
+        .iter()
+        .map(|&v| ((v as f64 - 0.5) / 0.5) as f32)
+        .collect();
+    let (emb, _, _) = r::conv2d(
+        &x,
+        (1, 3, s, s),
+        w.get("embeddings.patch_embeddings.projection.weight"),
+        Some(w.get("embeddings.patch_embeddings.projection.bias")),
+        d,
+        p,
+        p,
+        0,
+        Act::None,
+    );
+    let pos = w.get("embeddings.position_embeddings");
+    let cls = w.get("embeddings.cls_token");
+    let mut xs = vec![0.0f32; t * d];
+    for c in 0..d {
+        xs[c] = cls[c] + pos[c];
+        for q in 0..n {
+            xs[(q + 1) * d + c] = emb[c * n + q] + pos[(q + 1) * d + c];
+        }
+    }
+    let lnf = |name: &str, x: &[f32]| {
+        r::layer_norm(
+            x,
+            d,
+            Some((
+                w.get(&format!("{name}.weight")),
+                w.get(&format!("{name}.bias")),
+            )),
+            cfg.ln_eps,
+        )
+        .0
+    };
+    let lin = |name: &str, x: &[f32], out: usize, a: Act| {
+        r::linear(
+            x,
+            w.get(&format!("{name}.weight")),
+            Some(w.get(&format!("{name}.bias"))),
+            out,
+            a,
+        )
+    };
+    for i in 0..cfg.layers {
+        let l = format!("encoder.layer.{i}");
+        let h1 = lnf(&format!("{l}.layernorm_before"), &xs);
+        let q = lin(&format!("{l}.attention.attention.query"), &h1, d, Act::None);
+        let k = lin(&format!("{l}.attention.attention.key"), &h1, d, Act::None);
+        let v = lin(&format!("{l}.attention.attention.value"), &h1, d, Act::None);
+        let att = r::attention(&q, &k, &v, t, cfg.heads);
+        let o = lin(&format!("{l}.attention.output.dense"), &att, d, Act::None);
+        let x1: Vec<f32> = xs.iter().zip(&o).map(|(a, b)| a + b).collect();
+        let h2 = lnf(&format!("{l}.layernorm_after"), &x1);
+        let m = lin(&format!("{l}.intermediate.dense"), &h2, cfg.mlp, Act::Gelu);
+        let m2 = lin(&format!("{l}.output.dense"), &m, d, Act::None);
+        xs = x1.iter().zip(&m2).map(|(a, b)| a + b).collect();
+    }
+    lnf("layernorm", &xs)[d..].to_vec()
+}
