@@ -3,9 +3,11 @@
 
 pub mod densify;
 pub mod error;
+pub mod gold;
 pub mod kernel;
 pub mod loss;
 pub mod metrics;
+pub mod nn;
 pub mod ops;
 pub mod optim;
 pub mod perf;

@@ -3,7 +3,9 @@
 
 pub mod adam;
 pub mod densify;
+pub mod gold;
 pub mod loss;
+pub mod nn;
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;
