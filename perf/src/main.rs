@@ -3,6 +3,7 @@
 //! same data. Every benchmark checks its GPU result before reporting it.
 
 mod fit;
+mod fox;
 mod gemm;
 mod raster;
 
@@ -97,6 +98,19 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Colour-only fit of the real fox photos at ≤ MAX_SIZE px (PSNR target 22 dB after
+    /// 3 000 iterations).
+    FitFox {
+        /// The fox capture (a folder with transforms.json).
+        #[arg(long, default_value = "../shared/data/fox")]
+        data: std::path::PathBuf,
+        #[arg(long, default_value_t = 270)]
+        max_size: u32,
+        #[arg(long, default_value_t = 3000)]
+        iterations: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Exclusive scan of u32 against a serial CPU loop.
     Scan {
         #[arg(long, default_value = "1M,16M", value_parser = parse_sizes)]
@@ -167,6 +181,12 @@ fn main() {
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
         Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
+        Cmd::FitFox {
+            data,
+            max_size,
+            iterations,
+            json,
+        } => fox::run(&data, max_size, iterations, json),
         Cmd::Fit {
             iterations,
             identity,

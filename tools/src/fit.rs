@@ -12,7 +12,9 @@
 //! Every `reg3d_interval` iterations the 3D regulariser (kd-tree neighbours on the host,
 //! loss and gradient on the device, `sago_engine::reg3d`) adds to the feature gradients.
 //!
-//! Not yet here (see the issue notes): GOLD supervision.
+//! Identity targets come from GT masks with a fixed random codebook (`oracle`, for testing
+//! the engine) or from the scene's GOLD supervision section (`gold`: soft masks, the code
+//! argmax γ_k of each, and GOLD's codebook).
 
 use std::path::Path;
 use std::time::Instant;
@@ -55,6 +57,8 @@ pub enum Supervision {
     Oracle,
     /// None: colour only, no identity features (e.g. real photos without masks).
     None,
+    /// The scene's supervision section (GOLD masks, identity logits and codebook).
+    Gold,
 }
 
 /// Every fit setting, with SPEC §4 defaults; saved with each run. A TOML file may set any
@@ -253,6 +257,23 @@ pub struct FitScene {
     /// Class of instance id k + 1.
     pub instance_classes: Vec<u32>,
     pub points: Option<InitPoints>,
+    /// The scene's GOLD supervision, when it has a section.
+    pub gold: Option<GoldTargets>,
+}
+
+/// GOLD supervision of a scene, as the feature loss takes it: per view, K soft masks and
+/// the code c*_k = argmax_c γ_kc of each; the codebook e_glo.
+pub struct GoldTargets {
+    pub producer: String,
+    pub k: usize,
+    pub codes: usize,
+    pub dim: usize,
+    /// Per view [K][H·W] mask values in [0, 1].
+    pub masks: Vec<Vec<f32>>,
+    /// Per view [K] code of each mask.
+    pub mask_codes: Vec<Vec<u32>>,
+    /// [C][D]
+    pub codebook: Vec<f32>,
 }
 
 impl FitScene {
@@ -277,6 +298,37 @@ impl FitScene {
             instances,
             instance_classes: s.instance_classes().map(|c| c.to_vec()).unwrap_or_default(),
             points: s.points().map(|p| (p.xyz.to_vec(), p.rgb.to_vec())),
+            gold: s.supervision().map(|sup| {
+                let (k, c) = (sup.k as usize, sup.c as usize);
+                let px = (w * h) as usize;
+                GoldTargets {
+                    producer: sup.producer.to_string(),
+                    k,
+                    codes: c,
+                    dim: sup.d as usize,
+                    masks: (0..s.num_views())
+                        .map(|v| {
+                            sup.masks[v * k * px..(v + 1) * k * px]
+                                .iter()
+                                .map(|&m| m as f32 / 255.0)
+                                .collect()
+                        })
+                        .collect(),
+                    mask_codes: (0..s.num_views())
+                        .map(|v| {
+                            (0..k)
+                                .map(|j| {
+                                    let l = &sup.logits[(v * k + j) * c..(v * k + j + 1) * c];
+                                    (0..c)
+                                        .max_by(|&a, &b| l[a].total_cmp(&l[b]).then(b.cmp(&a)))
+                                        .unwrap_or(0) as u32
+                                })
+                                .collect()
+                        })
+                        .collect(),
+                    codebook: sup.codebook.to_vec(),
+                }
+            }),
         })
     }
 }
@@ -738,8 +790,19 @@ pub fn fit(
     let (w, h) = (scene.width, scene.height);
     let px = (w * h) as usize;
     let rgb_only = cfg.supervision == Supervision::None;
+    let gold = match cfg.supervision {
+        Supervision::Gold => Some(scene.gold.as_ref().ok_or_else(|| {
+            format!(
+                "scene {}: has no supervision section; write one with `sago-gold label`, \
+                 or use supervision oracle",
+                scene.name
+            )
+        })?),
+        _ => None,
+    };
     let no_instances: Vec<Vec<u32>>;
-    let instances = if rgb_only {
+    let instances = if rgb_only || (gold.is_some() && scene.instances.is_none()) {
+        // No GT masks: colour-only fits, or GOLD fits of scenes without GT (no ID metrics).
         no_instances = vec![vec![0; px]; views];
         &no_instances
     } else {
@@ -753,16 +816,29 @@ pub fn fit(
     };
     let k_inst = scene.instance_classes.len();
     let max_class = scene.instance_classes.iter().copied().max().unwrap_or(0) as usize;
-    let codes = cfg.codes.max(max_class + 1);
-    let d_full = cfg.feature_dim;
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.seed);
-    // The oracle codebook: fixed, random, C × D (SPEC: for testing the engine only).
-    let codebook: Vec<f32> = {
-        let mut r = rand_pcg::Pcg64::seed_from_u64(0x5a60_c0de);
-        (0..codes * d_full)
-            .map(|_| r.gen_range(-1.0f32..1.0))
-            .collect()
+    let (codes, d_full) = match gold {
+        Some(g) => (g.codes, g.dim),
+        None => (cfg.codes.max(max_class + 1), cfg.feature_dim),
     };
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.seed);
+    // The oracle codebook: fixed, random, C × D (SPEC: for testing the engine only); GOLD
+    // brings its own.
+    let codebook: Vec<f32> = match gold {
+        Some(g) => g.codebook.clone(),
+        None => {
+            let mut r = rand_pcg::Pcg64::seed_from_u64(0x5a60_c0de);
+            (0..codes * d_full)
+                .map(|_| r.gen_range(-1.0f32..1.0))
+                .collect()
+        }
+    };
+    if codes == 0 || d_full == 0 || codebook.len() != codes * d_full {
+        return Err(format!(
+            "scene {}: codebook of {} values for {codes} codes of width {d_full}",
+            scene.name,
+            codebook.len()
+        ));
+    }
     let basis = span_basis(&codebook, codes, d_full);
     let (channels, render_codebook): (usize, Vec<f32>) = match cfg.identity {
         _ if rgb_only => (0, vec![0.0]),
@@ -918,26 +994,47 @@ pub fn fit(
         })
         .collect::<Result<_, _>>()
         .map_err(e)?;
-    let k_masks = k_inst.max(1);
-    let mask_bufs: Vec<Buffer> = instances
-        .iter()
-        .map(|inst| {
-            let mut m = vec![0f32; k_masks * px];
-            for (p, &id) in inst.iter().enumerate() {
-                if id >= 1 && (id as usize) <= k_inst {
-                    m[(id as usize - 1) * px + p] = 1.0;
-                }
-            }
-            ctx.buffer_from("fit.masks", &m)
-        })
-        .collect::<Result<_, _>>()
-        .map_err(e)?;
-    let code_list: Vec<u32> = if k_inst == 0 {
-        vec![0]
-    } else {
-        scene.instance_classes.clone()
+    // Per view: the masks the target is built from and the code of each.
+    let (mask_bufs, codes_bufs, masks_per_view): (Vec<Buffer>, Vec<Buffer>, usize) = match gold {
+        Some(g) => {
+            let m: Vec<Buffer> = g
+                .masks
+                .iter()
+                .map(|m| ctx.buffer_from("fit.masks", m))
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            let c: Vec<Buffer> = g
+                .mask_codes
+                .iter()
+                .map(|c| ctx.buffer_from("fit.codes", c))
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            (m, c, g.k)
+        }
+        None => {
+            let k_masks = k_inst.max(1);
+            let m: Vec<Buffer> = instances
+                .iter()
+                .map(|inst| {
+                    let mut m = vec![0f32; k_masks * px];
+                    for (p, &id) in inst.iter().enumerate() {
+                        if id >= 1 && (id as usize) <= k_inst {
+                            m[(id as usize - 1) * px + p] = 1.0;
+                        }
+                    }
+                    ctx.buffer_from("fit.masks", &m)
+                })
+                .collect::<Result<_, _>>()
+                .map_err(e)?;
+            let code_list: Vec<u32> = if k_inst == 0 {
+                vec![0]
+            } else {
+                scene.instance_classes.clone()
+            };
+            let c = ctx.buffer_from("fit.codes", &code_list).map_err(e)?;
+            (m, vec![c; views], code_list.len())
+        }
     };
-    let codes_buf = ctx.buffer_from("fit.codes", &code_list).map_err(e)?;
     let cb_buf = ctx
         .buffer_from("fit.codebook", &render_codebook)
         .map_err(e)?;
@@ -1073,8 +1170,8 @@ pub fn fit(
                     &dev.out.features,
                     precision == Precision::F16,
                     &mask_bufs[v],
-                    &codes_buf,
-                    code_list.len() as u32,
+                    &codes_bufs[v],
+                    masks_per_view as u32,
                     &cb_buf,
                     &dev.d_feat,
                     cfg.lambda_feature as f32,
@@ -1265,7 +1362,8 @@ pub fn fit(
         // Adaptive density control and opacity reset (SPEC §4), both before densify_until.
         if densify_on && it < cfg.densify_until {
             let mut changed = false;
-            if it > cfg.densify_from && it % cfg.densify_interval == 0 {
+            // Never at the last iteration: new Gaussians would go out untrained.
+            if it > cfg.densify_from && it % cfg.densify_interval == 0 && it < cfg.iterations {
                 let p = DensifyParams {
                     grad_threshold: cfg.densify_grad_threshold as f32,
                     clone_scale: (cfg.percent_dense * extent as f64) as f32,
@@ -1444,7 +1542,7 @@ pub fn fit(
             .map_err(|x| x.to_string())?;
     }
     drop((
-        dev, adam_prog, reg, ids, targets, mask_bufs, codes_buf, cb_buf, hyper, flags,
+        dev, adam_prog, reg, ids, targets, mask_bufs, codes_bufs, cb_buf, hyper, flags,
     ));
     drop(model);
     Ok(summary)

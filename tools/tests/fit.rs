@@ -4,9 +4,10 @@
 
 use std::process::Command;
 
-/// Thresholds for this small fit (8 views of 48×48, 300 iterations, span identity; measured
-/// on lavapipe: PSNR 21.3 dB, FG-ARI 0.945). The full-size targets of the fit issue
-/// (PSNR ≥ 28 dB, FG-ARI ≥ 0.9 on 60 views of 128×128) need densification and longer runs.
+/// Thresholds for this small fit (8 views of 48×48, 300 iterations, span identity,
+/// densified at 100, 150 and 200; measured on lavapipe: PSNR 22.6 dB, FG-ARI 0.962; 21.3 dB
+/// and 0.945 without densification). The full-size targets are checked by
+/// `fits_the_standard_scene_to_quality`.
 const MIN_PSNR: f64 = 19.0;
 const MIN_FG_ARI: f64 = 0.8;
 
@@ -272,4 +273,108 @@ fn colour_only_fit_of_the_fox_photos() {
         0
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// GOLD-style supervision written into the container: the fitter builds its target from
+/// the section's soft masks, argmax γ codes and codebook (here derived from the GT, so the
+/// identities are learnable), exports that codebook's width, and says where it came from.
+#[test]
+fn fits_with_a_supervision_section() {
+    let dir = std::env::temp_dir().join(format!("sago-fit-gold-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = sago_datasets::synth::SynthConfig {
+        views: 8,
+        width: 48,
+        height: 48,
+        points: 1500,
+        ..Default::default()
+    };
+    let mut scene = sago_datasets::synth::generate_scene(5, &cfg);
+    let plain = dir.join("plain.sago");
+    sago_datasets::write_scene(&plain, &scene).unwrap();
+    let (k, c, d) = (7usize, 11usize, 16usize);
+    let px = 48 * 48;
+    let views = scene.cameras.len();
+    let inst: Vec<u32> = match scene.masks.as_ref().unwrap() {
+        sago_datasets::Masks::U8(m) => m.iter().map(|&x| x as u32).collect(),
+        sago_datasets::Masks::U16(m) => m.iter().map(|&x| x as u32).collect(),
+    };
+    let mut masks = vec![0u8; views * k * px];
+    let mut logits = vec![0f32; views * k * c];
+    for v in 0..views {
+        for p in 0..px {
+            let id = inst[v * px + p] as usize;
+            if (1..=k).contains(&id) {
+                masks[(v * k + id - 1) * px + p] = 255;
+            }
+        }
+        for (j, &class) in scene.instance_classes.iter().enumerate().take(k) {
+            logits[(v * k + j) * c + class as usize % c] = 5.0;
+        }
+    }
+    let mut r = 0x1234_5678u32;
+    let codebook: Vec<f32> = (0..c * d)
+        .map(|_| {
+            r ^= r << 13;
+            r ^= r >> 17;
+            r ^= r << 5;
+            (r as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect();
+    scene.supervision = Some(sago_datasets::Supervision {
+        k: k as u32,
+        c: c as u32,
+        d: d as u32,
+        producer: "test-gt-derived".into(),
+        masks,
+        logits,
+        codebook,
+    });
+    let path = dir.join("labelled.sago");
+    sago_datasets::write_scene(&path, &scene).unwrap();
+    let out = dir.join("run");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&path)
+        .args(["--out", out.to_str().unwrap(), "--iterations", "300"])
+        .args(["--supervision", "gold", "--identity", "span", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "sago-fit: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let fg_ari = run["fg_ari"].as_f64().unwrap();
+    eprintln!(
+        "section-supervised fit: FG-ARI {fg_ari:.3}, PSNR {}",
+        run["psnr"]
+    );
+    assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
+    assert_eq!(run["supervision"], "gold");
+    assert_eq!(run["supervision_producer"], "test-gt-derived");
+    let (shape, _) = sago_tools::npy::read_f32(&out.join("codebook.npy")).unwrap();
+    assert_eq!(shape, vec![c, d]);
+    let g = sago_tools::ply::read_ply(&out.join("point_cloud.ply")).unwrap();
+    assert_eq!(g.channels, d);
+
+    // A scene without the section asked for gold is a clear error.
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&plain)
+        .args([
+            "--out",
+            dir.join("x").to_str().unwrap(),
+            "--supervision",
+            "gold",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("plain.sago") && err.contains("sago-gold label"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

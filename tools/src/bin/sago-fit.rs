@@ -115,15 +115,19 @@ fn run(cli: &Cli) -> Result<(), String> {
         "oracle" => sago_tools::fit::Supervision::Oracle,
         "none" => sago_tools::fit::Supervision::None,
         "gold" => {
-            return Err(match file.supervision() {
-                None => format!(
+            if file.supervision().is_none() {
+                return Err(format!(
                     "{}: has no supervision section; write one with `sago-gold label`, or use --supervision oracle",
                     scene_path.display()
-                ),
-                Some(_) => "GOLD supervision is not supported by this fitter yet; use --supervision oracle".into(),
-            })
+                ));
+            }
+            sago_tools::fit::Supervision::Gold
         }
-        other => return Err(format!("--supervision must be `gold`, `oracle` or `none`, got `{other}`")),
+        other => {
+            return Err(format!(
+                "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
+            ))
+        }
     };
     let name = scene_path
         .file_stem()
@@ -145,6 +149,11 @@ fn run(cli: &Cli) -> Result<(), String> {
         cfg.identity = Identity::Span;
         cfg.sh_degree_max = 1;
         cfg.sh_degree_interval = 300;
+        // Densify over the first three quarters of the short run, capped for speed.
+        cfg.densify_from = 100;
+        cfg.densify_until = 450;
+        cfg.opacity_reset_interval = 0;
+        cfg.max_gaussians = 12_000;
     }
     if let Some(i) = cli.iterations {
         cfg.iterations = i;
@@ -203,6 +212,10 @@ fn run(cli: &Cli) -> Result<(), String> {
         "scene": name,
         "scene_file": std::fs::canonicalize(&scene_path).unwrap_or(scene_path.clone()).display().to_string(),
         "supervision": cfg.supervision,
+        "supervision_producer": match cfg.supervision {
+            sago_tools::fit::Supervision::Gold => scene.gold.as_ref().map(|g| g.producer.clone()),
+            _ => None,
+        },
         "resumed_from": resume.as_ref().map(|c| c.iteration),
         "identity": cfg.identity,
         "iterations": summary.iterations,
