@@ -188,6 +188,8 @@ fn run(cli: &Cli) -> Result<(), String> {
     static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
     let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
     let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let total = cfg.iterations;
     let bar = if cli.json {
         indicatif::ProgressBar::hidden()
     } else {
@@ -203,6 +205,10 @@ fn run(cli: &Cli) -> Result<(), String> {
         |it, loss| {
             bar.set_position(it as u64);
             bar.set_message(format!("loss {loss:.4}"));
+            // Without a terminal the bar is hidden: log lines instead (not with --json).
+            if !tty && !cli.json && (it % 250 == 0 || it == total) {
+                eprintln!("iteration {it}/{total}: loss {loss:.4}");
+            }
         },
     )?;
     bar.finish_and_clear();
