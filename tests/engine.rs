@@ -98,6 +98,21 @@ fn push_constant_mirrors_match_reflection() {
     kernels::NN_REDUCE.check_push_layout(s, &f).unwrap();
     let (s, f) = nn::ResizePush::layout();
     kernels::NN_RESIZE.check_push_layout(s, &f).unwrap();
+    use sago_engine::nn::backward as nb;
+    let (s, f) = nb::ActBwdPush::layout();
+    kernels::NN_ACT_BWD.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::LayerNormBwdPush::layout();
+    kernels::NN_LAYERNORM_BWD.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::LayerNormParamsBwdPush::layout();
+    kernels::NN_LAYERNORM_PARAMS_BWD
+        .check_push_layout(s, &f)
+        .unwrap();
+    let (s, f) = nb::SoftmaxBwdPush::layout();
+    kernels::NN_SOFTMAX_BWD.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::GruBwdPush::layout();
+    kernels::NN_GRU_BWD.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::Col2imPush::layout();
+    kernels::NN_COL2IM.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

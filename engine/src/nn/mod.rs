@@ -7,6 +7,8 @@
 //! Forward functions built on these ops keep each layer's inputs and outputs as named
 //! tensors, so that a backward pass can be written per layer against them.
 
+pub mod backward;
+
 use crate::error::{Error, Result};
 use crate::kernels::{
     NN_ELTWISE, NN_GEMM, NN_GEMM_F16, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE,

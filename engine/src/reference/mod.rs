@@ -6,6 +6,7 @@ pub mod densify;
 pub mod gold;
 pub mod loss;
 pub mod nn;
+pub mod nn_bwd;
 pub mod project;
 pub mod raster;
 pub mod raster_bwd;

@@ -1,0 +1,706 @@
+//! Backward ops, one per forward op of [`Graph`], written explicitly: each takes the
+//! forward's inputs and saved activations and the gradient of its output, and writes (or,
+//! with an `accumulate` flag, adds to) the gradients of its inputs and parameters. GEMM
+//! gradients are GEMMs themselves (the forward kernel with swapped transposes); LayerNorm,
+//! softmax, the GRU gates, activations and col2im have their own `nn_*_bwd` kernels. CPU
+//! twins: [`crate::reference::nn_bwd`].
+//!
+//! A gradient target is a `(tensor, accumulate)` pair: `accumulate = false` overwrites, so
+//! the first contribution to a gradient needs no zeroing pass.
+
+use super::{
+    axis_view, u32_of, Act, BiasAxis, Conv2d, GemmShape, Graph, Gru, GruOut, LayerNorm, Linear,
+    SoftmaxMode, Tensor,
+};
+use crate::error::{Error, Result};
+use crate::kernels::{
+    NN_ACT_BWD, NN_COL2IM, NN_GRU_BWD, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD, NN_SOFTMAX_BWD,
+};
+use crate::recording::{grid, Dispatch};
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_act_bwd.comp.
+    pub struct ActBwdPush {
+        pub n: u32,
+        pub act: u32,
+        pub accumulate: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_layernorm_bwd.comp.
+    pub struct LayerNormBwdPush {
+        pub rows: u32,
+        pub n: u32,
+        pub affine: u32,
+        pub accumulate: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_layernorm_params_bwd.comp.
+    pub struct LayerNormParamsBwdPush {
+        pub rows: u32,
+        pub n: u32,
+        pub accumulate: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_softmax_bwd.comp.
+    pub struct SoftmaxBwdPush {
+        pub outer: u32,
+        pub axis: u32,
+        pub inner: u32,
+        pub mode: u32,
+        pub scale: f32,
+        pub eps: f32,
+        pub accumulate: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_gru_bwd.comp.
+    pub struct GruBwdPush {
+        pub rows: u32,
+        pub hidden: u32,
+        pub accumulate: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_col2im.comp.
+    pub struct Col2imPush {
+        pub batch: u32,
+        pub channels: u32,
+        pub height: u32,
+        pub width: u32,
+        pub kh: u32,
+        pub kw: u32,
+        pub stride: u32,
+        pub pad: u32,
+        pub out_h: u32,
+        pub out_w: u32,
+        pub accumulate: u32,
+    }
+}
+
+/// A gradient to write (`false`) or add to (`true`).
+pub type Grad<'a> = (&'a Tensor, bool);
+
+/// Gradients of a [`Linear`]'s parameters, one tensor per weight row block.
+#[derive(Clone, Debug)]
+pub struct LinearGrads {
+    pub weight: Vec<Tensor>,
+    pub bias: Option<Tensor>,
+}
+
+/// Gradients of a [`Gru`]'s two linear maps.
+#[derive(Clone, Debug)]
+pub struct GruGrads {
+    pub ih: LinearGrads,
+    pub hh: LinearGrads,
+}
+
+/// Gradients of a [`LayerNorm`]'s affine parameters.
+#[derive(Clone, Debug)]
+pub struct LayerNormGrads {
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+/// Gradients of a [`Conv2d`]'s parameters.
+#[derive(Clone, Debug)]
+pub struct Conv2dGrads {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl<'c> Graph<'c> {
+    /// Gradient tensors shaped like a linear layer's parameters (contents undefined).
+    pub fn linear_grads(&self, l: &Linear) -> Result<LinearGrads> {
+        let weight = l
+            .chunks
+            .iter()
+            .map(|(_, w)| self.tensor(&format!("grad.{}", w.name), &w.shape))
+            .collect::<Result<Vec<_>>>()?;
+        let bias = match &l.bias {
+            Some(b) => Some(self.tensor(&format!("grad.{}", b.name), &b.shape)?),
+            None => None,
+        };
+        Ok(LinearGrads { weight, bias })
+    }
+
+    pub fn gru_grads(&self, g: &Gru) -> Result<GruGrads> {
+        Ok(GruGrads {
+            ih: self.linear_grads(&g.ih)?,
+            hh: self.linear_grads(&g.hh)?,
+        })
+    }
+
+    pub fn layer_norm_grads(&self, ln: &LayerNorm) -> Result<LayerNormGrads> {
+        Ok(LayerNormGrads {
+            weight: self.tensor(&format!("grad.{}", ln.weight.name), &ln.weight.shape)?,
+            bias: self.tensor(&format!("grad.{}", ln.bias.name), &ln.bias.shape)?,
+        })
+    }
+
+    pub fn conv2d_grads(&self, c: &Conv2d) -> Result<Conv2dGrads> {
+        Ok(Conv2dGrads {
+            weight: self.tensor(&format!("grad.{}", c.weight.name), &c.weight.shape)?,
+            bias: match &c.bias {
+                Some(b) => Some(self.tensor(&format!("grad.{}", b.name), &b.shape)?),
+                None => None,
+            },
+        })
+    }
+
+    /// Records GEMMs into `out` one batch entry at a time when the output's batch stride
+    /// is 0 (several batch entries would write one matrix), else as one batched GEMM.
+    fn gemm_reduced(
+        &mut self,
+        s: &GemmShape,
+        a: &Tensor,
+        b: &Tensor,
+        out: &Tensor,
+        label: &str,
+    ) -> Result<()> {
+        if s.stride_c == 0 && s.batch > 1 {
+            for bt in 0..s.batch {
+                let mut one = *s;
+                one.batch = 1;
+                one.off_a += bt * s.stride_a;
+                one.off_b += bt * s.stride_b;
+                one.accumulate = s.accumulate || bt > 0;
+                self.gemm(&one, a, b, None, out, label)?;
+            }
+            Ok(())
+        } else {
+            self.gemm(s, a, b, None, out, label)
+        }
+    }
+
+    /// Backward of [`Graph::gemm`] C = alpha · op(A) op(B) + bias, given dC (the gradient of
+    /// the GEMM's value before any fused activation: see [`Graph::act_backward`]), laid out
+    /// like C (ldc, stride_c, off_c). dA and dB are laid out like A and B; a zero batch
+    /// stride (an operand shared by the batch, e.g. a convolution's weight) sums the
+    /// batch's contributions. dbias is laid out like the bias (off_bias).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gemm_backward(
+        &mut self,
+        s: &GemmShape,
+        a: &Tensor,
+        b: &Tensor,
+        dc: &Tensor,
+        da: Option<Grad>,
+        db: Option<Grad>,
+        dbias: Option<Grad>,
+        label: &str,
+    ) -> Result<()> {
+        if s.m == 0 || s.n == 0 || s.batch == 0 {
+            return Ok(());
+        }
+        if let Some((da, acc)) = da {
+            // op(A) [m×k] gets alpha · dC op(B)ᵀ.
+            let mut g = if s.trans_a {
+                // A stored [k×m]: dA = alpha · op(B) dCᵀ.
+                let mut g = GemmShape::dense(s.k, s.m, s.n, s.trans_b, true);
+                g.lda = s.ldb;
+                g.ldb = s.ldc;
+                g.stride_a = s.stride_b;
+                g.stride_b = s.stride_c;
+                g.off_a = s.off_b;
+                g.off_b = s.off_c;
+                g
+            } else {
+                let mut g = GemmShape::dense(s.m, s.k, s.n, false, !s.trans_b);
+                g.lda = s.ldc;
+                g.ldb = s.ldb;
+                g.stride_a = s.stride_c;
+                g.stride_b = s.stride_b;
+                g.off_a = s.off_c;
+                g.off_b = s.off_b;
+                g
+            };
+            g.batch = s.batch;
+            g.ldc = s.lda;
+            g.stride_c = s.stride_a;
+            g.off_c = s.off_a;
+            g.alpha = s.alpha;
+            g.accumulate = acc;
+            let (x, y) = if s.trans_a { (b, dc) } else { (dc, b) };
+            if s.k > 0 {
+                self.gemm_reduced(&g, x, y, da, &format!("{label}.dA"))?;
+            }
+        }
+        if let Some((db, acc)) = db {
+            // op(B) [k×n] gets alpha · op(A)ᵀ dC.
+            let mut g = if s.trans_b {
+                // B stored [n×k]: dB = alpha · dCᵀ op(A).
+                let mut g = GemmShape::dense(s.n, s.k, s.m, true, s.trans_a);
+                g.lda = s.ldc;
+                g.ldb = s.lda;
+                g.stride_a = s.stride_c;
+                g.stride_b = s.stride_a;
+                g.off_a = s.off_c;
+                g.off_b = s.off_a;
+                g
+            } else {
+                let mut g = GemmShape::dense(s.k, s.n, s.m, !s.trans_a, false);
+                g.lda = s.lda;
+                g.ldb = s.ldc;
+                g.stride_a = s.stride_a;
+                g.stride_b = s.stride_c;
+                g.off_a = s.off_a;
+                g.off_b = s.off_c;
+                g
+            };
+            g.batch = s.batch;
+            g.ldc = s.ldb;
+            g.stride_c = s.stride_b;
+            g.off_c = s.off_b;
+            g.alpha = s.alpha;
+            g.accumulate = acc;
+            let (x, y) = if s.trans_b { (dc, a) } else { (a, dc) };
+            if s.k > 0 {
+                self.gemm_reduced(&g, x, y, db, &format!("{label}.dB"))?;
+            }
+        }
+        if let (Some((dbias, acc)), Some(axis)) = (dbias, s.bias) {
+            // Sums of dC over the batch and the other axis, as GEMMs with a ones vector.
+            let len = match axis {
+                BiasAxis::Cols => s.m,
+                BiasAxis::Rows => s.n,
+            };
+            let ones = self.input(&format!("{label}.ones"), &[len], &vec![1.0; len])?;
+            let mut g = match axis {
+                BiasAxis::Cols => {
+                    let mut g = GemmShape::dense(1, s.n, s.m, false, false);
+                    g.ldb = s.ldc;
+                    g.stride_b = s.stride_c;
+                    g.off_b = s.off_c;
+                    g
+                }
+                BiasAxis::Rows => {
+                    let mut g = GemmShape::dense(s.m, 1, s.n, false, false);
+                    g.lda = s.ldc;
+                    g.stride_a = s.stride_c;
+                    g.off_a = s.off_c;
+                    g.ldb = 1;
+                    g.ldc = 1;
+                    g
+                }
+            };
+            if axis == BiasAxis::Cols {
+                g.stride_a = 0;
+            } else {
+                g.stride_b = 0;
+            }
+            g.batch = s.batch;
+            g.stride_c = 0;
+            g.off_c = s.off_bias;
+            g.accumulate = acc;
+            let (x, y) = match axis {
+                BiasAxis::Cols => (&ones, dc),
+                BiasAxis::Rows => (dc, &ones),
+            };
+            self.gemm_reduced(&g, x, y, dbias, &format!("{label}.dbias"))?;
+        }
+        Ok(())
+    }
+
+    /// dx (+)= dy · act'(x) over x's elements, x the pre-activation (for ReLU the output
+    /// serves as well).
+    pub fn act_backward(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        act: Act,
+        dy: &Tensor,
+        dx: Grad,
+    ) -> Result<()> {
+        let op = format!("act_backward `{label}`");
+        let n = x.numel();
+        Self::check_f32(x, &op)?;
+        Self::check_len(dy, n, &op)?;
+        Self::check_len(dx.0, n, &op)?;
+        if n == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_ACT_BWD)
+                .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                .bind("x", &x.buf)
+                .bind("dy", &dy.buf)
+                .bind("dx", &dx.0.buf)
+                .push(&ActBwdPush {
+                    n: n as u32,
+                    act: act.code(),
+                    accumulate: dx.1 as u32,
+                })
+                .label(format!("nn_act_bwd {label}"))
+                .items(n as u64),
+        );
+        Ok(())
+    }
+
+    /// Backward of a linear layer y = act(x Wᵀ + b) given dy: `pre` is the layer's
+    /// pre-activation or, for ReLU, its output (unused with `Act::None`). Writes dx
+    /// (optional) and the parameter gradients (all accumulated with `acc_params`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_backward(
+        &mut self,
+        x: &Tensor,
+        l: &Linear,
+        act: Act,
+        pre: Option<&Tensor>,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        grads: &LinearGrads,
+        acc_params: bool,
+    ) -> Result<()> {
+        let m = x.rows();
+        let dpre = if act == Act::None {
+            dy.clone()
+        } else {
+            let pre = pre.ok_or_else(|| {
+                Error::Invalid(format!(
+                    "linear_backward `{}`: an activation needs the saved output",
+                    l.name
+                ))
+            })?;
+            let t = self.tensor(&format!("{}.dpre", l.name), &dy.shape)?;
+            self.act_backward(&l.name, pre, act, dy, (&t, false))?;
+            t
+        };
+        if grads.weight.len() != l.chunks.len() {
+            return Err(Error::Invalid(format!(
+                "linear_backward `{}`: {} weight gradients for {} blocks",
+                l.name,
+                grads.weight.len(),
+                l.chunks.len()
+            )));
+        }
+        for (ci, ((row0, w), gw)) in l.chunks.iter().zip(&grads.weight).enumerate() {
+            let rows = w.shape[0];
+            let mut s = GemmShape::dense(m, rows, l.in_features, false, true);
+            s.ldc = l.out_features;
+            s.off_c = *row0;
+            s.off_bias = *row0;
+            s.bias = l.bias.as_ref().map(|_| super::BiasAxis::Cols);
+            let dxa = dx.map(|(t, acc)| (t, acc || ci > 0));
+            let db = grads.bias.as_ref().map(|t| (t, acc_params));
+            self.gemm_backward(&s, x, w, &dpre, dxa, Some((gw, acc_params)), db, &l.name)?;
+        }
+        Ok(())
+    }
+
+    /// Backward of [`Graph::layer_norm`]: dx from x, the saved stats and dy; the affine
+    /// parameters' gradients when `params` is given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn layer_norm_backward(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        stats: &Tensor,
+        ln: Option<&LayerNorm>,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        params: Option<(&LayerNormGrads, bool)>,
+    ) -> Result<()> {
+        let op = format!("layer_norm_backward `{label}`");
+        Self::check_f32(x, &op)?;
+        let (rows, n) = (x.rows(), x.cols());
+        Self::check_len(stats, 2 * rows, &op)?;
+        Self::check_len(dy, rows * n, &op)?;
+        if rows == 0 || n == 0 {
+            return Ok(());
+        }
+        if let Some((dx, acc)) = dx {
+            Self::check_len(dx, rows * n, &op)?;
+            self.rec.dispatch(
+                Dispatch::new(&NN_LAYERNORM_BWD)
+                    .groups(grid(u32_of("rows", rows)?))
+                    .bind("x", &x.buf)
+                    .bind("stats", &stats.buf)
+                    .bind("gamma", ln.map(|l| &l.weight.buf).unwrap_or(&self.dummy))
+                    .bind("dy", &dy.buf)
+                    .bind("dx", &dx.buf)
+                    .push(&LayerNormBwdPush {
+                        rows: rows as u32,
+                        n: u32_of("n", n)?,
+                        affine: ln.is_some() as u32,
+                        accumulate: acc as u32,
+                    })
+                    .label(format!("nn_layernorm_bwd {label}"))
+                    .items((rows * n) as u64),
+            );
+        }
+        if let Some((g, acc)) = params {
+            Self::check_len(&g.weight, n, &op)?;
+            Self::check_len(&g.bias, n, &op)?;
+            self.rec.dispatch(
+                Dispatch::new(&NN_LAYERNORM_PARAMS_BWD)
+                    .groups(grid(u32_of("groups", n.div_ceil(64))?))
+                    .bind("x", &x.buf)
+                    .bind("stats", &stats.buf)
+                    .bind("dy", &dy.buf)
+                    .bind("dgamma", &g.weight.buf)
+                    .bind("dbeta", &g.bias.buf)
+                    .push(&LayerNormParamsBwdPush {
+                        rows: u32_of("rows", rows)?,
+                        n: n as u32,
+                        accumulate: acc as u32,
+                    })
+                    .label(format!("nn_layernorm_params_bwd {label}"))
+                    .items((rows * n) as u64),
+            );
+        }
+        Ok(())
+    }
+
+    /// Backward of [`Graph::softmax`] along `axis` from its input x, output y and dy. The
+    /// sampled (Gumbel) mode needs nothing beyond y: the noise is additive.
+    #[allow(clippy::too_many_arguments)]
+    pub fn softmax_backward(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        y: &Tensor,
+        axis: usize,
+        mode: SoftmaxMode,
+        dy: &Tensor,
+        dx: Grad,
+    ) -> Result<()> {
+        let op = format!("softmax_backward `{label}`");
+        Self::check_f32(x, &op)?;
+        let (outer, len, inner) = axis_view(x, axis, &op)?;
+        for t in [y, dy, dx.0] {
+            Self::check_len(t, x.numel(), &op)?;
+        }
+        let (mode_code, scale, eps) = match mode {
+            SoftmaxMode::Softmax { tau, .. } => {
+                if !(tau > 0.0 && tau.is_finite()) {
+                    return Err(Error::Invalid(format!(
+                        "{op}: temperature {tau} is not positive"
+                    )));
+                }
+                (0, 1.0 / tau, 0.0)
+            }
+            SoftmaxMode::Normalize { eps } => (1, 1.0, eps),
+        };
+        let lines = outer * inner;
+        if lines == 0 || len == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_SOFTMAX_BWD)
+                .groups(grid(u32_of("lines", lines.div_ceil(64))?))
+                .bind("x", &x.buf)
+                .bind("y", &y.buf)
+                .bind("dy", &dy.buf)
+                .bind("dx", &dx.0.buf)
+                .push(&SoftmaxBwdPush {
+                    outer: u32_of("outer", outer)?,
+                    axis: u32_of("axis", len)?,
+                    inner: u32_of("inner", inner)?,
+                    mode: mode_code,
+                    scale,
+                    eps,
+                    accumulate: dx.1 as u32,
+                })
+                .label(format!("nn_softmax_bwd {label}"))
+                .items(x.numel() as u64),
+        );
+        Ok(())
+    }
+
+    /// Backward of [`Graph::gru`] h' = GRU(x, h) given dh': dx (optional), dh and the
+    /// parameter gradients (accumulated with `acc_params`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gru_backward(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        h: &Tensor,
+        g: &Gru,
+        out: &GruOut,
+        dout: &Tensor,
+        dx: Option<Grad>,
+        dh: Grad,
+        grads: &GruGrads,
+        acc_params: bool,
+    ) -> Result<()> {
+        let op = format!("gru_backward `{label}`");
+        let n = h.numel();
+        Self::check_len(dout, n, &op)?;
+        Self::check_len(dh.0, n, &op)?;
+        let dgi = self.tensor(&format!("{label}.dgi"), &out.gi.shape)?;
+        let dgh = self.tensor(&format!("{label}.dgh"), &out.gh.shape)?;
+        if n > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_GRU_BWD)
+                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .bind("gi", &out.gi.buf)
+                    .bind("gh", &out.gh.buf)
+                    .bind("h", &h.buf)
+                    .bind("dout", &dout.buf)
+                    .bind("dgi", &dgi.buf)
+                    .bind("dgh", &dgh.buf)
+                    .bind("dh", &dh.0.buf)
+                    .push(&GruBwdPush {
+                        rows: u32_of("rows", h.rows())?,
+                        hidden: u32_of("hidden", g.hidden)?,
+                        accumulate: dh.1 as u32,
+                    })
+                    .label(format!("nn_gru_bwd {label}"))
+                    .items(n as u64),
+            );
+        }
+        self.linear_backward(x, &g.ih, Act::None, None, &dgi, dx, &grads.ih, acc_params)?;
+        self.linear_backward(
+            h,
+            &g.hh,
+            Act::None,
+            None,
+            &dgh,
+            Some((dh.0, true)),
+            &grads.hh,
+            acc_params,
+        )
+    }
+
+    /// col2im: the gradient of images [B, C, H, W] (`dx`, shape given by it) from the
+    /// gradient of their im2col columns [B, C·k·k, Ho·Wo].
+    #[allow(clippy::too_many_arguments)]
+    pub fn col2im(
+        &mut self,
+        label: &str,
+        dcols: &Tensor,
+        kernel: usize,
+        stride: usize,
+        pad: usize,
+        out: (usize, usize),
+        dx: Grad,
+    ) -> Result<()> {
+        let op = format!("col2im `{label}`");
+        if dx.0.shape.len() != 4 {
+            return Err(Error::Invalid(format!(
+                "{op}: `{}` {:?} is not [B, C, H, W]",
+                dx.0.name, dx.0.shape
+            )));
+        }
+        let (b, c, h, w) = (dx.0.shape[0], dx.0.shape[1], dx.0.shape[2], dx.0.shape[3]);
+        Self::check_len(dcols, b * c * kernel * kernel * out.0 * out.1, &op)?;
+        if stride == 0 {
+            return Err(Error::Invalid(format!("{op}: stride 0")));
+        }
+        let n = dx.0.numel();
+        if n == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_COL2IM)
+                .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                .bind("cols", &dcols.buf)
+                .bind("dst", &dx.0.buf)
+                .push(&Col2imPush {
+                    batch: u32_of("batch", b)?,
+                    channels: u32_of("channels", c)?,
+                    height: u32_of("height", h)?,
+                    width: u32_of("width", w)?,
+                    kh: kernel as u32,
+                    kw: kernel as u32,
+                    stride: stride as u32,
+                    pad: pad as u32,
+                    out_h: out.0 as u32,
+                    out_w: out.1 as u32,
+                    accumulate: dx.1 as u32,
+                })
+                .label(format!("nn_col2im {label}"))
+                .items(n as u64),
+        );
+        Ok(())
+    }
+
+    /// Backward of [`Graph::conv2d`] from x, its columns, the output y (for a fused ReLU;
+    /// unused with `Act::None`) and dy: dx (optional, through col2im) and the parameter
+    /// gradients (accumulated with `acc_params`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_backward(
+        &mut self,
+        x: &Tensor,
+        conv: &Conv2d,
+        act: Act,
+        cols: &Tensor,
+        y: &Tensor,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        grads: &Conv2dGrads,
+        acc_params: bool,
+    ) -> Result<()> {
+        let (b, h, w) = (x.shape[0], x.shape[2], x.shape[3]);
+        let (oh, ow) = conv.out_size(h, w)?;
+        let dpre = if act == Act::None {
+            dy.clone()
+        } else {
+            let t = self.tensor(&format!("{}.dpre", conv.name), &dy.shape)?;
+            self.act_backward(&conv.name, y, act, dy, (&t, false))?;
+            t
+        };
+        let kk = conv.in_channels * conv.kernel * conv.kernel;
+        let mut s = GemmShape::dense(conv.out_channels, oh * ow, kk, false, false);
+        s.batch = b;
+        s.stride_a = 0;
+        s.bias = conv.bias.as_ref().map(|_| BiasAxis::Rows);
+        let dcols = match dx {
+            Some(_) => Some(self.tensor(&format!("{}.dcols", conv.name), &cols.shape)?),
+            None => None,
+        };
+        self.gemm_backward(
+            &s,
+            &conv.weight,
+            cols,
+            &dpre,
+            Some((&grads.weight, acc_params)),
+            dcols.as_ref().map(|t| (t, false)),
+            grads.bias.as_ref().map(|t| (t, acc_params)),
+            &conv.name,
+        )?;
+        if let (Some(dx), Some(dcols)) = (dx, dcols) {
+            self.col2im(
+                &conv.name,
+                &dcols,
+                conv.kernel,
+                conv.stride,
+                conv.pad,
+                (oh, ow),
+                dx,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Backward of a sum (`scale` = 1) or mean (`scale` = 1/len) along `axis` of a tensor of
+    /// shape `x_shape`: dy broadcast back along the axis, into a new tensor.
+    pub fn reduce_backward(
+        &mut self,
+        name: &str,
+        dy: &Tensor,
+        x_shape: &[usize],
+        axis: usize,
+        scale: f32,
+    ) -> Result<Tensor> {
+        let dx = self.tensor(name, x_shape)?;
+        let (_, len, inner) = axis_view(&dx, axis, &format!("reduce_backward `{name}`"))?;
+        let g = super::Gather {
+            div: (len * inner).max(1),
+            stride: inner,
+            modulo: inner.max(1),
+            mstride: 1,
+            off: 0,
+        };
+        self.eltwise(name, dx.numel(), (dy, g, scale), None, Act::None, &dx, 0)?;
+        Ok(dx)
+    }
+}

@@ -1,0 +1,761 @@
+//! Backward ops of the nn layers: (1) every CPU backward twin against central finite
+//! differences of the CPU forward twin; (2) every device backward op against its CPU twin
+//! at awkward sizes (1, the GEMM tile ± 1, batches with a shared operand, offsets,
+//! accumulation into existing gradients).
+
+use rand::Rng;
+use sago_engine::nn::{
+    upload_linear, Act, BiasAxis, Conv2d, DType, GemmShape, Graph, Gru, LayerNorm, SoftmaxMode,
+    Tensor,
+};
+use sago_engine::reference::nn as r;
+use sago_engine::reference::nn_bwd as rb;
+use sago_engine::Context;
+use sago_tests::{context, finish, rng};
+
+/// Finite differences of the f32-output references, step 1e-2 (truncation ~1e-5) against
+/// output rounding of about √N · 2^-24 / 2e-2; errors relative to max(1e-3, max |grad|).
+/// Worst measured 4.1e-5 (softmax); ×5.
+const FD_TOL: f64 = 2e-4;
+/// Device GEMM gradients (k up to 257) against f64: the forward GEMM's bound
+/// (tests/nn.rs: 2e-6), relative to max(1, max |grad|). Worst measured 4.8e-7; ×4.
+const GEMM_BWD_TOL: f64 = 2e-6;
+/// Activation backward: one multiply and the A&S erf for GELU'. Worst measured 1.3e-7; ×4.
+const ACT_BWD_TOL: f64 = 5e-7;
+/// LayerNorm backward: two f32 row sums (n ≤ 200) and the saved f32 stats. Worst measured
+/// 8.0e-7; ×5.
+const LAYERNORM_BWD_TOL: f64 = 4e-6;
+/// Softmax backward from the f32 forward output (the Gumbel mode inherits the forward's
+/// noise error). Worst measured 1.5e-7; ×7.
+const SOFTMAX_BWD_TOL: f64 = 1e-6;
+/// GRU backward: gates from f32 GEMMs, then three gradient GEMMs (k ≤ 3H). Worst measured
+/// 1.4e-6; ×3.5.
+const GRU_BWD_TOL: f64 = 5e-6;
+/// Convolution backward: GEMMs with k up to Cout·Ho·Wo, then col2im sums of ≤ 25 terms.
+/// Worst measured 1.6e-7; ×6.
+const CONV_BWD_TOL: f64 = 1e-6;
+
+fn randv(r: &mut impl Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
+}
+
+/// max |got − want| / max(floor, max |want|).
+fn rel_err_floor(got: &[f32], want: &[f32], floor: f64) -> f64 {
+    assert_eq!(got.len(), want.len(), "lengths differ");
+    let scale = want.iter().fold(floor, |a, &b| a.max((b as f64).abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
+        / scale
+}
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    rel_err_floor(got, want, 1.0)
+}
+
+fn dot(r: &[f32], y: &[f32]) -> f64 {
+    r.iter().zip(y).map(|(&a, &b)| a as f64 * b as f64).sum()
+}
+
+/// Worst relative error of `analytic` against finite differences of `f` over every
+/// coordinate of `x`.
+fn fd_check(x: &mut [f32], analytic: &[f32], mut f: impl FnMut(&[f32]) -> f64) -> f64 {
+    let fd: Vec<f32> = (0..x.len())
+        .map(|i| rb::finite_difference(x, i, 1e-2, &mut f) as f32)
+        .collect();
+    rel_err_floor(&fd, analytic, 1e-3)
+}
+
+fn run(ctx: &Context, g: Graph) {
+    let prog = ctx.build(&g.rec).unwrap();
+    ctx.run(&prog).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------
+// CPU backward twins against finite differences.
+
+#[test]
+fn gemm_reference_matches_finite_differences() {
+    let mut rr = rng(1);
+    let mut worst = 0.0f64;
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        for bias in [None, Some(BiasAxis::Cols), Some(BiasAxis::Rows)] {
+            let mut s = GemmShape::dense(3, 4, 5, ta, tb);
+            s.batch = 2;
+            s.stride_a = if bias == Some(BiasAxis::Rows) {
+                0
+            } else {
+                s.stride_a
+            };
+            s.off_b = 2;
+            s.off_c = 1;
+            s.alpha = 0.7;
+            s.bias = bias;
+            s.off_bias = 1;
+            let (ea, eb, ec) = s.extents();
+            let mut a = randv(&mut rr, ea);
+            let mut b = randv(&mut rr, eb);
+            let mut bv = randv(&mut rr, 6);
+            let w = randv(&mut rr, ec);
+            let fwd = |a: &[f32], b: &[f32], bv: &[f32]| {
+                let mut c = vec![0.0; ec];
+                r::gemm(&s, a, b, bias.map(|_| bv), &mut c);
+                dot(&w, &c)
+            };
+            let (mut da, mut db, mut dbias) = (vec![0.0; ea], vec![0.0; eb], vec![0.0; 6]);
+            rb::gemm_backward(
+                &s,
+                &a,
+                &b,
+                &w,
+                Some(&mut da),
+                Some(&mut db),
+                Some(&mut dbias),
+            );
+            let (a0, b0, bv0) = (a.clone(), b.clone(), bv.clone());
+            worst = worst.max(fd_check(&mut a, &da, |x| fwd(x, &b0, &bv0)));
+            worst = worst.max(fd_check(&mut b, &db, |x| fwd(&a0, x, &bv0)));
+            if bias.is_some() {
+                worst = worst.max(fd_check(&mut bv, &dbias, |x| fwd(&a0, &b0, x)));
+            }
+        }
+    }
+    eprintln!("gemm backward reference vs finite differences: worst {worst:.2e}");
+    assert!(worst <= FD_TOL, "{worst:.2e}");
+}
+
+#[test]
+fn pointwise_references_match_finite_differences() {
+    let mut rr = rng(2);
+    let mut worst = 0.0f64;
+    // Activations, away from ReLU's kink.
+    for act in [Act::None, Act::Relu, Act::Gelu] {
+        let mut x: Vec<f32> = (0..40)
+            .map(|i| (0.05 + 2.0 * (i as f32 / 40.0)) * if i % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
+        let w = randv(&mut rr, x.len());
+        let g = rb::act_backward(&x, act, &w);
+        let e = fd_check(&mut x, &g, |x| {
+            dot(
+                &w,
+                &x.iter()
+                    .map(|&v| r::act(v as f64, act) as f32)
+                    .collect::<Vec<_>>(),
+            )
+        });
+        worst = worst.max(e);
+    }
+    // LayerNorm with and without affine.
+    for affine in [false, true] {
+        let (rows, n) = (3, 7);
+        let mut x = randv(&mut rr, rows * n);
+        let mut gm = randv(&mut rr, n);
+        let mut bt = randv(&mut rr, n);
+        let w = randv(&mut rr, rows * n);
+        let fwd = |x: &[f32], g: &[f32], b: &[f32]| {
+            let aff = if affine { Some((g, b)) } else { None };
+            dot(&w, &r::layer_norm(x, n, aff, 1e-5).0)
+        };
+        let (dx, dg, db) =
+            rb::layer_norm_backward(&x, n, if affine { Some(&gm) } else { None }, 1e-5, &w);
+        let (x0, g0, b0) = (x.clone(), gm.clone(), bt.clone());
+        worst = worst.max(fd_check(&mut x, &dx, |x| fwd(x, &g0, &b0)));
+        if affine {
+            worst = worst.max(fd_check(&mut gm, &dg, |g| fwd(&x0, g, &b0)));
+            worst = worst.max(fd_check(&mut bt, &db, |b| fwd(&x0, &g0, b)));
+        }
+    }
+    // Softmax along each axis, deterministic, sampled (same seed both ways) and the
+    // eps-normalisation.
+    for mode in [
+        SoftmaxMode::Softmax {
+            tau: 0.5,
+            gumbel: None,
+        },
+        SoftmaxMode::Softmax {
+            tau: 0.7,
+            gumbel: Some(11),
+        },
+        SoftmaxMode::Normalize { eps: 1e-8 },
+    ] {
+        for (o, a, i) in [(3, 5, 1), (2, 4, 3), (1, 6, 2)] {
+            let mut x = randv(&mut rr, o * a * i);
+            if matches!(mode, SoftmaxMode::Normalize { .. }) {
+                x.iter_mut().for_each(|v| *v = v.abs() + 0.1);
+            }
+            let w = randv(&mut rr, x.len());
+            let g = rb::softmax_backward(&x, o, a, i, mode, &w);
+            let e = fd_check(&mut x, &g, |x| dot(&w, &r::softmax(x, o, a, i, mode)));
+            worst = worst.max(e);
+        }
+    }
+    // Reductions (sum and mean) broadcast back.
+    let (o, a, i) = (2, 3, 4);
+    let mut x = randv(&mut rr, o * a * i);
+    let w = randv(&mut rr, o * i);
+    for (op, scale) in [
+        (sago_engine::nn::ReduceOp::Sum, 1.0),
+        (sago_engine::nn::ReduceOp::Mean, 1.0 / a as f32),
+    ] {
+        let g = rb::reduce_backward(&w, o, a, i, scale);
+        worst = worst.max(fd_check(&mut x, &g, |x| {
+            dot(&w, &r::reduce(x, o, a, i, op))
+        }));
+    }
+    eprintln!("pointwise backward references vs finite differences: worst {worst:.2e}");
+    assert!(worst <= FD_TOL, "{worst:.2e}");
+}
+
+#[test]
+fn gru_and_conv_references_match_finite_differences() {
+    let mut rr = rng(3);
+    let mut worst = 0.0f64;
+    let (rows, inp, hid) = (2, 4, 3);
+    let mut x = randv(&mut rr, rows * inp);
+    let mut h = randv(&mut rr, rows * hid);
+    let mut wih = randv(&mut rr, 3 * hid * inp);
+    let mut whh = randv(&mut rr, 3 * hid * hid);
+    let mut bih = randv(&mut rr, 3 * hid);
+    let mut bhh = randv(&mut rr, 3 * hid);
+    let w = randv(&mut rr, rows * hid);
+    let g = rb::gru_backward(&x, &h, &wih, &whh, &bih, &bhh, hid, &w);
+    let p = [
+        x.clone(),
+        h.clone(),
+        wih.clone(),
+        whh.clone(),
+        bih.clone(),
+        bhh.clone(),
+    ];
+    let f = |which: usize, v: &[f32]| {
+        let mut q = p.clone();
+        q[which] = v.to_vec();
+        dot(&w, &r::gru(&q[0], &q[1], &q[2], &q[3], &q[4], &q[5], hid))
+    };
+    worst = worst.max(fd_check(&mut x, &g.dx, |v| f(0, v)));
+    worst = worst.max(fd_check(&mut h, &g.dh, |v| f(1, v)));
+    worst = worst.max(fd_check(&mut wih, &g.dw_ih, |v| f(2, v)));
+    worst = worst.max(fd_check(&mut whh, &g.dw_hh, |v| f(3, v)));
+    worst = worst.max(fd_check(&mut bih, &g.db_ih, |v| f(4, v)));
+    worst = worst.max(fd_check(&mut bhh, &g.db_hh, |v| f(5, v)));
+    // Convolution (stride 2 with padding, stride 1 without).
+    for (k, stride, pad) in [(3, 2, 1), (2, 1, 0)] {
+        let dims = (2, 2, 5, 4);
+        let cout = 3;
+        let mut x = randv(&mut rr, 2 * 2 * 5 * 4);
+        let mut wt = randv(&mut rr, cout * 2 * k * k);
+        let mut bias = randv(&mut rr, cout);
+        let (y, _, _) = r::conv2d(&x, dims, &wt, Some(&bias), cout, k, stride, pad, Act::None);
+        let w = randv(&mut rr, y.len());
+        let (dx, dw, db) = rb::conv2d_backward(&x, dims, &wt, cout, k, stride, pad, &w);
+        let fwd = |x: &[f32], wt: &[f32], b: &[f32]| {
+            dot(
+                &w,
+                &r::conv2d(x, dims, wt, Some(b), cout, k, stride, pad, Act::None).0,
+            )
+        };
+        let (x0, w0, b0) = (x.clone(), wt.clone(), bias.clone());
+        worst = worst.max(fd_check(&mut x, &dx, |v| fwd(v, &w0, &b0)));
+        worst = worst.max(fd_check(&mut wt, &dw, |v| fwd(&x0, v, &b0)));
+        worst = worst.max(fd_check(&mut bias, &db, |v| fwd(&x0, &w0, v)));
+    }
+    eprintln!("GRU / conv backward references vs finite differences: worst {worst:.2e}");
+    assert!(worst <= FD_TOL, "{worst:.2e}");
+}
+
+// ---------------------------------------------------------------------------------------
+// Device backward ops against the CPU twins.
+
+#[test]
+fn gemm_backward_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(10);
+    let mut worst = 0.0f64;
+    for (m, n, k, batch, shared_a) in [
+        (1, 1, 1, 1, false),
+        (63, 65, 64, 1, false),
+        (65, 63, 17, 2, false),
+        (5, 130, 70, 3, true),
+    ] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            for (bias, acc) in [
+                (None, false),
+                (Some(BiasAxis::Cols), true),
+                (Some(BiasAxis::Rows), false),
+            ] {
+                let mut s = GemmShape::dense(m, n, k, ta, tb);
+                s.batch = batch;
+                if shared_a {
+                    s.stride_a = 0;
+                }
+                s.off_a = 3;
+                s.off_c = 2;
+                s.alpha = 0.75;
+                s.bias = bias;
+                s.off_bias = 1;
+                let (ea, eb, ec) = s.extents();
+                let nb = m.max(n) + 1;
+                let a = randv(&mut rr, ea);
+                let b = randv(&mut rr, eb);
+                let dc = randv(&mut rr, ec);
+                let (da0, db0, dbias0) = if acc {
+                    (randv(&mut rr, ea), randv(&mut rr, eb), randv(&mut rr, nb))
+                } else {
+                    (vec![0.0; ea], vec![0.0; eb], vec![0.0; nb])
+                };
+                let mut g = Graph::new(&ctx).unwrap();
+                let t = |name: &str, v: &[f32]| g.input(name, &[v.len()], v).unwrap();
+                let (ta_, tb_, tdc) = (t("a", &a), t("b", &b), t("dc", &dc));
+                let (tda, tdb, tdbias) = (t("da", &da0), t("db", &db0), t("dbias", &dbias0));
+                g.gemm_backward(
+                    &s,
+                    &ta_,
+                    &tb_,
+                    &tdc,
+                    Some((&tda, acc)),
+                    Some((&tdb, acc)),
+                    bias.map(|_| (&tdbias, acc)),
+                    "test",
+                )
+                .unwrap();
+                run(&ctx, g);
+                let (mut da, mut db, mut dbias) = (da0.clone(), db0.clone(), dbias0.clone());
+                rb::gemm_backward(
+                    &s,
+                    &a,
+                    &b,
+                    &dc,
+                    Some(&mut da),
+                    Some(&mut db),
+                    Some(&mut dbias),
+                );
+                let e = rel_err(&tda.download(&ctx).unwrap(), &da)
+                    .max(rel_err(&tdb.download(&ctx).unwrap(), &db))
+                    .max(if bias.is_some() {
+                        rel_err(&tdbias.download(&ctx).unwrap(), &dbias)
+                    } else {
+                        0.0
+                    });
+                assert!(
+                    e <= GEMM_BWD_TOL,
+                    "{m}x{n}x{k} batch {batch} ta={ta} tb={tb} {bias:?}: {e:.2e}"
+                );
+                worst = worst.max(e);
+            }
+        }
+    }
+    eprintln!("gemm backward: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn linear_backward_splits_row_blocks() {
+    let ctx = context();
+    let mut rr = rng(11);
+    let (m, inp, out) = (9, 33, 70);
+    let x = randv(&mut rr, m * inp);
+    let w = randv(&mut rr, out * inp);
+    let bias = randv(&mut rr, out);
+    let dy = randv(&mut rr, m * out);
+    // Blocks of 16 rows: 5 GEMMs per gradient.
+    let l = upload_linear(
+        &ctx,
+        "test.lin",
+        &w,
+        Some(&bias),
+        out,
+        inp,
+        DType::F32,
+        16 * inp as u64 * 4,
+    )
+    .unwrap();
+    assert_eq!(l.chunks.len(), 5);
+    let mut g = Graph::new(&ctx).unwrap();
+    let tx = g.input("x", &[m, inp], &x).unwrap();
+    let y = g.linear("y", &tx, &l, Act::Relu).unwrap();
+    let tdy = g.input("dy", &[m, out], &dy).unwrap();
+    let dx = g.tensor("dx", &[m, inp]).unwrap();
+    let grads = g.linear_grads(&l).unwrap();
+    g.linear_backward(
+        &tx,
+        &l,
+        Act::Relu,
+        Some(&y),
+        &tdy,
+        Some((&dx, false)),
+        &grads,
+        false,
+    )
+    .unwrap();
+    run(&ctx, g);
+    let yref = r::linear(&x, &w, Some(&bias), out, Act::None);
+    let dpre: Vec<f32> = yref
+        .iter()
+        .zip(&dy)
+        .map(|(&p, &d)| if p > 0.0 { d } else { 0.0 })
+        .collect();
+    let s = {
+        let mut s = GemmShape::dense(m, out, inp, false, true);
+        s.bias = Some(BiasAxis::Cols);
+        s
+    };
+    let (mut rdx, mut rdw, mut rdb) = (vec![0.0; m * inp], vec![0.0; out * inp], vec![0.0; out]);
+    rb::gemm_backward(
+        &s,
+        &x,
+        &w,
+        &dpre,
+        Some(&mut rdx),
+        Some(&mut rdw),
+        Some(&mut rdb),
+    );
+    let mut gw = vec![];
+    for t in &grads.weight {
+        gw.extend(t.download(&ctx).unwrap());
+    }
+    let e = rel_err(&dx.download(&ctx).unwrap(), &rdx)
+        .max(rel_err(&gw, &rdw))
+        .max(rel_err(
+            &grads.bias.as_ref().unwrap().download(&ctx).unwrap(),
+            &rdb,
+        ));
+    eprintln!("linear backward (5 row blocks, ReLU): {e:.2e}");
+    assert!(e <= GEMM_BWD_TOL, "{e:.2e}");
+    drop((tx, y, tdy, dx, grads, l));
+    finish(ctx);
+}
+
+#[test]
+fn act_backward_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(12);
+    let mut worst = 0.0f64;
+    for n in [1usize, 255, 257, 100_003] {
+        for (act, acc) in [(Act::Relu, false), (Act::Gelu, true), (Act::None, true)] {
+            let x: Vec<f32> = (0..n).map(|_| rr.gen_range(-4.0f32..4.0)).collect();
+            let dy = randv(&mut rr, n);
+            let d0 = randv(&mut rr, n);
+            let mut g = Graph::new(&ctx).unwrap();
+            let tx = g.input("x", &[n], &x).unwrap();
+            let tdy = g.input("dy", &[n], &dy).unwrap();
+            let tdx = g.input("dx", &[n], &d0).unwrap();
+            g.act_backward("test", &tx, act, &tdy, (&tdx, acc)).unwrap();
+            run(&ctx, g);
+            let mut want = rb::act_backward(&x, act, &dy);
+            if acc {
+                want.iter_mut().zip(&d0).for_each(|(w, d)| *w += d);
+            }
+            let e = rel_err(&tdx.download(&ctx).unwrap(), &want);
+            assert!(e <= ACT_BWD_TOL, "n {n} {act:?}: {e:.2e}");
+            worst = worst.max(e);
+        }
+    }
+    eprintln!("act backward: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn layer_norm_backward_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(13);
+    let mut worst = 0.0f64;
+    for (rows, n) in [
+        (1usize, 1usize),
+        (3, 7),
+        (65, 63),
+        (2, 65),
+        (784, 48),
+        (9, 200),
+    ] {
+        for (affine, acc) in [(false, false), (true, true)] {
+            let x: Vec<f32> = (0..rows * n).map(|_| rr.gen_range(-2.0f32..3.0)).collect();
+            let gm = randv(&mut rr, n);
+            let bt = randv(&mut rr, n);
+            let dy = randv(&mut rr, rows * n);
+            let d0 = randv(&mut rr, rows * n);
+            let p0 = randv(&mut rr, n);
+            let mut g = Graph::new(&ctx).unwrap();
+            let ln = LayerNorm {
+                name: "test.ln".into(),
+                weight: g.input("test.ln.weight", &[n], &gm).unwrap(),
+                bias: g.input("test.ln.bias", &[n], &bt).unwrap(),
+                eps: 1e-5,
+            };
+            let tx = g.input("x", &[rows, n], &x).unwrap();
+            let out = g
+                .layer_norm("y", &tx, if affine { Some(&ln) } else { None }, 1e-5)
+                .unwrap();
+            let tdy = g.input("dy", &[rows, n], &dy).unwrap();
+            let tdx = g.input("dx", &[rows, n], &d0).unwrap();
+            let pg = sago_engine::nn::backward::LayerNormGrads {
+                weight: g.input("dg", &[n], &p0).unwrap(),
+                bias: g.input("db", &[n], &p0).unwrap(),
+            };
+            g.layer_norm_backward(
+                "test",
+                &tx,
+                &out.stats,
+                if affine { Some(&ln) } else { None },
+                &tdy,
+                Some((&tdx, acc)),
+                Some((&pg, acc)),
+            )
+            .unwrap();
+            run(&ctx, g);
+            let (mut dx, mut dg, mut db) =
+                rb::layer_norm_backward(&x, n, if affine { Some(&gm) } else { None }, 1e-5, &dy);
+            if acc {
+                dx.iter_mut().zip(&d0).for_each(|(w, d)| *w += d);
+                dg.iter_mut().zip(&p0).for_each(|(w, d)| *w += d);
+                db.iter_mut().zip(&p0).for_each(|(w, d)| *w += d);
+            }
+            let e = rel_err(&tdx.download(&ctx).unwrap(), &dx)
+                .max(rel_err(&pg.weight.download(&ctx).unwrap(), &dg))
+                .max(rel_err(&pg.bias.download(&ctx).unwrap(), &db));
+            assert!(
+                e <= LAYERNORM_BWD_TOL,
+                "{rows}x{n} affine {affine}: {e:.2e}"
+            );
+            worst = worst.max(e);
+        }
+    }
+    eprintln!("layer norm backward: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn softmax_backward_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(14);
+    let mut worst = 0.0f64;
+    let shapes: [&[usize]; 4] = [&[1], &[3, 5, 4], &[784, 8], &[7, 11]];
+    for shape in shapes {
+        for axis in 0..shape.len() {
+            for mode in [
+                SoftmaxMode::Softmax {
+                    tau: 0.5,
+                    gumbel: None,
+                },
+                SoftmaxMode::Softmax {
+                    tau: 1.0,
+                    gumbel: Some(5),
+                },
+                SoftmaxMode::Normalize { eps: 1e-8 },
+            ] {
+                let numel: usize = shape.iter().product();
+                let mut x = randv(&mut rr, numel);
+                if matches!(mode, SoftmaxMode::Normalize { .. }) {
+                    x.iter_mut().for_each(|v| *v = v.abs());
+                }
+                let dy = randv(&mut rr, numel);
+                let mut g = Graph::new(&ctx).unwrap();
+                let tx = g.input("x", shape, &x).unwrap();
+                let y = g.softmax("y", &tx, axis, mode).unwrap();
+                let tdy = g.input("dy", shape, &dy).unwrap();
+                let tdx = g.tensor("dx", shape).unwrap();
+                g.softmax_backward("test", &tx, &y, axis, mode, &tdy, (&tdx, false))
+                    .unwrap();
+                run(&ctx, g);
+                let outer: usize = shape[..axis].iter().product();
+                let inner: usize = shape[axis + 1..].iter().product();
+                let want = rb::softmax_backward(&x, outer, shape[axis], inner, mode, &dy);
+                let e = rel_err(&tdx.download(&ctx).unwrap(), &want);
+                assert!(
+                    e <= SOFTMAX_BWD_TOL,
+                    "{shape:?} axis {axis} {mode:?}: {e:.2e}"
+                );
+                worst = worst.max(e);
+            }
+        }
+    }
+    eprintln!("softmax backward: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn gru_backward_matches_reference() {
+    let ctx = context();
+    let mut rr = rng(15);
+    let mut worst = 0.0f64;
+    for (rows, inp, hid) in [
+        (1usize, 1usize, 1usize),
+        (7, 6, 6),
+        (7, 122, 122),
+        (3, 128, 65),
+    ] {
+        let x = randv(&mut rr, rows * inp);
+        let h = randv(&mut rr, rows * hid);
+        let wih = randv(&mut rr, 3 * hid * inp);
+        let whh = randv(&mut rr, 3 * hid * hid);
+        let bih = randv(&mut rr, 3 * hid);
+        let bhh = randv(&mut rr, 3 * hid);
+        let dout = randv(&mut rr, rows * hid);
+        let lin = |name: &str, w: &[f32], b: &[f32], i: usize| {
+            upload_linear(&ctx, name, w, Some(b), 3 * hid, i, DType::F32, u64::MAX).unwrap()
+        };
+        let cell = Gru {
+            name: "test.gru".into(),
+            ih: lin("test.gru.ih", &wih, &bih, inp),
+            hh: lin("test.gru.hh", &whh, &bhh, hid),
+            hidden: hid,
+        };
+        let mut g = Graph::new(&ctx).unwrap();
+        let tx = g.input("x", &[rows, inp], &x).unwrap();
+        let th = g.input("h", &[rows, hid], &h).unwrap();
+        let out = g.gru("out", &tx, &th, &cell).unwrap();
+        let tdo = g.input("dout", &[rows, hid], &dout).unwrap();
+        let dx = g.tensor("dx", &[rows, inp]).unwrap();
+        let dh = g.tensor("dh", &[rows, hid]).unwrap();
+        let grads = g.gru_grads(&cell).unwrap();
+        g.gru_backward(
+            "test",
+            &tx,
+            &th,
+            &cell,
+            &out,
+            &tdo,
+            Some((&dx, false)),
+            (&dh, false),
+            &grads,
+            false,
+        )
+        .unwrap();
+        run(&ctx, g);
+        let want = rb::gru_backward(&x, &h, &wih, &whh, &bih, &bhh, hid, &dout);
+        let dl = |t: &Tensor| t.download(&ctx).unwrap();
+        let e = rel_err(&dl(&dx), &want.dx)
+            .max(rel_err(&dl(&dh), &want.dh))
+            .max(rel_err(&dl(&grads.ih.weight[0]), &want.dw_ih))
+            .max(rel_err(&dl(&grads.hh.weight[0]), &want.dw_hh))
+            .max(rel_err(&dl(grads.ih.bias.as_ref().unwrap()), &want.db_ih))
+            .max(rel_err(&dl(grads.hh.bias.as_ref().unwrap()), &want.db_hh));
+        assert!(e <= GRU_BWD_TOL, "{rows}x{inp}→{hid}: {e:.2e}");
+        worst = worst.max(e);
+    }
+    eprintln!("GRU backward: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn conv_backward_and_col2im_match_reference() {
+    let ctx = context();
+    let mut rr = rng(16);
+    let mut worst = 0.0f64;
+    // GOLD's 5×5 convolutions (stride 2 / 1, padding 2 / 0) at odd sizes, batch 2, and a
+    // ReLU fused into the forward.
+    for (b, cin, cout, h, w, k, stride, pad, act) in [
+        (
+            1usize,
+            1usize,
+            1usize,
+            5usize,
+            5usize,
+            5usize,
+            1usize,
+            0usize,
+            Act::None,
+        ),
+        (2, 3, 5, 13, 11, 5, 2, 2, Act::Relu),
+        (1, 4, 6, 9, 9, 5, 1, 2, Act::Relu),
+        (2, 2, 3, 8, 7, 3, 3, 1, Act::None),
+    ] {
+        let x = randv(&mut rr, b * cin * h * w);
+        let wt = randv(&mut rr, cout * cin * k * k);
+        let bias = randv(&mut rr, cout);
+        let mut g = Graph::new(&ctx).unwrap();
+        let conv = Conv2d {
+            name: "test.conv".into(),
+            in_channels: cin,
+            out_channels: cout,
+            kernel: k,
+            stride,
+            pad,
+            weight: g
+                .input("test.conv.weight", &[cout, cin * k * k], &wt)
+                .unwrap(),
+            bias: Some(g.input("test.conv.bias", &[cout], &bias).unwrap()),
+        };
+        let tx = g.input("x", &[b, cin, h, w], &x).unwrap();
+        let (cols, y) = g.conv2d("y", &tx, &conv, act).unwrap();
+        let dy = randv(&mut rr, y.numel());
+        let tdy = g.input("dy", &y.shape, &dy).unwrap();
+        let dx = g.tensor("dx", &[b, cin, h, w]).unwrap();
+        let grads = g.conv2d_grads(&conv).unwrap();
+        g.conv2d_backward(
+            &tx,
+            &conv,
+            act,
+            &cols,
+            &y,
+            &tdy,
+            Some((&dx, false)),
+            &grads,
+            false,
+        )
+        .unwrap();
+        // col2im alone, accumulating into an existing gradient.
+        let dcols = randv(&mut rr, cols.numel());
+        let base = randv(&mut rr, b * cin * h * w);
+        let tdc = g.input("dcols", &cols.shape, &dcols).unwrap();
+        let dx2 = g.input("dx2", &[b, cin, h, w], &base).unwrap();
+        let (oh, ow) = conv.out_size(h, w).unwrap();
+        g.col2im("test", &tdc, k, stride, pad, (oh, ow), (&dx2, true))
+            .unwrap();
+        run(&ctx, g);
+        let (yr, _, _) = r::conv2d(
+            &x,
+            (b, cin, h, w),
+            &wt,
+            Some(&bias),
+            cout,
+            k,
+            stride,
+            pad,
+            Act::None,
+        );
+        let dpre: Vec<f32> = yr
+            .iter()
+            .zip(&dy)
+            .map(|(&p, &d)| if act == Act::Relu && p <= 0.0 { 0.0 } else { d })
+            .collect();
+        let (rdx, rdw, rdb) =
+            rb::conv2d_backward(&x, (b, cin, h, w), &wt, cout, k, stride, pad, &dpre);
+        let mut c2 = rb::col2im(&dcols, (b, cin, h, w), k, stride, pad, (oh, ow));
+        c2.iter_mut().zip(&base).for_each(|(v, b)| *v += b);
+        let dl = |t: &Tensor| t.download(&ctx).unwrap();
+        let e = rel_err(&dl(&dx), &rdx)
+            .max(rel_err(&dl(&grads.weight), &rdw))
+            .max(rel_err(&dl(grads.bias.as_ref().unwrap()), &rdb))
+            .max(rel_err(&dl(&dx2), &c2));
+        assert!(
+            e <= CONV_BWD_TOL,
+            "{b}x{cin}x{h}x{w} k{k} s{stride}: {e:.2e}"
+        );
+        worst = worst.max(e);
+    }
+    eprintln!("conv backward / col2im: worst {worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn reduce_backward_broadcasts() {
+    let ctx = context();
+    let mut rr = rng(17);
+    for (shape, axis) in [
+        (vec![3usize, 5, 4], 1usize),
+        (vec![7, 2], 0),
+        (vec![2, 9], 1),
+    ] {
+        let outer: usize = shape[..axis].iter().product();
+        let inner: usize = shape[axis + 1..].iter().product();
+        let dy = randv(&mut rr, outer * inner);
+        let mut g = Graph::new(&ctx).unwrap();
+        let tdy = g.input("dy", &[outer * inner], &dy).unwrap();
+        let scale = 1.0 / shape[axis] as f32;
+        let dx = g.reduce_backward("dx", &tdy, &shape, axis, scale).unwrap();
+        run(&ctx, g);
+        let want = rb::reduce_backward(&dy, outer, shape[axis], inner, scale);
+        assert_eq!(dx.download(&ctx).unwrap(), want, "{shape:?} axis {axis}");
+    }
+    finish(ctx);
+}
