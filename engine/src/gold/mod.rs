@@ -19,6 +19,7 @@
 //! and means instead of samples for s_ext⁰, γ⁰ and the two posteriors.
 
 pub mod safetensors;
+pub mod train;
 pub mod vit;
 
 use std::collections::BTreeMap;

@@ -14,7 +14,8 @@ use super::{
 };
 use crate::error::{Error, Result};
 use crate::kernels::{
-    NN_ACT_BWD, NN_COL2IM, NN_GRU_BWD, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD, NN_SOFTMAX_BWD,
+    NN_ACT_BWD, NN_AXPY, NN_COL2IM, NN_GRU_BWD, NN_KL, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD,
+    NN_SOFTMAX_BWD,
 };
 use crate::recording::{grid, Dispatch};
 
@@ -83,6 +84,36 @@ crate::push_constants! {
         pub out_w: u32,
         pub accumulate: u32,
     }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_kl.comp.
+    pub struct KlPush {
+        pub rows: u32,
+        pub d: u32,
+        pub mode: u32,
+        pub scale: f32,
+        pub has_dmu: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_axpy.comp.
+    pub struct AxpyPush {
+        pub n: u32,
+        pub off_x: u32,
+        pub off_y: u32,
+        pub alpha: f32,
+    }
+}
+
+/// The KL term of `nn_kl`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kl {
+    /// Diagonal Gaussian (μ, log σ²) rows [rows][2d] against N(0, I).
+    Gaussian,
+    /// softmax of rows [rows][d] against Uniform(d).
+    Categorical,
 }
 
 /// A gradient to write (`false`) or add to (`true`).
@@ -702,5 +733,117 @@ impl<'c> Graph<'c> {
         };
         self.eltwise(name, dx.numel(), (dy, g, scale), None, Act::None, &dx, 0)?;
         Ok(dx)
+    }
+
+    /// y[off_y + i] += alpha · x[off_x + i], i < n, in place.
+    #[allow(clippy::too_many_arguments)]
+    pub fn axpy(
+        &mut self,
+        label: &str,
+        n: usize,
+        alpha: f32,
+        x: &Tensor,
+        off_x: usize,
+        y: &Tensor,
+        off_y: usize,
+    ) -> Result<()> {
+        let op = format!("axpy `{label}`");
+        Self::check_len(x, off_x + n, &op)?;
+        Self::check_len(y, off_y + n, &op)?;
+        if n == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_AXPY)
+                .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                .bind("x", &x.buf)
+                .bind("y", &y.buf)
+                .push(&AxpyPush {
+                    n: u32_of("n", n)?,
+                    off_x: u32_of("off_x", off_x)?,
+                    off_y: u32_of("off_y", off_y)?,
+                    alpha,
+                })
+                .label(format!("nn_axpy {label}"))
+                .items(n as u64),
+        );
+        Ok(())
+    }
+
+    /// A KL term of rows of x (see [`Kl`]) times `scale`: its gradient into a new tensor
+    /// shaped like x (plus `dmu` on the Gaussian means) and the per-row values [rows].
+    pub fn kl(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        kind: Kl,
+        scale: f32,
+        dmu: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
+        let op = format!("kl `{name}`");
+        Self::check_f32(x, &op)?;
+        let rows = x.rows();
+        let d = match kind {
+            Kl::Gaussian => {
+                if !x.cols().is_multiple_of(2) {
+                    return Err(Error::Invalid(format!(
+                        "{op}: `{}` {:?} should hold (μ, log σ²) pairs of columns",
+                        x.name, x.shape
+                    )));
+                }
+                x.cols() / 2
+            }
+            Kl::Categorical => x.cols(),
+        };
+        if let Some(t) = dmu {
+            Self::check_len(t, rows * d, &op)?;
+        }
+        let dx = self.tensor(&format!("{name}.grad"), &x.shape)?;
+        let loss = self.tensor(&format!("{name}.loss"), &[rows])?;
+        if rows > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_KL)
+                    .groups(grid(u32_of("groups", rows.div_ceil(64))?))
+                    .bind("x", &x.buf)
+                    .bind("dmu", dmu.map(|t| &t.buf).unwrap_or(&self.dummy))
+                    .bind("dx", &dx.buf)
+                    .bind("loss", &loss.buf)
+                    .push(&KlPush {
+                        rows: rows as u32,
+                        d: u32_of("d", d)?,
+                        mode: (kind == Kl::Categorical) as u32,
+                        scale,
+                        has_dmu: dmu.is_some() as u32,
+                    })
+                    .label(format!("nn_kl {name}"))
+                    .items(x.numel() as u64),
+            );
+        }
+        Ok((dx, loss))
+    }
+
+    /// out (+)= Σ over the rows of x [rows, cols] → [cols], as a GEMM with a ones vector;
+    /// `batch` groups of rows (x [batch, rows, cols]) give out [batch, cols].
+    pub fn sum_rows(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        batch: usize,
+        rows: usize,
+        cols: usize,
+        out: Grad,
+    ) -> Result<()> {
+        let ones = self.input(
+            &format!("{label}.ones"),
+            &[rows.max(1)],
+            &vec![1.0; rows.max(1)],
+        )?;
+        let mut s = GemmShape::dense(1, cols, rows, false, false);
+        s.batch = batch;
+        s.stride_a = 0;
+        s.stride_b = rows * cols;
+        s.stride_c = cols;
+        s.accumulate = out.1;
+        self.gemm(&s, &ones, x, None, out.0, label)
     }
 }

@@ -19,6 +19,11 @@ pub struct GoldOutputs {
     pub masks: Vec<f32>,
     pub recon: Vec<f32>,
     pub target: Vec<f32>,
+    /// Posterior (μ, log σ²) rows: extrinsics [K−1][2 ext], background [2 bck].
+    pub ext_post: Vec<f32>,
+    pub bck_post: Vec<f32>,
+    /// Background decoder output [N][F+1] (features f_0 and alpha logit).
+    pub out_bck: Vec<f32>,
 }
 
 fn mlp2(w: &GoldWeights, name: &str, x: &[f32]) -> Vec<f32> {
@@ -35,13 +40,13 @@ fn ln(w: &GoldWeights, name: &str, x: &[f32], n: usize) -> Vec<f32> {
     r::layer_norm(x, n, Some((g, b)), w.config.ln_eps).0
 }
 
-fn softmax_rows(x: &[f32], cols: usize, tau: f32) -> Vec<f32> {
+fn softmax_rows(x: &[f32], cols: usize, tau: f32, gumbel: Option<u32>) -> Vec<f32> {
     r::softmax(
         x,
         x.len() / cols,
         cols,
         1,
-        SoftmaxMode::Softmax { tau, gumbel: None },
+        SoftmaxMode::Softmax { tau, gumbel },
     )
 }
 
@@ -60,7 +65,20 @@ fn matmul(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
 
 /// Deterministic forward of one image [3][H][W] (RGB in [0, 1]).
 pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutputs {
+    forward_with(w, image, h, wd, None)
+}
+
+/// The forward with the π softmaxes sampled: Gumbel noise from the seeds of
+/// [`crate::gold::train::gumbel_seed`] (None: deterministic), at the config's τ.
+pub fn forward_with(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    seed: Option<u32>,
+) -> GoldOutputs {
     let cfg = &w.config;
+    let gseed = |step: usize| seed.map(|s| crate::gold::train::gumbel_seed(s, step));
     let (k, c, int, ext, slot, f) = (
         cfg.num_slots,
         cfg.num_cls,
@@ -187,7 +205,7 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
     }
     let gw = |g: &str, p: &str| w.get(&format!("{sa}.{g}.{p}"));
     for it in 0..cfg.num_iterations {
-        let pi = softmax_rows(&logits, c, cfg.tau);
+        let pi = softmax_rows(&logits, c, cfg.tau, gseed(it));
         let s_int = matmul(&pi, &protos_hat, k, c, int);
         let mut slots = vec![0.0; k * slot];
         slots[..slot].copy_from_slice(&bck_q);
@@ -212,7 +230,7 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
                     .sum::<f64>() as f32;
             }
         }
-        let a = softmax_rows(&al, k, 1.0);
+        let a = softmax_rows(&al, k, 1.0, None);
         let mut upd = vec![0.0f32; k * slot];
         for kk in 0..k {
             let z: f64 = (0..n).map(|p| a[p * k + kk] as f64 + 1e-8).sum();
@@ -287,7 +305,7 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
             best
         })
         .collect();
-    let pi = softmax_rows(&gamma, c, cfg.tau);
+    let pi = softmax_rows(&gamma, c, cfg.tau, gseed(cfg.num_iterations));
     let s_int = matmul(&pi, protos, ko, c, int);
     let ext_post = mlp2(w, &format!("{ENC}.enc_ext"), &s_ext[ext..]);
     let s_ext_mu: Vec<f32> = (0..ko)
@@ -367,7 +385,71 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
         masks,
         recon,
         target,
+        ext_post,
+        bck_post,
+        out_bck,
     }
+}
+
+/// The training loss of SPEC §5 for one image, from [`forward_with`] (f64 sums of the f32
+/// outputs), term by term.
+pub fn train_loss(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    seed: Option<u32>,
+    lw: &crate::gold::train::LossWeights,
+) -> crate::gold::train::LossBreakdown {
+    let o = forward_with(w, image, h, wd, seed);
+    let f = w.config.feat;
+    let sq = |a: f32, b: f32| (a as f64 - b as f64).powi(2);
+    let rec: f64 = o.recon.iter().zip(&o.target).map(|(&a, &b)| sq(a, b)).sum();
+    let reg: f64 = o
+        .target
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| sq(o.out_bck[(i / f) * (f + 1) + i % f], t))
+        .sum();
+    let gauss = |post: &[f32], d: usize| -> f64 {
+        post.chunks(2 * d)
+            .map(|row| {
+                (0..d)
+                    .map(|j| {
+                        let (mu, lv) = (row[j] as f64, row[d + j] as f64);
+                        0.5 * (mu * mu + lv.exp() - 1.0 - lv)
+                    })
+                    .sum::<f64>()
+            })
+            .sum()
+    };
+    let c = w.config.num_cls;
+    let kl_gamma: f64 = o
+        .logits
+        .chunks(c)
+        .map(|row| {
+            let mx = row.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64));
+            let z: f64 = row.iter().map(|&v| (v as f64 - mx).exp()).sum();
+            (c as f64).ln()
+                + row
+                    .iter()
+                    .map(|&v| {
+                        let lp = v as f64 - mx - z.ln();
+                        lp.exp() * lp
+                    })
+                    .sum::<f64>()
+        })
+        .sum();
+    crate::gold::train::LossBreakdown::new(
+        rec,
+        [
+            gauss(&o.ext_post, w.config.ext_size),
+            gauss(&o.bck_post, w.config.bck_size),
+            kl_gamma,
+        ],
+        reg,
+        lw,
+    )
 }
 
 /// ViT forward of an image [3][H][W] (RGB in [0, 1]): last hidden state after the final

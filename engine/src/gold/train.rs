@@ -1,0 +1,1492 @@
+//! GOLD training on the device: a forward pass that keeps every activation, the loss of
+//! SPEC §5 and an explicit backward pass, layer by layer on the ops of
+//! [`crate::nn::backward`] (no autograd). CPU twin of the loss:
+//! [`crate::reference::gold::train_loss`].
+//!
+//! Loss of one image (a mini-batch averages them through `scale`):
+//!
+//! ```text
+//! L = Σ (F − F̂)² + β_kld (KL_ext + KL_bck + KL_γ) + β_reg Σ (F − f_0)²
+//! ```
+//!
+//! with F the 4×4-patch target, F̂ the decoder's reconstruction, f_0 the background
+//! decoder's features, KL_ext / KL_bck the Gaussian posteriors (enc_ext, bck2lat) against
+//! N(0, I) and KL_γ = KL(softmax γ_k ‖ Uniform(C)) over the object slots.
+//!
+//! Sampling: π = softmax((γ + g)/τ) takes Gumbel noise g from the counter hash of a seed
+//! per softmax ([`gumbel_seed`]), so a step is a deterministic function of its seed and
+//! finite differences are meaningful; `None` gives the deterministic softmax(γ/τ). The
+//! Gaussian initialisations (s_ext⁰, γ⁰) and the posteriors use their means (the log σ
+//! parameters are carried, with zero gradient).
+//!
+//! Parameter gradients are always accumulated: [`GoldGrads::zero`] clears them before the
+//! first image of a mini-batch.
+
+use std::collections::BTreeMap;
+
+use super::{position_grid, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC};
+use crate::error::{Error, Result};
+use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads};
+use crate::nn::{
+    upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, GruOut, LayerNorm, Linear, NormOut,
+    Scatter, SoftmaxMode, Tensor,
+};
+use crate::recording::Recording;
+use crate::vk::Context;
+
+/// Weights of the loss terms (SPEC §5: β_kld = 1, β_reg = 0.001).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub beta_kld: f32,
+    pub beta_reg: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights {
+            beta_kld: 1.0,
+            beta_reg: 0.001,
+        }
+    }
+}
+
+/// The Gumbel seed of the `step`-th π softmax of a forward seeded with `seed` (the slot
+/// attention's iterations, then the final sample).
+pub fn gumbel_seed(seed: u32, step: usize) -> u32 {
+    crate::reference::nn::hash(seed ^ crate::reference::nn::hash(step as u32 + 0x9e37_79b9))
+}
+
+/// One trainable tensor: the official state_dict name and shape, the device tensor (a row
+/// block `row0..` of the official tensor for split linear weights) and its group.
+#[derive(Clone, Debug)]
+pub struct Param {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub row0: usize,
+    pub tensor: Tensor,
+    /// `ocl_encoder` (encoder learning rate) or `ocl_decoder`.
+    pub encoder: bool,
+}
+
+/// The model plus what training needs beyond inference: the positional projection as
+/// parameters (inference folds it into a constant), the grid it projects, the log σ of the
+/// Gaussian initialisations.
+pub struct GoldTrainable {
+    pub model: GoldModel,
+    pub pos_w: Tensor,
+    pub pos_b: Tensor,
+    pub grid: Tensor,
+    pub ext_log_sigma: Tensor,
+    pub int_log_sigma: Tensor,
+}
+
+type PushParam<'a> = dyn FnMut(String, Vec<usize>, usize, &Tensor) + 'a;
+
+/// Gradients of every [`Param`], by device tensor name.
+pub struct GoldGrads {
+    pub by_name: BTreeMap<String, Tensor>,
+}
+
+impl GoldGrads {
+    fn of(&self, t: &Tensor) -> Result<Tensor> {
+        self.by_name
+            .get(&t.name)
+            .cloned()
+            .ok_or_else(|| Error::Invalid(format!("GOLD gradients: no gradient for `{}`", t.name)))
+    }
+
+    fn linear(&self, l: &Linear) -> Result<LinearGrads> {
+        Ok(LinearGrads {
+            weight: l
+                .chunks
+                .iter()
+                .map(|(_, w)| self.of(w))
+                .collect::<Result<_>>()?,
+            bias: match &l.bias {
+                Some(b) => Some(self.of(b)?),
+                None => None,
+            },
+        })
+    }
+
+    fn ln(&self, l: &LayerNorm) -> Result<LayerNormGrads> {
+        Ok(LayerNormGrads {
+            weight: self.of(&l.weight)?,
+            bias: self.of(&l.bias)?,
+        })
+    }
+
+    /// Appends zero fills of every gradient.
+    pub fn zero(&self, rec: &mut Recording) {
+        for t in self.by_name.values() {
+            rec.fill(&t.buf, 0);
+        }
+    }
+}
+
+/// Activations of a two-layer MLP (Linear, ReLU, Linear).
+#[derive(Clone, Debug)]
+pub struct Mlp2Acts {
+    pub x: Tensor,
+    pub h: Tensor,
+    pub y: Tensor,
+}
+
+/// Activations of one slot-attention iteration.
+#[derive(Clone, Debug)]
+pub struct IterActs {
+    pub logits_in: Tensor,
+    pub gumbel: Option<u32>,
+    pub pi: Tensor,
+    pub s_int: Tensor,
+    pub slots: Tensor,
+    pub q: Tensor,
+    pub a_logits: Tensor,
+    pub a: Tensor,
+    pub w: Tensor,
+    pub u_int: Tensor,
+    pub u_ext: Tensor,
+    pub s_ext_in: Tensor,
+    pub ge: GruOut,
+    pub ext_res: Option<(NormOut, Mlp2Acts)>,
+    pub gi: GruOut,
+    pub int_res: Option<(NormOut, Mlp2Acts)>,
+    pub h: Tensor,
+    pub s_ext_out: Tensor,
+    pub logits_out: Tensor,
+}
+
+/// Every activation of a training forward pass.
+pub struct TrainActs {
+    pub tau: f32,
+    pub target: Tensor,
+    pub cnn_in: Vec<Tensor>,
+    pub cnn_cols: Vec<Tensor>,
+    pub cnn_out: Vec<Tensor>,
+    pub feat: Tensor,
+    pub enc_bck: Mlp2Acts,
+    pub tokens: Tensor,
+    pub ln0: NormOut,
+    pub mlp: Mlp2Acts,
+    pub bck_q: Tensor,
+    pub inputs: NormOut,
+    pub ks: Tensor,
+    pub v: Tensor,
+    pub pn: NormOut,
+    pub protos_hat: Tensor,
+    pub iters: Vec<IterActs>,
+    pub gamma: Tensor,
+    pub gumbel_final: Option<u32>,
+    pub pi_f: Tensor,
+    pub s_int_f: Tensor,
+    pub enc_ext: Mlp2Acts,
+    pub bck2lat: Mlp2Acts,
+    pub s_bck: Tensor,
+    pub z: Tensor,
+    pub dec_in: Tensor,
+    pub dec: Vec<Tensor>,
+    pub decoder_bck: Mlp2Acts,
+    /// Background decoder output [N, F+1].
+    pub out_bck: Tensor,
+    pub out_obj: Tensor,
+    pub alpha: Tensor,
+    pub masks: Tensor,
+    pub recon: Tensor,
+}
+
+/// Per-row KL values of a backward pass (unscaled), summed by [`LossParts::read`].
+pub struct LossParts {
+    pub kl_ext: Tensor,
+    pub kl_bck: Tensor,
+    pub kl_gamma: Tensor,
+}
+
+/// The loss of one image, term by term.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct LossBreakdown {
+    pub rec: f64,
+    pub kl_ext: f64,
+    pub kl_bck: f64,
+    pub kl_gamma: f64,
+    pub reg: f64,
+    pub total: f64,
+}
+
+impl LossBreakdown {
+    pub fn new(rec: f64, kl: [f64; 3], reg: f64, lw: &LossWeights) -> Self {
+        LossBreakdown {
+            rec,
+            kl_ext: kl[0],
+            kl_bck: kl[1],
+            kl_gamma: kl[2],
+            reg,
+            total: rec + lw.beta_kld as f64 * (kl[0] + kl[1] + kl[2]) + lw.beta_reg as f64 * reg,
+        }
+    }
+}
+
+impl LossParts {
+    /// Reads the KL values and the reconstruction terms back (after the program ran).
+    pub fn read(&self, ctx: &Context, acts: &TrainActs, lw: &LossWeights) -> Result<LossBreakdown> {
+        let sum =
+            |t: &Tensor| -> Result<f64> { Ok(t.download(ctx)?.iter().map(|&v| v as f64).sum()) };
+        let target = acts.target.download(ctx)?;
+        let recon = acts.recon.download(ctx)?;
+        let out_bck = acts.out_bck.download(ctx)?;
+        let f = acts.recon.cols();
+        let rec: f64 = recon
+            .iter()
+            .zip(&target)
+            .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
+            .sum();
+        let reg: f64 = target
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| (out_bck[(i / f) * (f + 1) + i % f] as f64 - t as f64).powi(2))
+            .sum();
+        Ok(LossBreakdown::new(
+            rec,
+            [sum(&self.kl_ext)?, sum(&self.kl_bck)?, sum(&self.kl_gamma)?],
+            reg,
+            lw,
+        ))
+    }
+}
+
+fn mlp2_fwd(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Mlp2Acts> {
+    let h = g.linear(&format!("{name}.0"), x, &l[0], Act::Relu)?;
+    let y = g.linear(&format!("{name}.2"), &h, &l[1], Act::None)?;
+    Ok(Mlp2Acts { x: x.clone(), h, y })
+}
+
+fn mlp2_bwd(
+    g: &mut Graph,
+    acts: &Mlp2Acts,
+    l: &[Linear; 2],
+    grads: &GoldGrads,
+    dy: &Tensor,
+    dx: Option<Grad>,
+) -> Result<()> {
+    let dh = g.tensor(&format!("{}.dh", l[0].name), &acts.h.shape)?;
+    g.linear_backward(
+        &acts.h,
+        &l[1],
+        Act::None,
+        None,
+        dy,
+        Some((&dh, false)),
+        &grads.linear(&l[1])?,
+        true,
+    )?;
+    g.linear_backward(
+        &acts.x,
+        &l[0],
+        Act::Relu,
+        Some(&acts.h),
+        &dh,
+        dx,
+        &grads.linear(&l[0])?,
+        true,
+    )
+}
+
+fn copy(
+    g: &mut Graph,
+    name: &str,
+    x: &Tensor,
+    gather: Gather,
+    n: usize,
+    y: &Tensor,
+    ys: Scatter,
+) -> Result<()> {
+    g.eltwise_to(name, n, (x, gather, 1.0), None, Act::None, y, ys)
+}
+
+fn tail(off: usize) -> Gather {
+    Gather {
+        off,
+        ..Gather::identity()
+    }
+}
+
+impl GoldTrainable {
+    /// Uploads f32 weights for training (the training forward needs `feat` = 48, the width
+    /// of the 4×4 RGB patch target).
+    pub fn upload(ctx: &Context, w: &GoldWeights) -> Result<Self> {
+        let cfg = &w.config;
+        if cfg.feat != 48 {
+            return Err(Error::Invalid(format!(
+                "GOLD config: feat = {} but training reconstructs 4×4 RGB patches (48 features)",
+                cfg.feat
+            )));
+        }
+        let model = GoldModel::upload(ctx, w, DType::F32)?;
+        let grid = cfg.grid()?;
+        let f = cfg.feat;
+        let sa = format!("{ENC}.savi");
+        let t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
+        Ok(GoldTrainable {
+            pos_w: t(&format!("{ENC}.pos.projection.weight"), &[f, 4])?,
+            pos_b: t(&format!("{ENC}.pos.projection.bias"), &[f])?,
+            grid: upload(
+                ctx,
+                "gold.train.grid",
+                &[4, grid * grid],
+                &position_grid(grid),
+                DType::F32,
+            )?,
+            ext_log_sigma: t(&format!("{sa}.ext_log_sigma"), &[cfg.ext_size])?,
+            int_log_sigma: t(&format!("{sa}.int_log_sigma"), &[cfg.num_cls])?,
+            model,
+        })
+    }
+
+    /// Every trainable tensor with its official name and shape.
+    pub fn params(&self) -> Vec<Param> {
+        let m = &self.model;
+        let mut out = vec![];
+        let mut push = |name: String, shape: Vec<usize>, row0: usize, t: &Tensor| {
+            out.push(Param {
+                encoder: name.starts_with(ENC),
+                name,
+                shape,
+                row0,
+                tensor: t.clone(),
+            })
+        };
+        let lin = |push: &mut PushParam, l: &Linear, wname: String, bname: String| {
+            for (row0, t) in &l.chunks {
+                push(wname.clone(), vec![l.out_features, l.in_features], *row0, t);
+            }
+            if let Some(b) = &l.bias {
+                push(bname, vec![l.out_features], 0, b);
+            }
+        };
+        let sa = format!("{ENC}.savi");
+        for c in &m.cnn {
+            let k = c.kernel;
+            push(
+                format!("{}.weight", c.name),
+                vec![c.out_channels, c.in_channels, k, k],
+                0,
+                &c.weight,
+            );
+            if let Some(b) = &c.bias {
+                push(format!("{}.bias", c.name), vec![c.out_channels], 0, b);
+            }
+        }
+        let f = m.config.feat;
+        push(
+            format!("{ENC}.pos.projection.weight"),
+            vec![f, 4, 1, 1],
+            0,
+            &self.pos_w,
+        );
+        push(
+            format!("{ENC}.pos.projection.bias"),
+            vec![f],
+            0,
+            &self.pos_b,
+        );
+        let (ext, c) = (m.config.ext_size, m.config.num_cls);
+        push(format!("{sa}.ext_mu"), vec![1, 1, ext], 0, &m.ext_mu);
+        push(
+            format!("{sa}.ext_log_sigma"),
+            vec![1, 1, ext],
+            0,
+            &self.ext_log_sigma,
+        );
+        push(format!("{sa}.int_mu"), vec![1, 1, c], 0, &m.int_mu);
+        push(
+            format!("{sa}.int_log_sigma"),
+            vec![1, 1, c],
+            0,
+            &self.int_log_sigma,
+        );
+        push(
+            format!("{ENC}.protos"),
+            vec![c, m.config.int_size],
+            0,
+            &m.protos,
+        );
+        let n = m.config.patches().unwrap_or(0);
+        push(format!("{DEC}.pos_embed"), vec![1, n, f], 0, &m.pos_embed);
+        for l in [
+            &m.layer_norm,
+            &m.norm_inputs,
+            &m.norm_mlp_int,
+            &m.norm_mlp_ext,
+            &m.norm_protos,
+        ] {
+            push(
+                format!("{}.weight", l.name),
+                l.weight.shape.clone(),
+                0,
+                &l.weight,
+            );
+            push(format!("{}.bias", l.name), l.bias.shape.clone(), 0, &l.bias);
+        }
+        let mut linears: Vec<&Linear> = vec![
+            &m.project_q,
+            &m.project_k,
+            &m.project_v,
+            &m.project_p,
+            &m.bck_proj,
+            &m.slot_proj,
+        ];
+        for pair in [
+            &m.mlp,
+            &m.mlp_int,
+            &m.mlp_ext,
+            &m.enc_bck,
+            &m.bck2lat,
+            &m.enc_ext,
+            &m.decoder_bck,
+        ] {
+            linears.extend(pair.iter());
+        }
+        linears.extend(m.decoder_obj.iter());
+        for l in linears {
+            lin(
+                &mut push,
+                l,
+                format!("{}.weight", l.name),
+                format!("{}.bias", l.name),
+            );
+        }
+        for gru in [&m.gru_int, &m.gru_ext] {
+            lin(
+                &mut push,
+                &gru.ih,
+                format!("{}.weight_ih", gru.name),
+                format!("{}.bias_ih", gru.name),
+            );
+            lin(
+                &mut push,
+                &gru.hh,
+                format!("{}.weight_hh", gru.name),
+                format!("{}.bias_hh", gru.name),
+            );
+        }
+        out
+    }
+
+    /// A gradient tensor for every parameter.
+    pub fn grads(&self, ctx: &Context) -> Result<GoldGrads> {
+        let g = Graph::new(ctx)?;
+        let mut by_name = BTreeMap::new();
+        for p in self.params() {
+            let t = g.tensor(&format!("grad.{}", p.tensor.name), &p.tensor.shape)?;
+            by_name.insert(p.tensor.name.clone(), t);
+        }
+        Ok(GoldGrads { by_name })
+    }
+
+    /// Records the training forward of one image [1, 3, H, W] at temperature τ, Gumbel
+    /// noise from `seed` (None: deterministic).
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        tau: f32,
+        seed: Option<u32>,
+    ) -> Result<TrainActs> {
+        let m = &self.model;
+        let cfg = &m.config;
+        let (k, c, int, ext, slot) = (
+            cfg.num_slots,
+            cfg.num_cls,
+            cfg.int_size,
+            cfg.ext_size,
+            cfg.slot_size(),
+        );
+        let grid = cfg.grid()?;
+        let n = grid * grid;
+        let f = cfg.feat;
+        if image.shape.len() != 4 || image.shape[0] != 1 || image.shape[1] != 3 {
+            return Err(Error::Invalid(format!(
+                "GOLD training forward: image `{}` {:?} should be [1, 3, H, W]",
+                image.name, image.shape
+            )));
+        }
+        let s = cfg.image_size;
+        let img = g.resize("gold.image", image, s, s)?;
+        let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
+        let tcols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
+        let target = g.transpose("gold.target", &tcols.reshape(&[48, n])?)?;
+
+        let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
+        let mut x = img;
+        for (i, conv) in m.cnn.iter().enumerate() {
+            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+            let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
+            cnn_in.push(x);
+            cnn_cols.push(cols);
+            cnn_out.push(y.clone());
+            x = y;
+        }
+        // Positional embedding W_pos · grid + b, [F, N].
+        let pos = g.tensor("gold.pos", &[f, n])?;
+        let mut ps = GemmShape::dense(f, n, 4, false, false);
+        ps.bias = Some(BiasAxis::Rows);
+        g.gemm(
+            &ps,
+            &self.pos_w,
+            &self.grid,
+            Some(&self.pos_b),
+            &pos,
+            "gold.pos",
+        )?;
+        let feat = g.add("gold.feat", &x.reshape(&[f, n])?, &pos)?;
+        let flat = feat.reshape(&[1, f * n])?;
+        let enc_bck = mlp2_fwd(g, "gold.enc_bck", &flat, &m.enc_bck)?;
+        let tokens = g.transpose("gold.tokens", &feat)?;
+        let ln0 = g.layer_norm("gold.layer_norm", &tokens, Some(&m.layer_norm), 0.0)?;
+        let mlp = mlp2_fwd(g, "gold.mlp", &ln0.y, &m.mlp)?;
+        let bck_q = g.linear("gold.bck_proj", &enc_bck.y, &m.bck_proj, Act::None)?;
+
+        let inputs = g.layer_norm("gold.sa.norm_inputs", &mlp.y, Some(&m.norm_inputs), 0.0)?;
+        let kk = g.linear("gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
+        let ks = g.tensor("gold.sa.k_scaled", &kk.shape)?;
+        g.eltwise(
+            "gold.sa.k_scaled",
+            kk.numel(),
+            (&kk, Gather::identity(), 1.0 / (slot as f32).sqrt()),
+            None,
+            Act::None,
+            &ks,
+            0,
+        )?;
+        let v = g.linear("gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
+        let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
+        let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
+        let mut s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
+        g.eltwise(
+            "gold.sa.ext0",
+            k * ext,
+            (&m.ext_mu, Gather::periodic(ext), 1.0),
+            None,
+            Act::None,
+            &s_ext,
+            0,
+        )?;
+        let mut logits = g.tensor("gold.sa.logits0", &[k, c])?;
+        g.eltwise(
+            "gold.sa.logits0",
+            k * c,
+            (&m.int_mu, Gather::periodic(c), 1.0),
+            None,
+            Act::None,
+            &logits,
+            0,
+        )?;
+        let mut iters = vec![];
+        for it in 0..cfg.num_iterations {
+            let p = |s: &str| format!("gold.sa.{it}.{s}");
+            let gumbel = seed.map(|sd| gumbel_seed(sd, it));
+            let pi = g.softmax(&p("pi"), &logits, 1, SoftmaxMode::Softmax { tau, gumbel })?;
+            let s_int = g.tensor(&p("s_int"), &[k, int])?;
+            g.gemm(
+                &GemmShape::dense(k, int, c, false, false),
+                &pi,
+                &protos_hat,
+                None,
+                &s_int,
+                &p("s_int"),
+            )?;
+            let slots = g.tensor(&p("slots"), &[k, slot])?;
+            copy(
+                g,
+                &p("slots.bck"),
+                &bck_q,
+                Gather::identity(),
+                slot,
+                &slots,
+                Scatter::contiguous(0),
+            )?;
+            copy(
+                g,
+                &p("slots.int"),
+                &s_int,
+                tail(int),
+                (k - 1) * int,
+                &slots,
+                Scatter::columns(int, slot, slot),
+            )?;
+            copy(
+                g,
+                &p("slots.ext"),
+                &s_ext,
+                tail(ext),
+                (k - 1) * ext,
+                &slots,
+                Scatter::columns(ext, slot, slot + int),
+            )?;
+            let q = g.linear(&p("q"), &slots, &m.project_q, Act::None)?;
+            let a_logits = g.tensor(&p("attn_logits"), &[n, k])?;
+            g.gemm(
+                &GemmShape::dense(n, k, slot, false, true),
+                &ks,
+                &q,
+                None,
+                &a_logits,
+                &p("attn_logits"),
+            )?;
+            let a = g.softmax(
+                &p("attn"),
+                &a_logits,
+                1,
+                SoftmaxMode::Softmax {
+                    tau: 1.0,
+                    gumbel: None,
+                },
+            )?;
+            let w = g.softmax(&p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
+            let upd = g.tensor(&p("updates"), &[k, slot])?;
+            g.gemm(
+                &GemmShape::dense(k, slot, n, true, false),
+                &w,
+                &v,
+                None,
+                &upd,
+                &p("updates"),
+            )?;
+            let u_int = g.columns(&p("u_int"), &upd, 0, int)?;
+            let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
+            let last = it + 1 == cfg.num_iterations;
+            let s_ext_in = s_ext.clone();
+            let ge = g.gru(&p("gru_ext"), &u_ext, &s_ext, &m.gru_ext)?;
+            let mut ext_res = None;
+            s_ext = ge.h.clone();
+            if !last {
+                let l = g.layer_norm(&p("norm_mlp_ext"), &s_ext, Some(&m.norm_mlp_ext), 0.0)?;
+                let r = mlp2_fwd(g, &p("mlp_ext"), &l.y, &m.mlp_ext)?;
+                s_ext = g.add(&p("ext"), &s_ext, &r.y)?;
+                ext_res = Some((l, r));
+            }
+            let gi = g.gru(&p("gru_int"), &u_int, &s_int, &m.gru_int)?;
+            let mut h = gi.h.clone();
+            let mut int_res = None;
+            if !last {
+                let l = g.layer_norm(&p("norm_mlp_int"), &h, Some(&m.norm_mlp_int), 0.0)?;
+                let r = mlp2_fwd(g, &p("mlp_int"), &l.y, &m.mlp_int)?;
+                h = g.add(&p("h"), &h, &r.y)?;
+                int_res = Some((l, r));
+            }
+            let logits_out = g.tensor(&p("logits"), &[k, c])?;
+            let mut sh = GemmShape::dense(k, c, int, false, true);
+            sh.alpha = 1.0 / (int as f32).sqrt();
+            g.gemm(&sh, &h, &protos_hat, None, &logits_out, &p("logits"))?;
+            iters.push(IterActs {
+                logits_in: logits.clone(),
+                gumbel,
+                pi,
+                s_int,
+                slots,
+                q,
+                a_logits,
+                a,
+                w,
+                u_int,
+                u_ext,
+                s_ext_in,
+                ge,
+                ext_res,
+                gi,
+                int_res,
+                h,
+                s_ext_out: s_ext.clone(),
+                logits_out: logits_out.clone(),
+            });
+            logits = logits_out;
+        }
+        if iters.is_empty() {
+            return Err(Error::Invalid("GOLD config: num_iterations is 0".into()));
+        }
+        let ko = k - 1;
+        let gamma = g.tensor("gold.logits", &[ko, c])?;
+        copy(
+            g,
+            "gold.logits",
+            &logits,
+            tail(c),
+            ko * c,
+            &gamma,
+            Scatter::contiguous(0),
+        )?;
+        let gumbel_final = seed.map(|sd| gumbel_seed(sd, cfg.num_iterations));
+        let pi_f = g.softmax(
+            "gold.pi",
+            &gamma,
+            1,
+            SoftmaxMode::Softmax {
+                tau,
+                gumbel: gumbel_final,
+            },
+        )?;
+        let s_int_f = g.tensor("gold.s_int", &[ko, int])?;
+        g.gemm(
+            &GemmShape::dense(ko, int, c, false, false),
+            &pi_f,
+            &m.protos,
+            None,
+            &s_int_f,
+            "gold.s_int",
+        )?;
+        let ext_obj = g.tensor("gold.ext_obj", &[ko, ext])?;
+        copy(
+            g,
+            "gold.ext_obj",
+            &s_ext,
+            tail(ext),
+            ko * ext,
+            &ext_obj,
+            Scatter::contiguous(0),
+        )?;
+        let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
+        let bck2lat = mlp2_fwd(g, "gold.bck2lat", &enc_bck.y, &m.bck2lat)?;
+        let s_bck = g.columns("gold.s_bck", &bck2lat.y, 0, cfg.bck_size)?;
+        let z = g.tensor("gold.z", &[ko, slot])?;
+        copy(
+            g,
+            "gold.z.int",
+            &s_int_f,
+            Gather::identity(),
+            ko * int,
+            &z,
+            Scatter::columns(int, slot, 0),
+        )?;
+        let ext_mu_of = Gather {
+            div: ext,
+            stride: 2 * ext,
+            modulo: ext,
+            mstride: 1,
+            off: 0,
+        };
+        copy(
+            g,
+            "gold.z.ext",
+            &enc_ext.y,
+            ext_mu_of,
+            ko * ext,
+            &z,
+            Scatter::columns(ext, slot, int),
+        )?;
+        let zp = g.linear("gold.slot_proj", &z, &m.slot_proj, Act::None)?;
+        let dec_in = g.tensor("gold.dec.in", &[ko * n, f])?;
+        g.eltwise(
+            "gold.dec.in",
+            ko * n * f,
+            (
+                &zp,
+                Gather {
+                    div: n * f,
+                    stride: f,
+                    modulo: f,
+                    mstride: 1,
+                    off: 0,
+                },
+                1.0,
+            ),
+            Some((&m.pos_embed, Gather::periodic(n * f), 1.0)),
+            Act::None,
+            &dec_in,
+            0,
+        )?;
+        let mut dec = vec![];
+        let layers = m.decoder_obj.len();
+        let mut hcur = dec_in.clone();
+        for (i, l) in m.decoder_obj.iter().enumerate() {
+            let act = if i + 1 < layers { Act::Relu } else { Act::None };
+            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act)?;
+            dec.push(hcur.clone());
+        }
+        let out_obj = hcur;
+        let decoder_bck = mlp2_fwd(g, "gold.decoder_bck", &s_bck, &m.decoder_bck)?;
+        let out_bck = decoder_bck.y.reshape(&[n, f + 1])?;
+        let alpha = g.tensor("gold.alpha", &[k, n])?;
+        let alpha_of = Gather {
+            mstride: f + 1,
+            off: f,
+            ..Gather::identity()
+        };
+        copy(
+            g,
+            "gold.alpha.bck",
+            &out_bck,
+            alpha_of,
+            n,
+            &alpha,
+            Scatter::contiguous(0),
+        )?;
+        copy(
+            g,
+            "gold.alpha.obj",
+            &out_obj,
+            alpha_of,
+            ko * n,
+            &alpha,
+            Scatter::contiguous(n),
+        )?;
+        let masks = g.softmax(
+            "gold.masks",
+            &alpha,
+            0,
+            SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            },
+        )?;
+        let recon = g.tensor("gold.recon", &[n, f])?;
+        let (sb, so) = recon_shapes(n, f, ko);
+        g.gemm(&sb, &masks, &out_bck, None, &recon, "gold.recon.bck")?;
+        g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
+        Ok(TrainActs {
+            tau,
+            target,
+            cnn_in,
+            cnn_cols,
+            cnn_out,
+            feat,
+            enc_bck,
+            tokens,
+            ln0,
+            mlp,
+            bck_q,
+            inputs,
+            ks,
+            v,
+            pn,
+            protos_hat,
+            iters,
+            gamma,
+            gumbel_final,
+            pi_f,
+            s_int_f,
+            enc_ext,
+            bck2lat,
+            s_bck,
+            z,
+            dec_in,
+            dec,
+            decoder_bck,
+            out_bck,
+            out_obj,
+            alpha,
+            masks,
+            recon,
+        })
+    }
+
+    /// Records the loss head and the backward pass of `acts`, adding scale · ∂L/∂θ to
+    /// `grads` (scale = 1/batch for a mini-batch mean).
+    pub fn backward(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        grads: &GoldGrads,
+        lw: &LossWeights,
+        scale: f32,
+    ) -> Result<LossParts> {
+        let m = &self.model;
+        let cfg = &m.config;
+        let (k, c, int, ext, slot) = (
+            cfg.num_slots,
+            cfg.num_cls,
+            cfg.int_size,
+            cfg.ext_size,
+            cfg.slot_size(),
+        );
+        let grid = cfg.grid()?;
+        let n = grid * grid;
+        let f = cfg.feat;
+        let ko = k - 1;
+        let zeros = |g: &mut Graph, name: &str, shape: &[usize]| -> Result<Tensor> {
+            let t = g.tensor(name, shape)?;
+            g.rec.fill(&t.buf, 0);
+            Ok(t)
+        };
+        // Loss head: reconstruction, background reconstruction.
+        let drecon = g.tensor("gold.d.recon", &[n, f])?;
+        g.eltwise(
+            "gold.d.recon",
+            n * f,
+            (&acts.recon, Gather::identity(), 2.0 * scale),
+            Some((&acts.target, Gather::identity(), -2.0 * scale)),
+            Act::None,
+            &drecon,
+            0,
+        )?;
+        let dout_bck = g.tensor("gold.d.out_bck", &[n, f + 1])?;
+        let feat_of = Gather {
+            div: f,
+            stride: f + 1,
+            modulo: f,
+            mstride: 1,
+            off: 0,
+        };
+        let breg = 2.0 * lw.beta_reg * scale;
+        g.eltwise_to(
+            "gold.d.reg",
+            n * f,
+            (&acts.out_bck, feat_of, breg),
+            Some((&acts.target, Gather::identity(), -breg)),
+            Act::None,
+            &dout_bck,
+            Scatter::columns(f, f + 1, 0),
+        )?;
+        let dout_obj = g.tensor("gold.d.out_obj", &[ko * n, f + 1])?;
+        let dmasks = g.tensor("gold.d.masks", &[k, n])?;
+        let (sb, so) = recon_shapes(n, f, ko);
+        g.gemm_backward(
+            &sb,
+            &acts.masks,
+            &acts.out_bck,
+            &drecon,
+            Some((&dmasks, false)),
+            Some((&dout_bck, true)),
+            None,
+            "gold.d.recon.bck",
+        )?;
+        g.gemm_backward(
+            &so,
+            &acts.masks,
+            &acts.out_obj,
+            &drecon,
+            Some((&dmasks, false)),
+            Some((&dout_obj, false)),
+            None,
+            "gold.d.recon.obj",
+        )?;
+        let dalpha = g.tensor("gold.d.alpha", &[k, n])?;
+        g.softmax_backward(
+            "gold.d.masks",
+            &acts.alpha,
+            &acts.masks,
+            0,
+            SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            },
+            &dmasks,
+            (&dalpha, false),
+        )?;
+        let alpha_col = Scatter {
+            div: 1,
+            stride: f + 1,
+            off: f,
+        };
+        copy(
+            g,
+            "gold.d.alpha.bck",
+            &dalpha,
+            Gather::identity(),
+            n,
+            &dout_bck,
+            alpha_col,
+        )?;
+        copy(
+            g,
+            "gold.d.alpha.obj",
+            &dalpha,
+            tail(n),
+            ko * n,
+            &dout_obj,
+            alpha_col,
+        )?;
+        // Background decoder and posterior.
+        let ds_bck = g.tensor("gold.d.s_bck", &acts.s_bck.shape)?;
+        let dob = dout_bck.reshape(&acts.decoder_bck.y.shape)?;
+        mlp2_bwd(
+            g,
+            &acts.decoder_bck,
+            &m.decoder_bck,
+            grads,
+            &dob,
+            Some((&ds_bck, false)),
+        )?;
+        let bkld = lw.beta_kld * scale;
+        let (dbck_post, kl_bck) = g.kl(
+            "gold.kl_bck",
+            &acts.bck2lat.y,
+            Kl::Gaussian,
+            bkld,
+            Some(&ds_bck),
+        )?;
+        let ds_bck_raw = g.tensor("gold.d.s_bck_raw", &acts.enc_bck.y.shape)?;
+        mlp2_bwd(
+            g,
+            &acts.bck2lat,
+            &m.bck2lat,
+            grads,
+            &dbck_post,
+            Some((&ds_bck_raw, false)),
+        )?;
+        // Object decoder.
+        let layers = m.decoder_obj.len();
+        let mut dy = dout_obj;
+        for i in (0..layers).rev() {
+            let x = if i == 0 {
+                &acts.dec_in
+            } else {
+                &acts.dec[i - 1]
+            };
+            let act = if i + 1 < layers { Act::Relu } else { Act::None };
+            let dx = g.tensor(&format!("gold.d.dec.{i}"), &x.shape)?;
+            g.linear_backward(
+                x,
+                &m.decoder_obj[i],
+                act,
+                Some(&acts.dec[i]),
+                &dy,
+                Some((&dx, false)),
+                &grads.linear(&m.decoder_obj[i])?,
+                true,
+            )?;
+            dy = dx;
+        }
+        g.sum_rows(
+            "gold.d.pos_embed",
+            &dy,
+            1,
+            ko,
+            n * f,
+            (&grads.of(&m.pos_embed)?, true),
+        )?;
+        let dzp = g.tensor("gold.d.zp", &[ko, f])?;
+        g.sum_rows("gold.d.zp", &dy, ko, n, f, (&dzp, false))?;
+        let dz = g.tensor("gold.d.z", &acts.z.shape)?;
+        g.linear_backward(
+            &acts.z,
+            &m.slot_proj,
+            Act::None,
+            None,
+            &dzp,
+            Some((&dz, false)),
+            &grads.linear(&m.slot_proj)?,
+            true,
+        )?;
+        let ds_int_f = g.columns("gold.d.s_int", &dz, 0, int)?;
+        let ds_ext_mu = g.columns("gold.d.s_ext", &dz, int, ext)?;
+        // Extrinsic posterior.
+        let (dext_post, kl_ext) = g.kl(
+            "gold.kl_ext",
+            &acts.enc_ext.y,
+            Kl::Gaussian,
+            bkld,
+            Some(&ds_ext_mu),
+        )?;
+        let dext_obj = g.tensor("gold.d.ext_obj", &acts.enc_ext.x.shape)?;
+        mlp2_bwd(
+            g,
+            &acts.enc_ext,
+            &m.enc_ext,
+            grads,
+            &dext_post,
+            Some((&dext_obj, false)),
+        )?;
+        // Identities: s_int = π e_glo, π = softmax((γ + g)/τ), KL_γ.
+        let dpi_f = g.tensor("gold.d.pi", &acts.pi_f.shape)?;
+        g.gemm_backward(
+            &GemmShape::dense(ko, int, c, false, false),
+            &acts.pi_f,
+            &m.protos,
+            &ds_int_f,
+            Some((&dpi_f, false)),
+            Some((&grads.of(&m.protos)?, true)),
+            None,
+            "gold.d.s_int",
+        )?;
+        let (dgamma, kl_gamma) = g.kl("gold.kl_gamma", &acts.gamma, Kl::Categorical, bkld, None)?;
+        g.softmax_backward(
+            "gold.d.pi",
+            &acts.gamma,
+            &acts.pi_f,
+            1,
+            SoftmaxMode::Softmax {
+                tau: acts.tau,
+                gumbel: acts.gumbel_final,
+            },
+            &dpi_f,
+            (&dgamma, true),
+        )?;
+        // Slot attention, last iteration first.
+        let mut dlogits = zeros(g, "gold.d.logits", &[k, c])?;
+        g.axpy("gold.d.logits", ko * c, 1.0, &dgamma, 0, &dlogits, c)?;
+        let mut ds_ext = zeros(g, "gold.d.ext", &[k, ext])?;
+        g.axpy("gold.d.ext", ko * ext, 1.0, &dext_obj, 0, &ds_ext, ext)?;
+        let dprotos_hat = zeros(g, "gold.d.protos_hat", &acts.protos_hat.shape)?;
+        let dks = zeros(g, "gold.d.ks", &acts.ks.shape)?;
+        let dv = zeros(g, "gold.d.v", &acts.v.shape)?;
+        let dbck_q = zeros(g, "gold.d.bck_q", &acts.bck_q.shape)?;
+        for (it, a) in acts.iters.iter().enumerate().rev() {
+            let p = |s: &str| format!("gold.d.sa.{it}.{s}");
+            let dh = g.tensor(&p("h"), &a.h.shape)?;
+            let mut sh = GemmShape::dense(k, c, int, false, true);
+            sh.alpha = 1.0 / (int as f32).sqrt();
+            g.gemm_backward(
+                &sh,
+                &a.h,
+                &acts.protos_hat,
+                &dlogits,
+                Some((&dh, false)),
+                Some((&dprotos_hat, true)),
+                None,
+                &p("logits"),
+            )?;
+            if let Some((ln, mlp)) = &a.int_res {
+                let dln = g.tensor(&p("ln_int"), &ln.y.shape)?;
+                mlp2_bwd(g, mlp, &m.mlp_int, grads, &dh, Some((&dln, false)))?;
+                g.layer_norm_backward(
+                    &p("norm_mlp_int"),
+                    &a.gi.h,
+                    &ln.stats,
+                    Some(&m.norm_mlp_int),
+                    &dln,
+                    Some((&dh, true)),
+                    Some((&grads.ln(&m.norm_mlp_int)?, true)),
+                )?;
+            }
+            let du_int = g.tensor(&p("u_int"), &a.u_int.shape)?;
+            let ds_int = g.tensor(&p("s_int"), &a.s_int.shape)?;
+            g.gru_backward(
+                &p("gru_int"),
+                &a.u_int,
+                &a.s_int,
+                &m.gru_int,
+                &a.gi,
+                &dh,
+                Some((&du_int, false)),
+                (&ds_int, false),
+                &grads_gru(grads, &m.gru_int)?,
+                true,
+            )?;
+            if let Some((ln, mlp)) = &a.ext_res {
+                let dln = g.tensor(&p("ln_ext"), &ln.y.shape)?;
+                mlp2_bwd(g, mlp, &m.mlp_ext, grads, &ds_ext, Some((&dln, false)))?;
+                g.layer_norm_backward(
+                    &p("norm_mlp_ext"),
+                    &a.ge.h,
+                    &ln.stats,
+                    Some(&m.norm_mlp_ext),
+                    &dln,
+                    Some((&ds_ext, true)),
+                    Some((&grads.ln(&m.norm_mlp_ext)?, true)),
+                )?;
+            }
+            let du_ext = g.tensor(&p("u_ext"), &a.u_ext.shape)?;
+            let ds_ext_prev = g.tensor(&p("s_ext"), &a.s_ext_in.shape)?;
+            g.gru_backward(
+                &p("gru_ext"),
+                &a.u_ext,
+                &a.s_ext_in,
+                &m.gru_ext,
+                &a.ge,
+                &ds_ext,
+                Some((&du_ext, false)),
+                (&ds_ext_prev, false),
+                &grads_gru(grads, &m.gru_ext)?,
+                true,
+            )?;
+            let dupd = g.tensor(&p("updates"), &[k, slot])?;
+            copy(
+                g,
+                &p("u_int.cols"),
+                &du_int,
+                Gather::identity(),
+                k * int,
+                &dupd,
+                Scatter::columns(int, slot, 0),
+            )?;
+            copy(
+                g,
+                &p("u_ext.cols"),
+                &du_ext,
+                Gather::identity(),
+                k * ext,
+                &dupd,
+                Scatter::columns(ext, slot, int),
+            )?;
+            let dw = g.tensor(&p("attn_w"), &a.w.shape)?;
+            g.gemm_backward(
+                &GemmShape::dense(k, slot, n, true, false),
+                &a.w,
+                &acts.v,
+                &dupd,
+                Some((&dw, false)),
+                Some((&dv, true)),
+                None,
+                &p("updates"),
+            )?;
+            let da = g.tensor(&p("attn"), &a.a.shape)?;
+            g.softmax_backward(
+                &p("attn_w"),
+                &a.a,
+                &a.w,
+                0,
+                SoftmaxMode::Normalize { eps: 1e-8 },
+                &dw,
+                (&da, false),
+            )?;
+            let dal = g.tensor(&p("attn_logits"), &a.a_logits.shape)?;
+            g.softmax_backward(
+                &p("attn"),
+                &a.a_logits,
+                &a.a,
+                1,
+                SoftmaxMode::Softmax {
+                    tau: 1.0,
+                    gumbel: None,
+                },
+                &da,
+                (&dal, false),
+            )?;
+            let dq = g.tensor(&p("q"), &a.q.shape)?;
+            g.gemm_backward(
+                &GemmShape::dense(n, k, slot, false, true),
+                &acts.ks,
+                &a.q,
+                &dal,
+                Some((&dks, true)),
+                Some((&dq, false)),
+                None,
+                &p("attn_logits"),
+            )?;
+            let dslots = g.tensor(&p("slots"), &a.slots.shape)?;
+            g.linear_backward(
+                &a.slots,
+                &m.project_q,
+                Act::None,
+                None,
+                &dq,
+                Some((&dslots, false)),
+                &grads.linear(&m.project_q)?,
+                true,
+            )?;
+            g.axpy(&p("bck_q"), slot, 1.0, &dslots, 0, &dbck_q, 0)?;
+            let ci = g.columns(&p("slots.int"), &dslots, 0, int)?;
+            g.axpy(&p("slots.int"), ko * int, 1.0, &ci, int, &ds_int, int)?;
+            let ce = g.columns(&p("slots.ext"), &dslots, int, ext)?;
+            g.axpy(&p("slots.ext"), ko * ext, 1.0, &ce, ext, &ds_ext_prev, ext)?;
+            let dpi = g.tensor(&p("pi"), &a.pi.shape)?;
+            g.gemm_backward(
+                &GemmShape::dense(k, int, c, false, false),
+                &a.pi,
+                &acts.protos_hat,
+                &ds_int,
+                Some((&dpi, false)),
+                Some((&dprotos_hat, true)),
+                None,
+                &p("s_int"),
+            )?;
+            let dlin = g.tensor(&p("logits_in"), &a.logits_in.shape)?;
+            g.softmax_backward(
+                &p("pi"),
+                &a.logits_in,
+                &a.pi,
+                1,
+                SoftmaxMode::Softmax {
+                    tau: acts.tau,
+                    gumbel: a.gumbel,
+                },
+                &dpi,
+                (&dlin, false),
+            )?;
+            dlogits = dlin;
+            ds_ext = ds_ext_prev;
+        }
+        g.sum_rows(
+            "gold.d.int_mu",
+            &dlogits,
+            1,
+            k,
+            c,
+            (&grads.of(&m.int_mu)?, true),
+        )?;
+        g.sum_rows(
+            "gold.d.ext_mu",
+            &ds_ext,
+            1,
+            k,
+            ext,
+            (&grads.of(&m.ext_mu)?, true),
+        )?;
+        // Codebook projection.
+        let dpn = g.tensor("gold.d.norm_protos", &acts.pn.y.shape)?;
+        g.linear_backward(
+            &acts.pn.y,
+            &m.project_p,
+            Act::None,
+            None,
+            &dprotos_hat,
+            Some((&dpn, false)),
+            &grads.linear(&m.project_p)?,
+            true,
+        )?;
+        g.layer_norm_backward(
+            "gold.d.norm_protos",
+            &m.protos,
+            &acts.pn.stats,
+            Some(&m.norm_protos),
+            &dpn,
+            Some((&grads.of(&m.protos)?, true)),
+            Some((&grads.ln(&m.norm_protos)?, true)),
+        )?;
+        // Background query and encoder.
+        g.linear_backward(
+            &acts.enc_bck.y,
+            &m.bck_proj,
+            Act::None,
+            None,
+            &dbck_q,
+            Some((&ds_bck_raw, true)),
+            &grads.linear(&m.bck_proj)?,
+            true,
+        )?;
+        let dflat = g.tensor("gold.d.flat", &acts.enc_bck.x.shape)?;
+        mlp2_bwd(
+            g,
+            &acts.enc_bck,
+            &m.enc_bck,
+            grads,
+            &ds_bck_raw,
+            Some((&dflat, false)),
+        )?;
+        // Keys, values, input LayerNorms and MLP.
+        let dkk = g.tensor("gold.d.k", &acts.ks.shape)?;
+        g.eltwise(
+            "gold.d.k",
+            dkk.numel(),
+            (&dks, Gather::identity(), 1.0 / (slot as f32).sqrt()),
+            None,
+            Act::None,
+            &dkk,
+            0,
+        )?;
+        let dinp = g.tensor("gold.d.inputs", &acts.inputs.y.shape)?;
+        g.linear_backward(
+            &acts.inputs.y,
+            &m.project_k,
+            Act::None,
+            None,
+            &dkk,
+            Some((&dinp, false)),
+            &grads.linear(&m.project_k)?,
+            true,
+        )?;
+        g.linear_backward(
+            &acts.inputs.y,
+            &m.project_v,
+            Act::None,
+            None,
+            &dv,
+            Some((&dinp, true)),
+            &grads.linear(&m.project_v)?,
+            true,
+        )?;
+        let demb = g.tensor("gold.d.emb", &acts.mlp.y.shape)?;
+        g.layer_norm_backward(
+            "gold.d.norm_inputs",
+            &acts.mlp.y,
+            &acts.inputs.stats,
+            Some(&m.norm_inputs),
+            &dinp,
+            Some((&demb, false)),
+            Some((&grads.ln(&m.norm_inputs)?, true)),
+        )?;
+        let dln0 = g.tensor("gold.d.ln0", &acts.ln0.y.shape)?;
+        mlp2_bwd(g, &acts.mlp, &m.mlp, grads, &demb, Some((&dln0, false)))?;
+        let dtok = g.tensor("gold.d.tokens", &acts.tokens.shape)?;
+        g.layer_norm_backward(
+            "gold.d.layer_norm",
+            &acts.tokens,
+            &acts.ln0.stats,
+            Some(&m.layer_norm),
+            &dln0,
+            Some((&dtok, false)),
+            Some((&grads.ln(&m.layer_norm)?, true)),
+        )?;
+        let dfeat = g.transpose("gold.d.feat", &dtok)?;
+        g.axpy("gold.d.feat", f * n, 1.0, &dflat, 0, &dfeat, 0)?;
+        // Positional projection and the CNN.
+        let mut ps = GemmShape::dense(f, n, 4, false, false);
+        ps.bias = Some(BiasAxis::Rows);
+        g.gemm_backward(
+            &ps,
+            &self.pos_w,
+            &self.grid,
+            &dfeat,
+            Some((&grads.of(&self.pos_w)?, true)),
+            None,
+            Some((&grads.of(&self.pos_b)?, true)),
+            "gold.d.pos",
+        )?;
+        let last = m.cnn.len() - 1;
+        let mut dy = dfeat.reshape(&acts.cnn_out[last].shape)?;
+        for i in (0..m.cnn.len()).rev() {
+            let conv = &m.cnn[i];
+            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+            let dx = if i > 0 {
+                Some(g.tensor(&format!("gold.d.cnn.{i}"), &acts.cnn_in[i].shape)?)
+            } else {
+                None
+            };
+            let cg = crate::nn::backward::Conv2dGrads {
+                weight: grads.of(&conv.weight)?,
+                bias: match &conv.bias {
+                    Some(b) => Some(grads.of(b)?),
+                    None => None,
+                },
+            };
+            g.conv2d_backward(
+                &acts.cnn_in[i],
+                conv,
+                act,
+                &acts.cnn_cols[i],
+                &acts.cnn_out[i],
+                &dy,
+                dx.as_ref().map(|t| (t, false)),
+                &cg,
+                true,
+            )?;
+            if let Some(t) = dx {
+                dy = t;
+            }
+        }
+        debug_assert_eq!(CNN_LAYERS.len(), m.cnn.len());
+        Ok(LossParts {
+            kl_ext,
+            kl_bck,
+            kl_gamma,
+        })
+    }
+}
+
+fn grads_gru(grads: &GoldGrads, g: &crate::nn::Gru) -> Result<crate::nn::backward::GruGrads> {
+    Ok(crate::nn::backward::GruGrads {
+        ih: grads.linear(&g.ih)?,
+        hh: grads.linear(&g.hh)?,
+    })
+}
+
+/// The two GEMMs of F̂[p] = Σ_k m[k, p] f_k[p] (background, then objects, accumulating):
+/// one 1×F product per patch (batch N).
+fn recon_shapes(n: usize, f: usize, ko: usize) -> (GemmShape, GemmShape) {
+    let mut sb = GemmShape::dense(1, f, 1, true, false);
+    sb.batch = n;
+    sb.lda = n;
+    sb.stride_a = 1;
+    sb.ldb = f + 1;
+    sb.stride_b = f + 1;
+    sb.stride_c = f;
+    let mut so = GemmShape::dense(1, f, ko, true, false);
+    so.batch = n;
+    so.lda = n;
+    so.off_a = n;
+    so.stride_a = 1;
+    so.ldb = n * (f + 1);
+    so.stride_b = f + 1;
+    so.stride_c = f;
+    so.accumulate = true;
+    (sb, so)
+}

@@ -1,0 +1,172 @@
+//! GOLD backward end to end at a tiny configuration: the device loss against the CPU
+//! reference loss, and the device gradient of every parameter tensor against central
+//! finite differences of the CPU reference loss (f64 sums of an f32 forward), in the
+//! sampled mode (Gumbel noise from a seed, the same on both sides) and the deterministic
+//! one.
+
+use std::collections::BTreeMap;
+
+use rand::seq::SliceRandom;
+use rand::Rng;
+use sago_engine::gold::train::{GoldTrainable, LossWeights};
+use sago_engine::gold::{GoldConfig, GoldWeights, HostTensor};
+use sago_engine::nn::Graph;
+use sago_engine::reference::gold as rg;
+use sago_tests::{context, finish, rng};
+
+/// Device loss against the reference loss, relative: ~40 f32 layers each within ~1e-6.
+/// Worst measured 4.8e-9 (the loss is dominated by well-conditioned squared errors); ×20.
+const LOSS_TOL: f64 = 1e-7;
+/// Gradient coordinates against finite differences (steps {1e-2, 3e-3, 1e-3} · max(1, |θ|),
+/// the best of the three): error |fd − g| / max(|g|, |fd|, 1e-2 · max |g| of the tensor,
+/// 1e-3 · max |g| of the model),
+/// worst over the sampled coordinates. The f32 forward's rounding (large steps) and ReLU
+/// kinks crossed by a step (small steps) limit it.
+/// Worst measured 1.2e-2 (a first-layer conv bias; median 3e-5); ×4.
+const GRAD_TOL: f64 = 5e-2;
+
+fn train_config() -> GoldConfig {
+    GoldConfig {
+        image_size: 32,
+        num_slots: 3,
+        num_cls: 4,
+        int_size: 5,
+        ext_size: 3,
+        bck_size: 2,
+        mlp_hidden: 9,
+        cnn_hidden: 4,
+        feat: 48,
+        decoder_hidden: vec![7, 5],
+        num_iterations: 2,
+        tau: 0.5,
+        ..GoldConfig::default()
+    }
+}
+
+fn random_weights(cfg: &GoldConfig, seed: u64) -> GoldWeights {
+    let mut r = rng(seed);
+    let mut out = BTreeMap::new();
+    for (name, shape) in cfg.expected_tensors().unwrap() {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let scale = if shape.len() >= 2 && shape[0] > 1 {
+            1.5 / (fan as f32).sqrt()
+        } else {
+            0.5
+        };
+        let base = if name.contains("norm") && name.ends_with(".weight")
+            || name.contains("layer_norm.weight")
+        {
+            1.0
+        } else {
+            0.0
+        };
+        let data = (0..n)
+            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
+            .collect();
+        out.insert(name, HostTensor { shape, data });
+    }
+    GoldWeights::new(cfg.clone(), out, "random").unwrap()
+}
+
+#[test]
+fn backward_matches_finite_differences_of_reference_loss() {
+    let ctx = context();
+    let cfg = train_config();
+    let w = random_weights(&cfg, 21);
+    let lw = LossWeights::default();
+    let mut rr = rng(22);
+    let (h, wd) = (36, 40);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| rr.gen_range(0.0f32..1.0)).collect();
+    let model = GoldTrainable::upload(&ctx, &w).unwrap();
+    let grads = model.grads(&ctx).unwrap();
+    let params = model.params();
+    for (seed, coords) in [(Some(7u32), 320usize), (None, 120)] {
+        let mut g = Graph::new(&ctx).unwrap();
+        grads.zero(&mut g.rec);
+        let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+        let acts = model.forward(&mut g, &img, cfg.tau, seed).unwrap();
+        let parts = model.backward(&mut g, &acts, &grads, &lw, 1.0).unwrap();
+        let prog = ctx.build(&g.rec).unwrap();
+        ctx.run(&prog).unwrap();
+        let got = parts.read(&ctx, &acts, &lw).unwrap();
+        let want = rg::train_loss(&w, &image, h, wd, seed, &lw);
+        let le = (got.total - want.total).abs() / want.total.abs().max(1.0);
+        eprintln!("seed {seed:?}: loss device {got:?}\n  reference {want:?}\n  rel {le:.2e}");
+        assert!(le <= LOSS_TOL, "loss {le:.2e}");
+
+        // Coordinates: two in every tensor, the rest at random across all of them.
+        let mut picks: Vec<(usize, usize)> = vec![];
+        for (pi, p) in params.iter().enumerate() {
+            let n = p.tensor.numel();
+            for _ in 0..2 {
+                picks.push((pi, rr.gen_range(0..n)));
+            }
+        }
+        let total: usize = params.iter().map(|p| p.tensor.numel()).sum();
+        while picks.len() < coords {
+            let mut at = rr.gen_range(0..total);
+            let mut pi = 0;
+            while at >= params[pi].tensor.numel() {
+                at -= params[pi].tensor.numel();
+                pi += 1;
+            }
+            picks.push((pi, at));
+        }
+        picks.shuffle(&mut rr);
+        let dev: Vec<Vec<f32>> = params
+            .iter()
+            .map(|p| grads.by_name[&p.tensor.name].download(&ctx).unwrap())
+            .collect();
+        let gall = dev
+            .iter()
+            .flatten()
+            .fold(0.0f64, |a, &b| a.max((b as f64).abs()));
+        let mut worst = (0.0f64, String::new());
+        let mut errs = vec![];
+        let mut wv = w.clone();
+        for &(pi, i) in &picks {
+            let p = &params[pi];
+            let gd = &dev[pi];
+            let gmax = gd.iter().fold(0.0f64, |a, &b| a.max((b as f64).abs()));
+            let an = gd[i] as f64;
+            let x0 = wv.tensors[&p.name].data[i];
+            let mut at = |v: f32| {
+                wv.tensors.get_mut(&p.name).unwrap().data[i] = v;
+                rg::train_loss(&wv, &image, h, wd, seed, &lw).total
+            };
+            // The best of three steps: large ones drown f32 rounding, small ones cross
+            // fewer ReLU kinks.
+            let mut e = f64::INFINITY;
+            let mut fd = 0.0;
+            for rel in [1e-2f32, 3e-3, 1e-3] {
+                let step = rel * x0.abs().max(1.0);
+                let (up, down) = (at(x0 + step), at(x0 - step));
+                let d = (up - down) / ((x0 + step) as f64 - (x0 - step) as f64);
+                let ei = (d - an).abs() / an.abs().max(d.abs()).max(1e-2 * gmax).max(1e-3 * gall);
+                if ei < e {
+                    (e, fd) = (ei, d);
+                }
+            }
+            at(x0);
+            errs.push(e);
+            if e > worst.0 {
+                worst = (e, format!("{}[{i}]: device {an:.6e}, fd {fd:.6e}", p.name));
+            }
+        }
+        errs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        eprintln!(
+            "seed {seed:?}: max |grad| {gall:.3e}, {} coordinates over {} tensors, median {:.2e}, 95th {:.2e}, worst {:.2e} ({})",
+            picks.len(),
+            params.len(),
+            errs[errs.len() / 2],
+            errs[errs.len() * 95 / 100],
+            worst.0,
+            worst.1
+        );
+        assert!(worst.0 <= GRAD_TOL, "worst {:.2e}: {}", worst.0, worst.1);
+        drop((prog, g, img, acts, parts));
+    }
+    drop((grads, params, model));
+    finish(ctx);
+}
