@@ -113,6 +113,12 @@ fn push_constant_mirrors_match_reflection() {
     kernels::NN_GRU_BWD.check_push_layout(s, &f).unwrap();
     let (s, f) = nb::Col2imPush::layout();
     kernels::NN_COL2IM.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::KlPush::layout();
+    kernels::NN_KL.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::AxpyPush::layout();
+    kernels::NN_AXPY.check_push_layout(s, &f).unwrap();
+    let (s, f) = sago_engine::gold::train::ClipPush::layout();
+    kernels::NN_CLIP.check_push_layout(s, &f).unwrap();
     // A wrong mirror is caught.
     assert!(kernels::SCAN_REDUCE
         .check_push_layout(size, &fields)

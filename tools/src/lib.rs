@@ -5,6 +5,7 @@ pub mod cameras;
 pub mod fit;
 pub mod fps;
 pub mod gold;
+pub mod gold_train;
 pub mod npy;
 pub mod ply;
 

@@ -1490,3 +1490,192 @@ fn recon_shapes(n: usize, f: usize, ko: usize) -> (GemmShape, GemmShape) {
     so.accumulate = true;
     (sb, so)
 }
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_clip.comp.
+    pub struct ClipPush {
+        pub n: u32,
+        pub mode: u32,
+        pub max_norm: f32,
+    }
+}
+
+/// Adam over every [`Param`] (one fused dispatch per tensor, two learning-rate groups:
+/// 0 = encoder, 1 = decoder), after clipping the gradients by their ∞-norm over the whole
+/// model. One recorded program, reused every step.
+pub struct GoldOptimizer {
+    pub params: Vec<Param>,
+    pub states: Vec<crate::optim::AdamState>,
+    hyper: crate::optim::AdamHyper,
+    flags: crate::vk::Buffer,
+    norm: crate::vk::Buffer,
+    prog: crate::vk::Program,
+    pub adam: crate::optim::AdamConfig,
+}
+
+impl GoldOptimizer {
+    /// `clip`: the ∞-norm bound (SPEC §5: 0.05); None: no clipping.
+    pub fn new(
+        ctx: &Context,
+        model: &GoldTrainable,
+        grads: &GoldGrads,
+        adam: crate::optim::AdamConfig,
+        clip: Option<f32>,
+    ) -> Result<Self> {
+        use crate::kernels::NN_CLIP;
+        use crate::optim::{record_adam, AdamHyper, AdamState, AdamStep};
+        use crate::recording::{grid, Dispatch};
+        let params = model.params();
+        let hyper = AdamHyper::new(ctx, 2)?;
+        let count = params.len().max(1) as u64;
+        let flags = ctx.buffer("gold.adam.flags", count * 4, crate::MemoryLocation::Device)?;
+        let norm = ctx.buffer("gold.grad_norm", 4, crate::MemoryLocation::Device)?;
+        let mut states = vec![];
+        for p in &params {
+            let n = u32::try_from(p.tensor.numel()).map_err(|_| {
+                Error::Invalid(format!("`{}` has more than 2^32 elements", p.tensor.name))
+            })?;
+            states.push(AdamState::new(ctx, &p.tensor.name, n)?);
+        }
+        let mut rec = Recording::new();
+        rec.fill(&flags, 0);
+        if let Some(max_norm) = clip {
+            rec.fill(&norm, 0);
+            for mode in [0u32, 1] {
+                for p in &params {
+                    let gt = grads.of(&p.tensor)?;
+                    let n = gt.numel();
+                    if n == 0 {
+                        continue;
+                    }
+                    rec.dispatch(
+                        Dispatch::new(&NN_CLIP)
+                            .groups(grid(n.div_ceil(256) as u32))
+                            .bind("g", &gt.buf)
+                            .bind("norm", &norm)
+                            .push(&ClipPush {
+                                n: n as u32,
+                                mode,
+                                max_norm,
+                            })
+                            .label(if mode == 0 {
+                                "nn_clip norm".to_string()
+                            } else {
+                                "nn_clip scale".to_string()
+                            })
+                            .items(n as u64),
+                    );
+                }
+            }
+        }
+        for (i, (p, st)) in params.iter().zip(&states).enumerate() {
+            let gt = grads.of(&p.tensor)?;
+            record_adam(
+                &mut rec,
+                &AdamStep {
+                    params: &p.tensor.buf,
+                    grads: &gt.buf,
+                    state: st,
+                    hyper: &hyper,
+                    group: if p.encoder { 0 } else { 1 },
+                    selective: None,
+                    flags: (&flags, i as u32),
+                    f16_copy: None,
+                    split: None,
+                    label: "gold",
+                },
+                &adam,
+            )?;
+        }
+        let prog = ctx.build(&rec)?;
+        Ok(GoldOptimizer {
+            params,
+            states,
+            hyper,
+            flags,
+            norm,
+            prog,
+            adam,
+        })
+    }
+
+    /// Step `t` (1-based) at learning rates (encoder, decoder); returns the gradients'
+    /// ∞-norm before clipping (0 without clipping). A parameter that became NaN or
+    /// infinite is an error naming it.
+    pub fn step(&self, ctx: &Context, t: u32, lr: (f32, f32)) -> Result<f32> {
+        self.hyper.set(0, lr.0, t, &self.adam)?;
+        self.hyper.set(1, lr.1, t, &self.adam)?;
+        ctx.run(&self.prog)?;
+        let flags: Vec<u32> = ctx.download_vec(&self.flags, self.params.len())?;
+        if let Some(i) = flags.iter().position(|&f| f != 0) {
+            return Err(Error::Invalid(format!(
+                "GOLD training step {t}: `{}` became NaN or infinite",
+                self.params[i].name
+            )));
+        }
+        let bits: Vec<u32> = ctx.download_vec(&self.norm, 1)?;
+        Ok(f32::from_bits(bits[0]))
+    }
+}
+
+/// Reads every parameter back into official-name host tensors (row blocks reassembled).
+pub fn download_params(
+    ctx: &Context,
+    params: &[Param],
+) -> Result<BTreeMap<String, super::HostTensor>> {
+    let mut out: BTreeMap<String, super::HostTensor> = BTreeMap::new();
+    for p in params {
+        let data = p.tensor.download(ctx)?;
+        let total: usize = p.shape.iter().product();
+        let e = out
+            .entry(p.name.clone())
+            .or_insert_with(|| super::HostTensor {
+                shape: p.shape.clone(),
+                data: vec![0.0; total],
+            });
+        let cols = if p.shape.len() >= 2 {
+            total / p.shape[0].max(1)
+        } else {
+            0
+        };
+        let off = p.row0 * cols;
+        e.data[off..off + data.len()].copy_from_slice(&data);
+    }
+    Ok(out)
+}
+
+/// Random initial weights of a configuration, from a counter hash of `seed` (no RNG state):
+/// linear and convolution weights U(±√(1/fan_in)) (PyTorch's default scale), biases 0,
+/// LayerNorms (1, 0), the codebook N(0, 1) (the official randn), the decoder's positional
+/// embedding N(0, 0.02²), the Gaussian initialisations' μ 0 and log σ 0.
+pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
+    use crate::reference::nn::uniform;
+    let mut tensors = BTreeMap::new();
+    for (ti, (name, shape)) in cfg.expected_tensors()?.into_iter().enumerate() {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let s = crate::reference::nn::hash(seed ^ crate::reference::nn::hash(ti as u32));
+        let u = |i: usize| uniform(s, i as u32) as f32;
+        let normal = |i: usize| {
+            let (a, b) = (uniform(s, 2 * i as u32), uniform(s, 2 * i as u32 + 1));
+            ((-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()) as f32
+        };
+        let is_norm = name.contains("norm")
+            || name.ends_with("layer_norm.weight")
+            || name.ends_with("layer_norm.bias");
+        let data: Vec<f32> = if is_norm {
+            vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; n]
+        } else if name.ends_with(".protos") {
+            (0..n).map(normal).collect()
+        } else if name.ends_with("pos_embed") {
+            (0..n).map(|i| 0.02 * normal(i)).collect()
+        } else if shape.len() >= 2 && !name.contains("_mu") && !name.contains("log_sigma") {
+            let b = (1.0 / fan as f32).sqrt();
+            (0..n).map(|i| b * (2.0 * u(i) - 1.0)).collect()
+        } else {
+            vec![0.0; n]
+        };
+        tensors.insert(name, super::HostTensor { shape, data });
+    }
+    GoldWeights::new(cfg.clone(), tensors, "init")
+}

@@ -2,7 +2,7 @@
 //! (safetensors from tools/convert_gold_checkpoint.py) against a configuration and records
 //! it; `init` writes a random-weight model of a configuration (smoke tests, benchmarks);
 //! `label` writes supervision into every view of every scene; `infer` shows one image's
-//! masks and codes.
+//! masks and codes; `train` trains a model on a dataset's training split.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -20,13 +20,14 @@ use sago_tools::gold::{
 #[derive(Parser)]
 #[command(
     name = "sago-gold",
-    about = "GOLD global object-centric models: import, label, infer"
+    about = "GOLD global object-centric models: import, train, label, infer"
 )]
 #[command(
     after_help = "Examples:\n  python tools/convert_gold_checkpoint.py best_model.pt gold.safetensors\n  \
                   sago-gold import --checkpoint gold.safetensors --out model.safetensors\n  \
                   sago-gold label --model model.safetensors --data datasets/octa\n  \
-                  sago-gold infer --model model.safetensors --image view.png --out inspect"
+                  sago-gold infer --model model.safetensors --image view.png --out inspect\n  \
+                  sago-gold train --data ds/train --val ds/test --out runs/gold --steps 2000"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -68,6 +69,37 @@ enum Cmd {
         /// Print the per-kernel time table (device timestamps) after labelling.
         #[arg(long)]
         perf: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Train a model (SPEC §5 loss, Adam with encoder/decoder rates, warm-up then decay,
+    /// ∞-norm clipping, Gumbel τ schedule). Writes OUT/last.safetensors (checkpoint),
+    /// OUT/best.safetensors (model of best validation identification accuracy),
+    /// OUT/history.json and OUT/curves.png after every pass over the training views.
+    Train {
+        /// Training scenes: a split folder (DATASET/train) or one .sago file.
+        #[arg(long)]
+        data: PathBuf,
+        /// Validation scenes with ground-truth masks (DATASET/test).
+        #[arg(long)]
+        val: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Model configuration JSON (GoldConfig fields; C defaults to the dataset's classes).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Training options JSON (fields of TrainOptions; schedules are fractions of --steps).
+        #[arg(long)]
+        options: Option<PathBuf>,
+        #[arg(long)]
+        steps: Option<u32>,
+        #[arg(long)]
+        batch: Option<u32>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Continue from OUT/last.safetensors (weights, Adam moments, schedule position).
+        #[arg(long)]
+        resume: bool,
         #[arg(long)]
         json: bool,
     },
@@ -213,6 +245,106 @@ fn label(model: &Path, data: &Path, show_perf: bool, json: bool) -> Result<(), S
     Ok(())
 }
 
+struct TrainArgs<'a> {
+    data: &'a Path,
+    val: &'a Path,
+    out: &'a Path,
+    config: Option<&'a Path>,
+    options: Option<&'a Path>,
+    steps: Option<u32>,
+    batch: Option<u32>,
+    seed: Option<u64>,
+    resume: bool,
+    json: bool,
+}
+
+struct Bar(indicatif::ProgressBar);
+
+impl sago_tools::gold_train::Progress for Bar {
+    fn step(&mut self, r: &sago_tools::gold_train::StepRecord, total: u32) {
+        self.0.set_length(total as u64);
+        self.0.set_position(r.step as u64 + 1);
+        self.0.set_message(format!(
+            "loss {:.3} (rec {:.3}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
+            r.loss, r.rec, r.kl, r.tau, r.grad_norm
+        ));
+    }
+    fn val(&mut self, r: &sago_tools::gold_train::ValRecord) {
+        let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        self.0.println(format!(
+            "epoch {} (step {}): FG-ARI {}, identification accuracy {} over {} views",
+            r.epoch,
+            r.step,
+            f(r.fg_ari),
+            f(r.ident_accuracy),
+            r.views
+        ));
+    }
+}
+
+fn train(a: TrainArgs) -> Result<(), String> {
+    use sago_tools::gold_train::TrainOptions;
+    let mut cfg = read_config(a.config)?;
+    if cfg.is_none() {
+        // C follows the dataset's class list (dataset.json beside the split folder).
+        let mut c = GoldConfig::default();
+        if let Some(root) = a.data.parent() {
+            if let Ok(meta) = sago_datasets::dataset::DatasetMeta::read(root) {
+                c.num_cls = meta.num_classes as usize;
+            }
+        }
+        cfg = Some(c);
+    }
+    let mut opts: TrainOptions = match a.options {
+        Some(p) => {
+            let s = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            serde_json::from_str(&s).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => TrainOptions::default(),
+    };
+    if let Some(s) = a.steps {
+        opts.steps = s;
+    }
+    if let Some(b) = a.batch {
+        opts.batch = b;
+    }
+    if let Some(s) = a.seed {
+        opts.seed = s;
+    }
+    let bar = if a.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let b = indicatif::ProgressBar::new(opts.steps as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {elapsed} {msg}")
+                .map_err(|e| e.to_string())?,
+        );
+        b
+    };
+    let mut progress = Bar(bar);
+    let cfg = cfg.unwrap_or_default();
+    let s =
+        sago_tools::gold_train::train(a.data, a.val, a.out, cfg, opts, a.resume, &mut progress)?;
+    progress.0.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&s).map_err(|e| e.to_string())?);
+    } else {
+        println!(
+            "{} steps, {} epochs, {} images in {:.1} s ({:.2} images/s); loss {} → {}; best identification accuracy {}; model → {}",
+            s.steps,
+            s.epochs,
+            s.images,
+            s.seconds,
+            s.images_per_second,
+            s.first_loss.map_or("n/a".into(), |v| format!("{v:.3}")),
+            s.last_loss.map_or("n/a".into(), |v| format!("{v:.3}")),
+            s.best_ident.map_or("n/a".into(), |v| format!("{v:.3}")),
+            a.out.join("best.safetensors").display()
+        );
+    }
+    Ok(())
+}
+
 fn infer(model: &Path, image: &Path, out: &Path) -> Result<(), String> {
     let m = load_model(model)?;
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
@@ -281,6 +413,29 @@ fn main() -> ExitCode {
             json,
         } => label(model, data, *perf, *json),
         Cmd::Infer { model, image, out } => infer(model, image, out),
+        Cmd::Train {
+            data,
+            val,
+            out,
+            config,
+            options,
+            steps,
+            batch,
+            seed,
+            resume,
+            json,
+        } => train(TrainArgs {
+            data,
+            val,
+            out,
+            config: config.as_deref(),
+            options: options.as_deref(),
+            steps: *steps,
+            batch: *batch,
+            seed: *seed,
+            resume: *resume,
+            json: *json,
+        }),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,814 @@
+//! `sago-gold train`: GOLD stage-1 training on the engine (SPEC §5). Views stream from the
+//! training scenes (one scene read ahead) into a pool from which mini-batches are drawn at
+//! random, so a batch mixes scenes; each image is one recorded forward + backward program
+//! (the Gumbel seed and τ change every step), gradients accumulate over the batch, then
+//! one recorded optimiser program clips them by their ∞-norm and runs Adam per tensor.
+//! After every pass over the training views: a validation pass (decoder-mask FG-ARI against
+//! the ground truth, identification accuracy), `last.safetensors` (weights, Adam moments,
+//! the training state), `best.safetensors` when identification accuracy improved (a model
+//! file for `sago-gold label`), `history.json` and `curves.png`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use sago_datasets::container::SceneFile;
+use sago_datasets::stream::SceneStream;
+use sago_engine::gold::safetensors::{self, HostTensor};
+use sago_engine::gold::train::{
+    download_params, init_weights, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown,
+    LossWeights,
+};
+use sago_engine::gold::{GoldConfig, GoldWeights, CONFIG_KEY};
+use sago_engine::metrics::identity::IdentificationTally;
+use sago_engine::metrics::segmentation::{label_metrics, LabelOptions};
+use sago_engine::nn::Graph;
+use sago_engine::optim::AdamConfig;
+use sago_engine::Context;
+
+type Res<T> = Result<T, String>;
+
+/// Metadata key of the training state in `last.safetensors`.
+pub const STATE_KEY: &str = "sago_gold_train_state";
+
+/// Training options. Schedule lengths are fractions of `steps`, so they scale with the run
+/// (the official run's 10k warm-up, 100k half-life and τ annealing from 100k to 200k are
+/// 2%, 20% and 20–40% of 500k steps).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainOptions {
+    /// Optimisation steps (mini-batches) of the whole run.
+    pub steps: u32,
+    pub batch: u32,
+    /// Encoder side (`ocl_encoder.*`: codebook, attention, encoders, posteriors).
+    pub lr_encoder: f32,
+    /// Decoder side (`ocl_decoder.*`).
+    pub lr_decoder: f32,
+    /// Linear warm-up length, fraction of `steps`.
+    pub warmup: f32,
+    /// The learning rate halves every `half_life` · steps.
+    pub half_life: f32,
+    /// Gumbel τ: `tau_start` until `tau_hold` · steps, cosine to `tau_end` by
+    /// `tau_anneal_end` · steps, then `tau_end`.
+    pub tau_start: f32,
+    pub tau_end: f32,
+    pub tau_hold: f32,
+    pub tau_anneal_end: f32,
+    /// ∞-norm gradient clipping bound (0: none).
+    pub clip: f32,
+    pub beta_kld: f32,
+    pub beta_reg: f32,
+    /// Gumbel noise in π (false: the deterministic softmax).
+    pub sampled: bool,
+    /// Views held for drawing mixed batches (at least one batch).
+    pub pool: u32,
+    /// Views per validation scene (0: all).
+    pub val_views: u32,
+    pub seed: u64,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            steps: 10_000,
+            batch: 8,
+            lr_encoder: 4e-5,
+            lr_decoder: 4e-4,
+            warmup: 0.02,
+            half_life: 0.2,
+            tau_start: 1.0,
+            tau_end: 0.1,
+            tau_hold: 0.2,
+            tau_anneal_end: 0.4,
+            clip: 0.05,
+            beta_kld: 1.0,
+            beta_reg: 0.001,
+            sampled: true,
+            pool: 32,
+            val_views: 0,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainOptions {
+    pub fn check(&self) -> Res<()> {
+        let bad = |f: &str, m: &str| Err(format!("training options: `{f}` {m}"));
+        if self.steps == 0 {
+            return bad("steps", "must be positive");
+        }
+        if self.batch == 0 {
+            return bad("batch", "must be positive");
+        }
+        for (f, v) in [
+            ("lr_encoder", self.lr_encoder),
+            ("lr_decoder", self.lr_decoder),
+            ("clip", self.clip),
+            ("beta_kld", self.beta_kld),
+            ("beta_reg", self.beta_reg),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(f, "must be finite and ≥ 0");
+            }
+        }
+        for (f, v) in [
+            ("warmup", self.warmup),
+            ("half_life", self.half_life),
+            ("tau_hold", self.tau_hold),
+            ("tau_anneal_end", self.tau_anneal_end),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(f, "must be a fraction of the steps ≥ 0");
+            }
+        }
+        if self.tau_anneal_end < self.tau_hold {
+            return bad("tau_anneal_end", "must not come before `tau_hold`");
+        }
+        for (f, v) in [("tau_start", self.tau_start), ("tau_end", self.tau_end)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(f, "must be positive");
+            }
+        }
+        Ok(())
+    }
+
+    /// Learning-rate factor at `step` (0-based): min(1, (step+1)/W) · 0.5^(step/H).
+    pub fn lr_factor(&self, step: u32) -> f32 {
+        let s = self.steps as f64;
+        let w = (self.warmup as f64 * s).max(1.0);
+        let warm = ((step as f64 + 1.0) / w).min(1.0);
+        let decay = if self.half_life > 0.0 {
+            0.5f64.powf(step as f64 / (self.half_life as f64 * s))
+        } else {
+            1.0
+        };
+        (warm * decay) as f32
+    }
+
+    /// Gumbel temperature at `step`.
+    pub fn tau(&self, step: u32) -> f32 {
+        let s = self.steps as f64;
+        let (a, b) = (self.tau_hold as f64 * s, self.tau_anneal_end as f64 * s);
+        let t = step as f64;
+        if t < a {
+            self.tau_start
+        } else if t >= b || b <= a {
+            self.tau_end
+        } else {
+            let x = (t - a) / (b - a);
+            let c = 0.5 * (1.0 + (std::f64::consts::PI * x).cos());
+            (self.tau_end as f64 + (self.tau_start - self.tau_end) as f64 * c) as f32
+        }
+    }
+
+    fn loss_weights(&self) -> LossWeights {
+        LossWeights {
+            beta_kld: self.beta_kld,
+            beta_reg: self.beta_reg,
+        }
+    }
+}
+
+/// One optimisation step in the history.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepRecord {
+    pub step: u32,
+    pub loss: f64,
+    pub rec: f64,
+    pub kl: f64,
+    pub reg: f64,
+    pub grad_norm: f32,
+    pub lr_factor: f32,
+    pub tau: f32,
+}
+
+/// One validation pass.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ValRecord {
+    pub step: u32,
+    pub epoch: u32,
+    pub fg_ari: Option<f64>,
+    pub ident_accuracy: Option<f64>,
+    pub views: usize,
+}
+
+/// What `last.safetensors` carries beyond weights and moments.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    pub options: TrainOptions,
+    pub step: u32,
+    pub epoch: u32,
+    pub best_ident: Option<f64>,
+    pub steps: Vec<StepRecord>,
+    pub val: Vec<ValRecord>,
+}
+
+/// Result of a run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TrainSummary {
+    pub steps: u32,
+    pub epochs: u32,
+    pub images: u64,
+    pub seconds: f64,
+    pub images_per_second: f64,
+    pub first_loss: Option<f64>,
+    pub last_loss: Option<f64>,
+    pub val: Vec<ValRecord>,
+    pub best_ident: Option<f64>,
+}
+
+/// An image of a view as [1, 3, H, W] floats in [0, 1].
+fn chw(rgb: &[u8], w: usize, h: usize) -> Vec<f32> {
+    let p = w * h;
+    let mut out = vec![0.0f32; 3 * p];
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * p + i] = px[c] as f32 / 255.0;
+        }
+    }
+    out
+}
+
+struct PooledView {
+    image: Vec<f32>,
+    w: usize,
+    h: usize,
+}
+
+fn e(err: sago_engine::Error) -> String {
+    err.to_string()
+}
+
+/// The training session: device model, gradients, optimiser and state.
+pub struct Trainer<'c> {
+    ctx: &'c Context,
+    pub config: GoldConfig,
+    pub model: GoldTrainable,
+    grads: GoldGrads,
+    opt: GoldOptimizer,
+    pub state: TrainState,
+}
+
+impl<'c> Trainer<'c> {
+    /// A fresh run from `init_weights(config, seed)`.
+    pub fn new(ctx: &'c Context, config: GoldConfig, options: TrainOptions) -> Res<Self> {
+        options.check()?;
+        let w = init_weights(&config, options.seed as u32).map_err(e)?;
+        Self::from_weights(ctx, &w, options, None)
+    }
+
+    fn from_weights(
+        ctx: &'c Context,
+        w: &GoldWeights,
+        options: TrainOptions,
+        moments: Option<&BTreeMap<String, HostTensor>>,
+    ) -> Res<Self> {
+        let model = GoldTrainable::upload(ctx, w).map_err(e)?;
+        let grads = model.grads(ctx).map_err(e)?;
+        let adam = AdamConfig {
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        };
+        let clip = (options.clip > 0.0).then_some(options.clip);
+        let opt = GoldOptimizer::new(ctx, &model, &grads, adam, clip).map_err(e)?;
+        if let Some(mm) = moments {
+            for (p, st) in opt.params.iter().zip(&opt.states) {
+                for (kind, buf) in [("m", &st.m), ("v", &st.v)] {
+                    let key = format!("adam.{kind}.{}", p.tensor.name);
+                    let t = mm
+                        .get(&key)
+                        .ok_or_else(|| format!("checkpoint: Adam moment `{key}` is missing"))?;
+                    if t.data.len() != st.count as usize {
+                        return Err(format!(
+                            "checkpoint: Adam moment `{key}` has {} values, {} expected",
+                            t.data.len(),
+                            st.count
+                        ));
+                    }
+                    ctx.upload(buf, 0, bytemuck::cast_slice(&t.data))
+                        .map_err(e)?;
+                }
+            }
+        }
+        Ok(Trainer {
+            ctx,
+            config: w.config.clone(),
+            model,
+            grads,
+            opt,
+            state: TrainState {
+                options,
+                step: 0,
+                epoch: 0,
+                best_ident: None,
+                steps: vec![],
+                val: vec![],
+            },
+        })
+    }
+
+    /// Resumes from a `last.safetensors` checkpoint; `steps` may extend the run.
+    pub fn resume(ctx: &'c Context, path: &Path, steps: Option<u32>) -> Res<Self> {
+        let (tensors, meta) = safetensors::read(path).map_err(e)?;
+        let what = path.display().to_string();
+        let cfg_json = meta
+            .get(CONFIG_KEY)
+            .ok_or_else(|| format!("{what}: no `{CONFIG_KEY}` metadata (not a checkpoint)"))?;
+        let config: GoldConfig = serde_json::from_str(cfg_json)
+            .map_err(|err| format!("{what}: metadata `{CONFIG_KEY}`: {err}"))?;
+        let st_json = meta.get(STATE_KEY).ok_or_else(|| {
+            format!("{what}: no `{STATE_KEY}` metadata (a model file, not a training checkpoint)")
+        })?;
+        let mut state: TrainState = serde_json::from_str(st_json)
+            .map_err(|err| format!("{what}: metadata `{STATE_KEY}`: {err}"))?;
+        if let Some(s) = steps {
+            state.options.steps = s;
+        }
+        state.options.check()?;
+        let w = GoldWeights::new(config, tensors.clone(), &what).map_err(e)?;
+        let mut t = Self::from_weights(ctx, &w, state.options.clone(), Some(&tensors))
+            .map_err(|err| format!("{what}: {err}"))?;
+        t.state = state;
+        Ok(t)
+    }
+
+    /// Current weights on the host.
+    pub fn weights(&self) -> Res<GoldWeights> {
+        let tensors = download_params(self.ctx, &self.opt.params).map_err(e)?;
+        GoldWeights::new(self.config.clone(), tensors, "trained").map_err(e)
+    }
+
+    /// Writes the checkpoint (weights, moments, state) atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Res<()> {
+        let mut tensors = download_params(self.ctx, &self.opt.params).map_err(e)?;
+        for (p, st) in self.opt.params.iter().zip(&self.opt.states) {
+            for (kind, buf) in [("m", &st.m), ("v", &st.v)] {
+                let data: Vec<f32> = self.ctx.download_vec(buf, st.count as usize).map_err(e)?;
+                tensors.insert(
+                    format!("adam.{kind}.{}", p.tensor.name),
+                    HostTensor {
+                        shape: vec![data.len()],
+                        data,
+                    },
+                );
+            }
+        }
+        let mut meta = BTreeMap::new();
+        meta.insert(
+            CONFIG_KEY.to_string(),
+            serde_json::to_string(&self.config).map_err(|err| err.to_string())?,
+        );
+        meta.insert(
+            STATE_KEY.to_string(),
+            serde_json::to_string(&self.state).map_err(|err| err.to_string())?,
+        );
+        let bytes = safetensors::serialize(&tensors, &meta);
+        crate::write_atomic(path, &bytes).map_err(|err| format!("{}: {err}", path.display()))
+    }
+
+    /// Forward + backward of one image into the gradients (zeroed first when `first`);
+    /// returns its loss.
+    fn accumulate(
+        &self,
+        v: &PooledView,
+        first: bool,
+        tau: f32,
+        seed: Option<u32>,
+        scale: f32,
+    ) -> Res<LossBreakdown> {
+        let lw = self.state.options.loss_weights();
+        let mut g = Graph::new(self.ctx).map_err(e)?;
+        if first {
+            self.grads.zero(&mut g.rec);
+        }
+        let img = g
+            .input("gold.train.image", &[1, 3, v.h, v.w], &v.image)
+            .map_err(e)?;
+        let acts = self.model.forward(&mut g, &img, tau, seed).map_err(e)?;
+        let parts = self
+            .model
+            .backward(&mut g, &acts, &self.grads, &lw, scale)
+            .map_err(e)?;
+        let prog = self.ctx.build(&g.rec).map_err(e)?;
+        self.ctx.run(&prog).map_err(e)?;
+        parts.read(self.ctx, &acts, &lw).map_err(e)
+    }
+
+    /// One optimisation step on a batch of views.
+    fn step(&mut self, batch: &[PooledView]) -> Res<StepRecord> {
+        let o = &self.state.options;
+        let step = self.state.step;
+        let tau = o.tau(step);
+        let lrf = o.lr_factor(step);
+        let (lr_e, lr_d) = (o.lr_encoder * lrf, o.lr_decoder * lrf);
+        let sampled = o.sampled;
+        let base = (o.seed as u32) ^ step.wrapping_mul(0x9e37_79b9);
+        let scale = 1.0 / batch.len() as f32;
+        let mut sum = LossBreakdown::default();
+        for (b, v) in batch.iter().enumerate() {
+            let seed = sampled.then(|| sago_engine::reference::nn::hash(base ^ b as u32));
+            let l = self.accumulate(v, b == 0, tau, seed, scale)?;
+            sum.rec += l.rec * scale as f64;
+            sum.reg += l.reg * scale as f64;
+            sum.kl_ext += l.kl_ext * scale as f64;
+            sum.kl_bck += l.kl_bck * scale as f64;
+            sum.kl_gamma += l.kl_gamma * scale as f64;
+            sum.total += l.total * scale as f64;
+        }
+        if !sum.total.is_finite() {
+            return Err(format!(
+                "training step {step}: the loss is not finite ({:?})",
+                sum
+            ));
+        }
+        let grad_norm = self.opt.step(self.ctx, step + 1, (lr_e, lr_d)).map_err(e)?;
+        self.state.step += 1;
+        let rec = StepRecord {
+            step,
+            loss: sum.total,
+            rec: sum.rec,
+            kl: sum.kl_ext + sum.kl_bck + sum.kl_gamma,
+            reg: sum.reg,
+            grad_norm,
+            lr_factor: lrf,
+            tau,
+        };
+        self.state.steps.push(rec.clone());
+        Ok(rec)
+    }
+
+    /// Decoder-mask FG-ARI and identification accuracy over validation scenes.
+    pub fn validate(&self, scenes: &[PathBuf]) -> Res<ValRecord> {
+        let cfg = &self.config;
+        let (k, grid) = (cfg.num_slots, cfg.grid().map_err(e)?);
+        let tau = self.state.options.tau(self.state.step);
+        let mut tally = IdentificationTally::new();
+        let (mut ari_sum, mut ari_n, mut views) = (0.0f64, 0usize, 0usize);
+        for item in SceneStream::open(scenes.to_vec()) {
+            let item = item.map_err(|err| err.to_string())?;
+            let f = &item.scene;
+            let name = f.path().display().to_string();
+            let (w, h) = (f.width() as usize, f.height() as usize);
+            let classes = f.instance_classes().map(|c| c.to_vec());
+            let nv = match self.state.options.val_views {
+                0 => f.num_views(),
+                n => f.num_views().min(n as usize),
+            };
+            for v in 0..nv {
+                let Some(mask) = f.mask(v) else {
+                    return Err(format!(
+                        "{name}: view {v} has no instance mask; validation needs ground truth"
+                    ));
+                };
+                let mut g = Graph::new(self.ctx).map_err(e)?;
+                let img = g
+                    .input("gold.val.image", &[1, 3, h, w], &chw(f.image(v), w, h))
+                    .map_err(e)?;
+                let acts = self.model.forward(&mut g, &img, tau, None).map_err(e)?;
+                let m = acts.masks.reshape(&[k, grid, grid]).map_err(e)?;
+                let up = g.resize("gold.val.masks", &m, h, w).map_err(e)?;
+                let prog = self.ctx.build(&g.rec).map_err(e)?;
+                self.ctx.run(&prog).map_err(e)?;
+                let masks = up.download(self.ctx).map_err(e)?;
+                let gamma = acts.gamma.download(self.ctx).map_err(e)?;
+                let c = cfg.num_cls;
+                let codes: Vec<u32> = gamma
+                    .chunks(c)
+                    .map(|row| {
+                        (0..c)
+                            .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
+                            .unwrap_or(0) as u32
+                    })
+                    .collect();
+                let p = w * h;
+                let pred: Vec<u32> = (0..p)
+                    .map(|i| {
+                        (0..k)
+                            .max_by(|&a, &b| masks[a * p + i].total_cmp(&masks[b * p + i]))
+                            .unwrap_or(0) as u32
+                    })
+                    .collect();
+                let gt: Vec<u32> = (0..p).map(|i| mask.get(i) as u32).collect();
+                let lm = label_metrics(&gt, &pred, &LabelOptions::default())
+                    .map_err(|err| format!("{name}: view {v}: {err}"))?;
+                if let Some(a) = lm.fg_ari {
+                    ari_sum += a;
+                    ari_n += 1;
+                }
+                let class_of = |inst: u32| {
+                    classes
+                        .as_ref()
+                        .and_then(|c| c.get(inst as usize - 1).copied())
+                        .filter(|&c| c != u32::MAX)
+                };
+                let code_of = |slot: u32| {
+                    if slot == 0 {
+                        None
+                    } else {
+                        codes.get(slot as usize - 1).copied()
+                    }
+                };
+                tally
+                    .add_view(&gt, &pred, 0, class_of, code_of)
+                    .map_err(|err| format!("{name}: view {v}: {err}"))?;
+                views += 1;
+            }
+        }
+        Ok(ValRecord {
+            step: self.state.step,
+            epoch: self.state.epoch,
+            fg_ari: (ari_n > 0).then(|| ari_sum / ari_n as f64),
+            ident_accuracy: tally.accuracy(),
+            views,
+        })
+    }
+}
+
+/// Scene files of a split folder (or one file), sorted.
+fn split_scenes(dir: &Path, what: &str) -> Res<Vec<PathBuf>> {
+    let paths = crate::gold::scene_paths(dir)?;
+    if paths.is_empty() {
+        return Err(format!("{}: no .sago scenes for {what}", dir.display()));
+    }
+    Ok(paths)
+}
+
+/// Progress callbacks of [`train`].
+pub trait Progress {
+    fn step(&mut self, _rec: &StepRecord, _total: u32) {}
+    fn val(&mut self, _rec: &ValRecord) {}
+}
+
+impl Progress for () {}
+
+/// Runs (or, with `resume`, continues) a training run into `out`.
+pub fn train(
+    data: &Path,
+    val: &Path,
+    out: &Path,
+    config: GoldConfig,
+    options: TrainOptions,
+    resume: bool,
+    progress: &mut dyn Progress,
+) -> Res<TrainSummary> {
+    config.check().map_err(e)?;
+    options.check()?;
+    let train_scenes = split_scenes(data, "training")?;
+    let val_scenes = split_scenes(val, "validation")?;
+    std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
+    let last = out.join("last.safetensors");
+    let ctx = Context::new().map_err(e)?;
+    let summary = {
+        let mut t = if resume {
+            if !last.is_file() {
+                return Err(format!("{}: no checkpoint to resume from", last.display()));
+            }
+            Trainer::resume(&ctx, &last, Some(options.steps))?
+        } else {
+            Trainer::new(&ctx, config, options)?
+        };
+        run(&mut t, &train_scenes, &val_scenes, out, progress)?
+    };
+    ctx.close().map_err(e)?;
+    Ok(summary)
+}
+
+fn run(
+    t: &mut Trainer,
+    train_scenes: &[PathBuf],
+    val_scenes: &[PathBuf],
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Res<TrainSummary> {
+    let start = std::time::Instant::now();
+    let steps = t.state.options.steps;
+    let batch = t.state.options.batch as usize;
+    let pool_target = (t.state.options.pool as usize).max(batch);
+    let mut images = 0u64;
+    let first_loss = t.state.steps.first().map(|s| s.loss);
+    while t.state.step < steps {
+        // One pass over the training views, in a fresh random scene and view order.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(
+            t.state.options.seed ^ (t.state.epoch as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let mut order = train_scenes.to_vec();
+        order.shuffle(&mut rng);
+        let mut stream = SceneStream::open(order).peekable();
+        let mut pool: Vec<PooledView> = vec![];
+        loop {
+            while pool.len() < pool_target {
+                let Some(item) = stream.next() else { break };
+                let item = item.map_err(|err| err.to_string())?;
+                push_views(&mut pool, &item.scene);
+            }
+            if pool.is_empty() || t.state.step >= steps {
+                break;
+            }
+            let mut b = vec![];
+            while b.len() < batch && !pool.is_empty() {
+                let i = rng.gen_range(0..pool.len());
+                b.push(pool.swap_remove(i));
+            }
+            let rec = t.step(&b)?;
+            images += b.len() as u64;
+            progress.step(&rec, steps);
+        }
+        t.state.epoch += 1;
+        let v = t.validate(val_scenes)?;
+        progress.val(&v);
+        let better = match (v.ident_accuracy, t.state.best_ident) {
+            (Some(a), Some(b)) => a > b,
+            (Some(_), None) => true,
+            _ => t.state.best_ident.is_none() && t.state.val.is_empty(),
+        };
+        t.state.val.push(v.clone());
+        if better {
+            t.state.best_ident = v.ident_accuracy.or(t.state.best_ident);
+            let w = t.weights()?;
+            crate::gold::write_model(&out.join("best.safetensors"), &w)?;
+        }
+        t.save_checkpoint(&out.join("last.safetensors"))?;
+        write_history(out, &t.state)?;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    Ok(TrainSummary {
+        steps: t.state.step,
+        epochs: t.state.epoch,
+        images,
+        seconds: secs,
+        images_per_second: images as f64 / secs.max(1e-9),
+        first_loss: first_loss.or(t.state.steps.first().map(|s| s.loss)),
+        last_loss: t.state.steps.last().map(|s| s.loss),
+        val: t.state.val.clone(),
+        best_ident: t.state.best_ident,
+    })
+}
+
+fn push_views(pool: &mut Vec<PooledView>, f: &SceneFile) {
+    let (w, h) = (f.width() as usize, f.height() as usize);
+    for v in 0..f.num_views() {
+        pool.push(PooledView {
+            image: chw(f.image(v), w, h),
+            w,
+            h,
+        });
+    }
+}
+
+/// `history.json` and `curves.png` (loss per step, log scale; validation FG-ARI and
+/// identification accuracy per epoch), both written atomically.
+fn write_history(out: &Path, st: &TrainState) -> Res<()> {
+    let json = serde_json::to_vec_pretty(&serde_json::json!({"steps": st.steps, "val": st.val}))
+        .map_err(|err| err.to_string())?;
+    let p = out.join("history.json");
+    crate::write_atomic(&p, &json).map_err(|err| format!("{}: {err}", p.display()))?;
+    let png = curves_png(st)?;
+    let p = out.join("curves.png");
+    crate::write_atomic(&p, &png).map_err(|err| format!("{}: {err}", p.display()))
+}
+
+/// Two panels, 480×200 each: log10 of the training loss (grey: per step, black: running
+/// mean of 16), and the validation curves in [0, 1] (blue: FG-ARI, red: identification
+/// accuracy), on white with a light frame.
+pub fn curves_png(st: &TrainState) -> Res<Vec<u8>> {
+    let (w, ph) = (480usize, 200usize);
+    let h = 2 * ph;
+    let mut img = vec![255u8; w * h * 3];
+    let mut put = |x: usize, y: usize, c: [u8; 3]| {
+        if x < w && y < h {
+            img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
+        }
+    };
+    for x in 0..w {
+        for y in [0, ph - 1, ph, h - 1] {
+            put(x, y, [200, 200, 200]);
+        }
+    }
+    for y in 0..h {
+        put(0, y, [200, 200, 200]);
+        put(w - 1, y, [200, 200, 200]);
+    }
+    let line =
+        |put: &mut dyn FnMut(usize, usize, [u8; 3]), pts: &[(f64, f64)], y0: usize, c: [u8; 3]| {
+            for win in pts.windows(2) {
+                let (a, b) = (win[0], win[1]);
+                let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()) as usize).max(1);
+                for i in 0..=n {
+                    let t = i as f64 / n as f64;
+                    let x = a.0 + (b.0 - a.0) * t;
+                    let y = a.1 + (b.1 - a.1) * t;
+                    put(x.round() as usize, y0 + y.round() as usize, c);
+                }
+            }
+        };
+    let steps = st.options.steps.max(1) as f64;
+    let xs = |s: u32| 4.0 + (w as f64 - 8.0) * s as f64 / steps;
+    let logs: Vec<(u32, f64)> = st
+        .steps
+        .iter()
+        .filter(|r| r.loss > 0.0 && r.loss.is_finite())
+        .map(|r| (r.step, r.loss.log10()))
+        .collect();
+    if !logs.is_empty() {
+        let lo = logs.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
+        let hi = logs.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
+        let span = (hi - lo).max(1e-6);
+        let ys = |v: f64| 4.0 + (ph as f64 - 8.0) * (1.0 - (v - lo) / span);
+        let raw: Vec<(f64, f64)> = logs.iter().map(|&(s, v)| (xs(s), ys(v))).collect();
+        line(&mut put, &raw, 0, [170, 170, 170]);
+        let mean: Vec<(f64, f64)> = (0..logs.len())
+            .map(|i| {
+                let a = i.saturating_sub(15);
+                let m = logs[a..=i].iter().map(|p| p.1).sum::<f64>() / (i + 1 - a) as f64;
+                (xs(logs[i].0), ys(m))
+            })
+            .collect();
+        line(&mut put, &mean, 0, [0, 0, 0]);
+    }
+    let ys = |v: f64| 4.0 + (ph as f64 - 8.0) * (1.0 - v.clamp(0.0, 1.0));
+    for (pick, c) in [
+        (
+            &(|r: &ValRecord| r.fg_ari) as &dyn Fn(&ValRecord) -> Option<f64>,
+            [30, 90, 220],
+        ),
+        (&|r: &ValRecord| r.ident_accuracy, [220, 40, 40]),
+    ] {
+        let pts: Vec<(f64, f64)> = st
+            .val
+            .iter()
+            .filter_map(|r| pick(r).map(|v| (xs(r.step), ys(v))))
+            .collect();
+        line(&mut put, &pts, ph, c);
+        for &(x, y) in &pts {
+            for dx in 0..3 {
+                for dy in 0..3 {
+                    put(
+                        (x as usize + dx).saturating_sub(1),
+                        ph + (y as usize + dy).saturating_sub(1),
+                        c,
+                    );
+                }
+            }
+        }
+    }
+    let mut buf = vec![];
+    sago_datasets::image_io::write_png_to(
+        &mut buf,
+        Path::new("curves.png"),
+        w as u32,
+        h as u32,
+        3,
+        &img,
+    )
+    .map_err(|err| err.to_string())?;
+    Ok(buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedules_follow_the_official_shape() {
+        let o = TrainOptions {
+            steps: 500_000,
+            ..TrainOptions::default()
+        };
+        // Warm-up over 10k steps, then halving every 100k.
+        assert!((o.lr_factor(0) - 1e-4).abs() < 1e-9);
+        assert!((o.lr_factor(9_999) - 0.5f32.powf(0.09999)).abs() < 1e-5);
+        assert!((o.lr_factor(100_000) - 0.5).abs() < 1e-6);
+        assert!((o.lr_factor(300_000) - 0.125).abs() < 1e-6);
+        // τ = 1 until 100k, cosine to 0.1 by 200k, then 0.1.
+        assert_eq!(o.tau(99_999), 1.0);
+        assert!((o.tau(150_000) - 0.55).abs() < 1e-6);
+        assert!((o.tau(200_000) - 0.1).abs() < 1e-7);
+        assert!((o.tau(400_000) - 0.1).abs() < 1e-7);
+        // Lengths scale with the run.
+        let short = TrainOptions {
+            steps: 1000,
+            ..TrainOptions::default()
+        };
+        assert!((short.lr_factor(200) - 0.5).abs() < 1e-6);
+        assert!((short.tau(300) - 0.55).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_options_are_named() {
+        let o = TrainOptions {
+            batch: 0,
+            ..TrainOptions::default()
+        };
+        assert!(o.check().unwrap_err().contains("`batch`"));
+        let o = TrainOptions {
+            tau_hold: 0.5,
+            tau_anneal_end: 0.3,
+            ..TrainOptions::default()
+        };
+        assert!(o.check().unwrap_err().contains("`tau_anneal_end`"));
+        let e = serde_json::from_str::<TrainOptions>(r#"{"stepz": 3}"#).unwrap_err();
+        assert!(e.to_string().contains("stepz"), "{e}");
+    }
+}
