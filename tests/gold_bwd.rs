@@ -170,3 +170,79 @@ fn backward_matches_finite_differences_of_reference_loss() {
     drop((grads, params, model));
     finish(ctx);
 }
+
+/// Adam after ∞-norm clipping against the CPU Adam on host-clipped gradients: f32 steps of
+/// size ≤ lr. Worst measured 6.0e-8 (one f32 ulp of a parameter near 1); ×16.
+const OPT_TOL: f64 = 1e-6;
+
+#[test]
+fn optimiser_clips_by_inf_norm_then_steps_each_group() {
+    use sago_engine::gold::train::GoldOptimizer;
+    use sago_engine::optim::AdamConfig;
+    let ctx = context();
+    let cfg = train_config();
+    let w = random_weights(&cfg, 31);
+    let model = GoldTrainable::upload(&ctx, &w).unwrap();
+    let grads = model.grads(&ctx).unwrap();
+    let params = model.params();
+    // Random gradients with one large entry, so the clip engages (norm 3 → factor 0.05/3).
+    let mut rr = rng(32);
+    let mut host_g = vec![];
+    for (i, p) in params.iter().enumerate() {
+        let mut gv: Vec<f32> = (0..p.tensor.numel())
+            .map(|_| rr.gen_range(-0.2f32..0.2))
+            .collect();
+        if i == 5 {
+            gv[0] = -3.0;
+        }
+        ctx.upload(
+            &grads.by_name[&p.tensor.name].buf,
+            0,
+            bytemuck::cast_slice(&gv),
+        )
+        .unwrap();
+        host_g.push(gv);
+    }
+    let adam = AdamConfig {
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+    };
+    let opt = GoldOptimizer::new(&ctx, &model, &grads, adam, Some(0.05)).unwrap();
+    let (lr_e, lr_d) = (1e-3f32, 1e-2f32);
+    let norm = opt.step(&ctx, 1, (lr_e, lr_d)).unwrap();
+    assert_eq!(norm, 3.0);
+    let coef = 0.05 / (3.0 + 1e-6);
+    let mut worst = 0.0f64;
+    for (p, gv) in params.iter().zip(&host_g) {
+        let mut want = w.tensors[&p.name].data.clone();
+        let clipped: Vec<f32> = gv.iter().map(|&g| g * coef as f32).collect();
+        let (mut m, mut v) = (vec![0.0; want.len()], vec![0.0; want.len()]);
+        let lr = if p.encoder { lr_e } else { lr_d };
+        sago_engine::reference::adam::adam_step(
+            &mut want,
+            &clipped,
+            &mut m,
+            &mut v,
+            lr as f64,
+            1,
+            (0.9, 0.999, 1e-8),
+            None,
+        );
+        let got = p.tensor.download(&ctx).unwrap();
+        for (a, b) in got.iter().zip(&want) {
+            worst = worst.max((*a as f64 - *b as f64).abs());
+        }
+        // The step is ±lr (first Adam step), so the group's rate shows.
+        let moved = (got[0] as f64 - w.tensors[&p.name].data[0] as f64).abs();
+        assert!(
+            (moved - lr as f64).abs() < 1e-4 * lr as f64 + 1e-6,
+            "{}: moved {moved}",
+            p.name
+        );
+    }
+    eprintln!("optimiser vs reference: worst |Δθ| {worst:.2e}");
+    assert!(worst <= OPT_TOL, "{worst:.2e}");
+    drop((opt, grads, params, model));
+    finish(ctx);
+}
