@@ -4,6 +4,7 @@
 
 mod fit;
 mod gemm;
+mod gold_train;
 mod raster;
 
 use std::time::Instant;
@@ -20,7 +21,7 @@ use serde_json::json;
 #[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
-                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm"
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm\n  sago-bench gold-train --preset small"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -79,6 +80,19 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// GOLD training images per second (forward, loss, backward, clipping and Adam) with
+    /// the device time per kernel in forward / backward / optimiser.
+    GoldTrain {
+        /// `tiny` (CI model, 32×32), `small` (64×64, reduced widths) or `gso` (official).
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 4)]
+        steps: u32,
+        #[arg(long, default_value_t = 2)]
+        batch: u32,
         #[arg(long)]
         json: bool,
     },
@@ -167,6 +181,12 @@ fn main() {
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
         Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
+        Cmd::GoldTrain {
+            preset,
+            steps,
+            batch,
+            json,
+        } => gold_train::run(&preset, steps.max(1), batch.max(1), json),
         Cmd::Fit {
             iterations,
             identity,

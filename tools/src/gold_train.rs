@@ -230,10 +230,22 @@ fn chw(rgb: &[u8], w: usize, h: usize) -> Vec<f32> {
     out
 }
 
-struct PooledView {
-    image: Vec<f32>,
-    w: usize,
-    h: usize,
+/// A training view: the image as [1, 3, H, W] floats in [0, 1].
+pub struct PooledView {
+    pub image: Vec<f32>,
+    pub w: usize,
+    pub h: usize,
+}
+
+impl PooledView {
+    /// From an RGB8 image [H][W][3].
+    pub fn from_rgb(rgb: &[u8], w: usize, h: usize) -> Self {
+        PooledView {
+            image: chw(rgb, w, h),
+            w,
+            h,
+        }
+    }
 }
 
 fn e(err: sago_engine::Error) -> String {
@@ -397,7 +409,7 @@ impl<'c> Trainer<'c> {
     }
 
     /// One optimisation step on a batch of views.
-    fn step(&mut self, batch: &[PooledView]) -> Res<StepRecord> {
+    pub fn step(&mut self, batch: &[PooledView]) -> Res<StepRecord> {
         let o = &self.state.options;
         let step = self.state.step;
         let tau = o.tau(step);

@@ -1,0 +1,161 @@
+//! `sago-bench gold-train`: GOLD training images per second (forward, loss, backward and the
+//! optimiser step, recording included) on views of a generated scene, with the device time
+//! per kernel split into forward, backward and optimiser. Presets: `tiny` (the CI test's
+//! model, 32×32), `small` (64×64 input, hidden widths 128, decoder 3 × 256) and `gso` (the
+//! official sizes: 128×128, 784 patches, decoder 3 × 1024).
+
+use std::time::Instant;
+
+use sago_engine::gold::GoldConfig;
+use sago_engine::{Context, PerfCounters};
+use sago_tools::gold_train::{PooledView, TrainOptions, Trainer};
+use serde_json::json;
+
+type Res<T> = Result<T, Box<dyn std::error::Error>>;
+
+pub fn preset(name: &str) -> Res<GoldConfig> {
+    let c = match name {
+        "tiny" => GoldConfig {
+            image_size: 32,
+            num_slots: 3,
+            int_size: 5,
+            ext_size: 3,
+            bck_size: 2,
+            mlp_hidden: 9,
+            cnn_hidden: 4,
+            decoder_hidden: vec![16, 16],
+            ..GoldConfig::default()
+        },
+        "small" => GoldConfig {
+            image_size: 64,
+            mlp_hidden: 128,
+            cnn_hidden: 32,
+            decoder_hidden: vec![256, 256, 256],
+            ..GoldConfig::default()
+        },
+        "gso" => GoldConfig::default(),
+        other => return Err(format!("unknown preset `{other}` (tiny, small, gso)").into()),
+    };
+    c.check()?;
+    Ok(c)
+}
+
+/// The phase a dispatch label belongs to.
+fn phase(label: &str) -> &'static str {
+    if label.starts_with("adam") || label.starts_with("nn_clip") {
+        "opt"
+    } else if label.contains("gold.d.")
+        || label.contains("_bwd")
+        || label.starts_with("nn_kl")
+        || label.starts_with("nn_col2im")
+        || label.starts_with("nn_axpy")
+        || label.ends_with(".dA")
+        || label.ends_with(".dB")
+        || label.ends_with(".dbias")
+        || label.ends_with(".dpre")
+    {
+        "bwd"
+    } else {
+        "fwd"
+    }
+}
+
+/// Per-label counters folded into kernel × phase.
+fn by_kernel(p: &PerfCounters) -> PerfCounters {
+    let mut out = PerfCounters::default();
+    for (label, c) in &p.kernels {
+        let kernel = label.split(' ').next().unwrap_or(label);
+        let e = out
+            .kernels
+            .entry(format!("{kernel} ({})", phase(label)))
+            .or_default();
+        e.calls += c.calls;
+        e.total_ns += c.total_ns;
+        e.items += c.items;
+    }
+    out
+}
+
+pub fn run(preset_name: &str, steps: u32, batch: u32, as_json: bool) -> Res<()> {
+    let cfg = preset(preset_name)?;
+    let s = cfg.image_size as u32;
+    let scene = sago_datasets::synth::generate_scene(
+        11,
+        &sago_datasets::synth::SynthConfig {
+            views: batch.max(1),
+            width: s,
+            height: s,
+            supersample: 1,
+            points: 100,
+            ..Default::default()
+        },
+    );
+    let views: Vec<PooledView> = scene
+        .images
+        .chunks_exact((3 * s * s) as usize)
+        .map(|rgb| PooledView::from_rgb(rgb, s as usize, s as usize))
+        .collect();
+    let ctx = Context::new()?;
+    let opts = TrainOptions {
+        steps: steps + 1,
+        batch,
+        ..TrainOptions::default()
+    };
+    let (images, secs, first, last, perf) = {
+        let mut t = Trainer::new(&ctx, cfg.clone(), opts)?;
+        // One step to create the pipelines, then the timed steps.
+        let r0 = t.step(&views)?;
+        ctx.reset_perf();
+        let start = Instant::now();
+        let mut last = r0.loss;
+        for _ in 0..steps {
+            last = t.step(&views)?.loss;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        (
+            steps as u64 * views.len() as u64,
+            secs,
+            r0.loss,
+            last,
+            ctx.perf(),
+        )
+    };
+    ctx.close()?;
+    let grouped = by_kernel(&perf);
+    let device_ms = perf.total_ns() / 1e6;
+    let ips = images as f64 / secs.max(1e-9);
+    let params = cfg
+        .expected_tensors()?
+        .iter()
+        .map(|(_, s)| s.iter().product::<usize>())
+        .sum::<usize>();
+    if !(last.is_finite() && first.is_finite()) {
+        return Err(format!("non-finite loss: {first} → {last}").into());
+    }
+    if as_json {
+        println!(
+            "{}",
+            json!({"preset": preset_name, "image_size": cfg.image_size, "parameters": params,
+                "batch": views.len(), "steps": steps, "images": images, "seconds": secs,
+                "images_per_second": ips, "device_ms": device_ms,
+                "device_ms_per_image": device_ms / images.max(1) as f64,
+                "loss_first": first, "loss_last": last, "kernels": grouped.json()})
+        );
+    } else {
+        let info = Context::new().ok().map(|c| {
+            let n = c.info().name.clone();
+            let _ = c.close();
+            n
+        });
+        println!(
+            "gold-train `{preset_name}` ({}×{} input, {params} parameters) on {}: {steps} steps × {} images in {secs:.2} s = {ips:.2} images/s; device time {:.1} ms/image (loss {first:.3} → {last:.3})",
+            cfg.image_size,
+            cfg.image_size,
+            info.unwrap_or_default(),
+            views.len(),
+            device_ms / images.max(1) as f64
+        );
+        print!("{}", grouped.table());
+    }
+    Ok(())
+}
