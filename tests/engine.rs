@@ -113,6 +113,10 @@ fn push_constant_mirrors_match_reflection() {
     kernels::NN_GRU_BWD.check_push_layout(s, &f).unwrap();
     let (s, f) = nb::Col2imPush::layout();
     kernels::NN_COL2IM.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::ReparamPush::layout();
+    kernels::NN_REPARAM.check_push_layout(s, &f).unwrap();
+    let (s, f) = nb::ReparamBwdPush::layout();
+    kernels::NN_REPARAM_BWD.check_push_layout(s, &f).unwrap();
     let (s, f) = nb::KlPush::layout();
     kernels::NN_KL.check_push_layout(s, &f).unwrap();
     let (s, f) = nb::AxpyPush::layout();

@@ -1,8 +1,8 @@
 //! GOLD backward end to end at a tiny configuration: the device loss against the CPU
 //! reference loss, and the device gradient of every parameter tensor against central
 //! finite differences of the CPU reference loss (f64 sums of an f32 forward), in the
-//! sampled mode (Gumbel noise from a seed, the same on both sides) and the deterministic
-//! one.
+//! sampled mode (Gumbel noise and reparameterised Gaussian samples from a seed, the same on
+//! both sides) and the deterministic one.
 
 use std::collections::BTreeMap;
 
@@ -15,14 +15,16 @@ use sago_engine::reference::gold as rg;
 use sago_tests::{context, finish, rng};
 
 /// Device loss against the reference loss, relative: ~40 f32 layers each within ~1e-6.
-/// Worst measured 4.8e-9 (the loss is dominated by well-conditioned squared errors); ×20.
+/// Worst measured 1.4e-8 (sampled; the loss is dominated by well-conditioned squared
+/// errors); ×7.
 const LOSS_TOL: f64 = 1e-7;
 /// Gradient coordinates against finite differences (steps {1e-2, 3e-3, 1e-3} · max(1, |θ|),
 /// the best of the three): error |fd − g| / max(|g|, |fd|, 1e-2 · max |g| of the tensor,
 /// 1e-3 · max |g| of the model),
 /// worst over the sampled coordinates. The f32 forward's rounding (large steps) and ReLU
 /// kinks crossed by a step (small steps) limit it.
-/// Worst measured 1.2e-2 (a first-layer conv bias; median 3e-5); ×4.
+/// Worst measured 2.3e-2 (a conv bias in the sampled mode, where a step crosses ReLU
+/// kinks of a whole channel; median 4e-5); ×2.
 const GRAD_TOL: f64 = 5e-2;
 
 fn train_config() -> GoldConfig {

@@ -31,6 +31,9 @@ const SOFTMAX_BWD_TOL: f64 = 1e-6;
 /// GRU backward: gates from f32 GEMMs, then three gradient GEMMs (k ≤ 3H). Worst measured
 /// 1.4e-6; ×3.5.
 const GRU_BWD_TOL: f64 = 5e-6;
+/// Reparameterised samples: the f32 Box–Muller (log by a series near 1, cos) and one exp.
+/// Worst measured 3.2e-7; ×6.
+const REPARAM_TOL: f64 = 2e-6;
 /// Convolution backward: GEMMs with k up to Cout·Ho·Wo, then col2im sums of ≤ 25 terms.
 /// Worst measured 1.6e-7; ×6.
 const CONV_BWD_TOL: f64 = 1e-6;
@@ -757,5 +760,92 @@ fn reduce_backward_broadcasts() {
         let want = rb::reduce_backward(&dy, outer, shape[axis], inner, scale);
         assert_eq!(dx.download(&ctx).unwrap(), want, "{shape:?} axis {axis}");
     }
+    finish(ctx);
+}
+
+#[test]
+fn reparam_matches_reference_and_finite_differences() {
+    use sago_engine::nn::backward::Reparam;
+    let ctx = context();
+    let mut rr = rng(18);
+    let mut worst = 0.0f64;
+    let mut fd_worst = 0.0f64;
+    for (rows, d, posterior) in [
+        (1usize, 1usize, false),
+        (8, 11, false),
+        (7, 6, true),
+        (300, 5, true),
+    ] {
+        let (p, mu_len, ls_len) = if posterior {
+            (Reparam::posterior(rows, d, 9), rows * 2 * d, rows * 2 * d)
+        } else {
+            (Reparam::prior(rows, d, 9), d, d)
+        };
+        let post = randv(&mut rr, mu_len);
+        let (mu, ls) = if posterior {
+            (post.clone(), post.clone())
+        } else {
+            (randv(&mut rr, mu_len), randv(&mut rr, ls_len))
+        };
+        let dy = randv(&mut rr, rows * d);
+        let base = randv(&mut rr, mu_len);
+        let mut g = Graph::new(&ctx).unwrap();
+        let tmu = g.input("mu", &[mu_len], &mu).unwrap();
+        let tls = g.input("ls", &[ls_len], &ls).unwrap();
+        let y = g.reparam("y", &tmu, &tls, p).unwrap();
+        let tdy = g.input("dy", &[rows * d], &dy).unwrap();
+        let dmu = g.input("dmu", &[mu_len], &base).unwrap();
+        let dls = if posterior {
+            dmu.clone()
+        } else {
+            g.input("dls", &[ls_len], &base).unwrap()
+        };
+        g.reparam_backward("test", &tls, p, &tdy, &dmu, &dls, true)
+            .unwrap();
+        run(&ctx, g);
+        let want_y = r::reparam(&mu, &ls, &p);
+        let (mut wm, mut wl) = (vec![0.0; mu_len], vec![0.0; ls_len]);
+        rb::reparam_backward(&ls, &p, &dy, &mut wm, &mut wl);
+        let (gm, gl) = if posterior {
+            let sum: Vec<f32> = (0..mu_len).map(|i| base[i] + wm[i] + wl[i]).collect();
+            (sum.clone(), sum)
+        } else {
+            (
+                wm.iter().zip(&base).map(|(a, b)| a + b).collect(),
+                wl.iter()
+                    .zip(&base)
+                    .map(|(a, b)| a + b)
+                    .collect::<Vec<f32>>(),
+            )
+        };
+        let e = rel_err(&y.download(&ctx).unwrap(), &want_y)
+            .max(rel_err(&dmu.download(&ctx).unwrap(), &gm))
+            .max(rel_err(&dls.download(&ctx).unwrap(), &gl));
+        assert!(
+            e <= REPARAM_TOL,
+            "{rows}x{d} posterior {posterior}: {e:.2e}"
+        );
+        worst = worst.max(e);
+        // The reference backward against finite differences of the reference forward.
+        if rows * d <= 80 {
+            let mut m2 = mu.clone();
+            let l2 = ls.clone();
+            if posterior {
+                let g2: Vec<f32> = wm.iter().zip(&wl).map(|(a, b)| a + b).collect();
+                fd_worst =
+                    fd_worst.max(fd_check(&mut m2, &g2, |x| dot(&dy, &r::reparam(x, x, &p))));
+            } else {
+                fd_worst = fd_worst.max(fd_check(&mut m2, &wm, |x| {
+                    dot(&dy, &r::reparam(x, &l2, &p))
+                }));
+                let mut l3 = ls.clone();
+                fd_worst = fd_worst.max(fd_check(&mut l3, &wl, |x| {
+                    dot(&dy, &r::reparam(&mu, x, &p))
+                }));
+            }
+        }
+    }
+    eprintln!("reparam: device worst {worst:.2e}, reference vs finite differences {fd_worst:.2e}");
+    assert!(fd_worst <= FD_TOL, "{fd_worst:.2e}");
     finish(ctx);
 }

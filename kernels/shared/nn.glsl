@@ -60,3 +60,22 @@ float nn_gumbel(uint seed, uint index) {
     }
     return -log(e);
 }
+
+// Standard normal sample from (seed, index) by Box–Muller on the uniforms of indices 2i and
+// 2i + 1: √(−2 log u₁) cos(2π u₂), with −log u₁ by the series near u₁ = 1 as in nn_gumbel.
+float nn_normal(uint seed, uint index) {
+    float u = nn_uniform(seed, 2u * index);
+    float e;
+    if (u > 0.5) {
+        float w = (1.0 - u) / (1.0 + u);
+        float w2 = w * w;
+        float s = 0.0;
+        for (int k = 15; k >= 1; k -= 2) {
+            s = s * w2 + 1.0 / float(k);
+        }
+        e = 2.0 * w * s;
+    } else {
+        e = -log(u);
+    }
+    return sqrt(2.0 * e) * cos(6.283185307179586 * nn_uniform(seed, 2u * index + 1u));
+}

@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 use sago_datasets::synth::{write_dataset, DatasetSpec, SynthConfig};
 
 /// Mean loss of the last 8 steps over the mean of the first 8, after 36 steps. Measured
-/// 0.52 on lavapipe (195.8 → 101.9); the threshold leaves room for other devices.
+/// 0.48 on lavapipe (196.1 → 94.8); the threshold leaves room for other devices.
 const LOSS_RATIO_MAX: f64 = 0.8;
 
 fn tmp(name: &str) -> PathBuf {

@@ -15,9 +15,10 @@
 //!
 //! Sampling: π = softmax((γ + g)/τ) takes Gumbel noise g from the counter hash of a seed
 //! per softmax ([`gumbel_seed`]), so a step is a deterministic function of its seed and
-//! finite differences are meaningful; `None` gives the deterministic softmax(γ/τ). The
-//! Gaussian initialisations (s_ext⁰, γ⁰) and the posteriors use their means (the log σ
-//! parameters are carried, with zero gradient).
+//! finite differences are meaningful; `None` gives the deterministic softmax(γ/τ) and
+//! means. The Gaussian initialisations s_ext⁰ ~ N(μ_ext, σ_ext²), γ⁰ ~ N(μ_γ, σ_γ²) and the
+//! posteriors (extrinsics, background) are reparameterised samples μ + σ ε, ε from the
+//! counter hash of a seed per site ([`sample_seed`]).
 //!
 //! Parameter gradients are always accumulated: [`GoldGrads::zero`] clears them before the
 //! first image of a mini-batch.
@@ -26,7 +27,7 @@ use std::collections::BTreeMap;
 
 use super::{position_grid, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC};
 use crate::error::{Error, Result};
-use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads};
+use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, Reparam};
 use crate::nn::{
     upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, GruOut, LayerNorm, Linear, NormOut,
     Scatter, SoftmaxMode, Tensor,
@@ -54,6 +55,12 @@ impl Default for LossWeights {
 /// attention's iterations, then the final sample).
 pub fn gumbel_seed(seed: u32, step: usize) -> u32 {
     crate::reference::nn::hash(seed ^ crate::reference::nn::hash(step as u32 + 0x9e37_79b9))
+}
+
+/// The seed of Gaussian sample site `site` (0: s_ext⁰, 1: γ⁰, 2: extrinsic posterior,
+/// 3: background posterior) of a forward seeded with `seed`.
+pub fn sample_seed(seed: u32, site: usize) -> u32 {
+    gumbel_seed(seed, 1000 + site)
 }
 
 /// One trainable tensor: the official state_dict name and shape, the device tensor (a row
@@ -159,6 +166,8 @@ pub struct IterActs {
 /// Every activation of a training forward pass.
 pub struct TrainActs {
     pub tau: f32,
+    /// The forward's seed (None: deterministic).
+    pub seed: Option<u32>,
     pub target: Tensor,
     pub cnn_in: Vec<Tensor>,
     pub cnn_cols: Vec<Tensor>,
@@ -181,6 +190,8 @@ pub struct TrainActs {
     pub s_int_f: Tensor,
     pub enc_ext: Mlp2Acts,
     pub bck2lat: Mlp2Acts,
+    /// The extrinsic sample (posterior mean when deterministic), [K−1, ext].
+    pub s_ext: Tensor,
     pub s_bck: Tensor,
     pub z: Tensor,
     pub dec_in: Tensor,
@@ -560,26 +571,45 @@ impl GoldTrainable {
         let v = g.linear("gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
         let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
         let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
-        let mut s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
-        g.eltwise(
-            "gold.sa.ext0",
-            k * ext,
-            (&m.ext_mu, Gather::periodic(ext), 1.0),
-            None,
-            Act::None,
-            &s_ext,
-            0,
-        )?;
-        let mut logits = g.tensor("gold.sa.logits0", &[k, c])?;
-        g.eltwise(
-            "gold.sa.logits0",
-            k * c,
-            (&m.int_mu, Gather::periodic(c), 1.0),
-            None,
-            Act::None,
-            &logits,
-            0,
-        )?;
+        let (mut s_ext, mut logits) = match seed {
+            Some(sd) => (
+                g.reparam(
+                    "gold.sa.ext0",
+                    &m.ext_mu,
+                    &self.ext_log_sigma,
+                    Reparam::prior(k, ext, sample_seed(sd, 0)),
+                )?,
+                g.reparam(
+                    "gold.sa.logits0",
+                    &m.int_mu,
+                    &self.int_log_sigma,
+                    Reparam::prior(k, c, sample_seed(sd, 1)),
+                )?,
+            ),
+            None => {
+                let s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
+                g.eltwise(
+                    "gold.sa.ext0",
+                    k * ext,
+                    (&m.ext_mu, Gather::periodic(ext), 1.0),
+                    None,
+                    Act::None,
+                    &s_ext,
+                    0,
+                )?;
+                let logits = g.tensor("gold.sa.logits0", &[k, c])?;
+                g.eltwise(
+                    "gold.sa.logits0",
+                    k * c,
+                    (&m.int_mu, Gather::periodic(c), 1.0),
+                    None,
+                    Act::None,
+                    &logits,
+                    0,
+                )?;
+                (s_ext, logits)
+            }
+        };
         let mut iters = vec![];
         for it in 0..cfg.num_iterations {
             let p = |s: &str| format!("gold.sa.{it}.{s}");
@@ -745,7 +775,26 @@ impl GoldTrainable {
         )?;
         let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
         let bck2lat = mlp2_fwd(g, "gold.bck2lat", &enc_bck.y, &m.bck2lat)?;
-        let s_bck = g.columns("gold.s_bck", &bck2lat.y, 0, cfg.bck_size)?;
+        let (s_bck, s_ext_s) = match seed {
+            Some(sd) => (
+                g.reparam(
+                    "gold.s_bck",
+                    &bck2lat.y,
+                    &bck2lat.y,
+                    Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
+                )?,
+                g.reparam(
+                    "gold.s_ext",
+                    &enc_ext.y,
+                    &enc_ext.y,
+                    Reparam::posterior(ko, ext, sample_seed(sd, 2)),
+                )?,
+            ),
+            None => (
+                g.columns("gold.s_bck", &bck2lat.y, 0, cfg.bck_size)?,
+                g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
+            ),
+        };
         let z = g.tensor("gold.z", &[ko, slot])?;
         copy(
             g,
@@ -756,18 +805,11 @@ impl GoldTrainable {
             &z,
             Scatter::columns(int, slot, 0),
         )?;
-        let ext_mu_of = Gather {
-            div: ext,
-            stride: 2 * ext,
-            modulo: ext,
-            mstride: 1,
-            off: 0,
-        };
         copy(
             g,
             "gold.z.ext",
-            &enc_ext.y,
-            ext_mu_of,
+            &s_ext_s,
+            Gather::identity(),
             ko * ext,
             &z,
             Scatter::columns(ext, slot, int),
@@ -843,6 +885,7 @@ impl GoldTrainable {
         g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
         Ok(TrainActs {
             tau,
+            seed,
             target,
             cnn_in,
             cnn_cols,
@@ -865,6 +908,7 @@ impl GoldTrainable {
             s_int_f,
             enc_ext,
             bck2lat,
+            s_ext: s_ext_s,
             s_bck,
             z,
             dec_in,
@@ -1006,12 +1050,14 @@ impl GoldTrainable {
             Some((&ds_bck, false)),
         )?;
         let bkld = lw.beta_kld * scale;
-        let (dbck_post, kl_bck) = g.kl(
+        let (dbck_post, kl_bck) = self.posterior_backward(
+            g,
+            acts,
             "gold.kl_bck",
             &acts.bck2lat.y,
-            Kl::Gaussian,
+            &ds_bck,
+            (cfg.bck_size, 3),
             bkld,
-            Some(&ds_bck),
         )?;
         let ds_bck_raw = g.tensor("gold.d.s_bck_raw", &acts.enc_bck.y.shape)?;
         mlp2_bwd(
@@ -1069,12 +1115,14 @@ impl GoldTrainable {
         let ds_int_f = g.columns("gold.d.s_int", &dz, 0, int)?;
         let ds_ext_mu = g.columns("gold.d.s_ext", &dz, int, ext)?;
         // Extrinsic posterior.
-        let (dext_post, kl_ext) = g.kl(
+        let (dext_post, kl_ext) = self.posterior_backward(
+            g,
+            acts,
             "gold.kl_ext",
             &acts.enc_ext.y,
-            Kl::Gaussian,
+            &ds_ext_mu,
+            (ext, 2),
             bkld,
-            Some(&ds_ext_mu),
         )?;
         let dext_obj = g.tensor("gold.d.ext_obj", &acts.enc_ext.x.shape)?;
         mlp2_bwd(
@@ -1295,22 +1343,46 @@ impl GoldTrainable {
             dlogits = dlin;
             ds_ext = ds_ext_prev;
         }
-        g.sum_rows(
-            "gold.d.int_mu",
-            &dlogits,
-            1,
-            k,
-            c,
-            (&grads.of(&m.int_mu)?, true),
-        )?;
-        g.sum_rows(
-            "gold.d.ext_mu",
-            &ds_ext,
-            1,
-            k,
-            ext,
-            (&grads.of(&m.ext_mu)?, true),
-        )?;
+        match acts.seed {
+            Some(sd) => {
+                g.reparam_backward(
+                    "gold.d.logits0",
+                    &self.int_log_sigma,
+                    Reparam::prior(k, c, sample_seed(sd, 1)),
+                    &dlogits,
+                    &grads.of(&m.int_mu)?,
+                    &grads.of(&self.int_log_sigma)?,
+                    true,
+                )?;
+                g.reparam_backward(
+                    "gold.d.ext0",
+                    &self.ext_log_sigma,
+                    Reparam::prior(k, ext, sample_seed(sd, 0)),
+                    &ds_ext,
+                    &grads.of(&m.ext_mu)?,
+                    &grads.of(&self.ext_log_sigma)?,
+                    true,
+                )?;
+            }
+            None => {
+                g.sum_rows(
+                    "gold.d.int_mu",
+                    &dlogits,
+                    1,
+                    k,
+                    c,
+                    (&grads.of(&m.int_mu)?, true),
+                )?;
+                g.sum_rows(
+                    "gold.d.ext_mu",
+                    &ds_ext,
+                    1,
+                    k,
+                    ext,
+                    (&grads.of(&m.ext_mu)?, true),
+                )?;
+            }
+        }
         // Codebook projection.
         let dpn = g.tensor("gold.d.norm_protos", &acts.pn.y.shape)?;
         g.linear_backward(
@@ -1459,6 +1531,40 @@ impl GoldTrainable {
             kl_bck,
             kl_gamma,
         })
+    }
+}
+
+impl GoldTrainable {
+    /// KL of posterior rows [rows, 2d] with the gradient reaching their sample `dsample`
+    /// (through the reparameterisation when sampled, onto the means otherwise); `site`
+    /// names the sample's seed.
+    #[allow(clippy::too_many_arguments)]
+    fn posterior_backward(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        name: &str,
+        post: &Tensor,
+        dsample: &Tensor,
+        (d, site): (usize, usize),
+        scale: f32,
+    ) -> Result<(Tensor, Tensor)> {
+        match acts.seed {
+            Some(sd) => {
+                let (dpost, kl) = g.kl(name, post, Kl::Gaussian, scale, None)?;
+                g.reparam_backward(
+                    name,
+                    post,
+                    Reparam::posterior(post.rows(), d, sample_seed(sd, site)),
+                    dsample,
+                    &dpost,
+                    &dpost,
+                    true,
+                )?;
+                Ok((dpost, kl))
+            }
+            None => g.kl(name, post, Kl::Gaussian, scale, Some(dsample)),
+        }
     }
 }
 

@@ -15,7 +15,7 @@ use super::{
 use crate::error::{Error, Result};
 use crate::kernels::{
     NN_ACT_BWD, NN_AXPY, NN_COL2IM, NN_GRU_BWD, NN_KL, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD,
-    NN_SOFTMAX_BWD,
+    NN_REPARAM, NN_REPARAM_BWD, NN_SOFTMAX_BWD,
 };
 use crate::recording::{grid, Dispatch};
 
@@ -104,6 +104,88 @@ crate::push_constants! {
         pub off_x: u32,
         pub off_y: u32,
         pub alpha: f32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_reparam.comp.
+    pub struct ReparamPush {
+        pub rows: u32,
+        pub d: u32,
+        pub row_stride: u32,
+        pub mu_off: u32,
+        pub ls_off: u32,
+        pub a: f32,
+        pub seed: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_reparam_bwd.comp.
+    pub struct ReparamBwdPush {
+        pub rows: u32,
+        pub d: u32,
+        pub row_stride: u32,
+        pub mu_off: u32,
+        pub ls_off: u32,
+        pub a: f32,
+        pub seed: u32,
+        pub accumulate: u32,
+    }
+}
+
+/// A reparameterised Gaussian sample y[r][j] = μ[r·row_stride + j + mu_off] +
+/// exp(a · s[r·row_stride + j + ls_off]) · ε(seed, r·d + j) (see kernels/nn_reparam.comp).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reparam {
+    pub rows: usize,
+    pub d: usize,
+    pub row_stride: usize,
+    pub mu_off: usize,
+    pub ls_off: usize,
+    pub a: f32,
+    pub seed: u32,
+}
+
+impl Reparam {
+    /// One (μ, log σ) row of d broadcast to `rows` samples (σ = exp(log σ)).
+    pub fn prior(rows: usize, d: usize, seed: u32) -> Self {
+        Reparam {
+            rows,
+            d,
+            row_stride: 0,
+            mu_off: 0,
+            ls_off: 0,
+            a: 1.0,
+            seed,
+        }
+    }
+
+    /// Posterior rows [rows][2d] of (μ, log σ²), one sample per row (σ = exp(½ log σ²)).
+    pub fn posterior(rows: usize, d: usize, seed: u32) -> Self {
+        Reparam {
+            rows,
+            d,
+            row_stride: 2 * d,
+            mu_off: 0,
+            ls_off: d,
+            a: 0.5,
+            seed,
+        }
+    }
+
+    fn extent(&self, off: usize) -> usize {
+        if self.rows == 0 || self.d == 0 {
+            0
+        } else {
+            (if self.row_stride == 0 {
+                0
+            } else {
+                self.rows - 1
+            }) * self.row_stride
+                + self.d
+                + off
+        }
     }
 }
 
@@ -845,5 +927,81 @@ impl<'c> Graph<'c> {
         s.stride_c = cols;
         s.accumulate = out.1;
         self.gemm(&s, &ones, x, None, out.0, label)
+    }
+
+    /// Samples [`Reparam`] from μ and the log-scale s into a new tensor [rows, d].
+    pub fn reparam(&mut self, name: &str, mu: &Tensor, ls: &Tensor, r: Reparam) -> Result<Tensor> {
+        let op = format!("reparam `{name}`");
+        Self::check_len(mu, r.extent(r.mu_off), &op)?;
+        Self::check_len(ls, r.extent(r.ls_off), &op)?;
+        let y = self.tensor(name, &[r.rows, r.d])?;
+        let n = r.rows * r.d;
+        if n > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_REPARAM)
+                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .bind("mu", &mu.buf)
+                    .bind("ls", &ls.buf)
+                    .bind("y", &y.buf)
+                    .push(&ReparamPush {
+                        rows: u32_of("rows", r.rows)?,
+                        d: u32_of("d", r.d)?,
+                        row_stride: u32_of("row_stride", r.row_stride)?,
+                        mu_off: u32_of("mu_off", r.mu_off)?,
+                        ls_off: u32_of("ls_off", r.ls_off)?,
+                        a: r.a,
+                        seed: r.seed,
+                    })
+                    .label(format!("nn_reparam {name}"))
+                    .items(n as u64),
+            );
+        }
+        Ok(y)
+    }
+
+    /// Backward of [`Graph::reparam`]: dμ and d s (laid out like μ and s; they may be one
+    /// tensor) from dy, written or accumulated together.
+    #[allow(clippy::too_many_arguments)]
+    pub fn reparam_backward(
+        &mut self,
+        label: &str,
+        ls: &Tensor,
+        r: Reparam,
+        dy: &Tensor,
+        dmu: &Tensor,
+        dls: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        let op = format!("reparam_backward `{label}`");
+        Self::check_len(ls, r.extent(r.ls_off), &op)?;
+        Self::check_len(dls, r.extent(r.ls_off), &op)?;
+        Self::check_len(dmu, r.extent(r.mu_off), &op)?;
+        Self::check_len(dy, r.rows * r.d, &op)?;
+        let grows = if r.row_stride == 0 { 1 } else { r.rows };
+        let n = grows * r.d;
+        if n == 0 || r.rows == 0 {
+            return Ok(());
+        }
+        self.rec.dispatch(
+            Dispatch::new(&NN_REPARAM_BWD)
+                .groups(grid(u32_of("groups", n.div_ceil(64))?))
+                .bind("ls", &ls.buf)
+                .bind("dy", &dy.buf)
+                .bind("dmu", &dmu.buf)
+                .bind("dls", &dls.buf)
+                .push(&ReparamBwdPush {
+                    rows: u32_of("rows", r.rows)?,
+                    d: u32_of("d", r.d)?,
+                    row_stride: u32_of("row_stride", r.row_stride)?,
+                    mu_off: u32_of("mu_off", r.mu_off)?,
+                    ls_off: u32_of("ls_off", r.ls_off)?,
+                    a: r.a,
+                    seed: r.seed,
+                    accumulate: accumulate as u32,
+                })
+                .label(format!("nn_reparam_bwd {label}"))
+                .items((r.rows * r.d) as u64),
+        );
+        Ok(())
     }
 }

@@ -68,8 +68,9 @@ pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutpu
     forward_with(w, image, h, wd, None)
 }
 
-/// The forward with the π softmaxes sampled: Gumbel noise from the seeds of
-/// [`crate::gold::train::gumbel_seed`] (None: deterministic), at the config's τ.
+/// The forward sampled from a seed as the training forward: Gumbel noise in the π softmaxes
+/// ([`crate::gold::train::gumbel_seed`]) and reparameterised Gaussian priors and posteriors
+/// ([`crate::gold::train::sample_seed`]); None: deterministic. At the config's τ.
 pub fn forward_with(
     w: &GoldWeights,
     image: &[f32],
@@ -193,8 +194,26 @@ pub fn forward_with(
     );
     let ext_mu = w.get(&format!("{sa}.ext_mu"));
     let int_mu = w.get(&format!("{sa}.int_mu"));
-    let mut s_ext: Vec<f32> = (0..k * ext).map(|i| ext_mu[i % ext]).collect();
-    let mut logits: Vec<f32> = (0..k * c).map(|i| int_mu[i % c]).collect();
+    use crate::gold::train::sample_seed;
+    use crate::nn::backward::Reparam;
+    let (mut s_ext, mut logits): (Vec<f32>, Vec<f32>) = match seed {
+        Some(sd) => (
+            r::reparam(
+                ext_mu,
+                w.get(&format!("{sa}.ext_log_sigma")),
+                &Reparam::prior(k, ext, sample_seed(sd, 0)),
+            ),
+            r::reparam(
+                int_mu,
+                w.get(&format!("{sa}.int_log_sigma")),
+                &Reparam::prior(k, c, sample_seed(sd, 1)),
+            ),
+        ),
+        None => (
+            (0..k * ext).map(|i| ext_mu[i % ext]).collect(),
+            (0..k * c).map(|i| int_mu[i % c]).collect(),
+        ),
+    };
     let mut attn = vec![];
     // protos_hat transposed, for h · êᵀ.
     let mut ph_t = vec![0.0; int * c];
@@ -308,11 +327,25 @@ pub fn forward_with(
     let pi = softmax_rows(&gamma, c, cfg.tau, gseed(cfg.num_iterations));
     let s_int = matmul(&pi, protos, ko, c, int);
     let ext_post = mlp2(w, &format!("{ENC}.enc_ext"), &s_ext[ext..]);
-    let s_ext_mu: Vec<f32> = (0..ko)
-        .flat_map(|kk| ext_post[kk * 2 * ext..kk * 2 * ext + ext].to_vec())
-        .collect();
+    let s_ext_mu: Vec<f32> = match seed {
+        Some(sd) => r::reparam(
+            &ext_post,
+            &ext_post,
+            &Reparam::posterior(ko, ext, sample_seed(sd, 2)),
+        ),
+        None => (0..ko)
+            .flat_map(|kk| ext_post[kk * 2 * ext..kk * 2 * ext + ext].to_vec())
+            .collect(),
+    };
     let bck_post = mlp2(w, &format!("{ENC}.bck2lat"), &s_bck_raw);
-    let s_bck = bck_post[..cfg.bck_size].to_vec();
+    let s_bck = match seed {
+        Some(sd) => r::reparam(
+            &bck_post,
+            &bck_post,
+            &Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
+        ),
+        None => bck_post[..cfg.bck_size].to_vec(),
+    };
     // Decoder.
     let mut z = vec![0.0; ko * slot];
     for kk in 0..ko {

@@ -58,6 +58,28 @@ pub fn gumbel(seed: u32, index: u32) -> f64 {
     -(-uniform(seed, index).ln()).ln()
 }
 
+/// Standard normal from (seed, index), as `nn_normal` (Box–Muller on uniforms 2i, 2i + 1).
+pub fn normal(seed: u32, index: u32) -> f64 {
+    let u1 = uniform(seed, 2 * index);
+    let u2 = uniform(seed, 2 * index + 1);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// `nn_reparam`: y[r][j] = μ[r·stride + j + mu_off] + exp(a · s[r·stride + j + ls_off]) · ε.
+pub fn reparam(mu: &[f32], ls: &[f32], p: &crate::nn::backward::Reparam) -> Vec<f32> {
+    let mut y = vec![0.0; p.rows * p.d];
+    for r in 0..p.rows {
+        for j in 0..p.d {
+            let b = r * p.row_stride + j;
+            let i = r * p.d + j;
+            y[i] = (mu[b + p.mu_off] as f64
+                + (p.a as f64 * ls[b + p.ls_off] as f64).exp() * normal(p.seed, i as u32))
+                as f32;
+        }
+    }
+    y
+}
+
 /// `nn_gemm`: c is read when accumulating and written in place.
 pub fn gemm(s: &GemmShape, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32]) {
     for bt in 0..s.batch {

@@ -378,3 +378,33 @@ pub fn finite_difference(x: &mut [f32], i: usize, h: f32, f: &mut dyn FnMut(&[f3
     let step = ((x0 + h) as f64) - ((x0 - h) as f64);
     (up - down) / step
 }
+
+/// Backward of [`super::nn::reparam`]: adds dμ and d s into `dmu`, `dls` (laid out like μ
+/// and s).
+pub fn reparam_backward(
+    ls: &[f32],
+    p: &crate::nn::backward::Reparam,
+    dy: &[f32],
+    dmu: &mut [f32],
+    dls: &mut [f32],
+) {
+    use super::nn::normal;
+    let mut gm = vec![0.0f64; dmu.len()];
+    let mut gl = vec![0.0f64; dls.len()];
+    for r in 0..p.rows {
+        for j in 0..p.d {
+            let b = r * p.row_stride + j;
+            let i = r * p.d + j;
+            let s = ls[b + p.ls_off] as f64;
+            gm[b + p.mu_off] += dy[i] as f64;
+            gl[b + p.ls_off] +=
+                dy[i] as f64 * p.a as f64 * (p.a as f64 * s).exp() * normal(p.seed, i as u32);
+        }
+    }
+    for (d, g) in dmu.iter_mut().zip(&gm) {
+        *d = (*d as f64 + g) as f32;
+    }
+    for (d, g) in dls.iter_mut().zip(&gl) {
+        *d = (*d as f64 + g) as f32;
+    }
+}

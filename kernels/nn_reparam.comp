@@ -1,0 +1,35 @@
+#version 450
+// Reparameterised Gaussian samples y = μ + exp(a · s) · ε for n = rows · d outputs, ε the
+// standard normal nn_normal(seed, i). Row r, column j read μ at r · row_stride + j + mu_off
+// and s at r · row_stride + j + ls_off: row_stride 0 broadcasts one (μ, log σ) row to every
+// row (a = 1: GOLD's s_ext⁰, γ⁰ priors), row_stride 2d with offsets 0 and d reads posterior
+// rows (μ, log σ²) (a = ½). One invocation per output, 256 per workgroup, 2D grid.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#include "nn.glsl"
+
+layout(local_size_x = 256) in;
+
+layout(push_constant) uniform Push {
+    uint rows;
+    uint d;
+    uint row_stride;
+    uint mu_off;
+    uint ls_off;
+    float a;
+    uint seed;
+} pc;
+
+layout(set = 0, binding = 0) readonly buffer Mu { float v[]; } mu;
+layout(set = 0, binding = 1) readonly buffer Ls { float v[]; } ls;
+layout(set = 0, binding = 2) writeonly buffer Y { float v[]; } y;  // [rows][d]
+
+void main() {
+    uint i = flat_workgroup_id() * 256u + gl_LocalInvocationID.x;
+    if (i >= pc.rows * pc.d) {
+        return;
+    }
+    uint r = i / pc.d, j = i - r * pc.d;
+    uint base = r * pc.row_stride + j;
+    y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(pc.seed, i);
+}

@@ -1,0 +1,52 @@
+#version 450
+// Backward of nn_reparam: dμ = Σ dy, d s = Σ dy · a · exp(a · s) · ε over the outputs that
+// read each (μ, s) entry (every row when row_stride is 0, else the one row), ε recomputed
+// from the seed. Gather form: one invocation per gradient entry (d of them when
+// broadcasting, rows · d otherwise), 64 per workgroup; dμ and d s may be one buffer
+// (posterior rows), each entry written by one invocation. With `accumulate` both are added to.
+#extension GL_GOOGLE_include_directive : require
+#include "common.glsl"
+#include "nn.glsl"
+
+layout(local_size_x = 64) in;
+
+layout(push_constant) uniform Push {
+    uint rows;
+    uint d;
+    uint row_stride;
+    uint mu_off;
+    uint ls_off;
+    float a;
+    uint seed;
+    uint accumulate;
+} pc;
+
+layout(set = 0, binding = 0) readonly buffer Ls { float v[]; } ls;
+layout(set = 0, binding = 1) readonly buffer Dy { float v[]; } dy;  // [rows][d]
+layout(set = 0, binding = 2) buffer Dmu { float v[]; } dmu;
+layout(set = 0, binding = 3) buffer Dls { float v[]; } dls;
+
+void main() {
+    uint t = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
+    uint grows = pc.row_stride == 0u ? 1u : pc.rows;
+    if (t >= grows * pc.d) {
+        return;
+    }
+    uint r0 = t / pc.d, j = t - r0 * pc.d;
+    uint base = r0 * pc.row_stride + j;
+    float scale = pc.a * exp(pc.a * ls.v[base + pc.ls_off]);
+    float sm = 0.0, sl = 0.0;
+    uint r1 = pc.row_stride == 0u ? pc.rows : r0 + 1u;
+    for (uint r = pc.row_stride == 0u ? 0u : r0; r < r1; r++) {
+        uint i = r * pc.d + j;
+        float g = dy.v[i];
+        sm += g;
+        sl += g * scale * nn_normal(pc.seed, i);
+    }
+    if (pc.accumulate != 0u) {
+        sm += dmu.v[base + pc.mu_off];
+        sl += dls.v[base + pc.ls_off];
+    }
+    dmu.v[base + pc.mu_off] = sm;
+    dls.v[base + pc.ls_off] = sl;
+}
