@@ -65,6 +65,9 @@ pub struct TrainOptions {
     pub pool: u32,
     /// Views per validation scene (0: all).
     pub val_views: u32,
+    /// Steps per epoch, i.e. between validations and checkpoints (0: one pass over the
+    /// training views). The next epoch restarts the stream in a new order.
+    pub epoch_steps: u32,
     pub seed: u64,
 }
 
@@ -87,6 +90,7 @@ impl Default for TrainOptions {
             sampled: true,
             pool: 32,
             val_views: 0,
+            epoch_steps: 0,
             seed: 0,
         }
     }
@@ -216,6 +220,8 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
     pub val: Vec<ValRecord>,
     pub best_ident: Option<f64>,
+    /// Stopped on request before `steps` (the checkpoint is written).
+    pub interrupted: bool,
 }
 
 /// An image of a view as [1, 3, H, W] floats in [0, 1].
@@ -551,35 +557,51 @@ fn split_scenes(dir: &Path, what: &str) -> Res<Vec<PathBuf>> {
 pub trait Progress {
     fn step(&mut self, _rec: &StepRecord, _total: u32) {}
     fn val(&mut self, _rec: &ValRecord) {}
+    /// Polled after every step: true stops the run after writing the checkpoint.
+    fn stop(&self) -> bool {
+        false
+    }
 }
 
 impl Progress for () {}
 
-/// Runs (or, with `resume`, continues) a training run into `out`.
+/// How [`train`] starts.
+pub enum Start {
+    Fresh {
+        config: GoldConfig,
+        options: TrainOptions,
+    },
+    /// Continue from `out/last.safetensors` (its configuration and options), optionally to
+    /// another total step count.
+    Resume { steps: Option<u32> },
+}
+
+/// Runs (or continues) a training run into `out`.
 pub fn train(
     data: &Path,
     val: &Path,
     out: &Path,
-    config: GoldConfig,
-    options: TrainOptions,
-    resume: bool,
+    start: Start,
     progress: &mut dyn Progress,
 ) -> Res<TrainSummary> {
-    config.check().map_err(e)?;
-    options.check()?;
+    if let Start::Fresh { config, options } = &start {
+        config.check().map_err(e)?;
+        options.check()?;
+    }
     let train_scenes = split_scenes(data, "training")?;
     let val_scenes = split_scenes(val, "validation")?;
     std::fs::create_dir_all(out).map_err(|err| format!("{}: {err}", out.display()))?;
     let last = out.join("last.safetensors");
     let ctx = Context::new().map_err(e)?;
     let summary = {
-        let mut t = if resume {
-            if !last.is_file() {
-                return Err(format!("{}: no checkpoint to resume from", last.display()));
+        let mut t = match start {
+            Start::Resume { steps } => {
+                if !last.is_file() {
+                    return Err(format!("{}: no checkpoint to resume from", last.display()));
+                }
+                Trainer::resume(&ctx, &last, steps)?
             }
-            Trainer::resume(&ctx, &last, Some(options.steps))?
-        } else {
-            Trainer::new(&ctx, config, options)?
+            Start::Fresh { config, options } => Trainer::new(&ctx, config, options)?,
         };
         run(&mut t, &train_scenes, &val_scenes, out, progress)?
     };
@@ -600,7 +622,9 @@ fn run(
     let pool_target = (t.state.options.pool as usize).max(batch);
     let mut images = 0u64;
     let first_loss = t.state.steps.first().map(|s| s.loss);
-    while t.state.step < steps {
+    let epoch_steps = t.state.options.epoch_steps;
+    let mut interrupted = false;
+    while t.state.step < steps && !interrupted {
         // One pass over the training views, in a fresh random scene and view order.
         let mut rng = rand_pcg::Pcg64::seed_from_u64(
             t.state.options.seed ^ (t.state.epoch as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
@@ -609,7 +633,11 @@ fn run(
         order.shuffle(&mut rng);
         let mut stream = SceneStream::open(order).peekable();
         let mut pool: Vec<PooledView> = vec![];
+        let epoch_start = t.state.step;
         loop {
+            if epoch_steps > 0 && t.state.step - epoch_start >= epoch_steps {
+                break;
+            }
             while pool.len() < pool_target {
                 let Some(item) = stream.next() else { break };
                 let item = item.map_err(|err| err.to_string())?;
@@ -626,6 +654,15 @@ fn run(
             let rec = t.step(&b)?;
             images += b.len() as u64;
             progress.step(&rec, steps);
+            if progress.stop() {
+                interrupted = true;
+                break;
+            }
+        }
+        if interrupted {
+            t.save_checkpoint(&out.join("last.safetensors"))?;
+            write_history(out, &t.state)?;
+            break;
         }
         t.state.epoch += 1;
         let v = t.validate(val_scenes)?;
@@ -655,6 +692,7 @@ fn run(
         last_loss: t.state.steps.last().map(|s| s.loss),
         val: t.state.val.clone(),
         best_ident: t.state.best_ident,
+        interrupted,
     })
 }
 

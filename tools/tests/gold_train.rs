@@ -122,9 +122,10 @@ fn train_decreases_loss_and_resumes() {
         last <= LOSS_RATIO_MAX * first,
         "loss did not decrease: {first:.3} → {last:.3}"
     );
-    // Resume to 44 steps: the history continues where it stopped.
-    let mut args = base.to_vec();
-    args.extend(["--steps", "44", "--resume"]);
+    // Resume to 44 steps: the history continues where it stopped (configuration and
+    // options come from the checkpoint).
+    let mut args = base[..7].to_vec();
+    args.extend(["--json", "--steps", "44", "--resume"]);
     let o = run(&args);
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(summary["steps"], 44);

@@ -258,7 +258,10 @@ struct TrainArgs<'a> {
     json: bool,
 }
 
-struct Bar(indicatif::ProgressBar);
+/// The progress bar and whether epoch lines are printed (not with --json).
+struct Bar(indicatif::ProgressBar, bool);
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 impl sago_tools::gold_train::Progress for Bar {
     fn step(&mut self, r: &sago_tools::gold_train::StepRecord, total: u32) {
@@ -271,14 +274,20 @@ impl sago_tools::gold_train::Progress for Bar {
     }
     fn val(&mut self, r: &sago_tools::gold_train::ValRecord) {
         let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
-        self.0.println(format!(
+        let line = format!(
             "epoch {} (step {}): FG-ARI {}, identification accuracy {} over {} views",
             r.epoch,
             r.step,
             f(r.fg_ari),
             f(r.ident_accuracy),
             r.views
-        ));
+        );
+        if self.1 {
+            self.0.suspend(|| eprintln!("{line}"));
+        }
+    }
+    fn stop(&self) -> bool {
+        STOP.load(std::sync::atomic::Ordering::Relaxed)
     }
 }
 
@@ -321,14 +330,35 @@ fn train(a: TrainArgs) -> Result<(), String> {
         );
         b
     };
-    let mut progress = Bar(bar);
+    let mut progress = Bar(bar, !a.json);
+    let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
     let cfg = cfg.unwrap_or_default();
-    let s =
-        sago_tools::gold_train::train(a.data, a.val, a.out, cfg, opts, a.resume, &mut progress)?;
+    let start = if a.resume {
+        if a.config.is_some() || a.options.is_some() || a.batch.is_some() || a.seed.is_some() {
+            return Err(
+                "--resume continues with the checkpoint's configuration and options; only --steps may change"
+                    .into(),
+            );
+        }
+        sago_tools::gold_train::Start::Resume { steps: a.steps }
+    } else {
+        sago_tools::gold_train::Start::Fresh {
+            config: cfg,
+            options: opts,
+        }
+    };
+    let s = sago_tools::gold_train::train(a.data, a.val, a.out, start, &mut progress)?;
     progress.0.finish_and_clear();
     if a.json {
         println!("{}", serde_json::to_string(&s).map_err(|e| e.to_string())?);
     } else {
+        if s.interrupted {
+            println!(
+                "stopped at step {}; checkpoint {} (continue with --resume)",
+                s.steps,
+                a.out.join("last.safetensors").display()
+            );
+        }
         println!(
             "{} steps, {} epochs, {} images in {:.1} s ({:.2} images/s); loss {} → {}; best identification accuracy {}; model → {}",
             s.steps,
