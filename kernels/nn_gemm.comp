@@ -6,12 +6,15 @@
 // registers. The K dimension is walked in steps of 16: the workgroup stages a 64×16 slab of
 // op(A) and a 16×64 slab of op(B) in shared memory (2 × 16 × 65 floats = 8.3 KiB), each
 // invocation loading 4 + 4 elements. With AB_F16 (A) / B_F16 (B) the operands are stored
-// as f16 and widened on load; accumulation is always f32.
+// as f16 and widened on load; accumulation is always f32. Variant `gemv` (m = 1, a row
+// vector times a matrix, as the background MLPs and their gradients): one invocation per
+// output column walks k, 64 per workgroup, no shared memory, so no 63 of 64 tile rows idle.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
 // @variant f16: A_F16=1 B_F16=1
 // @variant wf16: B_F16=1
+// @variant gemv: GEMV=1
 
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
@@ -28,7 +31,11 @@
 #define B_T float
 #endif
 
+#ifdef GEMV
+layout(local_size_x = 64) in;
+#else
 layout(local_size_x = 16, local_size_y = 16) in;
+#endif
 
 const uint TILE = 64u;
 const uint KT = 16u;
@@ -62,8 +69,10 @@ layout(set = 0, binding = 1) readonly buffer B { B_T v[]; } b;       // op(B): [
 layout(set = 0, binding = 2) readonly buffer Bias { float v[]; } bias; // [n] or [m]
 layout(set = 0, binding = 3) buffer C { float v[]; } c;              // [batch][m][n]
 
+#ifndef GEMV
 shared float s_a[KT][TILE + 1u];
 shared float s_b[KT][TILE + 1u];
+#endif
 
 float load_a(uint base, uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
@@ -81,6 +90,37 @@ float load_b(uint base, uint kk, uint col) {
     return float(b.v[base + i]);
 }
 
+float epilogue(float acc, uint row, uint col, uint ci) {
+    float v = pc.alpha * acc;
+    if ((pc.flags & FLAG_BIAS_COL) != 0u) {
+        v += bias.v[pc.off_bias + col];
+    }
+    if ((pc.flags & FLAG_BIAS_ROW) != 0u) {
+        v += bias.v[pc.off_bias + row];
+    }
+    if ((pc.flags & FLAG_ACCUMULATE) != 0u) {
+        v += c.v[ci];
+    }
+    return nn_act(v, pc.act);
+}
+
+#ifdef GEMV
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint col = gl_WorkGroupID.x * 64u + gl_LocalInvocationID.x;
+    if (col >= pc.n) {
+        return;
+    }
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    float acc = 0.0;
+    for (uint kk = 0u; kk < pc.k; kk++) {
+        acc = fma(load_a(base_a, 0u, kk), load_b(base_b, kk, col), acc);
+    }
+    uint ci = pc.off_c + batch * pc.stride_c + col;
+    c.v[ci] = epilogue(acc, 0u, col, ci);
+}
+#else
 void main() {
     uint batch = gl_WorkGroupID.z;
     uint row0 = gl_WorkGroupID.y * TILE;
@@ -136,17 +176,8 @@ void main() {
                 continue;
             }
             uint ci = base_c + row * pc.ldc + col;
-            float v = pc.alpha * acc[i][j];
-            if ((pc.flags & FLAG_BIAS_COL) != 0u) {
-                v += bias.v[pc.off_bias + col];
-            }
-            if ((pc.flags & FLAG_BIAS_ROW) != 0u) {
-                v += bias.v[pc.off_bias + row];
-            }
-            if ((pc.flags & FLAG_ACCUMULATE) != 0u) {
-                v += c.v[ci];
-            }
-            c.v[ci] = nn_act(v, pc.act);
+            c.v[ci] = epilogue(acc[i][j], row, col, ci);
         }
     }
 }
+#endif

@@ -81,6 +81,7 @@ fn push_constant_mirrors_match_reflection() {
         &kernels::NN_GEMM,
         &kernels::NN_GEMM_F16,
         &kernels::NN_GEMM_WF16,
+        &kernels::NN_GEMM_GEMV,
     ] {
         k.check_push_layout(s, &f).unwrap();
     }

@@ -20,6 +20,10 @@ const FD_TOL: f64 = 2e-4;
 /// Device GEMM gradients (k up to 257) against f64: the forward GEMM's bound
 /// (tests/nn.rs: 2e-6), relative to max(1, max |grad|). Worst measured 4.8e-7; ×4.
 const GEMM_BWD_TOL: f64 = 2e-6;
+/// The GEMV path (m = 1): one sequential f32 dot product per output (the tiled GEMM's
+/// order too), k up to 5000, against f64: error grows like √k · 2^-24 · Σ|a b|. Worst
+/// measured 3.6e-6 (k = 5000); ×2.8.
+const GEMV_TOL: f64 = 1e-5;
 /// Activation backward: one multiply and the A&S erf for GELU'. Worst measured 1.3e-7; ×4.
 const ACT_BWD_TOL: f64 = 5e-7;
 /// LayerNorm backward: two f32 row sums (n ≤ 200) and the saved f32 stats. Worst measured
@@ -847,5 +851,57 @@ fn reparam_matches_reference_and_finite_differences() {
     }
     eprintln!("reparam: device worst {worst:.2e}, reference vs finite differences {fd_worst:.2e}");
     assert!(fd_worst <= FD_TOL, "{fd_worst:.2e}");
+    finish(ctx);
+}
+
+#[test]
+fn gemv_rows_match_reference() {
+    // m = 1 GEMMs take the one-invocation-per-column variant: every flag of the tiled one.
+    let ctx = context();
+    let mut rr = rng(19);
+    let mut worst = 0.0f64;
+    for (n, k, batch) in [
+        (1usize, 1usize, 1usize),
+        (63, 17, 3),
+        (65, 5000, 1),
+        (300, 64, 2),
+    ] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            for (bias, acc, act) in [
+                (None, false, Act::None),
+                (Some(BiasAxis::Cols), true, Act::Relu),
+                (Some(BiasAxis::Rows), false, Act::Gelu),
+            ] {
+                let mut s = GemmShape::dense(1, n, k, ta, tb);
+                s.batch = batch;
+                s.off_b = 2;
+                s.off_c = 1;
+                s.bias = bias;
+                s.accumulate = acc;
+                s.act = act;
+                s.alpha = 0.75;
+                let (ea, eb, ec) = s.extents();
+                let a = randv(&mut rr, ea);
+                let b = randv(&mut rr, eb);
+                let bv = randv(&mut rr, n + 1);
+                let c0 = randv(&mut rr, ec);
+                let mut g = Graph::new(&ctx).unwrap();
+                let t = |name: &str, v: &[f32]| g.input(name, &[v.len()], v).unwrap();
+                let (tav, tbv, tbias, tc) = (t("a", &a), t("b", &b), t("bias", &bv), t("c", &c0));
+                g.gemm(&s, &tav, &tbv, bias.map(|_| &tbias), &tc, "test")
+                    .unwrap();
+                run(&ctx, g);
+                let mut want = c0.clone();
+                r::gemm(&s, &a, &b, bias.map(|_| bv.as_slice()), &mut want);
+                let e = rel_err(&tc.download(&ctx).unwrap(), &want);
+                assert!(
+                    e <= GEMV_TOL,
+                    "1x{n}x{k} batch {batch} ta={ta} tb={tb} {bias:?}: {e:.2e}"
+                );
+                worst = worst.max(e);
+            }
+        }
+    }
+    eprintln!("gemv: worst {worst:.2e}");
     finish(ctx);
 }

@@ -76,7 +76,7 @@ fn by_kernel(p: &PerfCounters) -> PerfCounters {
     out
 }
 
-pub fn run(preset_name: &str, steps: u32, batch: u32, as_json: bool) -> Res<()> {
+pub fn run(preset_name: &str, steps: u32, batch: u32, labels: bool, as_json: bool) -> Res<()> {
     let cfg = preset(preset_name)?;
     let s = cfg.image_size as u32;
     let scene = sago_datasets::synth::generate_scene(
@@ -156,6 +156,9 @@ pub fn run(preset_name: &str, steps: u32, batch: u32, as_json: bool) -> Res<()> 
             device_ms / images.max(1) as f64
         );
         print!("{}", grouped.table());
+        if labels {
+            print!("{}", perf.table());
+        }
     }
     Ok(())
 }

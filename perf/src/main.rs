@@ -93,6 +93,9 @@ enum Cmd {
         steps: u32,
         #[arg(long, default_value_t = 2)]
         batch: u32,
+        /// Also print the table per dispatch label (layer by layer).
+        #[arg(long)]
+        labels: bool,
         #[arg(long)]
         json: bool,
     },
@@ -185,8 +188,9 @@ fn main() {
             preset,
             steps,
             batch,
+            labels,
             json,
-        } => gold_train::run(&preset, steps.max(1), batch.max(1), json),
+        } => gold_train::run(&preset, steps.max(1), batch.max(1), labels, json),
         Cmd::Fit {
             iterations,
             identity,

@@ -11,8 +11,8 @@ pub mod backward;
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    NN_ELTWISE, NN_GEMM, NN_GEMM_F16, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE,
-    NN_RESIZE, NN_SOFTMAX,
+    NN_ELTWISE, NN_GEMM, NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM,
+    NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
 };
 use crate::recording::{grid, Dispatch, Recording};
 use crate::vk::{Buffer, Context, MemoryLocation};
@@ -608,7 +608,10 @@ impl<'c> Graph<'c> {
         Self::check_len(b, eb, &op)?;
         Self::check_len(c, ec, &op)?;
         Self::check_f32(c, &op)?;
+        // A single f32 output row: the GEMV variant (one invocation per column).
+        let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
         let kernel = match (a.dtype, b.dtype) {
+            (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
             (DType::F32, DType::F32) => &NN_GEMM,
             (DType::F16, DType::F16) => &NN_GEMM_F16,
             (DType::F32, DType::F16) => &NN_GEMM_WF16,
@@ -669,6 +672,7 @@ impl<'c> Graph<'c> {
         u32_of("C extent", ec)?;
         let tiles = |v: usize| v.div_ceil(64) as u32;
         let (gx, gy) = (tiles(s.n), tiles(s.m));
+        debug_assert!(!gemv || gy == 1);
         let lim = self.ctx.info().max_workgroup_count;
         if gx > lim[0] || gy > lim[1] {
             return Err(Error::Invalid(format!(
