@@ -5,6 +5,7 @@
 mod fit;
 mod fox;
 mod gemm;
+mod gold_train;
 mod raster;
 
 use std::time::Instant;
@@ -21,7 +22,7 @@ use serde_json::json;
 #[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
-                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm"
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm\n  sago-bench gold-train --preset small"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -80,6 +81,22 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// GOLD training images per second (forward, loss, backward, clipping and Adam) with
+    /// the device time per kernel in forward / backward / optimiser.
+    GoldTrain {
+        /// `tiny` (CI model, 32×32), `small` (64×64, reduced widths) or `gso` (official).
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 4)]
+        steps: u32,
+        #[arg(long, default_value_t = 2)]
+        batch: u32,
+        /// Also print the table per dispatch label (layer by layer).
+        #[arg(long)]
+        labels: bool,
         #[arg(long)]
         json: bool,
     },
@@ -187,6 +204,13 @@ fn main() {
             iterations,
             json,
         } => fox::run(&data, max_size, iterations, json),
+        Cmd::GoldTrain {
+            preset,
+            steps,
+            batch,
+            labels,
+            json,
+        } => gold_train::run(&preset, steps.max(1), batch.max(1), labels, json),
         Cmd::Fit {
             iterations,
             identity,
