@@ -384,6 +384,31 @@ pub fn fit(
     stop: &std::sync::atomic::AtomicBool,
     mut progress: impl FnMut(u32, f64),
 ) -> Result<FitSummary, String> {
+    fit_with_stats(ctx, scene, cfg, out, resume, stop, |s| {
+        progress(s.iteration, s.loss)
+    })
+}
+
+/// What [`fit_with_stats`] reports every 50 iterations (and at the last one).
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct IterStats {
+    pub iteration: u32,
+    /// Photometric + identity loss of the iteration's view.
+    pub loss: f64,
+    /// PSNR (dB) of the iteration's render of its view (before that iteration's update).
+    pub psnr: f64,
+}
+
+/// [`fit`], reporting [`IterStats`] (loss and the training view's PSNR) now and then.
+pub fn fit_with_stats(
+    ctx: &Context,
+    scene: &FitScene,
+    cfg: &FitConfig,
+    out: &Path,
+    resume: Option<&Checkpoint>,
+    stop: &std::sync::atomic::AtomicBool,
+    mut progress: impl FnMut(IterStats),
+) -> Result<FitSummary, String> {
     let e = |e: sago_engine::Error| e.to_string();
     let t0 = Instant::now();
     let views = scene.cameras.len();
@@ -827,7 +852,17 @@ pub fn fit(
             if !last_loss.is_finite() {
                 return Err(format!("iteration {it}: the loss is {last_loss}; stopping"));
             }
-            progress(it, last_loss);
+            let rgb: Vec<f32> = ctx.download_vec(&dev.out.rgb, px * 3).map_err(e)?;
+            let rgb8: Vec<u8> = rgb
+                .iter()
+                .map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
+                .collect();
+            let view_psnr = psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
+            progress(IterStats {
+                iteration: it,
+                loss: last_loss,
+                psnr: view_psnr,
+            });
         }
     }
     save(last_it)?;

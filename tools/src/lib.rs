@@ -1,11 +1,13 @@
 //! Shared helpers of the sago command-line tools: point-cloud files, `.npy` arrays, the
 //! identity palette, atomic writes.
 
+pub mod batch;
 pub mod cameras;
 pub mod fit;
 pub mod fps;
 pub mod npy;
 pub mod ply;
+pub mod report;
 
 use std::io::Write;
 use std::path::Path;

@@ -17,7 +17,10 @@ use sago_tools::fit::{fit, FitConfig, FitScene, Identity};
 )]
 #[command(
     after_help = "Examples:\n  sago-fit --demo\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
-                        sago-fit scene.sago --out runs/span --identity span"
+                        sago-fit scene.sago --out runs/span --identity span\n  \
+                        sago-fit --batch data/synth/train --out runs/synth --iterations 3000\n  \
+                        sago-fit --batch data/synth/train --out runs/synth --shard 2/8 --quiet\n  \
+                        sago-fit --batch data/synth/train --out runs/synth --shards 8 --emit-slurm fit.sbatch --sbatch=--gres=gpu:1"
 )]
 struct Cli {
     /// The scene container (.sago). Not needed with --demo.
@@ -51,13 +54,52 @@ struct Cli {
     /// Fit the cached small synthetic demo scene (generated on first use).
     #[arg(long)]
     demo: bool,
-    /// Print run.json on stdout instead of progress.
+    /// Print run.json on stdout instead of progress (with --batch: JSON lines of progress,
+    /// scene and summary events).
     #[arg(long)]
     json: bool,
+    /// Fit every scene container (*.sago) of this split directory into --out (RUN/scenes/NAME/),
+    /// resumably: a rerun skips finished scenes. Exit code 2 when some scenes failed.
+    #[arg(long, value_name = "SPLIT_DIR")]
+    batch: Option<PathBuf>,
+    /// With --batch: fit only shard I of N (scene k of the sorted split belongs to shard k mod N).
+    #[arg(long, value_name = "I/N")]
+    shard: Option<sago_tools::batch::Shard>,
+    /// With --batch: scenes fitted at the same time on the device.
+    #[arg(long, default_value_t = 1)]
+    concurrent: usize,
+    /// With --batch: write an sbatch job-array script (one task per shard, --shards of them)
+    /// instead of fitting.
+    #[arg(long, value_name = "FILE")]
+    emit_slurm: Option<PathBuf>,
+    /// Number of shards (array tasks) of --emit-slurm.
+    #[arg(long, default_value_t = 1)]
+    shards: usize,
+    /// An extra `#SBATCH` option of --emit-slurm (repeatable), e.g. --sbatch=--gres=gpu:1.
+    #[arg(long, value_name = "OPTION")]
+    sbatch: Vec<String>,
+    /// With --batch: no progress bars, only failures and the summary.
+    #[arg(long)]
+    quiet: bool,
+    /// With --batch: keep every scene's checkpoint (parameters and Adam moments).
+    #[arg(long)]
+    keep_checkpoints: bool,
+    /// With --batch: skip the PNG plots.
+    #[arg(long)]
+    no_plots: bool,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Some(split) = &cli.batch {
+        return match batch_main(&cli, split) {
+            Ok(code) => ExitCode::from(code),
+            Err(e) => {
+                eprintln!("sago-fit: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     match run(&cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -235,4 +277,134 @@ fn run(cli: &Cli) -> Result<(), String> {
         println!("outputs in {}", out.display());
     }
     Ok(())
+}
+
+/// `--batch`: every scene of a split (or a shard of it), or with --emit-slurm the job-array
+/// script. Returns the exit code: 0, 2 when some scenes failed, 130 when interrupted.
+fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
+    use sago_tools::batch::{self, BatchOptions, Output, Shard};
+    if cli.scene.is_some() || cli.demo || cli.resume {
+        return Err("--batch fits a split directory: give no SCENE, --demo or --resume (a rerun resumes by itself)".into());
+    }
+    let out = cli
+        .out
+        .clone()
+        .ok_or("--batch needs --out RUN (the run folder)")?;
+    if cli.concurrent == 0 {
+        return Err("--concurrent must be at least 1".into());
+    }
+    let mut cfg = match &cli.config {
+        Some(p) => FitConfig::from_toml_file(p)?,
+        None => FitConfig::default(),
+    };
+    if cli.seed != 0 {
+        cfg.seed = cli.seed;
+    }
+    cfg.supervision = match cli.supervision.as_str() {
+        "oracle" => sago_tools::fit::Supervision::Oracle,
+        "none" => sago_tools::fit::Supervision::None,
+        other => {
+            return Err(format!(
+                "--supervision must be `oracle` or `none` with --batch, got `{other}`"
+            ))
+        }
+    };
+    if let Some(i) = cli.iterations {
+        cfg.iterations = i;
+    }
+    if let Some(d) = cli.feature_dim {
+        if d == 0 || d > sago_engine::raster::MAX_CHANNELS {
+            return Err(format!(
+                "--feature-dim must be in 1..={}, got {d}",
+                sago_engine::raster::MAX_CHANNELS
+            ));
+        }
+        cfg.feature_dim = d;
+    }
+    match cli.identity.as_deref() {
+        None => {}
+        Some("full") => cfg.identity = Identity::Full,
+        Some("span") => cfg.identity = Identity::Span,
+        Some(o) => return Err(format!("--identity must be `full` or `span`, got `{o}`")),
+    }
+    if let Some(script) = &cli.emit_slurm {
+        if cli.shard.is_some() {
+            return Err(
+                "--emit-slurm writes every shard's task: give --shards N, not --shard".into(),
+            );
+        }
+        if cli.shards == 0 {
+            return Err("--shards must be at least 1".into());
+        }
+        let abs = |p: &Path| std::path::absolute(p).map_err(|e| format!("{}: {e}", p.display()));
+        let exe = std::env::current_exe().map_err(|e| format!("this executable's path: {e}"))?;
+        // The effective configuration travels as a file next to the run.
+        std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+        let cfg_path = abs(&out)?.join("batch-config.toml");
+        sago_tools::write_atomic(&cfg_path, cfg.to_toml().as_bytes())
+            .map_err(|e| format!("{}: {e}", cfg_path.display()))?;
+        let mut args = vec![
+            "--config".to_string(),
+            cfg_path.display().to_string(),
+            "--supervision".into(),
+            cli.supervision.clone(),
+            "--concurrent".into(),
+            cli.concurrent.to_string(),
+            "--quiet".into(),
+        ];
+        if cli.keep_checkpoints {
+            args.push("--keep-checkpoints".into());
+        }
+        if cli.no_plots {
+            args.push("--no-plots".into());
+        }
+        let text = batch::slurm_script(
+            &exe,
+            &abs(split)?,
+            &abs(&out)?,
+            cli.shards,
+            &args,
+            &cli.sbatch,
+        );
+        batch::write_slurm_script(script, &text, &out)?;
+        println!(
+            "wrote {} ({} array task(s)); submit with: sbatch {}",
+            script.display(),
+            cli.shards,
+            script.display()
+        );
+        return Ok(0);
+    }
+    let output = if cli.json {
+        Output::Json
+    } else if cli.quiet {
+        Output::Quiet
+    } else {
+        Output::Bars
+    };
+    let opts = BatchOptions {
+        split_dir: split.to_path_buf(),
+        out: out.clone(),
+        cfg,
+        shard: cli.shard.unwrap_or(Shard::ALL),
+        concurrent: cli.concurrent,
+        output,
+        keep_checkpoints: cli.keep_checkpoints,
+        plots: !cli.no_plots,
+    };
+    static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
+    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let summary = batch::run_batch(&ctx, &opts, &STOP, &mut |_| {});
+    let closed = ctx.close().map_err(|e| e.to_string());
+    let summary = summary?;
+    closed?;
+    batch::print_summary(&summary, &out, output);
+    Ok(if summary.interrupted {
+        130
+    } else if !summary.failed.is_empty() {
+        2
+    } else {
+        0
+    })
 }

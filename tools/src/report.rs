@@ -1,0 +1,541 @@
+//! Reports of a batch run: perf counters per kernel (calls, total ms, mean µs, share,
+//! throughput) per scene and aggregated over the batch, as JSON and Markdown, and PNG plots
+//! (per-kernel time bars, loss and PSNR curves, a histogram of per-scene fit times).
+//!
+//! Everything is rebuilt from the run folder (`RUN/scenes/*/{run.json,perf.json,curve.csv}`
+//! and the manifests), so the reports of a resumed or sharded run cover every finished scene,
+//! whichever process fitted it.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use plotters::prelude::*;
+use sago_engine::PerfCounters;
+use serde_json::{json, Value};
+
+use crate::batch::{Manifest, Status, CURVE_FILE, PERF_FILE, SCENES_DIR};
+use crate::fit::IterStats;
+
+/// Perf counters as JSON: the table rows (`kernels`, largest total first), the total, and the
+/// raw sums (`raw`: calls, total_ns, items per kernel) that [`counters_from_json`] reads back.
+pub fn counters_json(p: &PerfCounters) -> Value {
+    let raw: serde_json::Map<String, Value> = p
+        .kernels
+        .iter()
+        .map(|(k, c)| {
+            (
+                k.clone(),
+                json!({"calls": c.calls, "total_ns": c.total_ns, "items": c.items}),
+            )
+        })
+        .collect();
+    json!({
+        "total_ms": p.total_ns() / 1e6,
+        "kernels": p.rows(),
+        "raw": raw,
+    })
+}
+
+/// The counters of [`counters_json`]; `None` when `v` has no `raw` object.
+pub fn counters_from_json(v: &Value) -> Option<PerfCounters> {
+    let mut p = PerfCounters::default();
+    for (k, c) in v.get("raw")?.as_object()? {
+        let e = p.kernels.entry(k.clone()).or_default();
+        e.calls = c["calls"].as_u64()?;
+        e.total_ns = c["total_ns"].as_f64()?;
+        e.items = c["items"].as_u64()?;
+    }
+    Some(p)
+}
+
+/// A Markdown table of perf counters under a `## title` heading.
+pub fn perf_markdown(title: &str, p: &PerfCounters) -> String {
+    let mut s = format!("## {title}\n\n");
+    s += "| kernel | calls | total ms | mean µs | share | throughput (items/s) |\n";
+    s += "|---|---:|---:|---:|---:|---:|\n";
+    for r in p.rows() {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.3} | {:.2} | {:.1}% | {} |",
+            r.kernel,
+            r.calls,
+            r.total_ms,
+            r.mean_us,
+            r.share * 100.0,
+            r.items_per_s
+                .map(|v| format!("{v:.3e}"))
+                .unwrap_or_else(|| "-".into())
+        );
+    }
+    let _ = writeln!(s, "| **total** | | {:.3} | | | |\n", p.total_ns() / 1e6);
+    s
+}
+
+/// Reads `RUN/scenes/NAME/curve.csv`.
+pub fn read_curve(path: &Path) -> Result<Vec<IterStats>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut out = vec![];
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = || {
+            format!(
+                "{}: line {}: expected `iteration,loss,psnr`, got `{line}`",
+                path.display(),
+                i + 1
+            )
+        };
+        if f.len() != 3 {
+            return Err(bad());
+        }
+        out.push(IterStats {
+            iteration: f[0].parse().map_err(|_| bad())?,
+            loss: f[1].parse().map_err(|_| bad())?,
+            psnr: f[2].parse().map_err(|_| bad())?,
+        });
+    }
+    Ok(out)
+}
+
+struct SceneRow {
+    name: String,
+    record: Value,
+    perf: Option<PerfCounters>,
+    curve: Vec<IterStats>,
+}
+
+fn num(v: &Value, k: &str) -> Option<f64> {
+    v.get(k).and_then(Value::as_f64)
+}
+
+fn fmt(v: Option<f64>, d: usize) -> String {
+    v.map(|x| format!("{x:.d$}"))
+        .unwrap_or_else(|| "n/a".into())
+}
+
+/// Writes `RUN/report.{json,md}`, `RUN/perf.{json,md}` and (with `plots`) `RUN/plots/`
+/// (`kernel_time.png`, `curves.png`, `fit_time_hist.png`) from every finished scene of the
+/// run and the failures its manifests record.
+pub fn write_batch_reports(run: &Path, plots: bool) -> Result<(), String> {
+    let scenes_dir = run.join(SCENES_DIR);
+    let mut rows = vec![];
+    let mut names: Vec<String> = std::fs::read_dir(&scenes_dir)
+        .map_err(|e| format!("{}: {e}", scenes_dir.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.starts_with('.') && scenes_dir.join(n).join("run.json").is_file())
+        .collect();
+    names.sort();
+    for name in names {
+        let dir = scenes_dir.join(&name);
+        let read_json = |f: &str| -> Option<Value> {
+            serde_json::from_str(&std::fs::read_to_string(dir.join(f)).ok()?).ok()
+        };
+        let record = read_json("run.json").unwrap_or(Value::Null);
+        let perf = read_json(PERF_FILE).and_then(|v| counters_from_json(&v));
+        let curve = read_curve(&dir.join(CURVE_FILE)).unwrap_or_default();
+        rows.push(SceneRow {
+            name,
+            record,
+            perf,
+            curve,
+        });
+    }
+    // Failures recorded by any shard's manifest (and not finished since).
+    let mut failures: BTreeMap<String, String> = BTreeMap::new();
+    for e in std::fs::read_dir(run)
+        .map_err(|e| format!("{}: {e}", run.display()))?
+        .filter_map(|e| e.ok())
+    {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if !(n.starts_with("manifest") && n.ends_with(".json")) {
+            continue;
+        }
+        let Ok(text) = std::fs::read_to_string(e.path()) else {
+            continue;
+        };
+        if let Ok(m) = serde_json::from_str::<Manifest>(&text) {
+            for s in m.scenes {
+                if s.status == Status::Failed && !rows.iter().any(|r| r.name == s.scene) {
+                    failures.insert(s.scene, s.error.unwrap_or_default());
+                }
+            }
+        }
+    }
+    let mut total = PerfCounters::default();
+    for r in &rows {
+        if let Some(p) = &r.perf {
+            total.merge(p);
+        }
+    }
+    let mut concurrent_files = 0;
+    for e in std::fs::read_dir(run)
+        .map_err(|e| format!("{}: {e}", run.display()))?
+        .filter_map(|e| e.ok())
+    {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if n.starts_with("perf.concurrent") && n.ends_with(".json") {
+            if let Some(p) = std::fs::read_to_string(e.path())
+                .ok()
+                .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+                .and_then(|v| counters_from_json(&v))
+            {
+                total.merge(&p);
+                concurrent_files += 1;
+            }
+        }
+    }
+
+    // report.md / report.json
+    let secs: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| num(&r.record, "seconds"))
+        .collect();
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let psnrs: Vec<f64> = rows.iter().filter_map(|r| num(&r.record, "psnr")).collect();
+    let mut md = format!(
+        "# Batch report\n\n{} finished scene(s), {} failed. Fit time per scene: mean {} s \
+         (total {:.1} s, i.e. {} scenes/hour of fitting). Mean PSNR {} dB.\n\n",
+        rows.len(),
+        failures.len(),
+        fmt(mean(&secs), 2),
+        secs.iter().sum::<f64>(),
+        fmt(mean(&secs).map(|m| 3600.0 / m.max(1e-9)), 1),
+        fmt(mean(&psnrs), 2)
+    );
+    md += "| scene | iterations | Gaussians | seconds | it/s | final loss | PSNR | SSIM | FG-ARI | mIoU |\n";
+    md += "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
+    for r in &rows {
+        let v = &r.record;
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.name,
+            fmt(num(v, "iterations"), 0),
+            fmt(num(v, "num_gaussians"), 0),
+            fmt(num(v, "seconds"), 2),
+            fmt(num(v, "iters_per_s"), 2),
+            fmt(num(v, "final_loss"), 4),
+            fmt(num(v, "psnr"), 2),
+            fmt(num(v, "ssim"), 4),
+            fmt(num(v, "fg_ari"), 4),
+            fmt(num(v, "miou"), 4),
+        );
+    }
+    if !failures.is_empty() {
+        md += "\n## Failures\n\n";
+        for (s, e) in &failures {
+            let _ = writeln!(md, "- `{s}`: {e}");
+        }
+    }
+    if plots {
+        md += "\nPlots: `plots/kernel_time.png` (GPU time per kernel over the batch), \
+               `plots/curves.png` (loss and training-view PSNR of every scene), \
+               `plots/fit_time_hist.png` (per-scene fit time); `scenes/SCENE/curves.png` per scene.\n";
+    }
+    let report = json!({
+        "scenes": rows.iter().map(|r| {
+            let mut v = r.record.clone();
+            if !v.is_object() { v = json!({"scene": r.name}); }
+            v["dir"] = format!("{SCENES_DIR}/{}", r.name).into();
+            v
+        }).collect::<Vec<_>>(),
+        "failures": failures.iter().map(|(s, e)| json!({"scene": s, "error": e})).collect::<Vec<_>>(),
+        "finished": rows.len(),
+        "failed": failures.len(),
+        "fit_seconds": {"mean": mean(&secs), "total": secs.iter().sum::<f64>()},
+        "psnr_mean": mean(&psnrs),
+    });
+    let put = |name: &str, text: String| {
+        let p = run.join(name);
+        crate::write_atomic(&p, text.as_bytes()).map_err(|e| format!("{}: {e}", p.display()))
+    };
+    put("report.md", md)?;
+    put(
+        "report.json",
+        serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n",
+    )?;
+
+    // perf.md / perf.json
+    let mut pm = String::from(
+        "# Perf counters\n\nGPU time per kernel from timestamp queries around every dispatch.\n\n",
+    );
+    if concurrent_files > 0 {
+        let _ = writeln!(
+            pm,
+            "Scenes fitted concurrently share the device's counters: {concurrent_files} such \
+             run(s) contribute to the aggregate only, not to the per-scene tables.\n"
+        );
+    }
+    pm += &perf_markdown("Batch aggregate", &total);
+    let mut per_scene = serde_json::Map::new();
+    for r in &rows {
+        if let Some(p) = &r.perf {
+            pm += &perf_markdown(&r.name, p);
+            per_scene.insert(r.name.clone(), counters_json(p));
+        }
+    }
+    put("perf.md", pm)?;
+    put(
+        "perf.json",
+        serde_json::to_string_pretty(
+            &json!({"aggregate": counters_json(&total), "scenes": per_scene}),
+        )
+        .map_err(|e| e.to_string())?
+            + "\n",
+    )?;
+
+    if plots {
+        let pd = run.join("plots");
+        std::fs::create_dir_all(&pd).map_err(|e| format!("{}: {e}", pd.display()))?;
+        plot_kernel_bars(&pd.join("kernel_time.png"), &total)?;
+        let curves: Vec<(&str, &[IterStats])> = rows
+            .iter()
+            .map(|r| (r.name.as_str(), &r.curve[..]))
+            .collect();
+        plot_curves(&pd.join("curves.png"), &curves)?;
+        plot_histogram(&pd.join("fit_time_hist.png"), &secs)?;
+    }
+    Ok(())
+}
+
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            epaint_default_fonts::HACK_REGULAR,
+        );
+    });
+}
+
+/// Renders `draw` into a `w`×`h` RGB image and writes it as a PNG atomically.
+fn png(
+    path: &Path,
+    w: u32,
+    h: u32,
+    draw: impl FnOnce(DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
+) -> Result<(), String> {
+    register_font();
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        draw(root.clone())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    let mut bytes = vec![];
+    sago_datasets::image_io::write_png_to(&mut bytes, path, w, h, 3, &buf)
+        .map_err(|e| e.to_string())?;
+    crate::write_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn plot_err<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> String + '_ {
+    move |e| format!("{}: plot: {e}", path.display())
+}
+
+/// Horizontal bars: total GPU ms per kernel (the 24 largest).
+pub fn plot_kernel_bars(path: &Path, p: &PerfCounters) -> Result<(), String> {
+    let rows: Vec<_> = p.rows().into_iter().take(24).collect();
+    let n = rows.len().max(1);
+    let max = rows
+        .iter()
+        .map(|r| r.total_ms)
+        .fold(0.0, f64::max)
+        .max(1e-6);
+    let pe = plot_err(path);
+    png(path, 900, 120 + 26 * n as u32, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption("GPU time per kernel (ms, whole batch)", ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(190)
+            .build_cartesian_2d(0.0..max * 1.1, (0..n).into_segmented())
+            .map_err(&pe)?;
+        let labels: Vec<String> = rows.iter().map(|r| r.kernel.clone()).collect();
+        chart
+            .configure_mesh()
+            .disable_y_mesh()
+            .y_labels(n)
+            .y_label_formatter(&|v| match v {
+                SegmentValue::CenterOf(i) => labels.get(*i).cloned().unwrap_or_default(),
+                _ => String::new(),
+            })
+            .x_desc("total ms")
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(&pe)?;
+        chart
+            .draw_series(rows.iter().enumerate().map(|(i, r)| {
+                Rectangle::new(
+                    [
+                        (0.0, SegmentValue::Exact(i)),
+                        (r.total_ms, SegmentValue::Exact(i + 1)),
+                    ],
+                    RGBColor(49, 104, 176).filled(),
+                )
+            }))
+            .map_err(&pe)?;
+        Ok(())
+    })
+}
+
+/// Loss (top) and training-view PSNR (bottom) against the iteration, one line per scene.
+pub fn plot_curves(path: &Path, scenes: &[(&str, &[IterStats])]) -> Result<(), String> {
+    let pe = plot_err(path);
+    let all = || scenes.iter().flat_map(|s| s.1.iter());
+    let max_it = all().map(|s| s.iteration).max().unwrap_or(1).max(1) as f64;
+    let finite = |v: f64| v.is_finite().then_some(v);
+    let (lmin, lmax) = all()
+        .filter_map(|s| finite(s.loss))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| {
+            (a.0.min(v), a.1.max(v))
+        });
+    let (pmin, pmax) = all()
+        .filter_map(|s| finite(s.psnr))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| {
+            (a.0.min(v), a.1.max(v))
+        });
+    let range = |lo: f64, hi: f64| {
+        if lo.is_finite() && hi.is_finite() {
+            let pad = ((hi - lo) * 0.05).max(1e-3);
+            (lo - pad)..(hi + pad)
+        } else {
+            0.0..1.0
+        }
+    };
+    let title = if scenes.len() == 1 {
+        scenes[0].0.to_string()
+    } else {
+        format!("{} scenes", scenes.len())
+    };
+    png(path, 800, 640, |root| {
+        let panels = root.split_evenly((2, 1));
+        for (k, area) in panels.iter().enumerate() {
+            let (yr, what) = if k == 0 {
+                (range(lmin, lmax), "loss")
+            } else {
+                (range(pmin, pmax), "PSNR (dB)")
+            };
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("{title}: {what}"), ("sans-serif", 16))
+                .margin(10)
+                .x_label_area_size(30)
+                .y_label_area_size(50)
+                .build_cartesian_2d(0.0..max_it, yr)
+                .map_err(&pe)?;
+            chart
+                .configure_mesh()
+                .x_desc("iteration")
+                .label_style(("sans-serif", 12))
+                .draw()
+                .map_err(&pe)?;
+            for (i, (_, c)) in scenes.iter().enumerate() {
+                let colour = Palette99::pick(i).mix(if scenes.len() > 8 { 0.5 } else { 1.0 });
+                chart
+                    .draw_series(LineSeries::new(
+                        c.iter().filter_map(|s| {
+                            let y = if k == 0 { s.loss } else { s.psnr };
+                            y.is_finite().then_some((s.iteration as f64, y))
+                        }),
+                        colour.stroke_width(1),
+                    ))
+                    .map_err(&pe)?;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Histogram of per-scene fit times (seconds).
+pub fn plot_histogram(path: &Path, secs: &[f64]) -> Result<(), String> {
+    let pe = plot_err(path);
+    let lo = secs.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = secs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (lo, hi) = if lo.is_finite() {
+        (lo, hi.max(lo + 1e-3))
+    } else {
+        (0.0, 1.0)
+    };
+    let bins = ((secs.len() as f64).sqrt().ceil() as usize).clamp(1, 40);
+    let width = (hi - lo) / bins as f64;
+    let mut counts = vec![0u32; bins];
+    for &s in secs {
+        let b = (((s - lo) / width) as usize).min(bins - 1);
+        counts[b] += 1;
+    }
+    let top = counts.iter().copied().max().unwrap_or(1).max(1);
+    png(path, 800, 480, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(
+                format!("Fit time per scene ({} scenes)", secs.len()),
+                ("sans-serif", 16),
+            )
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(lo..hi + width * 0.01, 0u32..top + 1)
+            .map_err(&pe)?;
+        chart
+            .configure_mesh()
+            .x_desc("seconds")
+            .y_desc("scenes")
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(&pe)?;
+        chart
+            .draw_series(counts.iter().enumerate().map(|(i, &c)| {
+                let x0 = lo + i as f64 * width;
+                Rectangle::new(
+                    [(x0, 0), (x0 + width * 0.95, c)],
+                    RGBColor(49, 104, 176).filled(),
+                )
+            }))
+            .map_err(&pe)?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_round_trip_and_plots_render() {
+        let mut p = PerfCounters::default();
+        p.add("raster_fwd", 2.0e6, 1000);
+        p.add("raster_fwd", 1.0e6, 1000);
+        p.add("adam", 0.5e6, 0);
+        let back = counters_from_json(&counters_json(&p)).unwrap();
+        assert_eq!(back.kernels.len(), 2);
+        assert_eq!(back.kernels["raster_fwd"].calls, 2);
+        assert_eq!(back.kernels["raster_fwd"].items, 2000);
+        let md = perf_markdown("t", &p);
+        assert!(md.contains("| raster_fwd | 2 | 3.000 | 1500.00 |"), "{md}");
+        let dir = std::env::temp_dir().join(format!("sago-report-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        plot_kernel_bars(&dir.join("k.png"), &p).unwrap();
+        let c = [
+            IterStats {
+                iteration: 50,
+                loss: 0.5,
+                psnr: 15.0,
+            },
+            IterStats {
+                iteration: 100,
+                loss: 0.3,
+                psnr: 18.0,
+            },
+        ];
+        plot_curves(&dir.join("c.png"), &[("a", &c[..]), ("b", &c[..1])]).unwrap();
+        plot_histogram(&dir.join("h.png"), &[1.0, 2.0, 2.5, 7.0]).unwrap();
+        plot_histogram(&dir.join("h0.png"), &[]).unwrap();
+        plot_curves(&dir.join("c0.png"), &[]).unwrap();
+        for f in ["k.png", "c.png", "h.png"] {
+            let img = sago_datasets::image_io::read_image(&dir.join(f)).unwrap();
+            assert!(img.width > 100);
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
