@@ -191,32 +191,25 @@ impl Manifest {
     /// Reads a manifest, checking its format, version and shard.
     pub fn read(path: &Path, shard: Shard) -> Result<Manifest, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let m: Manifest = serde_json::from_str(&text)
-            .map_err(|e| format!("{}: not a batch manifest: {e}", path.display()))?;
-        let bad = |field: &str, expected: String, found: String| {
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+        let bad = |field: &str, expected: String, found: &serde_json::Value| {
             Err(format!(
                 "{}: field `{field}`: expected {expected}, found {found}",
                 path.display()
             ))
         };
-        if m.format != MANIFEST_FORMAT {
-            return bad(
-                "format",
-                format!("{MANIFEST_FORMAT:?}"),
-                format!("{:?}", m.format),
-            );
+        if v["format"] != MANIFEST_FORMAT {
+            return bad("format", format!("{MANIFEST_FORMAT:?}"), &v["format"]);
         }
-        if m.version != MANIFEST_VERSION {
-            return bad(
-                "version",
-                MANIFEST_VERSION.to_string(),
-                m.version.to_string(),
-            );
+        if v["version"] != MANIFEST_VERSION {
+            return bad("version", MANIFEST_VERSION.to_string(), &v["version"]);
         }
-        if m.shard != shard.to_string() {
-            return bad("shard", format!("{shard:?}"), format!("{:?}", m.shard));
+        if v["shard"] != shard.to_string().as_str() {
+            return bad("shard", format!("{:?}", shard.to_string()), &v["shard"]);
         }
-        Ok(m)
+        serde_json::from_value(v)
+            .map_err(|e| format!("{}: not a batch manifest: {e}", path.display()))
     }
 
     fn write(&self, path: &Path) -> Result<(), String> {

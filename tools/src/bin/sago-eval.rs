@@ -78,13 +78,21 @@ enum Cmd {
     ///   RUN_DIR/SCENE/labels/VIEW.pred.png     predicted IDs, 0 = background, code + 1
     ///   RUN_DIR/SCENE/images/VIEW.gt.png       GT view (optional)
     ///   RUN_DIR/SCENE/images/VIEW.render.png   render of that view
+    /// A `sago-fit --batch` run keeps its scenes in RUN_DIR/scenes/SCENE/; the shards of a
+    /// sharded batch share one RUN_DIR, or several RUN_DIRs are merged into one table.
     ///
-    /// Example:
+    /// Examples:
     ///   sago-eval run runs/synth-gold --figure-scenes 6
+    ///   sago-eval run runs/shard0 runs/shard1 --out runs/merged
     #[command(verbatim_doc_comment)]
     Run {
-        /// A batch directory (one sub-directory per scene) or a single scene directory.
-        run_dir: PathBuf,
+        /// Batch directories (one sub-directory per scene, or a `scenes/` folder of them) or
+        /// single scene directories; several are merged (a scene may appear only once).
+        #[arg(required = true)]
+        run_dirs: Vec<PathBuf>,
+        /// Where the tables go (default: the first RUN_DIR).
+        #[arg(long)]
+        out: Option<PathBuf>,
         /// AMI normalisation: arithmetic (default), max, min or geometric.
         #[arg(long, default_value = "arithmetic")]
         average: AverageMethod,
@@ -132,12 +140,16 @@ fn main() -> ExitCode {
             json,
         } => cmd_labels(&gt, &pred, average, json),
         Cmd::Run {
-            run_dir,
+            run_dirs,
+            out,
             average,
             figure_scenes,
             measure_fps: fps,
             json,
-        } => cmd_run(&run_dir, average, figure_scenes, fps, json),
+        } => {
+            let out = out.unwrap_or_else(|| run_dirs[0].clone());
+            cmd_run(&run_dirs, &out, average, figure_scenes, fps, json)
+        }
         Cmd::Bench {
             size,
             reps,
@@ -296,6 +308,10 @@ struct SceneResult {
 fn scene_dirs(run_dir: &Path) -> Result<Vec<PathBuf>, String> {
     if run_dir.join(RUN_FILE).is_file() {
         return Ok(vec![run_dir.to_path_buf()]);
+    }
+    let batch = run_dir.join(sago_tools::batch::SCENES_DIR);
+    if batch.is_dir() {
+        return scene_dirs(&batch);
     }
     let entries = std::fs::read_dir(run_dir)
         .map_err(|e| format!("{}: read run directory: {e}", run_dir.display()))?;
@@ -494,13 +510,20 @@ fn code_name(v: u32) -> String {
 }
 
 fn cmd_run(
+    run_dirs: &[PathBuf],
     run_dir: &Path,
     average: AverageMethod,
     figure_scenes: usize,
     measure_fps: bool,
     as_json: bool,
 ) -> Result<(), String> {
-    let dirs = scene_dirs(run_dir)?;
+    let mut dirs = vec![];
+    for r in run_dirs {
+        dirs.extend(scene_dirs(r)?);
+    }
+    if run_dirs.len() > 1 {
+        std::fs::create_dir_all(run_dir).map_err(|e| format!("{}: {e}", run_dir.display()))?;
+    }
     let bar = if as_json || dirs.len() < 20 {
         indicatif::ProgressBar::hidden()
     } else {
@@ -512,6 +535,17 @@ fn cmd_run(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let mut seen: BTreeMap<&str, &Path> = BTreeMap::new();
+    for s in &scenes {
+        if let Some(first) = seen.insert(&s.record.scene, &s.dir) {
+            return Err(format!(
+                "scene `{}` appears twice: in {} and in {}; merge runs of disjoint scenes",
+                s.record.scene,
+                first.display(),
+                s.dir.display()
+            ));
+        }
+    }
     let mut fps_device = None;
     if measure_fps {
         let ctx = sago_engine::Context::new().map_err(|e| format!("--measure-fps: {e}"))?;
@@ -635,6 +669,7 @@ fn cmd_run(
         .collect();
     let mut out = json!({
         "run_dir": run_dir.display().to_string(),
+        "run_dirs": run_dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>(),
         "average_method": average.name(),
         "std": "population (ddof = 0)",
         "columns": keys,

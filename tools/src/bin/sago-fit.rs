@@ -59,7 +59,7 @@ struct Cli {
     #[arg(long)]
     json: bool,
     /// Fit every scene container (*.sago) of this split directory into --out (RUN/scenes/NAME/),
-    /// resumably: a rerun skips finished scenes. Exit code 2 when some scenes failed.
+    /// resumably: a rerun skips finished scenes. Exit code 3 when some scenes failed.
     #[arg(long, value_name = "SPLIT_DIR")]
     batch: Option<PathBuf>,
     /// With --batch: fit only shard I of N (scene k of the sorted split belongs to shard k mod N).
@@ -280,7 +280,7 @@ fn run(cli: &Cli) -> Result<(), String> {
 }
 
 /// `--batch`: every scene of a split (or a shard of it), or with --emit-slurm the job-array
-/// script. Returns the exit code: 0, 2 when some scenes failed, 130 when interrupted.
+/// script. Returns the exit code: 0, 3 when some scenes failed, 130 when interrupted.
 fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     use sago_tools::batch::{self, BatchOptions, Output, Shard};
     if cli.scene.is_some() || cli.demo || cli.resume {
@@ -403,7 +403,7 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     Ok(if summary.interrupted {
         130
     } else if !summary.failed.is_empty() {
-        2
+        3
     } else {
         0
     })
