@@ -419,7 +419,7 @@ fn bad_batch_requests_fail_clearly() {
     assert!(run(&["--batch", dir.join("ds").to_str().unwrap(), "--out", out]).contains("train"));
     // A corrupt manifest is named with the problem.
     let split = make_split(&dir, 1);
-    std::fs::create_dir_all(&out).unwrap();
+    std::fs::create_dir_all(out).unwrap();
     std::fs::write(Path::new(out).join("manifest.json"), "{\"format\": 3}").unwrap();
     let e = run(&["--batch", split.to_str().unwrap(), "--out", out]);
     assert!(e.contains("manifest.json") && e.contains("format"), "{e}");
