@@ -2,6 +2,7 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod batch;
 mod fit;
 mod raster;
 
@@ -85,6 +86,34 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Scenes per hour of `sago-fit --batch` and the peak RSS after every scene.
+    Batch {
+        /// Scenes in the batch (hard links to --distinct generated ones).
+        #[arg(long, default_value_t = 200)]
+        scenes: usize,
+        #[arg(long, default_value_t = 8)]
+        distinct: usize,
+        #[arg(long, default_value_t = 100)]
+        iterations: u32,
+        #[arg(long, default_value_t = 60)]
+        views: u32,
+        #[arg(long, default_value_t = 128)]
+        res: u32,
+        /// Initial points per scene (= Gaussians; no densification yet).
+        #[arg(long, default_value_t = 10_000)]
+        points: u32,
+        /// Scenes fitted at the same time.
+        #[arg(long, default_value_t = 1)]
+        concurrent: usize,
+        /// `full` or `span`.
+        #[arg(long, default_value = "full")]
+        identity: String,
+        /// Keep the run folder here (default: a temporary folder, removed).
+        #[arg(long)]
+        keep: Option<std::path::PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Exclusive scan of u32 against a serial CPU loop.
     Scan {
         #[arg(long, default_value = "1M,16M", value_parser = parse_sizes)]
@@ -154,6 +183,39 @@ fn main() {
         ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
+        Cmd::Batch {
+            scenes,
+            distinct,
+            iterations,
+            views,
+            res,
+            points,
+            concurrent,
+            identity,
+            keep,
+            json,
+        } => {
+            let identity = match identity.as_str() {
+                "full" => sago_tools::fit::Identity::Full,
+                "span" => sago_tools::fit::Identity::Span,
+                o => {
+                    eprintln!("sago-bench: --identity must be `full` or `span`, got `{o}`");
+                    std::process::exit(1);
+                }
+            };
+            batch::run(&batch::Args {
+                scenes,
+                distinct,
+                iterations,
+                views,
+                res,
+                points,
+                concurrent,
+                identity,
+                keep,
+                json,
+            })
+        }
         Cmd::Fit {
             iterations,
             identity,
