@@ -537,7 +537,7 @@ pub fn run_batch(
                 Event::Started(slot, name) => {
                     slots[slot].reset();
                     slots[slot].set_prefix(name);
-                    slots[slot].set_message("loading");
+                    slots[slot].set_message("starting");
                 }
                 Event::Progress(slot, name, st) => {
                     slots[slot].set_position(st.iteration as u64);

@@ -425,3 +425,36 @@ fn bad_batch_requests_fail_clearly() {
     assert!(e.contains("manifest.json") && e.contains("format"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn concurrent_scenes_match_one_at_a_time() {
+    let dir = tmp_dir("concurrent");
+    let split = make_split(&dir, 3);
+    let (one, two) = (dir.join("one"), dir.join("two"));
+    for (out, n) in [(&one, "1"), (&two, "2")] {
+        let o = batch(&split, out, &["--concurrent", n, "--quiet", "--no-plots"])
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "--concurrent {n}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    for n in ["scene_00", "scene_01", "scene_02"] {
+        let (a, b) = (
+            results(&one.join("scenes").join(n)),
+            results(&two.join("scenes").join(n)),
+        );
+        assert_eq!(a.2, b.2, "{n}: scores differ when fitted concurrently");
+        assert!(
+            a.0 == b.0,
+            "{n}: point cloud differs when fitted concurrently"
+        );
+    }
+    // Concurrent scenes share the device's counters: the run keeps their total.
+    let perf = read_json(&two.join("perf.json"));
+    assert!(perf["aggregate"]["total_ms"].as_f64().unwrap() > 0.0);
+    assert!(perf["scenes"].as_object().unwrap().is_empty());
+    std::fs::remove_dir_all(&dir).ok();
+}

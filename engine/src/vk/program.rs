@@ -374,6 +374,12 @@ impl Context {
         let sh = &self.shared;
         let d = &sh.device;
         let cmd = prog.cmd;
+        // Recording uses the command buffer's pool, which threads building programs at the
+        // same time must not share unsynchronised.
+        let _pool = sh
+            .command_pool
+            .lock()
+            .map_err(|_| Error::Invalid("command pool lock poisoned".into()))?;
         d.begin_command_buffer(cmd, &vk::CommandBufferBeginInfo::default())
             .vk("vkBeginCommandBuffer")?;
         if prog.query_pool != vk::QueryPool::null() {
