@@ -609,7 +609,9 @@ pub fn run_batch(
         crate::write_atomic(&p, v.to_string().as_bytes())
             .map_err(|e| format!("{}: {e}", p.display()))?;
     }
-    summary.remaining = summary.total - summary.skipped - summary.fitted - summary.failed.len();
+    summary.remaining = summary
+        .total
+        .saturating_sub(summary.skipped + summary.fitted + summary.failed.len());
     summary.interrupted |= summary.remaining > 0 && stop.load(Ordering::Relaxed);
     summary.seconds = t0.elapsed().as_secs_f64();
     summary.scenes_per_hour = summary.fitted as f64 / summary.seconds.max(1e-9) * 3600.0;

@@ -458,3 +458,41 @@ fn concurrent_scenes_match_one_at_a_time() {
     assert!(perf["scenes"].as_object().unwrap().is_empty());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn ctrl_c_stops_the_batch_and_a_rerun_finishes_it() {
+    use std::io::BufRead;
+    let dir = tmp_dir("sigint");
+    let split = make_split(&dir, 2);
+    let run = dir.join("run");
+    let mut child = batch(&split, &run, &["--json", "--no-plots"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    // The first progress event: a scene is being fitted.
+    let first = lines
+        .by_ref()
+        .map(|l| l.unwrap())
+        .find(|l| l.contains("\"progress\""));
+    assert!(first.is_some(), "no progress event");
+    let st = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    let code = child.wait().unwrap().code();
+    assert_eq!(code, Some(130), "interrupted: exit code 130; {rest:?}");
+    let summary: serde_json::Value = serde_json::from_str(rest.last().unwrap()).unwrap();
+    assert_eq!(summary["event"], "summary");
+    assert_eq!(summary["interrupted"], true);
+    assert!(summary["remaining"].as_u64().unwrap() >= 1);
+    let o = batch(&split, &run, &["--quiet", "--no-plots"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(scene_folders(&run), ["scene_00", "scene_01"]);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -2,7 +2,9 @@
 //! with `--demo` a small synthetic scene (generated once and cached), and writes the run:
 //! `point_cloud.ply`, `codebook.npy`, `config.toml` (the effective configuration),
 //! `checkpoint.sagockpt` (what `--resume` continues; also written on Ctrl-C), `run.json`, `renders/rgb_*.png` and
-//! `renders/id_*.png`.
+//! `renders/id_*.png`. `--batch SPLIT_DIR` fits every scene of a split into one run folder,
+//! resumably, sharded with `--shard I/N` or as a Slurm job array (`--emit-slurm`); see
+//! `sago_tools::batch`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
