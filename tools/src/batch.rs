@@ -906,6 +906,26 @@ mod tests {
     }
 
     #[test]
+    fn slurm_script_maps_array_tasks_to_shards() {
+        let s = slurm_script(
+            Path::new("/opt/sago/sago-fit"),
+            Path::new("/data/my split"),
+            Path::new("/runs/r"),
+            4,
+            &["--iterations".into(), "100".into()],
+            &["--gres=gpu:1".into()],
+        );
+        assert!(s.starts_with("#!/bin/bash\n"));
+        assert!(s.contains("#SBATCH --array=0-3\n"));
+        assert!(s.contains("#SBATCH --gres=gpu:1\n"));
+        assert!(s.contains("#SBATCH --output=/runs/r/slurm/sago-fit_%A_%a.log\n"));
+        assert!(s.contains(
+            "exec /opt/sago/sago-fit --batch '/data/my split' --out /runs/r --shard \"$SHARD/4\" --iterations 100\n"
+        ));
+        assert!(s.contains("SHARD=\"${SLURM_ARRAY_TASK_ID:?"));
+    }
+
+    #[test]
     fn quoting_survives_the_shell() {
         assert_eq!(shell_quote("abc/d.sago"), "abc/d.sago");
         assert_eq!(shell_quote("a b"), "'a b'");

@@ -477,8 +477,9 @@ fn ctrl_c_stops_the_batch_and_a_rerun_finishes_it() {
         .map(|l| l.unwrap())
         .find(|l| l.contains("\"progress\""));
     assert!(first.is_some(), "no progress event");
-    let st = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+    // (the shell's own kill, so no kill binary is needed)
+    let st = Command::new("sh")
+        .args(["-c", &format!("kill -INT {}", child.id())])
         .status()
         .unwrap();
     assert!(st.success());
