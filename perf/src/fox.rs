@@ -45,7 +45,7 @@ pub fn run(data: &std::path::Path, max_size: u32, iterations: u32, as_json: bool
         prune_size_after: scale(3000),
         sh_degree_interval: scale(1000),
         checkpoint_interval: 0,
-        max_gaussians: 300_000,
+        max_gaussians: 100_000,
         ..FitConfig::default()
     };
     let ctx = sago_engine::Context::new()?;

@@ -2,6 +2,7 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod batch;
 mod fit;
 mod fox;
 mod gemm;
@@ -128,6 +129,34 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Scenes per hour of `sago-fit --batch` and the peak RSS after every scene.
+    Batch {
+        /// Scenes in the batch (hard links to --distinct generated ones).
+        #[arg(long, default_value_t = 200)]
+        scenes: usize,
+        #[arg(long, default_value_t = 8)]
+        distinct: usize,
+        #[arg(long, default_value_t = 100)]
+        iterations: u32,
+        #[arg(long, default_value_t = 60)]
+        views: u32,
+        #[arg(long, default_value_t = 128)]
+        res: u32,
+        /// Initial points per scene (= Gaussians; no densification yet).
+        #[arg(long, default_value_t = 10_000)]
+        points: u32,
+        /// Scenes fitted at the same time.
+        #[arg(long, default_value_t = 1)]
+        concurrent: usize,
+        /// `full` or `span`.
+        #[arg(long, default_value = "full")]
+        identity: String,
+        /// Keep the run folder here (default: a temporary folder, removed).
+        #[arg(long)]
+        keep: Option<std::path::PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Exclusive scan of u32 against a serial CPU loop.
     Scan {
         #[arg(long, default_value = "1M,16M", value_parser = parse_sizes)]
@@ -211,6 +240,39 @@ fn main() {
             labels,
             json,
         } => gold_train::run(&preset, steps.max(1), batch.max(1), labels, json),
+        Cmd::Batch {
+            scenes,
+            distinct,
+            iterations,
+            views,
+            res,
+            points,
+            concurrent,
+            identity,
+            keep,
+            json,
+        } => {
+            let identity = match identity.as_str() {
+                "full" => sago_tools::fit::Identity::Full,
+                "span" => sago_tools::fit::Identity::Span,
+                o => {
+                    eprintln!("sago-bench: --identity must be `full` or `span`, got `{o}`");
+                    std::process::exit(1);
+                }
+            };
+            batch::run(&batch::Args {
+                scenes,
+                distinct,
+                iterations,
+                views,
+                res,
+                points,
+                concurrent,
+                identity,
+                keep,
+                json,
+            })
+        }
         Cmd::Fit {
             iterations,
             identity,
