@@ -170,24 +170,14 @@ fn weight_files_are_validated() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// ViT (tiny random configuration) on the device vs the CPU reference: 2 pre-LN blocks with
-/// attention and GELU MLPs, each layer within ~1e-6. Worst measured on lavapipe 1.1e-6; ×20.
-const VIT_TOL: f64 = 2e-5;
-
-#[test]
-fn vit_matches_reference_and_checks_names() {
-    use sago_engine::gold::vit::{Vit, VitConfig, VitWeights};
-    let ctx = context();
-    let cfg = VitConfig {
-        image_size: 24,
-        patch: 8,
-        hidden: 16,
-        layers: 2,
-        heads: 2,
-        mlp: 40,
-        ln_eps: 1e-12,
-    };
-    let mut r = rng(9);
+/// Random ViT weights with Hugging Face names under `prefix`, scaled by 1/√fan-in,
+/// LayerNorm gains around 1.
+pub fn random_vit(
+    cfg: &sago_engine::gold::vit::VitConfig,
+    seed: u64,
+    prefix: &str,
+) -> BTreeMap<String, HostTensor> {
+    let mut r = rng(seed);
     let mut all = BTreeMap::new();
     for (name, shape) in cfg.expected_tensors() {
         let n: usize = shape.iter().product();
@@ -205,12 +195,31 @@ fn vit_matches_reference_and_checks_names() {
         let data = (0..n)
             .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
             .collect();
-        // As they sit inside a GOLD checkpoint.
-        all.insert(
-            format!("dino_encoder.dino.{name}"),
-            HostTensor { shape, data },
-        );
+        all.insert(format!("{prefix}{name}"), HostTensor { shape, data });
     }
+    all
+}
+
+/// ViT (tiny random configuration) on the device vs the CPU reference: 2 pre-LN blocks with
+/// attention and GELU MLPs, each layer within ~1e-6. Worst measured on lavapipe 1.1e-6; ×20.
+const VIT_TOL: f64 = 2e-5;
+
+#[test]
+fn vit_matches_reference_and_checks_names() {
+    use sago_engine::gold::vit::{Vit, VitConfig, VitWeights};
+    let ctx = context();
+    let cfg = VitConfig {
+        image_size: 24,
+        patch: 8,
+        hidden: 16,
+        layers: 2,
+        heads: 2,
+        mlp: 40,
+        ln_eps: 1e-12,
+    };
+    // As they sit inside a GOLD checkpoint.
+    let mut all = random_vit(&cfg, 9, "dino_encoder.dino.");
+    let mut r = rng(10);
     let w = VitWeights::new(cfg.clone(), &all, "vit.safetensors").unwrap();
     let (h, wd) = (20, 28);
     let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
@@ -246,4 +255,164 @@ fn vit_matches_reference_and_checks_names() {
         "{e}"
     );
     finish(ctx);
+}
+
+/// GOLD with the `dino-vitb8` backbone (tiny ViT: 2 layers, width 32, 2 heads, patch 8 on
+/// 32×32 → 4×4 grid) vs the CPU reference (ViT reference features into the GOLD
+/// reference): ViT features as the slot-attention input and as the target, and the
+/// official CNN alternative, whole and with split weights. ~40 f32 layers deep. Worst
+/// measured on lavapipe 4.8e-7 (s_bck); ×20.
+const GOLD_VIT_TOL: f64 = 1e-5;
+
+pub fn tiny_vit_config() -> GoldConfig {
+    use sago_engine::gold::{vit::VitConfig, Backbone};
+    GoldConfig {
+        backbone: Backbone::DinoVitb8,
+        feat: 32,
+        vit: VitConfig {
+            image_size: 32,
+            patch: 8,
+            hidden: 32,
+            layers: 2,
+            heads: 2,
+            mlp: 48,
+            ln_eps: 1e-12,
+        },
+        ..tiny_config()
+    }
+}
+
+#[test]
+fn vit_backbone_matches_reference_and_splits_background() {
+    use sago_engine::gold::{vit::VitWeights, SlotInput};
+    let ctx = context();
+    let mut r = rng(12);
+    let (h, wd) = (40, 36);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    for slot_input in [SlotInput::Default, SlotInput::Cnn] {
+        let cfg = GoldConfig {
+            slot_input,
+            ..tiny_vit_config()
+        };
+        cfg.check().unwrap();
+        let names: Vec<String> = cfg
+            .expected_tensors()
+            .unwrap()
+            .into_iter()
+            .map(|t| t.0)
+            .collect();
+        let has_cnn = names.iter().any(|n| n.contains(".cnn."));
+        assert_eq!(has_cnn, slot_input == SlotInput::Cnn);
+        let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(&cfg, 13), "synthetic").unwrap();
+        let vw = VitWeights::new(cfg.vit.clone(), &random_vit(&cfg.vit, 14, ""), "vit").unwrap();
+        let want = rg::forward_vit(&w, &vw, &image, h, wd);
+        // 16 patches × 32 features: enc_bck.0 is 9 × 512 (3 rows of 2 KiB per block at this
+        // range), decoder_bck.2 is 528 × 9 (170 rows per block).
+        let range = 3 * 512 * 4;
+        for range in [u64::MAX, range] {
+            let model = GoldModel::upload_with_vit(&ctx, &w, Some(&vw), DType::F32, range).unwrap();
+            let mut g = Graph::new(&ctx).unwrap();
+            let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+            let out = model.forward(&mut g, &img).unwrap();
+            assert_eq!(out.target.shape, vec![16, 32]);
+            let prog = ctx.build(&g.rec).unwrap();
+            ctx.run(&prog).unwrap();
+            let d = |t: &sago_engine::nn::Tensor| t.download(&ctx).unwrap();
+            let codes: Vec<usize> = d(&out.codes).iter().map(|&c| c as usize).collect();
+            let mut worst = 0.0f64;
+            for (what, got, exp) in [
+                ("target", d(&out.target), &want.target),
+                ("feat", d(&out.feat), &want.feat),
+                ("attn", d(&out.attn), &want.attn),
+                ("logits", d(&out.logits), &want.logits),
+                ("s_int", d(&out.s_int), &want.s_int),
+                ("s_ext", d(&out.s_ext), &want.s_ext),
+                ("s_bck", d(&out.s_bck), &want.s_bck),
+                ("masks", d(&out.masks), &want.masks),
+                ("recon", d(&out.recon), &want.recon),
+            ] {
+                let e = rel_err(&got, exp);
+                eprintln!("{slot_input:?} range {range}: {what} {e:.2e}");
+                assert!(e <= GOLD_VIT_TOL, "{slot_input:?} {what}: {e:.2e}");
+                worst = worst.max(e);
+            }
+            assert_eq!(codes, want.codes);
+            eprintln!("{slot_input:?} gold-vit forward worst {worst:.2e}, codes {codes:?}");
+            if range < u64::MAX {
+                assert_eq!(model.enc_bck[0].chunks.len(), 3);
+                assert_eq!(model.decoder_bck[1].chunks.len(), 4);
+            }
+            drop((prog, g, img, out, model));
+        }
+    }
+    // Without the ViT weights the upload says what is needed.
+    let cfg = tiny_vit_config();
+    let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(&cfg, 13), "synthetic").unwrap();
+    let e = GoldModel::upload(&ctx, &w, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("ViT weights"), "{e}");
+    finish(ctx);
+}
+
+/// At the real sizes (ViT-B/8 features: 784 × 768) and lavapipe's 128 MiB binding, the
+/// background encoder's 512 × 602 112 layer and the background decoder's 602 896 × 512
+/// layer are uploaded in blocks of whole rows within one binding.
+#[test]
+fn real_size_background_layers_are_split() {
+    use sago_engine::gold::{Backbone, DEC, ENC};
+    use sago_engine::nn::rows_per_binding;
+    let cfg = GoldConfig {
+        backbone: Backbone::DinoVitb8,
+        feat: 768,
+        num_cls: 10,
+        ..GoldConfig::default()
+    };
+    cfg.check().unwrap();
+    assert_eq!(cfg.patches().unwrap(), 784);
+    let t: BTreeMap<String, Vec<usize>> = cfg.expected_tensors().unwrap().into_iter().collect();
+    assert_eq!(t[&format!("{ENC}.enc_bck.0.weight")], vec![512, 602_112]);
+    assert_eq!(
+        t[&format!("{DEC}.decoder_bck.2.weight")],
+        vec![784 * 769, 512]
+    );
+    let range = 128u64 << 20;
+    let blocks = |rows: usize, cols: usize| rows.div_ceil(rows_per_binding(cols, 4, range));
+    // 55 rows of 2.3 MiB per block; 65 536 rows of 2 KiB.
+    assert_eq!(rows_per_binding(602_112, 4, range), 55);
+    assert_eq!(blocks(512, 602_112), 10);
+    assert_eq!(blocks(784 * 769, 512), 10);
+    for cols in [602_112, 512] {
+        assert!(rows_per_binding(cols, 4, range) as u64 * cols as u64 * 4 <= range);
+    }
+}
+
+#[test]
+fn vit_file_with_missing_and_misshaped_tensors_is_refused() {
+    use sago_engine::gold::vit::VitWeights;
+    let cfg = tiny_vit_config();
+    let mut all = random_vit(&cfg.vit, 15, "");
+    all.remove("encoder.layer.0.attention.attention.key.weight");
+    let pos = all.get_mut("embeddings.position_embeddings").unwrap();
+    pos.shape = vec![1, 16, 32];
+    pos.data.truncate(16 * 32);
+    let dir = std::env::temp_dir().join(format!("sago-vit-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("dino-bad.safetensors");
+    std::fs::write(&path, safetensors::serialize(&all, &BTreeMap::new())).unwrap();
+    let e = VitWeights::read(&path, cfg.vit.clone())
+        .unwrap_err()
+        .to_string();
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(e.contains("dino-bad.safetensors"), "{e}");
+    assert!(
+        e.contains("missing (1)") && e.contains("encoder.layer.0.attention.attention.key.weight"),
+        "{e}"
+    );
+    assert!(
+        e.contains("mis-shaped (1)")
+            && e.contains("embeddings.position_embeddings: [1, 16, 32], expected [1, 17, 32]"),
+        "{e}"
+    );
 }

@@ -565,7 +565,8 @@ pub trait Progress {
 
 impl Progress for () {}
 
-/// How [`train`] starts.
+/// How [`train`] starts (built once per run: its size does not matter).
+#[allow(clippy::large_enum_variant)]
 pub enum Start {
     Fresh {
         config: GoldConfig,

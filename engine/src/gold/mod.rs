@@ -39,8 +39,22 @@ pub enum Backbone {
     /// Offline default: the trained CNN slot-attention encoder; targets are 4×4 RGB patches
     /// of the image resized to 4·grid (48 features).
     Patch,
-    /// Frozen DINO ViT-B/8 features (not built yet in this module).
+    /// Frozen DINO ViT features (ViT-B/8 at 224×224 by default, sizes in `vit`): the
+    /// reconstruction target, and the slot-attention input unless `slot_input` is `cnn`.
     DinoVitb8,
+}
+
+/// What the slot attention (and the background encoder) read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SlotInput {
+    /// The backbone's choice in the official code: the CNN for `patch`, the ViT features
+    /// (no positional embedding) for `dino-vitb8` (its GSO path).
+    #[default]
+    Default,
+    /// The trained CNN encoder plus the positional embedding (the official choice for
+    /// CLEVR, SHOP and OCTA data, also with the ViT target).
+    Cnn,
 }
 
 /// Every size of the model (defaults: the official GSO configuration with the `patch`
@@ -70,6 +84,10 @@ pub struct GoldConfig {
     pub tau: f32,
     /// eps of GOLD's LayerNorms (PyTorch default).
     pub ln_eps: f32,
+    /// Slot-attention input: the backbone's default or the CNN.
+    pub slot_input: SlotInput,
+    /// Sizes of the frozen ViT (`dino-vitb8` only; default ViT-B/8 at 224).
+    pub vit: vit::VitConfig,
 }
 
 impl Default for GoldConfig {
@@ -89,6 +107,8 @@ impl Default for GoldConfig {
             num_iterations: 2,
             tau: 0.1,
             ln_eps: 1e-5,
+            slot_input: SlotInput::Default,
+            vit: vit::VitConfig::default(),
         }
     }
 }
@@ -106,8 +126,13 @@ impl GoldConfig {
         self.int_size + self.ext_size
     }
 
+    /// Whether the slot attention reads the CNN encoder (with the positional embedding).
+    pub fn uses_cnn(&self) -> bool {
+        self.backbone == Backbone::Patch || self.slot_input == SlotInput::Cnn
+    }
+
     /// Side of the feature grid the CNN produces from an S×S image.
-    pub fn grid(&self) -> Result<usize> {
+    pub fn cnn_grid(&self) -> Result<usize> {
         let mut s = self.image_size;
         for (i, (stride, pad)) in CNN_LAYERS.iter().enumerate() {
             if s + 2 * pad < 5 {
@@ -121,20 +146,26 @@ impl GoldConfig {
         Ok(s)
     }
 
+    /// Side of the feature grid: the CNN's, or the ViT's patch grid without the CNN.
+    pub fn grid(&self) -> Result<usize> {
+        if self.uses_cnn() {
+            self.cnn_grid()
+        } else {
+            Ok(self.vit.grid())
+        }
+    }
+
     pub fn patches(&self) -> Result<usize> {
         Ok(self.grid()?.pow(2))
     }
 
     pub fn check(&self) -> Result<()> {
-        let bad = |f: &str, msg: &str| Err(Error::Invalid(format!("GOLD config: {f} {msg}")));
-        if self.backbone != Backbone::Patch {
-            return bad(
-                "backbone",
-                "dino-vitb8 is not supported by this build (use `patch`)",
-            );
-        }
+        let bad = |f: &str, msg: String| Err(Error::Invalid(format!("GOLD config: {f} {msg}")));
         if self.num_slots < 2 {
-            return bad("num_slots", "must be at least 2 (background + one object)");
+            return bad(
+                "num_slots",
+                "must be at least 2 (background + one object)".into(),
+            );
         }
         for (f, v) in [
             ("num_cls", self.num_cls),
@@ -147,11 +178,38 @@ impl GoldConfig {
             ("num_iterations", self.num_iterations),
         ] {
             if v == 0 {
-                return bad(f, "must be positive");
+                return bad(f, "must be positive".into());
             }
         }
         if !(self.tau > 0.0 && self.tau.is_finite()) {
-            return bad("tau", "must be positive");
+            return bad("tau", "must be positive".into());
+        }
+        match self.backbone {
+            // The patch target is no slot-attention input: the CNN either way.
+            Backbone::Patch => {}
+            Backbone::DinoVitb8 => {
+                self.vit.check()?;
+                if self.feat != self.vit.hidden {
+                    return bad(
+                        "feat",
+                        format!(
+                            "{} must equal vit.hidden {} with backbone dino-vitb8",
+                            self.feat, self.vit.hidden
+                        ),
+                    );
+                }
+                if self.uses_cnn() && self.cnn_grid()? != self.vit.grid() {
+                    return bad(
+                        "image_size",
+                        format!(
+                            "{} gives a {}² CNN grid but the ViT grid is {}² (slot_input `cnn`)",
+                            self.image_size,
+                            self.cnn_grid()?,
+                            self.vit.grid()
+                        ),
+                    );
+                }
+            }
         }
         self.grid().map(|_| ())
     }
@@ -172,7 +230,8 @@ impl GoldConfig {
         let mut t: Vec<(String, Vec<usize>)> = vec![];
         let mut add = |name: String, shape: &[usize]| t.push((name, shape.to_vec()));
         let ch = self.cnn_hidden;
-        for (i, _) in CNN_LAYERS.iter().enumerate() {
+        let cnn_layers = if self.uses_cnn() { CNN_LAYERS.len() } else { 0 };
+        for i in 0..cnn_layers {
             let cin = if i == 0 { 3 } else { ch };
             let cout = if i == CNN_LAYERS.len() - 1 { f } else { ch };
             let base = if i < CNN_RELU {
@@ -183,8 +242,10 @@ impl GoldConfig {
             add(format!("{base}.weight"), &[cout, cin, 5, 5]);
             add(format!("{base}.bias"), &[cout]);
         }
-        add(format!("{ENC}.pos.projection.weight"), &[f, 4, 1, 1]);
-        add(format!("{ENC}.pos.projection.bias"), &[f]);
+        if self.uses_cnn() {
+            add(format!("{ENC}.pos.projection.weight"), &[f, 4, 1, 1]);
+            add(format!("{ENC}.pos.projection.bias"), &[f]);
+        }
         add(format!("{ENC}.layer_norm.weight"), &[f]);
         add(format!("{ENC}.layer_norm.bias"), &[f]);
         for i in [0, 2] {
@@ -350,9 +411,12 @@ pub fn position_grid(g: usize) -> Vec<f32> {
 /// Every layer of the model on the device.
 pub struct GoldModel {
     pub config: GoldConfig,
+    /// The frozen ViT (`dino-vitb8`).
+    pub vit: Option<vit::Vit>,
+    /// The CNN encoder (empty when the slot attention reads the ViT features).
     pub cnn: Vec<Conv2d>,
-    /// Positional embedding projected once at upload: [F][N].
-    pub pos: Tensor,
+    /// Positional embedding projected once at upload: [F][N] (with the CNN only).
+    pub pos: Option<Tensor>,
     pub layer_norm: LayerNorm,
     pub mlp: [Linear; 2],
     pub ext_mu: Tensor,
@@ -382,11 +446,15 @@ pub struct GoldModel {
 
 /// Activations of one forward pass, by layer (what a backward pass needs is kept).
 pub struct GoldForward {
-    /// The image resized to S×S, [1, 3, S, S].
+    /// The image resized to S×S, [1, 3, S, S] (with the CNN), else the ViT's normalised
+    /// input.
     pub image: Tensor,
-    /// CNN outputs, one per layer, [1, C, h, w].
+    /// The ViT's activations (`dino-vitb8`).
+    pub vit: Option<vit::VitForward>,
+    /// CNN outputs, one per layer, [1, C, h, w] (empty without the CNN).
     pub cnn: Vec<Tensor>,
-    /// CNN features plus positional embedding, [F, N] (the background encoder's input).
+    /// Slot-attention features, [F, N] (the background encoder's input): CNN features plus
+    /// positional embedding, or the ViT features transposed.
     pub feat: Tensor,
     /// Slot-attention input X = MLP(LN(feat)), [N, F].
     pub emb: Tensor,
@@ -410,12 +478,14 @@ pub struct GoldForward {
     pub masks: Tensor,
     /// Reconstruction Σ_k m_k f_k, [N, F].
     pub recon: Tensor,
-    /// Reconstruction target (4×4 RGB patches of the image at 4·grid), [N, 48].
+    /// Reconstruction target, [N, F]: 4×4 RGB patches of the image at 4·grid (`patch`), or
+    /// the ViT's last hidden state, CLS dropped (`dino-vitb8`).
     pub target: Tensor,
 }
 
 impl GoldModel {
-    /// Uploads the weights; linear layers wider than one storage binding are split.
+    /// Uploads the weights; linear layers wider than one storage binding are split. The
+    /// `patch` backbone only: `dino-vitb8` needs [`GoldModel::upload_with_vit`].
     pub fn upload(ctx: &Context, w: &GoldWeights, dtype: DType) -> Result<Self> {
         Self::upload_with_range(ctx, w, dtype, ctx.info().max_storage_buffer_range)
     }
@@ -427,7 +497,38 @@ impl GoldModel {
         dtype: DType,
         range: u64,
     ) -> Result<Self> {
+        Self::upload_with_vit(ctx, w, None, dtype, range)
+    }
+
+    /// Uploads the GOLD weights and, for `dino-vitb8`, the ViT's (which must match
+    /// `config.vit`), splitting every weight at `range` bytes per binding.
+    pub fn upload_with_vit(
+        ctx: &Context,
+        w: &GoldWeights,
+        vit_weights: Option<&vit::VitWeights>,
+        dtype: DType,
+        range: u64,
+    ) -> Result<Self> {
         let cfg = w.config.clone();
+        cfg.check()?;
+        let vit = match (cfg.backbone, vit_weights) {
+            (Backbone::Patch, _) => None,
+            (Backbone::DinoVitb8, None) => {
+                return Err(Error::Invalid(
+                    "GOLD backbone dino-vitb8 needs the ViT weights (a facebook/dino-vitb8 safetensors file)"
+                        .into(),
+                ))
+            }
+            (Backbone::DinoVitb8, Some(v)) => {
+                if v.config != cfg.vit {
+                    return Err(Error::Invalid(format!(
+                        "ViT weights are for {:?}, the GOLD config's vit is {:?}",
+                        v.config, cfg.vit
+                    )));
+                }
+                Some(vit::Vit::upload_with_range(ctx, v, dtype, range)?)
+            }
+        };
         let shape = |n: &str| {
             w.tensors
                 .get(n)
@@ -479,7 +580,8 @@ impl GoldModel {
             })
         };
         let mut cnn = vec![];
-        for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
+        let cnn_layers = if cfg.uses_cnn() { CNN_LAYERS.len() } else { 0 };
+        for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate().take(cnn_layers) {
             let base = if i < CNN_RELU {
                 format!("{ENC}.cnn.{i}.m")
             } else {
@@ -500,20 +602,24 @@ impl GoldModel {
         // The positional embedding does not depend on the image: W_pos · grid + b, once.
         let g = cfg.grid()?;
         let n = g * g;
-        let pos_host = crate::reference::nn::linear(
-            &transpose_host(&position_grid(g), 4, n),
-            w.get(&format!("{ENC}.pos.projection.weight")),
-            Some(w.get(&format!("{ENC}.pos.projection.bias"))),
-            cfg.feat,
-            Act::None,
-        );
-        let pos = upload(
-            ctx,
-            "gold.pos",
-            &[cfg.feat, n],
-            &transpose_host(&pos_host, n, cfg.feat),
-            DType::F32,
-        )?;
+        let pos = if cfg.uses_cnn() {
+            let pos_host = crate::reference::nn::linear(
+                &transpose_host(&position_grid(g), 4, n),
+                w.get(&format!("{ENC}.pos.projection.weight")),
+                Some(w.get(&format!("{ENC}.pos.projection.bias"))),
+                cfg.feat,
+                Act::None,
+            );
+            Some(upload(
+                ctx,
+                "gold.pos",
+                &[cfg.feat, n],
+                &transpose_host(&pos_host, n, cfg.feat),
+                DType::F32,
+            )?)
+        } else {
+            None
+        };
         let sa = format!("{ENC}.savi");
         let two = |name: &str| -> Result<[Linear; 2]> {
             Ok([
@@ -526,6 +632,7 @@ impl GoldModel {
             decoder_obj.push(lin(&format!("{DEC}.decoder_obj.{}", 2 * i), true)?);
         }
         Ok(GoldModel {
+            vit,
             cnn,
             pos,
             layer_norm: ln(&format!("{ENC}.layer_norm"))?,
@@ -581,26 +688,55 @@ impl GoldModel {
                 image.name, image.shape
             )));
         }
-        let s = cfg.image_size;
-        let img = g.resize("gold.image", image, s, s)?;
-        // Reconstruction target of the patch backbone: 4×4 patches of the image at 4·grid.
-        let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
-        let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
-        let target = g.transpose("gold.target", &cols.reshape(&[48, n])?)?;
+        let vit_out = match &self.vit {
+            Some(v) => Some(v.forward(g, image)?),
+            None if cfg.backbone == Backbone::DinoVitb8 => {
+                return Err(Error::Invalid(
+                    "GOLD forward: backbone dino-vitb8 but no ViT uploaded".into(),
+                ))
+            }
+            None => None,
+        };
+        let target = match &vit_out {
+            // The ViT's last hidden state, CLS dropped.
+            Some(v) => v.features.clone(),
+            // 4×4 patches of the image at 4·grid.
+            None => {
+                let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
+                let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
+                g.transpose("gold.target", &cols.reshape(&[48, n])?)?
+            }
+        };
 
-        let mut x = img.clone();
         let mut cnn = vec![];
-        for (i, conv) in self.cnn.iter().enumerate() {
-            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-            let (_cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
-            cnn.push(y.clone());
-            x = y;
-        }
-        let feat = g.add("gold.feat", &x.reshape(&[f, n])?, &self.pos)?;
+        let (img, feat, tokens) = match &vit_out {
+            Some(v) if !cfg.uses_cnn() => {
+                // The ViT features, [N, F], are the slot-attention input; [F, N] for the
+                // background encoder's [C, H, W] flattening.
+                let feat = g.transpose("gold.feat", &v.features)?;
+                (v.input.clone(), feat, v.features.clone())
+            }
+            _ => {
+                let s = cfg.image_size;
+                let img = g.resize("gold.image", image, s, s)?;
+                let mut x = img.clone();
+                for (i, conv) in self.cnn.iter().enumerate() {
+                    let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+                    let (_cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
+                    cnn.push(y.clone());
+                    x = y;
+                }
+                let pos = self.pos.as_ref().ok_or_else(|| {
+                    Error::Invalid("GOLD forward: CNN encoder without positional embedding".into())
+                })?;
+                let feat = g.add("gold.feat", &x.reshape(&[f, n])?, pos)?;
+                let tokens = g.transpose("gold.tokens", &feat)?;
+                (img, feat, tokens)
+            }
+        };
         // Background: flatten in PyTorch's [C, H, W] order.
         let flat = feat.reshape(&[1, f * n])?;
         let s_bck_raw = Self::mlp2(g, "gold.enc_bck", &flat, &self.enc_bck)?;
-        let tokens = g.transpose("gold.tokens", &feat)?;
         let ln = g.layer_norm("gold.layer_norm", &tokens, Some(&self.layer_norm), 0.0)?;
         let emb = Self::mlp2(g, "gold.mlp", &ln.y, &self.mlp)?;
         let bck_q = g.linear("gold.bck_proj", &s_bck_raw, &self.bck_proj, Act::None)?;
@@ -919,6 +1055,7 @@ impl GoldModel {
         g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
         Ok(GoldForward {
             image: img,
+            vit: vit_out,
             cnn,
             feat,
             emb,

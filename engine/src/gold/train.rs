@@ -325,6 +325,12 @@ impl GoldTrainable {
     /// of the 4×4 RGB patch target).
     pub fn upload(ctx: &Context, w: &GoldWeights) -> Result<Self> {
         let cfg = &w.config;
+        if cfg.backbone != crate::gold::Backbone::Patch {
+            return Err(Error::Invalid(
+                "GOLD config: backbone dino-vitb8 cannot be trained here (training reconstructs the `patch` target)"
+                    .into(),
+            ));
+        }
         if cfg.feat != 48 {
             return Err(Error::Invalid(format!(
                 "GOLD config: feat = {} but training reconstructs 4×4 RGB patches (48 features)",

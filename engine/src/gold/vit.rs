@@ -47,6 +47,42 @@ impl VitConfig {
         self.grid().pow(2) + 1
     }
 
+    /// Every size positive, the image a whole number of patches, heads dividing the width.
+    pub fn check(&self) -> Result<()> {
+        let bad = |f: &str, msg: String| Err(Error::Invalid(format!("GOLD config: vit.{f} {msg}")));
+        for (f, v) in [
+            ("image_size", self.image_size),
+            ("patch", self.patch),
+            ("hidden", self.hidden),
+            ("layers", self.layers),
+            ("heads", self.heads),
+            ("mlp", self.mlp),
+        ] {
+            if v == 0 {
+                return bad(f, "must be positive".into());
+            }
+        }
+        if !self.image_size.is_multiple_of(self.patch) {
+            return bad(
+                "image_size",
+                format!(
+                    "{} is not a multiple of patch {}",
+                    self.image_size, self.patch
+                ),
+            );
+        }
+        if !self.hidden.is_multiple_of(self.heads) {
+            return bad(
+                "heads",
+                format!("{} does not divide hidden {}", self.heads, self.hidden),
+            );
+        }
+        if !(self.ln_eps > 0.0 && self.ln_eps.is_finite()) {
+            return bad("ln_eps", "must be positive".into());
+        }
+        Ok(())
+    }
+
     /// Every tensor the forward pass reads (names without a prefix) and its shape.
     pub fn expected_tensors(&self) -> Vec<(String, Vec<usize>)> {
         let (d, m, p) = (self.hidden, self.mlp, self.patch);
@@ -134,6 +170,12 @@ impl VitWeights {
         Ok(VitWeights { config, tensors })
     }
 
+    /// Reads a safetensors file (any of the [`PREFIXES`]); errors name the file.
+    pub fn read(path: &std::path::Path, config: VitConfig) -> Result<Self> {
+        let (tensors, _) = super::safetensors::read(path)?;
+        Self::new(config, &tensors, &path.display().to_string())
+    }
+
     pub fn get(&self, name: &str) -> &[f32] {
         self.tensors
             .get(name)
@@ -177,8 +219,17 @@ pub struct VitForward {
 
 impl Vit {
     pub fn upload(ctx: &Context, w: &VitWeights, dtype: DType) -> Result<Self> {
+        Self::upload_with_range(ctx, w, dtype, ctx.info().max_storage_buffer_range)
+    }
+
+    /// As [`Vit::upload`], splitting linear weights at `range` bytes per binding.
+    pub fn upload_with_range(
+        ctx: &Context,
+        w: &VitWeights,
+        dtype: DType,
+        range: u64,
+    ) -> Result<Self> {
         let cfg = w.config.clone();
-        let range = ctx.info().max_storage_buffer_range;
         let d = cfg.hidden;
         let f32t = |n: &str, shape: &[usize]| {
             upload(ctx, &format!("vit.{n}"), shape, w.get(n), DType::F32)

@@ -63,9 +63,23 @@ fn matmul(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
     c
 }
 
-/// Deterministic forward of one image [3][H][W] (RGB in [0, 1]).
+/// Deterministic forward of one image [3][H][W] (RGB in [0, 1]), `patch` backbone.
 pub fn forward(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> GoldOutputs {
     forward_with(w, image, h, wd, None)
+}
+
+/// Deterministic forward with the `dino-vitb8` backbone: the ViT's features
+/// ([`vit_forward`]) are the target and, unless the config says `cnn`, the slot-attention
+/// input.
+pub fn forward_vit(
+    w: &GoldWeights,
+    vit: &crate::gold::vit::VitWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+) -> GoldOutputs {
+    let features = vit_forward(vit, image, h, wd);
+    forward_features(w, image, h, wd, Some(&features), None)
 }
 
 /// The forward sampled from a seed as the training forward: Gumbel noise in the π softmaxes
@@ -76,6 +90,19 @@ pub fn forward_with(
     image: &[f32],
     h: usize,
     wd: usize,
+    seed: Option<u32>,
+) -> GoldOutputs {
+    forward_features(w, image, h, wd, None, seed)
+}
+
+/// The forward with given backbone features [N][F] (`dino-vitb8`), or the `patch` target
+/// when None.
+pub fn forward_features(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    features: Option<&[f32]>,
     seed: Option<u32>,
 ) -> GoldOutputs {
     let cfg = &w.config;
@@ -90,61 +117,23 @@ pub fn forward_with(
     );
     let grid = cfg.grid().unwrap_or(0);
     let n = grid * grid;
-    let s = cfg.image_size;
-    let img = r::resize(image, 3, h, wd, s, s);
-    let small = r::resize(image, 3, h, wd, 4 * grid, 4 * grid);
-    let mut target = vec![0.0; n * 48];
-    for py in 0..grid {
-        for px in 0..grid {
-            for ch in 0..3 {
-                for dy in 0..4 {
-                    for dx in 0..4 {
-                        target[(py * grid + px) * 48 + (ch * 4 + dy) * 4 + dx] =
-                            small[(ch * 4 * grid + py * 4 + dy) * 4 * grid + px * 4 + dx];
-                    }
+    let target = match features {
+        Some(fs) => fs.to_vec(),
+        None => patch_target(image, h, wd, grid),
+    };
+    let feat = match features {
+        // The ViT features as [F][N].
+        Some(fs) if !cfg.uses_cnn() => {
+            let mut feat = vec![0.0; f * n];
+            for p in 0..n {
+                for o in 0..f {
+                    feat[o * n + p] = fs[p * f + o];
                 }
             }
+            feat
         }
-    }
-    // CNN.
-    let (mut x, mut ch, mut side) = (img, 3usize, s);
-    for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
-        let base = if i < CNN_RELU {
-            format!("{ENC}.cnn.{i}.m")
-        } else {
-            format!("{ENC}.cnn.{i}")
-        };
-        let wt = &w.tensors[&format!("{base}.weight")];
-        let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-        let (y, oh, _) = r::conv2d(
-            &x,
-            (1, ch, side, side),
-            &wt.data,
-            Some(w.get(&format!("{base}.bias"))),
-            wt.shape[0],
-            5,
-            stride,
-            pad,
-            act,
-        );
-        x = y;
-        ch = wt.shape[0];
-        side = oh;
-    }
-    // Positional embedding: 1×1 conv of the (x, y, 1−x, 1−y) grid.
-    let pe = position_grid(grid);
-    let pw = w.get(&format!("{ENC}.pos.projection.weight"));
-    let pb = w.get(&format!("{ENC}.pos.projection.bias"));
-    let mut feat = x;
-    for o in 0..f {
-        for p in 0..n {
-            let v: f64 = (0..4)
-                .map(|j| pw[o * 4 + j] as f64 * pe[j * n + p] as f64)
-                .sum::<f64>()
-                + pb[o] as f64;
-            feat[o * n + p] = (feat[o * n + p] as f64 + v) as f32;
-        }
-    }
+        _ => cnn_features(w, image, h, wd),
+    };
     let s_bck_raw = mlp2(w, &format!("{ENC}.enc_bck"), &feat);
     let mut tokens = vec![0.0; n * f];
     for o in 0..f {
@@ -422,6 +411,75 @@ pub fn forward_with(
         bck_post,
         out_bck,
     }
+}
+
+/// 4×4 RGB patches of the image resized to 4·grid, [N][48].
+fn patch_target(image: &[f32], h: usize, wd: usize, grid: usize) -> Vec<f32> {
+    let n = grid * grid;
+    let small = r::resize(image, 3, h, wd, 4 * grid, 4 * grid);
+    let mut target = vec![0.0; n * 48];
+    for py in 0..grid {
+        for px in 0..grid {
+            for ch in 0..3 {
+                for dy in 0..4 {
+                    for dx in 0..4 {
+                        target[(py * grid + px) * 48 + (ch * 4 + dy) * 4 + dx] =
+                            small[(ch * 4 * grid + py * 4 + dy) * 4 * grid + px * 4 + dx];
+                    }
+                }
+            }
+        }
+    }
+    target
+}
+
+/// The CNN encoder on the image resized to S×S plus the projected position grid, [F][N].
+fn cnn_features(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
+    let cfg = &w.config;
+    let (s, f) = (cfg.image_size, cfg.feat);
+    let grid = cfg.grid().unwrap_or(0);
+    let n = grid * grid;
+    let img = r::resize(image, 3, h, wd, s, s);
+    // CNN.
+    let (mut x, mut ch, mut side) = (img, 3usize, s);
+    for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
+        let base = if i < CNN_RELU {
+            format!("{ENC}.cnn.{i}.m")
+        } else {
+            format!("{ENC}.cnn.{i}")
+        };
+        let wt = &w.tensors[&format!("{base}.weight")];
+        let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+        let (y, oh, _) = r::conv2d(
+            &x,
+            (1, ch, side, side),
+            &wt.data,
+            Some(w.get(&format!("{base}.bias"))),
+            wt.shape[0],
+            5,
+            stride,
+            pad,
+            act,
+        );
+        x = y;
+        ch = wt.shape[0];
+        side = oh;
+    }
+    // Positional embedding: 1×1 conv of the (x, y, 1−x, 1−y) grid.
+    let pe = position_grid(grid);
+    let pw = w.get(&format!("{ENC}.pos.projection.weight"));
+    let pb = w.get(&format!("{ENC}.pos.projection.bias"));
+    let mut feat = x;
+    for o in 0..f {
+        for p in 0..n {
+            let v: f64 = (0..4)
+                .map(|j| pw[o * 4 + j] as f64 * pe[j * n + p] as f64)
+                .sum::<f64>()
+                + pb[o] as f64;
+            feat[o * n + p] = (feat[o * n + p] as f64 + v) as f32;
+        }
+    }
+    feat
 }
 
 /// The training loss of SPEC §5 for one image, from [`forward_with`] (f64 sums of the f32
