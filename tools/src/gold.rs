@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use sago_datasets::container::{update_scene, SceneFile, Supervision};
-use sago_engine::gold::{GoldConfig, GoldModel, GoldWeights, CONFIG_KEY};
+use sago_engine::gold::vit::{VitConfig, VitWeights, PREFIXES};
+use sago_engine::gold::{Backbone, GoldConfig, GoldModel, GoldWeights, HostTensor, CONFIG_KEY};
 use sago_engine::nn::{DType, Graph, Tensor};
 use sago_engine::{Context, Program};
 
@@ -56,7 +57,11 @@ pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
     let bytes = w
         .to_safetensors(&BTreeMap::new())
         .map_err(|e| e.to_string())?;
-    let id = format!("gold-patch-{}", content_id(&bytes));
+    let backbone = match w.config.backbone {
+        Backbone::Patch => "patch",
+        Backbone::DinoVitb8 => "dino-vitb8",
+    };
+    let id = format!("gold-{backbone}-{}", content_id(&bytes));
     let mut meta = BTreeMap::new();
     meta.insert(MODEL_ID_KEY.to_string(), id.clone());
     let bytes = w.to_safetensors(&meta).map_err(|e| e.to_string())?;
@@ -247,7 +252,99 @@ pub fn label_scene(
     Ok(Labelled::Written { views })
 }
 
-/// Uploads a loaded model (f32 weights).
-pub fn upload(ctx: &Context, m: &LoadedModel) -> Res<GoldModel> {
-    GoldModel::upload(ctx, &m.weights, DType::F32).map_err(|e| e.to_string())
+/// The ViT weights a `dino-vitb8` model needs: from `vit` (a safetensors file with
+/// Hugging Face `facebook/dino-vitb8` names), else from the model file itself when it
+/// carries them (a converted official checkpoint keeps `dino_encoder.dino.*`). The
+/// labelling id then also names the ViT file's contents. None for `patch`.
+pub fn load_vit(
+    m: &mut LoadedModel,
+    model_path: &Path,
+    vit: Option<&Path>,
+) -> Res<Option<VitWeights>> {
+    let cfg = m.weights.config.vit.clone();
+    match (m.weights.config.backbone, vit) {
+        (Backbone::Patch, None) => Ok(None),
+        (Backbone::Patch, Some(p)) => Err(format!(
+            "{}: the model's backbone is `patch`; --vit {} is for dino-vitb8 models",
+            model_path.display(),
+            p.display()
+        )),
+        (Backbone::DinoVitb8, Some(p)) => {
+            let bytes =
+                std::fs::read(p).map_err(|e| format!("{}: cannot read: {e}", p.display()))?;
+            let what = p.display().to_string();
+            let (tensors, _) =
+                sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
+            let w = VitWeights::new(cfg, &tensors, &what).map_err(|e| e.to_string())?;
+            m.id = format!("{}+vit-{}", m.id, content_id(&bytes));
+            Ok(Some(w))
+        }
+        (Backbone::DinoVitb8, None) => {
+            let has = PREFIXES.iter().any(|p| {
+                p.contains('.')
+                    && m.weights
+                        .tensors
+                        .contains_key(&format!("{p}embeddings.cls_token"))
+            });
+            if !has {
+                return Err(format!(
+                    "{}: backbone dino-vitb8 needs the frozen ViT's weights: pass --vit VIT.safetensors (facebook/dino-vitb8 in safetensors form)",
+                    model_path.display()
+                ));
+            }
+            VitWeights::new(cfg, &m.weights.tensors, &model_path.display().to_string())
+                .map(Some)
+                .map_err(|e| e.to_string())
+        }
+    }
+}
+
+/// Uploads a loaded model (f32 weights) and its ViT (`dino-vitb8`).
+pub fn upload(ctx: &Context, m: &LoadedModel, vit: Option<&VitWeights>) -> Res<GoldModel> {
+    GoldModel::upload_with_vit(
+        ctx,
+        &m.weights,
+        vit,
+        DType::F32,
+        ctx.info().max_storage_buffer_range,
+    )
+    .map_err(|e| e.to_string())
+}
+
+/// Random weights for every tensor of a configuration (uniform, scaled by √(3/fan-in);
+/// norm gains 1): for smoke tests and benchmarks.
+pub fn random_tensors(names: Vec<(String, Vec<usize>)>, seed: u64) -> BTreeMap<String, HostTensor> {
+    use rand::{Rng, SeedableRng};
+    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
+    let mut tensors = BTreeMap::new();
+    for (name, shape) in names {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let is_norm_weight = name.contains("norm") && name.ends_with(".weight");
+        let data = (0..n)
+            .map(|_| {
+                if is_norm_weight {
+                    1.0
+                } else if shape.len() >= 2 && shape[0] > 1 {
+                    r.gen_range(-1.0f32..1.0) * (3.0 / fan as f32).sqrt()
+                } else {
+                    r.gen_range(-0.5f32..0.5)
+                }
+            })
+            .collect();
+        tensors.insert(name, HostTensor { shape, data });
+    }
+    tensors
+}
+
+/// A random-weight GOLD model of a configuration.
+pub fn random_model(cfg: GoldConfig, seed: u64) -> Res<GoldWeights> {
+    let names = cfg.expected_tensors().map_err(|e| e.to_string())?;
+    GoldWeights::new(cfg, random_tensors(names, seed), "random").map_err(|e| e.to_string())
+}
+
+/// A random-weight ViT of a configuration (Hugging Face names, no prefix).
+pub fn random_vit(cfg: &VitConfig, seed: u64) -> Res<VitWeights> {
+    let t = random_tensors(cfg.expected_tensors(), seed);
+    VitWeights::new(cfg.clone(), &t, "random").map_err(|e| e.to_string())
 }

@@ -189,3 +189,154 @@ fn import_lists_missing_and_misshaped_tensors() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn dino_backbone_label_with_vit_file() {
+    use std::collections::BTreeMap;
+    let dir = tmp("dino");
+    let data = dir.join("data");
+    run(
+        env!("CARGO_BIN_EXE_sago-gen"),
+        &[
+            "--out",
+            s(&data),
+            "--train",
+            "1",
+            "--test",
+            "1",
+            "--views",
+            "2",
+            "--res",
+            "40",
+            "--points",
+            "200",
+            "--seed",
+            "4",
+        ],
+    );
+    // Tiny ViT: 2 layers, width 32, 2 heads, patch 8 on 32×32 → 16 patches of 32 features.
+    let cfg = dir.join("config.json");
+    std::fs::write(
+        &cfg,
+        r#"{"backbone": "dino-vitb8", "num_slots": 3, "num_cls": 4, "int_size": 5, "ext_size": 3,
+            "bck_size": 2, "mlp_hidden": 9, "feat": 32, "decoder_hidden": [7, 5],
+            "vit": {"image_size": 32, "patch": 8, "hidden": 32, "layers": 2, "heads": 2, "mlp": 48}}"#,
+    )
+    .unwrap();
+    let model = dir.join("model.safetensors");
+    let vit = dir.join("vit.safetensors");
+    let gold = env!("CARGO_BIN_EXE_sago-gold");
+    run(
+        gold,
+        &[
+            "init",
+            "--out",
+            s(&model),
+            "--config",
+            s(&cfg),
+            "--vit-out",
+            s(&vit),
+        ],
+    );
+    // Without --vit (and no ViT inside the model file) the error says what to pass.
+    let o = Command::new(gold)
+        .args(["label", "--model", s(&model), "--data", s(&data)])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("model.safetensors") && e.contains("--vit"),
+        "{e}"
+    );
+    // A ViT file with a missing and a mis-shaped tensor is refused, both listed.
+    let (mut t, _) = sago_engine::gold::safetensors::read(&vit).unwrap();
+    t.remove("encoder.layer.1.intermediate.dense.weight");
+    let ln = t.get_mut("layernorm.bias").unwrap();
+    ln.shape = vec![31];
+    ln.data.truncate(31);
+    let bad = dir.join("vit-bad.safetensors");
+    std::fs::write(
+        &bad,
+        sago_engine::gold::safetensors::serialize(&t, &BTreeMap::new()),
+    )
+    .unwrap();
+    let o = Command::new(gold)
+        .args([
+            "label",
+            "--model",
+            s(&model),
+            "--vit",
+            s(&bad),
+            "--data",
+            s(&data),
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("vit-bad.safetensors")
+            && e.contains("missing (1)")
+            && e.contains("encoder.layer.1.intermediate.dense.weight [48, 32]")
+            && e.contains("mis-shaped (1)")
+            && e.contains("layernorm.bias: [31], expected [32]"),
+        "{e}"
+    );
+    // With the ViT: every view labelled, the producer names the ViT file too.
+    let o = run(
+        gold,
+        &[
+            "label",
+            "--model",
+            s(&model),
+            "--vit",
+            s(&vit),
+            "--data",
+            s(&data),
+            "--json",
+        ],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["views"], 4, "{j}");
+    let id = j["model_id"].as_str().unwrap();
+    assert!(
+        id.starts_with("gold-dino-vitb8-") && id.contains("+vit-"),
+        "{j}"
+    );
+    let scene = std::fs::read_dir(data.join("train"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    {
+        let f = SceneFile::open(&scene).unwrap();
+        let sup = f.supervision().unwrap();
+        assert_eq!((sup.k, sup.c, sup.d), (2, 4, 5));
+        assert_eq!(sup.producer, id);
+        assert_eq!(f.supervision_view(1).unwrap().0.len(), 2 * 40 * 40);
+    }
+    let png = dir.join("view.png");
+    {
+        let f = SceneFile::open(&scene).unwrap();
+        sago_datasets::image_io::write_png(&png, f.width(), f.height(), 3, f.image(0)).unwrap();
+    }
+    let out = dir.join("inspect");
+    run(
+        gold,
+        &[
+            "infer",
+            "--model",
+            s(&model),
+            "--vit",
+            s(&vit),
+            "--image",
+            s(&png),
+            "--out",
+            s(&out),
+        ],
+    );
+    assert!(out.join("overlay.png").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}

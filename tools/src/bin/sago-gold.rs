@@ -10,11 +10,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
-use rand::{Rng, SeedableRng};
-use sago_engine::gold::{safetensors, GoldConfig, GoldWeights, HostTensor, ENC};
+use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
 use sago_engine::Context;
 use sago_tools::gold::{
-    label_scene, load_model, scene_paths, upload, write_model, Labelled, Runner,
+    label_scene, load_model, load_vit, random_model, random_vit, scene_paths, upload, write_model,
+    Labelled, Runner,
 };
 
 #[derive(Parser)]
@@ -26,6 +26,7 @@ use sago_tools::gold::{
     after_help = "Examples:\n  python tools/convert_gold_checkpoint.py best_model.pt gold.safetensors\n  \
                   sago-gold import --checkpoint gold.safetensors --out model.safetensors\n  \
                   sago-gold label --model model.safetensors --data datasets/octa\n  \
+                  sago-gold label --model dino-model.safetensors --vit dino-vitb8.safetensors --data datasets/gso\n  \
                   sago-gold infer --model model.safetensors --image view.png --out inspect\n  \
                   sago-gold train --data ds/train --val ds/test --out runs/gold --steps 2000"
 )]
@@ -57,6 +58,10 @@ enum Cmd {
         config: Option<PathBuf>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Also write random ViT weights of the configuration's `vit` sizes (Hugging Face
+        /// names) to this file (dino-vitb8 models).
+        #[arg(long)]
+        vit_out: Option<PathBuf>,
     },
     /// Label every view of every scene (deterministic inference) and write the supervision
     /// into each container; scenes already labelled by this model are skipped.
@@ -66,6 +71,10 @@ enum Cmd {
         /// A dataset root (both splits), a split folder, or one .sago file.
         #[arg(long)]
         data: PathBuf,
+        /// The frozen ViT's weights (facebook/dino-vitb8 as safetensors) for a dino-vitb8
+        /// model; without it they are read from the model file when it carries them.
+        #[arg(long)]
+        vit: Option<PathBuf>,
         /// Print the per-kernel time table (device timestamps) after labelling.
         #[arg(long)]
         perf: bool,
@@ -111,6 +120,9 @@ enum Cmd {
         image: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        /// The ViT's weights for a dino-vitb8 model (as for `label`).
+        #[arg(long)]
+        vit: Option<PathBuf>,
     },
 }
 
@@ -135,6 +147,10 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         }
         if let Some(t) = tensors.get(&format!("{ENC}.layer_norm.weight")) {
             cfg.feat = t.shape.first().copied().unwrap_or(cfg.feat);
+        }
+        // No CNN encoder: the official GSO path, slot attention on the DINO features.
+        if !tensors.contains_key(&format!("{ENC}.cnn.0.m.weight")) && cfg.feat == cfg.vit.hidden {
+            cfg.backbone = Backbone::DinoVitb8;
         }
     }
     let expected: std::collections::BTreeSet<String> = cfg
@@ -165,38 +181,45 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
     Ok(())
 }
 
-fn init(out: &Path, config: Option<&Path>, seed: u64) -> Result<(), String> {
+fn init(
+    out: &Path,
+    config: Option<&Path>,
+    seed: u64,
+    vit_out: Option<&Path>,
+) -> Result<(), String> {
     let cfg = read_config(config)?.unwrap_or_default();
-    let mut r = rand_pcg::Pcg64::seed_from_u64(seed);
-    let mut tensors = BTreeMap::new();
-    for (name, shape) in cfg.expected_tensors().map_err(|e| e.to_string())? {
-        let n: usize = shape.iter().product();
-        let fan: usize = shape[1..].iter().product::<usize>().max(1);
-        let is_norm_weight = name.contains("norm") && name.ends_with(".weight");
-        let data = (0..n)
-            .map(|_| {
-                if is_norm_weight {
-                    1.0
-                } else if shape.len() >= 2 && shape[0] > 1 {
-                    r.gen_range(-1.0f32..1.0) * (3.0 / fan as f32).sqrt()
-                } else {
-                    r.gen_range(-0.5f32..0.5)
-                }
-            })
-            .collect();
-        tensors.insert(name, HostTensor { shape, data });
+    cfg.check().map_err(|e| e.to_string())?;
+    if let Some(p) = vit_out {
+        if cfg.backbone != Backbone::DinoVitb8 {
+            return Err(format!(
+                "--vit-out {}: the configuration's backbone is `patch`",
+                p.display()
+            ));
+        }
+        let v = random_vit(&cfg.vit, seed ^ 0x5eed)?;
+        let bytes = safetensors::serialize(&v.tensors, &BTreeMap::new());
+        sago_tools::write_atomic(p, &bytes).map_err(|e| format!("{}: {e}", p.display()))?;
+        println!("random ViT → {}", p.display());
     }
-    let w = GoldWeights::new(cfg, tensors, "init").map_err(|e| e.to_string())?;
+    let w = random_model(cfg, seed)?;
     let id = write_model(out, &w)?;
     println!("random model {id} → {}", out.display());
     Ok(())
 }
 
-fn label(model: &Path, data: &Path, show_perf: bool, json: bool) -> Result<(), String> {
-    let m = load_model(model)?;
+fn label(
+    model: &Path,
+    data: &Path,
+    vit: Option<&Path>,
+    show_perf: bool,
+    json: bool,
+) -> Result<(), String> {
+    let mut m = load_model(model)?;
+    let vw = load_vit(&mut m, model, vit)?;
     let scenes = scene_paths(data)?;
     let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, &m)?;
+    let gm = upload(&ctx, &m, vw.as_ref())?;
+    drop(vw);
     let mut runners = BTreeMap::new();
     let bar = if json {
         indicatif::ProgressBar::hidden()
@@ -375,12 +398,14 @@ fn train(a: TrainArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn infer(model: &Path, image: &Path, out: &Path) -> Result<(), String> {
-    let m = load_model(model)?;
+fn infer(model: &Path, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(), String> {
+    let mut m = load_model(model)?;
+    let vw = load_vit(&mut m, model, vit)?;
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
     let rgb = img.to_rgb();
     let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, &m)?;
+    let gm = upload(&ctx, &m, vw.as_ref())?;
+    drop(vw);
     let runner = Runner::new(&ctx, &gm, img.width, img.height)?;
     let r = runner.run(&ctx, &rgb)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
@@ -435,14 +460,25 @@ fn main() -> ExitCode {
             config,
             json,
         } => import(checkpoint, out, config.as_deref(), *json),
-        Cmd::Init { out, config, seed } => init(out, config.as_deref(), *seed),
+        Cmd::Init {
+            out,
+            config,
+            seed,
+            vit_out,
+        } => init(out, config.as_deref(), *seed, vit_out.as_deref()),
         Cmd::Label {
             model,
             data,
+            vit,
             perf,
             json,
-        } => label(model, data, *perf, *json),
-        Cmd::Infer { model, image, out } => infer(model, image, out),
+        } => label(model, data, vit.as_deref(), *perf, *json),
+        Cmd::Infer {
+            model,
+            image,
+            out,
+            vit,
+        } => infer(model, image, out, vit.as_deref()),
         Cmd::Train {
             data,
             val,
