@@ -5,6 +5,7 @@
 mod fit;
 mod fox;
 mod gemm;
+mod gold_label;
 mod gold_train;
 mod raster;
 
@@ -81,6 +82,21 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// GOLD labelling views per second (random weights in memory) with the device time per
+    /// kernel in the ViT backbone and the GOLD model.
+    GoldLabel {
+        /// `patch` (official sizes), `dino` (ViT-B/8 at 224 + GOLD with 768 features) or
+        /// `tiny-vit` (the test's tiny ViT).
+        #[arg(long, default_value = "dino")]
+        preset: String,
+        #[arg(long, default_value_t = 1)]
+        views: u32,
+        /// Also print the table per dispatch label (layer by layer).
+        #[arg(long)]
+        labels: bool,
         #[arg(long)]
         json: bool,
     },
@@ -204,6 +220,12 @@ fn main() {
             iterations,
             json,
         } => fox::run(&data, max_size, iterations, json),
+        Cmd::GoldLabel {
+            preset,
+            views,
+            labels,
+            json,
+        } => gold_label::run(&preset, views, labels, json),
         Cmd::GoldTrain {
             preset,
             steps,
