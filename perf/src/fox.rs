@@ -31,19 +31,21 @@ pub fn run(data: &std::path::Path, max_size: u32, iterations: u32, as_json: bool
     sago_datasets::write_scene(&path, &scene)?;
     let file = sago_datasets::SceneFile::open(&path)?;
     let fs = FitScene::from_file(&file, "fox")?;
-    // The 30 000-iteration schedule of SPEC §4, scaled to the run (densify from 1/60 to
-    // 1/2 of it, every 1/300, opacity reset every 1/10), at most 300 000 Gaussians.
+    // The 30 000-iteration schedule of SPEC §4 scaled to the run: densify every 100 from
+    // 1/10 to 1/2 of it, opacity reset every 1/3, SH degree every 1/10; at most 100 000
+    // Gaussians (densifying every 10 iterations, the interval scaled too, costs more in
+    // reallocation than it gains on a short run).
     let scale = |x: u32| ((x as u64 * iterations as u64) / 30_000).max(1) as u32;
     let cfg = FitConfig {
         iterations,
         supervision: Supervision::None,
         random_init_points: 20_000,
-        densify_from: scale(500),
+        densify_from: scale(3000),
         densify_until: scale(15_000),
-        densify_interval: scale(100),
-        opacity_reset_interval: scale(3000),
-        prune_size_after: scale(3000),
-        sh_degree_interval: scale(1000),
+        densify_interval: 100,
+        opacity_reset_interval: scale(10_000),
+        prune_size_after: scale(10_000),
+        sh_degree_interval: scale(3000),
         checkpoint_interval: 0,
         max_gaussians: 100_000,
         ..FitConfig::default()
