@@ -11,11 +11,16 @@ use std::process::Command;
 const MIN_PSNR: f64 = 19.0;
 const MIN_FG_ARI: f64 = 0.8;
 
-#[test]
-fn fits_a_small_scene_and_writes_the_run() {
-    let dir = std::env::temp_dir().join(format!("sago-fit-test-{}", std::process::id()));
+/// An empty per-process scratch folder for one test.
+fn fresh_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("sago-fit-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The small generated scene of the CI fits: 8 views of 48×48, 1500 initial points.
+fn small_scene(seed: u64) -> sago_datasets::Scene {
     let cfg = sago_datasets::synth::SynthConfig {
         views: 8,
         width: 48,
@@ -23,7 +28,13 @@ fn fits_a_small_scene_and_writes_the_run() {
         points: 1500,
         ..Default::default()
     };
-    let scene = sago_datasets::synth::generate_scene(3, &cfg);
+    sago_datasets::synth::generate_scene(seed, &cfg)
+}
+
+#[test]
+fn fits_a_small_scene_and_writes_the_run() {
+    let dir = fresh_dir("test");
+    let scene = small_scene(3);
     let path = dir.join("scene.sago");
     sago_datasets::write_scene(&path, &scene).unwrap();
     let out = dir.join("run");
@@ -211,9 +222,7 @@ fn colour_only_fit_of_the_fox_photos() {
         eprintln!("skipping: {} is absent", fox.display());
         return;
     }
-    let dir = std::env::temp_dir().join(format!("sago-fit-fox-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("fox");
     let scene = dir.join("fox.sago");
     let o = Command::new(env!("CARGO_BIN_EXE_sago-import"))
         .args([
@@ -280,17 +289,8 @@ fn colour_only_fit_of_the_fox_photos() {
 /// identities are learnable), exports that codebook's width, and says where it came from.
 #[test]
 fn fits_with_a_supervision_section() {
-    let dir = std::env::temp_dir().join(format!("sago-fit-gold-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = sago_datasets::synth::SynthConfig {
-        views: 8,
-        width: 48,
-        height: 48,
-        points: 1500,
-        ..Default::default()
-    };
-    let mut scene = sago_datasets::synth::generate_scene(5, &cfg);
+    let dir = fresh_dir("gold");
+    let mut scene = small_scene(5);
     let plain = dir.join("plain.sago");
     sago_datasets::write_scene(&plain, &scene).unwrap();
     let (k, c, d) = (7usize, 11usize, 16usize);
@@ -391,9 +391,7 @@ const STD_MIN_FG_ARI: f64 = 0.9;
 
 #[test]
 fn fits_the_standard_scene_to_quality() {
-    let dir = std::env::temp_dir().join(format!("sago-fit-std-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("std");
     let cfg = sago_datasets::synth::SynthConfig {
         views: 60,
         width: 128,
