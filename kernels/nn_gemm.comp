@@ -9,12 +9,19 @@
 // as f16 and widened on load; accumulation is always f32. Variant `gemv` (m = 1, a row
 // vector times a matrix, as the background MLPs and their gradients): one invocation per
 // output column walks k, 64 per workgroup, no shared memory, so no 63 of 64 tile rows idle.
+// Variants `direct*` (the default on CPU devices): the same tile and 4×4 blocks with the
+// operands read straight from the buffers, no staging and no barriers. On a CPU the caches
+// do the staging, and llvmpipe's barriers (a coroutine switch per SIMD group) cost more
+// than they save: measured 1.5× faster on f32 with llvmpipe (`sago-bench gemm`).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
 // @variant f16: A_F16=1 B_F16=1
 // @variant wf16: B_F16=1
 // @variant gemv: GEMV=1
+// @variant direct: DIRECT=1
+// @variant direct_f16: DIRECT=1 A_F16=1 B_F16=1
+// @variant direct_wf16: DIRECT=1 B_F16=1
 
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
@@ -69,7 +76,7 @@ layout(set = 0, binding = 1) readonly buffer B { B_T v[]; } b;       // op(B): [
 layout(set = 0, binding = 2) readonly buffer Bias { float v[]; } bias; // [n] or [m]
 layout(set = 0, binding = 3) buffer C { float v[]; } c;              // [batch][m][n]
 
-#ifndef GEMV
+#if !defined(GEMV) && !defined(DIRECT)
 shared float s_a[KT][TILE + 1u];
 shared float s_b[KT][TILE + 1u];
 #endif
@@ -119,6 +126,60 @@ void main() {
     }
     uint ci = pc.off_c + batch * pc.stride_c + col;
     c.v[ci] = epilogue(acc, 0u, col, ci);
+}
+#elif defined(DIRECT)
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint row0 = gl_WorkGroupID.y * TILE;
+    uint col0 = gl_WorkGroupID.x * TILE;
+    uint tx = gl_LocalInvocationID.x, ty = gl_LocalInvocationID.y;
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    bool ta = (pc.flags & FLAG_TRANS_A) != 0u;
+    bool tb = (pc.flags & FLAG_TRANS_B) != 0u;
+    // Out-of-range rows and columns read a clamped in-range element and are never stored,
+    // so the k loop has no bounds tests.
+    uint ia[4], ib[4];
+    uint sa = ta ? pc.lda : 1u, sb = tb ? 1u : pc.ldb;
+    for (uint i = 0u; i < 4u; i++) {
+        uint r = min(row0 + ty + 16u * i, pc.m - 1u);
+        ia[i] = base_a + (ta ? r : r * pc.lda);
+        uint cc = min(col0 + tx + 16u * i, pc.n - 1u);
+        ib[i] = base_b + (tb ? cc * pc.ldb : cc);
+    }
+    float acc[4][4];
+    for (uint i = 0u; i < 4u; i++) {
+        for (uint j = 0u; j < 4u; j++) {
+            acc[i][j] = 0.0;
+        }
+    }
+    for (uint kk = 0u; kk < pc.k; kk++) {
+        float av[4], bv[4];
+        for (uint i = 0u; i < 4u; i++) {
+            av[i] = float(a.v[ia[i] + kk * sa]);
+            bv[i] = float(b.v[ib[i] + kk * sb]);
+        }
+        for (uint i = 0u; i < 4u; i++) {
+            for (uint j = 0u; j < 4u; j++) {
+                acc[i][j] = fma(av[i], bv[j], acc[i][j]);
+            }
+        }
+    }
+    uint base_c = pc.off_c + batch * pc.stride_c;
+    for (uint i = 0u; i < 4u; i++) {
+        uint row = row0 + ty + 16u * i;
+        if (row >= pc.m) {
+            continue;
+        }
+        for (uint j = 0u; j < 4u; j++) {
+            uint col = col0 + tx + 16u * j;
+            if (col >= pc.n) {
+                continue;
+            }
+            uint ci = base_c + row * pc.ldc + col;
+            c.v[ci] = epilogue(acc[i][j], row, col, ci);
+        }
+    }
 }
 #else
 void main() {

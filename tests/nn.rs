@@ -3,8 +3,8 @@
 
 use rand::Rng;
 use sago_engine::nn::{
-    upload, upload_linear, Act, BiasAxis, Conv2d, DType, Gather, GemmShape, Graph, Gru, ReduceOp,
-    Scatter, SoftmaxMode, Tensor,
+    upload, upload_linear, Act, BiasAxis, Conv2d, DType, Gather, GemmKernel, GemmShape, Graph, Gru,
+    ReduceOp, Scatter, SoftmaxMode, Tensor,
 };
 use sago_engine::reference::nn as r;
 use sago_engine::Context;
@@ -61,6 +61,19 @@ fn round_f16(v: &[f32]) -> Vec<f32> {
 }
 
 fn check_gemm(ctx: &Context, s: &GemmShape, dtype: (DType, DType), seed: u64) -> f64 {
+    [GemmKernel::Tiled, GemmKernel::Direct]
+        .into_iter()
+        .map(|k| check_gemm_with(ctx, s, dtype, seed, k))
+        .fold(0.0, f64::max)
+}
+
+fn check_gemm_with(
+    ctx: &Context,
+    s: &GemmShape,
+    dtype: (DType, DType),
+    seed: u64,
+    kernel: GemmKernel,
+) -> f64 {
     let mut rr = rng(seed);
     let (ea, eb, ec) = s.extents();
     let mut a = randv(&mut rr, ea.max(1));
@@ -74,6 +87,7 @@ fn check_gemm(ctx: &Context, s: &GemmShape, dtype: (DType, DType), seed: u64) ->
         b = round_f16(&b);
     }
     let mut g = Graph::new(ctx).unwrap();
+    g.set_gemm_kernel(kernel);
     let ta = upload(ctx, "test.a", &[a.len()], &a, dtype.0).unwrap();
     let tb = upload(ctx, "test.b", &[b.len()], &b, dtype.1).unwrap();
     let tbias = g.input("test.bias", &[bias.len()], &bias).unwrap();

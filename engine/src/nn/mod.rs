@@ -11,8 +11,8 @@ pub mod backward;
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    NN_ELTWISE, NN_GEMM, NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM,
-    NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
+    NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_WF16, NN_GEMM_F16,
+    NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
 };
 use crate::recording::{grid, Dispatch, Recording};
 use crate::vk::{Buffer, Context, MemoryLocation};
@@ -534,6 +534,19 @@ pub struct Graph<'c> {
     ctx: &'c Context,
     pub rec: Recording,
     dummy: Buffer,
+    gemm_kernel: GemmKernel,
+}
+
+/// Which `nn_gemm` family a graph records.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum GemmKernel {
+    /// `direct` on CPU devices, `tiled` on GPUs; `SAGO_GEMM=direct|tiled` overrides.
+    #[default]
+    Auto,
+    /// Shared-memory staging of 64×16 / 16×64 slabs (GPUs).
+    Tiled,
+    /// Operands read straight from the buffers (CPU devices).
+    Direct,
 }
 
 impl<'c> Graph<'c> {
@@ -542,6 +555,7 @@ impl<'c> Graph<'c> {
             ctx,
             rec: Recording::new(),
             dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
+            gemm_kernel: GemmKernel::Auto,
         })
     }
 
@@ -589,6 +603,24 @@ impl<'c> Graph<'c> {
         Ok(())
     }
 
+    /// Chooses the GEMM kernel of the GEMMs recorded from now on (tests run both).
+    pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
+        self.gemm_kernel = k;
+    }
+
+    /// Whether GEMMs use the `direct` variants (no shared-memory staging).
+    fn direct_gemm(&self) -> bool {
+        match self.gemm_kernel {
+            GemmKernel::Direct => true,
+            GemmKernel::Tiled => false,
+            GemmKernel::Auto => match std::env::var("SAGO_GEMM").as_deref() {
+                Ok("direct") => true,
+                Ok("tiled") => false,
+                _ => self.ctx.info().is_cpu(),
+            },
+        }
+    }
+
     /// Records one batched GEMM into existing tensors.
     pub fn gemm(
         &mut self,
@@ -610,10 +642,14 @@ impl<'c> Graph<'c> {
         Self::check_f32(c, &op)?;
         // A single f32 output row: the GEMV variant (one invocation per column).
         let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
+        let direct = self.direct_gemm();
         let kernel = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
+            (DType::F32, DType::F32) if direct => &NN_GEMM_DIRECT,
             (DType::F32, DType::F32) => &NN_GEMM,
+            (DType::F16, DType::F16) if direct => &NN_GEMM_DIRECT_F16,
             (DType::F16, DType::F16) => &NN_GEMM_F16,
+            (DType::F32, DType::F16) if direct => &NN_GEMM_DIRECT_WF16,
             (DType::F32, DType::F16) => &NN_GEMM_WF16,
             (DType::F16, DType::F32) => {
                 return Err(Error::Invalid(format!(
