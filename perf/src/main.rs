@@ -3,12 +3,14 @@
 //! same data. Every benchmark checks its GPU result before reporting it.
 
 mod batch;
+mod densify;
 mod fit;
 mod fox;
 mod gemm;
 mod gold_label;
 mod gold_train;
 mod raster;
+mod reg3d;
 
 use std::time::Instant;
 
@@ -24,7 +26,8 @@ use serde_json::json;
 #[command(name = "sago-bench", about = "sago kernel benchmarks", long_about = None)]
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
-                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm\n  sago-bench gold-train --preset small"
+                        sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm\n  sago-bench gold-train --preset small\n  \
+                        sago-bench densify --n 30K,300K\n  sago-bench reg3d --m 1000 --k 5 --d 32,122 --json"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -173,6 +176,46 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// One densification step (mark, scan, compaction of every group and Adam moment,
+    /// opacity reset) on random Gaussians, against the CPU reference on the same data.
+    Densify {
+        /// Gaussian counts, comma separated; K and M are binary.
+        #[arg(long, default_value = "30K,300K", value_parser = parse_sizes)]
+        n: Sizes,
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        /// Identity feature channels (f16 with an f32 master copy where the device renders
+        /// in f16, as in sago-fit). sago-fit's full identity has 122, which on lavapipe
+        /// (128 MiB per binding) limits a step to about 275 000 Gaussians.
+        #[arg(long, default_value_t = 32)]
+        channels: usize,
+        #[arg(long, default_value_t = 3)]
+        sh_degree: u32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The 3D regulariser kernel (native f32 atomics and CAS) against the CPU reference.
+    Reg3d {
+        /// Sampled Gaussians.
+        #[arg(long, default_value_t = 1000)]
+        m: u32,
+        /// Neighbours per sample.
+        #[arg(long, default_value_t = 5)]
+        k: u32,
+        /// Feature widths D, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "32,122")]
+        d: Vec<u32>,
+        /// Codebook entries.
+        #[arg(long, default_value_t = 11)]
+        codes: u32,
+        /// Gaussians holding features (samples and neighbours are drawn among them).
+        #[arg(long, default_value_t = 30_000)]
+        gaussians: u32,
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Exclusive scan of u32 against a serial CPU loop.
     Scan {
         #[arg(long, default_value = "1M,16M", value_parser = parse_sizes)]
@@ -241,6 +284,36 @@ fn main() {
             json,
         ),
         Cmd::Scan { n, reps, json } => scan(&n.0, reps.max(1), json),
+        Cmd::Densify {
+            n,
+            reps,
+            channels,
+            sh_degree,
+            json,
+        } => densify::run(&densify::Args {
+            sizes: n.0,
+            reps: reps.max(1),
+            channels,
+            sh_degree,
+            json,
+        }),
+        Cmd::Reg3d {
+            m,
+            k,
+            d,
+            codes,
+            gaussians,
+            reps,
+            json,
+        } => reg3d::run(&reg3d::Args {
+            samples: m,
+            k,
+            dims: d,
+            codes,
+            gaussians,
+            reps: reps.max(1),
+            json,
+        }),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
         Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
         Cmd::FitFox {
