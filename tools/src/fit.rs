@@ -85,6 +85,9 @@ pub struct FitConfig {
     pub lr_scaling: f64,
     pub lr_rotation: f64,
     pub lr_feature: f64,
+    /// Learning-rate factor of the span coefficients (identity = span); 0: √(D / C), so
+    /// that an Adam step moves F = Eᵀa as far as it moves the D features of `full`.
+    pub span_lr_scale: f64,
     pub sh_degree_max: u32,
     pub sh_degree_interval: u32,
     pub random_init_points: usize,
@@ -194,6 +197,7 @@ impl Default for FitConfig {
             lr_scaling: 0.005,
             lr_rotation: 0.001,
             lr_feature: 2.5e-3,
+            span_lr_scale: 0.0,
             sh_degree_max: 3,
             sh_degree_interval: 1000,
             random_init_points: 100_000,
@@ -812,6 +816,12 @@ pub fn fit_with_stats(
     if views == 0 {
         return Err(format!("scene {}: no views", scene.name));
     }
+    if !(cfg.span_lr_scale >= 0.0 && cfg.span_lr_scale.is_finite()) {
+        return Err(format!(
+            "config span_lr_scale: expected 0 (automatic) or a positive factor, got {}",
+            cfg.span_lr_scale
+        ));
+    }
     let (w, h) = (scene.width, scene.height);
     let px = (w * h) as usize;
     let rgb_only = cfg.supervision == Supervision::None;
@@ -880,6 +890,15 @@ pub fn fit_with_stats(
             }
             (r, a)
         }
+    };
+    // Adam moves each coordinate by about the learning rate, so r span coefficients move F
+    // √(D / r) times less far per step than D full features at the same rate.
+    let lr_feature = match cfg.identity {
+        Identity::Span if channels > 0 && cfg.span_lr_scale > 0.0 => {
+            cfg.lr_feature * cfg.span_lr_scale
+        }
+        Identity::Span if channels > 0 => cfg.lr_feature * (d_full as f64 / channels as f64).sqrt(),
+        _ => cfg.lr_feature,
     };
 
     // Initial Gaussians.
@@ -1304,7 +1323,7 @@ pub fn fit_with_stats(
             cfg.lr_opacity,
             cfg.lr_sh_dc,
             cfg.lr_sh_rest,
-            cfg.lr_feature,
+            lr_feature,
         ]
         .map(|x| x as f32);
         for (i, lr) in lrs.iter().enumerate() {
