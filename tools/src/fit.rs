@@ -1492,6 +1492,13 @@ pub fn fit_with_stats(
 
     // Evaluation on the training views, and the outputs.
     std::fs::create_dir_all(out.join("renders")).map_err(|x| format!("{}: {x}", out.display()))?;
+    // Label pairs for `sago-eval run` (cross-scene identity), when the scene has GT masks.
+    let labels_dir = out.join(sago_engine::metrics::run::LABELS_DIR);
+    let write_labels = !rgb_only && scene.instances.is_some();
+    if write_labels {
+        std::fs::create_dir_all(&labels_dir)
+            .map_err(|x| format!("{}: {x}", labels_dir.display()))?;
+    }
     let ids = ctx
         .buffer("fit.ids", px as u64 * 4, MemoryLocation::Device)
         .map_err(e)?;
@@ -1534,6 +1541,15 @@ pub fn fit_with_stats(
         );
         let idc: Vec<u8> = id.iter().flat_map(|&c| crate::palette(c)).collect();
         png(format!("id_{v:04}.png"), &idc)?;
+        if write_labels {
+            use sago_engine::metrics::run::{GT_SUFFIX, PRED_SUFFIX};
+            let u16s = |x: &[u32]| -> Vec<u16> { x.iter().map(|&v| v.min(65_535) as u16).collect() };
+            for (suffix, data) in [(GT_SUFFIX, &instances[v]), (PRED_SUFFIX, &pred)] {
+                let path = labels_dir.join(format!("{v:04}{suffix}"));
+                sago_datasets::image_io::write_png_u16(&path, w, h, &u16s(data))
+                    .map_err(|x| x.to_string())?;
+            }
+        }
     }
     let mean_opt = |f: &dyn Fn(&sago_engine::metrics::LabelMetrics) -> Option<f64>| {
         let vals: Vec<f64> = lm.iter().filter_map(f).collect();
