@@ -18,13 +18,13 @@ use sago_tests::{context, finish, rng};
 /// Worst measured 1.4e-8 (sampled; the loss is dominated by well-conditioned squared
 /// errors); ×7.
 const LOSS_TOL: f64 = 1e-7;
-/// Gradient coordinates against finite differences (steps {1e-2, 3e-3, 1e-3} · max(1, |θ|),
-/// the best of the three): error |fd − g| / max(|g|, |fd|, 1e-2 · max |g| of the tensor,
-/// 1e-3 · max |g| of the model),
-/// worst over the sampled coordinates. The f32 forward's rounding (large steps) and ReLU
-/// kinks crossed by a step (small steps) limit it.
-/// Worst measured 2.3e-2 (a conv bias in the sampled mode, where a step crosses ReLU
-/// kinks of a whole channel; median 4e-5); ×2.
+/// Gradient coordinates against finite differences (steps {1e-2, 3e-3, 1e-3, 3e-4, 1e-4} ·
+/// max(1, |θ|), the best of the five): error |fd − g| / max(|g|, |fd|, 1e-2 · max |g| of
+/// the tensor, 1e-3 · max |g| of the model), worst over the sampled coordinates. The f32
+/// forward's rounding (large steps) and ReLU kinks crossed by a step (small steps) limit
+/// it; the deterministic mode's initial slots (seed 0x5a600001) put an `mlp_ext` ReLU input
+/// 2.6e-4 from its kink, which needs the 1e-4 step. Worst measured 6.8e-3 sampled (a conv
+/// bias; median 4e-5) and 1.7e-2 deterministic; ×3.
 const GRAD_TOL: f64 = 5e-2;
 
 fn train_config() -> GoldConfig {
@@ -137,11 +137,11 @@ fn backward_matches_finite_differences_of_reference_loss() {
                 wv.tensors.get_mut(&p.name).unwrap().data[i] = v;
                 rg::train_loss(&wv, &image, h, wd, seed, &lw).total
             };
-            // The best of three steps: large ones drown f32 rounding, small ones cross
+            // The best of five steps: large ones drown f32 rounding, small ones cross
             // fewer ReLU kinks.
             let mut e = f64::INFINITY;
             let mut fd = 0.0;
-            for rel in [1e-2f32, 3e-3, 1e-3] {
+            for rel in [1e-2f32, 3e-3, 1e-3, 3e-4, 1e-4] {
                 let step = rel * x0.abs().max(1.0);
                 let (up, down) = (at(x0 + step), at(x0 - step));
                 let d = (up - down) / ((x0 + step) as f64 - (x0 - step) as f64);

@@ -16,12 +16,24 @@
 //! ```
 //!
 //! Inference is deterministic: c_k = argmax γ_k, π = softmax(γ/τ) without Gumbel noise,
-//! and means instead of samples for s_ext⁰, γ⁰ and the two posteriors.
+//! means instead of samples for the two posteriors, and s_ext⁰, γ⁰ drawn from their learned
+//! Gaussians with the fixed seed [`INFERENCE_INIT_SEED`]. The object slots share one learned
+//! mean, so started from the means they are identical and attention keeps them identical
+//! (every slot gets the same mask); a fixed draw breaks the tie and stays reproducible.
+
+/// The seed of the initial-slot draw (s_ext⁰, γ⁰) of forwards without a noise seed.
+pub const INFERENCE_INIT_SEED: u32 = 0x5a60_0001;
+
+/// The seed of the initial-slot draw of a forward: its noise seed, or the inference one.
+pub fn init_seed(seed: Option<u32>) -> u32 {
+    seed.unwrap_or(INFERENCE_INIT_SEED)
+}
 
 pub mod safetensors;
 pub mod train;
 pub mod vit;
 
+use crate::nn::backward::Reparam;
 use std::collections::BTreeMap;
 
 use crate::error::{Error, Result};
@@ -421,6 +433,9 @@ pub struct GoldModel {
     pub mlp: [Linear; 2],
     pub ext_mu: Tensor,
     pub int_mu: Tensor,
+    /// log σ of the initial-slot Gaussians (s_ext⁰, γ⁰), [ext] and [C].
+    pub ext_log_sigma: Tensor,
+    pub int_log_sigma: Tensor,
     pub norm_inputs: LayerNorm,
     pub norm_mlp_int: LayerNorm,
     pub norm_mlp_ext: LayerNorm,
@@ -639,6 +654,8 @@ impl GoldModel {
             mlp: two(&format!("{ENC}.mlp"))?,
             ext_mu: f32t(&format!("{sa}.ext_mu"), &[cfg.ext_size])?,
             int_mu: f32t(&format!("{sa}.int_mu"), &[cfg.num_cls])?,
+            ext_log_sigma: f32t(&format!("{sa}.ext_log_sigma"), &[cfg.ext_size])?,
+            int_log_sigma: f32t(&format!("{sa}.int_log_sigma"), &[cfg.num_cls])?,
             norm_inputs: ln(&format!("{sa}.norm_inputs"))?,
             norm_mlp_int: ln(&format!("{sa}.norm_mlp_int"))?,
             norm_mlp_ext: ln(&format!("{sa}.norm_mlp_ext"))?,
@@ -762,26 +779,19 @@ impl GoldModel {
             0.0,
         )?;
         let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &self.project_p, Act::None)?;
-        // Means of the Gaussian initialisations.
-        let mut s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
-        g.eltwise(
+        // The initial slots, drawn with the fixed inference seed (see the module comment).
+        let sd = init_seed(None);
+        let mut s_ext = g.reparam(
             "gold.sa.ext0",
-            k * ext,
-            (&self.ext_mu, Gather::periodic(ext), 1.0),
-            None,
-            Act::None,
-            &s_ext,
-            0,
+            &self.ext_mu,
+            &self.ext_log_sigma,
+            Reparam::prior(k, ext, train::sample_seed(sd, 0)),
         )?;
-        let mut logits = g.tensor("gold.sa.logits0", &[k, c])?;
-        g.eltwise(
+        let mut logits = g.reparam(
             "gold.sa.logits0",
-            k * c,
-            (&self.int_mu, Gather::periodic(c), 1.0),
-            None,
-            Act::None,
-            &logits,
-            0,
+            &self.int_mu,
+            &self.int_log_sigma,
+            Reparam::prior(k, c, train::sample_seed(sd, 1)),
         )?;
         let mut attn = None;
         for it in 0..cfg.num_iterations {

@@ -83,8 +83,6 @@ pub struct GoldTrainable {
     pub pos_w: Tensor,
     pub pos_b: Tensor,
     pub grid: Tensor,
-    pub ext_log_sigma: Tensor,
-    pub int_log_sigma: Tensor,
 }
 
 type PushParam<'a> = dyn FnMut(String, Vec<usize>, usize, &Tensor) + 'a;
@@ -340,7 +338,6 @@ impl GoldTrainable {
         let model = GoldModel::upload(ctx, w, DType::F32)?;
         let grid = cfg.grid()?;
         let f = cfg.feat;
-        let sa = format!("{ENC}.savi");
         let t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
         Ok(GoldTrainable {
             pos_w: t(&format!("{ENC}.pos.projection.weight"), &[f, 4])?,
@@ -352,8 +349,6 @@ impl GoldTrainable {
                 &position_grid(grid),
                 DType::F32,
             )?,
-            ext_log_sigma: t(&format!("{sa}.ext_log_sigma"), &[cfg.ext_size])?,
-            int_log_sigma: t(&format!("{sa}.int_log_sigma"), &[cfg.num_cls])?,
             model,
         })
     }
@@ -411,14 +406,14 @@ impl GoldTrainable {
             format!("{sa}.ext_log_sigma"),
             vec![1, 1, ext],
             0,
-            &self.ext_log_sigma,
+            &self.model.ext_log_sigma,
         );
         push(format!("{sa}.int_mu"), vec![1, 1, c], 0, &m.int_mu);
         push(
             format!("{sa}.int_log_sigma"),
             vec![1, 1, c],
             0,
-            &self.int_log_sigma,
+            &self.model.int_log_sigma,
         );
         push(
             format!("{ENC}.protos"),
@@ -577,45 +572,20 @@ impl GoldTrainable {
         let v = g.linear("gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
         let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
         let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
-        let (mut s_ext, mut logits) = match seed {
-            Some(sd) => (
-                g.reparam(
-                    "gold.sa.ext0",
-                    &m.ext_mu,
-                    &self.ext_log_sigma,
-                    Reparam::prior(k, ext, sample_seed(sd, 0)),
-                )?,
-                g.reparam(
-                    "gold.sa.logits0",
-                    &m.int_mu,
-                    &self.int_log_sigma,
-                    Reparam::prior(k, c, sample_seed(sd, 1)),
-                )?,
-            ),
-            None => {
-                let s_ext = g.tensor("gold.sa.ext0", &[k, ext])?;
-                g.eltwise(
-                    "gold.sa.ext0",
-                    k * ext,
-                    (&m.ext_mu, Gather::periodic(ext), 1.0),
-                    None,
-                    Act::None,
-                    &s_ext,
-                    0,
-                )?;
-                let logits = g.tensor("gold.sa.logits0", &[k, c])?;
-                g.eltwise(
-                    "gold.sa.logits0",
-                    k * c,
-                    (&m.int_mu, Gather::periodic(c), 1.0),
-                    None,
-                    Act::None,
-                    &logits,
-                    0,
-                )?;
-                (s_ext, logits)
-            }
-        };
+        // The initial slots are always drawn (see `init_seed`).
+        let sd0 = super::init_seed(seed);
+        let mut s_ext = g.reparam(
+            "gold.sa.ext0",
+            &m.ext_mu,
+            &self.model.ext_log_sigma,
+            Reparam::prior(k, ext, sample_seed(sd0, 0)),
+        )?;
+        let mut logits = g.reparam(
+            "gold.sa.logits0",
+            &m.int_mu,
+            &self.model.int_log_sigma,
+            Reparam::prior(k, c, sample_seed(sd0, 1)),
+        )?;
         let mut iters = vec![];
         for it in 0..cfg.num_iterations {
             let p = |s: &str| format!("gold.sa.{it}.{s}");
@@ -1349,46 +1319,25 @@ impl GoldTrainable {
             dlogits = dlin;
             ds_ext = ds_ext_prev;
         }
-        match acts.seed {
-            Some(sd) => {
-                g.reparam_backward(
-                    "gold.d.logits0",
-                    &self.int_log_sigma,
-                    Reparam::prior(k, c, sample_seed(sd, 1)),
-                    &dlogits,
-                    &grads.of(&m.int_mu)?,
-                    &grads.of(&self.int_log_sigma)?,
-                    true,
-                )?;
-                g.reparam_backward(
-                    "gold.d.ext0",
-                    &self.ext_log_sigma,
-                    Reparam::prior(k, ext, sample_seed(sd, 0)),
-                    &ds_ext,
-                    &grads.of(&m.ext_mu)?,
-                    &grads.of(&self.ext_log_sigma)?,
-                    true,
-                )?;
-            }
-            None => {
-                g.sum_rows(
-                    "gold.d.int_mu",
-                    &dlogits,
-                    1,
-                    k,
-                    c,
-                    (&grads.of(&m.int_mu)?, true),
-                )?;
-                g.sum_rows(
-                    "gold.d.ext_mu",
-                    &ds_ext,
-                    1,
-                    k,
-                    ext,
-                    (&grads.of(&m.ext_mu)?, true),
-                )?;
-            }
-        }
+        let sd0 = super::init_seed(acts.seed);
+        g.reparam_backward(
+            "gold.d.logits0",
+            &self.model.int_log_sigma,
+            Reparam::prior(k, c, sample_seed(sd0, 1)),
+            &dlogits,
+            &grads.of(&m.int_mu)?,
+            &grads.of(&self.model.int_log_sigma)?,
+            true,
+        )?;
+        g.reparam_backward(
+            "gold.d.ext0",
+            &self.model.ext_log_sigma,
+            Reparam::prior(k, ext, sample_seed(sd0, 0)),
+            &ds_ext,
+            &grads.of(&m.ext_mu)?,
+            &grads.of(&self.model.ext_log_sigma)?,
+            true,
+        )?;
         // Codebook projection.
         let dpn = g.tensor("gold.d.norm_protos", &acts.pn.y.shape)?;
         g.linear_backward(

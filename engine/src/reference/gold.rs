@@ -185,24 +185,18 @@ pub fn forward_features(
     let int_mu = w.get(&format!("{sa}.int_mu"));
     use crate::gold::train::sample_seed;
     use crate::nn::backward::Reparam;
-    let (mut s_ext, mut logits): (Vec<f32>, Vec<f32>) = match seed {
-        Some(sd) => (
-            r::reparam(
-                ext_mu,
-                w.get(&format!("{sa}.ext_log_sigma")),
-                &Reparam::prior(k, ext, sample_seed(sd, 0)),
-            ),
-            r::reparam(
-                int_mu,
-                w.get(&format!("{sa}.int_log_sigma")),
-                &Reparam::prior(k, c, sample_seed(sd, 1)),
-            ),
-        ),
-        None => (
-            (0..k * ext).map(|i| ext_mu[i % ext]).collect(),
-            (0..k * c).map(|i| int_mu[i % c]).collect(),
-        ),
-    };
+    // The initial slots are always drawn (see `crate::gold::init_seed`).
+    let sd0 = crate::gold::init_seed(seed);
+    let mut s_ext = r::reparam(
+        ext_mu,
+        w.get(&format!("{sa}.ext_log_sigma")),
+        &Reparam::prior(k, ext, sample_seed(sd0, 0)),
+    );
+    let mut logits = r::reparam(
+        int_mu,
+        w.get(&format!("{sa}.int_log_sigma")),
+        &Reparam::prior(k, c, sample_seed(sd0, 1)),
+    );
     let mut attn = vec![];
     // protos_hat transposed, for h · êᵀ.
     let mut ph_t = vec![0.0; int * c];
