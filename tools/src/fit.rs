@@ -1543,7 +1543,8 @@ pub fn fit_with_stats(
         png(format!("id_{v:04}.png"), &idc)?;
         if write_labels {
             use sago_engine::metrics::run::{GT_SUFFIX, PRED_SUFFIX};
-            let u16s = |x: &[u32]| -> Vec<u16> { x.iter().map(|&v| v.min(65_535) as u16).collect() };
+            let u16s =
+                |x: &[u32]| -> Vec<u16> { x.iter().map(|&v| v.min(65_535) as u16).collect() };
             for (suffix, data) in [(GT_SUFFIX, &instances[v]), (PRED_SUFFIX, &pred)] {
                 let path = labels_dir.join(format!("{v:04}{suffix}"));
                 sago_datasets::image_io::write_png_u16(&path, w, h, &u16s(data))

@@ -32,22 +32,26 @@ pub struct LoadedModel {
     pub id: String,
 }
 
-/// Reads a model written by `sago-gold import`.
+/// Reads a model written by `sago-gold import` or `sago-gold train`.
 pub fn load_model(path: &Path) -> Res<LoadedModel> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-    let what = path.display().to_string();
+    load_model_bytes(&bytes, &path.display().to_string())
+}
+
+/// A model file's bytes, parsed and checked; `what` names it in errors.
+pub fn load_model_bytes(bytes: &[u8], what: &str) -> Res<LoadedModel> {
     let (tensors, meta) =
-        sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
+        sago_engine::gold::safetensors::parse(bytes, what).map_err(|e| e.to_string())?;
     let cfg_json = meta.get(CONFIG_KEY).ok_or_else(|| {
         format!("{what}: no `{CONFIG_KEY}` metadata; convert the checkpoint with `sago-gold import` first")
     })?;
     let config: GoldConfig = serde_json::from_str(cfg_json)
         .map_err(|e| format!("{what}: metadata `{CONFIG_KEY}`: {e}"))?;
-    let weights = GoldWeights::new(config, tensors, &what).map_err(|e| e.to_string())?;
+    let weights = GoldWeights::new(config, tensors, what).map_err(|e| e.to_string())?;
     let id = meta
         .get(MODEL_ID_KEY)
         .cloned()
-        .unwrap_or_else(|| content_id(&bytes));
+        .unwrap_or_else(|| content_id(bytes));
     Ok(LoadedModel { weights, id })
 }
 
@@ -347,4 +351,103 @@ pub fn random_model(cfg: GoldConfig, seed: u64) -> Res<GoldWeights> {
 pub fn random_vit(cfg: &VitConfig, seed: u64) -> Res<VitWeights> {
     let t = random_tensors(cfg.expected_tensors(), seed);
     VitWeights::new(cfg.clone(), &t, "random").map_err(|e| e.to_string())
+}
+
+/// Quality of a model's decoder masks and codes on scenes with ground truth.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct GoldEval {
+    pub scenes: usize,
+    pub views: usize,
+    /// Mean over views of the decoder-mask FG-ARI (views with at least one object).
+    pub fg_ari: Option<f64>,
+    /// GOLD's identification accuracy (objects matched to slots, classes to codes).
+    pub ident_accuracy: Option<f64>,
+    /// Cross-scene identity over object pixels: ground-truth class × the code of the pixel's
+    /// slot (a pixel taken by the background slot counts as code C, an impure vote).
+    pub identity: Option<sago_engine::metrics::identity::IdentityScores>,
+}
+
+/// Runs `model` on every view (at most `max_views` per scene, 0: all) of `scenes` and
+/// scores the decoder masks and codes against the ground-truth masks and classes.
+pub fn evaluate(
+    ctx: &Context,
+    model: &GoldModel,
+    scenes: &[PathBuf],
+    max_views: usize,
+) -> Res<GoldEval> {
+    use sago_engine::metrics::identity::{IdentificationTally, IdentityConfusion};
+    use sago_engine::metrics::{label_metrics, LabelOptions};
+    let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
+    let mut tally = IdentificationTally::new();
+    let mut conf = IdentityConfusion::new();
+    let (mut ari_sum, mut ari_n, mut views) = (0.0f64, 0usize, 0usize);
+    let (k, c) = (model.config.num_slots, model.config.num_cls as u32);
+    for path in scenes {
+        let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+        let name = path.display().to_string();
+        let classes = f
+            .instance_classes()
+            .map(|c| c.to_vec())
+            .ok_or_else(|| format!("{name}: no instance classes; evaluation needs ground truth"))?;
+        let (w, h) = (f.width(), f.height());
+        let runner = match runners.entry((w, h)) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(Runner::new(ctx, model, w, h)?)
+            }
+        };
+        let p = (w * h) as usize;
+        let nv = match max_views {
+            0 => f.num_views(),
+            n => f.num_views().min(n),
+        };
+        for v in 0..nv {
+            let mask = f.mask(v).ok_or_else(|| {
+                format!("{name}: view {v} has no instance mask; evaluation needs ground truth")
+            })?;
+            let r = runner
+                .run(ctx, f.image(v))
+                .map_err(|e| format!("{name}: view {v}: {e}"))?;
+            let pred: Vec<u32> = (0..p)
+                .map(|i| {
+                    (0..k)
+                        .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
+                        .unwrap_or(0) as u32
+                })
+                .collect();
+            let gt: Vec<u32> = (0..p).map(|i| mask.get(i) as u32).collect();
+            let lm = label_metrics(&gt, &pred, &LabelOptions::default())
+                .map_err(|e| format!("{name}: view {v}: {e}"))?;
+            if let Some(a) = lm.fg_ari {
+                ari_sum += a;
+                ari_n += 1;
+            }
+            let class_of = |inst: u32| {
+                classes
+                    .get((inst as usize).wrapping_sub(1))
+                    .copied()
+                    .filter(|&c| c != u32::MAX)
+            };
+            let code_of = |slot: u32| match slot {
+                0 => None,
+                s => r.codes.get(s as usize - 1).copied(),
+            };
+            tally
+                .add_view(&gt, &pred, 0, class_of, code_of)
+                .map_err(|e| format!("{name}: view {v}: {e}"))?;
+            let pixel_codes: Vec<u32> = pred.iter().map(|&s| code_of(s).unwrap_or(c)).collect();
+            conf.add_view(
+                gt.iter().map(|&g| if g == 0 { None } else { class_of(g) }),
+                &pixel_codes,
+            );
+            views += 1;
+        }
+    }
+    Ok(GoldEval {
+        scenes: scenes.len(),
+        views,
+        fg_ari: (ari_n > 0).then(|| ari_sum / ari_n as f64),
+        ident_accuracy: tally.accuracy(),
+        identity: conf.scores(),
+    })
 }

@@ -148,6 +148,38 @@ fn init_import_label_rerun_infer() {
     for name in ["overlay.png", "mask_0.png", "mask_2.png", "codes.json"] {
         assert!(out.join(name).is_file(), "{name}");
     }
+    // The object slots share one learned initial mean; inference draws them apart with a
+    // fixed seed, so their masks differ (from the mean alone every object mask was equal).
+    let mask = |k: usize| {
+        sago_datasets::image_io::read_image(&out.join(format!("mask_{k}.png")))
+            .unwrap()
+            .to_rgb()
+    };
+    assert_ne!(mask(1), mask(2), "object slots 1 and 2 have the same mask");
+
+    // eval scores the model against the test split's ground truth.
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "eval",
+            "--model",
+            s(&model),
+            "--data",
+            s(&data.join("test")),
+            "--json",
+        ],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (j["scenes"].as_u64(), j["views"].as_u64()),
+        (Some(1), Some(2)),
+        "{j}"
+    );
+    assert_eq!(j["model_id"], id.as_str());
+    let unit = |v: &serde_json::Value| v.as_f64().is_some_and(|x| (-1.0..=1.0).contains(&x));
+    assert!(unit(&j["fg_ari"]) || j["fg_ari"].is_null(), "{j}");
+    assert!(unit(&j["ident_accuracy"]), "{j}");
+    assert!(unit(&j["identity"]["purity"]), "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
+use sago_engine::gold::vit::VitWeights;
 use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
 use sago_engine::Context;
 use sago_tools::gold::{
@@ -25,6 +26,7 @@ use sago_tools::gold::{
 #[command(
     after_help = "Examples:\n  python tools/convert_gold_checkpoint.py best_model.pt gold.safetensors\n  \
                   sago-gold import --checkpoint gold.safetensors --out model.safetensors\n  \
+                  sago-gold eval --model model.safetensors --data datasets/synth/test\n  \
                   sago-gold label --model model.safetensors --data datasets/octa\n  \
                   sago-gold label --model dino-model.safetensors --vit dino-vitb8.safetensors --data datasets/gso\n  \
                   sago-gold infer --model model.safetensors --image view.png --out inspect\n  \
@@ -109,6 +111,22 @@ enum Cmd {
         /// Continue from OUT/last.safetensors (weights, Adam moments, schedule position).
         #[arg(long)]
         resume: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Scores a model on scenes with ground truth: decoder-mask FG-ARI, identification
+    /// accuracy and cross-scene identity purity of the codes (prints JSON with --json).
+    Eval {
+        #[arg(long)]
+        model: PathBuf,
+        /// A dataset root, a split folder or one .sago file (with GT masks and classes).
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        vit: Option<PathBuf>,
+        /// Views per scene (0: all).
+        #[arg(long, default_value_t = 0)]
+        views: usize,
         #[arg(long)]
         json: bool,
     },
@@ -207,6 +225,16 @@ fn init(
     Ok(())
 }
 
+/// The model of `--model` with its ViT weights when it needs them.
+fn model_and_vit(
+    model: &Path,
+    vit: Option<&Path>,
+) -> Result<(sago_tools::gold::LoadedModel, Option<VitWeights>), String> {
+    let mut m = load_model(model)?;
+    let vw = load_vit(&mut m, model, vit)?;
+    Ok((m, vw))
+}
+
 fn label(
     model: &Path,
     data: &Path,
@@ -214,8 +242,7 @@ fn label(
     show_perf: bool,
     json: bool,
 ) -> Result<(), String> {
-    let mut m = load_model(model)?;
-    let vw = load_vit(&mut m, model, vit)?;
+    let (m, vw) = model_and_vit(model, vit)?;
     let scenes = scene_paths(data)?;
     let ctx = Context::new().map_err(|e| e.to_string())?;
     let gm = upload(&ctx, &m, vw.as_ref())?;
@@ -398,9 +425,50 @@ fn train(a: TrainArgs) -> Result<(), String> {
     Ok(())
 }
 
+fn eval(
+    model: &Path,
+    data: &Path,
+    vit: Option<&Path>,
+    views: usize,
+    json: bool,
+) -> Result<(), String> {
+    let (m, vw) = model_and_vit(model, vit)?;
+    let scenes = scene_paths(data)?;
+    if scenes.is_empty() {
+        return Err(format!("{}: no .sago scenes", data.display()));
+    }
+    let ctx = Context::new().map_err(|e| e.to_string())?;
+    let gm = upload(&ctx, &m, vw.as_ref())?;
+    drop(vw);
+    let t = Instant::now();
+    let r = sago_tools::gold::evaluate(&ctx, &gm, &scenes, views)?;
+    let secs = t.elapsed().as_secs_f64();
+    drop(gm);
+    ctx.close().map_err(|e| e.to_string())?;
+    let mut v = serde_json::to_value(&r).map_err(|e| e.to_string())?;
+    v["model_id"] = m.id.clone().into();
+    v["seconds"] = secs.into();
+    if json {
+        println!("{v}");
+    } else {
+        let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
+        println!(
+            "{} on {} scene(s), {} views: decoder FG-ARI {}, identification accuracy {}, identity purity {}, inverse purity {}, NMI {}",
+            m.id,
+            r.scenes,
+            r.views,
+            f(r.fg_ari),
+            f(r.ident_accuracy),
+            f(r.identity.as_ref().map(|s| s.purity)),
+            f(r.identity.as_ref().map(|s| s.inverse_purity)),
+            f(r.identity.as_ref().map(|s| s.nmi)),
+        );
+    }
+    Ok(())
+}
+
 fn infer(model: &Path, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(), String> {
-    let mut m = load_model(model)?;
-    let vw = load_vit(&mut m, model, vit)?;
+    let (m, vw) = model_and_vit(model, vit)?;
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
     let rgb = img.to_rgb();
     let ctx = Context::new().map_err(|e| e.to_string())?;
@@ -473,6 +541,13 @@ fn main() -> ExitCode {
             perf,
             json,
         } => label(model, data, vit.as_deref(), *perf, *json),
+        Cmd::Eval {
+            model,
+            data,
+            vit,
+            views,
+            json,
+        } => eval(model, data, vit.as_deref(), *views, *json),
         Cmd::Infer {
             model,
             image,
