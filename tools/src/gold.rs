@@ -367,6 +367,108 @@ pub struct GoldEval {
     pub identity: Option<sago_engine::metrics::identity::IdentityScores>,
 }
 
+/// Scores decoder masks and codes view by view against the ground truth: FG-ARI of the
+/// per-pixel argmax slot, identification accuracy, and class × code counts over object
+/// pixels (a pixel taken by the background slot counts as code C, an impure vote).
+pub struct GoldScorer {
+    slots: usize,
+    codes: u32,
+    tally: sago_engine::metrics::IdentificationTally,
+    confusion: sago_engine::metrics::IdentityConfusion,
+    ari_sum: f64,
+    ari_n: usize,
+    views: usize,
+}
+
+impl GoldScorer {
+    /// For a model of `slots` slots (slot 0 the background) and `codes` codes.
+    pub fn new(slots: usize, codes: usize) -> Self {
+        GoldScorer {
+            slots,
+            codes: codes as u32,
+            tally: Default::default(),
+            confusion: Default::default(),
+            ari_sum: 0.0,
+            ari_n: 0,
+            views: 0,
+        }
+    }
+
+    /// One view: `gt` instance ids (0 = background), `masks` [K][P] at the view's size,
+    /// `codes` the code of each object slot, `classes` the class of instance k + 1
+    /// (`u32::MAX`: unknown); `what` names the view in errors.
+    pub fn add_view(
+        &mut self,
+        what: &str,
+        gt: &[u32],
+        masks: &[f32],
+        codes: &[u32],
+        classes: &[u32],
+    ) -> Res<()> {
+        use sago_engine::metrics::{label_metrics, LabelOptions};
+        let (p, k) = (gt.len(), self.slots);
+        if masks.len() != k * p {
+            return Err(format!(
+                "{what}: {} mask values for {k} slots of {p} pixels",
+                masks.len()
+            ));
+        }
+        let pred: Vec<u32> = (0..p)
+            .map(|i| {
+                (0..k)
+                    .max_by(|&a, &b| masks[a * p + i].total_cmp(&masks[b * p + i]))
+                    .unwrap_or(0) as u32
+            })
+            .collect();
+        let lm = label_metrics(gt, &pred, &LabelOptions::default())
+            .map_err(|e| format!("{what}: {e}"))?;
+        if let Some(a) = lm.fg_ari {
+            self.ari_sum += a;
+            self.ari_n += 1;
+        }
+        let class_of = |inst: u32| {
+            classes
+                .get((inst as usize).wrapping_sub(1))
+                .copied()
+                .filter(|&c| c != u32::MAX)
+        };
+        let code_of = |slot: u32| match slot {
+            0 => None,
+            s => codes.get(s as usize - 1).copied(),
+        };
+        self.tally
+            .add_view(gt, &pred, 0, class_of, code_of)
+            .map_err(|e| format!("{what}: {e}"))?;
+        let pixel_codes: Vec<u32> = pred
+            .iter()
+            .map(|&s| code_of(s).unwrap_or(self.codes))
+            .collect();
+        self.confusion.add_view(
+            gt.iter().map(|&g| if g == 0 { None } else { class_of(g) }),
+            &pixel_codes,
+        );
+        self.views += 1;
+        Ok(())
+    }
+
+    pub fn views(&self) -> usize {
+        self.views
+    }
+
+    /// Mean FG-ARI over the views that define it.
+    pub fn fg_ari(&self) -> Option<f64> {
+        (self.ari_n > 0).then(|| self.ari_sum / self.ari_n as f64)
+    }
+
+    pub fn ident_accuracy(&self) -> Option<f64> {
+        self.tally.accuracy()
+    }
+
+    pub fn identity(&self) -> Option<sago_engine::metrics::IdentityScores> {
+        self.confusion.scores()
+    }
+}
+
 /// Runs `model` on every view (at most `max_views` per scene, 0: all) of `scenes` and
 /// scores the decoder masks and codes against the ground-truth masks and classes.
 pub fn evaluate(
@@ -375,13 +477,8 @@ pub fn evaluate(
     scenes: &[PathBuf],
     max_views: usize,
 ) -> Res<GoldEval> {
-    use sago_engine::metrics::identity::{IdentificationTally, IdentityConfusion};
-    use sago_engine::metrics::{label_metrics, LabelOptions};
     let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
-    let mut tally = IdentificationTally::new();
-    let mut conf = IdentityConfusion::new();
-    let (mut ari_sum, mut ari_n, mut views) = (0.0f64, 0usize, 0usize);
-    let (k, c) = (model.config.num_slots, model.config.num_cls as u32);
+    let mut scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -396,7 +493,6 @@ pub fn evaluate(
                 e.insert(Runner::new(ctx, model, w, h)?)
             }
         };
-        let p = (w * h) as usize;
         let nv = match max_views {
             0 => f.num_views(),
             n => f.num_views().min(n),
@@ -408,46 +504,21 @@ pub fn evaluate(
             let r = runner
                 .run(ctx, f.image(v))
                 .map_err(|e| format!("{name}: view {v}: {e}"))?;
-            let pred: Vec<u32> = (0..p)
-                .map(|i| {
-                    (0..k)
-                        .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
-                        .unwrap_or(0) as u32
-                })
-                .collect();
-            let gt: Vec<u32> = (0..p).map(|i| mask.get(i) as u32).collect();
-            let lm = label_metrics(&gt, &pred, &LabelOptions::default())
-                .map_err(|e| format!("{name}: view {v}: {e}"))?;
-            if let Some(a) = lm.fg_ari {
-                ari_sum += a;
-                ari_n += 1;
-            }
-            let class_of = |inst: u32| {
-                classes
-                    .get((inst as usize).wrapping_sub(1))
-                    .copied()
-                    .filter(|&c| c != u32::MAX)
-            };
-            let code_of = |slot: u32| match slot {
-                0 => None,
-                s => r.codes.get(s as usize - 1).copied(),
-            };
-            tally
-                .add_view(&gt, &pred, 0, class_of, code_of)
-                .map_err(|e| format!("{name}: view {v}: {e}"))?;
-            let pixel_codes: Vec<u32> = pred.iter().map(|&s| code_of(s).unwrap_or(c)).collect();
-            conf.add_view(
-                gt.iter().map(|&g| if g == 0 { None } else { class_of(g) }),
-                &pixel_codes,
-            );
-            views += 1;
+            let gt: Vec<u32> = (0..(w * h) as usize).map(|i| mask.get(i) as u32).collect();
+            scorer.add_view(
+                &format!("{name}: view {v}"),
+                &gt,
+                &r.masks,
+                &r.codes,
+                &classes,
+            )?;
         }
     }
     Ok(GoldEval {
         scenes: scenes.len(),
-        views,
-        fg_ari: (ari_n > 0).then(|| ari_sum / ari_n as f64),
-        ident_accuracy: tally.accuracy(),
-        identity: conf.scores(),
+        views: scorer.views(),
+        fg_ari: scorer.fg_ari(),
+        ident_accuracy: scorer.ident_accuracy(),
+        identity: scorer.identity(),
     })
 }

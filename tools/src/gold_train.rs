@@ -21,8 +21,6 @@ use sago_engine::gold::train::{
     LossWeights,
 };
 use sago_engine::gold::{GoldConfig, GoldWeights, CONFIG_KEY};
-use sago_engine::metrics::identity::IdentificationTally;
-use sago_engine::metrics::segmentation::{label_metrics, LabelOptions};
 use sago_engine::nn::Graph;
 use sago_engine::optim::AdamConfig;
 use sago_engine::Context;
@@ -462,14 +460,13 @@ impl<'c> Trainer<'c> {
         let cfg = &self.config;
         let (k, grid) = (cfg.num_slots, cfg.grid().map_err(e)?);
         let tau = self.state.options.tau(self.state.step);
-        let mut tally = IdentificationTally::new();
-        let (mut ari_sum, mut ari_n, mut views) = (0.0f64, 0usize, 0usize);
+        let mut scorer = crate::gold::GoldScorer::new(k, cfg.num_cls);
         for item in SceneStream::open(scenes.to_vec()) {
             let item = item.map_err(|err| err.to_string())?;
             let f = &item.scene;
             let name = f.path().display().to_string();
             let (w, h) = (f.width() as usize, f.height() as usize);
-            let classes = f.instance_classes().map(|c| c.to_vec());
+            let classes = f.instance_classes().map(|c| c.to_vec()).unwrap_or_default();
             let nv = match self.state.options.val_views {
                 0 => f.num_views(),
                 n => f.num_views().min(n as usize),
@@ -500,46 +497,16 @@ impl<'c> Trainer<'c> {
                             .unwrap_or(0) as u32
                     })
                     .collect();
-                let p = w * h;
-                let pred: Vec<u32> = (0..p)
-                    .map(|i| {
-                        (0..k)
-                            .max_by(|&a, &b| masks[a * p + i].total_cmp(&masks[b * p + i]))
-                            .unwrap_or(0) as u32
-                    })
-                    .collect();
-                let gt: Vec<u32> = (0..p).map(|i| mask.get(i) as u32).collect();
-                let lm = label_metrics(&gt, &pred, &LabelOptions::default())
-                    .map_err(|err| format!("{name}: view {v}: {err}"))?;
-                if let Some(a) = lm.fg_ari {
-                    ari_sum += a;
-                    ari_n += 1;
-                }
-                let class_of = |inst: u32| {
-                    classes
-                        .as_ref()
-                        .and_then(|c| c.get(inst as usize - 1).copied())
-                        .filter(|&c| c != u32::MAX)
-                };
-                let code_of = |slot: u32| {
-                    if slot == 0 {
-                        None
-                    } else {
-                        codes.get(slot as usize - 1).copied()
-                    }
-                };
-                tally
-                    .add_view(&gt, &pred, 0, class_of, code_of)
-                    .map_err(|err| format!("{name}: view {v}: {err}"))?;
-                views += 1;
+                let gt: Vec<u32> = (0..w * h).map(|i| mask.get(i) as u32).collect();
+                scorer.add_view(&format!("{name}: view {v}"), &gt, &masks, &codes, &classes)?;
             }
         }
         Ok(ValRecord {
             step: self.state.step,
             epoch: self.state.epoch,
-            fg_ari: (ari_n > 0).then(|| ari_sum / ari_n as f64),
-            ident_accuracy: tally.accuracy(),
-            views,
+            fg_ari: scorer.fg_ari(),
+            ident_accuracy: scorer.ident_accuracy(),
+            views: scorer.views(),
         })
     }
 }
