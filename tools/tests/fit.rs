@@ -5,11 +5,11 @@
 use std::process::Command;
 
 /// Thresholds for this small fit (8 views of 48×48, 300 iterations, span identity,
-/// densified at 100, 150 and 200; measured on lavapipe: PSNR 22.6 dB, FG-ARI 0.962; 21.3 dB
-/// and 0.945 without densification). The full-size targets are checked by
-/// `fits_the_standard_scene_to_quality`.
-const MIN_PSNR: f64 = 19.0;
-const MIN_FG_ARI: f64 = 0.8;
+/// densified at 100, 150 and 200; measured on lavapipe: PSNR 23.08 dB, FG-ARI 0.986 with the
+/// span learning-rate scaling, 22.6 dB and 0.962 before it; 21.3 dB and 0.945 without
+/// densification). The full-size targets are checked by `fits_the_standard_scene_to_quality`.
+const MIN_PSNR: f64 = 21.0;
+const MIN_FG_ARI: f64 = 0.9;
 
 /// An empty per-process scratch folder for one test.
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
