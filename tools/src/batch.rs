@@ -674,12 +674,6 @@ fn fit_one(
         if !opts.keep_checkpoints {
             let _ = std::fs::remove_file(tmp.join(CHECKPOINT_FILE));
         }
-        let instance_classes: serde_json::Map<String, serde_json::Value> = scene
-            .instance_classes
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| ((i + 1).to_string(), c.into()))
-            .collect();
         let record = serde_json::json!({
             "scene": name,
             "scene_file": std::fs::canonicalize(path).unwrap_or(path.to_path_buf()).display().to_string(),
@@ -699,7 +693,7 @@ fn fit_one(
             "ami_a": summary.ami_a,
             "miou": summary.miou,
             "final_loss": summary.final_loss,
-            "instance_classes": instance_classes,
+            "instance_classes": scene.instance_classes_json(),
             "device": ctx.info().name,
         });
         let put = |file: &str, data: &[u8]| {

@@ -265,6 +265,19 @@ pub struct FitScene {
     pub gold: Option<GoldTargets>,
 }
 
+impl FitScene {
+    /// `run.json`'s `instance_classes`: instance value (as a string) → class, for the
+    /// instances of known class (`u32::MAX` marks an unknown one).
+    pub fn instance_classes_json(&self) -> serde_json::Map<String, serde_json::Value> {
+        self.instance_classes
+            .iter()
+            .enumerate()
+            .filter(|(_, &c)| c != u32::MAX)
+            .map(|(i, &c)| ((i + 1).to_string(), c.into()))
+            .collect()
+    }
+}
+
 /// GOLD supervision of a scene, as the feature loss takes it: per view, K soft masks and
 /// the code c*_k = argmax_c γ_kc of each; the codebook e_glo.
 pub struct GoldTargets {

@@ -117,6 +117,22 @@ impl Runner {
         })
     }
 
+    /// The runner for a w×h input from `cache`, recorded on first use.
+    pub fn cached<'r>(
+        cache: &'r mut BTreeMap<(u32, u32), Runner>,
+        ctx: &Context,
+        model: &GoldModel,
+        width: u32,
+        height: u32,
+    ) -> Res<&'r Runner> {
+        Ok(match cache.entry((width, height)) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(Runner::new(ctx, model, width, height)?)
+            }
+        })
+    }
+
     /// Runs on an RGB8 image [H][W][3].
     pub fn run(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
         let e = |e: sago_engine::Error| e.to_string();
@@ -219,10 +235,7 @@ pub fn label_scene(
         return Ok(Labelled::Unchanged);
     }
     let (w, h) = (f.width(), f.height());
-    let runner = match runners.entry((w, h)) {
-        std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-        std::collections::btree_map::Entry::Vacant(e) => e.insert(Runner::new(ctx, model, w, h)?),
-    };
+    let runner = Runner::cached(runners, ctx, model, w, h)?;
     let cfg = &model.config;
     let ko = cfg.num_slots - 1;
     let p = (w * h) as usize;
@@ -487,12 +500,7 @@ pub fn evaluate(
             .map(|c| c.to_vec())
             .ok_or_else(|| format!("{name}: no instance classes; evaluation needs ground truth"))?;
         let (w, h) = (f.width(), f.height());
-        let runner = match runners.entry((w, h)) {
-            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-            std::collections::btree_map::Entry::Vacant(e) => {
-                e.insert(Runner::new(ctx, model, w, h)?)
-            }
-        };
+        let runner = Runner::cached(&mut runners, ctx, model, w, h)?;
         let nv = match max_views {
             0 => f.num_views(),
             n => f.num_views().min(n),

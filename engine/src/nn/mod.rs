@@ -534,7 +534,8 @@ pub struct Graph<'c> {
     ctx: &'c Context,
     pub rec: Recording,
     dummy: Buffer,
-    gemm_kernel: GemmKernel,
+    /// The `direct` GEMM variants, resolved from a [`GemmKernel`] once.
+    direct_gemm: bool,
 }
 
 /// Which `nn_gemm` family a graph records.
@@ -555,7 +556,7 @@ impl<'c> Graph<'c> {
             ctx,
             rec: Recording::new(),
             dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
-            gemm_kernel: GemmKernel::Auto,
+            direct_gemm: Self::resolve_gemm(ctx, GemmKernel::Auto),
         })
     }
 
@@ -605,18 +606,18 @@ impl<'c> Graph<'c> {
 
     /// Chooses the GEMM kernel of the GEMMs recorded from now on (tests run both).
     pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
-        self.gemm_kernel = k;
+        self.direct_gemm = Self::resolve_gemm(self.ctx, k);
     }
 
-    /// Whether GEMMs use the `direct` variants (no shared-memory staging).
-    fn direct_gemm(&self) -> bool {
-        match self.gemm_kernel {
+    /// Whether `k` means the `direct` variants (no shared-memory staging) on `ctx`.
+    fn resolve_gemm(ctx: &Context, k: GemmKernel) -> bool {
+        match k {
             GemmKernel::Direct => true,
             GemmKernel::Tiled => false,
             GemmKernel::Auto => match std::env::var("SAGO_GEMM").as_deref() {
                 Ok("direct") => true,
                 Ok("tiled") => false,
-                _ => self.ctx.info().is_cpu(),
+                _ => ctx.info().is_cpu(),
             },
         }
     }
@@ -642,7 +643,7 @@ impl<'c> Graph<'c> {
         Self::check_f32(c, &op)?;
         // A single f32 output row: the GEMV variant (one invocation per column).
         let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
-        let direct = self.direct_gemm();
+        let direct = self.direct_gemm;
         let kernel = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
             (DType::F32, DType::F32) if direct => &NN_GEMM_DIRECT,

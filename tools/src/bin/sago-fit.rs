@@ -283,13 +283,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         "miou": summary.miou,
         "final_loss": summary.final_loss,
         "device": device,
-        "instance_classes": scene
-            .instance_classes
-            .iter()
-            .enumerate()
-            .filter(|(_, &c)| c != u32::MAX)
-            .map(|(i, &c)| ((i + 1).to_string(), serde_json::json!(c)))
-            .collect::<serde_json::Map<_, _>>(),
+        "instance_classes": scene.instance_classes_json(),
     });
     write_json(&out.join("run.json"), &record)?;
     if cli.json {
