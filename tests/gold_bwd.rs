@@ -24,7 +24,8 @@ const LOSS_TOL: f64 = 1e-7;
 /// forward's rounding (large steps) and ReLU kinks crossed by a step (small steps) limit
 /// it; the deterministic mode's initial slots (seed 0x5a600001) put an `mlp_ext` ReLU input
 /// 2.6e-4 from its kink, which needs the 1e-4 step. Worst measured 6.8e-3 sampled (a conv
-/// bias; median 4e-5) and 1.7e-2 deterministic; ×3.
+/// bias; median 4e-5) and 1.7e-2 deterministic; ×3. At the training-sized configuration:
+/// 3.0e-2 sampled (an MLP bias; median 2.3e-4), 6.6e-3 deterministic.
 const GRAD_TOL: f64 = 5e-2;
 
 fn train_config() -> GoldConfig {
@@ -73,17 +74,55 @@ fn random_weights(cfg: &GoldConfig, seed: u64) -> GoldWeights {
 
 #[test]
 fn backward_matches_finite_differences_of_reference_loss() {
+    fd_check(
+        &train_config(),
+        (36, 40),
+        2,
+        &[(Some(7u32), 320usize), (None, 120)],
+    );
+}
+
+/// The same check at a training-sized configuration (48 px input, 144 target patches and 64
+/// CNN cells, hidden widths 65 and 129 across 64-wide GEMM tiles, eleven codes, four slots):
+/// every reduction spans more than one workgroup here, which the tiny configuration never
+/// exercises. One coordinate per tensor keeps it to a few minutes.
+#[test]
+fn backward_matches_finite_differences_at_training_size() {
+    let cfg = GoldConfig {
+        image_size: 48,
+        num_slots: 4,
+        num_cls: 11,
+        int_size: 32,
+        ext_size: 6,
+        bck_size: 8,
+        mlp_hidden: 65,
+        cnn_hidden: 16,
+        feat: 48,
+        decoder_hidden: vec![129, 72],
+        num_iterations: 2,
+        ..GoldConfig::default()
+    };
+    fd_check(&cfg, (64, 64), 1, &[(Some(9u32), 0usize), (None, 0)]);
+}
+
+/// Device gradients against finite differences of the reference loss: `per_tensor`
+/// coordinates in every parameter tensor, then random ones up to `coords` per mode.
+fn fd_check(
+    cfg: &GoldConfig,
+    (h, wd): (usize, usize),
+    per_tensor: usize,
+    modes: &[(Option<u32>, usize)],
+) {
     let ctx = context();
-    let cfg = train_config();
+    let cfg = cfg.clone();
     let w = random_weights(&cfg, 21);
     let lw = LossWeights::default();
     let mut rr = rng(22);
-    let (h, wd) = (36, 40);
     let image: Vec<f32> = (0..3 * h * wd).map(|_| rr.gen_range(0.0f32..1.0)).collect();
     let model = GoldTrainable::upload(&ctx, &w).unwrap();
     let grads = model.grads(&ctx).unwrap();
     let params = model.params();
-    for (seed, coords) in [(Some(7u32), 320usize), (None, 120)] {
+    for &(seed, coords) in modes {
         let mut g = Graph::new(&ctx).unwrap();
         grads.zero(&mut g.rec);
         let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
@@ -97,11 +136,11 @@ fn backward_matches_finite_differences_of_reference_loss() {
         eprintln!("seed {seed:?}: loss device {got:?}\n  reference {want:?}\n  rel {le:.2e}");
         assert!(le <= LOSS_TOL, "loss {le:.2e}");
 
-        // Coordinates: two in every tensor, the rest at random across all of them.
+        // Coordinates: `per_tensor` in every tensor, the rest at random across all of them.
         let mut picks: Vec<(usize, usize)> = vec![];
         for (pi, p) in params.iter().enumerate() {
             let n = p.tensor.numel();
-            for _ in 0..2 {
+            for _ in 0..per_tensor {
                 picks.push((pi, rr.gen_range(0..n)));
             }
         }

@@ -44,6 +44,25 @@ impl PerfCounters {
         }
     }
 
+    /// What was added since `earlier`, a snapshot of the same counters.
+    pub fn since(&self, earlier: &PerfCounters) -> PerfCounters {
+        let mut out = PerfCounters::default();
+        for (k, v) in &self.kernels {
+            let e = earlier.kernels.get(k).cloned().unwrap_or_default();
+            if v.calls > e.calls {
+                out.kernels.insert(
+                    k.clone(),
+                    Counter {
+                        calls: v.calls - e.calls,
+                        total_ns: (v.total_ns - e.total_ns).max(0.0),
+                        items: v.items.saturating_sub(e.items),
+                    },
+                );
+            }
+        }
+        out
+    }
+
     pub fn total_ns(&self) -> f64 {
         self.kernels.values().map(|c| c.total_ns).sum()
     }

@@ -1,7 +1,8 @@
 //! `sago-bench fit`: iterations per second of `sago-fit` on the standard scene (60 views of
 //! 128×128, ~30k Gaussians from the generator's initial points, D = 122), for the `full`
 //! and `span` identity parameterisations, with the per-kernel breakdown of the perf
-//! counters and the training-view quality reached at the end.
+//! counters over the training iterations (the final evaluation renders left out) and the
+//! training-view quality reached at the end.
 
 use sago_tools::fit::{fit, FitConfig, FitScene, Identity};
 use serde_json::json;
@@ -51,7 +52,8 @@ pub fn run(
             &never,
             |_, _| {},
         )?;
-        let perf = ctx.perf();
+        // The training iterations alone: the final evaluation renders every view once.
+        let perf = &s.train_perf;
         let reached = s.psnr >= PSNR_TARGET && s.fg_ari.is_some_and(|a| a >= FG_ARI_TARGET);
         let line = json!({
             "bench": "fit",

@@ -11,7 +11,13 @@ type Res<T> = Result<T, Box<dyn std::error::Error>>;
 /// The fit issue's real-photo target.
 const PSNR_TARGET: f64 = 22.0;
 
-pub fn run(data: &std::path::Path, max_size: u32, iterations: u32, as_json: bool) -> Res<()> {
+pub fn run(
+    data: &std::path::Path,
+    max_size: u32,
+    iterations: u32,
+    sets: &[String],
+    as_json: bool,
+) -> Res<()> {
     if !data.join("transforms.json").is_file() {
         return Err(format!(
             "{}: no transforms.json (give the fox capture with --data)",
@@ -49,7 +55,8 @@ pub fn run(data: &std::path::Path, max_size: u32, iterations: u32, as_json: bool
         checkpoint_interval: 0,
         max_gaussians: 100_000,
         ..FitConfig::default()
-    };
+    }
+    .with_overrides(sets)?;
     let ctx = sago_engine::Context::new()?;
     let never = std::sync::atomic::AtomicBool::new(false);
     let s = fit(
@@ -80,6 +87,7 @@ pub fn run(data: &std::path::Path, max_size: u32, iterations: u32, as_json: bool
         "gaussians": s.num_gaussians,
         "densifications": s.densifications,
         "device": ctx.info().name,
+        "overrides": sets,
     });
     if as_json {
         println!("{line}");

@@ -145,6 +145,10 @@ enum Cmd {
         max_size: u32,
         #[arg(long, default_value_t = 3000)]
         iterations: u32,
+        /// Override one fit setting of the scaled schedule, KEY=VALUE in TOML (repeatable),
+        /// e.g. `--set opacity_reset_interval=0`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
         #[arg(long)]
         json: bool,
     },
@@ -320,8 +324,9 @@ fn main() {
             data,
             max_size,
             iterations,
+            set,
             json,
-        } => fox::run(&data, max_size, iterations, json),
+        } => fox::run(&data, max_size, iterations, &set, json),
         Cmd::GoldLabel {
             preset,
             views,

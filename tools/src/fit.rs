@@ -243,6 +243,10 @@ pub struct FitSummary {
     pub ami_a: Option<f64>,
     pub miou: Option<f64>,
     pub final_loss: f64,
+    /// Device time per kernel of the training iterations alone (the final evaluation renders
+    /// left out).
+    #[serde(skip)]
+    pub train_perf: sago_engine::PerfCounters,
 }
 
 /// Initial points: positions and RGB8 colours.
@@ -825,6 +829,7 @@ pub fn fit_with_stats(
 ) -> Result<FitSummary, String> {
     let e = |e: sago_engine::Error| e.to_string();
     let t0 = Instant::now();
+    let perf0 = ctx.perf();
     let views = scene.cameras.len();
     if views == 0 {
         return Err(format!("scene {}: no views", scene.name));
@@ -1501,6 +1506,7 @@ pub fn fit_with_stats(
     let buffers = &model.buffers;
     let feat_params = model.feat_params();
     let train_s = t0.elapsed().as_secs_f64();
+    let train_perf = ctx.perf().since(&perf0);
     drop(programs);
 
     // Evaluation on the training views, and the outputs.
@@ -1584,6 +1590,7 @@ pub fn fit_with_stats(
         ami_a: mean_opt(&|m| Some(m.ami_a)),
         miou: mean_opt(&|m| m.miou),
         final_loss: last_loss,
+        train_perf,
     };
 
     // The point cloud, with the D-dimensional identity features.

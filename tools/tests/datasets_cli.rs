@@ -113,3 +113,51 @@ fn generate_inspect_corrupt_and_render() {
     assert!(text.contains(&name), "{text}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn objects_per_scene_option() {
+    let dir = tmp("objects");
+    let gen = |objects: &str| {
+        Command::new(env!("CARGO_BIN_EXE_sago-gen"))
+            .args([
+                "--out",
+                dir.to_str().unwrap(),
+                "--train",
+                "4",
+                "--test",
+                "0",
+            ])
+            .args([
+                "--views",
+                "1",
+                "--res",
+                "16",
+                "--points",
+                "10",
+                "--overwrite",
+            ])
+            .args(["--objects", objects])
+            .output()
+            .unwrap()
+    };
+    let o = gen("2-3");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for e in std::fs::read_dir(dir.join("train")).unwrap() {
+        let p = e.unwrap().path();
+        let n = sago_datasets::container::SceneFile::open(&p)
+            .unwrap()
+            .num_instances();
+        assert!((2..=3).contains(&n), "{}: {n} objects", p.display());
+    }
+    let json = std::fs::read_to_string(dir.join("dataset.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["provenance"]["objects"], serde_json::json!([2, 3]));
+    for bad in ["0-2", "3-2", "1-12", "x"] {
+        let o = gen(bad);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("--objects"),
+            "{bad}: {err}"
+        );
+    }
+}

@@ -45,6 +45,9 @@ struct Args {
     /// Sub-samples per pixel side.
     #[arg(long, default_value_t = 2)]
     supersample: u32,
+    /// Objects per scene, as MIN-MAX (or one number); at most the 11 prototypes.
+    #[arg(long, default_value = "1-7", value_parser = parse_objects)]
+    objects: (u32, u32),
     /// Initial points per scene.
     #[arg(long, default_value_t = 10_000)]
     points: u32,
@@ -62,6 +65,22 @@ struct Args {
     /// deleted first); without it, a folder that already holds a dataset is refused.
     #[arg(long)]
     overwrite: bool,
+}
+
+/// `MIN-MAX` or `N`, with 1 ≤ MIN ≤ MAX ≤ 11.
+fn parse_objects(s: &str) -> Result<(u32, u32), String> {
+    let (a, b) = s.split_once('-').unwrap_or((s, s));
+    let num = |t: &str| {
+        t.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("`{s}`: expected MIN-MAX or N, e.g. 1-3"))
+    };
+    let (lo, hi) = (num(a)?, num(b)?);
+    let most = sago_datasets::synth::PROTOTYPES.len() as u32;
+    if lo == 0 || lo > hi || hi > most {
+        return Err(format!("`{s}`: expected 1 ≤ MIN ≤ MAX ≤ {most}"));
+    }
+    Ok((lo, hi))
 }
 
 /// Refuses to mix a new dataset with an old one, or clears the old one with --overwrite.
@@ -103,6 +122,8 @@ fn main() -> ExitCode {
         width: a.width.unwrap_or(a.res),
         height: a.height.unwrap_or(a.res),
         supersample: a.supersample,
+        min_objects: a.objects.0,
+        max_objects: a.objects.1,
         points: a.points,
         threads: a.threads,
         ..SynthConfig::default()
