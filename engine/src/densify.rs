@@ -65,6 +65,16 @@ pub const KEEP_B: u32 = 8;
 
 /// Split children's scales are the parent's ÷ 1.6 (the original 3DGS: 0.8 · 2 children).
 pub const SPLIT_SHRINK: f32 = 1.6;
+/// The parameter groups compacted by `densify_apply`, in its binding order (the names of the
+/// reallocated buffers).
+pub const GROUP_NAMES: [&str; 6] = [
+    "means",
+    "log_scales",
+    "quats",
+    "opacity_logits",
+    "sh",
+    "features",
+];
 
 /// One densification step's thresholds (world units already scaled by the scene extent).
 #[derive(Clone, Copy, Debug)]

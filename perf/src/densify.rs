@@ -35,14 +35,7 @@ const MEANS_ATOL: f32 = 5e-6;
 const LOG_SCALE_ATOL: f32 = 1e-6;
 /// The opacity cap of `sago-fit`'s opacity reset.
 const RESET_OPACITY: f32 = 0.01;
-const NAMES: [&str; 6] = [
-    "means",
-    "log_scales",
-    "quats",
-    "opacity_logits",
-    "sh",
-    "features",
-];
+const NAMES: [&str; 6] = sago_engine::densify::GROUP_NAMES;
 
 pub struct Args {
     pub sizes: Vec<usize>,

@@ -674,28 +674,8 @@ fn fit_one(
         if !opts.keep_checkpoints {
             let _ = std::fs::remove_file(tmp.join(CHECKPOINT_FILE));
         }
-        let record = serde_json::json!({
-            "scene": name,
-            "scene_file": std::fs::canonicalize(path).unwrap_or(path.to_path_buf()).display().to_string(),
-            "supervision": cfg.supervision,
-            "identity": cfg.identity,
-            "seed": cfg.seed,
-            "iterations": summary.iterations,
-            "num_gaussians": summary.num_gaussians,
-            "views": scene.cameras.len(),
-            "seconds": summary.seconds,
-            "iters_per_s": summary.iters_per_s,
-            "psnr": summary.psnr,
-            "ssim": summary.ssim,
-            "fg_ari": summary.fg_ari,
-            "ari_a": summary.ari_a,
-            "fg_ami": summary.fg_ami,
-            "ami_a": summary.ami_a,
-            "miou": summary.miou,
-            "final_loss": summary.final_loss,
-            "instance_classes": scene.instance_classes_json(),
-            "device": ctx.info().name,
-        });
+        let mut record = summary.run_record(&name, path, cfg, scene, &ctx.info().name);
+        record["seed"] = serde_json::json!(cfg.seed);
         let put = |file: &str, data: &[u8]| {
             let p = tmp.join(file);
             crate::write_atomic(&p, data).map_err(|e| io(&p, e))

@@ -249,6 +249,46 @@ pub struct FitSummary {
     pub train_perf: sago_engine::PerfCounters,
 }
 
+impl FitSummary {
+    /// The `run.json` record of a finished fit, the fields shared by `sago-fit` and the
+    /// batch (each adds its own).
+    pub fn run_record(
+        &self,
+        name: &str,
+        scene_file: &Path,
+        cfg: &FitConfig,
+        scene: &FitScene,
+        device: &str,
+    ) -> serde_json::Value {
+        serde_json::json!({
+            "scene": name,
+            "scene_file": std::fs::canonicalize(scene_file)
+                .unwrap_or(scene_file.to_path_buf())
+                .display()
+                .to_string(),
+            "supervision": cfg.supervision,
+            "identity": cfg.identity,
+            "iterations": self.iterations,
+            "num_gaussians": self.num_gaussians,
+            "initial_gaussians": self.initial_gaussians,
+            "densifications": self.densifications,
+            "views": scene.cameras.len(),
+            "seconds": self.seconds,
+            "iters_per_s": self.iters_per_s,
+            "psnr": self.psnr,
+            "ssim": self.ssim,
+            "fg_ari": self.fg_ari,
+            "ari_a": self.ari_a,
+            "fg_ami": self.fg_ami,
+            "ami_a": self.ami_a,
+            "miou": self.miou,
+            "final_loss": self.final_loss,
+            "instance_classes": scene.instance_classes_json(),
+            "device": device,
+        })
+    }
+}
+
 /// Initial points: positions and RGB8 colours.
 pub type InitPoints = (Vec<[f32; 3]>, Vec<[u8; 3]>);
 
@@ -682,14 +722,7 @@ fn densify_model(
     };
     let b = &model.buffers;
     let f16 = model.master.is_some();
-    let names = [
-        "means",
-        "log_scales",
-        "quats",
-        "opacity_logits",
-        "sh",
-        "features",
-    ];
+    let names = sago_engine::densify::GROUP_NAMES;
     let new: Vec<Buffer> = (0..6)
         .map(|i| {
             let bytes = if i == 5 && f16 { 2 } else { 4 };

@@ -258,33 +258,12 @@ fn run(cli: &Cli) -> Result<(), String> {
     bar.finish_and_clear();
     let device = ctx.info().name.clone();
     ctx.close().map_err(|e| e.to_string())?;
-    let record = serde_json::json!({
-        "scene": name,
-        "scene_file": std::fs::canonicalize(&scene_path).unwrap_or(scene_path.clone()).display().to_string(),
-        "supervision": cfg.supervision,
-        "supervision_producer": match cfg.supervision {
-            sago_tools::fit::Supervision::Gold => scene.gold.as_ref().map(|g| g.producer.clone()),
-            _ => None,
-        },
-        "resumed_from": resume.as_ref().map(|c| c.iteration),
-        "identity": cfg.identity,
-        "iterations": summary.iterations,
-        "num_gaussians": summary.num_gaussians,
-        "initial_gaussians": summary.initial_gaussians,
-        "densifications": summary.densifications,
-        "seconds": summary.seconds,
-        "iters_per_s": summary.iters_per_s,
-        "psnr": summary.psnr,
-        "ssim": summary.ssim,
-        "fg_ari": summary.fg_ari,
-        "ari_a": summary.ari_a,
-        "fg_ami": summary.fg_ami,
-        "ami_a": summary.ami_a,
-        "miou": summary.miou,
-        "final_loss": summary.final_loss,
-        "device": device,
-        "instance_classes": scene.instance_classes_json(),
+    let mut record = summary.run_record(&name, &scene_path, &cfg, &scene, &device);
+    record["supervision_producer"] = serde_json::json!(match cfg.supervision {
+        sago_tools::fit::Supervision::Gold => scene.gold.as_ref().map(|g| g.producer.clone()),
+        _ => None,
     });
+    record["resumed_from"] = serde_json::json!(resume.as_ref().map(|c| c.iteration));
     write_json(&out.join("run.json"), &record)?;
     if cli.json {
         println!("{record}");
