@@ -1706,13 +1706,15 @@ pub fn download_params(
 }
 
 /// Random initial weights of a configuration, from a counter hash of `seed` (no RNG state):
-/// linear and convolution weights U(±√(1/fan_in)) (PyTorch's default scale), biases 0,
+/// linear and convolution weights U(±√(gain/fan_in)) (`init_gain`), biases 0,
 /// LayerNorms (1, 0), the codebook N(0, 1) (the official randn), the decoder's positional
 /// embedding N(0, 0.02²), the Gaussian initialisations' μ 0 and log σ 0.
 pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
     use crate::reference::nn::uniform;
     let mut tensors = BTreeMap::new();
-    for (ti, (name, shape)) in cfg.expected_tensors()?.into_iter().enumerate() {
+    let expected = cfg.expected_tensors()?;
+    let names: Vec<String> = expected.iter().map(|(n, _)| n.clone()).collect();
+    for (ti, (name, shape)) in expected.into_iter().enumerate() {
         let n: usize = shape.iter().product();
         let fan: usize = shape[1..].iter().product::<usize>().max(1);
         let s = crate::reference::nn::hash(seed ^ crate::reference::nn::hash(ti as u32));
@@ -1731,7 +1733,8 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
         } else if name.ends_with("pos_embed") {
             (0..n).map(|i| 0.02 * normal(i)).collect()
         } else if shape.len() >= 2 && !name.contains("_mu") && !name.contains("log_sigma") {
-            let b = (1.0 / fan as f32).sqrt();
+            // Variance-keeping scales inside the CNN and the MLPs (see `init_gain`).
+            let b = (init_gain(&name, &names) / fan as f32).sqrt();
             (0..n).map(|i| b * (2.0 * u(i) - 1.0)).collect()
         } else {
             vec![0.0; n]
@@ -1739,4 +1742,40 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
         tensors.insert(name, super::HostTensor { shape, data });
     }
     GoldWeights::new(cfg.clone(), tensors, "init")
+}
+
+/// U(±√(gain / fan_in)) weights: 6 (He, variance 2 / fan-in) where a ReLU follows, 3
+/// (variance 1 / fan-in) for the CNN's linear layers, 1 (PyTorch's default) elsewhere. With
+/// the default everywhere, each CNN layer shrank the variance 3–6×: the image signal reached
+/// the slot-attention input ~100× weaker than the positional embedding added to it, and
+/// training learnt to ignore the image (masks and codes the same for every input).
+fn init_gain(name: &str, names: &[String]) -> f32 {
+    let layer = |stem: &str| -> Option<(String, u32)> {
+        let (prefix, idx) = stem.rsplit_once('.')?;
+        Some((prefix.to_string(), idx.parse().ok()?))
+    };
+    let Some(stem) = name.strip_suffix(".weight") else {
+        return 1.0;
+    };
+    if name.contains(".cnn.") {
+        let stem = stem.strip_suffix(".m").unwrap_or(stem);
+        return match layer(stem) {
+            Some((_, i)) if (i as usize) < super::CNN_RELU => 6.0,
+            _ => 3.0,
+        };
+    }
+    let Some((prefix, i)) = layer(stem) else {
+        return 1.0;
+    };
+    let later = names.iter().any(|other| {
+        other
+            .strip_suffix(".weight")
+            .and_then(layer)
+            .is_some_and(|(p, j)| p == prefix && j > i)
+    });
+    if later {
+        6.0
+    } else {
+        1.0
+    }
 }
