@@ -1744,11 +1744,21 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
     GoldWeights::new(cfg.clone(), tensors, "init")
 }
 
-/// U(±√(gain / fan_in)) weights: 6 (He, variance 2 / fan-in) where a ReLU follows, 3
-/// (variance 1 / fan-in) for the CNN's linear layers, 1 (PyTorch's default) elsewhere. With
-/// the default everywhere, each CNN layer shrank the variance 3–6×: the image signal reached
-/// the slot-attention input ~100× weaker than the positional embedding added to it, and
-/// training learnt to ignore the image (masks and codes the same for every input).
+/// Initial gain of the attention's query and key projections: each 5.2× the default scale,
+/// so the slot-attention logits start with a spread of ~7 instead of ~0.26 (estimated from
+/// the layer scales) and the object slots compete for patches from the first step. At the
+/// default scale all object slots became identical within 250 steps in every run (masks and
+/// codes equal across slots); with this gain (and `sampled: false`) they stayed distinct and
+/// the reconstruction loss fell from ~65 to ~40 by step 500 (48 px `patch` model, 4 slots,
+/// 1–3 objects per scene).
+const QK_INIT_GAIN: f32 = 27.0;
+
+/// U(±√(gain / fan_in)) weights: [`QK_INIT_GAIN`] for the attention's query and key, 6 (He,
+/// variance 2 / fan-in) where a ReLU follows, 3 (variance 1 / fan-in) for the CNN's linear
+/// layers, 1 (PyTorch's default) elsewhere. With the default everywhere each CNN layer shrinks
+/// the variance 3–6× (estimated: the image signal reaches the slot-attention input ~100×
+/// weaker than the positional embedding added to it), and training learnt to ignore the
+/// image: codes and masks the same for every input.
 fn init_gain(name: &str, names: &[String]) -> f32 {
     let layer = |stem: &str| -> Option<(String, u32)> {
         let (prefix, idx) = stem.rsplit_once('.')?;
@@ -1757,6 +1767,9 @@ fn init_gain(name: &str, names: &[String]) -> f32 {
     let Some(stem) = name.strip_suffix(".weight") else {
         return 1.0;
     };
+    if name.ends_with("project_q.weight") || name.ends_with("project_k.weight") {
+        return QK_INIT_GAIN;
+    }
     if name.contains(".cnn.") {
         let stem = stem.strip_suffix(".m").unwrap_or(stem);
         return match layer(stem) {
