@@ -35,23 +35,19 @@ pub struct LoadedModel {
 /// Reads a model written by `sago-gold import` or `sago-gold train`.
 pub fn load_model(path: &Path) -> Res<LoadedModel> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-    load_model_bytes(&bytes, &path.display().to_string())
-}
-
-/// A model file's bytes, parsed and checked; `what` names it in errors.
-pub fn load_model_bytes(bytes: &[u8], what: &str) -> Res<LoadedModel> {
+    let what = path.display().to_string();
     let (tensors, meta) =
-        sago_engine::gold::safetensors::parse(bytes, what).map_err(|e| e.to_string())?;
+        sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
     let cfg_json = meta.get(CONFIG_KEY).ok_or_else(|| {
         format!("{what}: no `{CONFIG_KEY}` metadata; convert the checkpoint with `sago-gold import` first")
     })?;
     let config: GoldConfig = serde_json::from_str(cfg_json)
         .map_err(|e| format!("{what}: metadata `{CONFIG_KEY}`: {e}"))?;
-    let weights = GoldWeights::new(config, tensors, what).map_err(|e| e.to_string())?;
+    let weights = GoldWeights::new(config, tensors, &what).map_err(|e| e.to_string())?;
     let id = meta
         .get(MODEL_ID_KEY)
         .cloned()
-        .unwrap_or_else(|| content_id(bytes));
+        .unwrap_or_else(|| content_id(&bytes));
     Ok(LoadedModel { weights, id })
 }
 

@@ -235,6 +235,17 @@ fn model_and_vit(
     Ok((m, vw))
 }
 
+/// A device context and the model uploaded to it; the host copy of the ViT weights is freed
+/// once they are on the device.
+fn on_device(
+    m: &sago_tools::gold::LoadedModel,
+    vw: Option<VitWeights>,
+) -> Result<(Context, sago_engine::gold::GoldModel), String> {
+    let ctx = Context::new().map_err(|e| e.to_string())?;
+    let gm = upload(&ctx, m, vw.as_ref())?;
+    Ok((ctx, gm))
+}
+
 fn label(
     model: &Path,
     data: &Path,
@@ -244,9 +255,7 @@ fn label(
 ) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
     let scenes = scene_paths(data)?;
-    let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, &m, vw.as_ref())?;
-    drop(vw);
+    let (ctx, gm) = on_device(&m, vw)?;
     let mut runners = BTreeMap::new();
     let bar = if json {
         indicatif::ProgressBar::hidden()
@@ -437,9 +446,7 @@ fn eval(
     if scenes.is_empty() {
         return Err(format!("{}: no .sago scenes", data.display()));
     }
-    let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, &m, vw.as_ref())?;
-    drop(vw);
+    let (ctx, gm) = on_device(&m, vw)?;
     let t = Instant::now();
     let r = sago_tools::gold::evaluate(&ctx, &gm, &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
@@ -471,9 +478,7 @@ fn infer(model: &Path, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(
     let (m, vw) = model_and_vit(model, vit)?;
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
     let rgb = img.to_rgb();
-    let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, &m, vw.as_ref())?;
-    drop(vw);
+    let (ctx, gm) = on_device(&m, vw)?;
     let runner = Runner::new(&ctx, &gm, img.width, img.height)?;
     let r = runner.run(&ctx, &rgb)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
