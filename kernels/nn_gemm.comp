@@ -9,11 +9,17 @@
 // as f16 and widened on load; accumulation is always f32. Variant `gemv` (m = 1, a row
 // vector times a matrix, as the background MLPs and their gradients): one invocation per
 // output column walks k, 64 per workgroup, no shared memory, so no 63 of 64 tile rows idle.
-// Variants `direct*` (the default on CPU devices): the same tile and 4×4 blocks with the
-// operands read straight from the buffers, no staging and no barriers. On a CPU the caches
-// do the staging, and llvmpipe's barriers (a coroutine switch per SIMD group) cost more
-// than they save: measured 1.5× faster on f32 with llvmpipe (`sago-bench gemm`).
+// Variants `direct*` (the default on CPU devices): one workgroup is one 8-lane SIMD vector
+// and computes a 16×32 tile, each invocation 16 rows × 4 columns (stride 8) in registers,
+// with the operands read straight from the buffers (no staging, no barriers: on a CPU the
+// caches stage, and llvmpipe's barriers cost more than they save). llvmpipe turns every
+// load whose address differs across lanes into a loop over the lanes, so the kernel keeps
+// those few: per k step each lane loads two rows' A element and four B elements, and the
+// A values reach the other lanes by subgroupBroadcast (a register shuffle): 6 per-lane
+// loads for 64 vector FMAs, against 8 for 16 in a 4×4 block per invocation. Measured 3-4×
+// faster than that on llvmpipe (`sago-bench gemm`). Needs a subgroup of at least 8 lanes.
 #extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 #include "nn.glsl"
 // @variant f16: A_F16=1 B_F16=1
@@ -40,6 +46,13 @@
 
 #ifdef GEMV
 layout(local_size_x = 64) in;
+#elif defined(DIRECT)
+// One SIMD vector of a 256-bit CPU device per workgroup; the tile is DIRECT_ROWS rows ×
+// DIRECT_LANES · DIRECT_COLS columns (the host's `DIRECT_TILE_M` / `DIRECT_TILE_N`).
+const uint DIRECT_LANES = 8u;
+const uint DIRECT_ROWS = 16u;
+const uint DIRECT_COLS = 4u;
+layout(local_size_x = 8) in;
 #else
 layout(local_size_x = 16, local_size_y = 16) in;
 #endif
@@ -130,49 +143,59 @@ void main() {
 #elif defined(DIRECT)
 void main() {
     uint batch = gl_WorkGroupID.z;
-    uint row0 = gl_WorkGroupID.y * TILE;
-    uint col0 = gl_WorkGroupID.x * TILE;
-    uint tx = gl_LocalInvocationID.x, ty = gl_LocalInvocationID.y;
+    uint row0 = gl_WorkGroupID.y * DIRECT_ROWS;
+    uint col0 = gl_WorkGroupID.x * (DIRECT_LANES * DIRECT_COLS);
+    uint lane = gl_LocalInvocationID.x;
     uint base_a = pc.off_a + batch * pc.stride_a;
     uint base_b = pc.off_b + batch * pc.stride_b;
     bool ta = (pc.flags & FLAG_TRANS_A) != 0u;
     bool tb = (pc.flags & FLAG_TRANS_B) != 0u;
-    // Out-of-range rows and columns read a clamped in-range element and are never stored,
-    // so the k loop has no bounds tests.
-    uint ia[4], ib[4];
+    // Lane i loads row row0 + i of op(A) and the others read it through a subgroup
+    // broadcast (a register shuffle), so each k step costs 1 + DIRECT_COLS per-lane loads
+    // for DIRECT_ROWS · DIRECT_COLS FMAs. Out-of-range rows and columns read a clamped
+    // in-range element and are never stored, so the k loop has no bounds tests.
     uint sa = ta ? pc.lda : 1u, sb = tb ? 1u : pc.ldb;
-    for (uint i = 0u; i < 4u; i++) {
-        uint r = min(row0 + ty + 16u * i, pc.m - 1u);
-        ia[i] = base_a + (ta ? r : r * pc.lda);
-        uint cc = min(col0 + tx + 16u * i, pc.n - 1u);
-        ib[i] = base_b + (tb ? cc * pc.ldb : cc);
+    uint r0 = min(row0 + lane, pc.m - 1u), r1 = min(row0 + DIRECT_LANES + lane, pc.m - 1u);
+    uint ia0 = base_a + (ta ? r0 : r0 * pc.lda), ia1 = base_a + (ta ? r1 : r1 * pc.lda);
+    uint ib[DIRECT_COLS];
+    for (uint j = 0u; j < DIRECT_COLS; j++) {
+        uint cc = min(col0 + lane + DIRECT_LANES * j, pc.n - 1u);
+        ib[j] = base_b + (tb ? cc * pc.ldb : cc);
     }
-    float acc[4][4];
-    for (uint i = 0u; i < 4u; i++) {
-        for (uint j = 0u; j < 4u; j++) {
+    float acc[DIRECT_ROWS][DIRECT_COLS];
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
             acc[i][j] = 0.0;
         }
     }
     for (uint kk = 0u; kk < pc.k; kk++) {
-        float av[4], bv[4];
-        for (uint i = 0u; i < 4u; i++) {
-            av[i] = float(a.v[ia[i] + kk * sa]);
-            bv[i] = float(b.v[ib[i] + kk * sb]);
+        float bv[DIRECT_COLS];
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
+            bv[j] = float(b.v[ib[j] + kk * sb]);
         }
-        for (uint i = 0u; i < 4u; i++) {
-            for (uint j = 0u; j < 4u; j++) {
-                acc[i][j] = fma(av[i], bv[j], acc[i][j]);
-            }
+        float mine = float(a.v[ia0 + kk * sa]), mine1 = float(a.v[ia1 + kk * sa]);
+        // subgroupBroadcast needs a constant lane: one line per row.
+#define DIRECT_ROW(I)                                                  \
+        {                                                              \
+            float av = subgroupBroadcast(mine, I);                     \
+            float av1 = subgroupBroadcast(mine1, I);                   \
+            for (uint j = 0u; j < DIRECT_COLS; j++) {                  \
+                acc[I][j] = fma(av, bv[j], acc[I][j]);                 \
+                acc[I + 8u][j] = fma(av1, bv[j], acc[I + 8u][j]);      \
+            }                                                          \
         }
+        DIRECT_ROW(0u) DIRECT_ROW(1u) DIRECT_ROW(2u) DIRECT_ROW(3u)
+        DIRECT_ROW(4u) DIRECT_ROW(5u) DIRECT_ROW(6u) DIRECT_ROW(7u)
+#undef DIRECT_ROW
     }
     uint base_c = pc.off_c + batch * pc.stride_c;
-    for (uint i = 0u; i < 4u; i++) {
-        uint row = row0 + ty + 16u * i;
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        uint row = row0 + i;
         if (row >= pc.m) {
             continue;
         }
-        for (uint j = 0u; j < 4u; j++) {
-            uint col = col0 + tx + 16u * j;
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
+            uint col = col0 + lane + DIRECT_LANES * j;
             if (col >= pc.n) {
                 continue;
             }

@@ -111,6 +111,9 @@ fn gemm_matches_reference() {
         (4, 0, 3),
         (3, 4, 0),
         (1, 1, 1),
+        // ±1 around the direct kernel's 16 × 32 tile and the tiled kernel's 64 × 64.
+        (15, 33, 9),
+        (17, 31, 5),
         (63, 65, 64),
         (64, 64, 65),
         (65, 63, 17),

@@ -76,8 +76,25 @@ fn by_kernel(p: &PerfCounters) -> PerfCounters {
     out
 }
 
-pub fn run(preset_name: &str, steps: u32, batch: u32, labels: bool, as_json: bool) -> Res<()> {
-    let cfg = preset(preset_name)?;
+pub fn run(
+    preset_name: &str,
+    config: Option<&std::path::Path>,
+    steps: u32,
+    batch: u32,
+    labels: bool,
+    as_json: bool,
+) -> Res<()> {
+    let (cfg, preset_name) = match config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            let c: GoldConfig =
+                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+            c.check().map_err(|e| format!("{}: {e}", p.display()))?;
+            (c, p.display().to_string())
+        }
+        None => (preset(preset_name)?, preset_name.to_string()),
+    };
+    let preset_name = preset_name.as_str();
     let s = cfg.image_size as u32;
     let scene = sago_datasets::synth::generate_scene(
         11,

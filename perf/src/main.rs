@@ -110,6 +110,10 @@ enum Cmd {
         /// `tiny` (CI model, 32×32), `small` (64×64, reduced widths) or `gso` (official).
         #[arg(long, default_value = "small")]
         preset: String,
+        /// A model configuration JSON (GoldConfig fields, as `sago-gold train --config`);
+        /// replaces the preset.
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 4)]
         steps: u32,
         #[arg(long, default_value_t = 2)]
@@ -335,11 +339,19 @@ fn main() {
         } => gold_label::run(&preset, views, labels, json),
         Cmd::GoldTrain {
             preset,
+            config,
             steps,
             batch,
             labels,
             json,
-        } => gold_train::run(&preset, steps.max(1), batch.max(1), labels, json),
+        } => gold_train::run(
+            &preset,
+            config.as_deref(),
+            steps.max(1),
+            batch.max(1),
+            labels,
+            json,
+        ),
         Cmd::Batch {
             scenes,
             distinct,

@@ -538,6 +538,13 @@ pub struct Graph<'c> {
     direct_gemm: bool,
 }
 
+/// Output tile of one `direct` GEMM workgroup (`DIRECT_ROWS` × `DIRECT_LANES · DIRECT_COLS`
+/// in nn_gemm.comp).
+const DIRECT_TILE_M: usize = 16;
+const DIRECT_TILE_N: usize = 32;
+/// Invocations of one `direct` workgroup (`DIRECT_LANES`).
+const DIRECT_LANES: u32 = 8;
+
 /// Which `nn_gemm` family a graph records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum GemmKernel {
@@ -610,16 +617,20 @@ impl<'c> Graph<'c> {
     }
 
     /// Whether `k` means the `direct` variants (no shared-memory staging) on `ctx`.
+    /// `direct` shares A values by subgroup broadcast within its 8-lane workgroups, so it
+    /// needs subgroups of at least 8 lanes; with smaller ones every choice means `tiled`.
     fn resolve_gemm(ctx: &Context, k: GemmKernel) -> bool {
-        match k {
-            GemmKernel::Direct => true,
-            GemmKernel::Tiled => false,
-            GemmKernel::Auto => match std::env::var("SAGO_GEMM").as_deref() {
-                Ok("direct") => true,
-                Ok("tiled") => false,
-                _ => ctx.info().is_cpu(),
-            },
-        }
+        let possible = ctx.info().subgroup_size >= DIRECT_LANES;
+        possible
+            && match k {
+                GemmKernel::Direct => true,
+                GemmKernel::Tiled => false,
+                GemmKernel::Auto => match std::env::var("SAGO_GEMM").as_deref() {
+                    Ok("direct") => true,
+                    Ok("tiled") => false,
+                    _ => ctx.info().is_cpu(),
+                },
+            }
     }
 
     /// Records one batched GEMM into existing tensors.
@@ -707,8 +718,14 @@ impl<'c> Graph<'c> {
         u32_of("A extent", ea)?;
         u32_of("B extent", eb)?;
         u32_of("C extent", ec)?;
-        let tiles = |v: usize| v.div_ceil(64) as u32;
-        let (gx, gy) = (tiles(s.n), tiles(s.m));
+        let (gx, gy) = if direct && !gemv {
+            (
+                s.n.div_ceil(DIRECT_TILE_N) as u32,
+                s.m.div_ceil(DIRECT_TILE_M) as u32,
+            )
+        } else {
+            (s.n.div_ceil(64) as u32, s.m.div_ceil(64) as u32)
+        };
         debug_assert!(!gemv || gy == 1);
         let lim = self.ctx.info().max_workgroup_count;
         if gx > lim[0] || gy > lim[1] {

@@ -317,8 +317,12 @@ struct TrainArgs<'a> {
     json: bool,
 }
 
-/// The progress bar and whether epoch lines are printed (not with --json).
-struct Bar(indicatif::ProgressBar, bool);
+/// The progress bar, whether epoch lines are printed (not with --json), and when the last
+/// plain progress line was printed (stderr not a terminal, where the bar does not draw).
+struct Bar(indicatif::ProgressBar, bool, Instant);
+
+/// Seconds between plain progress lines when stderr is not a terminal (logs, nohup).
+const PLAIN_PROGRESS_S: u64 = 60;
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
@@ -330,6 +334,18 @@ impl sago_tools::gold_train::Progress for Bar {
             "loss {:.3} (rec {:.3}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
             r.loss, r.rec, r.kl, r.tau, r.grad_norm
         ));
+        if self.1 && self.0.is_hidden() && self.2.elapsed().as_secs() >= PLAIN_PROGRESS_S {
+            self.2 = Instant::now();
+            eprintln!(
+                "step {}/{total}: loss {:.3} (rec {:.3}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
+                r.step + 1,
+                r.loss,
+                r.rec,
+                r.kl,
+                r.tau,
+                r.grad_norm
+            );
+        }
     }
     fn val(&mut self, r: &sago_tools::gold_train::ValRecord) {
         let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
@@ -389,7 +405,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
         );
         b
     };
-    let mut progress = Bar(bar, !a.json);
+    let mut progress = Bar(bar, !a.json, Instant::now());
     let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
     let cfg = cfg.unwrap_or_default();
     let start = if a.resume {
