@@ -35,19 +35,43 @@ pub struct LoadedModel {
 /// Reads a model written by `sago-gold import` or `sago-gold train`.
 pub fn load_model(path: &Path) -> Res<LoadedModel> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-    let what = path.display().to_string();
+    parse_model(&bytes, &path.display().to_string())
+}
+
+/// The bundled `patch` model (trained by `sago-gold train` on a `sago-gen` dataset; its
+/// configuration, command and held-out scores are in tools/models/README.md).
+pub const BUNDLED_MODEL: &[u8] = include_bytes!("../models/gold_patch.safetensors");
+
+/// The bundled model, parsed.
+pub fn bundled_model() -> Res<LoadedModel> {
+    parse_model(
+        BUNDLED_MODEL,
+        "bundled model (tools/models/gold_patch.safetensors)",
+    )
+}
+
+/// The model of `path`, or the bundled one without a path.
+pub fn model_or_bundled(path: Option<&Path>) -> Res<LoadedModel> {
+    match path {
+        Some(p) => load_model(p),
+        None => bundled_model(),
+    }
+}
+
+/// A model file's bytes checked: `what` names it in errors.
+fn parse_model(bytes: &[u8], what: &str) -> Res<LoadedModel> {
     let (tensors, meta) =
-        sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
+        sago_engine::gold::safetensors::parse(bytes, what).map_err(|e| e.to_string())?;
     let cfg_json = meta.get(CONFIG_KEY).ok_or_else(|| {
         format!("{what}: no `{CONFIG_KEY}` metadata; convert the checkpoint with `sago-gold import` first")
     })?;
     let config: GoldConfig = serde_json::from_str(cfg_json)
         .map_err(|e| format!("{what}: metadata `{CONFIG_KEY}`: {e}"))?;
-    let weights = GoldWeights::new(config, tensors, &what).map_err(|e| e.to_string())?;
+    let weights = GoldWeights::new(config, tensors, what).map_err(|e| e.to_string())?;
     let id = meta
         .get(MODEL_ID_KEY)
         .cloned()
-        .unwrap_or_else(|| content_id(&bytes));
+        .unwrap_or_else(|| content_id(bytes));
     Ok(LoadedModel { weights, id })
 }
 

@@ -372,3 +372,82 @@ fn dino_backbone_label_with_vit_file() {
     assert!(out.join("overlay.png").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The bundled model on held-out generated scenes (the seed and object counts of the
+/// held-out set in tools/models/README.md, fewer scenes and views), against a random model
+/// of its configuration on the same views. Bounds: see `BUNDLED_MIN_NMI`. The issue's
+/// targets are not met by this model; this checks only that it carries what it learned.
+#[test]
+fn bundled_model_scores_held_out_scenes() {
+    let dir = tmp("bundled");
+    let data = dir.join("held");
+    run(
+        env!("CARGO_BIN_EXE_sago-gen"),
+        &[
+            "--out",
+            s(&data),
+            "--train",
+            "1",
+            "--test",
+            "4",
+            "--views",
+            "4",
+            "--res",
+            "64",
+            "--objects",
+            "1-3",
+            "--seed",
+            "777",
+        ],
+    );
+    let test = data.join("test");
+    let eval = |model: Option<&Path>| -> serde_json::Value {
+        let mut args = vec!["eval", "--data", s(&test), "--json"];
+        if let Some(m) = model {
+            args.extend(["--model", s(m)]);
+        }
+        let o = run(env!("CARGO_BIN_EXE_sago-gold"), &args);
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let bundled = eval(None);
+    let random = dir.join("random.safetensors");
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gold_patch.json");
+    run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "init",
+            "--out",
+            s(&random),
+            "--config",
+            s(&cfg),
+            "--seed",
+            "1",
+        ],
+    );
+    let random = eval(Some(&random));
+    let f = |j: &serde_json::Value, k: &str| j[k].as_f64().unwrap_or(0.0);
+    let (b_ident, r_ident) = (f(&bundled, "ident_accuracy"), f(&random, "ident_accuracy"));
+    let (b_nmi, r_nmi) = (
+        f(&bundled["identity"], "nmi"),
+        f(&random["identity"], "nmi"),
+    );
+    let (b_ari, r_ari) = (f(&bundled, "fg_ari"), f(&random, "fg_ari"));
+    eprintln!(
+        "bundled: FG-ARI {b_ari:.3}, identification {b_ident:.3}, NMI {b_nmi:.3}; random: FG-ARI {r_ari:.3}, identification {r_ident:.3}, NMI {r_nmi:.3}"
+    );
+    assert_eq!(bundled["views"].as_u64(), Some(16), "{bundled}");
+    assert!(b_nmi >= BUNDLED_MIN_NMI, "{bundled}");
+    assert!(
+        b_nmi >= r_nmi + BUNDLED_MIN_NMI_GAIN,
+        "{bundled} vs {random}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Cross-scene NMI between GT classes and the model's codes on these 16 views. Measured on
+/// lavapipe: bundled 0.277, random 0.006 (its FG-ARI, 0.062 against 0.156, and
+/// identification accuracy, 0.159 against 0.136, do not separate them: the bundled model's
+/// codes carry class information but its masks do not segment, see tools/models/README.md).
+/// The bounds leave room for other devices' rounding and catch a broken model or forward.
+const BUNDLED_MIN_NMI: f64 = 0.15;
+const BUNDLED_MIN_NMI_GAIN: f64 = 0.1;

@@ -36,8 +36,10 @@ struct Cli {
     /// `oracle`: GT instance masks and class ids with a fixed random codebook (for testing the
     /// engine; labelled "oracle" in every output). `gold`: the scene's supervision section.
     /// `none`: colour only (scenes without masks, e.g. real photos).
-    #[arg(long, default_value = "oracle")]
-    supervision: String,
+    /// Default: `oracle`. With --demo, `gold` first labels the demo scene with the bundled
+    /// GOLD model.
+    #[arg(long)]
+    supervision: Option<String>,
     /// Identity parameterisation: `full` (D channels, the paper's) or `span` (C channels).
     #[arg(long)]
     identity: Option<String>,
@@ -115,13 +117,14 @@ fn main() -> ExitCode {
     }
 }
 
-/// The demo scene, generated once into the cache folder.
+/// The demo scene, generated once into the cache folder (64×64 like the bundled GOLD
+/// model's training views).
 fn demo_scene() -> Result<PathBuf, String> {
     let dir = std::env::var_os("SAGO_CACHE")
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/sago")))
         .unwrap_or_else(|| PathBuf::from(".sago-cache"));
-    let path = dir.join("demo_scene_v1.sago");
+    let path = dir.join("demo_scene_v2.sago");
     if sago_datasets::SceneFile::open(&path).is_ok() {
         return Ok(path);
     }
@@ -131,11 +134,32 @@ fn demo_scene() -> Result<PathBuf, String> {
         width: 64,
         height: 64,
         points: 3000,
+        // Within the bundled GOLD model's training scenes (1-3 objects, 3 object slots).
+        min_objects: 1,
+        max_objects: 3,
         ..sago_datasets::synth::SynthConfig::default()
     };
     let scene = sago_datasets::synth::generate_scene(7, &cfg);
     sago_datasets::write_scene(&path, &scene).map_err(|e| e.to_string())?;
     Ok(path)
+}
+
+/// Writes the bundled GOLD model's supervision into the demo scene (once per model: a
+/// scene already labelled by it is left alone).
+fn label_with_bundled(scene: &Path) -> Result<(), String> {
+    let m = sago_tools::gold::bundled_model()?;
+    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let gm = sago_tools::gold::upload(&ctx, &m, None)?;
+    let mut runners = std::collections::BTreeMap::new();
+    let done = sago_tools::gold::label_scene(&ctx, &gm, &mut runners, &m.id, scene, || {})?;
+    if done != sago_tools::gold::Labelled::Unchanged {
+        eprintln!(
+            "labelled the demo scene with the bundled GOLD model {}",
+            m.id
+        );
+    }
+    drop((runners, gm));
+    ctx.close().map_err(|e| e.to_string())
 }
 
 fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
@@ -154,8 +178,15 @@ fn run(cli: &Cli) -> Result<(), String> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    let sup_name = cli
+        .supervision
+        .clone()
+        .unwrap_or_else(|| "oracle".to_string());
+    if cli.demo && sup_name == "gold" {
+        label_with_bundled(&scene_path)?;
+    }
     let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
-    let supervision = match cli.supervision.as_str() {
+    let supervision = match sup_name.as_str() {
         "oracle" => sago_tools::fit::Supervision::Oracle,
         "none" => sago_tools::fit::Supervision::None,
         "gold" => {
@@ -308,7 +339,8 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     if cli.seed != 0 {
         cfg.seed = cli.seed;
     }
-    cfg.supervision = match cli.supervision.as_str() {
+    let sup_name = cli.supervision.as_deref().unwrap_or("oracle");
+    cfg.supervision = match sup_name {
         "oracle" => sago_tools::fit::Supervision::Oracle,
         "none" => sago_tools::fit::Supervision::None,
         // Scenes without a supervision section fail one by one, naming the file.
@@ -358,7 +390,7 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
             "--config".to_string(),
             cfg_path.display().to_string(),
             "--supervision".into(),
-            cli.supervision.clone(),
+            sup_name.to_string(),
             "--concurrent".into(),
             cli.concurrent.to_string(),
             "--quiet".into(),

@@ -14,8 +14,8 @@ use sago_engine::gold::vit::VitWeights;
 use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
 use sago_engine::Context;
 use sago_tools::gold::{
-    label_scene, load_model, load_vit, random_model, random_vit, scene_paths, upload, write_model,
-    Labelled, Runner,
+    label_scene, load_vit, model_or_bundled, random_model, random_vit, scene_paths, upload,
+    write_model, Labelled, Runner,
 };
 
 #[derive(Parser)]
@@ -27,6 +27,7 @@ use sago_tools::gold::{
     after_help = "Examples:\n  python tools/convert_gold_checkpoint.py best_model.pt gold.safetensors\n  \
                   sago-gold import --checkpoint gold.safetensors --out model.safetensors\n  \
                   sago-gold eval --model model.safetensors --data datasets/synth/test\n  \
+                  sago-gold label --data datasets/synth   (the bundled patch model)\n  \
                   sago-gold label --model model.safetensors --data datasets/octa\n  \
                   sago-gold label --model dino-model.safetensors --vit dino-vitb8.safetensors --data datasets/gso\n  \
                   sago-gold infer --model model.safetensors --image view.png --out inspect\n  \
@@ -68,8 +69,10 @@ enum Cmd {
     /// Label every view of every scene (deterministic inference) and write the supervision
     /// into each container; scenes already labelled by this model are skipped.
     Label {
+        /// The model (safetensors from `sago-gold train` or `import`); default: the bundled
+        /// `patch` model.
         #[arg(long)]
-        model: PathBuf,
+        model: Option<PathBuf>,
         /// A dataset root (both splits), a split folder, or one .sago file.
         #[arg(long)]
         data: PathBuf,
@@ -117,8 +120,10 @@ enum Cmd {
     /// Scores a model on scenes with ground truth: decoder-mask FG-ARI, identification
     /// accuracy and cross-scene identity purity of the codes (prints JSON with --json).
     Eval {
+        /// The model (safetensors from `sago-gold train` or `import`); default: the bundled
+        /// `patch` model.
         #[arg(long)]
-        model: PathBuf,
+        model: Option<PathBuf>,
         /// A dataset root, a split folder or one .sago file (with GT masks and classes).
         #[arg(long)]
         data: PathBuf,
@@ -132,8 +137,10 @@ enum Cmd {
     },
     /// Masks and codes of one image: overlay.png, mask_K.png per slot, codes.json.
     Infer {
+        /// The model (safetensors from `sago-gold train` or `import`); default: the bundled
+        /// `patch` model.
         #[arg(long)]
-        model: PathBuf,
+        model: Option<PathBuf>,
         #[arg(long)]
         image: PathBuf,
         #[arg(long)]
@@ -226,12 +233,13 @@ fn init(
 }
 
 /// The model of `--model` with its ViT weights when it needs them.
+/// Without `--model`, the bundled model.
 fn model_and_vit(
-    model: &Path,
+    model: Option<&Path>,
     vit: Option<&Path>,
 ) -> Result<(sago_tools::gold::LoadedModel, Option<VitWeights>), String> {
-    let mut m = load_model(model)?;
-    let vw = load_vit(&mut m, model, vit)?;
+    let mut m = model_or_bundled(model)?;
+    let vw = load_vit(&mut m, model.unwrap_or(Path::new("the bundled model")), vit)?;
     Ok((m, vw))
 }
 
@@ -247,7 +255,7 @@ fn on_device(
 }
 
 fn label(
-    model: &Path,
+    model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
     show_perf: bool,
@@ -451,7 +459,7 @@ fn train(a: TrainArgs) -> Result<(), String> {
 }
 
 fn eval(
-    model: &Path,
+    model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
     views: usize,
@@ -490,7 +498,7 @@ fn eval(
     Ok(())
 }
 
-fn infer(model: &Path, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(), String> {
+fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
     let rgb = img.to_rgb();
@@ -561,20 +569,20 @@ fn main() -> ExitCode {
             vit,
             perf,
             json,
-        } => label(model, data, vit.as_deref(), *perf, *json),
+        } => label(model.as_deref(), data, vit.as_deref(), *perf, *json),
         Cmd::Eval {
             model,
             data,
             vit,
             views,
             json,
-        } => eval(model, data, vit.as_deref(), *views, *json),
+        } => eval(model.as_deref(), data, vit.as_deref(), *views, *json),
         Cmd::Infer {
             model,
             image,
             out,
             vit,
-        } => infer(model, image, out, vit.as_deref()),
+        } => infer(model.as_deref(), image, out, vit.as_deref()),
         Cmd::Train {
             data,
             val,
