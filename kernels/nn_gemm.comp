@@ -50,7 +50,7 @@ layout(local_size_x = 64) in;
 // One SIMD vector of a 256-bit CPU device per workgroup; the tile is DIRECT_ROWS rows ×
 // DIRECT_LANES · DIRECT_COLS columns (the host's `DIRECT_TILE_M` / `DIRECT_TILE_N`).
 const uint DIRECT_LANES = 8u;
-const uint DIRECT_ROWS = 16u;
+const uint DIRECT_ROWS = 2u * DIRECT_LANES; // two A loads per lane and k step
 const uint DIRECT_COLS = 4u;
 layout(local_size_x = 8) in;
 #else
@@ -181,7 +181,7 @@ void main() {
             float av1 = subgroupBroadcast(mine1, I);                   \
             for (uint j = 0u; j < DIRECT_COLS; j++) {                  \
                 acc[I][j] = fma(av, bv[j], acc[I][j]);                 \
-                acc[I + 8u][j] = fma(av1, bv[j], acc[I + 8u][j]);      \
+                acc[I + DIRECT_LANES][j] = fma(av1, bv[j], acc[I + DIRECT_LANES][j]); \
             }                                                          \
         }
         DIRECT_ROW(0u) DIRECT_ROW(1u) DIRECT_ROW(2u) DIRECT_ROW(3u)

@@ -86,9 +86,7 @@ pub fn run(
 ) -> Res<()> {
     let (cfg, preset_name) = match config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let c: GoldConfig =
-                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+            let c = sago_tools::gold::read_config(p)?;
             c.check().map_err(|e| format!("{}: {e}", p.display()))?;
             (c, p.display().to_string())
         }

@@ -58,6 +58,20 @@ pub fn model_or_bundled(path: Option<&Path>) -> Res<LoadedModel> {
     }
 }
 
+/// A model configuration JSON (GoldConfig fields; missing ones take the defaults).
+pub fn read_config(path: &Path) -> Res<GoldConfig> {
+    let s = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    serde_json::from_str(&s).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A device context and the model uploaded to it; the host copy of the ViT weights is freed
+/// once they are on the device.
+pub fn on_device(m: &LoadedModel, vw: Option<VitWeights>) -> Res<(Context, GoldModel)> {
+    let ctx = Context::new().map_err(|e| e.to_string())?;
+    let gm = upload(&ctx, m, vw.as_ref())?;
+    Ok((ctx, gm))
+}
+
 /// A model file's bytes checked: `what` names it in errors.
 fn parse_model(bytes: &[u8], what: &str) -> Res<LoadedModel> {
     let (tensors, meta) =

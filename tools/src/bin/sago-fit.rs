@@ -36,10 +36,9 @@ struct Cli {
     /// `oracle`: GT instance masks and class ids with a fixed random codebook (for testing the
     /// engine; labelled "oracle" in every output). `gold`: the scene's supervision section.
     /// `none`: colour only (scenes without masks, e.g. real photos).
-    /// Default: `oracle`. With --demo, `gold` first labels the demo scene with the bundled
-    /// GOLD model.
-    #[arg(long)]
-    supervision: Option<String>,
+    /// With --demo, `gold` first labels the demo scene with the bundled GOLD model.
+    #[arg(long, default_value = "oracle")]
+    supervision: String,
     /// Identity parameterisation: `full` (D channels, the paper's) or `span` (C channels).
     #[arg(long)]
     identity: Option<String>,
@@ -148,8 +147,7 @@ fn demo_scene() -> Result<PathBuf, String> {
 /// scene already labelled by it is left alone).
 fn label_with_bundled(scene: &Path) -> Result<(), String> {
     let m = sago_tools::gold::bundled_model()?;
-    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
-    let gm = sago_tools::gold::upload(&ctx, &m, None)?;
+    let (ctx, gm) = sago_tools::gold::on_device(&m, None)?;
     let mut runners = std::collections::BTreeMap::new();
     let done = sago_tools::gold::label_scene(&ctx, &gm, &mut runners, &m.id, scene, || {})?;
     if done != sago_tools::gold::Labelled::Unchanged {
@@ -178,15 +176,11 @@ fn run(cli: &Cli) -> Result<(), String> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
-    let sup_name = cli
-        .supervision
-        .clone()
-        .unwrap_or_else(|| "oracle".to_string());
-    if cli.demo && sup_name == "gold" {
+    if cli.demo && cli.supervision == "gold" {
         label_with_bundled(&scene_path)?;
     }
     let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
-    let supervision = match sup_name.as_str() {
+    let supervision = match cli.supervision.as_str() {
         "oracle" => sago_tools::fit::Supervision::Oracle,
         "none" => sago_tools::fit::Supervision::None,
         "gold" => {
@@ -339,8 +333,7 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     if cli.seed != 0 {
         cfg.seed = cli.seed;
     }
-    let sup_name = cli.supervision.as_deref().unwrap_or("oracle");
-    cfg.supervision = match sup_name {
+    cfg.supervision = match cli.supervision.as_str() {
         "oracle" => sago_tools::fit::Supervision::Oracle,
         "none" => sago_tools::fit::Supervision::None,
         // Scenes without a supervision section fail one by one, naming the file.
@@ -390,7 +383,7 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
             "--config".to_string(),
             cfg_path.display().to_string(),
             "--supervision".into(),
-            sup_name.to_string(),
+            cli.supervision.clone(),
             "--concurrent".into(),
             cli.concurrent.to_string(),
             "--quiet".into(),

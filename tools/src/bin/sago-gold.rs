@@ -12,9 +12,8 @@ use std::time::Instant;
 use clap::{Parser, Subcommand};
 use sago_engine::gold::vit::VitWeights;
 use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
-use sago_engine::Context;
 use sago_tools::gold::{
-    label_scene, load_vit, model_or_bundled, random_model, random_vit, scene_paths, upload,
+    label_scene, load_vit, model_or_bundled, on_device, random_model, random_vit, scene_paths,
     write_model, Labelled, Runner,
 };
 
@@ -152,11 +151,7 @@ enum Cmd {
 }
 
 fn read_config(path: Option<&Path>) -> Result<Option<GoldConfig>, String> {
-    let Some(p) = path else { return Ok(None) };
-    let s = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
-    serde_json::from_str(&s)
-        .map(Some)
-        .map_err(|e| format!("{}: {e}", p.display()))
+    path.map(sago_tools::gold::read_config).transpose()
 }
 
 fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> Result<(), String> {
@@ -241,17 +236,6 @@ fn model_and_vit(
     let mut m = model_or_bundled(model)?;
     let vw = load_vit(&mut m, model.unwrap_or(Path::new("the bundled model")), vit)?;
     Ok((m, vw))
-}
-
-/// A device context and the model uploaded to it; the host copy of the ViT weights is freed
-/// once they are on the device.
-fn on_device(
-    m: &sago_tools::gold::LoadedModel,
-    vw: Option<VitWeights>,
-) -> Result<(Context, sago_engine::gold::GoldModel), String> {
-    let ctx = Context::new().map_err(|e| e.to_string())?;
-    let gm = upload(&ctx, m, vw.as_ref())?;
-    Ok((ctx, gm))
 }
 
 fn label(
