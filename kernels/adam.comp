@@ -8,6 +8,9 @@
 // infinite is not written; it sets bit 0 of flags[pc.flag_index] so the host can stop the
 // fit naming the group. Variant `f16`: also writes an f16 copy (features rendered in f16).
 // `split` gives two learning rates within one interleaved group (SH: DC and the rest).
+// With max_norm > 0 the gradient is first scaled by min(1, max_norm / (‖g‖∞ + 1e-6)), the
+// ∞-norm of the whole model read from clip_norm[0] (float bits, merged by nn_clip): the
+// clipping rule of PyTorch's clip_grad_norm_, applied here so it costs no pass of its own.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 // @variant f16: OUT_F16=1
@@ -28,6 +31,7 @@ layout(push_constant) uniform Push {
     uint selective;    // 1: skip Gaussians with radius 0
     uint flag_index;
     uint split;        // scalars i with i % stride ≥ split use the next hyper entry
+    float max_norm;    // > 0: clip by the ∞-norm in clip_norm (0: no clipping)
 } pc;
 
 layout(set = 0, binding = 0) buffer Params { float v[]; } params;       // [count]
@@ -37,6 +41,7 @@ layout(set = 0, binding = 3) buffer Moment2 { float v[]; } m2;          // [coun
 layout(set = 0, binding = 4) readonly buffer Radius { uint v[]; } radius; // [count / stride]
 layout(set = 0, binding = 5) buffer Flags { uint v[]; } flags;          // [flag_index + 1]
 layout(set = 0, binding = 7) readonly buffer Hyper { float v[]; } hyper; // [groups][3]
+layout(set = 0, binding = 8) readonly buffer ClipNorm { uint v[]; } clip_norm; // [1]: float bits
 #ifdef OUT_F16
 layout(set = 0, binding = 6) writeonly buffer ParamsF16 { float16_t v[]; } params_f16; // [count]
 #endif
@@ -54,6 +59,12 @@ void main() {
     float bias1 = hyper.v[3u * h + 1u];
     float bias2 = hyper.v[3u * h + 2u];
     float g = grads.v[i];
+    if (pc.max_norm > 0.0) {
+        float coef = pc.max_norm / (uintBitsToFloat(clip_norm.v[0]) + 1e-6);
+        if (coef < 1.0) {
+            g *= coef;
+        }
+    }
     float m = pc.beta1 * m1.v[i] + (1.0 - pc.beta1) * g;
     float v = pc.beta2 * m2.v[i] + (1.0 - pc.beta2) * g * g;
     float p = params.v[i] - lr * (m / bias1) / (sqrt(v / bias2) + pc.eps);

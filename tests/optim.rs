@@ -39,7 +39,8 @@ fn matches_reference_over_steps() {
             flags: (&flags, 1),
             f16_copy: Some(&f16),
             split: None,
-            label: "test",
+            clip: None,
+        label: "test",
         };
         record_adam(&mut rec, &step, &cfg).unwrap();
         let prog = ctx.build(&rec).unwrap();
@@ -112,6 +113,7 @@ fn selective_and_nan() {
         flags: (&flags, 2),
         f16_copy: None,
         split: None,
+        clip: None,
         label: "test",
     };
     record_adam(&mut rec, &step, &cfg).unwrap();
@@ -179,6 +181,7 @@ fn split_learning_rates() {
         flags: (&flags, 0),
         f16_copy: None,
         split: Some((stride, split)),
+        clip: None,
         label: "test",
     };
     record_adam(&mut rec, &step, &cfg).unwrap();

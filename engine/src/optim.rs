@@ -19,6 +19,7 @@ crate::push_constants! {
         pub selective: u32,
         pub flag_index: u32,
         pub split: u32,
+        pub max_norm: f32,
     }
 }
 
@@ -118,6 +119,9 @@ pub struct AdamStep<'a> {
     /// (scalars per Gaussian, first scalar using hyper entry `group + 1`): two learning rates
     /// in one interleaved group, e.g. SH DC and rest. `None`: one rate.
     pub split: Option<(u32, u32)>,
+    /// (∞-norm buffer written by nn_clip, bound): scale the gradient by
+    /// min(1, bound / (norm + 1e-6)) before the update. `None`: no clipping.
+    pub clip: Option<(&'a Buffer, f32)>,
     pub label: &'a str,
 }
 
@@ -161,6 +165,8 @@ pub fn record_adam(rec: &mut Recording, s: &AdamStep, cfg: &AdamConfig) -> Resul
     .bind("radius", radius)
     .bind("flags", s.flags.0)
     .bind("hyper", &s.hyper.buffer)
+    // Without clipping the binding is unused; any buffer satisfies it.
+    .bind("clip_norm", s.clip.map_or(s.flags.0, |c| c.0))
     .push(&AdamPush {
         beta1: cfg.beta1,
         beta2: cfg.beta2,
@@ -171,6 +177,7 @@ pub fn record_adam(rec: &mut Recording, s: &AdamStep, cfg: &AdamConfig) -> Resul
         selective: s.selective.is_some() as u32,
         flag_index: s.flags.1,
         split,
+        max_norm: s.clip.map_or(0.0, |c| c.1),
     })
     .label(format!("adam.{}", s.label))
     .items(n as u64);

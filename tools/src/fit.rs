@@ -1240,6 +1240,7 @@ pub fn fit_with_stats(
                 } else {
                     None
                 },
+                clip: None,
                 label: groups[i],
             };
             record_adam(&mut rec, &step, &cfg.adam).map_err(e)?;

@@ -1556,14 +1556,13 @@ crate::push_constants! {
     /// Mirror of `Push` in kernels/nn_clip.comp.
     pub struct ClipPush {
         pub n: u32,
-        pub mode: u32,
-        pub max_norm: f32,
     }
 }
 
 /// Adam over every [`Param`] (one fused dispatch per tensor, two learning-rate groups:
 /// 0 = encoder, 1 = decoder), after clipping the gradients by their ∞-norm over the whole
-/// model. One recorded program, reused every step.
+/// model: one `nn_clip` pass per tensor merges the norm, and each Adam dispatch scales its
+/// gradient as it reads it. One recorded program, reused every step.
 pub struct GoldOptimizer {
     pub params: Vec<Param>,
     pub states: Vec<crate::optim::AdamState>,
@@ -1600,33 +1599,23 @@ impl GoldOptimizer {
         }
         let mut rec = Recording::new();
         rec.fill(&flags, 0);
-        if let Some(max_norm) = clip {
+        if clip.is_some() {
             rec.fill(&norm, 0);
-            for mode in [0u32, 1] {
-                for p in &params {
-                    let gt = grads.of(&p.tensor)?;
-                    let n = gt.numel();
-                    if n == 0 {
-                        continue;
-                    }
-                    rec.dispatch(
-                        Dispatch::new(&NN_CLIP)
-                            .groups(grid(n.div_ceil(256) as u32))
-                            .bind("g", &gt.buf)
-                            .bind("norm", &norm)
-                            .push(&ClipPush {
-                                n: n as u32,
-                                mode,
-                                max_norm,
-                            })
-                            .label(if mode == 0 {
-                                "nn_clip norm".to_string()
-                            } else {
-                                "nn_clip scale".to_string()
-                            })
-                            .items(n as u64),
-                    );
+            for p in &params {
+                let gt = grads.of(&p.tensor)?;
+                let n = gt.numel();
+                if n == 0 {
+                    continue;
                 }
+                rec.dispatch(
+                    Dispatch::new(&NN_CLIP)
+                        .groups(grid(n.div_ceil(256) as u32))
+                        .bind("g", &gt.buf)
+                        .bind("norm", &norm)
+                        .push(&ClipPush { n: n as u32 })
+                        .label("nn_clip norm")
+                        .items(n as u64),
+                );
             }
         }
         for (i, (p, st)) in params.iter().zip(&states).enumerate() {
@@ -1643,6 +1632,7 @@ impl GoldOptimizer {
                     flags: (&flags, i as u32),
                     f16_copy: None,
                     split: None,
+                    clip: clip.map(|c| (&norm, c)),
                     label: "gold",
                 },
                 &adam,
