@@ -227,14 +227,20 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
     let grads = model.grads(&ctx).unwrap();
     let params = model.params();
     // Random gradients with one large entry, so the clip engages (norm 3 → factor 0.05/3).
+    // It is the last element of the largest tensor, past the first workgroup's span of
+    // `nn_clip`, so an element the norm pass skips shows as a wrong norm.
     let mut rr = rng(32);
     let mut host_g = vec![];
+    let largest = (0..params.len())
+        .max_by_key(|&i| params[i].tensor.numel())
+        .unwrap();
+    assert!(params[largest].tensor.numel() > 256 * 16 + 1);
     for (i, p) in params.iter().enumerate() {
         let mut gv: Vec<f32> = (0..p.tensor.numel())
             .map(|_| rr.gen_range(-0.2f32..0.2))
             .collect();
-        if i == 5 {
-            gv[0] = -3.0;
+        if i == largest {
+            *gv.last_mut().unwrap() = -3.0;
         }
         ctx.upload(
             &grads.by_name[&p.tensor.name].buf,

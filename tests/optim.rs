@@ -40,7 +40,7 @@ fn matches_reference_over_steps() {
             f16_copy: Some(&f16),
             split: None,
             clip: None,
-        label: "test",
+            label: "test",
         };
         record_adam(&mut rec, &step, &cfg).unwrap();
         let prog = ctx.build(&rec).unwrap();

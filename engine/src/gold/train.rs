@@ -1552,6 +1552,9 @@ fn recon_shapes(n: usize, f: usize, ko: usize) -> (GemmShape, GemmShape) {
     (sb, so)
 }
 
+/// Gradient elements one `nn_clip` invocation reads (its constant of the same name).
+const CLIP_PER_INVOCATION: usize = 16;
+
 crate::push_constants! {
     /// Mirror of `Push` in kernels/nn_clip.comp.
     pub struct ClipPush {
@@ -1609,7 +1612,7 @@ impl GoldOptimizer {
                 }
                 rec.dispatch(
                     Dispatch::new(&NN_CLIP)
-                        .groups(grid(n.div_ceil(256) as u32))
+                        .groups(grid(n.div_ceil(256 * CLIP_PER_INVOCATION) as u32))
                         .bind("g", &gt.buf)
                         .bind("norm", &norm)
                         .push(&ClipPush { n: n as u32 })
