@@ -3,7 +3,9 @@
 // [batch][C·kh·kw][Ho·Wo] (row index (c·kh + dy)·kw + dx, PyTorch's weight order), zero
 // outside the padded image, so that the convolution is the GEMM W[Cout][C·kh·kw] · cols.
 // One invocation per column element, 256 per workgroup, 2D grid; batch entries follow
-// one another in the flat index.
+// one another in the flat index. The index is decoded with `div_small`, a float division
+// corrected to the exact quotient: CPU devices have no vector integer division and ran the
+// seven divisions per element lane by lane.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -25,6 +27,22 @@ layout(push_constant) uniform Push {
 layout(set = 0, binding = 0) readonly buffer Src { float v[]; } src;  // [batch][C][H][W]
 layout(set = 0, binding = 1) writeonly buffer Cols { float v[]; } cols; // [batch][C·kh·kw][Ho·Wo]
 
+// a / b for b ≥ 1: the float quotient is within a few units of the true one (a few units
+// of a's rounding for a ≥ 2^24), and the remainder steps it to the exact value.
+uint div_small(uint a, uint b) {
+    uint q = uint(float(a) / float(b));
+    int r = int(a) - int(q * b);
+    while (r < 0) {
+        q -= 1u;
+        r += int(b);
+    }
+    while (r >= int(b)) {
+        q += 1u;
+        r -= int(b);
+    }
+    return q;
+}
+
 void main() {
     uint i = flat_workgroup_id() * 256u + gl_LocalInvocationID.x;
     uint hw = pc.out_h * pc.out_w;
@@ -32,12 +50,12 @@ void main() {
     if (i >= pc.batch * rows * hw) {
         return;
     }
-    uint b = i / (rows * hw);
+    uint b = div_small(i, rows * hw);
     uint rest = i - b * rows * hw;
-    uint r = rest / hw, p = rest - r * hw;
-    uint c = r / (pc.kh * pc.kw), kk = r - c * pc.kh * pc.kw;
-    uint dy = kk / pc.kw, dx = kk - dy * pc.kw;
-    uint oy = p / pc.out_w, ox = p - oy * pc.out_w;
+    uint r = div_small(rest, hw), p = rest - r * hw;
+    uint c = div_small(r, pc.kh * pc.kw), kk = r - c * pc.kh * pc.kw;
+    uint dy = div_small(kk, pc.kw), dx = kk - dy * pc.kw;
+    uint oy = div_small(p, pc.out_w), ox = p - oy * pc.out_w;
     int iy = int(oy * pc.stride + dy) - int(pc.pad);
     int ix = int(ox * pc.stride + dx) - int(pc.pad);
     float v = 0.0;
