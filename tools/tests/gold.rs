@@ -25,6 +25,21 @@ fn run(bin: &str, args: &[&str]) -> Output {
     o
 }
 
+/// A `sago-gen` dataset in `out`: [train scenes, test scenes, views, resolution, seed], then
+/// any further options.
+fn generate(out: &Path, [train, test, views, res, seed]: [u32; 5], extra: &[&str]) {
+    let nums = [train, test, views, res, seed].map(|v| v.to_string());
+    let mut args = vec!["--out", s(out)];
+    for (flag, v) in ["--train", "--test", "--views", "--res", "--seed"]
+        .iter()
+        .zip(&nums)
+    {
+        args.extend([*flag, v.as_str()]);
+    }
+    args.extend_from_slice(extra);
+    run(env!("CARGO_BIN_EXE_sago-gen"), &args);
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -33,25 +48,7 @@ fn s(p: &Path) -> &str {
 fn init_import_label_rerun_infer() {
     let dir = tmp("e2e");
     let data = dir.join("data");
-    run(
-        env!("CARGO_BIN_EXE_sago-gen"),
-        &[
-            "--out",
-            s(&data),
-            "--train",
-            "2",
-            "--test",
-            "1",
-            "--views",
-            "2",
-            "--res",
-            "40",
-            "--points",
-            "200",
-            "--seed",
-            "3",
-        ],
-    );
+    generate(&data, [2, 1, 2, 40, 3], &["--points", "200"]);
     let cfg = dir.join("config.json");
     std::fs::write(
         &cfg,
@@ -227,25 +224,7 @@ fn dino_backbone_label_with_vit_file() {
     use std::collections::BTreeMap;
     let dir = tmp("dino");
     let data = dir.join("data");
-    run(
-        env!("CARGO_BIN_EXE_sago-gen"),
-        &[
-            "--out",
-            s(&data),
-            "--train",
-            "1",
-            "--test",
-            "1",
-            "--views",
-            "2",
-            "--res",
-            "40",
-            "--points",
-            "200",
-            "--seed",
-            "4",
-        ],
-    );
+    generate(&data, [1, 1, 2, 40, 4], &["--points", "200"]);
     // Tiny ViT: 2 layers, width 32, 2 heads, patch 8 on 32×32 → 16 patches of 32 features.
     let cfg = dir.join("config.json");
     std::fs::write(
@@ -381,25 +360,7 @@ fn dino_backbone_label_with_vit_file() {
 fn bundled_model_scores_held_out_scenes() {
     let dir = tmp("bundled");
     let data = dir.join("held");
-    run(
-        env!("CARGO_BIN_EXE_sago-gen"),
-        &[
-            "--out",
-            s(&data),
-            "--train",
-            "1",
-            "--test",
-            "4",
-            "--views",
-            "4",
-            "--res",
-            "64",
-            "--objects",
-            "1-3",
-            "--seed",
-            "777",
-        ],
-    );
+    generate(&data, [1, 4, 4, 64, 777], &["--objects", "1-3"]);
     let test = data.join("test");
     let eval = |model: Option<&Path>| -> serde_json::Value {
         let mut args = vec!["eval", "--data", s(&test), "--json"];
