@@ -12,6 +12,9 @@
 // workgroup after each batch; the D feature gradients go from the subgroup sum straight to
 // global memory. Adds are f32 atomics where the device has them, compare-and-swap loops
 // otherwise (variant `cas`). Subgroups with no contributing pixel skip the reductions.
+// The walk starts at the tile's largest end of contributing list (the forward pass's
+// `out_last`, maximised over the workgroup): what lies behind every pixel's last
+// contributor, where the forward pass stopped, is never visited.
 // (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
 // feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
 #extension GL_GOOGLE_include_directive : require
@@ -82,6 +85,7 @@ shared vec3 s_rgb[BATCH];
 // over the workgroup's subgroups before one global add per Gaussian and workgroup.
 const uint NGEO = 11u;
 shared SHARED_T s_grad[BATCH * NGEO];
+shared uint s_end;
 
 void main() {
     uvec2 tile = gl_WorkGroupID.xy;
@@ -99,9 +103,19 @@ void main() {
     vec3 S = T * pc.background.rgb;
     float q = 0.0;
 
-    uint count = range.y - range.x;
+    if (lid == 0u) {
+        s_end = range.x;
+    }
+    barrier();
+    uint sg_last = subgroupMax(last);
+    if (subgroupElect()) {
+        atomicMax(s_end, sg_last);
+    }
+    barrier();
+    uint end = s_end;
+    uint count = end - range.x;
     for (uint done = 0u; done < count; done += BATCH) {
-        uint hi = range.y - done;               // batch covers [lo, hi)
+        uint hi = end - done;                   // batch covers [lo, hi)
         uint lo = hi - min(BATCH, count - done);
         barrier();
         uint j = lo + lid;

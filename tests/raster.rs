@@ -256,12 +256,29 @@ fn intersections_overflow_and_grow() {
 /// compare-and-swap paths. Each gradient group is compared relative to its largest value.
 #[test]
 fn backward_matches_reference() {
+    let ctx = context();
+    let hidden = check_backward(&ctx, scene(300, 5, 2, 21));
+    eprintln!("sparse scene: {hidden} intersections behind every pixel's last contributor");
+    // Dense and nearly opaque: most tiles saturate early, so the backward walk starts well
+    // before the end of the tile's list and the skipped part must hold no contributor.
+    let mut g = scene(3000, 5, 2, 23);
+    g.opacity_logits.iter_mut().for_each(|o| *o = 4.0);
+    let hidden = check_backward(&ctx, g);
+    eprintln!("dense scene: {hidden} intersections behind every pixel's last contributor");
+    assert!(
+        hidden > 1000,
+        "the dense scene should hide many intersections: {hidden}"
+    );
+    finish(ctx);
+}
+
+/// Compares the backward pass of `g` (48×40 view) with the reference; returns how many tile
+/// intersections lie behind the last contributor of every pixel of their tile.
+fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     use sago_engine::raster::{FrameBuffers, GradBuffers};
     use sago_engine::reference::raster_bwd::raster_bwd;
     use sago_engine::Recording;
-    let ctx = context();
-    let (n, d) = (300usize, 5usize);
-    let g = scene(n, d, 2, 21);
+    let (n, d) = (g.means.len(), g.channels);
     let cam = camera(48, 40);
     let bg = [0.3f32, 0.1, 0.2];
     let mut r = rng(22);
@@ -278,10 +295,10 @@ fn backward_matches_reference() {
         &d_rgb.iter().map(|&x| x as f64).collect::<Vec<_>>(),
         &d_feat.iter().map(|&x| x as f64).collect::<Vec<_>>(),
     );
-    let buffers = GaussianBuffers::upload_with(&ctx, &g, Precision::F32).unwrap();
-    let raster = Rasterizer::new(&ctx, n as u32, 1 << 16).unwrap();
-    let out = FrameBuffers::new(&ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
-    let grads = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
+    let buffers = GaussianBuffers::upload_with(ctx, &g, Precision::F32).unwrap();
+    let raster = Rasterizer::new(ctx, n as u32, 1 << 16).unwrap();
+    let out = FrameBuffers::new(ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
+    let grads = GradBuffers::new(ctx, n as u32, d as u32).unwrap();
     let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
     let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
     for cas in [false, true] {
@@ -306,7 +323,7 @@ fn backward_matches_reference() {
         let prog = ctx.build(&rec).unwrap();
         ctx.run(&prog).unwrap();
         drop((prog, rec));
-        let got = grads.download(&ctx).unwrap();
+        let got = grads.download(ctx).unwrap();
         let groups: [(&str, &[f32], Vec<f64>); 6] = [
             ("xy", &got.xy, want.iter().flat_map(|w| w.xy).collect()),
             (
@@ -341,8 +358,23 @@ fn backward_matches_reference() {
             );
         }
     }
+    let frame = out.download(ctx, 0).unwrap();
+    let tiles_x = cam.width.div_ceil(sago_engine::raster::TILE);
+    let mut end = frame.ranges.iter().map(|r| r[0]).collect::<Vec<_>>();
+    for y in 0..cam.height {
+        for x in 0..cam.width {
+            let t = ((y / sago_engine::raster::TILE) * tiles_x + x / sago_engine::raster::TILE)
+                as usize;
+            end[t] = end[t].max(frame.last[(y * cam.width + x) as usize]);
+        }
+    }
     drop((raster, out, grads, buffers, d_rgb_buf, d_feat_buf));
-    finish(ctx);
+    frame
+        .ranges
+        .iter()
+        .zip(&end)
+        .map(|(r, &e)| (r[1] - e) as usize)
+        .sum()
 }
 
 /// Finite-difference step for the end-to-end gradient check. The quotient divides by the
