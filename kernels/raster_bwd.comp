@@ -14,7 +14,11 @@
 // otherwise (variant `cas`). Subgroups with no contributing pixel skip the reductions.
 // The walk starts at the tile's largest end of contributing list (the forward pass's
 // `out_last`, maximised over the workgroup): what lies behind every pixel's last
-// contributor, where the forward pass stopped, is never visited.
+// contributor, where the forward pass stopped, is never visited. On CPU devices
+// (DF_CACHE ≥ D) each invocation first copies its pixel's D feature gradients into a
+// private array: stack memory there, so the two reads per channel and contributor become
+// contiguous loads instead of strided gathers; GPUs (DF_CACHE = 1) read them from global
+// memory, where 128 private floats would spill.
 // (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
 // feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
 #extension GL_GOOGLE_include_directive : require
@@ -50,6 +54,7 @@
 layout(local_size_x = 16, local_size_y = 16) in;
 
 const uint BATCH = 256u;
+layout(constant_id = 0) const uint DF_CACHE = 1u; // ≥ D: ∂L/∂F cached per pixel, set per device
 
 layout(push_constant) uniform Push {
     vec4 background;
@@ -87,6 +92,8 @@ const uint NGEO = 11u;
 shared SHARED_T s_grad[BATCH * NGEO];
 shared uint s_end;
 
+float df_cache[DF_CACHE];
+
 void main() {
     uvec2 tile = gl_WorkGroupID.xy;
     uint lid = gl_LocalInvocationIndex;
@@ -102,6 +109,11 @@ void main() {
     vec3 dC = inside ? vec3(d_rgb.v[3u * pidx], d_rgb.v[3u * pidx + 1u], d_rgb.v[3u * pidx + 2u]) : vec3(0.0);
     vec3 S = T * pc.background.rgb;
     float q = 0.0;
+    if (D <= DF_CACHE) {
+        for (uint c = 0u; c < D; c++) {
+            df_cache[c] = inside ? d_features.v[pidx * D + c] : 0.0;
+        }
+    }
 
     if (lid == 0u) {
         s_end = range.x;
@@ -153,8 +165,14 @@ void main() {
                 Ti = T / (1.0 - alpha);
                 w = alpha * Ti;
                 float dot_f = 0.0;
-                for (uint c = 0u; c < D; c++) {
-                    dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
+                if (D <= DF_CACHE) {
+                    for (uint c = 0u; c < D; c++) {
+                        dot_f += float(features.v[g * D + c]) * df_cache[c];
+                    }
+                } else {
+                    for (uint c = 0u; c < D; c++) {
+                        dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
+                    }
                 }
                 vec3 col = s_rgb[k];
                 float inv = 1.0 / (1.0 - alpha);
@@ -189,10 +207,21 @@ void main() {
                 SHARED_ADD(b0 + 9u, srgb.y);
                 SHARED_ADD(b0 + 10u, srgb.z);
             }
-            for (uint c = 0u; c < D; c++) {
-                float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
-                if (subgroupElect()) {
-                    ATOMIC_ADD(g_features, g * D + c, gf);
+            // w = 0 where the pixel did not blend Gaussian k, and the cache holds 0 outside
+            // the image.
+            if (D <= DF_CACHE) {
+                for (uint c = 0u; c < D; c++) {
+                    float gf = subgroupAdd(w * df_cache[c]);
+                    if (subgroupElect()) {
+                        ATOMIC_ADD(g_features, g * D + c, gf);
+                    }
+                }
+            } else {
+                for (uint c = 0u; c < D; c++) {
+                    float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
+                    if (subgroupElect()) {
+                        ATOMIC_ADD(g_features, g * D + c, gf);
+                    }
                 }
             }
         }

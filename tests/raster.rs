@@ -296,12 +296,20 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
         &d_feat.iter().map(|&x| x as f64).collect::<Vec<_>>(),
     );
     let buffers = GaussianBuffers::upload_with(ctx, &g, Precision::F32).unwrap();
-    let raster = Rasterizer::new(ctx, n as u32, 1 << 16).unwrap();
+    let mut raster = Rasterizer::new(ctx, n as u32, 1 << 16).unwrap();
     let out = FrameBuffers::new(ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
     let grads = GradBuffers::new(ctx, n as u32, d as u32).unwrap();
     let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
     let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
-    for cas in [false, true] {
+    // chunk None: the device's default (on CPU devices ∂L/∂F cached per pixel); Some(1):
+    // the GPU path, read from global memory.
+    for (cas, chunk) in [
+        (false, None),
+        (true, None),
+        (false, Some(1)),
+        (true, Some(1)),
+    ] {
+        raster.set_feature_chunk(chunk);
         let mut rec = Recording::new();
         raster
             .record_forward(&mut rec, &buffers, &cam, 2, bg, &out)
@@ -350,11 +358,11 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
                 .iter()
                 .zip(&want)
                 .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
-            eprintln!("cas={cas} {name}: max |Δ| {err:.3e} of scale {scale:.3e}");
+            eprintln!("cas={cas} chunk={chunk:?} {name}: max |Δ| {err:.3e} of scale {scale:.3e}");
             assert!(scale > 0.0, "{name}: reference gradient is all zero");
             assert!(
                 err <= GRAD_RTOL * scale,
-                "cas={cas} {name}: max error {err} vs scale {scale}"
+                "cas={cas} chunk={chunk:?} {name}: max error {err} vs scale {scale}"
             );
         }
     }

@@ -396,7 +396,8 @@ impl Rasterizer {
         self.isect_capacity
     }
 
-    /// Forces the identity channels per walk of `raster_fwd` (default [`feature_chunk`]).
+    /// Forces the identity channels per walk of `raster_fwd` (default [`feature_chunk`]);
+    /// `raster_bwd` caches a pixel's ∂L/∂F when the chunk holds all channels.
     pub fn set_feature_chunk(&mut self, chunk: Option<u32>) {
         self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
     }
@@ -719,8 +720,19 @@ impl Rasterizer {
             (false, Precision::F16) => &RASTER_BWD_F16,
             (true, Precision::F16) => &RASTER_BWD_CAS_F16,
         };
+        // Where the forward keeps all of a pixel's channels at once (CPU devices), the
+        // backward caches the pixel's ∂L/∂F the same way.
+        let chunk = self
+            .feature_chunk
+            .unwrap_or_else(|| feature_chunk(&self.ctx, g.channels));
+        let df_cache = if chunk >= g.channels {
+            g.channels.max(1)
+        } else {
+            1
+        };
         rec.dispatch(
             Dispatch::new(kernel)
+                .spec("DF_CACHE", df_cache)
                 .groups([cam.tiles_x(), cam.tiles_y(), 1])
                 .bind("ranges", &out.ranges)
                 .bind("values", &self.values)
