@@ -879,20 +879,13 @@ impl GoldModel {
             let u_int = g.columns(&p("u_int"), &upd, 0, int)?;
             let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
             let last = it + 1 == cfg.num_iterations;
-            let ge = g.gru(&p("gru_ext"), &u_ext, &s_ext, &self.gru_ext)?;
-            s_ext = ge.h;
-            if !last {
-                let l = g.layer_norm(&p("norm_mlp_ext"), &s_ext, Some(&self.norm_mlp_ext), 0.0)?;
-                let r = Self::mlp2(g, &p("mlp_ext"), &l.y, &self.mlp_ext)?;
-                s_ext = g.add(&p("ext"), &s_ext, &r)?;
-            }
-            let gi = g.gru(&p("gru_int"), &u_int, &s_int, &self.gru_int)?;
-            let mut h = gi.h;
-            if !last {
-                let l = g.layer_norm(&p("norm_mlp_int"), &h, Some(&self.norm_mlp_int), 0.0)?;
-                let r = Self::mlp2(g, &p("mlp_int"), &l.y, &self.mlp_int)?;
-                h = g.add(&p("h"), &h, &r)?;
-            }
+            // The same stream updates as the training forward (which keeps the activations).
+            s_ext = train::Stream::ext(self)
+                .forward(g, &p, &u_ext, &s_ext, last)?
+                .2;
+            let h = train::Stream::int(self)
+                .forward(g, &p, &u_int, &s_int, last)?
+                .2;
             logits = g.tensor(&p("logits"), &[k, c])?;
             let mut sh = GemmShape::dense(k, c, int, false, true);
             sh.alpha = 1.0 / (int as f32).sqrt();

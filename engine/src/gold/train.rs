@@ -661,24 +661,10 @@ impl GoldTrainable {
             let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
             let last = it + 1 == cfg.num_iterations;
             let s_ext_in = s_ext.clone();
-            let ge = g.gru(&p("gru_ext"), &u_ext, &s_ext, &m.gru_ext)?;
-            let mut ext_res = None;
-            s_ext = ge.h.clone();
-            if !last {
-                let l = g.layer_norm(&p("norm_mlp_ext"), &s_ext, Some(&m.norm_mlp_ext), 0.0)?;
-                let r = mlp2_fwd(g, &p("mlp_ext"), &l.y, &m.mlp_ext)?;
-                s_ext = g.add(&p("ext"), &s_ext, &r.y)?;
-                ext_res = Some((l, r));
-            }
-            let gi = g.gru(&p("gru_int"), &u_int, &s_int, &m.gru_int)?;
-            let mut h = gi.h.clone();
-            let mut int_res = None;
-            if !last {
-                let l = g.layer_norm(&p("norm_mlp_int"), &h, Some(&m.norm_mlp_int), 0.0)?;
-                let r = mlp2_fwd(g, &p("mlp_int"), &l.y, &m.mlp_int)?;
-                h = g.add(&p("h"), &h, &r.y)?;
-                int_res = Some((l, r));
-            }
+            let ext_w = Stream::ext(m);
+            let (ge, ext_res, s_ext_new) = ext_w.forward(g, &p, &u_ext, &s_ext, last)?;
+            s_ext = s_ext_new;
+            let (gi, int_res, h) = Stream::int(m).forward(g, &p, &u_int, &s_int, last)?;
             let logits_out = g.tensor(&p("logits"), &[k, c])?;
             let mut sh = GemmShape::dense(k, c, int, false, true);
             sh.alpha = 1.0 / (int as f32).sqrt();
@@ -1158,59 +1144,21 @@ impl GoldTrainable {
                 None,
                 &p("logits"),
             )?;
-            if let Some((ln, mlp)) = &a.int_res {
-                let dln = g.tensor(&p("ln_int"), &ln.y.shape)?;
-                mlp2_bwd(g, mlp, &m.mlp_int, grads, &dh, Some((&dln, false)))?;
-                g.layer_norm_backward(
-                    &p("norm_mlp_int"),
-                    &a.gi.h,
-                    &ln.stats,
-                    Some(&m.norm_mlp_int),
-                    &dln,
-                    Some((&dh, true)),
-                    Some((&grads.ln(&m.norm_mlp_int)?, true)),
-                )?;
-            }
-            let du_int = g.tensor(&p("u_int"), &a.u_int.shape)?;
-            let ds_int = g.tensor(&p("s_int"), &a.s_int.shape)?;
-            g.gru_backward(
-                &p("gru_int"),
-                &a.u_int,
-                &a.s_int,
-                &m.gru_int,
-                &a.gi,
+            let (du_int, ds_int) = Stream::int(m).backward(
+                g,
+                grads,
+                &p,
+                (&a.u_int, &a.s_int),
+                (&a.gi, &a.int_res),
                 &dh,
-                Some((&du_int, false)),
-                (&ds_int, false),
-                &grads_gru(grads, &m.gru_int)?,
-                true,
             )?;
-            if let Some((ln, mlp)) = &a.ext_res {
-                let dln = g.tensor(&p("ln_ext"), &ln.y.shape)?;
-                mlp2_bwd(g, mlp, &m.mlp_ext, grads, &ds_ext, Some((&dln, false)))?;
-                g.layer_norm_backward(
-                    &p("norm_mlp_ext"),
-                    &a.ge.h,
-                    &ln.stats,
-                    Some(&m.norm_mlp_ext),
-                    &dln,
-                    Some((&ds_ext, true)),
-                    Some((&grads.ln(&m.norm_mlp_ext)?, true)),
-                )?;
-            }
-            let du_ext = g.tensor(&p("u_ext"), &a.u_ext.shape)?;
-            let ds_ext_prev = g.tensor(&p("s_ext"), &a.s_ext_in.shape)?;
-            g.gru_backward(
-                &p("gru_ext"),
-                &a.u_ext,
-                &a.s_ext_in,
-                &m.gru_ext,
-                &a.ge,
+            let (du_ext, ds_ext_prev) = Stream::ext(m).backward(
+                g,
+                grads,
+                &p,
+                (&a.u_ext, &a.s_ext_in),
+                (&a.ge, &a.ext_res),
                 &ds_ext,
-                Some((&du_ext, false)),
-                (&ds_ext_prev, false),
-                &grads_gru(grads, &m.gru_ext)?,
-                true,
             )?;
             let dupd = g.tensor(&p("updates"), &[k, slot])?;
             copy(
@@ -1520,6 +1468,106 @@ impl GoldTrainable {
             }
             None => g.kl(name, post, Kl::Gaussian, scale, Some(dsample)),
         }
+    }
+}
+
+/// One of the two slot streams (intrinsic, extrinsic) of a slot-attention iteration: a GRU
+/// from the attention update and the old state, then, except on the last iteration, a
+/// residual MLP on the layer-normed new state. `name` tags the stream's tensors.
+pub(super) struct Stream<'a> {
+    name: &'static str,
+    /// Label of the residual sum (the intrinsic stream's output is `h`).
+    sum: &'static str,
+    gru: &'a crate::nn::Gru,
+    norm: &'a crate::nn::LayerNorm,
+    mlp: &'a [Linear; 2],
+}
+
+pub(super) type Residual = Option<(NormOut, Mlp2Acts)>;
+
+impl<'a> Stream<'a> {
+    pub(super) fn int(m: &'a super::GoldModel) -> Self {
+        Stream {
+            name: "int",
+            sum: "h",
+            gru: &m.gru_int,
+            norm: &m.norm_mlp_int,
+            mlp: &m.mlp_int,
+        }
+    }
+
+    pub(super) fn ext(m: &'a super::GoldModel) -> Self {
+        Stream {
+            name: "ext",
+            sum: "ext",
+            gru: &m.gru_ext,
+            norm: &m.norm_mlp_ext,
+            mlp: &m.mlp_ext,
+        }
+    }
+
+    /// Returns the GRU's activations, the residual's (None on the last iteration) and the
+    /// new state.
+    pub(super) fn forward(
+        &self,
+        g: &mut Graph,
+        p: &dyn Fn(&str) -> String,
+        u: &Tensor,
+        s: &Tensor,
+        last: bool,
+    ) -> Result<(GruOut, Residual, Tensor)> {
+        let x = self.name;
+        let go = g.gru(&p(&format!("gru_{x}")), u, s, self.gru)?;
+        if last {
+            let h = go.h.clone();
+            return Ok((go, None, h));
+        }
+        let l = g.layer_norm(&p(&format!("norm_mlp_{x}")), &go.h, Some(self.norm), 0.0)?;
+        let r = mlp2_fwd(g, &p(&format!("mlp_{x}")), &l.y, self.mlp)?;
+        let h = g.add(&p(self.sum), &go.h, &r.y)?;
+        Ok((go, Some((l, r)), h))
+    }
+
+    /// From `dh`, ∂L/∂ of the new state (the residual path is added into it), returns
+    /// ∂L/∂ of the attention update and of the old state; parameter gradients accumulate.
+    fn backward(
+        &self,
+        g: &mut Graph,
+        grads: &GoldGrads,
+        p: &dyn Fn(&str) -> String,
+        (u, s): (&Tensor, &Tensor),
+        (go, res): (&GruOut, &Residual),
+        dh: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let x = self.name;
+        if let Some((ln, mlp)) = res {
+            let dln = g.tensor(&p(&format!("ln_{x}")), &ln.y.shape)?;
+            mlp2_bwd(g, mlp, self.mlp, grads, dh, Some((&dln, false)))?;
+            g.layer_norm_backward(
+                &p(&format!("norm_mlp_{x}")),
+                &go.h,
+                &ln.stats,
+                Some(self.norm),
+                &dln,
+                Some((dh, true)),
+                Some((&grads.ln(self.norm)?, true)),
+            )?;
+        }
+        let du = g.tensor(&p(&format!("u_{x}")), &u.shape)?;
+        let ds = g.tensor(&p(&format!("s_{x}")), &s.shape)?;
+        g.gru_backward(
+            &p(&format!("gru_{x}")),
+            u,
+            s,
+            self.gru,
+            go,
+            dh,
+            Some((&du, false)),
+            (&ds, false),
+            &grads_gru(grads, self.gru)?,
+            true,
+        )?;
+        Ok((du, ds))
     }
 }
 
