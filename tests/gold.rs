@@ -67,13 +67,9 @@ pub fn synthetic_state_dict(cfg: &GoldConfig, seed: u64) -> BTreeMap<String, Hos
     out
 }
 
+/// Relative to max(1e-3, max |want|).
 fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(1e-3f64, |a, &b| a.max((b as f64).abs()));
-    got.iter()
-        .zip(want)
-        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
-        / scale
+    sago_tests::rel_err_floor(got, want, 1e-3)
 }
 
 #[test]

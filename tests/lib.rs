@@ -24,6 +24,32 @@ pub fn rng(seed: u64) -> rand_pcg::Pcg64 {
     rand_pcg::Pcg64::seed_from_u64(seed)
 }
 
+/// `n` values drawn from U(-1, 1).
+pub fn randv(r: &mut impl rand::Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
+}
+
+/// max |got − want| / max(floor, max |want|).
+pub fn rel_err_floor(got: &[f32], want: &[f32], floor: f64) -> f64 {
+    assert_eq!(got.len(), want.len(), "lengths differ");
+    let scale = want.iter().fold(floor, |a, &b| a.max((b as f64).abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
+        / scale
+}
+
+/// max |got − want| / max(1, max |want|).
+pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    rel_err_floor(got, want, 1.0)
+}
+
+/// Builds and runs a graph's recording.
+pub fn run_graph(ctx: &Context, g: sago_engine::nn::Graph) {
+    let prog = ctx.build(&g.rec).unwrap();
+    ctx.run(&prog).unwrap();
+}
+
 /// Where the gsplat garden scene is kept, beside the checkout.
 pub fn garden_path() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))

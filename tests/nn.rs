@@ -8,7 +8,7 @@ use sago_engine::nn::{
 };
 use sago_engine::reference::nn as r;
 use sago_engine::Context;
-use sago_tests::{context, finish, rng};
+use sago_tests::{context, finish, randv, rel_err, rng, run_graph};
 
 /// f32 GEMM against f64: errors grow like √k · 2^-24 · Σ|a b|; compared relative to
 /// max(1, max |C|). Worst measured on lavapipe 6.4e-7 (k = 257); ×3.
@@ -36,25 +36,6 @@ const GRU_TOL: f64 = 5e-6;
 const RESIZE_TOL: f64 = 5e-7;
 /// Attention: two GEMMs and a softmax, T ≤ 130. Worst measured 1.2e-7; ×16.
 const ATTENTION_TOL: f64 = 2e-6;
-
-fn randv(r: &mut impl Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
-}
-
-/// max |got − want| / max(1, max |want|).
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len(), "lengths differ");
-    let scale = want.iter().fold(1.0f64, |a, &b| a.max((b as f64).abs()));
-    got.iter()
-        .zip(want)
-        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
-        / scale
-}
-
-fn run(ctx: &Context, g: Graph) {
-    let prog = ctx.build(&g.rec).unwrap();
-    ctx.run(&prog).unwrap();
-}
 
 fn round_f16(v: &[f32]) -> Vec<f32> {
     v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
@@ -94,7 +75,7 @@ fn check_gemm_with(
     let tc = g.input("test.c", &[c0.len()], &c0).unwrap();
     let bias_t = s.bias.map(|_| &tbias);
     g.gemm(s, &ta, &tb, bias_t, &tc, "test").unwrap();
-    run(ctx, g);
+    run_graph(ctx, g);
     let got = tc.download(ctx).unwrap();
     let mut want = c0.clone();
     r::gemm(s, &a, &b, s.bias.map(|_| bias.as_slice()), &mut want);
@@ -199,7 +180,7 @@ fn linear_split_into_row_blocks() {
     let mut g = Graph::new(&ctx).unwrap();
     let tx = g.input("test.x", &[m, inp], &x).unwrap();
     let y = g.linear("test.y", &tx, &l, Act::Relu).unwrap();
-    run(&ctx, g);
+    run_graph(&ctx, g);
     let got = y.download(&ctx).unwrap();
     let want = r::linear(&x, &w, Some(&b), out, Act::Relu);
     let e = rel_err(&got, &want);
@@ -226,7 +207,7 @@ fn layer_norm_matches_reference() {
         };
         let out = g.layer_norm("test.y", &tx, Some(&ln), 0.0).unwrap();
         let plain = g.layer_norm("test.plain", &tx, None, 1e-12).unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let (want, stats) = r::layer_norm(&x, n, Some((&gm, &bt)), 1e-5);
         let e = rel_err(&out.y.download(&ctx).unwrap(), &want);
         let es = rel_err(&out.stats.download(&ctx).unwrap(), &stats);
@@ -290,7 +271,7 @@ fn softmax_over_slots_and_tokens() {
             let mut g = Graph::new(&ctx).unwrap();
             let tx = g.input("test.x", &shape, src).unwrap();
             let y = g.softmax("test.y", &tx, axis, mode).unwrap();
-            run(&ctx, g);
+            run_graph(&ctx, g);
             let want = r::softmax(src, outer, shape[axis], inner, mode);
             let e = rel_err(&y.download(&ctx).unwrap(), &want);
             let tol = match mode {
@@ -356,7 +337,7 @@ fn eltwise_gathers() {
         Scatter::columns(5, 9, 2),
     )
     .unwrap();
-    run(&ctx, g);
+    run_graph(&ctx, g);
     let got_wide = wide.download(&ctx).unwrap();
     for i in 0..rows {
         for j in 0..9 {
@@ -422,7 +403,7 @@ fn conv_case(
     };
     let tx = g.input("test.x", &[b, cin, h, w], &x).unwrap();
     let (_cols, y) = g.conv2d("test.y", &tx, &conv, Act::Relu).unwrap();
-    run(ctx, g);
+    run_graph(ctx, g);
     let (want, oh, ow) = r::conv2d(
         &x,
         (b, cin, h, w),
@@ -502,7 +483,7 @@ fn gru_matches_reference() {
         let tx = g.input("test.x", &[rows, inp], &x).unwrap();
         let th = g.input("test.h", &[rows, hid], &h).unwrap();
         let out = g.gru("test.out", &tx, &th, &cell).unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want = r::gru(&x, &h, &wih, &whh, &bih, &bhh, hid);
         let e = rel_err(&out.h.download(&ctx).unwrap(), &want);
         eprintln!("gru {rows}x{inp}→{hid}: {e:.2e}");
@@ -540,7 +521,7 @@ fn reductions_match_reference() {
                 continue;
             }
             let y = res.unwrap();
-            run(&ctx, g);
+            run_graph(&ctx, g);
             let want = r::reduce(&x, outer, shape[axis], inner, op);
             // Sums of ≤ 3000 values in [-1, 1] in f32: ≤ 3000 · 2^-24 · 1 ≈ 2e-4 absolute.
             let e = rel_err(&y.download(&ctx).unwrap(), &want);
@@ -569,7 +550,7 @@ fn bilinear_resize_matches_reference() {
         let mut g = Graph::new(&ctx).unwrap();
         let tx = g.input("test.x", &[planes, h, w], &x).unwrap();
         let y = g.resize("test.y", &tx, oh, ow).unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want = r::resize(&x, planes, h, w, oh, ow);
         let e = rel_err(&y.download(&ctx).unwrap(), &want);
         assert!(e <= RESIZE_TOL, "{planes}x{h}x{w} → {oh}x{ow}: {e:.2e}");
@@ -591,7 +572,7 @@ fn attention_matches_reference() {
         let tk = g.input("test.k", &[t, w], &k).unwrap();
         let tv = g.input("test.v", &[t, w], &v).unwrap();
         let out = g.attention("test.attn", &tq, &tk, &tv, heads).unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want = r::attention(&q, &k, &v, t, heads);
         let e = rel_err(&out.context.download(&ctx).unwrap(), &want);
         eprintln!("attention T={t} heads={heads} dh={dh}: {e:.2e}");

@@ -10,8 +10,7 @@ use sago_engine::nn::{
 };
 use sago_engine::reference::nn as r;
 use sago_engine::reference::nn_bwd as rb;
-use sago_engine::Context;
-use sago_tests::{context, finish, rng};
+use sago_tests::{context, finish, randv, rel_err, rel_err_floor, rng, run_graph};
 
 /// Finite differences of the f32-output references, step 1e-2 (truncation ~1e-5) against
 /// output rounding of about √N · 2^-24 / 2e-2; errors relative to max(1e-3, max |grad|).
@@ -42,24 +41,6 @@ const REPARAM_TOL: f64 = 2e-6;
 /// Worst measured 1.6e-7; ×6.
 const CONV_BWD_TOL: f64 = 1e-6;
 
-fn randv(r: &mut impl Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
-}
-
-/// max |got − want| / max(floor, max |want|).
-fn rel_err_floor(got: &[f32], want: &[f32], floor: f64) -> f64 {
-    assert_eq!(got.len(), want.len(), "lengths differ");
-    let scale = want.iter().fold(floor, |a, &b| a.max((b as f64).abs()));
-    got.iter()
-        .zip(want)
-        .fold(0.0f64, |a, (&g, &w)| a.max((g as f64 - w as f64).abs()))
-        / scale
-}
-
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    rel_err_floor(got, want, 1.0)
-}
-
 fn dot(r: &[f32], y: &[f32]) -> f64 {
     r.iter().zip(y).map(|(&a, &b)| a as f64 * b as f64).sum()
 }
@@ -71,11 +52,6 @@ fn fd_check(x: &mut [f32], analytic: &[f32], mut f: impl FnMut(&[f32]) -> f64) -
         .map(|i| rb::finite_difference(x, i, 1e-2, &mut f) as f32)
         .collect();
     rel_err_floor(&fd, analytic, 1e-3)
-}
-
-fn run(ctx: &Context, g: Graph) {
-    let prog = ctx.build(&g.rec).unwrap();
-    ctx.run(&prog).unwrap();
 }
 
 // ---------------------------------------------------------------------------------------
@@ -325,7 +301,7 @@ fn gemm_backward_matches_reference() {
                     "test",
                 )
                 .unwrap();
-                run(&ctx, g);
+                run_graph(&ctx, g);
                 let (mut da, mut db, mut dbias) = (da0.clone(), db0.clone(), dbias0.clone());
                 rb::gemm_backward(
                     &s,
@@ -394,7 +370,7 @@ fn linear_backward_splits_row_blocks() {
         false,
     )
     .unwrap();
-    run(&ctx, g);
+    run_graph(&ctx, g);
     let yref = r::linear(&x, &w, Some(&bias), out, Act::None);
     let dpre: Vec<f32> = yref
         .iter()
@@ -447,7 +423,7 @@ fn act_backward_matches_reference() {
             let tdy = g.input("dy", &[n], &dy).unwrap();
             let tdx = g.input("dx", &[n], &d0).unwrap();
             g.act_backward("test", &tx, act, &tdy, (&tdx, acc)).unwrap();
-            run(&ctx, g);
+            run_graph(&ctx, g);
             let mut want = rb::act_backward(&x, act, &dy);
             if acc {
                 want.iter_mut().zip(&d0).for_each(|(w, d)| *w += d);
@@ -508,7 +484,7 @@ fn layer_norm_backward_matches_reference() {
                 Some((&pg, acc)),
             )
             .unwrap();
-            run(&ctx, g);
+            run_graph(&ctx, g);
             let (mut dx, mut dg, mut db) =
                 rb::layer_norm_backward(&x, n, if affine { Some(&gm) } else { None }, 1e-5, &dy);
             if acc {
@@ -562,7 +538,7 @@ fn softmax_backward_matches_reference() {
                 let tdx = g.tensor("dx", shape).unwrap();
                 g.softmax_backward("test", &tx, &y, axis, mode, &tdy, (&tdx, false))
                     .unwrap();
-                run(&ctx, g);
+                run_graph(&ctx, g);
                 let outer: usize = shape[..axis].iter().product();
                 let inner: usize = shape[axis + 1..].iter().product();
                 let want = rb::softmax_backward(&x, outer, shape[axis], inner, mode, &dy);
@@ -627,7 +603,7 @@ fn gru_backward_matches_reference() {
             false,
         )
         .unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want = rb::gru_backward(&x, &h, &wih, &whh, &bih, &bhh, hid, &dout);
         let dl = |t: &Tensor| t.download(&ctx).unwrap();
         let e = rel_err(&dl(&dx), &want.dx)
@@ -708,7 +684,7 @@ fn conv_backward_and_col2im_match_reference() {
         let (oh, ow) = conv.out_size(h, w).unwrap();
         g.col2im("test", &tdc, k, stride, pad, (oh, ow), (&dx2, true))
             .unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let (yr, _, _) = r::conv2d(
             &x,
             (b, cin, h, w),
@@ -760,7 +736,7 @@ fn reduce_backward_broadcasts() {
         let tdy = g.input("dy", &[outer * inner], &dy).unwrap();
         let scale = 1.0 / shape[axis] as f32;
         let dx = g.reduce_backward("dx", &tdy, &shape, axis, scale).unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want = rb::reduce_backward(&dy, outer, shape[axis], inner, scale);
         assert_eq!(dx.download(&ctx).unwrap(), want, "{shape:?} axis {axis}");
     }
@@ -806,7 +782,7 @@ fn reparam_matches_reference_and_finite_differences() {
         };
         g.reparam_backward("test", &tls, p, &tdy, &dmu, &dls, true)
             .unwrap();
-        run(&ctx, g);
+        run_graph(&ctx, g);
         let want_y = r::reparam(&mu, &ls, &p);
         let (mut wm, mut wl) = (vec![0.0; mu_len], vec![0.0; ls_len]);
         rb::reparam_backward(&ls, &p, &dy, &mut wm, &mut wl);
@@ -890,7 +866,7 @@ fn gemv_rows_match_reference() {
                 let (tav, tbv, tbias, tc) = (t("a", &a), t("b", &b), t("bias", &bv), t("c", &c0));
                 g.gemm(&s, &tav, &tbv, bias.map(|_| &tbias), &tc, "test")
                     .unwrap();
-                run(&ctx, g);
+                run_graph(&ctx, g);
                 let mut want = c0.clone();
                 r::gemm(&s, &a, &b, bias.map(|_| bv.as_slice()), &mut want);
                 let e = rel_err(&tc.download(&ctx).unwrap(), &want);
