@@ -261,7 +261,8 @@ fn backward_matches_reference() {
     eprintln!("sparse scene: {hidden} intersections behind every pixel's last contributor");
     // Dense and nearly opaque: most tiles saturate early, so the backward walk starts well
     // before the end of the tile's list and the skipped part must hold no contributor.
-    let mut g = scene(3000, 5, 2, 23);
+    // 20 channels: above DF_CACHE_MIN_CHANNELS, so CPU devices take the cached path.
+    let mut g = scene(3000, 20, 2, 23);
     g.opacity_logits.iter_mut().for_each(|o| *o = 4.0);
     let hidden = check_backward(&ctx, g);
     eprintln!("dense scene: {hidden} intersections behind every pixel's last contributor");
@@ -301,8 +302,9 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     let grads = GradBuffers::new(ctx, n as u32, d as u32).unwrap();
     let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
     let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
-    // chunk None: the device's default (on CPU devices ∂L/∂F cached per pixel); Some(1):
-    // the GPU path, read from global memory.
+    // chunk None: the device's default (on CPU devices above DF_CACHE_MIN_CHANNELS, as in
+    // the dense scene's 20, ∂L/∂F cached per pixel); Some(1): read from global memory, the
+    // GPU path.
     for (cas, chunk) in [
         (false, None),
         (true, None),

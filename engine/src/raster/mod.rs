@@ -118,6 +118,9 @@ impl Camera {
     }
 }
 
+/// `raster_bwd` caches a pixel's ∂L/∂F (on CPU devices) only above this many channels.
+pub const DF_CACHE_MIN_CHANNELS: u32 = 16;
+
 /// Identity channels `raster_fwd` accumulates per walk of a tile's list. CPU devices keep
 /// all channels of a pixel at once (one walk; registers are stack there); GPUs walk in
 /// chunks of 16 so that the accumulators stay in registers. `SAGO_FEATURE_CHUNK` overrides.
@@ -721,11 +724,13 @@ impl Rasterizer {
             (true, Precision::F16) => &RASTER_BWD_CAS_F16,
         };
         // Where the forward keeps all of a pixel's channels at once (CPU devices), the
-        // backward caches the pixel's ∂L/∂F the same way.
+        // backward caches the pixel's ∂L/∂F the same way, above 16 channels: on llvmpipe
+        // the cache halved the backward at D = 122 (128², 20 000 Gaussians) but made it
+        // about 12% slower at D = 11 (64², 30 000 Gaussians).
         let chunk = self
             .feature_chunk
             .unwrap_or_else(|| feature_chunk(&self.ctx, g.channels));
-        let df_cache = if chunk >= g.channels {
+        let df_cache = if chunk >= g.channels && g.channels > DF_CACHE_MIN_CHANNELS {
             g.channels.max(1)
         } else {
             1
