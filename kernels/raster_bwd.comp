@@ -15,7 +15,7 @@
 // The walk starts at the tile's largest end of contributing list (the forward pass's
 // `out_last`, maximised over the workgroup): what lies behind every pixel's last
 // contributor, where the forward pass stopped, is never visited. On CPU devices
-// (DF_CACHE ≥ D) each invocation first copies its pixel's D feature gradients into a
+// (DF_CACHE ≥ D, set above 16 channels) each invocation first copies its pixel's D feature gradients into a
 // private array: stack memory there, so the two reads per channel and contributor become
 // contiguous loads instead of strided gathers; GPUs (DF_CACHE = 1) read them from global
 // memory, where 128 private floats would spill.
