@@ -400,9 +400,16 @@ impl Rasterizer {
     }
 
     /// Forces the identity channels per walk of `raster_fwd` (default [`feature_chunk`]);
-    /// `raster_bwd` caches a pixel's ∂L/∂F when the chunk holds all channels.
+    /// `raster_bwd` caches a pixel's ∂L/∂F when the chunk holds all channels and there are
+    /// more than [`DF_CACHE_MIN_CHANNELS`].
     pub fn set_feature_chunk(&mut self, chunk: Option<u32>) {
         self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
+    }
+
+    /// The channels per walk in effect: the forced chunk, else the device's.
+    fn chunk(&self, channels: u32) -> u32 {
+        self.feature_chunk
+            .unwrap_or_else(|| feature_chunk(&self.ctx, channels))
     }
 
     /// Per-Gaussian screen radius of the last projection (0: culled), [N] u32.
@@ -543,11 +550,7 @@ impl Rasterizer {
                 Precision::F32 => &RASTER_FWD,
                 Precision::F16 => &RASTER_FWD_F16,
             })
-            .spec(
-                "FEAT_CHUNK",
-                self.feature_chunk
-                    .unwrap_or_else(|| feature_chunk(&self.ctx, g.channels)),
-            )
+            .spec("FEAT_CHUNK", self.chunk(g.channels))
             .groups([cam.tiles_x(), cam.tiles_y(), 1])
             .bind("ranges", &out.ranges)
             .bind("values", &self.values)
@@ -727,11 +730,9 @@ impl Rasterizer {
         // backward caches the pixel's ∂L/∂F the same way, above 16 channels: on llvmpipe
         // the cache halved the backward at D = 122 (128², 20 000 Gaussians) but made it
         // about 12% slower at D = 11 (64², 30 000 Gaussians).
-        let chunk = self
-            .feature_chunk
-            .unwrap_or_else(|| feature_chunk(&self.ctx, g.channels));
-        let df_cache = if chunk >= g.channels && g.channels > DF_CACHE_MIN_CHANNELS {
-            g.channels.max(1)
+        let df_cache = if self.chunk(g.channels) >= g.channels && g.channels > DF_CACHE_MIN_CHANNELS
+        {
+            g.channels
         } else {
             1
         };
