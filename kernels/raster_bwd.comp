@@ -19,12 +19,22 @@
 // private array: stack memory there, so the two reads per channel and contributor become
 // contiguous loads instead of strided gathers; GPUs (DF_CACHE = 1) read them from global
 // memory, where 128 private floats would spill.
+// Broadcast walk (SUB_BCAST = 1; CPU devices with 8-lane subgroups): on llvmpipe a read
+// of shared or global memory at an address the compiler cannot prove uniform, and every
+// atomic, is a loop over the 8 lanes. So each subgroup takes the batch 8 Gaussians at a
+// time: lane l reads Gaussian l's data once, every pixel gets it by subgroupBroadcast;
+// the 8 feature dots fᵢ·∂L/∂F come first (one read of each feature per lane); then the 8
+// Gaussians back to front, each one's subgroup sums handed to its lane, and the 8 lanes
+// add their Gaussian's sums to shared and global memory together, one atomic loop for 8
+// Gaussians instead of 8. (Sums formed from 8 broadcasts instead of subgroupAdd were 3×
+// slower there.)
 // (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
 // feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
 #extension GL_KHR_shader_subgroup_vote : require
+#extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 #include "gaussian.glsl"
 #include "features.glsl"
@@ -55,6 +65,10 @@ layout(local_size_x = 16, local_size_y = 16) in;
 
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint DF_CACHE = 1u; // ≥ D: ∂L/∂F cached per pixel, set per device
+// 1: Gaussians handed to the pixels by subgroup broadcast, sums handed back to one lane per
+// Gaussian (CPU devices with subgroups of ≥ SUB lanes; see raster_fwd)
+layout(constant_id = 1) const uint SUB_BCAST = 0u;
+const uint SUB = 8u;
 
 layout(push_constant) uniform Push {
     vec4 background;
@@ -93,6 +107,74 @@ shared SHARED_T s_grad[BATCH * NGEO];
 shared uint s_end;
 
 float df_cache[DF_CACHE];
+
+// ∂L/∂F of this pixel, channel c: cached or from global memory (0 outside the image).
+#define DF(c) (D <= DF_CACHE ? df_cache[c] : (inside ? d_features.v[pidx * D + (c)] : 0.0))
+
+// Broadcast walk, pass 1: whether this pixel blends Gaussian top - 1 - K of the batch.
+#define CONTRIB_STEP(K)                                                                  \
+    if (K < top) {                                                                       \
+        vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
+        vec4 co = subgroupBroadcast(m_co, K);                                            \
+        vec2 d = g_xy - p;                                                               \
+        float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;    \
+        float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                                \
+        if (inside && lo + top - 1u - K < last && sigma >= 0.0 && alpha >= ALPHA_MIN) {   \
+            cmask |= 1u << K;                                                            \
+        }                                                                                \
+    }
+
+// Pass 2, back to front: Gaussian top - 1 - K's gradients for this pixel; their subgroup
+// sums go to lane K's accumulators a[], the blend weight to W for the feature gradients.
+#define GRAD_STEP(K, W, DOT)                                                             \
+    W = 0.0;                                                                             \
+    if (subgroupAny((cmask & (1u << K)) != 0u)) {                                        \
+        vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
+        vec4 co = subgroupBroadcast(m_co, K);                                            \
+        vec3 col = subgroupBroadcast(m_rgb, K);                                          \
+        vec2 d = g_xy - p;                                                               \
+        float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;    \
+        float G = exp(-sigma);                                                           \
+        float raw = co.w * G;                                                            \
+        float alpha = min(ALPHA_MAX, raw);                                               \
+        bool contrib = (cmask & (1u << K)) != 0u;                                        \
+        float d_alpha = 0.0;                                                             \
+        if (contrib) {                                                                   \
+            float Ti = T / (1.0 - alpha);                                                \
+            W = alpha * Ti;                                                              \
+            float inv = 1.0 / (1.0 - alpha);                                             \
+            d_alpha = dot((col * Ti - S * inv), dC) + DOT * Ti - q * inv;                \
+            S += col * W;                                                                \
+            q += W * DOT;                                                                \
+            T = Ti;                                                                      \
+        }                                                                                \
+        bool live = contrib && raw <= ALPHA_MAX;                                         \
+        float d_sigma = live ? -d_alpha * co.w * G : 0.0;                                \
+        vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;           \
+        vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;     \
+        float go = live ? d_alpha * G : 0.0;                                             \
+        vec3 grgb = W * dC;                                                              \
+        vec2 sxy = subgroupAdd(gxy);                                                     \
+        vec2 sabs = subgroupAdd(abs(gxy));                                               \
+        vec3 sconic = subgroupAdd(gc);                                                   \
+        float sop = subgroupAdd(go);                                                     \
+        vec3 srgb = subgroupAdd(grgb);                                                   \
+        if (sl == K) {                                                                   \
+            a_xy = sxy;                                                                  \
+            a_abs = sabs;                                                                \
+            a_conic = sconic;                                                            \
+            a_op = sop;                                                                  \
+            a_rgb = srgb;                                                                \
+        }                                                                                \
+    }
+
+// Pass 3: channel c's feature gradient of Gaussian top - 1 - K, summed over the subgroup,
+// to lane K.
+#define FEAT_STEP(K, W)                                                                  \
+    if (((any_mask >> K) & 1u) != 0u) {                                                  \
+        float s_ = subgroupAdd(W * dfc);                                                 \
+        mine = sl == K ? s_ : mine;                                                      \
+    }
 
 void main() {
     uvec2 tile = gl_WorkGroupID.xy;
@@ -146,81 +228,163 @@ void main() {
 #endif
         }
         barrier();
-        for (uint kk = hi - lo; kk > 0u; kk--) {
-            uint k = kk - 1u;
-            uint idx = lo + k;
-            vec4 co = s_conic_op[k];
-            vec2 d = s_xy[k] - p;
-            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;
-            float G = exp(-sigma);
-            float raw = co.w * G;
-            float alpha = min(ALPHA_MAX, raw);
-            bool contrib = inside && idx < last && sigma >= 0.0 && alpha >= ALPHA_MIN;
-            if (!subgroupAny(contrib)) {
-                continue;
+        if (SUB_BCAST != 0u) {
+            uint sl = gl_SubgroupInvocationID % SUB;
+            for (uint top = hi - lo; top > 0u; top -= min(top, SUB)) {
+                // Lane l holds Gaussian top - 1 - l (clamped into the batch).
+                uint kl = top - 1u - min(sl, top - 1u);
+                vec2 m_xy = s_xy[kl];
+                vec4 m_co = s_conic_op[kl];
+                vec3 m_rgb = s_rgb[kl];
+                uint cmask = 0u;
+                CONTRIB_STEP(0u)
+                CONTRIB_STEP(1u)
+                CONTRIB_STEP(2u)
+                CONTRIB_STEP(3u)
+                CONTRIB_STEP(4u)
+                CONTRIB_STEP(5u)
+                CONTRIB_STEP(6u)
+                CONTRIB_STEP(7u)
+                if (!subgroupAny(cmask != 0u)) {
+                    continue;
+                }
+                uint m_id = s_id[kl];
+                float e0 = 0.0, e1 = 0.0, e2 = 0.0, e3 = 0.0, e4 = 0.0, e5 = 0.0, e6 = 0.0, e7 = 0.0;
+                for (uint c = 0u; c < D; c++) {
+                    float v = float(features.v[m_id * D + c]);
+                    float dfc = DF(c);
+                    e0 += subgroupBroadcast(v, 0u) * dfc;
+                    e1 += subgroupBroadcast(v, 1u) * dfc;
+                    e2 += subgroupBroadcast(v, 2u) * dfc;
+                    e3 += subgroupBroadcast(v, 3u) * dfc;
+                    e4 += subgroupBroadcast(v, 4u) * dfc;
+                    e5 += subgroupBroadcast(v, 5u) * dfc;
+                    e6 += subgroupBroadcast(v, 6u) * dfc;
+                    e7 += subgroupBroadcast(v, 7u) * dfc;
+                }
+                vec2 a_xy = vec2(0.0), a_abs = vec2(0.0);
+                vec3 a_conic = vec3(0.0), a_rgb = vec3(0.0);
+                float a_op = 0.0;
+                float w0, w1, w2, w3, w4, w5, w6, w7;
+                GRAD_STEP(0u, w0, e0)
+                GRAD_STEP(1u, w1, e1)
+                GRAD_STEP(2u, w2, e2)
+                GRAD_STEP(3u, w3, e3)
+                GRAD_STEP(4u, w4, e4)
+                GRAD_STEP(5u, w5, e5)
+                GRAD_STEP(6u, w6, e6)
+                GRAD_STEP(7u, w7, e7)
+                // Lane l's Gaussian had a contributor in this subgroup.
+                uint any_mask = subgroupOr(cmask); // outside any branch: every lane's bits count
+                bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
+                if (mine_live && gl_SubgroupInvocationID < SUB) {
+                    uint b0 = kl * NGEO;
+                    SHARED_ADD(b0 + 0u, a_xy.x);
+                    SHARED_ADD(b0 + 1u, a_xy.y);
+                    SHARED_ADD(b0 + 2u, a_abs.x);
+                    SHARED_ADD(b0 + 3u, a_abs.y);
+                    SHARED_ADD(b0 + 4u, a_conic.x);
+                    SHARED_ADD(b0 + 5u, a_conic.y);
+                    SHARED_ADD(b0 + 6u, a_conic.z);
+                    SHARED_ADD(b0 + 7u, a_op);
+                    SHARED_ADD(b0 + 8u, a_rgb.x);
+                    SHARED_ADD(b0 + 9u, a_rgb.y);
+                    SHARED_ADD(b0 + 10u, a_rgb.z);
+                }
+                for (uint c = 0u; c < D; c++) {
+                    float dfc = DF(c);
+                    float mine = 0.0;
+                    FEAT_STEP(0u, w0)
+                    FEAT_STEP(1u, w1)
+                    FEAT_STEP(2u, w2)
+                    FEAT_STEP(3u, w3)
+                    FEAT_STEP(4u, w4)
+                    FEAT_STEP(5u, w5)
+                    FEAT_STEP(6u, w6)
+                    FEAT_STEP(7u, w7)
+                    if (mine_live && gl_SubgroupInvocationID < SUB) {
+                        ATOMIC_ADD(g_features, m_id * D + c, mine);
+                    }
+                }
             }
-            uint g = s_id[k];
-            float Ti = 0.0, w = 0.0, d_alpha = 0.0;
-            if (contrib) {
-                Ti = T / (1.0 - alpha);
-                w = alpha * Ti;
-                float dot_f = 0.0;
+        } else {
+            // Shared-memory walk: every pixel reads Gaussian k from shared memory.
+            for (uint kk = hi - lo; kk > 0u; kk--) {
+                uint k = kk - 1u;
+                uint idx = lo + k;
+                vec4 co = s_conic_op[k];
+                vec2 d = s_xy[k] - p;
+                float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;
+                float G = exp(-sigma);
+                float raw = co.w * G;
+                float alpha = min(ALPHA_MAX, raw);
+                bool contrib = inside && idx < last && sigma >= 0.0 && alpha >= ALPHA_MIN;
+                if (!subgroupAny(contrib)) {
+                    continue;
+                }
+                uint g = s_id[k];
+                float Ti = 0.0, w = 0.0, d_alpha = 0.0;
+                if (contrib) {
+                    Ti = T / (1.0 - alpha);
+                    w = alpha * Ti;
+                    float dot_f = 0.0;
+                    if (D <= DF_CACHE) {
+                        for (uint c = 0u; c < D; c++) {
+                            dot_f += float(features.v[g * D + c]) * df_cache[c];
+                        }
+                    } else {
+                        for (uint c = 0u; c < D; c++) {
+                            dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
+                        }
+                    }
+                    vec3 col = s_rgb[k];
+                    float inv = 1.0 / (1.0 - alpha);
+                    d_alpha = dot((col * Ti - S * inv), dC) + dot_f * Ti - q * inv;
+                    S += col * w;
+                    q += w * dot_f;
+                    T = Ti;
+                }
+                bool live = contrib && raw <= ALPHA_MAX;
+                float d_sigma = live ? -d_alpha * co.w * G : 0.0;
+                vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;
+                vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;
+                float go = live ? d_alpha * G : 0.0;
+                vec3 grgb = w * dC;
+
+                vec2 sxy = subgroupAdd(gxy);
+                vec2 sabs = subgroupAdd(abs(gxy));
+                vec3 sconic = subgroupAdd(gc);
+                float sop = subgroupAdd(go);
+                vec3 srgb = subgroupAdd(grgb);
+                if (subgroupElect()) {
+                    uint b0 = k * NGEO;
+                    SHARED_ADD(b0 + 0u, sxy.x);
+                    SHARED_ADD(b0 + 1u, sxy.y);
+                    SHARED_ADD(b0 + 2u, sabs.x);
+                    SHARED_ADD(b0 + 3u, sabs.y);
+                    SHARED_ADD(b0 + 4u, sconic.x);
+                    SHARED_ADD(b0 + 5u, sconic.y);
+                    SHARED_ADD(b0 + 6u, sconic.z);
+                    SHARED_ADD(b0 + 7u, sop);
+                    SHARED_ADD(b0 + 8u, srgb.x);
+                    SHARED_ADD(b0 + 9u, srgb.y);
+                    SHARED_ADD(b0 + 10u, srgb.z);
+                }
+                // w = 0 where the pixel did not blend Gaussian k, and the cache holds 0 outside
+                // the image.
                 if (D <= DF_CACHE) {
                     for (uint c = 0u; c < D; c++) {
-                        dot_f += float(features.v[g * D + c]) * df_cache[c];
+                        float gf = subgroupAdd(w * df_cache[c]);
+                        if (subgroupElect()) {
+                            ATOMIC_ADD(g_features, g * D + c, gf);
+                        }
                     }
                 } else {
                     for (uint c = 0u; c < D; c++) {
-                        dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
-                    }
-                }
-                vec3 col = s_rgb[k];
-                float inv = 1.0 / (1.0 - alpha);
-                d_alpha = dot((col * Ti - S * inv), dC) + dot_f * Ti - q * inv;
-                S += col * w;
-                q += w * dot_f;
-                T = Ti;
-            }
-            bool live = contrib && raw <= ALPHA_MAX;
-            float d_sigma = live ? -d_alpha * co.w * G : 0.0;
-            vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;
-            vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;
-            float go = live ? d_alpha * G : 0.0;
-            vec3 grgb = w * dC;
-
-            vec2 sxy = subgroupAdd(gxy);
-            vec2 sabs = subgroupAdd(abs(gxy));
-            vec3 sconic = subgroupAdd(gc);
-            float sop = subgroupAdd(go);
-            vec3 srgb = subgroupAdd(grgb);
-            if (subgroupElect()) {
-                uint b0 = k * NGEO;
-                SHARED_ADD(b0 + 0u, sxy.x);
-                SHARED_ADD(b0 + 1u, sxy.y);
-                SHARED_ADD(b0 + 2u, sabs.x);
-                SHARED_ADD(b0 + 3u, sabs.y);
-                SHARED_ADD(b0 + 4u, sconic.x);
-                SHARED_ADD(b0 + 5u, sconic.y);
-                SHARED_ADD(b0 + 6u, sconic.z);
-                SHARED_ADD(b0 + 7u, sop);
-                SHARED_ADD(b0 + 8u, srgb.x);
-                SHARED_ADD(b0 + 9u, srgb.y);
-                SHARED_ADD(b0 + 10u, srgb.z);
-            }
-            // w = 0 where the pixel did not blend Gaussian k, and the cache holds 0 outside
-            // the image.
-            if (D <= DF_CACHE) {
-                for (uint c = 0u; c < D; c++) {
-                    float gf = subgroupAdd(w * df_cache[c]);
-                    if (subgroupElect()) {
-                        ATOMIC_ADD(g_features, g * D + c, gf);
-                    }
-                }
-            } else {
-                for (uint c = 0u; c < D; c++) {
-                    float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
-                    if (subgroupElect()) {
-                        ATOMIC_ADD(g_features, g * D + c, gf);
+                        float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
+                        if (subgroupElect()) {
+                            ATOMIC_ADD(g_features, g * D + c, gf);
+                        }
                     }
                 }
             }

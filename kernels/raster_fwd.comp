@@ -11,8 +11,16 @@
 // ceil(D / FEAT_CHUNK) walks, colour and alpha are written by the first. Outputs per
 // pixel: colour (+ T · background), final transmittance, the end of its contributing
 // list (one past the last intersection that contributed; the list start when none), and
-// the D feature channels.
+// the D feature channels. On CPU devices with 8-lane subgroups (SUB_BCAST = 1), each
+// subgroup takes the batch 8 Gaussians at a time: lane l reads Gaussian l's data and
+// features once and every pixel gets them by subgroupBroadcast, because on llvmpipe a
+// read at an address the compiler cannot prove uniform is a loop over the lanes
+// (1.3–1.5× faster there); the 8 feature terms are summed in f32 before one add to the
+// accumulator.
 #extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
 #include "common.glsl"
 #include "gaussian.glsl"
 #include "features.glsl"
@@ -22,6 +30,9 @@ layout(local_size_x = 16, local_size_y = 16) in;
 
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint FEAT_CHUNK = 16u; // channels per walk, set per device
+// 1: blend through subgroup broadcasts (CPU devices with subgroups of ≥ SUB lanes)
+layout(constant_id = 1) const uint SUB_BCAST = 0u;
+const uint SUB = 8u;
 
 layout(push_constant) uniform Push {
     vec4 background;  // rgb, unused w
@@ -48,6 +59,34 @@ shared vec2 s_xy[BATCH];
 shared vec4 s_conic_op[BATCH];
 shared vec3 s_rgb[BATCH];
 shared uint s_done;
+
+// One step of the broadcast walk: Gaussian k0 + K, held by lane K, blended into this pixel;
+// its weight goes to W (0 where it does not contribute or lies past the batch).
+#define BLEND_STEP(K, W)                                                                 \
+    {                                                                                    \
+        vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
+        vec4 co = subgroupBroadcast(m_co, K);                                            \
+        vec3 g_rgb = subgroupBroadcast(m_rgb, K);                                        \
+        W = 0.0;                                                                         \
+        if (!done && k0 + K < n) {                                                       \
+            vec2 d = g_xy - p;                                                           \
+            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y; \
+            float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                            \
+            if (sigma >= 0.0 && alpha >= ALPHA_MIN) {                                    \
+                float next_T = T * (1.0 - alpha);                                        \
+                if (next_T < T_MIN) {                                                    \
+                    done = true;                                                         \
+                } else {                                                                 \
+                    W = alpha * T;                                                       \
+                    T = next_T;                                                          \
+                    last = start + k0 + K + 1u;                                          \
+                }                                                                        \
+            }                                                                            \
+        }                                                                                \
+        if (walk == 0u) {                                                                \
+            C += W * g_rgb;                                                              \
+        }                                                                                \
+    }
 
 void main() {
     uvec2 tile = gl_WorkGroupID.xy;
@@ -92,6 +131,53 @@ void main() {
                 break;
             }
             uint n = min(BATCH, range.y - start);
+            if (SUB_BCAST != 0u) {
+                // Lane l of each subgroup reads Gaussian k0 + l (mod SUB) once; every pixel
+                // gets it by broadcast with a constant lane, a register shuffle on CPU
+                // devices, where a shared or global read at an address the compiler cannot
+                // prove uniform is a loop over the lanes.
+                uint sl = gl_SubgroupInvocationID % SUB;
+                for (uint k0 = 0u; k0 < n; k0 += SUB) {
+                    if (subgroupAll(done)) {
+                        break;
+                    }
+                    uint kk = min(k0 + sl, n - 1u);
+                    vec2 m_xy = s_xy[kk];
+                    vec4 m_co = s_conic_op[kk];
+                    vec3 m_rgb = s_rgb[kk];
+                    uint m_id = s_id[kk];
+                    float w0, w1, w2, w3, w4, w5, w6, w7;
+                    BLEND_STEP(0, w0)
+                    BLEND_STEP(1, w1)
+                    BLEND_STEP(2, w2)
+                    BLEND_STEP(3, w3)
+                    BLEND_STEP(4, w4)
+                    BLEND_STEP(5, w5)
+                    BLEND_STEP(6, w6)
+                    BLEND_STEP(7, w7)
+                    float wmax = max(max(max(w0, w1), max(w2, w3)), max(max(w4, w5), max(w6, w7)));
+                    if (subgroupAny(wmax > 0.0)) {
+                        uint fb = m_id * D + c0;
+                        for (uint c = 0u; c < FEAT_CHUNK; c++) {
+                            if (c0 + c < D) {
+                                // Eight terms summed in f32, then rounded once to the accumulator's type.
+                                float v = float(features.v[fb + c]);
+                                float acc = float(F[c]);
+                                acc += w0 * subgroupBroadcast(v, 0u);
+                                acc += w1 * subgroupBroadcast(v, 1u);
+                                acc += w2 * subgroupBroadcast(v, 2u);
+                                acc += w3 * subgroupBroadcast(v, 3u);
+                                acc += w4 * subgroupBroadcast(v, 4u);
+                                acc += w5 * subgroupBroadcast(v, 5u);
+                                acc += w6 * subgroupBroadcast(v, 6u);
+                                acc += w7 * subgroupBroadcast(v, 7u);
+                                F[c] = FEAT_T(acc);
+                            }
+                        }
+                    }
+                }
+                continue;
+            }
             for (uint k = 0u; k < n && !done; k++) {
                 vec4 co = s_conic_op[k];
                 vec2 d = s_xy[k] - p;

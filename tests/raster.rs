@@ -53,20 +53,23 @@ struct Diff {
 }
 
 fn compare(ctx: &Context, g: &GaussiansHost, cam: &Camera, sh_degree: u32) -> Diff {
-    compare_chunked(ctx, g, cam, sh_degree, None)
+    compare_chunked(ctx, g, cam, sh_degree, None, None)
 }
 
+/// `chunk` and `broadcast`: None for the device's defaults.
 fn compare_chunked(
     ctx: &Context,
     g: &GaussiansHost,
     cam: &Camera,
     sh_degree: u32,
     chunk: Option<u32>,
+    broadcast: Option<bool>,
 ) -> Diff {
     let bg = [0.1f32, 0.2, 0.3];
     let buffers = GaussianBuffers::upload_with(ctx, g, Precision::F32).unwrap();
     let mut raster = Rasterizer::new(ctx, g.len() as u32, 1024).unwrap();
     raster.set_feature_chunk(chunk);
+    raster.set_broadcast(broadcast).unwrap();
     let frame = raster.render(&buffers, cam, sh_degree, bg).unwrap();
     drop((raster, buffers));
     let proj = project(g, cam, sh_degree);
@@ -118,11 +121,32 @@ fn compare_chunked(
     out
 }
 
+/// Compares with the reference on the device's default path and, where the device has it,
+/// on the other walk (subgroup broadcasts on CPU devices, shared-memory reads on GPUs).
 fn check(ctx: &Context, n: usize, w: u32, h: u32, d: usize, sh_degree: u32, seed: u64) {
     let g = scene(n, d, 3, seed);
     let cam = camera(w, h);
-    let diff = compare(ctx, &g, &cam, sh_degree);
-    let what = format!("N={n} {w}x{h} D={d} sh={sh_degree}");
+    let default = sago_engine::raster::sub_broadcast(ctx);
+    let mut walks = vec![None];
+    let i = ctx.info();
+    if i.min_subgroup_size == 8 && i.max_subgroup_size == 8 {
+        walks.push(Some(!default));
+    }
+    for broadcast in walks {
+        check_walk(&g, &cam, ctx, sh_degree, broadcast);
+    }
+}
+
+fn check_walk(
+    g: &GaussiansHost,
+    cam: &Camera,
+    ctx: &Context,
+    sh_degree: u32,
+    broadcast: Option<bool>,
+) {
+    let (n, w, h, d) = (g.len(), cam.width, cam.height, g.channels);
+    let diff = compare_chunked(ctx, g, cam, sh_degree, None, broadcast);
+    let what = format!("N={n} {w}x{h} D={d} sh={sh_degree} broadcast {broadcast:?}");
     eprintln!(
         "{what}: max |Δrgb| {:.2e}, |Δfeat| {:.2e}, |ΔT| {:.2e}, band {}/{}, last differs at {}",
         diff.max_rgb, diff.max_feat, diff.max_t, diff.band, diff.pixels, diff.last_mismatch
@@ -173,7 +197,7 @@ fn paper_channel_count_matches_reference() {
     // Channel chunks per walk of the lists, as GPUs use them (16), and an odd one.
     for chunk in [16, 7] {
         let g = scene(300, 122, 1, 8);
-        let diff = compare_chunked(&ctx, &g, &camera(48, 40), 1, Some(chunk));
+        let diff = compare_chunked(&ctx, &g, &camera(48, 40), 1, Some(chunk), None);
         assert!(
             diff.max_feat <= ATOL && diff.max_rgb <= ATOL,
             "chunk {chunk}: {} / {}",
@@ -305,13 +329,24 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     // chunk None: the device's default (on CPU devices above DF_CACHE_MIN_CHANNELS, as in
     // the dense scene's 20, ∂L/∂F cached per pixel); Some(1): read from global memory, the
     // GPU path.
-    for (cas, chunk) in [
-        (false, None),
-        (true, None),
-        (false, Some(1)),
-        (true, Some(1)),
-    ] {
+    // broadcast None: the device's walk (subgroup broadcasts on 8-lane CPU devices); the
+    // other walk too where the device has both.
+    let i = ctx.info();
+    let other = (i.min_subgroup_size == 8 && i.max_subgroup_size == 8)
+        .then(|| !sago_engine::raster::sub_broadcast(ctx));
+    let mut runs = vec![
+        (false, None, None),
+        (true, None, None),
+        (false, Some(1), None),
+        (true, Some(1), None),
+    ];
+    if let Some(b) = other {
+        runs.push((false, None, Some(b)));
+        runs.push((true, Some(1), Some(b)));
+    }
+    for (cas, chunk, broadcast) in runs {
         raster.set_feature_chunk(chunk);
+        raster.set_broadcast(broadcast).unwrap();
         let mut rec = Recording::new();
         raster
             .record_forward(&mut rec, &buffers, &cam, 2, bg, &out)
@@ -354,19 +389,26 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
             ),
             ("features", &got.features, want_feat.clone()),
         ];
+        // Every group is reported before the first failure.
+        let mut failed = Vec::new();
         for (name, got, want) in groups {
             let scale = want.iter().fold(0.0f64, |m, x| m.max(x.abs()));
             let err = got
                 .iter()
                 .zip(&want)
                 .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
-            eprintln!("cas={cas} chunk={chunk:?} {name}: max |Δ| {err:.3e} of scale {scale:.3e}");
-            assert!(scale > 0.0, "{name}: reference gradient is all zero");
-            assert!(
-                err <= GRAD_RTOL * scale,
-                "cas={cas} chunk={chunk:?} {name}: max error {err} vs scale {scale}"
+            eprintln!(
+                "cas={cas} chunk={chunk:?} broadcast={broadcast:?} {name}: max |Δ| {err:.3e} of scale {scale:.3e}"
             );
+            assert!(scale > 0.0, "{name}: reference gradient is all zero");
+            if err > GRAD_RTOL * scale {
+                failed.push(format!("{name}: max error {err} vs scale {scale}"));
+            }
         }
+        assert!(
+            failed.is_empty(),
+            "cas={cas} chunk={chunk:?} broadcast={broadcast:?}: {failed:?}"
+        );
     }
     let frame = out.download(ctx, 0).unwrap();
     let tiles_x = cam.width.div_ceil(sago_engine::raster::TILE);

@@ -138,6 +138,26 @@ pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
     }
 }
 
+/// The broadcast walk hands Gaussians and sums between exactly 8 lanes.
+fn broadcast_possible(ctx: &Context) -> bool {
+    let i = ctx.info();
+    i.subgroup_size == 8 && i.min_subgroup_size == 8 && i.max_subgroup_size == 8
+}
+
+/// Whether `raster_fwd` hands each batch's Gaussians to the pixels through subgroup
+/// broadcasts: on CPU devices with subgroups of exactly 8 lanes (llvmpipe on AVX2), where a read from shared
+/// memory at a loop-dependent index costs one scalar load per lane and the broadcast one
+/// register shuffle; GPUs read shared memory at one address per subgroup at full speed.
+/// `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
+pub fn sub_broadcast(ctx: &Context) -> bool {
+    let possible = broadcast_possible(ctx);
+    match std::env::var("SAGO_RASTER_BROADCAST").ok().as_deref() {
+        Some("0") => false,
+        Some("1") => possible,
+        _ => possible && ctx.info().is_cpu(),
+    }
+}
+
 /// Gaussians on the host, structure of arrays.
 #[derive(Clone, Debug, Default)]
 pub struct GaussiansHost {
@@ -356,6 +376,7 @@ pub struct Rasterizer {
     scan: Scan,
     sort: RadixSort,
     feature_chunk: Option<u32>,
+    broadcast: Option<bool>,
 }
 
 fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
@@ -388,6 +409,7 @@ impl Rasterizer {
             scan: Scan::new(ctx, gaussian_capacity)?,
             sort: RadixSort::new(ctx, m as u32, true)?,
             feature_chunk: None,
+            broadcast: None,
         })
     }
 
@@ -404,6 +426,25 @@ impl Rasterizer {
     /// more than [`DF_CACHE_MIN_CHANNELS`].
     pub fn set_feature_chunk(&mut self, chunk: Option<u32>) {
         self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
+    }
+
+    /// Forces `raster_fwd`'s blending through subgroup broadcasts on or off (default
+    /// [`sub_broadcast`]); on needs subgroups of exactly 8 lanes and is refused otherwise.
+    pub fn set_broadcast(&mut self, on: Option<bool>) -> Result<()> {
+        if on == Some(true) && !broadcast_possible(&self.ctx) {
+            return Err(Error::Invalid(format!(
+                "raster broadcast walk needs subgroups of exactly 8 lanes; {} has {}..{}",
+                self.ctx.info().name,
+                self.ctx.info().min_subgroup_size,
+                self.ctx.info().max_subgroup_size
+            )));
+        }
+        self.broadcast = on;
+        Ok(())
+    }
+
+    fn broadcast(&self) -> bool {
+        self.broadcast.unwrap_or_else(|| sub_broadcast(&self.ctx))
     }
 
     /// The channels per walk in effect: the forced chunk, else the device's.
@@ -551,6 +592,7 @@ impl Rasterizer {
                 Precision::F16 => &RASTER_FWD_F16,
             })
             .spec("FEAT_CHUNK", self.chunk(g.channels))
+            .spec("SUB_BCAST", self.broadcast() as u32)
             .groups([cam.tiles_x(), cam.tiles_y(), 1])
             .bind("ranges", &out.ranges)
             .bind("values", &self.values)
@@ -739,6 +781,7 @@ impl Rasterizer {
         rec.dispatch(
             Dispatch::new(kernel)
                 .spec("DF_CACHE", df_cache)
+                .spec("SUB_BCAST", self.broadcast() as u32)
                 .groups([cam.tiles_x(), cam.tiles_y(), 1])
                 .bind("ranges", &out.ranges)
                 .bind("values", &self.values)
