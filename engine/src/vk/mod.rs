@@ -257,13 +257,14 @@ unsafe fn describe(
         .contains(vk::ShaderStageFlags::COMPUTE);
     let ops_ok = subgroup.supported_operations.contains(
         vk::SubgroupFeatureFlags::BASIC
+            | vk::SubgroupFeatureFlags::VOTE
             | vk::SubgroupFeatureFlags::BALLOT
             | vk::SubgroupFeatureFlags::ARITHMETIC,
     );
     let features_ok = if api < vk::API_VERSION_1_2 {
         Err(format!("Vulkan {} < 1.2", version_string(api)))
     } else if !stages_ok || !ops_ok {
-        Err("subgroup basic/ballot/arithmetic operations in compute shaders".into())
+        Err("subgroup basic/vote/ballot/arithmetic operations in compute shaders".into())
     } else {
         Ok(())
     };
