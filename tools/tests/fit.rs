@@ -381,9 +381,10 @@ fn fits_with_a_supervision_section() {
 
 /// The fit issue's quality check at full size: a 60-view 128×128 generated scene with oracle
 /// supervision, densified (100–700, at most 30 000 Gaussians), span identity, SH degree 1.
-/// Measured on lavapipe with exactly these settings: PSNR 24.87 dB, FG-ARI 0.998, mIoU 0.63,
-/// 24 839 Gaussians, 1 250 s on a loaded 2-core machine (21.7 dB and 0.993 before the span
-/// coefficients' learning rate was scaled by √(D/C)). The 28 dB target is NOT met at
+/// Measured on lavapipe with exactly these settings: PSNR 25.31 dB, FG-ARI 0.998, mIoU 0.63,
+/// 24 861 Gaussians, 1 534 s alone on a 2-core machine (with the rasterizer's broadcast walk;
+/// 24.7-24.9 dB before it, 21.7 dB and 0.993 before the span coefficients' learning rate was
+/// scaled by √(D/C)). The 28 dB target is NOT met at
 /// a CI-sized iteration count; the PSNR bound (measured − 1.9 dB, for other devices'
 /// rounding and atomics order) guards against regressions.
 const STD_ITERATIONS: &str = "1000";
