@@ -384,9 +384,9 @@ fn fits_with_a_supervision_section() {
 /// Measured on lavapipe with exactly these settings: PSNR 25.31 dB, FG-ARI 0.998, mIoU 0.63,
 /// 24 861 Gaussians, 1 534 s alone on a 2-core machine (with the rasterizer's broadcast walk;
 /// 24.7-24.9 dB before it, 21.7 dB and 0.993 before the span coefficients' learning rate was
-/// scaled by √(D/C)). The 28 dB target is NOT met at
-/// a CI-sized iteration count; the PSNR bound (measured − 1.9 dB, for other devices'
-/// rounding and atomics order) guards against regressions.
+/// scaled by √(D/C)). The 28 dB target is NOT met at a CI-sized iteration count; the
+/// PSNR bound (about 2 dB under the measurements, for other devices' rounding and atomics
+/// order) guards against regressions.
 const STD_ITERATIONS: &str = "1000";
 const STD_MIN_PSNR: f64 = 23.0;
 const STD_MIN_FG_ARI: f64 = 0.9;
