@@ -66,7 +66,7 @@ layout(local_size_x = 16, local_size_y = 16) in;
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint DF_CACHE = 1u; // ≥ D: ∂L/∂F cached per pixel, set per device
 // 1: Gaussians handed to the pixels by subgroup broadcast, sums handed back to one lane per
-// Gaussian (CPU devices with subgroups of ≥ SUB lanes; see raster_fwd)
+// Gaussian (only set where subgroups have exactly SUB lanes; see raster_fwd)
 layout(constant_id = 1) const uint SUB_BCAST = 0u;
 const uint SUB = 8u;
 
@@ -229,7 +229,7 @@ void main() {
         }
         barrier();
         if (SUB_BCAST != 0u) {
-            uint sl = gl_SubgroupInvocationID % SUB;
+            uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
             for (uint top = hi - lo; top > 0u; top -= min(top, SUB)) {
                 // Lane l holds Gaussian top - 1 - l (clamped into the batch).
                 uint kl = top - 1u - min(sl, top - 1u);
@@ -277,7 +277,7 @@ void main() {
                 // Lane l's Gaussian had a contributor in this subgroup.
                 uint any_mask = subgroupOr(cmask); // outside any branch: every lane's bits count
                 bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
-                if (mine_live && gl_SubgroupInvocationID < SUB) {
+                if (mine_live) {
                     uint b0 = kl * NGEO;
                     SHARED_ADD(b0 + 0u, a_xy.x);
                     SHARED_ADD(b0 + 1u, a_xy.y);
@@ -302,7 +302,7 @@ void main() {
                     FEAT_STEP(5u, w5)
                     FEAT_STEP(6u, w6)
                     FEAT_STEP(7u, w7)
-                    if (mine_live && gl_SubgroupInvocationID < SUB) {
+                    if (mine_live) {
                         ATOMIC_ADD(g_features, m_id * D + c, mine);
                     }
                 }

@@ -30,7 +30,7 @@ layout(local_size_x = 16, local_size_y = 16) in;
 
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint FEAT_CHUNK = 16u; // channels per walk, set per device
-// 1: blend through subgroup broadcasts (CPU devices with subgroups of ≥ SUB lanes)
+// 1: blend through subgroup broadcasts (only set where subgroups have exactly SUB lanes)
 layout(constant_id = 1) const uint SUB_BCAST = 0u;
 const uint SUB = 8u;
 
@@ -132,11 +132,10 @@ void main() {
             }
             uint n = min(BATCH, range.y - start);
             if (SUB_BCAST != 0u) {
-                // Lane l of each subgroup reads Gaussian k0 + l (mod SUB) once; every pixel
-                // gets it by broadcast with a constant lane, a register shuffle on CPU
-                // devices, where a shared or global read at an address the compiler cannot
-                // prove uniform is a loop over the lanes.
-                uint sl = gl_SubgroupInvocationID % SUB;
+                // Lane l of each subgroup reads Gaussian k0 + l once; every pixel gets it by
+                // broadcast with a constant lane: one read loop over the lanes per 8
+                // Gaussians instead of one per Gaussian.
+                uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
                 for (uint k0 = 0u; k0 < n; k0 += SUB) {
                     if (subgroupAll(done)) {
                         break;

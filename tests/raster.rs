@@ -128,8 +128,7 @@ fn check(ctx: &Context, n: usize, w: u32, h: u32, d: usize, sh_degree: u32, seed
     let cam = camera(w, h);
     let default = sago_engine::raster::sub_broadcast(ctx);
     let mut walks = vec![None];
-    let i = ctx.info();
-    if i.min_subgroup_size == 8 && i.max_subgroup_size == 8 {
+    if sago_engine::raster::broadcast_possible(ctx) {
         walks.push(Some(!default));
     }
     for broadcast in walks {
@@ -331,8 +330,7 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     // GPU path.
     // broadcast None: the device's walk (subgroup broadcasts on 8-lane CPU devices); the
     // other walk too where the device has both.
-    let i = ctx.info();
-    let other = (i.min_subgroup_size == 8 && i.max_subgroup_size == 8)
+    let other = sago_engine::raster::broadcast_possible(ctx)
         .then(|| !sago_engine::raster::sub_broadcast(ctx));
     let mut runs = vec![
         (false, None, None),

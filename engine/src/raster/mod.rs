@@ -138,17 +138,18 @@ pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
     }
 }
 
-/// The broadcast walk hands Gaussians and sums between exactly 8 lanes.
-fn broadcast_possible(ctx: &Context) -> bool {
+/// Whether the device can take the raster kernels' broadcast walk, which hands Gaussians
+/// and sums between exactly 8 lanes.
+pub fn broadcast_possible(ctx: &Context) -> bool {
     let i = ctx.info();
     i.subgroup_size == 8 && i.min_subgroup_size == 8 && i.max_subgroup_size == 8
 }
 
-/// Whether `raster_fwd` hands each batch's Gaussians to the pixels through subgroup
-/// broadcasts: on CPU devices with subgroups of exactly 8 lanes (llvmpipe on AVX2), where a read from shared
-/// memory at a loop-dependent index costs one scalar load per lane and the broadcast one
-/// register shuffle; GPUs read shared memory at one address per subgroup at full speed.
-/// `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
+/// Whether `raster_fwd` and `raster_bwd` hand each batch's Gaussians to the pixels through
+/// subgroup broadcasts, 8 at a time: on CPU devices with subgroups of exactly 8 lanes
+/// (llvmpipe on AVX2), where a read from shared memory at a loop-dependent index, and every
+/// atomic, is a loop over the lanes; GPUs read shared memory at one address per subgroup at
+/// full speed. `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
 pub fn sub_broadcast(ctx: &Context) -> bool {
     let possible = broadcast_possible(ctx);
     match std::env::var("SAGO_RASTER_BROADCAST").ok().as_deref() {
@@ -428,8 +429,8 @@ impl Rasterizer {
         self.feature_chunk = chunk.map(|c| c.clamp(1, MAX_CHANNELS as u32));
     }
 
-    /// Forces `raster_fwd`'s blending through subgroup broadcasts on or off (default
-    /// [`sub_broadcast`]); on needs subgroups of exactly 8 lanes and is refused otherwise.
+    /// Forces the broadcast walk of `raster_fwd` and `raster_bwd` on or off (default
+    /// [`sub_broadcast`]); on needs [`broadcast_possible`] and is refused otherwise.
     pub fn set_broadcast(&mut self, on: Option<bool>) -> Result<()> {
         if on == Some(true) && !broadcast_possible(&self.ctx) {
             return Err(Error::Invalid(format!(
