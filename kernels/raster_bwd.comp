@@ -27,13 +27,16 @@
 // Gaussians back to front, each one's subgroup sums handed to its lane, and the 8 lanes
 // add their Gaussian's sums to shared and global memory together, one atomic loop for 8
 // Gaussians instead of 8. (Sums formed from 8 broadcasts instead of subgroupAdd were 3×
-// slower there.)
+// slower there.) Each invocation there takes PIX pixels (a vertical run of its tile
+// column; the workgroup is 16 × 16/PIX) and sums their gradients in registers before the
+// subgroup sums, so every read loop, broadcast and subgroup sum serves PIX pixels.
 // (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
 // feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
 #extension GL_KHR_shader_subgroup_vote : require
+#extension GL_EXT_control_flow_attributes : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 #include "gaussian.glsl"
@@ -61,13 +64,15 @@
     }
 #endif
 
-layout(local_size_x = 16, local_size_y = 16) in;
+layout(local_size_x = 16, local_size_y_id = 2) in; // 16 rows; 16 / PIX with the broadcast walk
 
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint DF_CACHE = 1u; // ≥ D: ∂L/∂F cached per pixel, set per device
 // 1: Gaussians handed to the pixels by subgroup broadcast, sums handed back to one lane per
 // Gaussian (only set where subgroups have exactly SUB lanes; see raster_fwd)
 layout(constant_id = 1) const uint SUB_BCAST = 0u;
+// Pixels per invocation (broadcast walk only; the host sets local_size_y = 16 / PIX)
+layout(constant_id = 3) const uint PIX = 1u;
 const uint SUB = 8u;
 
 layout(push_constant) uniform Push {
@@ -106,56 +111,125 @@ const uint NGEO = 11u;
 shared SHARED_T s_grad[BATCH * NGEO];
 shared uint s_end;
 
-float df_cache[DF_CACHE];
+// Pixel r's ∂L/∂F, cached on CPU devices above 16 channels (DF_CACHE ≥ D).
+float df_cache[DF_CACHE * PIX];
 
-// ∂L/∂F of this pixel, channel c: cached or from global memory (0 outside the image).
-#define DF(c) (D <= DF_CACHE ? df_cache[c] : (inside ? d_features.v[pidx * D + (c)] : 0.0))
+// ∂L/∂F of this invocation's pixel r, channel c: cached or from global memory (0 outside
+// the image).
+#define DF(r, c) (D <= DF_CACHE ? df_cache[(r) * DF_CACHE + (c)] : (inside[r] ? d_features.v[pidx[r] * D + (c)] : 0.0))
 
-// Broadcast walk, pass 1: whether this pixel blends Gaussian top - 1 - K of the batch.
+// Stages list entries [lo, hi) in shared memory and zeroes their gradient sums, `stride`
+// invocations taking every stride-th slot.
+void stage(uint lo, uint hi, uint lid, uint stride) {
+    for (uint slot = lid; slot < BATCH; slot += stride) {
+        uint j = lo + slot;
+        if (j < hi) {
+            uint g = values.v[j];
+            s_id[slot] = g;
+            s_xy[slot] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
+            s_conic_op[slot] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
+            s_rgb[slot] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
+        }
+        for (uint c = 0u; c < NGEO; c++) {
+#ifdef ATOMIC_CAS
+            s_grad[slot * NGEO + c] = 0u;
+#else
+            s_grad[slot * NGEO + c] = 0.0;
+#endif
+        }
+    }
+}
+
+// Adds the batch's workgroup sums (slots [0, n)) to global memory, `stride` invocations
+// taking every stride-th slot.
+void flush(uint n, uint lid, uint stride) {
+    for (uint slot = lid; slot < n; slot += stride) {
+        uint g = s_id[slot];
+        uint b0 = slot * NGEO;
+        float v[NGEO];
+        for (uint c = 0u; c < NGEO; c++) {
+            v[c] = SHARED_GET(b0 + c);
+        }
+        if (v[0] != 0.0 || v[1] != 0.0) {
+            ATOMIC_ADD(g_xy, 2u * g, v[0]);
+            ATOMIC_ADD(g_xy, 2u * g + 1u, v[1]);
+            ATOMIC_ADD(g_xy_abs, 2u * g, v[2]);
+            ATOMIC_ADD(g_xy_abs, 2u * g + 1u, v[3]);
+        }
+        if (v[4] != 0.0 || v[5] != 0.0 || v[6] != 0.0) {
+            ATOMIC_ADD(g_conic, 3u * g, v[4]);
+            ATOMIC_ADD(g_conic, 3u * g + 1u, v[5]);
+            ATOMIC_ADD(g_conic, 3u * g + 2u, v[6]);
+        }
+        if (v[7] != 0.0) {
+            ATOMIC_ADD(g_opacity, g, v[7]);
+        }
+        if (v[8] != 0.0 || v[9] != 0.0 || v[10] != 0.0) {
+            ATOMIC_ADD(g_rgb, 3u * g, v[8]);
+            ATOMIC_ADD(g_rgb, 3u * g + 1u, v[9]);
+            ATOMIC_ADD(g_rgb, 3u * g + 2u, v[10]);
+        }
+    }
+}
+
+// Broadcast walk, pass 1: which of this invocation's pixels blend Gaussian top - 1 - K of
+// the batch (bit K of cmask[r]).
 #define CONTRIB_STEP(K)                                                                  \
     if (K < top) {                                                                       \
         vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
         vec4 co = subgroupBroadcast(m_co, K);                                            \
-        vec2 d = g_xy - p;                                                               \
-        float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;    \
-        float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                                \
-        if (inside && lo + top - 1u - K < last && sigma >= 0.0 && alpha >= ALPHA_MIN) {   \
-            cmask |= 1u << K;                                                            \
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {                                     \
+            vec2 d = g_xy - p[r];                                                        \
+            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y; \
+            float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                            \
+            if (inside[r] && lo + top - 1u - K < last[r] && sigma >= 0.0 && alpha >= ALPHA_MIN) { \
+                cmask[r] |= 1u << K;                                                     \
+            }                                                                            \
         }                                                                                \
     }
 
-// Pass 2, back to front: Gaussian top - 1 - K's gradients for this pixel; their subgroup
-// sums go to lane K's accumulators a[], the blend weight to W for the feature gradients.
-#define GRAD_STEP(K, W, DOT)                                                             \
-    W = 0.0;                                                                             \
-    if (subgroupAny((cmask & (1u << K)) != 0u)) {                                        \
+// Pass 2, back to front: Gaussian top - 1 - K's gradients, summed over this invocation's
+// pixels and then over the subgroup, to lane K's accumulators a_*; pixel r's blend weight
+// to w[r * SUB + K] for the feature gradients.
+#define GRAD_STEP(K)                                                                     \
+    [[unroll]] for (uint r = 0u; r < PIX; r++) {                                         \
+        w[r * SUB + K] = 0.0;                                                            \
+    }                                                                                    \
+    if (subgroupAny((cm_all & (1u << K)) != 0u)) {                                       \
         vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
         vec4 co = subgroupBroadcast(m_co, K);                                            \
         vec3 col = subgroupBroadcast(m_rgb, K);                                          \
-        vec2 d = g_xy - p;                                                               \
-        float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;    \
-        float G = exp(-sigma);                                                           \
-        float raw = co.w * G;                                                            \
-        float alpha = min(ALPHA_MAX, raw);                                               \
-        bool contrib = (cmask & (1u << K)) != 0u;                                        \
-        float d_alpha = 0.0;                                                             \
-        if (contrib) {                                                                   \
-            float Ti = T / (1.0 - alpha);                                                \
-            W = alpha * Ti;                                                              \
-            float inv = 1.0 / (1.0 - alpha);                                             \
-            d_alpha = dot((col * Ti - S * inv), dC) + DOT * Ti - q * inv;                \
-            S += col * W;                                                                \
-            q += W * DOT;                                                                \
-            T = Ti;                                                                      \
+        vec2 gxy = vec2(0.0), gabs = vec2(0.0);                                          \
+        vec3 gc = vec3(0.0), grgb = vec3(0.0);                                           \
+        float go = 0.0;                                                                  \
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {                                     \
+            if ((cmask[r] & (1u << K)) != 0u) {                                          \
+                vec2 d = g_xy - p[r];                                                    \
+                float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y; \
+                float G = exp(-sigma);                                                   \
+                float raw = co.w * G;                                                    \
+                float alpha = min(ALPHA_MAX, raw);                                       \
+                float Ti = T[r] / (1.0 - alpha);                                         \
+                float W = alpha * Ti;                                                    \
+                float inv = 1.0 / (1.0 - alpha);                                         \
+                float dot_f = e[r * SUB + K];                                            \
+                float d_alpha = dot((col * Ti - S[r] * inv), dC[r]) + dot_f * Ti - q[r] * inv; \
+                S[r] += col * W;                                                         \
+                q[r] += W * dot_f;                                                       \
+                T[r] = Ti;                                                               \
+                w[r * SUB + K] = W;                                                      \
+                bool live = raw <= ALPHA_MAX;                                            \
+                float d_sigma = live ? -d_alpha * co.w * G : 0.0;                        \
+                vec2 gp = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma; \
+                gc += vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;       \
+                gxy += gp;                                                               \
+                gabs += abs(gp);                                                         \
+                go += live ? d_alpha * G : 0.0;                                          \
+                grgb += W * dC[r];                                                       \
+            }                                                                            \
         }                                                                                \
-        bool live = contrib && raw <= ALPHA_MAX;                                         \
-        float d_sigma = live ? -d_alpha * co.w * G : 0.0;                                \
-        vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;           \
-        vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;     \
-        float go = live ? d_alpha * G : 0.0;                                             \
-        vec3 grgb = W * dC;                                                              \
         vec2 sxy = subgroupAdd(gxy);                                                     \
-        vec2 sabs = subgroupAdd(abs(gxy));                                               \
+        vec2 sabs = subgroupAdd(gabs);                                                   \
         vec3 sconic = subgroupAdd(gc);                                                   \
         float sop = subgroupAdd(go);                                                     \
         vec3 srgb = subgroupAdd(grgb);                                                   \
@@ -168,15 +242,177 @@ float df_cache[DF_CACHE];
         }                                                                                \
     }
 
-// Pass 3: channel c's feature gradient of Gaussian top - 1 - K, summed over the subgroup,
-// to lane K.
-#define FEAT_STEP(K, W)                                                                  \
+// Pass 3: channel c's feature gradient of Gaussian top - 1 - K, summed over this
+// invocation's pixels and the subgroup, to lane K.
+#define FEAT_STEP(K)                                                                     \
     if (((any_mask >> K) & 1u) != 0u) {                                                  \
-        float s_ = subgroupAdd(W * dfc);                                                 \
+        float t_ = 0.0;                                                                  \
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {                                     \
+            t_ += w[r * SUB + K] * dfc[r];                                               \
+        }                                                                                \
+        float s_ = subgroupAdd(t_);                                                      \
         mine = sl == K ? s_ : mine;                                                      \
     }
 
-void main() {
+// The broadcast walk (CPU devices with 8-lane subgroups): PIX pixels per invocation.
+void broadcast_walk() {
+    uvec2 tile = gl_WorkGroupID.xy;
+    uint lid = gl_LocalInvocationIndex;
+    const uint NINV = TILE * TILE / PIX;
+    uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
+    uint D = pc.channels;
+    uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
+
+    bool inside[PIX];
+    vec2 p[PIX];
+    uint pidx[PIX];
+    float T[PIX];
+    uint last[PIX];
+    vec3 dC[PIX];
+    vec3 S[PIX];
+    float q[PIX];
+    uint my_last = range.x;
+    [[unroll]] for (uint r = 0u; r < PIX; r++) {
+        uvec2 pix = tile * TILE + uvec2(gl_LocalInvocationID.x, gl_LocalInvocationID.y * PIX + r);
+        inside[r] = pix.x < pc.width && pix.y < pc.height;
+        p[r] = vec2(pix) + 0.5;
+        uint pi = pix.y * pc.width + pix.x;
+        pidx[r] = pi;
+        T[r] = inside[r] ? out_t.v[pi] : 1.0;
+        last[r] = inside[r] ? out_last.v[pi] : range.x;
+        dC[r] = inside[r] ? vec3(d_rgb.v[3u * pi], d_rgb.v[3u * pi + 1u], d_rgb.v[3u * pi + 2u]) : vec3(0.0);
+        S[r] = T[r] * pc.background.rgb;
+        q[r] = 0.0;
+        my_last = max(my_last, last[r]);
+        if (D <= DF_CACHE) {
+            for (uint c = 0u; c < D; c++) {
+                df_cache[r * DF_CACHE + c] = inside[r] ? d_features.v[pi * D + c] : 0.0;
+            }
+        }
+    }
+
+    if (lid == 0u) {
+        s_end = range.x;
+    }
+    barrier();
+    uint sg_last = subgroupMax(my_last);
+    if (subgroupElect()) {
+        atomicMax(s_end, sg_last);
+    }
+    barrier();
+    uint end = s_end;
+    uint count = end - range.x;
+    for (uint done = 0u; done < count; done += BATCH) {
+        uint hi = end - done;                   // batch covers [lo, hi)
+        uint lo = hi - min(BATCH, count - done);
+        barrier();
+        stage(lo, hi, lid, NINV);
+        barrier();
+        for (uint top = hi - lo; top > 0u; top -= min(top, SUB)) {
+            // Lane l holds Gaussian top - 1 - l (clamped into the batch).
+            uint kl = top - 1u - min(sl, top - 1u);
+            vec2 m_xy = s_xy[kl];
+            vec4 m_co = s_conic_op[kl];
+            vec3 m_rgb = s_rgb[kl];
+            uint cmask[PIX];
+            [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                cmask[r] = 0u;
+            }
+            CONTRIB_STEP(0u)
+            CONTRIB_STEP(1u)
+            CONTRIB_STEP(2u)
+            CONTRIB_STEP(3u)
+            CONTRIB_STEP(4u)
+            CONTRIB_STEP(5u)
+            CONTRIB_STEP(6u)
+            CONTRIB_STEP(7u)
+            uint cm_all = 0u;
+            [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                cm_all |= cmask[r];
+            }
+            if (!subgroupAny(cm_all != 0u)) {
+                continue;
+            }
+            uint m_id = s_id[kl];
+            float e[PIX * SUB];
+            [[unroll]] for (uint i = 0u; i < PIX * SUB; i++) {
+                e[i] = 0.0;
+            }
+            for (uint c = 0u; c < D; c++) {
+                float v = float(features.v[m_id * D + c]);
+                float v0 = subgroupBroadcast(v, 0u), v1 = subgroupBroadcast(v, 1u);
+                float v2 = subgroupBroadcast(v, 2u), v3 = subgroupBroadcast(v, 3u);
+                float v4 = subgroupBroadcast(v, 4u), v5 = subgroupBroadcast(v, 5u);
+                float v6 = subgroupBroadcast(v, 6u), v7 = subgroupBroadcast(v, 7u);
+                [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                    float dfc = DF(r, c);
+                    uint b = r * SUB;
+                    e[b] += v0 * dfc;
+                    e[b + 1u] += v1 * dfc;
+                    e[b + 2u] += v2 * dfc;
+                    e[b + 3u] += v3 * dfc;
+                    e[b + 4u] += v4 * dfc;
+                    e[b + 5u] += v5 * dfc;
+                    e[b + 6u] += v6 * dfc;
+                    e[b + 7u] += v7 * dfc;
+                }
+            }
+            vec2 a_xy = vec2(0.0), a_abs = vec2(0.0);
+            vec3 a_conic = vec3(0.0), a_rgb = vec3(0.0);
+            float a_op = 0.0;
+            float w[PIX * SUB];
+            GRAD_STEP(0u)
+            GRAD_STEP(1u)
+            GRAD_STEP(2u)
+            GRAD_STEP(3u)
+            GRAD_STEP(4u)
+            GRAD_STEP(5u)
+            GRAD_STEP(6u)
+            GRAD_STEP(7u)
+            // Lane l's Gaussian had a contributor in this subgroup.
+            uint any_mask = subgroupOr(cm_all); // outside any branch: every lane's bits count
+            bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
+            if (mine_live) {
+                uint b0 = kl * NGEO;
+                SHARED_ADD(b0 + 0u, a_xy.x);
+                SHARED_ADD(b0 + 1u, a_xy.y);
+                SHARED_ADD(b0 + 2u, a_abs.x);
+                SHARED_ADD(b0 + 3u, a_abs.y);
+                SHARED_ADD(b0 + 4u, a_conic.x);
+                SHARED_ADD(b0 + 5u, a_conic.y);
+                SHARED_ADD(b0 + 6u, a_conic.z);
+                SHARED_ADD(b0 + 7u, a_op);
+                SHARED_ADD(b0 + 8u, a_rgb.x);
+                SHARED_ADD(b0 + 9u, a_rgb.y);
+                SHARED_ADD(b0 + 10u, a_rgb.z);
+            }
+            for (uint c = 0u; c < D; c++) {
+                float dfc[PIX];
+                [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                    dfc[r] = DF(r, c);
+                }
+                float mine = 0.0;
+                FEAT_STEP(0u)
+                FEAT_STEP(1u)
+                FEAT_STEP(2u)
+                FEAT_STEP(3u)
+                FEAT_STEP(4u)
+                FEAT_STEP(5u)
+                FEAT_STEP(6u)
+                FEAT_STEP(7u)
+                if (mine_live) {
+                    ATOMIC_ADD(g_features, m_id * D + c, mine);
+                }
+            }
+        }
+        barrier();
+        flush(hi - lo, lid, NINV);
+    }
+}
+
+// The shared-memory walk (GPUs): one pixel per invocation, every pixel reads Gaussian k
+// from shared memory.
+void shared_walk() {
     uvec2 tile = gl_WorkGroupID.xy;
     uint lid = gl_LocalInvocationIndex;
     uvec2 pix = tile * TILE + gl_LocalInvocationID.xy;
@@ -212,210 +448,96 @@ void main() {
         uint hi = end - done;                   // batch covers [lo, hi)
         uint lo = hi - min(BATCH, count - done);
         barrier();
-        uint j = lo + lid;
-        if (j < hi) {
-            uint g = values.v[j];
-            s_id[lid] = g;
-            s_xy[lid] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
-            s_conic_op[lid] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
-            s_rgb[lid] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
-        }
-        for (uint c = 0u; c < NGEO; c++) {
-#ifdef ATOMIC_CAS
-            s_grad[lid * NGEO + c] = 0u;
-#else
-            s_grad[lid * NGEO + c] = 0.0;
-#endif
-        }
+        stage(lo, hi, lid, BATCH);
         barrier();
-        if (SUB_BCAST != 0u) {
-            uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
-            for (uint top = hi - lo; top > 0u; top -= min(top, SUB)) {
-                // Lane l holds Gaussian top - 1 - l (clamped into the batch).
-                uint kl = top - 1u - min(sl, top - 1u);
-                vec2 m_xy = s_xy[kl];
-                vec4 m_co = s_conic_op[kl];
-                vec3 m_rgb = s_rgb[kl];
-                uint cmask = 0u;
-                CONTRIB_STEP(0u)
-                CONTRIB_STEP(1u)
-                CONTRIB_STEP(2u)
-                CONTRIB_STEP(3u)
-                CONTRIB_STEP(4u)
-                CONTRIB_STEP(5u)
-                CONTRIB_STEP(6u)
-                CONTRIB_STEP(7u)
-                if (!subgroupAny(cmask != 0u)) {
-                    continue;
-                }
-                uint m_id = s_id[kl];
-                float e0 = 0.0, e1 = 0.0, e2 = 0.0, e3 = 0.0, e4 = 0.0, e5 = 0.0, e6 = 0.0, e7 = 0.0;
-                for (uint c = 0u; c < D; c++) {
-                    float v = float(features.v[m_id * D + c]);
-                    float dfc = DF(c);
-                    e0 += subgroupBroadcast(v, 0u) * dfc;
-                    e1 += subgroupBroadcast(v, 1u) * dfc;
-                    e2 += subgroupBroadcast(v, 2u) * dfc;
-                    e3 += subgroupBroadcast(v, 3u) * dfc;
-                    e4 += subgroupBroadcast(v, 4u) * dfc;
-                    e5 += subgroupBroadcast(v, 5u) * dfc;
-                    e6 += subgroupBroadcast(v, 6u) * dfc;
-                    e7 += subgroupBroadcast(v, 7u) * dfc;
-                }
-                vec2 a_xy = vec2(0.0), a_abs = vec2(0.0);
-                vec3 a_conic = vec3(0.0), a_rgb = vec3(0.0);
-                float a_op = 0.0;
-                float w0, w1, w2, w3, w4, w5, w6, w7;
-                GRAD_STEP(0u, w0, e0)
-                GRAD_STEP(1u, w1, e1)
-                GRAD_STEP(2u, w2, e2)
-                GRAD_STEP(3u, w3, e3)
-                GRAD_STEP(4u, w4, e4)
-                GRAD_STEP(5u, w5, e5)
-                GRAD_STEP(6u, w6, e6)
-                GRAD_STEP(7u, w7, e7)
-                // Lane l's Gaussian had a contributor in this subgroup.
-                uint any_mask = subgroupOr(cmask); // outside any branch: every lane's bits count
-                bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
-                if (mine_live) {
-                    uint b0 = kl * NGEO;
-                    SHARED_ADD(b0 + 0u, a_xy.x);
-                    SHARED_ADD(b0 + 1u, a_xy.y);
-                    SHARED_ADD(b0 + 2u, a_abs.x);
-                    SHARED_ADD(b0 + 3u, a_abs.y);
-                    SHARED_ADD(b0 + 4u, a_conic.x);
-                    SHARED_ADD(b0 + 5u, a_conic.y);
-                    SHARED_ADD(b0 + 6u, a_conic.z);
-                    SHARED_ADD(b0 + 7u, a_op);
-                    SHARED_ADD(b0 + 8u, a_rgb.x);
-                    SHARED_ADD(b0 + 9u, a_rgb.y);
-                    SHARED_ADD(b0 + 10u, a_rgb.z);
-                }
-                for (uint c = 0u; c < D; c++) {
-                    float dfc = DF(c);
-                    float mine = 0.0;
-                    FEAT_STEP(0u, w0)
-                    FEAT_STEP(1u, w1)
-                    FEAT_STEP(2u, w2)
-                    FEAT_STEP(3u, w3)
-                    FEAT_STEP(4u, w4)
-                    FEAT_STEP(5u, w5)
-                    FEAT_STEP(6u, w6)
-                    FEAT_STEP(7u, w7)
-                    if (mine_live) {
-                        ATOMIC_ADD(g_features, m_id * D + c, mine);
-                    }
-                }
+        for (uint kk = hi - lo; kk > 0u; kk--) {
+            uint k = kk - 1u;
+            uint idx = lo + k;
+            vec4 co = s_conic_op[k];
+            vec2 d = s_xy[k] - p;
+            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;
+            float G = exp(-sigma);
+            float raw = co.w * G;
+            float alpha = min(ALPHA_MAX, raw);
+            bool contrib = inside && idx < last && sigma >= 0.0 && alpha >= ALPHA_MIN;
+            if (!subgroupAny(contrib)) {
+                continue;
             }
-        } else {
-            // Shared-memory walk: every pixel reads Gaussian k from shared memory.
-            for (uint kk = hi - lo; kk > 0u; kk--) {
-                uint k = kk - 1u;
-                uint idx = lo + k;
-                vec4 co = s_conic_op[k];
-                vec2 d = s_xy[k] - p;
-                float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y;
-                float G = exp(-sigma);
-                float raw = co.w * G;
-                float alpha = min(ALPHA_MAX, raw);
-                bool contrib = inside && idx < last && sigma >= 0.0 && alpha >= ALPHA_MIN;
-                if (!subgroupAny(contrib)) {
-                    continue;
-                }
-                uint g = s_id[k];
-                float Ti = 0.0, w = 0.0, d_alpha = 0.0;
-                if (contrib) {
-                    Ti = T / (1.0 - alpha);
-                    w = alpha * Ti;
-                    float dot_f = 0.0;
-                    if (D <= DF_CACHE) {
-                        for (uint c = 0u; c < D; c++) {
-                            dot_f += float(features.v[g * D + c]) * df_cache[c];
-                        }
-                    } else {
-                        for (uint c = 0u; c < D; c++) {
-                            dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
-                        }
-                    }
-                    vec3 col = s_rgb[k];
-                    float inv = 1.0 / (1.0 - alpha);
-                    d_alpha = dot((col * Ti - S * inv), dC) + dot_f * Ti - q * inv;
-                    S += col * w;
-                    q += w * dot_f;
-                    T = Ti;
-                }
-                bool live = contrib && raw <= ALPHA_MAX;
-                float d_sigma = live ? -d_alpha * co.w * G : 0.0;
-                vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;
-                vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;
-                float go = live ? d_alpha * G : 0.0;
-                vec3 grgb = w * dC;
-
-                vec2 sxy = subgroupAdd(gxy);
-                vec2 sabs = subgroupAdd(abs(gxy));
-                vec3 sconic = subgroupAdd(gc);
-                float sop = subgroupAdd(go);
-                vec3 srgb = subgroupAdd(grgb);
-                if (subgroupElect()) {
-                    uint b0 = k * NGEO;
-                    SHARED_ADD(b0 + 0u, sxy.x);
-                    SHARED_ADD(b0 + 1u, sxy.y);
-                    SHARED_ADD(b0 + 2u, sabs.x);
-                    SHARED_ADD(b0 + 3u, sabs.y);
-                    SHARED_ADD(b0 + 4u, sconic.x);
-                    SHARED_ADD(b0 + 5u, sconic.y);
-                    SHARED_ADD(b0 + 6u, sconic.z);
-                    SHARED_ADD(b0 + 7u, sop);
-                    SHARED_ADD(b0 + 8u, srgb.x);
-                    SHARED_ADD(b0 + 9u, srgb.y);
-                    SHARED_ADD(b0 + 10u, srgb.z);
-                }
-                // w = 0 where the pixel did not blend Gaussian k, and the cache holds 0 outside
-                // the image.
+            uint g = s_id[k];
+            float Ti = 0.0, w = 0.0, d_alpha = 0.0;
+            if (contrib) {
+                Ti = T / (1.0 - alpha);
+                w = alpha * Ti;
+                float dot_f = 0.0;
                 if (D <= DF_CACHE) {
                     for (uint c = 0u; c < D; c++) {
-                        float gf = subgroupAdd(w * df_cache[c]);
-                        if (subgroupElect()) {
-                            ATOMIC_ADD(g_features, g * D + c, gf);
-                        }
+                        dot_f += float(features.v[g * D + c]) * df_cache[c];
                     }
                 } else {
                     for (uint c = 0u; c < D; c++) {
-                        float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
-                        if (subgroupElect()) {
-                            ATOMIC_ADD(g_features, g * D + c, gf);
-                        }
+                        dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
+                    }
+                }
+                vec3 col = s_rgb[k];
+                float inv = 1.0 / (1.0 - alpha);
+                d_alpha = dot((col * Ti - S * inv), dC) + dot_f * Ti - q * inv;
+                S += col * w;
+                q += w * dot_f;
+                T = Ti;
+            }
+            bool live = contrib && raw <= ALPHA_MAX;
+            float d_sigma = live ? -d_alpha * co.w * G : 0.0;
+            vec3 gc = vec3(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y) * d_sigma;
+            vec2 gxy = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma;
+            float go = live ? d_alpha * G : 0.0;
+            vec3 grgb = w * dC;
+
+            vec2 sxy = subgroupAdd(gxy);
+            vec2 sabs = subgroupAdd(abs(gxy));
+            vec3 sconic = subgroupAdd(gc);
+            float sop = subgroupAdd(go);
+            vec3 srgb = subgroupAdd(grgb);
+            if (subgroupElect()) {
+                uint b0 = k * NGEO;
+                SHARED_ADD(b0 + 0u, sxy.x);
+                SHARED_ADD(b0 + 1u, sxy.y);
+                SHARED_ADD(b0 + 2u, sabs.x);
+                SHARED_ADD(b0 + 3u, sabs.y);
+                SHARED_ADD(b0 + 4u, sconic.x);
+                SHARED_ADD(b0 + 5u, sconic.y);
+                SHARED_ADD(b0 + 6u, sconic.z);
+                SHARED_ADD(b0 + 7u, sop);
+                SHARED_ADD(b0 + 8u, srgb.x);
+                SHARED_ADD(b0 + 9u, srgb.y);
+                SHARED_ADD(b0 + 10u, srgb.z);
+            }
+            // w = 0 where the pixel did not blend Gaussian k, and the cache holds 0 outside
+            // the image.
+            if (D <= DF_CACHE) {
+                for (uint c = 0u; c < D; c++) {
+                    float gf = subgroupAdd(w * df_cache[c]);
+                    if (subgroupElect()) {
+                        ATOMIC_ADD(g_features, g * D + c, gf);
+                    }
+                }
+            } else {
+                for (uint c = 0u; c < D; c++) {
+                    float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
+                    if (subgroupElect()) {
+                        ATOMIC_ADD(g_features, g * D + c, gf);
                     }
                 }
             }
         }
         barrier();
-        if (lid < hi - lo) {
-            uint g = s_id[lid];
-            uint b0 = lid * NGEO;
-            float v[NGEO];
-            for (uint c = 0u; c < NGEO; c++) {
-                v[c] = SHARED_GET(b0 + c);
-            }
-            if (v[0] != 0.0 || v[1] != 0.0) {
-                ATOMIC_ADD(g_xy, 2u * g, v[0]);
-                ATOMIC_ADD(g_xy, 2u * g + 1u, v[1]);
-                ATOMIC_ADD(g_xy_abs, 2u * g, v[2]);
-                ATOMIC_ADD(g_xy_abs, 2u * g + 1u, v[3]);
-            }
-            if (v[4] != 0.0 || v[5] != 0.0 || v[6] != 0.0) {
-                ATOMIC_ADD(g_conic, 3u * g, v[4]);
-                ATOMIC_ADD(g_conic, 3u * g + 1u, v[5]);
-                ATOMIC_ADD(g_conic, 3u * g + 2u, v[6]);
-            }
-            if (v[7] != 0.0) {
-                ATOMIC_ADD(g_opacity, g, v[7]);
-            }
-            if (v[8] != 0.0 || v[9] != 0.0 || v[10] != 0.0) {
-                ATOMIC_ADD(g_rgb, 3u * g, v[8]);
-                ATOMIC_ADD(g_rgb, 3u * g + 1u, v[9]);
-                ATOMIC_ADD(g_rgb, 3u * g + 2u, v[10]);
-            }
-        }
+        flush(hi - lo, lid, BATCH);
+    }
+}
+
+void main() {
+    if (SUB_BCAST != 0u) {
+        broadcast_walk();
+    } else {
+        shared_walk();
     }
 }

@@ -16,22 +16,27 @@
 // features once and every pixel gets them by subgroupBroadcast, because on llvmpipe a
 // read at an address the compiler cannot prove uniform is a loop over the lanes
 // (1.3–1.5× faster there); the 8 feature terms are summed in f32 before one add to the
-// accumulator.
+// accumulator. There each invocation also blends PIX pixels (a vertical run of its tile
+// column; the workgroup is 16 × 16/PIX), so that every read loop, broadcast and vote
+// serves PIX pixels.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 #include "gaussian.glsl"
 #include "features.glsl"
 // @variant f16: FEAT_F16=1
 
-layout(local_size_x = 16, local_size_y = 16) in;
+layout(local_size_x = 16, local_size_y_id = 2) in; // 16 rows; 16 / PIX with the broadcast walk
 
 const uint BATCH = 256u;
 layout(constant_id = 0) const uint FEAT_CHUNK = 16u; // channels per walk, set per device
 // 1: blend through subgroup broadcasts (only set where subgroups have exactly SUB lanes)
 layout(constant_id = 1) const uint SUB_BCAST = 0u;
+// Pixels per invocation (broadcast walk only; the host sets local_size_y = 16 / PIX)
+layout(constant_id = 3) const uint PIX = 1u;
 const uint SUB = 8u;
 
 layout(push_constant) uniform Push {
@@ -60,35 +65,180 @@ shared vec4 s_conic_op[BATCH];
 shared vec3 s_rgb[BATCH];
 shared uint s_done;
 
-// One step of the broadcast walk: Gaussian k0 + K, held by lane K, blended into this pixel;
-// its weight goes to W (0 where it does not contribute or lies past the batch).
-#define BLEND_STEP(K, W)                                                                 \
+// Stages list entries [start, min(start + BATCH, end)) in shared memory, `stride`
+// invocations taking every stride-th slot.
+void stage(uint start, uint end, uint lid, uint stride) {
+    for (uint slot = lid; slot < BATCH; slot += stride) {
+        uint j = start + slot;
+        if (j < end) {
+            uint g = values.v[j];
+            s_id[slot] = g;
+            s_xy[slot] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
+            s_conic_op[slot] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
+            s_rgb[slot] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
+        }
+    }
+}
+
+// One step of the broadcast walk: Gaussian k0 + K, held by lane K, blended into this
+// invocation's PIX pixels; its weight for pixel r goes to w[r * SUB + K] (0 where it does
+// not contribute or lies past the batch).
+#define BLEND_STEP(K)                                                                    \
     {                                                                                    \
         vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
         vec4 co = subgroupBroadcast(m_co, K);                                            \
         vec3 g_rgb = subgroupBroadcast(m_rgb, K);                                        \
-        W = 0.0;                                                                         \
-        if (!done && k0 + K < n) {                                                       \
-            vec2 d = g_xy - p;                                                           \
-            float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y; \
-            float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                            \
-            if (sigma >= 0.0 && alpha >= ALPHA_MIN) {                                    \
-                float next_T = T * (1.0 - alpha);                                        \
-                if (next_T < T_MIN) {                                                    \
-                    done = true;                                                         \
-                } else {                                                                 \
-                    W = alpha * T;                                                       \
-                    T = next_T;                                                          \
-                    last = start + k0 + K + 1u;                                          \
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {                                     \
+            float W = 0.0;                                                               \
+            if (!done[r] && k0 + K < n) {                                                \
+                vec2 d = g_xy - p[r];                                                    \
+                float sigma = 0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) + co.y * d.x * d.y; \
+                float alpha = min(ALPHA_MAX, co.w * exp(-sigma));                        \
+                if (sigma >= 0.0 && alpha >= ALPHA_MIN) {                                \
+                    float next_T = T[r] * (1.0 - alpha);                                 \
+                    if (next_T < T_MIN) {                                                \
+                        done[r] = true;                                                  \
+                    } else {                                                             \
+                        W = alpha * T[r];                                                \
+                        T[r] = next_T;                                                   \
+                        last[r] = start + k0 + K + 1u;                                   \
+                    }                                                                    \
                 }                                                                        \
             }                                                                            \
-        }                                                                                \
-        if (walk == 0u) {                                                                \
-            C += W * g_rgb;                                                              \
+            if (walk == 0u) {                                                            \
+                C[r] += W * g_rgb;                                                       \
+            }                                                                            \
+            w[r * SUB + K] = W;                                                          \
+            wmax = max(wmax, W);                                                         \
         }                                                                                \
     }
 
-void main() {
+// The broadcast walk (CPU devices with 8-lane subgroups): PIX pixels per invocation.
+void broadcast_walk() {
+    uvec2 tile = gl_WorkGroupID.xy;
+    uint lid = gl_LocalInvocationIndex;
+    const uint NINV = TILE * TILE / PIX;
+    uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
+    uint D = pc.channels;
+    uint walks = max(1u, ceil_div(D, FEAT_CHUNK));
+    uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
+    bool inside[PIX];
+    vec2 p[PIX];
+    uint pidx[PIX];
+    [[unroll]] for (uint r = 0u; r < PIX; r++) {
+        uvec2 pix = tile * TILE + uvec2(gl_LocalInvocationID.x, gl_LocalInvocationID.y * PIX + r);
+        inside[r] = pix.x < pc.width && pix.y < pc.height;
+        p[r] = vec2(pix) + 0.5;
+        pidx[r] = pix.y * pc.width + pix.x;
+    }
+
+    for (uint walk = 0u; walk < walks; walk++) {
+        uint c0 = walk * FEAT_CHUNK;
+        float T[PIX];
+        vec3 C[PIX];
+        uint last[PIX];
+        bool done[PIX];
+        FEAT_T F[PIX * FEAT_CHUNK];
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {
+            T[r] = 1.0;
+            C[r] = vec3(0.0);
+            last[r] = range.x;
+            done[r] = !inside[r];
+        }
+        for (uint c = 0u; c < PIX * FEAT_CHUNK; c++) {
+            F[c] = FEAT_T(0.0);
+        }
+        for (uint start = range.x; start < range.y; start += BATCH) {
+            barrier();
+            if (lid == 0u) {
+                s_done = 0u;
+            }
+            barrier();
+            bool all_done = true;
+            [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                all_done = all_done && done[r];
+            }
+            if (all_done) {
+                atomicAdd(s_done, 1u);
+            }
+            stage(start, range.y, lid, NINV);
+            barrier();
+            if (s_done == NINV) {
+                break;
+            }
+            uint n = min(BATCH, range.y - start);
+            // Lane l of each subgroup reads Gaussian k0 + l once; every pixel gets it by
+            // broadcast with a constant lane: one read loop over the lanes per 8 Gaussians
+            // instead of one per Gaussian.
+            for (uint k0 = 0u; k0 < n; k0 += SUB) {
+                all_done = true;
+                [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                    all_done = all_done && done[r];
+                }
+                if (subgroupAll(all_done)) {
+                    break;
+                }
+                uint kk = min(k0 + sl, n - 1u);
+                vec2 m_xy = s_xy[kk];
+                vec4 m_co = s_conic_op[kk];
+                vec3 m_rgb = s_rgb[kk];
+                uint m_id = s_id[kk];
+                float w[PIX * SUB];
+                float wmax = 0.0;
+                BLEND_STEP(0)
+                BLEND_STEP(1)
+                BLEND_STEP(2)
+                BLEND_STEP(3)
+                BLEND_STEP(4)
+                BLEND_STEP(5)
+                BLEND_STEP(6)
+                BLEND_STEP(7)
+                if (subgroupAny(wmax > 0.0)) {
+                    uint fb = m_id * D + c0;
+                    for (uint c = 0u; c < FEAT_CHUNK; c++) {
+                        if (c0 + c < D) {
+                            float v = float(features.v[fb + c]);
+                            float v0 = subgroupBroadcast(v, 0u), v1 = subgroupBroadcast(v, 1u);
+                            float v2 = subgroupBroadcast(v, 2u), v3 = subgroupBroadcast(v, 3u);
+                            float v4 = subgroupBroadcast(v, 4u), v5 = subgroupBroadcast(v, 5u);
+                            float v6 = subgroupBroadcast(v, 6u), v7 = subgroupBroadcast(v, 7u);
+                            [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                                // Eight terms summed in f32, then rounded once to the accumulator's type.
+                                uint b = r * SUB;
+                                float acc = float(F[r * FEAT_CHUNK + c]);
+                                acc += w[b] * v0 + w[b + 1u] * v1 + w[b + 2u] * v2 + w[b + 3u] * v3;
+                                acc += w[b + 4u] * v4 + w[b + 5u] * v5 + w[b + 6u] * v6 + w[b + 7u] * v7;
+                                F[r * FEAT_CHUNK + c] = FEAT_T(acc);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        [[unroll]] for (uint r = 0u; r < PIX; r++) {
+            if (inside[r]) {
+                uint pi = pidx[r];
+                if (walk == 0u) {
+                    vec3 outc = C[r] + T[r] * pc.background.rgb;
+                    out_rgb.v[3u * pi] = outc.x;
+                    out_rgb.v[3u * pi + 1u] = outc.y;
+                    out_rgb.v[3u * pi + 2u] = outc.z;
+                    out_t.v[pi] = T[r];
+                    out_last.v[pi] = last[r];
+                }
+                for (uint c = 0u; c < FEAT_CHUNK; c++) {
+                    if (c0 + c < D) {
+                        out_features.v[pi * D + c0 + c] = F[r * FEAT_CHUNK + c];
+                    }
+                }
+            }
+        }
+    }
+}
+
+// The shared-memory walk (GPUs): one pixel per invocation, every pixel reads Gaussian k
+// from shared memory.
+void shared_walk() {
     uvec2 tile = gl_WorkGroupID.xy;
     uint lid = gl_LocalInvocationIndex;
     uvec2 pix = tile * TILE + gl_LocalInvocationID.xy;
@@ -118,65 +268,12 @@ void main() {
             if (done) {
                 atomicAdd(s_done, 1u);
             }
-            uint j = start + lid;
-            if (j < range.y) {
-                uint g = values.v[j];
-                s_id[lid] = g;
-                s_xy[lid] = vec2(xy.v[2u * g], xy.v[2u * g + 1u]);
-                s_conic_op[lid] = vec4(conic.v[3u * g], conic.v[3u * g + 1u], conic.v[3u * g + 2u], opacity.v[g]);
-                s_rgb[lid] = vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
-            }
+            stage(start, range.y, lid, BATCH);
             barrier();
             if (s_done == BATCH) {
                 break;
             }
             uint n = min(BATCH, range.y - start);
-            if (SUB_BCAST != 0u) {
-                // Lane l of each subgroup reads Gaussian k0 + l once; every pixel gets it by
-                // broadcast with a constant lane: one read loop over the lanes per 8
-                // Gaussians instead of one per Gaussian.
-                uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
-                for (uint k0 = 0u; k0 < n; k0 += SUB) {
-                    if (subgroupAll(done)) {
-                        break;
-                    }
-                    uint kk = min(k0 + sl, n - 1u);
-                    vec2 m_xy = s_xy[kk];
-                    vec4 m_co = s_conic_op[kk];
-                    vec3 m_rgb = s_rgb[kk];
-                    uint m_id = s_id[kk];
-                    float w0, w1, w2, w3, w4, w5, w6, w7;
-                    BLEND_STEP(0, w0)
-                    BLEND_STEP(1, w1)
-                    BLEND_STEP(2, w2)
-                    BLEND_STEP(3, w3)
-                    BLEND_STEP(4, w4)
-                    BLEND_STEP(5, w5)
-                    BLEND_STEP(6, w6)
-                    BLEND_STEP(7, w7)
-                    float wmax = max(max(max(w0, w1), max(w2, w3)), max(max(w4, w5), max(w6, w7)));
-                    if (subgroupAny(wmax > 0.0)) {
-                        uint fb = m_id * D + c0;
-                        for (uint c = 0u; c < FEAT_CHUNK; c++) {
-                            if (c0 + c < D) {
-                                // Eight terms summed in f32, then rounded once to the accumulator's type.
-                                float v = float(features.v[fb + c]);
-                                float acc = float(F[c]);
-                                acc += w0 * subgroupBroadcast(v, 0u);
-                                acc += w1 * subgroupBroadcast(v, 1u);
-                                acc += w2 * subgroupBroadcast(v, 2u);
-                                acc += w3 * subgroupBroadcast(v, 3u);
-                                acc += w4 * subgroupBroadcast(v, 4u);
-                                acc += w5 * subgroupBroadcast(v, 5u);
-                                acc += w6 * subgroupBroadcast(v, 6u);
-                                acc += w7 * subgroupBroadcast(v, 7u);
-                                F[c] = FEAT_T(acc);
-                            }
-                        }
-                    }
-                }
-                continue;
-            }
             for (uint k = 0u; k < n && !done; k++) {
                 vec4 co = s_conic_op[k];
                 vec2 d = s_xy[k] - p;
@@ -222,5 +319,13 @@ void main() {
                 }
             }
         }
+    }
+}
+
+void main() {
+    if (SUB_BCAST != 0u) {
+        broadcast_walk();
+    } else {
+        shared_walk();
     }
 }

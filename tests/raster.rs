@@ -53,10 +53,10 @@ struct Diff {
 }
 
 fn compare(ctx: &Context, g: &GaussiansHost, cam: &Camera, sh_degree: u32) -> Diff {
-    compare_chunked(ctx, g, cam, sh_degree, None, None)
+    compare_chunked(ctx, g, cam, sh_degree, None, None, None)
 }
 
-/// `chunk` and `broadcast`: None for the device's defaults.
+/// `chunk`, `broadcast` and `pixels` (per invocation): None for the device's defaults.
 fn compare_chunked(
     ctx: &Context,
     g: &GaussiansHost,
@@ -64,12 +64,14 @@ fn compare_chunked(
     sh_degree: u32,
     chunk: Option<u32>,
     broadcast: Option<bool>,
+    pixels: Option<u32>,
 ) -> Diff {
     let bg = [0.1f32, 0.2, 0.3];
     let buffers = GaussianBuffers::upload_with(ctx, g, Precision::F32).unwrap();
     let mut raster = Rasterizer::new(ctx, g.len() as u32, 1024).unwrap();
     raster.set_feature_chunk(chunk);
     raster.set_broadcast(broadcast).unwrap();
+    raster.set_pixels_per_invocation(pixels).unwrap();
     let frame = raster.render(&buffers, cam, sh_degree, bg).unwrap();
     drop((raster, buffers));
     let proj = project(g, cam, sh_degree);
@@ -122,17 +124,20 @@ fn compare_chunked(
 }
 
 /// Compares with the reference on the device's default path and, where the device has it,
-/// on the other walk (subgroup broadcasts on CPU devices, shared-memory reads on GPUs).
+/// on the other walk (subgroup broadcasts on CPU devices, shared-memory reads on GPUs) and
+/// on the broadcast walk with 1 and 4 pixels per invocation (the defaults are 16 and 8).
 fn check(ctx: &Context, n: usize, w: u32, h: u32, d: usize, sh_degree: u32, seed: u64) {
     let g = scene(n, d, 3, seed);
     let cam = camera(w, h);
     let default = sago_engine::raster::sub_broadcast(ctx);
-    let mut walks = vec![None];
+    let mut walks = vec![(None, None)];
     if sago_engine::raster::broadcast_possible(ctx) {
-        walks.push(Some(!default));
+        walks.push((Some(!default), None));
+        walks.push((Some(true), Some(1)));
+        walks.push((Some(true), Some(4)));
     }
-    for broadcast in walks {
-        check_walk(&g, &cam, ctx, sh_degree, broadcast);
+    for (broadcast, pixels) in walks {
+        check_walk(&g, &cam, ctx, sh_degree, broadcast, pixels);
     }
 }
 
@@ -142,10 +147,12 @@ fn check_walk(
     ctx: &Context,
     sh_degree: u32,
     broadcast: Option<bool>,
+    pixels: Option<u32>,
 ) {
     let (n, w, h, d) = (g.len(), cam.width, cam.height, g.channels);
-    let diff = compare_chunked(ctx, g, cam, sh_degree, None, broadcast);
-    let what = format!("N={n} {w}x{h} D={d} sh={sh_degree} broadcast {broadcast:?}");
+    let diff = compare_chunked(ctx, g, cam, sh_degree, None, broadcast, pixels);
+    let what =
+        format!("N={n} {w}x{h} D={d} sh={sh_degree} broadcast {broadcast:?} pixels {pixels:?}");
     eprintln!(
         "{what}: max |Δrgb| {:.2e}, |Δfeat| {:.2e}, |ΔT| {:.2e}, band {}/{}, last differs at {}",
         diff.max_rgb, diff.max_feat, diff.max_t, diff.band, diff.pixels, diff.last_mismatch
@@ -196,7 +203,7 @@ fn paper_channel_count_matches_reference() {
     // Channel chunks per walk of the lists, as GPUs use them (16), and an odd one.
     for chunk in [16, 7] {
         let g = scene(300, 122, 1, 8);
-        let diff = compare_chunked(&ctx, &g, &camera(48, 40), 1, Some(chunk), None);
+        let diff = compare_chunked(&ctx, &g, &camera(48, 40), 1, Some(chunk), None, None);
         assert!(
             diff.max_feat <= ATOL && diff.max_rgb <= ATOL,
             "chunk {chunk}: {} / {}",
@@ -332,19 +339,27 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     // other walk too where the device has both.
     let other = sago_engine::raster::broadcast_possible(ctx)
         .then(|| !sago_engine::raster::sub_broadcast(ctx));
+    // pixels: per invocation of the broadcast walk (None: the defaults, 16 forward and 8
+    // backward).
     let mut runs = vec![
-        (false, None, None),
-        (true, None, None),
-        (false, Some(1), None),
-        (true, Some(1), None),
+        (false, None, None, None),
+        (true, None, None, None),
+        (false, Some(1), None, None),
+        (true, Some(1), None, None),
     ];
     if let Some(b) = other {
-        runs.push((false, None, Some(b)));
-        runs.push((true, Some(1), Some(b)));
+        runs.push((false, None, Some(b), None));
+        runs.push((true, Some(1), Some(b), None));
     }
-    for (cas, chunk, broadcast) in runs {
+    if sago_engine::raster::broadcast_possible(ctx) {
+        runs.push((false, None, Some(true), Some(1)));
+        runs.push((false, Some(1), Some(true), Some(4)));
+        runs.push((true, None, Some(true), Some(16)));
+    }
+    for (cas, chunk, broadcast, pixels) in runs {
         raster.set_feature_chunk(chunk);
         raster.set_broadcast(broadcast).unwrap();
+        raster.set_pixels_per_invocation(pixels).unwrap();
         let mut rec = Recording::new();
         raster
             .record_forward(&mut rec, &buffers, &cam, 2, bg, &out)
@@ -396,7 +411,7 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
                 .zip(&want)
                 .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
             eprintln!(
-                "cas={cas} chunk={chunk:?} broadcast={broadcast:?} {name}: max |Δ| {err:.3e} of scale {scale:.3e}"
+                "cas={cas} chunk={chunk:?} broadcast={broadcast:?} pixels={pixels:?} {name}: max |Δ| {err:.3e} of scale {scale:.3e}"
             );
             assert!(scale > 0.0, "{name}: reference gradient is all zero");
             if err > GRAD_RTOL * scale {
@@ -405,7 +420,7 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
         }
         assert!(
             failed.is_empty(),
-            "cas={cas} chunk={chunk:?} broadcast={broadcast:?}: {failed:?}"
+            "cas={cas} chunk={chunk:?} broadcast={broadcast:?} pixels={pixels:?}: {failed:?}"
         );
     }
     let frame = out.download(ctx, 0).unwrap();

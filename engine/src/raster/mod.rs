@@ -159,6 +159,23 @@ pub fn sub_broadcast(ctx: &Context) -> bool {
     }
 }
 
+/// Pixels per invocation the broadcast walk can take: runs of a tile column, so divisors
+/// of the tile height.
+pub const PIXEL_RUNS: [u32; 5] = [1, 2, 4, 8, 16];
+
+/// Pixels each invocation of the broadcast walk blends (a vertical run of its tile column):
+/// every shared-memory read loop, broadcast, vote and subgroup sum then serves that many
+/// pixels. On llvmpipe (128², 20 000 Gaussians) the forward was fastest at 16 and the
+/// backward at 8, 2.7-5× and 2-3× faster than at 1. `SAGO_RASTER_PIXELS` sets both (one of
+/// [`PIXEL_RUNS`]).
+pub fn pixels_per_invocation(backward: bool) -> u32 {
+    std::env::var("SAGO_RASTER_PIXELS")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+        .filter(|p| PIXEL_RUNS.contains(p))
+        .unwrap_or(if backward { 8 } else { 16 })
+}
+
 /// Gaussians on the host, structure of arrays.
 #[derive(Clone, Debug, Default)]
 pub struct GaussiansHost {
@@ -378,6 +395,7 @@ pub struct Rasterizer {
     sort: RadixSort,
     feature_chunk: Option<u32>,
     broadcast: Option<bool>,
+    pixels: Option<u32>,
 }
 
 fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
@@ -411,6 +429,7 @@ impl Rasterizer {
             sort: RadixSort::new(ctx, m as u32, true)?,
             feature_chunk: None,
             broadcast: None,
+            pixels: None,
         })
     }
 
@@ -446,6 +465,31 @@ impl Rasterizer {
 
     fn broadcast(&self) -> bool {
         self.broadcast.unwrap_or_else(|| sub_broadcast(&self.ctx))
+    }
+
+    /// Forces the pixels per invocation of the broadcast walk in both kernels (default
+    /// [`pixels_per_invocation`]): one of [`PIXEL_RUNS`]; the shared-memory walk always
+    /// takes 1.
+    pub fn set_pixels_per_invocation(&mut self, pixels: Option<u32>) -> Result<()> {
+        if let Some(p) = pixels {
+            if !PIXEL_RUNS.contains(&p) {
+                return Err(Error::Invalid(format!(
+                    "raster pixels per invocation must be one of {PIXEL_RUNS:?}, got {p}"
+                )));
+            }
+        }
+        self.pixels = pixels;
+        Ok(())
+    }
+
+    /// Pixels per invocation in effect: 1 on the shared-memory walk.
+    fn pixels(&self, backward: bool) -> u32 {
+        if self.broadcast() {
+            self.pixels
+                .unwrap_or_else(|| pixels_per_invocation(backward))
+        } else {
+            1
+        }
     }
 
     /// The channels per walk in effect: the forced chunk, else the device's.
@@ -594,6 +638,8 @@ impl Rasterizer {
             })
             .spec("FEAT_CHUNK", self.chunk(g.channels))
             .spec("SUB_BCAST", self.broadcast() as u32)
+            .spec("PIX", self.pixels(false))
+            .spec("local_size_y", TILE / self.pixels(false))
             .groups([cam.tiles_x(), cam.tiles_y(), 1])
             .bind("ranges", &out.ranges)
             .bind("values", &self.values)
@@ -783,6 +829,8 @@ impl Rasterizer {
             Dispatch::new(kernel)
                 .spec("DF_CACHE", df_cache)
                 .spec("SUB_BCAST", self.broadcast() as u32)
+                .spec("PIX", self.pixels(true))
+                .spec("local_size_y", TILE / self.pixels(true))
                 .groups([cam.tiles_x(), cam.tiles_y(), 1])
                 .bind("ranges", &out.ranges)
                 .bind("values", &self.values)
