@@ -1,5 +1,6 @@
 #version 450
-// Backward rasterization: one workgroup per 16×16 tile, one invocation per pixel.
+// Backward rasterization: one workgroup per 16×16 tile, one invocation per pixel
+// (a run of PIX pixels on the broadcast walk, below).
 // The tile's list is walked back to front in batches of 256 (staged in shared memory as in
 // raster_fwd). Each pixel starts from its final transmittance and its last contributor,
 // and for each Gaussian it had blended recovers Tᵢ = T / (1 − αᵢ) and forms
@@ -20,24 +21,28 @@
 // contiguous loads instead of strided gathers; GPUs (DF_CACHE = 1) read them from global
 // memory, where 128 private floats would spill.
 // Broadcast walk (SUB_BCAST = 1; CPU devices with 8-lane subgroups): on llvmpipe a read
-// of shared or global memory at an address the compiler cannot prove uniform, and every
-// atomic, is a loop over the 8 lanes. So each subgroup takes the batch 8 Gaussians at a
-// time: lane l reads Gaussian l's data once, every pixel gets it by subgroupBroadcast;
-// the 8 feature dots fᵢ·∂L/∂F come first (one read of each feature per lane); then the 8
-// Gaussians back to front, each one's subgroup sums handed to its lane, and the 8 lanes
-// add their Gaussian's sums to shared and global memory together, one atomic loop for 8
-// Gaussians instead of 8. (Sums formed from 8 broadcasts instead of subgroupAdd were 3×
-// slower there.) Each invocation there takes PIX pixels (a vertical run of its tile
-// column; the workgroup is 16 × 16/PIX) and sums their gradients in registers before the
-// subgroup sums, so every read loop, broadcast and subgroup sum serves PIX pixels.
-// (A variant that wrote the blend weights of 16 Gaussians to shared memory and formed the
-// feature gradients as a W·∂L/∂F product was 1.6× slower on lavapipe at D = 122.)
+// of shared or global memory at an address the compiler cannot prove uniform, every
+// atomic and every subgroup sum is a loop over the 8 lanes. So each subgroup takes the
+// batch 8 Gaussians at a time: lane l reads Gaussian l's data once, every pixel gets it by
+// subgroupBroadcast; the 8 feature dots fᵢ·∂L/∂F come first (one read of each feature per
+// lane); then the 8 Gaussians back to front. Each invocation takes PIX pixels (a vertical
+// run of its tile column; the workgroup is 16 × 16/PIX, the pixel loops unrolled so their
+// state stays in registers) and sums their gradients in registers. The 8 Gaussians' sums
+// then go over the subgroup by a butterfly of 7 shuffles that leaves Gaussian l's total in
+// lane l (in place of 8 subgroup sums, 6-8% faster there), and the 8 lanes add them to
+// shared and global memory together: one atomic loop for 8 Gaussians instead of 8.
+// (Sums formed from 8 broadcasts instead of subgroupAdd were 3× slower; one ∂L/∂F read per
+// channel for both the dots and the feature gradients, after a separate weights pass, was
+// 1.5× slower at D = 122; a variant that wrote the blend weights of 16 Gaussians to shared
+// memory and formed the feature gradients as a W·∂L/∂F product was 1.6× slower at
+// D = 122.)
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_shuffle : require
 #include "common.glsl"
 #include "gaussian.glsl"
 #include "features.glsl"
@@ -173,7 +178,7 @@ void flush(uint n, uint lid, uint stride) {
 }
 
 // Broadcast walk, pass 1: which of this invocation's pixels blend Gaussian top - 1 - K of
-// the batch (bit K of cmask[r]).
+// the batch (bit K of cmask[r]), and with which alpha (al[r * SUB + K]).
 #define CONTRIB_STEP(K)                                                                  \
     if (K < top) {                                                                       \
         vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
@@ -188,9 +193,9 @@ void flush(uint n, uint lid, uint stride) {
         }                                                                                \
     }
 
-// Pass 2, back to front: Gaussian top - 1 - K's gradients, summed over this invocation's
-// pixels and then over the subgroup, to lane K's accumulators a_*; pixel r's blend weight
-// to w[r * SUB + K] for the feature gradients.
+// Pass 3, back to front: Gaussian top - 1 - K's geometry gradients, summed over this
+// invocation's pixels into slot K of gg[] (NGEO values per Gaussian: mean2D, |mean2D|,
+// conic, opacity, colour, in the order of s_grad), for the butterfly sums after pass 3.
 #define GRAD_STEP(K)                                                                     \
     [[unroll]] for (uint r = 0u; r < PIX; r++) {                                         \
         w[r * SUB + K] = 0.0;                                                            \
@@ -211,13 +216,13 @@ void flush(uint n, uint lid, uint stride) {
                 float alpha = min(ALPHA_MAX, raw);                                       \
                 float Ti = T[r] / (1.0 - alpha);                                         \
                 float W = alpha * Ti;                                                    \
+                w[r * SUB + K] = W;                                                      \
                 float inv = 1.0 / (1.0 - alpha);                                         \
                 float dot_f = e[r * SUB + K];                                            \
                 float d_alpha = dot((col * Ti - S[r] * inv), dC[r]) + dot_f * Ti - q[r] * inv; \
                 S[r] += col * W;                                                         \
                 q[r] += W * dot_f;                                                       \
                 T[r] = Ti;                                                               \
-                w[r * SUB + K] = W;                                                      \
                 bool live = raw <= ALPHA_MAX;                                            \
                 float d_sigma = live ? -d_alpha * co.w * G : 0.0;                        \
                 vec2 gp = vec2(co.x * d.x + co.y * d.y, co.z * d.y + co.y * d.x) * d_sigma; \
@@ -228,31 +233,33 @@ void flush(uint n, uint lid, uint stride) {
                 grgb += W * dC[r];                                                       \
             }                                                                            \
         }                                                                                \
-        vec2 sxy = subgroupAdd(gxy);                                                     \
-        vec2 sabs = subgroupAdd(gabs);                                                   \
-        vec3 sconic = subgroupAdd(gc);                                                   \
-        float sop = subgroupAdd(go);                                                     \
-        vec3 srgb = subgroupAdd(grgb);                                                   \
-        if (sl == K) {                                                                   \
-            a_xy = sxy;                                                                  \
-            a_abs = sabs;                                                                \
-            a_conic = sconic;                                                            \
-            a_op = sop;                                                                  \
-            a_rgb = srgb;                                                                \
-        }                                                                                \
+        gg[0u * SUB + K] = gxy.x;                                                        \
+        gg[1u * SUB + K] = gxy.y;                                                        \
+        gg[2u * SUB + K] = gabs.x;                                                       \
+        gg[3u * SUB + K] = gabs.y;                                                       \
+        gg[4u * SUB + K] = gc.x;                                                         \
+        gg[5u * SUB + K] = gc.y;                                                         \
+        gg[6u * SUB + K] = gc.z;                                                         \
+        gg[7u * SUB + K] = go;                                                           \
+        gg[8u * SUB + K] = grgb.x;                                                       \
+        gg[9u * SUB + K] = grgb.y;                                                       \
+        gg[10u * SUB + K] = grgb.z;                                                      \
     }
 
-// Pass 3: channel c's feature gradient of Gaussian top - 1 - K, summed over this
-// invocation's pixels and the subgroup, to lane K.
-#define FEAT_STEP(K)                                                                     \
-    if (((any_mask >> K) & 1u) != 0u) {                                                  \
-        float t_ = 0.0;                                                                  \
-        [[unroll]] for (uint r = 0u; r < PIX; r++) {                                     \
-            t_ += w[r * SUB + K] * dfc[r];                                               \
-        }                                                                                \
-        float s_ = subgroupAdd(t_);                                                      \
-        mine = sl == K ? s_ : mine;                                                      \
-    }
+// Lane l gets the subgroup's sum of t_l: a butterfly of 7 shuffles (halving the values a
+// lane holds at each step) in place of 8 subgroup sums.
+#define LANE_SUMS(A, B) lane_sums(A[B], A[B + 1u], A[B + 2u], A[B + 3u], A[B + 4u], A[B + 5u], A[B + 6u], A[B + 7u])
+float lane_sums(float t0, float t1, float t2, float t3, float t4, float t5, float t6, float t7) {
+    uint l = gl_SubgroupInvocationID;
+    bool b2 = (l & 4u) != 0u, b1 = (l & 2u) != 0u, b0 = (l & 1u) != 0u;
+    float u0 = (b2 ? t4 : t0) + subgroupShuffleXor(b2 ? t0 : t4, 4u);
+    float u1 = (b2 ? t5 : t1) + subgroupShuffleXor(b2 ? t1 : t5, 4u);
+    float u2 = (b2 ? t6 : t2) + subgroupShuffleXor(b2 ? t2 : t6, 4u);
+    float u3 = (b2 ? t7 : t3) + subgroupShuffleXor(b2 ? t3 : t7, 4u);
+    float z0 = (b1 ? u2 : u0) + subgroupShuffleXor(b1 ? u0 : u2, 2u);
+    float z1 = (b1 ? u3 : u1) + subgroupShuffleXor(b1 ? u1 : u3, 2u);
+    return (b0 ? z1 : z0) + subgroupShuffleXor(b0 ? z0 : z1, 1u);
+}
 
 // The broadcast walk (CPU devices with 8-lane subgroups): PIX pixels per invocation.
 void broadcast_walk() {
@@ -333,6 +340,12 @@ void broadcast_walk() {
             if (!subgroupAny(cm_all != 0u)) {
                 continue;
             }
+            // Lane l's Gaussian had a contributor in this subgroup.
+            uint any_mask = subgroupOr(cm_all); // outside any branch: every lane's bits count
+            bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
+            float w[PIX * SUB];
+            // One read of each pixel's ∂L/∂F per channel serves both the 8 feature dots
+            // fᵢ·∂L/∂F (for pass 3) and the 8 Gaussians' feature gradients Σ_px wᵢ ∂L/∂F.
             uint m_id = s_id[kl];
             float e[PIX * SUB];
             [[unroll]] for (uint i = 0u; i < PIX * SUB; i++) {
@@ -340,27 +353,26 @@ void broadcast_walk() {
             }
             for (uint c = 0u; c < D; c++) {
                 float v = float(features.v[m_id * D + c]);
-                float v0 = subgroupBroadcast(v, 0u), v1 = subgroupBroadcast(v, 1u);
-                float v2 = subgroupBroadcast(v, 2u), v3 = subgroupBroadcast(v, 3u);
-                float v4 = subgroupBroadcast(v, 4u), v5 = subgroupBroadcast(v, 5u);
-                float v6 = subgroupBroadcast(v, 6u), v7 = subgroupBroadcast(v, 7u);
+                float vk[SUB];
+                vk[0] = subgroupBroadcast(v, 0u);
+                vk[1] = subgroupBroadcast(v, 1u);
+                vk[2] = subgroupBroadcast(v, 2u);
+                vk[3] = subgroupBroadcast(v, 3u);
+                vk[4] = subgroupBroadcast(v, 4u);
+                vk[5] = subgroupBroadcast(v, 5u);
+                vk[6] = subgroupBroadcast(v, 6u);
+                vk[7] = subgroupBroadcast(v, 7u);
                 [[unroll]] for (uint r = 0u; r < PIX; r++) {
                     float dfc = DF(r, c);
-                    uint b = r * SUB;
-                    e[b] += v0 * dfc;
-                    e[b + 1u] += v1 * dfc;
-                    e[b + 2u] += v2 * dfc;
-                    e[b + 3u] += v3 * dfc;
-                    e[b + 4u] += v4 * dfc;
-                    e[b + 5u] += v5 * dfc;
-                    e[b + 6u] += v6 * dfc;
-                    e[b + 7u] += v7 * dfc;
+                    [[unroll]] for (uint k = 0u; k < SUB; k++) {
+                        e[r * SUB + k] += vk[k] * dfc;
+                    }
                 }
             }
-            vec2 a_xy = vec2(0.0), a_abs = vec2(0.0);
-            vec3 a_conic = vec3(0.0), a_rgb = vec3(0.0);
-            float a_op = 0.0;
-            float w[PIX * SUB];
+            float gg[NGEO * SUB];
+            [[unroll]] for (uint i = 0u; i < NGEO * SUB; i++) {
+                gg[i] = 0.0;
+            }
             GRAD_STEP(0u)
             GRAD_STEP(1u)
             GRAD_STEP(2u)
@@ -369,37 +381,29 @@ void broadcast_walk() {
             GRAD_STEP(5u)
             GRAD_STEP(6u)
             GRAD_STEP(7u)
-            // Lane l's Gaussian had a contributor in this subgroup.
-            uint any_mask = subgroupOr(cm_all); // outside any branch: every lane's bits count
-            bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
+            // Lane l's sums for its Gaussian, added to the workgroup's in shared memory.
+            float mg[NGEO];
+            [[unroll]] for (uint i = 0u; i < NGEO; i++) {
+                mg[i] = LANE_SUMS(gg, i * SUB);
+            }
             if (mine_live) {
                 uint b0 = kl * NGEO;
-                SHARED_ADD(b0 + 0u, a_xy.x);
-                SHARED_ADD(b0 + 1u, a_xy.y);
-                SHARED_ADD(b0 + 2u, a_abs.x);
-                SHARED_ADD(b0 + 3u, a_abs.y);
-                SHARED_ADD(b0 + 4u, a_conic.x);
-                SHARED_ADD(b0 + 5u, a_conic.y);
-                SHARED_ADD(b0 + 6u, a_conic.z);
-                SHARED_ADD(b0 + 7u, a_op);
-                SHARED_ADD(b0 + 8u, a_rgb.x);
-                SHARED_ADD(b0 + 9u, a_rgb.y);
-                SHARED_ADD(b0 + 10u, a_rgb.z);
+                [[unroll]] for (uint i = 0u; i < NGEO; i++) {
+                    SHARED_ADD(b0 + i, mg[i]);
+                }
             }
             for (uint c = 0u; c < D; c++) {
-                float dfc[PIX];
-                [[unroll]] for (uint r = 0u; r < PIX; r++) {
-                    dfc[r] = DF(r, c);
+                float t[SUB];
+                [[unroll]] for (uint k = 0u; k < SUB; k++) {
+                    t[k] = 0.0;
                 }
-                float mine = 0.0;
-                FEAT_STEP(0u)
-                FEAT_STEP(1u)
-                FEAT_STEP(2u)
-                FEAT_STEP(3u)
-                FEAT_STEP(4u)
-                FEAT_STEP(5u)
-                FEAT_STEP(6u)
-                FEAT_STEP(7u)
+                [[unroll]] for (uint r = 0u; r < PIX; r++) {
+                    float dfc = DF(r, c);
+                    [[unroll]] for (uint k = 0u; k < SUB; k++) {
+                        t[k] += w[r * SUB + k] * dfc;
+                    }
+                }
+                float mine = LANE_SUMS(t, 0u);
                 if (mine_live) {
                     ATOMIC_ADD(g_features, m_id * D + c, mine);
                 }

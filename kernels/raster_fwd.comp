@@ -1,5 +1,6 @@
 #version 450
-// Forward rasterization: one workgroup per 16×16 tile, one invocation per pixel.
+// Forward rasterization: one workgroup per 16×16 tile, one invocation per pixel
+// (a run of PIX pixels on the broadcast walk, below).
 // The tile's depth-sorted list (ranges[tile]) is walked in batches of 256 Gaussians: each
 // invocation stages one Gaussian's index, 2D mean, conic, opacity and colour in shared
 // memory (36 B × 256 = 9 KiB), then every pixel blends the batch front to back:

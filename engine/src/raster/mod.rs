@@ -139,10 +139,13 @@ pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
 }
 
 /// Whether the device can take the raster kernels' broadcast walk, which hands Gaussians
-/// and sums between exactly 8 lanes.
+/// and sums between exactly 8 lanes (the sums by subgroup shuffles).
 pub fn broadcast_possible(ctx: &Context) -> bool {
     let i = ctx.info();
-    i.subgroup_size == 8 && i.min_subgroup_size == 8 && i.max_subgroup_size == 8
+    i.subgroup_size == 8
+        && i.min_subgroup_size == 8
+        && i.max_subgroup_size == 8
+        && i.subgroup_shuffle
 }
 
 /// Whether `raster_fwd` and `raster_bwd` hand each batch's Gaussians to the pixels through
@@ -453,10 +456,11 @@ impl Rasterizer {
     pub fn set_broadcast(&mut self, on: Option<bool>) -> Result<()> {
         if on == Some(true) && !broadcast_possible(&self.ctx) {
             return Err(Error::Invalid(format!(
-                "raster broadcast walk needs subgroups of exactly 8 lanes; {} has {}..{}",
+                "raster broadcast walk needs subgroups of exactly 8 lanes with shuffles; {} has {}..{} lanes, shuffles {}",
                 self.ctx.info().name,
                 self.ctx.info().min_subgroup_size,
-                self.ctx.info().max_subgroup_size
+                self.ctx.info().max_subgroup_size,
+                self.ctx.info().subgroup_shuffle
             )));
         }
         self.broadcast = on;

@@ -39,6 +39,9 @@ pub struct DeviceInfo {
     pub min_subgroup_size: u32,
     pub max_subgroup_size: u32,
     pub subgroup_size_control: bool,
+    /// Subgroup shuffles in compute shaders (the raster backward's broadcast walk sums
+    /// with them).
+    pub subgroup_shuffle: bool,
     pub full_subgroups: bool,
     pub max_shared_memory: u32,
     pub max_workgroup_invocations: u32,
@@ -299,6 +302,10 @@ unsafe fn describe(
             subgroup.subgroup_size
         },
         subgroup_size_control: size_control,
+        subgroup_shuffle: stages_ok
+            && subgroup
+                .supported_operations
+                .contains(vk::SubgroupFeatureFlags::SHUFFLE),
         full_subgroups: is13 && f13.compute_full_subgroups == vk::TRUE,
         max_shared_memory: limits.max_compute_shared_memory_size,
         max_workgroup_invocations: limits.max_compute_work_group_invocations,
