@@ -380,15 +380,14 @@ fn fits_with_a_supervision_section() {
 }
 
 /// The fit issue's quality check at full size: a 60-view 128×128 generated scene with oracle
-/// supervision, densified (100–700, at most 30 000 Gaussians), span identity, SH degree 1.
-/// Measured on lavapipe with exactly these settings: PSNR 25.31 dB, FG-ARI 0.998, mIoU 0.63,
-/// 24 861 Gaussians, 1 534 s alone on a 2-core machine (with the rasterizer's broadcast walk;
-/// 24.7-24.9 dB before it, 21.7 dB and 0.993 before the span coefficients' learning rate was
-/// scaled by √(D/C)). The 28 dB target is NOT met at a CI-sized iteration count; the
-/// PSNR bound (about 2 dB under the measurements, for other devices' rounding and atomics
-/// order) guards against regressions.
-const STD_ITERATIONS: &str = "1000";
-const STD_MIN_PSNR: f64 = 23.0;
+/// supervision, densified (100 to 70% of the run, at most 30 000 Gaussians), span identity,
+/// SH degree 1. Measured on lavapipe with exactly these settings, one lavapipe thread on one
+/// core of a 2-core machine beside another fit: PSNR 28.44 dB, FG-ARI 0.998, mIoU 0.667,
+/// 24 621 Gaussians, 3 031 s (2 500 iterations: 27.84 dB). The
+/// PSNR bound sits 0.9 dB under the measurement, for other devices' rounding and the order of
+/// the atomic adds (earlier 1 000-iteration runs on two machines: 24.70 and 25.31 dB).
+const STD_ITERATIONS: u32 = 3000;
+const STD_MIN_PSNR: f64 = 27.5;
 const STD_MIN_FG_ARI: f64 = 0.9;
 
 #[test]
@@ -410,7 +409,7 @@ fn fits_the_standard_scene_to_quality() {
             "--out",
             out.to_str().unwrap(),
             "--iterations",
-            STD_ITERATIONS,
+            &STD_ITERATIONS.to_string(),
         ])
         .args(["--identity", "span", "--json"])
         .args([
@@ -419,7 +418,8 @@ fn fits_the_standard_scene_to_quality() {
             "--set",
             "sh_degree_interval=400",
         ])
-        .args(["--set", "densify_from=100", "--set", "densify_until=700"])
+        .args(["--set", "densify_from=100", "--set"])
+        .arg(format!("densify_until={}", STD_ITERATIONS * 7 / 10))
         .args([
             "--set",
             "max_gaussians=30000",
