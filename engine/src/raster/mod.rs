@@ -168,8 +168,8 @@ pub const PIXEL_RUNS: [u32; 5] = [1, 2, 4, 8, 16];
 
 /// Pixels each invocation of the broadcast walk blends (a vertical run of its tile column):
 /// every shared-memory read loop, broadcast, vote and subgroup sum then serves that many
-/// pixels. On llvmpipe (128², 20 000 Gaussians) the forward was fastest at 16 and the
-/// backward at 8, 2.7-5× and 2-3× faster than at 1. `SAGO_RASTER_PIXELS` sets both (one of
+/// pixels. On llvmpipe (128², 20 000 Gaussians, D = 0, 16 and 122) a sweep over 1-16 put the
+/// forward's best at 16 and the backward's at 8. `SAGO_RASTER_PIXELS` sets both (one of
 /// [`PIXEL_RUNS`]).
 pub fn pixels_per_invocation(backward: bool) -> u32 {
     std::env::var("SAGO_RASTER_PIXELS")
