@@ -178,7 +178,7 @@ void flush(uint n, uint lid, uint stride) {
 }
 
 // Broadcast walk, pass 1: which of this invocation's pixels blend Gaussian top - 1 - K of
-// the batch (bit K of cmask[r]), and with which alpha (al[r * SUB + K]).
+// the batch (bit K of cmask[r]).
 #define CONTRIB_STEP(K)                                                                  \
     if (K < top) {                                                                       \
         vec2 g_xy = subgroupBroadcast(m_xy, K);                                          \
@@ -195,7 +195,8 @@ void flush(uint n, uint lid, uint stride) {
 
 // Pass 3, back to front: Gaussian top - 1 - K's geometry gradients, summed over this
 // invocation's pixels into slot K of gg[] (NGEO values per Gaussian: mean2D, |mean2D|,
-// conic, opacity, colour, in the order of s_grad), for the butterfly sums after pass 3.
+// conic, opacity, colour, in the order of s_grad) for the butterfly sums that follow; pixel
+// r's blend weight to w[r * SUB + K] for pass 4.
 #define GRAD_STEP(K)                                                                     \
     [[unroll]] for (uint r = 0u; r < PIX; r++) {                                         \
         w[r * SUB + K] = 0.0;                                                            \
@@ -344,8 +345,7 @@ void broadcast_walk() {
             uint any_mask = subgroupOr(cm_all); // outside any branch: every lane's bits count
             bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
             float w[PIX * SUB];
-            // One read of each pixel's ∂L/∂F per channel serves both the 8 feature dots
-            // fᵢ·∂L/∂F (for pass 3) and the 8 Gaussians' feature gradients Σ_px wᵢ ∂L/∂F.
+            // Pass 2: the 8 feature dots fᵢ·∂L/∂F of each pixel, for pass 3.
             uint m_id = s_id[kl];
             float e[PIX * SUB];
             [[unroll]] for (uint i = 0u; i < PIX * SUB; i++) {
@@ -392,6 +392,7 @@ void broadcast_walk() {
                     SHARED_ADD(b0 + i, mg[i]);
                 }
             }
+            // Pass 4: the 8 Gaussians' feature gradients Σ_px wᵢ ∂L/∂F, channel by channel.
             for (uint c = 0u; c < D; c++) {
                 float t[SUB];
                 [[unroll]] for (uint k = 0u; k < SUB; k++) {

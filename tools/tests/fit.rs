@@ -383,9 +383,9 @@ fn fits_with_a_supervision_section() {
 /// supervision, densified (100 to 70% of the run, at most 30 000 Gaussians), span identity,
 /// SH degree 1. Measured on lavapipe with exactly these settings, one lavapipe thread on one
 /// core of a 2-core machine beside another fit: PSNR 28.44 dB, FG-ARI 0.998, mIoU 0.667,
-/// 24 621 Gaussians, 3 031 s (2 500 iterations: 27.84 dB). The
-/// PSNR bound sits 0.9 dB under the measurement, for other devices' rounding and the order of
-/// the atomic adds (earlier 1 000-iteration runs on two machines: 24.70 and 25.31 dB).
+/// 24 621 Gaussians, 3 031 s (2 500 iterations: 27.84 dB). The PSNR bound sits 0.9 dB under
+/// the measurement, for other devices' rounding and the order of the atomic adds (earlier
+/// 1 000-iteration runs on two machines: 24.70 and 25.31 dB).
 const STD_ITERATIONS: u32 = 3000;
 const STD_MIN_PSNR: f64 = 27.5;
 const STD_MIN_FG_ARI: f64 = 0.9;
