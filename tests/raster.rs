@@ -337,8 +337,6 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     // GPU path.
     // broadcast None: the device's walk (subgroup broadcasts on 8-lane CPU devices); the
     // other walk too where the device has both.
-    let other = sago_engine::raster::broadcast_possible(ctx)
-        .then(|| !sago_engine::raster::sub_broadcast(ctx));
     // pixels: per invocation of the broadcast walk (None: the defaults, 16 forward and 8
     // backward).
     let mut runs = vec![
@@ -347,11 +345,10 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
         (false, Some(1), None, None),
         (true, Some(1), None, None),
     ];
-    if let Some(b) = other {
-        runs.push((false, None, Some(b), None));
-        runs.push((true, Some(1), Some(b), None));
-    }
     if sago_engine::raster::broadcast_possible(ctx) {
+        let other = Some(!sago_engine::raster::sub_broadcast(ctx));
+        runs.push((false, None, other, None));
+        runs.push((true, Some(1), other, None));
         runs.push((false, None, Some(true), Some(1)));
         runs.push((false, Some(1), Some(true), Some(4)));
         runs.push((true, None, Some(true), Some(16)));
