@@ -45,6 +45,12 @@ pub enum Error {
     DeviceLost(String),
     #[error("timed out after {secs} s waiting for a program with passes: {passes}")]
     Timeout { secs: u64, passes: String },
+    #[error("environment variable {name}={value:?}: expected {expected}")]
+    BadEnv {
+        name: &'static str,
+        value: String,
+        expected: &'static str,
+    },
     #[error("{0}")]
     Invalid(String),
 }

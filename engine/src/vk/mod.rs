@@ -159,6 +159,49 @@ fn env_flag(name: &str) -> bool {
         .unwrap_or(false)
 }
 
+/// Refuses a tuning variable set to a value its reader would ignore, so that a benchmark
+/// never silently runs the default it was meant to change.
+fn check_tuning_env() -> Result<()> {
+    check_tuning_vars(&|name| std::env::var(name))
+}
+
+/// [`check_tuning_env`] over any variable lookup (the tests give their own).
+fn check_tuning_vars(
+    var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
+) -> Result<()> {
+    let ok = |name: &'static str, expected: &'static str, valid: &dyn Fn(&str) -> bool| match var(
+        name,
+    ) {
+        Ok(v) if !valid(&v) => Err(Error::BadEnv {
+            name,
+            value: v,
+            expected,
+        }),
+        Err(std::env::VarError::NotUnicode(v)) => Err(Error::BadEnv {
+            name,
+            value: v.to_string_lossy().into_owned(),
+            expected,
+        }),
+        _ => Ok(()),
+    };
+    let int_in = |v: &str, ok: &dyn Fn(u32) -> bool| v.parse::<u32>().is_ok_and(ok);
+    ok("SAGO_VALIDATE", "0 or 1", &|v| matches!(v, "" | "0" | "1"))?;
+    ok("SAGO_RASTER_BROADCAST", "0 or 1", &|v| {
+        matches!(v, "0" | "1")
+    })?;
+    ok("SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
+        int_in(v, &|p| crate::raster::PIXEL_RUNS.contains(&p))
+    })?;
+    ok("SAGO_FEATURE_CHUNK", "an integer from 1 to 128", &|v| {
+        int_in(v, &|c| {
+            (1..=crate::raster::MAX_CHANNELS as u32).contains(&c)
+        })
+    })?;
+    ok("SAGO_GEMM", "direct or tiled", &|v| {
+        matches!(v, "direct" | "tiled")
+    })
+}
+
 fn version_string(v: u32) -> String {
     format!(
         "{}.{}.{}",
@@ -447,6 +490,7 @@ impl Context {
     }
 
     pub fn with_options(device: Option<&str>, validate: bool) -> Result<Self> {
+        check_tuning_env()?;
         unsafe {
             let inst = Instance::new(validate)?;
             match Self::open(&inst, device) {
@@ -692,5 +736,45 @@ impl Context {
             });
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{check_tuning_vars, Error};
+    use std::env::VarError;
+
+    fn with(name: &'static str, value: &str) -> crate::Result<()> {
+        let value = value.to_string();
+        check_tuning_vars(&move |n| {
+            if n == name {
+                Ok(value.clone())
+            } else {
+                Err(VarError::NotPresent)
+            }
+        })
+    }
+
+    #[test]
+    fn tuning_variables_are_refused_by_name() {
+        check_tuning_vars(&|_| Err(VarError::NotPresent)).unwrap();
+        for (name, good, bad) in [
+            ("SAGO_RASTER_PIXELS", "8", "3"),
+            ("SAGO_RASTER_PIXELS", "16", "eight"),
+            ("SAGO_RASTER_BROADCAST", "0", "yes"),
+            ("SAGO_FEATURE_CHUNK", "128", "0"),
+            ("SAGO_FEATURE_CHUNK", "1", "129"),
+            ("SAGO_GEMM", "tiled", "fast"),
+            ("SAGO_VALIDATE", "1", "true"),
+        ] {
+            with(name, good).unwrap_or_else(|e| panic!("{name}={good}: {e}"));
+            match with(name, bad) {
+                Err(e @ Error::BadEnv { .. }) => {
+                    let m = e.to_string();
+                    assert!(m.contains(name) && m.contains(bad), "{m}");
+                }
+                other => panic!("{name}={bad} accepted: {other:?}"),
+            }
+        }
     }
 }
