@@ -394,6 +394,89 @@ impl FitScene {
     }
 }
 
+/// Where an inward-facing capture looks: the point nearest, in least squares, to every
+/// camera's optical axis (camera centre `c`, unit forward axis `d`): Σ (I − d dᵀ) x = Σ (I − d dᵀ) c.
+/// Random initial points are spread around it rather than around the cameras' centroid, which
+/// for a capture circling an object lies among the cameras, metres from the object (the fox:
+/// 4.2 units off, outside the cube the points were drawn from). None when the axes are too close
+/// to parallel for one point (a forward-facing capture: the smallest eigenvalue of the system
+/// under `MIN_AXIS_SPREAD` × views) or when the point is behind a quarter of the cameras.
+fn look_at_point(cams: &[([f32; 3], [f32; 3])]) -> Option<[f32; 3]> {
+    /// Smallest eigenvalue of Σ (I − d dᵀ) per view: sin² of the axes' spread, about; 0.05 is
+    /// a spread of about 13° (an orbit gives 0.5, a forward-facing sweep a few hundredths).
+    const MIN_AXIS_SPREAD: f64 = 0.05;
+    if cams.len() < 2 {
+        return None;
+    }
+    let mut a = [[0.0f64; 3]; 3];
+    let mut b = [0.0f64; 3];
+    for (c, d) in cams {
+        let n = (d.iter().map(|x| (*x as f64).powi(2)).sum::<f64>()).sqrt();
+        if !n.is_finite() || n <= 0.0 {
+            return None;
+        }
+        let d: [f64; 3] = std::array::from_fn(|k| d[k] as f64 / n);
+        for i in 0..3 {
+            for j in 0..3 {
+                let p = if i == j { 1.0 } else { 0.0 } - d[i] * d[j];
+                a[i][j] += p;
+                b[i] += p * c[j] as f64;
+            }
+        }
+    }
+    if sym3_min_eigenvalue(&a) < MIN_AXIS_SPREAD * cams.len() as f64 {
+        return None;
+    }
+    let x = solve3(&a, &b)?;
+    let behind = cams
+        .iter()
+        .filter(|(c, d)| {
+            (0..3)
+                .map(|k| (x[k] - c[k] as f64) * d[k] as f64)
+                .sum::<f64>()
+                <= 0.0
+        })
+        .count();
+    (behind * 4 < cams.len()).then(|| x.map(|v| v as f32))
+}
+
+/// Smallest eigenvalue of a symmetric 3×3 matrix (the trigonometric closed form).
+fn sym3_min_eigenvalue(a: &[[f64; 3]; 3]) -> f64 {
+    let p1 = a[0][1].powi(2) + a[0][2].powi(2) + a[1][2].powi(2);
+    let q = (a[0][0] + a[1][1] + a[2][2]) / 3.0;
+    if p1 == 0.0 {
+        return a[0][0].min(a[1][1]).min(a[2][2]);
+    }
+    let p2 = (0..3).map(|i| (a[i][i] - q).powi(2)).sum::<f64>() + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    let bm: [[f64; 3]; 3] = std::array::from_fn(|i| {
+        std::array::from_fn(|j| (a[i][j] - if i == j { q } else { 0.0 }) / p)
+    });
+    let det = bm[0][0] * (bm[1][1] * bm[2][2] - bm[1][2] * bm[2][1])
+        - bm[0][1] * (bm[1][0] * bm[2][2] - bm[1][2] * bm[2][0])
+        + bm[0][2] * (bm[1][0] * bm[2][1] - bm[1][1] * bm[2][0]);
+    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
+}
+
+/// x with a x = b by Cramer's rule; None when a is singular.
+fn solve3(a: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(a);
+    if d == 0.0 || !d.is_finite() {
+        return None;
+    }
+    Some(std::array::from_fn(|k| {
+        let m: [[f64; 3]; 3] =
+            std::array::from_fn(|i| std::array::from_fn(|j| if j == k { b[i] } else { a[i][j] }));
+        det(&m) / d
+    }))
+}
+
 /// Mean distance to the 3 nearest other points, by a uniform grid (initial scales).
 fn knn3_mean_dist(pts: &[[f32; 3]]) -> Vec<f32> {
     let n = pts.len();
@@ -978,8 +1061,17 @@ pub fn fit_with_stats(
         Some((x, c)) if !x.is_empty() => (x.clone(), c.clone()),
         _ => {
             let n = cfg.random_init_points;
+            // A cube of side `extent` around what the cameras look at, or around the
+            // cameras when they do not converge on one point.
+            let axes: Vec<([f32; 3], [f32; 3])> = scene
+                .cameras
+                .iter()
+                .zip(&centres)
+                .map(|(c, o)| (*o, [c.viewmat[2][0], c.viewmat[2][1], c.viewmat[2][2]]))
+                .collect();
+            let centre = look_at_point(&axes).unwrap_or(mean_c);
             let x = (0..n)
-                .map(|_| std::array::from_fn(|k| mean_c[k] + rng.gen_range(-0.5..0.5) * extent))
+                .map(|_| std::array::from_fn(|k| centre[k] + rng.gen_range(-0.5..0.5) * extent))
                 .collect();
             let c = (0..n).map(|_| [rng.gen(), rng.gen(), rng.gen()]).collect();
             (x, c)
@@ -1671,4 +1763,64 @@ pub fn fit_with_stats(
     ));
     drop(model);
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::look_at_point;
+
+    /// Cameras at `centres`, each with its optical axis towards `target` (plus `tilt`).
+    fn aimed(centres: &[[f32; 3]], target: [f32; 3], tilt: [f32; 3]) -> Vec<([f32; 3], [f32; 3])> {
+        centres
+            .iter()
+            .map(|c| {
+                let d: [f32; 3] = std::array::from_fn(|k| target[k] - c[k] + tilt[k]);
+                let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+                (*c, d.map(|x| x / n))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_orbit_looks_at_its_centre() {
+        // A half orbit, as in the fox capture: the centroid of the cameras is off the target.
+        let target = [0.5, -2.0, 1.0];
+        let centres: Vec<[f32; 3]> = (0..12)
+            .map(|i| {
+                let a = std::f32::consts::PI * i as f32 / 11.0;
+                [
+                    target[0] + 4.0 * a.cos(),
+                    target[1] + 4.0 * a.sin(),
+                    target[2] + 0.3 * i as f32,
+                ]
+            })
+            .collect();
+        let x = look_at_point(&aimed(&centres, target, [0.0; 3])).expect("an orbit converges");
+        for k in 0..3 {
+            assert!((x[k] - target[k]).abs() < 1e-3, "{x:?} against {target:?}");
+        }
+    }
+
+    #[test]
+    fn parallel_or_outward_axes_have_no_look_at_point() {
+        // A forward-facing sweep: every camera looks along +z.
+        let sweep: Vec<([f32; 3], [f32; 3])> = (0..10)
+            .map(|i| ([i as f32 * 0.1, 0.0, 0.0], [0.0, 0.0, 1.0]))
+            .collect();
+        assert_eq!(look_at_point(&sweep), None);
+        // An orbit looking outwards: the axes meet behind every camera.
+        let centres: Vec<[f32; 3]> = (0..8)
+            .map(|i| {
+                let a = std::f32::consts::TAU * i as f32 / 8.0;
+                [2.0 * a.cos(), 2.0 * a.sin(), 0.0]
+            })
+            .collect();
+        let out: Vec<_> = aimed(&centres, [0.0; 3], [0.0; 3])
+            .into_iter()
+            .map(|(c, d)| (c, d.map(|x| -x)))
+            .collect();
+        assert_eq!(look_at_point(&out), None);
+        assert_eq!(look_at_point(&[]), None);
+        assert_eq!(look_at_point(&sweep[..1]), None);
+    }
 }
