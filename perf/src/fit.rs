@@ -18,6 +18,7 @@ pub fn run(
     identities: &[Identity],
     views: u32,
     res: u32,
+    sets: &[String],
     as_json: bool,
 ) -> Res<()> {
     let cfg = sago_datasets::synth::SynthConfig {
@@ -40,7 +41,8 @@ pub fn run(
             iterations,
             identity,
             ..FitConfig::default()
-        };
+        }
+        .with_overrides(sets)?;
         ctx.reset_perf();
         let never = std::sync::atomic::AtomicBool::new(false);
         let s = fit(
@@ -67,6 +69,7 @@ pub fn run(
             "fg_ari": s.fg_ari,
             "gaussians": s.num_gaussians,
             "device": ctx.info().name,
+            "overrides": sets,
             "kernels": perf
                 .rows()
                 .into_iter()

@@ -136,6 +136,10 @@ enum Cmd {
         views: u32,
         #[arg(long, default_value_t = 128)]
         res: u32,
+        /// Override one fit setting, KEY=VALUE in TOML (repeatable), as `sago-fit --set`,
+        /// e.g. `--set span_lr_scale=1`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
         #[arg(long)]
         json: bool,
     },
@@ -390,20 +394,20 @@ fn main() {
             identity,
             views,
             res,
+            set,
             json,
         } => {
             use sago_tools::fit::Identity;
-            match identity.as_str() {
-                "full" => fit::run(iterations, &[Identity::Full], views, res, json),
-                "span" => fit::run(iterations, &[Identity::Span], views, res, json),
-                "both" => fit::run(
-                    iterations,
-                    &[Identity::Full, Identity::Span],
-                    views,
-                    res,
-                    json,
-                ),
-                o => Err(format!("--identity must be full, span or both, got `{o}`").into()),
+            let ids: &[Identity] = match identity.as_str() {
+                "full" => &[Identity::Full],
+                "span" => &[Identity::Span],
+                "both" => &[Identity::Full, Identity::Span],
+                _ => &[],
+            };
+            if ids.is_empty() {
+                Err(format!("--identity must be full, span or both, got `{identity}`").into())
+            } else {
+                fit::run(iterations, ids, views, res, &set, json)
             }
         }
     };
