@@ -452,29 +452,28 @@ fn sym3_min_eigenvalue(a: &[[f64; 3]; 3]) -> f64 {
     let bm: [[f64; 3]; 3] = std::array::from_fn(|i| {
         std::array::from_fn(|j| (a[i][j] - if i == j { q } else { 0.0 }) / p)
     });
-    let det = bm[0][0] * (bm[1][1] * bm[2][2] - bm[1][2] * bm[2][1])
-        - bm[0][1] * (bm[1][0] * bm[2][2] - bm[1][2] * bm[2][0])
-        + bm[0][2] * (bm[1][0] * bm[2][1] - bm[1][1] * bm[2][0]);
-    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    let phi = (det3(&bm) / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
     q + 2.0 * p * (phi + 2.0 * std::f64::consts::PI / 3.0).cos()
 }
 
-/// x with a x = b by Cramer's rule; None when a is singular.
+fn det3(m: &[[f64; 3]; 3]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
+/// x with a x = b by Cramer's rule; None when a is singular or x not finite.
 fn solve3(a: &[[f64; 3]; 3], b: &[f64; 3]) -> Option<[f64; 3]> {
-    let det = |m: &[[f64; 3]; 3]| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-    };
-    let d = det(a);
+    let d = det3(a);
     if d == 0.0 || !d.is_finite() {
         return None;
     }
-    Some(std::array::from_fn(|k| {
+    let x: [f64; 3] = std::array::from_fn(|k| {
         let m: [[f64; 3]; 3] =
             std::array::from_fn(|i| std::array::from_fn(|j| if j == k { b[i] } else { a[i][j] }));
-        det(&m) / d
-    }))
+        det3(&m) / d
+    });
+    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// Mean distance to the 3 nearest other points, by a uniform grid (initial scales).
@@ -1769,12 +1768,12 @@ pub fn fit_with_stats(
 mod tests {
     use super::look_at_point;
 
-    /// Cameras at `centres`, each with its optical axis towards `target` (plus `tilt`).
-    fn aimed(centres: &[[f32; 3]], target: [f32; 3], tilt: [f32; 3]) -> Vec<([f32; 3], [f32; 3])> {
+    /// Cameras at `centres`, each with its optical axis towards `target`.
+    fn aimed(centres: &[[f32; 3]], target: [f32; 3]) -> Vec<([f32; 3], [f32; 3])> {
         centres
             .iter()
             .map(|c| {
-                let d: [f32; 3] = std::array::from_fn(|k| target[k] - c[k] + tilt[k]);
+                let d: [f32; 3] = std::array::from_fn(|k| target[k] - c[k]);
                 let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
                 (*c, d.map(|x| x / n))
             })
@@ -1795,7 +1794,7 @@ mod tests {
                 ]
             })
             .collect();
-        let x = look_at_point(&aimed(&centres, target, [0.0; 3])).expect("an orbit converges");
+        let x = look_at_point(&aimed(&centres, target)).expect("an orbit converges");
         for k in 0..3 {
             assert!((x[k] - target[k]).abs() < 1e-3, "{x:?} against {target:?}");
         }
@@ -1815,7 +1814,7 @@ mod tests {
                 [2.0 * a.cos(), 2.0 * a.sin(), 0.0]
             })
             .collect();
-        let out: Vec<_> = aimed(&centres, [0.0; 3], [0.0; 3])
+        let out: Vec<_> = aimed(&centres, [0.0; 3])
             .into_iter()
             .map(|(c, d)| (c, d.map(|x| -x)))
             .collect();
