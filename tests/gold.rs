@@ -72,23 +72,34 @@ fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     sago_tests::rel_err_floor(got, want, 1e-3)
 }
 
+/// The table decoder positions (official) and the slot-relative ones (`rel_pos`).
 #[test]
 fn forward_matches_reference() {
     let ctx = context();
-    let cfg = tiny_config();
-    let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(&cfg, 1), "synthetic").unwrap();
+    for rel_pos in [false, true] {
+        let cfg = GoldConfig {
+            rel_pos,
+            ..tiny_config()
+        };
+        forward_case(&ctx, &cfg);
+    }
+    finish(ctx);
+}
+
+fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
+    let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(cfg, 1), "synthetic").unwrap();
     let mut r = rng(2);
     let (h, wd) = (40, 36);
     let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
     let want = rg::forward(&w, &image, h, wd);
     for (dtype, range) in [(DType::F32, u64::MAX), (DType::F32, 64 * 4 * 6)] {
-        let model = GoldModel::upload_with_range(&ctx, &w, dtype, range).unwrap();
-        let mut g = Graph::new(&ctx).unwrap();
+        let model = GoldModel::upload_with_range(ctx, &w, dtype, range).unwrap();
+        let mut g = Graph::new(ctx).unwrap();
         let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
         let out = model.forward(&mut g, &img).unwrap();
         let prog = ctx.build(&g.rec).unwrap();
         ctx.run(&prog).unwrap();
-        let d = |t: &sago_engine::nn::Tensor| t.download(&ctx).unwrap();
+        let d = |t: &sago_engine::nn::Tensor| t.download(ctx).unwrap();
         let codes: Vec<usize> = d(&out.codes).iter().map(|&c| c as usize).collect();
         let mut worst = 0.0f64;
         for (what, got, exp) in [
@@ -103,8 +114,8 @@ fn forward_matches_reference() {
             ("target", d(&out.target), &want.target),
         ] {
             let e = rel_err(&got, exp);
-            eprintln!("range {range}: {what} {e:.2e}");
-            assert!(e <= GOLD_TOL, "{what}: {e:.2e}");
+            eprintln!("rel_pos {}, range {range}: {what} {e:.2e}", cfg.rel_pos);
+            assert!(e <= GOLD_TOL, "{what} (rel_pos {}): {e:.2e}", cfg.rel_pos);
             worst = worst.max(e);
         }
         assert_eq!(codes, want.codes);
@@ -115,7 +126,6 @@ fn forward_matches_reference() {
         }
         drop((prog, g, img, out, model));
     }
-    finish(ctx);
 }
 
 #[test]

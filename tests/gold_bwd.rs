@@ -82,6 +82,17 @@ fn backward_matches_finite_differences_of_reference_loss() {
     );
 }
 
+/// The same with slot-relative decoder positions (`rel_pos`): the gradient also reaches
+/// the last iteration's attention through the slots' centres.
+#[test]
+fn backward_with_relative_positions_matches_finite_differences() {
+    let cfg = GoldConfig {
+        rel_pos: true,
+        ..train_config()
+    };
+    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 320usize), (None, 120)]);
+}
+
 /// The same check at a training-sized configuration (48 px input, 144 target patches and 64
 /// CNN cells, hidden widths 65 and 129 across 64-wide GEMM tiles, eleven codes, four slots):
 /// every reduction spans more than one workgroup here, which the tiny configuration never

@@ -111,6 +111,8 @@ pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
 pub struct Inference {
     /// All K slots' decoder masks [K][H][W] (slot 0 background).
     pub masks: Vec<f32>,
+    /// All K slots' last slot-attention maps (softmax over slots) [K][H][W].
+    pub attn: Vec<f32>,
     /// γ of the object slots [K−1][C].
     pub logits: Vec<f32>,
     /// argmax γ per object slot.
@@ -123,6 +125,7 @@ pub struct Runner {
     height: u32,
     input: Tensor,
     masks: Tensor,
+    attn: Tensor,
     logits: Tensor,
     codes: Tensor,
     prog: Program,
@@ -139,12 +142,17 @@ impl Runner {
         let k = model.config.num_slots;
         let m = out.masks.reshape(&[k, grid, grid]).map_err(e)?;
         let masks = g.resize("gold.masks.view", &m, h, w).map_err(e)?;
+        // Attention is [N, K]: slots first, then resized like the masks.
+        let a = g.transpose("gold.attn.slots", &out.attn).map_err(e)?;
+        let a = a.reshape(&[k, grid, grid]).map_err(e)?;
+        let attn = g.resize("gold.attn.view", &a, h, w).map_err(e)?;
         let prog = ctx.build(&g.rec).map_err(e)?;
         Ok(Runner {
             width,
             height,
             input,
             masks,
+            attn,
             logits: out.logits,
             codes: out.codes,
             prog,
@@ -191,6 +199,7 @@ impl Runner {
         ctx.run(&self.prog).map_err(e)?;
         Ok(Inference {
             masks: self.masks.download(ctx).map_err(e)?,
+            attn: self.attn.download(ctx).map_err(e)?,
             logits: self.logits.download(ctx).map_err(e)?,
             codes: self
                 .codes
@@ -407,6 +416,9 @@ pub struct GoldEval {
     pub views: usize,
     /// Mean over views of the decoder-mask FG-ARI (views with at least one object).
     pub fg_ari: Option<f64>,
+    /// The same for the last slot-attention maps (diagnostic: what the encoder separates,
+    /// whether or not the decoder has learned to draw it).
+    pub attn_fg_ari: Option<f64>,
     /// GOLD's identification accuracy (objects matched to slots, classes to codes).
     pub ident_accuracy: Option<f64>,
     /// Cross-scene identity over object pixels: ground-truth class × the code of the pixel's
@@ -526,6 +538,7 @@ pub fn evaluate(
 ) -> Res<GoldEval> {
     let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
     let mut scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
+    let mut attn_scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -554,12 +567,20 @@ pub fn evaluate(
                 &r.codes,
                 &classes,
             )?;
+            attn_scorer.add_view(
+                &format!("{name}: view {v} (attention)"),
+                &gt,
+                &r.attn,
+                &r.codes,
+                &classes,
+            )?;
         }
     }
     Ok(GoldEval {
         scenes: scenes.len(),
         views: scorer.views(),
         fg_ari: scorer.fg_ari(),
+        attn_fg_ari: attn_scorer.fg_ari(),
         ident_accuracy: scorer.ident_accuracy(),
         identity: scorer.identity(),
     })

@@ -142,8 +142,31 @@ fn init_import_label_rerun_infer() {
             s(&out),
         ],
     );
-    for name in ["overlay.png", "mask_0.png", "mask_2.png", "codes.json"] {
+    for name in [
+        "overlay.png",
+        "mask_0.png",
+        "mask_2.png",
+        "attn_0.png",
+        "attn_2.png",
+        "codes.json",
+    ] {
         assert!(out.join(name).is_file(), "{name}");
+    }
+    // Attention is a softmax over the slots, and the bilinear resize keeps its sum: the
+    // three maps add up to 255 at every pixel, up to the u8 rounding of each.
+    let attn: Vec<Vec<u8>> = (0..3)
+        .map(|k| {
+            sago_datasets::image_io::read_image(&out.join(format!("attn_{k}.png")))
+                .unwrap()
+                .to_rgb()
+        })
+        .collect();
+    for i in (0..attn[0].len()).step_by(3) {
+        let sum: i32 = attn.iter().map(|a| a[i] as i32).sum();
+        assert!(
+            (sum - 255).abs() <= 2,
+            "attention sums to {sum}/255 at byte {i}"
+        );
     }
     // The object slots share one learned initial mean; inference draws them apart with a
     // fixed seed, so their masks differ (from the mean alone every object mask was equal).

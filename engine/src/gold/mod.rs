@@ -100,6 +100,12 @@ pub struct GoldConfig {
     pub slot_input: SlotInput,
     /// Sizes of the frozen ViT (`dino-vitb8` only; default ViT-B/8 at 224).
     pub vit: vit::VitConfig,
+    /// Slot-relative decoder positions (not in the official code): the object decoder sees
+    /// W_rel · (g_p − μ_k), the patch's (x, y, 1 − x, 1 − y) minus the centre of slot k's
+    /// last attention, instead of the learned table `pos_embed`. Every slot then draws
+    /// with one function of the offset from its own centre, as in invariant slot
+    /// attention; with the table each position must be learned for each object.
+    pub rel_pos: bool,
 }
 
 impl Default for GoldConfig {
@@ -121,6 +127,7 @@ impl Default for GoldConfig {
             ln_eps: 1e-5,
             slot_input: SlotInput::Default,
             vit: vit::VitConfig::default(),
+            rel_pos: false,
         }
     }
 }
@@ -308,7 +315,11 @@ impl GoldConfig {
         }
         add(format!("{DEC}.slot_proj.weight"), &[f, slot]);
         add(format!("{DEC}.slot_proj.bias"), &[f]);
-        add(format!("{DEC}.pos_embed"), &[1, n, f]);
+        if self.rel_pos {
+            add(format!("{DEC}.rel_pos.weight"), &[f, 4]);
+        } else {
+            add(format!("{DEC}.pos_embed"), &[1, n, f]);
+        }
         let mut inp = f;
         for (i, &w) in self.decoder_hidden.iter().chain([f + 1].iter()).enumerate() {
             add(format!("{DEC}.decoder_obj.{}.weight", 2 * i), &[w, inp]);
@@ -420,6 +431,115 @@ pub fn position_grid(g: usize) -> Vec<f32> {
     out
 }
 
+/// The object decoder's position term.
+pub enum DecoderPos {
+    /// The learned table `pos_embed`, [N, F] (the official decoder).
+    Table(Tensor),
+    /// `rel_pos.weight` W_rel [F, 4] applied to each patch's offset from the slot's
+    /// attention centre; `grid` is the (x, y, 1 − x, 1 − y) grid, [4, N].
+    Relative { weight: Tensor, grid: Tensor },
+}
+
+/// The object decoder's input and what its backward needs.
+pub struct DecoderInput {
+    /// [(K − 1) · N, F]: slot k's projection broadcast over the patches plus the position
+    /// term.
+    pub x: Tensor,
+    /// Relative positions: the object slots' attention centres μ_k = Σ_p w_pk g_p, [K−1, 4].
+    pub centres: Option<Tensor>,
+}
+
+/// Records the object decoder's input from the projected slots `zp` [K−1, F] and the last
+/// iteration's attention weights `w` [N, K] (normalised over patches). With relative
+/// positions W_rel (g_p − μ_k) = W_rel g_p − W_rel μ_k: a [N, F] table shared by all
+/// slots plus a per-slot shift folded into the projection, so the broadcast stays one
+/// elementwise pass.
+pub fn decoder_input(
+    g: &mut Graph,
+    pos: &DecoderPos,
+    zp: &Tensor,
+    w: &Tensor,
+    (ko, n, f): (usize, usize, usize),
+) -> Result<DecoderInput> {
+    let (table, shifted, centres) = match pos {
+        DecoderPos::Table(t) => (t.clone(), zp.clone(), None),
+        DecoderPos::Relative { weight, grid } => {
+            let k = ko + 1;
+            let table = g.tensor("gold.dec.pos", &[n, f])?;
+            g.gemm(
+                &GemmShape::dense(n, f, 4, true, true),
+                grid,
+                weight,
+                None,
+                &table,
+                "gold.dec.pos",
+            )?;
+            let all = g.tensor("gold.dec.centres_all", &[k, 4])?;
+            g.gemm(
+                &GemmShape::dense(k, 4, n, true, true),
+                w,
+                grid,
+                None,
+                &all,
+                "gold.dec.centres_all",
+            )?;
+            let centres = g.tensor("gold.dec.centres", &[ko, 4])?;
+            g.eltwise(
+                "gold.dec.centres",
+                ko * 4,
+                (
+                    &all,
+                    Gather {
+                        off: 4,
+                        ..Gather::identity()
+                    },
+                    1.0,
+                ),
+                None,
+                Act::None,
+                &centres,
+                0,
+            )?;
+            let shifted = g.tensor("gold.dec.zq", &[ko, f])?;
+            g.eltwise(
+                "gold.dec.zq",
+                ko * f,
+                (zp, Gather::identity(), 1.0),
+                None,
+                Act::None,
+                &shifted,
+                0,
+            )?;
+            let mut s = GemmShape::dense(ko, f, 4, false, true);
+            s.alpha = -1.0;
+            s.accumulate = true;
+            g.gemm(&s, &centres, weight, None, &shifted, "gold.dec.shift")?;
+            (table, shifted, Some(centres))
+        }
+    };
+    let x = g.tensor("gold.dec.in", &[ko * n, f])?;
+    g.eltwise(
+        "gold.dec.in",
+        ko * n * f,
+        (
+            &shifted,
+            Gather {
+                div: n * f,
+                stride: f,
+                modulo: f,
+                mstride: 1,
+                off: 0,
+            },
+            1.0,
+        ),
+        Some((&table, Gather::periodic(n * f), 1.0)),
+        Act::None,
+        &x,
+        0,
+    )?;
+    Ok(DecoderInput { x, centres })
+}
+
 /// Every layer of the model on the device.
 pub struct GoldModel {
     pub config: GoldConfig,
@@ -454,7 +574,7 @@ pub struct GoldModel {
     pub bck2lat: [Linear; 2],
     pub enc_ext: [Linear; 2],
     pub slot_proj: Linear,
-    pub pos_embed: Tensor,
+    pub pos_embed: DecoderPos,
     pub decoder_obj: Vec<Linear>,
     pub decoder_bck: [Linear; 2],
 }
@@ -674,7 +794,14 @@ impl GoldModel {
             bck2lat: two(&format!("{ENC}.bck2lat"))?,
             enc_ext: two(&format!("{ENC}.enc_ext"))?,
             slot_proj: lin(&format!("{DEC}.slot_proj"), true)?,
-            pos_embed: f32t(&format!("{DEC}.pos_embed"), &[n, cfg.feat])?,
+            pos_embed: if cfg.rel_pos {
+                DecoderPos::Relative {
+                    weight: f32t(&format!("{DEC}.rel_pos.weight"), &[cfg.feat, 4])?,
+                    grid: upload(ctx, "gold.dec.grid", &[4, n], &position_grid(g), DType::F32)?,
+                }
+            } else {
+                DecoderPos::Table(f32t(&format!("{DEC}.pos_embed"), &[n, cfg.feat])?)
+            },
             decoder_obj,
             decoder_bck: two(&format!("{DEC}.decoder_bck"))?,
             config: cfg,
@@ -890,9 +1017,10 @@ impl GoldModel {
             let mut sh = GemmShape::dense(k, c, int, false, true);
             sh.alpha = 1.0 / (int as f32).sqrt();
             g.gemm(&sh, &h, &protos_hat, None, &logits, &p("logits"))?;
-            attn = Some(a);
+            attn = Some((a, w));
         }
-        let attn = attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
+        let (attn, attn_w) =
+            attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
         let ko = k - 1;
         // Object slots 1.. only.
         let gamma = g.tensor("gold.logits", &[ko, c])?;
@@ -974,26 +1102,7 @@ impl GoldModel {
             Scatter::columns(ext, slot, int),
         )?;
         let zp = g.linear("gold.slot_proj", &z, &self.slot_proj, Act::None)?;
-        let bcast = g.tensor("gold.dec.in", &[ko * n, f])?;
-        g.eltwise(
-            "gold.dec.in",
-            ko * n * f,
-            (
-                &zp,
-                Gather {
-                    div: n * f,
-                    stride: f,
-                    modulo: f,
-                    mstride: 1,
-                    off: 0,
-                },
-                1.0,
-            ),
-            Some((&self.pos_embed, Gather::periodic(n * f), 1.0)),
-            Act::None,
-            &bcast,
-            0,
-        )?;
+        let bcast = decoder_input(g, &self.pos_embed, &zp, &attn_w, (ko, n, f))?.x;
         let mut hcur = bcast;
         let layers = self.decoder_obj.len();
         for (i, l) in self.decoder_obj.iter().enumerate() {

@@ -25,7 +25,9 @@
 
 use std::collections::BTreeMap;
 
-use super::{position_grid, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC};
+use super::{
+    position_grid, DecoderInput, DecoderPos, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC,
+};
 use crate::error::{Error, Result};
 use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, Reparam};
 use crate::nn::{
@@ -193,6 +195,8 @@ pub struct TrainActs {
     pub s_bck: Tensor,
     pub z: Tensor,
     pub dec_in: Tensor,
+    /// The object slots' attention centres (relative decoder positions only), [K−1, 4].
+    pub centres: Option<Tensor>,
     pub dec: Vec<Tensor>,
     pub decoder_bck: Mlp2Acts,
     /// Background decoder output [N, F+1].
@@ -422,7 +426,12 @@ impl GoldTrainable {
             &m.protos,
         );
         let n = m.config.patches().unwrap_or(0);
-        push(format!("{DEC}.pos_embed"), vec![1, n, f], 0, &m.pos_embed);
+        match &m.pos_embed {
+            DecoderPos::Table(t) => push(format!("{DEC}.pos_embed"), vec![1, n, f], 0, t),
+            DecoderPos::Relative { weight, .. } => {
+                push(format!("{DEC}.rel_pos.weight"), vec![f, 4], 0, weight)
+            }
+        }
         for l in [
             &m.layer_norm,
             &m.norm_inputs,
@@ -777,26 +786,9 @@ impl GoldTrainable {
             Scatter::columns(ext, slot, int),
         )?;
         let zp = g.linear("gold.slot_proj", &z, &m.slot_proj, Act::None)?;
-        let dec_in = g.tensor("gold.dec.in", &[ko * n, f])?;
-        g.eltwise(
-            "gold.dec.in",
-            ko * n * f,
-            (
-                &zp,
-                Gather {
-                    div: n * f,
-                    stride: f,
-                    modulo: f,
-                    mstride: 1,
-                    off: 0,
-                },
-                1.0,
-            ),
-            Some((&m.pos_embed, Gather::periodic(n * f), 1.0)),
-            Act::None,
-            &dec_in,
-            0,
-        )?;
+        let last_w = &iters[iters.len() - 1].w;
+        let DecoderInput { x: dec_in, centres } =
+            super::decoder_input(g, &m.pos_embed, &zp, last_w, (ko, n, f))?;
         let mut dec = vec![];
         let layers = m.decoder_obj.len();
         let mut hcur = dec_in.clone();
@@ -874,6 +866,7 @@ impl GoldTrainable {
             s_bck,
             z,
             dec_in,
+            centres,
             dec,
             decoder_bck,
             out_bck,
@@ -1053,16 +1046,23 @@ impl GoldTrainable {
             )?;
             dy = dx;
         }
-        g.sum_rows(
-            "gold.d.pos_embed",
-            &dy,
-            1,
-            ko,
-            n * f,
-            (&grads.of(&m.pos_embed)?, true),
-        )?;
         let dzp = g.tensor("gold.d.zp", &[ko, f])?;
         g.sum_rows("gold.d.zp", &dy, ko, n, f, (&dzp, false))?;
+        // ∂L/∂w of the last iteration's attention through the centres (relative positions).
+        let dw_centres = match (&m.pos_embed, &acts.centres) {
+            (DecoderPos::Table(t), _) => {
+                g.sum_rows("gold.d.pos_embed", &dy, 1, ko, n * f, (&grads.of(t)?, true))?;
+                None
+            }
+            (DecoderPos::Relative { weight, grid }, Some(centres)) => {
+                Some(self.rel_pos_backward(g, grads, (weight, grid), centres, &dy, &dzp)?)
+            }
+            (DecoderPos::Relative { .. }, None) => {
+                return Err(Error::Invalid(
+                    "GOLD training backward: relative decoder positions without centres".into(),
+                ))
+            }
+        };
         let dz = g.tensor("gold.d.z", &acts.z.shape)?;
         g.linear_backward(
             &acts.z,
@@ -1190,6 +1190,14 @@ impl GoldTrainable {
                 None,
                 &p("updates"),
             )?;
+            if let (Some(dmu), DecoderPos::Relative { grid, .. }) = (&dw_centres, &m.pos_embed) {
+                if it + 1 == acts.iters.len() {
+                    // μ = wᵀ gᵀ: ∂L/∂w += gᵀ ∂L/∂μᵀ, [N, K] (row 0 of ∂L/∂μ is 0).
+                    let mut s = GemmShape::dense(n, k, 4, true, true);
+                    s.accumulate = true;
+                    g.gemm(&s, grid, dmu, None, &dw, &p("attn_w.centres"))?;
+                }
+            }
             let da = g.tensor(&p("attn"), &a.a.shape)?;
             g.softmax_backward(
                 &p("attn_w"),
@@ -1441,6 +1449,40 @@ impl GoldTrainable {
     /// KL of posterior rows [rows, 2d] with the gradient reaching their sample `dsample`
     /// (through the reparameterisation when sampled, onto the means otherwise); `site`
     /// names the sample's seed.
+    /// Backward of [`super::decoder_input`] with relative positions, given ∂L/∂x `dx`
+    /// [(K−1)·N, F] and its sum over patches `dzp` [K−1, F]: adds ∂L/∂W_rel =
+    /// (Σ_k ∂x_k)ᵀ gᵀ − ∂zpᵀ μ and returns ∂L/∂μ for all K slots, [K, 4] (row 0, the
+    /// background, 0).
+    fn rel_pos_backward(
+        &self,
+        g: &mut Graph,
+        grads: &GoldGrads,
+        (weight, grid): (&Tensor, &Tensor),
+        centres: &Tensor,
+        dx: &Tensor,
+        dzp: &Tensor,
+    ) -> Result<Tensor> {
+        let cfg = &self.model.config;
+        let (ko, n, f) = (cfg.num_slots - 1, cfg.patches()?, cfg.feat);
+        let dw_rel = grads.of(weight)?;
+        let dtable = g.tensor("gold.d.dec.pos", &[n, f])?;
+        g.sum_rows("gold.d.dec.pos", dx, 1, ko, n * f, (&dtable, false))?;
+        let mut s = GemmShape::dense(f, 4, n, true, true);
+        s.accumulate = true;
+        g.gemm(&s, &dtable, grid, None, &dw_rel, "gold.d.rel_pos.table")?;
+        let mut s = GemmShape::dense(f, 4, ko, true, false);
+        s.accumulate = true;
+        s.alpha = -1.0;
+        g.gemm(&s, dzp, centres, None, &dw_rel, "gold.d.rel_pos.shift")?;
+        let dmu = g.tensor("gold.d.dec.centres", &[ko + 1, 4])?;
+        g.rec.fill(&dmu.buf, 0);
+        let mut s = GemmShape::dense(ko, 4, f, false, false);
+        s.alpha = -1.0;
+        s.off_c = 4;
+        g.gemm(&s, dzp, weight, None, &dmu, "gold.d.dec.centres")?;
+        Ok(dmu)
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn posterior_backward(
         &self,
@@ -1794,6 +1836,13 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
 /// 1–3 objects per scene).
 const QK_INIT_GAIN: f32 = 27.0;
 
+/// Initial gain of the relative decoder positions W_rel [F, 4]: 12 / fan-in 4 gives
+/// weights of standard deviation 1, so an offset of a quarter of the image (0.25 in x and
+/// y, ±0.25 in 1 − x, 1 − y) moves each decoder input by ~0.5, the order of the slot
+/// projection's own entries (estimated from the layer scales); at gain 1 the offsets start
+/// at a fifth of that and the decoder first learns to ignore them.
+const REL_POS_INIT_GAIN: f32 = 12.0;
+
 /// U(±√(gain / fan_in)) weights: [`QK_INIT_GAIN`] for the attention's query and key, 6 (He,
 /// variance 2 / fan-in) where a ReLU follows, 3 (variance 1 / fan-in) for the CNN's linear
 /// layers, 1 (PyTorch's default) elsewhere. With the default everywhere each CNN layer shrinks
@@ -1810,6 +1859,9 @@ fn init_gain(name: &str, names: &[String]) -> f32 {
     };
     if name.ends_with("project_q.weight") || name.ends_with("project_k.weight") {
         return QK_INIT_GAIN;
+    }
+    if name.ends_with("rel_pos.weight") {
+        return REL_POS_INIT_GAIN;
     }
     if name.contains(".cnn.") {
         let stem = stem.strip_suffix(".m").unwrap_or(stem);

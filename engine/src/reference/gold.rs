@@ -342,12 +342,35 @@ pub fn forward_features(
         f,
         Act::None,
     );
-    let pos = w.get(&format!("{DEC}.pos_embed"));
+    // Position term of slot kk at patch p: the learned table, or W_rel (g_p − μ_kk) with
+    // μ_kk the centre of the slot's last attention (weights normalised over patches).
+    let pos_of: Box<dyn Fn(usize, usize, usize) -> f64> = if cfg.rel_pos {
+        let wr = w.get(&format!("{DEC}.rel_pos.weight"));
+        let pg = position_grid(grid);
+        let mut mu = vec![0.0f64; ko * 4];
+        for kk in 0..ko {
+            let col = kk + 1;
+            let z: f64 = (0..n).map(|p| attn[p * k + col] as f64 + 1e-8).sum();
+            for j in 0..4 {
+                mu[kk * 4 + j] = (0..n)
+                    .map(|p| (attn[p * k + col] as f64 + 1e-8) / z * pg[j * n + p] as f64)
+                    .sum();
+            }
+        }
+        Box::new(move |kk, p, t| {
+            (0..4)
+                .map(|j| wr[t * 4 + j] as f64 * (pg[j * n + p] as f64 - mu[kk * 4 + j]))
+                .sum()
+        })
+    } else {
+        let pos = w.get(&format!("{DEC}.pos_embed"));
+        Box::new(move |_, p, t| pos[p * f + t] as f64)
+    };
     let mut hcur = vec![0.0; ko * n * f];
     for kk in 0..ko {
         for p in 0..n {
             for t in 0..f {
-                hcur[(kk * n + p) * f + t] = zp[kk * f + t] + pos[p * f + t];
+                hcur[(kk * n + p) * f + t] = (zp[kk * f + t] as f64 + pos_of(kk, p, t)) as f32;
             }
         }
     }

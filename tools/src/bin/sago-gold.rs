@@ -134,7 +134,8 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Masks and codes of one image: overlay.png, mask_K.png per slot, codes.json.
+    /// Masks and codes of one image: overlay.png, mask_K.png (decoder masks) and attn_K.png
+    /// (last slot-attention maps) per slot, codes.json.
     Infer {
         /// The model (safetensors from `sago-gold train` or `import`); default: the bundled
         /// `patch` model.
@@ -468,11 +469,12 @@ fn eval(
     } else {
         let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
-            "{} on {} scene(s), {} views: decoder FG-ARI {}, identification accuracy {}, identity purity {}, inverse purity {}, NMI {}",
+            "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}), identification accuracy {}, identity purity {}, inverse purity {}, NMI {}",
             m.id,
             r.scenes,
             r.views,
             f(r.fg_ari),
+            f(r.attn_fg_ari),
             f(r.ident_accuracy),
             f(r.identity.as_ref().map(|s| s.purity)),
             f(r.identity.as_ref().map(|s| s.inverse_purity)),
@@ -517,6 +519,11 @@ fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> 
             .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
             .collect();
         png(format!("mask_{s}.png"), 1, &m8)?;
+        let a8: Vec<u8> = r.attn[s * p..(s + 1) * p]
+            .iter()
+            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect();
+        png(format!("attn_{s}.png"), 1, &a8)?;
     }
     let c = gm.config.num_cls;
     let gammas: Vec<&[f32]> = r.logits.chunks(c).collect();
