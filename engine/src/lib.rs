@@ -20,7 +20,9 @@ mod vk;
 pub use error::{Error, Result};
 pub use perf::PerfCounters;
 pub use recording::{grid, Dispatch, ReadBack, Recording};
-pub use vk::{list_devices, Buffer, BufferSlice, Context, DeviceInfo, MemoryLocation, Program};
+pub use vk::{
+    list_devices, Buffer, BufferSlice, Context, DeviceInfo, MemoryLocation, Program, Tuning,
+};
 
 /// Every compiled kernel, generated at build time from `kernels/*.comp`.
 pub mod kernels {

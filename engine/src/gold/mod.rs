@@ -808,9 +808,9 @@ impl GoldModel {
         })
     }
 
+    /// Linear, ReLU, linear: the training forward's layer, its activations dropped.
     fn mlp2(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Tensor> {
-        let h = g.linear(&format!("{name}.0"), x, &l[0], Act::Relu)?;
-        g.linear(&format!("{name}.2"), &h, &l[1], Act::None)
+        Ok(train::mlp2_fwd(g, name, x, l)?.y)
     }
 
     /// Records the deterministic forward pass of one image [1, 3, H, W] (RGB in [0, 1]).

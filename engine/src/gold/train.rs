@@ -266,7 +266,7 @@ impl LossParts {
     }
 }
 
-fn mlp2_fwd(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Mlp2Acts> {
+pub(super) fn mlp2_fwd(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Mlp2Acts> {
     let h = g.linear(&format!("{name}.0"), x, &l[0], Act::Relu)?;
     let y = g.linear(&format!("{name}.2"), &h, &l[1], Act::None)?;
     Ok(Mlp2Acts { x: x.clone(), h, y })

@@ -625,11 +625,7 @@ impl<'c> Graph<'c> {
             && match k {
                 GemmKernel::Direct => true,
                 GemmKernel::Tiled => false,
-                GemmKernel::Auto => match std::env::var("SAGO_GEMM").as_deref() {
-                    Ok("direct") => true,
-                    Ok("tiled") => false,
-                    _ => ctx.info().is_cpu(),
-                },
+                GemmKernel::Auto => ctx.tuning().gemm_direct.unwrap_or(ctx.info().is_cpu()),
             }
     }
 

@@ -125,11 +125,8 @@ pub const DF_CACHE_MIN_CHANNELS: u32 = 16;
 /// all channels of a pixel at once (one walk; registers are stack there); GPUs walk in
 /// chunks of 16 so that the accumulators stay in registers. `SAGO_FEATURE_CHUNK` overrides.
 pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
-    if let Some(c) = std::env::var("SAGO_FEATURE_CHUNK")
-        .ok()
-        .and_then(|v| v.parse::<u32>().ok())
-    {
-        return c.clamp(1, MAX_CHANNELS as u32);
+    if let Some(c) = ctx.tuning().feature_chunk {
+        return c;
     }
     if ctx.info().is_cpu() {
         channels.clamp(1, MAX_CHANNELS as u32)
@@ -155,10 +152,9 @@ pub fn broadcast_possible(ctx: &Context) -> bool {
 /// full speed. `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
 pub fn sub_broadcast(ctx: &Context) -> bool {
     let possible = broadcast_possible(ctx);
-    match std::env::var("SAGO_RASTER_BROADCAST").ok().as_deref() {
-        Some("0") => false,
-        Some("1") => possible,
-        _ => possible && ctx.info().is_cpu(),
+    match ctx.tuning().raster_broadcast {
+        Some(on) => on && possible,
+        None => possible && ctx.info().is_cpu(),
     }
 }
 
@@ -171,11 +167,9 @@ pub const PIXEL_RUNS: [u32; 5] = [1, 2, 4, 8, 16];
 /// pixels. On llvmpipe (128², 20 000 Gaussians, D = 0, 16 and 122) a sweep over 1-16 put the
 /// forward's best at 16 and the backward's at 8. `SAGO_RASTER_PIXELS` sets both (one of
 /// [`PIXEL_RUNS`]).
-pub fn pixels_per_invocation(backward: bool) -> u32 {
-    std::env::var("SAGO_RASTER_PIXELS")
-        .ok()
-        .and_then(|v| v.parse::<u32>().ok())
-        .filter(|p| PIXEL_RUNS.contains(p))
+pub fn pixels_per_invocation(ctx: &Context, backward: bool) -> u32 {
+    ctx.tuning()
+        .raster_pixels
         .unwrap_or(if backward { 8 } else { 16 })
 }
 
@@ -490,7 +484,7 @@ impl Rasterizer {
     fn pixels(&self, backward: bool) -> u32 {
         if self.broadcast() {
             self.pixels
-                .unwrap_or_else(|| pixels_per_invocation(backward))
+                .unwrap_or_else(|| pixels_per_invocation(&self.ctx, backward))
         } else {
             1
         }

@@ -112,6 +112,7 @@ pub(crate) struct Shared {
     pub(crate) live: Mutex<BTreeMap<u64, (String, u64)>>,
     pub(crate) next_id: std::sync::atomic::AtomicU64,
     pub(crate) perf: Mutex<PerfCounters>,
+    pub(crate) tuning: Tuning,
 }
 
 impl Shared {
@@ -159,47 +160,83 @@ fn env_flag(name: &str) -> bool {
         .unwrap_or(false)
 }
 
-/// Refuses a tuning variable set to a value its reader would ignore, so that a benchmark
-/// never silently runs the default it was meant to change.
-fn check_tuning_env() -> Result<()> {
-    check_tuning_vars(&|name| std::env::var(name))
+/// The tuning variables, parsed and checked once when a context opens: a value the engine
+/// cannot use is refused (so a benchmark never silently runs the default it was meant to
+/// change), and the kernels' choosers read these fields instead of the environment.
+/// `None`: unset, the device's default.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Tuning {
+    /// `SAGO_RASTER_BROADCAST=0|1`: the raster kernels' broadcast walk off or on.
+    pub raster_broadcast: Option<bool>,
+    /// `SAGO_RASTER_PIXELS`: pixels per invocation of the broadcast walk, one of
+    /// [`crate::raster::PIXEL_RUNS`].
+    pub raster_pixels: Option<u32>,
+    /// `SAGO_FEATURE_CHUNK`: identity channels per walk of `raster_fwd`, 1 to
+    /// [`crate::raster::MAX_CHANNELS`].
+    pub feature_chunk: Option<u32>,
+    /// `SAGO_GEMM=direct|tiled`: `Some(true)` for the direct GEMM.
+    pub gemm_direct: Option<bool>,
 }
 
-/// [`check_tuning_env`] over any variable lookup (the tests give their own).
-fn check_tuning_vars(
-    var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
-) -> Result<()> {
-    let ok = |name: &'static str, expected: &'static str, valid: &dyn Fn(&str) -> bool| match var(
-        name,
-    ) {
-        Ok(v) if !valid(&v) => Err(Error::BadEnv {
-            name,
-            value: v,
-            expected,
-        }),
-        Err(std::env::VarError::NotUnicode(v)) => Err(Error::BadEnv {
-            name,
-            value: v.to_string_lossy().into_owned(),
-            expected,
-        }),
-        _ => Ok(()),
-    };
-    let int_in = |v: &str, ok: &dyn Fn(u32) -> bool| v.parse::<u32>().is_ok_and(ok);
-    ok("SAGO_VALIDATE", "0 or 1", &|v| matches!(v, "" | "0" | "1"))?;
-    ok("SAGO_RASTER_BROADCAST", "0 or 1", &|v| {
-        matches!(v, "0" | "1")
-    })?;
-    ok("SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
-        int_in(v, &|p| crate::raster::PIXEL_RUNS.contains(&p))
-    })?;
-    ok("SAGO_FEATURE_CHUNK", "an integer from 1 to 128", &|v| {
-        int_in(v, &|c| {
-            (1..=crate::raster::MAX_CHANNELS as u32).contains(&c)
+impl Tuning {
+    /// From the process environment.
+    pub fn from_env() -> Result<Tuning> {
+        Self::from_vars(&|name| std::env::var(name))
+    }
+
+    /// From any variable lookup (the tests give their own). `SAGO_VALIDATE` is checked here
+    /// too (""/0/1), though [`Context::new`] reads it.
+    pub fn from_vars(
+        var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
+    ) -> Result<Tuning> {
+        fn parse<T>(
+            var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
+            name: &'static str,
+            expected: &'static str,
+            f: &dyn Fn(&str) -> Option<T>,
+        ) -> Result<Option<T>> {
+            let bad = |value: String| Error::BadEnv {
+                name,
+                value,
+                expected,
+            };
+            match var(name) {
+                Ok(v) => f(&v).map(Some).ok_or_else(|| bad(v)),
+                Err(std::env::VarError::NotUnicode(v)) => Err(bad(v.to_string_lossy().into())),
+                Err(std::env::VarError::NotPresent) => Ok(None),
+            }
+        }
+        let int_in = |v: &str, ok: &dyn Fn(u32) -> bool| v.parse::<u32>().ok().filter(|&x| ok(x));
+        let flag = |v: &str| match v {
+            "0" => Some(false),
+            "1" => Some(true),
+            _ => None,
+        };
+        parse(var, "SAGO_VALIDATE", "0 or 1", &|v| {
+            matches!(v, "" | "0" | "1").then_some(())
+        })?;
+        Ok(Tuning {
+            raster_broadcast: parse(var, "SAGO_RASTER_BROADCAST", "0 or 1", &flag)?,
+            raster_pixels: parse(var, "SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
+                int_in(v, &|p| crate::raster::PIXEL_RUNS.contains(&p))
+            })?,
+            feature_chunk: parse(
+                var,
+                "SAGO_FEATURE_CHUNK",
+                "an integer from 1 to 128",
+                &|v| {
+                    int_in(v, &|c| {
+                        (1..=crate::raster::MAX_CHANNELS as u32).contains(&c)
+                    })
+                },
+            )?,
+            gemm_direct: parse(var, "SAGO_GEMM", "direct or tiled", &|v| match v {
+                "direct" => Some(true),
+                "tiled" => Some(false),
+                _ => None,
+            })?,
         })
-    })?;
-    ok("SAGO_GEMM", "direct or tiled", &|v| {
-        matches!(v, "direct" | "tiled")
-    })
+    }
 }
 
 fn version_string(v: u32) -> String {
@@ -490,11 +527,11 @@ impl Context {
     }
 
     pub fn with_options(device: Option<&str>, validate: bool) -> Result<Self> {
-        check_tuning_env()?;
+        let tuning = Tuning::from_env()?;
         unsafe {
             let inst = Instance::new(validate)?;
             match Self::open(&inst, device) {
-                Ok((pd, info, qf)) => Self::create(inst, pd, info, qf),
+                Ok((pd, info, qf)) => Self::create(inst, pd, info, qf, tuning),
                 Err(e) => {
                     inst.destroy();
                     Err(e)
@@ -564,6 +601,7 @@ impl Context {
         pd: vk::PhysicalDevice,
         info: DeviceInfo,
         qf: u32,
+        tuning: Tuning,
     ) -> Result<Self> {
         let instance = &inst.instance;
         let prio = [1.0f32];
@@ -662,12 +700,18 @@ impl Context {
                 live: Mutex::new(BTreeMap::new()),
                 next_id: std::sync::atomic::AtomicU64::new(1),
                 perf: Mutex::new(PerfCounters::default()),
+                tuning,
             }),
         })
     }
 
     pub fn info(&self) -> &DeviceInfo {
         &self.shared.info
+    }
+
+    /// The tuning variables as parsed when the context opened.
+    pub fn tuning(&self) -> &Tuning {
+        &self.shared.tuning
     }
 
     /// Whether the validation layer is on for this context.
@@ -741,12 +785,12 @@ impl Context {
 
 #[cfg(test)]
 mod tests {
-    use super::{check_tuning_vars, Error};
+    use super::{Error, Tuning};
     use std::env::VarError;
 
-    fn with(name: &'static str, value: &str) -> crate::Result<()> {
+    fn with(name: &'static str, value: &str) -> crate::Result<Tuning> {
         let value = value.to_string();
-        check_tuning_vars(&move |n| {
+        Tuning::from_vars(&move |n| {
             if n == name {
                 Ok(value.clone())
             } else {
@@ -757,7 +801,19 @@ mod tests {
 
     #[test]
     fn tuning_variables_are_refused_by_name() {
-        check_tuning_vars(&|_| Err(VarError::NotPresent)).unwrap();
+        assert_eq!(
+            Tuning::from_vars(&|_| Err(VarError::NotPresent)).unwrap(),
+            Tuning::default()
+        );
+        let t = |name, v| with(name, v).unwrap();
+        assert_eq!(t("SAGO_RASTER_PIXELS", "4").raster_pixels, Some(4));
+        assert_eq!(
+            t("SAGO_RASTER_BROADCAST", "0").raster_broadcast,
+            Some(false)
+        );
+        assert_eq!(t("SAGO_FEATURE_CHUNK", "24").feature_chunk, Some(24));
+        assert_eq!(t("SAGO_GEMM", "tiled").gemm_direct, Some(false));
+        assert_eq!(t("SAGO_GEMM", "direct").gemm_direct, Some(true));
         for (name, good, bad) in [
             ("SAGO_RASTER_PIXELS", "8", "3"),
             ("SAGO_RASTER_PIXELS", "16", "eight"),
