@@ -67,6 +67,12 @@ pub struct TrainOptions {
     /// training views). The next epoch restarts the stream in a new order.
     pub epoch_steps: u32,
     pub seed: u64,
+    /// Initial alpha logit of the background decoder at every patch (the bias of its
+    /// alpha outputs; the official start, 0, gives the background an even share). Below 0
+    /// the object slots start with most of each mask: once the background's share
+    /// saturates near 1 the object slots' alpha gradients, proportional to their share,
+    /// vanish and they cannot win patches back.
+    pub bck_alpha_init: f32,
 }
 
 impl Default for TrainOptions {
@@ -90,6 +96,7 @@ impl Default for TrainOptions {
             val_views: 0,
             epoch_steps: 0,
             seed: 0,
+            bck_alpha_init: 0.0,
         }
     }
 }
@@ -113,6 +120,9 @@ impl TrainOptions {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(f, "must be finite and ≥ 0");
             }
+        }
+        if !self.bck_alpha_init.is_finite() {
+            return bad("bck_alpha_init", "must be finite");
         }
         for (f, v) in [
             ("warmup", self.warmup),
@@ -266,11 +276,27 @@ pub struct Trainer<'c> {
     pub state: TrainState,
 }
 
+/// Sets the background decoder's alpha bias (every (F+1)-th output, the alpha logit of
+/// each patch) to `value`.
+pub fn set_bck_alpha(w: &mut GoldWeights, value: f32) -> Res<()> {
+    let f = w.config.feat;
+    let name = format!("{}.decoder_bck.2.bias", sago_engine::gold::DEC);
+    let bias = w
+        .tensors
+        .get_mut(&name)
+        .ok_or_else(|| format!("initial weights lack `{name}`"))?;
+    for a in bias.data.iter_mut().skip(f).step_by(f + 1) {
+        *a = value;
+    }
+    Ok(())
+}
+
 impl<'c> Trainer<'c> {
     /// A fresh run from `init_weights(config, seed)`.
     pub fn new(ctx: &'c Context, config: GoldConfig, options: TrainOptions) -> Res<Self> {
         options.check()?;
-        let w = init_weights(&config, options.seed as u32).map_err(e)?;
+        let mut w = init_weights(&config, options.seed as u32).map_err(e)?;
+        set_bck_alpha(&mut w, options.bck_alpha_init)?;
         Self::from_weights(ctx, &w, options, None)
     }
 
@@ -828,5 +854,37 @@ mod tests {
         assert!(o.check().unwrap_err().contains("`tau_anneal_end`"));
         let e = serde_json::from_str::<TrainOptions>(r#"{"stepz": 3}"#).unwrap_err();
         assert!(e.to_string().contains("stepz"), "{e}");
+        let o = TrainOptions {
+            bck_alpha_init: f32::NAN,
+            ..TrainOptions::default()
+        };
+        assert!(o.check().unwrap_err().contains("`bck_alpha_init`"));
+    }
+
+    /// Only the alpha logits (every (F+1)-th bias) change; the feature biases stay 0.
+    #[test]
+    fn background_alpha_start_sets_only_alpha_biases() {
+        let cfg = GoldConfig {
+            image_size: 32,
+            num_slots: 3,
+            num_cls: 4,
+            int_size: 5,
+            ext_size: 3,
+            bck_size: 2,
+            mlp_hidden: 9,
+            cnn_hidden: 4,
+            decoder_hidden: vec![7],
+            ..GoldConfig::default()
+        };
+        let mut w = init_weights(&cfg, 3).unwrap();
+        set_bck_alpha(&mut w, -3.0).unwrap();
+        let f = cfg.feat;
+        let n = cfg.patches().unwrap();
+        let b = &w.tensors["ocl_decoder.decoder_bck.2.bias"].data;
+        assert_eq!(b.len(), n * (f + 1));
+        for (i, &v) in b.iter().enumerate() {
+            let want = if i % (f + 1) == f { -3.0 } else { 0.0 };
+            assert_eq!(v, want, "bias {i}");
+        }
     }
 }
