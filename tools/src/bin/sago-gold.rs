@@ -39,7 +39,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Validate a converted checkpoint's tensor names and shapes and record its configuration.
+    /// Validate a converted checkpoint's tensor names and shapes, record its configuration and
+    /// write the tensors the forward pass reads (also a training checkpoint's `last.safetensors`,
+    /// whose Adam moments are left out).
     Import {
         #[arg(long)]
         checkpoint: PathBuf,
@@ -181,6 +183,11 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         .map(|t| t.0)
         .collect();
     let ignored = tensors.keys().filter(|k| !expected.contains(*k)).count();
+    // The model file holds what the forward reads: no optimiser moments, no stage-2 tensors.
+    let tensors = tensors
+        .into_iter()
+        .filter(|(k, _)| expected.contains(k))
+        .collect();
     let w = GoldWeights::new(cfg, tensors, &checkpoint.display().to_string())
         .map_err(|e| e.to_string())?;
     let id = write_model(out, &w)?;
@@ -193,7 +200,7 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         );
     } else {
         println!(
-            "{}: {} tensors ({params} parameters) checked, {ignored} not used by the forward pass ignored; model {id} → {}",
+            "{}: {} tensors ({params} parameters) checked, {ignored} not used by the forward pass left out; model {id} → {}",
             checkpoint.display(),
             expected.len(),
             out.display()
