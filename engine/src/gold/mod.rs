@@ -574,7 +574,7 @@ pub struct GoldModel {
     pub bck2lat: [Linear; 2],
     pub enc_ext: [Linear; 2],
     pub slot_proj: Linear,
-    pub pos_embed: DecoderPos,
+    pub dec_pos: DecoderPos,
     pub decoder_obj: Vec<Linear>,
     pub decoder_bck: [Linear; 2],
 }
@@ -794,7 +794,7 @@ impl GoldModel {
             bck2lat: two(&format!("{ENC}.bck2lat"))?,
             enc_ext: two(&format!("{ENC}.enc_ext"))?,
             slot_proj: lin(&format!("{DEC}.slot_proj"), true)?,
-            pos_embed: if cfg.rel_pos {
+            dec_pos: if cfg.rel_pos {
                 DecoderPos::Relative {
                     weight: f32t(&format!("{DEC}.rel_pos.weight"), &[cfg.feat, 4])?,
                     grid: upload(ctx, "gold.dec.grid", &[4, n], &position_grid(g), DType::F32)?,
@@ -1102,7 +1102,7 @@ impl GoldModel {
             Scatter::columns(ext, slot, int),
         )?;
         let zp = g.linear("gold.slot_proj", &z, &self.slot_proj, Act::None)?;
-        let bcast = decoder_input(g, &self.pos_embed, &zp, &attn_w, (ko, n, f))?.x;
+        let bcast = decoder_input(g, &self.dec_pos, &zp, &attn_w, (ko, n, f))?.x;
         let mut hcur = bcast;
         let layers = self.decoder_obj.len();
         for (i, l) in self.decoder_obj.iter().enumerate() {

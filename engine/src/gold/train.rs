@@ -426,7 +426,7 @@ impl GoldTrainable {
             &m.protos,
         );
         let n = m.config.patches().unwrap_or(0);
-        match &m.pos_embed {
+        match &m.dec_pos {
             DecoderPos::Table(t) => push(format!("{DEC}.pos_embed"), vec![1, n, f], 0, t),
             DecoderPos::Relative { weight, .. } => {
                 push(format!("{DEC}.rel_pos.weight"), vec![f, 4], 0, weight)
@@ -788,7 +788,7 @@ impl GoldTrainable {
         let zp = g.linear("gold.slot_proj", &z, &m.slot_proj, Act::None)?;
         let last_w = &iters[iters.len() - 1].w;
         let DecoderInput { x: dec_in, centres } =
-            super::decoder_input(g, &m.pos_embed, &zp, last_w, (ko, n, f))?;
+            super::decoder_input(g, &m.dec_pos, &zp, last_w, (ko, n, f))?;
         let mut dec = vec![];
         let layers = m.decoder_obj.len();
         let mut hcur = dec_in.clone();
@@ -1049,7 +1049,7 @@ impl GoldTrainable {
         let dzp = g.tensor("gold.d.zp", &[ko, f])?;
         g.sum_rows("gold.d.zp", &dy, ko, n, f, (&dzp, false))?;
         // ∂L/∂w of the last iteration's attention through the centres (relative positions).
-        let dw_centres = match (&m.pos_embed, &acts.centres) {
+        let dw_centres = match (&m.dec_pos, &acts.centres) {
             (DecoderPos::Table(t), _) => {
                 g.sum_rows("gold.d.pos_embed", &dy, 1, ko, n * f, (&grads.of(t)?, true))?;
                 None
@@ -1190,7 +1190,7 @@ impl GoldTrainable {
                 None,
                 &p("updates"),
             )?;
-            if let (Some(dmu), DecoderPos::Relative { grid, .. }) = (&dw_centres, &m.pos_embed) {
+            if let (Some(dmu), DecoderPos::Relative { grid, .. }) = (&dw_centres, &m.dec_pos) {
                 if it + 1 == acts.iters.len() {
                     // μ = wᵀ gᵀ: ∂L/∂w += gᵀ ∂L/∂μᵀ, [N, K] (row 0 of ∂L/∂μ is 0).
                     let mut s = GemmShape::dense(n, k, 4, true, true);
@@ -1446,9 +1446,6 @@ impl GoldTrainable {
 }
 
 impl GoldTrainable {
-    /// KL of posterior rows [rows, 2d] with the gradient reaching their sample `dsample`
-    /// (through the reparameterisation when sampled, onto the means otherwise); `site`
-    /// names the sample's seed.
     /// Backward of [`super::decoder_input`] with relative positions, given ∂L/∂x `dx`
     /// [(K−1)·N, F] and its sum over patches `dzp` [K−1, F]: adds ∂L/∂W_rel =
     /// (Σ_k ∂x_k)ᵀ gᵀ − ∂zpᵀ μ and returns ∂L/∂μ for all K slots, [K, 4] (row 0, the
@@ -1483,6 +1480,9 @@ impl GoldTrainable {
         Ok(dmu)
     }
 
+    /// KL of posterior rows [rows, 2d] with the gradient reaching their sample `dsample`
+    /// (through the reparameterisation when sampled, onto the means otherwise); `site`
+    /// names the sample's seed.
     #[allow(clippy::too_many_arguments)]
     fn posterior_backward(
         &self,
