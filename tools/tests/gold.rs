@@ -429,9 +429,9 @@ fn bundled_model_scores_held_out_scenes() {
 }
 
 /// Cross-scene NMI between GT classes and the model's codes on these 16 views. Measured on
-/// lavapipe: bundled 0.290, random 0.002 (identification accuracy 0.250 against 0.114 and
-/// FG-ARI 0.107 against 0.069: the bundled model's codes carry class information but its
-/// masks separate the wall from the table, not the objects, see tools/models/README.md).
+/// lavapipe: bundled 0.373, random 0.002 (identification accuracy 0.273 against 0.114 and
+/// FG-ARI 0.466 against 0.060; the bundled model's codes carry class information but its
+/// masks do not give each object a slot, see tools/models/README.md).
 /// The bounds leave room for other devices' rounding and catch a broken model or forward.
 const BUNDLED_MIN_NMI: f64 = 0.15;
 const BUNDLED_MIN_NMI_GAIN: f64 = 0.1;
