@@ -16,19 +16,10 @@ const GOLD_TOL: f64 = 2e-5;
 
 pub fn tiny_config() -> GoldConfig {
     GoldConfig {
-        image_size: 32,
-        num_slots: 3,
-        num_cls: 4,
-        int_size: 5,
-        ext_size: 3,
-        bck_size: 2,
-        mlp_hidden: 9,
-        cnn_hidden: 4,
         feat: 6,
-        decoder_hidden: vec![7, 5],
         num_iterations: 2,
         tau: 0.5,
-        ..GoldConfig::default()
+        ..GoldConfig::tiny()
     }
 }
 

@@ -30,19 +30,10 @@ const GRAD_TOL: f64 = 5e-2;
 
 fn train_config() -> GoldConfig {
     GoldConfig {
-        image_size: 32,
-        num_slots: 3,
-        num_cls: 4,
-        int_size: 5,
-        ext_size: 3,
-        bck_size: 2,
-        mlp_hidden: 9,
-        cnn_hidden: 4,
         feat: 48,
-        decoder_hidden: vec![7, 5],
         num_iterations: 2,
         tau: 0.5,
-        ..GoldConfig::default()
+        ..GoldConfig::tiny()
     }
 }
 

@@ -16,15 +16,9 @@ type Res<T> = Result<T, Box<dyn std::error::Error>>;
 pub fn preset(name: &str) -> Res<GoldConfig> {
     let c = match name {
         "tiny" => GoldConfig {
-            image_size: 32,
-            num_slots: 3,
-            int_size: 5,
-            ext_size: 3,
-            bck_size: 2,
-            mlp_hidden: 9,
-            cnn_hidden: 4,
+            num_cls: GoldConfig::default().num_cls,
             decoder_hidden: vec![16, 16],
-            ..GoldConfig::default()
+            ..GoldConfig::tiny()
         },
         "small" => GoldConfig {
             image_size: 64,

@@ -111,8 +111,6 @@ pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
 pub struct Inference {
     /// All K slots' decoder masks [K][H][W] (slot 0 background).
     pub masks: Vec<f32>,
-    /// All K slots' last slot-attention maps (softmax over slots) [K][H][W].
-    pub attn: Vec<f32>,
     /// γ of the object slots [K−1][C].
     pub logits: Vec<f32>,
     /// argmax γ per object slot.
@@ -175,6 +173,12 @@ impl Runner {
         })
     }
 
+    /// The last run's slot-attention maps (softmax over slots), all K slots [K][H][W]:
+    /// read only when asked, so labelling does not pay for them.
+    pub fn attention(&self, ctx: &Context) -> Res<Vec<f32>> {
+        self.attn.download(ctx).map_err(|e| e.to_string())
+    }
+
     /// Runs on an RGB8 image [H][W][3].
     pub fn run(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
         let e = |e: sago_engine::Error| e.to_string();
@@ -199,7 +203,6 @@ impl Runner {
         ctx.run(&self.prog).map_err(e)?;
         Ok(Inference {
             masks: self.masks.download(ctx).map_err(e)?,
-            attn: self.attn.download(ctx).map_err(e)?,
             logits: self.logits.download(ctx).map_err(e)?,
             codes: self
                 .codes
@@ -464,7 +467,6 @@ impl GoldScorer {
         codes: &[u32],
         classes: &[u32],
     ) -> Res<()> {
-        use sago_engine::metrics::{label_metrics, LabelOptions};
         let (p, k) = (gt.len(), self.slots);
         if masks.len() != k * p {
             return Err(format!(
@@ -472,16 +474,8 @@ impl GoldScorer {
                 masks.len()
             ));
         }
-        let pred: Vec<u32> = (0..p)
-            .map(|i| {
-                (0..k)
-                    .max_by(|&a, &b| masks[a * p + i].total_cmp(&masks[b * p + i]))
-                    .unwrap_or(0) as u32
-            })
-            .collect();
-        let lm = label_metrics(gt, &pred, &LabelOptions::default())
-            .map_err(|e| format!("{what}: {e}"))?;
-        if let Some(a) = lm.fg_ari {
+        let (pred, fg_ari) = argmax_fg_ari(what, gt, masks, k)?;
+        if let Some(a) = fg_ari {
             self.ari_sum += a;
             self.ari_n += 1;
         }
@@ -514,6 +508,23 @@ impl GoldScorer {
         self.views
     }
 
+    /// Adds one view's FG-ARI only (the attention maps' diagnostic); see [`Self::add_view`].
+    pub fn add_fg_ari(&mut self, what: &str, gt: &[u32], maps: &[f32]) -> Res<()> {
+        let (p, k) = (gt.len(), self.slots);
+        if maps.len() != k * p {
+            return Err(format!(
+                "{what}: {} map values for {k} slots of {p} pixels",
+                maps.len()
+            ));
+        }
+        if let Some(a) = argmax_fg_ari(what, gt, maps, k)?.1 {
+            self.ari_sum += a;
+            self.ari_n += 1;
+        }
+        self.views += 1;
+        Ok(())
+    }
+
     /// Mean FG-ARI over the views that define it.
     pub fn fg_ari(&self) -> Option<f64> {
         (self.ari_n > 0).then(|| self.ari_sum / self.ari_n as f64)
@@ -526,6 +537,22 @@ impl GoldScorer {
     pub fn identity(&self) -> Option<sago_engine::metrics::IdentityScores> {
         self.confusion.scores()
     }
+}
+
+/// The per-pixel argmax slot of `maps` [K][P] and its FG-ARI against `gt`.
+fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32>, Option<f64>)> {
+    use sago_engine::metrics::{label_metrics, LabelOptions};
+    let p = gt.len();
+    let pred: Vec<u32> = (0..p)
+        .map(|i| {
+            (0..k)
+                .max_by(|&a, &b| maps[a * p + i].total_cmp(&maps[b * p + i]))
+                .unwrap_or(0) as u32
+        })
+        .collect();
+    let lm =
+        label_metrics(gt, &pred, &LabelOptions::default()).map_err(|e| format!("{what}: {e}"))?;
+    Ok((pred, lm.fg_ari))
 }
 
 /// Runs `model` on every view (at most `max_views` per scene, 0: all) of `scenes` and
@@ -567,12 +594,10 @@ pub fn evaluate(
                 &r.codes,
                 &classes,
             )?;
-            attn_scorer.add_view(
+            attn_scorer.add_fg_ari(
                 &format!("{name}: view {v} (attention)"),
                 &gt,
-                &r.attn,
-                &r.codes,
-                &classes,
+                &runner.attention(ctx)?,
             )?;
         }
     }

@@ -864,18 +864,7 @@ mod tests {
     /// Only the alpha logits (every (F+1)-th bias) change; the feature biases stay 0.
     #[test]
     fn background_alpha_start_sets_only_alpha_biases() {
-        let cfg = GoldConfig {
-            image_size: 32,
-            num_slots: 3,
-            num_cls: 4,
-            int_size: 5,
-            ext_size: 3,
-            bck_size: 2,
-            mlp_hidden: 9,
-            cnn_hidden: 4,
-            decoder_hidden: vec![7],
-            ..GoldConfig::default()
-        };
+        let cfg = GoldConfig::tiny();
         let mut w = init_weights(&cfg, 3).unwrap();
         set_bck_alpha(&mut w, -3.0).unwrap();
         let f = cfg.feat;

@@ -141,6 +141,23 @@ pub const ENC: &str = "ocl_encoder";
 pub const DEC: &str = "ocl_decoder";
 
 impl GoldConfig {
+    /// The smallest useful `patch` model (32 px, 3 slots, 4 codes, widths of 2–9): tests and
+    /// smoke benchmarks, which change what they exercise (feature width, τ, decoder).
+    pub fn tiny() -> Self {
+        GoldConfig {
+            image_size: 32,
+            num_slots: 3,
+            num_cls: 4,
+            int_size: 5,
+            ext_size: 3,
+            bck_size: 2,
+            mlp_hidden: 9,
+            cnn_hidden: 4,
+            decoder_hidden: vec![7, 5],
+            ..GoldConfig::default()
+        }
+    }
+
     pub fn slot_size(&self) -> usize {
         self.int_size + self.ext_size
     }

@@ -520,17 +520,16 @@ fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> 
             .map_err(|e| e.to_string())
     };
     png("overlay.png".into(), 3, &overlay)?;
+    let attn = runner.attention(&ctx)?;
+    let u8_map = |maps: &[f32], s: usize| -> Vec<u8> {
+        maps[s * p..(s + 1) * p]
+            .iter()
+            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+            .collect()
+    };
     for s in 0..k {
-        let m8: Vec<u8> = r.masks[s * p..(s + 1) * p]
-            .iter()
-            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect();
-        png(format!("mask_{s}.png"), 1, &m8)?;
-        let a8: Vec<u8> = r.attn[s * p..(s + 1) * p]
-            .iter()
-            .map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect();
-        png(format!("attn_{s}.png"), 1, &a8)?;
+        png(format!("mask_{s}.png"), 1, &u8_map(&r.masks, s))?;
+        png(format!("attn_{s}.png"), 1, &u8_map(&attn, s))?;
     }
     let c = gm.config.num_cls;
     let gammas: Vec<&[f32]> = r.logits.chunks(c).collect();
