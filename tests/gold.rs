@@ -67,9 +67,11 @@ fn rel_err(got: &[f32], want: &[f32]) -> f64 {
 #[test]
 fn forward_matches_reference() {
     let ctx = context();
-    for rel_pos in [false, true] {
+    // And the pooled `patch` targets (`target_cells` 1 and 2) beside the raw one.
+    for (rel_pos, target_cells) in [(false, 4), (true, 4), (false, 1), (true, 2)] {
         let cfg = GoldConfig {
             rel_pos,
+            target_cells,
             ..tiny_config()
         };
         forward_case(&ctx, &cfg);
@@ -105,8 +107,9 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
             ("target", d(&out.target), &want.target),
         ] {
             let e = rel_err(&got, exp);
-            eprintln!("rel_pos {}, range {range}: {what} {e:.2e}", cfg.rel_pos);
-            assert!(e <= GOLD_TOL, "{what} (rel_pos {}): {e:.2e}", cfg.rel_pos);
+            let case = format!("rel_pos {}, target_cells {}", cfg.rel_pos, cfg.target_cells);
+            eprintln!("{case}, range {range}: {what} {e:.2e}");
+            assert!(e <= GOLD_TOL, "{what} ({case}): {e:.2e}");
             worst = worst.max(e);
         }
         assert_eq!(codes, want.codes);

@@ -15,9 +15,11 @@ use sago_engine::reference::gold as rg;
 use sago_tests::{context, finish, rng};
 
 /// Device loss against the reference loss, relative: ~40 f32 layers each within ~1e-6.
-/// Worst measured 1.4e-8 (sampled; the loss is dominated by well-conditioned squared
-/// errors); ×7.
-const LOSS_TOL: f64 = 1e-7;
+/// Worst measured 1.4e-8 with the raw target (sampled; the loss is dominated by
+/// well-conditioned squared errors). The mean-colour target (`target_cells` 1) sums 16
+/// values per target value in f32 against the reference's f64, and its squared error
+/// doubles that: 1.09e-7 measured. ×3 of that.
+const LOSS_TOL: f64 = 3e-7;
 /// Gradient coordinates against finite differences (steps {1e-2, 3e-3, 1e-3, 3e-4, 1e-4} ·
 /// max(1, |θ|), the best of the five): error |fd − g| / max(|g|, |fd|, 1e-2 · max |g| of
 /// the tensor, 1e-3 · max |g| of the model), worst over the sampled coordinates. The f32
@@ -82,6 +84,21 @@ fn backward_with_relative_positions_matches_finite_differences() {
         ..train_config()
     };
     fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 320usize), (None, 120)]);
+}
+
+/// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
+/// positions: the device's pooled target must match the reference's for the losses to
+/// agree. The target is a constant of the backward, so only the sampled mode runs (the
+/// deterministic one met a CNN ReLU kink here: worst 7.3e-2 on `cnn.0.m.bias[2]`, 95th
+/// percentile 1.3e-3; the other tests cover that mode).
+#[test]
+fn backward_with_mean_colour_target_matches_finite_differences() {
+    let cfg = GoldConfig {
+        rel_pos: true,
+        target_cells: 1,
+        ..train_config()
+    };
+    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 160usize)]);
 }
 
 /// The same check at a training-sized configuration (48 px input, 144 target patches and 64

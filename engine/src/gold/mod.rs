@@ -106,6 +106,13 @@ pub struct GoldConfig {
     /// with one function of the offset from its own centre, as in invariant slot
     /// attention; with the table each position must be learned for each object.
     pub rel_pos: bool,
+    /// Cells per patch side of the `patch` target (not in the official code, which always
+    /// reconstructs the 48 raw values): each 4×4 patch of the image at 4·grid is cut into
+    /// c×c cells and every value replaced by its cell's mean, so F stays 48. 4 is the
+    /// official target; 1 reconstructs each patch's mean colour (its squared error counted
+    /// 16 times, as the raw target would count an error shared by the patch), which leaves
+    /// out the table's and wall's texture that no slot can draw.
+    pub target_cells: usize,
 }
 
 impl Default for GoldConfig {
@@ -128,6 +135,7 @@ impl Default for GoldConfig {
             slot_input: SlotInput::Default,
             vit: vit::VitConfig::default(),
             rel_pos: false,
+            target_cells: 4,
         }
     }
 }
@@ -222,7 +230,12 @@ impl GoldConfig {
         }
         match self.backbone {
             // The patch target is no slot-attention input: the CNN either way.
-            Backbone::Patch => {}
+            Backbone::Patch => {
+                let c = self.target_cells;
+                if !matches!(c, 1 | 2 | 4) {
+                    return bad("target_cells", format!("{c} must be 1, 2 or 4"));
+                }
+            }
             Backbone::DinoVitb8 => {
                 self.vit.check()?;
                 if self.feat != self.vit.hidden {
@@ -861,12 +874,7 @@ impl GoldModel {
         let target = match &vit_out {
             // The ViT's last hidden state, CLS dropped.
             Some(v) => v.features.clone(),
-            // 4×4 patches of the image at 4·grid.
-            None => {
-                let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
-                let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
-                g.transpose("gold.target", &cols.reshape(&[48, n])?)?
-            }
+            None => patch_target(g, image, grid, cfg.target_cells)?,
         };
 
         let mut cnn = vec![];
@@ -1205,6 +1213,46 @@ impl GoldModel {
 }
 
 /// [r][c] → [c][r] on the host.
+/// The `patch` reconstruction target, [N, 48]: the 4×4 RGB patches of the image resized to
+/// 4·grid, each pixel replaced by the mean of its cell when the patch is cut into c×c
+/// cells (c = `target_cells`; 4 keeps the raw values).
+pub fn patch_target(g: &mut Graph, image: &Tensor, grid: usize, cells: usize) -> Result<Tensor> {
+    let n = grid * grid;
+    let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
+    let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
+    if cells == 4 {
+        return g.transpose("gold.target", &cols.reshape(&[48, n])?);
+    }
+    // target = colsᵀ P with P the (symmetric) cell-averaging operator on the 48 rows.
+    let pool = g.input("gold.target.pool", &[48, 48], &cell_pool(cells)?)?;
+    let target = g.tensor("gold.target", &[n, 48])?;
+    let s = GemmShape::dense(n, 48, 48, true, false);
+    g.gemm(&s, &cols, &pool, None, &target, "gold.target")?;
+    Ok(target)
+}
+
+/// The 48×48 operator that replaces each value of a 4×4 RGB patch, rows (ch, dy, dx), by
+/// the mean of its cell when the patch is cut into `cells`×`cells` cells.
+pub fn cell_pool(cells: usize) -> Result<Vec<f32>> {
+    if !matches!(cells, 1 | 2 | 4) {
+        return Err(Error::Invalid(format!(
+            "GOLD config: target_cells {cells} must be 1, 2 or 4"
+        )));
+    }
+    let side = 4 / cells;
+    let cell = |i: usize| (i / 16, (i / 4 % 4) / side, (i % 4) / side);
+    let w = 1.0 / (side * side) as f32;
+    Ok((0..48 * 48)
+        .map(|ij| {
+            if cell(ij / 48) == cell(ij % 48) {
+                w
+            } else {
+                0.0
+            }
+        })
+        .collect())
+}
+
 pub fn transpose_host(x: &[f32], r: usize, c: usize) -> Vec<f32> {
     let mut y = vec![0.0; r * c];
     for i in 0..r {

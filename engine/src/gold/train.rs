@@ -323,8 +323,8 @@ fn tail(off: usize) -> Gather {
 }
 
 impl GoldTrainable {
-    /// Uploads f32 weights for training (the training forward needs `feat` = 48, the width
-    /// of the 4×4 RGB patch target).
+    /// Uploads f32 weights for training (the `patch` backbone only: the training forward
+    /// reconstructs its target).
     pub fn upload(ctx: &Context, w: &GoldWeights) -> Result<Self> {
         let cfg = &w.config;
         if cfg.backbone != crate::gold::Backbone::Patch {
@@ -333,6 +333,7 @@ impl GoldTrainable {
                     .into(),
             ));
         }
+        cfg.check()?;
         if cfg.feat != 48 {
             return Err(Error::Invalid(format!(
                 "GOLD config: feat = {} but training reconstructs 4×4 RGB patches (48 features)",
@@ -532,9 +533,7 @@ impl GoldTrainable {
         }
         let s = cfg.image_size;
         let img = g.resize("gold.image", image, s, s)?;
-        let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
-        let tcols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
-        let target = g.transpose("gold.target", &tcols.reshape(&[48, n])?)?;
+        let target = crate::gold::patch_target(g, image, grid, cfg.target_cells)?;
 
         let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
         let mut x = img;

@@ -119,7 +119,7 @@ pub fn forward_features(
     let n = grid * grid;
     let target = match features {
         Some(fs) => fs.to_vec(),
-        None => patch_target(image, h, wd, grid),
+        None => patch_target(image, h, wd, grid, cfg.target_cells),
     };
     let feat = match features {
         // The ViT features as [F][N].
@@ -430,18 +430,30 @@ pub fn forward_features(
     }
 }
 
-/// 4×4 RGB patches of the image resized to 4·grid, [N][48].
-fn patch_target(image: &[f32], h: usize, wd: usize, grid: usize) -> Vec<f32> {
+/// 4×4 RGB patches of the image resized to 4·grid, [N][48], each value replaced by the
+/// mean of its cell when the patch is cut into `cells`×`cells` cells.
+fn patch_target(image: &[f32], h: usize, wd: usize, grid: usize, cells: usize) -> Vec<f32> {
     let n = grid * grid;
     let small = r::resize(image, 3, h, wd, 4 * grid, 4 * grid);
+    let side = 4 / cells.clamp(1, 4);
     let mut target = vec![0.0; n * 48];
     for py in 0..grid {
         for px in 0..grid {
+            let at = |ch: usize, dy: usize, dx: usize| {
+                small[(ch * 4 * grid + py * 4 + dy) * 4 * grid + px * 4 + dx] as f64
+            };
             for ch in 0..3 {
                 for dy in 0..4 {
                     for dx in 0..4 {
+                        let (y0, x0) = (dy / side * side, dx / side * side);
+                        let mut sum = 0.0;
+                        for y in y0..y0 + side {
+                            for x in x0..x0 + side {
+                                sum += at(ch, y, x);
+                            }
+                        }
                         target[(py * grid + px) * 48 + (ch * 4 + dy) * 4 + dx] =
-                            small[(ch * 4 * grid + py * 4 + dy) * 4 * grid + px * 4 + dx];
+                            (sum / (side * side) as f64) as f32;
                     }
                 }
             }
