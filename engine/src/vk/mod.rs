@@ -154,12 +154,6 @@ pub struct Context {
     pub(crate) shared: Arc<Shared>,
 }
 
-fn env_flag(name: &str) -> bool {
-    std::env::var(name)
-        .map(|v| !v.is_empty() && v != "0")
-        .unwrap_or(false)
-}
-
 /// The tuning variables, parsed and checked once when a context opens: a value the engine
 /// cannot use is refused (so a benchmark never silently runs the default it was meant to
 /// change), and the kernels' choosers read these fields instead of the environment.
@@ -176,6 +170,8 @@ pub struct Tuning {
     pub feature_chunk: Option<u32>,
     /// `SAGO_GEMM=direct|tiled`: `Some(true)` for the direct GEMM.
     pub gemm_direct: Option<bool>,
+    /// `SAGO_VALIDATE=1`: the Khronos validation layer on ("" and 0: off).
+    pub validate: bool,
 }
 
 impl Tuning {
@@ -184,8 +180,7 @@ impl Tuning {
         Self::from_vars(&|name| std::env::var(name))
     }
 
-    /// From any variable lookup (the tests give their own). `SAGO_VALIDATE` is checked here
-    /// too (""/0/1), though [`Context::new`] reads it.
+    /// From any variable lookup (the tests give their own).
     pub fn from_vars(
         var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
     ) -> Result<Tuning> {
@@ -212,10 +207,13 @@ impl Tuning {
             "1" => Some(true),
             _ => None,
         };
-        parse(var, "SAGO_VALIDATE", "0 or 1", &|v| {
-            matches!(v, "" | "0" | "1").then_some(())
+        let validate = parse(var, "SAGO_VALIDATE", "0 or 1", &|v| match v {
+            "" | "0" => Some(false),
+            "1" => Some(true),
+            _ => None,
         })?;
         Ok(Tuning {
+            validate: validate.unwrap_or(false),
             raster_broadcast: parse(var, "SAGO_RASTER_BROADCAST", "0 or 1", &flag)?,
             raster_pixels: parse(var, "SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
                 int_in(v, &|p| crate::raster::PIXEL_RUNS.contains(&p))
@@ -522,7 +520,7 @@ impl Context {
     pub fn new() -> Result<Self> {
         Self::with_options(
             std::env::var("SAGO_DEVICE").ok().as_deref(),
-            env_flag("SAGO_VALIDATE"),
+            Tuning::from_env()?.validate,
         )
     }
 
@@ -814,6 +812,8 @@ mod tests {
         assert_eq!(t("SAGO_FEATURE_CHUNK", "24").feature_chunk, Some(24));
         assert_eq!(t("SAGO_GEMM", "tiled").gemm_direct, Some(false));
         assert_eq!(t("SAGO_GEMM", "direct").gemm_direct, Some(true));
+        assert!(t("SAGO_VALIDATE", "1").validate);
+        assert!(!t("SAGO_VALIDATE", "0").validate && !t("SAGO_VALIDATE", "").validate);
         for (name, good, bad) in [
             ("SAGO_RASTER_PIXELS", "8", "3"),
             ("SAGO_RASTER_PIXELS", "16", "eight"),
