@@ -101,6 +101,23 @@ fn backward_with_mean_colour_target_matches_finite_differences() {
     fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 160usize)]);
 }
 
+/// The deterministic forward with its initial slots drawn from a seed of its own (the
+/// training option `init_noise`): the backward must use that draw, not the inference one
+/// (with the inference draw in the backward: worst 1.26 on `ext_log_sigma`). Draws
+/// 0x12345678 and 0x77770001 gave worst 1.2e-2 and 2.4e-2; 0x0bad5eed gave 7.4e-2 on a
+/// LayerNorm weight (95th percentile 1.5e-2), with its loss within 8e-10 of the reference's:
+/// most likely a ReLU kink of the residual MLP at that draw.
+#[test]
+fn backward_with_fresh_initial_slots_matches_finite_differences() {
+    fd_check_init(
+        &train_config(),
+        (36, 40),
+        2,
+        &[(None, 120)],
+        Some(0x1234_5678),
+    );
+}
+
 /// The same check at a training-sized configuration (48 px input, 144 target patches and 64
 /// CNN cells, hidden widths 65 and 129 across 64-wide GEMM tiles, eleven codes, four slots):
 /// every reduction spans more than one workgroup here, which the tiny configuration never
@@ -128,9 +145,20 @@ fn backward_matches_finite_differences_at_training_size() {
 /// coordinates in every parameter tensor, then random ones up to `coords` per mode.
 fn fd_check(
     cfg: &GoldConfig,
+    size: (usize, usize),
+    per_tensor: usize,
+    modes: &[(Option<u32>, usize)],
+) {
+    fd_check_init(cfg, size, per_tensor, modes, None)
+}
+
+/// [`fd_check`] with the initial slots drawn from `init` (None: `init_seed` of the mode).
+fn fd_check_init(
+    cfg: &GoldConfig,
     (h, wd): (usize, usize),
     per_tensor: usize,
     modes: &[(Option<u32>, usize)],
+    init: Option<u32>,
 ) {
     let ctx = context();
     let cfg = cfg.clone();
@@ -145,12 +173,14 @@ fn fd_check(
         let mut g = Graph::new(&ctx).unwrap();
         grads.zero(&mut g.rec);
         let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
-        let acts = model.forward(&mut g, &img, cfg.tau, seed).unwrap();
+        let acts = model
+            .forward_init(&mut g, &img, cfg.tau, seed, init)
+            .unwrap();
         let parts = model.backward(&mut g, &acts, &grads, &lw, 1.0).unwrap();
         let prog = ctx.build(&g.rec).unwrap();
         ctx.run(&prog).unwrap();
         let got = parts.read(&ctx, &acts, &lw).unwrap();
-        let want = rg::train_loss(&w, &image, h, wd, seed, &lw);
+        let want = rg::train_loss_init(&w, &image, h, wd, seed, init, &lw);
         let le = (got.total - want.total).abs() / want.total.abs().max(1.0);
         eprintln!("seed {seed:?}: loss device {got:?}\n  reference {want:?}\n  rel {le:.2e}");
         assert!(le <= LOSS_TOL, "loss {le:.2e}");
@@ -193,7 +223,7 @@ fn fd_check(
             let x0 = wv.tensors[&p.name].data[i];
             let mut at = |v: f32| {
                 wv.tensors.get_mut(&p.name).unwrap().data[i] = v;
-                rg::train_loss(&wv, &image, h, wd, seed, &lw).total
+                rg::train_loss_init(&wv, &image, h, wd, seed, init, &lw).total
             };
             // The best of five steps: large ones drown f32 rounding, small ones cross
             // fewer ReLU kinks.

@@ -59,6 +59,12 @@ pub struct TrainOptions {
     pub beta_reg: f32,
     /// Gumbel noise in π (false: the deterministic softmax).
     pub sampled: bool,
+    /// With `sampled: false`, still draw each training image's initial slots (s_ext⁰, γ⁰)
+    /// afresh. Off, every image starts from the one fixed draw inference uses, so each
+    /// object slot begins every image from the same query and can learn a fixed role (a
+    /// region of the view) instead of competing for whichever object it meets; a fresh
+    /// draw makes the slots exchangeable, as slot attention assumes.
+    pub init_noise: bool,
     /// Views held for drawing mixed batches (at least one batch).
     pub pool: u32,
     /// Views per validation scene (0: all).
@@ -92,6 +98,7 @@ impl Default for TrainOptions {
             beta_kld: 1.0,
             beta_reg: 0.001,
             sampled: true,
+            init_noise: false,
             pool: 32,
             val_views: 0,
             epoch_steps: 0,
@@ -418,6 +425,7 @@ impl<'c> Trainer<'c> {
         first: bool,
         tau: f32,
         seed: Option<u32>,
+        init: Option<u32>,
         scale: f32,
     ) -> Res<LossBreakdown> {
         let lw = self.state.options.loss_weights();
@@ -428,7 +436,10 @@ impl<'c> Trainer<'c> {
         let img = g
             .input("gold.train.image", &[1, 3, v.h, v.w], &v.image)
             .map_err(e)?;
-        let acts = self.model.forward(&mut g, &img, tau, seed).map_err(e)?;
+        let acts = self
+            .model
+            .forward_init(&mut g, &img, tau, seed, init)
+            .map_err(e)?;
         let parts = self
             .model
             .backward(&mut g, &acts, &self.grads, &lw, scale)
@@ -450,8 +461,11 @@ impl<'c> Trainer<'c> {
         let scale = 1.0 / batch.len() as f32;
         let mut sum = LossBreakdown::default();
         for (b, v) in batch.iter().enumerate() {
-            let seed = sampled.then(|| sago_engine::reference::nn::hash(base ^ b as u32));
-            let l = self.accumulate(v, b == 0, tau, seed, scale)?;
+            let draw = sago_engine::reference::nn::hash(base ^ b as u32);
+            let seed = sampled.then_some(draw);
+            // A sampled forward draws its initial slots from its own seed already.
+            let init = (o.init_noise && !sampled).then(|| draw ^ 0x1d17_5eed);
+            let l = self.accumulate(v, b == 0, tau, seed, init, scale)?;
             sum.rec += l.rec * scale as f64;
             sum.reg += l.reg * scale as f64;
             sum.kl_ext += l.kl_ext * scale as f64;

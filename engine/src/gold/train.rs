@@ -168,6 +168,8 @@ pub struct TrainActs {
     pub tau: f32,
     /// The forward's seed (None: deterministic).
     pub seed: Option<u32>,
+    /// The seed of the initial-slot draw (s_ext⁰, γ⁰).
+    pub init_seed: u32,
     pub target: Tensor,
     pub cnn_in: Vec<Tensor>,
     pub cnn_cols: Vec<Tensor>,
@@ -513,6 +515,20 @@ impl GoldTrainable {
         tau: f32,
         seed: Option<u32>,
     ) -> Result<TrainActs> {
+        self.forward_init(g, image, tau, seed, None)
+    }
+
+    /// [`Self::forward`] with the initial slots drawn from `init` instead of
+    /// [`super::init_seed`]`(seed)`: a deterministic forward (no Gumbel noise, posterior
+    /// means) whose object slots still start from a fresh draw.
+    pub fn forward_init(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        tau: f32,
+        seed: Option<u32>,
+        init: Option<u32>,
+    ) -> Result<TrainActs> {
         let m = &self.model;
         let cfg = &m.config;
         let (k, c, int, ext, slot) = (
@@ -581,7 +597,7 @@ impl GoldTrainable {
         let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
         let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
         // The initial slots are always drawn (see `init_seed`).
-        let sd0 = super::init_seed(seed);
+        let sd0 = init.unwrap_or_else(|| super::init_seed(seed));
         let mut s_ext = g.reparam(
             "gold.sa.ext0",
             &m.ext_mu,
@@ -839,6 +855,7 @@ impl GoldTrainable {
         Ok(TrainActs {
             tau,
             seed,
+            init_seed: sd0,
             target,
             cnn_in,
             cnn_cols,
@@ -1274,7 +1291,7 @@ impl GoldTrainable {
             dlogits = dlin;
             ds_ext = ds_ext_prev;
         }
-        let sd0 = super::init_seed(acts.seed);
+        let sd0 = acts.init_seed;
         g.reparam_backward(
             "gold.d.logits0",
             &self.model.int_log_sigma,

@@ -79,7 +79,7 @@ pub fn forward_vit(
     wd: usize,
 ) -> GoldOutputs {
     let features = vit_forward(vit, image, h, wd);
-    forward_features(w, image, h, wd, Some(&features), None)
+    forward_features(w, image, h, wd, Some(&features), None, None)
 }
 
 /// The forward sampled from a seed as the training forward: Gumbel noise in the π softmaxes
@@ -92,11 +92,12 @@ pub fn forward_with(
     wd: usize,
     seed: Option<u32>,
 ) -> GoldOutputs {
-    forward_features(w, image, h, wd, None, seed)
+    forward_features(w, image, h, wd, None, seed, None)
 }
 
 /// The forward with given backbone features [N][F] (`dino-vitb8`), or the `patch` target
-/// when None.
+/// when None; the initial slots drawn from `init`, or from `init_seed(seed)` when None (as
+/// [`crate::gold::train::GoldTrainable::forward_init`]).
 pub fn forward_features(
     w: &GoldWeights,
     image: &[f32],
@@ -104,6 +105,7 @@ pub fn forward_features(
     wd: usize,
     features: Option<&[f32]>,
     seed: Option<u32>,
+    init: Option<u32>,
 ) -> GoldOutputs {
     let cfg = &w.config;
     let gseed = |step: usize| seed.map(|s| crate::gold::train::gumbel_seed(s, step));
@@ -186,7 +188,7 @@ pub fn forward_features(
     use crate::gold::train::sample_seed;
     use crate::nn::backward::Reparam;
     // The initial slots are always drawn (see `crate::gold::init_seed`).
-    let sd0 = crate::gold::init_seed(seed);
+    let sd0 = init.unwrap_or_else(|| crate::gold::init_seed(seed));
     let mut s_ext = r::reparam(
         ext_mu,
         w.get(&format!("{sa}.ext_log_sigma")),
@@ -521,7 +523,20 @@ pub fn train_loss(
     seed: Option<u32>,
     lw: &crate::gold::train::LossWeights,
 ) -> crate::gold::train::LossBreakdown {
-    let o = forward_with(w, image, h, wd, seed);
+    train_loss_init(w, image, h, wd, seed, None, lw)
+}
+
+/// [`train_loss`] with the initial slots drawn from `init` (see [`forward_features`]).
+pub fn train_loss_init(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    seed: Option<u32>,
+    init: Option<u32>,
+    lw: &crate::gold::train::LossWeights,
+) -> crate::gold::train::LossBreakdown {
+    let o = forward_features(w, image, h, wd, None, seed, init);
     let f = w.config.feat;
     let sq = |a: f32, b: f32| (a as f64 - b as f64).powi(2);
     let rec: f64 = o.recon.iter().zip(&o.target).map(|(&a, &b)| sq(a, b)).sum();
