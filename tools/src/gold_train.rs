@@ -131,6 +131,12 @@ impl TrainOptions {
         if !self.bck_alpha_init.is_finite() {
             return bad("bck_alpha_init", "must be finite");
         }
+        if self.init_noise && self.sampled {
+            return bad(
+                "init_noise",
+                "applies only with `sampled: false` (a sampled forward draws its own initial slots)",
+            );
+        }
         for (f, v) in [
             ("warmup", self.warmup),
             ("half_life", self.half_life),
@@ -463,8 +469,9 @@ impl<'c> Trainer<'c> {
         for (b, v) in batch.iter().enumerate() {
             let draw = sago_engine::reference::nn::hash(base ^ b as u32);
             let seed = sampled.then_some(draw);
-            // A sampled forward draws its initial slots from its own seed already.
-            let init = (o.init_noise && !sampled).then(|| draw ^ 0x1d17_5eed);
+            // `check` allows init_noise only unsampled: a sampled forward draws its initial
+            // slots from its own seed.
+            let init = o.init_noise.then(|| draw ^ 0x1d17_5eed);
             let l = self.accumulate(v, b == 0, tau, seed, init, scale)?;
             sum.rec += l.rec * scale as f64;
             sum.reg += l.reg * scale as f64;
@@ -873,6 +880,17 @@ mod tests {
             ..TrainOptions::default()
         };
         assert!(o.check().unwrap_err().contains("`bck_alpha_init`"));
+        let o = TrainOptions {
+            init_noise: true,
+            ..TrainOptions::default()
+        };
+        assert!(o.check().unwrap_err().contains("`init_noise`"));
+        let o = TrainOptions {
+            init_noise: true,
+            sampled: false,
+            ..TrainOptions::default()
+        };
+        o.check().unwrap();
     }
 
     /// Only the alpha logits (every (F+1)-th bias) change; the feature biases stay 0.
