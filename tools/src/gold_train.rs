@@ -471,7 +471,7 @@ impl<'c> Trainer<'c> {
             let seed = sampled.then_some(draw);
             // `check` allows init_noise only unsampled: a sampled forward draws its initial
             // slots from its own seed.
-            let init = o.init_noise.then(|| draw ^ 0x1d17_5eed);
+            let init = o.init_noise.then_some(draw ^ 0x1d17_5eed);
             let l = self.accumulate(v, b == 0, tau, seed, init, scale)?;
             sum.rec += l.rec * scale as f64;
             sum.reg += l.reg * scale as f64;
