@@ -607,6 +607,9 @@ pub struct GoldModel {
     pub dec_pos: DecoderPos,
     pub decoder_obj: Vec<Linear>,
     pub decoder_bck: [Linear; 2],
+    /// The 48×48 cell-averaging operator of a pooled `patch` target ([`cell_pool`];
+    /// None: the raw target or a ViT one).
+    pub target_pool: Option<Tensor>,
 }
 
 /// Activations of one forward pass, by layer (what a backward pass needs is kept).
@@ -834,6 +837,16 @@ impl GoldModel {
             },
             decoder_obj,
             decoder_bck: two(&format!("{DEC}.decoder_bck"))?,
+            target_pool: match cfg.backbone {
+                Backbone::Patch if cfg.target_cells < 4 => Some(upload(
+                    ctx,
+                    "gold.target.pool",
+                    &[48, 48],
+                    &cell_pool(cfg.target_cells),
+                    DType::F32,
+                )?),
+                _ => None,
+            },
             config: cfg,
         })
     }
@@ -874,7 +887,7 @@ impl GoldModel {
         let target = match &vit_out {
             // The ViT's last hidden state, CLS dropped.
             Some(v) => v.features.clone(),
-            None => patch_target(g, image, grid, cfg.target_cells)?,
+            None => patch_target(g, image, grid, self.target_pool.as_ref())?,
         };
 
         let mut cnn = vec![];
@@ -1212,37 +1225,36 @@ impl GoldModel {
     }
 }
 
-/// [r][c] → [c][r] on the host.
 /// The `patch` reconstruction target, [N, 48]: the 4×4 RGB patches of the image resized to
-/// 4·grid, each pixel replaced by the mean of its cell when the patch is cut into c×c
-/// cells (c = `target_cells`; 4 keeps the raw values).
-pub fn patch_target(g: &mut Graph, image: &Tensor, grid: usize, cells: usize) -> Result<Tensor> {
+/// 4·grid, each pixel replaced by the mean of its cell when `pool` is the model's
+/// [`GoldModel::target_pool`] (None: the raw values).
+pub fn patch_target(
+    g: &mut Graph,
+    image: &Tensor,
+    grid: usize,
+    pool: Option<&Tensor>,
+) -> Result<Tensor> {
     let n = grid * grid;
     let small = g.resize("gold.target.image", image, 4 * grid, 4 * grid)?;
     let cols = g.im2col("gold.target.cols", &small, 4, 4, 0, (grid, grid))?;
-    if cells == 4 {
+    let Some(pool) = pool else {
         return g.transpose("gold.target", &cols.reshape(&[48, n])?);
-    }
+    };
     // target = colsᵀ P with P the (symmetric) cell-averaging operator on the 48 rows.
-    let pool = g.input("gold.target.pool", &[48, 48], &cell_pool(cells)?)?;
     let target = g.tensor("gold.target", &[n, 48])?;
     let s = GemmShape::dense(n, 48, 48, true, false);
-    g.gemm(&s, &cols, &pool, None, &target, "gold.target")?;
+    g.gemm(&s, &cols, pool, None, &target, "gold.target")?;
     Ok(target)
 }
 
 /// The 48×48 operator that replaces each value of a 4×4 RGB patch, rows (ch, dy, dx), by
-/// the mean of its cell when the patch is cut into `cells`×`cells` cells.
-pub fn cell_pool(cells: usize) -> Result<Vec<f32>> {
-    if !matches!(cells, 1 | 2 | 4) {
-        return Err(Error::Invalid(format!(
-            "GOLD config: target_cells {cells} must be 1, 2 or 4"
-        )));
-    }
+/// the mean of its cell when the patch is cut into `cells`×`cells` cells (1, 2 or 4, as
+/// [`GoldConfig::check`] requires).
+fn cell_pool(cells: usize) -> Vec<f32> {
     let side = 4 / cells;
     let cell = |i: usize| (i / 16, (i / 4 % 4) / side, (i % 4) / side);
     let w = 1.0 / (side * side) as f32;
-    Ok((0..48 * 48)
+    (0..48 * 48)
         .map(|ij| {
             if cell(ij / 48) == cell(ij % 48) {
                 w
@@ -1250,9 +1262,10 @@ pub fn cell_pool(cells: usize) -> Result<Vec<f32>> {
                 0.0
             }
         })
-        .collect())
+        .collect()
 }
 
+/// [r][c] → [c][r] on the host.
 pub fn transpose_host(x: &[f32], r: usize, c: usize) -> Vec<f32> {
     let mut y = vec![0.0; r * c];
     for i in 0..r {

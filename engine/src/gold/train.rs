@@ -335,7 +335,6 @@ impl GoldTrainable {
                     .into(),
             ));
         }
-        cfg.check()?;
         if cfg.feat != 48 {
             return Err(Error::Invalid(format!(
                 "GOLD config: feat = {} but training reconstructs 4×4 RGB patches (48 features)",
@@ -549,7 +548,7 @@ impl GoldTrainable {
         }
         let s = cfg.image_size;
         let img = g.resize("gold.image", image, s, s)?;
-        let target = crate::gold::patch_target(g, image, grid, cfg.target_cells)?;
+        let target = crate::gold::patch_target(g, image, grid, m.target_pool.as_ref())?;
 
         let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
         let mut x = img;
