@@ -67,11 +67,19 @@ fn rel_err(got: &[f32], want: &[f32]) -> f64 {
 #[test]
 fn forward_matches_reference() {
     let ctx = context();
-    // And the pooled `patch` targets (`target_cells` 1 and 2) beside the raw one.
-    for (rel_pos, target_cells) in [(false, 4), (true, 4), (false, 1), (true, 2)] {
+    // And the pooled `patch` targets (`target_cells` 1 and 2) beside the raw one, and the
+    // CNN features without the positional embedding (`enc_pos` false).
+    for (rel_pos, target_cells, enc_pos) in [
+        (false, 4, true),
+        (true, 4, true),
+        (false, 1, true),
+        (true, 2, true),
+        (true, 4, false),
+    ] {
         let cfg = GoldConfig {
             rel_pos,
             target_cells,
+            enc_pos,
             ..tiny_config()
         };
         forward_case(&ctx, &cfg);
@@ -107,7 +115,10 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
             ("target", d(&out.target), &want.target),
         ] {
             let e = rel_err(&got, exp);
-            let case = format!("rel_pos {}, target_cells {}", cfg.rel_pos, cfg.target_cells);
+            let case = format!(
+                "rel_pos {}, target_cells {}, enc_pos {}",
+                cfg.rel_pos, cfg.target_cells, cfg.enc_pos
+            );
             eprintln!("{case}, range {range}: {what} {e:.2e}");
             assert!(e <= GOLD_TOL, "{what} ({case}): {e:.2e}");
             worst = worst.max(e);
@@ -120,6 +131,42 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
         }
         drop((prog, g, img, out, model));
     }
+}
+
+/// `enc_pos` false is refused where no slot could learn its place, and its models carry no
+/// positional projection.
+#[test]
+fn config_without_encoder_positions_needs_relative_decoder_positions() {
+    let bad = GoldConfig {
+        enc_pos: false,
+        ..tiny_config()
+    };
+    let err = bad.check().unwrap_err().to_string();
+    assert!(err.contains("enc_pos") && err.contains("rel_pos"), "{err}");
+    let good = GoldConfig {
+        rel_pos: true,
+        ..bad
+    };
+    let names: Vec<String> = good
+        .expected_tensors()
+        .unwrap()
+        .into_iter()
+        .map(|t| t.0)
+        .collect();
+    assert!(
+        !names.iter().any(|n| n.contains("pos.projection")),
+        "{names:?}"
+    );
+    let with: Vec<String> = GoldConfig {
+        enc_pos: true,
+        ..good
+    }
+    .expected_tensors()
+    .unwrap()
+    .into_iter()
+    .map(|t| t.0)
+    .collect();
+    assert_eq!(with.len(), names.len() + 2);
 }
 
 #[test]

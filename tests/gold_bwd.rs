@@ -101,6 +101,23 @@ fn backward_with_mean_colour_target_matches_finite_differences() {
     fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 160usize)]);
 }
 
+/// The same without the encoder's positional embedding (`enc_pos` false, with `rel_pos`):
+/// the CNN's output is the features, and the projection has no parameters to check.
+/// Measured: deterministic worst 2.9e-2 (median 3.4e-5), sampled seed 9 worst 3.5e-2
+/// (median 7.7e-5). `cnn.2.m.bias[1]`, which shifts every cell of a ReLU layer, is the
+/// worst coordinate at seeds 7 and 11: at seed 7 the reference loss sampled every 2e-3
+/// about its value has slopes from −3.9 to −0.27, −1.72 just below and −0.58 just above,
+/// so no step of the five matches the device's −0.520 better than 1.1e-1 (seed 11: 4.6e-2).
+#[test]
+fn backward_without_encoder_positions_matches_finite_differences() {
+    let cfg = GoldConfig {
+        rel_pos: true,
+        enc_pos: false,
+        ..train_config()
+    };
+    fd_check(&cfg, (36, 40), 2, &[(None, 120), (Some(9u32), 160usize)]);
+}
+
 /// The deterministic forward with its initial slots drawn from a seed of its own (the
 /// training option `init_noise`): the backward must use that draw, not the inference one
 /// (with the inference draw in the backward: worst 1.26 on `ext_log_sigma`). Draws

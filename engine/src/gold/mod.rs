@@ -113,6 +113,12 @@ pub struct GoldConfig {
     /// 16 times, as the raw target would count an error shared by the patch), which leaves
     /// out the table's and wall's texture that no slot can draw.
     pub target_cells: usize,
+    /// Whether the CNN's features get the positional embedding W_pos (x, y, 1 − x, 1 − y) + b
+    /// (the official encoder). Without it the keys carry no absolute position, so a slot's
+    /// query cannot claim a region of the view and the attention groups patches by
+    /// appearance; the slot's place reaches the decoder through its attention centre
+    /// (`rel_pos`, which this needs).
+    pub enc_pos: bool,
 }
 
 impl Default for GoldConfig {
@@ -136,6 +142,7 @@ impl Default for GoldConfig {
             vit: vit::VitConfig::default(),
             rel_pos: false,
             target_cells: 4,
+            enc_pos: true,
         }
     }
 }
@@ -170,9 +177,15 @@ impl GoldConfig {
         self.int_size + self.ext_size
     }
 
-    /// Whether the slot attention reads the CNN encoder (with the positional embedding).
+    /// Whether the slot attention reads the CNN encoder.
     pub fn uses_cnn(&self) -> bool {
         self.backbone == Backbone::Patch || self.slot_input == SlotInput::Cnn
+    }
+
+    /// Whether the CNN's features get the positional embedding (a CNN encoder with
+    /// `enc_pos`).
+    pub fn uses_enc_pos(&self) -> bool {
+        self.uses_cnn() && self.enc_pos
     }
 
     /// Side of the feature grid the CNN produces from an S×S image.
@@ -227,6 +240,13 @@ impl GoldConfig {
         }
         if !(self.tau > 0.0 && self.tau.is_finite()) {
             return bad("tau", "must be positive".into());
+        }
+        if !self.enc_pos && (!self.uses_cnn() || !self.rel_pos) {
+            return bad(
+                "enc_pos",
+                "false needs the CNN encoder and rel_pos: without either, no slot knows its place"
+                    .into(),
+            );
         }
         match self.backbone {
             // The patch target is no slot-attention input: the CNN either way.
@@ -291,7 +311,7 @@ impl GoldConfig {
             add(format!("{base}.weight"), &[cout, cin, 5, 5]);
             add(format!("{base}.bias"), &[cout]);
         }
-        if self.uses_cnn() {
+        if self.uses_enc_pos() {
             add(format!("{ENC}.pos.projection.weight"), &[f, 4, 1, 1]);
             add(format!("{ENC}.pos.projection.bias"), &[f]);
         }
@@ -577,7 +597,7 @@ pub struct GoldModel {
     pub vit: Option<vit::Vit>,
     /// The CNN encoder (empty when the slot attention reads the ViT features).
     pub cnn: Vec<Conv2d>,
-    /// Positional embedding projected once at upload: [F][N] (with the CNN only).
+    /// Positional embedding projected once at upload: [F][N] (with the CNN and `enc_pos`).
     pub pos: Option<Tensor>,
     pub layer_norm: LayerNorm,
     pub mlp: [Linear; 2],
@@ -770,7 +790,7 @@ impl GoldModel {
         // The positional embedding does not depend on the image: W_pos · grid + b, once.
         let g = cfg.grid()?;
         let n = g * g;
-        let pos = if cfg.uses_cnn() {
+        let pos = if cfg.uses_enc_pos() {
             let pos_host = crate::reference::nn::linear(
                 &transpose_host(&position_grid(g), 4, n),
                 w.get(&format!("{ENC}.pos.projection.weight")),
@@ -908,10 +928,11 @@ impl GoldModel {
                     cnn.push(y.clone());
                     x = y;
                 }
-                let pos = self.pos.as_ref().ok_or_else(|| {
-                    Error::Invalid("GOLD forward: CNN encoder without positional embedding".into())
-                })?;
-                let feat = g.add("gold.feat", &x.reshape(&[f, n])?, pos)?;
+                let x = x.reshape(&[f, n])?;
+                let feat = match &self.pos {
+                    Some(pos) => g.add("gold.feat", &x, pos)?,
+                    None => x,
+                };
                 let tokens = g.transpose("gold.tokens", &feat)?;
                 (img, feat, tokens)
             }

@@ -78,12 +78,16 @@ pub struct Param {
 }
 
 /// The model plus what training needs beyond inference: the positional projection as
-/// parameters (inference folds it into a constant), the grid it projects, the log σ of the
-/// Gaussian initialisations.
+/// parameters (inference folds it into a constant; absent without `enc_pos`).
 pub struct GoldTrainable {
     pub model: GoldModel,
-    pub pos_w: Tensor,
-    pub pos_b: Tensor,
+    pub enc_pos: Option<EncoderPos>,
+}
+
+/// The encoder's positional projection W_pos [F, 4], b [F] and the grid it projects, [4, N].
+pub struct EncoderPos {
+    pub weight: Tensor,
+    pub bias: Tensor,
     pub grid: Tensor,
 }
 
@@ -345,18 +349,22 @@ impl GoldTrainable {
         let grid = cfg.grid()?;
         let f = cfg.feat;
         let t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
-        Ok(GoldTrainable {
-            pos_w: t(&format!("{ENC}.pos.projection.weight"), &[f, 4])?,
-            pos_b: t(&format!("{ENC}.pos.projection.bias"), &[f])?,
-            grid: upload(
-                ctx,
-                "gold.train.grid",
-                &[4, grid * grid],
-                &position_grid(grid),
-                DType::F32,
-            )?,
-            model,
-        })
+        let enc_pos = if cfg.uses_enc_pos() {
+            Some(EncoderPos {
+                weight: t(&format!("{ENC}.pos.projection.weight"), &[f, 4])?,
+                bias: t(&format!("{ENC}.pos.projection.bias"), &[f])?,
+                grid: upload(
+                    ctx,
+                    "gold.train.grid",
+                    &[4, grid * grid],
+                    &position_grid(grid),
+                    DType::F32,
+                )?,
+            })
+        } else {
+            None
+        };
+        Ok(GoldTrainable { model, enc_pos })
     }
 
     /// Every trainable tensor with its official name and shape.
@@ -394,18 +402,15 @@ impl GoldTrainable {
             }
         }
         let f = m.config.feat;
-        push(
-            format!("{ENC}.pos.projection.weight"),
-            vec![f, 4, 1, 1],
-            0,
-            &self.pos_w,
-        );
-        push(
-            format!("{ENC}.pos.projection.bias"),
-            vec![f],
-            0,
-            &self.pos_b,
-        );
+        if let Some(pos) = &self.enc_pos {
+            push(
+                format!("{ENC}.pos.projection.weight"),
+                vec![f, 4, 1, 1],
+                0,
+                &pos.weight,
+            );
+            push(format!("{ENC}.pos.projection.bias"), vec![f], 0, &pos.bias);
+        }
         let (ext, c) = (m.config.ext_size, m.config.num_cls);
         push(format!("{sa}.ext_mu"), vec![1, 1, ext], 0, &m.ext_mu);
         push(
@@ -561,18 +566,17 @@ impl GoldTrainable {
             x = y;
         }
         // Positional embedding W_pos · grid + b, [F, N].
-        let pos = g.tensor("gold.pos", &[f, n])?;
-        let mut ps = GemmShape::dense(f, n, 4, false, false);
-        ps.bias = Some(BiasAxis::Rows);
-        g.gemm(
-            &ps,
-            &self.pos_w,
-            &self.grid,
-            Some(&self.pos_b),
-            &pos,
-            "gold.pos",
-        )?;
-        let feat = g.add("gold.feat", &x.reshape(&[f, n])?, &pos)?;
+        let x = x.reshape(&[f, n])?;
+        let feat = match &self.enc_pos {
+            Some(ep) => {
+                let pos = g.tensor("gold.pos", &[f, n])?;
+                let mut ps = GemmShape::dense(f, n, 4, false, false);
+                ps.bias = Some(BiasAxis::Rows);
+                g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
+                g.add("gold.feat", &x, &pos)?
+            }
+            None => x,
+        };
         let flat = feat.reshape(&[1, f * n])?;
         let enc_bck = mlp2_fwd(g, "gold.enc_bck", &flat, &m.enc_bck)?;
         let tokens = g.transpose("gold.tokens", &feat)?;
@@ -1407,18 +1411,20 @@ impl GoldTrainable {
         let dfeat = g.transpose("gold.d.feat", &dtok)?;
         g.axpy("gold.d.feat", f * n, 1.0, &dflat, 0, &dfeat, 0)?;
         // Positional projection and the CNN.
-        let mut ps = GemmShape::dense(f, n, 4, false, false);
-        ps.bias = Some(BiasAxis::Rows);
-        g.gemm_backward(
-            &ps,
-            &self.pos_w,
-            &self.grid,
-            &dfeat,
-            Some((&grads.of(&self.pos_w)?, true)),
-            None,
-            Some((&grads.of(&self.pos_b)?, true)),
-            "gold.d.pos",
-        )?;
+        if let Some(ep) = &self.enc_pos {
+            let mut ps = GemmShape::dense(f, n, 4, false, false);
+            ps.bias = Some(BiasAxis::Rows);
+            g.gemm_backward(
+                &ps,
+                &ep.weight,
+                &ep.grid,
+                &dfeat,
+                Some((&grads.of(&ep.weight)?, true)),
+                None,
+                Some((&grads.of(&ep.bias)?, true)),
+                "gold.d.pos",
+            )?;
+        }
         let last = m.cnn.len() - 1;
         let mut dy = dfeat.reshape(&acts.cnn_out[last].shape)?;
         for i in (0..m.cnn.len()).rev() {

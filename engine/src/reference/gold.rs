@@ -496,11 +496,14 @@ fn cnn_features(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32>
         ch = wt.shape[0];
         side = oh;
     }
+    let mut feat = x;
+    if !cfg.enc_pos {
+        return feat;
+    }
     // Positional embedding: 1×1 conv of the (x, y, 1−x, 1−y) grid.
     let pe = position_grid(grid);
     let pw = w.get(&format!("{ENC}.pos.projection.weight"));
     let pb = w.get(&format!("{ENC}.pos.projection.bias"));
-    let mut feat = x;
     for o in 0..f {
         for p in 0..n {
             let v: f64 = (0..4)
