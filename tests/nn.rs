@@ -423,7 +423,7 @@ fn conv_case(
 fn conv2d_matches_direct_convolution() {
     let ctx = context();
     // GOLD's CNN (5×5, strides 2 and 1, pad 2 and the last unpadded), the ViT patch
-    // embedding (8×8 stride 8), and edge sizes.
+    // embedding (8×8 stride 8), edge sizes and 1×1 kernels.
     for (i, (dims, cout, k, s, p)) in [
         ((1, 1, 5, 5), 1, 5, 1, 0),
         ((1, 3, 33, 31), 8, 5, 2, 2),
@@ -431,6 +431,10 @@ fn conv2d_matches_direct_convolution() {
         ((1, 16, 12, 12), 5, 5, 1, 0),
         ((1, 3, 32, 24), 12, 8, 8, 0),
         ((1, 64, 20, 20), 64, 5, 1, 2),
+        // im2col runs one invocation per (b, row, oy) segment: 257 and 255 of them about
+        // the 256-wide workgroup.
+        ((1, 1, 257, 3), 2, 1, 1, 0),
+        ((1, 15, 17, 4), 3, 1, 1, 0),
     ]
     .into_iter()
     .enumerate()

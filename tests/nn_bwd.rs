@@ -641,6 +641,9 @@ fn conv_backward_and_col2im_match_reference() {
         (2, 3, 5, 13, 11, 5, 2, 2, Act::Relu),
         (1, 4, 6, 9, 9, 5, 1, 2, Act::Relu),
         (2, 2, 3, 8, 7, 3, 3, 1, Act::None),
+        // col2im runs one invocation per image element: 257 and 255 of them.
+        (1, 1, 2, 257, 1, 1, 1, 0, Act::None),
+        (1, 3, 2, 5, 17, 3, 1, 1, Act::Relu),
     ] {
         let x = randv(&mut rr, b * cin * h * w);
         let wt = randv(&mut rr, cout * cin * k * k);

@@ -1152,9 +1152,11 @@ impl<'c> Graph<'c> {
         let y = self.tensor(name, &[b, c * kernel * kernel, out.0 * out.1])?;
         let n = y.numel();
         if n > 0 {
+            // One invocation per (b, row, oy) segment of Wo columns.
+            let segments = b * c * kernel * kernel * out.0;
             self.rec.dispatch(
                 Dispatch::new(&NN_IM2COL)
-                    .groups(grid(u32_of("groups", n.div_ceil(256))?))
+                    .groups(grid(u32_of("groups", segments.div_ceil(256))?))
                     .bind("src", &x.buf)
                     .bind("cols", &y.buf)
                     .push(&Im2colPush {
