@@ -40,18 +40,13 @@ void main() {
     uint c = div_small(r, kk2), kk = r - c * kk2;
     uint dy = div_small(kk, pc.kw), dx = kk - dy * pc.kw;
     int iy = int(oy * pc.stride + dy) - int(pc.pad);
+    bool row_inside = iy >= 0 && iy < int(pc.height);
+    uint row = ((b * pc.channels + c) * pc.height + uint(max(iy, 0))) * pc.width;
     uint dst = i * pc.out_w;
-    if (iy < 0 || iy >= int(pc.height)) {
-        for (uint ox = 0u; ox < pc.out_w; ox++) {
-            cols.v[dst + ox] = 0.0;
-        }
-        return;
-    }
-    uint row = ((b * pc.channels + c) * pc.height + uint(iy)) * pc.width;
     int ix = int(dx) - int(pc.pad);
     for (uint ox = 0u; ox < pc.out_w; ox++) {
         float v = 0.0;
-        if (ix >= 0 && ix < int(pc.width)) {
+        if (row_inside && ix >= 0 && ix < int(pc.width)) {
             v = src.v[row + uint(ix)];
         }
         cols.v[dst + ox] = v;

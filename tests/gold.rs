@@ -133,6 +133,15 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
     }
 }
 
+/// The names of the tensors a configuration's forward reads.
+fn tensor_names(cfg: &GoldConfig) -> Vec<String> {
+    cfg.expected_tensors()
+        .unwrap()
+        .into_iter()
+        .map(|t| t.0)
+        .collect()
+}
+
 /// `enc_pos` false is refused where no slot could learn its place, and its models carry no
 /// positional projection.
 #[test]
@@ -147,25 +156,15 @@ fn config_without_encoder_positions_needs_relative_decoder_positions() {
         rel_pos: true,
         ..bad
     };
-    let names: Vec<String> = good
-        .expected_tensors()
-        .unwrap()
-        .into_iter()
-        .map(|t| t.0)
-        .collect();
+    let names = tensor_names(&good);
     assert!(
         !names.iter().any(|n| n.contains("pos.projection")),
         "{names:?}"
     );
-    let with: Vec<String> = GoldConfig {
+    let with = tensor_names(&GoldConfig {
         enc_pos: true,
         ..good
-    }
-    .expected_tensors()
-    .unwrap()
-    .into_iter()
-    .map(|t| t.0)
-    .collect();
+    });
     assert_eq!(with.len(), names.len() + 2);
 }
 
@@ -342,12 +341,7 @@ fn vit_backbone_matches_reference_and_splits_background() {
             ..tiny_vit_config()
         };
         cfg.check().unwrap();
-        let names: Vec<String> = cfg
-            .expected_tensors()
-            .unwrap()
-            .into_iter()
-            .map(|t| t.0)
-            .collect();
+        let names = tensor_names(&cfg);
         let has_cnn = names.iter().any(|n| n.contains(".cnn."));
         assert_eq!(has_cnn, slot_input == SlotInput::Cnn);
         let w = GoldWeights::new(cfg.clone(), synthetic_state_dict(&cfg, 13), "synthetic").unwrap();

@@ -497,7 +497,7 @@ fn cnn_features(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32>
         side = oh;
     }
     let mut feat = x;
-    if !cfg.enc_pos {
+    if !cfg.uses_enc_pos() {
         return feat;
     }
     // Positional embedding: 1×1 conv of the (x, y, 1−x, 1−y) grid.
