@@ -18,6 +18,9 @@
 // A values reach the other lanes by subgroupBroadcast (a register shuffle): 6 per-lane
 // loads for 64 vector FMAs, against 8 for 16 in a 4×4 block per invocation. Measured 3-4×
 // faster than that on llvmpipe (`sago-bench gemm`). Needs a subgroup of at least 8 lanes.
+// Variants `direct_p2*` (f32 shapes with even k, leading dimensions and offsets): the same
+// tile with each per-lane load fetching two floats as one uint64_t, 3 loads per k step
+// instead of 6; one variant per transpose pair.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -28,11 +31,20 @@
 // @variant direct: DIRECT=1
 // @variant direct_f16: DIRECT=1 A_F16=1 B_F16=1
 // @variant direct_wf16: DIRECT=1 B_F16=1
+// @variant direct_p2: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=0
+// @variant direct_p2_ta: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=0
+// @variant direct_p2_tb: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=1
+// @variant direct_p2_ta_tb: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1
 
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
 #extension GL_EXT_shader_explicit_arithmetic_types_float16 : require
 #endif
+#ifdef PAIR
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#define A_T uint64_t
+#define B_T uint64_t
+#else
 #ifdef A_F16
 #define A_T float16_t
 #else
@@ -42,6 +54,7 @@
 #define B_T float16_t
 #else
 #define B_T float
+#endif
 #endif
 
 #ifdef GEMV
@@ -94,6 +107,7 @@ shared float s_a[KT][TILE + 1u];
 shared float s_b[KT][TILE + 1u];
 #endif
 
+#ifndef DIRECT
 float load_a(uint base, uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
         return 0.0;
@@ -109,6 +123,7 @@ float load_b(uint base, uint kk, uint col) {
     uint i = (pc.flags & FLAG_TRANS_B) != 0u ? col * pc.ldb + kk : kk * pc.ldb + col;
     return float(b.v[base + i]);
 }
+#endif
 
 float epilogue(float acc, uint row, uint col, uint ci) {
     float v = pc.alpha * acc;
@@ -139,6 +154,115 @@ void main() {
     }
     uint ci = pc.off_c + batch * pc.stride_c + col;
     c.v[ci] = epilogue(acc, 0u, col, ci);
+}
+#elif defined(PAIR)
+// The `direct` kernel reading its operands two floats per 64-bit load, for f32 shapes
+// whose paired axes are even (the host checks k, the leading dimensions, strides and
+// offsets, and m for A_PAIR_M, n for B_PAIR_K = 0). A llvmpipe per-lane load is a loop
+// over the lanes and one runs per 32- or 64-bit component, so a vec4 costs four loops and
+// a uint64_t one: two floats per loop halves the loops of every k step (3 against 6).
+// Lane l owns rows 2l and 2l + 1 of the 16-row tile. A_PAIR_M = 0: A's rows run along k,
+// one load gives k and k + 1 of one row; A_PAIR_M = 1 (transposed A): one load gives rows
+// 2l and 2l + 1 at one k. B_PAIR_K = 0: the lane's columns are 4l .. 4l + 3, two loads
+// per k; B_PAIR_K = 1 (transposed B): columns l + 8j, one load gives k and k + 1.
+vec2 pair(uint64_t v) {
+    return uintBitsToFloat(unpackUint2x32(v));
+}
+
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint row0 = gl_WorkGroupID.y * DIRECT_ROWS;
+    uint col0 = gl_WorkGroupID.x * (DIRECT_LANES * DIRECT_COLS);
+    uint lane = gl_LocalInvocationID.x;
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    uint ra = row0 + 2u * lane;
+#if A_PAIR_M == 1
+    // m is even, so a clamped pair start stays inside the k row.
+    uint ia = (base_a + min(ra, pc.m - 2u)) / 2u, lda2 = pc.lda / 2u;
+#else
+    uint ia0 = (base_a + min(ra, pc.m - 1u) * pc.lda) / 2u;
+    uint ia1 = (base_a + min(ra + 1u, pc.m - 1u) * pc.lda) / 2u;
+#endif
+    uint col[DIRECT_COLS];
+#if B_PAIR_K == 1
+    uint ib[DIRECT_COLS];
+    for (uint j = 0u; j < DIRECT_COLS; j++) {
+        col[j] = col0 + lane + DIRECT_LANES * j;
+        ib[j] = (base_b + min(col[j], pc.n - 1u) * pc.ldb) / 2u;
+    }
+#else
+    for (uint j = 0u; j < DIRECT_COLS; j++) {
+        col[j] = col0 + DIRECT_COLS * lane + j;
+    }
+    // n is even, so clamped pair starts stay inside the row.
+    uint ib0 = (base_b + min(col[0], pc.n - 2u)) / 2u;
+    uint ib1 = (base_b + min(col[2], pc.n - 2u)) / 2u;
+    uint ldb2 = pc.ldb / 2u;
+#endif
+    float acc[DIRECT_ROWS][DIRECT_COLS];
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
+            acc[i][j] = 0.0;
+        }
+    }
+    uint k2 = pc.k / 2u;
+    for (uint q = 0u; q < k2; q++) {
+#if A_PAIR_M == 1
+        vec2 ak[2] = vec2[2](pair(a.v[ia + 2u * q * lda2]), pair(a.v[ia + (2u * q + 1u) * lda2]));
+#define P2_A(T) float mine = ak[T].x, mine1 = ak[T].y;
+#else
+        vec2 ar0 = pair(a.v[ia0 + q]), ar1 = pair(a.v[ia1 + q]);
+#define P2_A(T) float mine = ar0[T], mine1 = ar1[T];
+#endif
+#if B_PAIR_K == 1
+        vec2 bq[DIRECT_COLS];
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
+            bq[j] = pair(b.v[ib[j] + q]);
+        }
+#define P2_B(T) vec4 bv = vec4(bq[0][T], bq[1][T], bq[2][T], bq[3][T]);
+#else
+#define P2_B(T)                                                        \
+        uint kb = (2u * q + T) * ldb2;                                 \
+        vec4 bv = vec4(pair(b.v[ib0 + kb]), pair(b.v[ib1 + kb]));
+#endif
+        // subgroupBroadcast needs a constant lane: one line per lane's two rows.
+#define P2_ROW(I)                                                      \
+        {                                                              \
+            float av = subgroupBroadcast(mine, I);                     \
+            float av1 = subgroupBroadcast(mine1, I);                   \
+            for (uint j = 0u; j < DIRECT_COLS; j++) {                  \
+                acc[2u * I][j] = fma(av, bv[j], acc[2u * I][j]);       \
+                acc[2u * I + 1u][j] = fma(av1, bv[j], acc[2u * I + 1u][j]); \
+            }                                                          \
+        }
+#define P2_STEP(T)                                                     \
+        {                                                              \
+            P2_A(T)                                                    \
+            P2_B(T)                                                    \
+            P2_ROW(0u) P2_ROW(1u) P2_ROW(2u) P2_ROW(3u)                \
+            P2_ROW(4u) P2_ROW(5u) P2_ROW(6u) P2_ROW(7u)                \
+        }
+        P2_STEP(0u) P2_STEP(1u)
+#undef P2_STEP
+#undef P2_ROW
+#undef P2_B
+#undef P2_A
+    }
+    uint base_c = pc.off_c + batch * pc.stride_c;
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        uint row = row0 + i;
+        if (row >= pc.m) {
+            continue;
+        }
+        for (uint j = 0u; j < DIRECT_COLS; j++) {
+            if (col[j] >= pc.n) {
+                continue;
+            }
+            uint ci = base_c + row * pc.ldc + col[j];
+            c.v[ci] = epilogue(acc[i][j], row, col[j], ci);
+        }
+    }
 }
 #elif defined(DIRECT)
 void main() {

@@ -42,10 +42,14 @@ fn round_f16(v: &[f32]) -> Vec<f32> {
 }
 
 fn check_gemm(ctx: &Context, s: &GemmShape, dtype: (DType, DType), seed: u64) -> f64 {
-    [GemmKernel::Tiled, GemmKernel::Direct]
-        .into_iter()
-        .map(|k| check_gemm_with(ctx, s, dtype, seed, k))
-        .fold(0.0, f64::max)
+    [
+        GemmKernel::Tiled,
+        GemmKernel::Direct,
+        GemmKernel::DirectScalar,
+    ]
+    .into_iter()
+    .map(|k| check_gemm_with(ctx, s, dtype, seed, k))
+    .fold(0.0, f64::max)
 }
 
 fn check_gemm_with(
@@ -99,8 +103,17 @@ fn gemm_matches_reference() {
         (64, 64, 65),
         (65, 63, 17),
         (130, 200, 257),
+        // Even shapes, which `direct` reads two floats per load (`direct_p2*`), ±1 pair
+        // around its tile.
+        (2, 2, 2),
+        (14, 34, 10),
+        (18, 30, 4),
+        (130, 196, 256),
     ] {
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            if m % 2 == 0 && n % 2 == 0 && k % 2 == 0 && k > 0 {
+                assert!(GemmShape::dense(m, n, k, ta, tb).pairs(), "{m}x{n}x{k}");
+            }
             for (bias, acc, act) in [
                 (None, false, Act::None),
                 (Some(BiasAxis::Cols), true, Act::Relu),
@@ -140,6 +153,11 @@ fn gemm_batched_strided_and_f16() {
     s.off_c = 7;
     let e = check_gemm(&ctx, &s, (DType::F32, DType::F32), 900);
     assert!(e <= GEMM_RTOL, "strided batch: {e:.2e}");
+    // The same with even offsets: the two-floats-per-load `direct` variant.
+    s.off_a = 4;
+    assert!(s.pairs());
+    let e = check_gemm(&ctx, &s, (DType::F32, DType::F32), 901);
+    assert!(e <= GEMM_RTOL, "strided batch, even offsets: {e:.2e}");
     let mut worst = 0.0f64;
     for (m, n, k) in [(1, 1, 1), (65, 63, 64), (100, 130, 129)] {
         for (ta, tb) in [(false, false), (true, true), (false, true)] {

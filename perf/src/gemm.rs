@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
-use sago_engine::nn::{upload, DType, GemmShape, Graph};
+use sago_engine::nn::{upload, DType, GemmKernel, GemmShape, Graph};
 use sago_engine::Context;
 use serde_json::json;
 
@@ -76,12 +76,20 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
         let want = cpu_gemm(&a, &b, m, n, k);
         let cpu_secs = t.elapsed().as_secs_f64();
         let flops = 2.0 * (m * n * k) as f64;
-        for (storage, da, db) in [
-            ("f32", DType::F32, DType::F32),
-            ("f16", DType::F16, DType::F16),
-            ("f32/f16w", DType::F32, DType::F16),
+        for (storage, da, db, scalar) in [
+            ("f32", DType::F32, DType::F32, false),
+            // The baseline of the 64-bit-load `direct_p2` kernels, where they apply.
+            ("f32 1/load", DType::F32, DType::F32, true),
+            ("f16", DType::F16, DType::F16, false),
+            ("f32/f16w", DType::F32, DType::F16, false),
         ] {
             let mut g = Graph::new(&ctx)?;
+            if scalar {
+                if !ctx.info().is_cpu() {
+                    continue;
+                }
+                g.set_gemm_kernel(GemmKernel::DirectScalar);
+            }
             let ta = upload(&ctx, "bench.a", &[m, k], &a, da)?;
             let tb = upload(&ctx, "bench.b", &[n, k], &b, db)?;
             let tc = g.tensor("bench.c", &[m, n])?;
@@ -104,7 +112,7 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             let secs = times[times.len() / 2];
             let got = tc.download(&ctx)?;
             // f16 storage rounds inputs to 11 bits: ~√k · 2^-11 relative.
-            let tol = if storage == "f32" {
+            let tol = if da == DType::F32 && db == DType::F32 {
                 1e-3
             } else {
                 0.05 * (k as f32).sqrt() / 32.0 + 0.02

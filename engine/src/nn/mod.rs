@@ -11,8 +11,10 @@ pub mod backward;
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_WF16, NN_GEMM_F16,
-    NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
+    NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_P2,
+    NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_TB, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_WF16,
+    NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE,
+    NN_SOFTMAX,
 };
 use crate::recording::{grid, Dispatch, Recording};
 use crate::vk::{Buffer, Context, MemoryLocation};
@@ -254,6 +256,20 @@ pub struct GemmShape {
 }
 
 impl GemmShape {
+    /// Whether the `direct_p2*` variants of nn_gemm.comp can run this shape: they read
+    /// two floats per 64-bit load, so each pair must start on an 8-byte boundary and lie
+    /// inside its row. k, every leading dimension, batch stride and offset of A and B,
+    /// and the paired output axis of a transposed A (m) or a non-transposed B (n) must be
+    /// even.
+    pub fn pairs(&self) -> bool {
+        let even = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(2));
+        self.k > 0
+            && even(&[self.k, self.lda, self.stride_a, self.off_a])
+            && even(&[self.ldb, self.stride_b, self.off_b])
+            && (!self.trans_a || self.m.is_multiple_of(2))
+            && (self.trans_b || self.n.is_multiple_of(2))
+    }
+
     /// A single dense product op(A) [m×k] · op(B) [k×n] → C [m×n] with packed leading
     /// dimensions.
     pub fn dense(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool) -> Self {
@@ -536,6 +552,9 @@ pub struct Graph<'c> {
     dummy: Buffer,
     /// The `direct` GEMM variants, resolved from a [`GemmKernel`] once.
     direct_gemm: bool,
+    /// Whether `direct` f32 GEMMs of even shapes use the 64-bit-load `direct_p2`
+    /// variants (they need shaderInt64).
+    direct_pairs: bool,
 }
 
 /// Output tile of one `direct` GEMM workgroup (`DIRECT_ROWS` × `DIRECT_LANES · DIRECT_COLS`
@@ -548,13 +567,17 @@ const DIRECT_LANES: u32 = 8;
 /// Which `nn_gemm` family a graph records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum GemmKernel {
-    /// `direct` on CPU devices, `tiled` on GPUs; `SAGO_GEMM=direct|tiled` overrides.
+    /// `direct` on CPU devices, `tiled` on GPUs; `SAGO_GEMM=direct|tiled` overrides, and
+    /// `SAGO_GEMM_PAIRS=0` keeps `direct` at one float per load.
     #[default]
     Auto,
     /// Shared-memory staging of 64×16 / 16×64 slabs (GPUs).
     Tiled,
-    /// Operands read straight from the buffers (CPU devices).
+    /// Operands read straight from the buffers (CPU devices), two floats per load where
+    /// the shape is even ([`GemmShape::pairs`]).
     Direct,
+    /// `direct` with one float per load at every shape (tests and benchmarks compare).
+    DirectScalar,
 }
 
 impl<'c> Graph<'c> {
@@ -564,6 +587,7 @@ impl<'c> Graph<'c> {
             rec: Recording::new(),
             dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
             direct_gemm: Self::resolve_gemm(ctx, GemmKernel::Auto),
+            direct_pairs: Self::resolve_pairs(ctx, GemmKernel::Auto),
         })
     }
 
@@ -614,6 +638,16 @@ impl<'c> Graph<'c> {
     /// Chooses the GEMM kernel of the GEMMs recorded from now on (tests run both).
     pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
         self.direct_gemm = Self::resolve_gemm(self.ctx, k);
+        self.direct_pairs = Self::resolve_pairs(self.ctx, k);
+    }
+
+    /// Whether `direct` f32 GEMMs of even shapes may use the `direct_p2` variants.
+    fn resolve_pairs(ctx: &Context, k: GemmKernel) -> bool {
+        ctx.info().shader_int64
+            && match k {
+                GemmKernel::DirectScalar => false,
+                _ => ctx.tuning().gemm_pairs.unwrap_or(true),
+            }
     }
 
     /// Whether `k` means the `direct` variants (no shared-memory staging) on `ctx`.
@@ -623,7 +657,7 @@ impl<'c> Graph<'c> {
         let possible = ctx.info().subgroup_size >= DIRECT_LANES;
         possible
             && match k {
-                GemmKernel::Direct => true,
+                GemmKernel::Direct | GemmKernel::DirectScalar => true,
                 GemmKernel::Tiled => false,
                 GemmKernel::Auto => ctx.tuning().gemm_direct.unwrap_or(ctx.info().is_cpu()),
             }
@@ -651,8 +685,15 @@ impl<'c> Graph<'c> {
         // A single f32 output row: the GEMV variant (one invocation per column).
         let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
         let direct = self.direct_gemm;
+        let pairs = self.direct_pairs && s.pairs();
         let kernel = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
+            (DType::F32, DType::F32) if direct && pairs => match (s.trans_a, s.trans_b) {
+                (false, false) => &NN_GEMM_DIRECT_P2,
+                (true, false) => &NN_GEMM_DIRECT_P2_TA,
+                (false, true) => &NN_GEMM_DIRECT_P2_TB,
+                (true, true) => &NN_GEMM_DIRECT_P2_TA_TB,
+            },
             (DType::F32, DType::F32) if direct => &NN_GEMM_DIRECT,
             (DType::F32, DType::F32) => &NN_GEMM,
             (DType::F16, DType::F16) if direct => &NN_GEMM_DIRECT_F16,

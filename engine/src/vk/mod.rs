@@ -170,6 +170,9 @@ pub struct Tuning {
     pub feature_chunk: Option<u32>,
     /// `SAGO_GEMM=direct|tiled`: `Some(true)` for the direct GEMM.
     pub gemm_direct: Option<bool>,
+    /// `SAGO_GEMM_PAIRS=0|1`: the direct GEMM's two-floats-per-load variants off or on
+    /// (on where the device has shaderInt64).
+    pub gemm_pairs: Option<bool>,
     /// `SAGO_VALIDATE=1`: the Khronos validation layer on ("" and 0: off).
     pub validate: bool,
 }
@@ -233,6 +236,7 @@ impl Tuning {
                 "tiled" => Some(false),
                 _ => None,
             })?,
+            gemm_pairs: parse(var, "SAGO_GEMM_PAIRS", "0 or 1", &flag)?,
         })
     }
 }
@@ -812,6 +816,7 @@ mod tests {
         assert_eq!(t("SAGO_FEATURE_CHUNK", "24").feature_chunk, Some(24));
         assert_eq!(t("SAGO_GEMM", "tiled").gemm_direct, Some(false));
         assert_eq!(t("SAGO_GEMM", "direct").gemm_direct, Some(true));
+        assert_eq!(t("SAGO_GEMM_PAIRS", "0").gemm_pairs, Some(false));
         assert!(t("SAGO_VALIDATE", "1").validate);
         assert!(!t("SAGO_VALIDATE", "0").validate && !t("SAGO_VALIDATE", "").validate);
         for (name, good, bad) in [
@@ -821,6 +826,7 @@ mod tests {
             ("SAGO_FEATURE_CHUNK", "128", "0"),
             ("SAGO_FEATURE_CHUNK", "1", "129"),
             ("SAGO_GEMM", "tiled", "fast"),
+            ("SAGO_GEMM_PAIRS", "1", "on"),
             ("SAGO_VALIDATE", "1", "true"),
         ] {
             with(name, good).unwrap_or_else(|e| panic!("{name}={good}: {e}"));
