@@ -18,9 +18,9 @@
 // A values reach the other lanes by subgroupBroadcast (a register shuffle): 6 per-lane
 // loads for 64 vector FMAs, against 8 for 16 in a 4×4 block per invocation. Measured 3-4×
 // faster than that on llvmpipe (`sago-bench gemm`). Needs a subgroup of at least 8 lanes.
-// Variants `direct_p2*` (f32 shapes with even k, leading dimensions and offsets): the same
-// tile with each per-lane load fetching two floats as one uint64_t, 3 loads per k step
-// instead of 6; one variant per transpose pair.
+// Variants `direct_p2*` (f32 shapes with even k, leading dimensions and offsets): each
+// per-lane load fetches two floats as one uint64_t, with 2 or 4 (`_r4`) rows per lane;
+// one variant per transpose pair.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -31,10 +31,14 @@
 // @variant direct: DIRECT=1
 // @variant direct_f16: DIRECT=1 A_F16=1 B_F16=1
 // @variant direct_wf16: DIRECT=1 B_F16=1
-// @variant direct_p2: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=0
-// @variant direct_p2_ta: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=0
-// @variant direct_p2_tb: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=1
-// @variant direct_p2_ta_tb: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1
+// @variant direct_p2: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=0 P2_ROWS_PER_LANE=2
+// @variant direct_p2_r4: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=0 P2_ROWS_PER_LANE=4
+// @variant direct_p2_ta: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=0 P2_ROWS_PER_LANE=2
+// @variant direct_p2_ta_r4: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=0 P2_ROWS_PER_LANE=4
+// @variant direct_p2_tb: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=1 P2_ROWS_PER_LANE=2
+// @variant direct_p2_tb_r4: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=1 P2_ROWS_PER_LANE=4
+// @variant direct_p2_ta_tb: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1 P2_ROWS_PER_LANE=2
+// @variant direct_p2_ta_tb_r4: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1 P2_ROWS_PER_LANE=4
 
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
@@ -63,7 +67,12 @@ layout(local_size_x = 64) in;
 // One SIMD vector of a 256-bit CPU device per workgroup; the tile is DIRECT_ROWS rows ×
 // DIRECT_LANES · DIRECT_COLS columns (the host's `DIRECT_TILE_M` / `DIRECT_TILE_N`).
 const uint DIRECT_LANES = 8u;
+#ifdef PAIR
+const uint P2_RPL = P2_ROWS_PER_LANE;
+const uint DIRECT_ROWS = P2_RPL * DIRECT_LANES;
+#else
 const uint DIRECT_ROWS = 2u * DIRECT_LANES; // two A loads per lane and k step
+#endif
 const uint DIRECT_COLS = 4u;
 layout(local_size_x = 8) in;
 #else
@@ -160,11 +169,12 @@ void main() {
 // whose paired axes are even (the host checks k, the leading dimensions, strides and
 // offsets, and m for A_PAIR_M, n for B_PAIR_K = 0). A llvmpipe per-lane load is a loop
 // over the lanes and one runs per 32- or 64-bit component, so a vec4 costs four loops and
-// a uint64_t one: two floats per loop halves the loops of every k step (3 against 6).
-// Lane l owns rows 2l and 2l + 1 of the 16-row tile. A_PAIR_M = 0: A's rows run along k,
-// one load gives k and k + 1 of one row; A_PAIR_M = 1 (transposed A): one load gives rows
-// 2l and 2l + 1 at one k. B_PAIR_K = 0: the lane's columns are 4l .. 4l + 3, two loads
-// per k; B_PAIR_K = 1 (transposed B): columns l + 8j, one load gives k and k + 1.
+// a uint64_t one. Lane l owns P2_ROWS_PER_LANE (2 or 4; the host takes 4 above m = 16)
+// adjacent rows of the tile, 16 or 32 rows. A_PAIR_M = 0: A's rows run along k, one load
+// gives k and k + 1 of one row; A_PAIR_M = 1 (transposed A): one load gives two adjacent
+// rows at one k. B_PAIR_K = 0: the lane's columns are 4l .. 4l + 3, two loads per k;
+// B_PAIR_K = 1 (transposed B): columns l + 8j, one load gives k and k + 1. With 4 rows per
+// lane that is 4 loads per k step for 128 FMAs, against 6 for 64 one float at a time.
 vec2 pair(uint64_t v) {
     return uintBitsToFloat(unpackUint2x32(v));
 }
@@ -176,13 +186,19 @@ void main() {
     uint lane = gl_LocalInvocationID.x;
     uint base_a = pc.off_a + batch * pc.stride_a;
     uint base_b = pc.off_b + batch * pc.stride_b;
-    uint ra = row0 + 2u * lane;
+    uint ra = row0 + P2_RPL * lane;
 #if A_PAIR_M == 1
-    // m is even, so a clamped pair start stays inside the k row.
-    uint ia = (base_a + min(ra, pc.m - 2u)) / 2u, lda2 = pc.lda / 2u;
+    // m is even, so clamped pair starts stay inside the k row.
+    uint ia[P2_RPL / 2u];
+    for (uint p = 0u; p < P2_RPL / 2u; p++) {
+        ia[p] = (base_a + min(ra + 2u * p, pc.m - 2u)) / 2u;
+    }
+    uint lda2 = pc.lda / 2u;
 #else
-    uint ia0 = (base_a + min(ra, pc.m - 1u) * pc.lda) / 2u;
-    uint ia1 = (base_a + min(ra + 1u, pc.m - 1u) * pc.lda) / 2u;
+    uint ia[P2_RPL];
+    for (uint r = 0u; r < P2_RPL; r++) {
+        ia[r] = (base_a + min(ra + r, pc.m - 1u) * pc.lda) / 2u;
+    }
 #endif
     uint col[DIRECT_COLS];
 #if B_PAIR_K == 1
@@ -208,12 +224,22 @@ void main() {
     }
     uint k2 = pc.k / 2u;
     for (uint q = 0u; q < k2; q++) {
+        // The lane's rows at k = 2q and 2q + 1.
+        float mine[2][P2_RPL];
 #if A_PAIR_M == 1
-        vec2 ak[2] = vec2[2](pair(a.v[ia + 2u * q * lda2]), pair(a.v[ia + (2u * q + 1u) * lda2]));
-#define P2_A(T) float mine = ak[T].x, mine1 = ak[T].y;
+        for (uint t = 0u; t < 2u; t++) {
+            for (uint p = 0u; p < P2_RPL / 2u; p++) {
+                vec2 v = pair(a.v[ia[p] + (2u * q + t) * lda2]);
+                mine[t][2u * p] = v.x;
+                mine[t][2u * p + 1u] = v.y;
+            }
+        }
 #else
-        vec2 ar0 = pair(a.v[ia0 + q]), ar1 = pair(a.v[ia1 + q]);
-#define P2_A(T) float mine = ar0[T], mine1 = ar1[T];
+        for (uint r = 0u; r < P2_RPL; r++) {
+            vec2 v = pair(a.v[ia[r] + q]);
+            mine[0][r] = v.x;
+            mine[1][r] = v.y;
+        }
 #endif
 #if B_PAIR_K == 1
         vec2 bq[DIRECT_COLS];
@@ -226,28 +252,24 @@ void main() {
         uint kb = (2u * q + T) * ldb2;                                 \
         vec4 bv = vec4(pair(b.v[ib0 + kb]), pair(b.v[ib1 + kb]));
 #endif
-        // subgroupBroadcast needs a constant lane: one line per lane's two rows.
-#define P2_ROW(I)                                                      \
-        {                                                              \
-            float av = subgroupBroadcast(mine, I);                     \
-            float av1 = subgroupBroadcast(mine1, I);                   \
+        // subgroupBroadcast needs a constant lane: one line per lane I.
+#define P2_ROW(T, I)                                                   \
+        for (uint r = 0u; r < P2_RPL; r++) {                           \
+            float av = subgroupBroadcast(mine[T][r], I);               \
             for (uint j = 0u; j < DIRECT_COLS; j++) {                  \
-                acc[2u * I][j] = fma(av, bv[j], acc[2u * I][j]);       \
-                acc[2u * I + 1u][j] = fma(av1, bv[j], acc[2u * I + 1u][j]); \
+                acc[P2_RPL * I + r][j] = fma(av, bv[j], acc[P2_RPL * I + r][j]); \
             }                                                          \
         }
 #define P2_STEP(T)                                                     \
         {                                                              \
-            P2_A(T)                                                    \
             P2_B(T)                                                    \
-            P2_ROW(0u) P2_ROW(1u) P2_ROW(2u) P2_ROW(3u)                \
-            P2_ROW(4u) P2_ROW(5u) P2_ROW(6u) P2_ROW(7u)                \
+            P2_ROW(T, 0u) P2_ROW(T, 1u) P2_ROW(T, 2u) P2_ROW(T, 3u)    \
+            P2_ROW(T, 4u) P2_ROW(T, 5u) P2_ROW(T, 6u) P2_ROW(T, 7u)    \
         }
         P2_STEP(0u) P2_STEP(1u)
 #undef P2_STEP
 #undef P2_ROW
 #undef P2_B
-#undef P2_A
     }
     uint base_c = pc.off_c + batch * pc.stride_c;
     for (uint i = 0u; i < DIRECT_ROWS; i++) {

@@ -104,10 +104,12 @@ fn gemm_matches_reference() {
         (65, 63, 17),
         (130, 200, 257),
         // Even shapes, which `direct` reads two floats per load (`direct_p2*`), ±1 pair
-        // around its tile.
+        // around its tiles (16 × 32 with two rows per lane, 32 × 32 with four above
+        // m = 16).
         (2, 2, 2),
         (14, 34, 10),
         (18, 30, 4),
+        (34, 30, 8),
         (130, 196, 256),
     ] {
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {

@@ -12,7 +12,8 @@ pub mod backward;
 use crate::error::{Error, Result};
 use crate::kernels::{
     NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_P2,
-    NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_TB, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_WF16,
+    NN_GEMM_DIRECT_P2_R4, NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_R4, NN_GEMM_DIRECT_P2_TA_TB,
+    NN_GEMM_DIRECT_P2_TA_TB_R4, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_P2_TB_R4, NN_GEMM_DIRECT_WF16,
     NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE,
     NN_SOFTMAX,
 };
@@ -686,14 +687,23 @@ impl<'c> Graph<'c> {
         let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
         let direct = self.direct_gemm;
         let pairs = self.direct_pairs && s.pairs();
+        // Four rows per lane halve the A loads per FMA again but waste half of a 32-row
+        // tile on the short products (slots × features).
+        let pair_rows = if s.m > DIRECT_TILE_M { 4 } else { 2 };
         let kernel = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
-            (DType::F32, DType::F32) if direct && pairs => match (s.trans_a, s.trans_b) {
-                (false, false) => &NN_GEMM_DIRECT_P2,
-                (true, false) => &NN_GEMM_DIRECT_P2_TA,
-                (false, true) => &NN_GEMM_DIRECT_P2_TB,
-                (true, true) => &NN_GEMM_DIRECT_P2_TA_TB,
-            },
+            (DType::F32, DType::F32) if direct && pairs => {
+                match (s.trans_a, s.trans_b, pair_rows == 4) {
+                    (false, false, false) => &NN_GEMM_DIRECT_P2,
+                    (true, false, false) => &NN_GEMM_DIRECT_P2_TA,
+                    (false, true, false) => &NN_GEMM_DIRECT_P2_TB,
+                    (true, true, false) => &NN_GEMM_DIRECT_P2_TA_TB,
+                    (false, false, true) => &NN_GEMM_DIRECT_P2_R4,
+                    (true, false, true) => &NN_GEMM_DIRECT_P2_TA_R4,
+                    (false, true, true) => &NN_GEMM_DIRECT_P2_TB_R4,
+                    (true, true, true) => &NN_GEMM_DIRECT_P2_TA_TB_R4,
+                }
+            }
             (DType::F32, DType::F32) if direct => &NN_GEMM_DIRECT,
             (DType::F32, DType::F32) => &NN_GEMM,
             (DType::F16, DType::F16) if direct => &NN_GEMM_DIRECT_F16,
@@ -756,9 +766,14 @@ impl<'c> Graph<'c> {
         u32_of("B extent", eb)?;
         u32_of("C extent", ec)?;
         let (gx, gy) = if direct && !gemv {
+            let tile_m = if pairs && a.dtype == DType::F32 && b.dtype == DType::F32 {
+                pair_rows * DIRECT_LANES as usize // the variant's DIRECT_ROWS
+            } else {
+                DIRECT_TILE_M
+            };
             (
                 s.n.div_ceil(DIRECT_TILE_N) as u32,
-                s.m.div_ceil(DIRECT_TILE_M) as u32,
+                s.m.div_ceil(tile_m) as u32,
             )
         } else {
             (s.n.div_ceil(64) as u32, s.m.div_ceil(64) as u32)
