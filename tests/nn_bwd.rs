@@ -835,7 +835,8 @@ fn reparam_matches_reference_and_finite_differences() {
 
 #[test]
 fn gemv_rows_match_reference() {
-    // m = 1 GEMMs take the one-invocation-per-column variant: every flag of the tiled one.
+    // m = 1 GEMMs take the one-invocation-per-column variant (every flag of the tiled one)
+    // or, for even shapes with n·k ≥ 2^16 on `direct` devices, `direct_p2`.
     let ctx = context();
     let mut rr = rng(19);
     let mut worst = 0.0f64;
@@ -843,6 +844,7 @@ fn gemv_rows_match_reference() {
         (1usize, 1usize, 1usize),
         (63, 17, 3),
         (65, 5000, 1),
+        (64, 1024, 2),
         (300, 64, 2),
     ] {
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {

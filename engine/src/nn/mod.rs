@@ -562,6 +562,9 @@ pub struct Graph<'c> {
 /// in nn_gemm.comp).
 const DIRECT_TILE_M: usize = 16;
 const DIRECT_TILE_N: usize = 32;
+/// n·k from which a one-row product runs `direct_p2` instead of `gemv` on `direct`
+/// devices (between GOLD's 64 × 64 background layers and its 64 × 3 072 ones).
+const GEMV_DIRECT_WORK: usize = 1 << 16;
 /// Invocations of one `direct` workgroup (`DIRECT_LANES`).
 const DIRECT_LANES: u32 = 8;
 
@@ -683,10 +686,18 @@ impl<'c> Graph<'c> {
         Self::check_len(b, eb, &op)?;
         Self::check_len(c, ec, &op)?;
         Self::check_f32(c, &op)?;
-        // A single f32 output row: the GEMV variant (one invocation per column).
-        let gemv = s.m == 1 && a.dtype == DType::F32 && b.dtype == DType::F32;
         let direct = self.direct_gemm;
         let pairs = self.direct_pairs && s.pairs();
+        // A single f32 output row: the GEMV variant (one invocation per column), except
+        // for large products where `direct_p2` runs. GEMV's two loads per FMA and one
+        // workgroup per 64 columns left the background MLPs' long-k, 64-column products
+        // on one CPU thread; the 16-row tile wastes 15 rows but loads 3 times per 4
+        // useful FMAs: 3× faster there (`sago-bench gold-train --labels`), a little
+        // slower on 64 × 64 products, hence the size threshold.
+        let gemv = s.m == 1
+            && a.dtype == DType::F32
+            && b.dtype == DType::F32
+            && !(direct && pairs && s.n * s.k >= GEMV_DIRECT_WORK);
         // Four rows per lane halve the A loads per FMA again but waste half of a 32-row
         // tile on the short products (slots × features).
         let pair_rows = if s.m > DIRECT_TILE_M { 4 } else { 2 };
