@@ -77,7 +77,8 @@ fn part_ms(p: &PerfCounters, vit: bool) -> f64 {
         .iter()
         .filter(|(l, _)| l.contains("vit.") == vit)
         .map(|(_, c)| c.total_ns)
-        .sum::<f64>()
+        // A fold from +0: an empty f64 `sum` is −0, printed "-0.0" for the patch backbone.
+        .fold(0.0, |a, b| a + b)
         / 1e6
 }
 
