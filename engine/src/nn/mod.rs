@@ -687,23 +687,22 @@ impl<'c> Graph<'c> {
         Self::check_len(c, ec, &op)?;
         Self::check_f32(c, &op)?;
         let direct = self.direct_gemm;
-        let pairs = self.direct_pairs && s.pairs();
+        let f32s = a.dtype == DType::F32 && b.dtype == DType::F32;
+        // The two-floats-per-load `direct_p2` variants (f32 only).
+        let p2 = direct && f32s && self.direct_pairs && s.pairs();
         // A single f32 output row: the GEMV variant (one invocation per column), except
         // for large products where `direct_p2` runs. GEMV's two loads per FMA and one
         // workgroup per 64 columns left the background MLPs' long-k, 64-column products
         // on one CPU thread; the 16-row tile wastes 15 rows but loads 3 times per 4
         // useful FMAs: 3× faster there (`sago-bench gold-train --labels`), a little
         // slower on 64 × 64 products, hence the size threshold.
-        let gemv = s.m == 1
-            && a.dtype == DType::F32
-            && b.dtype == DType::F32
-            && !(direct && pairs && s.n * s.k >= GEMV_DIRECT_WORK);
+        let gemv = s.m == 1 && f32s && !(p2 && s.n * s.k >= GEMV_DIRECT_WORK);
         // Four rows per lane halve the A loads per FMA again but waste half of a 32-row
         // tile on the short products (slots × features).
         let pair_rows = if s.m > DIRECT_TILE_M { 4 } else { 2 };
         let kernel = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
-            (DType::F32, DType::F32) if direct && pairs => {
+            (DType::F32, DType::F32) if p2 => {
                 match (s.trans_a, s.trans_b, pair_rows == 4) {
                     (false, false, false) => &NN_GEMM_DIRECT_P2,
                     (true, false, false) => &NN_GEMM_DIRECT_P2_TA,
@@ -777,7 +776,7 @@ impl<'c> Graph<'c> {
         u32_of("B extent", eb)?;
         u32_of("C extent", ec)?;
         let (gx, gy) = if direct && !gemv {
-            let tile_m = if pairs && a.dtype == DType::F32 && b.dtype == DType::F32 {
+            let tile_m = if p2 {
                 pair_rows * DIRECT_LANES as usize // the variant's DIRECT_ROWS
             } else {
                 DIRECT_TILE_M
