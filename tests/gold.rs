@@ -68,18 +68,23 @@ fn rel_err(got: &[f32], want: &[f32]) -> f64 {
 fn forward_matches_reference() {
     let ctx = context();
     // And the pooled `patch` targets (`target_cells` 1 and 2) beside the raw one, and the
-    // CNN features without the positional embedding (`enc_pos` false).
-    for (rel_pos, target_cells, enc_pos) in [
-        (false, 4, true),
-        (true, 4, true),
-        (false, 1, true),
-        (true, 2, true),
-        (true, 4, false),
+    // CNN features without the positional embedding (`enc_pos` false), and a CNN without
+    // its second downsampling (a 12×12 grid from 32 px instead of 4×4).
+    let official = GoldConfig::default().cnn_strides;
+    let fine = vec![2, 1, 1, 1, 1, 1];
+    for (rel_pos, target_cells, enc_pos, strides) in [
+        (false, 4, true, &official),
+        (true, 4, true, &official),
+        (false, 1, true, &official),
+        (true, 2, true, &official),
+        (true, 4, false, &official),
+        (true, 4, true, &fine),
     ] {
         let cfg = GoldConfig {
             rel_pos,
             target_cells,
             enc_pos,
+            cnn_strides: strides.clone(),
             ..tiny_config()
         };
         forward_case(&ctx, &cfg);
@@ -116,8 +121,8 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
         ] {
             let e = rel_err(&got, exp);
             let case = format!(
-                "rel_pos {}, target_cells {}, enc_pos {}",
-                cfg.rel_pos, cfg.target_cells, cfg.enc_pos
+                "rel_pos {}, target_cells {}, enc_pos {}, cnn_strides {:?}",
+                cfg.rel_pos, cfg.target_cells, cfg.enc_pos, cfg.cnn_strides
             );
             eprintln!("{case}, range {range}: {what} {e:.2e}");
             assert!(e <= GOLD_TOL, "{what} ({case}): {e:.2e}");
@@ -166,6 +171,30 @@ fn config_without_encoder_positions_needs_relative_decoder_positions() {
         ..good
     });
     assert_eq!(with.len(), names.len() + 2);
+}
+
+/// The CNN strides set the grid side, and strides other than six 1s and 2s are refused.
+#[test]
+fn cnn_strides_set_the_grid() {
+    let cfg = |image_size, cnn_strides| GoldConfig {
+        image_size,
+        cnn_strides,
+        ..tiny_config()
+    };
+    // 48 → 24 (stride 2) → 24 ×3 → 12 (stride 2) → 8 (no padding); without the second
+    // stride 24 → 20.
+    assert_eq!(cfg(48, vec![2, 1, 1, 1, 2, 1]).grid().unwrap(), 8);
+    assert_eq!(cfg(48, vec![2, 1, 1, 1, 1, 1]).grid().unwrap(), 20);
+    assert_eq!(cfg(64, vec![2, 1, 1, 1, 1, 1]).grid().unwrap(), 28);
+    for bad in [
+        vec![2, 1, 1, 1, 2],
+        vec![2, 1, 1, 1, 3, 1],
+        vec![0, 1, 1, 1, 2, 1],
+    ] {
+        let err = cfg(48, bad.clone()).check().unwrap_err().to_string();
+        assert!(err.contains("cnn_strides"), "{bad:?}: {err}");
+        assert!(cfg(48, bad).grid().is_err());
+    }
 }
 
 #[test]

@@ -86,6 +86,25 @@ fn backward_with_relative_positions_matches_finite_differences() {
     fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 320usize), (None, 120)]);
 }
 
+/// The same with a CNN that downsamples once (`cnn_strides` [2, 1, 1, 1, 1, 1]: 20 px →
+/// 10 → 6×6 grid), slot-relative positions. At the 32 px input (a 12×12 grid) the median
+/// error was 1.4e-4 (seed 7: 8.5e-5) but the worst 5.9e-2 on `cnn.0.m.weight` (seed 7:
+/// 1.3e-1 on `cnn.2.m.bias[1]`, the bias the test without encoder positions finds at a ReLU
+/// kink): every cell under a ReLU layer is a kink the finite-difference step can cross, and
+/// 12×12 has 4× the cells of the smaller inputs, so the input is cut to 20 px. Measured
+/// there: worst 4.2e-3 deterministic, 2.7e-3 at seed 7 (medians 1.1e-4, 7.1e-5).
+#[test]
+fn backward_with_one_downsampling_matches_finite_differences() {
+    let cfg = GoldConfig {
+        rel_pos: true,
+        image_size: 20,
+        cnn_strides: vec![2, 1, 1, 1, 1, 1],
+        ..train_config()
+    };
+    assert_eq!(cfg.grid().unwrap(), 6);
+    fd_check(&cfg, (36, 40), 2, &[(None, 120usize), (Some(7u32), 120)]);
+}
+
 /// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
 /// positions: the device's pooled target must match the reference's for the losses to
 /// agree. The target is a constant of the backward, so only the sampled mode runs (the

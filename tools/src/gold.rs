@@ -424,6 +424,13 @@ pub struct GoldEval {
     pub attn_fg_ari: Option<f64>,
     /// GOLD's identification accuracy (objects matched to slots, classes to codes).
     pub ident_accuracy: Option<f64>,
+    /// The mean FG-ARI of the best masks a model at this grid can draw (see
+    /// [`grid_ideal_masks`]): what the decoder FG-ARI is to be read against.
+    pub grid_ceiling_fg_ari: Option<f64>,
+    /// The identity scores of those masks with every object's pixels given its class as
+    /// the code (pixels they give the background count as code C): the purity a model at
+    /// this grid can reach with perfect codes.
+    pub grid_ceiling_identity: Option<sago_engine::metrics::identity::IdentityScores>,
     /// Cross-scene identity over object pixels: ground-truth class × the code of the pixel's
     /// slot (a pixel taken by the background slot counts as code C, an impure vote).
     pub identity: Option<sago_engine::metrics::identity::IdentityScores>,
@@ -539,6 +546,63 @@ impl GoldScorer {
     }
 }
 
+/// The ideal masks of a `grid`×`grid` model on one view's instance ids `gt` [h][w]: each
+/// cell holds the fraction of its pixels that every instance (the background included)
+/// covers, resized to the view as the runner resizes the decoder masks, and each pixel
+/// takes the argmax. Returns that instance id per pixel and its FG-ARI (`None` when the
+/// view has no object). A model's masks live on the grid, so its scores cannot be expected
+/// above those of these masks.
+pub fn grid_ideal_masks(
+    what: &str,
+    gt: &[u32],
+    w: usize,
+    h: usize,
+    grid: usize,
+) -> Res<(Vec<u32>, Option<f64>)> {
+    if gt.len() != w * h || grid == 0 {
+        return Err(format!(
+            "{what}: {} mask values for {w}x{h} pixels, grid {grid}",
+            gt.len()
+        ));
+    }
+    // Dense plane indices, with the background (id 0) always plane 0.
+    let mut ids: Vec<u32> = gt.iter().copied().filter(|&g| g != 0).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    let dense: Vec<u32> = gt
+        .iter()
+        .map(|&g| match g {
+            0 => 0,
+            g => ids.binary_search(&g).map_or(0, |i| i as u32 + 1),
+        })
+        .collect();
+    let planes = ids.len() + 1;
+    let mut frac = vec![0.0f32; planes * grid * grid];
+    let mut count = vec![0u32; grid * grid];
+    for y in 0..h {
+        for x in 0..w {
+            let c = (y * grid / h) * grid + x * grid / w;
+            frac[dense[y * w + x] as usize * grid * grid + c] += 1.0;
+            count[c] += 1;
+        }
+    }
+    for p in 0..planes {
+        for (c, &n) in count.iter().enumerate() {
+            frac[p * grid * grid + c] /= n.max(1) as f32;
+        }
+    }
+    let up = sago_engine::reference::nn::resize(&frac, planes, grid, grid, h, w);
+    let (pred, ari) = argmax_fg_ari(what, &dense, &up, planes)?;
+    let pred = pred
+        .into_iter()
+        .map(|p| match p {
+            0 => 0,
+            p => ids[p as usize - 1],
+        })
+        .collect();
+    Ok((pred, ari))
+}
+
 /// The per-pixel argmax slot of `maps` [K][P] and its FG-ARI against `gt`.
 fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32>, Option<f64>)> {
     use sago_engine::metrics::{label_metrics, LabelOptions};
@@ -566,6 +630,9 @@ pub fn evaluate(
     let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
     let mut scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     let mut attn_scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
+    let grid = model.config.grid().map_err(|e| e.to_string())?;
+    let (mut ceiling_sum, mut ceiling_n) = (0.0, 0usize);
+    let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -587,6 +654,24 @@ pub fn evaluate(
                 .run(ctx, f.image(v))
                 .map_err(|e| format!("{name}: view {v}: {e}"))?;
             let gt: Vec<u32> = (0..(w * h) as usize).map(|i| mask.get(i) as u32).collect();
+            let what = format!("{name}: view {v}");
+            let (ideal, ideal_ari) = grid_ideal_masks(&what, &gt, w as usize, h as usize, grid)?;
+            if let Some(c) = ideal_ari {
+                ceiling_sum += c;
+                ceiling_n += 1;
+            }
+            let class_of = |inst: u32| match inst {
+                0 => None,
+                i => classes
+                    .get(i as usize - 1)
+                    .copied()
+                    .filter(|&c| c != u32::MAX),
+            };
+            let ideal_codes: Vec<u32> = ideal
+                .iter()
+                .map(|&i| class_of(i).unwrap_or(model.config.num_cls as u32))
+                .collect();
+            ideal_identity.add_view(gt.iter().map(|&g| class_of(g)), &ideal_codes);
             scorer.add_view(
                 &format!("{name}: view {v}"),
                 &gt,
@@ -607,6 +692,61 @@ pub fn evaluate(
         fg_ari: scorer.fg_ari(),
         attn_fg_ari: attn_scorer.fg_ari(),
         ident_accuracy: scorer.ident_accuracy(),
+        grid_ceiling_fg_ari: (ceiling_n > 0).then(|| ceiling_sum / ceiling_n as f64),
+        grid_ceiling_identity: ideal_identity.scores(),
         identity: scorer.identity(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::grid_ideal_masks;
+
+    fn grid_ceiling_fg_ari(
+        what: &str,
+        gt: &[u32],
+        w: usize,
+        h: usize,
+        grid: usize,
+    ) -> Result<Option<f64>, String> {
+        grid_ideal_masks(what, gt, w, h, grid).map(|r| r.1)
+    }
+
+    /// An 8×8 view: instance 1 in the left half, 2 in the top of the right half, 3 below it.
+    fn halves() -> Vec<u32> {
+        (0..64)
+            .map(|i| match (i % 8, i / 8) {
+                (x, _) if x < 4 => 1,
+                (_, y) if y < 4 => 2,
+                _ => 3,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn ideal_masks_at_the_view_resolution_or_on_cell_borders_are_exact() {
+        let gt = halves();
+        for grid in [8, 4, 2] {
+            let c = grid_ceiling_fg_ari("v", &gt, 8, 8, grid).unwrap();
+            assert_eq!(c, Some(1.0), "grid {grid}");
+        }
+        // Sparse ids: a relabelling changes nothing, the background stays plane 0.
+        let sparse: Vec<u32> = gt.iter().map(|&g| [0, 9, 400, 7][g as usize]).collect();
+        let (pred, ari) = grid_ideal_masks("v", &sparse, 8, 8, 2).unwrap();
+        assert_eq!((&pred, ari), (&sparse, Some(1.0)));
+    }
+
+    #[test]
+    fn objects_sharing_a_cell_cannot_be_told_apart() {
+        // One cell for the view: instance 1 (32 pixels) takes every pixel, so the
+        // foreground is one cluster against three: ARI 0.
+        assert_eq!(
+            grid_ceiling_fg_ari("v", &halves(), 8, 8, 1).unwrap(),
+            Some(0.0)
+        );
+        // No object: FG-ARI is undefined.
+        assert_eq!(grid_ceiling_fg_ari("v", &[0; 64], 8, 8, 2).unwrap(), None);
+        let err = grid_ceiling_fg_ari("view 3", &[0; 63], 8, 8, 2).unwrap_err();
+        assert!(err.contains("view 3") && err.contains("63"), "{err}");
+    }
 }

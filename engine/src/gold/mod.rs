@@ -119,6 +119,11 @@ pub struct GoldConfig {
     /// appearance; the slot's place reaches the decoder through its attention centre
     /// (`rel_pos`, which this needs).
     pub enc_pos: bool,
+    /// Strides of the six 5×5 convolutions of the CNN encoder (the official ones, `[2, 1,
+    /// 1, 1, 2, 1]`, by default; each 1 or 2). A 1 in place of a 2 doubles the grid side,
+    /// so the masks, which live on the grid, can follow smaller objects, for about 4× the
+    /// cells to attend over and decode.
+    pub cnn_strides: Vec<usize>,
 }
 
 impl Default for GoldConfig {
@@ -143,11 +148,13 @@ impl Default for GoldConfig {
             rel_pos: false,
             target_cells: 4,
             enc_pos: true,
+            cnn_strides: CNN_LAYERS.iter().map(|l| l.0).collect(),
         }
     }
 }
 
-/// (stride, padding) of the six 5×5 convolutions of the CNN encoder.
+/// (stride, padding) of the six 5×5 convolutions of the official CNN encoder (the strides
+/// are [`GoldConfig::cnn_strides`]' default).
 pub const CNN_LAYERS: [(usize, usize); 6] = [(2, 2), (1, 2), (1, 2), (1, 2), (2, 2), (1, 0)];
 /// Layers of the CNN followed by a ReLU (the official `Conv2dBlock`s).
 pub const CNN_RELU: usize = 3;
@@ -188,10 +195,21 @@ impl GoldConfig {
         self.uses_cnn() && self.enc_pos
     }
 
+    /// (stride, padding) of each CNN layer: [`CNN_LAYERS`]' paddings with this
+    /// configuration's strides (checked by [`Self::check`]).
+    pub fn cnn_layers(&self) -> Vec<(usize, usize)> {
+        CNN_LAYERS
+            .iter()
+            .zip(&self.cnn_strides)
+            .map(|(&(_, pad), &stride)| (stride, pad))
+            .collect()
+    }
+
     /// Side of the feature grid the CNN produces from an S×S image.
     pub fn cnn_grid(&self) -> Result<usize> {
+        self.check_cnn_strides()?;
         let mut s = self.image_size;
-        for (i, (stride, pad)) in CNN_LAYERS.iter().enumerate() {
+        for (i, (stride, pad)) in self.cnn_layers().into_iter().enumerate() {
             if s + 2 * pad < 5 {
                 return Err(Error::Invalid(format!(
                     "GOLD config: image_size {} is too small for CNN layer {i}",
@@ -216,8 +234,22 @@ impl GoldConfig {
         Ok(self.grid()?.pow(2))
     }
 
+    fn check_cnn_strides(&self) -> Result<()> {
+        if self.cnn_strides.len() != CNN_LAYERS.len()
+            || self.cnn_strides.iter().any(|&s| s != 1 && s != 2)
+        {
+            return Err(Error::Invalid(format!(
+                "GOLD config: cnn_strides {:?} must be {} strides, each 1 or 2",
+                self.cnn_strides,
+                CNN_LAYERS.len()
+            )));
+        }
+        Ok(())
+    }
+
     pub fn check(&self) -> Result<()> {
         let bad = |f: &str, msg: String| Err(Error::Invalid(format!("GOLD config: {f} {msg}")));
+        self.check_cnn_strides()?;
         if self.num_slots < 2 {
             return bad(
                 "num_slots",
@@ -769,7 +801,7 @@ impl GoldModel {
         };
         let mut cnn = vec![];
         let cnn_layers = if cfg.uses_cnn() { CNN_LAYERS.len() } else { 0 };
-        for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate().take(cnn_layers) {
+        for (i, &(stride, pad)) in cfg.cnn_layers().iter().enumerate().take(cnn_layers) {
             let base = if i < CNN_RELU {
                 format!("{ENC}.cnn.{i}.m")
             } else {

@@ -3,7 +3,7 @@
 //! (f64 accumulation). Deterministic mode only.
 
 use super::nn as r;
-use crate::gold::{position_grid, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC};
+use crate::gold::{position_grid, GoldWeights, CNN_RELU, DEC, ENC};
 use crate::nn::{Act, SoftmaxMode};
 
 /// Outputs of the reference forward, same shapes as [`crate::gold::GoldForward`].
@@ -473,7 +473,7 @@ fn cnn_features(w: &GoldWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32>
     let img = r::resize(image, 3, h, wd, s, s);
     // CNN.
     let (mut x, mut ch, mut side) = (img, 3usize, s);
-    for (i, &(stride, pad)) in CNN_LAYERS.iter().enumerate() {
+    for (i, &(stride, pad)) in cfg.cnn_layers().iter().enumerate() {
         let base = if i < CNN_RELU {
             format!("{ENC}.cnn.{i}.m")
         } else {
