@@ -90,8 +90,9 @@ fn backward_with_relative_positions_matches_finite_differences() {
 /// 10 → 6×6 grid), slot-relative positions. At the 32 px input (a 12×12 grid) the median
 /// error was 1.4e-4 (seed 7: 8.5e-5) but the worst 5.9e-2 on `cnn.0.m.weight` (seed 7:
 /// 1.3e-1 on `cnn.2.m.bias[1]`, the bias the test without encoder positions finds at a ReLU
-/// kink): every cell under a ReLU layer is a kink the finite-difference step can cross, and
-/// 12×12 has 4× the cells of the smaller inputs, so the input is cut to 20 px. Measured
+/// kink): the encoder MLP and the decoder put ReLUs at every cell, each a kink the
+/// finite-difference step can cross, and 12×12 has 9× the cells of the other tests' 4×4
+/// grid, so the input is cut to 20 px. Measured
 /// there: worst 4.2e-3 deterministic, 2.7e-3 at seed 7 (medians 1.1e-4, 7.1e-5).
 #[test]
 fn backward_with_one_downsampling_matches_finite_differences() {
