@@ -486,12 +486,7 @@ impl GoldScorer {
             self.ari_sum += a;
             self.ari_n += 1;
         }
-        let class_of = |inst: u32| {
-            classes
-                .get((inst as usize).wrapping_sub(1))
-                .copied()
-                .filter(|&c| c != u32::MAX)
-        };
+        let class_of = |inst: u32| instance_class(classes, inst);
         let code_of = |slot: u32| match slot {
             0 => None,
             s => codes.get(s as usize - 1).copied(),
@@ -603,6 +598,15 @@ pub fn grid_ideal_masks(
     Ok((pred, ari))
 }
 
+/// The class of instance `inst` (k + 1 is `classes[k]`); `None` for the background (0), an
+/// instance past the list and an unknown class (`u32::MAX`).
+fn instance_class(classes: &[u32], inst: u32) -> Option<u32> {
+    classes
+        .get((inst as usize).wrapping_sub(1))
+        .copied()
+        .filter(|&c| c != u32::MAX)
+}
+
 /// The per-pixel argmax slot of `maps` [K][P] and its FG-ARI against `gt`.
 fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32>, Option<f64>)> {
     use sago_engine::metrics::{label_metrics, LabelOptions};
@@ -660,25 +664,13 @@ pub fn evaluate(
                 ceiling_sum += c;
                 ceiling_n += 1;
             }
-            let class_of = |inst: u32| match inst {
-                0 => None,
-                i => classes
-                    .get(i as usize - 1)
-                    .copied()
-                    .filter(|&c| c != u32::MAX),
-            };
+            let class_of = |inst: u32| instance_class(&classes, inst);
             let ideal_codes: Vec<u32> = ideal
                 .iter()
                 .map(|&i| class_of(i).unwrap_or(model.config.num_cls as u32))
                 .collect();
             ideal_identity.add_view(gt.iter().map(|&g| class_of(g)), &ideal_codes);
-            scorer.add_view(
-                &format!("{name}: view {v}"),
-                &gt,
-                &r.masks,
-                &r.codes,
-                &classes,
-            )?;
+            scorer.add_view(&what, &gt, &r.masks, &r.codes, &classes)?;
             attn_scorer.add_fg_ari(
                 &format!("{name}: view {v} (attention)"),
                 &gt,
