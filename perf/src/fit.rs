@@ -25,10 +25,9 @@ pub fn run(
         views,
         width: res,
         height: res,
-        points: 30_000,
-        ..Default::default()
+        ..sago_datasets::synth::SynthConfig::standard()
     };
-    let scene = sago_datasets::synth::generate_scene(11, &cfg);
+    let scene = sago_datasets::synth::generate_scene(sago_datasets::synth::STANDARD_SEED, &cfg);
     let dir = std::env::temp_dir().join(format!("sago-bench-fit-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("scene.sago");

@@ -379,27 +379,23 @@ fn fits_with_a_supervision_section() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The fit issue's quality check at full size: a 60-view 128×128 generated scene with oracle
-/// supervision, densified (100 to 70% of the run, at most 30 000 Gaussians), span identity,
-/// SH degree 1. Measured on lavapipe with exactly these settings, one lavapipe thread on one
-/// core of a 2-core machine beside another fit: PSNR 28.44 dB, FG-ARI 0.998, mIoU 0.667,
-/// 24 621 Gaussians, 3 031 s (2 500 iterations: 27.84 dB). The PSNR bound sits 0.9 dB under
-/// the measurement, for other devices' rounding and the order of the atomic adds (earlier
-/// 1 000-iteration runs on two machines: 24.70 and 25.31 dB).
-const STD_ITERATIONS: u32 = 3000;
-const STD_MIN_PSNR: f64 = 27.5;
+/// The fit issue's quality check at full size, on the standard scene (`sago-bench fit`'s:
+/// 60 views of 128×128, 30 000 initial points from the generator), oracle supervision, span
+/// identity, SH degree 1, no densification (the small-scene test covers it). Measured on
+/// lavapipe (2 cores) with exactly these settings: PSNR 28.96 dB, FG-ARI 1.000 in 200
+/// iterations, 299 s (debug build, validation on). The bound is the 28 dB, 0.96 dB under that, for
+/// other devices' rounding and the order of the atomic adds. The initial points are what
+/// make so short a run enough: from 10 000 of them, this scene's predecessor (seed 0)
+/// needed 3 000 iterations and densification for 28.44 dB (3 031 s on one lavapipe thread).
+const STD_ITERATIONS: u32 = 200;
+const STD_MIN_PSNR: f64 = 28.0;
 const STD_MIN_FG_ARI: f64 = 0.9;
 
 #[test]
 fn fits_the_standard_scene_to_quality() {
     let dir = fresh_dir("std");
-    let cfg = sago_datasets::synth::SynthConfig {
-        views: 60,
-        width: 128,
-        height: 128,
-        ..Default::default()
-    };
-    let scene = sago_datasets::synth::generate_scene(0, &cfg);
+    let cfg = sago_datasets::synth::SynthConfig::standard();
+    let scene = sago_datasets::synth::generate_scene(sago_datasets::synth::STANDARD_SEED, &cfg);
     let path = dir.join("standard.sago");
     sago_datasets::write_scene(&path, &scene).unwrap();
     let out = dir.join("run");
@@ -416,13 +412,11 @@ fn fits_the_standard_scene_to_quality() {
             "--set",
             "sh_degree_max=1",
             "--set",
-            "sh_degree_interval=400",
+            "sh_degree_interval=100",
         ])
-        .args(["--set", "densify_from=100", "--set"])
-        .arg(format!("densify_until={}", STD_ITERATIONS * 7 / 10))
         .args([
             "--set",
-            "max_gaussians=30000",
+            "densify_interval=0",
             "--set",
             "opacity_reset_interval=0",
         ])

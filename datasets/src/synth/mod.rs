@@ -62,7 +62,20 @@ impl Default for SynthConfig {
     }
 }
 
+/// Seed of the standard scene (with [`SynthConfig::standard`]): the scene `sago-bench fit`
+/// times and the fit quality test fits.
+pub const STANDARD_SEED: u64 = 11;
+
 impl SynthConfig {
+    /// The standard scene's configuration: 60 views of 128×128 and 30 000 initial points,
+    /// the Gaussian count the fit benchmark is specified at.
+    pub fn standard() -> SynthConfig {
+        SynthConfig {
+            points: 30_000,
+            ..SynthConfig::default()
+        }
+    }
+
     /// A small configuration for demos and tests: 8 views of 64×64, 2000 points.
     pub fn small() -> SynthConfig {
         SynthConfig {
