@@ -29,6 +29,10 @@ const LOSS_TOL: f64 = 3e-7;
 /// bias; median 4e-5) and 1.7e-2 deterministic; ×3. At the training-sized configuration:
 /// 3.0e-2 sampled (an MLP bias; median 2.3e-4), 6.6e-3 deterministic.
 const GRAD_TOL: f64 = 5e-2;
+/// A step whose error is under this ends the search for a better one: 1/50 of
+/// [`GRAD_TOL`], so it cannot change a verdict, and above the medians measured with all five
+/// steps (4e-5 to 2.3e-4), which the logged medians may now exceed, up to this value.
+const FD_AGREE: f64 = 1e-3;
 
 fn train_config() -> GoldConfig {
     GoldConfig {
@@ -263,10 +267,14 @@ fn fd_check_init(
                 rg::train_loss_init(&wv, &image, h, wd, seed, init, &lw).total
             };
             // The best of five steps: large ones drown f32 rounding, small ones cross
-            // fewer ReLU kinks.
+            // fewer ReLU kinks. The middle step first, and no further once one agrees
+            // within FD_AGREE: the loss evaluations are the test's whole cost.
             let mut e = f64::INFINITY;
             let mut fd = 0.0;
-            for rel in [1e-2f32, 3e-3, 1e-3, 3e-4, 1e-4] {
+            for rel in [1e-3f32, 3e-3, 3e-4, 1e-2, 1e-4] {
+                if e <= FD_AGREE {
+                    break;
+                }
                 let step = rel * x0.abs().max(1.0);
                 let (up, down) = (at(x0 + step), at(x0 - step));
                 let d = (up - down) / ((x0 + step) as f64 - (x0 - step) as f64);
