@@ -383,10 +383,12 @@ fn fits_with_a_supervision_section() {
 /// 60 views of 128×128, 30 000 initial points from the generator), oracle supervision, span
 /// identity, SH degree 1, no densification (the small-scene test covers it). Measured on
 /// lavapipe (2 cores) with exactly these settings: PSNR 28.96 dB, FG-ARI 1.000 in 200
-/// iterations, 299 s (debug build, validation on). The bound is the 28 dB, 0.96 dB under that, for
-/// other devices' rounding and the order of the atomic adds. The initial points are what
-/// make so short a run enough: from 10 000 of them, this scene's predecessor (seed 0)
-/// needed 3 000 iterations and densification for 28.44 dB (3 031 s on one lavapipe thread).
+/// iterations, 299 s (debug build, validation on). The bound is the 28 dB, 0.96 dB
+/// under that, for other devices' rounding and the order of the atomic adds. So short a run
+/// is enough on this scene with these points, not on every scene: the previous test scene
+/// (seed 0, 10 000 points) needed 3 000 iterations and densification for 28.44 dB (3 031 s on
+/// one lavapipe thread), and another generated scene from 30 000 points reached 24.80 dB in
+/// 250 iterations.
 const STD_ITERATIONS: u32 = 200;
 const STD_MIN_PSNR: f64 = 28.0;
 const STD_MIN_FG_ARI: f64 = 0.9;
