@@ -117,7 +117,7 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
             ("s_bck", d(&out.s_bck), &want.s_bck),
             ("masks", d(&out.masks), &want.masks),
             ("recon", d(&out.recon), &want.recon),
-            ("target", d(&out.target), &want.target),
+            ("target", d(out.target.as_ref().unwrap()), &want.target),
         ] {
             let e = rel_err(&got, exp);
             let case = format!(
@@ -262,7 +262,7 @@ pub fn random_vit(
         } else {
             0.5
         };
-        let base = if name.contains("layernorm") && name.ends_with("weight") {
+        let base = if name.contains("norm") && name.ends_with("weight") {
             1.0
         } else {
             0.0
@@ -291,6 +291,7 @@ fn vit_matches_reference_and_checks_names() {
         heads: 2,
         mlp: 40,
         ln_eps: 1e-12,
+        ..VitConfig::default()
     };
     // As they sit inside a GOLD checkpoint.
     let mut all = random_vit(&cfg, 9, "dino_encoder.dino.");
@@ -332,6 +333,76 @@ fn vit_matches_reference_and_checks_names() {
     finish(ctx);
 }
 
+/// DINOv2 (Dinov2Model names, ImageNet normalisation and LayerScale folded on the device,
+/// applied as written in the reference) with its position table resized bicubically: down
+/// (5² → 3²), up (3² → 4²), to one token, and unresized; the output after an earlier block
+/// and after the last. Worst measured on lavapipe 1.0e-6 (the DINO test's scale); same bound.
+#[test]
+fn dinov2_matches_reference_at_awkward_grids() {
+    use sago_engine::gold::vit::{Vit, VitConfig, VitFamily, VitWeights};
+    let ctx = context();
+    let mut r = rng(21);
+    let (h, wd) = (19, 30);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    for (seed, (image_size, pos_grid, out_layer)) in
+        [(42, 5, 1), (56, 3, 0), (14, 4, 2), (28, 2, 0)]
+            .into_iter()
+            .enumerate()
+    {
+        let cfg = VitConfig {
+            image_size,
+            patch: 14,
+            hidden: 12,
+            layers: 2,
+            heads: 2,
+            mlp: 20,
+            ln_eps: 1e-6,
+            family: VitFamily::Dinov2,
+            pos_grid,
+            out_layer,
+        };
+        cfg.check().unwrap();
+        let all = random_vit(&cfg, 30 + seed as u64, "");
+        assert!(all.contains_key("encoder.layer.1.layer_scale2.lambda1"));
+        let w = VitWeights::new(cfg.clone(), &all, "dinov2.safetensors").unwrap();
+        let want = rg::vit_forward(&w, &image, h, wd);
+        let vit = Vit::upload(&ctx, &w, DType::F32).unwrap();
+        let mut g = Graph::new(&ctx).unwrap();
+        let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+        let out = vit.forward(&mut g, &img).unwrap();
+        let prog = ctx.build(&g.rec).unwrap();
+        ctx.run(&prog).unwrap();
+        let got = out.features.download(&ctx).unwrap();
+        let grid = image_size / 14;
+        assert_eq!(out.features.shape, vec![grid * grid, 12]);
+        let e = rel_err(&got, &want);
+        eprintln!("dinov2 {image_size} px, table {pos_grid}², out_layer {out_layer}: {e:.2e}");
+        assert!(e <= VIT_TOL, "dinov2 {image_size}: {e:.2e}");
+        drop((prog, g, img, out, vit));
+    }
+    // A table of the wrong side is named.
+    let cfg = VitConfig {
+        pos_grid: 6,
+        ..VitConfig::dinov2_vits14(28, 0)
+    };
+    let all = random_vit(
+        &VitConfig {
+            pos_grid: 5,
+            ..cfg.clone()
+        },
+        3,
+        "",
+    );
+    let e = VitWeights::new(cfg, &all, "dinov2.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("embeddings.position_embeddings: [1, 26, 384], expected [1, 37, 384]"),
+        "{e}"
+    );
+    finish(ctx);
+}
+
 /// GOLD with the `dino-vitb8` backbone (tiny ViT: 2 layers, width 32, 2 heads, patch 8 on
 /// 32×32 → 4×4 grid) vs the CPU reference (ViT reference features into the GOLD
 /// reference): ViT features as the slot-attention input and as the target, and the
@@ -352,6 +423,7 @@ pub fn tiny_vit_config() -> GoldConfig {
             heads: 2,
             mlp: 48,
             ln_eps: 1e-12,
+            ..VitConfig::default()
         },
         ..tiny_config()
     }
@@ -384,14 +456,14 @@ fn vit_backbone_matches_reference_and_splits_background() {
             let mut g = Graph::new(&ctx).unwrap();
             let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
             let out = model.forward(&mut g, &img).unwrap();
-            assert_eq!(out.target.shape, vec![16, 32]);
+            assert_eq!(out.target.as_ref().unwrap().shape, vec![16, 32]);
             let prog = ctx.build(&g.rec).unwrap();
             ctx.run(&prog).unwrap();
             let d = |t: &sago_engine::nn::Tensor| t.download(&ctx).unwrap();
             let codes: Vec<usize> = d(&out.codes).iter().map(|&c| c as usize).collect();
             let mut worst = 0.0f64;
             for (what, got, exp) in [
-                ("target", d(&out.target), &want.target),
+                ("target", d(out.target.as_ref().unwrap()), &want.target),
                 ("feat", d(&out.feat), &want.feat),
                 ("attn", d(&out.attn), &want.attn),
                 ("logits", d(&out.logits), &want.logits),

@@ -38,6 +38,13 @@ fn main() {
                 logits: vec![0.5; 2 * 2 * 3],
                 codebook: vec![1.0; 6],
             });
+            s.features = Some(sago_datasets::Features {
+                backbone: "seed-backbone".into(),
+                grid_h: 2,
+                grid_w: 3,
+                channels: 2,
+                data: vec![0x3c00; 2 * 2 * 3 * 2],
+            });
         }
         let bytes = encode_scene(Path::new("seed"), &s).expect("encode");
         std::fs::write(c.join(format!("seed{seed}")), &bytes).expect("write");

@@ -25,11 +25,14 @@ pub enum Error {
         found: Vec<u8>,
     },
     /// The container version is not one this reader knows.
-    #[error("{}: header: unknown version {found} (this reader knows version {supported})", .path.display())]
+    #[error("{}: header: unknown version {found} (this reader knows versions {min}..={max})", .path.display())]
     UnknownVersion {
         path: PathBuf,
         found: u32,
-        supported: u32,
+        /// Oldest version this reader knows.
+        min: u32,
+        /// Newest version this reader knows.
+        max: u32,
     },
     /// The file ends before a region that the header or manifest points at.
     #[error("{}: {what}: truncated: needs bytes {start}..{end}, file has {len} bytes", .path.display())]

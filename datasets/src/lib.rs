@@ -24,8 +24,8 @@ pub mod stream;
 pub mod synth;
 
 pub use container::{
-    update_scene, write_scene, Camera, MaskRef, Masks, Points, PointsRef, ReadOptions, Scene,
-    SceneFile, SectionInfo, Supervision, SupervisionRef,
+    update_scene, write_scene, Camera, Features, FeaturesRef, MaskRef, Masks, Points, PointsRef,
+    ReadOptions, Scene, SceneFile, SectionInfo, Supervision, SupervisionRef,
 };
 pub use dataset::{Dataset, DatasetMeta, Split};
 pub use error::{Error, Result};

@@ -5,8 +5,8 @@ mod common;
 use std::path::Path;
 
 use common::{full_scene, minimal_scene, temp_dir};
-use sago_datasets::container::{encode_scene, ALIGN, HEADER_LEN};
-use sago_datasets::{write_scene, Error, MaskRef, ReadOptions, SceneFile};
+use sago_datasets::container::{encode_scene, ALIGN, HEADER_LEN, MIN_VERSION, VERSION};
+use sago_datasets::{write_scene, Error, Features, MaskRef, ReadOptions, Scene, SceneFile};
 
 fn open_bytes(bytes: &[u8]) -> Result<SceneFile, Error> {
     SceneFile::from_bytes("mem.sago", bytes, ReadOptions::default())
@@ -36,6 +36,18 @@ fn round_trip_every_section() {
     let want = scene.supervision.as_ref().unwrap();
     assert_eq!(m2, &want.masks[2 * 60..3 * 60]);
     assert_eq!(l2, &want.logits[12..18]);
+    let feat = f.features().unwrap();
+    let want = scene.features.as_ref().unwrap();
+    assert_eq!(feat.backbone, "test-backbone layer 3 @ 24px");
+    assert_eq!((feat.grid_h, feat.grid_w, feat.channels), (2, 3, 4));
+    assert_eq!(feat.data, &want.data[..]);
+    assert_eq!(f.features_view(1).unwrap(), &want.data[24..48]);
+    assert_eq!(f.version(), 2);
+    assert_eq!(std::fs::read(&path).unwrap()[8..12], 2u32.to_le_bytes());
+    let sec = f.sections().iter().find(|s| s.name == "features").unwrap();
+    assert_eq!(sec.shape, [3, 2, 3, 4]);
+    assert_eq!(sec.dtype.name(), "f16");
+    assert_eq!(sec.length, 3 * 2 * 3 * 4 * 2);
     assert_eq!(f.to_scene(), scene);
     for s in f.sections() {
         assert_eq!(s.offset % ALIGN, 0, "section {} is not aligned", s.name);
@@ -65,6 +77,8 @@ fn minimal_scene_and_overwrite() {
     assert_eq!(f.to_scene(), minimal_scene());
     assert!(f.mask(0).is_none() && f.depth(0).is_none() && f.points().is_none());
     assert!(f.supervision().is_none());
+    assert!(f.features().is_none() && f.features_view(0).is_none());
+    assert_eq!(f.version(), 1);
 }
 
 #[test]
@@ -149,6 +163,7 @@ fn every_corrupted_byte_is_detected() {
         "sup_masks",
         "sup_logits",
         "sup_codebook",
+        "features",
     ] {
         assert!(
             counts.get(name).copied().unwrap_or(0) > 0,
@@ -273,9 +288,12 @@ fn crafted_bad_contents_are_rejected() {
     let good = encode_scene(Path::new("x.sago"), &full_scene()).unwrap();
     assert!(open_bytes(&with_manifest(&good, |_| {})).is_ok());
 
-    let mut v2 = good.clone();
-    v2[8] = 2;
-    expect_err(&v2, &["unknown version 2"]);
+    let mut v3 = good.clone();
+    v3[8] = 3;
+    expect_err(&v3, &["header", "unknown version 3", "1..=2"]);
+    let mut v0 = good.clone();
+    v0[8] = 0;
+    expect_err(&v0, &["unknown version 0"]);
 
     expect_err(
         &with_manifest(&good, |v| v["scene"]["width"] = 0.into()),
@@ -441,7 +459,17 @@ fn inspect_reports_every_problem() {
         text.contains("instances   2 (instance:class) 1:4(mug) 2:1(ball)"),
         "{text}"
     );
-    assert_eq!(good.to_json()["sections"].as_array().unwrap().len(), 10);
+    assert!(
+        text.contains("features    2x3x4 f16 from \"test-backbone layer 3 @ 24px\""),
+        "{text}"
+    );
+    let json = good.to_json();
+    assert_eq!(json["sections"].as_array().unwrap().len(), 11);
+    assert_eq!(json["version"], 2);
+    assert_eq!(
+        json["features"],
+        serde_json::json!({"backbone": "test-backbone layer 3 @ 24px", "grid": [2, 3], "channels": 4})
+    );
 
     // Two damaged sections: both are reported, not just the first.
     let mut bytes = std::fs::read(&path).unwrap();
@@ -465,4 +493,249 @@ fn inspect_reports_every_problem() {
     let cut = sago_datasets::container::inspect(&path, None);
     assert!(cut.file.is_none() && cut.errors.len() == 1);
     assert!(cut.to_text().contains("truncated"));
+}
+
+/// CRC-32 and length of `encode_scene("g.sago", …)` of the fixtures without features, as
+/// written before version 2 existed: adding features to the format must not change a byte of
+/// files that have none. (Update only together with a deliberate change of the fixtures.)
+const GOLDEN_FULL: (usize, u32) = (47220, 0xc53e845a);
+const GOLDEN_MINIMAL: (usize, u32) = (12830, 0xa7c84bc8);
+
+#[test]
+fn scenes_without_features_stay_version_1() {
+    assert_eq!((MIN_VERSION, VERSION), (1, 2));
+    let mut full = full_scene();
+    full.features = None;
+    for (scene, golden) in [(full, GOLDEN_FULL), (minimal_scene(), GOLDEN_MINIMAL)] {
+        let bytes = encode_scene(Path::new("g.sago"), &scene).unwrap();
+        assert_eq!(bytes[8..12], 1u32.to_le_bytes());
+        assert_eq!((bytes.len(), crc32fast::hash(&bytes)), golden);
+        let m_off = u64::from_le_bytes(bytes[16..24].try_into().unwrap()) as usize;
+        assert!(!String::from_utf8_lossy(&bytes[m_off..]).contains("features"));
+        let f = open_bytes(&bytes).unwrap();
+        assert_eq!(f.version(), 1);
+        assert_eq!(f.to_scene(), scene);
+    }
+    let with = encode_scene(Path::new("g.sago"), &full_scene()).unwrap();
+    assert_eq!(with[8..12], 2u32.to_le_bytes());
+}
+
+/// A v2 file without features (no writer of this crate makes one) is still a valid file.
+#[test]
+fn version_2_without_features_is_accepted() {
+    let mut s = full_scene();
+    s.features = None;
+    let mut bytes = encode_scene(Path::new("v.sago"), &s).unwrap();
+    bytes[8] = 2;
+    let bytes = with_manifest(&bytes, |_| {});
+    let f = open_bytes(&bytes).unwrap();
+    assert_eq!(f.version(), 2);
+    assert_eq!(f.to_scene(), s);
+}
+
+#[test]
+fn crafted_bad_features_are_rejected() {
+    let good = encode_scene(Path::new("x.sago"), &full_scene()).unwrap();
+    let f16 = |view: usize, i: usize, bits: u16| {
+        with_section(&good, "features", move |b| {
+            let at = 2 * (view * 24 + i);
+            b[at..at + 2].copy_from_slice(&bits.to_le_bytes())
+        })
+    };
+    expect_err(
+        &f16(1, 5, 0x7e00),
+        &["mem.sago", "features", "view 1 element 5", "finite", "NaN"],
+    );
+    expect_err(
+        &f16(2, 23, 0xfc00),
+        &["features", "view 2 element 23", "-inf"],
+    );
+    expect_err(&f16(0, 0, 0x7c00), &["features", "view 0 element 0", "inf"]);
+    // Largest finite, smallest subnormal and negative zero are fine.
+    for bits in [0x7bff, 0xfbff, 0x0001, 0x8000] {
+        assert!(open_bytes(&f16(0, 3, bits)).is_ok(), "{bits:#x}");
+    }
+    // Without verification the file opens and check_all finds the value.
+    let nan = f16(1, 5, 0x7e00);
+    let f = SceneFile::from_bytes("x.sago", &nan, ReadOptions { verify: false }).unwrap();
+    assert_eq!(f.features_view(1).unwrap()[5], 0x7e00);
+    assert!(f.check_all()[0].to_string().contains("view 1 element 5"));
+
+    // Version 1 cannot hold features.
+    let mut v1 = good.clone();
+    v1[8] = 1;
+    expect_err(
+        &with_manifest(&v1, |_| {}),
+        &[
+            "mem.sago",
+            "manifest",
+            "features",
+            "version 1",
+            "need version 2",
+        ],
+    );
+    // Metadata and section come together.
+    expect_err(
+        &with_manifest(&good, |v| {
+            v["sections"]
+                .as_array_mut()
+                .unwrap()
+                .retain(|e| e["name"] != "features");
+        }),
+        &["manifest", "features", "metadata without section"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| {
+            v.as_object_mut().unwrap().remove("features");
+        }),
+        &["manifest", "features", "section without metadata"],
+    );
+    // Limits.
+    let cases: [(&str, serde_json::Value, &[&str]); 7] = [
+        (
+            "grid",
+            serde_json::json!([0, 3]),
+            &["manifest.features", "grid[0]", "1..=1024", "found 0"],
+        ),
+        ("grid", serde_json::json!([2, 0]), &["grid[1]", "found 0"]),
+        (
+            "grid",
+            serde_json::json!([2, 1025]),
+            &["grid[1]", "1..=1024"],
+        ),
+        ("channels", serde_json::json!(0), &["channels", "1..=4096"]),
+        (
+            "channels",
+            serde_json::json!(4097),
+            &["channels", "1..=4096"],
+        ),
+        (
+            "backbone",
+            serde_json::json!(""),
+            &["backbone", "non-empty", "256 bytes"],
+        ),
+        (
+            "backbone",
+            serde_json::json!("b".repeat(257)),
+            &["backbone", "257 bytes"],
+        ),
+    ];
+    for (field, value, needles) in cases {
+        expect_err(
+            &with_manifest(&good, |v| v["features"][field] = value),
+            needles,
+        );
+    }
+    expect_err(
+        &with_manifest(&good, |v| {
+            v["features"]["grid"] = serde_json::json!([2, 3, 1])
+        }),
+        &["manifest"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| v["features"]["layer"] = 3.into()),
+        &["manifest", "layer"],
+    );
+    // Shape, dtype and length of the section follow the metadata.
+    expect_err(
+        &with_manifest(&good, |v| v["features"]["channels"] = 5.into()),
+        &["section features", "shape", "[3, 2, 3, 5]"],
+    );
+    let last = |v: &mut serde_json::Value| -> usize {
+        let secs = v["sections"].as_array().unwrap();
+        secs.iter().position(|e| e["name"] == "features").unwrap()
+    };
+    expect_err(
+        &with_manifest(&good, |v| {
+            let i = last(v);
+            v["sections"][i]["dtype"] = "u16".into();
+        }),
+        &["section features", "dtype", "f16"],
+    );
+    expect_err(
+        &with_manifest(&good, |v| {
+            let i = last(v);
+            v["sections"][i]["length"] = 142.into();
+        }),
+        &["section features", "length", "144 bytes"],
+    );
+}
+
+#[test]
+fn writer_rejects_bad_features() {
+    let dir = temp_dir("writer_features");
+    let path = dir.join("wf.sago");
+    let check = |edit: &dyn Fn(&mut Features), needles: &[&str]| {
+        let mut s = full_scene();
+        edit(s.features.as_mut().unwrap());
+        let msg = write_scene(&path, &s).unwrap_err().to_string();
+        for n in needles {
+            assert!(msg.contains(n), "error {msg:?} does not mention {n:?}");
+        }
+    };
+    check(
+        &|f| f.data[30] = 0x7e01,
+        &["wf.sago", "features", "view 1 element 6", "NaN"],
+    );
+    check(
+        &|f| f.data[0] = 0xfc00,
+        &["features", "view 0 element 0", "-inf"],
+    );
+    check(
+        &|f| f.data.push(0),
+        &["features", "length", "72 elements", "found 73"],
+    );
+    check(&|f| f.channels = 3, &["features", "length", "54 elements"]);
+    check(&|f| f.grid_h = 0, &["features", "grid[0]", "found 0"]);
+    check(&|f| f.grid_w = 2000, &["features", "grid[1]", "1..=1024"]);
+    check(
+        &|f| f.channels = 5000,
+        &["features", "channels", "1..=4096"],
+    );
+    check(
+        &|f| f.backbone.clear(),
+        &["features", "backbone", "non-empty"],
+    );
+    check(
+        &|f| f.backbone = "x".repeat(300),
+        &["backbone", "300 bytes"],
+    );
+    assert!(!path.exists());
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        0,
+        "a temporary file was left behind"
+    );
+}
+
+#[test]
+fn attach_features_in_place() {
+    let dir = temp_dir("update_features");
+    let path = dir.join("uf.sago");
+    let mut s = full_scene();
+    let feat = s.features.take().unwrap();
+    write_scene(&path, &s).unwrap();
+    assert_eq!(SceneFile::open(&path).unwrap().version(), 1);
+    sago_datasets::update_scene(&path, |scene| scene.features = Some(feat.clone())).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    assert_eq!(f.version(), 2);
+    assert_eq!(f.features().unwrap().data, &feat.data[..]);
+    drop(f);
+    // Other edits keep the features.
+    sago_datasets::update_scene(&path, |scene| scene.name = "renamed".into()).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    assert_eq!((f.name(), f.version()), ("renamed", 2));
+    let back: Scene = f.to_scene();
+    assert_eq!(back.features.as_ref(), Some(&feat));
+    drop(f);
+    // A bad edit leaves the original intact.
+    let err = sago_datasets::update_scene(&path, |scene| {
+        scene.features.as_mut().unwrap().data[0] = 0x7c00
+    });
+    assert!(err.unwrap_err().to_string().contains("features"));
+    assert!(SceneFile::open(&path).unwrap().features().is_some());
+    // Dropping the features goes back to version 1.
+    sago_datasets::update_scene(&path, |scene| scene.features = None).unwrap();
+    let f = SceneFile::open(&path).unwrap();
+    assert!(f.version() == 1 && f.features().is_none());
 }

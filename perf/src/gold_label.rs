@@ -89,7 +89,7 @@ pub fn run(preset_name: &str, views: u32, labels: bool, as_json: bool) -> Res<()
     let gw = random_model(cfg.clone(), 1)?;
     let vw = match cfg.backbone {
         Backbone::DinoVitb8 => Some(random_vit(&cfg.vit, 2)?),
-        Backbone::Patch => None,
+        Backbone::Patch | Backbone::Cached => None,
     };
     let params = gw.tensors.values().map(|t| t.data.len()).sum::<usize>()
         + vw.as_ref()

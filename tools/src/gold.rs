@@ -95,16 +95,22 @@ pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
     let bytes = w
         .to_safetensors(&BTreeMap::new())
         .map_err(|e| e.to_string())?;
-    let backbone = match w.config.backbone {
-        Backbone::Patch => "patch",
-        Backbone::DinoVitb8 => "dino-vitb8",
-    };
+    let backbone = backbone_name(w.config.backbone);
     let id = format!("gold-{backbone}-{}", content_id(&bytes));
     let mut meta = BTreeMap::new();
     meta.insert(MODEL_ID_KEY.to_string(), id.clone());
     let bytes = w.to_safetensors(&meta).map_err(|e| e.to_string())?;
     crate::write_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(id)
+}
+
+/// The configuration's name of a backbone.
+pub fn backbone_name(b: Backbone) -> &'static str {
+    match b {
+        Backbone::Patch => "patch",
+        Backbone::DinoVitb8 => "dino-vitb8",
+        Backbone::Cached => "cached",
+    }
 }
 
 /// One image's results, masks at the requested resolution.
@@ -326,10 +332,11 @@ pub fn load_vit(
 ) -> Res<Option<VitWeights>> {
     let cfg = m.weights.config.vit.clone();
     match (m.weights.config.backbone, vit) {
-        (Backbone::Patch, None) => Ok(None),
-        (Backbone::Patch, Some(p)) => Err(format!(
-            "{}: the model's backbone is `patch`; --vit {} is for dino-vitb8 models",
+        (Backbone::Patch | Backbone::Cached, None) => Ok(None),
+        (b @ (Backbone::Patch | Backbone::Cached), Some(p)) => Err(format!(
+            "{}: the model's backbone is `{}`, which runs no ViT; --vit {} is for dino-vitb8 models",
             model_path.display(),
+            backbone_name(b),
             p.display()
         )),
         (Backbone::DinoVitb8, Some(p)) => {

@@ -257,11 +257,13 @@ fn chw(rgb: &[u8], w: usize, h: usize) -> Vec<f32> {
     out
 }
 
-/// A training view: the image as [1, 3, H, W] floats in [0, 1].
+/// A training view: the image as [1, 3, H, W] floats in [0, 1], and for backbone `cached`
+/// its cached features [N, F] (the target).
 pub struct PooledView {
     pub image: Vec<f32>,
     pub w: usize,
     pub h: usize,
+    pub target: Option<Vec<f32>>,
 }
 
 impl PooledView {
@@ -271,8 +273,50 @@ impl PooledView {
             image: chw(rgb, w, h),
             w,
             h,
+            target: None,
         }
     }
+}
+
+/// Every view of a scene for a model of `cfg`: with backbone `cached`, the scene's features
+/// section must hold a grid and width that match the model's, else an error naming the
+/// scene and the command that makes them.
+pub fn scene_views(f: &SceneFile, cfg: &GoldConfig) -> Res<Vec<PooledView>> {
+    let (w, h) = (f.width() as usize, f.height() as usize);
+    let cached = cfg.backbone == sago_engine::gold::Backbone::Cached;
+    let (grid, feat) = (cfg.grid().map_err(e)?, cfg.feat);
+    if cached {
+        let Some(x) = f.features() else {
+            return Err(format!(
+                "{}: no cached features; the model's backbone is `cached`: run `sago-gold features --data SCENES` first",
+                f.path().display()
+            ));
+        };
+        if (x.grid_h as usize, x.grid_w as usize, x.channels as usize) != (grid, grid, feat) {
+            return Err(format!(
+                "{}: cached features ({}) are {}x{}x{}, the model needs {grid}x{grid}x{feat} (its CNN grid x feat)",
+                f.path().display(),
+                x.backbone,
+                x.grid_h,
+                x.grid_w,
+                x.channels
+            ));
+        }
+    }
+    Ok((0..f.num_views())
+        .map(|v| PooledView {
+            image: chw(f.image(v), w, h),
+            w,
+            h,
+            target: cached.then(|| {
+                f.features_view(v)
+                    .unwrap_or(&[])
+                    .iter()
+                    .map(|&b| half::f16::from_bits(b).to_f32())
+                    .collect()
+            }),
+        })
+        .collect())
 }
 
 fn e(err: sago_engine::Error) -> String {
@@ -442,9 +486,17 @@ impl<'c> Trainer<'c> {
         let img = g
             .input("gold.train.image", &[1, 3, v.h, v.w], &v.image)
             .map_err(e)?;
+        let target = match &v.target {
+            Some(t) => {
+                let n = t.len() / self.model.model.config.feat.max(1);
+                let shape = [n, self.model.model.config.feat];
+                Some(g.input("gold.train.target", &shape, t).map_err(e)?)
+            }
+            None => None,
+        };
         let acts = self
             .model
-            .forward_init(&mut g, &img, tau, seed, init)
+            .forward_target(&mut g, &img, target.as_ref(), tau, seed, init)
             .map_err(e)?;
         let parts = self
             .model
@@ -656,7 +708,7 @@ fn run(
             while pool.len() < pool_target {
                 let Some(item) = stream.next() else { break };
                 let item = item.map_err(|err| err.to_string())?;
-                push_views(&mut pool, &item.scene);
+                pool.extend(scene_views(&item.scene, &t.config)?);
             }
             if pool.is_empty() || t.state.step >= steps {
                 break;
@@ -709,17 +761,6 @@ fn run(
         best_ident: t.state.best_ident,
         interrupted,
     })
-}
-
-fn push_views(pool: &mut Vec<PooledView>, f: &SceneFile) {
-    let (w, h) = (f.width() as usize, f.height() as usize);
-    for v in 0..f.num_views() {
-        pool.push(PooledView {
-            image: chw(f.image(v), w, h),
-            w,
-            h,
-        });
-    }
 }
 
 /// `history.json` and `curves.png` (loss per step, log scale; validation FG-ARI and

@@ -1,6 +1,7 @@
 //! Shared helpers of the sago command-line tools: point-cloud files, `.npy` arrays, the
 //! identity palette, atomic writes.
 
+pub mod backbone;
 pub mod batch;
 pub mod cameras;
 pub mod fit;

@@ -11,9 +11,11 @@ pub fn exercise(f: &SceneFile) {
             let _ = m.bytes();
         }
         let _ = f.depth(v);
+        let _ = f.features_view(v);
     }
     let _ = f.points();
     let _ = f.supervision();
+    let _ = f.features();
     // Files opened without verification may hold bad contents; only sound ones must re-encode.
     if !f.check_all().is_empty() {
         return;

@@ -121,6 +121,13 @@ impl Inspection {
                     x.k, x.c, x.d, x.producer
                 );
             }
+            if let Some(x) = f.features() {
+                let _ = writeln!(
+                    s,
+                    "  features    {}x{}x{} f16 from {:?}",
+                    x.grid_h, x.grid_w, x.channels, x.backbone
+                );
+            }
             let _ = writeln!(s, "  file        {}", human(f.file_len()));
             let _ = writeln!(
                 s,
@@ -179,11 +186,12 @@ impl Inspection {
             })
             .collect();
         serde_json::json!({
-            "file": self.path, "ok": self.ok(), "name": f.name(), "views": f.num_views(),
+            "file": self.path, "ok": self.ok(), "version": f.version(), "name": f.name(), "views": f.num_views(),
             "width": f.width(), "height": f.height(), "instances": f.num_instances(),
             "instance_classes": f.instance_classes(), "instance_names": f.instance_names(),
             "num_classes": f.num_classes(), "points": f.points().map_or(0, |p| p.xyz.len()),
             "supervision": f.supervision().map(|s| serde_json::json!({"k": s.k, "c": s.c, "d": s.d, "producer": s.producer})),
+            "features": f.features().map(|x| serde_json::json!({"backbone": x.backbone, "grid": [x.grid_h, x.grid_w], "channels": x.channels})),
             "file_bytes": f.file_len(), "sections": sections, "errors": errors,
         })
     }

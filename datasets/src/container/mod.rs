@@ -17,15 +17,24 @@ mod validate;
 mod write;
 
 pub use inspect::{inspect, Inspection};
-pub use read::{MaskRef, PointsRef, ReadOptions, SceneFile, SectionInfo, SupervisionRef};
+pub use read::{
+    FeaturesRef, MaskRef, PointsRef, ReadOptions, SceneFile, SectionInfo, SupervisionRef,
+};
 pub use write::{encode_scene, update_scene, write_scene};
 
 use serde::{Deserialize, Serialize};
 
 /// First eight bytes of every container.
 pub const MAGIC: [u8; 8] = *b"SAGOSCN\0";
-/// The container version this crate writes and reads.
-pub const VERSION: u32 = 1;
+/// The newest container version this crate reads and writes. Version 2 is version 1 plus the
+/// optional `features` manifest field and section; writers emit version 2 only for scenes with
+/// features and [`MIN_VERSION`] otherwise, so files without features stay version 1.
+pub const VERSION: u32 = 2;
+/// The oldest container version this crate reads (and the one it writes for scenes without
+/// features).
+pub const MIN_VERSION: u32 = 1;
+/// The first version that may hold the `features` field and section.
+pub const FEATURES_VERSION: u32 = 2;
 /// Bytes of the fixed header (the rest of the first page is zero).
 pub const HEADER_LEN: usize = 64;
 /// Alignment of every section and of the manifest.
@@ -46,6 +55,12 @@ pub const MAX_SUP_K: u32 = 64;
 pub const MAX_SUP_C: u32 = 65536;
 /// Largest codebook width (D).
 pub const MAX_SUP_D: u32 = 4096;
+/// Largest side of a feature grid (grid_h, grid_w).
+pub const MAX_FEATURE_GRID: u32 = 1024;
+/// Largest number of feature channels.
+pub const MAX_FEATURE_CHANNELS: u32 = 4096;
+/// Longest backbone id of cached features, in bytes.
+pub const MAX_BACKBONE_ID: usize = 256;
 /// Largest manifest, in bytes.
 pub const MAX_MANIFEST: u64 = 16 << 20;
 
@@ -164,6 +179,18 @@ pub struct Supervision {
     pub codebook: Vec<f32>,
 }
 
+/// Frozen backbone features of every view, cached so GOLD training and labelling never recompute them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Features {
+    /// Which backbone, layer, input size and weights produced them (an id string; writers of the same id skip work).
+    pub backbone: String,
+    pub grid_h: u32,
+    pub grid_w: u32,
+    pub channels: u32,
+    /// [V, grid_h, grid_w, channels] IEEE f16 bits.
+    pub data: Vec<u16>,
+}
+
 /// One scene held in memory (what writers take; [`SceneFile::to_scene`] gives it back).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scene {
@@ -187,6 +214,8 @@ pub struct Scene {
     pub depth: Option<Vec<f32>>,
     pub points: Option<Points>,
     pub supervision: Option<Supervision>,
+    /// Cached backbone features (needs container version 2).
+    pub features: Option<Features>,
 }
 
 impl Scene {
@@ -205,6 +234,7 @@ impl Scene {
             depth: None,
             points: None,
             supervision: None,
+            features: None,
         }
     }
 
@@ -232,13 +262,15 @@ pub enum Dtype {
     U16,
     U32,
     F32,
+    /// IEEE 754 half precision, stored as its 16 bits.
+    F16,
 }
 
 impl Dtype {
     pub fn size(self) -> u64 {
         match self {
             Dtype::U8 => 1,
-            Dtype::U16 => 2,
+            Dtype::U16 | Dtype::F16 => 2,
             Dtype::U32 | Dtype::F32 => 4,
         }
     }
@@ -248,11 +280,13 @@ impl Dtype {
             Dtype::U16 => "u16",
             Dtype::U32 => "u32",
             Dtype::F32 => "f32",
+            Dtype::F16 => "f16",
         }
     }
 }
 
-/// Section names of version 1, in the order writers emit them.
+/// Section names (all of version 1, plus `features` of version 2), in the order writers emit
+/// them.
 pub mod section {
     pub const CAMERAS: &str = "cameras";
     pub const IMAGES: &str = "images";
@@ -264,7 +298,8 @@ pub mod section {
     pub const SUP_MASKS: &str = "sup_masks";
     pub const SUP_LOGITS: &str = "sup_logits";
     pub const SUP_CODEBOOK: &str = "sup_codebook";
-    pub const ALL: [&str; 10] = [
+    pub const FEATURES: &str = "features";
+    pub const ALL: [&str; 11] = [
         CAMERAS,
         IMAGES,
         MASKS,
@@ -275,6 +310,7 @@ pub mod section {
         SUP_MASKS,
         SUP_LOGITS,
         SUP_CODEBOOK,
+        FEATURES,
     ];
 }
 
@@ -285,6 +321,9 @@ pub(crate) struct Manifest {
     pub scene: SceneMeta,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub supervision: Option<SupervisionMeta>,
+    /// Version 2 and later.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeaturesMeta>,
     pub sections: Vec<SectionEntry>,
 }
 
@@ -312,6 +351,15 @@ pub(crate) struct SupervisionMeta {
     pub c: u32,
     pub d: u32,
     pub producer: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct FeaturesMeta {
+    pub backbone: String,
+    /// [grid_h, grid_w].
+    pub grid: [u32; 2],
+    pub channels: u32,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

@@ -5,9 +5,10 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use super::validate::{byte_len, check_camera, check_classes, check_finite, check_mask_values};
-use super::validate::{check_meta, expected};
-use super::{section, Camera, Dtype, Manifest, Masks, Points, Scene, Supervision};
-use super::{ALIGN, CAMERA_F32S, HEADER_LEN, MAGIC, MAX_MANIFEST, VERSION};
+use super::validate::{check_finite_f16, check_meta, expected};
+use super::{section, Camera, Dtype, Features, Manifest, Masks, Points, Scene, Supervision};
+use super::{ALIGN, CAMERA_F32S, FEATURES_VERSION, HEADER_LEN, MAGIC, MAX_MANIFEST};
+use super::{MIN_VERSION, VERSION};
 use crate::error::{Error, Result};
 
 /// How much [`SceneFile::open_with`] checks.
@@ -55,6 +56,7 @@ impl Backing {
 pub struct SceneFile {
     path: PathBuf,
     data: Backing,
+    version: u32,
     manifest: Manifest,
     sections: Vec<SectionInfo>,
     /// Index into `sections` per name of [`section::ALL`].
@@ -129,6 +131,17 @@ pub struct SupervisionRef<'a> {
     pub codebook: &'a [f32],
 }
 
+/// Cached backbone features borrowed from the file.
+#[derive(Clone, Copy, Debug)]
+pub struct FeaturesRef<'a> {
+    pub backbone: &'a str,
+    pub grid_h: u32,
+    pub grid_w: u32,
+    pub channels: u32,
+    /// [V, grid_h, grid_w, channels] IEEE f16 bits.
+    pub data: &'a [u16],
+}
+
 fn idx(name: &str) -> Option<usize> {
     section::ALL.iter().position(|&n| n == name)
 }
@@ -177,7 +190,7 @@ impl SceneFile {
     }
 
     fn from_backing(path: &Path, data: Backing, opts: ReadOptions) -> Result<SceneFile> {
-        let (manifest, sections) = parse(path, data.bytes())?;
+        let (version, manifest, sections) = parse(path, data.bytes())?;
         let mut by_name = [None; section::ALL.len()];
         for (i, s) in sections.iter().enumerate() {
             if let Some(k) = idx(&s.name) {
@@ -187,6 +200,7 @@ impl SceneFile {
         let f = SceneFile {
             path: path.to_path_buf(),
             data,
+            version,
             manifest,
             sections,
             by_name,
@@ -288,6 +302,10 @@ impl SceneFile {
             check_finite(path, section::SUP_LOGITS, s.logits, false)?;
             check_finite(path, section::SUP_CODEBOOK, s.codebook, false)?;
         }
+        if let Some(x) = self.features() {
+            let per_view = x.grid_h as usize * x.grid_w as usize * x.channels as usize;
+            check_finite_f16(path, section::FEATURES, x.data, per_view)?;
+        }
         Ok(())
     }
 
@@ -308,6 +326,10 @@ impl SceneFile {
     /// The file this scene was read from.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+    /// The container version in the header ([`MIN_VERSION`]..=[`VERSION`]).
+    pub fn version(&self) -> u32 {
+        self.version
     }
     pub fn name(&self) -> &str {
         &self.manifest.scene.name
@@ -416,6 +438,26 @@ impl SceneFile {
         Some((&s.masks[v * m..(v + 1) * m], &s.logits[v * l..(v + 1) * l]))
     }
 
+    /// Cached backbone features, when the file has them (version 2).
+    pub fn features(&self) -> Option<FeaturesRef<'_>> {
+        let m = self.manifest.features.as_ref()?;
+        Some(FeaturesRef {
+            backbone: &m.backbone,
+            grid_h: m.grid[0],
+            grid_w: m.grid[1],
+            channels: m.channels,
+            data: bytemuck::cast_slice(self.raw(section::FEATURES)?),
+        })
+    }
+
+    /// Features of view `v`, [grid_h, grid_w, channels] IEEE f16 bits (panics if
+    /// `v >= num_views()`).
+    pub fn features_view(&self, v: usize) -> Option<&[u16]> {
+        let x = self.features()?;
+        let n = x.grid_h as usize * x.grid_w as usize * x.channels as usize;
+        Some(&x.data[v * n..(v + 1) * n])
+    }
+
     /// Copies everything into an owned [`Scene`].
     pub fn to_scene(&self) -> Scene {
         let mut s = Scene::new(self.name(), self.width(), self.height());
@@ -444,6 +486,13 @@ impl SceneFile {
             masks: x.masks.to_vec(),
             logits: x.logits.to_vec(),
             codebook: x.codebook.to_vec(),
+        });
+        s.features = self.features().map(|x| Features {
+            backbone: x.backbone.to_string(),
+            grid_h: x.grid_h,
+            grid_w: x.grid_w,
+            channels: x.channels,
+            data: x.data.to_vec(),
         });
         s
     }
@@ -486,18 +535,19 @@ fn manifest_offset(bytes: &[u8]) -> u64 {
     u64_at(bytes, 16)
 }
 
-fn parse(path: &Path, bytes: &[u8]) -> Result<(Manifest, Vec<SectionInfo>)> {
+fn parse(path: &Path, bytes: &[u8]) -> Result<(u32, Manifest, Vec<SectionInfo>)> {
     let len = bytes.len() as u64;
     check_magic(path, bytes)?;
     if bytes.len() < HEADER_LEN {
         return Err(truncated(path, "header", 0, HEADER_LEN as u64, len));
     }
     let version = u32_at(bytes, 8);
-    if version != VERSION {
+    if !(MIN_VERSION..=VERSION).contains(&version) {
         return Err(Error::UnknownVersion {
             path: path.to_path_buf(),
             found: version,
-            supported: VERSION,
+            min: MIN_VERSION,
+            max: VERSION,
         });
     }
     let stored = u32_at(bytes, 60);
@@ -577,7 +627,36 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<(Manifest, Vec<SectionInfo>)> {
     })?;
     let meta = &manifest.scene;
     let sup = manifest.supervision.as_ref();
-    check_meta(path, meta, sup)?;
+    let feat = manifest.features.as_ref();
+    if feat.is_some() && version < FEATURES_VERSION {
+        return Err(Error::invalid(
+            path,
+            "manifest",
+            "features",
+            format!("no features in a version {version} file (features need version {FEATURES_VERSION})"),
+            "a features field",
+        ));
+    }
+    check_meta(path, meta, sup, feat)?;
+    // Checked before the section table so that a features section without metadata is named as
+    // such rather than as a shape mismatch.
+    let has_features = manifest
+        .sections
+        .iter()
+        .any(|e| e.name == section::FEATURES);
+    if feat.is_some() != has_features {
+        return Err(Error::invalid(
+            path,
+            "manifest",
+            "features",
+            "features metadata exactly when the features section is present",
+            if feat.is_some() {
+                "metadata without section"
+            } else {
+                "section without metadata"
+            },
+        ));
+    }
 
     let mut seen = [false; section::ALL.len()];
     let mut sections = Vec::with_capacity(manifest.sections.len());
@@ -602,7 +681,7 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<(Manifest, Vec<SectionInfo>)> {
             ));
         }
         seen[k] = true;
-        let Some((dtypes, shape)) = expected(&e.name, meta, sup) else {
+        let Some((dtypes, shape)) = expected(&e.name, meta, sup, feat) else {
             unreachable!("every name of section::ALL has an expected shape")
         };
         if !dtypes.contains(&e.dtype) {
@@ -751,5 +830,5 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<(Manifest, Vec<SectionInfo>)> {
             meta.points,
         ));
     }
-    Ok((manifest, sections))
+    Ok((version, manifest, sections))
 }

@@ -3,13 +3,20 @@
 use std::path::Path;
 
 use super::{
-    section, Camera, Dtype, SceneMeta, SupervisionMeta, ROTATION_TOLERANCE, UNKNOWN_CLASS,
+    section, Camera, Dtype, FeaturesMeta, SceneMeta, SupervisionMeta, ROTATION_TOLERANCE,
+    UNKNOWN_CLASS,
 };
+use super::{MAX_BACKBONE_ID, MAX_FEATURE_CHANNELS, MAX_FEATURE_GRID};
 use super::{MAX_POINTS, MAX_SIDE, MAX_SUP_C, MAX_SUP_D, MAX_SUP_K, MAX_VIEWS};
 use crate::error::{Error, Result};
 
 /// Checks the scene-level numbers of the manifest against the format's limits.
-pub(crate) fn check_meta(path: &Path, m: &SceneMeta, sup: Option<&SupervisionMeta>) -> Result<()> {
+pub(crate) fn check_meta(
+    path: &Path,
+    m: &SceneMeta,
+    sup: Option<&SupervisionMeta>,
+    feat: Option<&FeaturesMeta>,
+) -> Result<()> {
     let range = |field: &str, v: u64, lo: u64, hi: u64| -> Result<()> {
         if v < lo || v > hi {
             Err(Error::invalid(
@@ -58,6 +65,33 @@ pub(crate) fn check_meta(path: &Path, m: &SceneMeta, sup: Option<&SupervisionMet
         range("c", s.c, 1, MAX_SUP_C)?;
         range("d", s.d, 1, MAX_SUP_D)?;
     }
+    if let Some(f) = feat {
+        let range = |field: &str, v: u32, lo: u32, hi: u32| -> Result<()> {
+            if v < lo || v > hi {
+                Err(Error::invalid(
+                    path,
+                    "manifest.features",
+                    field,
+                    format!("{lo}..={hi}"),
+                    v,
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        range("grid[0] (height)", f.grid[0], 1, MAX_FEATURE_GRID)?;
+        range("grid[1] (width)", f.grid[1], 1, MAX_FEATURE_GRID)?;
+        range("channels", f.channels, 1, MAX_FEATURE_CHANNELS)?;
+        if f.backbone.is_empty() || f.backbone.len() > MAX_BACKBONE_ID {
+            return Err(Error::invalid(
+                path,
+                "manifest.features",
+                "backbone",
+                format!("a non-empty id of at most {MAX_BACKBONE_ID} bytes"),
+                format!("{} bytes", f.backbone.len()),
+            ));
+        }
+    }
     Ok(())
 }
 
@@ -67,9 +101,13 @@ pub(crate) fn expected(
     name: &str,
     m: &SceneMeta,
     sup: Option<&SupervisionMeta>,
+    feat: Option<&FeaturesMeta>,
 ) -> Option<(&'static [Dtype], Vec<u64>)> {
     let (v, h, w) = (m.views as u64, m.height as u64, m.width as u64);
     let (k, c, d) = sup.map_or((0, 0, 0), |s| (s.k as u64, s.c as u64, s.d as u64));
+    let (gh, gw, f) = feat.map_or((0, 0, 0), |x| {
+        (x.grid[0] as u64, x.grid[1] as u64, x.channels as u64)
+    });
     Some(match name {
         section::CAMERAS => (&[Dtype::F32], vec![v, super::CAMERA_F32S as u64]),
         section::IMAGES => (&[Dtype::U8], vec![v, h, w, 3]),
@@ -81,6 +119,7 @@ pub(crate) fn expected(
         section::SUP_MASKS => (&[Dtype::U8], vec![v, k, h, w]),
         section::SUP_LOGITS => (&[Dtype::F32], vec![v, k, c]),
         section::SUP_CODEBOOK => (&[Dtype::F32], vec![c, d]),
+        section::FEATURES => (&[Dtype::F16], vec![v, gh, gw, f]),
         _ => return None,
     })
 }
@@ -175,6 +214,34 @@ pub(crate) fn check_finite(path: &Path, sec: &str, data: &[f32], non_negative: b
             };
             return Err(Error::invalid(path, sec, format!("element {i}"), want, x));
         }
+    }
+    Ok(())
+}
+
+/// Checks that every value of `data` (IEEE f16 bits, `per_view` values per view) is finite:
+/// an f16 whose exponent bits are all ones is ±inf or NaN.
+pub(crate) fn check_finite_f16(
+    path: &Path,
+    sec: &str,
+    data: &[u16],
+    per_view: usize,
+) -> Result<()> {
+    const EXP: u16 = 0x7c00;
+    if let Some(i) = data.iter().position(|&x| x & EXP == EXP) {
+        let x = data[i];
+        let what = match (x & 0x03ff != 0, x & 0x8000 != 0) {
+            (true, _) => "NaN",
+            (false, false) => "inf",
+            (false, true) => "-inf",
+        };
+        let n = per_view.max(1);
+        return Err(Error::invalid(
+            path,
+            sec,
+            format!("view {} element {}", i / n, i % n),
+            "a finite value",
+            format!("{what} (f16 bits {x:#06x})"),
+        ));
     }
     Ok(())
 }

@@ -6,14 +6,16 @@ use std::io::{BufWriter, Cursor, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::validate::{check_camera, check_classes, check_finite, check_mask_values, check_meta};
+use super::validate::{check_camera, check_classes, check_finite, check_finite_f16};
+use super::validate::{check_mask_values, check_meta};
 use super::{align_up, section, Dtype, Header, Manifest, Masks, Scene, SceneMeta, SectionEntry};
-use super::{SupervisionMeta, ALIGN, VERSION};
+use super::{FeaturesMeta, SupervisionMeta, ALIGN, FEATURES_VERSION, MIN_VERSION};
 use crate::error::{Error, Result};
 
 /// Writes `scene` to `path` atomically: the bytes go to a temporary file in the same folder,
 /// which is synced and renamed over `path` only once complete. The scene is validated first
-/// with the same checks the reader applies.
+/// with the same checks the reader applies. The file is container version 2 when the scene has
+/// features and version 1 otherwise.
 pub fn write_scene(path: &Path, scene: &Scene) -> Result<()> {
     let plan = plan(path, scene)?;
     let dir = match path.parent() {
@@ -57,8 +59,10 @@ pub fn encode_scene(label: &Path, scene: &Scene) -> Result<Vec<u8>> {
 }
 
 struct Plan {
+    version: u32,
     meta: SceneMeta,
     sup: Option<SupervisionMeta>,
+    feat: Option<FeaturesMeta>,
     /// (name, dtype, shape) in file order.
     sections: Vec<(&'static str, Dtype, Vec<u64>)>,
 }
@@ -90,7 +94,12 @@ fn plan(path: &Path, s: &Scene) -> Result<Plan> {
         d: x.d,
         producer: x.producer.clone(),
     });
-    check_meta(path, &meta, sup.as_ref())?;
+    let feat = s.features.as_ref().map(|x| FeaturesMeta {
+        backbone: x.backbone.clone(),
+        grid: [x.grid_h, x.grid_w],
+        channels: x.channels,
+    });
+    check_meta(path, &meta, sup.as_ref(), feat.as_ref())?;
     let (v, h, w) = (meta.views as u64, s.height as u64, s.width as u64);
     let px = (h * w) as usize;
     let need = |sec: &str, found: usize, expected: u64| -> Result<()> {
@@ -177,9 +186,22 @@ fn plan(path: &Path, s: &Scene) -> Result<Plan> {
         sections.push((section::SUP_LOGITS, Dtype::F32, vec![v, k, c]));
         sections.push((section::SUP_CODEBOOK, Dtype::F32, vec![c, d]));
     }
+    if let Some(x) = &s.features {
+        let (gh, gw, f) = (x.grid_h as u64, x.grid_w as u64, x.channels as u64);
+        need(section::FEATURES, x.data.len(), v * gh * gw * f)?;
+        check_finite_f16(path, section::FEATURES, &x.data, (gh * gw * f) as usize)?;
+        sections.push((section::FEATURES, Dtype::F16, vec![v, gh, gw, f]));
+    }
+    let version = if feat.is_some() {
+        FEATURES_VERSION
+    } else {
+        MIN_VERSION
+    };
     Ok(Plan {
+        version,
         meta,
         sup,
+        feat,
         sections,
     })
 }
@@ -212,6 +234,10 @@ fn section_bytes<'a>(s: &'a Scene, name: &str, cameras: &'a [f32]) -> &'a [u8] {
             .supervision
             .as_ref()
             .map_or(&[], |x| bytemuck::cast_slice(&x.codebook)),
+        section::FEATURES => s
+            .features
+            .as_ref()
+            .map_or(&[], |x| bytemuck::cast_slice(&x.data)),
         _ => &[],
     }
 }
@@ -244,13 +270,14 @@ fn emit<W: Write + Seek>(path: &Path, w: &mut W, s: &Scene, plan: &Plan) -> Resu
     let manifest = Manifest {
         scene: plan.meta.clone(),
         supervision: plan.sup.clone(),
+        features: plan.feat.clone(),
         sections: entries,
     };
     let json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| Error::invalid(path, "manifest", "json", "serialisable manifest", e))?;
     w.write_all(&json).map_err(io)?;
     let header = Header {
-        version: VERSION,
+        version: plan.version,
         manifest_offset: pos,
         manifest_len: json.len() as u64,
         manifest_crc32: crc32fast::hash(&json),
@@ -261,8 +288,9 @@ fn emit<W: Write + Seek>(path: &Path, w: &mut W, s: &Scene, plan: &Plan) -> Resu
     Ok(())
 }
 
-/// Reads the container at `path`, lets `edit` change the scene (e.g. attach supervision), and
-/// writes it back atomically. The original stays intact if anything fails.
+/// Reads the container at `path`, lets `edit` change the scene (e.g. attach supervision or
+/// features), and writes it back atomically (version 2 exactly when the scene then has
+/// features). The original stays intact if anything fails.
 pub fn update_scene(path: &Path, edit: impl FnOnce(&mut Scene)) -> Result<()> {
     let mut scene = super::SceneFile::open(path)?.to_scene();
     edit(&mut scene);

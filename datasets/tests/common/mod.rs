@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use sago_datasets::geom::look_at;
-use sago_datasets::{Camera, Masks, Points, Scene, Supervision};
+use sago_datasets::{Camera, Features, Masks, Points, Scene, Supervision};
 
 /// A fresh, empty folder under the target directory for one test.
 pub fn temp_dir(name: &str) -> PathBuf {
@@ -27,7 +27,8 @@ pub fn shared_data() -> Option<PathBuf> {
 }
 
 /// A small scene with every optional section: 3 views of 6×5, u16 masks with 2 instances,
-/// depth, 10 points, supervision with K = 2, C = 3, D = 4.
+/// depth, 10 points, supervision with K = 2, C = 3, D = 4, features on a 2×3 grid with 4
+/// channels.
 pub fn full_scene() -> Scene {
     let (w, h, v) = (6u32, 5u32, 3usize);
     let px = (w * h) as usize;
@@ -64,6 +65,16 @@ pub fn full_scene() -> Scene {
         logits: (0..v * 2 * 3).map(|i| i as f32 - 4.0).collect(),
         codebook: (0..12).map(|i| i as f32 * 0.1).collect(),
     });
+    s.features = Some(Features {
+        backbone: "test-backbone layer 3 @ 24px".into(),
+        grid_h: 2,
+        grid_w: 3,
+        channels: 4,
+        // Assorted finite f16 bit patterns of both signs (bit 14 clear: never inf / NaN).
+        data: (0..v * 2 * 3 * 4)
+            .map(|i| (i * 291) as u16 & 0xbfff)
+            .collect(),
+    });
     s
 }
 
@@ -80,5 +91,6 @@ pub fn minimal_scene() -> Scene {
     s.depth = None;
     s.points = None;
     s.supervision = None;
+    s.features = None;
     s
 }

@@ -54,6 +54,11 @@ pub enum Backbone {
     /// Frozen DINO ViT features (ViT-B/8 at 224×224 by default, sizes in `vit`): the
     /// reconstruction target, and the slot-attention input unless `slot_input` is `cnn`.
     DinoVitb8,
+    /// Frozen backbone features cached in the scene (`sago-gold features`, the container's
+    /// `features` section) are the target, which only training reads; the CNN is the
+    /// slot-attention input (GOLD's CLEVR / SHOP / OCTA recipe), so inference runs no
+    /// backbone. `feat` is the features' channels and the CNN grid their grid.
+    Cached,
 }
 
 /// What the slot attention (and the background encoder) read.
@@ -186,7 +191,7 @@ impl GoldConfig {
 
     /// Whether the slot attention reads the CNN encoder.
     pub fn uses_cnn(&self) -> bool {
-        self.backbone == Backbone::Patch || self.slot_input == SlotInput::Cnn
+        self.backbone != Backbone::DinoVitb8 || self.slot_input == SlotInput::Cnn
     }
 
     /// Whether the CNN's features get the positional embedding (a CNN encoder with
@@ -288,6 +293,8 @@ impl GoldConfig {
                     return bad("target_cells", format!("{c} must be 1, 2 or 4"));
                 }
             }
+            // Checked against each scene's features where they are read.
+            Backbone::Cached => {}
             Backbone::DinoVitb8 => {
                 self.vit.check()?;
                 if self.feat != self.vit.hidden {
@@ -666,8 +673,7 @@ pub struct GoldModel {
 
 /// Activations of one forward pass, by layer (what a backward pass needs is kept).
 pub struct GoldForward {
-    /// The image resized to S×S, [1, 3, S, S] (with the CNN), else the ViT's normalised
-    /// input.
+    /// The image resized to S×S, [1, 3, S, S] (with the CNN), else to the ViT's input size.
     pub image: Tensor,
     /// The ViT's activations (`dino-vitb8`).
     pub vit: Option<vit::VitForward>,
@@ -699,8 +705,9 @@ pub struct GoldForward {
     /// Reconstruction Σ_k m_k f_k, [N, F].
     pub recon: Tensor,
     /// Reconstruction target, [N, F]: 4×4 RGB patches of the image at 4·grid (`patch`), or
-    /// the ViT's last hidden state, CLS dropped (`dino-vitb8`).
-    pub target: Tensor,
+    /// the ViT's last hidden state, CLS dropped (`dino-vitb8`); None for `cached`, whose
+    /// target lives in the scene and only training reads.
+    pub target: Option<Tensor>,
 }
 
 impl GoldModel {
@@ -732,7 +739,7 @@ impl GoldModel {
         let cfg = w.config.clone();
         cfg.check()?;
         let vit = match (cfg.backbone, vit_weights) {
-            (Backbone::Patch, _) => None,
+            (Backbone::Patch | Backbone::Cached, _) => None,
             (Backbone::DinoVitb8, None) => {
                 return Err(Error::Invalid(
                     "GOLD backbone dino-vitb8 needs the ViT weights (a facebook/dino-vitb8 safetensors file)"
@@ -936,10 +943,11 @@ impl GoldModel {
             }
             None => None,
         };
-        let target = match &vit_out {
+        let target = match (&vit_out, cfg.backbone) {
             // The ViT's last hidden state, CLS dropped.
-            Some(v) => v.features.clone(),
-            None => patch_target(g, image, grid, self.target_pool.as_ref())?,
+            (Some(v), _) => Some(v.features.clone()),
+            (None, Backbone::Cached) => None,
+            (None, _) => Some(patch_target(g, image, grid, self.target_pool.as_ref())?),
         };
 
         let mut cnn = vec![];

@@ -329,17 +329,17 @@ fn tail(off: usize) -> Gather {
 }
 
 impl GoldTrainable {
-    /// Uploads f32 weights for training (the `patch` backbone only: the training forward
-    /// reconstructs its target).
+    /// Uploads f32 weights for training: the `patch` backbone (the training forward makes
+    /// its target) or `cached` (the caller gives each view's cached features).
     pub fn upload(ctx: &Context, w: &GoldWeights) -> Result<Self> {
         let cfg = &w.config;
-        if cfg.backbone != crate::gold::Backbone::Patch {
+        if cfg.backbone == crate::gold::Backbone::DinoVitb8 {
             return Err(Error::Invalid(
-                "GOLD config: backbone dino-vitb8 cannot be trained here (training reconstructs the `patch` target)"
+                "GOLD config: backbone dino-vitb8 cannot be trained here: cache its features in the scenes (`sago-gold features`) and train backbone `cached`"
                     .into(),
             ));
         }
-        if cfg.feat != 48 {
+        if cfg.backbone == crate::gold::Backbone::Patch && cfg.feat != 48 {
             return Err(Error::Invalid(format!(
                 "GOLD config: feat = {} but training reconstructs 4×4 RGB patches (48 features)",
                 cfg.feat
@@ -533,6 +533,20 @@ impl GoldTrainable {
         seed: Option<u32>,
         init: Option<u32>,
     ) -> Result<TrainActs> {
+        self.forward_target(g, image, None, tau, seed, init)
+    }
+
+    /// [`Self::forward_init`] with the reconstruction target given, [N, F]: the view's
+    /// cached features, which backbone `cached` needs and `patch` refuses (it makes its own).
+    pub fn forward_target(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        target: Option<&Tensor>,
+        tau: f32,
+        seed: Option<u32>,
+        init: Option<u32>,
+    ) -> Result<TrainActs> {
         let m = &self.model;
         let cfg = &m.config;
         let (k, c, int, ext, slot) = (
@@ -553,7 +567,28 @@ impl GoldTrainable {
         }
         let s = cfg.image_size;
         let img = g.resize("gold.image", image, s, s)?;
-        let target = crate::gold::patch_target(g, image, grid, m.target_pool.as_ref())?;
+        let target = match (cfg.backbone, target) {
+            (crate::gold::Backbone::Cached, Some(t)) => {
+                if t.shape != [n, f] {
+                    return Err(Error::Invalid(format!(
+                        "GOLD training forward: target `{}` {:?} should be [{n}, {f}] (the grid's cells × feat)",
+                        t.name, t.shape
+                    )));
+                }
+                t.clone()
+            }
+            (crate::gold::Backbone::Cached, None) => {
+                return Err(Error::Invalid(
+                    "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
+                ))
+            }
+            (_, None) => crate::gold::patch_target(g, image, grid, m.target_pool.as_ref())?,
+            (_, Some(_)) => {
+                return Err(Error::Invalid(
+                    "GOLD training forward: backbone `patch` makes its own target; none may be given".into(),
+                ))
+            }
+        };
 
         let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
         let mut x = img;

@@ -590,8 +590,9 @@ pub fn train_loss_init(
     )
 }
 
-/// ViT forward of an image [3][H][W] (RGB in [0, 1]): last hidden state after the final
-/// LayerNorm, CLS dropped, [N][D].
+/// ViT forward of an image [3][H][W] (RGB in [0, 1]): the tokens after block `out_layer`
+/// through the final LayerNorm, CLS dropped, [N][D]. Normalisation, LayerScale and the
+/// position table's bicubic resize are applied as written in the model, not folded.
 pub fn vit_forward(
     w: &crate::gold::vit::VitWeights,
     image: &[f32],
@@ -602,9 +603,14 @@ pub fn vit_forward(
     let (s, d, p) = (cfg.image_size, cfg.hidden, cfg.patch);
     let (grid, t) = (cfg.grid(), cfg.tokens());
     let n = grid * grid;
+    let (mean, std) = cfg.normalisation();
     let x: Vec<f32> = r::resize(image, 3, h, wd, s, s)
         .iter()
-        .map(|&v| ((v as f64 - 0.5) / 0.5) as f32)
+        .enumerate()
+        .map(|(i, &v)| {
+            let c = i / (s * s);
+            ((v as f64 - mean[c] as f64) / std[c] as f64) as f32
+        })
         .collect();
     let (emb, _, _) = r::conv2d(
         &x,
@@ -617,7 +623,7 @@ pub fn vit_forward(
         0,
         Act::None,
     );
-    let pos = w.get("embeddings.position_embeddings");
+    let pos = vit_positions(cfg, w.get("embeddings.position_embeddings"));
     let cls = w.get("embeddings.cls_token");
     let mut xs = vec![0.0f32; t * d];
     for c in 0..d {
@@ -647,19 +653,82 @@ pub fn vit_forward(
             a,
         )
     };
-    for i in 0..cfg.layers {
+    // x + λ ⊙ branch (λ = 1 without LayerScale).
+    let residual = |x: &[f32], b: &[f32], scale: &Option<String>| -> Vec<f32> {
+        let lam = scale.as_deref().map(|n| w.get(n));
+        x.iter()
+            .zip(b)
+            .enumerate()
+            .map(|(i, (a, b))| {
+                let l = lam.map_or(1.0, |l| l[i % d] as f64);
+                (*a as f64 + l * *b as f64) as f32
+            })
+            .collect()
+    };
+    for i in 0..cfg.used_layers() {
         let l = format!("encoder.layer.{i}");
-        let h1 = lnf(&format!("{l}.layernorm_before"), &xs);
+        let names = cfg.layer_names(i);
+        let h1 = lnf(&names.ln1, &xs);
         let q = lin(&format!("{l}.attention.attention.query"), &h1, d, Act::None);
         let k = lin(&format!("{l}.attention.attention.key"), &h1, d, Act::None);
         let v = lin(&format!("{l}.attention.attention.value"), &h1, d, Act::None);
         let att = r::attention(&q, &k, &v, t, cfg.heads);
         let o = lin(&format!("{l}.attention.output.dense"), &att, d, Act::None);
-        let x1: Vec<f32> = xs.iter().zip(&o).map(|(a, b)| a + b).collect();
-        let h2 = lnf(&format!("{l}.layernorm_after"), &x1);
-        let m = lin(&format!("{l}.intermediate.dense"), &h2, cfg.mlp, Act::Gelu);
-        let m2 = lin(&format!("{l}.output.dense"), &m, d, Act::None);
-        xs = x1.iter().zip(&m2).map(|(a, b)| a + b).collect();
+        let x1 = residual(&xs, &o, &names.scale1);
+        let h2 = lnf(&names.ln2, &x1);
+        let m = lin(&names.fc1, &h2, cfg.mlp, Act::Gelu);
+        let m2 = lin(&names.fc2, &m, d, Act::None);
+        xs = residual(&x1, &m2, &names.scale2);
     }
     lnf("layernorm", &xs)[d..].to_vec()
+}
+
+/// The position table for the input's grid: DINOv2's stored table resized by separable
+/// bicubic interpolation (Keys kernel a = −0.75, half-pixel centres, taps outside the
+/// table clamped to its edge), written out per output sample.
+fn vit_positions(cfg: &crate::gold::vit::VitConfig, table: &[f32]) -> Vec<f32> {
+    let (d, src, dst) = (cfg.hidden, cfg.table_grid(), cfg.grid());
+    if src == dst {
+        return table.to_vec();
+    }
+    let keys = |x: f64| -> f64 {
+        let a = -0.75;
+        let x = x.abs();
+        if x < 1.0 {
+            (a + 2.0) * x.powi(3) - (a + 3.0) * x.powi(2) + 1.0
+        } else if x < 2.0 {
+            a * x.powi(3) - 5.0 * a * x.powi(2) + 8.0 * a * x - 4.0 * a
+        } else {
+            0.0
+        }
+    };
+    let scale = (dst as f32 / src as f32) as f64;
+    // Weight of source sample j for output sample o.
+    let weight = |o: usize, j: usize| -> f64 {
+        let x = (o as f64 + 0.5) / scale - 0.5;
+        let base = x.floor() as i64;
+        (base - 1..=base + 2)
+            .filter(|&i| i.clamp(0, src as i64 - 1) as usize == j)
+            .map(|i| keys(x - i as f64))
+            .sum()
+    };
+    let mut out = table[..d].to_vec();
+    for oy in 0..dst {
+        for ox in 0..dst {
+            for c in 0..d {
+                let mut acc = 0.0f64;
+                for iy in 0..src {
+                    let wy = weight(oy, iy);
+                    if wy == 0.0 {
+                        continue;
+                    }
+                    for ix in 0..src {
+                        acc += wy * weight(ox, ix) * table[(1 + iy * src + ix) * d + c] as f64;
+                    }
+                }
+                out.push(acc as f32);
+            }
+        }
+    }
+    out
 }
