@@ -336,7 +336,7 @@ fn vit_matches_reference_and_checks_names() {
 /// DINOv2 (Dinov2Model names, ImageNet normalisation and LayerScale folded on the device,
 /// applied as written in the reference) with its position table resized bicubically: down
 /// (5² → 3²), up (3² → 4²), to one token, and unresized; the output after an earlier block
-/// and after the last. Worst measured on lavapipe 1.0e-6 (the DINO test's scale); same bound.
+/// and after the last. Worst measured on lavapipe 1.6e-6 (the DINO test's scale); same bound.
 #[test]
 fn dinov2_matches_reference_at_awkward_grids() {
     use sago_engine::gold::vit::{Vit, VitConfig, VitFamily, VitWeights};

@@ -110,6 +110,34 @@ fn backward_with_one_downsampling_matches_finite_differences() {
     fd_check(&cfg, (36, 40), 2, &[(None, 120usize), (Some(7u32), 120)]);
 }
 
+/// The same with backbone `cached`: the target is given (random features of an awkward
+/// width, 13 channels on the 4×4 grid, in [0, 1] like the patch target), the CNN produces
+/// that width, slot-relative positions. Sampled mode only, as for the other given target
+/// (the mean-colour test's note). Measured: worst 2.9e-2 (`cnn.0.m.weight`), median 2.2e-4.
+/// With targets in ±2 the larger residuals put more decoder units near their ReLU kinks:
+/// worst 6.4e-2 (`cnn.0.m.bias`, seed 7) and 1.1e-1 (a hidden decoder bias, seed 9),
+/// medians 2.6e-4 and 2.9e-4.
+#[test]
+fn backward_with_cached_target_matches_finite_differences() {
+    let cfg = GoldConfig {
+        backbone: sago_engine::gold::Backbone::Cached,
+        feat: 13,
+        rel_pos: true,
+        ..train_config()
+    };
+    let n = cfg.patches().unwrap();
+    let mut r = rng(31);
+    let target: Vec<f32> = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    fd_check_target(
+        &cfg,
+        (36, 40),
+        2,
+        &[(Some(7u32), 160usize)],
+        None,
+        Some(&target),
+    );
+}
+
 /// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
 /// positions: the device's pooled target must match the reference's for the losses to
 /// agree. The target is a constant of the backward, so only the sampled mode runs (the
@@ -196,10 +224,22 @@ fn fd_check(
 /// [`fd_check`] with the initial slots drawn from `init` (None: `init_seed` of the mode).
 fn fd_check_init(
     cfg: &GoldConfig,
+    size: (usize, usize),
+    per_tensor: usize,
+    modes: &[(Option<u32>, usize)],
+    init: Option<u32>,
+) {
+    fd_check_target(cfg, size, per_tensor, modes, init, None)
+}
+
+/// [`fd_check_init`] with the target given ([N, F], backbone `cached`), None: `patch`.
+fn fd_check_target(
+    cfg: &GoldConfig,
     (h, wd): (usize, usize),
     per_tensor: usize,
     modes: &[(Option<u32>, usize)],
     init: Option<u32>,
+    target: Option<&[f32]>,
 ) {
     let ctx = context();
     let cfg = cfg.clone();
@@ -214,14 +254,18 @@ fn fd_check_init(
         let mut g = Graph::new(&ctx).unwrap();
         grads.zero(&mut g.rec);
         let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+        let tt = target.map(|t| {
+            g.input("test.target", &[t.len() / cfg.feat, cfg.feat], t)
+                .unwrap()
+        });
         let acts = model
-            .forward_init(&mut g, &img, cfg.tau, seed, init)
+            .forward_target(&mut g, &img, tt.as_ref(), cfg.tau, seed, init)
             .unwrap();
         let parts = model.backward(&mut g, &acts, &grads, &lw, 1.0).unwrap();
         let prog = ctx.build(&g.rec).unwrap();
         ctx.run(&prog).unwrap();
         let got = parts.read(&ctx, &acts, &lw).unwrap();
-        let want = rg::train_loss_init(&w, &image, h, wd, seed, init, &lw);
+        let want = rg::train_loss_target(&w, &image, h, wd, target, seed, init, &lw);
         let le = (got.total - want.total).abs() / want.total.abs().max(1.0);
         eprintln!("seed {seed:?}: loss device {got:?}\n  reference {want:?}\n  rel {le:.2e}");
         assert!(le <= LOSS_TOL, "loss {le:.2e}");
@@ -264,7 +308,7 @@ fn fd_check_init(
             let x0 = wv.tensors[&p.name].data[i];
             let mut at = |v: f32| {
                 wv.tensors.get_mut(&p.name).unwrap().data[i] = v;
-                rg::train_loss_init(&wv, &image, h, wd, seed, init, &lw).total
+                rg::train_loss_target(&wv, &image, h, wd, target, seed, init, &lw).total
             };
             // The best of five steps: large ones drown f32 rounding, small ones cross
             // fewer ReLU kinks. The middle step first, and no further once one agrees
@@ -300,7 +344,7 @@ fn fd_check_init(
             worst.1
         );
         assert!(worst.0 <= GRAD_TOL, "worst {:.2e}: {}", worst.0, worst.1);
-        drop((prog, g, img, acts, parts));
+        drop((prog, g, img, tt, acts, parts));
     }
     drop((grads, params, model));
     finish(ctx);

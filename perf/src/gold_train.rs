@@ -4,6 +4,7 @@
 //! model, 32×32), `small` (64×64 input, hidden widths 128, decoder 3 × 256) and `gso` (the
 //! official sizes: 128×128, 784 patches, decoder 3 × 1024).
 
+use rand::{Rng, SeedableRng};
 use std::time::Instant;
 
 use sago_engine::gold::GoldConfig;
@@ -104,6 +105,21 @@ pub fn run(
         .chunks_exact((3 * s * s) as usize)
         .map(|rgb| PooledView::from_rgb(rgb, s as usize, s as usize))
         .collect();
+    // Backbone `cached` reads each view's features from the scene; the cost of a step does
+    // not depend on their values, so random ones of the model's grid and width stand in.
+    let views = if cfg.backbone == sago_engine::gold::Backbone::Cached {
+        let n = cfg.patches()? * cfg.feat;
+        let mut r = rand_pcg::Pcg64::seed_from_u64(12);
+        views
+            .into_iter()
+            .map(|mut v| {
+                v.target = Some((0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect());
+                v
+            })
+            .collect()
+    } else {
+        views
+    };
     let ctx = Context::new()?;
     let opts = TrainOptions {
         steps: steps + 1,

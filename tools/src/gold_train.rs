@@ -570,7 +570,9 @@ impl<'c> Trainer<'c> {
                 0 => f.num_views(),
                 n => f.num_views().min(n as usize),
             };
-            for v in 0..nv {
+            // The training forward (deterministic) needs backbone `cached`'s target too.
+            let views = scene_views(f, cfg)?;
+            for (v, pv) in views.iter().enumerate().take(nv) {
                 let Some(mask) = f.mask(v) else {
                     return Err(format!(
                         "{name}: view {v} has no instance mask; validation needs ground truth"
@@ -578,9 +580,19 @@ impl<'c> Trainer<'c> {
                 };
                 let mut g = Graph::new(self.ctx).map_err(e)?;
                 let img = g
-                    .input("gold.val.image", &[1, 3, h, w], &chw(f.image(v), w, h))
+                    .input("gold.val.image", &[1, 3, h, w], &pv.image)
                     .map_err(e)?;
-                let acts = self.model.forward(&mut g, &img, tau, None).map_err(e)?;
+                let target = match &pv.target {
+                    Some(t) => Some(
+                        g.input("gold.val.target", &[t.len() / cfg.feat, cfg.feat], t)
+                            .map_err(e)?,
+                    ),
+                    None => None,
+                };
+                let acts = self
+                    .model
+                    .forward_target(&mut g, &img, target.as_ref(), tau, None, None)
+                    .map_err(e)?;
                 let m = acts.masks.reshape(&[k, grid, grid]).map_err(e)?;
                 let up = g.resize("gold.val.masks", &m, h, w).map_err(e)?;
                 let prog = self.ctx.build(&g.rec).map_err(e)?;

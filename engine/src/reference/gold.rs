@@ -539,7 +539,23 @@ pub fn train_loss_init(
     init: Option<u32>,
     lw: &crate::gold::train::LossWeights,
 ) -> crate::gold::train::LossBreakdown {
-    let o = forward_features(w, image, h, wd, None, seed, init);
+    train_loss_target(w, image, h, wd, None, seed, init, lw)
+}
+
+/// [`train_loss_init`] with the target given ([N][F], backbone `cached`: the view's cached
+/// features), None for the `patch` target.
+#[allow(clippy::too_many_arguments)]
+pub fn train_loss_target(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    target: Option<&[f32]>,
+    seed: Option<u32>,
+    init: Option<u32>,
+    lw: &crate::gold::train::LossWeights,
+) -> crate::gold::train::LossBreakdown {
+    let o = forward_features(w, image, h, wd, target, seed, init);
     let f = w.config.feat;
     let sq = |a: f32, b: f32| (a as f64 - b as f64).powi(2);
     let rec: f64 = o.recon.iter().zip(&o.target).map(|(&a, &b)| sq(a, b)).sum();

@@ -1,0 +1,217 @@
+//! `sago-gold features` and training on the cached features (backbone `cached`), at CI
+//! size: random full-size DINOv2 ViT-S/14 weights (the layout the fetched file has) run at
+//! 28 px (a 2×2 grid), two blocks, on a tiny generated dataset. Checks the section written
+//! into every scene, that a second run leaves the scenes alone, that training reads the
+//! features (and names the scene and the fix when they are missing or do not fit), and that
+//! the trained model labels scenes without any backbone.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use rand::{Rng, SeedableRng};
+use sago_datasets::synth::{write_dataset, DatasetSpec, SynthConfig};
+use sago_datasets::SceneFile;
+use sago_engine::gold::vit::VitConfig;
+use sago_engine::gold::HostTensor;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sago-features-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn gold(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(args: &[&str]) -> Output {
+    let o = gold(args);
+    assert!(
+        o.status.success(),
+        "sago-gold {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Random weights for every tensor of the ViT-S/14, small enough to keep the activations
+/// tame, LayerNorm gains at 1.
+fn random_dinov2(path: &Path) {
+    let cfg = VitConfig::dinov2_vits14(224, 0);
+    let mut r = rand_pcg::Pcg64::seed_from_u64(4);
+    let mut t = BTreeMap::new();
+    for (name, shape) in cfg.expected_tensors() {
+        let n: usize = shape.iter().product();
+        let fan = shape[1..].iter().product::<usize>().max(1) as f32;
+        let base = if name.contains("norm") && name.ends_with("weight") {
+            1.0
+        } else {
+            0.0
+        };
+        let data = (0..n)
+            .map(|_| base + r.gen_range(-1.0f32..1.0) / fan.sqrt())
+            .collect();
+        t.insert(name, HostTensor { shape, data });
+    }
+    let bytes = sago_engine::gold::safetensors::serialize(&t, &BTreeMap::new());
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn features_are_cached_once_and_train_a_cached_model() {
+    let dir = tmp("ci");
+    let data = dir.join("ds");
+    let spec = DatasetSpec {
+        seed: 8,
+        train: 2,
+        test: 1,
+        scene: SynthConfig {
+            views: 3,
+            width: 32,
+            height: 32,
+            supersample: 1,
+            points: 100,
+            threads: 1,
+            ..SynthConfig::default()
+        },
+    };
+    write_dataset(&data, &spec, |_, _| {}).unwrap();
+    let weights = dir.join("dinov2.safetensors");
+    random_dinov2(&weights);
+    let (train, test) = (data.join("train"), data.join("test"));
+
+    // Training a cached model before the features exist names the scene and the command.
+    let cfg = serde_json::json!({
+        "backbone": "cached", "image_size": 24, "num_slots": 3, "int_size": 5, "ext_size": 3,
+        "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4, "feat": 384, "decoder_hidden": [16],
+        "num_iterations": 2, "rel_pos": true, "num_cls": sago_datasets::synth::class_names().len(),
+    });
+    let cfg_path = dir.join("config.json");
+    std::fs::write(&cfg_path, cfg.to_string()).unwrap();
+    let out = dir.join("run");
+    let train_args = |steps: &'static str| {
+        vec![
+            "train".to_string(),
+            "--data".into(),
+            s(&train).into(),
+            "--val".into(),
+            s(&test).into(),
+            "--out".into(),
+            s(&out).into(),
+            "--config".into(),
+            s(&cfg_path).into(),
+            "--steps".into(),
+            steps.into(),
+            "--batch".into(),
+            "2".into(),
+            "--json".into(),
+        ]
+    };
+    let args = train_args("2");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = gold(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("no cached features") && err.contains("sago-gold features"),
+        "{err}"
+    );
+
+    let feat_args = [
+        "features",
+        "--data",
+        s(&data),
+        "--weights",
+        s(&weights),
+        "--image-size",
+        "28",
+        "--layer",
+        "2",
+        "--json",
+    ];
+    let o = ok(&feat_args);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["scenes_written"], 3, "{j}");
+    assert_eq!(j["views"], 9, "{j}");
+    assert_eq!(j["grid"], 2, "{j}");
+    let first = std::fs::read(train.join("train_00000.sago")).unwrap();
+    let f = SceneFile::open(train.join("train_00000.sago")).unwrap();
+    let x = f.features().expect("features section");
+    assert_eq!((x.grid_h, x.grid_w, x.channels), (2, 2, 384));
+    assert!(
+        x.backbone
+            .starts_with("dinov2-vits14 layer 2 28px weights "),
+        "{}",
+        x.backbone
+    );
+    let v0: Vec<f32> = f
+        .features_view(0)
+        .unwrap()
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    assert!(v0.iter().all(|v| v.is_finite()) && v0.iter().any(|&v| v != 0.0));
+    drop(f);
+    // Again: nothing to do, the files untouched.
+    let o = ok(&feat_args);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (j["scenes_written"].clone(), j["scenes_unchanged"].clone()),
+        (0.into(), 3.into())
+    );
+    assert_eq!(
+        std::fs::read(train.join("train_00000.sago")).unwrap(),
+        first
+    );
+
+    // A model whose grid or width does not fit the features is refused with both sizes.
+    let bad = serde_json::json!({"backbone": "cached", "image_size": 24, "num_slots": 3,
+        "int_size": 5, "ext_size": 3, "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4,
+        "feat": 48, "decoder_hidden": [16], "rel_pos": true, "num_cls": 12});
+    let bad_path = dir.join("bad.json");
+    std::fs::write(&bad_path, bad.to_string()).unwrap();
+    let mut args = train_args("2");
+    args[8] = s(&bad_path).into();
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = gold(&args);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("are 2x2x384, the model needs 2x2x48"),
+        "{err}"
+    );
+
+    let args = train_args("4");
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = ok(&args);
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["steps"], 4, "{summary}");
+    assert!(
+        summary["last_loss"].as_f64().unwrap().is_finite(),
+        "{summary}"
+    );
+    // The model labels scenes with no backbone at all.
+    let o = ok(&[
+        "label",
+        "--model",
+        s(&out.join("best.safetensors")),
+        "--data",
+        s(&test),
+        "--json",
+    ]);
+    let _ = o;
+    let f = SceneFile::open(test.join("test_00000.sago")).unwrap();
+    assert!(f
+        .supervision()
+        .is_some_and(|x| x.producer.starts_with("gold-cached-")));
+    std::fs::remove_dir_all(&dir).ok();
+}
