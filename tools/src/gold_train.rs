@@ -79,6 +79,12 @@ pub struct TrainOptions {
     /// saturates near 1 the object slots' alpha gradients, proportional to their share,
     /// vanish and they cannot win patches back.
     pub bck_alpha_init: f32,
+    /// Backbone `cached`: standardise every feature channel of the target (zero mean, unit
+    /// variance over the training split's cached features, computed once when the run
+    /// starts and kept in the checkpoint). A few channels of DINOv2's tokens carry much of
+    /// the variance (on generated scenes, 5 of 384 carry 41% at block 5), so the raw
+    /// squared error mostly rewards reconstructing them.
+    pub target_norm: bool,
 }
 
 impl Default for TrainOptions {
@@ -104,6 +110,7 @@ impl Default for TrainOptions {
             epoch_steps: 0,
             seed: 0,
             bck_alpha_init: 0.0,
+            target_norm: false,
         }
     }
 }
@@ -227,6 +234,68 @@ pub struct TrainState {
     pub best_ident: Option<f64>,
     pub steps: Vec<StepRecord>,
     pub val: Vec<ValRecord>,
+    /// The target's per-channel statistics (`target_norm`).
+    #[serde(default)]
+    pub target_stats: Option<TargetStats>,
+}
+
+/// Per-channel mean and standard deviation of the cached features of a training split.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TargetStats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    /// Tokens they were computed over.
+    pub tokens: u64,
+}
+
+impl TargetStats {
+    /// Over every view of `scenes` (f64 sums); channels that never vary keep std 1.
+    pub fn of(scenes: &[PathBuf], channels: usize) -> Res<Self> {
+        let (mut s1, mut s2, mut n) = (vec![0.0f64; channels], vec![0.0f64; channels], 0u64);
+        for p in scenes {
+            let f = SceneFile::open(p).map_err(|err| err.to_string())?;
+            let Some(x) = f.features() else {
+                return Err(format!(
+                    "{}: no cached features; run `sago-gold features --data SCENES` first",
+                    p.display()
+                ));
+            };
+            if x.channels as usize != channels {
+                return Err(format!(
+                    "{}: cached features have {} channels, the model's feat is {channels}",
+                    p.display(),
+                    x.channels
+                ));
+            }
+            for row in x.data.chunks_exact(channels) {
+                for (c, &b) in row.iter().enumerate() {
+                    let v = half::f16::from_bits(b).to_f64();
+                    s1[c] += v;
+                    s2[c] += v * v;
+                }
+                n += 1;
+            }
+        }
+        let nf = n.max(1) as f64;
+        let mean: Vec<f32> = s1.iter().map(|&a| (a / nf) as f32).collect();
+        let std = s1
+            .iter()
+            .zip(&s2)
+            .map(|(&a, &b)| {
+                let var = (b / nf - (a / nf).powi(2)).max(0.0);
+                if var > 1e-12 {
+                    var.sqrt() as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        Ok(TargetStats {
+            mean,
+            std,
+            tokens: n,
+        })
+    }
 }
 
 /// Result of a run.
@@ -281,7 +350,11 @@ impl PooledView {
 /// Every view of a scene for a model of `cfg`: with backbone `cached`, the scene's features
 /// section must hold a grid and width that match the model's, else an error naming the
 /// scene and the command that makes them.
-pub fn scene_views(f: &SceneFile, cfg: &GoldConfig) -> Res<Vec<PooledView>> {
+pub fn scene_views(
+    f: &SceneFile,
+    cfg: &GoldConfig,
+    stats: Option<&TargetStats>,
+) -> Res<Vec<PooledView>> {
     let (w, h) = (f.width() as usize, f.height() as usize);
     let cached = cfg.backbone == sago_engine::gold::Backbone::Cached;
     let (grid, feat) = (cfg.grid().map_err(e)?, cfg.feat);
@@ -309,11 +382,21 @@ pub fn scene_views(f: &SceneFile, cfg: &GoldConfig) -> Res<Vec<PooledView>> {
             w,
             h,
             target: cached.then(|| {
-                f.features_view(v)
-                    .unwrap_or(&[])
-                    .iter()
-                    .map(|&b| half::f16::from_bits(b).to_f32())
-                    .collect()
+                let x = f.features_view(v).unwrap_or(&[]);
+                match stats {
+                    Some(st) => x
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &b)| {
+                            let c = i % feat;
+                            (half::f16::from_bits(b).to_f32() - st.mean[c]) / st.std[c]
+                        })
+                        .collect(),
+                    None => x
+                        .iter()
+                        .map(|&b| half::f16::from_bits(b).to_f32())
+                        .collect(),
+                }
             }),
         })
         .collect())
@@ -404,6 +487,7 @@ impl<'c> Trainer<'c> {
                 best_ident: None,
                 steps: vec![],
                 val: vec![],
+                target_stats: None,
             },
         })
     }
@@ -571,7 +655,7 @@ impl<'c> Trainer<'c> {
                 n => f.num_views().min(n as usize),
             };
             // The training forward (deterministic) needs backbone `cached`'s target too.
-            let views = scene_views(f, cfg)?;
+            let views = scene_views(f, cfg, self.state.target_stats.as_ref())?;
             for (v, pv) in views.iter().enumerate().take(nv) {
                 let Some(mask) = f.mask(v) else {
                     return Err(format!(
@@ -696,6 +780,14 @@ fn run(
     progress: &mut dyn Progress,
 ) -> Res<TrainSummary> {
     let start = std::time::Instant::now();
+    if t.state.options.target_norm {
+        if t.config.backbone != sago_engine::gold::Backbone::Cached {
+            return Err("training options: `target_norm` needs backbone `cached`".into());
+        }
+        if t.state.target_stats.is_none() {
+            t.state.target_stats = Some(TargetStats::of(train_scenes, t.config.feat)?);
+        }
+    }
     let steps = t.state.options.steps;
     let batch = t.state.options.batch as usize;
     let pool_target = (t.state.options.pool as usize).max(batch);
@@ -720,7 +812,11 @@ fn run(
             while pool.len() < pool_target {
                 let Some(item) = stream.next() else { break };
                 let item = item.map_err(|err| err.to_string())?;
-                pool.extend(scene_views(&item.scene, &t.config)?);
+                pool.extend(scene_views(
+                    &item.scene,
+                    &t.config,
+                    t.state.target_stats.as_ref(),
+                )?);
             }
             if pool.is_empty() || t.state.step >= steps {
                 break;

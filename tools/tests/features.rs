@@ -199,6 +199,42 @@ fn features_are_cached_once_and_train_a_cached_model() {
         summary["last_loss"].as_f64().unwrap().is_finite(),
         "{summary}"
     );
+    // With `target_norm` the run keeps the training split's per-channel statistics in its
+    // checkpoint: one mean and one positive std per channel, over the 2 training scenes'
+    // 3 views × 2² tokens.
+    let opts = dir.join("norm.json");
+    std::fs::write(&opts, r#"{"target_norm": true, "batch": 2}"#).unwrap();
+    let norm_out = dir.join("norm_run");
+    let norm_args = [
+        "train",
+        "--data",
+        s(&train),
+        "--val",
+        s(&test),
+        "--out",
+        s(&norm_out),
+        "--config",
+        s(&cfg_path),
+        "--options",
+        s(&opts),
+        "--steps",
+        "2",
+        "--json",
+    ];
+    ok(&norm_args);
+    let (_, meta) =
+        sago_engine::gold::safetensors::read(&norm_out.join("last.safetensors")).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&meta[sago_tools::gold_train::STATE_KEY]).unwrap();
+    let st = &state["target_stats"];
+    assert_eq!(st["tokens"], 24, "{st}");
+    assert_eq!(st["mean"].as_array().unwrap().len(), 384);
+    assert!(st["std"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|v| v.as_f64().unwrap() > 0.0));
+
     // The model labels scenes with no backbone at all.
     let o = ok(&[
         "label",

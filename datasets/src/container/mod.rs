@@ -179,10 +179,12 @@ pub struct Supervision {
     pub codebook: Vec<f32>,
 }
 
-/// Frozen backbone features of every view, cached so GOLD training and labelling never recompute them.
+/// Frozen backbone features of every view, cached so that GOLD training and labelling never
+/// recompute them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Features {
-    /// Which backbone, layer, input size and weights produced them (an id string; writers of the same id skip work).
+    /// Which backbone, layer, input size and weights produced them (an id string; a writer
+    /// given the same id skips the scene).
     pub backbone: String,
     pub grid_h: u32,
     pub grid_w: u32,

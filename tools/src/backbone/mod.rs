@@ -200,10 +200,8 @@ pub fn download_wheel(
     let tries: [(&str, &[&str]); 3] = [("python3", &["-m", "pip"]), ("pip3", &[]), ("pip", &[])];
     let mut errors = vec![];
     for (prog, pre) in tries {
-        log(&format!(
-            "{prog} {} download --no-deps {spec}",
-            pre.join(" ")
-        ));
+        let shown: Vec<&str> = std::iter::once(prog).chain(pre.iter().copied()).collect();
+        log(&format!("{} download --no-deps {spec}", shown.join(" ")));
         let out = Command::new(prog)
             .args(pre)
             .args(args)
