@@ -275,13 +275,33 @@ pub fn random_vit(
     all
 }
 
+/// The ViT's features of an image [1, 3, H, W] on the device: their shape and values.
+fn vit_on_device(
+    ctx: &sago_engine::Context,
+    w: &sago_engine::gold::vit::VitWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+) -> (Vec<usize>, Vec<f32>) {
+    let vit = sago_engine::gold::vit::Vit::upload(ctx, w, DType::F32).unwrap();
+    let mut g = Graph::new(ctx).unwrap();
+    let img = g.input("test.image", &[1, 3, h, wd], image).unwrap();
+    let out = vit.forward(&mut g, &img).unwrap();
+    let prog = ctx.build(&g.rec).unwrap();
+    ctx.run(&prog).unwrap();
+    (
+        out.features.shape.clone(),
+        out.features.download(ctx).unwrap(),
+    )
+}
+
 /// ViT (tiny random configuration) on the device vs the CPU reference: 2 pre-LN blocks with
 /// attention and GELU MLPs, each layer within ~1e-6. Worst measured on lavapipe 1.1e-6; ×20.
 const VIT_TOL: f64 = 2e-5;
 
 #[test]
 fn vit_matches_reference_and_checks_names() {
-    use sago_engine::gold::vit::{Vit, VitConfig, VitWeights};
+    use sago_engine::gold::vit::{VitConfig, VitWeights};
     let ctx = context();
     let cfg = VitConfig {
         image_size: 24,
@@ -300,18 +320,11 @@ fn vit_matches_reference_and_checks_names() {
     let (h, wd) = (20, 28);
     let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
     let want = rg::vit_forward(&w, &image, h, wd);
-    let vit = Vit::upload(&ctx, &w, DType::F32).unwrap();
-    let mut g = Graph::new(&ctx).unwrap();
-    let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
-    let out = vit.forward(&mut g, &img).unwrap();
-    let prog = ctx.build(&g.rec).unwrap();
-    ctx.run(&prog).unwrap();
-    let got = out.features.download(&ctx).unwrap();
-    assert_eq!(out.features.shape, vec![9, 16]);
+    let (shape, got) = vit_on_device(&ctx, &w, &image, h, wd);
+    assert_eq!(shape, vec![9, 16]);
     let e = rel_err(&got, &want);
     eprintln!("vit features {e:.2e}");
     assert!(e <= VIT_TOL, "vit: {e:.2e}");
-    drop((prog, g, img, out, vit));
     // Missing and mis-shaped tensors are listed.
     all.remove("dino_encoder.dino.encoder.layer.1.output.dense.bias");
     all.get_mut("dino_encoder.dino.layernorm.weight")
@@ -339,7 +352,7 @@ fn vit_matches_reference_and_checks_names() {
 /// and after the last. Worst measured on lavapipe 1.6e-6 (the DINO test's scale); same bound.
 #[test]
 fn dinov2_matches_reference_at_awkward_grids() {
-    use sago_engine::gold::vit::{Vit, VitConfig, VitFamily, VitWeights};
+    use sago_engine::gold::vit::{VitConfig, VitFamily, VitWeights};
     let ctx = context();
     let mut r = rng(21);
     let (h, wd) = (19, 30);
@@ -366,19 +379,12 @@ fn dinov2_matches_reference_at_awkward_grids() {
         assert!(all.contains_key("encoder.layer.1.layer_scale2.lambda1"));
         let w = VitWeights::new(cfg.clone(), &all, "dinov2.safetensors").unwrap();
         let want = rg::vit_forward(&w, &image, h, wd);
-        let vit = Vit::upload(&ctx, &w, DType::F32).unwrap();
-        let mut g = Graph::new(&ctx).unwrap();
-        let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
-        let out = vit.forward(&mut g, &img).unwrap();
-        let prog = ctx.build(&g.rec).unwrap();
-        ctx.run(&prog).unwrap();
-        let got = out.features.download(&ctx).unwrap();
+        let (shape, got) = vit_on_device(&ctx, &w, &image, h, wd);
         let grid = image_size / 14;
-        assert_eq!(out.features.shape, vec![grid * grid, 12]);
+        assert_eq!(shape, vec![grid * grid, 12]);
         let e = rel_err(&got, &want);
         eprintln!("dinov2 {image_size} px, table {pos_grid}², out_layer {out_layer}: {e:.2e}");
         assert!(e <= VIT_TOL, "dinov2 {image_size}: {e:.2e}");
-        drop((prog, g, img, out, vit));
     }
     // A table of the wrong side is named.
     let cfg = VitConfig {

@@ -188,22 +188,7 @@ impl Runner {
     /// Runs on an RGB8 image [H][W][3].
     pub fn run(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
         let e = |e: sago_engine::Error| e.to_string();
-        let p = (self.width * self.height) as usize;
-        if rgb.len() != 3 * p {
-            return Err(format!(
-                "image has {} bytes, {}x{} RGB needs {}",
-                rgb.len(),
-                self.width,
-                self.height,
-                3 * p
-            ));
-        }
-        let mut chw = vec![0.0f32; 3 * p];
-        for (i, px) in rgb.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                chw[c * p + i] = px[c] as f32 / 255.0;
-            }
-        }
+        let chw = crate::rgb_to_chw_sized(rgb, self.width, self.height)?;
         ctx.upload(&self.input.buf, 0, bytemuck::cast_slice(&chw))
             .map_err(e)?;
         ctx.run(&self.prog).map_err(e)?;

@@ -21,7 +21,7 @@ use sago_engine::gold::train::{
     LossWeights,
 };
 use sago_engine::gold::{GoldConfig, GoldWeights, CONFIG_KEY};
-use sago_engine::nn::Graph;
+use sago_engine::nn::{Graph, Tensor};
 use sago_engine::optim::AdamConfig;
 use sago_engine::Context;
 
@@ -249,24 +249,14 @@ pub struct TargetStats {
 }
 
 impl TargetStats {
-    /// Over every view of `scenes` (f64 sums); channels that never vary keep std 1.
-    pub fn of(scenes: &[PathBuf], channels: usize) -> Res<Self> {
+    /// Over every view of `scenes` (f64 sums), whose features must fit a model of `cfg`
+    /// ([`check_features`]); channels that never vary keep std 1.
+    pub fn of(scenes: &[PathBuf], cfg: &GoldConfig) -> Res<Self> {
+        let channels = cfg.feat;
         let (mut s1, mut s2, mut n) = (vec![0.0f64; channels], vec![0.0f64; channels], 0u64);
         for p in scenes {
             let f = SceneFile::open(p).map_err(|err| err.to_string())?;
-            let Some(x) = f.features() else {
-                return Err(format!(
-                    "{}: no cached features; run `sago-gold features --data SCENES` first",
-                    p.display()
-                ));
-            };
-            if x.channels as usize != channels {
-                return Err(format!(
-                    "{}: cached features have {} channels, the model's feat is {channels}",
-                    p.display(),
-                    x.channels
-                ));
-            }
+            let x = check_features(&f, cfg)?;
             for row in x.data.chunks_exact(channels) {
                 for (c, &b) in row.iter().enumerate() {
                     let v = half::f16::from_bits(b).to_f64();
@@ -314,18 +304,6 @@ pub struct TrainSummary {
     pub interrupted: bool,
 }
 
-/// An image of a view as [1, 3, H, W] floats in [0, 1].
-fn chw(rgb: &[u8], w: usize, h: usize) -> Vec<f32> {
-    let p = w * h;
-    let mut out = vec![0.0f32; 3 * p];
-    for (i, px) in rgb.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            out[c * p + i] = px[c] as f32 / 255.0;
-        }
-    }
-    out
-}
-
 /// A training view: the image as [1, 3, H, W] floats in [0, 1], and for backbone `cached`
 /// its cached features [N, F] (the target).
 pub struct PooledView {
@@ -339,64 +317,87 @@ impl PooledView {
     /// From an RGB8 image [H][W][3].
     pub fn from_rgb(rgb: &[u8], w: usize, h: usize) -> Self {
         PooledView {
-            image: chw(rgb, w, h),
+            image: crate::rgb_to_chw(rgb),
             w,
             h,
             target: None,
         }
     }
+
+    /// The view's image [1, 3, H, W] and, with a target, the target [N, F] as inputs of
+    /// `g`, named `{prefix}.image` and `{prefix}.target`.
+    fn inputs(&self, g: &mut Graph, prefix: &str, feat: usize) -> Res<(Tensor, Option<Tensor>)> {
+        let img = g
+            .input(
+                &format!("{prefix}.image"),
+                &[1, 3, self.h, self.w],
+                &self.image,
+            )
+            .map_err(e)?;
+        let target = match &self.target {
+            Some(t) => Some(
+                g.input(
+                    &format!("{prefix}.target"),
+                    &[t.len() / feat.max(1), feat],
+                    t,
+                )
+                .map_err(e)?,
+            ),
+            None => None,
+        };
+        Ok((img, target))
+    }
 }
 
-/// Every view of a scene for a model of `cfg`: with backbone `cached`, the scene's features
-/// section must hold a grid and width that match the model's, else an error naming the
-/// scene and the command that makes them.
+/// A `cached` model's target: the scene's features section, which must hold the model's
+/// grid and width, else an error naming the scene and the command that makes them.
+fn check_features<'f>(f: &'f SceneFile, cfg: &GoldConfig) -> Res<sago_datasets::FeaturesRef<'f>> {
+    let (grid, feat) = (cfg.grid().map_err(e)?, cfg.feat);
+    let Some(x) = f.features() else {
+        return Err(format!(
+            "{}: no cached features; the model's backbone is `cached`: run `sago-gold features --data SCENES` first",
+            f.path().display()
+        ));
+    };
+    if (x.grid_h as usize, x.grid_w as usize, x.channels as usize) != (grid, grid, feat) {
+        return Err(format!(
+            "{}: cached features ({}) are {}x{}x{}, the model needs {grid}x{grid}x{feat} (its CNN grid x feat)",
+            f.path().display(),
+            x.backbone,
+            x.grid_h,
+            x.grid_w,
+            x.channels
+        ));
+    }
+    Ok(x)
+}
+
+/// The first `views` views of a scene for a model of `cfg`, with backbone `cached` their
+/// features ([`check_features`]), standardised by `stats` when given.
 pub fn scene_views(
     f: &SceneFile,
     cfg: &GoldConfig,
     stats: Option<&TargetStats>,
+    views: usize,
 ) -> Res<Vec<PooledView>> {
     let (w, h) = (f.width() as usize, f.height() as usize);
     let cached = cfg.backbone == sago_engine::gold::Backbone::Cached;
-    let (grid, feat) = (cfg.grid().map_err(e)?, cfg.feat);
     if cached {
-        let Some(x) = f.features() else {
-            return Err(format!(
-                "{}: no cached features; the model's backbone is `cached`: run `sago-gold features --data SCENES` first",
-                f.path().display()
-            ));
-        };
-        if (x.grid_h as usize, x.grid_w as usize, x.channels as usize) != (grid, grid, feat) {
-            return Err(format!(
-                "{}: cached features ({}) are {}x{}x{}, the model needs {grid}x{grid}x{feat} (its CNN grid x feat)",
-                f.path().display(),
-                x.backbone,
-                x.grid_h,
-                x.grid_w,
-                x.channels
-            ));
-        }
+        check_features(f, cfg)?;
     }
-    Ok((0..f.num_views())
+    let feat = cfg.feat;
+    Ok((0..views.min(f.num_views()))
         .map(|v| PooledView {
-            image: chw(f.image(v), w, h),
+            image: crate::rgb_to_chw(f.image(v)),
             w,
             h,
             target: cached.then(|| {
                 let x = f.features_view(v).unwrap_or(&[]);
-                match stats {
-                    Some(st) => x
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &b)| {
-                            let c = i % feat;
-                            (half::f16::from_bits(b).to_f32() - st.mean[c]) / st.std[c]
-                        })
-                        .collect(),
-                    None => x
-                        .iter()
-                        .map(|&b| half::f16::from_bits(b).to_f32())
-                        .collect(),
-                }
+                let value = |i: usize, b: u16| {
+                    let x = half::f16::from_bits(b).to_f32();
+                    stats.map_or(x, |st| (x - st.mean[i % feat]) / st.std[i % feat])
+                };
+                x.iter().enumerate().map(|(i, &b)| value(i, b)).collect()
             }),
         })
         .collect())
@@ -567,17 +568,7 @@ impl<'c> Trainer<'c> {
         if first {
             self.grads.zero(&mut g.rec);
         }
-        let img = g
-            .input("gold.train.image", &[1, 3, v.h, v.w], &v.image)
-            .map_err(e)?;
-        let target = match &v.target {
-            Some(t) => {
-                let n = t.len() / self.model.model.config.feat.max(1);
-                let shape = [n, self.model.model.config.feat];
-                Some(g.input("gold.train.target", &shape, t).map_err(e)?)
-            }
-            None => None,
-        };
+        let (img, target) = v.inputs(&mut g, "gold.train", self.config.feat)?;
         let acts = self
             .model
             .forward_target(&mut g, &img, target.as_ref(), tau, seed, init)
@@ -655,24 +646,15 @@ impl<'c> Trainer<'c> {
                 n => f.num_views().min(n as usize),
             };
             // The training forward (deterministic) needs backbone `cached`'s target too.
-            let views = scene_views(f, cfg, self.state.target_stats.as_ref())?;
-            for (v, pv) in views.iter().enumerate().take(nv) {
+            let views = scene_views(f, cfg, self.state.target_stats.as_ref(), nv)?;
+            for (v, pv) in views.iter().enumerate() {
                 let Some(mask) = f.mask(v) else {
                     return Err(format!(
                         "{name}: view {v} has no instance mask; validation needs ground truth"
                     ));
                 };
                 let mut g = Graph::new(self.ctx).map_err(e)?;
-                let img = g
-                    .input("gold.val.image", &[1, 3, h, w], &pv.image)
-                    .map_err(e)?;
-                let target = match &pv.target {
-                    Some(t) => Some(
-                        g.input("gold.val.target", &[t.len() / cfg.feat, cfg.feat], t)
-                            .map_err(e)?,
-                    ),
-                    None => None,
-                };
+                let (img, target) = pv.inputs(&mut g, "gold.val", cfg.feat)?;
                 let acts = self
                     .model
                     .forward_target(&mut g, &img, target.as_ref(), tau, None, None)
@@ -785,7 +767,7 @@ fn run(
             return Err("training options: `target_norm` needs backbone `cached`".into());
         }
         if t.state.target_stats.is_none() {
-            t.state.target_stats = Some(TargetStats::of(train_scenes, t.config.feat)?);
+            t.state.target_stats = Some(TargetStats::of(train_scenes, &t.config)?);
         }
     }
     let steps = t.state.options.steps;
@@ -812,11 +794,9 @@ fn run(
             while pool.len() < pool_target {
                 let Some(item) = stream.next() else { break };
                 let item = item.map_err(|err| err.to_string())?;
-                pool.extend(scene_views(
-                    &item.scene,
-                    &t.config,
-                    t.state.target_stats.as_ref(),
-                )?);
+                let f = &item.scene;
+                let stats = t.state.target_stats.as_ref();
+                pool.extend(scene_views(f, &t.config, stats, f.num_views())?);
             }
             if pool.is_empty() || t.state.step >= steps {
                 break;

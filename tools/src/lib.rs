@@ -34,6 +34,40 @@ pub fn write_atomic(path: &Path, data: &[u8]) -> std::io::Result<()> {
     std::fs::rename(&tmp, path)
 }
 
+/// The cache folder (the demo scene, fetched backbones): `$SAGO_CACHE`, else
+/// `~/.cache/sago`, else `.sago-cache` in the working folder.
+pub fn cache_dir() -> std::path::PathBuf {
+    use std::path::PathBuf;
+    std::env::var_os("SAGO_CACHE")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/sago")))
+        .unwrap_or_else(|| PathBuf::from(".sago-cache"))
+}
+
+/// An RGB8 image [H][W][3] as [3, H, W] floats in [0, 1], the layout the nn ops read.
+pub fn rgb_to_chw(rgb: &[u8]) -> Vec<f32> {
+    let p = rgb.len() / 3;
+    let mut out = vec![0.0f32; 3 * p];
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * p + i] = px[c] as f32 / 255.0;
+        }
+    }
+    out
+}
+
+/// [`rgb_to_chw`] of an image that must be `width`×`height`.
+pub fn rgb_to_chw_sized(rgb: &[u8], width: u32, height: u32) -> Result<Vec<f32>, String> {
+    let n = 3 * (width * height) as usize;
+    if rgb.len() != n {
+        return Err(format!(
+            "image has {} bytes, {width}x{height} RGB needs {n}",
+            rgb.len()
+        ));
+    }
+    Ok(rgb_to_chw(rgb))
+}
+
 /// The fixed colour of identity code `code`: the same code has the same colour in every
 /// scene and every tool. Hues step by the golden angle so that neighbouring codes differ;
 /// background is black.

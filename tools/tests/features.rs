@@ -9,11 +9,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use rand::{Rng, SeedableRng};
 use sago_datasets::synth::{write_dataset, DatasetSpec, SynthConfig};
 use sago_datasets::SceneFile;
 use sago_engine::gold::vit::VitConfig;
-use sago_engine::gold::HostTensor;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("sago-features-{name}-{}", std::process::id()));
@@ -44,26 +42,11 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Random weights for every tensor of the ViT-S/14, small enough to keep the activations
-/// tame, LayerNorm gains at 1.
+/// Random weights for every tensor of the ViT-S/14 (`sago_tools::gold::random_vit`: the
+/// layout of the fetched file), written as safetensors.
 fn random_dinov2(path: &Path) {
-    let cfg = VitConfig::dinov2_vits14(224, 0);
-    let mut r = rand_pcg::Pcg64::seed_from_u64(4);
-    let mut t = BTreeMap::new();
-    for (name, shape) in cfg.expected_tensors() {
-        let n: usize = shape.iter().product();
-        let fan = shape[1..].iter().product::<usize>().max(1) as f32;
-        let base = if name.contains("norm") && name.ends_with("weight") {
-            1.0
-        } else {
-            0.0
-        };
-        let data = (0..n)
-            .map(|_| base + r.gen_range(-1.0f32..1.0) / fan.sqrt())
-            .collect();
-        t.insert(name, HostTensor { shape, data });
-    }
-    let bytes = sago_engine::gold::safetensors::serialize(&t, &BTreeMap::new());
+    let w = sago_tools::gold::random_vit(&VitConfig::dinov2_vits14(224, 0), 4).unwrap();
+    let bytes = sago_engine::gold::safetensors::serialize(&w.tensors, &BTreeMap::new());
     std::fs::write(path, bytes).unwrap();
 }
 

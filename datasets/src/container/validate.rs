@@ -17,19 +17,15 @@ pub(crate) fn check_meta(
     sup: Option<&SupervisionMeta>,
     feat: Option<&FeaturesMeta>,
 ) -> Result<()> {
-    let range = |field: &str, v: u64, lo: u64, hi: u64| -> Result<()> {
+    // `value` of `part.field` within lo..=hi.
+    let within = |part: &str, field: &str, v: u64, lo: u64, hi: u64| -> Result<()> {
         if v < lo || v > hi {
-            Err(Error::invalid(
-                path,
-                "manifest.scene",
-                field,
-                format!("{lo}..={hi}"),
-                v,
-            ))
+            Err(Error::invalid(path, part, field, format!("{lo}..={hi}"), v))
         } else {
             Ok(())
         }
     };
+    let range = |field: &str, v: u64, lo: u64, hi: u64| within("manifest.scene", field, v, lo, hi);
     range("views", m.views as u64, 1, MAX_VIEWS as u64)?;
     range("width", m.width as u64, 1, MAX_SIDE as u64)?;
     range("height", m.height as u64, 1, MAX_SIDE as u64)?;
@@ -48,36 +44,22 @@ pub(crate) fn check_meta(
         ));
     }
     if let Some(s) = sup {
-        let range = |field: &str, v: u32, lo: u32, hi: u32| -> Result<()> {
-            if v < lo || v > hi {
-                Err(Error::invalid(
-                    path,
-                    "manifest.supervision",
-                    field,
-                    format!("{lo}..={hi}"),
-                    v,
-                ))
-            } else {
-                Ok(())
-            }
+        let range = |field: &str, v: u32, lo: u32, hi: u32| {
+            within(
+                "manifest.supervision",
+                field,
+                v.into(),
+                lo.into(),
+                hi.into(),
+            )
         };
         range("k", s.k, 1, MAX_SUP_K)?;
         range("c", s.c, 1, MAX_SUP_C)?;
         range("d", s.d, 1, MAX_SUP_D)?;
     }
     if let Some(f) = feat {
-        let range = |field: &str, v: u32, lo: u32, hi: u32| -> Result<()> {
-            if v < lo || v > hi {
-                Err(Error::invalid(
-                    path,
-                    "manifest.features",
-                    field,
-                    format!("{lo}..={hi}"),
-                    v,
-                ))
-            } else {
-                Ok(())
-            }
+        let range = |field: &str, v: u32, lo: u32, hi: u32| {
+            within("manifest.features", field, v.into(), lo.into(), hi.into())
         };
         range("grid[0] (height)", f.grid[0], 1, MAX_FEATURE_GRID)?;
         range("grid[1] (width)", f.grid[1], 1, MAX_FEATURE_GRID)?;

@@ -120,14 +120,7 @@ impl Extractor {
     /// Features [grid, grid, F] of an RGB8 image [H][W][3].
     pub fn view(&mut self, ctx: &Context, rgb: &[u8], width: u32, height: u32) -> Res<Vec<f32>> {
         let e = |e: sago_engine::Error| e.to_string();
-        let p = (width * height) as usize;
-        if rgb.len() != 3 * p {
-            return Err(format!(
-                "image has {} bytes, {width}x{height} RGB needs {}",
-                rgb.len(),
-                3 * p
-            ));
-        }
+        let chw = crate::rgb_to_chw_sized(rgb, width, height)?;
         if !self.programs.contains_key(&(width, height)) {
             let mut g = Graph::new(ctx).map_err(e)?;
             let input = g
@@ -139,12 +132,6 @@ impl Extractor {
                 .insert((width, height), (input, out.features, prog));
         }
         let (input, features, prog) = &self.programs[&(width, height)];
-        let mut chw = vec![0.0f32; 3 * p];
-        for (i, px) in rgb.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                chw[c * p + i] = px[c] as f32 / 255.0;
-            }
-        }
         ctx.upload(&input.buf, 0, bytemuck::cast_slice(&chw))
             .map_err(e)?;
         ctx.run(prog).map_err(e)?;

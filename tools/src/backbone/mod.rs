@@ -49,17 +49,9 @@ pub fn pinned(name: &str) -> Result<&'static Pinned, String> {
     })
 }
 
-/// The cache folder: `$SAGO_CACHE`, else `~/.cache/sago`.
-pub fn cache_dir() -> PathBuf {
-    std::env::var_os("SAGO_CACHE")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/sago")))
-        .unwrap_or_else(|| PathBuf::from(".sago-cache"))
-}
-
 /// Where the converted weights of `name` live.
 pub fn weights_path(name: &str) -> PathBuf {
-    cache_dir()
+    crate::cache_dir()
         .join("backbones")
         .join(format!("{name}.safetensors"))
 }

@@ -119,10 +119,7 @@ fn main() -> ExitCode {
 /// The demo scene, generated once into the cache folder (64×64 like the bundled GOLD
 /// model's training views).
 fn demo_scene() -> Result<PathBuf, String> {
-    let dir = std::env::var_os("SAGO_CACHE")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/sago")))
-        .unwrap_or_else(|| PathBuf::from(".sago-cache"));
+    let dir = sago_tools::cache_dir();
     let path = dir.join("demo_scene_v2.sago");
     if sago_datasets::SceneFile::open(&path).is_ok() {
         return Ok(path);
