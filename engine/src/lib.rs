@@ -21,7 +21,8 @@ pub use error::{Error, Result};
 pub use perf::PerfCounters;
 pub use recording::{grid, Dispatch, ReadBack, Recording};
 pub use vk::{
-    list_devices, Buffer, BufferSlice, Context, DeviceInfo, MemoryLocation, Program, Tuning,
+    flag_value, list_devices, process_env, tuning_var, Buffer, BufferSlice, Context, DeviceInfo,
+    MemoryLocation, Program, Tuning, VarLookup,
 };
 
 /// Every compiled kernel, generated at build time from `kernels/*.comp`.

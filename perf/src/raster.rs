@@ -182,9 +182,10 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             let g = with_channels(base, d, 7 + d as u64);
             for &precision in &precisions {
                 let r = bench_one(&ctx, &g, cam, precision, reps)?;
-                let walks = (d as u32)
-                    .div_ceil(sago_engine::raster::feature_chunk(&ctx, d as u32))
-                    .max(1) as f64;
+                let chunk = sago_engine::raster::RasterTuning::from_env()?
+                    .feature_chunk
+                    .unwrap_or_else(|| sago_engine::raster::feature_chunk(&ctx, d as u32));
+                let walks = (d as u32).div_ceil(chunk).max(1) as f64;
                 let fwd_flops = r.evals * (20.0 * walks + 2.0 * d as f64);
                 let bwd_flops = r.evals * (44.0 + 4.0 * d as f64);
                 let raster_s = (r.raster_fwd_ms + r.raster_bwd_ms) * 1e-3;

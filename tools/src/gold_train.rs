@@ -85,6 +85,13 @@ pub struct TrainOptions {
     /// the variance (on generated scenes, 5 of 384 carry 41% at block 5), so the raw
     /// squared error mostly rewards reconstructing them.
     pub target_norm: bool,
+    /// Backbone `cached`: project the standardised target onto its `target_pca` leading
+    /// principal components over the training split (0: keep every channel); the model's
+    /// `feat` is then `target_pca`. Implies `target_norm`. On generated scenes 64 of
+    /// DINOv2's 384 block-5 channels carry 94% of the variance, and the decoder's output
+    /// and background layers shrink with the target's width.
+    #[serde(default)]
+    pub target_pca: u32,
 }
 
 impl Default for TrainOptions {
@@ -111,6 +118,7 @@ impl Default for TrainOptions {
             seed: 0,
             bck_alpha_init: 0.0,
             target_norm: false,
+            target_pca: 0,
         }
     }
 }
@@ -239,52 +247,174 @@ pub struct TrainState {
     pub target_stats: Option<TargetStats>,
 }
 
-/// Per-channel mean and standard deviation of the cached features of a training split.
+/// Per-channel mean and standard deviation of the cached features of a training split,
+/// and with `target_pca` the leading principal axes of the standardised features.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TargetStats {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
     /// Tokens they were computed over.
     pub tokens: u64,
+    /// Principal axes [k][channels], row-major, by decreasing variance (empty: none).
+    #[serde(default)]
+    pub components: Vec<f32>,
+    /// Share of the standardised variance the axes carry.
+    #[serde(default)]
+    pub explained: f64,
 }
 
 impl TargetStats {
-    /// Over every view of `scenes` (f64 sums), whose features must fit a model of `cfg`
-    /// ([`check_features`]); channels that never vary keep std 1.
-    pub fn of(scenes: &[PathBuf], cfg: &GoldConfig) -> Res<Self> {
-        let channels = cfg.feat;
-        let (mut s1, mut s2, mut n) = (vec![0.0f64; channels], vec![0.0f64; channels], 0u64);
+    /// Over every view of `scenes` (f64 sums), whose features must all have the first
+    /// scene's width and the grid of `cfg` ([`check_features`]); channels that never vary
+    /// keep std 1. `pca` > 0 also finds that many principal axes of the standardised
+    /// features (eigenvectors of their correlation matrix).
+    pub fn of(scenes: &[PathBuf], cfg: &GoldConfig, pca: usize) -> Res<Self> {
+        let mut acc: Option<Moments> = None;
         for p in scenes {
             let f = SceneFile::open(p).map_err(|err| err.to_string())?;
-            let x = check_features(&f, cfg)?;
-            for row in x.data.chunks_exact(channels) {
-                for (c, &b) in row.iter().enumerate() {
-                    let v = half::f16::from_bits(b).to_f64();
-                    s1[c] += v;
-                    s2[c] += v * v;
+            let m = match &mut acc {
+                Some(m) => m,
+                None => {
+                    let channels = f.features().map_or(cfg.feat, |x| x.channels as usize);
+                    if pca > channels {
+                        return Err(format!(
+                            "training options: `target_pca` {pca} exceeds the cached features' {channels} channels ({})",
+                            p.display()
+                        ));
+                    }
+                    acc.insert(Moments::new(channels, pca > 0))
                 }
-                n += 1;
+            };
+            let x = check_features(&f, cfg, m.channels)?;
+            let mut row = vec![0.0f64; m.channels];
+            for r in x.data.chunks_exact(m.channels) {
+                for (d, &b) in row.iter_mut().zip(r) {
+                    *d = half::f16::from_bits(b).to_f64();
+                }
+                m.add(&row);
             }
         }
-        let nf = n.max(1) as f64;
-        let mean: Vec<f32> = s1.iter().map(|&a| (a / nf) as f32).collect();
-        let std = s1
+        Ok(acc
+            .unwrap_or_else(|| Moments::new(cfg.feat, false))
+            .finish(pca))
+    }
+
+    /// Width of the features it applies to.
+    pub fn channels(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// Width of the target it gives.
+    pub fn width(&self) -> usize {
+        match self.components.len() {
+            0 => self.channels(),
+            n => n / self.channels().max(1),
+        }
+    }
+
+    /// One view's cached features [N × channels] (f16 bits) as the target [N × width].
+    pub fn apply(&self, x: &[u16]) -> Vec<f32> {
+        let c = self.channels();
+        let k = self.width();
+        let mut out = Vec::with_capacity(x.len() / c.max(1) * k);
+        let mut z = vec![0.0f32; c];
+        for row in x.chunks_exact(c) {
+            for (i, &b) in row.iter().enumerate() {
+                z[i] = (half::f16::from_bits(b).to_f32() - self.mean[i]) / self.std[i];
+            }
+            if self.components.is_empty() {
+                out.extend_from_slice(&z);
+            } else {
+                for axis in self.components.chunks_exact(c) {
+                    out.push(axis.iter().zip(&z).map(|(a, b)| a * b).sum());
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Running first and second moments of feature rows, in f64.
+pub struct Moments {
+    pub channels: usize,
+    s1: Vec<f64>,
+    s2: Vec<f64>,
+    /// Upper triangle of Σ x xᵀ (only when the principal axes are wanted).
+    sxx: Vec<f64>,
+    n: u64,
+}
+
+impl Moments {
+    pub fn new(channels: usize, cross: bool) -> Self {
+        Moments {
+            channels,
+            s1: vec![0.0; channels],
+            s2: vec![0.0; channels],
+            sxx: if cross { vec![0.0; channels * channels] } else { vec![] },
+            n: 0,
+        }
+    }
+
+    pub fn add(&mut self, row: &[f64]) {
+        let c = self.channels;
+        for (i, &v) in row.iter().enumerate() {
+            self.s1[i] += v;
+            self.s2[i] += v * v;
+        }
+        if !self.sxx.is_empty() {
+            for i in 0..c {
+                let (xi, dst) = (row[i], &mut self.sxx[i * c..(i + 1) * c]);
+                for j in i..c {
+                    dst[j] += xi * row[j];
+                }
+            }
+        }
+        self.n += 1;
+    }
+
+    /// Mean and std per channel (std 1 where a channel never varies) and, with `pca` > 0
+    /// (which needs the cross moments), the `pca` leading eigenvectors of the
+    /// correlation matrix.
+    pub fn finish(&self, pca: usize) -> TargetStats {
+        let c = self.channels;
+        let nf = self.n.max(1) as f64;
+        let mean: Vec<f64> = self.s1.iter().map(|&a| a / nf).collect();
+        let std: Vec<f64> = mean
             .iter()
-            .zip(&s2)
-            .map(|(&a, &b)| {
-                let var = (b / nf - (a / nf).powi(2)).max(0.0);
+            .zip(&self.s2)
+            .map(|(&m, &b)| {
+                let var = (b / nf - m * m).max(0.0);
                 if var > 1e-12 {
-                    var.sqrt() as f32
+                    var.sqrt()
                 } else {
                     1.0
                 }
             })
             .collect();
-        Ok(TargetStats {
-            mean,
-            std,
-            tokens: n,
-        })
+        let (mut components, mut explained) = (vec![], 0.0);
+        if pca > 0 && !self.sxx.is_empty() {
+            let mut a = vec![0.0f64; c * c];
+            for i in 0..c {
+                for j in i..c {
+                    let cov = self.sxx[i * c + j] / nf - mean[i] * mean[j];
+                    let r = cov / (std[i] * std[j]);
+                    a[i * c + j] = r;
+                    a[j * c + i] = r;
+                }
+            }
+            let total: f64 = (0..c).map(|i| a[i * c + i]).sum();
+            let (values, vectors) = crate::linalg::sym_eigen(&mut a, c);
+            let k = pca.min(c);
+            explained = values[..k].iter().sum::<f64>() / total.max(1e-30);
+            components = vectors[..k * c].iter().map(|&v| v as f32).collect();
+        }
+        TargetStats {
+            mean: mean.iter().map(|&v| v as f32).collect(),
+            std: std.iter().map(|&v| v as f32).collect(),
+            tokens: self.n,
+            components,
+            explained,
+        }
     }
 }
 
@@ -350,9 +480,14 @@ impl PooledView {
 }
 
 /// A `cached` model's target: the scene's features section, which must hold the model's
-/// grid and width, else an error naming the scene and the command that makes them.
-fn check_features<'f>(f: &'f SceneFile, cfg: &GoldConfig) -> Res<sago_datasets::FeaturesRef<'f>> {
-    let (grid, feat) = (cfg.grid().map_err(e)?, cfg.feat);
+/// grid and `feat` channels (the model's `feat`, or the width a [`TargetStats`] projects
+/// from), else an error naming the scene and the command that makes them.
+fn check_features<'f>(
+    f: &'f SceneFile,
+    cfg: &GoldConfig,
+    feat: usize,
+) -> Res<sago_datasets::FeaturesRef<'f>> {
+    let grid = cfg.grid().map_err(e)?;
     let Some(x) = f.features() else {
         return Err(format!(
             "{}: no cached features; the model's backbone is `cached`: run `sago-gold features --data SCENES` first",
@@ -373,7 +508,7 @@ fn check_features<'f>(f: &'f SceneFile, cfg: &GoldConfig) -> Res<sago_datasets::
 }
 
 /// The first `views` views of a scene for a model of `cfg`, with backbone `cached` their
-/// features ([`check_features`]), standardised by `stats` when given.
+/// features ([`check_features`]), standardised (and projected) by `stats` when given.
 pub fn scene_views(
     f: &SceneFile,
     cfg: &GoldConfig,
@@ -383,9 +518,8 @@ pub fn scene_views(
     let (w, h) = (f.width() as usize, f.height() as usize);
     let cached = cfg.backbone == sago_engine::gold::Backbone::Cached;
     if cached {
-        check_features(f, cfg)?;
+        check_features(f, cfg, stats.map_or(cfg.feat, TargetStats::channels))?;
     }
-    let feat = cfg.feat;
     Ok((0..views.min(f.num_views()))
         .map(|v| PooledView {
             image: crate::rgb_to_chw(f.image(v)),
@@ -393,11 +527,13 @@ pub fn scene_views(
             h,
             target: cached.then(|| {
                 let x = f.features_view(v).unwrap_or(&[]);
-                let value = |i: usize, b: u16| {
-                    let x = half::f16::from_bits(b).to_f32();
-                    stats.map_or(x, |st| (x - st.mean[i % feat]) / st.std[i % feat])
-                };
-                x.iter().enumerate().map(|(i, &b)| value(i, b)).collect()
+                match stats {
+                    Some(st) => st.apply(x),
+                    None => x
+                        .iter()
+                        .map(|&b| half::f16::from_bits(b).to_f32())
+                        .collect(),
+                }
             }),
         })
         .collect())
@@ -594,7 +730,7 @@ impl<'c> Trainer<'c> {
         let scale = 1.0 / batch.len() as f32;
         let mut sum = LossBreakdown::default();
         for (b, v) in batch.iter().enumerate() {
-            let draw = sago_engine::reference::nn::hash(base ^ b as u32);
+            let draw = sago_engine::nn::random::hash(base ^ b as u32);
             let seed = sampled.then_some(draw);
             // `check` allows init_noise only unsampled: a sampled forward draws its initial
             // slots from its own seed.
@@ -701,6 +837,8 @@ fn split_scenes(dir: &Path, what: &str) -> Res<Vec<PathBuf>> {
 pub trait Progress {
     fn step(&mut self, _rec: &StepRecord, _total: u32) {}
     fn val(&mut self, _rec: &ValRecord) {}
+    /// A line about the run's set-up (e.g. statistics it computes before the first step).
+    fn line(&mut self, _line: &str) {}
     /// Polled after every step: true stops the run after writing the checkpoint.
     fn stop(&self) -> bool {
         false
@@ -762,12 +900,38 @@ fn run(
     progress: &mut dyn Progress,
 ) -> Res<TrainSummary> {
     let start = std::time::Instant::now();
-    if t.state.options.target_norm {
+    let pca = t.state.options.target_pca as usize;
+    if t.state.options.target_norm || pca > 0 {
         if t.config.backbone != sago_engine::gold::Backbone::Cached {
-            return Err("training options: `target_norm` needs backbone `cached`".into());
+            return Err(
+                "training options: `target_norm` and `target_pca` need backbone `cached`".into(),
+            );
+        }
+        if pca > 0 && pca != t.config.feat {
+            return Err(format!(
+                "training options: `target_pca` {pca} needs the model's `feat` to be {pca} (it is {})",
+                t.config.feat
+            ));
         }
         if t.state.target_stats.is_none() {
-            t.state.target_stats = Some(TargetStats::of(train_scenes, &t.config)?);
+            progress.line(&format!(
+                "target statistics over {} training scenes{}",
+                train_scenes.len(),
+                if pca > 0 {
+                    format!(", {pca} principal axes")
+                } else {
+                    String::new()
+                }
+            ));
+            let st = TargetStats::of(train_scenes, &t.config, pca)?;
+            if pca > 0 {
+                progress.line(&format!(
+                    "{pca} of {} standardised channels' principal axes carry {:.1}% of the variance",
+                    st.channels(),
+                    100.0 * st.explained
+                ));
+            }
+            t.state.target_stats = Some(st);
         }
     }
     let steps = t.state.options.steps;
@@ -963,6 +1127,50 @@ pub fn curves_png(st: &TrainState) -> Res<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The rows' f16 rounding (2^-11 relative, of values up to ~6 std from the mean) leaves
+    /// the plane by up to ~3e-3 std; f32 storage of the axes adds ~1e-7.
+    const PCA_TOL: f32 = 5e-3;
+
+    #[test]
+    fn principal_axes_recover_a_planted_plane() {
+        // Rows x = a·u + b·v + offset, 6 channels with very different scales: the
+        // standardised rows lie in a plane, which two axes must carry entirely.
+        let scale = [1.0, 40.0, 0.02, 3.0, 7.0, 0.5];
+        let (u, v) = ([1.0, -0.5, 0.3, 0.0, 2.0, 1.0], [0.2, 1.0, -1.0, 0.7, 0.0, -0.4]);
+        let mut m = Moments::new(6, true);
+        let mut rows = vec![];
+        let mut seed = 3u32;
+        for _ in 0..500 {
+            let a = sago_engine::nn::random::normal(seed, 0);
+            let b = sago_engine::nn::random::normal(seed, 1);
+            seed += 1;
+            let row: Vec<f64> = (0..6)
+                .map(|i| scale[i] * (a * u[i] + b * v[i] + i as f64))
+                .map(|x| half::f16::from_f64(x).to_f64())
+                .collect();
+            m.add(&row);
+            rows.push(row);
+        }
+        let st = m.finish(2);
+        assert_eq!((st.channels(), st.width(), st.tokens), (6, 2, 500));
+        // Only the f16 rounding of the rows leaves the plane.
+        assert!((st.explained - 1.0).abs() < 1e-5, "{}", st.explained);
+        // Projecting onto the axes and back reproduces each standardised row.
+        for row in rows.iter().take(50) {
+            let bits: Vec<u16> = row.iter().map(|&x| half::f16::from_f64(x).to_bits()).collect();
+            let y = st.apply(&bits);
+            for i in 0..6 {
+                let z = (half::f16::from_bits(bits[i]).to_f32() - st.mean[i]) / st.std[i];
+                let back: f32 = (0..2).map(|k| y[k] * st.components[k * 6 + i]).sum();
+                assert!((back - z).abs() < PCA_TOL * (1.0 + z.abs()), "{back} vs {z}");
+            }
+        }
+        // Without axes, `apply` only standardises.
+        let plain = m.finish(0);
+        assert_eq!(plain.width(), 6);
+        assert!(plain.components.is_empty());
+    }
 
     #[test]
     fn schedules_follow_the_official_shape() {

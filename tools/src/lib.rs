@@ -8,6 +8,7 @@ pub mod fit;
 pub mod fps;
 pub mod gold;
 pub mod gold_train;
+pub mod linalg;
 pub mod npy;
 pub mod ply;
 pub mod report;

@@ -218,6 +218,41 @@ fn features_are_cached_once_and_train_a_cached_model() {
         .iter()
         .all(|v| v.as_f64().unwrap() > 0.0));
 
+    // `target_pca` projects the standardised features onto their leading axes: the model's
+    // `feat` must be their number, and the checkpoint keeps the axes.
+    let pca_cfg = serde_json::json!({"backbone": "cached", "image_size": 24, "num_slots": 3,
+        "int_size": 5, "ext_size": 3, "bck_size": 2, "mlp_hidden": 9, "cnn_hidden": 4,
+        "feat": 8, "decoder_hidden": [16], "rel_pos": true, "num_cls": 12});
+    let pca_cfg_path = dir.join("pca.json");
+    std::fs::write(&pca_cfg_path, pca_cfg.to_string()).unwrap();
+    let pca_run = |pca: u32, out: &str| {
+        let opts = dir.join(format!("{out}.json"));
+        std::fs::write(&opts, format!(r#"{{"target_pca": {pca}, "batch": 2}}"#)).unwrap();
+        let mut a = norm_args.map(String::from);
+        a[6] = s(&dir.join(out)).into();
+        a[8] = s(&pca_cfg_path).into();
+        a[10] = s(&opts).into();
+        gold(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let o = pca_run(6, "pca6");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("`target_pca` 6 needs the model's `feat` to be 6"),
+        "{err}"
+    );
+    let o = pca_run(8, "pca8");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (_, meta) =
+        sago_engine::gold::safetensors::read(&dir.join("pca8").join("last.safetensors")).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&meta[sago_tools::gold_train::STATE_KEY]).unwrap();
+    let st = &state["target_stats"];
+    assert_eq!(st["components"].as_array().unwrap().len(), 8 * 384);
+    let explained = st["explained"].as_f64().unwrap();
+    // 24 tokens span at most 23 dimensions of the standardised features, so 8 axes carry
+    // a real share but not all of it.
+    assert!(explained > 0.3 && explained < 1.0, "{explained}");
+
     // The model labels scenes with no backbone at all.
     let o = ok(&[
         "label",

@@ -830,18 +830,26 @@ impl GoldModel {
         let g = cfg.grid()?;
         let n = g * g;
         let pos = if cfg.uses_enc_pos() {
-            let pos_host = crate::reference::nn::linear(
-                &transpose_host(&position_grid(g), 4, n),
+            // pos[c][p] = b[c] + Σ_k W[c][k]·grid[k][p] (4 inputs per position).
+            let (grid, wt) = (
+                position_grid(g),
                 w.get(&format!("{ENC}.pos.projection.weight")),
-                Some(w.get(&format!("{ENC}.pos.projection.bias"))),
-                cfg.feat,
-                Act::None,
             );
+            let b = w.get(&format!("{ENC}.pos.projection.bias"));
+            let mut pos_host = vec![0.0f32; cfg.feat * n];
+            for c in 0..cfg.feat {
+                for p in 0..n {
+                    let dot: f64 = (0..4)
+                        .map(|k| wt[c * 4 + k] as f64 * grid[k * n + p] as f64)
+                        .sum();
+                    pos_host[c * n + p] = (dot + b[c] as f64) as f32;
+                }
+            }
             Some(upload(
                 ctx,
                 "gold.pos",
                 &[cfg.feat, n],
-                &transpose_host(&pos_host, n, cfg.feat),
+                &pos_host,
                 DType::F32,
             )?)
         } else {

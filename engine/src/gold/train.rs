@@ -56,7 +56,7 @@ impl Default for LossWeights {
 /// The Gumbel seed of the `step`-th π softmax of a forward seeded with `seed` (the slot
 /// attention's iterations, then the final sample).
 pub fn gumbel_seed(seed: u32, step: usize) -> u32 {
-    crate::reference::nn::hash(seed ^ crate::reference::nn::hash(step as u32 + 0x9e37_79b9))
+    crate::nn::random::hash(seed ^ crate::nn::random::hash(step as u32 + 0x9e37_79b9))
 }
 
 /// The seed of Gaussian sample site `site` (0: s_ext⁰, 1: γ⁰, 2: extrinsic posterior,
@@ -1849,19 +1849,16 @@ pub fn download_params(
 /// LayerNorms (1, 0), the codebook N(0, 1) (the official randn), the decoder's positional
 /// embedding N(0, 0.02²), the Gaussian initialisations' μ 0 and log σ 0.
 pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
-    use crate::reference::nn::uniform;
+    use crate::nn::random::{hash, uniform};
     let mut tensors = BTreeMap::new();
     let expected = cfg.expected_tensors()?;
     let names: Vec<String> = expected.iter().map(|(n, _)| n.clone()).collect();
     for (ti, (name, shape)) in expected.into_iter().enumerate() {
         let n: usize = shape.iter().product();
         let fan: usize = shape[1..].iter().product::<usize>().max(1);
-        let s = crate::reference::nn::hash(seed ^ crate::reference::nn::hash(ti as u32));
+        let s = hash(seed ^ hash(ti as u32));
         let u = |i: usize| uniform(s, i as u32) as f32;
-        let normal = |i: usize| {
-            let (a, b) = (uniform(s, 2 * i as u32), uniform(s, 2 * i as u32 + 1));
-            ((-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()) as f32
-        };
+        let normal = |i: usize| crate::nn::random::normal(s, i as u32) as f32;
         let is_norm = name.contains("norm")
             || name.ends_with("layer_norm.weight")
             || name.ends_with("layer_norm.bias");

@@ -8,6 +8,7 @@
 //! tensors, so that a backward pass can be written per layer against them.
 
 pub mod backward;
+pub mod random;
 
 use crate::error::{Error, Result};
 use crate::kernels::{
@@ -556,6 +557,7 @@ pub struct Graph<'c> {
     /// Whether `direct` f32 GEMMs of even shapes use the 64-bit-load `direct_p2`
     /// variants (they need shaderInt64).
     direct_pairs: bool,
+    tuning: GemmTuning,
 }
 
 /// Output tile of one `direct` GEMM workgroup (`DIRECT_ROWS` × `DIRECT_LANES · DIRECT_COLS`
@@ -584,14 +586,47 @@ pub enum GemmKernel {
     DirectScalar,
 }
 
+/// The GEMM's tuning variables, read when a [`Graph`] is made; `None`: unset, the
+/// device's default.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct GemmTuning {
+    /// `SAGO_GEMM=direct|tiled`: `Some(true)` for the direct GEMM.
+    pub direct: Option<bool>,
+    /// `SAGO_GEMM_PAIRS=0|1`: the direct GEMM's two-floats-per-load variants off or on
+    /// (on where the device has shaderInt64).
+    pub pairs: Option<bool>,
+}
+
+impl GemmTuning {
+    /// From the process environment.
+    pub fn from_env() -> Result<Self> {
+        Self::from_vars(&crate::process_env)
+    }
+
+    /// From any variable lookup (the tests give their own).
+    pub fn from_vars(var: crate::VarLookup) -> Result<Self> {
+        Ok(GemmTuning {
+            direct: crate::tuning_var(var, "SAGO_GEMM", "direct or tiled", &|v| match v {
+                "direct" => Some(true),
+                "tiled" => Some(false),
+                _ => None,
+            })?,
+            pairs: crate::tuning_var(var, "SAGO_GEMM_PAIRS", "0 or 1", &crate::flag_value)?,
+        })
+    }
+}
+
 impl<'c> Graph<'c> {
+    /// Reads the GEMM's tuning variables ([`GemmTuning`]) and refuses bad values.
     pub fn new(ctx: &'c Context) -> Result<Self> {
+        let tuning = GemmTuning::from_env()?;
         Ok(Graph {
             ctx,
             rec: Recording::new(),
             dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
-            direct_gemm: Self::resolve_gemm(ctx, GemmKernel::Auto),
-            direct_pairs: Self::resolve_pairs(ctx, GemmKernel::Auto),
+            direct_gemm: Self::resolve_gemm(ctx, &tuning, GemmKernel::Auto),
+            direct_pairs: Self::resolve_pairs(ctx, &tuning, GemmKernel::Auto),
+            tuning,
         })
     }
 
@@ -641,29 +676,29 @@ impl<'c> Graph<'c> {
 
     /// Chooses the GEMM kernel of the GEMMs recorded from now on (tests run both).
     pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
-        self.direct_gemm = Self::resolve_gemm(self.ctx, k);
-        self.direct_pairs = Self::resolve_pairs(self.ctx, k);
+        self.direct_gemm = Self::resolve_gemm(self.ctx, &self.tuning, k);
+        self.direct_pairs = Self::resolve_pairs(self.ctx, &self.tuning, k);
     }
 
     /// Whether `direct` f32 GEMMs of even shapes may use the `direct_p2` variants.
-    fn resolve_pairs(ctx: &Context, k: GemmKernel) -> bool {
+    fn resolve_pairs(ctx: &Context, t: &GemmTuning, k: GemmKernel) -> bool {
         ctx.info().shader_int64
             && match k {
                 GemmKernel::DirectScalar => false,
-                _ => ctx.tuning().gemm_pairs.unwrap_or(true),
+                _ => t.pairs.unwrap_or(true),
             }
     }
 
     /// Whether `k` means the `direct` variants (no shared-memory staging) on `ctx`.
     /// `direct` shares A values by subgroup broadcast within its 8-lane workgroups, so it
     /// needs subgroups of at least 8 lanes; with smaller ones every choice means `tiled`.
-    fn resolve_gemm(ctx: &Context, k: GemmKernel) -> bool {
+    fn resolve_gemm(ctx: &Context, t: &GemmTuning, k: GemmKernel) -> bool {
         let possible = ctx.info().subgroup_size >= DIRECT_LANES;
         possible
             && match k {
                 GemmKernel::Direct | GemmKernel::DirectScalar => true,
                 GemmKernel::Tiled => false,
-                GemmKernel::Auto => ctx.tuning().gemm_direct.unwrap_or(ctx.info().is_cpu()),
+                GemmKernel::Auto => t.direct.unwrap_or(ctx.info().is_cpu()),
             }
     }
 
@@ -1474,4 +1509,26 @@ pub fn upload_linear(
         chunks,
         bias,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::GemmTuning;
+    use crate::vk::tuning_tests::{refusals, with};
+
+    #[test]
+    fn gemm_variables_are_refused_by_name() {
+        let t = |name, v| with(&GemmTuning::from_vars, name, v).unwrap();
+        assert_eq!(t("SAGO_GEMM", "tiled").direct, Some(false));
+        assert_eq!(t("SAGO_GEMM", "direct").direct, Some(true));
+        assert_eq!(t("SAGO_GEMM_PAIRS", "0").pairs, Some(false));
+        assert_eq!(t("SAGO_OTHER", "0"), GemmTuning::default());
+        refusals(
+            &GemmTuning::from_vars,
+            &[
+                ("SAGO_GEMM", "tiled", "fast"),
+                ("SAGO_GEMM_PAIRS", "1", "on"),
+            ],
+        );
+    }
 }

@@ -121,13 +121,55 @@ impl Camera {
 /// `raster_bwd` caches a pixel's ∂L/∂F (on CPU devices) only above this many channels.
 pub const DF_CACHE_MIN_CHANNELS: u32 = 16;
 
-/// Identity channels `raster_fwd` accumulates per walk of a tile's list. CPU devices keep
-/// all channels of a pixel at once (one walk; registers are stack there); GPUs walk in
-/// chunks of 16 so that the accumulators stay in registers. `SAGO_FEATURE_CHUNK` overrides.
-pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
-    if let Some(c) = ctx.tuning().feature_chunk {
-        return c;
+/// The rasterizer's tuning variables, read when a [`Rasterizer`] is made; `None`: unset,
+/// the device's default.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct RasterTuning {
+    /// `SAGO_RASTER_BROADCAST=0|1`: the broadcast walk off or on (on only where
+    /// [`broadcast_possible`]).
+    pub broadcast: Option<bool>,
+    /// `SAGO_RASTER_PIXELS`: pixels per invocation of the broadcast walk, one of
+    /// [`PIXEL_RUNS`].
+    pub pixels: Option<u32>,
+    /// `SAGO_FEATURE_CHUNK`: identity channels per walk of `raster_fwd`, 1 to
+    /// [`MAX_CHANNELS`].
+    pub feature_chunk: Option<u32>,
+}
+
+impl RasterTuning {
+    /// From the process environment.
+    pub fn from_env() -> Result<Self> {
+        Self::from_vars(&crate::process_env)
     }
+
+    /// From any variable lookup (the tests give their own).
+    pub fn from_vars(var: crate::VarLookup) -> Result<Self> {
+        let int_in = |v: &str, ok: &dyn Fn(u32) -> bool| v.parse::<u32>().ok().filter(|&x| ok(x));
+        Ok(RasterTuning {
+            broadcast: crate::tuning_var(
+                var,
+                "SAGO_RASTER_BROADCAST",
+                "0 or 1",
+                &crate::flag_value,
+            )?,
+            pixels: crate::tuning_var(var, "SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
+                int_in(v, &|p| PIXEL_RUNS.contains(&p))
+            })?,
+            feature_chunk: crate::tuning_var(
+                var,
+                "SAGO_FEATURE_CHUNK",
+                "an integer from 1 to 128",
+                &|v| int_in(v, &|c| (1..=MAX_CHANNELS as u32).contains(&c)),
+            )?,
+        })
+    }
+}
+
+/// Identity channels `raster_fwd` accumulates per walk of a tile's list by default. CPU
+/// devices keep all channels of a pixel at once (one walk; registers are stack there);
+/// GPUs walk in chunks of 16 so that the accumulators stay in registers.
+/// `SAGO_FEATURE_CHUNK` overrides ([`Rasterizer::chunk`]).
+pub fn feature_chunk(ctx: &Context, channels: u32) -> u32 {
     if ctx.info().is_cpu() {
         channels.clamp(1, MAX_CHANNELS as u32)
     } else {
@@ -146,31 +188,29 @@ pub fn broadcast_possible(ctx: &Context) -> bool {
 }
 
 /// Whether `raster_fwd` and `raster_bwd` hand each batch's Gaussians to the pixels through
-/// subgroup broadcasts, 8 at a time: on CPU devices with subgroups of exactly 8 lanes
-/// (llvmpipe on AVX2), where a read from shared memory at a loop-dependent index, and every
-/// atomic, is a loop over the lanes; GPUs read shared memory at one address per subgroup at
-/// full speed. `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
+/// subgroup broadcasts, 8 at a time, by default: on CPU devices with subgroups of exactly 8
+/// lanes (llvmpipe on AVX2), where a read from shared memory at a loop-dependent index, and
+/// every atomic, is a loop over the lanes; GPUs read shared memory at one address per
+/// subgroup at full speed. `SAGO_RASTER_BROADCAST=0|1` overrides (1 only where possible).
 pub fn sub_broadcast(ctx: &Context) -> bool {
-    let possible = broadcast_possible(ctx);
-    match ctx.tuning().raster_broadcast {
-        Some(on) => on && possible,
-        None => possible && ctx.info().is_cpu(),
-    }
+    broadcast_possible(ctx) && ctx.info().is_cpu()
 }
 
 /// Pixels per invocation the broadcast walk can take: runs of a tile column, so divisors
 /// of the tile height.
 pub const PIXEL_RUNS: [u32; 5] = [1, 2, 4, 8, 16];
 
-/// Pixels each invocation of the broadcast walk blends (a vertical run of its tile column):
-/// every shared-memory read loop, broadcast, vote and subgroup sum then serves that many
-/// pixels. On llvmpipe (128², 20 000 Gaussians, D = 0, 16 and 122) a sweep over 1-16 put the
-/// forward's best at 16 and the backward's at 8. `SAGO_RASTER_PIXELS` sets both (one of
-/// [`PIXEL_RUNS`]).
-pub fn pixels_per_invocation(ctx: &Context, backward: bool) -> u32 {
-    ctx.tuning()
-        .raster_pixels
-        .unwrap_or(if backward { 8 } else { 16 })
+/// Pixels each invocation of the broadcast walk blends by default (a vertical run of its
+/// tile column): every shared-memory read loop, broadcast, vote and subgroup sum then serves
+/// that many pixels. On llvmpipe (128², 20 000 Gaussians, D = 0, 16 and 122) a sweep over
+/// 1-16 put the forward's best at 16 and the backward's at 8. `SAGO_RASTER_PIXELS` sets
+/// both (one of [`PIXEL_RUNS`]).
+pub fn pixels_per_invocation(backward: bool) -> u32 {
+    if backward {
+        8
+    } else {
+        16
+    }
 }
 
 /// Gaussians on the host, structure of arrays.
@@ -393,6 +433,7 @@ pub struct Rasterizer {
     feature_chunk: Option<u32>,
     broadcast: Option<bool>,
     pixels: Option<u32>,
+    tuning: RasterTuning,
 }
 
 fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
@@ -400,7 +441,9 @@ fn dev(ctx: &Context, name: &str, bytes: u64) -> Result<Buffer> {
 }
 
 impl Rasterizer {
+    /// Reads the rasterizer's tuning variables ([`RasterTuning`]) and refuses bad values.
     pub fn new(ctx: &Context, gaussian_capacity: u32, isect_capacity: u32) -> Result<Self> {
+        let tuning = RasterTuning::from_env()?;
         let n = gaussian_capacity as u64;
         let m = isect_capacity.max(1) as u64;
         Ok(Rasterizer {
@@ -427,6 +470,7 @@ impl Rasterizer {
             feature_chunk: None,
             broadcast: None,
             pixels: None,
+            tuning,
         })
     }
 
@@ -461,8 +505,14 @@ impl Rasterizer {
         Ok(())
     }
 
-    fn broadcast(&self) -> bool {
-        self.broadcast.unwrap_or_else(|| sub_broadcast(&self.ctx))
+    /// Whether the broadcast walk is in effect: forced, else the variable (where
+    /// possible), else the device's default.
+    pub fn broadcast(&self) -> bool {
+        self.broadcast
+            .unwrap_or_else(|| match self.tuning.broadcast {
+                Some(on) => on && broadcast_possible(&self.ctx),
+                None => sub_broadcast(&self.ctx),
+            })
     }
 
     /// Forces the pixels per invocation of the broadcast walk in both kernels (default
@@ -484,15 +534,18 @@ impl Rasterizer {
     fn pixels(&self, backward: bool) -> u32 {
         if self.broadcast() {
             self.pixels
-                .unwrap_or_else(|| pixels_per_invocation(&self.ctx, backward))
+                .or(self.tuning.pixels)
+                .unwrap_or_else(|| pixels_per_invocation(backward))
         } else {
             1
         }
     }
 
-    /// The channels per walk in effect: the forced chunk, else the device's.
-    fn chunk(&self, channels: u32) -> u32 {
+    /// The identity channels per walk in effect: the forced chunk, else the variable's,
+    /// else the device's.
+    pub fn chunk(&self, channels: u32) -> u32 {
         self.feature_chunk
+            .or(self.tuning.feature_chunk)
             .unwrap_or_else(|| feature_chunk(&self.ctx, channels))
     }
 
@@ -1096,5 +1149,30 @@ impl FrameBuffers {
             )?,
             intersections,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RasterTuning;
+    use crate::vk::tuning_tests::{refusals, with};
+
+    #[test]
+    fn raster_variables_are_refused_by_name() {
+        let t = |name, v| with(&RasterTuning::from_vars, name, v).unwrap();
+        assert_eq!(t("SAGO_RASTER_PIXELS", "4").pixels, Some(4));
+        assert_eq!(t("SAGO_RASTER_BROADCAST", "0").broadcast, Some(false));
+        assert_eq!(t("SAGO_FEATURE_CHUNK", "24").feature_chunk, Some(24));
+        assert_eq!(t("SAGO_OTHER", "4"), RasterTuning::default());
+        refusals(
+            &RasterTuning::from_vars,
+            &[
+                ("SAGO_RASTER_PIXELS", "8", "3"),
+                ("SAGO_RASTER_PIXELS", "16", "eight"),
+                ("SAGO_RASTER_BROADCAST", "0", "yes"),
+                ("SAGO_FEATURE_CHUNK", "128", "0"),
+                ("SAGO_FEATURE_CHUNK", "1", "129"),
+            ],
+        );
     }
 }

@@ -154,25 +154,50 @@ pub struct Context {
     pub(crate) shared: Arc<Shared>,
 }
 
-/// The tuning variables, parsed and checked once when a context opens: a value the engine
-/// cannot use is refused (so a benchmark never silently runs the default it was meant to
-/// change), and the kernels' choosers read these fields instead of the environment.
-/// `None`: unset, the device's default.
+/// A lookup of environment variables (the process's, or a test's own).
+pub type VarLookup<'a> =
+    &'a dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>;
+
+/// Reads the tuning variable `name` through `var` and parses it with `f`: `None` when
+/// unset, and a value `f` refuses is an error naming the variable, the value and what was
+/// `expected` (so a benchmark never silently runs the default it was meant to change).
+/// Each stage owns and checks its own variables (the rasterizer's, the GEMM's); the
+/// context reads only its own.
+pub fn tuning_var<T>(
+    var: VarLookup,
+    name: &'static str,
+    expected: &'static str,
+    f: &dyn Fn(&str) -> Option<T>,
+) -> Result<Option<T>> {
+    let bad = |value: String| Error::BadEnv {
+        name,
+        value,
+        expected,
+    };
+    match var(name) {
+        Ok(v) => f(&v).map(Some).ok_or_else(|| bad(v)),
+        Err(std::env::VarError::NotUnicode(v)) => Err(bad(v.to_string_lossy().into())),
+        Err(std::env::VarError::NotPresent) => Ok(None),
+    }
+}
+
+/// `0` or `1` as a flag.
+pub fn flag_value(v: &str) -> Option<bool> {
+    match v {
+        "0" => Some(false),
+        "1" => Some(true),
+        _ => None,
+    }
+}
+
+/// The process environment as a [`VarLookup`].
+pub fn process_env(name: &'static str) -> std::result::Result<String, std::env::VarError> {
+    std::env::var(name)
+}
+
+/// The context's own settings, read when it opens.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Tuning {
-    /// `SAGO_RASTER_BROADCAST=0|1`: the raster kernels' broadcast walk off or on.
-    pub raster_broadcast: Option<bool>,
-    /// `SAGO_RASTER_PIXELS`: pixels per invocation of the broadcast walk, one of
-    /// [`crate::raster::PIXEL_RUNS`].
-    pub raster_pixels: Option<u32>,
-    /// `SAGO_FEATURE_CHUNK`: identity channels per walk of `raster_fwd`, 1 to
-    /// [`crate::raster::MAX_CHANNELS`].
-    pub feature_chunk: Option<u32>,
-    /// `SAGO_GEMM=direct|tiled`: `Some(true)` for the direct GEMM.
-    pub gemm_direct: Option<bool>,
-    /// `SAGO_GEMM_PAIRS=0|1`: the direct GEMM's two-floats-per-load variants off or on
-    /// (on where the device has shaderInt64).
-    pub gemm_pairs: Option<bool>,
     /// `SAGO_VALIDATE=1`: the Khronos validation layer on ("" and 0: off).
     pub validate: bool,
 }
@@ -180,63 +205,18 @@ pub struct Tuning {
 impl Tuning {
     /// From the process environment.
     pub fn from_env() -> Result<Tuning> {
-        Self::from_vars(&|name| std::env::var(name))
+        Self::from_vars(&process_env)
     }
 
     /// From any variable lookup (the tests give their own).
-    pub fn from_vars(
-        var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
-    ) -> Result<Tuning> {
-        fn parse<T>(
-            var: &dyn Fn(&'static str) -> std::result::Result<String, std::env::VarError>,
-            name: &'static str,
-            expected: &'static str,
-            f: &dyn Fn(&str) -> Option<T>,
-        ) -> Result<Option<T>> {
-            let bad = |value: String| Error::BadEnv {
-                name,
-                value,
-                expected,
-            };
-            match var(name) {
-                Ok(v) => f(&v).map(Some).ok_or_else(|| bad(v)),
-                Err(std::env::VarError::NotUnicode(v)) => Err(bad(v.to_string_lossy().into())),
-                Err(std::env::VarError::NotPresent) => Ok(None),
-            }
-        }
-        let int_in = |v: &str, ok: &dyn Fn(u32) -> bool| v.parse::<u32>().ok().filter(|&x| ok(x));
-        let flag = |v: &str| match v {
-            "0" => Some(false),
-            "1" => Some(true),
-            _ => None,
-        };
-        let validate = parse(var, "SAGO_VALIDATE", "0 or 1", &|v| match v {
+    pub fn from_vars(var: VarLookup) -> Result<Tuning> {
+        let validate = tuning_var(var, "SAGO_VALIDATE", "0 or 1", &|v| match v {
             "" | "0" => Some(false),
             "1" => Some(true),
             _ => None,
         })?;
         Ok(Tuning {
             validate: validate.unwrap_or(false),
-            raster_broadcast: parse(var, "SAGO_RASTER_BROADCAST", "0 or 1", &flag)?,
-            raster_pixels: parse(var, "SAGO_RASTER_PIXELS", "one of 1, 2, 4, 8, 16", &|v| {
-                int_in(v, &|p| crate::raster::PIXEL_RUNS.contains(&p))
-            })?,
-            feature_chunk: parse(
-                var,
-                "SAGO_FEATURE_CHUNK",
-                "an integer from 1 to 128",
-                &|v| {
-                    int_in(v, &|c| {
-                        (1..=crate::raster::MAX_CHANNELS as u32).contains(&c)
-                    })
-                },
-            )?,
-            gemm_direct: parse(var, "SAGO_GEMM", "direct or tiled", &|v| match v {
-                "direct" => Some(true),
-                "tiled" => Some(false),
-                _ => None,
-            })?,
-            gemm_pairs: parse(var, "SAGO_GEMM_PAIRS", "0 or 1", &flag)?,
         })
     }
 }
@@ -785,14 +765,20 @@ impl Context {
     }
 }
 
+/// Test helpers for the stages' tuning parsers.
 #[cfg(test)]
-mod tests {
-    use super::{Error, Tuning};
+pub(crate) mod tuning_tests {
+    use super::{Error, VarLookup};
     use std::env::VarError;
 
-    fn with(name: &'static str, value: &str) -> crate::Result<Tuning> {
+    /// Parses with only `name` set to `value`.
+    pub fn with<T>(
+        parse: &dyn Fn(VarLookup) -> crate::Result<T>,
+        name: &'static str,
+        value: &str,
+    ) -> crate::Result<T> {
         let value = value.to_string();
-        Tuning::from_vars(&move |n| {
+        parse(&move |n| {
             if n == name {
                 Ok(value.clone())
             } else {
@@ -801,36 +787,15 @@ mod tests {
         })
     }
 
-    #[test]
-    fn tuning_variables_are_refused_by_name() {
-        assert_eq!(
-            Tuning::from_vars(&|_| Err(VarError::NotPresent)).unwrap(),
-            Tuning::default()
-        );
-        let t = |name, v| with(name, v).unwrap();
-        assert_eq!(t("SAGO_RASTER_PIXELS", "4").raster_pixels, Some(4));
-        assert_eq!(
-            t("SAGO_RASTER_BROADCAST", "0").raster_broadcast,
-            Some(false)
-        );
-        assert_eq!(t("SAGO_FEATURE_CHUNK", "24").feature_chunk, Some(24));
-        assert_eq!(t("SAGO_GEMM", "tiled").gemm_direct, Some(false));
-        assert_eq!(t("SAGO_GEMM", "direct").gemm_direct, Some(true));
-        assert_eq!(t("SAGO_GEMM_PAIRS", "0").gemm_pairs, Some(false));
-        assert!(t("SAGO_VALIDATE", "1").validate);
-        assert!(!t("SAGO_VALIDATE", "0").validate && !t("SAGO_VALIDATE", "").validate);
-        for (name, good, bad) in [
-            ("SAGO_RASTER_PIXELS", "8", "3"),
-            ("SAGO_RASTER_PIXELS", "16", "eight"),
-            ("SAGO_RASTER_BROADCAST", "0", "yes"),
-            ("SAGO_FEATURE_CHUNK", "128", "0"),
-            ("SAGO_FEATURE_CHUNK", "1", "129"),
-            ("SAGO_GEMM", "tiled", "fast"),
-            ("SAGO_GEMM_PAIRS", "1", "on"),
-            ("SAGO_VALIDATE", "1", "true"),
-        ] {
-            with(name, good).unwrap_or_else(|e| panic!("{name}={good}: {e}"));
-            match with(name, bad) {
+    /// Each (variable, a good value, a bad value): the good one parses, the bad one is
+    /// refused by an error naming both.
+    pub fn refusals<T: std::fmt::Debug>(
+        parse: &dyn Fn(VarLookup) -> crate::Result<T>,
+        cases: &[(&'static str, &str, &str)],
+    ) {
+        for &(name, good, bad) in cases {
+            with(parse, name, good).unwrap_or_else(|e| panic!("{name}={good}: {e}"));
+            match with(parse, name, bad) {
                 Err(e @ Error::BadEnv { .. }) => {
                     let m = e.to_string();
                     assert!(m.contains(name) && m.contains(bad), "{m}");
@@ -838,5 +803,24 @@ mod tests {
                 other => panic!("{name}={bad} accepted: {other:?}"),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tuning_tests::{refusals, with};
+    use super::Tuning;
+    use std::env::VarError;
+
+    #[test]
+    fn context_variables_are_refused_by_name() {
+        assert_eq!(
+            Tuning::from_vars(&|_| Err(VarError::NotPresent)).unwrap(),
+            Tuning::default()
+        );
+        let t = |v| with(&Tuning::from_vars, "SAGO_VALIDATE", v).unwrap();
+        assert!(t("1").validate);
+        assert!(!t("0").validate && !t("").validate);
+        refusals(&Tuning::from_vars, &[("SAGO_VALIDATE", "1", "true")]);
     }
 }

@@ -398,6 +398,11 @@ impl sago_tools::gold_train::Progress for Bar {
             self.0.suspend(|| eprintln!("{line}"));
         }
     }
+    fn line(&mut self, line: &str) {
+        if self.1 {
+            self.0.suspend(|| eprintln!("{line}"));
+        }
+    }
     fn stop(&self) -> bool {
         STOP.load(std::sync::atomic::Ordering::Relaxed)
     }
