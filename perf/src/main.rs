@@ -132,10 +132,30 @@ enum Cmd {
         /// `full`, `span` or `both`.
         #[arg(long, default_value = "both")]
         identity: String,
-        #[arg(long, default_value_t = 60)]
-        views: u32,
+        /// Views of the scene (default 60; 8 with --scaling).
+        #[arg(long)]
+        views: Option<u32>,
         #[arg(long, default_value_t = 128)]
         res: u32,
+        /// Iterations per second over resolution × Gaussians × identity mode instead (a
+        /// fixed count of random Gaussians per cell, no densification).
+        #[arg(long)]
+        scaling: bool,
+        /// With --scaling: the resolutions (square, px).
+        #[arg(long, default_value = "64,128,256,512", value_delimiter = ',')]
+        scaling_res: Vec<u32>,
+        /// With --scaling: the Gaussian counts.
+        #[arg(long, default_value = "10000,30000,100000", value_delimiter = ',')]
+        scaling_gaussians: Vec<usize>,
+        /// With --scaling: `colour`, `span`, `full`, comma-separated.
+        #[arg(long, default_value = "colour,span,full")]
+        scaling_modes: String,
+        /// With --scaling: iterations timed per cell (after views + 3 warm-up iterations).
+        #[arg(long, default_value_t = 8)]
+        scaling_iterations: u32,
+        /// With --scaling: write the plot of it/s against pixels × Gaussians here (PNG).
+        #[arg(long)]
+        plot: Option<std::path::PathBuf>,
         /// Override one fit setting, KEY=VALUE in TOML (repeatable), as `sago-fit --set`,
         /// e.g. `--set span_lr_scale=1`.
         #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -390,13 +410,43 @@ fn main() {
             })
         }
         Cmd::Fit {
+            scaling: true,
+            views,
+            scaling_res,
+            scaling_gaussians,
+            scaling_modes,
+            scaling_iterations,
+            plot,
+            set,
+            json,
+            ..
+        } => fit::Mode::parse(&scaling_modes)
+            .map_err(Into::into)
+            .and_then(|modes| {
+                if scaling_res.contains(&0) || scaling_gaussians.contains(&0) {
+                    return Err("--scaling-res and --scaling-gaussians must be positive".into());
+                }
+                fit::scaling(&fit::Scaling {
+                    res: scaling_res,
+                    gaussians: scaling_gaussians,
+                    modes,
+                    views: views.unwrap_or(8).max(1),
+                    measure: scaling_iterations.max(1),
+                    plot,
+                    sets: set,
+                    json,
+                })
+            }),
+        Cmd::Fit {
             iterations,
             identity,
             views,
             res,
             set,
             json,
+            ..
         } => {
+            let views = views.unwrap_or(60);
             use sago_tools::fit::Identity;
             let ids: &[Identity] = match identity.as_str() {
                 "full" => &[Identity::Full],

@@ -459,6 +459,8 @@ pub fn run_batch(
             b
         })
         .collect();
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_line = vec![std::time::Instant::now(); slots.len()];
     if opts.output == Output::Json {
         println!(
             "{}",
@@ -541,8 +543,30 @@ pub fn run_batch(
                 }
                 Event::Progress(slot, name, st) => {
                     slots[slot].set_position(st.iteration as u64);
-                    slots[slot].set_message(format!("loss {:.4}, PSNR {:.2} dB", st.loss, st.psnr));
-                    if opts.output == Output::Json {
+                    if st.measured {
+                        slots[slot]
+                            .set_message(format!("loss {:.4}, PSNR {:.2} dB", st.loss, st.psnr));
+                    }
+                    if opts.output != Output::Json {
+                        if let Some(note) = st.slow_note() {
+                            multi.suspend(|| eprintln!("{name}: {note}"));
+                        }
+                    }
+                    // Bars without a terminal draw nothing: a plain line per scene at most
+                    // every MEASURE_EVERY_S instead (Slurm logs).
+                    if opts.output == Output::Bars && !tty && st.measured {
+                        let last = &mut last_line[slot];
+                        if last.elapsed().as_secs_f64() >= crate::fit::MEASURE_EVERY_S
+                            || st.iteration == cfg.iterations
+                        {
+                            *last = std::time::Instant::now();
+                            eprintln!(
+                                "{name}: iteration {}/{}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {:.2} s/iteration",
+                                st.iteration, cfg.iterations, st.loss, st.psnr, st.gaussians, st.seconds
+                            );
+                        }
+                    }
+                    if opts.output == Output::Json && st.measured {
                         println!(
                             "{}",
                             serde_json::json!({"event": "progress", "scene": name,
@@ -661,7 +685,9 @@ fn fit_one(
         let mut curve: Vec<IterStats> = vec![];
         let fitted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             fit_with_stats(ctx, scene, cfg, &tmp, None, stop, |s| {
-                curve.push(s);
+                if s.measured {
+                    curve.push(s);
+                }
                 progress(s);
             })
         }));

@@ -90,7 +90,12 @@ pub struct FitConfig {
     pub span_lr_scale: f64,
     pub sh_degree_max: u32,
     pub sh_degree_interval: u32,
+    /// Random initial Gaussians of a scene without points (0: from the views' resolution,
+    /// [`auto_init_points`]).
     pub random_init_points: usize,
+    /// Start from the scene's points when it has them (false: a random start, as for a
+    /// scene without points).
+    pub init_points: bool,
     /// Skip the Adam update of Gaussians not visible in the iteration's view.
     pub selective_adam: bool,
     /// Iterations between checkpoints (0: only at the end and on interruption).
@@ -200,7 +205,8 @@ impl Default for FitConfig {
             span_lr_scale: 0.0,
             sh_degree_max: 3,
             sh_degree_interval: 1000,
-            random_init_points: 100_000,
+            random_init_points: 0,
+            init_points: true,
             selective_adam: false,
             checkpoint_interval: 1000,
             init_opacity: 0.1,
@@ -391,6 +397,82 @@ impl FitScene {
                 }
             }),
         })
+    }
+}
+
+/// Initial Gaussians of a scene without points when `random_init_points` is 0: half the
+/// pixels of its largest view, within [`MIN_AUTO_INIT`, `MAX_AUTO_INIT`]. A random cloud
+/// is only a start (densification grows it where the views need detail), and beyond a few
+/// Gaussians per pixel every pixel walks long lists of Gaussians that are about to be pruned:
+/// the old fixed default, 100 000, made a 64×64 capture take 41 s per iteration.
+pub fn auto_init_points(cams: &[Camera]) -> usize {
+    let px = cams
+        .iter()
+        .map(|c| c.width as usize * c.height as usize)
+        .max()
+        .unwrap_or(0);
+    (px / 2).clamp(MIN_AUTO_INIT, MAX_AUTO_INIT)
+}
+
+pub const MIN_AUTO_INIT: usize = 1_000;
+pub const MAX_AUTO_INIT: usize = 100_000;
+
+/// Whether `p` projects into `cam`'s image in front of its near plane; its depth if so.
+fn depth_in_view(cam: &Camera, p: [f32; 3]) -> Option<f32> {
+    let v = &cam.viewmat;
+    let q: [f32; 3] =
+        std::array::from_fn(|r| v[r][0] * p[0] + v[r][1] * p[1] + v[r][2] * p[2] + v[r][3]);
+    if q[2] <= cam.near.max(1e-6) {
+        return None;
+    }
+    let (u, w) = (cam.fx * q[0] / q[2] + cam.cx, cam.fy * q[1] / q[2] + cam.cy);
+    (u >= 0.0 && u < cam.width as f32 && w >= 0.0 && w < cam.height as f32).then_some(q[2])
+}
+
+/// `n` points uniform in the cube of side `extent` around `centre`, kept only where at
+/// least two views (one, for a single view) see them: points behind or beside every camera
+/// never receive a gradient and only cost intersections. After 64·n draws the rest are
+/// taken as drawn (a cube the cameras barely see).
+fn random_points_in_views(
+    cams: &[Camera],
+    centre: [f32; 3],
+    extent: f32,
+    n: usize,
+    rng: &mut impl rand::Rng,
+) -> Vec<[f32; 3]> {
+    let need = cams.len().min(2);
+    let mut out = Vec::with_capacity(n);
+    let mut draws = 0usize;
+    while out.len() < n {
+        let p: [f32; 3] = std::array::from_fn(|k| centre[k] + rng.gen_range(-0.5..0.5) * extent);
+        draws += 1;
+        let seen = cams
+            .iter()
+            .filter(|c| depth_in_view(c, p).is_some())
+            .take(need)
+            .count();
+        if seen >= need || draws > 64 * n {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// The most pixels an initial Gaussian's 3σ radius may span in any view that sees it: two
+/// tiles. Larger ones cross many tiles' lists, and the pixel walks of a random start are
+/// then dominated by a few Gaussians near the cameras.
+pub const MAX_INIT_RADIUS_PX: f32 = 2.0 * sago_engine::raster::TILE as f32;
+
+/// Caps each initial scale (world units, `scales[i]` for `pts[i]`) so that its 3σ radius
+/// spans at most [`MAX_INIT_RADIUS_PX`] in every view that sees its centre.
+fn cap_initial_scales(pts: &[[f32; 3]], scales: &mut [f32], cams: &[Camera]) {
+    for (p, s) in pts.iter().zip(scales.iter_mut()) {
+        for c in cams {
+            if let Some(z) = depth_in_view(c, *p) {
+                let cap = MAX_INIT_RADIUS_PX / 3.0 * z / c.fx.max(c.fy);
+                *s = s.min(cap);
+            }
+        }
     }
 }
 
@@ -906,8 +988,8 @@ fn densify_model(
     Ok(())
 }
 
-/// Fits `scene` and writes the run into `out`. `progress(iteration, loss)` is called now and
-/// then.
+/// Fits `scene` and writes the run into `out`. `progress(iteration, loss)` is called after
+/// every iteration, with the last measured loss ([`IterStats`]).
 pub fn fit(
     ctx: &Context,
     scene: &FitScene,
@@ -922,14 +1004,64 @@ pub fn fit(
     })
 }
 
-/// What [`fit_with_stats`] reports every 50 iterations (and at the last one).
+/// What [`fit_with_stats`] reports after every iteration.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct IterStats {
     pub iteration: u32,
-    /// Photometric + identity loss of the iteration's view.
+    /// Photometric + identity loss of the last measured iteration's view (NaN before the
+    /// first measurement).
     pub loss: f64,
-    /// PSNR (dB) of the iteration's render of its view (before that iteration's update).
+    /// PSNR (dB) of the last measured iteration's render of its view (before that
+    /// iteration's update).
     pub psnr: f64,
+    /// Whether loss and PSNR were measured at this iteration: every 50th, the last, and
+    /// any iteration [`MEASURE_EVERY_S`] after the previous measurement.
+    pub measured: bool,
+    /// Wall time of this iteration.
+    pub seconds: f64,
+    /// Gaussians after this iteration.
+    pub gaussians: usize,
+    /// Tile intersections of this iteration's view, and its pixels.
+    pub intersections: u32,
+    pub pixels: u32,
+}
+
+/// Longest wall time between two measured iterations, so that a slow fit still reports
+/// its loss (the progress lines of a log follow this).
+pub const MEASURE_EVERY_S: f64 = 10.0;
+
+/// An iteration slower than this is reported with what makes it slow.
+pub const SLOW_ITERATION_S: f64 = 60.0;
+
+impl IterStats {
+    /// A measured point of a loss curve (read back from a file).
+    pub fn point(iteration: u32, loss: f64, psnr: f64) -> Self {
+        IterStats {
+            iteration,
+            loss,
+            psnr,
+            measured: true,
+            seconds: 0.0,
+            gaussians: 0,
+            intersections: 0,
+            pixels: 0,
+        }
+    }
+
+    /// Why this iteration was slow, when it took over [`SLOW_ITERATION_S`].
+    pub fn slow_note(&self) -> Option<String> {
+        (self.seconds > SLOW_ITERATION_S).then(|| {
+            format!(
+                "iteration {} took {:.0} s: {} Gaussians, {} tile intersections in its view ({:.0} per pixel); \
+                 fewer Gaussians (`random_init_points`, `max_gaussians`) or smaller initial scales make iterations faster",
+                self.iteration,
+                self.seconds,
+                self.gaussians,
+                self.intersections,
+                self.intersections as f64 / self.pixels.max(1) as f64
+            )
+        })
+    }
 }
 
 /// [`fit`], reporting [`IterStats`] (loss and the training view's PSNR) now and then.
@@ -1057,9 +1189,12 @@ pub fn fit_with_stats(
             .fold(0.0f32, f32::max)
             .max(1e-3);
     let (xyz, rgb): (Vec<[f32; 3]>, Vec<[u8; 3]>) = match &scene.points {
-        Some((x, c)) if !x.is_empty() => (x.clone(), c.clone()),
+        Some((x, c)) if !x.is_empty() && cfg.init_points => (x.clone(), c.clone()),
         _ => {
-            let n = cfg.random_init_points;
+            let n = match cfg.random_init_points {
+                0 => auto_init_points(&scene.cameras),
+                n => n,
+            };
             // A cube of side `extent` around what the cameras look at, or around the
             // cameras when they do not converge on one point.
             let axes: Vec<([f32; 3], [f32; 3])> = scene
@@ -1069,9 +1204,7 @@ pub fn fit_with_stats(
                 .map(|(c, o)| (*o, [c.viewmat[2][0], c.viewmat[2][1], c.viewmat[2][2]]))
                 .collect();
             let centre = look_at_point(&axes).unwrap_or(mean_c);
-            let x = (0..n)
-                .map(|_| std::array::from_fn(|k| centre[k] + rng.gen_range(-0.5..0.5) * extent))
-                .collect();
+            let x = random_points_in_views(&scene.cameras, centre, extent, n, &mut rng);
             let c = (0..n).map(|_| [rng.gen(), rng.gen(), rng.gen()]).collect();
             (x, c)
         }
@@ -1081,7 +1214,9 @@ pub fn fit_with_stats(
     let dists = if resume.is_some() {
         vec![1.0; xyz.len()]
     } else {
-        knn3_mean_dist(&xyz)
+        let mut d = knn3_mean_dist(&xyz);
+        cap_initial_scales(&xyz, &mut d, &scene.cameras);
+        d
     };
     let deg = cfg.sh_degree_max.min(3);
     let k = ((deg + 1) * (deg + 1)) as usize;
@@ -1441,10 +1576,14 @@ pub fn fit_with_stats(
         ),
         None => "no checkpoint was written yet".to_string(),
     };
+    let mut last_measured = Instant::now();
+    let mut last_psnr = f64::NAN;
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
         }
+        let it_start = Instant::now();
+        let mut isects: u32;
         let want_sh = (it / cfg.sh_degree_interval.max(1)).min(deg);
         if want_sh != sh {
             sh = want_sh;
@@ -1479,6 +1618,7 @@ pub fn fit_with_stats(
             let (prog, rb) = programs[v].as_ref().expect("built above");
             ctx.run(prog).map_err(e)?;
             let t: Vec<u32> = prog.read_vec(*rb).map_err(e)?;
+            isects = t[0];
             if t[1] == 0 {
                 break;
             }
@@ -1593,7 +1733,11 @@ pub fn fit_with_stats(
             save(&model, it)?;
             last_saved = Some(it);
         }
-        if it % 50 == 0 || it == cfg.iterations {
+        let measure = it % 50 == 0
+            || it == cfg.iterations
+            || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
+        if measure {
+            last_measured = Instant::now();
             let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
             let fl = dev.feat.read(ctx, cfg.lambda_feature as f32).map_err(e)?;
             let l3 = match (&reg, reg_ran) {
@@ -1612,13 +1756,18 @@ pub fn fit_with_stats(
                 .iter()
                 .map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
                 .collect();
-            let view_psnr = psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
-            progress(IterStats {
-                iteration: it,
-                loss: last_loss,
-                psnr: view_psnr,
-            });
+            last_psnr = psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
         }
+        progress(IterStats {
+            iteration: it,
+            loss: last_loss,
+            psnr: last_psnr,
+            measured: measure,
+            seconds: it_start.elapsed().as_secs_f64(),
+            gaussians: model.n,
+            intersections: isects,
+            pixels: w * h,
+        });
     }
     save(&model, last_it)?;
     if stop.load(std::sync::atomic::Ordering::Relaxed) {

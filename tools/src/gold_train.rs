@@ -350,7 +350,11 @@ impl Moments {
             channels,
             s1: vec![0.0; channels],
             s2: vec![0.0; channels],
-            sxx: if cross { vec![0.0; channels * channels] } else { vec![] },
+            sxx: if cross {
+                vec![0.0; channels * channels]
+            } else {
+                vec![]
+            },
             n: 0,
         }
     }
@@ -1137,14 +1141,15 @@ mod tests {
         // Rows x = a·u + b·v + offset, 6 channels with very different scales: the
         // standardised rows lie in a plane, which two axes must carry entirely.
         let scale = [1.0, 40.0, 0.02, 3.0, 7.0, 0.5];
-        let (u, v) = ([1.0, -0.5, 0.3, 0.0, 2.0, 1.0], [0.2, 1.0, -1.0, 0.7, 0.0, -0.4]);
+        let (u, v) = (
+            [1.0, -0.5, 0.3, 0.0, 2.0, 1.0],
+            [0.2, 1.0, -1.0, 0.7, 0.0, -0.4],
+        );
         let mut m = Moments::new(6, true);
         let mut rows = vec![];
-        let mut seed = 3u32;
-        for _ in 0..500 {
+        for seed in 3u32..503 {
             let a = sago_engine::nn::random::normal(seed, 0);
             let b = sago_engine::nn::random::normal(seed, 1);
-            seed += 1;
             let row: Vec<f64> = (0..6)
                 .map(|i| scale[i] * (a * u[i] + b * v[i] + i as f64))
                 .map(|x| half::f16::from_f64(x).to_f64())
@@ -1158,12 +1163,18 @@ mod tests {
         assert!((st.explained - 1.0).abs() < 1e-5, "{}", st.explained);
         // Projecting onto the axes and back reproduces each standardised row.
         for row in rows.iter().take(50) {
-            let bits: Vec<u16> = row.iter().map(|&x| half::f16::from_f64(x).to_bits()).collect();
+            let bits: Vec<u16> = row
+                .iter()
+                .map(|&x| half::f16::from_f64(x).to_bits())
+                .collect();
             let y = st.apply(&bits);
-            for i in 0..6 {
-                let z = (half::f16::from_bits(bits[i]).to_f32() - st.mean[i]) / st.std[i];
+            for (i, &b) in bits.iter().enumerate() {
+                let z = (half::f16::from_bits(b).to_f32() - st.mean[i]) / st.std[i];
                 let back: f32 = (0..2).map(|k| y[k] * st.components[k * 6 + i]).sum();
-                assert!((back - z).abs() < PCA_TOL * (1.0 + z.abs()), "{back} vs {z}");
+                assert!(
+                    (back - z).abs() < PCA_TOL * (1.0 + z.abs()),
+                    "{back} vs {z}"
+                );
             }
         }
         // Without axes, `apply` only standardises.

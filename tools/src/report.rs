@@ -88,11 +88,11 @@ pub fn read_curve(path: &Path) -> Result<Vec<IterStats>, String> {
         if f.len() != 3 {
             return Err(bad());
         }
-        out.push(IterStats {
-            iteration: f[0].parse().map_err(|_| bad())?,
-            loss: f[1].parse().map_err(|_| bad())?,
-            psnr: f[2].parse().map_err(|_| bad())?,
-        });
+        out.push(IterStats::point(
+            f[0].parse().map_err(|_| bad())?,
+            f[1].parse().map_err(|_| bad())?,
+            f[2].parse().map_err(|_| bad())?,
+        ));
     }
     Ok(out)
 }
@@ -448,6 +448,75 @@ pub fn plot_curves(path: &Path, scenes: &[(&str, &[IterStats])]) -> Result<(), S
     })
 }
 
+/// Iterations per second against pixels × Gaussians, log-log, one line per series
+/// (`sago-bench fit --scaling`).
+pub fn plot_scaling(path: &Path, series: &[(&str, &[(f64, f64)])]) -> Result<(), String> {
+    let pe = plot_err(path);
+    let pts = || {
+        series
+            .iter()
+            .flat_map(|s| s.1.iter())
+            .filter(|p| p.0 > 0.0 && p.1 > 0.0)
+    };
+    let fold = |f: fn(&(f64, f64)) -> f64| {
+        pts()
+            .map(f)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |a, v| {
+                (a.0.min(v), a.1.max(v))
+            })
+    };
+    let widen = |(lo, hi): (f64, f64)| {
+        if lo.is_finite() {
+            (lo / 1.5, hi * 1.5)
+        } else {
+            (1.0, 10.0)
+        }
+    };
+    let (x0, x1) = widen(fold(|p| p.0));
+    let (y0, y1) = widen(fold(|p| p.1));
+    png(path, 800, 560, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption("fit iterations per second", ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
+            .map_err(&pe)?;
+        chart
+            .configure_mesh()
+            .x_desc("pixels per view × Gaussians")
+            .y_desc("iterations / s")
+            .x_label_formatter(&|v| format!("{v:.0e}"))
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(&pe)?;
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let colour = Palette99::pick(i).to_rgba();
+            let mut sorted: Vec<(f64, f64)> = pts
+                .iter()
+                .copied()
+                .filter(|p| p.0 > 0.0 && p.1 > 0.0)
+                .collect();
+            sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+            chart
+                .draw_series(sorted.iter().map(|&p| Circle::new(p, 4, colour.filled())))
+                .map_err(&pe)?
+                .label(name.to_string())
+                .legend(move |(x, y)| Circle::new((x, y), 4, colour.filled()));
+            chart
+                .draw_series(LineSeries::new(sorted, colour.stroke_width(1)))
+                .map_err(&pe)?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(&pe)?;
+        Ok(())
+    })
+}
+
 /// Histogram of per-scene fit times (seconds).
 pub fn plot_histogram(path: &Path, secs: &[f64]) -> Result<(), String> {
     let pe = plot_err(path);
@@ -517,22 +586,16 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         plot_kernel_bars(&dir.join("k.png"), &p).unwrap();
         let c = [
-            IterStats {
-                iteration: 50,
-                loss: 0.5,
-                psnr: 15.0,
-            },
-            IterStats {
-                iteration: 100,
-                loss: 0.3,
-                psnr: 18.0,
-            },
+            IterStats::point(50, 0.5, 15.0),
+            IterStats::point(100, 0.3, 18.0),
         ];
         plot_curves(&dir.join("c.png"), &[("a", &c[..]), ("b", &c[..1])]).unwrap();
         plot_histogram(&dir.join("h.png"), &[1.0, 2.0, 2.5, 7.0]).unwrap();
         plot_histogram(&dir.join("h0.png"), &[]).unwrap();
         plot_curves(&dir.join("c0.png"), &[]).unwrap();
-        for f in ["k.png", "c.png", "h.png"] {
+        plot_scaling(&dir.join("s.png"), &[("a", &[(1e6, 2.0), (4e6, 0.7)][..])]).unwrap();
+        plot_scaling(&dir.join("s0.png"), &[]).unwrap();
+        for f in ["k.png", "c.png", "h.png", "s.png"] {
             let img = sago_datasets::image_io::read_image(&dir.join(f)).unwrap();
             assert!(img.width > 100);
         }

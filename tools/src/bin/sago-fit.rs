@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
-use sago_tools::fit::{fit, FitConfig, FitScene, Identity};
+use sago_tools::fit::{fit_with_stats, FitConfig, FitScene, Identity, MEASURE_EVERY_S};
 
 #[derive(Parser)]
 #[command(
@@ -261,22 +261,30 @@ fn run(cli: &Cli) -> Result<(), String> {
     } else {
         indicatif::ProgressBar::new(cfg.iterations as u64)
     };
-    let summary = fit(
-        &ctx,
-        &scene,
-        &cfg,
-        &out,
-        resume.as_ref(),
-        &STOP,
-        |it, loss| {
-            bar.set_position(it as u64);
-            bar.set_message(format!("loss {loss:.4}"));
-            // Without a terminal the bar is hidden: log lines instead (not with --json).
-            if !tty && !cli.json && (it % 250 == 0 || it == total) {
-                eprintln!("iteration {it}/{total}: loss {loss:.4}");
-            }
-        },
-    )?;
+    let mut last_line = std::time::Instant::now();
+    let summary = fit_with_stats(&ctx, &scene, &cfg, &out, resume.as_ref(), &STOP, |st| {
+        let it = st.iteration;
+        bar.set_position(it as u64);
+        if st.measured {
+            bar.set_message(format!("loss {:.4}, PSNR {:.2} dB", st.loss, st.psnr));
+        }
+        if cli.json {
+            return;
+        }
+        if let Some(note) = st.slow_note() {
+            bar.suspend(|| eprintln!("{note}"));
+        }
+        // Without a terminal the bar is hidden: a log line at most every
+        // MEASURE_EVERY_S (each with a fresh loss), and at the end.
+        let due = last_line.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
+        if !tty && st.measured && (due || it == total) {
+            last_line = std::time::Instant::now();
+            eprintln!(
+                    "iteration {it}/{total}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {:.2} s/iteration",
+                    st.loss, st.psnr, st.gaussians, st.seconds
+                );
+        }
+    })?;
     bar.finish_and_clear();
     let device = ctx.info().name.clone();
     ctx.close().map_err(|e| e.to_string())?;
