@@ -3,6 +3,7 @@
 
 pub mod densify;
 pub mod error;
+pub mod fitter;
 pub mod gold;
 pub mod kernel;
 pub mod loss;

@@ -21,23 +21,15 @@ use std::time::Instant;
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
-use sago_engine::densify::{
-    record_opacity_reset, Densifier, DensifyParams, DensifyStats, GroupKind,
-};
-use sago_engine::loss::{FeatureLoss, LossWeights, PhotometricLoss};
+use sago_engine::densify::DensifyParams;
+use sago_engine::fitter::{Fitter, FitterSetup, ViewInputs, GROUPS};
+use sago_engine::loss::LossWeights;
 use sago_engine::metrics::{label_metrics, psnr, ssim, LabelOptions};
-use sago_engine::optim::{record_adam, AdamConfig, AdamHyper, AdamState, AdamStep};
-use sago_engine::raster::{
-    record_render_ids, Camera, FrameBuffers, GaussianBuffers, GaussiansHost, GradBuffers,
-    ParamGrads, Precision, Rasterizer, BACKGROUND_ID,
-};
-use sago_engine::reg3d::Reg3d;
-use sago_engine::{Buffer, Context, MemoryLocation, Program, ReadBack, Recording};
+use sago_engine::optim::AdamConfig;
+use sago_engine::raster::{Camera, GaussiansHost, BACKGROUND_ID};
+use sago_engine::{Context, MemoryLocation};
 
 const SH_C0: f32 = 0.282_094_8;
-
-/// The parameter groups, as named in checkpoints and NaN reports.
-const GROUPS: [&str; 6] = ["means", "log_scales", "quats", "opacity", "sh", "features"];
 
 /// How identity features are parameterised (SPEC §1.4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -794,198 +786,11 @@ impl Checkpoint {
     }
 }
 
-struct Device {
-    raster: Rasterizer,
-    out: FrameBuffers,
-    g2: GradBuffers,
-    g3: ParamGrads,
-    photo: PhotometricLoss,
-    feat: FeatureLoss,
-    d_rgb: Buffer,
-    d_feat: Buffer,
-}
-
-/// The parameters, Adam moments and densification statistics on the device, for `n`
-/// Gaussians; densification replaces them with compacted arrays.
-struct Model {
-    n: usize,
-    buffers: GaussianBuffers,
-    /// f32 master features when they are rendered from an f16 copy.
-    master: Option<Buffer>,
-    states: Vec<AdamState>,
-    stats: DensifyStats,
-}
-
-impl Model {
-    fn feat_params(&self) -> &Buffer {
-        self.master.as_ref().unwrap_or(&self.buffers.features)
-    }
-
-    /// The six groups Adam updates, in the order of `GROUPS`.
-    fn params(&self) -> [&Buffer; 6] {
-        let b = &self.buffers;
-        [
-            &b.means,
-            &b.log_scales,
-            &b.quats,
-            &b.opacity_logits,
-            &b.sh,
-            self.feat_params(),
-        ]
-    }
-}
-
-impl Device {
-    /// Gaussian capacity of the rasterizer's per-Gaussian arrays for `n` Gaussians, with
-    /// headroom so that densification does not reallocate them every time.
-    fn raster_capacity(&self, n: usize) -> u32 {
-        (n + n / 4).max(1) as u32
-    }
-}
-
-/// One densification step: decision and scan on the device, then (once the new count is
-/// known, a 4-byte read-back) every group and moment compacted into new arrays. Beyond
-/// `max_gaussians` the step is redone as prune-only.
-fn densify_model(
-    ctx: &Context,
-    model: &mut Model,
-    dev: &mut Device,
-    p: &DensifyParams,
-    cfg: &FitConfig,
-    stride: &[usize; 6],
-    deg: u32,
-) -> Result<(), String> {
-    let e = |e: sago_engine::Error| e.to_string();
-    let n = model.n as u32;
-    let den = Densifier::new(ctx, n).map_err(e)?;
-    let mark = |p: &DensifyParams| -> Result<u32, String> {
-        let mut rec = Recording::new();
-        den.record_mark(
-            &mut rec,
-            &model.stats,
-            &model.buffers.log_scales,
-            &model.buffers.opacity_logits,
-            p,
-        )
-        .map_err(e)?;
-        ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
-        Ok(ctx.download_vec::<u32>(&den.total, 1).map_err(e)?[0])
-    };
-    let mut total = mark(p)?;
-    if cfg.max_gaussians > 0 && total as usize > cfg.max_gaussians.max(model.n) {
-        total = mark(&DensifyParams { grow: false, ..*p })?;
-    }
-    let m = total as usize;
-    let alloc = |name: &str, scalars: usize, bytes: usize| {
-        ctx.buffer(
-            name,
-            (scalars * bytes).max(4) as u64,
-            MemoryLocation::Device,
-        )
-        .map_err(e)
-    };
-    let b = &model.buffers;
-    let f16 = model.master.is_some();
-    let names = sago_engine::densify::GROUP_NAMES;
-    let new: Vec<Buffer> = (0..6)
-        .map(|i| {
-            let bytes = if i == 5 && f16 { 2 } else { 4 };
-            alloc(&format!("gaussians.{}", names[i]), stride[i] * m, bytes)
-        })
-        .collect::<Result<_, _>>()?;
-    let new_master = match f16 {
-        true => Some(alloc("fit.features_f32", stride[5] * m, 4)?),
-        false => None,
-    };
-    let mut rec = Recording::new();
-    let src = model.params();
-    for i in 0..6 {
-        let kind = match i {
-            0 => GroupKind::Means {
-                log_scales: &b.log_scales,
-                quats: &b.quats,
-            },
-            1 => GroupKind::LogScale,
-            _ => GroupKind::Param,
-        };
-        let st = stride[i] as u32;
-        if i == 5 {
-            if let Some(nm) = &new_master {
-                den.record_apply(
-                    &mut rec,
-                    src[5],
-                    nm,
-                    st,
-                    kind,
-                    false,
-                    p.seed,
-                    "features_f32",
-                )
-                .map_err(e)?;
-            }
-        }
-        den.record_apply(
-            &mut rec,
-            src[i],
-            &new[i],
-            st,
-            kind,
-            i == 5 && f16,
-            p.seed,
-            names[i],
-        )
-        .map_err(e)?;
-    }
-    let mut states = vec![];
-    for (i, old) in model.states.iter().enumerate() {
-        let count = stride[i] * m;
-        let st = AdamState {
-            m: alloc(&format!("adam.{}.m", GROUPS[i]), count, 4)?,
-            v: alloc(&format!("adam.{}.v", GROUPS[i]), count, 4)?,
-            count: count as u32,
-        };
-        for (from, to) in [(&old.m, &st.m), (&old.v, &st.v)] {
-            den.record_apply(
-                &mut rec,
-                from,
-                to,
-                stride[i] as u32,
-                GroupKind::Moment,
-                false,
-                p.seed,
-                "moments",
-            )
-            .map_err(e)?;
-        }
-        states.push(st);
-    }
-    ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
-    drop(rec);
-    let mut it = new.into_iter();
-    let mut next = || it.next().expect("six groups");
-    model.buffers = GaussianBuffers {
-        len: total,
-        sh_degree: b.sh_degree,
-        channels: b.channels,
-        precision: b.precision,
-        means: next(),
-        log_scales: next(),
-        quats: next(),
-        opacity_logits: next(),
-        sh: next(),
-        features: next(),
-    };
-    model.master = new_master;
-    model.states = states;
-    model.n = m;
-    model.stats = DensifyStats::new(ctx, total).map_err(e)?;
-    dev.g2 = GradBuffers::new(ctx, total, stride[5] as u32).map_err(e)?;
-    dev.g3 = ParamGrads::new(ctx, total, deg).map_err(e)?;
-    if dev.raster.gaussian_capacity() < total {
-        dev.raster =
-            Rasterizer::new(ctx, dev.raster_capacity(m), dev.raster.isect_capacity()).map_err(e)?;
-    }
-    Ok(())
+/// A render in [0, 1] as RGB8.
+fn to_rgb8(rgb: &[f32]) -> Vec<u8> {
+    rgb.iter()
+        .map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect()
 }
 
 /// Fits `scene` and writes the run into `out`. `progress(iteration, loss)` is called after
@@ -1237,7 +1042,6 @@ pub fn fit_with_stats(
             g.sh[i * k * 3 + ch] = (v as f32 / 255.0 - 0.5) / SH_C0;
         }
     }
-    let groups = GROUPS;
     let start = match resume {
         None => 1,
         Some(ck) => {
@@ -1275,66 +1079,13 @@ pub fn fit_with_stats(
     };
     let n = g.len();
 
-    // Device state.
-    let precision = Precision::for_device(ctx);
-    let stride = [3usize, 3, 4, 1, 3 * k, channels];
-    let buffers = GaussianBuffers::upload_with(ctx, &g, precision).map_err(e)?;
-    let master = match precision {
-        Precision::F32 => None,
-        Precision::F16 => Some(
-            ctx.buffer_from(
-                "fit.features_f32",
-                if g.features.is_empty() {
-                    &[0.0f32][..]
-                } else {
-                    &g.features
-                },
-            )
-            .map_err(e)?,
-        ),
-    };
-    let states: Vec<AdamState> = groups
-        .iter()
-        .zip(stride)
-        .map(|(name, st)| AdamState::new(ctx, name, (st * n) as u32))
-        .collect::<Result<_, _>>()
-        .map_err(e)?;
-    let mut model = Model {
-        n,
-        buffers,
-        master,
-        states,
-        stats: DensifyStats::new(ctx, n as u32).map_err(e)?,
-    };
-    let targets: Vec<Buffer> = scene
-        .images
-        .iter()
-        .map(|img| {
-            let f: Vec<f32> = img.iter().map(|&b| b as f32 / 255.0).collect();
-            ctx.buffer_from("fit.target", &f)
-        })
-        .collect::<Result<_, _>>()
-        .map_err(e)?;
     // Per view: the masks the target is built from and the code of each.
-    let (mask_bufs, codes_bufs, masks_per_view): (Vec<Buffer>, Vec<Buffer>, usize) = match gold {
-        Some(g) => {
-            let m: Vec<Buffer> = g
-                .masks
-                .iter()
-                .map(|m| ctx.buffer_from("fit.masks", m))
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
-            let c: Vec<Buffer> = g
-                .mask_codes
-                .iter()
-                .map(|c| ctx.buffer_from("fit.codes", c))
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
-            (m, c, g.k)
-        }
+    let (view_masks, view_codes, masks_per_view): (Vec<Vec<f32>>, Vec<Vec<u32>>, usize) = match gold
+    {
+        Some(g) => (g.masks.clone(), g.mask_codes.clone(), g.k),
         None => {
             let k_masks = k_inst.max(1);
-            let m: Vec<Buffer> = instances
+            let m: Vec<Vec<f32>> = instances
                 .iter()
                 .map(|inst| {
                     let mut m = vec![0f32; k_masks * px];
@@ -1343,82 +1094,18 @@ pub fn fit_with_stats(
                             m[(id as usize - 1) * px + p] = 1.0;
                         }
                     }
-                    ctx.buffer_from("fit.masks", &m)
+                    m
                 })
-                .collect::<Result<_, _>>()
-                .map_err(e)?;
+                .collect();
             let code_list: Vec<u32> = if k_inst == 0 {
                 vec![0]
             } else {
                 scene.instance_classes.clone()
             };
-            let c = ctx.buffer_from("fit.codes", &code_list).map_err(e)?;
-            (m, vec![c; views], code_list.len())
+            let n = code_list.len();
+            (m, vec![code_list; views], n)
         }
     };
-    let cb_buf = ctx
-        .buffer_from("fit.codebook", &render_codebook)
-        .map_err(e)?;
-    let mut dev = Device {
-        raster: Rasterizer::new(ctx, n as u32, (n as u32).saturating_mul(8).max(1 << 16))
-            .map_err(e)?,
-        out: FrameBuffers::new(ctx, w, h, channels as u32, precision).map_err(e)?,
-        g2: GradBuffers::new(ctx, n as u32, channels as u32).map_err(e)?,
-        g3: ParamGrads::new(ctx, n as u32, deg).map_err(e)?,
-        photo: PhotometricLoss::new(ctx, w, h).map_err(e)?,
-        feat: FeatureLoss::new(ctx, px as u32, channels as u32).map_err(e)?,
-        d_rgb: ctx
-            .buffer("fit.d_rgb", px as u64 * 12, MemoryLocation::Device)
-            .map_err(e)?,
-        d_feat: ctx
-            .buffer(
-                "fit.d_features",
-                (px * channels).max(1) as u64 * 4,
-                MemoryLocation::Device,
-            )
-            .map_err(e)?,
-    };
-    if let Some(ck) = resume {
-        for (st, name) in model.states.iter().zip(groups) {
-            let (m, v) = (
-                ck.array(&format!("m.{name}"))?,
-                ck.array(&format!("v.{name}"))?,
-            );
-            if m.len() != st.count as usize || v.len() != st.count as usize {
-                return Err(format!(
-                    "checkpoint moments of `{name}` have the wrong size"
-                ));
-            }
-            if !m.is_empty() {
-                ctx.upload(&st.m, 0, bytemuck::cast_slice(m)).map_err(e)?;
-                ctx.upload(&st.v, 0, bytemuck::cast_slice(v)).map_err(e)?;
-            }
-        }
-        // Densification statistics (absent from older checkpoints: they start afresh).
-        let st = &model.stats;
-        for (name, buf, as_u32) in [
-            ("densify.grad_sum", &st.grad_sum, false),
-            ("densify.seen", &st.seen, true),
-            ("densify.max_radius", &st.max_radius, true),
-        ] {
-            if let Ok(a) = ck.array(name) {
-                if a.len() != n {
-                    return Err(format!("checkpoint array `{name}` has the wrong size"));
-                }
-                if n > 0 {
-                    let bytes: Vec<u8> = if as_u32 {
-                        let u: Vec<u32> = a.iter().map(|&x| x as u32).collect();
-                        bytemuck::cast_slice(&u).to_vec()
-                    } else {
-                        bytemuck::cast_slice(a).to_vec()
-                    };
-                    ctx.upload(buf, 0, &bytes).map_err(e)?;
-                }
-            }
-        }
-    }
-    let hyper = AdamHyper::new(ctx, 7).map_err(e)?;
-    let flags = ctx.buffer_from("fit.flags", &[0u32; 6]).map_err(e)?;
     let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
     let reg_on = channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0;
     if reg_on && !(1..=sago_engine::reg3d::MAX_NEIGHBOURS as usize).contains(&cfg.reg3d_k) {
@@ -1428,141 +1115,60 @@ pub fn fit_with_stats(
             sago_engine::reg3d::MAX_NEIGHBOURS
         ));
     }
-    let mut reg: Option<(Reg3d, Program)> = None;
-    let mut reg_ran = false;
-
-    // Adam program (the same for every view; rebuilt when the lists grow, for the
-    // visibility that selective Adam reads, and after densification).
-    let build_adam = |dev: &Device, model: &Model| -> Result<Program, String> {
-        let mut rec = Recording::new();
-        let params = model.params();
-        let grads = [
-            &dev.g3.means,
-            &dev.g3.log_scales,
-            &dev.g3.quats,
-            &dev.g3.opacity_logits,
-            &dev.g3.sh,
-            &dev.g2.features,
-        ];
-        let hyper_index = [0u32, 1, 2, 3, 4, 6];
-        for i in 0..6 {
-            let step = AdamStep {
-                params: params[i],
-                grads: grads[i],
-                state: &model.states[i],
-                hyper: &hyper,
-                group: hyper_index[i],
-                selective: cfg
-                    .selective_adam
-                    .then_some((dev.raster.radius(), stride[i].max(1) as u32)),
-                flags: (&flags, i as u32),
-                f16_copy: if i == 5 && model.master.is_some() {
-                    Some(&model.buffers.features)
-                } else {
-                    None
-                },
-                split: if i == 4 {
-                    Some((3 * k as u32, 3))
-                } else {
-                    None
-                },
-                clip: None,
-                label: groups[i],
-            };
-            record_adam(&mut rec, &step, &cfg.adam).map_err(e)?;
-        }
-        ctx.build(&rec).map_err(e)
+    let inputs: Vec<ViewInputs> = (0..views)
+        .map(|v| ViewInputs {
+            camera: scene.cameras[v].clone(),
+            image: &scene.images[v],
+            masks: &view_masks[v],
+            codes: &view_codes[v],
+        })
+        .collect();
+    let setup = FitterSetup {
+        width: w,
+        height: h,
+        codebook: render_codebook,
+        codes,
+        masks_per_view,
+        loss: cfg.loss,
+        lambda_feature: cfg.lambda_feature as f32,
+        adam: cfg.adam,
+        selective_adam: cfg.selective_adam,
+        lambda_3d: cfg.lambda_3d as f32,
+        reg3d_k: cfg.reg3d_k,
+        densify: densify_on,
     };
-    let mut adam_prog = build_adam(&dev, &model)?;
+    let mut fitter = Fitter::new(ctx, setup, &g, &inputs).map_err(e)?;
+    drop(inputs);
+    drop((view_masks, view_codes));
+    if let Some(ck) = resume {
+        fitter
+            .load_state(&|name| ck.array(name).ok())
+            .map_err(|x| format!("checkpoint: {x}"))?;
+    }
 
-    let build_view =
-        |dev: &Device, model: &Model, v: usize, sh: u32| -> Result<(Program, ReadBack), String> {
-            let mut rec = Recording::new();
-            let cam = &scene.cameras[v];
-            let buffers = &model.buffers;
-            dev.raster
-                .record_forward(&mut rec, buffers, cam, sh, [0.0; 3], &dev.out)
-                .map_err(e)?;
-            dev.photo
-                .record(&mut rec, &dev.out.rgb, &targets[v], &dev.d_rgb, cfg.loss)
-                .map_err(e)?;
-            dev.feat
-                .record(
-                    &mut rec,
-                    &dev.out.features,
-                    precision == Precision::F16,
-                    &mask_bufs[v],
-                    &codes_bufs[v],
-                    masks_per_view as u32,
-                    &cb_buf,
-                    &dev.d_feat,
-                    cfg.lambda_feature as f32,
-                )
-                .map_err(e)?;
-            dev.g2.record_zero(&mut rec);
-            dev.raster
-                .record_backward(
-                    &mut rec,
-                    buffers,
-                    cam,
-                    [0.0; 3],
-                    &dev.out,
-                    &dev.d_rgb,
-                    &dev.d_feat,
-                    &dev.g2,
-                    false,
-                )
-                .map_err(e)?;
-            dev.raster
-                .record_project_backward(&mut rec, buffers, cam, sh, &dev.g2, &dev.g3)
-                .map_err(e)?;
-            if densify_on {
-                model
-                    .stats
-                    .record_update(&mut rec, dev.raster.radius(), &dev.g2.xy, w, h)
-                    .map_err(e)?;
-            }
-            let rb = rec.read_back(&dev.raster.totals().all());
-            Ok((ctx.build(&rec).map_err(e)?, rb))
-        };
-
-    let mut sh = 0u32;
-    let mut programs: Vec<Option<(Program, ReadBack)>> = (0..views).map(|_| None).collect();
     let mut order: Vec<usize> = vec![];
     let mut last_loss = f64::NAN;
     let mut densifications = 0u32;
-    let save = |model: &Model, it: u32| -> Result<(), String> {
-        let dl = |b: &Buffer, len: usize| -> Result<Vec<f32>, String> {
-            ctx.download_vec(b, len).map_err(e)
-        };
-        let n = model.n;
+    let save = |fitter: &Fitter, it: u32| -> Result<(), String> {
+        let now = fitter.download().map_err(e)?;
         let mut ck = Checkpoint {
             iteration: it,
-            gaussians: n,
+            gaussians: now.len(),
             channels,
             sh_degree: deg,
             arrays: vec![],
         };
-        for ((name, p), st) in groups.iter().zip(model.params()).zip(stride) {
-            ck.arrays.push((name.to_string(), dl(p, st * n)?));
-        }
-        for (st, name) in model.states.iter().zip(groups) {
-            ck.arrays
-                .push((format!("m.{name}"), dl(&st.m, st.count as usize)?));
-            ck.arrays
-                .push((format!("v.{name}"), dl(&st.v, st.count as usize)?));
-        }
-        let s = &model.stats;
-        ck.arrays
-            .push(("densify.grad_sum".into(), dl(&s.grad_sum, n)?));
-        for (name, b) in [
-            ("densify.seen", &s.seen),
-            ("densify.max_radius", &s.max_radius),
-        ] {
-            let u: Vec<u32> = ctx.download_vec(b, n).map_err(e)?;
-            ck.arrays
-                .push((name.into(), u.iter().map(|&x| x as f32).collect()));
-        }
+        let flat3 = |a: &[[f32; 3]]| a.iter().flatten().copied().collect::<Vec<f32>>();
+        ck.arrays.push((GROUPS[0].into(), flat3(&now.means)));
+        ck.arrays.push((GROUPS[1].into(), flat3(&now.log_scales)));
+        ck.arrays.push((
+            GROUPS[2].into(),
+            now.quats.iter().flatten().copied().collect(),
+        ));
+        ck.arrays.push((GROUPS[3].into(), now.opacity_logits));
+        ck.arrays.push((GROUPS[4].into(), now.sh));
+        ck.arrays.push((GROUPS[5].into(), now.features));
+        ck.arrays.extend(fitter.state_arrays().map_err(e)?);
         ck.write(&out.join(CHECKPOINT_FILE))
     };
     std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
@@ -1578,22 +1184,37 @@ pub fn fit_with_stats(
     };
     let mut last_measured = Instant::now();
     let mut last_psnr = f64::NAN;
+    let mut sh = 0u32;
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
         }
         let it_start = Instant::now();
-        let mut isects: u32;
-        let want_sh = (it / cfg.sh_degree_interval.max(1)).min(deg);
-        if want_sh != sh {
-            sh = want_sh;
-            programs.iter_mut().for_each(|p| *p = None);
-        }
+        sh = (it / cfg.sh_degree_interval.max(1)).min(deg);
+        fitter.set_sh_degree(sh);
         if order.is_empty() {
             order = (0..views).collect();
             order.shuffle(&mut rng);
         }
         let v = order.pop().expect("refilled above");
+        let step = fitter
+            .view_step(v)
+            .map_err(|x| format!("iteration {it}: {x}"))?;
+        // The 3D regulariser adds its feature gradients before the update.
+        if reg_on && it % cfg.reg3d_interval == 0 {
+            let means = fitter.means().map_err(e)?;
+            let mut r = rand_pcg::Pcg64::seed_from_u64(
+                cfg.seed ^ (it as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            );
+            let idx = reg3d_neighbours(
+                &means,
+                cfg.reg3d_samples,
+                cfg.reg3d_k,
+                cfg.reg3d_max_points,
+                &mut r,
+            )?;
+            fitter.regularise(&idx).map_err(e)?;
+        }
         // Learning rates: position decays log-linearly over the run, scaled by the extent.
         let s = (it - 1) as f64 / cfg.iterations.max(1) as f64;
         let lr_pos = (cfg.lr_position_init.ln() * (1.0 - s) + cfg.lr_position_final.ln() * s).exp()
@@ -1608,87 +1229,11 @@ pub fn fit_with_stats(
             lr_feature,
         ]
         .map(|x| x as f32);
-        for (i, lr) in lrs.iter().enumerate() {
-            hyper.set(i as u32, *lr, it, &cfg.adam).map_err(e)?;
-        }
-        loop {
-            if programs[v].is_none() {
-                programs[v] = Some(build_view(&dev, &model, v, sh)?);
-            }
-            let (prog, rb) = programs[v].as_ref().expect("built above");
-            ctx.run(prog).map_err(e)?;
-            let t: Vec<u32> = prog.read_vec(*rb).map_err(e)?;
-            isects = t[0];
-            if t[1] == 0 {
-                break;
-            }
-            // The lists overflowed: grow them (all views' programs are rebuilt) and redo.
-            let want = (t[0] as u64 * 5 / 4).min(ctx.info().max_storage_buffer_range / 4) as u32;
-            programs.iter_mut().for_each(|p| *p = None);
-            dev.raster = Rasterizer::new(
-                ctx,
-                dev.raster_capacity(model.n),
-                want.max(dev.raster.isect_capacity() * 2),
-            )
-            .map_err(e)?;
-            adam_prog = build_adam(&dev, &model)?;
-        }
-        // The 3D regulariser adds its feature gradients before the update.
-        if reg_on && it % cfg.reg3d_interval == 0 {
-            let means: Vec<f32> = ctx
-                .download_vec(&model.buffers.means, 3 * model.n)
-                .map_err(e)?;
-            let mut r = rand_pcg::Pcg64::seed_from_u64(
-                cfg.seed ^ (it as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
-            );
-            let idx = reg3d_neighbours(
-                &means,
-                cfg.reg3d_samples,
-                cfg.reg3d_k,
-                cfg.reg3d_max_points,
-                &mut r,
-            )?;
-            let m = (idx.len() / (cfg.reg3d_k + 1)) as u32;
-            if m > 0 {
-                if reg.as_ref().map(|(r, _)| r.samples) != Some(m) {
-                    reg = None;
-                }
-                if reg.is_none() {
-                    let r = Reg3d::new(ctx, m, cfg.reg3d_k as u32).map_err(e)?;
-                    let mut rec = Recording::new();
-                    r.record(
-                        &mut rec,
-                        ctx,
-                        model.feat_params(),
-                        &cb_buf,
-                        codes as u32,
-                        channels as u32,
-                        &dev.g2.features,
-                        cfg.lambda_3d as f32,
-                        false,
-                    )
-                    .map_err(e)?;
-                    let prog = ctx.build(&rec).map_err(e)?;
-                    reg = Some((r, prog));
-                }
-                let (r, prog) = reg.as_ref().expect("built above");
-                r.set_indices(&idx).map_err(e)?;
-                ctx.run(prog).map_err(e)?;
-                reg_ran = true;
-            }
-        }
-        ctx.run(&adam_prog).map_err(e)?;
-        let f: Vec<u32> = ctx.download_vec(&flags, 6).map_err(e)?;
-        if let Some(bad) = f.iter().position(|&x| x != 0) {
-            return Err(format!(
-                "iteration {it}: the Adam update of `{}` produced NaN or Inf; stopping ({})",
-                groups[bad],
-                kept(last_saved)
-            ));
-        }
+        fitter
+            .optimiser_step(it, lrs)
+            .map_err(|x| format!("iteration {it}: {x}; stopping ({})", kept(last_saved)))?;
         // Adaptive density control and opacity reset (SPEC §4), both before densify_until.
         if densify_on && it < cfg.densify_until {
-            let mut changed = false;
             // Never at the last iteration: new Gaussians would go out untrained.
             if it > cfg.densify_from && it % cfg.densify_interval == 0 && it < cfg.iterations {
                 let p = DensifyParams {
@@ -1702,35 +1247,19 @@ pub fn fit_with_stats(
                     grow: true,
                     seed: (cfg.seed as u32) ^ it.wrapping_mul(0x9e37_79b9),
                 };
-                let before = model.n;
-                densify_model(ctx, &mut model, &mut dev, &p, cfg, &stride, deg)
+                let before = fitter.len();
+                fitter
+                    .densify(&p, cfg.max_gaussians)
                     .map_err(|x| format!("iteration {it}: densifying {before} Gaussians: {x}"))?;
                 densifications += 1;
-                changed = true;
             }
             if cfg.opacity_reset_interval > 0 && it % cfg.opacity_reset_interval == 0 {
-                let mut rec = Recording::new();
-                let st = &model.states[3];
-                record_opacity_reset(
-                    &mut rec,
-                    &model.buffers.opacity_logits,
-                    &st.m,
-                    &st.v,
-                    model.n as u32,
-                    0.01,
-                )
-                .map_err(e)?;
-                ctx.run(&ctx.build(&rec).map_err(e)?).map_err(e)?;
-            }
-            if changed {
-                programs.iter_mut().for_each(|p| *p = None);
-                adam_prog = build_adam(&dev, &model)?;
-                reg = None;
+                fitter.reset_opacity(0.01).map_err(e)?;
             }
         }
         last_it = it;
         if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
-            save(&model, it)?;
+            save(&fitter, it)?;
             last_saved = Some(it);
         }
         let measure = it % 50 == 0
@@ -1738,25 +1267,16 @@ pub fn fit_with_stats(
             || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
         if measure {
             last_measured = Instant::now();
-            let pl = dev.photo.read(ctx, cfg.loss).map_err(e)?;
-            let fl = dev.feat.read(ctx, cfg.lambda_feature as f32).map_err(e)?;
-            let l3 = match (&reg, reg_ran) {
-                (Some((r, _)), true) => cfg.lambda_3d * r.read(ctx).map_err(e)?,
-                _ => 0.0,
-            };
-            last_loss = pl.loss + fl + l3;
+            let l = fitter.losses().map_err(e)?;
+            last_loss = l.photometric + l.feature + l.reg3d;
             if !last_loss.is_finite() {
                 return Err(format!(
                     "iteration {it}: the loss is {last_loss}; stopping ({})",
                     kept(last_saved)
                 ));
             }
-            let rgb: Vec<f32> = ctx.download_vec(&dev.out.rgb, px * 3).map_err(e)?;
-            let rgb8: Vec<u8> = rgb
-                .iter()
-                .map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
-                .collect();
-            last_psnr = psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
+            let rgb = fitter.last_render().map_err(e)?;
+            last_psnr = psnr(&to_rgb8(&rgb), &scene.images[v]).map_err(|x| x.to_string())?;
         }
         progress(IterStats {
             iteration: it,
@@ -1764,24 +1284,23 @@ pub fn fit_with_stats(
             psnr: last_psnr,
             measured: measure,
             seconds: it_start.elapsed().as_secs_f64(),
-            gaussians: model.n,
-            intersections: isects,
+            gaussians: fitter.len(),
+            intersections: step.intersections,
             pixels: w * h,
         });
     }
-    save(&model, last_it)?;
+    save(&fitter, last_it)?;
     if stop.load(std::sync::atomic::Ordering::Relaxed) {
         return Err(format!(
             "interrupted after iteration {last_it}; the checkpoint in {} continues it (--resume)",
             out.display()
         ));
     }
-    let n = model.n;
-    let buffers = &model.buffers;
-    let feat_params = model.feat_params();
+    let n = fitter.len();
     let train_s = t0.elapsed().as_secs_f64();
     let train_perf = ctx.perf().since(&perf0);
-    drop(programs);
+    // Evaluation at the final SH degree, as the last iterations rendered.
+    fitter.set_sh_degree(sh);
 
     // Evaluation on the training views, and the outputs.
     std::fs::create_dir_all(out.join("renders")).map_err(|x| format!("{}: {x}", out.display()))?;
@@ -1797,24 +1316,11 @@ pub fn fit_with_stats(
         .map_err(e)?;
     let (mut psnr_sum, mut ssim_sum) = (0.0, 0.0);
     let mut lm = vec![];
-    for (v, cam) in scene.cameras.iter().enumerate() {
-        dev.raster
-            .render_into(buffers, cam, sh, [0.0; 3], &dev.out)
-            .map_err(e)?;
-        if !rgb_only {
-            let mut rec = Recording::new();
-            record_render_ids(&mut rec, &dev.out, &cb_buf, codes as u32, &ids).map_err(e)?;
-            let prog = ctx.build(&rec).map_err(e)?;
-            ctx.run(&prog).map_err(e)?;
-        }
-        let rgb: Vec<f32> = ctx.download_vec(&dev.out.rgb, px * 3).map_err(e)?;
-        let rgb8: Vec<u8> = rgb
-            .iter()
-            .map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
-            .collect();
-        psnr_sum += psnr(&rgb8, &scene.images[v]).map_err(|x| x.to_string())?;
-        ssim_sum +=
-            ssim(&rgb8, &scene.images[v], w as usize, h as usize, 3).map_err(|x| x.to_string())?;
+    for (v, image) in scene.images.iter().enumerate() {
+        let rgb = fitter.render(v, (!rgb_only).then_some(&ids)).map_err(e)?;
+        let rgb8 = to_rgb8(&rgb);
+        psnr_sum += psnr(&rgb8, image).map_err(|x| x.to_string())?;
+        ssim_sum += ssim(&rgb8, image, w as usize, h as usize, 3).map_err(|x| x.to_string())?;
         let png = |name: String, data: &[u8]| {
             sago_datasets::image_io::write_png(&out.join("renders").join(name), w, h, 3, data)
                 .map_err(|x| x.to_string())
@@ -1868,22 +1374,8 @@ pub fn fit_with_stats(
     };
 
     // The point cloud, with the D-dimensional identity features.
-    let dl = |b: &Buffer, len: usize| -> Result<Vec<f32>, String> {
-        ctx.download_vec(b, len).map_err(e)
-    };
-    let mut outg = g.clone();
-    let means = dl(&buffers.means, 3 * n)?;
-    let scales = dl(&buffers.log_scales, 3 * n)?;
-    let quats = dl(&buffers.quats, 4 * n)?;
-    outg.means = means.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    outg.log_scales = scales.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-    outg.quats = quats
-        .chunks_exact(4)
-        .map(|c| [c[0], c[1], c[2], c[3]])
-        .collect();
-    outg.opacity_logits = dl(&buffers.opacity_logits, n)?;
-    outg.sh = dl(&buffers.sh, 3 * k * n)?;
-    let feats = dl(feat_params, channels * n)?;
+    let mut outg = fitter.download().map_err(e)?;
+    let feats = std::mem::take(&mut outg.features);
     outg.channels = if rgb_only { 0 } else { d_full };
     outg.features = match cfg.identity {
         _ if rgb_only => vec![],
@@ -1906,10 +1398,7 @@ pub fn fit_with_stats(
         crate::npy::write_f32(&out.join("codebook.npy"), &[codes, d_full], &codebook)
             .map_err(|x| x.to_string())?;
     }
-    drop((
-        dev, adam_prog, reg, ids, targets, mask_bufs, codes_bufs, cb_buf, hyper, flags,
-    ));
-    drop(model);
+    drop((fitter, ids));
     Ok(summary)
 }
 
