@@ -232,7 +232,7 @@ fn state_round_trips_and_mismatches_are_refused() {
     // Missing or mis-sized moments are refused by name.
     let err = b.load_state(&|_| None).unwrap_err().to_string();
     assert!(err.contains("no moments of `means`"), "{err}");
-    let short = vec![0.0f32; 3];
+    let short = [0.0f32; 3];
     let err = b
         .load_state(&|name| {
             state.iter().find(|s| s.0 == name).map(|s| {
