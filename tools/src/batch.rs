@@ -561,8 +561,8 @@ pub fn run_batch(
                         {
                             *last = std::time::Instant::now();
                             eprintln!(
-                                "{name}: iteration {}/{}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {:.2} s/iteration",
-                                st.iteration, cfg.iterations, st.loss, st.psnr, st.gaussians, st.seconds
+                                "{name}: iteration {}/{}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {} intersections, {:.2} s/iteration",
+                                st.iteration, cfg.iterations, st.loss, st.psnr, st.gaussians, st.intersections, st.seconds
                             );
                         }
                     }

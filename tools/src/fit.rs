@@ -88,6 +88,9 @@ pub struct FitConfig {
     /// Start from the scene's points when it has them (false: a random start, as for a
     /// scene without points).
     pub init_points: bool,
+    /// The largest 3σ radius (px) an initial Gaussian may have in any view that sees its
+    /// centre; larger initial scales are cut down to it.
+    pub init_max_radius: f64,
     /// Skip the Adam update of Gaussians not visible in the iteration's view.
     pub selective_adam: bool,
     /// Iterations between checkpoints (0: only at the end and on interruption).
@@ -199,6 +202,7 @@ impl Default for FitConfig {
             sh_degree_interval: 1000,
             random_init_points: 0,
             init_points: true,
+            init_max_radius: 8.0,
             selective_adam: false,
             checkpoint_interval: 1000,
             init_opacity: 0.1,
@@ -450,18 +454,15 @@ fn random_points_in_views(
     out
 }
 
-/// The most pixels an initial Gaussian's 3σ radius may span in any view that sees it: two
-/// tiles. Larger ones cross many tiles' lists, and the pixel walks of a random start are
-/// then dominated by a few Gaussians near the cameras.
-pub const MAX_INIT_RADIUS_PX: f32 = 2.0 * sago_engine::raster::TILE as f32;
-
 /// Caps each initial scale (world units, `scales[i]` for `pts[i]`) so that its 3σ radius
-/// spans at most [`MAX_INIT_RADIUS_PX`] in every view that sees its centre.
-fn cap_initial_scales(pts: &[[f32; 3]], scales: &mut [f32], cams: &[Camera]) {
+/// spans at most `max_radius` pixels in every view that sees its centre (`init_max_radius`):
+/// larger ones cross many tiles' lists, and the pixel walks of a random start are then
+/// dominated by a few Gaussians near the cameras.
+fn cap_initial_scales(pts: &[[f32; 3]], scales: &mut [f32], cams: &[Camera], max_radius: f32) {
     for (p, s) in pts.iter().zip(scales.iter_mut()) {
         for c in cams {
             if let Some(z) = depth_in_view(c, *p) {
-                let cap = MAX_INIT_RADIUS_PX / 3.0 * z / c.fx.max(c.fy);
+                let cap = max_radius / 3.0 * z / c.fx.max(c.fy);
                 *s = s.min(cap);
             }
         }
@@ -786,6 +787,22 @@ impl Checkpoint {
     }
 }
 
+/// Iterations a fit needs after an opacity reset for the opacities to come back (the
+/// warm-up the schedule gives before its first densification, `densify_from`'s default). A
+/// reset closer to the end is skipped: at the last iteration of a 3 000-iteration fit (the
+/// default interval) it left every Gaussian at opacity 0.01 and the final renders at 7.6 dB
+/// (37 dB one iteration before).
+pub const OPACITY_RECOVERY_ITERATIONS: u32 = 500;
+
+/// Whether iteration `it` resets the opacities: every `opacity_reset_interval`, before
+/// `densify_until`, and at least [`OPACITY_RECOVERY_ITERATIONS`] before the end.
+pub fn opacity_reset_due(cfg: &FitConfig, it: u32) -> bool {
+    cfg.opacity_reset_interval > 0
+        && it.is_multiple_of(cfg.opacity_reset_interval)
+        && it < cfg.densify_until
+        && it + OPACITY_RECOVERY_ITERATIONS <= cfg.iterations
+}
+
 /// A render in [0, 1] as RGB8.
 fn to_rgb8(rgb: &[f32]) -> Vec<u8> {
     rgb.iter()
@@ -890,6 +907,12 @@ pub fn fit_with_stats(
         return Err(format!(
             "config span_lr_scale: expected 0 (automatic) or a positive factor, got {}",
             cfg.span_lr_scale
+        ));
+    }
+    if !(cfg.init_max_radius > 0.0 && cfg.init_max_radius.is_finite()) {
+        return Err(format!(
+            "config init_max_radius: expected a positive radius in pixels, got {}",
+            cfg.init_max_radius
         ));
     }
     let (w, h) = (scene.width, scene.height);
@@ -1020,7 +1043,7 @@ pub fn fit_with_stats(
         vec![1.0; xyz.len()]
     } else {
         let mut d = knn3_mean_dist(&xyz);
-        cap_initial_scales(&xyz, &mut d, &scene.cameras);
+        cap_initial_scales(&xyz, &mut d, &scene.cameras, cfg.init_max_radius as f32);
         d
     };
     let deg = cfg.sh_degree_max.min(3);
@@ -1253,7 +1276,7 @@ pub fn fit_with_stats(
                     .map_err(|x| format!("iteration {it}: densifying {before} Gaussians: {x}"))?;
                 densifications += 1;
             }
-            if cfg.opacity_reset_interval > 0 && it % cfg.opacity_reset_interval == 0 {
+            if opacity_reset_due(cfg, it) {
                 fitter.reset_opacity(0.01).map_err(e)?;
             }
         }
@@ -1404,7 +1427,109 @@ pub fn fit_with_stats(
 
 #[cfg(test)]
 mod tests {
-    use super::look_at_point;
+    use super::{
+        auto_init_points, cap_initial_scales, depth_in_view, look_at_point, random_points_in_views,
+    };
+    use rand::SeedableRng;
+    use sago_engine::raster::Camera;
+
+    /// A w×h camera at `centre` looking at the origin along −x (from +x) or +z.
+    fn cam_at(w: u32, h: u32, from_x: bool) -> Camera {
+        // Rows of the world-to-camera rotation, then t = −R c with c 4 units out.
+        let (r, c): ([[f32; 3]; 3], [f32; 3]) = if from_x {
+            (
+                [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]],
+                [4.0, 0.0, 0.0],
+            )
+        } else {
+            (
+                [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+                [0.0, 0.0, 4.0],
+            )
+        };
+        let t: [f32; 3] = std::array::from_fn(|i| -(0..3).map(|k| r[i][k] * c[k]).sum::<f32>());
+        Camera {
+            width: w,
+            height: h,
+            fx: 0.8 * w as f32,
+            fy: 0.8 * w as f32,
+            cx: 0.5 * w as f32,
+            cy: 0.5 * h as f32,
+            viewmat: [
+                [r[0][0], r[0][1], r[0][2], t[0]],
+                [r[1][0], r[1][1], r[1][2], t[1]],
+                [r[2][0], r[2][1], r[2][2], t[2]],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+            near: 0.01,
+        }
+    }
+
+    #[test]
+    fn no_opacity_reset_near_the_end() {
+        use super::{opacity_reset_due, FitConfig};
+        let cfg = |iterations| FitConfig {
+            iterations,
+            ..FitConfig::default()
+        };
+        // The default schedule of a 30 000-iteration fit: every 3 000 before 15 000.
+        let due: Vec<u32> = (1..=30_000)
+            .filter(|&i| opacity_reset_due(&cfg(30_000), i))
+            .collect();
+        assert_eq!(due, vec![3000, 6000, 9000, 12_000]);
+        // A 3 000-iteration fit never resets at its last iteration; 3 500 still does.
+        assert!(!(1..=3000).any(|i| opacity_reset_due(&cfg(3000), i)));
+        assert!(opacity_reset_due(&cfg(3500), 3000));
+        let off = FitConfig {
+            opacity_reset_interval: 0,
+            ..cfg(30_000)
+        };
+        assert!(!(1..=30_000).any(|i| opacity_reset_due(&off, i)));
+    }
+
+    #[test]
+    fn the_random_start_suits_the_views() {
+        assert_eq!(auto_init_points(&[cam_at(64, 64, true)]), 2048);
+        assert_eq!(auto_init_points(&[cam_at(8, 8, true)]), 1_000);
+        assert_eq!(auto_init_points(&[cam_at(1000, 900, true)]), 100_000);
+        assert_eq!(auto_init_points(&[]), 1_000);
+        let cams = [cam_at(48, 40, true), cam_at(48, 40, false)];
+        // The origin is in front of both cameras, at the centre of each image.
+        assert_eq!(depth_in_view(&cams[0], [0.0; 3]), Some(4.0));
+        assert_eq!(depth_in_view(&cams[1], [0.0; 3]), Some(4.0));
+        assert_eq!(depth_in_view(&cams[1], [0.0, 0.0, 5.0]), None, "behind");
+        // A cube 12 units wide: most of it lies outside one view or the other.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let pts = random_points_in_views(&cams, [0.0; 3], 12.0, 500, &mut rng);
+        assert_eq!(pts.len(), 500);
+        for p in &pts {
+            assert!(cams.iter().all(|c| depth_in_view(c, *p).is_some()), "{p:?}");
+        }
+        // Scales: large ones are capped to two tiles' radius in each view that sees them;
+        // a point no view sees keeps its own.
+        const MAX_INIT_RADIUS_PX: f32 = 32.0;
+        let mut scales = vec![5.0f32; pts.len()];
+        cap_initial_scales(&pts, &mut scales, &cams, MAX_INIT_RADIUS_PX);
+        for (p, s) in pts.iter().zip(&scales) {
+            for c in &cams {
+                let z = depth_in_view(c, *p).unwrap();
+                let radius_px = 3.0 * s * c.fx / z;
+                assert!(radius_px <= MAX_INIT_RADIUS_PX * 1.0001, "{radius_px} px");
+            }
+        }
+        let mut hidden = vec![5.0f32];
+        cap_initial_scales(
+            &[[0.0, 0.0, 9.0]],
+            &mut hidden,
+            &cams[1..],
+            MAX_INIT_RADIUS_PX,
+        );
+        assert_eq!(hidden, vec![5.0]);
+        // Small scales stay as they are.
+        let mut small = vec![1e-3f32];
+        cap_initial_scales(&[[0.0; 3]], &mut small, &cams, MAX_INIT_RADIUS_PX);
+        assert_eq!(small, vec![1e-3]);
+    }
 
     /// Cameras at `centres`, each with its optical axis towards `target`.
     fn aimed(centres: &[[f32; 3]], target: [f32; 3]) -> Vec<([f32; 3], [f32; 3])> {

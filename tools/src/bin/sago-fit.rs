@@ -280,8 +280,8 @@ fn run(cli: &Cli) -> Result<(), String> {
         if !tty && st.measured && (due || it == total) {
             last_line = std::time::Instant::now();
             eprintln!(
-                    "iteration {it}/{total}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {:.2} s/iteration",
-                    st.loss, st.psnr, st.gaussians, st.seconds
+                    "iteration {it}/{total}: loss {:.4}, PSNR {:.2} dB, {} Gaussians, {} intersections, {:.2} s/iteration",
+                    st.loss, st.psnr, st.gaussians, st.intersections, st.seconds
                 );
         }
     })?;
