@@ -692,9 +692,15 @@ impl<'c> Fitter<'c> {
             .ok_or_else(|| Error::Invalid(format!("fitter: view {v} of {}", self.views.len())))?
             .camera
             .clone();
+        let capacity = self.dev.raster.isect_capacity();
         self.dev
             .raster
             .render_into(&self.model.buffers, &cam, self.sh, [0.0; 3], &self.dev.out)?;
+        // An overflow there replaced the rasterizer: the programs recorded with the old
+        // one's lists are rebuilt on their next use.
+        if self.dev.raster.isect_capacity() != capacity {
+            self.drop_programs();
+        }
         if let Some(ids) = ids {
             let mut rec = Recording::new();
             record_render_ids(
