@@ -195,14 +195,7 @@ impl<'c> Fitter<'c> {
         let buffers = GaussianBuffers::upload_with(ctx, g, precision)?;
         let master = match precision {
             Precision::F32 => None,
-            Precision::F16 => Some(ctx.buffer_from(
-                "fit.features_f32",
-                if g.features.is_empty() {
-                    &[0.0f32][..]
-                } else {
-                    &g.features
-                },
-            )?),
+            Precision::F16 => Some(ctx.buffer_from("fit.features_f32", &g.features)?),
         };
         let states: Vec<AdamState> = GROUPS
             .iter()
@@ -223,22 +216,8 @@ impl<'c> Fitter<'c> {
                 Ok(View {
                     camera: v.camera.clone(),
                     target: ctx.buffer_from("fit.target", &f)?,
-                    masks: ctx.buffer_from(
-                        "fit.masks",
-                        if v.masks.is_empty() {
-                            &[0.0][..]
-                        } else {
-                            v.masks
-                        },
-                    )?,
-                    codes: ctx.buffer_from(
-                        "fit.codes",
-                        if v.codes.is_empty() {
-                            &[0][..]
-                        } else {
-                            v.codes
-                        },
-                    )?,
+                    masks: ctx.buffer_from("fit.masks", v.masks)?,
+                    codes: ctx.buffer_from("fit.codes", v.codes)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -256,14 +235,8 @@ impl<'c> Fitter<'c> {
                 MemoryLocation::Device,
             )?,
         };
-        let codebook = ctx.buffer_from(
-            "fit.codebook",
-            if setup.codebook.is_empty() {
-                &[0.0][..]
-            } else {
-                &setup.codebook
-            },
-        )?;
+        // Empty arrays (no features, masks or codes) become unread 4-byte buffers.
+        let codebook = ctx.buffer_from("fit.codebook", &setup.codebook)?;
         let nviews = views.len();
         Ok(Fitter {
             ctx,
@@ -716,24 +689,35 @@ impl<'c> Fitter<'c> {
         self.ctx.download_vec(&self.dev.out.rgb, px * 3)
     }
 
-    /// The Gaussians as they are now (the f32 master features, not the rendered copy).
-    pub fn download(&self) -> Result<GaussiansHost> {
+    /// Each parameter group as it is now, flat and named as in [`GROUPS`] (the features
+    /// are the f32 master copy, not the rendered one).
+    pub fn param_arrays(&self) -> Result<Vec<(String, Vec<f32>)>> {
         let n = self.model.n;
-        let b = &self.model.buffers;
-        let dl = |buf: &Buffer, len: usize| self.ctx.download_vec::<f32>(buf, len);
+        GROUPS
+            .iter()
+            .zip(self.model.params())
+            .zip(self.stride)
+            .map(|((name, buf), st)| Ok((name.to_string(), self.ctx.download_vec(buf, st * n)?)))
+            .collect()
+    }
+
+    /// The Gaussians as they are now ([`Self::param_arrays`]).
+    pub fn download(&self) -> Result<GaussiansHost> {
+        let mut a = self.param_arrays()?.into_iter().map(|(_, v)| v);
+        let mut next = || a.next().expect("six groups");
         let v3 = |a: Vec<f32>| a.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         Ok(GaussiansHost {
-            means: v3(dl(&b.means, 3 * n)?),
-            log_scales: v3(dl(&b.log_scales, 3 * n)?),
-            quats: dl(&b.quats, 4 * n)?
+            means: v3(next()),
+            log_scales: v3(next()),
+            quats: next()
                 .chunks_exact(4)
                 .map(|c| [c[0], c[1], c[2], c[3]])
                 .collect(),
-            opacity_logits: dl(&b.opacity_logits, n)?,
+            opacity_logits: next(),
             sh_degree: self.sh_degree_max,
-            sh: dl(&b.sh, self.stride[4] * n)?,
+            sh: next(),
             channels: self.channels,
-            features: dl(self.model.feat_params(), self.channels * n)?,
+            features: next(),
         })
     }
 

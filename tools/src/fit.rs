@@ -22,7 +22,7 @@ use std::time::Instant;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use sago_engine::densify::DensifyParams;
-use sago_engine::fitter::{Fitter, FitterSetup, ViewInputs, GROUPS};
+use sago_engine::fitter::{Fitter, FitterSetup, ViewInputs};
 use sago_engine::loss::LossWeights;
 use sago_engine::metrics::{label_metrics, psnr, ssim, LabelOptions};
 use sago_engine::optim::AdamConfig;
@@ -1102,13 +1102,13 @@ pub fn fit_with_stats(
     };
     let n = g.len();
 
-    // Per view: the masks the target is built from and the code of each.
-    let (view_masks, view_codes, masks_per_view): (Vec<Vec<f32>>, Vec<Vec<u32>>, usize) = match gold
-    {
-        Some(g) => (g.masks.clone(), g.mask_codes.clone(), g.k),
+    // Per view: the masks the target is built from and the code of each (GOLD's borrowed
+    // from the scene; the oracle's built here, one code list for every view).
+    let (oracle_masks, oracle_codes): (Vec<Vec<f32>>, Vec<u32>) = match gold {
+        Some(_) => (vec![], vec![]),
         None => {
             let k_masks = k_inst.max(1);
-            let m: Vec<Vec<f32>> = instances
+            let m = instances
                 .iter()
                 .map(|inst| {
                     let mut m = vec![0f32; k_masks * px];
@@ -1120,14 +1120,25 @@ pub fn fit_with_stats(
                     m
                 })
                 .collect();
-            let code_list: Vec<u32> = if k_inst == 0 {
+            let codes = if k_inst == 0 {
                 vec![0]
             } else {
                 scene.instance_classes.clone()
             };
-            let n = code_list.len();
-            (m, vec![code_list; views], n)
+            (m, codes)
         }
+    };
+    let (view_masks, view_codes, masks_per_view): (&[Vec<f32>], Vec<&[u32]>, usize) = match gold {
+        Some(g) => (
+            &g.masks,
+            g.mask_codes.iter().map(Vec::as_slice).collect(),
+            g.k,
+        ),
+        None => (
+            &oracle_masks,
+            vec![&oracle_codes; views],
+            oracle_codes.len(),
+        ),
     };
     let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
     let reg_on = channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0;
@@ -1143,7 +1154,7 @@ pub fn fit_with_stats(
             camera: scene.cameras[v].clone(),
             image: &scene.images[v],
             masks: &view_masks[v],
-            codes: &view_codes[v],
+            codes: view_codes[v],
         })
         .collect();
     let setup = FitterSetup {
@@ -1161,8 +1172,8 @@ pub fn fit_with_stats(
         densify: densify_on,
     };
     let mut fitter = Fitter::new(ctx, setup, &g, &inputs).map_err(e)?;
-    drop(inputs);
-    drop((view_masks, view_codes));
+    drop((inputs, view_codes));
+    drop(oracle_masks);
     if let Some(ck) = resume {
         fitter
             .load_state(&|name| ck.array(name).ok())
@@ -1173,24 +1184,13 @@ pub fn fit_with_stats(
     let mut last_loss = f64::NAN;
     let mut densifications = 0u32;
     let save = |fitter: &Fitter, it: u32| -> Result<(), String> {
-        let now = fitter.download().map_err(e)?;
         let mut ck = Checkpoint {
             iteration: it,
-            gaussians: now.len(),
+            gaussians: fitter.len(),
             channels,
             sh_degree: deg,
-            arrays: vec![],
+            arrays: fitter.param_arrays().map_err(e)?,
         };
-        let flat3 = |a: &[[f32; 3]]| a.iter().flatten().copied().collect::<Vec<f32>>();
-        ck.arrays.push((GROUPS[0].into(), flat3(&now.means)));
-        ck.arrays.push((GROUPS[1].into(), flat3(&now.log_scales)));
-        ck.arrays.push((
-            GROUPS[2].into(),
-            now.quats.iter().flatten().copied().collect(),
-        ));
-        ck.arrays.push((GROUPS[3].into(), now.opacity_logits));
-        ck.arrays.push((GROUPS[4].into(), now.sh));
-        ck.arrays.push((GROUPS[5].into(), now.features));
         ck.arrays.extend(fitter.state_arrays().map_err(e)?);
         ck.write(&out.join(CHECKPOINT_FILE))
     };
@@ -1207,14 +1207,12 @@ pub fn fit_with_stats(
     };
     let mut last_measured = Instant::now();
     let mut last_psnr = f64::NAN;
-    let mut sh = 0u32;
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
         }
         let it_start = Instant::now();
-        sh = (it / cfg.sh_degree_interval.max(1)).min(deg);
-        fitter.set_sh_degree(sh);
+        fitter.set_sh_degree((it / cfg.sh_degree_interval.max(1)).min(deg));
         if order.is_empty() {
             order = (0..views).collect();
             order.shuffle(&mut rng);
@@ -1322,8 +1320,6 @@ pub fn fit_with_stats(
     let n = fitter.len();
     let train_s = t0.elapsed().as_secs_f64();
     let train_perf = ctx.perf().since(&perf0);
-    // Evaluation at the final SH degree, as the last iterations rendered.
-    fitter.set_sh_degree(sh);
 
     // Evaluation on the training views, and the outputs.
     std::fs::create_dir_all(out.join("renders")).map_err(|x| format!("{}: {x}", out.display()))?;

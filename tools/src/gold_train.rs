@@ -87,9 +87,10 @@ pub struct TrainOptions {
     pub target_norm: bool,
     /// Backbone `cached`: project the standardised target onto its `target_pca` leading
     /// principal components over the training split (0: keep every channel); the model's
-    /// `feat` is then `target_pca`. Implies `target_norm`. On generated scenes 64 of
-    /// DINOv2's 384 block-5 channels carry 94% of the variance, and the decoder's output
-    /// and background layers shrink with the target's width.
+    /// `feat` is then `target_pca`. Implies `target_norm`. On generated scenes the 64
+    /// leading axes of DINOv2's 384 standardised block-5 channels carry 73% of their
+    /// variance, and the decoder's output and background layers shrink with the target's
+    /// width.
     #[serde(default)]
     pub target_pca: u32,
 }
