@@ -369,3 +369,48 @@ fn both_rankings() {
     }
     finish(ctx);
 }
+
+/// The `bandwidth` kernel that `sago-bench sort` measures its ceilings with moves exactly
+/// the words its CPU twin does, in every pattern, at awkward sizes.
+#[test]
+fn bandwidth_patterns_match_reference() {
+    use rand::seq::SliceRandom;
+    use sago_engine::ops::bandwidth::{record_move, Pattern};
+    use sago_engine::reference::bandwidth::move_words;
+    let ctx = context();
+    let mut r = rng(29);
+    for n in [0usize, 1, 2, 4, 255, 256, 257, 100_004] {
+        let src: Vec<u32> = (0..n).map(|_| r.gen()).collect();
+        let mut idx: Vec<u32> = (0..n as u32).collect();
+        idx.shuffle(&mut r);
+        let pad = |v: &[u32]| if v.is_empty() { vec![0] } else { v.to_vec() };
+        let src_b = ctx.buffer_from("test.src", &pad(&src)).unwrap();
+        let idx_b = ctx.buffer_from("test.idx", &pad(&idx)).unwrap();
+        for p in Pattern::ALL {
+            let unit = match p {
+                Pattern::Vec4 | Pattern::Vec4Loop => 4,
+                Pattern::U64 => 2,
+                _ => 1,
+            };
+            if n % unit != 0 || (p == Pattern::U64 && !ctx.info().shader_int64) {
+                continue;
+            }
+            let dst = ctx
+                .buffer_from("test.dst", &pad(&vec![u32::MAX; n]))
+                .unwrap();
+            let mut rec = Recording::new();
+            record_move(&mut rec, p, &src_b, &dst, Some(&idx_b), n as u32).unwrap();
+            let prog = ctx.build(&rec).unwrap();
+            ctx.run(&prog).unwrap();
+            let got: Vec<u32> = ctx.download_vec(&dst, n).unwrap();
+            assert_eq!(got, move_words(p, &src, &idx), "{} of {n} words", p.name());
+        }
+    }
+    // A move larger than its buffers is refused, not run.
+    let small = ctx.buffer_from("test.small", &[0u32; 4]).unwrap();
+    let mut rec = Recording::new();
+    let err = record_move(&mut rec, Pattern::Copy, &small, &small, None, 5).unwrap_err();
+    assert!(err.to_string().contains("16 bytes"), "{err}");
+    drop(small);
+    finish(ctx);
+}

@@ -2,6 +2,7 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod bandwidth;
 mod batch;
 mod densify;
 mod fit;
@@ -41,7 +42,7 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Radix sort of key-value pairs against std's sort_unstable and rdst (all cores).
+    /// Radix sort of key-value pairs against std's sort_unstable and rdst (all cores), with the device's copy, gather and scatter bandwidth.
     Sort {
         /// Sizes, comma separated; K and M are binary (4M = 4194304).
         #[arg(long, default_value = "1M,4M,16M", value_parser = parse_sizes)]
@@ -713,6 +714,19 @@ fn sort(
         let blocks = (n as u64).div_ceil(cfg.block_keys as u64);
         let hist_bytes = blocks as f64 * 256.0 * 4.0 * 4.0 / n.max(1) as f64;
         let moved = pass_bytes + hist_bytes;
+        // The device's ceilings in the same run, and what this sort's traffic would take at
+        // them: every byte at the best streaming rate of a kernel, or the histogram pass at
+        // that rate and each key and value word the scatter places as one move of the
+        // `scatter` pattern (a random permutation: the scatter's worst case).
+        let bw = bandwidth::measure(&ctx, n, reps)?;
+        let floor_streaming = n_passes as f64 * n as f64 * moved / bw.streaming() / 1e9;
+        let hist_pass = 4.0 + lanes_extra + hist_bytes;
+        let scattered_words = (words + 1) as f64;
+        let floor_scatter = n_passes as f64
+            * n as f64
+            * (hist_pass / bw.streaming()
+                + scattered_words * 12.0 / bw.of(sago_engine::ops::bandwidth::Pattern::Scatter))
+            / 1e9;
         let line = json!({
             "bench": "sort",
             "n": n,
@@ -734,6 +748,10 @@ fn sort(
             "bytes_per_pair_per_pass": moved,
             "lower_bound_bytes_per_pair_per_pass": if key64 { 32 } else { 20 },
             "effective_gb_per_s": moved * n_passes as f64 * n as f64 / gpu_s / 1e9,
+            "device_bandwidth_gb_per_s": bw.json(),
+            "floor_ms_at_streaming_rate": floor_streaming * 1e3,
+            "ratio_vs_best_cpu_at_streaming_rate": rate(floor_streaming) / best_cpu,
+            "floor_ms_at_scatter_rate": floor_scatter * 1e3,
             "per_kernel": perf.json()["kernels"],
         });
         if as_json {
@@ -751,6 +769,14 @@ fn sort(
                 "    {moved:.2} B/pair/pass moved (reduce-then-scan lower bound {} B), {:.2} GB/s effective",
                 if key64 { 32 } else { 20 },
                 moved * n_passes as f64 * n as f64 / gpu_s / 1e9
+            );
+            println!(
+                "    device memory: {}; this sort's bytes at the best kernel streaming rate take {:.3} ms ({:.2} Mpairs/s, {:.2}x the best CPU), with scattered writes at the scatter rate {:.3} ms",
+                bw.line(),
+                floor_streaming * 1e3,
+                rate(floor_streaming) / 1e6,
+                rate(floor_streaming) / best_cpu,
+                floor_scatter * 1e3
             );
             print!("{}", indent(&perf.table()));
         }

@@ -1,5 +1,6 @@
 //! GPU primitives built from kernels: each records its dispatches into a [`crate::Recording`].
 
+pub mod bandwidth;
 pub mod scan;
 pub mod sort;
 

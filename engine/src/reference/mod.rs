@@ -2,6 +2,7 @@
 //! tables) so a divergence can be located pass by pass. They are the tests' oracles.
 
 pub mod adam;
+pub mod bandwidth;
 pub mod densify;
 pub mod gold;
 pub mod loss;
