@@ -23,7 +23,14 @@ fn matches_reference() {
     let ctx = context();
     let mut r = rng(71);
     let w8 = LossWeights::default();
-    for (w, h) in [(1u32, 1u32), (15, 17), (16, 16), (128, 96)] {
+    for (w, h) in [
+        (1u32, 1u32),
+        (9, 7),
+        (15, 17),
+        (16, 16),
+        (7, 257),
+        (128, 96),
+    ] {
         let n = (w * h * 3) as usize;
         let x: Vec<f32> = (0..n).map(|_| r.gen_range(0.0..1.0)).collect();
         let y: Vec<f32> = (0..n).map(|_| r.gen_range(0.0..1.0)).collect();

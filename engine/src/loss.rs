@@ -16,6 +16,9 @@ crate::push_constants! {
     }
 }
 
+/// Outputs per invocation of kernels/blur.comp (its `RUN`).
+const BLUR_RUN: u32 = 8;
+
 crate::push_constants! {
     /// Mirror of `Push` in kernels/blur.comp.
     pub struct BlurPush {
@@ -96,9 +99,15 @@ impl PhotometricLoss {
     fn blur(&self, rec: &mut Recording, src: &Buffer, dst: &Buffer, planes: u32) {
         let n = planes * self.width * self.height;
         for (dir, (a, b)) in [(0u32, (src, &self.tmp)), (1, (&self.tmp, dst))] {
+            // One invocation per run of BLUR_RUN outputs along the direction.
+            let runs = if dir == 0 {
+                self.width.div_ceil(BLUR_RUN) * self.height
+            } else {
+                self.width * self.height.div_ceil(BLUR_RUN)
+            };
             rec.dispatch(
                 Dispatch::new(&BLUR)
-                    .groups(grid(n.div_ceil(256)))
+                    .groups(grid((planes * runs).div_ceil(256)))
                     .bind("src", a)
                     .bind("dst", b)
                     .push(&BlurPush {
