@@ -36,6 +36,10 @@
 // 1.5× slower at D = 122; a variant that wrote the blend weights of 16 Gaussians to shared
 // memory and formed the feature gradients as a W·∂L/∂F product was 1.6× slower at
 // D = 122.)
+// ∂L/∂F rows are padded to an even stride DS (the host's `feature_grad_stride`). Variants
+// `*_pairs` (CPU devices with shaderInt64) read them two channels at a time as one
+// uint64_t: llvmpipe loops over the lanes once per 32- or 64-bit load, so the broadcast
+// walk's two ∂L/∂F reads per channel and pixel cost half as many loops.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_arithmetic : require
@@ -49,6 +53,13 @@
 // @variant cas: ATOMIC_CAS=1
 // @variant f16: FEAT_F16=1
 // @variant cas_f16: ATOMIC_CAS=1 FEAT_F16=1
+// @variant pairs: DF_PAIR=1
+// @variant cas_pairs: ATOMIC_CAS=1 DF_PAIR=1
+// @variant f16_pairs: FEAT_F16=1 DF_PAIR=1
+// @variant cas_f16_pairs: ATOMIC_CAS=1 FEAT_F16=1 DF_PAIR=1
+#ifdef DF_PAIR
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#endif
 
 #include "atomics.glsl"
 #ifndef ATOMIC_CAS
@@ -98,7 +109,11 @@ layout(set = 0, binding = 6) readonly buffer Features { FEAT_T v[]; } features; 
 layout(set = 0, binding = 7) readonly buffer OutT { float v[]; } out_t;           // [H][W]
 layout(set = 0, binding = 8) readonly buffer OutLast { uint v[]; } out_last;      // [H][W]
 layout(set = 0, binding = 9) readonly buffer DRgb { float v[]; } d_rgb;           // [H][W][3]
-layout(set = 0, binding = 10) readonly buffer DFeatures { float v[]; } d_features; // [H][W][D]
+#ifdef DF_PAIR
+layout(set = 0, binding = 10) readonly buffer DFeatures { uint64_t v[]; } d_features; // [H][W][DS / 2]
+#else
+layout(set = 0, binding = 10) readonly buffer DFeatures { float v[]; } d_features; // [H][W][DS]
+#endif
 layout(set = 0, binding = 11) buffer GXy { GRAD_T v[]; } g_xy;                    // [N][2]
 layout(set = 0, binding = 12) buffer GConic { GRAD_T v[]; } g_conic;              // [N][3]
 layout(set = 0, binding = 13) buffer GOpacity { GRAD_T v[]; } g_opacity;          // [N]
@@ -119,9 +134,33 @@ shared uint s_end;
 // Pixel r's ∂L/∂F, cached on CPU devices above 16 channels (DF_CACHE ≥ D).
 float df_cache[DF_CACHE * PIX];
 
+// ∂L/∂F entry j (pixel · DS + channel), and the pair of entries j, j + 1 for an even j.
+#ifdef DF_PAIR
+vec2 df_pair_at(uint j) {
+    return uintBitsToFloat(unpack32(d_features.v[j >> 1u]));
+}
+float df_at(uint j) {
+    return df_pair_at(j & ~1u)[j & 1u];
+}
+#else
+float df_at(uint j) {
+    return d_features.v[j];
+}
+vec2 df_pair_at(uint j) {
+    return vec2(d_features.v[j], d_features.v[j + 1u]);
+}
+#endif
+
+// The pair at j with the padding channel (two = false) read as 0, whatever it holds.
+vec2 df_pair_masked(uint j, bool two) {
+    vec2 v = df_pair_at(j);
+    return vec2(v.x, two ? v.y : 0.0);
+}
+
 // ∂L/∂F of this invocation's pixel r, channel c: cached or from global memory (0 outside
-// the image).
-#define DF(r, c) (D <= DF_CACHE ? df_cache[(r) * DF_CACHE + (c)] : (inside[r] ? d_features.v[pidx[r] * D + (c)] : 0.0))
+// the image); DF2 gives channels c and c + 1 (c even; the second is padding where c + 1 = D).
+#define DF(r, c) (D <= DF_CACHE ? df_cache[(r) * DF_CACHE + (c)] : (inside[r] ? df_at(pidx[r] * DS + (c)) : 0.0))
+#define DF2(r, c) (D <= DF_CACHE ? vec2(df_cache[(r) * DF_CACHE + (c)], (c) + 1u < D ? df_cache[(r) * DF_CACHE + (c) + 1u] : 0.0) : (inside[r] ? df_pair_masked(pidx[r] * DS + (c), (c) + 1u < D) : vec2(0.0)))
 
 // Stages list entries [lo, hi) in shared memory and zeroes their gradient sums, `stride`
 // invocations taking every stride-th slot.
@@ -262,6 +301,17 @@ float lane_sums(float t0, float t1, float t2, float t3, float t4, float t5, floa
     return (b0 ? z1 : z0) + subgroupShuffleXor(b0 ? z0 : z1, 1u);
 }
 
+// A[k] = lane k's V for the 8 lanes (subgroupBroadcast needs a constant lane).
+#define BCAST8(A, V)                                                                     \
+    A[0] = subgroupBroadcast(V, 0u);                                                     \
+    A[1] = subgroupBroadcast(V, 1u);                                                     \
+    A[2] = subgroupBroadcast(V, 2u);                                                     \
+    A[3] = subgroupBroadcast(V, 3u);                                                     \
+    A[4] = subgroupBroadcast(V, 4u);                                                     \
+    A[5] = subgroupBroadcast(V, 5u);                                                     \
+    A[6] = subgroupBroadcast(V, 6u);                                                     \
+    A[7] = subgroupBroadcast(V, 7u);
+
 // The broadcast walk (CPU devices with 8-lane subgroups): PIX pixels per invocation.
 void broadcast_walk() {
     uvec2 tile = gl_WorkGroupID.xy;
@@ -269,6 +319,7 @@ void broadcast_walk() {
     const uint NINV = TILE * TILE / PIX;
     uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
     uint D = pc.channels;
+    uint DS = D + (D & 1u);
     uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
 
     bool inside[PIX];
@@ -293,8 +344,12 @@ void broadcast_walk() {
         q[r] = 0.0;
         my_last = max(my_last, last[r]);
         if (D <= DF_CACHE) {
-            for (uint c = 0u; c < D; c++) {
-                df_cache[r * DF_CACHE + c] = inside[r] ? d_features.v[pi * D + c] : 0.0;
+            for (uint c = 0u; c < D; c += 2u) {
+                vec2 v = inside[r] ? df_pair_at(pi * DS + c) : vec2(0.0);
+                df_cache[r * DF_CACHE + c] = v.x;
+                if (c + 1u < D) {
+                    df_cache[r * DF_CACHE + c + 1u] = v.y;
+                }
             }
         }
     }
@@ -345,27 +400,25 @@ void broadcast_walk() {
             uint any_mask = subgroupOr(cm_all); // outside any branch: every lane's bits count
             bool mine_live = sl < top && ((any_mask >> sl) & 1u) != 0u;
             float w[PIX * SUB];
-            // Pass 2: the 8 feature dots fᵢ·∂L/∂F of each pixel, for pass 3.
+            // Pass 2: the 8 feature dots fᵢ·∂L/∂F of each pixel, for pass 3, two channels at
+            // a time.
             uint m_id = s_id[kl];
             float e[PIX * SUB];
             [[unroll]] for (uint i = 0u; i < PIX * SUB; i++) {
                 e[i] = 0.0;
             }
-            for (uint c = 0u; c < D; c++) {
-                float v = float(features.v[m_id * D + c]);
-                float vk[SUB];
-                vk[0] = subgroupBroadcast(v, 0u);
-                vk[1] = subgroupBroadcast(v, 1u);
-                vk[2] = subgroupBroadcast(v, 2u);
-                vk[3] = subgroupBroadcast(v, 3u);
-                vk[4] = subgroupBroadcast(v, 4u);
-                vk[5] = subgroupBroadcast(v, 5u);
-                vk[6] = subgroupBroadcast(v, 6u);
-                vk[7] = subgroupBroadcast(v, 7u);
+            for (uint c = 0u; c < D; c += 2u) {
+                // Channels c and c + 1 (the second zero past the last channel).
+                bool two = c + 1u < D;
+                float v0 = float(features.v[m_id * D + c]);
+                float v1 = two ? float(features.v[m_id * D + c + 1u]) : 0.0;
+                float vk0[SUB], vk1[SUB];
+                BCAST8(vk0, v0)
+                BCAST8(vk1, v1)
                 [[unroll]] for (uint r = 0u; r < PIX; r++) {
-                    float dfc = DF(r, c);
+                    vec2 dfc = DF2(r, c);
                     [[unroll]] for (uint k = 0u; k < SUB; k++) {
-                        e[r * SUB + k] += vk[k] * dfc;
+                        e[r * SUB + k] += vk0[k] * dfc.x + vk1[k] * dfc.y;
                     }
                 }
             }
@@ -392,21 +445,27 @@ void broadcast_walk() {
                     SHARED_ADD(b0 + i, mg[i]);
                 }
             }
-            // Pass 4: the 8 Gaussians' feature gradients Σ_px wᵢ ∂L/∂F, channel by channel.
-            for (uint c = 0u; c < D; c++) {
-                float t[SUB];
+            // Pass 4: the 8 Gaussians' feature gradients Σ_px wᵢ ∂L/∂F, two channels at a time.
+            for (uint c = 0u; c < D; c += 2u) {
+                float t0[SUB], t1[SUB];
                 [[unroll]] for (uint k = 0u; k < SUB; k++) {
-                    t[k] = 0.0;
+                    t0[k] = 0.0;
+                    t1[k] = 0.0;
                 }
                 [[unroll]] for (uint r = 0u; r < PIX; r++) {
-                    float dfc = DF(r, c);
+                    vec2 dfc = DF2(r, c);
                     [[unroll]] for (uint k = 0u; k < SUB; k++) {
-                        t[k] += w[r * SUB + k] * dfc;
+                        t0[k] += w[r * SUB + k] * dfc.x;
+                        t1[k] += w[r * SUB + k] * dfc.y;
                     }
                 }
-                float mine = LANE_SUMS(t, 0u);
+                float mine0 = LANE_SUMS(t0, 0u);
+                float mine1 = LANE_SUMS(t1, 0u);
                 if (mine_live) {
-                    ATOMIC_ADD(g_features, m_id * D + c, mine);
+                    ATOMIC_ADD(g_features, m_id * D + c, mine0);
+                    if (c + 1u < D) {
+                        ATOMIC_ADD(g_features, m_id * D + c + 1u, mine1);
+                    }
                 }
             }
         }
@@ -426,6 +485,7 @@ void shared_walk() {
     uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
     uint pidx = pix.y * pc.width + pix.x;
     uint D = pc.channels;
+    uint DS = D + (D & 1u);
 
     float T = inside ? out_t.v[pidx] : 1.0;
     uint last = inside ? out_last.v[pidx] : range.x;
@@ -434,7 +494,7 @@ void shared_walk() {
     float q = 0.0;
     if (D <= DF_CACHE) {
         for (uint c = 0u; c < D; c++) {
-            df_cache[c] = inside ? d_features.v[pidx * D + c] : 0.0;
+            df_cache[c] = inside ? df_at(pidx * DS + c) : 0.0;
         }
     }
 
@@ -480,7 +540,7 @@ void shared_walk() {
                     }
                 } else {
                     for (uint c = 0u; c < D; c++) {
-                        dot_f += float(features.v[g * D + c]) * d_features.v[pidx * D + c];
+                        dot_f += float(features.v[g * D + c]) * df_at(pidx * DS + c);
                     }
                 }
                 vec3 col = s_rgb[k];
@@ -527,7 +587,7 @@ void shared_walk() {
                 }
             } else {
                 for (uint c = 0u; c < D; c++) {
-                    float gf = subgroupAdd(contrib ? w * d_features.v[pidx * D + c] : 0.0);
+                    float gf = subgroupAdd(contrib ? w * df_at(pidx * DS + c) : 0.0);
                     if (subgroupElect()) {
                         ATOMIC_ADD(g_features, g * D + c, gf);
                     }

@@ -202,3 +202,15 @@ pub fn scene(n: usize, channels: usize, sh_degree: u32, seed: u64) -> GaussiansH
     }
     g
 }
+
+/// Rows of `d` floats padded to the ∂L/∂F stride the raster backward reads
+/// ([`sago_engine::raster::feature_grad_stride`]), the padding set to `pad` (never read).
+pub fn pad_feature_rows(v: &[f32], d: usize, pad: f32) -> Vec<f32> {
+    let ds = sago_engine::raster::feature_grad_stride(d as u32) as usize;
+    if d == 0 {
+        return vec![0.0];
+    }
+    v.chunks(d)
+        .flat_map(|row| row.iter().copied().chain(std::iter::repeat_n(pad, ds - d)))
+        .collect()
+}

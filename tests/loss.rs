@@ -81,12 +81,14 @@ fn matches_reference() {
 #[test]
 fn feature_loss_matches_reference() {
     use sago_engine::loss::FeatureLoss;
+    use sago_engine::raster::feature_grad_stride;
     use sago_engine::reference::loss::feature_loss;
     let ctx = context();
     let mut r = rng(72);
     for (pixels, d, k, c) in [
         (1usize, 1usize, 1usize, 1usize),
         (257, 16, 3, 5),
+        (255, 11, 2, 4),
         (4096, 122, 7, 11),
     ] {
         let rendered: Vec<f32> = (0..pixels * d).map(|_| r.gen_range(-1.0..1.0)).collect();
@@ -119,12 +121,10 @@ fn feature_loss_matches_reference() {
             let mb = ctx.buffer_from("test.masks", &masks).unwrap();
             let cb = ctx.buffer_from("test.codes", &codes).unwrap();
             let eb = ctx.buffer_from("test.codebook", &codebook).unwrap();
+            // Rows padded to an even stride, pre-filled so the padding's zero is checked.
+            let ds = feature_grad_stride(d as u32) as usize;
             let gb = ctx
-                .buffer(
-                    "test.d_features",
-                    (pixels * d) as u64 * 4,
-                    MemoryLocation::Device,
-                )
+                .buffer_from("test.d_features", &vec![7.0f32; pixels * ds])
                 .unwrap();
             let fl = FeatureLoss::new(&ctx, pixels as u32, d as u32).unwrap();
             let mut rec = Recording::new();
@@ -133,7 +133,18 @@ fn feature_loss_matches_reference() {
             let prog = ctx.build(&rec).unwrap();
             ctx.run(&prog).unwrap();
             drop((prog, rec));
-            let got: Vec<f32> = ctx.download_vec(&gb, pixels * d).unwrap();
+            let padded: Vec<f32> = ctx.download_vec(&gb, pixels * ds).unwrap();
+            let got: Vec<f32> = padded
+                .chunks(ds)
+                .flat_map(|row| &row[..d])
+                .copied()
+                .collect();
+            assert!(
+                padded
+                    .chunks(ds)
+                    .all(|row| row[d..].iter().all(|&x| x == 0.0)),
+                "P={pixels} D={d}: the padding channel must be written 0"
+            );
             let value = fl.read(&ctx, 1.5).unwrap();
             let tol = if f16 {
                 FEATURE_LOSS_F16_RTOL

@@ -7,7 +7,7 @@ use sago_engine::raster::{Camera, GaussianBuffers, GaussiansHost, Precision, Ras
 use sago_engine::reference::project::project;
 use sago_engine::reference::raster::{bin, raster_fwd, tile_ranges};
 use sago_engine::Context;
-use sago_tests::{context, finish, rng};
+use sago_tests::{context, finish, pad_feature_rows, rng};
 
 /// Colour and feature tolerance outside the boundary band: f32 blending against f64. The
 /// worst case measured on these scenes (lavapipe) was 4.5e-6 (features, N = 1000, D = 16);
@@ -331,7 +331,10 @@ fn check_backward(ctx: &Context, g: GaussiansHost) -> usize {
     let out = FrameBuffers::new(ctx, cam.width, cam.height, d as u32, Precision::F32).unwrap();
     let grads = GradBuffers::new(ctx, n as u32, d as u32).unwrap();
     let d_rgb_buf = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
-    let d_feat_buf = ctx.buffer_from("test.d_features", &d_feat).unwrap();
+    // A padding of NaN: the backward must never read it.
+    let d_feat_buf = ctx
+        .buffer_from("test.d_features", &pad_feature_rows(&d_feat, d, f32::NAN))
+        .unwrap();
     // chunk None: the device's default (on CPU devices above DF_CACHE_MIN_CHANNELS, as in
     // the dense scene's 20, ∂L/∂F cached per pixel); Some(1): read from global memory, the
     // GPU path.
@@ -497,7 +500,9 @@ fn gradients_match_finite_differences() {
     let g2 = GradBuffers::new(&ctx, n as u32, d as u32).unwrap();
     let g3 = ParamGrads::new(&ctx, n as u32, deg).unwrap();
     let d_rgb = ctx.buffer_from("test.d_rgb", &w_rgb).unwrap();
-    let d_feat = ctx.buffer_from("test.d_features", &w_feat).unwrap();
+    let d_feat = ctx
+        .buffer_from("test.d_features", &pad_feature_rows(&w_feat, d, 0.0))
+        .unwrap();
     let mut rec = Recording::new();
     raster
         .record_forward(&mut rec, &buffers, &cam, deg, bg, &out)
@@ -636,7 +641,9 @@ fn f16_features_stay_close_to_f32() {
         let d_feat: Vec<f32> = (0..npix * d).map(|_| r.gen_range(-1.0..1.0)).collect();
         let d_rgb = vec![0.0f32; npix * 3];
         let dr = ctx.buffer_from("test.d_rgb", &d_rgb).unwrap();
-        let df = ctx.buffer_from("test.d_features", &d_feat).unwrap();
+        let df = ctx
+            .buffer_from("test.d_features", &pad_feature_rows(&d_feat, d, 0.0))
+            .unwrap();
         let mut results = vec![];
         for precision in [Precision::F32, Precision::F16] {
             let buffers = GaussianBuffers::upload_with(&ctx, &g, precision).unwrap();

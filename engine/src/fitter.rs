@@ -231,7 +231,8 @@ impl<'c> Fitter<'c> {
             d_rgb: ctx.buffer("fit.d_rgb", px as u64 * 12, MemoryLocation::Device)?,
             d_feat: ctx.buffer(
                 "fit.d_features",
-                (px * channels).max(1) as u64 * 4,
+                (px * crate::raster::feature_grad_stride(channels as u32) as usize).max(1) as u64
+                    * 4,
                 MemoryLocation::Device,
             )?,
         };

@@ -229,7 +229,8 @@ impl FeatureLoss {
     }
 
     /// `rendered` [P][D] (f16 or f32 as `f16`), `masks` [K][P] f32, `codes` [K] u32,
-    /// `codebook` [C][D] f32, `d_features` [P][D] f32.
+    /// `codebook` [C][D] f32, `d_features` [P][DS] f32 with DS =
+    /// [`crate::raster::feature_grad_stride`]`(D)` (the padding channel is written 0).
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -247,7 +248,10 @@ impl FeatureLoss {
         if n == 0 {
             return Ok(());
         }
-        if d_features.size() < n * 4 || masks.size() < num_masks as u64 * self.pixels as u64 * 4 {
+        let padded = self.pixels as u64 * crate::raster::feature_grad_stride(self.channels) as u64;
+        if d_features.size() < padded * 4
+            || masks.size() < num_masks as u64 * self.pixels as u64 * 4
+        {
             return Err(Error::Invalid(format!(
                 "feature loss: `{}` or `{}` is smaller than {} pixels × {} channels / {num_masks} masks need",
                 d_features.name(),

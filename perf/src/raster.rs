@@ -13,8 +13,8 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use sago_engine::kernels::FMA_PEAK;
 use sago_engine::raster::{
-    Camera, FrameBuffers, GaussianBuffers, GaussiansHost, GradBuffers, ParamGrads, Precision,
-    Rasterizer, TILE,
+    feature_grad_stride, Camera, FrameBuffers, GaussianBuffers, GaussiansHost, GradBuffers,
+    ParamGrads, Precision, Rasterizer, TILE,
 };
 use sago_engine::{Context, Dispatch, MemoryLocation, Recording};
 use serde_json::json;
@@ -276,7 +276,7 @@ fn bench_one(
     let d_rgb = ctx.buffer("bench.d_rgb", px * 12, MemoryLocation::Device)?;
     let d_feat = ctx.buffer(
         "bench.d_features",
-        px * 4 * d as u64,
+        (px * 4 * feature_grad_stride(d) as u64).max(4),
         MemoryLocation::Device,
     )?;
     let mut rec = Recording::new();

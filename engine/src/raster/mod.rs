@@ -6,7 +6,8 @@
 use crate::error::{Error, Result};
 use crate::kernels::{
     BIN, DISPATCH_ARGS, PROJECT, PROJECT_BWD, RASTER_BWD, RASTER_BWD_CAS, RASTER_BWD_CAS_F16,
-    RASTER_BWD_F16, RASTER_FWD, RASTER_FWD_F16, RENDER_IDS, RENDER_IDS_F16, TILE_RANGES,
+    RASTER_BWD_CAS_F16_PAIRS, RASTER_BWD_CAS_PAIRS, RASTER_BWD_F16, RASTER_BWD_F16_PAIRS,
+    RASTER_BWD_PAIRS, RASTER_FWD, RASTER_FWD_F16, RENDER_IDS, RENDER_IDS_F16, TILE_RANGES,
 };
 use crate::ops::scan::{ArgsEntry, DispatchArgsPush, NO_OUTPUT};
 use crate::ops::sort::{RadixSort, SortBuffers};
@@ -199,6 +200,13 @@ pub fn sub_broadcast(ctx: &Context) -> bool {
 /// Pixels per invocation the broadcast walk can take: runs of a tile column, so divisors
 /// of the tile height.
 pub const PIXEL_RUNS: [u32; 5] = [1, 2, 4, 8, 16];
+
+/// Floats per pixel of the ∂L/∂F image the backward reads: D rounded up to even, so that
+/// channel pairs lie on 8-byte boundaries (the backward loads them as one 64-bit word on
+/// CPU devices). The padding channel is never read as a gradient.
+pub fn feature_grad_stride(channels: u32) -> u32 {
+    channels + (channels & 1)
+}
 
 /// Pixels each invocation of the broadcast walk blends by default (a vertical run of its
 /// tile column): every shared-memory read loop, broadcast, vote and subgroup sum then serves
@@ -837,7 +845,8 @@ impl GradBuffers {
 
 impl Rasterizer {
     /// Records the backward pass of the frame last recorded by [`Rasterizer::record_forward`]
-    /// into `out`: `d_rgb` ([H][W][3]) and `d_features` ([H][W][D]) are ∂L/∂ of the rendered
+    /// into `out`: `d_rgb` ([H][W][3]) and `d_features` ([H][W][DS], DS =
+    /// [`feature_grad_stride`]`(D)`, the padding unread) are ∂L/∂ of the rendered
     /// maps; gradients are added to `grads` (zero them first). `cas` forces the
     /// compare-and-swap path even where f32 atomic add exists.
     #[allow(clippy::too_many_arguments)]
@@ -859,12 +868,33 @@ impl Rasterizer {
                 grads.len, grads.channels, g.len, g.channels
             )));
         }
+        let pixels = cam.width as u64 * cam.height as u64;
+        let need = pixels * feature_grad_stride(g.channels) as u64 * 4;
+        if g.channels > 0 && d_features.size() < need {
+            return Err(Error::Invalid(format!(
+                "raster backward: `{}` holds {} bytes; {}x{} pixels of {} feature gradients (rows padded to {}) need {need}",
+                d_features.name(),
+                d_features.size(),
+                cam.width,
+                cam.height,
+                g.channels,
+                feature_grad_stride(g.channels)
+            )));
+        }
         let cas = cas || !self.ctx.info().buffer_float32_atomic_add;
-        let kernel = match (cas, g.precision) {
-            (false, Precision::F32) => &RASTER_BWD,
-            (true, Precision::F32) => &RASTER_BWD_CAS,
-            (false, Precision::F16) => &RASTER_BWD_F16,
-            (true, Precision::F16) => &RASTER_BWD_CAS_F16,
+        // ∂L/∂F read as channel pairs in one 64-bit load: the broadcast walk (CPU devices)
+        // reads it twice per channel, pixel and group of 8 Gaussians, and llvmpipe loops over
+        // the lanes once per load of either width.
+        let pairs = self.broadcast() && self.ctx.info().shader_int64;
+        let kernel = match (cas, g.precision, pairs) {
+            (false, Precision::F32, false) => &RASTER_BWD,
+            (true, Precision::F32, false) => &RASTER_BWD_CAS,
+            (false, Precision::F16, false) => &RASTER_BWD_F16,
+            (true, Precision::F16, false) => &RASTER_BWD_CAS_F16,
+            (false, Precision::F32, true) => &RASTER_BWD_PAIRS,
+            (true, Precision::F32, true) => &RASTER_BWD_CAS_PAIRS,
+            (false, Precision::F16, true) => &RASTER_BWD_F16_PAIRS,
+            (true, Precision::F16, true) => &RASTER_BWD_CAS_F16_PAIRS,
         };
         // Where the forward keeps all of a pixel's channels at once (CPU devices), the
         // backward caches the pixel's ∂L/∂F the same way, above 16 channels: on llvmpipe
