@@ -413,8 +413,9 @@ pub fn auto_init_points(cams: &[Camera]) -> usize {
 pub const MIN_AUTO_INIT: usize = 1_000;
 pub const MAX_AUTO_INIT: usize = 100_000;
 
-/// Whether `p` projects into `cam`'s image in front of its near plane; its depth if so.
-fn depth_in_view(cam: &Camera, p: [f32; 3]) -> Option<f32> {
+/// Where `p` projects into `cam`'s image, in front of its near plane: pixel coordinates and
+/// depth.
+fn project_to_view(cam: &Camera, p: [f32; 3]) -> Option<(f32, f32, f32)> {
     let v = &cam.viewmat;
     let q: [f32; 3] =
         std::array::from_fn(|r| v[r][0] * p[0] + v[r][1] * p[1] + v[r][2] * p[2] + v[r][3]);
@@ -422,7 +423,41 @@ fn depth_in_view(cam: &Camera, p: [f32; 3]) -> Option<f32> {
         return None;
     }
     let (u, w) = (cam.fx * q[0] / q[2] + cam.cx, cam.fy * q[1] / q[2] + cam.cy);
-    (u >= 0.0 && u < cam.width as f32 && w >= 0.0 && w < cam.height as f32).then_some(q[2])
+    (u >= 0.0 && u < cam.width as f32 && w >= 0.0 && w < cam.height as f32).then_some((u, w, q[2]))
+}
+
+/// Whether `p` projects into `cam`'s image in front of its near plane; its depth if so.
+fn depth_in_view(cam: &Camera, p: [f32; 3]) -> Option<f32> {
+    project_to_view(cam, p).map(|(_, _, z)| z)
+}
+
+/// Initial colours of a random start: each point's mean over the views that see it of the
+/// pixel it projects to (RGB8 images, [H][W][3] per view), mid-grey where none does. Without
+/// occlusion the mean mixes the surfaces along each ray, but it starts the colours near the
+/// capture's, where random colours cost the first thousand iterations several dB.
+fn colours_from_views(pts: &[[f32; 3]], cams: &[Camera], images: &[Vec<u8>]) -> Vec<[u8; 3]> {
+    pts.iter()
+        .map(|&p| {
+            let (mut sum, mut n) = ([0u32; 3], 0u32);
+            for (cam, img) in cams.iter().zip(images) {
+                let Some((u, w, _)) = project_to_view(cam, p) else {
+                    continue;
+                };
+                let i = 3 * (w as usize * cam.width as usize + u as usize);
+                if let Some(px) = img.get(i..i + 3) {
+                    for k in 0..3 {
+                        sum[k] += px[k] as u32;
+                    }
+                    n += 1;
+                }
+            }
+            if n == 0 {
+                [128; 3]
+            } else {
+                sum.map(|s| ((s + n / 2) / n) as u8)
+            }
+        })
+        .collect()
 }
 
 /// `n` points uniform in the cube of side `extent` around `centre`, kept only where at
@@ -1033,7 +1068,7 @@ pub fn fit_with_stats(
                 .collect();
             let centre = look_at_point(&axes).unwrap_or(mean_c);
             let x = random_points_in_views(&scene.cameras, centre, extent, n, &mut rng);
-            let c = (0..n).map(|_| [rng.gen(), rng.gen(), rng.gen()]).collect();
+            let c = colours_from_views(&x, &scene.cameras, &scene.images);
             (x, c)
         }
     };
@@ -1424,7 +1459,8 @@ pub fn fit_with_stats(
 #[cfg(test)]
 mod tests {
     use super::{
-        auto_init_points, cap_initial_scales, depth_in_view, look_at_point, random_points_in_views,
+        auto_init_points, cap_initial_scales, colours_from_views, depth_in_view, look_at_point,
+        random_points_in_views,
     };
     use rand::SeedableRng;
     use sago_engine::raster::Camera;
@@ -1525,6 +1561,32 @@ mod tests {
         let mut small = vec![1e-3f32];
         cap_initial_scales(&[[0.0; 3]], &mut small, &cams, MAX_INIT_RADIUS_PX);
         assert_eq!(small, vec![1e-3]);
+    }
+
+    #[test]
+    fn random_points_take_the_colours_of_the_pixels_they_project_to() {
+        let cams = [cam_at(48, 40, true), cam_at(48, 40, false)];
+        // View 0 red, view 1 blue, except view 1's centre pixel (where the origin lands).
+        let mut blue = [0u8, 0, 200].repeat(48 * 40);
+        let centre = 3 * (20 * 48 + 24);
+        blue[centre..centre + 3].copy_from_slice(&[10, 250, 30]);
+        let images = vec![[240u8, 0, 0].repeat(48 * 40), blue];
+        // The origin: the mean of red and the marked pixel.
+        assert_eq!(
+            colours_from_views(&[[0.0; 3]], &cams, &images),
+            vec![[125, 125, 15]]
+        );
+        // Outside view 0's image and behind view 1, and behind both: mid-grey.
+        assert_eq!(
+            colours_from_views(&[[0.0, 0.0, 9.0], [9.0, 0.0, 9.0]], &cams, &images),
+            vec![[128; 3], [128; 3]]
+        );
+        // A short image (a corrupt view) is skipped, not indexed past its end.
+        let short = vec![vec![1u8; 3], vec![0u8, 0, 200].repeat(48 * 40)];
+        assert_eq!(
+            colours_from_views(&[[0.0; 3]], &cams, &short),
+            vec![[0, 0, 200]]
+        );
     }
 
     /// Cameras at `centres`, each with its optical axis towards `target`.
