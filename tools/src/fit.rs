@@ -1582,7 +1582,7 @@ mod tests {
             vec![[128; 3], [128; 3]]
         );
         // A short image (a corrupt view) is skipped, not indexed past its end.
-        let short = vec![vec![1u8; 3], vec![0u8, 0, 200].repeat(48 * 40)];
+        let short = vec![vec![1u8; 3], [0u8, 0, 200].repeat(48 * 40)];
         assert_eq!(
             colours_from_views(&[[0.0; 3]], &cams, &short),
             vec![[0, 0, 200]]
