@@ -685,7 +685,7 @@ fn fit_one(
         let mut curve: Vec<IterStats> = vec![];
         let fitted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             fit_with_stats(ctx, scene, cfg, &tmp, None, stop, |s| {
-                if s.measured {
+                if s.on_curve {
                     curve.push(s);
                 }
                 progress(s);

@@ -874,6 +874,10 @@ pub struct IterStats {
     /// Whether loss and PSNR were measured at this iteration: every 50th, the last, and
     /// any iteration [`MEASURE_EVERY_S`] after the previous measurement.
     pub measured: bool,
+    /// Whether this is a point of the loss curve: every 50th iteration and the last, never
+    /// one the wall clock chose, so that curves (and a resumed batch's results) do not
+    /// depend on the machine's speed.
+    pub on_curve: bool,
     /// Wall time of this iteration.
     pub seconds: f64,
     /// Gaussians after this iteration.
@@ -898,6 +902,7 @@ impl IterStats {
             loss,
             psnr,
             measured: true,
+            on_curve: true,
             seconds: 0.0,
             gaussians: 0,
             intersections: 0,
@@ -1318,9 +1323,8 @@ pub fn fit_with_stats(
             save(&fitter, it)?;
             last_saved = Some(it);
         }
-        let measure = it % 50 == 0
-            || it == cfg.iterations
-            || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
+        let on_curve = it % 50 == 0 || it == cfg.iterations;
+        let measure = on_curve || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
         if measure {
             last_measured = Instant::now();
             let l = fitter.losses().map_err(e)?;
@@ -1339,6 +1343,7 @@ pub fn fit_with_stats(
             loss: last_loss,
             psnr: last_psnr,
             measured: measure,
+            on_curve,
             seconds: it_start.elapsed().as_secs_f64(),
             gaussians: fitter.len(),
             intersections: step.intersections,
