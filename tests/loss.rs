@@ -23,12 +23,16 @@ fn matches_reference() {
     let ctx = context();
     let mut r = rng(71);
     let w8 = LossWeights::default();
+    // Odd widths take the scalar blur; even ones, on devices with shaderInt64, `pairs`.
     for (w, h) in [
         (1u32, 1u32),
+        (2, 1),
         (9, 7),
+        (10, 13),
         (15, 17),
         (16, 16),
         (7, 257),
+        (34, 5),
         (128, 96),
     ] {
         let n = (w * h * 3) as usize;

@@ -5,7 +5,7 @@
 //! sums; [`PhotometricLoss::read`] adds them when the host wants to log it.
 
 use crate::error::{Error, Result};
-use crate::kernels::{BLUR, LOSS_GRAD, LOSS_SSIM, LOSS_TERMS};
+use crate::kernels::{BLUR, BLUR_PAIRS, LOSS_GRAD, LOSS_SSIM, LOSS_TERMS};
 use crate::recording::{grid, Dispatch, Recording};
 use crate::vk::{Buffer, Context, MemoryLocation};
 
@@ -65,6 +65,9 @@ pub struct PhotometricLoss {
     dblurred: Buffer,
     sums: Buffer,
     groups: u32,
+    /// The blur's `pairs` variant: even widths on CPU devices with shaderInt64, where a
+    /// 64-bit load costs one loop over the lanes like a 32-bit one (measured there only).
+    blur_pairs: bool,
 }
 
 /// The loss value and its parts.
@@ -93,20 +96,22 @@ impl PhotometricLoss {
             dblurred: b("loss.dblurred", 9 * p)?,
             sums: ctx.buffer("loss.sums", groups as u64 * 8, MemoryLocation::Device)?,
             groups,
+            blur_pairs: width.is_multiple_of(2) && ctx.info().shader_int64 && ctx.info().is_cpu(),
         })
     }
 
     fn blur(&self, rec: &mut Recording, src: &Buffer, dst: &Buffer, planes: u32) {
         let n = planes * self.width * self.height;
         for (dir, (a, b)) in [(0u32, (src, &self.tmp)), (1, (&self.tmp, dst))] {
-            // One invocation per run of BLUR_RUN outputs along the direction.
-            let runs = if dir == 0 {
-                self.width.div_ceil(BLUR_RUN) * self.height
-            } else {
-                self.width * self.height.div_ceil(BLUR_RUN)
+            // One invocation per run of BLUR_RUN outputs along the direction (along y, of
+            // two columns with `pairs`).
+            let runs = match (dir, self.blur_pairs) {
+                (0, _) => self.width.div_ceil(BLUR_RUN) * self.height,
+                (_, false) => self.width * self.height.div_ceil(BLUR_RUN),
+                (_, true) => self.width / 2 * self.height.div_ceil(BLUR_RUN),
             };
             rec.dispatch(
-                Dispatch::new(&BLUR)
+                Dispatch::new(if self.blur_pairs { &BLUR_PAIRS } else { &BLUR })
                     .groups(grid((planes * runs).div_ceil(256)))
                     .bind("src", a)
                     .bind("dst", b)
