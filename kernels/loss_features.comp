@@ -45,7 +45,7 @@ void main() {
         }
         float diff = float(rendered.v[i]) - target;
         // Rows of ∂L/∂F are padded to an even stride (raster_bwd reads channel pairs).
-        uint ds = D + (D & 1u);
+        uint ds = feature_grad_stride(D);
         d_features.v[p * ds + c] = 2.0 * pc.weight * diff / float(pc.pixels);
         if (c + 1u == D && ds > D) {
             d_features.v[p * ds + D] = 0.0;

@@ -36,7 +36,7 @@
 // 1.5× slower at D = 122; a variant that wrote the blend weights of 16 Gaussians to shared
 // memory and formed the feature gradients as a W·∂L/∂F product was 1.6× slower at
 // D = 122.)
-// ∂L/∂F rows are padded to an even stride DS (the host's `feature_grad_stride`). Variants
+// ∂L/∂F rows are padded to an even stride DS (`feature_grad_stride`). Variants
 // `*_pairs` (CPU devices with shaderInt64) read them two channels at a time as one
 // uint64_t: llvmpipe loops over the lanes once per 32- or 64-bit load, so the broadcast
 // walk's two ∂L/∂F reads per channel and pixel cost half as many loops.
@@ -157,9 +157,8 @@ vec2 df_pair_masked(uint j, bool two) {
     return vec2(v.x, two ? v.y : 0.0);
 }
 
-// ∂L/∂F of this invocation's pixel r, channel c: cached or from global memory (0 outside
-// the image); DF2 gives channels c and c + 1 (c even; the second is padding where c + 1 = D).
-#define DF(r, c) (D <= DF_CACHE ? df_cache[(r) * DF_CACHE + (c)] : (inside[r] ? df_at(pidx[r] * DS + (c)) : 0.0))
+// ∂L/∂F of this invocation's pixel r, channels c and c + 1 (c even; the second is padding
+// where c + 1 = D): cached or from global memory (0 outside the image).
 #define DF2(r, c) (D <= DF_CACHE ? vec2(df_cache[(r) * DF_CACHE + (c)], (c) + 1u < D ? df_cache[(r) * DF_CACHE + (c) + 1u] : 0.0) : (inside[r] ? df_pair_masked(pidx[r] * DS + (c), (c) + 1u < D) : vec2(0.0)))
 
 // Stages list entries [lo, hi) in shared memory and zeroes their gradient sums, `stride`
@@ -319,7 +318,7 @@ void broadcast_walk() {
     const uint NINV = TILE * TILE / PIX;
     uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
     uint D = pc.channels;
-    uint DS = D + (D & 1u);
+    uint DS = feature_grad_stride(D);
     uint sl = gl_SubgroupInvocationID; // < SUB: the host sets SUB_BCAST only then
 
     bool inside[PIX];
@@ -485,7 +484,7 @@ void shared_walk() {
     uvec2 range = ranges.v[tile.y * pc.tiles_x + tile.x];
     uint pidx = pix.y * pc.width + pix.x;
     uint D = pc.channels;
-    uint DS = D + (D & 1u);
+    uint DS = feature_grad_stride(D);
 
     float T = inside ? out_t.v[pidx] : 1.0;
     uint last = inside ? out_last.v[pidx] : range.x;

@@ -387,12 +387,9 @@ fn bandwidth_patterns_match_reference() {
         let src_b = ctx.buffer_from("test.src", &pad(&src)).unwrap();
         let idx_b = ctx.buffer_from("test.idx", &pad(&idx)).unwrap();
         for p in Pattern::ALL {
-            let unit = match p {
-                Pattern::Vec4 | Pattern::Vec4Loop => 4,
-                Pattern::U64 => 2,
-                _ => 1,
-            };
-            if n % unit != 0 || (p == Pattern::U64 && !ctx.info().shader_int64) {
+            if n % p.words_per_invocation() as usize != 0
+                || (p == Pattern::U64 && !ctx.info().shader_int64)
+            {
                 continue;
             }
             let dst = ctx

@@ -7,3 +7,9 @@
 #else
 #define FEAT_T float
 #endif
+
+// Floats per pixel of a ∂L/∂F image: D rounded up to even, so channel pairs lie on 8-byte
+// boundaries (the host's `raster::feature_grad_stride`).
+uint feature_grad_stride(uint d) {
+    return d + (d & 1u);
+}

@@ -58,6 +58,15 @@ impl Pattern {
         }
     }
 
+    /// 32-bit words one invocation moves.
+    pub fn words_per_invocation(self) -> u32 {
+        match self {
+            Pattern::U64 => 2,
+            Pattern::Vec4 | Pattern::Vec4Loop => 4,
+            Pattern::Copy | Pattern::Gather | Pattern::Scatter => 1,
+        }
+    }
+
     /// Bytes read and written per word moved (the index word included).
     pub fn bytes_per_word(self) -> u64 {
         match self {
@@ -68,8 +77,8 @@ impl Pattern {
 }
 
 /// Records the move of `words` 32-bit words from `src` to `dst` in `pattern`; `idx` (needed
-/// by gather and scatter) must hold indices below `words`. `Vec4` needs `words` % 4 == 0,
-/// `U64` an even `words` and a device with shaderInt64.
+/// by gather and scatter) must hold indices below `words`, a multiple of the pattern's
+/// [`Pattern::words_per_invocation`]; `U64` needs a device with shaderInt64.
 pub fn record_move(
     rec: &mut Recording,
     pattern: Pattern,
@@ -92,30 +101,20 @@ pub fn record_move(
             )));
         }
     }
-    let (kernel, count) = match pattern {
-        Pattern::Copy => (&BANDWIDTH, words),
-        Pattern::U64 => {
-            if !words.is_multiple_of(2) {
-                return Err(Error::Invalid(format!(
-                    "{what}: uint64_t moves need an even number of words"
-                )));
-            }
-            (&BANDWIDTH_U64, words / 2)
-        }
-        Pattern::Vec4 | Pattern::Vec4Loop => {
-            if !words.is_multiple_of(4) {
-                return Err(Error::Invalid(format!(
-                    "{what}: uvec4 moves need a multiple of 4 words"
-                )));
-            }
-            if pattern == Pattern::Vec4 {
-                (&BANDWIDTH_VEC4, words / 4)
-            } else {
-                (&BANDWIDTH_VEC4_LOOP, words / 4)
-            }
-        }
-        Pattern::Gather => (&BANDWIDTH_GATHER, words),
-        Pattern::Scatter => (&BANDWIDTH_SCATTER, words),
+    let unit = pattern.words_per_invocation();
+    if !words.is_multiple_of(unit) {
+        return Err(Error::Invalid(format!(
+            "{what}: this pattern moves {unit} words per invocation; {words} is not a multiple"
+        )));
+    }
+    let count = words / unit;
+    let kernel = match pattern {
+        Pattern::Copy => &BANDWIDTH,
+        Pattern::U64 => &BANDWIDTH_U64,
+        Pattern::Vec4 => &BANDWIDTH_VEC4,
+        Pattern::Vec4Loop => &BANDWIDTH_VEC4_LOOP,
+        Pattern::Gather => &BANDWIDTH_GATHER,
+        Pattern::Scatter => &BANDWIDTH_SCATTER,
     };
     let mut d = Dispatch::new(kernel)
         .groups(grid(if pattern == Pattern::Vec4Loop {
