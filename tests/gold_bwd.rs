@@ -138,6 +138,35 @@ fn backward_with_cached_target_matches_finite_differences() {
     );
 }
 
+/// The same with the cached features as the slot input too (slot_input `features`, GOLD's
+/// GSO path): no CNN, so the gradient stops at the encoder's LayerNorm and the background
+/// encoder; 13 channels on a 5×5 grid (`feature_grid`), slot-relative positions.
+/// Measured: worst 8.3e-3 sampled, 2.4e-3 deterministic (`savi.ext_mu`), medians 2.5e-4
+/// and 1.6e-4.
+#[test]
+fn backward_with_feature_slot_input_matches_finite_differences() {
+    let cfg = GoldConfig {
+        backbone: sago_engine::gold::Backbone::Cached,
+        slot_input: sago_engine::gold::SlotInput::Features,
+        feature_grid: 5,
+        feat: 13,
+        rel_pos: true,
+        ..train_config()
+    };
+    let n = cfg.patches().unwrap();
+    assert_eq!(n, 25);
+    let mut r = rng(33);
+    let target: Vec<f32> = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    fd_check_target(
+        &cfg,
+        (36, 40),
+        2,
+        &[(Some(7u32), 160usize), (None, 100)],
+        None,
+        Some(&target),
+    );
+}
+
 /// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
 /// positions: the device's pooled target must match the reference's for the losses to
 /// agree. The target is a constant of the backward, so only the sampled mode runs (the

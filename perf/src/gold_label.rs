@@ -112,7 +112,7 @@ pub fn run(preset_name: &str, views: u32, labels: bool, as_json: bool) -> Res<()
         model.decoder_bck[1].chunks.len(),
     );
     let t2 = Instant::now();
-    let runner = Runner::new(&ctx, &model, w, h)?;
+    let runner = Runner::new(&ctx, &model, None, w, h)?;
     let build_s = t2.elapsed().as_secs_f64();
     let mut rng = 0x2545_f491_4f6c_dd1du64;
     let rgb: Vec<u8> = (0..3 * w * h)

@@ -11,8 +11,13 @@ use sago_engine::gold::{Backbone, GoldConfig, GoldModel, GoldWeights, HostTensor
 use sago_engine::nn::{DType, Graph, Tensor};
 use sago_engine::{Context, Program};
 
+use crate::gold_train::TargetStats;
+
 /// Metadata key of the model id recorded by `sago-gold import`.
 pub const MODEL_ID_KEY: &str = "sago_gold_model_id";
+/// Metadata key of a `cached` model's target statistics (JSON [`TargetStats`]): how a
+/// view's cached features become the model's input and target.
+pub const TARGET_STATS_KEY: &str = "sago_gold_target_stats";
 
 type Res<T> = Result<T, String>;
 
@@ -30,6 +35,8 @@ pub fn content_id(bytes: &[u8]) -> String {
 pub struct LoadedModel {
     pub weights: GoldWeights,
     pub id: String,
+    /// The training split's target statistics (`cached` models trained with them).
+    pub stats: Option<TargetStats>,
 }
 
 /// Reads a model written by `sago-gold import` or `sago-gold train`.
@@ -86,18 +93,38 @@ fn parse_model(bytes: &[u8], what: &str) -> Res<LoadedModel> {
         .get(MODEL_ID_KEY)
         .cloned()
         .unwrap_or_else(|| content_id(bytes));
-    Ok(LoadedModel { weights, id })
+    let stats = match meta.get(TARGET_STATS_KEY) {
+        Some(j) => Some(
+            serde_json::from_str::<TargetStats>(j)
+                .map_err(|e| format!("{what}: metadata `{TARGET_STATS_KEY}`: {e}"))?,
+        ),
+        None => None,
+    };
+    if let Some(st) = &stats {
+        if st.width() != weights.config.feat {
+            return Err(format!(
+                "{what}: metadata `{TARGET_STATS_KEY}` gives {} channels, the model's `feat` is {}",
+                st.width(),
+                weights.config.feat
+            ));
+        }
+    }
+    Ok(LoadedModel { weights, id, stats })
 }
 
-/// Writes an imported model: the weights with the configuration and model id in the
-/// metadata (the id is the content hash of the weights and configuration).
-pub fn write_model(path: &Path, w: &GoldWeights) -> Res<String> {
-    let bytes = w
-        .to_safetensors(&BTreeMap::new())
-        .map_err(|e| e.to_string())?;
+/// Writes an imported model: the weights with the configuration, the target statistics
+/// when given and the model id in the metadata (the id is the content hash of the rest).
+pub fn write_model(path: &Path, w: &GoldWeights, stats: Option<&TargetStats>) -> Res<String> {
+    let mut meta = BTreeMap::new();
+    if let Some(st) = stats {
+        meta.insert(
+            TARGET_STATS_KEY.to_string(),
+            serde_json::to_string(st).map_err(|e| e.to_string())?,
+        );
+    }
+    let bytes = w.to_safetensors(&meta).map_err(|e| e.to_string())?;
     let backbone = backbone_name(w.config.backbone);
     let id = format!("gold-{backbone}-{}", content_id(&bytes));
-    let mut meta = BTreeMap::new();
     meta.insert(MODEL_ID_KEY.to_string(), id.clone());
     let bytes = w.to_safetensors(&meta).map_err(|e| e.to_string())?;
     crate::write_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -128,6 +155,9 @@ pub struct Runner {
     width: u32,
     height: u32,
     input: Tensor,
+    /// The cached-features input [N, F] (slot_input `features`) and the statistics that
+    /// transform a view's features into it.
+    features: Option<(Tensor, Option<TargetStats>)>,
     masks: Tensor,
     attn: Tensor,
     logits: Tensor,
@@ -136,13 +166,29 @@ pub struct Runner {
 }
 
 impl Runner {
-    pub fn new(ctx: &Context, model: &GoldModel, width: u32, height: u32) -> Res<Runner> {
+    pub fn new(
+        ctx: &Context,
+        model: &GoldModel,
+        stats: Option<&TargetStats>,
+        width: u32,
+        height: u32,
+    ) -> Res<Runner> {
         let e = |e: sago_engine::Error| e.to_string();
         let (w, h) = (width as usize, height as usize);
         let mut g = Graph::new(ctx).map_err(e)?;
         let input = g.tensor("gold.input", &[1, 3, h, w]).map_err(e)?;
-        let out = model.forward(&mut g, &input).map_err(e)?;
         let grid = model.config.grid().map_err(e)?;
+        let features = match model.config.reads_features() {
+            true => Some((
+                g.tensor("gold.features", &[grid * grid, model.config.feat])
+                    .map_err(e)?,
+                stats.cloned(),
+            )),
+            false => None,
+        };
+        let out = model
+            .forward_features(&mut g, &input, features.as_ref().map(|f| &f.0))
+            .map_err(e)?;
         let k = model.config.num_slots;
         let m = out.masks.reshape(&[k, grid, grid]).map_err(e)?;
         let masks = g.resize("gold.masks.view", &m, h, w).map_err(e)?;
@@ -155,6 +201,7 @@ impl Runner {
             width,
             height,
             input,
+            features,
             masks,
             attn,
             logits: out.logits,
@@ -168,15 +215,47 @@ impl Runner {
         cache: &'r mut BTreeMap<(u32, u32), Runner>,
         ctx: &Context,
         model: &GoldModel,
+        stats: Option<&TargetStats>,
         width: u32,
         height: u32,
     ) -> Res<&'r Runner> {
         Ok(match cache.entry((width, height)) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => {
-                e.insert(Runner::new(ctx, model, width, height)?)
+                e.insert(Runner::new(ctx, model, stats, width, height)?)
             }
         })
+    }
+
+    /// Runs on view `v` of a scene, whose cached features (checked against the model by
+    /// [`Runner::check_scene`]) it reads when the model takes them as its input.
+    pub fn run_view(
+        &self,
+        ctx: &Context,
+        model: &GoldModel,
+        f: &SceneFile,
+        v: usize,
+    ) -> Res<Inference> {
+        let Some((t, stats)) = &self.features else {
+            return self.run(ctx, f.image(v));
+        };
+        let x = crate::gold_train::view_target(f, &model.config, stats.as_ref(), v)?;
+        ctx.upload(&t.buf, 0, bytemuck::cast_slice(&x))
+            .map_err(|e| e.to_string())?;
+        self.run_uploaded(ctx, f.image(v))
+    }
+
+    /// Whether a scene holds the cached features the model reads (an error naming the
+    /// scene and the command that makes them otherwise); any scene serves a model that
+    /// reads none.
+    pub fn check_scene(&self, model: &GoldModel, f: &SceneFile) -> Res<()> {
+        if let Some((_, stats)) = &self.features {
+            let channels = stats
+                .as_ref()
+                .map_or(model.config.feat, TargetStats::channels);
+            crate::gold_train::check_features(f, &model.config, channels)?;
+        }
+        Ok(())
     }
 
     /// The last run's slot-attention maps (softmax over slots), all K slots [K][H][W]:
@@ -185,8 +264,19 @@ impl Runner {
         self.attn.download(ctx).map_err(|e| e.to_string())
     }
 
-    /// Runs on an RGB8 image [H][W][3].
+    /// Runs on an RGB8 image [H][W][3] (not for a model that reads cached features, which
+    /// needs [`Self::run_view`]).
     pub fn run(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
+        if self.features.is_some() {
+            return Err(
+                "the model's slot input is the view's cached features (slot_input `features`): run it on scenes that hold them (`sago-gold features`), not on an image"
+                    .into(),
+            );
+        }
+        self.run_uploaded(ctx, rgb)
+    }
+
+    fn run_uploaded(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
         let e = |e: sago_engine::Error| e.to_string();
         let chw = crate::rgb_to_chw_sized(rgb, self.width, self.height)?;
         ctx.upload(&self.input.buf, 0, bytemuck::cast_slice(&chw))
@@ -262,6 +352,7 @@ pub enum Labelled {
 pub fn label_scene(
     ctx: &Context,
     model: &GoldModel,
+    stats: Option<&TargetStats>,
     runners: &mut BTreeMap<(u32, u32), Runner>,
     id: &str,
     path: &Path,
@@ -272,7 +363,8 @@ pub fn label_scene(
         return Ok(Labelled::Unchanged);
     }
     let (w, h) = (f.width(), f.height());
-    let runner = Runner::cached(runners, ctx, model, w, h)?;
+    let runner = Runner::cached(runners, ctx, model, stats, w, h)?;
+    runner.check_scene(model, &f)?;
     let cfg = &model.config;
     let ko = cfg.num_slots - 1;
     let p = (w * h) as usize;
@@ -280,7 +372,7 @@ pub fn label_scene(
     let mut logits = Vec::with_capacity(f.num_views() * ko * cfg.num_cls);
     for v in 0..f.num_views() {
         let r = runner
-            .run(ctx, f.image(v))
+            .run_view(ctx, model, &f, v)
             .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
         masks.extend(
             r.masks[p..]
@@ -620,6 +712,7 @@ fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32
 pub fn evaluate(
     ctx: &Context,
     model: &GoldModel,
+    stats: Option<&TargetStats>,
     scenes: &[PathBuf],
     max_views: usize,
 ) -> Res<GoldEval> {
@@ -637,7 +730,8 @@ pub fn evaluate(
             .map(|c| c.to_vec())
             .ok_or_else(|| format!("{name}: no instance classes; evaluation needs ground truth"))?;
         let (w, h) = (f.width(), f.height());
-        let runner = Runner::cached(&mut runners, ctx, model, w, h)?;
+        let runner = Runner::cached(&mut runners, ctx, model, stats, w, h)?;
+        runner.check_scene(model, &f)?;
         let nv = match max_views {
             0 => f.num_views(),
             n => f.num_views().min(n),
@@ -647,7 +741,7 @@ pub fn evaluate(
                 format!("{name}: view {v} has no instance mask; evaluation needs ground truth")
             })?;
             let r = runner
-                .run(ctx, f.image(v))
+                .run_view(ctx, model, &f, v)
                 .map_err(|e| format!("{name}: view {v}: {e}"))?;
             let gt: Vec<u32> = (0..(w * h) as usize).map(|i| mask.get(i) as u32).collect();
             let what = format!("{name}: view {v}");

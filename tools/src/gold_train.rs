@@ -93,6 +93,14 @@ pub struct TrainOptions {
     /// width.
     #[serde(default)]
     pub target_pca: u32,
+    /// Backbone `cached`: append each cell's mean colour (R, G, B of the view's pixels the
+    /// cell covers, standardised over the training split) to the target, scaled so the three
+    /// channels carry `target_colour` times the variance of the feature channels together
+    /// (0: no colour). The model's `feat` is then the feature width + 3. With slot_input
+    /// `features` the colour is also in the slot input, so the attention groups by
+    /// appearance (colour) and by what the backbone encodes at once.
+    #[serde(default)]
+    pub target_colour: f32,
 }
 
 impl Default for TrainOptions {
@@ -120,6 +128,7 @@ impl Default for TrainOptions {
             bck_alpha_init: 0.0,
             target_norm: false,
             target_pca: 0,
+            target_colour: 0.0,
         }
     }
 }
@@ -262,6 +271,14 @@ pub struct TargetStats {
     /// Share of the standardised variance the axes carry.
     #[serde(default)]
     pub explained: f64,
+    /// Mean and std of the cells' mean colour (R, G, B) and the factor the standardised
+    /// colour is scaled by (`target_colour`; empty: no colour channels).
+    #[serde(default)]
+    pub colour_mean: Vec<f32>,
+    #[serde(default)]
+    pub colour_std: Vec<f32>,
+    #[serde(default)]
+    pub colour_scale: f32,
 }
 
 impl TargetStats {
@@ -269,8 +286,10 @@ impl TargetStats {
     /// scene's width and the grid of `cfg` ([`check_features`]); channels that never vary
     /// keep std 1. `pca` > 0 also finds that many principal axes of the standardised
     /// features (eigenvectors of their correlation matrix).
-    pub fn of(scenes: &[PathBuf], cfg: &GoldConfig, pca: usize) -> Res<Self> {
+    pub fn of(scenes: &[PathBuf], cfg: &GoldConfig, pca: usize, colour: f32) -> Res<Self> {
         let mut acc: Option<Moments> = None;
+        let mut col = Moments::new(3, false);
+        let grid = cfg.grid().map_err(e)?;
         for p in scenes {
             let f = SceneFile::open(p).map_err(|err| err.to_string())?;
             let m = match &mut acc {
@@ -294,10 +313,31 @@ impl TargetStats {
                 }
                 m.add(&row);
             }
+            if colour > 0.0 {
+                let (w, h) = (f.width() as usize, f.height() as usize);
+                for v in 0..f.num_views() {
+                    for c in cell_colours(f.image(v), w, h, grid).chunks_exact(3) {
+                        col.add(&[c[0] as f64, c[1] as f64, c[2] as f64]);
+                    }
+                }
+            }
         }
-        Ok(acc
+        let mut st = acc
             .unwrap_or_else(|| Moments::new(cfg.feat, false))
-            .finish(pca))
+            .finish(pca);
+        if colour > 0.0 {
+            let cs = col.finish(0);
+            // Standardised channels have unit variance each, the principal axes together
+            // `explained` × channels.
+            let feature_var = match st.components.is_empty() {
+                true => st.channels() as f64,
+                false => st.explained * st.channels() as f64,
+            };
+            st.colour_scale = (colour as f64 * feature_var / 3.0).sqrt() as f32;
+            st.colour_mean = cs.mean;
+            st.colour_std = cs.std;
+        }
+        Ok(st)
     }
 
     /// Width of the features it applies to.
@@ -307,19 +347,26 @@ impl TargetStats {
 
     /// Width of the target it gives.
     pub fn width(&self) -> usize {
+        self.feature_width() + self.colour_mean.len()
+    }
+
+    /// Width of its feature channels (without the colour).
+    fn feature_width(&self) -> usize {
         match self.components.len() {
             0 => self.channels(),
             n => n / self.channels().max(1),
         }
     }
 
-    /// One view's cached features [N × channels] (f16 bits) as the target [N × width].
-    pub fn apply(&self, x: &[u16]) -> Vec<f32> {
+    /// One view's cached features [N × channels] (f16 bits) as the target [N × width];
+    /// `cells` are the view's cell colours ([`cell_colours`], N × 3) when it has colour
+    /// channels.
+    pub fn apply(&self, x: &[u16], cells: &[f32]) -> Vec<f32> {
         let c = self.channels();
         let k = self.width();
         let mut out = Vec::with_capacity(x.len() / c.max(1) * k);
         let mut z = vec![0.0f32; c];
-        for row in x.chunks_exact(c) {
+        for (p, row) in x.chunks_exact(c).enumerate() {
             for (i, &b) in row.iter().enumerate() {
                 z[i] = (half::f16::from_bits(b).to_f32() - self.mean[i]) / self.std[i];
             }
@@ -330,9 +377,40 @@ impl TargetStats {
                     out.push(axis.iter().zip(&z).map(|(a, b)| a * b).sum());
                 }
             }
+            for (j, (m, sd)) in self.colour_mean.iter().zip(&self.colour_std).enumerate() {
+                let v = cells.get(3 * p + j).copied().unwrap_or(*m);
+                out.push(self.colour_scale * (v - m) / sd);
+            }
         }
         out
     }
+
+    /// Whether the target has colour channels (which [`Self::apply`] reads from the
+    /// view's cells).
+    pub fn has_colour(&self) -> bool {
+        !self.colour_mean.is_empty()
+    }
+}
+
+/// Mean colour in [0, 1] of the pixels of an RGB8 image [H][W][3] each cell of a g×g grid
+/// covers (pixel x falls in cell x·g / W), [g·g][3] row-major.
+pub fn cell_colours(rgb: &[u8], w: usize, h: usize, g: usize) -> Vec<f32> {
+    let mut sum = vec![0.0f64; g * g * 3];
+    let mut count = vec![0u32; g * g];
+    for y in 0..h {
+        let cy = y * g / h.max(1);
+        for x in 0..w {
+            let cell = cy * g + x * g / w.max(1);
+            count[cell] += 1;
+            for j in 0..3 {
+                sum[3 * cell + j] += rgb.get(3 * (y * w + x) + j).copied().unwrap_or(0) as f64;
+            }
+        }
+    }
+    sum.iter()
+        .enumerate()
+        .map(|(i, &v)| (v / (255.0 * count[i / 3].max(1) as f64)) as f32)
+        .collect()
 }
 
 /// Running first and second moments of feature rows, in f64.
@@ -419,6 +497,9 @@ impl Moments {
             tokens: self.n,
             components,
             explained,
+            colour_mean: vec![],
+            colour_std: vec![],
+            colour_scale: 0.0,
         }
     }
 }
@@ -487,7 +568,7 @@ impl PooledView {
 /// A `cached` model's target: the scene's features section, which must hold the model's
 /// grid and `feat` channels (the model's `feat`, or the width a [`TargetStats`] projects
 /// from), else an error naming the scene and the command that makes them.
-fn check_features<'f>(
+pub(crate) fn check_features<'f>(
     f: &'f SceneFile,
     cfg: &GoldConfig,
     feat: usize,
@@ -501,12 +582,13 @@ fn check_features<'f>(
     };
     if (x.grid_h as usize, x.grid_w as usize, x.channels as usize) != (grid, grid, feat) {
         return Err(format!(
-            "{}: cached features ({}) are {}x{}x{}, the model needs {grid}x{grid}x{feat} (its CNN grid x feat)",
+            "{}: cached features ({}) are {}x{}x{}, the model needs {grid}x{grid}x{feat} (its {} x feat)",
             f.path().display(),
             x.backbone,
             x.grid_h,
             x.grid_w,
-            x.channels
+            x.channels,
+            if cfg.uses_cnn() { "CNN grid" } else { "feature_grid" }
         ));
     }
     Ok(x)
@@ -525,23 +607,46 @@ pub fn scene_views(
     if cached {
         check_features(f, cfg, stats.map_or(cfg.feat, TargetStats::channels))?;
     }
-    Ok((0..views.min(f.num_views()))
-        .map(|v| PooledView {
-            image: crate::rgb_to_chw(f.image(v)),
-            w,
-            h,
-            target: cached.then(|| {
-                let x = f.features_view(v).unwrap_or(&[]);
-                match stats {
-                    Some(st) => st.apply(x),
-                    None => x
-                        .iter()
-                        .map(|&b| half::f16::from_bits(b).to_f32())
-                        .collect(),
-                }
-            }),
+    (0..views.min(f.num_views()))
+        .map(|v| {
+            Ok(PooledView {
+                image: crate::rgb_to_chw(f.image(v)),
+                w,
+                h,
+                target: match cached {
+                    true => Some(view_target(f, cfg, stats, v)?),
+                    false => None,
+                },
+            })
         })
-        .collect())
+        .collect()
+}
+
+/// View `v`'s target [N × feat] for a `cached` model, whose features [`check_features`]
+/// has checked: the cached features, transformed by `stats` when given.
+pub fn view_target(
+    f: &SceneFile,
+    cfg: &GoldConfig,
+    stats: Option<&TargetStats>,
+    v: usize,
+) -> Res<Vec<f32>> {
+    let x = f.features_view(v).unwrap_or(&[]);
+    Ok(match stats {
+        Some(st) => {
+            let cells = match st.has_colour() {
+                true => {
+                    let (w, h) = (f.width() as usize, f.height() as usize);
+                    cell_colours(f.image(v), w, h, cfg.grid().map_err(e)?)
+                }
+                false => vec![],
+            };
+            st.apply(x, &cells)
+        }
+        None => x
+            .iter()
+            .map(|&b| half::f16::from_bits(b).to_f32())
+            .collect(),
+    })
 }
 
 fn e(err: sago_engine::Error) -> String {
@@ -906,15 +1011,24 @@ fn run(
 ) -> Res<TrainSummary> {
     let start = std::time::Instant::now();
     let pca = t.state.options.target_pca as usize;
-    if t.state.options.target_norm || pca > 0 {
+    let colour = t.state.options.target_colour;
+    if !(colour >= 0.0 && colour.is_finite()) {
+        return Err(format!(
+            "training options: `target_colour` {colour} must be a finite share ≥ 0"
+        ));
+    }
+    if t.state.options.target_norm || pca > 0 || colour > 0.0 {
         if t.config.backbone != sago_engine::gold::Backbone::Cached {
             return Err(
-                "training options: `target_norm` and `target_pca` need backbone `cached`".into(),
+                "training options: `target_norm`, `target_pca` and `target_colour` need backbone `cached`".into(),
             );
         }
-        if pca > 0 && pca != t.config.feat {
+        let extra = if colour > 0.0 { 3 } else { 0 };
+        if pca > 0 && pca + extra != t.config.feat {
             return Err(format!(
-                "training options: `target_pca` {pca} needs the model's `feat` to be {pca} (it is {})",
+                "training options: `target_pca` {pca}{} needs the model's `feat` to be {} (it is {})",
+                if extra > 0 { " with `target_colour`" } else { "" },
+                pca + extra,
                 t.config.feat
             ));
         }
@@ -928,7 +1042,7 @@ fn run(
                     String::new()
                 }
             ));
-            let st = TargetStats::of(train_scenes, &t.config, pca)?;
+            let st = TargetStats::of(train_scenes, &t.config, pca, colour)?;
             if pca > 0 {
                 progress.line(&format!(
                     "{pca} of {} standardised channels' principal axes carry {:.1}% of the variance",
@@ -936,7 +1050,25 @@ fn run(
                     100.0 * st.explained
                 ));
             }
+            if colour > 0.0 {
+                progress.line(&format!(
+                    "cell colour appended, scaled by {:.2} to {colour} of the features' variance",
+                    st.colour_scale
+                ));
+            }
             t.state.target_stats = Some(st);
+        }
+        if let Some(st) = &t.state.target_stats {
+            if st.width() != t.config.feat {
+                return Err(format!(
+                    "training options: the target is {} channels wide ({} cached{}{}), the model's `feat` is {}",
+                    st.width(),
+                    st.channels(),
+                    if pca > 0 { format!(", {pca} principal axes") } else { String::new() },
+                    if st.has_colour() { ", 3 colour" } else { "" },
+                    t.config.feat
+                ));
+            }
         }
     }
     let steps = t.state.options.steps;
@@ -1000,7 +1132,11 @@ fn run(
         if better {
             t.state.best_ident = v.ident_accuracy.or(t.state.best_ident);
             let w = t.weights()?;
-            crate::gold::write_model(&out.join("best.safetensors"), &w)?;
+            crate::gold::write_model(
+                &out.join("best.safetensors"),
+                &w,
+                t.state.target_stats.as_ref(),
+            )?;
         }
         t.save_checkpoint(&out.join("last.safetensors"))?;
         write_history(out, &t.state)?;
@@ -1168,7 +1304,7 @@ mod tests {
                 .iter()
                 .map(|&x| half::f16::from_f64(x).to_bits())
                 .collect();
-            let y = st.apply(&bits);
+            let y = st.apply(&bits, &[]);
             for (i, &b) in bits.iter().enumerate() {
                 let z = (half::f16::from_bits(b).to_f32() - st.mean[i]) / st.std[i];
                 let back: f32 = (0..2).map(|k| y[k] * st.components[k * 6 + i]).sum();
@@ -1182,6 +1318,48 @@ mod tests {
         let plain = m.finish(0);
         assert_eq!(plain.width(), 6);
         assert!(plain.components.is_empty());
+    }
+
+    #[test]
+    fn cell_colours_average_each_cells_pixels_and_colour_channels_follow_the_features() {
+        // 5×3 pixels on a 2×2 grid: columns 0–2 fall in cell column 0 (x·2/5 < 1), rows
+        // 0–1 in cell row 0; each pixel's red is its x, green its y, blue 255.
+        let (w, h) = (5, 3);
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| [(i % w) as u8, (i / w) as u8, 255])
+            .collect();
+        let c = cell_colours(&rgb, w, h, 2);
+        let want = [
+            [1.0, 0.5], // cell (0, 0): x 0..3, y 0..2
+            [3.5, 0.5], // (0, 1): x 3..5
+            [1.0, 2.0], // (1, 0): y 2
+            [3.5, 2.0],
+        ];
+        for (cell, [r, g]) in want.iter().enumerate() {
+            let got = &c[3 * cell..3 * cell + 3];
+            let exp = [r / 255.0, g / 255.0, 1.0];
+            for (a, b) in got.iter().zip(exp) {
+                assert!((a - b).abs() < 1e-6, "cell {cell}: {got:?} vs {exp:?}");
+            }
+        }
+        // The standardised colour follows the features, scaled by colour_scale.
+        let st = TargetStats {
+            mean: vec![1.0, 0.0],
+            std: vec![2.0, 1.0],
+            tokens: 4,
+            components: vec![],
+            explained: 0.0,
+            colour_mean: vec![0.5, 0.5, 0.5],
+            colour_std: vec![0.25, 0.5, 1.0],
+            colour_scale: 3.0,
+        };
+        assert_eq!(st.width(), 5);
+        let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]
+            .iter()
+            .map(|&v| half::f16::from_f32(v).to_bits())
+            .collect();
+        let y = st.apply(&bits, &[0.75, 0.0, 0.5, 0.5, 1.0, 1.5]);
+        assert_eq!(y, vec![1.0, 2.0, 3.0, -3.0, 0.0, 0.0, -1.0, 0.0, 3.0, 3.0]);
     }
 
     #[test]

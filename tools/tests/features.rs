@@ -267,5 +267,87 @@ fn features_are_cached_once_and_train_a_cached_model() {
     assert!(f
         .supervision()
         .is_some_and(|x| x.producer.starts_with("gold-cached-")));
+    drop(f);
+
+    // slot_input `features` (no CNN) with the cell colour appended: `feat` is the 8 axes
+    // + 3 colour channels; 8 alone is refused with the width the target has.
+    let gso = |feat: usize| {
+        serde_json::json!({"backbone": "cached", "slot_input": "features", "feature_grid": 2,
+            "num_slots": 3, "int_size": 5, "ext_size": 3, "bck_size": 2, "mlp_hidden": 9,
+            "feat": feat, "decoder_hidden": [16], "rel_pos": true, "num_cls": 12})
+    };
+    let gso_run = |feat: usize, out: &str| {
+        let cfg = dir.join(format!("{out}_config.json"));
+        std::fs::write(&cfg, gso(feat).to_string()).unwrap();
+        let opts = dir.join(format!("{out}.json"));
+        std::fs::write(
+            &opts,
+            r#"{"target_pca": 8, "target_colour": 0.5, "batch": 2, "val_views": 1}"#,
+        )
+        .unwrap();
+        let mut a = norm_args.map(String::from);
+        a[6] = s(&dir.join(out)).into();
+        a[8] = s(&cfg).into();
+        a[10] = s(&opts).into();
+        gold(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let o = gso_run(8, "gso8");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("needs the model's `feat` to be 11"),
+        "{err}"
+    );
+    let o = gso_run(11, "gso");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ckpt = dir.join("gso").join("last.safetensors");
+    let (tensors, meta) = sago_engine::gold::safetensors::read(&ckpt).unwrap();
+    assert!(!tensors.keys().any(|k| k.contains(".cnn.")));
+    let state: serde_json::Value =
+        serde_json::from_str(&meta[sago_tools::gold_train::STATE_KEY]).unwrap();
+    let st = &state["target_stats"];
+    assert_eq!(st["colour_mean"].as_array().unwrap().len(), 3, "{st}");
+    assert!(st["colour_scale"].as_f64().unwrap() > 0.0, "{st}");
+    // The imported model carries the statistics, so it scores and labels scenes from
+    // their cached features alone.
+    let model = dir.join("gso_model.safetensors");
+    let cfg = dir.join("gso_config.json");
+    ok(&[
+        "import",
+        "--checkpoint",
+        s(&ckpt),
+        "--out",
+        s(&model),
+        "--config",
+        s(&cfg),
+    ]);
+    let o = ok(&["eval", "--model", s(&model), "--data", s(&test), "--json"]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["views"], 3, "{j}");
+    let o = ok(&["label", "--model", s(&model), "--data", s(&test), "--json"]);
+    let _ = o;
+    let f = SceneFile::open(test.join("test_00000.sago")).unwrap();
+    let sup = f.supervision().expect("supervision");
+    assert!(sup.producer.starts_with("gold-cached-"), "{}", sup.producer);
+    assert_eq!(sup.k, 2);
+    // An image has no cached features: inference on one is refused, naming what to do.
+    let png = dir.join("view.png");
+    sago_datasets::image_io::write_png(&png, f.width(), f.height(), 3, f.image(0)).unwrap();
+    drop(f);
+    let o = gold(&[
+        "infer",
+        "--model",
+        s(&model),
+        "--image",
+        s(&png),
+        "--out",
+        s(&dir.join("inf")),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("cached features")
+            && err.contains("sago-gold features"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

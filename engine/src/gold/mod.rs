@@ -72,6 +72,10 @@ pub enum SlotInput {
     /// The trained CNN encoder plus the positional embedding (the official choice for
     /// CLEVR, SHOP and OCTA data, also with the ViT target).
     Cnn,
+    /// The frozen features themselves, as GOLD's GSO path and DINOSAUR: for `cached`, the
+    /// view's cached features (transformed like the target) on a grid of side
+    /// `feature_grid`, so neither training nor inference runs a CNN.
+    Features,
 }
 
 /// Every size of the model (defaults: the official GSO configuration with the `patch`
@@ -129,6 +133,9 @@ pub struct GoldConfig {
     /// so the masks, which live on the grid, can follow smaller objects, for about 4× the
     /// cells to attend over and decode.
     pub cnn_strides: Vec<usize>,
+    /// Grid side of the cached features when they are the slot input (`cached` with
+    /// slot_input `features`; 0 otherwise): checked against each scene's features.
+    pub feature_grid: usize,
 }
 
 impl Default for GoldConfig {
@@ -154,6 +161,7 @@ impl Default for GoldConfig {
             target_cells: 4,
             enc_pos: true,
             cnn_strides: CNN_LAYERS.iter().map(|l| l.0).collect(),
+            feature_grid: 0,
         }
     }
 }
@@ -191,7 +199,17 @@ impl GoldConfig {
 
     /// Whether the slot attention reads the CNN encoder.
     pub fn uses_cnn(&self) -> bool {
-        self.backbone != Backbone::DinoVitb8 || self.slot_input == SlotInput::Cnn
+        match self.slot_input {
+            SlotInput::Cnn => true,
+            SlotInput::Features => false,
+            SlotInput::Default => self.backbone != Backbone::DinoVitb8,
+        }
+    }
+
+    /// Whether the forward reads each view's cached features as its slot input (backbone
+    /// `cached` with slot_input `features`).
+    pub fn reads_features(&self) -> bool {
+        self.backbone == Backbone::Cached && !self.uses_cnn()
     }
 
     /// Whether the CNN's features get the positional embedding (a CNN encoder with
@@ -226,10 +244,18 @@ impl GoldConfig {
         Ok(s)
     }
 
-    /// Side of the feature grid: the CNN's, or the ViT's patch grid without the CNN.
+    /// Side of the feature grid: the CNN's, or without the CNN the ViT's patch grid
+    /// (`dino-vitb8`) or `feature_grid` (`cached`).
     pub fn grid(&self) -> Result<usize> {
         if self.uses_cnn() {
             self.cnn_grid()
+        } else if self.backbone == Backbone::Cached {
+            match self.feature_grid {
+                0 => Err(Error::Invalid(
+                    "GOLD config: feature_grid must be the cached features' grid side with slot_input `features`".into(),
+                )),
+                g => Ok(g),
+            }
         } else {
             Ok(self.vit.grid())
         }
@@ -288,6 +314,12 @@ impl GoldConfig {
         match self.backbone {
             // The patch target is no slot-attention input: the CNN either way.
             Backbone::Patch => {
+                if self.slot_input == SlotInput::Features {
+                    return bad(
+                        "slot_input",
+                        "`features` needs backbone `cached` or `dino-vitb8`: the patch target is no input".into(),
+                    );
+                }
                 let c = self.target_cells;
                 if !matches!(c, 1 | 2 | 4) {
                     return bad("target_cells", format!("{c} must be 1, 2 or 4"));
@@ -925,6 +957,17 @@ impl GoldModel {
 
     /// Records the deterministic forward pass of one image [1, 3, H, W] (RGB in [0, 1]).
     pub fn forward(&self, g: &mut Graph, image: &Tensor) -> Result<GoldForward> {
+        self.forward_features(g, image, None)
+    }
+
+    /// [`Self::forward`] with the view's cached features [N, F] as the slot input (backbone
+    /// `cached` with slot_input `features` needs them; every other model refuses them).
+    pub fn forward_features(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        features: Option<&Tensor>,
+    ) -> Result<GoldForward> {
         let cfg = &self.config;
         let (k, c, int, ext, slot) = (
             cfg.num_slots,
@@ -951,20 +994,45 @@ impl GoldModel {
             }
             None => None,
         };
+        let given = match (features, cfg.reads_features()) {
+            (Some(t), true) if t.shape == [n, f] => Some(t),
+            (Some(t), true) => {
+                return Err(Error::Invalid(format!(
+                    "GOLD forward: features `{}` {:?} should be [{n}, {f}] (the grid's cells × feat)",
+                    t.name, t.shape
+                )))
+            }
+            (None, true) => {
+                return Err(Error::Invalid(
+                    "GOLD forward: slot_input `features` needs the view's cached features".into(),
+                ))
+            }
+            (Some(_), false) => {
+                return Err(Error::Invalid(
+                    "GOLD forward: only backbone `cached` with slot_input `features` reads cached features".into(),
+                ))
+            }
+            (None, false) => None,
+        };
         let target = match (&vit_out, cfg.backbone) {
             // The ViT's last hidden state, CLS dropped.
             (Some(v), _) => Some(v.features.clone()),
-            (None, Backbone::Cached) => None,
+            (None, Backbone::Cached) => given.cloned(),
             (None, _) => Some(patch_target(g, image, grid, self.target_pool.as_ref())?),
         };
 
         let mut cnn = vec![];
-        let (img, feat, tokens) = match &vit_out {
-            Some(v) if !cfg.uses_cnn() => {
-                // The ViT features, [N, F], are the slot-attention input; [F, N] for the
+        let slot_features = match (&vit_out, given) {
+            (Some(v), _) => Some((v.input.clone(), &v.features)),
+            (None, Some(t)) => Some((image.clone(), t)),
+            (None, None) => None,
+        };
+        let (img, feat, tokens) = match slot_features {
+            Some((input, fs)) if !cfg.uses_cnn() => {
+                // The features, [N, F], are the slot-attention input; [F, N] for the
                 // background encoder's [C, H, W] flattening.
-                let feat = g.transpose("gold.feat", &v.features)?;
-                (v.input.clone(), feat, v.features.clone())
+                let feat = g.transpose("gold.feat", fs)?;
+                (input, feat, fs.clone())
             }
             _ => {
                 let s = cfg.image_size;

@@ -591,30 +591,36 @@ impl GoldTrainable {
         };
 
         let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
-        let mut x = img;
-        for (i, conv) in m.cnn.iter().enumerate() {
-            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-            let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
-            cnn_in.push(x);
-            cnn_cols.push(cols);
-            cnn_out.push(y.clone());
-            x = y;
-        }
-        // Positional embedding W_pos · grid + b, [F, N].
-        let x = x.reshape(&[f, n])?;
-        let feat = match &self.enc_pos {
-            Some(ep) => {
-                let pos = g.tensor("gold.pos", &[f, n])?;
-                let mut ps = GemmShape::dense(f, n, 4, false, false);
-                ps.bias = Some(BiasAxis::Rows);
-                g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
-                g.add("gold.feat", &x, &pos)?
+        let (feat, tokens) = if cfg.uses_cnn() {
+            let mut x = img;
+            for (i, conv) in m.cnn.iter().enumerate() {
+                let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+                let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
+                cnn_in.push(x);
+                cnn_cols.push(cols);
+                cnn_out.push(y.clone());
+                x = y;
             }
-            None => x,
+            // Positional embedding W_pos · grid + b, [F, N].
+            let x = x.reshape(&[f, n])?;
+            let feat = match &self.enc_pos {
+                Some(ep) => {
+                    let pos = g.tensor("gold.pos", &[f, n])?;
+                    let mut ps = GemmShape::dense(f, n, 4, false, false);
+                    ps.bias = Some(BiasAxis::Rows);
+                    g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
+                    g.add("gold.feat", &x, &pos)?
+                }
+                None => x,
+            };
+            let tokens = g.transpose("gold.tokens", &feat)?;
+            (feat, tokens)
+        } else {
+            // slot_input `features`: the cached target itself, [N, F], is the input.
+            (g.transpose("gold.feat", &target)?, target.clone())
         };
         let flat = feat.reshape(&[1, f * n])?;
         let enc_bck = mlp2_fwd(g, "gold.enc_bck", &flat, &m.enc_bck)?;
-        let tokens = g.transpose("gold.tokens", &feat)?;
         let ln0 = g.layer_norm("gold.layer_norm", &tokens, Some(&m.layer_norm), 0.0)?;
         let mlp = mlp2_fwd(g, "gold.mlp", &ln0.y, &m.mlp)?;
         let bck_q = g.linear("gold.bck_proj", &enc_bck.y, &m.bck_proj, Act::None)?;
@@ -1380,14 +1386,19 @@ impl GoldTrainable {
             &grads.linear(&m.bck_proj)?,
             true,
         )?;
-        let dflat = g.tensor("gold.d.flat", &acts.enc_bck.x.shape)?;
+        // A frozen slot input (slot_input `features`) needs no input gradients.
+        let cnn = cfg.uses_cnn();
+        let dflat = match cnn {
+            true => Some(g.tensor("gold.d.flat", &acts.enc_bck.x.shape)?),
+            false => None,
+        };
         mlp2_bwd(
             g,
             &acts.enc_bck,
             &m.enc_bck,
             grads,
             &ds_bck_raw,
-            Some((&dflat, false)),
+            dflat.as_ref().map(|t| (t, false)),
         )?;
         // Keys, values, input LayerNorms and MLP.
         let dkk = g.tensor("gold.d.k", &acts.ks.shape)?;
@@ -1433,16 +1444,27 @@ impl GoldTrainable {
         )?;
         let dln0 = g.tensor("gold.d.ln0", &acts.ln0.y.shape)?;
         mlp2_bwd(g, &acts.mlp, &m.mlp, grads, &demb, Some((&dln0, false)))?;
-        let dtok = g.tensor("gold.d.tokens", &acts.tokens.shape)?;
+        let dtok = match cnn {
+            true => Some(g.tensor("gold.d.tokens", &acts.tokens.shape)?),
+            false => None,
+        };
         g.layer_norm_backward(
             "gold.d.layer_norm",
             &acts.tokens,
             &acts.ln0.stats,
             Some(&m.layer_norm),
             &dln0,
-            Some((&dtok, false)),
+            dtok.as_ref().map(|t| (t, false)),
             Some((&grads.ln(&m.layer_norm)?, true)),
         )?;
+        let parts = LossParts {
+            kl_ext,
+            kl_bck,
+            kl_gamma,
+        };
+        let (Some(dflat), Some(dtok)) = (dflat, dtok) else {
+            return Ok(parts);
+        };
         let dfeat = g.transpose("gold.d.feat", &dtok)?;
         g.axpy("gold.d.feat", f * n, 1.0, &dflat, 0, &dfeat, 0)?;
         // Positional projection and the CNN.
@@ -1493,11 +1515,7 @@ impl GoldTrainable {
             }
         }
         debug_assert_eq!(CNN_LAYERS.len(), m.cnn.len());
-        Ok(LossParts {
-            kl_ext,
-            kl_bck,
-            kl_gamma,
-        })
+        Ok(parts)
     }
 }
 

@@ -146,7 +146,15 @@ fn label_with_bundled(scene: &Path) -> Result<(), String> {
     let m = sago_tools::gold::bundled_model()?;
     let (ctx, gm) = sago_tools::gold::on_device(&m, None)?;
     let mut runners = std::collections::BTreeMap::new();
-    let done = sago_tools::gold::label_scene(&ctx, &gm, &mut runners, &m.id, scene, || {})?;
+    let done = sago_tools::gold::label_scene(
+        &ctx,
+        &gm,
+        m.stats.as_ref(),
+        &mut runners,
+        &m.id,
+        scene,
+        || {},
+    )?;
     if done != sago_tools::gold::Labelled::Unchanged {
         eprintln!(
             "labelled the demo scene with the bundled GOLD model {}",

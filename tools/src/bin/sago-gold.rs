@@ -195,7 +195,31 @@ fn read_config(path: Option<&Path>) -> Result<Option<GoldConfig>, String> {
 }
 
 fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> Result<(), String> {
-    let (tensors, _) = safetensors::read(checkpoint).map_err(|e| e.to_string())?;
+    let (tensors, meta) = safetensors::read(checkpoint).map_err(|e| e.to_string())?;
+    // A training checkpoint's target statistics travel with the model.
+    let stats: Option<sago_tools::gold_train::TargetStats> = match meta
+        .get(sago_tools::gold_train::STATE_KEY)
+        .map(|j| serde_json::from_str::<serde_json::Value>(j))
+    {
+        Some(Ok(v)) => match v.get("target_stats") {
+            Some(st) if !st.is_null() => Some(serde_json::from_value(st.clone()).map_err(|e| {
+                format!(
+                    "{}: metadata `{}`: target_stats: {e}",
+                    checkpoint.display(),
+                    sago_tools::gold_train::STATE_KEY
+                )
+            })?),
+            _ => None,
+        },
+        Some(Err(e)) => {
+            return Err(format!(
+                "{}: metadata `{}`: {e}",
+                checkpoint.display(),
+                sago_tools::gold_train::STATE_KEY
+            ))
+        }
+        None => None,
+    };
     let explicit = config.is_some();
     let mut cfg = read_config(config)?.unwrap_or_default();
     if !explicit {
@@ -227,7 +251,7 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         .collect();
     let w = GoldWeights::new(cfg, tensors, &checkpoint.display().to_string())
         .map_err(|e| e.to_string())?;
-    let id = write_model(out, &w)?;
+    let id = write_model(out, &w, stats.as_ref())?;
     let params: usize = expected.iter().map(|k| w.tensors[k].data.len()).sum();
     if json {
         println!(
@@ -267,7 +291,7 @@ fn init(
         println!("random ViT → {}", p.display());
     }
     let w = random_model(cfg, seed)?;
-    let id = write_model(out, &w)?;
+    let id = write_model(out, &w, None)?;
     println!("random model {id} → {}", out.display());
     Ok(())
 }
@@ -307,7 +331,7 @@ fn label(
                 .map(|n| n.to_string_lossy().to_string())
                 .unwrap_or_default(),
         );
-        match label_scene(&ctx, &gm, &mut runners, &m.id, p, || {})? {
+        match label_scene(&ctx, &gm, m.stats.as_ref(), &mut runners, &m.id, p, || {})? {
             Labelled::Unchanged => skipped += 1,
             Labelled::Written { views: v } => {
                 written += 1;
@@ -506,7 +530,7 @@ fn eval(
     }
     let (ctx, gm) = on_device(&m, vw)?;
     let t = Instant::now();
-    let r = sago_tools::gold::evaluate(&ctx, &gm, &scenes, views)?;
+    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
@@ -540,7 +564,7 @@ fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> 
     let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
     let rgb = img.to_rgb();
     let (ctx, gm) = on_device(&m, vw)?;
-    let runner = Runner::new(&ctx, &gm, img.width, img.height)?;
+    let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
     let r = runner.run(&ctx, &rgb)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let p = (img.width * img.height) as usize;
