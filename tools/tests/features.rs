@@ -349,5 +349,42 @@ fn features_are_cached_once_and_train_a_cached_model() {
             && err.contains("sago-gold features"),
         "{err}"
     );
+    // On a scene's view it reads the view's features: masks and codes for its 3 slots; a
+    // view the scene lacks is named.
+    let inf = dir.join("inf_view");
+    let scene = test.join("test_00000.sago");
+    ok(&[
+        "infer",
+        "--model",
+        s(&model),
+        "--scene",
+        s(&scene),
+        "--view",
+        "2",
+        "--out",
+        s(&inf),
+    ]);
+    for name in ["overlay.png", "mask_2.png", "attn_0.png", "codes.json"] {
+        assert!(inf.join(name).is_file(), "{name}");
+    }
+    let codes: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(inf.join("codes.json")).unwrap()).unwrap();
+    assert_eq!(codes["codes"].as_array().unwrap().len(), 2, "{codes}");
+    let o = gold(&[
+        "infer",
+        "--model",
+        s(&model),
+        "--scene",
+        s(&scene),
+        "--view",
+        "3",
+        "--out",
+        s(&inf),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--view 3") && err.contains("3 views"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -33,13 +33,12 @@ pub mod safetensors;
 pub mod train;
 pub mod vit;
 
-use crate::nn::backward::Reparam;
 use std::collections::BTreeMap;
 
 use crate::error::{Error, Result};
 use crate::nn::{
     upload, upload_linear, Act, Conv2d, DType, Gather, GemmShape, Graph, Gru, LayerNorm, Linear,
-    ReduceOp, Scatter, SoftmaxMode, Tensor,
+    ReduceOp, Tensor,
 };
 use crate::vk::Context;
 pub use safetensors::HostTensor;
@@ -703,20 +702,13 @@ pub struct GoldModel {
     pub target_pool: Option<Tensor>,
 }
 
-/// Activations of one forward pass, by layer (what a backward pass needs is kept).
+/// The outputs of an inference forward, and every activation of it in `acts`.
 pub struct GoldForward {
-    /// The image resized to S×S, [1, 3, S, S] (with the CNN), else to the ViT's input size.
-    pub image: Tensor,
     /// The ViT's activations (`dino-vitb8`).
     pub vit: Option<vit::VitForward>,
-    /// CNN outputs, one per layer, [1, C, h, w] (empty without the CNN).
-    pub cnn: Vec<Tensor>,
     /// Slot-attention features, [F, N] (the background encoder's input): CNN features plus
-    /// positional embedding, or the ViT features transposed.
+    /// positional embedding, or the frozen features transposed.
     pub feat: Tensor,
-    /// Slot-attention input X = MLP(LN(feat)), [N, F].
-    pub emb: Tensor,
-    pub s_bck_raw: Tensor,
     /// Attention masks of the last iteration, softmax over slots, [N, K].
     pub attn: Tensor,
     /// Identity logits γ of the object slots, [K−1, C].
@@ -729,17 +721,16 @@ pub struct GoldForward {
     pub s_ext: Tensor,
     /// Background posterior mean, [1, bck].
     pub s_bck: Tensor,
-    /// Decoder outputs: background [N, F+1] and objects [(K−1)·N, F+1].
-    pub out_bck: Tensor,
-    pub out_obj: Tensor,
     /// Decoder masks, softmax over slots of the alpha logits, [K, N].
     pub masks: Tensor,
     /// Reconstruction Σ_k m_k f_k, [N, F].
     pub recon: Tensor,
-    /// Reconstruction target, [N, F]: 4×4 RGB patches of the image at 4·grid (`patch`), or
-    /// the ViT's last hidden state, CLS dropped (`dino-vitb8`); None for `cached`, whose
-    /// target lives in the scene and only training reads.
+    /// Reconstruction target, [N, F]: 4×4 RGB patches of the image at 4·grid (`patch`), the
+    /// ViT's last hidden state, CLS dropped (`dino-vitb8`), or the cached features given
+    /// (`cached`); None for a `cached` model with the CNN, whose target only training reads.
     pub target: Option<Tensor>,
+    /// Every activation of the forward ([`GoldModel::record`]).
+    pub acts: train::TrainActs,
 }
 
 impl GoldModel {
@@ -950,11 +941,6 @@ impl GoldModel {
         })
     }
 
-    /// Linear, ReLU, linear: the training forward's layer, its activations dropped.
-    fn mlp2(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Tensor> {
-        Ok(train::mlp2_fwd(g, name, x, l)?.y)
-    }
-
     /// Records the deterministic forward pass of one image [1, 3, H, W] (RGB in [0, 1]).
     pub fn forward(&self, g: &mut Graph, image: &Tensor) -> Result<GoldForward> {
         self.forward_features(g, image, None)
@@ -969,23 +955,17 @@ impl GoldModel {
         features: Option<&Tensor>,
     ) -> Result<GoldForward> {
         let cfg = &self.config;
-        let (k, c, int, ext, slot) = (
-            cfg.num_slots,
-            cfg.num_cls,
-            cfg.int_size,
-            cfg.ext_size,
-            cfg.slot_size(),
-        );
-        let grid = cfg.grid()?;
-        let n = grid * grid;
-        let f = cfg.feat;
-        if image.shape.len() != 4 || image.shape[0] != 1 || image.shape[1] != 3 {
-            return Err(Error::Invalid(format!(
-                "GOLD forward: image `{}` {:?} should be [1, 3, H, W]",
-                image.name, image.shape
-            )));
+        if features.is_some() && !cfg.reads_features() {
+            return Err(Error::Invalid(
+                "GOLD forward: only backbone `cached` with slot_input `features` reads cached features".into(),
+            ));
         }
-        let vit_out = match &self.vit {
+        if features.is_none() && cfg.reads_features() {
+            return Err(Error::Invalid(
+                "GOLD forward: slot_input `features` needs the view's cached features".into(),
+            ));
+        }
+        let vit = match &self.vit {
             Some(v) => Some(v.forward(g, image)?),
             None if cfg.backbone == Backbone::DinoVitb8 => {
                 return Err(Error::Invalid(
@@ -994,370 +974,28 @@ impl GoldModel {
             }
             None => None,
         };
-        let given = match (features, cfg.reads_features()) {
-            (Some(t), true) if t.shape == [n, f] => Some(t),
-            (Some(t), true) => {
-                return Err(Error::Invalid(format!(
-                    "GOLD forward: features `{}` {:?} should be [{n}, {f}] (the grid's cells × feat)",
-                    t.name, t.shape
-                )))
-            }
-            (None, true) => {
-                return Err(Error::Invalid(
-                    "GOLD forward: slot_input `features` needs the view's cached features".into(),
-                ))
-            }
-            (Some(_), false) => {
-                return Err(Error::Invalid(
-                    "GOLD forward: only backbone `cached` with slot_input `features` reads cached features".into(),
-                ))
-            }
-            (None, false) => None,
-        };
-        let target = match (&vit_out, cfg.backbone) {
-            // The ViT's last hidden state, CLS dropped.
-            (Some(v), _) => Some(v.features.clone()),
-            (None, Backbone::Cached) => given.cloned(),
-            (None, _) => Some(patch_target(g, image, grid, self.target_pool.as_ref())?),
-        };
-
-        let mut cnn = vec![];
-        let slot_features = match (&vit_out, given) {
-            (Some(v), _) => Some((v.input.clone(), &v.features)),
-            (None, Some(t)) => Some((image.clone(), t)),
-            (None, None) => None,
-        };
-        let (img, feat, tokens) = match slot_features {
-            Some((input, fs)) if !cfg.uses_cnn() => {
-                // The features, [N, F], are the slot-attention input; [F, N] for the
-                // background encoder's [C, H, W] flattening.
-                let feat = g.transpose("gold.feat", fs)?;
-                (input, feat, fs.clone())
-            }
-            _ => {
-                let s = cfg.image_size;
-                let img = g.resize("gold.image", image, s, s)?;
-                let mut x = img.clone();
-                for (i, conv) in self.cnn.iter().enumerate() {
-                    let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-                    let (_cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
-                    cnn.push(y.clone());
-                    x = y;
-                }
-                let x = x.reshape(&[f, n])?;
-                let feat = match &self.pos {
-                    Some(pos) => g.add("gold.feat", &x, pos)?,
-                    None => x,
-                };
-                let tokens = g.transpose("gold.tokens", &feat)?;
-                (img, feat, tokens)
-            }
-        };
-        // Background: flatten in PyTorch's [C, H, W] order.
-        let flat = feat.reshape(&[1, f * n])?;
-        let s_bck_raw = Self::mlp2(g, "gold.enc_bck", &flat, &self.enc_bck)?;
-        let ln = g.layer_norm("gold.layer_norm", &tokens, Some(&self.layer_norm), 0.0)?;
-        let emb = Self::mlp2(g, "gold.mlp", &ln.y, &self.mlp)?;
-        let bck_q = g.linear("gold.bck_proj", &s_bck_raw, &self.bck_proj, Act::None)?;
-
-        // Slot attention.
-        let inputs = g.layer_norm("gold.sa.norm_inputs", &emb, Some(&self.norm_inputs), 0.0)?;
-        let kk = g.linear("gold.sa.k", &inputs.y, &self.project_k, Act::None)?;
-        let ks = g.tensor("gold.sa.k_scaled", &kk.shape)?;
-        g.eltwise(
-            "gold.sa.k_scaled",
-            kk.numel(),
-            (&kk, Gather::identity(), 1.0 / (slot as f32).sqrt()),
-            None,
-            Act::None,
-            &ks,
-            0,
-        )?;
-        let v = g.linear("gold.sa.v", &inputs.y, &self.project_v, Act::None)?;
-        let pn = g.layer_norm(
-            "gold.sa.norm_protos",
-            &self.protos,
-            Some(&self.norm_protos),
-            0.0,
-        )?;
-        let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &self.project_p, Act::None)?;
-        // The initial slots, drawn with the fixed inference seed (see the module comment).
-        let sd = init_seed(None);
-        let mut s_ext = g.reparam(
-            "gold.sa.ext0",
-            &self.ext_mu,
-            &self.ext_log_sigma,
-            Reparam::prior(k, ext, train::sample_seed(sd, 0)),
-        )?;
-        let mut logits = g.reparam(
-            "gold.sa.logits0",
-            &self.int_mu,
-            &self.int_log_sigma,
-            Reparam::prior(k, c, train::sample_seed(sd, 1)),
-        )?;
-        let mut attn = None;
-        for it in 0..cfg.num_iterations {
-            let p = |s: &str| format!("gold.sa.{it}.{s}");
-            let pi = g.softmax(
-                &p("pi"),
-                &logits,
-                1,
-                SoftmaxMode::Softmax {
-                    tau: cfg.tau,
-                    gumbel: None,
-                },
-            )?;
-            let s_int = g.tensor(&p("s_int"), &[k, int])?;
-            g.gemm(
-                &GemmShape::dense(k, int, c, false, false),
-                &pi,
-                &protos_hat,
-                None,
-                &s_int,
-                &p("s_int"),
-            )?;
-            // slots = [background query; (s_int | s_ext) of slots 1..].
-            let slots = g.tensor(&p("slots"), &[k, slot])?;
-            g.eltwise(
-                &p("slots.bck"),
-                slot,
-                (&bck_q, Gather::identity(), 1.0),
-                None,
-                Act::None,
-                &slots,
-                0,
-            )?;
-            let tail = |off: usize| Gather {
-                off,
-                ..Gather::identity()
-            };
-            g.eltwise_to(
-                &p("slots.int"),
-                (k - 1) * int,
-                (&s_int, tail(int), 1.0),
-                None,
-                Act::None,
-                &slots,
-                Scatter::columns(int, slot, slot),
-            )?;
-            g.eltwise_to(
-                &p("slots.ext"),
-                (k - 1) * ext,
-                (&s_ext, tail(ext), 1.0),
-                None,
-                Act::None,
-                &slots,
-                Scatter::columns(ext, slot, slot + int),
-            )?;
-            let q = g.linear(&p("q"), &slots, &self.project_q, Act::None)?;
-            let a_logits = g.tensor(&p("attn_logits"), &[n, k])?;
-            g.gemm(
-                &GemmShape::dense(n, k, slot, false, true),
-                &ks,
-                &q,
-                None,
-                &a_logits,
-                &p("attn_logits"),
-            )?;
-            let a = g.softmax(
-                &p("attn"),
-                &a_logits,
-                1,
-                SoftmaxMode::Softmax {
-                    tau: 1.0,
-                    gumbel: None,
-                },
-            )?;
-            let w = g.softmax(&p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
-            let upd = g.tensor(&p("updates"), &[k, slot])?;
-            g.gemm(
-                &GemmShape::dense(k, slot, n, true, false),
-                &w,
-                &v,
-                None,
-                &upd,
-                &p("updates"),
-            )?;
-            let u_int = g.columns(&p("u_int"), &upd, 0, int)?;
-            let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
-            let last = it + 1 == cfg.num_iterations;
-            // The same stream updates as the training forward (which keeps the activations).
-            s_ext = train::Stream::ext(self)
-                .forward(g, &p, &u_ext, &s_ext, last)?
-                .2;
-            let h = train::Stream::int(self)
-                .forward(g, &p, &u_int, &s_int, last)?
-                .2;
-            logits = g.tensor(&p("logits"), &[k, c])?;
-            let mut sh = GemmShape::dense(k, c, int, false, true);
-            sh.alpha = 1.0 / (int as f32).sqrt();
-            g.gemm(&sh, &h, &protos_hat, None, &logits, &p("logits"))?;
-            attn = Some((a, w));
-        }
-        let (attn, attn_w) =
-            attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
-        let ko = k - 1;
-        // Object slots 1.. only.
-        let gamma = g.tensor("gold.logits", &[ko, c])?;
-        g.eltwise(
-            "gold.logits",
-            ko * c,
-            (
-                &logits,
-                Gather {
-                    off: c,
-                    ..Gather::identity()
-                },
-                1.0,
-            ),
-            None,
-            Act::None,
-            &gamma,
-            0,
-        )?;
-        let codes = g.reduce("gold.codes", &gamma, 1, ReduceOp::Argmax)?;
-        let pi = g.softmax(
-            "gold.pi",
-            &gamma,
-            1,
-            SoftmaxMode::Softmax {
-                tau: cfg.tau,
-                gumbel: None,
-            },
-        )?;
-        let s_int = g.tensor("gold.s_int", &[ko, int])?;
-        g.gemm(
-            &GemmShape::dense(ko, int, c, false, false),
-            &pi,
-            &self.protos,
-            None,
-            &s_int,
-            "gold.s_int",
-        )?;
-        let ext_obj = g.tensor("gold.ext_obj", &[ko, ext])?;
-        g.eltwise(
-            "gold.ext_obj",
-            ko * ext,
-            (
-                &s_ext,
-                Gather {
-                    off: ext,
-                    ..Gather::identity()
-                },
-                1.0,
-            ),
-            None,
-            Act::None,
-            &ext_obj,
-            0,
-        )?;
-        let ext_post = Self::mlp2(g, "gold.enc_ext", &ext_obj, &self.enc_ext)?;
-        let s_ext_mu = g.columns("gold.s_ext", &ext_post, 0, ext)?;
-        let bck_post = Self::mlp2(g, "gold.bck2lat", &s_bck_raw, &self.bck2lat)?;
-        let s_bck = g.columns("gold.s_bck", &bck_post, 0, cfg.bck_size)?;
-
-        // Decoder.
-        let z = g.tensor("gold.z", &[ko, slot])?;
-        g.eltwise_to(
-            "gold.z.int",
-            ko * int,
-            (&s_int, Gather::identity(), 1.0),
-            None,
-            Act::None,
-            &z,
-            Scatter::columns(int, slot, 0),
-        )?;
-        g.eltwise_to(
-            "gold.z.ext",
-            ko * ext,
-            (&s_ext_mu, Gather::identity(), 1.0),
-            None,
-            Act::None,
-            &z,
-            Scatter::columns(ext, slot, int),
-        )?;
-        let zp = g.linear("gold.slot_proj", &z, &self.slot_proj, Act::None)?;
-        let bcast = decoder_input(g, &self.dec_pos, &zp, &attn_w, (ko, n, f))?.x;
-        let mut hcur = bcast;
-        let layers = self.decoder_obj.len();
-        for (i, l) in self.decoder_obj.iter().enumerate() {
-            let act = if i + 1 < layers { Act::Relu } else { Act::None };
-            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act)?;
-        }
-        let out_obj = hcur;
-        let out_bck =
-            Self::mlp2(g, "gold.decoder_bck", &s_bck, &self.decoder_bck)?.reshape(&[n, f + 1])?;
-        let alpha = g.tensor("gold.alpha", &[k, n])?;
-        let alpha_of = Gather {
-            mstride: f + 1,
-            off: f,
-            ..Gather::identity()
-        };
-        g.eltwise(
-            "gold.alpha.bck",
-            n,
-            (&out_bck, alpha_of, 1.0),
-            None,
-            Act::None,
-            &alpha,
-            0,
-        )?;
-        g.eltwise(
-            "gold.alpha.obj",
-            ko * n,
-            (&out_obj, alpha_of, 1.0),
-            None,
-            Act::None,
-            &alpha,
-            n,
-        )?;
-        let masks = g.softmax(
-            "gold.masks",
-            &alpha,
-            0,
-            SoftmaxMode::Softmax {
-                tau: 1.0,
-                gumbel: None,
-            },
-        )?;
-        // F̂[p] = Σ_k m[k, p] f_k[p]: one 1×F product per patch (batch N).
-        let recon = g.tensor("gold.recon", &[n, f])?;
-        let mut sb = GemmShape::dense(1, f, 1, true, false);
-        sb.batch = n;
-        sb.lda = n;
-        sb.stride_a = 1;
-        sb.ldb = f + 1;
-        sb.stride_b = f + 1;
-        sb.stride_c = f;
-        g.gemm(&sb, &masks, &out_bck, None, &recon, "gold.recon.bck")?;
-        let mut so = GemmShape::dense(1, f, ko, true, false);
-        so.batch = n;
-        so.lda = n;
-        so.off_a = n;
-        so.stride_a = 1;
-        so.ldb = n * (f + 1);
-        so.stride_b = f + 1;
-        so.stride_c = f;
-        so.accumulate = true;
-        g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
+        // The ViT's last hidden state (CLS dropped) or the cached features.
+        let given = vit.as_ref().map(|v| &v.features).or(features);
+        // Deterministic: posterior means, no Gumbel noise, the fixed initial-slot draw.
+        let acts = self.record(g, image, given, None, cfg.tau, None, None)?;
+        let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
+        let last = acts
+            .iters
+            .last()
+            .ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
         Ok(GoldForward {
-            image: img,
-            vit: vit_out,
-            cnn,
-            feat,
-            emb,
-            s_bck_raw,
-            attn,
-            logits: gamma,
+            vit,
+            feat: acts.feat.clone(),
+            attn: last.a.clone(),
+            logits: acts.gamma.clone(),
             codes,
-            s_int,
-            s_ext: s_ext_mu,
-            s_bck,
-            out_bck,
-            out_obj,
-            masks,
-            recon,
-            target,
+            s_int: acts.s_int_f.clone(),
+            s_ext: acts.s_ext.clone(),
+            s_bck: acts.s_bck.clone(),
+            masks: acts.masks.clone(),
+            recon: acts.recon.clone(),
+            target: acts.target.clone(),
+            acts,
         })
     }
 }

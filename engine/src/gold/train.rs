@@ -174,7 +174,9 @@ pub struct TrainActs {
     pub seed: Option<u32>,
     /// The seed of the initial-slot draw (s_ext⁰, γ⁰).
     pub init_seed: u32,
-    pub target: Tensor,
+    /// The reconstruction target [N, F] (None: a `cached` model with the CNN run without
+    /// its features, which inference allows and the loss refuses).
+    pub target: Option<Tensor>,
     pub cnn_in: Vec<Tensor>,
     pub cnn_cols: Vec<Tensor>,
     pub cnn_out: Vec<Tensor>,
@@ -213,6 +215,18 @@ pub struct TrainActs {
     pub recon: Tensor,
 }
 
+impl TrainActs {
+    /// The target, which the loss needs.
+    pub fn target(&self) -> Result<&Tensor> {
+        self.target.as_ref().ok_or_else(|| {
+            Error::Invalid(
+                "GOLD loss: the forward had no target (a `cached` model run without its features)"
+                    .into(),
+            )
+        })
+    }
+}
+
 /// Per-row KL values of a backward pass (unscaled), summed by [`LossParts::read`].
 pub struct LossParts {
     pub kl_ext: Tensor,
@@ -249,7 +263,7 @@ impl LossParts {
     pub fn read(&self, ctx: &Context, acts: &TrainActs, lw: &LossWeights) -> Result<LossBreakdown> {
         let sum =
             |t: &Tensor| -> Result<f64> { Ok(t.download(ctx)?.iter().map(|&v| v as f64).sum()) };
-        let target = acts.target.download(ctx)?;
+        let target = acts.target()?.download(ctx)?;
         let recon = acts.recon.download(ctx)?;
         let out_bck = acts.out_bck.download(ctx)?;
         let f = acts.recon.cols();
@@ -547,7 +561,39 @@ impl GoldTrainable {
         seed: Option<u32>,
         init: Option<u32>,
     ) -> Result<TrainActs> {
-        let m = &self.model;
+        if self.model.config.backbone == crate::gold::Backbone::Cached && target.is_none() {
+            return Err(Error::Invalid(
+                "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
+            ));
+        }
+        self.model
+            .record(g, image, target, self.enc_pos.as_ref(), tau, seed, init)
+    }
+}
+
+impl GoldModel {
+    /// The one GOLD forward, which inference ([`GoldModel::forward`]) and training
+    /// ([`GoldTrainable::forward_target`]) both record: one image [1, 3, H, W] at
+    /// temperature τ, Gumbel noise and posterior samples from `seed` (None: deterministic,
+    /// posterior means), the initial slots from `init` (None: [`super::init_seed`]`(seed)`).
+    /// `given` is the frozen backbone's features [N, F] (`cached`, `dino-vitb8`): the target
+    /// and, without the CNN, the slot input; None for `patch`, which makes its target from
+    /// the image, or for a `cached` model with the CNN, which then has no target. With
+    /// `enc_pos` the positional embedding is projected from its parameters (training), else
+    /// the constant table of the upload is added. Every activation the backward reads is
+    /// returned.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        given: Option<&Tensor>,
+        enc_pos: Option<&EncoderPos>,
+        tau: f32,
+        seed: Option<u32>,
+        init: Option<u32>,
+    ) -> Result<TrainActs> {
+        let m = self;
         let cfg = &m.config;
         let (k, c, int, ext, slot) = (
             cfg.num_slots,
@@ -561,63 +607,72 @@ impl GoldTrainable {
         let f = cfg.feat;
         if image.shape.len() != 4 || image.shape[0] != 1 || image.shape[1] != 3 {
             return Err(Error::Invalid(format!(
-                "GOLD training forward: image `{}` {:?} should be [1, 3, H, W]",
+                "GOLD forward: image `{}` {:?} should be [1, 3, H, W]",
                 image.name, image.shape
             )));
         }
-        let s = cfg.image_size;
-        let img = g.resize("gold.image", image, s, s)?;
-        let target = match (cfg.backbone, target) {
-            (crate::gold::Backbone::Cached, Some(t)) => {
-                if t.shape != [n, f] {
-                    return Err(Error::Invalid(format!(
-                        "GOLD training forward: target `{}` {:?} should be [{n}, {f}] (the grid's cells × feat)",
-                        t.name, t.shape
-                    )));
-                }
-                t.clone()
-            }
-            (crate::gold::Backbone::Cached, None) => {
+        let target = match (cfg.backbone, given) {
+            (crate::gold::Backbone::Patch, None) => Some(crate::gold::patch_target(
+                g,
+                image,
+                grid,
+                m.target_pool.as_ref(),
+            )?),
+            (crate::gold::Backbone::Patch, Some(_)) => {
                 return Err(Error::Invalid(
-                    "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
+                    "GOLD forward: backbone `patch` makes its own target; none may be given".into(),
                 ))
             }
-            (_, None) => crate::gold::patch_target(g, image, grid, m.target_pool.as_ref())?,
-            (_, Some(_)) => {
+            (_, Some(t)) if t.shape != [n, f] => {
+                return Err(Error::Invalid(format!(
+                "GOLD forward: features `{}` {:?} should be [{n}, {f}] (the grid's cells × feat)",
+                t.name, t.shape
+            )))
+            }
+            (_, Some(t)) => Some(t.clone()),
+            (_, None) if !cfg.uses_cnn() => {
                 return Err(Error::Invalid(
-                    "GOLD training forward: backbone `patch` makes its own target; none may be given".into(),
+                    "GOLD forward: the slot input is the backbone's features, and none were given"
+                        .into(),
                 ))
             }
+            (_, None) => None,
         };
 
         let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
-        let (feat, tokens) = if cfg.uses_cnn() {
-            let mut x = img;
-            for (i, conv) in m.cnn.iter().enumerate() {
-                let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-                let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
-                cnn_in.push(x);
-                cnn_cols.push(cols);
-                cnn_out.push(y.clone());
-                x = y;
+        let (feat, tokens) = match &target {
+            Some(t) if !cfg.uses_cnn() => {
+                // The frozen features, [N, F], are the slot input; [F, N] for the background
+                // encoder's [C, H, W] flattening.
+                (g.transpose("gold.feat", t)?, t.clone())
             }
-            // Positional embedding W_pos · grid + b, [F, N].
-            let x = x.reshape(&[f, n])?;
-            let feat = match &self.enc_pos {
-                Some(ep) => {
-                    let pos = g.tensor("gold.pos", &[f, n])?;
-                    let mut ps = GemmShape::dense(f, n, 4, false, false);
-                    ps.bias = Some(BiasAxis::Rows);
-                    g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
-                    g.add("gold.feat", &x, &pos)?
+            _ => {
+                let s = cfg.image_size;
+                let mut x = g.resize("gold.image", image, s, s)?;
+                for (i, conv) in m.cnn.iter().enumerate() {
+                    let act = if i < CNN_RELU { Act::Relu } else { Act::None };
+                    let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
+                    cnn_in.push(x);
+                    cnn_cols.push(cols);
+                    cnn_out.push(y.clone());
+                    x = y;
                 }
-                None => x,
-            };
-            let tokens = g.transpose("gold.tokens", &feat)?;
-            (feat, tokens)
-        } else {
-            // slot_input `features`: the cached target itself, [N, F], is the input.
-            (g.transpose("gold.feat", &target)?, target.clone())
+                // Positional embedding W_pos · grid + b, [F, N].
+                let x = x.reshape(&[f, n])?;
+                let feat = match (enc_pos, &m.pos) {
+                    (Some(ep), _) if cfg.uses_enc_pos() => {
+                        let pos = g.tensor("gold.pos", &[f, n])?;
+                        let mut ps = GemmShape::dense(f, n, 4, false, false);
+                        ps.bias = Some(BiasAxis::Rows);
+                        g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
+                        g.add("gold.feat", &x, &pos)?
+                    }
+                    (None, Some(table)) => g.add("gold.feat", &x, table)?,
+                    _ => x,
+                };
+                let tokens = g.transpose("gold.tokens", &feat)?;
+                (feat, tokens)
+            }
         };
         let flat = feat.reshape(&[1, f * n])?;
         let enc_bck = mlp2_fwd(g, "gold.enc_bck", &flat, &m.enc_bck)?;
@@ -645,13 +700,13 @@ impl GoldTrainable {
         let mut s_ext = g.reparam(
             "gold.sa.ext0",
             &m.ext_mu,
-            &self.model.ext_log_sigma,
+            &m.ext_log_sigma,
             Reparam::prior(k, ext, sample_seed(sd0, 0)),
         )?;
         let mut logits = g.reparam(
             "gold.sa.logits0",
             &m.int_mu,
-            &self.model.int_log_sigma,
+            &m.int_log_sigma,
             Reparam::prior(k, c, sample_seed(sd0, 1)),
         )?;
         let mut iters = vec![];
@@ -936,7 +991,9 @@ impl GoldTrainable {
             recon,
         })
     }
+}
 
+impl GoldTrainable {
     /// Records the loss head and the backward pass of `acts`, adding scale · ∂L/∂θ to
     /// `grads` (scale = 1/batch for a mini-batch mean).
     pub fn backward(
@@ -966,12 +1023,13 @@ impl GoldTrainable {
             Ok(t)
         };
         // Loss head: reconstruction, background reconstruction.
+        let target = acts.target()?;
         let drecon = g.tensor("gold.d.recon", &[n, f])?;
         g.eltwise(
             "gold.d.recon",
             n * f,
             (&acts.recon, Gather::identity(), 2.0 * scale),
-            Some((&acts.target, Gather::identity(), -2.0 * scale)),
+            Some((target, Gather::identity(), -2.0 * scale)),
             Act::None,
             &drecon,
             0,
@@ -989,7 +1047,7 @@ impl GoldTrainable {
             "gold.d.reg",
             n * f,
             (&acts.out_bck, feat_of, breg),
-            Some((&acts.target, Gather::identity(), -breg)),
+            Some((target, Gather::identity(), -breg)),
             Act::None,
             &dout_bck,
             Scatter::columns(f, f + 1, 0),

@@ -180,8 +180,16 @@ enum Cmd {
         /// `patch` model.
         #[arg(long)]
         model: Option<PathBuf>,
+        /// An image file (PNG or JPEG).
+        #[arg(long, required_unless_present = "scene", conflicts_with = "scene")]
+        image: Option<PathBuf>,
+        /// Or a view of a scene container, which also gives the view's cached features
+        /// (the input of a model with slot_input `features`).
         #[arg(long)]
-        image: PathBuf,
+        scene: Option<PathBuf>,
+        /// The view of `--scene`.
+        #[arg(long, default_value_t = 0, requires = "scene")]
+        view: usize,
         #[arg(long)]
         out: PathBuf,
         /// The ViT's weights for a dino-vitb8 model (as for `label`).
@@ -559,15 +567,49 @@ fn eval(
     Ok(())
 }
 
-fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> Result<(), String> {
+/// What `infer` runs on.
+enum InferInput<'a> {
+    Image(&'a Path),
+    /// A scene container and a view of it.
+    View(&'a Path, usize),
+}
+
+fn infer(
+    model: Option<&Path>,
+    input: InferInput,
+    out: &Path,
+    vit: Option<&Path>,
+) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
-    let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
-    let rgb = img.to_rgb();
     let (ctx, gm) = on_device(&m, vw)?;
-    let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
-    let r = runner.run(&ctx, &rgb)?;
+    let (width, height, rgb, r, runner) = match input {
+        InferInput::Image(image) => {
+            let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
+            let rgb = img.to_rgb();
+            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
+            let r = runner.run(&ctx, &rgb)?;
+            (img.width, img.height, rgb, r, runner)
+        }
+        InferInput::View(scene, v) => {
+            let f = sago_datasets::container::SceneFile::open(scene).map_err(|e| e.to_string())?;
+            if v >= f.num_views() {
+                return Err(format!(
+                    "{}: --view {v}, but the scene has {} views",
+                    scene.display(),
+                    f.num_views()
+                ));
+            }
+            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), f.width(), f.height())?;
+            runner.check_scene(&gm, &f)?;
+            let r = runner
+                .run_view(&ctx, &gm, &f, v)
+                .map_err(|e| format!("{}: view {v}: {e}", scene.display()))?;
+            (f.width(), f.height(), f.image(v).to_vec(), r, runner)
+        }
+    };
+    let img = (width, height);
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let p = (img.width * img.height) as usize;
+    let p = (width * height) as usize;
     let k = gm.config.num_slots;
     let mut overlay = vec![0u8; 3 * p];
     for i in 0..p {
@@ -584,7 +626,7 @@ fn infer(model: Option<&Path>, image: &Path, out: &Path, vit: Option<&Path>) -> 
         }
     }
     let png = |name: String, ch: u8, data: &[u8]| {
-        sago_datasets::image_io::write_png(&out.join(&name), img.width, img.height, ch, data)
+        sago_datasets::image_io::write_png(&out.join(&name), img.0, img.1, ch, data)
             .map_err(|e| e.to_string())
     };
     png("overlay.png".into(), 3, &overlay)?;
@@ -737,9 +779,16 @@ fn main() -> ExitCode {
         Cmd::Infer {
             model,
             image,
+            scene,
+            view,
             out,
             vit,
-        } => infer(model.as_deref(), image, out, vit.as_deref()),
+        } => match (image, scene) {
+            (Some(i), _) => Ok(InferInput::Image(i)),
+            (None, Some(s)) => Ok(InferInput::View(s, *view)),
+            (None, None) => Err("infer: give --image or --scene".to_string()),
+        }
+        .and_then(|input| infer(model.as_deref(), input, out, vit.as_deref())),
         Cmd::Train {
             data,
             val,
