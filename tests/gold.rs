@@ -69,22 +69,25 @@ fn forward_matches_reference() {
     let ctx = context();
     // And the pooled `patch` targets (`target_cells` 1 and 2) beside the raw one, and the
     // CNN features without the positional embedding (`enc_pos` false), and a CNN without
-    // its second downsampling (a 12×12 grid from 32 px instead of 4×4).
+    // its second downsampling (a 12×12 grid from 32 px instead of 4×4), and no background
+    // slot (`background` false).
     let official = GoldConfig::default().cnn_strides;
     let fine = vec![2, 1, 1, 1, 1, 1];
-    for (rel_pos, target_cells, enc_pos, strides) in [
-        (false, 4, true, &official),
-        (true, 4, true, &official),
-        (false, 1, true, &official),
-        (true, 2, true, &official),
-        (true, 4, false, &official),
-        (true, 4, true, &fine),
+    for (rel_pos, target_cells, enc_pos, strides, background) in [
+        (false, 4, true, &official, true),
+        (true, 4, true, &official, true),
+        (false, 1, true, &official, true),
+        (true, 2, true, &official, true),
+        (true, 4, false, &official, true),
+        (true, 4, true, &fine, true),
+        (true, 4, true, &official, false),
     ] {
         let cfg = GoldConfig {
             rel_pos,
             target_cells,
             enc_pos,
             cnn_strides: strides.clone(),
+            background,
             ..tiny_config()
         };
         forward_case(&ctx, &cfg);
@@ -114,15 +117,20 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
             ("logits", d(&out.logits), &want.logits),
             ("s_int", d(&out.s_int), &want.s_int),
             ("s_ext", d(&out.s_ext), &want.s_ext),
-            ("s_bck", d(&out.s_bck), &want.s_bck),
+            (
+                "s_bck",
+                out.s_bck.as_ref().map(d).unwrap_or_default(),
+                &want.s_bck,
+            ),
             ("masks", d(&out.masks), &want.masks),
             ("recon", d(&out.recon), &want.recon),
             ("target", d(out.target.as_ref().unwrap()), &want.target),
         ] {
+            assert_eq!(got.len(), exp.len(), "{what}");
             let e = rel_err(&got, exp);
             let case = format!(
-                "rel_pos {}, target_cells {}, enc_pos {}, cnn_strides {:?}",
-                cfg.rel_pos, cfg.target_cells, cfg.enc_pos, cfg.cnn_strides
+                "rel_pos {}, target_cells {}, enc_pos {}, cnn_strides {:?}, background {}",
+                cfg.rel_pos, cfg.target_cells, cfg.enc_pos, cfg.cnn_strides, cfg.background
             );
             eprintln!("{case}, range {range}: {what} {e:.2e}");
             assert!(e <= GOLD_TOL, "{what} ({case}): {e:.2e}");
@@ -132,7 +140,9 @@ fn forward_case(ctx: &sago_engine::Context, cfg: &GoldConfig) {
         eprintln!("gold forward worst {worst:.2e}, codes {codes:?}");
         if range < u64::MAX {
             // enc_bck.0 is 9 × 96: split into blocks of 4 rows.
-            assert!(model.enc_bck[0].chunks.len() > 1);
+            if let Some(b) = &model.bck {
+                assert!(b.enc[0].chunks.len() > 1);
+            }
         }
         drop((prog, g, img, out, model));
     }
@@ -475,7 +485,7 @@ fn vit_backbone_matches_reference_and_splits_background() {
                 ("logits", d(&out.logits), &want.logits),
                 ("s_int", d(&out.s_int), &want.s_int),
                 ("s_ext", d(&out.s_ext), &want.s_ext),
-                ("s_bck", d(&out.s_bck), &want.s_bck),
+                ("s_bck", d(out.s_bck.as_ref().unwrap()), &want.s_bck),
                 ("masks", d(&out.masks), &want.masks),
                 ("recon", d(&out.recon), &want.recon),
             ] {
@@ -487,8 +497,9 @@ fn vit_backbone_matches_reference_and_splits_background() {
             assert_eq!(codes, want.codes);
             eprintln!("{slot_input:?} gold-vit forward worst {worst:.2e}, codes {codes:?}");
             if range < u64::MAX {
-                assert_eq!(model.enc_bck[0].chunks.len(), 3);
-                assert_eq!(model.decoder_bck[1].chunks.len(), 4);
+                let b = model.bck.as_ref().unwrap();
+                assert_eq!(b.enc[0].chunks.len(), 3);
+                assert_eq!(b.dec[1].chunks.len(), 4);
             }
             drop((prog, g, img, out, model));
         }

@@ -167,6 +167,20 @@ fn backward_with_feature_slot_input_matches_finite_differences() {
     );
 }
 
+/// The same without a background slot (`background` false): slot 0's query is 0 and its
+/// output constant, so no background layers take gradients and the CNN's gradient comes
+/// through the slot attention alone; slot-relative positions. Measured: worst 2.8e-2
+/// sampled (`cnn.2.m.bias`, a ReLU kink), 1.1e-2 deterministic, medians 3.8e-4 and 3.4e-4.
+#[test]
+fn backward_without_background_matches_finite_differences() {
+    let cfg = GoldConfig {
+        rel_pos: true,
+        background: false,
+        ..train_config()
+    };
+    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 200usize), (None, 120)]);
+}
+
 /// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
 /// positions: the device's pooled target must match the reference's for the losses to
 /// agree. The target is a constant of the backward, so only the sampled mode runs (the

@@ -107,10 +107,10 @@ pub fn run(preset_name: &str, views: u32, labels: bool, as_json: bool) -> Res<()
     )?;
     drop((gw, vw));
     let upload_s = t1.elapsed().as_secs_f64();
-    let chunks = (
-        model.enc_bck[0].chunks.len(),
-        model.decoder_bck[1].chunks.len(),
-    );
+    let chunks = model
+        .bck
+        .as_ref()
+        .map_or((0, 0), |b| (b.enc[0].chunks.len(), b.dec[1].chunks.len()));
     let t2 = Instant::now();
     let runner = Runner::new(&ctx, &model, None, w, h)?;
     let build_s = t2.elapsed().as_secs_f64();

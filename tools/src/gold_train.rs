@@ -666,6 +666,14 @@ pub struct Trainer<'c> {
 /// Sets the background decoder's alpha bias (every (F+1)-th output, the alpha logit of
 /// each patch) to `value`.
 pub fn set_bck_alpha(w: &mut GoldWeights, value: f32) -> Res<()> {
+    if !w.config.background {
+        return match value == 0.0 {
+            true => Ok(()),
+            false => Err(
+                "training options: `bck_alpha_init` needs a background slot (the configuration has `background: false`)".into(),
+            ),
+        };
+    }
     let f = w.config.feat;
     let name = format!("{}.decoder_bck.2.bias", sago_engine::gold::DEC);
     let bias = w

@@ -135,7 +135,19 @@ pub struct GoldConfig {
     /// Grid side of the cached features when they are the slot input (`cached` with
     /// slot_input `features`; 0 otherwise): checked against each scene's features.
     pub feature_grid: usize,
+    /// Whether slot 0 is GOLD's background slot, with its encoder (the flattened features
+    /// through an MLP), query projection, latent and decoder. Without it (not in the official
+    /// code; DINOSAUR's slots) slot 0 keeps a zero query, so its attention logit is the
+    /// constant 0 and it takes the patches no object slot claims, and it draws nothing
+    /// (features 0, alpha [`NO_BACKGROUND_ALPHA`]): the object slots explain the whole view.
+    /// The background MLPs' two layers as wide as the feature map are most of a small
+    /// model's parameters and a third of its training step.
+    pub background: bool,
 }
+
+/// The alpha logit of slot 0 without a background (`background: false`): its mask is
+/// e^−30 ≈ 1e-13 of any object slot's at alpha 0, so it adds nothing to the reconstruction.
+pub const NO_BACKGROUND_ALPHA: f32 = -30.0;
 
 impl Default for GoldConfig {
     fn default() -> Self {
@@ -161,6 +173,7 @@ impl Default for GoldConfig {
             enc_pos: true,
             cnn_strides: CNN_LAYERS.iter().map(|l| l.0).collect(),
             feature_grid: 0,
+            background: true,
         }
     }
 }
@@ -421,13 +434,19 @@ impl GoldConfig {
             add(format!("{sa}.{m}.2.weight"), &[w, h]);
             add(format!("{sa}.{m}.2.bias"), &[w]);
         }
-        add(format!("{ENC}.enc_bck.0.weight"), &[h, f * n]);
-        add(format!("{ENC}.enc_bck.0.bias"), &[h]);
-        add(format!("{ENC}.enc_bck.2.weight"), &[bck, h]);
-        add(format!("{ENC}.enc_bck.2.bias"), &[bck]);
-        add(format!("{ENC}.bck_proj.weight"), &[slot, bck]);
+        if self.background {
+            add(format!("{ENC}.enc_bck.0.weight"), &[h, f * n]);
+            add(format!("{ENC}.enc_bck.0.bias"), &[h]);
+            add(format!("{ENC}.enc_bck.2.weight"), &[bck, h]);
+            add(format!("{ENC}.enc_bck.2.bias"), &[bck]);
+            add(format!("{ENC}.bck_proj.weight"), &[slot, bck]);
+        }
         add(format!("{ENC}.protos"), &[c, int]);
-        for (m, inp, out) in [("bck2lat", bck, 2 * bck), ("enc_ext", ext, 2 * ext)] {
+        let mlps: &[(&str, usize, usize)] = match self.background {
+            true => &[("bck2lat", bck, 2 * bck), ("enc_ext", ext, 2 * ext)],
+            false => &[("enc_ext", ext, 2 * ext)],
+        };
+        for &(m, inp, out) in mlps {
             add(format!("{ENC}.{m}.0.weight"), &[h, inp]);
             add(format!("{ENC}.{m}.0.bias"), &[h]);
             add(format!("{ENC}.{m}.2.weight"), &[out, h]);
@@ -446,10 +465,12 @@ impl GoldConfig {
             add(format!("{DEC}.decoder_obj.{}.bias", 2 * i), &[w]);
             inp = w;
         }
-        add(format!("{DEC}.decoder_bck.0.weight"), &[h, bck]);
-        add(format!("{DEC}.decoder_bck.0.bias"), &[h]);
-        add(format!("{DEC}.decoder_bck.2.weight"), &[n * (f + 1), h]);
-        add(format!("{DEC}.decoder_bck.2.bias"), &[n * (f + 1)]);
+        if self.background {
+            add(format!("{DEC}.decoder_bck.0.weight"), &[h, bck]);
+            add(format!("{DEC}.decoder_bck.0.bias"), &[h]);
+            add(format!("{DEC}.decoder_bck.2.weight"), &[n * (f + 1), h]);
+            add(format!("{DEC}.decoder_bck.2.bias"), &[n * (f + 1)]);
+        }
         Ok(t)
     }
 }
@@ -660,6 +681,15 @@ pub fn decoder_input(
     Ok(DecoderInput { x, centres })
 }
 
+/// The background slot's layers: encoder MLP on the flattened features, query
+/// projection, posterior MLP and decoder MLP.
+pub struct BackgroundLayers {
+    pub enc: [Linear; 2],
+    pub proj: Linear,
+    pub to_lat: [Linear; 2],
+    pub dec: [Linear; 2],
+}
+
 /// Every layer of the model on the device.
 pub struct GoldModel {
     pub config: GoldConfig,
@@ -688,15 +718,16 @@ pub struct GoldModel {
     pub gru_ext: Gru,
     pub mlp_int: [Linear; 2],
     pub mlp_ext: [Linear; 2],
-    pub enc_bck: [Linear; 2],
-    pub bck_proj: Linear,
+    /// The background slot's layers (None: `background: false`).
+    pub bck: Option<BackgroundLayers>,
+    /// Without a background: slot 0's constant decoder output [N, F+1] (features 0, alpha
+    /// [`NO_BACKGROUND_ALPHA`]).
+    pub bck_null: Option<Tensor>,
     pub protos: Tensor,
-    pub bck2lat: [Linear; 2],
     pub enc_ext: [Linear; 2],
     pub slot_proj: Linear,
     pub dec_pos: DecoderPos,
     pub decoder_obj: Vec<Linear>,
-    pub decoder_bck: [Linear; 2],
     /// The 48×48 cell-averaging operator of a pooled `patch` target ([`cell_pool`];
     /// None: the raw target or a ViT one).
     pub target_pool: Option<Tensor>,
@@ -719,8 +750,8 @@ pub struct GoldForward {
     pub s_int: Tensor,
     /// Extrinsic posterior means, [K−1, ext].
     pub s_ext: Tensor,
-    /// Background posterior mean, [1, bck].
-    pub s_bck: Tensor,
+    /// Background posterior mean, [1, bck] (None: `background: false`).
+    pub s_bck: Option<Tensor>,
     /// Decoder masks, softmax over slots of the alpha logits, [K, N].
     pub masks: Tensor,
     /// Reconstruction Σ_k m_k f_k, [N, F].
@@ -911,10 +942,38 @@ impl GoldModel {
             gru_ext: gru(&format!("{sa}.gru_ext"), cfg.ext_size)?,
             mlp_int: two(&format!("{sa}.mlp_int"))?,
             mlp_ext: two(&format!("{sa}.mlp_ext"))?,
-            enc_bck: two(&format!("{ENC}.enc_bck"))?,
-            bck_proj: lin(&format!("{ENC}.bck_proj"), false)?,
+            bck: match cfg.background {
+                true => Some(BackgroundLayers {
+                    enc: two(&format!("{ENC}.enc_bck"))?,
+                    proj: lin(&format!("{ENC}.bck_proj"), false)?,
+                    to_lat: two(&format!("{ENC}.bck2lat"))?,
+                    dec: two(&format!("{DEC}.decoder_bck"))?,
+                }),
+                false => None,
+            },
+            bck_null: match cfg.background {
+                true => None,
+                false => {
+                    let f = cfg.feat;
+                    let null: Vec<f32> = (0..n * (f + 1))
+                        .map(|i| {
+                            if i % (f + 1) == f {
+                                NO_BACKGROUND_ALPHA
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    Some(upload(
+                        ctx,
+                        "gold.bck_null",
+                        &[n, f + 1],
+                        &null,
+                        DType::F32,
+                    )?)
+                }
+            },
             protos: f32t(&format!("{ENC}.protos"), &[cfg.num_cls, cfg.int_size])?,
-            bck2lat: two(&format!("{ENC}.bck2lat"))?,
             enc_ext: two(&format!("{ENC}.enc_ext"))?,
             slot_proj: lin(&format!("{DEC}.slot_proj"), true)?,
             dec_pos: if cfg.rel_pos {
@@ -926,7 +985,6 @@ impl GoldModel {
                 DecoderPos::Table(f32t(&format!("{DEC}.pos_embed"), &[n, cfg.feat])?)
             },
             decoder_obj,
-            decoder_bck: two(&format!("{DEC}.decoder_bck"))?,
             target_pool: match cfg.backbone {
                 Backbone::Patch if cfg.target_cells < 4 => Some(upload(
                     ctx,
@@ -991,7 +1049,7 @@ impl GoldModel {
             codes,
             s_int: acts.s_int_f.clone(),
             s_ext: acts.s_ext.clone(),
-            s_bck: acts.s_bck.clone(),
+            s_bck: acts.bck.as_ref().map(|b| b.s_bck.clone()),
             masks: acts.masks.clone(),
             recon: acts.recon.clone(),
             target: acts.target.clone(),

@@ -167,6 +167,15 @@ pub struct IterActs {
     pub logits_out: Tensor,
 }
 
+/// Activations of the background slot: encoder MLP (its output s_bck_raw), posterior MLP,
+/// the background latent (sample or mean) [1, bck] and the decoder MLP.
+pub struct BackgroundActs {
+    pub enc: Mlp2Acts,
+    pub to_lat: Mlp2Acts,
+    pub s_bck: Tensor,
+    pub dec: Mlp2Acts,
+}
+
 /// Every activation of a training forward pass.
 pub struct TrainActs {
     pub tau: f32,
@@ -181,7 +190,8 @@ pub struct TrainActs {
     pub cnn_cols: Vec<Tensor>,
     pub cnn_out: Vec<Tensor>,
     pub feat: Tensor,
-    pub enc_bck: Mlp2Acts,
+    /// The background slot's activations (None: `background: false`).
+    pub bck: Option<BackgroundActs>,
     pub tokens: Tensor,
     pub ln0: NormOut,
     pub mlp: Mlp2Acts,
@@ -197,17 +207,15 @@ pub struct TrainActs {
     pub pi_f: Tensor,
     pub s_int_f: Tensor,
     pub enc_ext: Mlp2Acts,
-    pub bck2lat: Mlp2Acts,
     /// The extrinsic sample (posterior mean when deterministic), [K−1, ext].
     pub s_ext: Tensor,
-    pub s_bck: Tensor,
     pub z: Tensor,
     pub dec_in: Tensor,
     /// The object slots' attention centres (relative decoder positions only), [K−1, 4].
     pub centres: Option<Tensor>,
     pub dec: Vec<Tensor>,
-    pub decoder_bck: Mlp2Acts,
-    /// Background decoder output [N, F+1].
+    /// Background decoder output [N, F+1] (without a background, the constant
+    /// [`GoldModel::bck_null`]).
     pub out_bck: Tensor,
     pub out_obj: Tensor,
     pub alpha: Tensor,
@@ -230,7 +238,8 @@ impl TrainActs {
 /// Per-row KL values of a backward pass (unscaled), summed by [`LossParts::read`].
 pub struct LossParts {
     pub kl_ext: Tensor,
-    pub kl_bck: Tensor,
+    /// None without a background.
+    pub kl_bck: Option<Tensor>,
     pub kl_gamma: Tensor,
 }
 
@@ -272,14 +281,23 @@ impl LossParts {
             .zip(&target)
             .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
             .sum();
-        let reg: f64 = target
-            .iter()
-            .enumerate()
-            .map(|(i, &t)| (out_bck[(i / f) * (f + 1) + i % f] as f64 - t as f64).powi(2))
-            .sum();
+        // The background decoder's own reconstruction; without a background there is no
+        // decoder to pull (its constant output has no parameters), so no term.
+        let reg: f64 = match acts.bck {
+            Some(_) => target
+                .iter()
+                .enumerate()
+                .map(|(i, &t)| (out_bck[(i / f) * (f + 1) + i % f] as f64 - t as f64).powi(2))
+                .sum(),
+            None => 0.0,
+        };
+        let kl_bck = match &self.kl_bck {
+            Some(t) => sum(t)?,
+            None => 0.0,
+        };
         Ok(LossBreakdown::new(
             rec,
-            [sum(&self.kl_ext)?, sum(&self.kl_bck)?, sum(&self.kl_gamma)?],
+            [sum(&self.kl_ext)?, kl_bck, sum(&self.kl_gamma)?],
             reg,
             lw,
         ))
@@ -468,23 +486,22 @@ impl GoldTrainable {
             );
             push(format!("{}.bias", l.name), l.bias.shape.clone(), 0, &l.bias);
         }
-        let mut linears: Vec<&Linear> = vec![
-            &m.project_q,
-            &m.project_k,
-            &m.project_v,
-            &m.project_p,
-            &m.bck_proj,
-            &m.slot_proj,
+        // In the order of the official state_dict's groups (the background's where it is).
+        let b = m.bck.as_ref();
+        let mut linears: Vec<&Linear> =
+            vec![&m.project_q, &m.project_k, &m.project_v, &m.project_p];
+        linears.extend(b.map(|b| &b.proj));
+        linears.push(&m.slot_proj);
+        let pairs = [
+            Some(&m.mlp),
+            Some(&m.mlp_int),
+            Some(&m.mlp_ext),
+            b.map(|b| &b.enc),
+            b.map(|b| &b.to_lat),
+            Some(&m.enc_ext),
+            b.map(|b| &b.dec),
         ];
-        for pair in [
-            &m.mlp,
-            &m.mlp_int,
-            &m.mlp_ext,
-            &m.enc_bck,
-            &m.bck2lat,
-            &m.enc_ext,
-            &m.decoder_bck,
-        ] {
+        for pair in pairs.into_iter().flatten() {
             linears.extend(pair.iter());
         }
         linears.extend(m.decoder_obj.iter());
@@ -674,11 +691,22 @@ impl GoldModel {
                 (feat, tokens)
             }
         };
-        let flat = feat.reshape(&[1, f * n])?;
-        let enc_bck = mlp2_fwd(g, "gold.enc_bck", &flat, &m.enc_bck)?;
+        // Background: flatten in PyTorch's [C, H, W] order.
+        let (enc_bck, bck_q) = match &m.bck {
+            Some(b) => {
+                let flat = feat.reshape(&[1, f * n])?;
+                let enc = mlp2_fwd(g, "gold.enc_bck", &flat, &b.enc)?;
+                let q = g.linear("gold.bck_proj", &enc.y, &b.proj, Act::None)?;
+                (Some(enc), q)
+            }
+            None => {
+                let q = g.tensor("gold.bck_q", &[1, slot])?;
+                g.rec.fill(&q.buf, 0);
+                (None, q)
+            }
+        };
         let ln0 = g.layer_norm("gold.layer_norm", &tokens, Some(&m.layer_norm), 0.0)?;
         let mlp = mlp2_fwd(g, "gold.mlp", &ln0.y, &m.mlp)?;
-        let bck_q = g.linear("gold.bck_proj", &enc_bck.y, &m.bck_proj, Act::None)?;
 
         let inputs = g.layer_norm("gold.sa.norm_inputs", &mlp.y, Some(&m.norm_inputs), 0.0)?;
         let kk = g.linear("gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
@@ -859,26 +887,31 @@ impl GoldModel {
             Scatter::contiguous(0),
         )?;
         let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
-        let bck2lat = mlp2_fwd(g, "gold.bck2lat", &enc_bck.y, &m.bck2lat)?;
-        let (s_bck, s_ext_s) = match seed {
-            Some(sd) => (
-                g.reparam(
-                    "gold.s_bck",
-                    &bck2lat.y,
-                    &bck2lat.y,
-                    Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
-                )?,
-                g.reparam(
-                    "gold.s_ext",
-                    &enc_ext.y,
-                    &enc_ext.y,
-                    Reparam::posterior(ko, ext, sample_seed(sd, 2)),
-                )?,
-            ),
-            None => (
-                g.columns("gold.s_bck", &bck2lat.y, 0, cfg.bck_size)?,
-                g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
-            ),
+        let s_ext_s = match seed {
+            Some(sd) => g.reparam(
+                "gold.s_ext",
+                &enc_ext.y,
+                &enc_ext.y,
+                Reparam::posterior(ko, ext, sample_seed(sd, 2)),
+            )?,
+            None => g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
+        };
+        // The background latent: posterior MLP, sample or mean.
+        let bck_lat = match (&m.bck, enc_bck) {
+            (Some(b), Some(enc)) => {
+                let to_lat = mlp2_fwd(g, "gold.bck2lat", &enc.y, &b.to_lat)?;
+                let s_bck = match seed {
+                    Some(sd) => g.reparam(
+                        "gold.s_bck",
+                        &to_lat.y,
+                        &to_lat.y,
+                        Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
+                    )?,
+                    None => g.columns("gold.s_bck", &to_lat.y, 0, cfg.bck_size)?,
+                };
+                Some((b, enc, to_lat, s_bck))
+            }
+            _ => None,
         };
         let z = g.tensor("gold.z", &[ko, slot])?;
         copy(
@@ -912,8 +945,25 @@ impl GoldModel {
             dec.push(hcur.clone());
         }
         let out_obj = hcur;
-        let decoder_bck = mlp2_fwd(g, "gold.decoder_bck", &s_bck, &m.decoder_bck)?;
-        let out_bck = decoder_bck.y.reshape(&[n, f + 1])?;
+        let (bck, out_bck) = match (bck_lat, &m.bck_null) {
+            (Some((b, enc, to_lat, s_bck)), _) => {
+                let dec = mlp2_fwd(g, "gold.decoder_bck", &s_bck, &b.dec)?;
+                let out = dec.y.reshape(&[n, f + 1])?;
+                let acts = BackgroundActs {
+                    enc,
+                    to_lat,
+                    s_bck,
+                    dec,
+                };
+                (Some(acts), out)
+            }
+            (None, Some(null)) => (None, null.clone()),
+            (None, None) => {
+                return Err(Error::Invalid(
+                    "GOLD forward: the model has neither a background nor its null output".into(),
+                ))
+            }
+        };
         let alpha = g.tensor("gold.alpha", &[k, n])?;
         let alpha_of = Gather {
             mstride: f + 1,
@@ -960,7 +1010,7 @@ impl GoldModel {
             cnn_cols,
             cnn_out,
             feat,
-            enc_bck,
+            bck,
             tokens,
             ln0,
             mlp,
@@ -976,14 +1026,11 @@ impl GoldModel {
             pi_f,
             s_int_f,
             enc_ext,
-            bck2lat,
             s_ext: s_ext_s,
-            s_bck,
             z,
             dec_in,
             centres,
             dec,
-            decoder_bck,
             out_bck,
             out_obj,
             alpha,
@@ -1111,36 +1158,35 @@ impl GoldTrainable {
             &dout_obj,
             alpha_col,
         )?;
-        // Background decoder and posterior.
-        let ds_bck = g.tensor("gold.d.s_bck", &acts.s_bck.shape)?;
-        let dob = dout_bck.reshape(&acts.decoder_bck.y.shape)?;
-        mlp2_bwd(
-            g,
-            &acts.decoder_bck,
-            &m.decoder_bck,
-            grads,
-            &dob,
-            Some((&ds_bck, false)),
-        )?;
+        // Background decoder and posterior (without a background, out_bck is a constant).
         let bkld = lw.beta_kld * scale;
-        let (dbck_post, kl_bck) = self.posterior_backward(
-            g,
-            acts,
-            "gold.kl_bck",
-            &acts.bck2lat.y,
-            &ds_bck,
-            (cfg.bck_size, 3),
-            bkld,
-        )?;
-        let ds_bck_raw = g.tensor("gold.d.s_bck_raw", &acts.enc_bck.y.shape)?;
-        mlp2_bwd(
-            g,
-            &acts.bck2lat,
-            &m.bck2lat,
-            grads,
-            &dbck_post,
-            Some((&ds_bck_raw, false)),
-        )?;
+        let background = match (&m.bck, &acts.bck) {
+            (Some(b), Some(ba)) => {
+                let ds_bck = g.tensor("gold.d.s_bck", &ba.s_bck.shape)?;
+                let dob = dout_bck.reshape(&ba.dec.y.shape)?;
+                mlp2_bwd(g, &ba.dec, &b.dec, grads, &dob, Some((&ds_bck, false)))?;
+                let (dbck_post, kl_bck) = self.posterior_backward(
+                    g,
+                    acts,
+                    "gold.kl_bck",
+                    &ba.to_lat.y,
+                    &ds_bck,
+                    (cfg.bck_size, 3),
+                    bkld,
+                )?;
+                let ds_bck_raw = g.tensor("gold.d.s_bck_raw", &ba.enc.y.shape)?;
+                mlp2_bwd(
+                    g,
+                    &ba.to_lat,
+                    &b.to_lat,
+                    grads,
+                    &dbck_post,
+                    Some((&ds_bck_raw, false)),
+                )?;
+                Some((b, ba, ds_bck_raw, kl_bck))
+            }
+            _ => None,
+        };
         // Object decoder.
         let layers = m.decoder_obj.len();
         let mut dy = dout_obj;
@@ -1433,31 +1479,37 @@ impl GoldTrainable {
             Some((&grads.of(&m.protos)?, true)),
             Some((&grads.ln(&m.norm_protos)?, true)),
         )?;
-        // Background query and encoder.
-        g.linear_backward(
-            &acts.enc_bck.y,
-            &m.bck_proj,
-            Act::None,
-            None,
-            &dbck_q,
-            Some((&ds_bck_raw, true)),
-            &grads.linear(&m.bck_proj)?,
-            true,
-        )?;
-        // A frozen slot input (slot_input `features`) needs no input gradients.
+        // Background query and encoder. A frozen slot input (slot_input `features`) needs
+        // no input gradients.
         let cnn = cfg.uses_cnn();
-        let dflat = match cnn {
-            true => Some(g.tensor("gold.d.flat", &acts.enc_bck.x.shape)?),
-            false => None,
+        let mut dflat = None;
+        let kl_bck = match background {
+            Some((b, ba, ds_bck_raw, kl_bck)) => {
+                g.linear_backward(
+                    &ba.enc.y,
+                    &b.proj,
+                    Act::None,
+                    None,
+                    &dbck_q,
+                    Some((&ds_bck_raw, true)),
+                    &grads.linear(&b.proj)?,
+                    true,
+                )?;
+                if cnn {
+                    dflat = Some(g.tensor("gold.d.flat", &ba.enc.x.shape)?);
+                }
+                mlp2_bwd(
+                    g,
+                    &ba.enc,
+                    &b.enc,
+                    grads,
+                    &ds_bck_raw,
+                    dflat.as_ref().map(|t| (t, false)),
+                )?;
+                Some(kl_bck)
+            }
+            None => None,
         };
-        mlp2_bwd(
-            g,
-            &acts.enc_bck,
-            &m.enc_bck,
-            grads,
-            &ds_bck_raw,
-            dflat.as_ref().map(|t| (t, false)),
-        )?;
         // Keys, values, input LayerNorms and MLP.
         let dkk = g.tensor("gold.d.k", &acts.ks.shape)?;
         g.eltwise(
@@ -1520,11 +1572,13 @@ impl GoldTrainable {
             kl_bck,
             kl_gamma,
         };
-        let (Some(dflat), Some(dtok)) = (dflat, dtok) else {
+        let Some(dtok) = dtok else {
             return Ok(parts);
         };
         let dfeat = g.transpose("gold.d.feat", &dtok)?;
-        g.axpy("gold.d.feat", f * n, 1.0, &dflat, 0, &dfeat, 0)?;
+        if let Some(dflat) = &dflat {
+            g.axpy("gold.d.feat", f * n, 1.0, dflat, 0, &dfeat, 0)?;
+        }
         // Positional projection and the CNN.
         if let Some(ep) = &self.enc_pos {
             let mut ps = GemmShape::dense(f, n, 4, false, false);

@@ -136,7 +136,13 @@ pub fn forward_features(
         }
         _ => cnn_features(w, image, h, wd),
     };
-    let s_bck_raw = mlp2(w, &format!("{ENC}.enc_bck"), &feat);
+    // Without a background (`background: false`) slot 0's query is 0 and it draws the
+    // constant features 0 with alpha NO_BACKGROUND_ALPHA.
+    let bck = cfg.background;
+    let s_bck_raw = match bck {
+        true => mlp2(w, &format!("{ENC}.enc_bck"), &feat),
+        false => vec![],
+    };
     let mut tokens = vec![0.0; n * f];
     for o in 0..f {
         for p in 0..n {
@@ -148,13 +154,16 @@ pub fn forward_features(
         &format!("{ENC}.mlp"),
         &ln(w, &format!("{ENC}.layer_norm"), &tokens, f),
     );
-    let bck_q = r::linear(
-        &s_bck_raw,
-        w.get(&format!("{ENC}.bck_proj.weight")),
-        None,
-        slot,
-        Act::None,
-    );
+    let bck_q = match bck {
+        true => r::linear(
+            &s_bck_raw,
+            w.get(&format!("{ENC}.bck_proj.weight")),
+            None,
+            slot,
+            Act::None,
+        ),
+        false => vec![0.0; slot],
+    };
 
     let sa = format!("{ENC}.savi");
     let inputs = ln(w, &format!("{sa}.norm_inputs"), &emb, f);
@@ -322,14 +331,18 @@ pub fn forward_features(
             .flat_map(|kk| ext_post[kk * 2 * ext..kk * 2 * ext + ext].to_vec())
             .collect(),
     };
-    let bck_post = mlp2(w, &format!("{ENC}.bck2lat"), &s_bck_raw);
-    let s_bck = match seed {
-        Some(sd) => r::reparam(
+    let bck_post = match bck {
+        true => mlp2(w, &format!("{ENC}.bck2lat"), &s_bck_raw),
+        false => vec![],
+    };
+    let s_bck = match (bck, seed) {
+        (false, _) => vec![],
+        (true, Some(sd)) => r::reparam(
             &bck_post,
             &bck_post,
             &Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
         ),
-        None => bck_post[..cfg.bck_size].to_vec(),
+        (true, None) => bck_post[..cfg.bck_size].to_vec(),
     };
     // Decoder.
     let mut z = vec![0.0; ko * slot];
@@ -390,7 +403,15 @@ pub fn forward_features(
         );
     }
     let out_obj = hcur;
-    let out_bck = mlp2(w, &format!("{DEC}.decoder_bck"), &s_bck);
+    let out_bck = match bck {
+        true => mlp2(w, &format!("{DEC}.decoder_bck"), &s_bck),
+        false => (0..n * (f + 1))
+            .map(|i| match i % (f + 1) == f {
+                true => crate::gold::NO_BACKGROUND_ALPHA,
+                false => 0.0,
+            })
+            .collect(),
+    };
     let mut masks = vec![0.0; k * n];
     let mut recon = vec![0.0; n * f];
     for p in 0..n {
@@ -559,12 +580,16 @@ pub fn train_loss_target(
     let f = w.config.feat;
     let sq = |a: f32, b: f32| (a as f64 - b as f64).powi(2);
     let rec: f64 = o.recon.iter().zip(&o.target).map(|(&a, &b)| sq(a, b)).sum();
-    let reg: f64 = o
-        .target
-        .iter()
-        .enumerate()
-        .map(|(i, &t)| sq(o.out_bck[(i / f) * (f + 1) + i % f], t))
-        .sum();
+    // No background decoder, no term (see `LossParts::read`).
+    let reg: f64 = match w.config.background {
+        true => o
+            .target
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| sq(o.out_bck[(i / f) * (f + 1) + i % f], t))
+            .sum(),
+        false => 0.0,
+    };
     let gauss = |post: &[f32], d: usize| -> f64 {
         post.chunks(2 * d)
             .map(|row| {
