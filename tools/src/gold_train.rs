@@ -1396,6 +1396,27 @@ mod tests {
     }
 
     #[test]
+    fn background_alpha_start_needs_a_background() {
+        let cfg = GoldConfig {
+            background: false,
+            ..GoldConfig::tiny()
+        };
+        let mut w = init_weights(&cfg, 1).unwrap();
+        assert!(!w.tensors.keys().any(|k| k.contains("bck")));
+        set_bck_alpha(&mut w, 0.0).unwrap();
+        let err = set_bck_alpha(&mut w, -3.0).unwrap_err();
+        assert!(
+            err.contains("bck_alpha_init") && err.contains("background"),
+            "{err}"
+        );
+        let mut w = init_weights(&GoldConfig::tiny(), 1).unwrap();
+        set_bck_alpha(&mut w, -3.0).unwrap();
+        let f = w.config.feat;
+        let bias = &w.tensors[&format!("{}.decoder_bck.2.bias", sago_engine::gold::DEC)].data;
+        assert!(bias.iter().skip(f).step_by(f + 1).all(|&a| a == -3.0));
+    }
+
+    #[test]
     fn bad_options_are_named() {
         let o = TrainOptions {
             batch: 0,
