@@ -518,6 +518,108 @@ pub struct GoldEval {
     /// Cross-scene identity over object pixels: ground-truth class × the code of the pixel's
     /// slot (a pixel taken by the background slot counts as code C, an impure vote).
     pub identity: Option<sago_engine::metrics::identity::IdentityScores>,
+    /// The mean FG-ARI of the colour baseline on the model's grid ([`colour_kmeans`]): what
+    /// a model that finds objects must beat by far.
+    pub colour_kmeans_fg_ari: Option<f64>,
+}
+
+/// Weight of a cell's position (x, y in [0, 1]) against its mean colour (RGB in [0, 1])
+/// in [`colour_kmeans`]: 1, the calibration of the research notes (colour + position,
+/// FG-ARI 0.434 on 16×16 cells of generated 128 px views with 3–7 objects).
+pub const KMEANS_POSITION_WEIGHT: f32 = 1.0;
+/// Lloyd iterations of [`colour_kmeans`] (it stops earlier once no cell moves).
+const KMEANS_ITERATIONS: usize = 50;
+
+/// The colour baseline: k-means (k-means++ seeding from a fixed seed, then Lloyd) of the
+/// g×g cells of an RGB8 view on (mean colour, [`KMEANS_POSITION_WEIGHT`] · cell centre),
+/// with `k` clusters (evaluation gives the view's object count + 3, as the calibration),
+/// each pixel labelled with its cell's cluster, [H·W].
+pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<u32> {
+    let cells = crate::gold_train::cell_colours(rgb, w, h, g);
+    let n = g * g;
+    let pts: Vec<[f32; 5]> = (0..n)
+        .map(|c| {
+            let (x, y) = ((c % g) as f32 + 0.5, (c / g) as f32 + 0.5);
+            let pw = KMEANS_POSITION_WEIGHT / g as f32;
+            [
+                cells[3 * c],
+                cells[3 * c + 1],
+                cells[3 * c + 2],
+                pw * x,
+                pw * y,
+            ]
+        })
+        .collect();
+    let d2 = |a: &[f32; 5], b: &[f32; 5]| -> f32 {
+        a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum()
+    };
+    let k = k.clamp(1, n.max(1));
+    let mut rng = sago_engine::nn::random::hash(0x6b6d_6561);
+    let mut next = || {
+        rng = sago_engine::nn::random::hash(rng);
+        rng as f64 / u32::MAX as f64
+    };
+    let mut centres: Vec<[f32; 5]> = Vec::with_capacity(k);
+    if let Some(first) = pts.first() {
+        centres.push(*first);
+    }
+    while centres.len() < k && !pts.is_empty() {
+        let dist: Vec<f64> = pts
+            .iter()
+            .map(|p| {
+                centres
+                    .iter()
+                    .map(|c| d2(p, c))
+                    .fold(f32::INFINITY, f32::min) as f64
+            })
+            .collect();
+        let total: f64 = dist.iter().sum();
+        if total <= 0.0 {
+            break;
+        }
+        let mut at = next() * total;
+        let mut pick = pts.len() - 1;
+        for (i, &d) in dist.iter().enumerate() {
+            if at < d {
+                pick = i;
+                break;
+            }
+            at -= d;
+        }
+        centres.push(pts[pick]);
+    }
+    let mut label = vec![0u32; n];
+    for it in 0..KMEANS_ITERATIONS {
+        let mut moved = false;
+        for (i, p) in pts.iter().enumerate() {
+            let best = (0..centres.len())
+                .min_by(|&a, &b| d2(p, &centres[a]).total_cmp(&d2(p, &centres[b])))
+                .unwrap_or(0) as u32;
+            moved |= best != label[i];
+            label[i] = best;
+        }
+        if !moved && it > 0 {
+            break;
+        }
+        let mut sum = vec![[0.0f64; 5]; centres.len()];
+        let mut count = vec![0usize; centres.len()];
+        for (p, &l) in pts.iter().zip(&label) {
+            count[l as usize] += 1;
+            for j in 0..5 {
+                sum[l as usize][j] += p[j] as f64;
+            }
+        }
+        for (c, (s, &m)) in centres.iter_mut().zip(sum.iter().zip(&count)) {
+            if m > 0 {
+                for j in 0..5 {
+                    c[j] = (s[j] / m as f64) as f32;
+                }
+            }
+        }
+    }
+    (0..w * h)
+        .map(|i| label[(i / w) * g / h.max(1) * g + (i % w) * g / w.max(1)])
+        .collect()
 }
 
 /// Scores decoder masks and codes view by view against the ground truth: FG-ARI of the
@@ -721,6 +823,7 @@ pub fn evaluate(
     let mut attn_scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     let grid = model.config.grid().map_err(|e| e.to_string())?;
     let (mut ceiling_sum, mut ceiling_n) = (0.0, 0usize);
+    let (mut kmeans_sum, mut kmeans_n) = (0.0, 0usize);
     let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
@@ -750,6 +853,20 @@ pub fn evaluate(
                 ceiling_sum += c;
                 ceiling_n += 1;
             }
+            let mut objects: Vec<u32> = gt.iter().copied().filter(|&g| g != 0).collect();
+            objects.sort_unstable();
+            objects.dedup();
+            let km = colour_kmeans(f.image(v), w as usize, h as usize, grid, objects.len() + 3);
+            let lm = sago_engine::metrics::label_metrics(
+                &gt,
+                &km,
+                &sago_engine::metrics::LabelOptions::default(),
+            )
+            .map_err(|e| format!("{what}: colour baseline: {e}"))?;
+            if let Some(a) = lm.fg_ari {
+                kmeans_sum += a;
+                kmeans_n += 1;
+            }
             let class_of = |inst: u32| instance_class(&classes, inst);
             let ideal_codes: Vec<u32> = ideal
                 .iter()
@@ -773,12 +890,49 @@ pub fn evaluate(
         grid_ceiling_fg_ari: (ceiling_n > 0).then(|| ceiling_sum / ceiling_n as f64),
         grid_ceiling_identity: ideal_identity.scores(),
         identity: scorer.identity(),
+        colour_kmeans_fg_ari: (kmeans_n > 0).then(|| kmeans_sum / kmeans_n as f64),
     })
 }
 
 #[cfg(test)]
 mod tests {
-    use super::grid_ideal_masks;
+    use super::{colour_kmeans, grid_ideal_masks};
+
+    #[test]
+    fn colour_kmeans_separates_flat_colours_and_is_deterministic() {
+        // 16×8 pixels: a red left half, a blue right half with a green 4×4 square in it; on
+        // a 4×4 grid (4×2 pixel cells) with 3 clusters each colour is one cluster.
+        let (w, h) = (16, 8);
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = (i % w, i / w);
+                match (x, y) {
+                    (12.., 2..=5) => [0, 255, 0],
+                    (8.., _) => [0, 0, 255],
+                    _ => [255, 0, 0],
+                }
+            })
+            .collect();
+        let l = colour_kmeans(&rgb, w, h, 4, 3);
+        assert_eq!(l.len(), w * h);
+        let at = |x: usize, y: usize| l[y * w + x];
+        let (red, blue, green) = (at(0, 0), at(8, 0), at(12, 2));
+        assert!(red != blue && blue != green && red != green, "{l:?}");
+        for y in 0..h {
+            for x in 0..w {
+                let want = match (x, y) {
+                    (12.., 2..=5) => green,
+                    (8.., _) => blue,
+                    _ => red,
+                };
+                assert_eq!(at(x, y), want, "pixel ({x}, {y})");
+            }
+        }
+        assert_eq!(colour_kmeans(&rgb, w, h, 4, 3), l);
+        // More clusters than cells, and an empty view, do not fail.
+        assert_eq!(colour_kmeans(&rgb, w, h, 1, 5), vec![0; w * h]);
+        assert!(colour_kmeans(&[], 0, 0, 4, 3).is_empty());
+    }
 
     fn grid_ceiling_fg_ari(
         what: &str,

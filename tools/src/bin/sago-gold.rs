@@ -550,13 +550,14 @@ fn eval(
     } else {
         let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
-            "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
+            "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}; colour k-means baseline {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
             m.id,
             r.scenes,
             r.views,
             f(r.fg_ari),
             f(r.attn_fg_ari),
             f(r.grid_ceiling_fg_ari),
+            f(r.colour_kmeans_fg_ari),
             f(r.ident_accuracy),
             f(r.identity.as_ref().map(|s| s.purity)),
             f(r.grid_ceiling_identity.as_ref().map(|s| s.purity)),
