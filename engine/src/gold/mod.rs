@@ -7,7 +7,9 @@
 //!
 //! ```text
 //! image [3, S, S] ─► CNN (5×5 convs) + positional embedding ─► feat [F, N]
+//!   (or, without the CNN, the frozen features transposed)
 //!   ├─► enc_bck (flatten, MLP) ─► s_bck_raw [bck] ─► bck_proj ─► background query
+//!       (`background: false`: a zero query, and slot 0 draws nothing)
 //!   └─► LN, MLP ─► X [N, F] ─► slot attention (iterations × {π = softmax(γ/τ),
 //!         s_int = π ê, slots, softmax over slots, weighted mean, GRUs, γ = h êᵀ/√int})
 //!         ─► γ [K−1, C], s_ext [K−1, ext], attention masks [N, K]
@@ -15,6 +17,7 @@
 //!   ─► alpha logits ─► decoder masks = softmax over slots [K, N]; F̂ = Σ_k m_k f_k
 //! ```
 //!
+//! Inference and training record the one forward, [`GoldModel::record`] (train.rs).
 //! Inference is deterministic: c_k = argmax γ_k, π = softmax(γ/τ) without Gumbel noise,
 //! means instead of samples for the two posteriors, and s_ext⁰, γ⁰ drawn from their learned
 //! Gaussians with the fixed seed [`INFERENCE_INIT_SEED`]. The object slots share one learned
@@ -54,9 +57,11 @@ pub enum Backbone {
     /// reconstruction target, and the slot-attention input unless `slot_input` is `cnn`.
     DinoVitb8,
     /// Frozen backbone features cached in the scene (`sago-gold features`, the container's
-    /// `features` section) are the target, which only training reads; the CNN is the
-    /// slot-attention input (GOLD's CLEVR / SHOP / OCTA recipe), so inference runs no
-    /// backbone. `feat` is the features' channels and the CNN grid their grid.
+    /// `features` section) are the target. With the CNN as the slot-attention input (GOLD's
+    /// CLEVR / SHOP / OCTA recipe; slot_input `default` or `cnn`) only training reads them
+    /// and inference needs the image alone; with slot_input `features` they are the input
+    /// too, so inference reads them from the scene. `feat` is the target's width, the grid
+    /// the CNN's or `feature_grid`.
     Cached,
 }
 
