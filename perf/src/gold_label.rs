@@ -82,8 +82,22 @@ fn part_ms(p: &PerfCounters, vit: bool) -> f64 {
         / 1e6
 }
 
-pub fn run(preset_name: &str, views: u32, labels: bool, as_json: bool) -> Res<()> {
-    let cfg = preset(preset_name)?;
+pub fn run(
+    preset_name: &str,
+    config: Option<&std::path::Path>,
+    views: u32,
+    labels: bool,
+    as_json: bool,
+) -> Res<()> {
+    let (cfg, preset_name) = match config {
+        Some(p) => {
+            let c = sago_tools::gold::read_config(p)?;
+            c.check().map_err(|e| format!("{}: {e}", p.display()))?;
+            (c, p.display().to_string())
+        }
+        None => (preset(preset_name)?, preset_name.to_string()),
+    };
+    let preset_name = preset_name.as_str();
     let (w, h) = (128u32, 128u32);
     let t0 = Instant::now();
     let gw = random_model(cfg.clone(), 1)?;
@@ -123,11 +137,26 @@ pub fn run(preset_name: &str, views: u32, labels: bool, as_json: bool) -> Res<()
             (rng >> 56) as u8
         })
         .collect();
+    // A model whose slot input is the cached features reads random ones of their shape.
+    let features: Option<Vec<f32>> = model.config.reads_features().then(|| {
+        let n = model.config.patches().unwrap_or(0) * model.config.feat;
+        (0..n)
+            .map(|_| {
+                rng ^= rng << 13;
+                rng ^= rng >> 7;
+                rng ^= rng << 17;
+                (rng >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect()
+    });
     let mut times = vec![];
     let mut codes = vec![];
     for _ in 0..views.max(1) {
         let t = Instant::now();
-        codes = runner.run(&ctx, &rgb)?.codes;
+        codes = match &features {
+            Some(x) => runner.run_features(&ctx, &rgb, x)?.codes,
+            None => runner.run(&ctx, &rgb)?.codes,
+        };
         times.push(t.elapsed().as_secs_f64());
     }
     let perf = ctx.perf();

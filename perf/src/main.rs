@@ -97,6 +97,10 @@ enum Cmd {
         /// `tiny-vit` (the test's tiny ViT).
         #[arg(long, default_value = "dino")]
         preset: String,
+        /// A model configuration JSON (GoldConfig fields, as `sago-gold train --config`);
+        /// replaces the preset. A model that reads cached features gets random ones.
+        #[arg(long)]
+        config: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 1)]
         views: u32,
         /// Also print the table per dispatch label (layer by layer).
@@ -358,10 +362,11 @@ fn main() {
         } => fox::run(&data, max_size, iterations, &set, json),
         Cmd::GoldLabel {
             preset,
+            config,
             views,
             labels,
             json,
-        } => gold_label::run(&preset, views, labels, json),
+        } => gold_label::run(&preset, config.as_deref(), views, labels, json),
         Cmd::GoldTrain {
             preset,
             config,

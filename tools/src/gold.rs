@@ -236,13 +236,29 @@ impl Runner {
         f: &SceneFile,
         v: usize,
     ) -> Res<Inference> {
-        let Some((t, stats)) = &self.features else {
+        let Some((_, stats)) = &self.features else {
             return self.run(ctx, f.image(v));
         };
         let x = crate::gold_train::view_target(f, &model.config, stats.as_ref(), v)?;
-        ctx.upload(&t.buf, 0, bytemuck::cast_slice(&x))
+        self.run_features(ctx, f.image(v), &x)
+    }
+
+    /// Runs on an RGB8 image with its slot-input features [N × F], already transformed
+    /// like the target (a model with slot_input `features` only).
+    pub fn run_features(&self, ctx: &Context, rgb: &[u8], x: &[f32]) -> Res<Inference> {
+        let Some((t, _)) = &self.features else {
+            return Err("the model reads no cached features".into());
+        };
+        if x.len() != t.numel() {
+            return Err(format!(
+                "{} feature values for a {:?} slot input",
+                x.len(),
+                t.shape
+            ));
+        }
+        ctx.upload(&t.buf, 0, bytemuck::cast_slice(x))
             .map_err(|e| e.to_string())?;
-        self.run_uploaded(ctx, f.image(v))
+        self.run_uploaded(ctx, rgb)
     }
 
     /// Whether a scene holds the cached features the model reads (an error naming the
