@@ -1396,6 +1396,25 @@ mod tests {
     }
 
     #[test]
+    fn the_models_folders_configurations_are_valid() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        for (cfg, opts) in [
+            ("gold_patch.json", "gold_patch_options.json"),
+            ("gold_features.json", "gold_features_options.json"),
+        ] {
+            let c = crate::gold::read_config(&dir.join(cfg)).unwrap();
+            c.check().unwrap();
+            let o: TrainOptions =
+                serde_json::from_str(&std::fs::read_to_string(dir.join(opts)).unwrap()).unwrap();
+            o.check().unwrap();
+            // The features model's target: its principal axes are the model's width.
+            if c.reads_features() {
+                assert_eq!(o.target_pca as usize, c.feat, "{cfg}");
+            }
+        }
+    }
+
+    #[test]
     fn background_alpha_start_needs_a_background() {
         let cfg = GoldConfig {
             background: false,
