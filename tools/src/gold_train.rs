@@ -773,9 +773,14 @@ impl<'c> Trainer<'c> {
     }
 
     /// Current weights on the host.
+    /// The model as validated at this step: the weights, with τ the schedule's Gumbel
+    /// temperature at this step (what validation and training used), so that inference
+    /// runs the model at the temperature it learned.
     pub fn weights(&self) -> Res<GoldWeights> {
         let tensors = download_params(self.ctx, &self.opt.params).map_err(e)?;
-        GoldWeights::new(self.config.clone(), tensors, "trained").map_err(e)
+        let mut cfg = self.config.clone();
+        cfg.tau = self.state.options.tau(self.state.step);
+        GoldWeights::new(cfg, tensors, "trained").map_err(e)
     }
 
     /// Writes the checkpoint (weights, moments, state) atomically.

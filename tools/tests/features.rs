@@ -320,6 +320,12 @@ fn features_are_cached_once_and_train_a_cached_model() {
         "--config",
         s(&cfg),
     ]);
+    // Its τ is the schedule's at the checkpoint's step, the temperature it trained at.
+    let st: sago_tools::gold_train::TrainState =
+        serde_json::from_str(&meta[sago_tools::gold_train::STATE_KEY]).unwrap();
+    let m = sago_tools::gold::load_model(&model).unwrap();
+    assert_eq!(m.weights.config.tau, st.options.tau(st.step));
+    assert!(m.stats.is_some());
     let o = ok(&["eval", "--model", s(&model), "--data", s(&test), "--json"]);
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(j["views"], 3, "{j}");

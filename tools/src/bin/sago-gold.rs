@@ -204,21 +204,15 @@ fn read_config(path: Option<&Path>) -> Result<Option<GoldConfig>, String> {
 
 fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> Result<(), String> {
     let (tensors, meta) = safetensors::read(checkpoint).map_err(|e| e.to_string())?;
-    // A training checkpoint's target statistics travel with the model.
-    let stats: Option<sago_tools::gold_train::TargetStats> = match meta
+    // A training checkpoint's target statistics travel with the model, and its Gumbel
+    // temperature at the checkpoint's step becomes the model's τ (the temperature the
+    // model was trained and validated at; the configuration's default is the official end
+    // of the schedule, 0.1).
+    let state: Option<sago_tools::gold_train::TrainState> = match meta
         .get(sago_tools::gold_train::STATE_KEY)
-        .map(|j| serde_json::from_str::<serde_json::Value>(j))
+        .map(|j| serde_json::from_str(j))
     {
-        Some(Ok(v)) => match v.get("target_stats") {
-            Some(st) if !st.is_null() => Some(serde_json::from_value(st.clone()).map_err(|e| {
-                format!(
-                    "{}: metadata `{}`: target_stats: {e}",
-                    checkpoint.display(),
-                    sago_tools::gold_train::STATE_KEY
-                )
-            })?),
-            _ => None,
-        },
+        Some(Ok(st)) => Some(st),
         Some(Err(e)) => {
             return Err(format!(
                 "{}: metadata `{}`: {e}",
@@ -228,6 +222,7 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         }
         None => None,
     };
+    let stats = state.as_ref().and_then(|st| st.target_stats.clone());
     let explicit = config.is_some();
     let mut cfg = read_config(config)?.unwrap_or_default();
     if !explicit {
@@ -257,6 +252,9 @@ fn import(checkpoint: &Path, out: &Path, config: Option<&Path>, json: bool) -> R
         .into_iter()
         .filter(|(k, _)| expected.contains(k))
         .collect();
+    if let Some(st) = &state {
+        cfg.tau = st.options.tau(st.step);
+    }
     let w = GoldWeights::new(cfg, tensors, &checkpoint.display().to_string())
         .map_err(|e| e.to_string())?;
     let id = write_model(out, &w, stats.as_ref())?;
