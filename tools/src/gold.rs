@@ -269,7 +269,19 @@ impl Runner {
             let channels = stats
                 .as_ref()
                 .map_or(model.config.feat, TargetStats::channels);
-            crate::gold_train::check_features(f, &model.config, channels)?;
+            let x = crate::gold_train::check_features(f, &model.config, channels)?;
+            // Features of the right shape from another layer or backbone would run without
+            // complaint and give meaningless masks.
+            if let Some(want) = stats.as_ref().map(|s| &s.features) {
+                if !want.is_empty() && x.backbone != *want {
+                    return Err(format!(
+                        "{}: cached features are `{}`, the model was trained on `{want}`: {}",
+                        f.path().display(),
+                        x.backbone,
+                        features_hint(want)
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -412,6 +424,63 @@ pub fn label_scene(
     };
     update_scene(path, |s| s.supervision = Some(sup)).map_err(|e| e.to_string())?;
     Ok(Labelled::Written { views })
+}
+
+/// The command that caches the features `id` names.
+fn features_hint(id: &str) -> String {
+    match crate::backbone::features::parse_id(id) {
+        Some((name, layer, size)) => format!(
+            "cache them with `sago-gold features --backbone {name} --layer {layer} --image-size {size} --data SCENES`"
+        ),
+        None => "cache the model's features with `sago-gold features`".into(),
+    }
+}
+
+/// Whether the scene at `path` needs the features a model trained on the features `stats`
+/// names (its slot input): false when it holds them, or when the model records none (made
+/// before the id was kept).
+pub fn needs_features(stats: Option<&TargetStats>, path: &Path) -> Res<bool> {
+    let Some(want) = stats.map(|s| &s.features).filter(|w| !w.is_empty()) else {
+        return Ok(false);
+    };
+    let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+    Ok(f.features().is_none_or(|x| x.backbone != *want))
+}
+
+/// Computes and caches, in every scene of `paths` that lacks them, the features the model's
+/// target statistics name (the backbone is rebuilt from their id, fetched when missing):
+/// labelling then needs no separate `sago-gold features` pass. Returns the scenes written.
+pub fn cache_model_features(
+    ctx: &Context,
+    stats: Option<&TargetStats>,
+    paths: &[PathBuf],
+    log: &mut dyn FnMut(&str),
+) -> Res<usize> {
+    let mut todo = Vec::new();
+    for p in paths {
+        if needs_features(stats, p)? {
+            todo.push(p);
+        }
+    }
+    let (Some(st), false) = (stats, todo.is_empty()) else {
+        return Ok(0);
+    };
+    let spec = crate::backbone::features::FeatureSpec::from_id(&st.features, log)?;
+    let mut ex = crate::backbone::features::Extractor::new(ctx, &spec)?;
+    drop(spec);
+    for (i, p) in todo.iter().enumerate() {
+        let t = std::time::Instant::now();
+        ex.scene(ctx, p, || {})?;
+        log(&format!(
+            "[{}/{}] {}: features `{}` cached in {:.1} s",
+            i + 1,
+            todo.len(),
+            p.display(),
+            st.features,
+            t.elapsed().as_secs_f64()
+        ));
+    }
+    Ok(todo.len())
 }
 
 /// The ViT weights a `dino-vitb8` model needs: from `vit` (a safetensors file with

@@ -279,6 +279,11 @@ pub struct TargetStats {
     pub colour_std: Vec<f32>,
     #[serde(default)]
     pub colour_scale: f32,
+    /// The id of the cached features they were computed over (the scenes' `features`
+    /// section: backbone, layer, input size, weights); empty in models made before it was
+    /// recorded. Labelling checks scenes against it and can rebuild the backbone from it.
+    #[serde(default)]
+    pub features: String,
 }
 
 impl TargetStats {
@@ -290,8 +295,24 @@ impl TargetStats {
         let mut acc: Option<Moments> = None;
         let mut col = Moments::new(3, false);
         let grid = cfg.grid().map_err(e)?;
+        let mut id: Option<(String, &PathBuf)> = None;
         for p in scenes {
             let f = SceneFile::open(p).map_err(|err| err.to_string())?;
+            // One split, one backbone: statistics over a mix would standardise neither.
+            if let Some(x) = f.features() {
+                match &id {
+                    None => id = Some((x.backbone.to_string(), p)),
+                    Some((first, q)) if *first != x.backbone => {
+                        return Err(format!(
+                            "{}: cached features are `{}`, but {} holds `{first}`: cache one backbone for the whole split",
+                            p.display(),
+                            x.backbone,
+                            q.display()
+                        ))
+                    }
+                    Some(_) => {}
+                }
+            }
             let m = match &mut acc {
                 Some(m) => m,
                 None => {
@@ -325,6 +346,7 @@ impl TargetStats {
         let mut st = acc
             .unwrap_or_else(|| Moments::new(cfg.feat, false))
             .finish(pca);
+        st.features = id.map(|(i, _)| i).unwrap_or_default();
         if colour > 0.0 {
             let cs = col.finish(0);
             // Standardised channels have unit variance each, the principal axes together
@@ -500,6 +522,7 @@ impl Moments {
             colour_mean: vec![],
             colour_std: vec![],
             colour_scale: 0.0,
+            features: String::new(),
         }
     }
 }
@@ -1365,6 +1388,7 @@ mod tests {
             colour_mean: vec![0.5, 0.5, 0.5],
             colour_std: vec![0.25, 0.5, 1.0],
             colour_scale: 3.0,
+            features: String::new(),
         };
         assert_eq!(st.width(), 5);
         let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]

@@ -46,7 +46,14 @@ fn s(p: &Path) -> &str {
 /// layout of the fetched file), written as safetensors.
 fn random_dinov2(path: &Path) {
     let w = sago_tools::gold::random_vit(&VitConfig::dinov2_vits14(224, 0), 4).unwrap();
-    let bytes = sago_engine::gold::safetensors::serialize(&w.tensors, &BTreeMap::new());
+    // Marked as the pinned file's conversion, so that it can also stand in for the fetched
+    // backbone under a test's own cache folder.
+    let pinned = sago_tools::backbone::pinned("dinov2-vits14").unwrap();
+    let meta = BTreeMap::from([(
+        "source_sha256".to_string(),
+        pinned.member_sha256.to_string(),
+    )]);
+    let bytes = sago_engine::gold::safetensors::serialize(&w.tensors, &meta);
     std::fs::write(path, bytes).unwrap();
 }
 
@@ -392,5 +399,54 @@ fn features_are_cached_once_and_train_a_cached_model() {
         !o.status.success() && err.contains("--view 3") && err.contains("3 views"),
         "{err}"
     );
+
+    // The model records the features it was trained on. Features of the same shape from
+    // another layer are refused by name; labelling caches the model's own first, here from
+    // the random weights standing in for the fetched backbone in a cache folder of the test.
+    let id = SceneFile::open(&scene)
+        .unwrap()
+        .features()
+        .unwrap()
+        .backbone
+        .to_string();
+    assert_eq!(m.stats.as_ref().unwrap().features, id);
+    let other = train.join("train_00001.sago");
+    let o = ok(&[
+        "features",
+        "--data",
+        s(&other),
+        "--weights",
+        s(&weights),
+        "--image-size",
+        "28",
+        "--layer",
+        "1",
+        "--json",
+    ]);
+    assert_eq!(
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["scenes_written"],
+        1
+    );
+    let o = gold(&["eval", "--model", s(&model), "--data", s(&other), "--json"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("the model was trained on")
+            && err.contains("--layer 2 --image-size 28"),
+        "{err}"
+    );
+    let cache = dir.join("cache");
+    std::fs::create_dir_all(cache.join("backbones")).unwrap();
+    std::fs::copy(&weights, cache.join("backbones/dinov2-vits14.safetensors")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+        .env("SAGO_CACHE", &cache)
+        .args(["label", "--model", s(&model), "--data", s(&other), "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = SceneFile::open(&other).unwrap();
+    assert_eq!(f.features().unwrap().backbone, id);
+    assert_eq!(f.supervision().unwrap().producer, m.id);
+    drop(f);
     std::fs::remove_dir_all(&dir).ok();
 }

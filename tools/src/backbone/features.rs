@@ -80,6 +80,45 @@ impl FeatureSpec {
             id,
         })
     }
+
+    /// The spec whose id is `id` (as [`FeatureSpec::new`] writes it), rebuilt from the
+    /// fetched weights: a model records the id of the features it was trained on, and
+    /// labelling computes the same features for scenes that lack them. Only fetched
+    /// backbones can be rebuilt; an id whose weights differ from the fetched file's is an
+    /// error, not a silent change of features.
+    pub fn from_id(id: &str, log: &mut dyn FnMut(&str)) -> Res<Self> {
+        let Some((name, layer, size)) = parse_id(id) else {
+            return Err(format!(
+                "features `{id}`: not an id of the form `NAME layer N SIZEpx weights HASH`"
+            ));
+        };
+        if name != "dinov2-vits14" {
+            return Err(format!(
+                "features `{id}`: backbone {name} is not fetched; cache them with `sago-gold features --backbone {name} --layer {layer} --image-size {size} --weights FILE --data SCENES`"
+            ));
+        }
+        let spec = FeatureSpec::new(name, layer, size, None, log)?;
+        if spec.id != id {
+            return Err(format!(
+                "features `{id}`: the fetched backbone gives `{}` (other weights); cache the model's features with the weights it was trained on (`sago-gold features --weights FILE`)",
+                spec.id
+            ));
+        }
+        Ok(spec)
+    }
+}
+
+/// (backbone, layer, input size) of a features id `NAME layer N SIZEpx weights HASH`.
+pub fn parse_id(id: &str) -> Option<(&str, usize, usize)> {
+    let w: Vec<&str> = id.split(' ').collect();
+    match w.as_slice() {
+        [name, "layer", n, size, "weights", hash] if !hash.is_empty() => Some((
+            name,
+            n.parse().ok()?,
+            size.strip_suffix("px")?.parse().ok()?,
+        )),
+        _ => None,
+    }
 }
 
 /// The backbone on the device and one forward program per view size.

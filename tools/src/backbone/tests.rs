@@ -301,3 +301,31 @@ fn a_wheel_that_is_not_the_pinned_one_is_refused() {
     assert!(e.contains("unknown backbone `resnet`"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn feature_ids_parse_and_refuse_what_cannot_be_rebuilt() {
+    use super::features::{parse_id, FeatureSpec};
+    assert_eq!(
+        parse_id("dinov2-vits14 layer 5 224px weights 0123abcd"),
+        Some(("dinov2-vits14", 5, 224))
+    );
+    for bad in [
+        "",
+        "dinov2-vits14 layer 5 224px weights",
+        "dinov2-vits14 layer five 224px weights ab",
+        "dinov2-vits14 layer 5 224 weights ab",
+        "dinov2-vits14 layer 5 224px weights ab extra",
+    ] {
+        assert_eq!(parse_id(bad), None, "{bad}");
+    }
+    // Neither a malformed id nor one of a backbone that is never fetched reaches the
+    // network or the cache.
+    let e = FeatureSpec::from_id("random words", &mut |_| {})
+        .err()
+        .unwrap();
+    assert!(e.contains("not an id"), "{e}");
+    let e = FeatureSpec::from_id("dino-vitb8 layer 12 224px weights ab", &mut |_| {})
+        .err()
+        .unwrap();
+    assert!(e.contains("--weights FILE"), "{e}");
+}

@@ -105,7 +105,9 @@ enum Cmd {
         vit_out: Option<PathBuf>,
     },
     /// Label every view of every scene (deterministic inference) and write the supervision
-    /// into each container; scenes already labelled by this model are skipped.
+    /// into each container; scenes already labelled by this model are skipped. A model
+    /// trained on cached features first caches the same features (backbone, layer, input
+    /// size, weights: fetched when missing) in the scenes that lack them.
     Label {
         /// The model (safetensors from `sago-gold train` or `import`); default: the bundled
         /// `patch` model.
@@ -323,6 +325,17 @@ fn label(
     let (m, vw) = model_and_vit(model, vit)?;
     let scenes = scene_paths(data)?;
     let (ctx, gm) = on_device(&m, vw)?;
+    // A model that reads cached features gets them first, for the scenes it will label.
+    let mut unlabelled = Vec::new();
+    for p in &scenes {
+        let f = sago_datasets::SceneFile::open(p).map_err(|e| e.to_string())?;
+        if f.supervision().is_none_or(|s| s.producer != m.id) {
+            unlabelled.push(p.clone());
+        }
+    }
+    sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), &unlabelled, &mut |l| {
+        eprintln!("sago-gold: {l}")
+    })?;
     let mut runners = BTreeMap::new();
     let bar = if json {
         indicatif::ProgressBar::hidden()
