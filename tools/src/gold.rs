@@ -436,20 +436,23 @@ fn features_hint(id: &str) -> String {
     }
 }
 
-/// Whether the scene at `path` needs the features a model trained on the features `stats`
-/// names (its slot input): false when it holds them, or when the model records none (made
-/// before the id was kept).
+/// Whether the scene at `path` needs the features of a model trained on the features
+/// `stats` names (its slot input): true only when it holds no features at all. A scene
+/// that caches other features keeps them (another model may read them) and is refused by
+/// [`Runner::check_scene`], naming both; a model that records no id (made before it was
+/// kept) caches nothing.
 pub fn needs_features(stats: Option<&TargetStats>, path: &Path) -> Res<bool> {
-    let Some(want) = stats.map(|s| &s.features).filter(|w| !w.is_empty()) else {
+    if stats.is_none_or(|s| s.features.is_empty()) {
         return Ok(false);
-    };
+    }
     let f = SceneFile::open(path).map_err(|e| e.to_string())?;
-    Ok(f.features().is_none_or(|x| x.backbone != *want))
+    Ok(f.features().is_none())
 }
 
-/// Computes and caches, in every scene of `paths` that lacks them, the features the model's
-/// target statistics name (the backbone is rebuilt from their id, fetched when missing):
-/// labelling then needs no separate `sago-gold features` pass. Returns the scenes written.
+/// Computes and caches, in every scene of `paths` that holds no features, the features the
+/// model's target statistics name (the backbone is rebuilt from their id, fetched when
+/// missing): labelling, scoring and inference on scenes then need no separate
+/// `sago-gold features` pass. Returns the scenes written.
 pub fn cache_model_features(
     ctx: &Context,
     stats: Option<&TargetStats>,

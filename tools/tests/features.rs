@@ -435,18 +435,42 @@ fn features_are_cached_once_and_train_a_cached_model() {
             && err.contains("--layer 2 --image-size 28"),
         "{err}"
     );
+    // Labelling keeps the scene's other features (refused, not overwritten).
+    let o = gold(&["label", "--model", s(&model), "--data", s(&other)]);
+    assert!(!o.status.success());
+    let f = SceneFile::open(&other).unwrap();
+    assert!(f.features().unwrap().backbone.contains(" layer 1 "));
+    assert!(f.supervision().is_none());
+    drop(f);
+    // A scene without features gets the model's own before it is labelled.
+    let fresh = dir.join("fresh.sago");
+    let scene_cfg = SynthConfig {
+        views: 2,
+        width: 32,
+        height: 32,
+        supersample: 1,
+        points: 100,
+        threads: 1,
+        ..SynthConfig::default()
+    };
+    sago_datasets::write_scene(
+        &fresh,
+        &sago_datasets::synth::generate_scene(99, &scene_cfg),
+    )
+    .unwrap();
     let cache = dir.join("cache");
     std::fs::create_dir_all(cache.join("backbones")).unwrap();
     std::fs::copy(&weights, cache.join("backbones/dinov2-vits14.safetensors")).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
         .env("SAGO_CACHE", &cache)
-        .args(["label", "--model", s(&model), "--data", s(&other), "--json"])
+        .args(["label", "--model", s(&model), "--data", s(&fresh), "--json"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let f = SceneFile::open(&other).unwrap();
+    let f = SceneFile::open(&fresh).unwrap();
     assert_eq!(f.features().unwrap().backbone, id);
     assert_eq!(f.supervision().unwrap().producer, m.id);
+    assert_eq!(f.supervision().unwrap().masks.len(), 2 * 2 * 32 * 32);
     drop(f);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -145,6 +145,13 @@ fn demo_scene() -> Result<PathBuf, String> {
 fn label_with_bundled(scene: &Path) -> Result<(), String> {
     let m = sago_tools::gold::bundled_model()?;
     let (ctx, gm) = sago_tools::gold::on_device(&m, None)?;
+    // A model that reads cached features gets them first (its backbone fetched if missing).
+    sago_tools::gold::cache_model_features(
+        &ctx,
+        m.stats.as_ref(),
+        &[scene.to_path_buf()],
+        &mut |l| eprintln!("sago-fit: {l}"),
+    )?;
     let mut runners = std::collections::BTreeMap::new();
     let done = sago_tools::gold::label_scene(
         &ctx,

@@ -548,6 +548,9 @@ fn eval(
         return Err(format!("{}: no .sago scenes", data.display()));
     }
     let (ctx, gm) = on_device(&m, vw)?;
+    sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), &scenes, &mut |l| {
+        eprintln!("sago-gold: {l}")
+    })?;
     let t = Instant::now();
     let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
@@ -603,6 +606,12 @@ fn infer(
             (img.width, img.height, rgb, r, runner)
         }
         InferInput::View(scene, v) => {
+            sago_tools::gold::cache_model_features(
+                &ctx,
+                m.stats.as_ref(),
+                &[scene.to_path_buf()],
+                &mut |l| eprintln!("sago-gold: {l}"),
+            )?;
             let f = sago_datasets::container::SceneFile::open(scene).map_err(|e| e.to_string())?;
             if v >= f.num_views() {
                 return Err(format!(
