@@ -654,13 +654,25 @@ pub fn view_target(
     v: usize,
 ) -> Res<Vec<f32>> {
     let x = f.features_view(v).unwrap_or(&[]);
+    let (w, h) = (f.width() as usize, f.height() as usize);
+    image_target(f.image(v), w, h, cfg, stats, x)
+}
+
+/// The slot input and target of an RGB8 image [h][w][3] whose backbone features (f16 bits,
+/// [grid²][channels]) are `x`: standardised, projected and with the cell colours appended
+/// as `stats` says, else the features as they are.
+pub fn image_target(
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    cfg: &GoldConfig,
+    stats: Option<&TargetStats>,
+    x: &[u16],
+) -> Res<Vec<f32>> {
     Ok(match stats {
         Some(st) => {
             let cells = match st.has_colour() {
-                true => {
-                    let (w, h) = (f.width() as usize, f.height() as usize);
-                    cell_colours(f.image(v), w, h, cfg.grid().map_err(e)?)
-                }
+                true => cell_colours(rgb, w, h, cfg.grid().map_err(e)?),
                 false => vec![],
             };
             st.apply(x, &cells)

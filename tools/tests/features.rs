@@ -342,26 +342,36 @@ fn features_are_cached_once_and_train_a_cached_model() {
     let sup = f.supervision().expect("supervision");
     assert!(sup.producer.starts_with("gold-cached-"), "{}", sup.producer);
     assert_eq!(sup.k, 2);
-    // An image has no cached features: inference on one is refused, naming what to do.
+    // On an image, a model that records its features runs their backbone first: here the
+    // random weights stand in for the fetched one, in a cache folder of the test.
     let png = dir.join("view.png");
     sago_datasets::image_io::write_png(&png, f.width(), f.height(), 3, f.image(0)).unwrap();
     drop(f);
-    let o = gold(&[
+    let cache = dir.join("cache");
+    std::fs::create_dir_all(cache.join("backbones")).unwrap();
+    std::fs::copy(&weights, cache.join("backbones/dinov2-vits14.safetensors")).unwrap();
+    let with_cache = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+            .env("SAGO_CACHE", &cache)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let inf_image = dir.join("inf");
+    with_cache(&[
         "infer",
         "--model",
         s(&model),
         "--image",
         s(&png),
         "--out",
-        s(&dir.join("inf")),
+        s(&inf_image),
     ]);
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success()
-            && err.contains("cached features")
-            && err.contains("sago-gold features"),
-        "{err}"
-    );
     // On a scene's view it reads the view's features: masks and codes for its 3 slots; a
     // view the scene lacks is named.
     let inf = dir.join("inf_view");
@@ -383,6 +393,27 @@ fn features_are_cached_once_and_train_a_cached_model() {
     let codes: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(inf.join("codes.json")).unwrap()).unwrap();
     assert_eq!(codes["codes"].as_array().unwrap().len(), 2, "{codes}");
+    let read = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("codes.json")).unwrap()).unwrap()
+    };
+    let inf0 = dir.join("inf_view0");
+    ok(&[
+        "infer",
+        "--model",
+        s(&model),
+        "--scene",
+        s(&scene),
+        "--view",
+        "0",
+        "--out",
+        s(&inf0),
+    ]);
+    // The image is view 0 (a lossless PNG), so its features and logits are the view's.
+    assert_eq!(read(&inf_image)["logits"], read(&inf0)["logits"]);
+    assert_eq!(
+        std::fs::read(inf_image.join("mask_1.png")).unwrap(),
+        std::fs::read(inf0.join("mask_1.png")).unwrap()
+    );
     let o = gold(&[
         "infer",
         "--model",
@@ -458,15 +489,7 @@ fn features_are_cached_once_and_train_a_cached_model() {
         &sago_datasets::synth::generate_scene(99, &scene_cfg),
     )
     .unwrap();
-    let cache = dir.join("cache");
-    std::fs::create_dir_all(cache.join("backbones")).unwrap();
-    std::fs::copy(&weights, cache.join("backbones/dinov2-vits14.safetensors")).unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
-        .env("SAGO_CACHE", &cache)
-        .args(["label", "--model", s(&model), "--data", s(&fresh), "--json"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    with_cache(&["label", "--model", s(&model), "--data", s(&fresh), "--json"]);
     let f = SceneFile::open(&fresh).unwrap();
     assert_eq!(f.features().unwrap().backbone, id);
     assert_eq!(f.supervision().unwrap().producer, m.id);

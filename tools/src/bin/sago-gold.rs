@@ -182,11 +182,13 @@ enum Cmd {
         /// `patch` model.
         #[arg(long)]
         model: Option<PathBuf>,
-        /// An image file (PNG or JPEG).
+        /// An image file (PNG or JPEG). A model trained on cached features first runs
+        /// their backbone on it (fetched when missing).
         #[arg(long, required_unless_present = "scene", conflicts_with = "scene")]
         image: Option<PathBuf>,
         /// Or a view of a scene container, which also gives the view's cached features
-        /// (the input of a model with slot_input `features`).
+        /// (the input of a model with slot_input `features`; cached first when the scene
+        /// holds none).
         #[arg(long)]
         scene: Option<PathBuf>,
         /// The view of `--scene`.
@@ -602,7 +604,26 @@ fn infer(
             let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
             let rgb = img.to_rgb();
             let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
-            let r = runner.run(&ctx, &rgb)?;
+            let r = match m.stats.as_ref().filter(|s| !s.features.is_empty()) {
+                // A model that records its features runs its backbone on the image first.
+                Some(st) if gm.config.reads_features() => {
+                    let spec = sago_tools::backbone::features::FeatureSpec::from_id(
+                        &st.features,
+                        &mut |l| eprintln!("sago-gold: {l}"),
+                    )?;
+                    let mut ex = sago_tools::backbone::features::Extractor::new(&ctx, &spec)?;
+                    let x: Vec<u16> = ex
+                        .view(&ctx, &rgb, img.width, img.height)?
+                        .iter()
+                        .map(|&v| half::f16::from_f32(v).to_bits())
+                        .collect();
+                    let (w, h) = (img.width as usize, img.height as usize);
+                    let t =
+                        sago_tools::gold_train::image_target(&rgb, w, h, &gm.config, Some(st), &x)?;
+                    runner.run_features(&ctx, &rgb, &t)?
+                }
+                _ => runner.run(&ctx, &rgb)?,
+            };
             (img.width, img.height, rgb, r, runner)
         }
         InferInput::View(scene, v) => {
