@@ -1442,15 +1442,21 @@ mod tests {
         for (cfg, opts) in [
             ("gold_patch.json", "gold_patch_options.json"),
             ("gold_features.json", "gold_features_options.json"),
+            ("gold_features384.json", "gold_features384_options.json"),
         ] {
             let c = crate::gold::read_config(&dir.join(cfg)).unwrap();
             c.check().unwrap();
             let o: TrainOptions =
                 serde_json::from_str(&std::fs::read_to_string(dir.join(opts)).unwrap()).unwrap();
             o.check().unwrap();
-            // The features model's target: its principal axes are the model's width.
+            // A features model's target: its principal axes, else every channel of the
+            // DINOv2 ViT-S/14 (384), are the model's width.
             if c.reads_features() {
-                assert_eq!(o.target_pca as usize, c.feat, "{cfg}");
+                let width = match o.target_pca {
+                    0 => 384,
+                    k => k as usize,
+                };
+                assert_eq!(width, c.feat, "{cfg}");
             }
         }
     }
