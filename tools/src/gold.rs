@@ -609,6 +609,46 @@ pub struct GoldEval {
     /// The mean FG-ARI of the colour baseline on the model's grid ([`colour_kmeans`]): what
     /// a model that finds objects must beat by far.
     pub colour_kmeans_fg_ari: Option<f64>,
+    /// A model that reads cached features: the identity scores of k-means (K = the model's
+    /// codes) on every object's slot-input features, pooled over its pixels' cells and
+    /// scaled to unit length, one point per object and view, weighted by its pixels. What
+    /// the features themselves tell apart of the classes, with the ground-truth masks: the
+    /// codes' purity and NMI are to be read against it.
+    pub features_identity: Option<sago_engine::metrics::identity::IdentityScores>,
+}
+
+/// Each object's slot-input features `x` ([g²][width]) pooled over the cells its pixels
+/// fall in (`gt` instance ids of a w×h view), unit length: (instance, pixels, features).
+fn pooled_object_features(
+    gt: &[u32],
+    w: usize,
+    h: usize,
+    g: usize,
+    x: &[f32],
+) -> Vec<(u32, u64, Vec<f32>)> {
+    let width = x.len() / (g * g).max(1);
+    let mut cells: BTreeMap<u32, BTreeMap<usize, u64>> = BTreeMap::new();
+    for (i, &inst) in gt.iter().enumerate() {
+        if inst != 0 {
+            let cell = (i / w) * g / h.max(1) * g + (i % w) * g / w.max(1);
+            *cells.entry(inst).or_default().entry(cell).or_default() += 1;
+        }
+    }
+    cells
+        .into_iter()
+        .map(|(inst, counts)| {
+            let mut v = vec![0.0f64; width];
+            let mut pixels = 0;
+            for (cell, n) in counts {
+                pixels += n;
+                for (a, &b) in v.iter_mut().zip(&x[cell * width..(cell + 1) * width]) {
+                    *a += n as f64 * b as f64;
+                }
+            }
+            let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-12);
+            (inst, pixels, v.iter().map(|a| (a / norm) as f32).collect())
+        })
+        .collect()
 }
 
 /// Weight of a cell's position (x, y in [0, 1]) against its mean colour (RGB in [0, 1])
@@ -625,10 +665,10 @@ const KMEANS_ITERATIONS: usize = 50;
 pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<u32> {
     let cells = crate::gold_train::cell_colours(rgb, w, h, g);
     let n = g * g;
-    let pts: Vec<[f32; 5]> = (0..n)
-        .map(|c| {
+    let pw = KMEANS_POSITION_WEIGHT / g as f32;
+    let pts: Vec<f32> = (0..n)
+        .flat_map(|c| {
             let (x, y) = ((c % g) as f32 + 0.5, (c / g) as f32 + 0.5);
-            let pw = KMEANS_POSITION_WEIGHT / g as f32;
             [
                 cells[3 * c],
                 cells[3 * c + 1],
@@ -638,26 +678,36 @@ pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<
             ]
         })
         .collect();
-    let d2 = |a: &[f32; 5], b: &[f32; 5]| -> f32 {
-        a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum()
-    };
+    let label = kmeans(&pts, 5, k);
+    (0..w * h)
+        .map(|i| label[(i / w) * g / h.max(1) * g + (i % w) * g / w.max(1)])
+        .collect()
+}
+
+/// k-means of the points `pts` ([n][dim], row-major) into at most `k` clusters: k-means++
+/// seeding from a fixed seed (the first point first), then Lloyd iterations until no point
+/// moves or [`KMEANS_ITERATIONS`]; each point's cluster.
+pub fn kmeans(pts: &[f32], dim: usize, k: usize) -> Vec<u32> {
+    let n = pts.len().checked_div(dim).unwrap_or(0);
+    let pt = |i: usize| &pts[i * dim..(i + 1) * dim];
+    let d2 =
+        |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum() };
     let k = k.clamp(1, n.max(1));
     let mut rng = sago_engine::nn::random::hash(0x6b6d_6561);
     let mut next = || {
         rng = sago_engine::nn::random::hash(rng);
         rng as f64 / u32::MAX as f64
     };
-    let mut centres: Vec<[f32; 5]> = Vec::with_capacity(k);
-    if let Some(first) = pts.first() {
-        centres.push(*first);
+    let mut centres: Vec<Vec<f32>> = Vec::with_capacity(k);
+    if n > 0 {
+        centres.push(pt(0).to_vec());
     }
-    while centres.len() < k && !pts.is_empty() {
-        let dist: Vec<f64> = pts
-            .iter()
-            .map(|p| {
+    while centres.len() < k && n > 0 {
+        let dist: Vec<f64> = (0..n)
+            .map(|i| {
                 centres
                     .iter()
-                    .map(|c| d2(p, c))
+                    .map(|c| d2(pt(i), c))
                     .fold(f32::INFINITY, f32::min) as f64
             })
             .collect();
@@ -666,7 +716,7 @@ pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<
             break;
         }
         let mut at = next() * total;
-        let mut pick = pts.len() - 1;
+        let mut pick = n - 1;
         for (i, &d) in dist.iter().enumerate() {
             if at < d {
                 pick = i;
@@ -674,40 +724,38 @@ pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<
             }
             at -= d;
         }
-        centres.push(pts[pick]);
+        centres.push(pt(pick).to_vec());
     }
     let mut label = vec![0u32; n];
     for it in 0..KMEANS_ITERATIONS {
         let mut moved = false;
-        for (i, p) in pts.iter().enumerate() {
+        for (i, l) in label.iter_mut().enumerate() {
             let best = (0..centres.len())
-                .min_by(|&a, &b| d2(p, &centres[a]).total_cmp(&d2(p, &centres[b])))
+                .min_by(|&a, &b| d2(pt(i), &centres[a]).total_cmp(&d2(pt(i), &centres[b])))
                 .unwrap_or(0) as u32;
-            moved |= best != label[i];
-            label[i] = best;
+            moved |= best != *l;
+            *l = best;
         }
         if !moved && it > 0 {
             break;
         }
-        let mut sum = vec![[0.0f64; 5]; centres.len()];
+        let mut sum = vec![vec![0.0f64; dim]; centres.len()];
         let mut count = vec![0usize; centres.len()];
-        for (p, &l) in pts.iter().zip(&label) {
+        for (i, &l) in label.iter().enumerate() {
             count[l as usize] += 1;
-            for j in 0..5 {
-                sum[l as usize][j] += p[j] as f64;
+            for (s, &v) in sum[l as usize].iter_mut().zip(pt(i)) {
+                *s += v as f64;
             }
         }
         for (c, (s, &m)) in centres.iter_mut().zip(sum.iter().zip(&count)) {
             if m > 0 {
-                for j in 0..5 {
-                    c[j] = (s[j] / m as f64) as f32;
+                for (cj, &sj) in c.iter_mut().zip(s) {
+                    *cj = (sj / m as f64) as f32;
                 }
             }
         }
     }
-    (0..w * h)
-        .map(|i| label[(i / w) * g / h.max(1) * g + (i % w) * g / w.max(1)])
-        .collect()
+    label
 }
 
 /// Scores decoder masks and codes view by view against the ground truth: FG-ARI of the
@@ -913,6 +961,9 @@ pub fn evaluate(
     let (mut ceiling_sum, mut ceiling_n) = (0.0, 0usize);
     let (mut kmeans_sum, mut kmeans_n) = (0.0, 0usize);
     let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
+    // (class, pixels) and the pooled features of every object of every view.
+    let (mut objects_seen, mut pooled): (Vec<(u32, u64)>, Vec<f32>) = (vec![], vec![]);
+    let mut pooled_width = 0;
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -961,6 +1012,18 @@ pub fn evaluate(
                 .map(|&i| class_of(i).unwrap_or(model.config.num_cls as u32))
                 .collect();
             ideal_identity.add_view(gt.iter().map(|&g| class_of(g)), &ideal_codes);
+            if let Some((_, st)) = &runner.features {
+                let x = crate::gold_train::view_target(&f, &model.config, st.as_ref(), v)?;
+                for (inst, px, feat) in
+                    pooled_object_features(&gt, w as usize, h as usize, grid, &x)
+                {
+                    if let Some(c) = class_of(inst) {
+                        pooled_width = feat.len();
+                        objects_seen.push((c, px));
+                        pooled.extend(feat);
+                    }
+                }
+            }
             scorer.add_view(&what, &gt, &r.masks, &r.codes, &classes)?;
             attn_scorer.add_fg_ari(
                 &format!("{name}: view {v} (attention)"),
@@ -969,8 +1032,20 @@ pub fn evaluate(
             )?;
         }
     }
+    let features_identity = match objects_seen.is_empty() {
+        true => None,
+        false => {
+            let labels = kmeans(&pooled, pooled_width, model.config.num_cls);
+            let mut conf = sago_engine::metrics::IdentityConfusion::default();
+            for (&(class, px), &l) in objects_seen.iter().zip(&labels) {
+                conf.add(class, l, px);
+            }
+            conf.scores()
+        }
+    };
     Ok(GoldEval {
         scenes: scenes.len(),
+        features_identity,
         views: scorer.views(),
         fg_ari: scorer.fg_ari(),
         attn_fg_ari: attn_scorer.fg_ari(),
@@ -984,7 +1059,49 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::{colour_kmeans, grid_ideal_masks};
+    use super::{colour_kmeans, grid_ideal_masks, kmeans, pooled_object_features};
+
+    #[test]
+    fn kmeans_finds_separated_groups_and_pooling_weights_cells_by_pixels() {
+        // Three groups of 3-d points around distinct centres, interleaved.
+        let centres = [[0.0f32, 0.0, 0.0], [5.0, 5.0, 0.0], [0.0, 5.0, 5.0]];
+        let pts: Vec<f32> = (0..30)
+            .flat_map(|i| {
+                let c = centres[i % 3];
+                let j = 0.01 * (i / 3) as f32;
+                [c[0] + j, c[1] - j, c[2] + j]
+            })
+            .collect();
+        let l = kmeans(&pts, 3, 3);
+        for i in 0..30 {
+            assert_eq!(l[i], l[i % 3], "point {i}");
+        }
+        assert!(l[0] != l[1] && l[1] != l[2] && l[0] != l[2], "{l:?}");
+        assert_eq!(kmeans(&pts, 3, 3), l);
+        // More clusters than points, and no points.
+        assert_eq!(kmeans(&pts[..6], 3, 5).len(), 2);
+        assert!(kmeans(&[], 3, 4).is_empty());
+
+        // A 4×4 view on a 2×2 grid: object 1 covers 3 pixels of cell 0 and 1 of cell 1.
+        let mut gt = vec![0u32; 16];
+        for i in [0, 1, 4, 2] {
+            gt[i] = 1;
+        }
+        gt[15] = 2;
+        // Cell c holds features (c + 1, 0).
+        let x = [1.0f32, 0.0, 2.0, 0.0, 3.0, 0.0, 4.0, 0.0];
+        let p = pooled_object_features(&gt, 4, 4, 2, &x);
+        assert_eq!(p.len(), 2);
+        assert_eq!((p[0].0, p[0].1), (1, 4));
+        assert_eq!((p[1].0, p[1].1), (2, 1));
+        // (3·1 + 1·2) / 4, scaled to unit length: (1, 0).
+        assert!((p[0].2[0] - 1.0).abs() < 1e-6 && p[0].2[1].abs() < 1e-6);
+        let x = [1.0f32, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0];
+        let p = pooled_object_features(&gt, 4, 4, 2, &x);
+        // (3·(1, 1) + (0, 2)) / 4 = (0.75, 1.25), unit length.
+        let n = (0.75f32 * 0.75 + 1.25 * 1.25).sqrt();
+        assert!((p[0].2[0] - 0.75 / n).abs() < 1e-6 && (p[0].2[1] - 1.25 / n).abs() < 1e-6);
+    }
 
     #[test]
     fn colour_kmeans_separates_flat_colours_and_is_deterministic() {

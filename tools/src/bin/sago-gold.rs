@@ -556,6 +556,7 @@ fn eval(
     let t = Instant::now();
     let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
+    let gm_codes = gm.config.num_cls;
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
     let mut v = serde_json::to_value(&r).map_err(|e| e.to_string())?;
@@ -580,6 +581,12 @@ fn eval(
             f(r.identity.as_ref().map(|s| s.inverse_purity)),
             f(r.identity.as_ref().map(|s| s.nmi)),
         );
+        if let Some(fi) = &r.features_identity {
+            println!(
+                "  the features' own identity (k-means of each object's pooled slot-input features, K = {} codes): purity {:.3}, inverse purity {:.3}, NMI {:.3}",
+                gm_codes, fi.purity, fi.inverse_purity, fi.nmi
+            );
+        }
     }
     Ok(())
 }
