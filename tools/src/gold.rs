@@ -615,6 +615,11 @@ pub struct GoldEval {
     /// the features themselves tell apart of the classes, with the ground-truth masks: the
     /// codes' purity and NMI are to be read against it.
     pub features_identity: Option<sago_engine::metrics::identity::IdentityScores>,
+    /// The same k-means on the model's own masks: every object slot's features pooled over
+    /// the pixels it takes (argmax of the decoder masks), clustered over all views, the
+    /// cluster standing in for the slot's code (pixels the background slot takes count as
+    /// code C). What codes learned from the features could give with these masks.
+    pub slot_features_identity: Option<sago_engine::metrics::identity::IdentityScores>,
 }
 
 /// Each object's slot-input features `x` ([g²][width]) pooled over the cells its pixels
@@ -964,6 +969,10 @@ pub fn evaluate(
     // (class, pixels) and the pooled features of every object of every view.
     let (mut objects_seen, mut pooled): (Vec<(u32, u64)>, Vec<f32>) = (vec![], vec![]);
     let mut pooled_width = 0;
+    // The pooled features of every object slot of every view, and per view the object
+    // pixels' (class, index into them or None for the background slot, pixels).
+    let mut slot_points: Vec<f32> = vec![];
+    let mut slot_votes: Vec<(u32, Option<usize>, u64)> = vec![];
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -1023,6 +1032,29 @@ pub fn evaluate(
                         pooled.extend(feat);
                     }
                 }
+                let p = gt.len();
+                let k = model.config.num_slots;
+                let pred: Vec<u32> = (0..p)
+                    .map(|i| {
+                        (0..k)
+                            .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
+                            .unwrap_or(0) as u32
+                    })
+                    .collect();
+                let mut index = BTreeMap::new();
+                for (slot, _, feat) in
+                    pooled_object_features(&pred, w as usize, h as usize, grid, &x)
+                {
+                    index.insert(slot, slot_points.len() / feat.len().max(1));
+                    slot_points.extend(feat);
+                }
+                let mut votes: BTreeMap<(u32, Option<usize>), u64> = BTreeMap::new();
+                for (&g, &sl) in gt.iter().zip(&pred) {
+                    if let Some(c) = class_of(g) {
+                        *votes.entry((c, index.get(&sl).copied())).or_default() += 1;
+                    }
+                }
+                slot_votes.extend(votes.into_iter().map(|((c, i), n)| (c, i, n)));
             }
             scorer.add_view(&what, &gt, &r.masks, &r.codes, &classes)?;
             attn_scorer.add_fg_ari(
@@ -1043,9 +1075,22 @@ pub fn evaluate(
             conf.scores()
         }
     };
+    let slot_features_identity = match slot_votes.is_empty() || pooled_width == 0 {
+        true => None,
+        false => {
+            let labels = kmeans(&slot_points, pooled_width, model.config.num_cls);
+            let mut conf = sago_engine::metrics::IdentityConfusion::default();
+            for &(class, i, n) in &slot_votes {
+                let code = i.map_or(model.config.num_cls as u32, |i| labels[i]);
+                conf.add(class, code, n);
+            }
+            conf.scores()
+        }
+    };
     Ok(GoldEval {
         scenes: scenes.len(),
         features_identity,
+        slot_features_identity,
         views: scorer.views(),
         fg_ari: scorer.fg_ari(),
         attn_fg_ari: attn_scorer.fg_ari(),

@@ -339,6 +339,8 @@ fn features_are_cached_once_and_train_a_cached_model() {
     // The features' own identity ceiling is scored for a model that reads them.
     let purity = j["features_identity"]["purity"].as_f64().unwrap();
     assert!(purity > 0.0 && purity <= 1.0, "{j}");
+    let purity = j["slot_features_identity"]["purity"].as_f64().unwrap();
+    assert!(purity > 0.0 && purity <= 1.0, "{j}");
     let o = ok(&["label", "--model", s(&model), "--data", s(&test), "--json"]);
     let _ = o;
     let f = SceneFile::open(test.join("test_00000.sago")).unwrap();

@@ -587,6 +587,12 @@ fn eval(
                 gm_codes, fi.purity, fi.inverse_purity, fi.nmi
             );
         }
+        if let Some(fi) = &r.slot_features_identity {
+            println!(
+                "  the same k-means on the model's own slots (each object slot's pooled features, its cluster as its code): purity {:.3}, inverse purity {:.3}, NMI {:.3}",
+                fi.purity, fi.inverse_purity, fi.nmi
+            );
+        }
     }
     Ok(())
 }
