@@ -79,14 +79,7 @@ pub fn run(
     labels: bool,
     as_json: bool,
 ) -> Res<()> {
-    let (cfg, preset_name) = match config {
-        Some(p) => {
-            let c = sago_tools::gold::read_config(p)?;
-            c.check().map_err(|e| format!("{}: {e}", p.display()))?;
-            (c, p.display().to_string())
-        }
-        None => (preset(preset_name)?, preset_name.to_string()),
-    };
+    let (cfg, preset_name) = crate::gold_config(config, preset_name, preset)?;
     let preset_name = preset_name.as_str();
     let s = cfg.image_size as u32;
     let scene = sago_datasets::synth::generate_scene(

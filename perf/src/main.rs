@@ -290,6 +290,23 @@ fn parse_sizes(s: &str) -> Result<Sizes, String> {
     Ok(Sizes(out))
 }
 
+/// The GOLD configuration a bench runs and its name in the report: the file's (checked)
+/// when `config` is given, else the preset's.
+fn gold_config(
+    config: Option<&std::path::Path>,
+    preset_name: &str,
+    preset: fn(&str) -> Result<sago_engine::gold::GoldConfig, Box<dyn std::error::Error>>,
+) -> Result<(sago_engine::gold::GoldConfig, String), Box<dyn std::error::Error>> {
+    Ok(match config {
+        Some(p) => {
+            let c = sago_tools::gold::read_config(p)?;
+            c.check().map_err(|e| format!("{}: {e}", p.display()))?;
+            (c, p.display().to_string())
+        }
+        None => (preset(preset_name)?, preset_name.to_string()),
+    })
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]

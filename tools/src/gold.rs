@@ -436,13 +436,19 @@ fn features_hint(id: &str) -> String {
     }
 }
 
+/// Whether a model's target statistics name the features it was trained on (models made
+/// before the id was kept, and models that read no cached features, do not).
+pub fn records_features(stats: Option<&TargetStats>) -> bool {
+    stats.is_some_and(|s| !s.features.is_empty())
+}
+
 /// Whether the scene at `path` needs the features of a model trained on the features
 /// `stats` names (its slot input): true only when it holds no features at all. A scene
 /// that caches other features keeps them (another model may read them) and is refused by
 /// [`Runner::check_scene`], naming both; a model that records no id (made before it was
 /// kept) caches nothing.
 pub fn needs_features(stats: Option<&TargetStats>, path: &Path) -> Res<bool> {
-    if stats.is_none_or(|s| s.features.is_empty()) {
+    if !records_features(stats) {
         return Ok(false);
     }
     let f = SceneFile::open(path).map_err(|e| e.to_string())?;
@@ -622,6 +628,35 @@ pub struct GoldEval {
     pub slot_features_identity: Option<sago_engine::metrics::identity::IdentityScores>,
 }
 
+/// Pooled features ([`pooled_object_features`], one point each) and the object pixels'
+/// votes (class, the point they fall to or None for code C, pixels).
+#[derive(Default)]
+struct PooledPoints {
+    points: Vec<f32>,
+    width: usize,
+    votes: Vec<(u32, Option<usize>, u64)>,
+}
+
+impl PooledPoints {
+    fn len(&self) -> usize {
+        self.points.len().checked_div(self.width).unwrap_or(0)
+    }
+
+    /// The identity scores of the votes with each point's code its k-means cluster
+    /// (K = `codes`), None without votes.
+    fn identity(&self, codes: usize) -> Option<sago_engine::metrics::identity::IdentityScores> {
+        if self.votes.is_empty() || self.width == 0 {
+            return None;
+        }
+        let labels = kmeans(&self.points, self.width, codes);
+        let mut conf = sago_engine::metrics::IdentityConfusion::default();
+        for &(class, i, n) in &self.votes {
+            conf.add(class, i.map_or(codes as u32, |i| labels[i]), n);
+        }
+        conf.scores()
+    }
+}
+
 /// Each object's slot-input features `x` ([g²][width]) pooled over the cells its pixels
 /// fall in (`gt` instance ids of a w×h view), unit length: (instance, pixels, features).
 fn pooled_object_features(
@@ -635,7 +670,7 @@ fn pooled_object_features(
     let mut cells: BTreeMap<u32, BTreeMap<usize, u64>> = BTreeMap::new();
     for (i, &inst) in gt.iter().enumerate() {
         if inst != 0 {
-            let cell = (i / w) * g / h.max(1) * g + (i % w) * g / w.max(1);
+            let cell = crate::gold_train::pixel_cell(i, w, h, g);
             *cells.entry(inst).or_default().entry(cell).or_default() += 1;
         }
     }
@@ -685,7 +720,7 @@ pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<
         .collect();
     let label = kmeans(&pts, 5, k);
     (0..w * h)
-        .map(|i| label[(i / w) * g / h.max(1) * g + (i % w) * g / w.max(1)])
+        .map(|i| label[crate::gold_train::pixel_cell(i, w, h, g)])
         .collect()
 }
 
@@ -792,7 +827,8 @@ impl GoldScorer {
 
     /// One view: `gt` instance ids (0 = background), `masks` [K][P] at the view's size,
     /// `codes` the code of each object slot, `classes` the class of instance k + 1
-    /// (`u32::MAX`: unknown); `what` names the view in errors.
+    /// (`u32::MAX`: unknown); `what` names the view in errors. Returns each pixel's slot
+    /// (the argmax of the masks) it scored.
     pub fn add_view(
         &mut self,
         what: &str,
@@ -800,7 +836,7 @@ impl GoldScorer {
         masks: &[f32],
         codes: &[u32],
         classes: &[u32],
-    ) -> Res<()> {
+    ) -> Res<Vec<u32>> {
         let (p, k) = (gt.len(), self.slots);
         if masks.len() != k * p {
             return Err(format!(
@@ -830,7 +866,7 @@ impl GoldScorer {
             &pixel_codes,
         );
         self.views += 1;
-        Ok(())
+        Ok(pred)
     }
 
     pub fn views(&self) -> usize {
@@ -966,13 +1002,8 @@ pub fn evaluate(
     let (mut ceiling_sum, mut ceiling_n) = (0.0, 0usize);
     let (mut kmeans_sum, mut kmeans_n) = (0.0, 0usize);
     let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
-    // (class, pixels) and the pooled features of every object of every view.
-    let (mut objects_seen, mut pooled): (Vec<(u32, u64)>, Vec<f32>) = (vec![], vec![]);
-    let mut pooled_width = 0;
-    // The pooled features of every object slot of every view, and per view the object
-    // pixels' (class, index into them or None for the background slot, pixels).
-    let mut slot_points: Vec<f32> = vec![];
-    let mut slot_votes: Vec<(u32, Option<usize>, u64)> = vec![];
+    // The pooled features of every object, and of every object slot, of every view.
+    let (mut object_points, mut slot_points) = (PooledPoints::default(), PooledPoints::default());
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -1021,42 +1052,34 @@ pub fn evaluate(
                 .map(|&i| class_of(i).unwrap_or(model.config.num_cls as u32))
                 .collect();
             ideal_identity.add_view(gt.iter().map(|&g| class_of(g)), &ideal_codes);
+            let pred = scorer.add_view(&what, &gt, &r.masks, &r.codes, &classes)?;
             if let Some((_, st)) = &runner.features {
                 let x = crate::gold_train::view_target(&f, &model.config, st.as_ref(), v)?;
-                for (inst, px, feat) in
-                    pooled_object_features(&gt, w as usize, h as usize, grid, &x)
-                {
+                let (w, h) = (w as usize, h as usize);
+                object_points.width = x.len() / (grid * grid).max(1);
+                slot_points.width = object_points.width;
+                for (inst, px, feat) in pooled_object_features(&gt, w, h, grid, &x) {
                     if let Some(c) = class_of(inst) {
-                        pooled_width = feat.len();
-                        objects_seen.push((c, px));
-                        pooled.extend(feat);
+                        object_points.votes.push((c, Some(object_points.len()), px));
+                        object_points.points.extend(feat);
                     }
                 }
-                let p = gt.len();
-                let k = model.config.num_slots;
-                let pred: Vec<u32> = (0..p)
-                    .map(|i| {
-                        (0..k)
-                            .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
-                            .unwrap_or(0) as u32
-                    })
-                    .collect();
+                // Each object pixel votes for its slot's point (None: the background slot).
                 let mut index = BTreeMap::new();
-                for (slot, _, feat) in
-                    pooled_object_features(&pred, w as usize, h as usize, grid, &x)
-                {
-                    index.insert(slot, slot_points.len() / feat.len().max(1));
-                    slot_points.extend(feat);
+                for (slot, _, feat) in pooled_object_features(&pred, w, h, grid, &x) {
+                    index.insert(slot, slot_points.len());
+                    slot_points.points.extend(feat);
                 }
                 let mut votes: BTreeMap<(u32, Option<usize>), u64> = BTreeMap::new();
-                for (&g, &sl) in gt.iter().zip(&pred) {
+                for (&g, sl) in gt.iter().zip(&pred) {
                     if let Some(c) = class_of(g) {
-                        *votes.entry((c, index.get(&sl).copied())).or_default() += 1;
+                        *votes.entry((c, index.get(sl).copied())).or_default() += 1;
                     }
                 }
-                slot_votes.extend(votes.into_iter().map(|((c, i), n)| (c, i, n)));
+                slot_points
+                    .votes
+                    .extend(votes.into_iter().map(|((c, i), n)| (c, i, n)));
             }
-            scorer.add_view(&what, &gt, &r.masks, &r.codes, &classes)?;
             attn_scorer.add_fg_ari(
                 &format!("{name}: view {v} (attention)"),
                 &gt,
@@ -1064,29 +1087,9 @@ pub fn evaluate(
             )?;
         }
     }
-    let features_identity = match objects_seen.is_empty() {
-        true => None,
-        false => {
-            let labels = kmeans(&pooled, pooled_width, model.config.num_cls);
-            let mut conf = sago_engine::metrics::IdentityConfusion::default();
-            for (&(class, px), &l) in objects_seen.iter().zip(&labels) {
-                conf.add(class, l, px);
-            }
-            conf.scores()
-        }
-    };
-    let slot_features_identity = match slot_votes.is_empty() || pooled_width == 0 {
-        true => None,
-        false => {
-            let labels = kmeans(&slot_points, pooled_width, model.config.num_cls);
-            let mut conf = sago_engine::metrics::IdentityConfusion::default();
-            for &(class, i, n) in &slot_votes {
-                let code = i.map_or(model.config.num_cls as u32, |i| labels[i]);
-                conf.add(class, code, n);
-            }
-            conf.scores()
-        }
-    };
+    let codes = model.config.num_cls;
+    let features_identity = object_points.identity(codes);
+    let slot_features_identity = slot_points.identity(codes);
     Ok(GoldEval {
         scenes: scenes.len(),
         features_identity,

@@ -414,19 +414,21 @@ impl TargetStats {
     }
 }
 
+/// The cell of a g×g grid that pixel `i` (row-major) of a w×h view falls in.
+pub fn pixel_cell(i: usize, w: usize, h: usize, g: usize) -> usize {
+    (i / w.max(1)) * g / h.max(1) * g + (i % w.max(1)) * g / w.max(1)
+}
+
 /// Mean colour in [0, 1] of the pixels of an RGB8 image [H][W][3] each cell of a g×g grid
 /// covers (pixel x falls in cell x·g / W), [g·g][3] row-major.
 pub fn cell_colours(rgb: &[u8], w: usize, h: usize, g: usize) -> Vec<f32> {
     let mut sum = vec![0.0f64; g * g * 3];
     let mut count = vec![0u32; g * g];
-    for y in 0..h {
-        let cy = y * g / h.max(1);
-        for x in 0..w {
-            let cell = cy * g + x * g / w.max(1);
-            count[cell] += 1;
-            for j in 0..3 {
-                sum[3 * cell + j] += rgb.get(3 * (y * w + x) + j).copied().unwrap_or(0) as f64;
-            }
+    for i in 0..w * h {
+        let cell = pixel_cell(i, w, h, g);
+        count[cell] += 1;
+        for j in 0..3 {
+            sum[3 * cell + j] += rgb.get(3 * i + j).copied().unwrap_or(0) as f64;
         }
     }
     sum.iter()

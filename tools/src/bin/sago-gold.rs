@@ -13,8 +13,8 @@ use clap::{Parser, Subcommand};
 use sago_engine::gold::vit::VitWeights;
 use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
 use sago_tools::gold::{
-    label_scene, load_vit, model_or_bundled, on_device, random_model, random_vit, scene_paths,
-    write_model, Labelled, Runner,
+    label_scene, load_vit, model_or_bundled, on_device, random_model, random_vit, records_features,
+    scene_paths, write_model, Labelled, Runner,
 };
 
 #[derive(Parser)]
@@ -328,16 +328,18 @@ fn label(
     let scenes = scene_paths(data)?;
     let (ctx, gm) = on_device(&m, vw)?;
     // A model that reads cached features gets them first, for the scenes it will label.
-    let mut unlabelled = Vec::new();
-    for p in &scenes {
-        let f = sago_datasets::SceneFile::open(p).map_err(|e| e.to_string())?;
-        if f.supervision().is_none_or(|s| s.producer != m.id) {
-            unlabelled.push(p.clone());
+    if records_features(m.stats.as_ref()) {
+        let mut unlabelled = Vec::new();
+        for p in &scenes {
+            let f = sago_datasets::SceneFile::open(p).map_err(|e| e.to_string())?;
+            if f.supervision().is_none_or(|s| s.producer != m.id) {
+                unlabelled.push(p.clone());
+            }
         }
+        sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), &unlabelled, &mut |l| {
+            eprintln!("sago-gold: {l}")
+        })?;
     }
-    sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), &unlabelled, &mut |l| {
-        eprintln!("sago-gold: {l}")
-    })?;
     let mut runners = BTreeMap::new();
     let bar = if json {
         indicatif::ProgressBar::hidden()
@@ -617,9 +619,9 @@ fn infer(
             let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
             let rgb = img.to_rgb();
             let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
-            let r = match m.stats.as_ref().filter(|s| !s.features.is_empty()) {
+            let r = match m.stats.as_ref() {
                 // A model that records its features runs its backbone on the image first.
-                Some(st) if gm.config.reads_features() => {
+                Some(st) if records_features(Some(st)) && gm.config.reads_features() => {
                     let spec = sago_tools::backbone::features::FeatureSpec::from_id(
                         &st.features,
                         &mut |l| eprintln!("sago-gold: {l}"),
