@@ -213,6 +213,65 @@ fn backward_without_encoder_positions_matches_finite_differences() {
     fd_check(&cfg, (36, 40), 2, &[(None, 120), (Some(9u32), 160usize)]);
 }
 
+/// Features as the slot input (as the test above) with each slot's own learned initial
+/// Gaussian (`learned_slots`): the gradients of μ and log σ [1, K, d] are per slot, not
+/// summed over the slots.
+#[test]
+fn backward_with_learned_slots_matches_finite_differences() {
+    let (cfg, target) = feature_input_config(GoldConfig {
+        learned_slots: true,
+        ..train_config()
+    });
+    fd_check_target(
+        &cfg,
+        (36, 40),
+        2,
+        &[(Some(7u32), 120usize), (None, 80)],
+        None,
+        Some(&target),
+    );
+}
+
+/// The bi-level gradient (`bilevel`, with learned slots and three iterations): only the
+/// last iteration's path, passed straight through to the initial slots, against finite
+/// differences of the reference's surrogate (`train_loss_bilevel`: the first two
+/// iterations at the unperturbed weights). The full gradient differs from it, so a
+/// backward that ignored the flag would fail here.
+#[test]
+fn bilevel_backward_matches_finite_differences_of_the_surrogate() {
+    let (cfg, target) = feature_input_config(GoldConfig {
+        learned_slots: true,
+        bilevel: true,
+        num_iterations: 3,
+        ..train_config()
+    });
+    fd_check_target(
+        &cfg,
+        (36, 40),
+        2,
+        &[(Some(7u32), 120usize), (None, 80)],
+        None,
+        Some(&target),
+    );
+}
+
+/// `base` with cached features as the slot input on a 5×5 grid of 13 channels, slot-relative
+/// positions, and random features for them.
+fn feature_input_config(base: GoldConfig) -> (GoldConfig, Vec<f32>) {
+    let cfg = GoldConfig {
+        backbone: sago_engine::gold::Backbone::Cached,
+        slot_input: sago_engine::gold::SlotInput::Features,
+        feature_grid: 5,
+        feat: 13,
+        rel_pos: true,
+        ..base
+    };
+    let n = cfg.patches().unwrap();
+    let mut r = rng(33);
+    let target = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    (cfg, target)
+}
+
 /// The deterministic forward with its initial slots drawn from a seed of its own (the
 /// training option `init_noise`): the backward must use that draw, not the inference one
 /// (with the inference draw in the backward: worst 1.26 on `ext_log_sigma`). Draws
@@ -351,7 +410,12 @@ fn fd_check_target(
             let x0 = wv.tensors[&p.name].data[i];
             let mut at = |v: f32| {
                 wv.tensors.get_mut(&p.name).unwrap().data[i] = v;
-                rg::train_loss_target(&wv, &image, h, wd, target, seed, init, &lw).total
+                match cfg.bilevel {
+                    // The bi-level gradient is that of the surrogate around the weights.
+                    true => rg::train_loss_bilevel(&wv, &w, &image, h, wd, target, seed, init, &lw),
+                    false => rg::train_loss_target(&wv, &image, h, wd, target, seed, init, &lw),
+                }
+                .total
             };
             // The best of five steps: large ones drown f32 rounding, small ones cross
             // fewer ReLU kinks. The middle step first, and no further once one agrees

@@ -148,6 +148,16 @@ pub struct GoldConfig {
     /// The background MLPs' two layers as wide as the feature map are most of a small
     /// model's parameters and a third of its training step.
     pub background: bool,
+    /// Each slot's own learned initial Gaussian (μ and log σ [1, K, d] for the extrinsic
+    /// state and the identity logits; BO-QSA's learned queries, not in the official code,
+    /// whose slots all start from one Gaussian): the slots start apart, so each can take
+    /// its own kind of region from the first step instead of breaking the symmetry by noise.
+    pub learned_slots: bool,
+    /// Training only (the forward is unchanged): the gradient passes through the last
+    /// slot-attention iteration alone and from its input straight to the initial slots,
+    /// as if the earlier iterations' output were the initial slots plus a constant
+    /// (BO-QSA's bi-level optimisation, which its learned queries need to train stably).
+    pub bilevel: bool,
 }
 
 /// The alpha logit of slot 0 without a background (`background: false`): its mask is
@@ -179,6 +189,8 @@ impl Default for GoldConfig {
             cnn_strides: CNN_LAYERS.iter().map(|l| l.0).collect(),
             feature_grid: 0,
             background: true,
+            learned_slots: false,
+            bilevel: false,
         }
     }
 }
@@ -193,6 +205,25 @@ pub const ENC: &str = "ocl_encoder";
 pub const DEC: &str = "ocl_decoder";
 
 impl GoldConfig {
+    /// Rows of the initial slots' Gaussians: one shared, or one per slot (`learned_slots`).
+    pub fn init_rows(&self) -> usize {
+        if self.learned_slots {
+            self.num_slots
+        } else {
+            1
+        }
+    }
+
+    /// How the initial slots [rows, d] are drawn from their Gaussians (μ, log σ): one row
+    /// broadcast to every slot, or row k for slot k (`learned_slots`).
+    pub fn init_reparam(&self, d: usize, seed: u32) -> crate::nn::backward::Reparam {
+        let mut r = crate::nn::backward::Reparam::prior(self.num_slots, d, seed);
+        if self.learned_slots {
+            r.row_stride = d;
+        }
+        r
+    }
+
     /// The smallest useful `patch` model (32 px, 3 slots, 4 codes, widths of 2–9): tests and
     /// smoke benchmarks, which change what they exercise (feature width, τ, decoder).
     pub fn tiny() -> Self {
@@ -410,10 +441,11 @@ impl GoldConfig {
             add(format!("{ENC}.mlp.{i}.bias"), &[f]);
         }
         let sa = format!("{ENC}.savi");
-        add(format!("{sa}.ext_mu"), &[1, 1, ext]);
-        add(format!("{sa}.ext_log_sigma"), &[1, 1, ext]);
-        add(format!("{sa}.int_mu"), &[1, 1, c]);
-        add(format!("{sa}.int_log_sigma"), &[1, 1, c]);
+        let rows = self.init_rows();
+        add(format!("{sa}.ext_mu"), &[1, rows, ext]);
+        add(format!("{sa}.ext_log_sigma"), &[1, rows, ext]);
+        add(format!("{sa}.int_mu"), &[1, rows, c]);
+        add(format!("{sa}.int_log_sigma"), &[1, rows, c]);
         for (ln, w) in [
             ("norm_inputs", f),
             ("norm_mlp_int", int),
@@ -931,10 +963,16 @@ impl GoldModel {
             pos,
             layer_norm: ln(&format!("{ENC}.layer_norm"))?,
             mlp: two(&format!("{ENC}.mlp"))?,
-            ext_mu: f32t(&format!("{sa}.ext_mu"), &[cfg.ext_size])?,
-            int_mu: f32t(&format!("{sa}.int_mu"), &[cfg.num_cls])?,
-            ext_log_sigma: f32t(&format!("{sa}.ext_log_sigma"), &[cfg.ext_size])?,
-            int_log_sigma: f32t(&format!("{sa}.int_log_sigma"), &[cfg.num_cls])?,
+            ext_mu: f32t(&format!("{sa}.ext_mu"), &[cfg.init_rows(), cfg.ext_size])?,
+            int_mu: f32t(&format!("{sa}.int_mu"), &[cfg.init_rows(), cfg.num_cls])?,
+            ext_log_sigma: f32t(
+                &format!("{sa}.ext_log_sigma"),
+                &[cfg.init_rows(), cfg.ext_size],
+            )?,
+            int_log_sigma: f32t(
+                &format!("{sa}.int_log_sigma"),
+                &[cfg.init_rows(), cfg.num_cls],
+            )?,
             norm_inputs: ln(&format!("{sa}.norm_inputs"))?,
             norm_mlp_int: ln(&format!("{sa}.norm_mlp_int"))?,
             norm_mlp_ext: ln(&format!("{sa}.norm_mlp_ext"))?,

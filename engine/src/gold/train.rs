@@ -443,18 +443,18 @@ impl GoldTrainable {
             );
             push(format!("{ENC}.pos.projection.bias"), vec![f], 0, &pos.bias);
         }
-        let (ext, c) = (m.config.ext_size, m.config.num_cls);
-        push(format!("{sa}.ext_mu"), vec![1, 1, ext], 0, &m.ext_mu);
+        let (ext, c, rows) = (m.config.ext_size, m.config.num_cls, m.config.init_rows());
+        push(format!("{sa}.ext_mu"), vec![1, rows, ext], 0, &m.ext_mu);
         push(
             format!("{sa}.ext_log_sigma"),
-            vec![1, 1, ext],
+            vec![1, rows, ext],
             0,
             &self.model.ext_log_sigma,
         );
-        push(format!("{sa}.int_mu"), vec![1, 1, c], 0, &m.int_mu);
+        push(format!("{sa}.int_mu"), vec![1, rows, c], 0, &m.int_mu);
         push(
             format!("{sa}.int_log_sigma"),
-            vec![1, 1, c],
+            vec![1, rows, c],
             0,
             &self.model.int_log_sigma,
         );
@@ -729,13 +729,13 @@ impl GoldModel {
             "gold.sa.ext0",
             &m.ext_mu,
             &m.ext_log_sigma,
-            Reparam::prior(k, ext, sample_seed(sd0, 0)),
+            cfg.init_reparam(ext, sample_seed(sd0, 0)),
         )?;
         let mut logits = g.reparam(
             "gold.sa.logits0",
             &m.int_mu,
             &m.int_log_sigma,
-            Reparam::prior(k, c, sample_seed(sd0, 1)),
+            cfg.init_reparam(c, sample_seed(sd0, 1)),
         )?;
         let mut iters = vec![];
         for it in 0..cfg.num_iterations {
@@ -1438,12 +1438,17 @@ impl GoldTrainable {
             )?;
             dlogits = dlin;
             ds_ext = ds_ext_prev;
+            if cfg.bilevel {
+                // Straight through to the initial slots: the earlier iterations get no
+                // gradient.
+                break;
+            }
         }
         let sd0 = acts.init_seed;
         g.reparam_backward(
             "gold.d.logits0",
             &self.model.int_log_sigma,
-            Reparam::prior(k, c, sample_seed(sd0, 1)),
+            cfg.init_reparam(c, sample_seed(sd0, 1)),
             &dlogits,
             &grads.of(&m.int_mu)?,
             &grads.of(&self.model.int_log_sigma)?,
@@ -1452,7 +1457,7 @@ impl GoldTrainable {
         g.reparam_backward(
             "gold.d.ext0",
             &self.model.ext_log_sigma,
-            Reparam::prior(k, ext, sample_seed(sd0, 0)),
+            cfg.init_reparam(ext, sample_seed(sd0, 0)),
             &ds_ext,
             &grads.of(&m.ext_mu)?,
             &grads.of(&self.model.ext_log_sigma)?,
@@ -1996,6 +2001,11 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
             vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; n]
         } else if name.ends_with(".protos") {
             (0..n).map(normal).collect()
+        } else if cfg.learned_slots && name.ends_with("_mu") {
+            // Distinct starts, at the spread the shared Gaussian draws them with.
+            (0..n).map(normal).collect()
+        } else if cfg.learned_slots && name.ends_with("_log_sigma") {
+            vec![LEARNED_SLOT_LOG_SIGMA; n]
         } else if name.ends_with("pos_embed") {
             (0..n).map(|i| 0.02 * normal(i)).collect()
         } else if shape.len() >= 2 && !name.contains("_mu") && !name.contains("log_sigma") {
@@ -2009,6 +2019,11 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
     }
     GoldWeights::new(cfg.clone(), tensors, "init")
 }
+
+/// Initial log σ of each slot's own Gaussian (`learned_slots`): σ ≈ 0.1, so the learned
+/// starts (spread 1) and not the noise tell the slots apart, while some noise remains for
+/// training to widen (BO-QSA's queries have none).
+const LEARNED_SLOT_LOG_SIGMA: f32 = -2.3;
 
 /// Initial gain of the attention's query and key projections: each 5.2× the default scale,
 /// so the slot-attention logits start with a spread of ~7 instead of ~0.26 (estimated from

@@ -107,6 +107,30 @@ pub fn forward_features(
     seed: Option<u32>,
     init: Option<u32>,
 ) -> GoldOutputs {
+    forward_core(w, image, h, wd, features, seed, init, None).0
+}
+
+/// Slot states [K][ext] and logits [K][C]: the initial ones and those entering the last
+/// iteration.
+struct SlotStates {
+    init: (Vec<f32>, Vec<f32>),
+    pre_last: (Vec<f32>, Vec<f32>),
+}
+
+/// [`forward_features`]; with `frozen` weights θ₀ and `bilevel`, the surrogate whose
+/// gradient at θ = θ₀ is the bi-level one: the iterations before the last run at θ₀, and
+/// the last one starts from their output plus init(θ) − init(θ₀).
+#[allow(clippy::too_many_arguments)]
+fn forward_core(
+    w: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    features: Option<&[f32]>,
+    seed: Option<u32>,
+    init: Option<u32>,
+    frozen: Option<&GoldWeights>,
+) -> (GoldOutputs, SlotStates) {
     let cfg = &w.config;
     let gseed = |step: usize| seed.map(|s| crate::gold::train::gumbel_seed(s, step));
     let (k, c, int, ext, slot, f) = (
@@ -201,13 +225,32 @@ pub fn forward_features(
     let mut s_ext = r::reparam(
         ext_mu,
         w.get(&format!("{sa}.ext_log_sigma")),
-        &Reparam::prior(k, ext, sample_seed(sd0, 0)),
+        &cfg.init_reparam(ext, sample_seed(sd0, 0)),
     );
     let mut logits = r::reparam(
         int_mu,
         w.get(&format!("{sa}.int_log_sigma")),
-        &Reparam::prior(k, c, sample_seed(sd0, 1)),
+        &cfg.init_reparam(c, sample_seed(sd0, 1)),
     );
+    let init_state = (s_ext.clone(), logits.clone());
+    let iterations = cfg.num_iterations;
+    let first = match frozen {
+        Some(w0) if cfg.bilevel && iterations > 1 => {
+            let (_, st0) = forward_core(w0, image, h, wd, features, seed, init, None);
+            // sg(s) + init(θ) − sg(init(θ)), in f64 so that θ = θ₀ gives s exactly.
+            let shift = |s0: &[f32], now: &[f32], then: &[f32]| -> Vec<f32> {
+                s0.iter()
+                    .zip(now.iter().zip(then))
+                    .map(|(&a, (&b, &c))| (a as f64 + b as f64 - c as f64) as f32)
+                    .collect()
+            };
+            s_ext = shift(&st0.pre_last.0, &s_ext, &st0.init.0);
+            logits = shift(&st0.pre_last.1, &logits, &st0.init.1);
+            iterations - 1
+        }
+        _ => 0,
+    };
+    let mut pre_last = (vec![], vec![]);
     let mut attn = vec![];
     // protos_hat transposed, for h · êᵀ.
     let mut ph_t = vec![0.0; int * c];
@@ -217,7 +260,10 @@ pub fn forward_features(
         }
     }
     let gw = |g: &str, p: &str| w.get(&format!("{sa}.{g}.{p}"));
-    for it in 0..cfg.num_iterations {
+    for it in first..iterations {
+        if it + 1 == iterations {
+            pre_last = (s_ext.clone(), logits.clone());
+        }
         let pi = softmax_rows(&logits, c, cfg.tau, gseed(it));
         let s_int = matmul(&pi, &protos_hat, k, c, int);
         let mut slots = vec![0.0; k * slot];
@@ -436,7 +482,7 @@ pub fn forward_features(
             recon[p * f + t] = v as f32;
         }
     }
-    GoldOutputs {
+    let out = GoldOutputs {
         feat,
         attn,
         logits: gamma,
@@ -450,7 +496,14 @@ pub fn forward_features(
         ext_post,
         bck_post,
         out_bck,
-    }
+    };
+    (
+        out,
+        SlotStates {
+            init: init_state,
+            pre_last,
+        },
+    )
 }
 
 /// 4×4 RGB patches of the image resized to 4·grid, [N][48], each value replaced by the
@@ -576,7 +629,36 @@ pub fn train_loss_target(
     init: Option<u32>,
     lw: &crate::gold::train::LossWeights,
 ) -> crate::gold::train::LossBreakdown {
-    let o = forward_features(w, image, h, wd, target, seed, init);
+    loss_of(
+        w,
+        &forward_features(w, image, h, wd, target, seed, init),
+        lw,
+    )
+}
+
+/// [`train_loss_target`] of the bi-level surrogate at θ = `w` around θ₀ = `frozen` (see
+/// `GoldConfig::bilevel`): its finite differences at θ₀ are the bi-level gradient.
+#[allow(clippy::too_many_arguments)]
+pub fn train_loss_bilevel(
+    w: &GoldWeights,
+    frozen: &GoldWeights,
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    target: Option<&[f32]>,
+    seed: Option<u32>,
+    init: Option<u32>,
+    lw: &crate::gold::train::LossWeights,
+) -> crate::gold::train::LossBreakdown {
+    let (o, _) = forward_core(w, image, h, wd, target, seed, init, Some(frozen));
+    loss_of(w, &o, lw)
+}
+
+fn loss_of(
+    w: &GoldWeights,
+    o: &GoldOutputs,
+    lw: &crate::gold::train::LossWeights,
+) -> crate::gold::train::LossBreakdown {
     let f = w.config.feat;
     let sq = |a: f32, b: f32| (a as f64 - b as f64).powi(2);
     let rec: f64 = o.recon.iter().zip(&o.target).map(|(&a, &b)| sq(a, b)).sum();
