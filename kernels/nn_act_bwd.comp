@@ -1,6 +1,6 @@
 #version 450
 // Backward of an activation: dx = dy · act'(x) for i < n, x the pre-activation (for ReLU
-// the output serves as well, since y > 0 ⇔ x > 0); GELU' = Φ(x) + x φ(x) with the same
+// the output serves as well, since y > 0 ⇔ x > 0; for ReLU6 too, 0 < y < 6 ⇔ 0 < x < 6); GELU' = Φ(x) + x φ(x) with the same
 // A&S erf as the forward. With `accumulate` dx is added to. One invocation per element,
 // 256 per workgroup, 2D grid.
 #extension GL_GOOGLE_include_directive : require
@@ -28,6 +28,8 @@ void main() {
     float d = 1.0;
     if (pc.act == ACT_RELU) {
         d = v > 0.0 ? 1.0 : 0.0;
+    } else if (pc.act == ACT_RELU6) {
+        d = v > 0.0 && v < 6.0 ? 1.0 : 0.0;
     } else if (pc.act == ACT_GELU) {
         d = 0.5 * (1.0 + nn_erf(v * 0.7071067811865476))
             + v * 0.3989422804014327 * exp(-0.5 * v * v);

@@ -93,6 +93,8 @@ fn push_constant_mirrors_match_reflection() {
     kernels::NN_ELTWISE.check_push_layout(s, &f).unwrap();
     let (s, f) = nn::Im2colPush::layout();
     kernels::NN_IM2COL.check_push_layout(s, &f).unwrap();
+    let (s, f) = nn::DepthwisePush::layout();
+    kernels::NN_DEPTHWISE.check_push_layout(s, &f).unwrap();
     let (s, f) = nn::GruPush::layout();
     kernels::NN_GRU.check_push_layout(s, &f).unwrap();
     let (s, f) = nn::ReducePush::layout();

@@ -575,3 +575,63 @@ fn vit_file_with_missing_and_misshaped_tensors_is_refused() {
         "{e}"
     );
 }
+
+/// EfficientNet-Lite0 (random weights of the real shapes) on the device vs the CPU
+/// reference: up to 16 blocks of GEMMs (k ≤ 1152) and depthwise convolutions, ReLU6 and
+/// residual sums, each within ~1e-6 relative. Worst measured on lavapipe 1.9e-6 (stage 7,
+/// all 16 blocks); ×10.
+const EFFNET_TOL: f64 = 2e-5;
+
+#[test]
+fn efficientnet_matches_reference_at_every_stage() {
+    use sago_engine::gold::effnet::{random_weights, EffNet, EffNetConfig, EffNetWeights};
+    let ctx = context();
+    let all = random_weights(5);
+    let mut r = rng(6);
+    let (h, wd) = (30, 37);
+    let image: Vec<f32> = (0..3 * h * wd).map(|_| r.gen_range(0.0f32..1.0)).collect();
+    // Even and odd sides through the stride-2 "same" paddings (36: 18, 9, 5, 3, 2; 40: 20,
+    // 10, 5, 3, 2), one stage of each kind, and the last.
+    for (size, stage, grid) in [(36, 1, 18), (40, 3, 5), (36, 5, 3), (33, 7, 2)] {
+        let cfg = EffNetConfig::lite0(size, stage);
+        assert_eq!(cfg.grid(), grid, "{size} px stage {stage}");
+        let w = EffNetWeights::new(cfg.clone(), &all, "lite0.safetensors").unwrap();
+        let (want, n) = sago_engine::reference::effnet::forward(&w, &image, h, wd);
+        assert_eq!(n, grid);
+        let net = EffNet::upload(&ctx, &w).unwrap();
+        let mut g = Graph::new(&ctx).unwrap();
+        let img = g.input("test.image", &[1, 3, h, wd], &image).unwrap();
+        let out = net.forward(&mut g, &img).unwrap();
+        let prog = ctx.build(&g.rec).unwrap();
+        ctx.run(&prog).unwrap();
+        assert_eq!(out.features.shape, vec![grid * grid, cfg.channels()]);
+        let got = out.features.download(&ctx).unwrap();
+        let e = rel_err(&got, &want);
+        let live = want.iter().filter(|&&v| v != 0.0).count();
+        eprintln!(
+            "effnet {size} px stage {stage}: {e:.2e} ({live}/{} nonzero)",
+            want.len()
+        );
+        assert!(live > want.len() / 4, "stage {stage}: mostly zero features");
+        assert!(e <= EFFNET_TOL, "effnet {size} px stage {stage}: {e:.2e}");
+        drop((net, g, img, out, prog));
+    }
+    // Missing and mis-shaped tensors are listed; a stage beyond 7 is refused.
+    let mut bad = all.clone();
+    bad.remove("blocks.9.depthwise.bias");
+    bad.get_mut("blocks.2.project.weight").unwrap().shape = vec![24, 143];
+    let e = EffNetWeights::new(EffNetConfig::lite0(64, 3), &bad, "lite0.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("lite0.safetensors")
+            && e.contains("missing (1): blocks.9.depthwise.bias [672]")
+            && e.contains("blocks.2.project.weight: [24, 143], expected [24, 144]"),
+        "{e}"
+    );
+    let e = EffNetWeights::new(EffNetConfig::lite0(64, 8), &all, "x")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stage 8"), "{e}");
+    finish(ctx);
+}

@@ -3,8 +3,8 @@
 
 use rand::Rng;
 use sago_engine::nn::{
-    upload, upload_linear, Act, BiasAxis, Conv2d, DType, Gather, GemmKernel, GemmShape, Graph, Gru,
-    ReduceOp, Scatter, SoftmaxMode, Tensor,
+    upload, upload_linear, Act, BiasAxis, Conv2d, DType, Depthwise, Gather, GemmKernel, GemmShape,
+    Graph, Gru, Padding, ReduceOp, Scatter, SoftmaxMode, Tensor,
 };
 use sago_engine::reference::nn as r;
 use sago_engine::Context;
@@ -29,6 +29,9 @@ const ELTWISE_TOL: f64 = 5e-7;
 /// Convolution as im2col + GEMM against the direct f64 loop; k up to 1600. Worst measured
 /// 1.3e-6 (64 channels, 5×5); ×4.
 const CONV_TOL: f64 = 5e-6;
+/// Depthwise convolution: at most 49 f32 products summed in order against the f64 loop, then
+/// ReLU6. Worst measured on lavapipe 6.0e-7 (144 channels of 32×32, 5×5); ×3.
+const DEPTHWISE_TOL: f64 = 2e-6;
 /// GRU: two GEMMs (k = 122, pre-activations up to ~6) then σ/tanh in f32. Worst measured
 /// 2.0e-6 (8×122); ×2.5.
 const GRU_TOL: f64 = 5e-6;
@@ -463,6 +466,119 @@ fn conv2d_matches_direct_convolution() {
         eprintln!("conv {dims:?} → {cout}, k{k} s{s} p{p}: {e:.2e}");
         assert!(e <= CONV_TOL, "conv {dims:?}: {e:.2e}");
     }
+    finish(ctx);
+}
+
+fn depthwise_case(
+    ctx: &Context,
+    (b, c, h, w): (usize, usize, usize, usize),
+    k: usize,
+    stride: usize,
+    pad: Padding,
+    seed: u64,
+) -> f64 {
+    let mut rr = rng(seed);
+    // Scaled so that ReLU6 clips some outputs at each end.
+    let x: Vec<f32> = randv(&mut rr, (b * c * h * w).max(1))
+        .iter()
+        .map(|v| 4.0 * v)
+        .collect();
+    let wt = randv(&mut rr, (c * k * k).max(1));
+    let bias = randv(&mut rr, c.max(1));
+    let mut g = Graph::new(ctx).unwrap();
+    let dw = Depthwise {
+        name: "test.dw".into(),
+        channels: c,
+        kernel: k,
+        stride,
+        pad,
+        weight: g.input("test.dw.weight", &[wt.len()], &wt).unwrap(),
+        bias: Some(g.input("test.dw.bias", &[bias.len()], &bias).unwrap()),
+    };
+    // Shaped by hand: a 0-channel input still has a (1-element) buffer.
+    let mut tx = g.input("test.x", &[x.len()], &x).unwrap();
+    tx.shape = vec![b, c, h, w];
+    let y = g.depthwise("test.y", &tx, &dw, Act::Relu6).unwrap();
+    run_graph(ctx, g);
+    let n = b * c * h * w;
+    let (want, oh, ow) = r::depthwise(
+        &x[..n],
+        (b, c, h, w),
+        &wt,
+        Some(&bias),
+        (k, stride),
+        pad,
+        Act::Relu6,
+    );
+    assert_eq!(y.shape, vec![b, c, oh, ow]);
+    if want.is_empty() {
+        return 0.0;
+    }
+    let got = y.download(ctx).unwrap();
+    assert!(got.contains(&6.0) || want.len() < 50, "no output reached 6");
+    rel_err(&got, &want)
+}
+
+#[test]
+fn depthwise_matches_direct_convolution() {
+    let ctx = context();
+    // EfficientNet's 3×3 and 5×5 at strides 1 and 2 with "same" padding (even and odd sizes:
+    // at stride 2 an even side pads one more after than before), symmetric padding, 0 and
+    // 1 channel, a 1×1 image, a kernel larger than the image, row segments (planes · Ho)
+    // about the 256-wide workgroup, and a large map.
+    let same = Padding::Same;
+    for (i, (dims, k, s, p)) in [
+        ((1, 0, 5, 5), 3, 1, same),
+        ((1, 1, 1, 1), 3, 1, same),
+        ((1, 1, 1, 1), 5, 2, same),
+        ((1, 1, 7, 9), 3, 2, same),
+        ((1, 3, 8, 8), 3, 2, same),
+        ((1, 3, 8, 8), 5, 2, same),
+        ((1, 3, 9, 11), 5, 2, same),
+        ((2, 5, 6, 7), 5, 1, same),
+        ((1, 4, 3, 3), 7, 1, same),
+        ((1, 2, 10, 10), 3, 1, Padding::Symmetric(0)),
+        ((1, 2, 10, 10), 5, 2, Padding::Symmetric(2)),
+        ((1, 257, 1, 4), 3, 1, same),
+        ((1, 255, 1, 4), 5, 1, same),
+        ((1, 1, 257, 3), 3, 1, same),
+        ((1, 96, 64, 64), 3, 2, same),
+        ((1, 144, 32, 32), 5, 1, same),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let e = depthwise_case(&ctx, dims, k, s, p, 100 + i as u64);
+        eprintln!("depthwise {dims:?} k{k} s{s} {p:?}: {e:.2e}");
+        assert!(e <= DEPTHWISE_TOL, "depthwise {dims:?} k{k} s{s}: {e:.2e}");
+    }
+    // Refusals name the op and what was expected.
+    let mut g = Graph::new(&ctx).unwrap();
+    let x = g.input("test.x", &[1, 2, 4, 4], &[0.0; 32]).unwrap();
+    let mk = |k: usize, c: usize, g: &Graph| Depthwise {
+        name: "test.dw".into(),
+        channels: c,
+        kernel: k,
+        stride: 1,
+        pad: Padding::Symmetric(0),
+        weight: g
+            .input("test.dw.w", &[k * k * c], &vec![0.0; k * k * c])
+            .unwrap(),
+        bias: None,
+    };
+    let e = g
+        .depthwise("test.y", &x, &mk(8, 2, &g), Act::None)
+        .unwrap_err();
+    assert!(e.to_string().contains("kernel 8"), "{e}");
+    let e = g
+        .depthwise("test.y", &x, &mk(3, 3, &g), Act::None)
+        .unwrap_err();
+    assert!(e.to_string().contains("[B, 3, H, W]"), "{e}");
+    let e = g
+        .depthwise("test.y", &x, &mk(5, 2, &g), Act::None)
+        .unwrap_err();
+    assert!(e.to_string().contains("smaller than the 5x5 kernel"), "{e}");
+    drop((g, x));
     finish(ctx);
 }
 

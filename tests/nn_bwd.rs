@@ -111,10 +111,11 @@ fn gemm_reference_matches_finite_differences() {
 fn pointwise_references_match_finite_differences() {
     let mut rr = rng(2);
     let mut worst = 0.0f64;
-    // Activations, away from ReLU's kink.
-    for act in [Act::None, Act::Relu, Act::Gelu] {
+    // Activations, away from the kinks (ReLU6's at 0 and 6: x up to ±8.2, 0.2 from 6).
+    for act in [Act::None, Act::Relu, Act::Gelu, Act::Relu6] {
+        let scale = if act == Act::Relu6 { 4.0 } else { 1.0 };
         let mut x: Vec<f32> = (0..40)
-            .map(|i| (0.05 + 2.0 * (i as f32 / 40.0)) * if i % 2 == 0 { 1.0 } else { -1.0 })
+            .map(|i| scale * (0.05 + 2.0 * (i as f32 / 40.0)) * if i % 2 == 0 { 1.0 } else { -1.0 })
             .collect();
         let w = randv(&mut rr, x.len());
         let g = rb::act_backward(&x, act, &w);
@@ -414,8 +415,15 @@ fn act_backward_matches_reference() {
     let mut rr = rng(12);
     let mut worst = 0.0f64;
     for n in [1usize, 255, 257, 100_003] {
-        for (act, acc) in [(Act::Relu, false), (Act::Gelu, true), (Act::None, true)] {
-            let x: Vec<f32> = (0..n).map(|_| rr.gen_range(-4.0f32..4.0)).collect();
+        for (act, acc) in [
+            (Act::Relu, false),
+            (Act::Gelu, true),
+            (Act::None, true),
+            (Act::Relu6, false),
+        ] {
+            // Past ReLU6's upper kink too.
+            let span = if act == Act::Relu6 { 8.0f32 } else { 4.0 };
+            let x: Vec<f32> = (0..n).map(|_| rr.gen_range(-span..span)).collect();
             let dy = randv(&mut rr, n);
             let d0 = randv(&mut rr, n);
             let mut g = Graph::new(&ctx).unwrap();

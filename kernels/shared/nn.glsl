@@ -4,6 +4,8 @@
 const uint ACT_NONE = 0u;
 const uint ACT_RELU = 1u;
 const uint ACT_GELU = 2u;
+// min(max(x, 0), 6): EfficientNet-Lite's activation.
+const uint ACT_RELU6 = 3u;
 
 // erf by Abramowitz & Stegun 7.1.26 (|error| ≤ 1.5e-7), enough for f32 GELU.
 float nn_erf(float x) {
@@ -22,6 +24,9 @@ float nn_act(float x, uint act) {
     }
     if (act == ACT_GELU) {
         return 0.5 * x * (1.0 + nn_erf(x * 0.7071067811865476));
+    }
+    if (act == ACT_RELU6) {
+        return clamp(x, 0.0, 6.0);
     }
     return x;
 }

@@ -502,3 +502,102 @@ fn features_are_cached_once_and_train_a_cached_model() {
     drop(f);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `sago-gold features --backbone efficientnet-lite0`: random weights of the real shapes,
+/// marked as the pinned file's conversion, stand in for the fetched file in a cache folder
+/// of the test. Stage 3 at 32 px is a 4×4×40 map; the id names the backbone, the stage, the
+/// size and the weights, and rebuilds the same spec.
+#[test]
+fn efficientnet_features_are_cached_from_the_fetched_file() {
+    use sago_tools::backbone::features::{parse_id, FeatureSpec};
+    let dir = tmp("effnet");
+    let data = dir.join("ds");
+    let spec = DatasetSpec {
+        seed: 3,
+        train: 1,
+        test: 1,
+        scene: SynthConfig {
+            views: 2,
+            width: 32,
+            height: 24,
+            supersample: 1,
+            points: 100,
+            threads: 1,
+            ..SynthConfig::default()
+        },
+    };
+    write_dataset(&data, &spec, |_, _| {}).unwrap();
+    let pinned = sago_tools::backbone::pinned("efficientnet-lite0").unwrap();
+    let meta = BTreeMap::from([(
+        "source_sha256".to_string(),
+        pinned.member_sha256.to_string(),
+    )]);
+    let w = sago_engine::gold::effnet::random_weights(11);
+    let bytes = sago_engine::gold::safetensors::serialize(&w, &meta);
+    let cache = dir.join("cache");
+    std::fs::create_dir_all(cache.join("backbones")).unwrap();
+    let fetched = cache.join("backbones/efficientnet-lite0.safetensors");
+    std::fs::write(&fetched, &bytes).unwrap();
+    let run = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+            .env("SAGO_CACHE", &cache)
+            .args([
+                "features",
+                "--backbone",
+                "efficientnet-lite0",
+                "--data",
+                s(&data),
+            ])
+            .args(extra)
+            .arg("--json")
+            .output()
+            .unwrap();
+        (o.status.success(), o)
+    };
+    let (okay, o) = run(&["--layer", "3", "--image-size", "32"]);
+    assert!(okay, "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (
+            j["scenes_written"].clone(),
+            j["views"].clone(),
+            j["grid"].clone(),
+            j["channels"].clone()
+        ),
+        (2.into(), 4.into(), 4.into(), 40.into()),
+        "{j}"
+    );
+    let f = SceneFile::open(data.join("train/train_00000.sago")).unwrap();
+    let x = f.features().expect("features section");
+    assert_eq!((x.grid_h, x.grid_w, x.channels), (4, 4, 40));
+    let id = x.backbone.to_string();
+    assert!(
+        id.starts_with("efficientnet-lite0 layer 3 32px weights "),
+        "{id}"
+    );
+    assert_eq!(parse_id(&id), Some(("efficientnet-lite0", 3, 32)));
+    let v0: Vec<f32> = f
+        .features_view(0)
+        .unwrap()
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    assert_eq!(v0.len(), 4 * 4 * 40);
+    assert!(v0.iter().all(|v| v.is_finite()) && v0.iter().any(|&v| v != 0.0));
+    drop(f);
+    // The id rebuilds the same spec from the same file; a second run leaves the scenes.
+    let again = FeatureSpec::new("efficientnet-lite0", 3, 32, Some(&fetched), &mut |_| {}).unwrap();
+    assert_eq!(again.id, id);
+    let (okay, o) = run(&["--layer", "3", "--image-size", "32"]);
+    assert!(okay, "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["scenes_unchanged"], 2, "{j}");
+    // A stage beyond the seventh is refused, naming the flag.
+    let (okay, o) = run(&["--layer", "8", "--image-size", "32"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !okay && err.contains("--layer 8") && err.contains("1..=7"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -32,6 +32,7 @@ pub fn init_seed(seed: Option<u32>) -> u32 {
     seed.unwrap_or(INFERENCE_INIT_SEED)
 }
 
+pub mod effnet;
 pub mod safetensors;
 pub mod train;
 pub mod vit;

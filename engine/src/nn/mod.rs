@@ -12,7 +12,7 @@ pub mod random;
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_P2,
+    NN_DEPTHWISE, NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_P2,
     NN_GEMM_DIRECT_P2_R4, NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_R4, NN_GEMM_DIRECT_P2_TA_TB,
     NN_GEMM_DIRECT_P2_TA_TB_R4, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_P2_TB_R4, NN_GEMM_DIRECT_WF16,
     NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE,
@@ -103,6 +103,24 @@ crate::push_constants! {
         pub pad: u32,
         pub out_h: u32,
         pub out_w: u32,
+    }
+}
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_depthwise.comp.
+    pub struct DepthwisePush {
+        pub planes: u32,
+        pub channels: u32,
+        pub height: u32,
+        pub width: u32,
+        pub kernel: u32,
+        pub stride: u32,
+        pub pad_top: u32,
+        pub pad_left: u32,
+        pub out_h: u32,
+        pub out_w: u32,
+        pub has_bias: u32,
+        pub act: u32,
     }
 }
 
@@ -210,6 +228,8 @@ pub enum Act {
     Relu,
     /// x · Φ(x) with the exact erf (Hugging Face ViT's "gelu").
     Gelu,
+    /// min(max(x, 0), 6) (EfficientNet-Lite).
+    Relu6,
 }
 
 impl Act {
@@ -218,6 +238,7 @@ impl Act {
             Act::None => 0,
             Act::Relu => 1,
             Act::Gelu => 2,
+            Act::Relu6 => 3,
         }
     }
 }
@@ -497,6 +518,53 @@ impl Conv2d {
             (wp - self.kernel) / self.stride + 1,
         ))
     }
+}
+
+/// How a convolution pads each spatial axis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Padding {
+    /// `p` zeros before and after (PyTorch `padding = p`).
+    Symmetric(usize),
+    /// TensorFlow's "same": ⌈n / stride⌉ outputs, the padding they need split with the
+    /// larger half after (EfficientNet's `Conv2dStaticSamePadding`).
+    Same,
+}
+
+impl Padding {
+    /// (outputs, zeros before) of an axis of `n` inputs; None when the kernel does not fit
+    /// or the stride is 0.
+    pub fn resolve(self, n: usize, kernel: usize, stride: usize) -> Option<(usize, usize)> {
+        if stride == 0 || kernel == 0 {
+            return None;
+        }
+        match self {
+            Padding::Symmetric(p) => {
+                let np = n + 2 * p;
+                (np >= kernel).then(|| ((np - kernel) / stride + 1, p))
+            }
+            Padding::Same => {
+                let out = n.div_ceil(stride);
+                let total = ((out.max(1) - 1) * stride + kernel).saturating_sub(n);
+                Some((out, total / 2))
+            }
+        }
+    }
+}
+
+/// Largest depthwise kernel side `nn_depthwise` holds in registers (`MAX_K`).
+pub const DEPTHWISE_MAX_KERNEL: usize = 7;
+
+/// A depthwise convolution (groups = channels), PyTorch layout W [C][1][k][k] held as
+/// [C][k·k].
+#[derive(Clone, Debug)]
+pub struct Depthwise {
+    pub name: String,
+    pub channels: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub pad: Padding,
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
 }
 
 /// A LayerNorm's affine parameters.
@@ -1313,6 +1381,77 @@ impl<'c> Graph<'c> {
         s.act = act;
         self.gemm(&s, &conv.weight, &cols, conv.bias.as_ref(), &y, &conv.name)?;
         Ok((cols, y))
+    }
+
+    /// Depthwise convolution of x [B, C, H, W] → [B, C, Ho, Wo] (`nn_depthwise`), the
+    /// activation fused.
+    pub fn depthwise(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        dw: &Depthwise,
+        act: Act,
+    ) -> Result<Tensor> {
+        let op = format!("depthwise `{name}`");
+        Self::check_f32(x, &op)?;
+        if x.shape.len() != 4 || x.shape[1] != dw.channels {
+            return Err(Error::Invalid(format!(
+                "{op}: input `{}` {:?} should be [B, {}, H, W]",
+                x.name, x.shape, dw.channels
+            )));
+        }
+        if dw.kernel == 0 || dw.kernel > DEPTHWISE_MAX_KERNEL || dw.stride == 0 {
+            return Err(Error::Invalid(format!(
+                "{op}: kernel {} and stride {} (kernel 1..={DEPTHWISE_MAX_KERNEL}, stride ≥ 1)",
+                dw.kernel, dw.stride
+            )));
+        }
+        let kk = dw.kernel * dw.kernel;
+        Self::check_f32(&dw.weight, &op)?;
+        Self::check_len(&dw.weight, dw.channels * kk, &op)?;
+        if let Some(b) = &dw.bias {
+            Self::check_f32(b, &op)?;
+            Self::check_len(b, dw.channels, &op)?;
+        }
+        let (b, c, h, w) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+        let axis = |n: usize| {
+            dw.pad.resolve(n, dw.kernel, dw.stride).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "{op}: a {h}x{w} input with padding {:?} is smaller than the {}x{} kernel",
+                    dw.pad, dw.kernel, dw.kernel
+                ))
+            })
+        };
+        let ((oh, top), (ow, left)) = (axis(h)?, axis(w)?);
+        let y = self.tensor(name, &[b, c, oh, ow])?;
+        let rows = b * c * oh;
+        if rows > 0 && ow > 0 {
+            self.rec.dispatch(
+                Dispatch::new(&NN_DEPTHWISE)
+                    .groups(grid(u32_of("groups", rows.div_ceil(256))?))
+                    .bind("src", &x.buf)
+                    .bind("weight", &dw.weight.buf)
+                    .bind("bias", dw.bias.as_ref().map_or(&self.dummy, |t| &t.buf))
+                    .bind("dst", &y.buf)
+                    .push(&DepthwisePush {
+                        planes: u32_of("planes", b * c)?,
+                        channels: u32_of("channels", c)?,
+                        height: u32_of("height", h)?,
+                        width: u32_of("width", w)?,
+                        kernel: dw.kernel as u32,
+                        stride: u32_of("stride", dw.stride)?,
+                        pad_top: u32_of("pad", top)?,
+                        pad_left: u32_of("pad", left)?,
+                        out_h: u32_of("out_h", oh)?,
+                        out_w: u32_of("out_w", ow)?,
+                        has_bias: dw.bias.is_some() as u32,
+                        act: act.code(),
+                    })
+                    .label(format!("nn_depthwise {name}"))
+                    .items((rows * ow) as u64),
+            );
+        }
+        Ok(y)
     }
 
     /// One GRU step h' = GRU(x, h) for rows of x [N, in] and h [N, H].

@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod bandwidth;
 pub mod densify;
+pub mod effnet;
 pub mod gold;
 pub mod loss;
 pub mod nn;

@@ -38,6 +38,7 @@ pub fn act(x: f64, a: Act) -> f64 {
         Act::None => x,
         Act::Relu => x.max(0.0),
         Act::Gelu => 0.5 * x * (1.0 + erf(x / std::f64::consts::SQRT_2)),
+        Act::Relu6 => x.clamp(0.0, 6.0),
     }
 }
 
@@ -241,6 +242,80 @@ pub fn conv2d(
             }
         }
     }
+    (y, oh, ow)
+}
+
+/// Direct grouped 2D convolution of x [B][Cin][H][W] with W [Cout][Cin/groups][k][k] into
+/// [B][Cout][Ho][Wo], input pixel (oy·stride + dy − top, ox·stride + dx − left), zero
+/// outside: any padding, symmetric or not.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_grouped(
+    x: &[f32],
+    (b, cin, h, w): (usize, usize, usize, usize),
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    (cout, groups): (usize, usize),
+    (k, stride): (usize, usize),
+    (top, left): (usize, usize),
+    (oh, ow): (usize, usize),
+    a: Act,
+) -> Vec<f32> {
+    let (gin, gout) = (cin / groups.max(1), cout / groups.max(1));
+    let mut y = vec![0.0; b * cout * oh * ow];
+    for bi in 0..b {
+        for co in 0..cout {
+            let g = co / gout.max(1);
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = bias.map(|v| v[co] as f64).unwrap_or(0.0);
+                    for cj in 0..gin {
+                        let ci = g * gin + cj;
+                        for dy in 0..k {
+                            for dx in 0..k {
+                                let iy = (oy * stride + dy) as isize - top as isize;
+                                let ix = (ox * stride + dx) as isize - left as isize;
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                    continue;
+                                }
+                                let xv = x[((bi * cin + ci) * h + iy as usize) * w + ix as usize];
+                                let wv = weight[((co * gin + cj) * k + dy) * k + dx];
+                                acc += xv as f64 * wv as f64;
+                            }
+                        }
+                    }
+                    y[((bi * cout + co) * oh + oy) * ow + ox] = act(acc, a) as f32;
+                }
+            }
+        }
+    }
+    y
+}
+
+/// `nn_depthwise`: x [B][C][H][W] with W [C][k][k] (groups = C) into [B][C][Ho][Wo], the
+/// padding resolved as the op does. Returns (y, Ho, Wo).
+pub fn depthwise(
+    x: &[f32],
+    dims: (usize, usize, usize, usize),
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    (k, stride): (usize, usize),
+    pad: crate::nn::Padding,
+    a: Act,
+) -> (Vec<f32>, usize, usize) {
+    let (_, c, h, w) = dims;
+    let (oh, top) = pad.resolve(h, k, stride).unwrap_or((0, 0));
+    let (ow, left) = pad.resolve(w, k, stride).unwrap_or((0, 0));
+    let y = conv2d_grouped(
+        x,
+        dims,
+        weight,
+        bias,
+        (c, c),
+        (k, stride),
+        (top, left),
+        (oh, ow),
+        a,
+    );
     (y, oh, ow)
 }
 

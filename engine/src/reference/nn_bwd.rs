@@ -17,6 +17,13 @@ pub fn act_deriv(x: f64, a: Act) -> f64 {
                 0.0
             }
         }
+        Act::Relu6 => {
+            if x > 0.0 && x < 6.0 {
+                1.0
+            } else {
+                0.0
+            }
+        }
         Act::Gelu => {
             0.5 * (1.0 + erf(x / std::f64::consts::SQRT_2))
                 + x * (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt()

@@ -7,24 +7,42 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use sago_datasets::{update_scene, Features, SceneFile};
+use sago_engine::gold::effnet::{EffNet, EffNetConfig, EffNetWeights};
 use sago_engine::gold::vit::{Vit, VitConfig, VitWeights};
 use sago_engine::nn::{DType, Graph, Tensor};
 use sago_engine::{Context, Program};
 
 type Res<T> = Result<T, String>;
 
-/// What to extract: a ViT configuration (its layer and input size), its weights and an id.
+/// A backbone's checked weights, with its configuration (layer and input size).
+pub enum BackboneWeights {
+    Vit(VitWeights),
+    EffNet(EffNetWeights),
+}
+
+/// What to extract: a backbone at one layer and input size, its weights and an id.
 pub struct FeatureSpec {
-    pub config: VitConfig,
-    pub weights: VitWeights,
+    pub weights: BackboneWeights,
     /// Names the backbone, layer, input size and the weights' contents.
     pub id: String,
 }
 
+/// The converted file of a fetched backbone: `weights` if given, else the cache's, fetched
+/// now when missing.
+fn fetched(name: &str, weights: Option<&Path>, log: &mut dyn FnMut(&str)) -> Res<PathBuf> {
+    Ok(match weights {
+        Some(p) => p.to_path_buf(),
+        None => match super::fetch(name, None, None, log)? {
+            super::Fetched::Present(p) | super::Fetched::Written(p) => p,
+        },
+    })
+}
+
 impl FeatureSpec {
-    /// `name` is `dinov2-vits14` (weights: `weights`, else the fetched file, fetched now
-    /// when missing) or `dino-vitb8` (weights: `weights`, a `facebook/dino-vitb8` file);
-    /// `layer` 0 is the last block; `image_size` a multiple of the patch.
+    /// `name` is `dinov2-vits14` or `efficientnet-lite0` (weights: `weights`, else the
+    /// fetched file, fetched now when missing) or `dino-vitb8` (weights: `weights`, a
+    /// `facebook/dino-vitb8` file); `layer` is a ViT block or an EfficientNet stage (1–7),
+    /// 0 the last; `image_size` a multiple of a ViT's patch.
     pub fn new(
         name: &str,
         layer: usize,
@@ -32,15 +50,21 @@ impl FeatureSpec {
         weights: Option<&Path>,
         log: &mut dyn FnMut(&str),
     ) -> Res<Self> {
-        let (config, path): (VitConfig, PathBuf) = match name {
-            "dinov2-vits14" => {
-                let path = match weights {
-                    Some(p) => p.to_path_buf(),
-                    None => match super::fetch(name, None, None, log)? {
-                        super::Fetched::Present(p) | super::Fetched::Written(p) => p,
-                    },
-                };
-                (VitConfig::dinov2_vits14(image_size, layer), path)
+        enum Cfg {
+            Vit(VitConfig),
+            EffNet(EffNetConfig),
+        }
+        let (config, path): (Cfg, PathBuf) = match name {
+            "dinov2-vits14" => (
+                Cfg::Vit(VitConfig::dinov2_vits14(image_size, layer)),
+                fetched(name, weights, log)?,
+            ),
+            "efficientnet-lite0" => {
+                let stage = if layer == 0 { 7 } else { layer };
+                let cfg = EffNetConfig::lite0(image_size, stage);
+                cfg.check()
+                    .map_err(|e| format!("--backbone {name} --layer {layer}: {e}"))?;
+                (Cfg::EffNet(cfg), fetched(name, weights, log)?)
             }
             "dino-vitb8" => {
                 let path = weights.ok_or(
@@ -51,34 +75,39 @@ impl FeatureSpec {
                     out_layer: layer,
                     ..VitConfig::default()
                 };
-                (cfg, path.to_path_buf())
+                (Cfg::Vit(cfg), path.to_path_buf())
             }
             other => {
                 return Err(format!(
-                    "unknown backbone `{other}` for features (dinov2-vits14, dino-vitb8)"
+                    "unknown backbone `{other}` for features (dinov2-vits14, efficientnet-lite0, dino-vitb8)"
                 ))
             }
         };
-        config
-            .check()
-            .map_err(|e| format!("--backbone {name}: {e}"))?;
+        let used = match &config {
+            Cfg::Vit(c) => {
+                c.check().map_err(|e| format!("--backbone {name}: {e}"))?;
+                c.used_layers()
+            }
+            Cfg::EffNet(c) => c.out_stage,
+        };
         let bytes =
             std::fs::read(&path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
         let id = format!(
-            "{name} layer {} {image_size}px weights {}",
-            config.used_layers(),
+            "{name} layer {used} {image_size}px weights {}",
             &super::sha256_hex(&bytes)[..16]
         );
+        let what = path.display().to_string();
         let (tensors, _) =
-            sago_engine::gold::safetensors::parse(&bytes, &path.display().to_string())
-                .map_err(|e| e.to_string())?;
-        let weights = VitWeights::new(config.clone(), &tensors, &path.display().to_string())
-            .map_err(|e| e.to_string())?;
-        Ok(FeatureSpec {
-            config,
-            weights,
-            id,
-        })
+            sago_engine::gold::safetensors::parse(&bytes, &what).map_err(|e| e.to_string())?;
+        let weights = match config {
+            Cfg::Vit(c) => BackboneWeights::Vit(
+                VitWeights::new(c, &tensors, &what).map_err(|e| e.to_string())?,
+            ),
+            Cfg::EffNet(c) => BackboneWeights::EffNet(
+                EffNetWeights::new(c, &tensors, &what).map_err(|e| e.to_string())?,
+            ),
+        };
+        Ok(FeatureSpec { weights, id })
     }
 
     /// The spec whose id is `id` (as [`FeatureSpec::new`] writes it), rebuilt from the
@@ -92,7 +121,7 @@ impl FeatureSpec {
                 "features `{id}`: not an id of the form `NAME layer N SIZEpx weights HASH`"
             ));
         };
-        if name != "dinov2-vits14" {
+        if super::pinned(name).is_err() {
             return Err(format!(
                 "features `{id}`: backbone {name} is not fetched; cache them with `sago-gold features --backbone {name} --layer {layer} --image-size {size} --weights FILE --data SCENES`"
             ));
@@ -121,10 +150,16 @@ pub fn parse_id(id: &str) -> Option<(&str, usize, usize)> {
     }
 }
 
+/// A backbone on the device.
+enum Net {
+    Vit(Box<Vit>),
+    EffNet(Box<EffNet>),
+}
+
 /// The backbone on the device and one forward program per view size.
 pub struct Extractor {
     pub id: String,
-    vit: Vit,
+    net: Net,
     programs: BTreeMap<(u32, u32), (Tensor, Tensor, Program)>,
 }
 
@@ -140,20 +175,32 @@ pub enum Extracted {
 
 impl Extractor {
     pub fn new(ctx: &Context, spec: &FeatureSpec) -> Res<Self> {
-        let vit = Vit::upload(ctx, &spec.weights, DType::F32).map_err(|e| e.to_string())?;
+        let e = |e: sago_engine::Error| e.to_string();
+        let net = match &spec.weights {
+            BackboneWeights::Vit(w) => {
+                Net::Vit(Box::new(Vit::upload(ctx, w, DType::F32).map_err(e)?))
+            }
+            BackboneWeights::EffNet(w) => Net::EffNet(Box::new(EffNet::upload(ctx, w).map_err(e)?)),
+        };
         Ok(Extractor {
             id: spec.id.clone(),
-            vit,
+            net,
             programs: BTreeMap::new(),
         })
     }
 
     pub fn grid(&self) -> usize {
-        self.vit.config.grid()
+        match &self.net {
+            Net::Vit(v) => v.config.grid(),
+            Net::EffNet(n) => n.config.grid(),
+        }
     }
 
     pub fn channels(&self) -> usize {
-        self.vit.config.hidden
+        match &self.net {
+            Net::Vit(v) => v.config.hidden,
+            Net::EffNet(n) => n.config.channels(),
+        }
     }
 
     /// Features [grid, grid, F] of an RGB8 image [H][W][3].
@@ -165,10 +212,13 @@ impl Extractor {
             let input = g
                 .tensor("features.input", &[1, 3, height as usize, width as usize])
                 .map_err(e)?;
-            let out = self.vit.forward(&mut g, &input).map_err(e)?;
+            let features = match &self.net {
+                Net::Vit(v) => v.forward(&mut g, &input).map_err(e)?.features,
+                Net::EffNet(n) => n.forward(&mut g, &input).map_err(e)?.features,
+            };
             let prog = ctx.build(&g.rec).map_err(e)?;
             self.programs
-                .insert((width, height), (input, out.features, prog));
+                .insert((width, height), (input, features, prog));
         }
         let (input, features, prog) = &self.programs[&(width, height)];
         ctx.upload(&input.buf, 0, bytemuck::cast_slice(&chw))
