@@ -2,6 +2,7 @@
 //! around each dispatch (uploads excluded); CPU baselines run in the same process on the
 //! same data. Every benchmark checks its GPU result before reporting it.
 
+mod backbone;
 mod bandwidth;
 mod batch;
 mod densify;
@@ -28,6 +29,7 @@ use serde_json::json;
 #[command(
     after_help = "Examples:\n  sago-bench devices\n  sago-bench sort --n 1M,4M,16M\n  \
                         sago-bench sort --n 4M --key-bits 45 --key64 --json\n  sago-bench scan --n 1M,16M,128M\n  sago-bench raster --json\n  sago-bench gemm\n  sago-bench gold-train --preset small\n  \
+                        sago-bench backbone --backbone efficientnet-lite0 --layer 3 --image-size 128\n  \
                         sago-bench densify --n 30K,300K\n  sago-bench reg3d --m 1000 --k 5 --d 32,122 --json"
 )]
 struct Cli {
@@ -102,6 +104,29 @@ enum Cmd {
         #[arg(long)]
         config: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 1)]
+        views: u32,
+        /// Also print the table per dispatch label (layer by layer).
+        #[arg(long)]
+        labels: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Frozen backbone views per second (`sago-gold features`' forward on a 128×128 view)
+    /// with the device time per kernel; the fetched weights (fetched when missing) or a file.
+    Backbone {
+        /// `dinov2-vits14` or `efficientnet-lite0`.
+        #[arg(long, default_value = "dinov2-vits14")]
+        backbone: String,
+        /// ViT block or EfficientNet stage (0: the last).
+        #[arg(long, default_value_t = 5)]
+        layer: usize,
+        /// The backbone's input side (views are resized to it).
+        #[arg(long, default_value_t = 224)]
+        image_size: usize,
+        /// Weights (safetensors) instead of the fetched file.
+        #[arg(long)]
+        weights: Option<std::path::PathBuf>,
+        #[arg(long, default_value_t = 4)]
         views: u32,
         /// Also print the table per dispatch label (layer by layer).
         #[arg(long)]
@@ -384,6 +409,23 @@ fn main() {
             labels,
             json,
         } => gold_label::run(&preset, config.as_deref(), views, labels, json),
+        Cmd::Backbone {
+            backbone,
+            layer,
+            image_size,
+            weights,
+            views,
+            labels,
+            json,
+        } => backbone::run(
+            &backbone,
+            layer,
+            image_size,
+            weights.as_deref(),
+            views,
+            labels,
+            json,
+        ),
         Cmd::GoldTrain {
             preset,
             config,
