@@ -231,6 +231,10 @@ pub struct StepRecord {
     pub grad_norm: f32,
     pub lr_factor: f32,
     pub tau: f32,
+    /// `rec` over the training views' cell-mean loss ([`TargetStats::cell_mean_rec`]; None
+    /// without target statistics): near 1, the decoder draws the cells' places only.
+    #[serde(default)]
+    pub rec_vs_cell_mean: Option<f64>,
 }
 
 /// One validation pass.
@@ -284,6 +288,12 @@ pub struct TargetStats {
     /// recorded. Labelling checks scenes against it and can rebuild the backbone from it.
     #[serde(default)]
     pub features: String,
+    /// The reconstruction loss per view (sum over cells and channels) of drawing every
+    /// training view as the training views' mean target at each cell: what a decoder earns
+    /// from the cell's place alone. A model whose loss stays at it draws nothing of the
+    /// view itself (its slots carry nothing the decoder uses); 0: not computed.
+    #[serde(default)]
+    pub cell_mean_rec: f64,
 }
 
 impl TargetStats {
@@ -359,7 +369,28 @@ impl TargetStats {
             st.colour_mean = cs.mean;
             st.colour_std = cs.std;
         }
+        st.cell_mean_rec = st.cell_mean_loss(scenes, cfg, grid)?;
         Ok(st)
+    }
+
+    /// [`TargetStats::cell_mean_rec`] over the views of `scenes`: Σ over cells and target
+    /// channels of the variance across views (f64 sums of the transformed targets).
+    fn cell_mean_loss(&self, scenes: &[PathBuf], cfg: &GoldConfig, grid: usize) -> Res<f64> {
+        let n = grid * grid;
+        let mut acc = CellMoments::new(n * self.width());
+        for p in scenes {
+            let f = SceneFile::open(p).map_err(|err| err.to_string())?;
+            let x = check_features(&f, cfg, self.channels())?;
+            let (w, h) = (f.width() as usize, f.height() as usize);
+            for (v, fx) in x.data.chunks_exact(n * self.channels()).enumerate() {
+                let cells = match self.has_colour() {
+                    true => cell_colours(f.image(v), w, h, grid),
+                    false => vec![],
+                };
+                acc.add(&self.apply(fx, &cells));
+            }
+        }
+        Ok(acc.variance_sum())
     }
 
     /// Width of the features it applies to.
@@ -411,6 +442,42 @@ impl TargetStats {
     /// view's cells).
     pub fn has_colour(&self) -> bool {
         !self.colour_mean.is_empty()
+    }
+}
+
+/// Per-entry sums over views of equal-shaped targets, for the variance across views.
+struct CellMoments {
+    s1: Vec<f64>,
+    s2: Vec<f64>,
+    views: u64,
+}
+
+impl CellMoments {
+    fn new(len: usize) -> Self {
+        CellMoments {
+            s1: vec![0.0; len],
+            s2: vec![0.0; len],
+            views: 0,
+        }
+    }
+
+    fn add(&mut self, target: &[f32]) {
+        for ((a, b), &t) in self.s1.iter_mut().zip(self.s2.iter_mut()).zip(target) {
+            *a += t as f64;
+            *b += t as f64 * t as f64;
+        }
+        self.views += 1;
+    }
+
+    /// Σ over entries of the variance across views: the mean squared error per view of
+    /// the entry-wise mean.
+    fn variance_sum(&self) -> f64 {
+        let nv = self.views.max(1) as f64;
+        self.s1
+            .iter()
+            .zip(&self.s2)
+            .map(|(a, b)| (b / nv - (a / nv) * (a / nv)).max(0.0))
+            .sum()
     }
 }
 
@@ -525,6 +592,7 @@ impl Moments {
             colour_std: vec![],
             colour_scale: 0.0,
             features: String::new(),
+            cell_mean_rec: 0.0,
         }
     }
 }
@@ -920,6 +988,12 @@ impl<'c> Trainer<'c> {
             grad_norm,
             lr_factor: lrf,
             tau,
+            rec_vs_cell_mean: self
+                .state
+                .target_stats
+                .as_ref()
+                .filter(|st| st.cell_mean_rec > 0.0)
+                .map(|st| sum.rec / st.cell_mean_rec),
         };
         self.state.steps.push(rec.clone());
         Ok(rec)
@@ -1106,6 +1180,10 @@ fn run(
                     st.colour_scale
                 ));
             }
+            progress.line(&format!(
+                "the training views' mean target at each cell scores rec {:.1} per view: a model near it draws the cells' places, not the view",
+                st.cell_mean_rec
+            ));
             t.state.target_stats = Some(st);
         }
         if let Some(st) = &t.state.target_stats {
@@ -1403,6 +1481,7 @@ mod tests {
             colour_std: vec![0.25, 0.5, 1.0],
             colour_scale: 3.0,
             features: String::new(),
+            cell_mean_rec: 0.0,
         };
         assert_eq!(st.width(), 5);
         let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]
@@ -1411,6 +1490,22 @@ mod tests {
             .collect();
         let y = st.apply(&bits, &[0.75, 0.0, 0.5, 0.5, 1.0, 1.5]);
         assert_eq!(y, vec![1.0, 2.0, 3.0, -3.0, 0.0, 0.0, -1.0, 0.0, 3.0, 3.0]);
+    }
+
+    #[test]
+    fn cell_mean_loss_is_the_squared_error_of_the_per_entry_mean() {
+        // Three views of two entries: entry 0 is always 2 (no error), entry 1 takes 0, 3
+        // and 6 (mean 3, errors 9 + 0 + 9 over 3 views = 6 per view).
+        let mut m = CellMoments::new(2);
+        for t in [[2.0f32, 0.0], [2.0, 3.0], [2.0, 6.0]] {
+            m.add(&t);
+        }
+        assert!(
+            (m.variance_sum() - 6.0).abs() < 1e-12,
+            "{}",
+            m.variance_sum()
+        );
+        assert_eq!(CellMoments::new(3).variance_sum(), 0.0);
     }
 
     #[test]

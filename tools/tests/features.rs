@@ -224,6 +224,20 @@ fn features_are_cached_once_and_train_a_cached_model() {
         .unwrap()
         .iter()
         .all(|v| v.as_f64().unwrap() > 0.0));
+    // The cells' mean target's loss per view: positive (random views differ), and at most
+    // the standardised target's whole energy, 4 tokens × 384 unit-variance channels.
+    let cm = st["cell_mean_rec"].as_f64().unwrap();
+    assert!(cm > 0.0 && cm <= 4.0 * 384.0 + 1e-6, "{st}");
+    // Every step's reconstruction is reported against it.
+    let hist: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(norm_out.join("history.json")).unwrap()).unwrap();
+    let steps = hist["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 2, "{hist}");
+    for r in steps {
+        let want = r["rec"].as_f64().unwrap() / cm;
+        let got = r["rec_vs_cell_mean"].as_f64().unwrap();
+        assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{r}");
+    }
 
     // `target_pca` projects the standardised features onto their leading axes: the model's
     // `feat` must be their number, and the checkpoint keeps the axes.

@@ -419,14 +419,17 @@ impl sago_tools::gold_train::Progress for Bar {
     fn step(&mut self, r: &sago_tools::gold_train::StepRecord, total: u32) {
         self.0.set_length(total as u64);
         self.0.set_position(r.step as u64 + 1);
+        let vs = r
+            .rec_vs_cell_mean
+            .map_or(String::new(), |q| format!(" = {q:.3}× the cells' mean"));
         self.0.set_message(format!(
-            "loss {:.3} (rec {:.3}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
+            "loss {:.3} (rec {:.3}{vs}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
             r.loss, r.rec, r.kl, r.tau, r.grad_norm
         ));
         if self.1 && self.0.is_hidden() && self.2.elapsed().as_secs() >= PLAIN_PROGRESS_S {
             self.2 = Instant::now();
             eprintln!(
-                "step {}/{total}: loss {:.3} (rec {:.3}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
+                "step {}/{total}: loss {:.3} (rec {:.3}{vs}, KL {:.3}), τ {:.2}, |g|∞ {:.2e}",
                 r.step + 1,
                 r.loss,
                 r.rec,
