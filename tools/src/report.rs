@@ -5,12 +5,16 @@
 //! Everything is rebuilt from the run folder (`RUN/scenes/*/{run.json,perf.json,curve.csv}`
 //! and the manifests), so the reports of a resumed or sharded run cover every finished scene,
 //! whichever process fitted it.
+//!
+//! Also the demo's cross-scene pieces: the identity of fitted scene folders
+//! ([`cross_scene_identity`]) and the identity sheet ([`write_identity_sheet`]).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
 use plotters::prelude::*;
+use sago_engine::metrics::{IdentificationTally, IdentityConfusion};
 use sago_engine::PerfCounters;
 use serde_json::{json, Value};
 
@@ -564,6 +568,237 @@ pub fn plot_histogram(path: &Path, secs: &[f64]) -> Result<(), String> {
             .map_err(&pe)?;
         Ok(())
     })
+}
+
+/// Cross-scene identity of fitted scene folders, counted as `sago-eval run` counts it from the
+/// same files: each folder's `run.json` (instance → class) and its label pairs
+/// (`labels/VIEW.gt.png`, `labels/VIEW.pred.png`; predicted 0 = background, c + 1 = code c).
+pub struct CrossIdentity {
+    /// Object pixels of ground-truth class × predicted value, over every scene and view.
+    pub confusion: IdentityConfusion,
+    /// GOLD's identification accuracy, each predicted value taken as a slot.
+    pub objects: IdentificationTally,
+    /// Label pairs read.
+    pub views: usize,
+}
+
+/// [`CrossIdentity`] of `scene_dirs`; every folder must map its instances to classes and hold
+/// label pairs.
+pub fn cross_scene_identity(scene_dirs: &[std::path::PathBuf]) -> Result<CrossIdentity, String> {
+    use sago_engine::metrics::run::{SceneRecord, GT_SUFFIX, LABELS_DIR, PRED_SUFFIX, RUN_FILE};
+    let mut confusion = IdentityConfusion::new();
+    let mut objects = IdentificationTally::new();
+    let mut views = 0;
+    for dir in scene_dirs {
+        let path = dir.join(RUN_FILE);
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let record: SceneRecord = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not a scene record: {e}", path.display()))?;
+        if record
+            .instance_classes
+            .as_ref()
+            .is_none_or(|m| m.is_empty())
+        {
+            return Err(format!(
+                "{}: no instance_classes; cross-scene identity needs each instance's class",
+                path.display()
+            ));
+        }
+        let labels = dir.join(LABELS_DIR);
+        let entries = std::fs::read_dir(&labels)
+            .map_err(|e| format!("{}: read label folder: {e}", labels.display()))?;
+        let mut gts: Vec<std::path::PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.ends_with(GT_SUFFIX))
+            })
+            .collect();
+        gts.sort();
+        if gts.is_empty() {
+            return Err(format!(
+                "{}: no label pairs (VIEW{GT_SUFFIX}, VIEW{PRED_SUFFIX})",
+                labels.display()
+            ));
+        }
+        for gt in gts {
+            let name = gt.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            let view = name.strip_suffix(GT_SUFFIX).unwrap_or(name);
+            let pred = labels.join(format!("{view}{PRED_SUFFIX}"));
+            let read =
+                |p: &Path| sago_datasets::image_io::read_label_png(p).map_err(|e| e.to_string());
+            let (gw, gh, g) = read(&gt)?;
+            let (pw, ph, p) = read(&pred)?;
+            if (gw, gh) != (pw, ph) {
+                return Err(format!(
+                    "{}: size {pw}x{ph} differs from the ground truth's {gw}x{gh}",
+                    pred.display()
+                ));
+            }
+            count_identity_view(&mut confusion, &mut objects, &record, &g, &p)
+                .map_err(|e| format!("{}: {e}", gt.display()))?;
+            views += 1;
+        }
+    }
+    Ok(CrossIdentity {
+        confusion,
+        objects,
+        views,
+    })
+}
+
+/// Adds one view's label pair (ground-truth instances `g`, 0 = background; predicted values
+/// `p`, 0 = background, c + 1 = code c) to the class × code confusion and the object-level
+/// identification tally, instances mapped to classes by the scene's record: how `sago-eval
+/// run` and the cross-scene demo count identity.
+pub fn count_identity_view(
+    confusion: &mut IdentityConfusion,
+    objects: &mut IdentificationTally,
+    record: &sago_engine::metrics::SceneRecord,
+    g: &[u16],
+    p: &[u16],
+) -> Result<(), String> {
+    let classes = g
+        .iter()
+        .map(|&v| (v != 0).then(|| record.class_of(v as u32)).flatten());
+    confusion.add_view(classes, p);
+    objects
+        .add_view(g, p, 0, |v| record.class_of(v), |v| v.checked_sub(1))
+        .map_err(|e| e.to_string())
+}
+
+/// An RGB8 image, [H][W][3].
+pub struct SheetTile {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// A piece of a sheet row's label: text, after a colour swatch when `swatch` is given.
+pub struct LabelPart {
+    pub text: String,
+    pub swatch: Option<[u8; 3]>,
+}
+
+/// One row of an identity sheet: its label, then per view the RGB render and the identity
+/// code map side by side.
+pub struct SheetRow {
+    pub label: Vec<LabelPart>,
+    pub views: Vec<(SheetTile, SheetTile)>,
+}
+
+/// Space between the two tiles of a view.
+pub const SHEET_PAIR_GAP: u32 = 2;
+/// Margin around and between views and rows.
+pub const SHEET_MARGIN: u32 = 8;
+/// Height of each row's label band.
+pub const SHEET_LABEL_H: u32 = 18;
+const SHEET_BACKGROUND: [u8; 3] = [48, 48, 48];
+
+/// The integer factor by which tiles `h` pixels high are drawn, to at least 128 px.
+pub fn sheet_scale(h: u32) -> u32 {
+    (128 / h.max(1)).max(1)
+}
+
+/// (width, height) of a sheet of `rows` rows of `views` views whose tiles are `tw`×`th`
+/// once scaled.
+pub fn identity_sheet_size(rows: u32, views: u32, tw: u32, th: u32) -> (u32, u32) {
+    (
+        views * (2 * tw + SHEET_PAIR_GAP) + (views + 1) * SHEET_MARGIN,
+        rows * (SHEET_LABEL_H + th) + (rows + 1) * SHEET_MARGIN,
+    )
+}
+
+/// Writes the identity sheet atomically: one row per scene, its label above it, and per view
+/// the RGB render beside its identity code map, every tile enlarged by
+/// [`sheet_scale`]. Every tile must have one size and every row as many views. Returns the
+/// sheet's (width, height).
+pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32), String> {
+    let first = rows.first().and_then(|r| r.views.first()).ok_or_else(|| {
+        format!(
+            "{}: an identity sheet needs a row with a view",
+            path.display()
+        )
+    })?;
+    let (w0, h0) = (first.0.width, first.0.height);
+    let nv = rows[0].views.len();
+    for (r, row) in rows.iter().enumerate() {
+        if row.views.len() != nv {
+            return Err(format!(
+                "{}: row {r} has {} views, the first {nv}",
+                path.display(),
+                row.views.len()
+            ));
+        }
+        for t in row.views.iter().flat_map(|(a, b)| [a, b]) {
+            if (t.width, t.height) != (w0, h0) || t.rgb.len() != (w0 * h0 * 3) as usize {
+                return Err(format!(
+                    "{}: row {r} has a {}x{} tile of {} bytes; every tile must be {w0}x{h0} RGB",
+                    path.display(),
+                    t.width,
+                    t.height,
+                    t.rgb.len()
+                ));
+            }
+        }
+    }
+    let s = sheet_scale(h0);
+    let (tw, th) = (w0 * s, h0 * s);
+    let (w, h) = identity_sheet_size(rows.len() as u32, nv as u32, tw, th);
+    let mut buf: Vec<u8> = SHEET_BACKGROUND
+        .iter()
+        .copied()
+        .cycle()
+        .take((w * h * 3) as usize)
+        .collect();
+    let row_y = |r: usize| SHEET_MARGIN + r as u32 * (SHEET_LABEL_H + th + SHEET_MARGIN);
+    for (r, row) in rows.iter().enumerate() {
+        let y0 = row_y(r) + SHEET_LABEL_H;
+        for (v, (a, b)) in row.views.iter().enumerate() {
+            let x0 = SHEET_MARGIN + v as u32 * (2 * tw + SHEET_PAIR_GAP + SHEET_MARGIN);
+            for (t, x0) in [(a, x0), (b, x0 + tw + SHEET_PAIR_GAP)] {
+                for y in 0..th {
+                    for x in 0..tw {
+                        let src = (((y / s) * w0 + x / s) * 3) as usize;
+                        let dst = (((y0 + y) * w + x0 + x) * 3) as usize;
+                        buf[dst..dst + 3].copy_from_slice(&t.rgb[src..src + 3]);
+                    }
+                }
+            }
+        }
+    }
+    register_font();
+    let pe = plot_err(path);
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        let font = ("sans-serif", 13).into_font();
+        for (r, row) in rows.iter().enumerate() {
+            let y = row_y(r) as i32 + 2;
+            let mut x = SHEET_MARGIN as i32;
+            for part in &row.label {
+                if let Some(c) = part.swatch {
+                    root.draw(&Rectangle::new(
+                        [(x, y + 1), (x + 11, y + 12)],
+                        RGBColor(c[0], c[1], c[2]).filled(),
+                    ))
+                    .map_err(&pe)?;
+                    x += 15;
+                }
+                let style = font.color(&RGBColor(230, 230, 230));
+                root.draw(&Text::new(part.text.clone(), (x, y), style.clone()))
+                    .map_err(&pe)?;
+                x += root.estimate_text_size(&part.text, &style).map_err(&pe)?.0 as i32 + 4;
+            }
+        }
+        root.present().map_err(&pe)?;
+    }
+    let mut bytes = vec![];
+    sago_datasets::image_io::write_png_to(&mut bytes, path, w, h, 3, &buf)
+        .map_err(|e| e.to_string())?;
+    crate::write_atomic(path, &bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok((w, h))
 }
 
 #[cfg(test)]

@@ -445,3 +445,212 @@ fn fits_the_standard_scene_to_quality() {
     assert!(fg_ari >= STD_MIN_FG_ARI, "FG-ARI {fg_ari}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `sago-fit --demo --cross-scene` at a test size (three scenes of 4 views of 32×32, a
+/// short fit, oracle supervision): the three scenes share classes, the identity sheet has one
+/// row per scene and a render | code map pair per view, every class shared between scenes
+/// takes its own code (oracle: its class id), hence one palette colour, in each of them, and
+/// the purity agrees with `sago-eval run` on the same folder.
+#[test]
+fn cross_scene_demo_shares_codes_across_scenes() {
+    use std::collections::BTreeMap;
+    let dir = fresh_dir("cross");
+    let out = dir.join("run");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .args(["--demo", "--cross-scene", "--demo-size", "4x32"])
+        .args([
+            "--iterations",
+            "100",
+            "--json",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .env("SAGO_CACHE", dir.join("cache"))
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "sago-fit: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let sum: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let on_disk: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("cross_scene.json")).unwrap()).unwrap();
+    assert_eq!(sum, on_disk);
+    assert_eq!(sum["supervision"], "oracle");
+    let scenes = sum["scenes"].as_array().unwrap();
+    assert_eq!(scenes.len(), 3);
+    let classes: Vec<Vec<u64>> = scenes
+        .iter()
+        .map(|s| {
+            s["classes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| c.as_u64().unwrap())
+                .collect()
+        })
+        .collect();
+    for (k, a) in classes.iter().enumerate() {
+        let shares = classes
+            .iter()
+            .enumerate()
+            .any(|(j, b)| j != k && a.iter().filter(|c| b.contains(c)).count() >= 2);
+        assert!(shares, "scene {k} ({a:?}) shares < 2 classes: {classes:?}");
+    }
+    // Each scene's numbers are its run.json's.
+    for s in scenes {
+        let run: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(out.join(s["dir"].as_str().unwrap()).join("run.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(s["psnr"], run["psnr"]);
+        assert_eq!(s["fg_ari"], run["fg_ari"]);
+        assert!(run["fg_ari"].as_f64().unwrap() >= 0.8, "{run}");
+    }
+
+    // The sheet: 3 rows of 4 views, each a render and a code map, tiles enlarged alike.
+    let sheet = sago_datasets::image_io::read_image(&out.join("identity_sheet.png")).unwrap();
+    let t = 32 * sago_tools::report::sheet_scale(32);
+    assert_eq!(t, 128);
+    let (w, h) = sago_tools::report::identity_sheet_size(3, 4, t, t);
+    assert_eq!((sheet.width, sheet.height), (w, h));
+    assert_eq!(sum["sheet"]["width"], w);
+    assert_eq!(sum["sheet"]["height"], h);
+    assert_eq!(sum["sheet"]["rows"], 3);
+    assert_eq!(sum["sheet"]["views_per_row"], 4);
+
+    // Per scene and class, the colours of the code map over the class's pixels: a class
+    // shared by scenes must mostly take one colour, its code's, in each of them.
+    let mut majority: BTreeMap<u32, Vec<[u8; 3]>> = BTreeMap::new();
+    for s in scenes {
+        let sd = out.join(s["dir"].as_str().unwrap());
+        let run: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(sd.join("run.json")).unwrap()).unwrap();
+        let class_of = |v: u16| {
+            run["instance_classes"][v.to_string()]
+                .as_u64()
+                .map(|c| c as u32)
+        };
+        let mut counts: BTreeMap<u32, BTreeMap<[u8; 3], u64>> = BTreeMap::new();
+        for v in 0..4 {
+            let (_, _, gt) =
+                sago_datasets::image_io::read_label_png(&sd.join(format!("labels/{v:04}.gt.png")))
+                    .unwrap();
+            let id =
+                sago_datasets::image_io::read_image(&sd.join(format!("renders/id_{v:04}.png")))
+                    .unwrap()
+                    .to_rgb();
+            for (p, &g) in gt.iter().enumerate() {
+                if let Some(c) = (g != 0).then(|| class_of(g)).flatten() {
+                    let rgb = [id[3 * p], id[3 * p + 1], id[3 * p + 2]];
+                    *counts.entry(c).or_default().entry(rgb).or_default() += 1;
+                }
+            }
+        }
+        for (c, by_colour) in counts {
+            let top = by_colour.iter().max_by_key(|e| *e.1).map(|e| *e.0).unwrap();
+            majority.entry(c).or_default().push(top);
+        }
+    }
+    let mut shared = 0;
+    for (c, tops) in &majority {
+        if tops.len() > 1 {
+            shared += 1;
+            for top in tops {
+                assert_eq!(*top, sago_tools::palette(*c), "class {c}: {tops:?}");
+            }
+        }
+    }
+    assert!(shared >= 2, "{majority:?}");
+
+    // The purity is the one `sago-eval run` finds in the same folder.
+    let purity = sum["identity"]["scores"]["purity"].as_f64().unwrap();
+    eprintln!(
+        "cross-scene demo: purity {purity:.4}, {}",
+        sum["identity"]["scores"]
+    );
+    assert!(purity > 0.85, "purity {purity}");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-eval"))
+        .args(["run", out.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "sago-eval: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let eval: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(eval["identity"]["scores"], sum["identity"]["scores"]);
+    assert_eq!(eval["identity"]["counts"], sum["identity"]["counts"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Combinations `--cross-scene` cannot serve are refused, saying why, before any fit.
+#[test]
+fn cross_scene_refuses_bad_combinations() {
+    let dir = fresh_dir("cross-bad");
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+            .args(args)
+            .env("SAGO_CACHE", dir.join("cache"))
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let out = dir.join("run");
+    let out = out.to_str().unwrap();
+    for (args, expect) in [
+        (&["--cross-scene", "--out", out][..], "use it with --demo"),
+        (
+            &["scene.sago", "--cross-scene", "--out", out],
+            "use it with --demo",
+        ),
+        (&["--demo", "--cross-scene", "scene.sago"], "give no SCENE"),
+        (
+            &["--demo", "--cross-scene", "--resume", "--out", out],
+            "--resume",
+        ),
+        (
+            &[
+                "--demo",
+                "--cross-scene",
+                "--supervision",
+                "none",
+                "--out",
+                out,
+            ],
+            "oracle or gold",
+        ),
+        (
+            &[
+                "--demo",
+                "--cross-scene",
+                "--supervision",
+                "sam",
+                "--out",
+                out,
+            ],
+            "--supervision must be",
+        ),
+        (
+            &["--demo", "--cross-scene", "--demo-size", "4x8"],
+            "--demo-size must be",
+        ),
+        (
+            &["--cross-scene", "--demo-size", "4x32"],
+            "use it with --demo",
+        ),
+        (
+            &["--batch", out, "--cross-scene", "--out", out],
+            "--batch fits a split",
+        ),
+    ] {
+        let err = run(args);
+        assert!(err.contains(expect), "{args:?}: {err}");
+    }
+    // Nothing was generated or written for a refused request.
+    assert!(!dir.join("run").exists() && !dir.join("cache").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -474,23 +474,14 @@ fn identity(scenes: &[SceneResult]) -> Result<Option<Identity>, String> {
         for (_, gt, pred) in &s.pairs {
             let g = read_labels(gt)?;
             let p = read_labels(pred)?;
-            let classes = g.values.iter().map(|&v| {
-                if v == 0 {
-                    None
-                } else {
-                    s.record.class_of(v as u32)
-                }
-            });
-            confusion.add_view(classes, &p.values);
-            objects
-                .add_view(
-                    &g.values,
-                    &p.values,
-                    0,
-                    |v| s.record.class_of(v),
-                    |v| v.checked_sub(1),
-                )
-                .map_err(|e| format!("{}: {e}", gt.display()))?;
+            sago_tools::report::count_identity_view(
+                &mut confusion,
+                &mut objects,
+                &s.record,
+                &g.values,
+                &p.values,
+            )
+            .map_err(|e| format!("{}: {e}", gt.display()))?;
         }
     }
     Ok((used > 0).then_some(Identity {

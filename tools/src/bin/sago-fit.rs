@@ -2,7 +2,9 @@
 //! with `--demo` a small synthetic scene (generated once and cached), and writes the run:
 //! `point_cloud.ply`, `codebook.npy`, `config.toml` (the effective configuration),
 //! `checkpoint.sagockpt` (what `--resume` continues; also written on Ctrl-C), `run.json`, `renders/rgb_*.png` and
-//! `renders/id_*.png`. `--batch SPLIT_DIR` fits every scene of a split into one run folder,
+//! `renders/id_*.png`. `--demo --cross-scene` fits three demo scenes that share object
+//! classes, one folder each, and adds `identity_sheet.png` and `cross_scene.json` (the
+//! cross-scene identity of their codes). `--batch SPLIT_DIR` fits every scene of a split into one run folder,
 //! resumably, sharded with `--shard I/N` or as a Slurm job array (`--emit-slurm`); see
 //! `sago_tools::batch`.
 
@@ -10,7 +12,10 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
-use sago_tools::fit::{fit_with_stats, FitConfig, FitScene, Identity, MEASURE_EVERY_S};
+use sago_tools::fit::{
+    fit_with_stats, Checkpoint, FitConfig, FitScene, FitSummary, Identity, Supervision,
+    MEASURE_EVERY_S,
+};
 
 #[derive(Parser)]
 #[command(
@@ -18,7 +23,7 @@ use sago_tools::fit::{fit_with_stats, FitConfig, FitScene, Identity, MEASURE_EVE
     about = "Fit a scene's Gaussians with global-codebook identity features"
 )]
 #[command(
-    after_help = "Examples:\n  sago-fit --demo\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
+    after_help = "Examples:\n  sago-fit --demo\n  sago-fit --demo --cross-scene --supervision gold\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
                         sago-fit scene.sago --out runs/span --identity span\n  \
                         sago-fit --batch data/synth/train --out runs/synth --iterations 3000\n  \
                         sago-fit --batch data/synth/train --out runs/synth --shard 2/8 --quiet\n  \
@@ -61,8 +66,17 @@ struct Cli {
     /// Fit the cached small synthetic demo scene (generated on first use).
     #[arg(long)]
     demo: bool,
-    /// Print run.json on stdout instead of progress (with --batch: JSON lines of progress,
-    /// scene and summary events).
+    /// With --demo: fit three demo scenes that share object classes (into --out, default
+    /// runs/demo-cross, one folder per scene), then write identity_sheet.png (each scene's
+    /// renders beside their identity code maps, one colour per code in every scene) and
+    /// cross_scene.json with the cross-scene identity purity of the codes.
+    #[arg(long)]
+    cross_scene: bool,
+    /// With --demo: the demo scenes' size as VIEWSxPIXELS (default 16x64), for tests.
+    #[arg(long, value_name = "VIEWSxPIXELS", hide = true)]
+    demo_size: Option<String>,
+    /// Print run.json on stdout instead of progress (with --cross-scene: cross_scene.json;
+    /// with --batch: JSON lines of progress, scene and summary events).
     #[arg(long)]
     json: bool,
     /// Fit every scene container (*.sago) of this split directory into --out (RUN/scenes/NAME/),
@@ -107,7 +121,12 @@ fn main() -> ExitCode {
             }
         };
     }
-    match run(&cli) {
+    let result = if cli.cross_scene {
+        cross_scene_main(&cli)
+    } else {
+        run(&cli)
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("sago-fit: {e}");
@@ -116,57 +135,108 @@ fn main() -> ExitCode {
     }
 }
 
-/// The demo scene, generated once into the cache folder (64×64 like the bundled GOLD
-/// model's training views).
-fn demo_scene() -> Result<PathBuf, String> {
+/// The demo scenes' size: views of res×res pixels.
+#[derive(Clone, Copy, PartialEq)]
+struct DemoSize {
+    views: u32,
+    res: u32,
+}
+
+/// 64×64 like the bundled GOLD model's training views.
+const DEMO_SIZE: DemoSize = DemoSize { views: 16, res: 64 };
+
+fn demo_size(cli: &Cli) -> Result<DemoSize, String> {
+    let Some(text) = &cli.demo_size else {
+        return Ok(DEMO_SIZE);
+    };
+    if !cli.demo {
+        return Err("--demo-size sizes the demo scenes: use it with --demo".into());
+    }
+    let bad = || {
+        format!("--demo-size must be VIEWSxPIXELS with 1-64 views of 16-256 pixels, e.g. 4x32; got `{text}`")
+    };
+    let (v, r) = text.split_once('x').ok_or_else(bad)?;
+    let views: u32 = v.parse().map_err(|_| bad())?;
+    let res: u32 = r.parse().map_err(|_| bad())?;
+    if !(1..=64).contains(&views) || !(16..=256).contains(&res) {
+        return Err(bad());
+    }
+    Ok(DemoSize { views, res })
+}
+
+/// A demo scene, generated once into the cache folder under `stem` (with the size appended
+/// when it is not the default).
+fn cached_scene(stem: &str, seed: u64, size: DemoSize) -> Result<PathBuf, String> {
     let dir = sago_tools::cache_dir();
-    let path = dir.join("demo_scene_v2.sago");
+    let file = if size == DEMO_SIZE {
+        format!("{stem}.sago")
+    } else {
+        format!("{stem}_{}x{}.sago", size.views, size.res)
+    };
+    let path = dir.join(file);
     if sago_datasets::SceneFile::open(&path).is_ok() {
         return Ok(path);
     }
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let cfg = sago_datasets::synth::SynthConfig {
-        views: 16,
-        width: 64,
-        height: 64,
+        views: size.views,
+        width: size.res,
+        height: size.res,
         points: 3000,
         // Within the bundled GOLD model's training scenes (1-3 objects, 3 object slots).
         min_objects: 1,
         max_objects: 3,
         ..sago_datasets::synth::SynthConfig::default()
     };
-    let scene = sago_datasets::synth::generate_scene(7, &cfg);
+    let scene = sago_datasets::synth::generate_scene(seed, &cfg);
     sago_datasets::write_scene(&path, &scene).map_err(|e| e.to_string())?;
     Ok(path)
 }
 
-/// Writes the bundled GOLD model's supervision into the demo scene (once per model: a
+/// The demo scene.
+fn demo_scene(size: DemoSize) -> Result<PathBuf, String> {
+    cached_scene("demo_scene_v2", 7, size)
+}
+
+/// `--cross-scene`'s scenes: training scenes 2, 18 and 28 of the dataset that
+/// `sago-gen --seed 0 --objects 1-3` generates (a scene's objects depend on its seed alone,
+/// not on the views or size): {egg, mushroom, cone}, {mushroom, cone, ball} and
+/// {ball, mushroom, dumbbell}, so each shares two classes with the second. No pill: the
+/// oracle's code for it is the codebook row nearest zero, the code the unsupervised table
+/// renders as, so a pill would vanish into the table in the code maps.
+const CROSS_SCENES: [u32; 3] = [2, 18, 28];
+const CROSS_DATASET_SEED: u64 = 0;
+
+/// Writes the bundled GOLD model's supervision into the demo scenes (once per model: a
 /// scene already labelled by it is left alone).
-fn label_with_bundled(scene: &Path) -> Result<(), String> {
+fn label_with_bundled(scenes: &[PathBuf]) -> Result<(), String> {
     let m = sago_tools::gold::bundled_model()?;
     let (ctx, gm) = sago_tools::gold::on_device(&m, None)?;
     // A model that reads cached features gets them first (its backbone fetched if missing).
-    sago_tools::gold::cache_model_features(
-        &ctx,
-        m.stats.as_ref(),
-        &[scene.to_path_buf()],
-        &mut |l| eprintln!("sago-fit: {l}"),
-    )?;
+    sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), scenes, &mut |l| {
+        eprintln!("sago-fit: {l}")
+    })?;
     let mut runners = std::collections::BTreeMap::new();
-    let done = sago_tools::gold::label_scene(
-        &ctx,
-        &gm,
-        m.stats.as_ref(),
-        &mut runners,
-        &m.id,
-        scene,
-        || {},
-    )?;
-    if done != sago_tools::gold::Labelled::Unchanged {
-        eprintln!(
-            "labelled the demo scene with the bundled GOLD model {}",
-            m.id
-        );
+    for scene in scenes {
+        let done = sago_tools::gold::label_scene(
+            &ctx,
+            &gm,
+            m.stats.as_ref(),
+            &mut runners,
+            &m.id,
+            scene,
+            || {},
+        )?;
+        if done != sago_tools::gold::Labelled::Unchanged {
+            eprintln!(
+                "labelled the demo scene {} with the bundled GOLD model {}",
+                scene
+                    .file_stem()
+                    .map(|s| s.to_string_lossy())
+                    .unwrap_or_default(),
+                m.id
+            );
+        }
     }
     drop((runners, gm));
     ctx.close().map_err(|e| e.to_string())
@@ -177,44 +247,29 @@ fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
     sago_tools::write_atomic(path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn run(cli: &Cli) -> Result<(), String> {
-    let scene_path = match (&cli.scene, cli.demo) {
-        (Some(p), false) => p.clone(),
-        (None, true) => demo_scene()?,
-        (Some(_), true) => return Err("give either a scene or --demo, not both".into()),
-        (None, false) => return Err("give a scene container (SCENE.sago) or --demo".into()),
-    };
-    let out = cli
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
-    if cli.demo && cli.supervision == "gold" {
-        label_with_bundled(&scene_path)?;
+/// `--supervision`, and for `gold` a check that the scene has the section to read.
+fn supervision(
+    cli: &Cli,
+    file: &sago_datasets::SceneFile,
+    path: &Path,
+) -> Result<Supervision, String> {
+    match cli.supervision.as_str() {
+        "oracle" => Ok(Supervision::Oracle),
+        "none" => Ok(Supervision::None),
+        "gold" if file.supervision().is_none() => Err(format!(
+            "{}: has no supervision section; write one with `sago-gold label`, or use --supervision oracle",
+            path.display()
+        )),
+        "gold" => Ok(Supervision::Gold),
+        other => Err(format!(
+            "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
+        )),
     }
-    let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
-    let supervision = match cli.supervision.as_str() {
-        "oracle" => sago_tools::fit::Supervision::Oracle,
-        "none" => sago_tools::fit::Supervision::None,
-        "gold" => {
-            if file.supervision().is_none() {
-                return Err(format!(
-                    "{}: has no supervision section; write one with `sago-gold label`, or use --supervision oracle",
-                    scene_path.display()
-                ));
-            }
-            sago_tools::fit::Supervision::Gold
-        }
-        other => {
-            return Err(format!(
-                "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
-            ))
-        }
-    };
-    let name = scene_path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let scene = FitScene::from_file(&file, &name)?;
+}
+
+/// The fit configuration: --config (or the run's own on --resume), the demo's short
+/// schedule, then the other options and the --set overrides.
+fn fit_config(cli: &Cli, out: &Path, supervision: Supervision) -> Result<FitConfig, String> {
     let mut cfg = match (&cli.config, cli.resume) {
         (Some(p), _) => FitConfig::from_toml_file(p)?,
         (None, true) => FitConfig::from_toml_file(&out.join("config.toml"))?,
@@ -254,21 +309,29 @@ fn run(cli: &Cli) -> Result<(), String> {
         Some("span") => cfg.identity = Identity::Span,
         Some(o) => return Err(format!("--identity must be `full` or `span`, got `{o}`")),
     }
-    let cfg = cfg.with_overrides(&cli.set)?;
-    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
-    sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
-        .map_err(|e| format!("{}: {e}", out.display()))?;
-    let resume = if cli.resume {
-        Some(sago_tools::fit::Checkpoint::read(
-            &out.join(sago_tools::fit::CHECKPOINT_FILE),
-        )?)
-    } else {
-        None
-    };
-    // Ctrl-C stops after the current iteration and writes a checkpoint.
+    cfg.with_overrides(&cli.set)
+}
+
+/// Ctrl-C stops after the current iteration and writes a checkpoint.
+fn stop_flag() -> &'static std::sync::atomic::AtomicBool {
     static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-    let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
-    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
+    });
+    &STOP
+}
+
+/// One scene's fit into `out` with the progress display (a bar on a terminal, otherwise a
+/// line at most every MEASURE_EVERY_S; nothing with --json), and its run.json.
+fn fit_scene(
+    ctx: &sago_engine::Context,
+    cli: &Cli,
+    (scene, scene_path): (&FitScene, &Path),
+    cfg: &FitConfig,
+    out: &Path,
+    resume: Option<&Checkpoint>,
+) -> Result<(FitSummary, serde_json::Value), String> {
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let total = cfg.iterations;
     let bar = if cli.json {
@@ -277,7 +340,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         indicatif::ProgressBar::new(cfg.iterations as u64)
     };
     let mut last_line = std::time::Instant::now();
-    let summary = fit_with_stats(&ctx, &scene, &cfg, &out, resume.as_ref(), &STOP, |st| {
+    let summary = fit_with_stats(ctx, scene, cfg, out, resume, stop_flag(), |st| {
         let it = st.iteration;
         bar.set_position(it as u64);
         if st.measured {
@@ -302,18 +365,69 @@ fn run(cli: &Cli) -> Result<(), String> {
     })?;
     bar.finish_and_clear();
     let device = ctx.info().name.clone();
-    ctx.close().map_err(|e| e.to_string())?;
-    let mut record = summary.run_record(&name, &scene_path, &cfg, &scene, &device);
+    let mut record = summary.run_record(&scene.name, scene_path, cfg, scene, &device);
     record["supervision_producer"] = serde_json::json!(match cfg.supervision {
-        sago_tools::fit::Supervision::Gold => scene.gold.as_ref().map(|g| g.producer.clone()),
+        Supervision::Gold => scene.gold.as_ref().map(|g| g.producer.clone()),
         _ => None,
     });
-    record["resumed_from"] = serde_json::json!(resume.as_ref().map(|c| c.iteration));
+    record["resumed_from"] = serde_json::json!(resume.map(|c| c.iteration));
     write_json(&out.join("run.json"), &record)?;
+    Ok((summary, record))
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
+}
+
+fn run(cli: &Cli) -> Result<(), String> {
+    let size = demo_size(cli)?;
+    let scene_path = match (&cli.scene, cli.demo) {
+        (Some(p), false) => p.clone(),
+        (None, true) => demo_scene(size)?,
+        (Some(_), true) => return Err("give either a scene or --demo, not both".into()),
+        (None, false) => return Err("give a scene container (SCENE.sago) or --demo".into()),
+    };
+    let out = cli
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    if cli.demo && cli.supervision == "gold" {
+        label_with_bundled(std::slice::from_ref(&scene_path))?;
+    }
+    let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
+    let supervision = supervision(cli, &file, &scene_path)?;
+    let name = scene_path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let scene = FitScene::from_file(&file, &name)?;
+    let cfg = fit_config(cli, &out, supervision)?;
+    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    let resume = if cli.resume {
+        Some(Checkpoint::read(
+            &out.join(sago_tools::fit::CHECKPOINT_FILE),
+        )?)
+    } else {
+        None
+    };
+    stop_flag();
+    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let fitted = fit_scene(
+        &ctx,
+        cli,
+        (&scene, &scene_path),
+        &cfg,
+        &out,
+        resume.as_ref(),
+    );
+    let closed = ctx.close().map_err(|e| e.to_string());
+    let (summary, record) = fitted?;
+    closed?;
     if cli.json {
         println!("{record}");
     } else {
-        let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
             "fitted {} ({} views, {} Gaussians, {} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
             name,
@@ -324,11 +438,294 @@ fn run(cli: &Cli) -> Result<(), String> {
             summary.iters_per_s,
             summary.psnr,
             summary.ssim,
-            f(summary.fg_ari),
-            f(summary.miou)
+            fmt_opt(summary.fg_ari),
+            fmt_opt(summary.miou)
         );
         println!("outputs in {}", out.display());
     }
+    Ok(())
+}
+
+/// Views of each scene shown in the identity sheet, evenly spaced.
+const SHEET_VIEWS: usize = 4;
+/// The cross-scene summary in the output folder.
+const CROSS_FILE: &str = "cross_scene.json";
+const SHEET_FILE: &str = "identity_sheet.png";
+
+/// `--demo --cross-scene`: the three scenes of CROSS_SCENES fitted as the demo fits one, one
+/// folder each under --out, then their cross-scene identity (as `sago-eval run OUT` computes
+/// it), the identity sheet and cross_scene.json.
+fn cross_scene_main(cli: &Cli) -> Result<(), String> {
+    use sago_datasets::synth::{class_names, scene_seed};
+    if !cli.demo {
+        return Err("--cross-scene fits the demo's shared-object scenes: use it with --demo (sago-fit --demo --cross-scene)".into());
+    }
+    if cli.scene.is_some() {
+        return Err("--demo --cross-scene fits its own scenes: give no SCENE".into());
+    }
+    if cli.resume {
+        return Err("--cross-scene fits three scenes from the start; --resume continues one fit (give it the scene's folder as --out, without --cross-scene)".into());
+    }
+    match cli.supervision.as_str() {
+        "oracle" | "gold" => {}
+        "none" => return Err("--cross-scene compares identity codes across scenes: use --supervision oracle or gold, not none".into()),
+        other => return Err(format!("--supervision must be `gold` or `oracle` with --cross-scene, got `{other}`")),
+    }
+    let size = demo_size(cli)?;
+    let t0 = std::time::Instant::now();
+    let out = cli
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/demo-cross"));
+    let paths: Vec<PathBuf> = CROSS_SCENES
+        .iter()
+        .map(|&i| {
+            let seed = scene_seed(CROSS_DATASET_SEED, sago_datasets::Split::Train, i);
+            cached_scene(&format!("demo_cross_train{i:05}_v1"), seed, size)
+        })
+        .collect::<Result<_, _>>()?;
+    if cli.supervision == "gold" {
+        label_with_bundled(&paths)?;
+    }
+    let names = class_names();
+    let class_name = |c: u32| {
+        names
+            .get(c as usize)
+            .cloned()
+            .unwrap_or_else(|| format!("class {c}"))
+    };
+    let mut scenes = Vec::new();
+    for (k, path) in paths.iter().enumerate() {
+        let file = sago_datasets::SceneFile::open(path).map_err(|e| e.to_string())?;
+        let sup = supervision(cli, &file, path)?;
+        scenes.push((
+            FitScene::from_file(&file, &format!("scene_{}", k + 1))?,
+            sup,
+        ));
+    }
+    // The point of the demo: every scene meets another's objects.
+    for (k, (a, _)) in scenes.iter().enumerate() {
+        let shared = |b: &FitScene| {
+            a.instance_classes
+                .iter()
+                .filter(|c| b.instance_classes.contains(c))
+                .count()
+        };
+        if !scenes
+            .iter()
+            .enumerate()
+            .any(|(j, (b, _))| j != k && shared(b) >= 2)
+        {
+            return Err(format!(
+                "{}: the generator gave it classes {:?}, sharing fewer than two with the other demo scenes; CROSS_SCENES needs other scenes",
+                paths[k].display(),
+                a.instance_classes
+            ));
+        }
+    }
+    let cfg = fit_config(cli, &out, scenes[0].1)?;
+    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    sago_tools::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    stop_flag();
+    // One context for the three fits: the kernels' pipelines are built once.
+    let ctx = sago_engine::Context::new().map_err(|e| e.to_string())?;
+    let mut fitted = Vec::new();
+    let mut result = Ok(());
+    for (k, ((scene, _), path)) in scenes.iter().zip(&paths).enumerate() {
+        let classes: Vec<String> = scene
+            .instance_classes
+            .iter()
+            .map(|&c| class_name(c))
+            .collect();
+        if !cli.json {
+            eprintln!(
+                "scene {}/{} ({}: {}, {} views of {}x{})",
+                k + 1,
+                scenes.len(),
+                scene.name,
+                classes.join(", "),
+                scene.cameras.len(),
+                scene.width,
+                scene.height
+            );
+        }
+        let dir = out.join(&scene.name);
+        if let Err(e) = std::fs::create_dir_all(&dir) {
+            result = Err(format!("{}: {e}", dir.display()));
+            break;
+        }
+        match fit_scene(&ctx, cli, (scene, path), &cfg, &dir, None) {
+            Ok((summary, _)) => fitted.push((summary, classes, dir)),
+            Err(e) => {
+                result = Err(format!("{}: {e}", scene.name));
+                break;
+            }
+        }
+    }
+    let closed = ctx.close().map_err(|e| e.to_string());
+    result?;
+    closed?;
+
+    let dirs: Vec<PathBuf> = fitted.iter().map(|f| f.2.clone()).collect();
+    let ident = sago_tools::report::cross_scene_identity(&dirs)?;
+    let scores = ident
+        .confusion
+        .scores()
+        .ok_or("the scenes' label maps hold no object pixels")?;
+    // Each class's swatch: the code its pixels mostly take (confusion columns are the
+    // predicted values: 0 background, c + 1 code c).
+    let matching = ident.confusion.class_to_code();
+    let colour = |v: u32| match v {
+        0 => [0, 0, 0],
+        v => sago_tools::palette(v - 1),
+    };
+
+    let mut rows = Vec::new();
+    let mut sheet_views = Vec::new();
+    for ((scene, _), (summary, _, dir)) in scenes.iter().zip(&fitted) {
+        use sago_tools::report::{LabelPart, SheetTile};
+        let nv = scene.cameras.len();
+        let views: Vec<usize> = (0..SHEET_VIEWS.min(nv))
+            .map(|i| i * nv / SHEET_VIEWS.min(nv))
+            .collect();
+        let tile = |file: String| -> Result<SheetTile, String> {
+            let path = dir.join("renders").join(file);
+            let img = sago_datasets::image_io::read_image(&path).map_err(|e| e.to_string())?;
+            Ok(SheetTile {
+                width: img.width,
+                height: img.height,
+                rgb: img.to_rgb(),
+            })
+        };
+        let pairs = views
+            .iter()
+            .map(|v| {
+                Ok((
+                    tile(format!("rgb_{v:04}.png"))?,
+                    tile(format!("id_{v:04}.png"))?,
+                ))
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        let mut label = vec![LabelPart {
+            text: format!(
+                "{}: FG-ARI {}, PSNR {:.1} dB;",
+                scene.name,
+                fmt_opt(summary.fg_ari),
+                summary.psnr
+            ),
+            swatch: None,
+        }];
+        for &c in &scene.instance_classes {
+            label.push(LabelPart {
+                text: class_name(c),
+                swatch: Some(matching.get(&c).map_or([128, 128, 128], |&v| colour(v))),
+            });
+        }
+        rows.push(sago_tools::report::SheetRow {
+            label,
+            views: pairs,
+        });
+        sheet_views.push(views);
+    }
+    let sheet_path = out.join(SHEET_FILE);
+    let (sw, sh) = sago_tools::report::write_identity_sheet(&sheet_path, &rows)?;
+
+    let (cls, codes, counts) = ident.confusion.matrix();
+    let code_name = |v: u32| {
+        if v == 0 {
+            "bg".to_string()
+        } else {
+            format!("c{}", v - 1)
+        }
+    };
+    let scene_json: Vec<serde_json::Value> = scenes
+        .iter()
+        .zip(&fitted)
+        .map(|((scene, _), (s, classes, _))| {
+            serde_json::json!({
+                "scene": scene.name,
+                "dir": scene.name,
+                "classes": scene.instance_classes,
+                "class_names": classes,
+                "views": scene.cameras.len(),
+                "psnr": s.psnr,
+                "ssim": s.ssim,
+                "fg_ari": s.fg_ari,
+                "miou": s.miou,
+                "num_gaussians": s.num_gaussians,
+                "seconds": s.seconds,
+            })
+        })
+        .collect();
+    let summary = serde_json::json!({
+        "supervision": cfg.supervision,
+        "supervision_producer": scenes[0].0.gold.as_ref().map(|g| g.producer.clone())
+            .filter(|_| cfg.supervision == Supervision::Gold),
+        "iterations": cfg.iterations,
+        "scenes": scene_json,
+        "identity": {
+            "scenes": dirs.len(),
+            "views": ident.views,
+            "scores": scores,
+            "identification_accuracy": ident.objects.accuracy(),
+            "objects": ident.objects.objects(),
+            "classes": cls,
+            "codes": codes.iter().map(|&c| code_name(c)).collect::<Vec<_>>(),
+            "counts": counts.chunks(codes.len().max(1)).map(<[u64]>::to_vec).collect::<Vec<_>>(),
+            "class_to_code": matching.iter().map(|(k, v)| (k.to_string(), serde_json::json!(code_name(*v))))
+                .collect::<serde_json::Map<_, _>>(),
+        },
+        "sheet": {
+            "file": SHEET_FILE,
+            "width": sw,
+            "height": sh,
+            "rows": rows.len(),
+            "views_per_row": SHEET_VIEWS.min(scenes[0].0.cameras.len()),
+            "view_ids": sheet_views,
+        },
+        "seconds": t0.elapsed().as_secs_f64(),
+    });
+    write_json(&out.join(CROSS_FILE), &summary)?;
+    if cli.json {
+        println!("{summary}");
+        return Ok(());
+    }
+    for ((scene, _), (s, classes, _)) in scenes.iter().zip(&fitted) {
+        println!(
+            "{} ({}): PSNR {:.2} dB, FG-ARI {}, mIoU {}, {} Gaussians, {:.1} s",
+            scene.name,
+            classes.join(", "),
+            s.psnr,
+            fmt_opt(s.fg_ari),
+            fmt_opt(s.miou),
+            s.num_gaussians,
+            s.seconds
+        );
+    }
+    println!(
+        "cross-scene identity over {} scenes ({} supervision), {} object pixels: purity {:.4}, inverse purity {:.4}, NMI {:.4}, identification accuracy {} over {} objects",
+        dirs.len(),
+        format!("{:?}", cfg.supervision).to_lowercase(),
+        scores.pixels,
+        scores.purity,
+        scores.inverse_purity,
+        scores.nmi,
+        fmt_opt(ident.objects.accuracy()),
+        ident.objects.objects()
+    );
+    println!(
+        "identity sheet {} ({sw}x{sh}: {} scenes x {} views, render | identity codes); summary {}",
+        sheet_path.display(),
+        rows.len(),
+        SHEET_VIEWS.min(scenes[0].0.cameras.len()),
+        out.join(CROSS_FILE).display()
+    );
+    println!(
+        "outputs in {} ({:.1} s)",
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
@@ -336,8 +733,8 @@ fn run(cli: &Cli) -> Result<(), String> {
 /// script. Returns the exit code: 0, 3 when some scenes failed, 130 when interrupted.
 fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     use sago_tools::batch::{self, BatchOptions, Output, Shard};
-    if cli.scene.is_some() || cli.demo || cli.resume {
-        return Err("--batch fits a split directory: give no SCENE, --demo or --resume (a rerun resumes by itself)".into());
+    if cli.scene.is_some() || cli.demo || cli.cross_scene || cli.resume {
+        return Err("--batch fits a split directory: give no SCENE, --demo, --cross-scene or --resume (a rerun resumes by itself)".into());
     }
     let out = cli
         .out
