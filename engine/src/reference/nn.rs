@@ -217,31 +217,17 @@ pub fn conv2d(
 ) -> (Vec<f32>, usize, usize) {
     let oh = (h + 2 * pad - k) / stride + 1;
     let ow = (w + 2 * pad - k) / stride + 1;
-    let mut y = vec![0.0; b * cout * oh * ow];
-    for bi in 0..b {
-        for co in 0..cout {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let mut acc = bias.map(|v| v[co] as f64).unwrap_or(0.0);
-                    for ci in 0..cin {
-                        for dy in 0..k {
-                            for dx in 0..k {
-                                let iy = (oy * stride + dy) as isize - pad as isize;
-                                let ix = (ox * stride + dx) as isize - pad as isize;
-                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
-                                    continue;
-                                }
-                                let xv = x[((bi * cin + ci) * h + iy as usize) * w + ix as usize];
-                                let wv = weight[((co * cin + ci) * k + dy) * k + dx];
-                                acc += xv as f64 * wv as f64;
-                            }
-                        }
-                    }
-                    y[((bi * cout + co) * oh + oy) * ow + ox] = act(acc, a) as f32;
-                }
-            }
-        }
-    }
+    let y = conv2d_grouped(
+        x,
+        (b, cin, h, w),
+        weight,
+        bias,
+        (cout, 1),
+        (k, stride),
+        (pad, pad),
+        (oh, ow),
+        a,
+    );
     (y, oh, ow)
 }
 
