@@ -626,6 +626,12 @@ pub struct GoldEval {
     /// cluster standing in for the slot's code (pixels the background slot takes count as
     /// code C). What codes learned from the features could give with these masks.
     pub slot_features_identity: Option<sago_engine::metrics::identity::IdentityScores>,
+    /// A model that reads cached features: the share of its target's variance within views
+    /// that the ground-truth segments explain ([`segment_energy`]: each cell given the
+    /// segment most of its pixels fall in, the background one segment). The reconstruction
+    /// rewards finding objects by that much at most: the rest varies inside the segments
+    /// and a decoder must draw it from the cell's place and the slot.
+    pub target_segment_share: Option<f64>,
 }
 
 /// Pooled features ([`pooled_object_features`], one point each) and the object pixels'
@@ -689,6 +695,52 @@ fn pooled_object_features(
             (inst, pixels, v.iter().map(|a| (a / norm) as f32).collect())
         })
         .collect()
+}
+
+/// (Σ over cells of the squared distance of each cell's target to the mean of its segment,
+/// the same to the view's mean) of one view's target `x` ([g²][width]), each cell given the
+/// instance of `gt` (a w×h view, 0 = background) most of its pixels fall in.
+fn segment_energy(gt: &[u32], w: usize, h: usize, g: usize, x: &[f32]) -> (f64, f64) {
+    let n = g * g;
+    let width = x.len() / n.max(1);
+    let mut votes: Vec<BTreeMap<u32, u64>> = vec![BTreeMap::new(); n];
+    for (i, &inst) in gt.iter().enumerate() {
+        *votes[crate::gold_train::pixel_cell(i, w, h, g)]
+            .entry(inst)
+            .or_default() += 1;
+    }
+    // The first of the most voted instances; a cell no pixel falls in is background.
+    let seg: Vec<u32> = votes
+        .iter()
+        .map(|v| {
+            v.iter()
+                .max_by_key(|(i, c)| (**c, std::cmp::Reverse(**i)))
+                .map_or(0, |(i, _)| *i)
+        })
+        .collect();
+    let mut means: BTreeMap<u32, (Vec<f64>, u64)> = BTreeMap::new();
+    let mut all = vec![0.0f64; width];
+    for (c, &sg) in seg.iter().enumerate() {
+        let m = means.entry(sg).or_insert_with(|| (vec![0.0; width], 0));
+        for ((a, b), &v) in
+            m.0.iter_mut()
+                .zip(all.iter_mut())
+                .zip(&x[c * width..(c + 1) * width])
+        {
+            *a += v as f64;
+            *b += v as f64;
+        }
+        m.1 += 1;
+    }
+    let (mut within, mut total) = (0.0, 0.0);
+    for (c, &sg) in seg.iter().enumerate() {
+        let (sum, count) = &means[&sg];
+        for (j, &v) in x[c * width..(c + 1) * width].iter().enumerate() {
+            within += (v as f64 - sum[j] / *count as f64).powi(2);
+            total += (v as f64 - all[j] / n as f64).powi(2);
+        }
+    }
+    (within, total)
 }
 
 /// Weight of a cell's position (x, y in [0, 1]) against its mean colour (RGB in [0, 1])
@@ -1004,6 +1056,7 @@ pub fn evaluate(
     let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
     // The pooled features of every object, and of every object slot, of every view.
     let (mut object_points, mut slot_points) = (PooledPoints::default(), PooledPoints::default());
+    let mut segment_sums = (0.0f64, 0.0f64);
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let name = path.display().to_string();
@@ -1056,6 +1109,9 @@ pub fn evaluate(
             if let Some((_, st)) = &runner.features {
                 let x = crate::gold_train::view_target(&f, &model.config, st.as_ref(), v)?;
                 let (w, h) = (w as usize, h as usize);
+                let (within, total) = segment_energy(&gt, w, h, grid, &x);
+                segment_sums.0 += within;
+                segment_sums.1 += total;
                 object_points.width = x.len() / (grid * grid).max(1);
                 slot_points.width = object_points.width;
                 for (inst, px, feat) in pooled_object_features(&gt, w, h, grid, &x) {
@@ -1088,10 +1144,13 @@ pub fn evaluate(
         }
     }
     let codes = model.config.num_cls;
+    let target_segment_share =
+        (segment_sums.1 > 0.0).then(|| 1.0 - segment_sums.0 / segment_sums.1);
     let features_identity = object_points.identity(codes);
     let slot_features_identity = slot_points.identity(codes);
     Ok(GoldEval {
         scenes: scenes.len(),
+        target_segment_share,
         features_identity,
         slot_features_identity,
         views: scorer.views(),
@@ -1107,7 +1166,7 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::{colour_kmeans, grid_ideal_masks, kmeans, pooled_object_features};
+    use super::{colour_kmeans, grid_ideal_masks, kmeans, pooled_object_features, segment_energy};
 
     #[test]
     fn kmeans_finds_separated_groups_and_pooling_weights_cells_by_pixels() {
@@ -1233,5 +1292,19 @@ mod tests {
         assert_eq!(grid_ceiling_fg_ari("v", &[0; 64], 8, 8, 2).unwrap(), None);
         let err = grid_ceiling_fg_ari("view 3", &[0; 63], 8, 8, 2).unwrap_err();
         assert!(err.contains("view 3") && err.contains("63"), "{err}");
+    }
+
+    #[test]
+    fn segment_energy_splits_the_variance_by_segments() {
+        // A 2×2 grid of a 4×4 view: the left column of cells is object 1, the right
+        // background. One channel: cells 0 and 2 (left) take 1 and 3, cells 1 and 3 take 5
+        // and 7. View mean 4: total 9 + 1 + 1 + 9 = 20; segment means 2 and 6: within
+        // 1 + 1 + 1 + 1 = 4.
+        let gt: Vec<u32> = (0..16).map(|i| if i % 4 < 2 { 1 } else { 0 }).collect();
+        let (within, total) = segment_energy(&gt, 4, 4, 2, &[1.0, 5.0, 3.0, 7.0]);
+        assert_eq!((within, total), (4.0, 20.0));
+        // One segment: nothing explained.
+        let (within, total) = segment_energy(&[0; 16], 4, 4, 2, &[1.0, 5.0, 3.0, 7.0]);
+        assert_eq!(within, total);
     }
 }

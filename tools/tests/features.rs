@@ -355,6 +355,9 @@ fn features_are_cached_once_and_train_a_cached_model() {
     assert!(purity > 0.0 && purity <= 1.0, "{j}");
     let purity = j["slot_features_identity"]["purity"].as_f64().unwrap();
     assert!(purity > 0.0 && purity <= 1.0, "{j}");
+    // And the share of the target's variance the segments explain, a fraction.
+    let share = j["target_segment_share"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{j}");
     let o = ok(&["label", "--model", s(&model), "--data", s(&test), "--json"]);
     let _ = o;
     let f = SceneFile::open(test.join("test_00000.sago")).unwrap();

@@ -603,6 +603,11 @@ fn eval(
                 fi.purity, fi.inverse_purity, fi.nmi
             );
         }
+        if let Some(share) = r.target_segment_share {
+            println!(
+                "  the ground-truth segments explain {share:.3} of the target's variance within views (what finding the objects can earn the reconstruction; the rest varies inside them)"
+            );
+        }
     }
     Ok(())
 }
