@@ -1540,6 +1540,10 @@ mod tests {
             ("gold_patch.json", "gold_patch_options.json"),
             ("gold_features.json", "gold_features_options.json"),
             ("gold_features384.json", "gold_features384_options.json"),
+            (
+                "gold_features384_block8.json",
+                "gold_features384_options.json",
+            ),
         ] {
             let c = crate::gold::read_config(&dir.join(cfg)).unwrap();
             c.check().unwrap();
@@ -1556,6 +1560,29 @@ mod tests {
                 assert_eq!(width, c.feat, "{cfg}");
             }
         }
+    }
+
+    #[test]
+    fn the_block8_model_is_its_configuration_trained_on_block_8() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        let m = crate::gold::load_model(&dir.join("gold_features384_block8.safetensors")).unwrap();
+        let c = crate::gold::read_config(&dir.join("gold_features384_block8.json")).unwrap();
+        // The file's configuration is the committed one but for the τ it was scored at.
+        assert_eq!(
+            GoldConfig {
+                tau: m.weights.config.tau,
+                ..c
+            },
+            m.weights.config
+        );
+        let st = m.stats.expect("target statistics");
+        let (name, layer, size) = crate::backbone::features::parse_id(&st.features).unwrap();
+        assert_eq!(
+            (name, layer, size),
+            ("dinov2-vits14", 8, 224),
+            "{}",
+            st.features
+        );
     }
 
     #[test]
