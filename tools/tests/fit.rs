@@ -654,3 +654,36 @@ fn cross_scene_refuses_bad_combinations() {
     assert!(!dir.join("run").exists() && !dir.join("cache").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A configuration file's `supervision` holds unless `--supervision` overrides it: `gold`
+/// from the file refuses a scene without a supervision section (naming it), and the flag
+/// `oracle` fits the same scene; the run records the supervision it used.
+#[test]
+fn supervision_comes_from_the_config_file_unless_the_flag_is_given() {
+    let dir = fresh_dir("supcfg");
+    let path = dir.join("scene.sago");
+    sago_datasets::write_scene(&path, &small_scene(5)).unwrap();
+    let cfg = dir.join("gold.toml");
+    std::fs::write(&cfg, "supervision = \"gold\"\n").unwrap();
+    let fit = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+            .arg(&path)
+            .args(["--config", cfg.to_str().unwrap(), "--out"])
+            .arg(dir.join("run"))
+            .args(["--iterations", "2", "--identity", "span", "--json"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = fit(&[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("scene.sago") && err.contains("no supervision section"),
+        "{err}"
+    );
+    let o = fit(&["--supervision", "oracle"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(run["supervision"], "oracle", "{run}");
+}

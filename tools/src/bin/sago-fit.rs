@@ -42,7 +42,12 @@ struct Cli {
     /// engine; labelled "oracle" in every output). `gold`: the scene's supervision section.
     /// `none`: colour only (scenes without masks, e.g. real photos).
     /// With --demo, `gold` first labels the demo scene with the bundled GOLD model.
-    #[arg(long, default_value = "oracle")]
+    /// Default: the `supervision` of --config (or, with --resume, of the run's
+    /// config.toml), else `oracle`.
+    #[arg(long = "supervision", value_name = "SUPERVISION")]
+    supervision_arg: Option<String>,
+    /// The supervision in effect ([`resolve_supervision`]).
+    #[arg(skip)]
     supervision: String,
     /// Identity parameterisation: `full` (D channels, the paper's) or `span` (C channels).
     #[arg(long)]
@@ -111,7 +116,14 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let mut cli = Cli::parse();
+    cli.supervision = match resolve_supervision(&cli) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("sago-fit: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     if let Some(split) = &cli.batch {
         return match batch_main(&cli, split) {
             Ok(code) => ExitCode::from(code),
@@ -133,6 +145,32 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `--supervision`, else the `supervision` of the --config file (or, with --resume, of the
+/// run's own config.toml), else `oracle`: a file's setting holds unless the flag overrides it.
+fn resolve_supervision(cli: &Cli) -> Result<String, String> {
+    if let Some(s) = &cli.supervision_arg {
+        return Ok(s.clone());
+    }
+    let out = cli
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    let file = match (&cli.config, cli.resume) {
+        (Some(p), _) => Some(p.clone()),
+        (None, true) => Some(out.join("config.toml")).filter(|p| p.exists()),
+        (None, false) => None,
+    };
+    Ok(match file {
+        Some(p) => match FitConfig::from_toml_file(&p)?.supervision {
+            Supervision::Oracle => "oracle",
+            Supervision::None => "none",
+            Supervision::Gold => "gold",
+        },
+        None => "oracle",
+    }
+    .into())
 }
 
 /// The demo scenes' size: views of res×res pixels.
