@@ -212,29 +212,20 @@ impl EffNetWeights {
         what: &str,
     ) -> Result<Self> {
         config.check()?;
-        let mut tensors = BTreeMap::new();
-        let (mut missing, mut wrong) = (vec![], vec![]);
-        for (name, shape) in config.expected_tensors() {
-            match all.get(&name) {
-                None => missing.push(format!("{name} {shape:?}")),
-                Some(t) if t.shape != shape || t.data.len() != shape.iter().product::<usize>() => {
-                    wrong.push(format!("{name}: {:?}, expected {shape:?}", t.shape))
-                }
-                Some(t) => {
-                    tensors.insert(name, t.clone());
-                }
-            }
-        }
-        if !missing.is_empty() || !wrong.is_empty() {
-            let mut msg = format!("{what}: not EfficientNet-Lite0 weights");
-            if !missing.is_empty() {
-                msg += &format!("\n  missing ({}): {}", missing.len(), missing.join(", "));
-            }
-            if !wrong.is_empty() {
-                msg += &format!("\n  mis-shaped ({}): {}", wrong.len(), wrong.join("; "));
-            }
-            return Err(Error::Invalid(msg));
-        }
+        let expected = config.expected_tensors();
+        super::check_expected(
+            all,
+            "",
+            &expected,
+            &format!("{what}: not EfficientNet-Lite0 weights"),
+        )?;
+        let tensors = expected
+            .into_iter()
+            .map(|(name, _)| {
+                let t = all[&name].clone();
+                (name, t)
+            })
+            .collect();
         Ok(EffNetWeights { config, tensors })
     }
 

@@ -513,6 +513,39 @@ impl GoldConfig {
     }
 }
 
+/// Checks that `all` holds every tensor of `expected` (name → shape) under `prefix` + name,
+/// with that shape and as many values; the error, headed by `heading`, lists every missing
+/// and mis-shaped tensor by its full name. Extra tensors are ignored.
+pub(crate) fn check_expected(
+    all: &BTreeMap<String, HostTensor>,
+    prefix: &str,
+    expected: &[(String, Vec<usize>)],
+    heading: &str,
+) -> Result<()> {
+    let (mut missing, mut wrong) = (vec![], vec![]);
+    for (name, shape) in expected {
+        let full = format!("{prefix}{name}");
+        match all.get(&full) {
+            None => missing.push(format!("{full} {shape:?}")),
+            Some(t) if t.shape != *shape || t.data.len() != shape.iter().product::<usize>() => {
+                wrong.push(format!("{full}: {:?}, expected {shape:?}", t.shape))
+            }
+            Some(_) => {}
+        }
+    }
+    if missing.is_empty() && wrong.is_empty() {
+        return Ok(());
+    }
+    let mut msg = heading.to_string();
+    if !missing.is_empty() {
+        msg += &format!("\n  missing ({}): {}", missing.len(), missing.join(", "));
+    }
+    if !wrong.is_empty() {
+        msg += &format!("\n  mis-shaped ({}): {}", wrong.len(), wrong.join("; "));
+    }
+    Err(Error::Invalid(msg))
+}
+
 /// GOLD weights on the host, checked against a configuration.
 #[derive(Clone, Debug)]
 pub struct GoldWeights {
@@ -532,27 +565,12 @@ impl GoldWeights {
         tensors: BTreeMap<String, HostTensor>,
         what: &str,
     ) -> Result<Self> {
-        let mut missing = vec![];
-        let mut wrong = vec![];
-        for (name, shape) in config.expected_tensors()? {
-            match tensors.get(&name) {
-                None => missing.push(format!("{name} {shape:?}")),
-                Some(t) if t.shape != shape => {
-                    wrong.push(format!("{name}: {:?}, expected {shape:?}", t.shape))
-                }
-                _ => {}
-            }
-        }
-        if !missing.is_empty() || !wrong.is_empty() {
-            let mut msg = format!("{what}: weights do not match the GOLD configuration");
-            if !missing.is_empty() {
-                msg += &format!("\n  missing ({}): {}", missing.len(), missing.join(", "));
-            }
-            if !wrong.is_empty() {
-                msg += &format!("\n  mis-shaped ({}): {}", wrong.len(), wrong.join("; "));
-            }
-            return Err(Error::Invalid(msg));
-        }
+        check_expected(
+            &tensors,
+            "",
+            &config.expected_tensors()?,
+            &format!("{what}: weights do not match the GOLD configuration"),
+        )?;
         Ok(GoldWeights { config, tensors })
     }
 

@@ -325,30 +325,20 @@ impl VitWeights {
             .find(|p| all.contains_key(&format!("{p}embeddings.cls_token")))
             .copied()
             .unwrap_or("");
-        let mut tensors = BTreeMap::new();
-        let (mut missing, mut wrong) = (vec![], vec![]);
-        for (name, shape) in config.expected_tensors() {
-            let full = format!("{prefix}{name}");
-            match all.get(&full) {
-                None => missing.push(format!("{full} {shape:?}")),
-                Some(t) if t.shape != shape => {
-                    wrong.push(format!("{full}: {:?}, expected {shape:?}", t.shape))
-                }
-                Some(t) => {
-                    tensors.insert(name, t.clone());
-                }
-            }
-        }
-        if !missing.is_empty() || !wrong.is_empty() {
-            let mut msg = format!("{what}: ViT weights do not match the configuration");
-            if !missing.is_empty() {
-                msg += &format!("\n  missing ({}): {}", missing.len(), missing.join(", "));
-            }
-            if !wrong.is_empty() {
-                msg += &format!("\n  mis-shaped ({}): {}", wrong.len(), wrong.join("; "));
-            }
-            return Err(Error::Invalid(msg));
-        }
+        let expected = config.expected_tensors();
+        super::check_expected(
+            all,
+            prefix,
+            &expected,
+            &format!("{what}: ViT weights do not match the configuration"),
+        )?;
+        let tensors = expected
+            .into_iter()
+            .map(|(name, _)| {
+                let t = all[&format!("{prefix}{name}")].clone();
+                (name, t)
+            })
+            .collect();
         Ok(VitWeights { config, tensors })
     }
 
