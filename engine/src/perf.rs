@@ -44,6 +44,19 @@ impl PerfCounters {
         }
     }
 
+    /// The counters summed per group, each label's group named by `group` (e.g. the
+    /// kernel, the label's first word, with a phase).
+    pub fn grouped(&self, group: impl Fn(&str) -> String) -> PerfCounters {
+        let mut out = PerfCounters::default();
+        for (label, c) in &self.kernels {
+            let e = out.kernels.entry(group(label)).or_default();
+            e.calls += c.calls;
+            e.total_ns += c.total_ns;
+            e.items += c.items;
+        }
+        out
+    }
+
     /// What was added since `earlier`, a snapshot of the same counters.
     pub fn since(&self, earlier: &PerfCounters) -> PerfCounters {
         let mut out = PerfCounters::default();
@@ -127,5 +140,25 @@ impl PerfCounters {
             "total_ms": self.total_ns() / 1e6,
             "kernels": self.rows(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PerfCounters;
+
+    #[test]
+    fn grouped_sums_the_labels_of_each_group() {
+        let mut p = PerfCounters::default();
+        p.add("nn_gemm a", 2.0, 10);
+        p.add("nn_gemm b", 3.0, 5);
+        p.add("nn_gemm b", 1.0, 0);
+        p.add("nn_softmax a", 7.0, 1);
+        let g = p.grouped(|l| l.split(' ').next().unwrap().to_string());
+        assert_eq!(g.kernels.len(), 2);
+        let gemm = &g.kernels["nn_gemm"];
+        assert_eq!((gemm.calls, gemm.total_ns, gemm.items), (3, 6.0, 15));
+        let sm = &g.kernels["nn_softmax"];
+        assert_eq!((sm.calls, sm.total_ns, sm.items), (1, 7.0, 1));
     }
 }

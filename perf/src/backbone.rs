@@ -5,24 +5,11 @@
 
 use std::time::Instant;
 
-use sago_engine::{Context, PerfCounters};
+use sago_engine::Context;
 use sago_tools::backbone::features::{Extractor, FeatureSpec};
 use serde_json::json;
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
-
-/// Per-label counters folded into kernels.
-fn by_kernel(p: &PerfCounters) -> PerfCounters {
-    let mut out = PerfCounters::default();
-    for (label, c) in &p.kernels {
-        let kernel = label.split(' ').next().unwrap_or(label);
-        let e = out.kernels.entry(kernel.to_string()).or_default();
-        e.calls += c.calls;
-        e.total_ns += c.total_ns;
-        e.items += c.items;
-    }
-    out
-}
 
 #[allow(clippy::too_many_arguments)]
 pub fn run(
@@ -77,7 +64,7 @@ pub fn run(
         .fold(0.0, |a, b| a + b)
         / 1e6
         / n;
-    let grouped = by_kernel(&perf);
+    let grouped = perf.grouped(|l| l.split(' ').next().unwrap_or(l).to_string());
     if as_json {
         println!(
             "{}",

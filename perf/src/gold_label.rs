@@ -56,20 +56,15 @@ pub fn preset(name: &str) -> Res<GoldConfig> {
 
 /// Per-label counters folded into kernel × part (ViT or GOLD).
 fn by_kernel(p: &PerfCounters) -> PerfCounters {
-    let mut out = PerfCounters::default();
-    for (label, c) in &p.kernels {
+    p.grouped(|label| {
         let kernel = label.split(' ').next().unwrap_or(label);
         let part = if label.contains("vit.") {
             "vit"
         } else {
             "gold"
         };
-        let e = out.kernels.entry(format!("{kernel} ({part})")).or_default();
-        e.calls += c.calls;
-        e.total_ns += c.total_ns;
-        e.items += c.items;
-    }
-    out
+        format!("{kernel} ({part})")
+    })
 }
 
 fn part_ms(p: &PerfCounters, vit: bool) -> f64 {

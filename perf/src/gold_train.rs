@@ -57,18 +57,10 @@ fn phase(label: &str) -> &'static str {
 
 /// Per-label counters folded into kernel × phase.
 fn by_kernel(p: &PerfCounters) -> PerfCounters {
-    let mut out = PerfCounters::default();
-    for (label, c) in &p.kernels {
+    p.grouped(|label| {
         let kernel = label.split(' ').next().unwrap_or(label);
-        let e = out
-            .kernels
-            .entry(format!("{kernel} ({})", phase(label)))
-            .or_default();
-        e.calls += c.calls;
-        e.total_ns += c.total_ns;
-        e.items += c.items;
-    }
-    out
+        format!("{kernel} ({})", phase(label))
+    })
 }
 
 pub fn run(
