@@ -53,6 +53,29 @@ pub enum Supervision {
     Gold,
 }
 
+impl Supervision {
+    /// The name `--supervision` and the configuration files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Supervision::Oracle => "oracle",
+            Supervision::None => "none",
+            Supervision::Gold => "gold",
+        }
+    }
+
+    /// The supervision of a `--supervision` name.
+    pub fn parse(name: &str) -> Result<Self, String> {
+        match name {
+            "oracle" => Ok(Supervision::Oracle),
+            "none" => Ok(Supervision::None),
+            "gold" => Ok(Supervision::Gold),
+            other => Err(format!(
+                "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
+            )),
+        }
+    }
+}
+
 /// Every fit setting, with SPEC §4 defaults; saved with each run. A TOML file may set any
 /// subset; unknown keys are refused.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]

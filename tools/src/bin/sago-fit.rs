@@ -153,24 +153,24 @@ fn resolve_supervision(cli: &Cli) -> Result<String, String> {
     if let Some(s) = &cli.supervision_arg {
         return Ok(s.clone());
     }
-    let out = cli
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    let out = single_out(cli);
     let file = match (&cli.config, cli.resume) {
         (Some(p), _) => Some(p.clone()),
         (None, true) => Some(out.join("config.toml")).filter(|p| p.exists()),
         (None, false) => None,
     };
     Ok(match file {
-        Some(p) => match FitConfig::from_toml_file(&p)?.supervision {
-            Supervision::Oracle => "oracle",
-            Supervision::None => "none",
-            Supervision::Gold => "gold",
-        },
-        None => "oracle",
+        Some(p) => FitConfig::from_toml_file(&p)?.supervision.name(),
+        None => Supervision::Oracle.name(),
     }
     .into())
+}
+
+/// The run folder of a single fit: --out, else runs/demo or runs/fit.
+fn single_out(cli: &Cli) -> PathBuf {
+    cli.out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }))
 }
 
 /// The demo scenes' size: views of res×res pixels.
@@ -291,18 +291,14 @@ fn supervision(
     file: &sago_datasets::SceneFile,
     path: &Path,
 ) -> Result<Supervision, String> {
-    match cli.supervision.as_str() {
-        "oracle" => Ok(Supervision::Oracle),
-        "none" => Ok(Supervision::None),
-        "gold" if file.supervision().is_none() => Err(format!(
+    let s = Supervision::parse(&cli.supervision)?;
+    if s == Supervision::Gold && file.supervision().is_none() {
+        return Err(format!(
             "{}: has no supervision section; write one with `sago-gold label`, or use --supervision oracle",
             path.display()
-        )),
-        "gold" => Ok(Supervision::Gold),
-        other => Err(format!(
-            "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
-        )),
+        ));
     }
+    Ok(s)
 }
 
 /// The fit configuration: --config (or the run's own on --resume), the demo's short
@@ -425,10 +421,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         (Some(_), true) => return Err("give either a scene or --demo, not both".into()),
         (None, false) => return Err("give a scene container (SCENE.sago) or --demo".into()),
     };
-    let out = cli
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(if cli.demo { "runs/demo" } else { "runs/fit" }));
+    let out = single_out(cli);
     if cli.demo && cli.supervision == "gold" {
         label_with_bundled(std::slice::from_ref(&scene_path))?;
     }
@@ -471,7 +464,7 @@ fn run(cli: &Cli) -> Result<(), String> {
             name,
             scene.cameras.len(),
             summary.num_gaussians,
-            format!("{:?}", cfg.supervision).to_lowercase(),
+            cfg.supervision.name(),
             summary.seconds,
             summary.iters_per_s,
             summary.psnr,
@@ -744,7 +737,7 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
     println!(
         "cross-scene identity over {} scenes ({} supervision), {} object pixels: purity {:.4}, inverse purity {:.4}, NMI {:.4}, identification accuracy {} over {} objects",
         dirs.len(),
-        format!("{:?}", cfg.supervision).to_lowercase(),
+        cfg.supervision.name(),
         scores.pixels,
         scores.purity,
         scores.inverse_purity,
@@ -788,17 +781,8 @@ fn batch_main(cli: &Cli, split: &Path) -> Result<u8, String> {
     if cli.seed != 0 {
         cfg.seed = cli.seed;
     }
-    cfg.supervision = match cli.supervision.as_str() {
-        "oracle" => sago_tools::fit::Supervision::Oracle,
-        "none" => sago_tools::fit::Supervision::None,
-        // Scenes without a supervision section fail one by one, naming the file.
-        "gold" => sago_tools::fit::Supervision::Gold,
-        other => {
-            return Err(format!(
-                "--supervision must be `gold`, `oracle` or `none`, got `{other}`"
-            ))
-        }
-    };
+    // Scenes without a supervision section fail one by one, naming the file.
+    cfg.supervision = Supervision::parse(&cli.supervision)?;
     if let Some(i) = cli.iterations {
         cfg.iterations = i;
     }
