@@ -89,6 +89,13 @@ pub struct FitConfig {
     pub feature_dim: usize,
     /// C for the oracle codebook (at least the number of classes in the scene).
     pub codes: usize,
+    /// λ_feature (default 0.01, where SPEC's is 1). The feature loss is a squared error over
+    /// D channels of codebook rows of squared norm ≈ 40, so at 1 it outweighs the colour loss
+    /// (≈ 0.03) about a thousandfold in the gradients of the geometry the two share, and the
+    /// fit draws the identity maps instead of the views: on a 4-object 128 px scene, 600
+    /// iterations, oracle labels, PSNR 21.5 dB at 1, 25.3 at 0.1, 28.7 at 0.01, 28.9 with no
+    /// feature loss, FG-ARI 0.995 / 0.996 / 0.994. The features' own Adam steps do not
+    /// depend on λ (only this loss and the 3D term, scaled with it, reach them).
     pub lambda_feature: f64,
     pub loss: LossWeights,
     pub adam: AdamConfig,
@@ -140,7 +147,11 @@ pub struct FitConfig {
     pub opacity_reset_interval: u32,
     /// Stop growing beyond this many Gaussians (0: no limit); pruning goes on.
     pub max_gaussians: usize,
-    /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off).
+    /// GOLD supervision: each pixel's target is the code of its most probable mask alone
+    /// (false: the masks' blend of codes, SPEC §1.2's F* = Σ_k M_k f*_k).
+    pub gold_hard_masks: bool,
+    /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off). Default 0.02: SPEC's ratio
+    /// λ_3D / λ_feature = 2 (Gaussian Grouping's), at the default λ_feature.
     pub lambda_3d: f64,
     /// Iterations between regularised iterations.
     pub reg3d_interval: u32,
@@ -209,7 +220,7 @@ impl Default for FitConfig {
             identity: Identity::Full,
             feature_dim: 122,
             codes: 11,
-            lambda_feature: 1.0,
+            lambda_feature: 0.01,
             loss: LossWeights::default(),
             adam: AdamConfig::default(),
             lr_position_init: 1.6e-4,
@@ -241,7 +252,8 @@ impl Default for FitConfig {
             prune_world_scale: 0.1,
             opacity_reset_interval: 3000,
             max_gaussians: 0,
-            lambda_3d: 2.0,
+            gold_hard_masks: true,
+            lambda_3d: 0.02,
             reg3d_interval: 5,
             reg3d_samples: 1000,
             reg3d_k: 5,
@@ -1191,9 +1203,17 @@ pub fn fit_with_stats(
             (m, codes)
         }
     };
+    let hard_masks: Vec<Vec<f32>> = match gold {
+        Some(g) if cfg.gold_hard_masks => g.masks.iter().map(|m| harden(m, g.k, px)).collect(),
+        _ => vec![],
+    };
     let (view_masks, view_codes, masks_per_view): (&[Vec<f32>], Vec<&[u32]>, usize) = match gold {
         Some(g) => (
-            &g.masks,
+            if cfg.gold_hard_masks {
+                &hard_masks
+            } else {
+                &g.masks
+            },
             g.mask_codes.iter().map(Vec::as_slice).collect(),
             g.k,
         ),
@@ -1484,14 +1504,48 @@ pub fn fit_with_stats(
     Ok(summary)
 }
 
+/// `k` soft masks of `px` pixels made one-hot: each pixel wholly to its most probable mask
+/// (the first of equals), none where every mask is 0.
+fn harden(masks: &[f32], k: usize, px: usize) -> Vec<f32> {
+    let mut out = vec![0f32; k * px];
+    for p in 0..px {
+        let best = (0..k).fold(None, |b: Option<usize>, j| match b {
+            Some(i) if masks[i * px + p] >= masks[j * px + p] => Some(i),
+            _ if masks[j * px + p] > 0.0 => Some(j),
+            b => b,
+        });
+        if let Some(j) = best {
+            out[j * px + p] = 1.0;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::{
-        auto_init_points, cap_initial_scales, colours_from_views, depth_in_view, look_at_point,
-        random_points_in_views,
+        auto_init_points, cap_initial_scales, colours_from_views, depth_in_view, harden,
+        look_at_point, random_points_in_views,
     };
     use rand::SeedableRng;
     use sago_engine::raster::Camera;
+
+    #[test]
+    fn hardened_masks_give_each_pixel_to_its_most_probable_mask() {
+        // Three masks of four pixels: a clear winner, a tie (the first wins), all zero, and
+        // a winner below one half.
+        let m = [
+            0.7, 0.4, 0.0, 0.2, //
+            0.2, 0.4, 0.0, 0.45, //
+            0.1, 0.2, 0.0, 0.35,
+        ];
+        let h = harden(&m, 3, 4);
+        assert_eq!(
+            h,
+            [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        );
+        assert!(harden(&[], 0, 0).is_empty());
+    }
 
     /// A w×h camera at `centre` looking at the origin along −x (from +x) or +z.
     fn cam_at(w: u32, h: u32, from_x: bool) -> Camera {

@@ -45,15 +45,17 @@ pub fn load_model(path: &Path) -> Res<LoadedModel> {
     parse_model(&bytes, &path.display().to_string())
 }
 
-/// The bundled `patch` model (trained by `sago-gold train` on a `sago-gen` dataset; its
-/// configuration, command and held-out scores are in tools/models/README.md).
-pub const BUNDLED_MODEL: &[u8] = include_bytes!("../models/gold_patch.safetensors");
+/// The bundled model: slot attention on cached DINOv2 ViT-S/14 block-8 features (trained by
+/// `sago-gold train` on a `sago-gen` dataset; its configuration, commands and held-out
+/// scores are in tools/models/README.md). Labelling with it fetches the backbone when it is
+/// missing and caches the features in the scenes first.
+pub const BUNDLED_MODEL: &[u8] = include_bytes!("../models/gold_features384_block8.safetensors");
 
 /// The bundled model, parsed.
 pub fn bundled_model() -> Res<LoadedModel> {
     parse_model(
         BUNDLED_MODEL,
-        "bundled model (tools/models/gold_patch.safetensors)",
+        "bundled model (tools/models/gold_features384_block8.safetensors)",
     )
 }
 
@@ -108,6 +110,15 @@ fn parse_model(bytes: &[u8], what: &str) -> Res<LoadedModel> {
                 weights.config.feat
             ));
         }
+        let want = weights.config.num_cls * st.width();
+        if !st.prototypes.is_empty() && st.prototypes.len() != want {
+            return Err(format!(
+                "{what}: metadata `{TARGET_STATS_KEY}` holds {} prototype values, expected {} codes × {} channels = {want}",
+                st.prototypes.len(),
+                weights.config.num_cls,
+                st.width()
+            ));
+        }
     }
     Ok(LoadedModel { weights, id, stats })
 }
@@ -154,6 +165,8 @@ pub struct Inference {
 pub struct Runner {
     width: u32,
     height: u32,
+    grid: usize,
+    slots: usize,
     input: Tensor,
     /// The cached-features input [N, F] (slot_input `features`) and the statistics that
     /// transform a view's features into it.
@@ -200,6 +213,8 @@ impl Runner {
         Ok(Runner {
             width,
             height,
+            grid,
+            slots: k,
             input,
             features,
             masks,
@@ -258,7 +273,12 @@ impl Runner {
         }
         ctx.upload(&t.buf, 0, bytemuck::cast_slice(x))
             .map_err(|e| e.to_string())?;
-        self.run_uploaded(ctx, rgb)
+        let mut r = self.run_uploaded(ctx, rgb)?;
+        if let Some((_, Some(st))) = &self.features {
+            let (w, h) = (self.width as usize, self.height as usize);
+            prototype_codes(&mut r, st, self.slots, w, h, self.grid, x);
+        }
+        Ok(r)
     }
 
     /// Whether a scene holds the cached features the model reads (an error naming the
@@ -322,6 +342,142 @@ impl Runner {
                 .collect(),
         })
     }
+}
+
+/// Each pixel's slot: the argmax of `k` masks [K][P] (the first of equals).
+pub fn argmax_slots(masks: &[f32], k: usize, p: usize) -> Vec<u32> {
+    (0..p)
+        .map(|i| {
+            (0..k)
+                .max_by(|&a, &b| {
+                    masks[a * p + i]
+                        .total_cmp(&masks[b * p + i])
+                        .then(b.cmp(&a))
+                })
+                .unwrap_or(0) as u32
+        })
+        .collect()
+}
+
+/// Every object slot that takes pixels (argmax of the decoder masks `masks` [K][w·h]): its
+/// slot input `x` ([g²][width]) pooled over the cells of its pixels, unit length, as
+/// (slot, pixels, features).
+pub fn slot_pooled_features(
+    masks: &[f32],
+    k: usize,
+    w: usize,
+    h: usize,
+    g: usize,
+    x: &[f32],
+) -> Vec<(u32, u64, Vec<f32>)> {
+    let pred = argmax_slots(masks, k, w * h);
+    pooled_object_features(&pred, w, h, g, x)
+}
+
+/// Replaces the codes (and γ) of `r`'s object slots by the nearest of `st`'s identity
+/// prototypes to each slot's pooled slot input (cosine; γ becomes the C cosines); slots
+/// that take no pixel keep theirs. Nothing changes without prototypes.
+pub fn prototype_codes(
+    r: &mut Inference,
+    st: &TargetStats,
+    k: usize,
+    w: usize,
+    h: usize,
+    g: usize,
+    x: &[f32],
+) {
+    let width = st.width();
+    if st.prototypes.is_empty() || width == 0 {
+        return;
+    }
+    let c = st.prototypes.len() / width;
+    for (slot, _, feat) in slot_pooled_features(&r.masks, k, w, h, g, x) {
+        let s = slot as usize - 1;
+        if feat.len() != width || (s + 1) * c > r.logits.len() || s >= r.codes.len() {
+            continue;
+        }
+        let cos: Vec<f32> = st
+            .prototypes
+            .chunks(width)
+            .map(|row| row.iter().zip(&feat).map(|(a, b)| a * b).sum())
+            .collect();
+        r.codes[s] = (0..c)
+            .max_by(|&a, &b| cos[a].total_cmp(&cos[b]).then(b.cmp(&a)))
+            .unwrap_or(0) as u32;
+        r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
+    }
+}
+
+/// The identity prototypes of a model ([`TargetStats::prototypes`]): `model` (its
+/// statistics `stats`, whose own prototypes are ignored) run on every view of `scenes`,
+/// every object slot's pooled slot input ([`slot_pooled_features`]) one point, k-means
+/// into the model's C codes ([`kmeans`]; fewer with fewer points), each centre the mean of
+/// its points made unit length (a code no point falls to keeps a zero row). Returns
+/// the prototypes [C][width] and the points' count.
+pub fn build_prototypes(
+    ctx: &Context,
+    model: &GoldModel,
+    stats: &TargetStats,
+    scenes: &[PathBuf],
+    mut on_view: impl FnMut(),
+) -> Res<(Vec<f32>, usize)> {
+    if !model.config.reads_features() {
+        return Err(
+            "identity prototypes pool the cached slot-input features: the model's slot input must be `features`"
+                .into(),
+        );
+    }
+    let plain = TargetStats {
+        prototypes: vec![],
+        ..stats.clone()
+    };
+    let grid = model.config.grid().map_err(|e| e.to_string())?;
+    let k = model.config.num_slots;
+    let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
+    let width = plain.width();
+    let mut points: Vec<f32> = Vec::new();
+    for path in scenes {
+        let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+        let (w, h) = (f.width(), f.height());
+        let runner = Runner::cached(&mut runners, ctx, model, Some(&plain), w, h)?;
+        runner.check_scene(model, &f)?;
+        for v in 0..f.num_views() {
+            let x = crate::gold_train::view_target(&f, &model.config, Some(&plain), v)?;
+            let r = runner
+                .run_features(ctx, f.image(v), &x)
+                .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
+            for (_, _, feat) in slot_pooled_features(&r.masks, k, w as usize, h as usize, grid, &x)
+            {
+                points.extend(feat);
+            }
+            on_view();
+        }
+    }
+    let n = points.len() / width.max(1);
+    let c = model.config.num_cls;
+    if n == 0 {
+        return Err("no object slot took a pixel in these scenes: give other scenes".into());
+    }
+    let labels = kmeans(&points, width, c);
+    let mut rows = vec![0f64; c * width];
+    for (i, &l) in labels.iter().enumerate() {
+        for (a, &b) in rows[l as usize * width..(l as usize + 1) * width]
+            .iter_mut()
+            .zip(&points[i * width..(i + 1) * width])
+        {
+            *a += b as f64;
+        }
+    }
+    let mut protos = vec![0f32; c * width];
+    for (row, out) in rows.chunks(width).zip(protos.chunks_mut(width)) {
+        let norm = row.iter().map(|a| a * a).sum::<f64>().sqrt();
+        if norm > 1e-12 {
+            for (o, a) in out.iter_mut().zip(row) {
+                *o = (a / norm) as f32;
+            }
+        }
+    }
+    Ok((protos, n))
 }
 
 /// The scene containers DATASET_OR_SPLIT names: a dataset root (both splits), a split
@@ -1166,7 +1322,64 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::{colour_kmeans, grid_ideal_masks, kmeans, pooled_object_features, segment_energy};
+    use super::{
+        colour_kmeans, grid_ideal_masks, kmeans, pooled_object_features, prototype_codes,
+        segment_energy, Inference,
+    };
+    use crate::gold_train::TargetStats;
+
+    #[test]
+    fn prototype_codes_take_the_nearest_prototype_to_each_slots_pooled_input() {
+        // A 2×2 view on a 2×2 grid (one pixel per cell), slot 0 the background. Slot 1
+        // takes pixels 0 and 1, slot 2 pixel 2, slot 3 none; pixel 3 stays background.
+        let masks = [
+            0.1, 0.1, 0.1, 0.9, // slot 0
+            0.8, 0.7, 0.1, 0.05, // slot 1
+            0.1, 0.2, 0.8, 0.05, // slot 2
+            0.0, 0.0, 0.0, 0.0, // slot 3
+        ];
+        let x = [2.0, 0.0, 1.0, 1.0, 0.0, -3.0, 5.0, 5.0];
+        let st = TargetStats {
+            mean: vec![0.0; 2],
+            std: vec![1.0; 2],
+            tokens: 4,
+            components: vec![],
+            explained: 0.0,
+            colour_mean: vec![],
+            colour_std: vec![],
+            colour_scale: 0.0,
+            features: String::new(),
+            cell_mean_rec: 0.0,
+            // Three codes: +x, −y, and a zero row (no training point fell to it).
+            prototypes: vec![1.0, 0.0, 0.0, -1.0, 0.0, 0.0],
+        };
+        let mut r = Inference {
+            masks: masks.to_vec(),
+            logits: vec![9.0; 9],
+            codes: vec![2, 2, 2],
+        };
+        prototype_codes(&mut r, &st, 4, 2, 2, 2, &x);
+        // Slot 1 pools (3, 1)/√10: nearest +x; slot 2 pools (0, −1): −y; slot 3 keeps its own.
+        assert_eq!(r.codes, [0, 1, 2]);
+        let c = 3.0 / 10f32.sqrt();
+        let d = 1.0 / 10f32.sqrt();
+        for (got, want) in r.logits[..6].iter().zip([c, -d, 0.0, 0.0, 1.0, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{:?}", r.logits);
+        }
+        assert_eq!(r.logits[6..], [9.0; 3]);
+        // Without prototypes nothing changes.
+        let mut q = Inference {
+            masks: masks.to_vec(),
+            logits: vec![9.0; 9],
+            codes: vec![2, 2, 2],
+        };
+        let plain = TargetStats {
+            prototypes: vec![],
+            ..st
+        };
+        prototype_codes(&mut q, &plain, 4, 2, 2, 2, &x);
+        assert_eq!((q.codes, q.logits), (vec![2, 2, 2], vec![9.0; 9]));
+    }
 
     #[test]
     fn kmeans_finds_separated_groups_and_pooling_weights_cells_by_pixels() {

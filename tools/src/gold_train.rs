@@ -294,6 +294,11 @@ pub struct TargetStats {
     /// view itself (its slots carry nothing the decoder uses); 0: not computed.
     #[serde(default)]
     pub cell_mean_rec: f64,
+    /// Identity prototypes [C][`width`] (unit rows; empty: none): with them a slot's code is
+    /// the prototype nearest (by cosine) its pooled slot input, not argmax γ
+    /// ([`crate::gold::prototype_codes`]; made by `sago-gold prototypes`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub prototypes: Vec<f32>,
 }
 
 impl TargetStats {
@@ -593,6 +598,7 @@ impl Moments {
             colour_scale: 0.0,
             features: String::new(),
             cell_mean_rec: 0.0,
+            prototypes: vec![],
         }
     }
 }
@@ -1482,6 +1488,7 @@ mod tests {
             colour_scale: 3.0,
             features: String::new(),
             cell_mean_rec: 0.0,
+            prototypes: vec![],
         };
         assert_eq!(st.width(), 5);
         let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]
@@ -1583,6 +1590,8 @@ mod tests {
             "{}",
             st.features
         );
+        // It codes slots by identity prototypes (`sago-gold prototypes`), one per code.
+        assert_eq!(st.prototypes.len(), c.num_cls * st.width());
     }
 
     #[test]

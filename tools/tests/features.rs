@@ -453,6 +453,71 @@ fn features_are_cached_once_and_train_a_cached_model() {
         "{err}"
     );
 
+    // Identity prototypes: one per code (the unused ones zero), unit rows of the target's
+    // width, a new model id; a model with them codes each slot by the nearest prototype,
+    // its γ the C cosines.
+    let proto = dir.join("proto.safetensors");
+    ok(&[
+        "prototypes",
+        "--model",
+        s(&model),
+        "--data",
+        s(&data),
+        "--out",
+        s(&proto),
+    ]);
+    let pm = sago_tools::gold::load_model(&proto).unwrap();
+    assert_ne!(pm.id, m.id);
+    let pst = pm.stats.as_ref().unwrap();
+    let width = pst.width();
+    assert_eq!(pst.prototypes.len(), pm.weights.config.num_cls * width);
+    let norms: Vec<f32> = pst
+        .prototypes
+        .chunks(width)
+        .map(|r| r.iter().map(|v| v * v).sum::<f32>().sqrt())
+        .collect();
+    assert!(
+        norms.iter().all(|&n| n < 1e-6 || (n - 1.0).abs() < 1e-4),
+        "{norms:?}"
+    );
+    assert!(norms.iter().any(|&n| n > 0.5), "{norms:?}");
+    let inf_p = dir.join("inf_proto");
+    ok(&[
+        "infer",
+        "--model",
+        s(&proto),
+        "--scene",
+        s(&scene),
+        "--view",
+        "0",
+        "--out",
+        s(&inf_p),
+    ]);
+    let pc = read(&inf_p);
+    for (code, logits) in pc["codes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(pc["logits"].as_array().unwrap())
+    {
+        let l: Vec<f64> = logits
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(l.iter().all(|v| v.abs() <= 1.0 + 1e-5), "{pc}");
+        let best = (0..l.len())
+            .max_by(|&a, &b| l[a].total_cmp(&l[b]).then(b.cmp(&a)))
+            .unwrap();
+        assert_eq!(code.as_u64(), Some(best as u64), "{pc}");
+    }
+    // The masks are the model's own.
+    assert_eq!(
+        std::fs::read(inf_p.join("mask_1.png")).unwrap(),
+        std::fs::read(inf0.join("mask_1.png")).unwrap()
+    );
+
     // The model records the features it was trained on. Features of the same shape from
     // another layer are refused by name; labelling caches the model's own first, here from
     // the random weights standing in for the fetched backbone in a cache folder of the test.

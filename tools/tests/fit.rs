@@ -458,6 +458,7 @@ fn cross_scene_demo_shares_codes_across_scenes() {
     let out = dir.join("run");
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
         .args(["--demo", "--cross-scene", "--demo-size", "4x32"])
+        .args(["--supervision", "oracle"])
         .args([
             "--iterations",
             "100",

@@ -375,13 +375,60 @@ fn dino_backbone_label_with_vit_file() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The bundled model on held-out generated scenes (the seed and object counts of the
-/// held-out set in tools/models/README.md, fewer scenes and views), against a random model
-/// of its configuration on the same views. Bounds: see `BUNDLED_MIN_NMI`. The issue's
+/// The bundled model (the default of `sago-gold eval`; its backbone, DINOv2 ViT-S/14, fetched
+/// from the Python package registry when the cache lacks it) on a few views of its held-out
+/// scenes (seed 777, 128 px, 3-7 objects as in tools/models/README.md): its decoder masks
+/// against the colour k-means baseline `eval` prints for the same views. Bounds: see
+/// `BUNDLED_MIN_FG_ARI`. The fast version of the held-out check; its targets are
+/// not met by this model (README).
+#[test]
+fn bundled_model_segments_held_out_scenes() {
+    let dir = tmp("bundled");
+    let data = dir.join("held");
+    generate(&data, [1, 2, 3, 128, 777], &["--objects", "3-7"]);
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &["eval", "--data", s(&data.join("test")), "--json"],
+    );
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let f = |k: &str| j[k].as_f64().unwrap_or(f64::NAN);
+    let (ari, colour, ceiling) = (
+        f("fg_ari"),
+        f("colour_kmeans_fg_ari"),
+        f("grid_ceiling_fg_ari"),
+    );
+    let (ident, nmi) = (
+        f("ident_accuracy"),
+        j["identity"]["nmi"].as_f64().unwrap_or(0.0),
+    );
+    eprintln!(
+        "bundled: FG-ARI {ari:.3}, colour k-means {colour:.3}, ceiling {ceiling:.3}, identification {ident:.3}, NMI {nmi:.3}"
+    );
+    assert_eq!(j["views"].as_u64(), Some(6), "{j}");
+    assert!(ari >= BUNDLED_MIN_FG_ARI, "{j}");
+    assert!(ari >= colour + BUNDLED_MIN_GAIN_OVER_COLOUR, "{j}");
+    assert!(ident >= BUNDLED_MIN_IDENT && nmi >= BUNDLED_MIN_NMI, "{j}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Measured on lavapipe on these 6 views: FG-ARI 0.692 against colour k-means 0.464 (grid
+/// ceiling 0.865), identification accuracy 0.556 and NMI 0.537 with the model's identity
+/// prototypes (0.333 and 0.341 with argmax γ). On the 60 held-out views of the README:
+/// 0.730 against 0.503. The bounds leave room for other devices' rounding and catch a
+/// broken backbone, feature cache, model or prototype coding.
+const BUNDLED_MIN_FG_ARI: f64 = 0.5;
+const BUNDLED_MIN_GAIN_OVER_COLOUR: f64 = 0.1;
+const BUNDLED_MIN_IDENT: f64 = 0.4;
+const BUNDLED_MIN_NMI: f64 = 0.4;
+
+/// The `patch` model (the previous default, tools/models/gold_patch.safetensors) on
+/// held-out generated scenes (the seed and object counts of its held-out set in
+/// tools/models/README.md, fewer scenes and views), against a random model
+/// of its configuration on the same views. Bounds: see `PATCH_MIN_NMI`. The issue's
 /// targets are not met by this model; this checks only that it carries what it learned.
 #[test]
-fn bundled_model_scores_held_out_scenes() {
-    let dir = tmp("bundled");
+fn patch_model_scores_held_out_scenes() {
+    let dir = tmp("patch");
     let data = dir.join("held");
     generate(&data, [1, 4, 4, 64, 777], &["--objects", "1-3"]);
     let test = data.join("test");
@@ -393,9 +440,10 @@ fn bundled_model_scores_held_out_scenes() {
         let o = run(env!("CARGO_BIN_EXE_sago-gold"), &args);
         serde_json::from_slice(&o.stdout).unwrap()
     };
-    let bundled = eval(None);
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let bundled = eval(Some(&models.join("gold_patch.safetensors")));
     let random = dir.join("random.safetensors");
-    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/gold_patch.json");
+    let cfg = models.join("gold_patch.json");
     run(
         env!("CARGO_BIN_EXE_sago-gold"),
         &[
@@ -420,18 +468,15 @@ fn bundled_model_scores_held_out_scenes() {
         "bundled: FG-ARI {b_ari:.3}, identification {b_ident:.3}, NMI {b_nmi:.3}; random: FG-ARI {r_ari:.3}, identification {r_ident:.3}, NMI {r_nmi:.3}"
     );
     assert_eq!(bundled["views"].as_u64(), Some(16), "{bundled}");
-    assert!(b_nmi >= BUNDLED_MIN_NMI, "{bundled}");
-    assert!(
-        b_nmi >= r_nmi + BUNDLED_MIN_NMI_GAIN,
-        "{bundled} vs {random}"
-    );
+    assert!(b_nmi >= PATCH_MIN_NMI, "{bundled}");
+    assert!(b_nmi >= r_nmi + PATCH_MIN_NMI_GAIN, "{bundled} vs {random}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Cross-scene NMI between GT classes and the model's codes on these 16 views. Measured on
-/// lavapipe: bundled 0.373, random 0.002 (identification accuracy 0.273 against 0.114 and
-/// FG-ARI 0.466 against 0.060; the bundled model's codes carry class information but its
+/// lavapipe: patch model 0.373, random 0.002 (identification accuracy 0.273 against 0.114 and
+/// FG-ARI 0.466 against 0.060; its codes carry class information but its
 /// masks do not give each object a slot, see tools/models/README.md).
 /// The bounds leave room for other devices' rounding and catch a broken model or forward.
-const BUNDLED_MIN_NMI: f64 = 0.15;
-const BUNDLED_MIN_NMI_GAIN: f64 = 0.1;
+const PATCH_MIN_NMI: f64 = 0.15;
+const PATCH_MIN_NMI_GAIN: f64 = 0.1;

@@ -23,7 +23,7 @@ use sago_tools::fit::{
     about = "Fit a scene's Gaussians with global-codebook identity features"
 )]
 #[command(
-    after_help = "Examples:\n  sago-fit --demo\n  sago-fit --demo --cross-scene --supervision gold\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
+    after_help = "Examples:\n  sago-fit --demo\n  sago-fit --demo --supervision oracle\n  sago-fit --demo --cross-scene\n  sago-fit scene.sago --out runs/scene --iterations 7000 --supervision oracle\n  \
                         sago-fit scene.sago --out runs/span --identity span\n  \
                         sago-fit --batch data/synth/train --out runs/synth --iterations 3000\n  \
                         sago-fit --batch data/synth/train --out runs/synth --shard 2/8 --quiet\n  \
@@ -43,7 +43,7 @@ struct Cli {
     /// `none`: colour only (scenes without masks, e.g. real photos).
     /// With --demo, `gold` first labels the demo scene with the bundled GOLD model.
     /// Default: the `supervision` of --config (or, with --resume, of the run's
-    /// config.toml), else `oracle`.
+    /// config.toml), else `gold` with --demo and `oracle` without.
     #[arg(long = "supervision", value_name = "SUPERVISION")]
     supervision_arg: Option<String>,
     /// The supervision in effect ([`resolve_supervision`]).
@@ -161,6 +161,8 @@ fn resolve_supervision(cli: &Cli) -> Result<String, String> {
     };
     Ok(match file {
         Some(p) => FitConfig::from_toml_file(&p)?.supervision.name(),
+        // The demo is the paper's pipeline: labels from the bundled GOLD model.
+        None if cli.demo => Supervision::Gold.name(),
         None => Supervision::Oracle.name(),
     }
     .into())
@@ -180,8 +182,11 @@ struct DemoSize {
     res: u32,
 }
 
-/// 64×64 like the bundled GOLD model's training views.
-const DEMO_SIZE: DemoSize = DemoSize { views: 16, res: 64 };
+/// 128×128 like the bundled GOLD model's training views.
+const DEMO_SIZE: DemoSize = DemoSize {
+    views: 16,
+    res: 128,
+};
 
 fn demo_size(cli: &Cli) -> Result<DemoSize, String> {
     let Some(text) = &cli.demo_size else {
@@ -202,9 +207,14 @@ fn demo_size(cli: &Cli) -> Result<DemoSize, String> {
     Ok(DemoSize { views, res })
 }
 
-/// A demo scene, generated once into the cache folder under `stem` (with the size appended
-/// when it is not the default).
-fn cached_scene(stem: &str, seed: u64, size: DemoSize) -> Result<PathBuf, String> {
+/// A demo scene of `objects` (fewest, most) objects, generated once into the cache folder
+/// under `stem` (with the size appended when it is not the default).
+fn cached_scene(
+    stem: &str,
+    seed: u64,
+    size: DemoSize,
+    objects: (u32, u32),
+) -> Result<PathBuf, String> {
     let dir = sago_tools::cache_dir();
     let file = if size == DEMO_SIZE {
         format!("{stem}.sago")
@@ -221,9 +231,8 @@ fn cached_scene(stem: &str, seed: u64, size: DemoSize) -> Result<PathBuf, String
         width: size.res,
         height: size.res,
         points: 3000,
-        // Within the bundled GOLD model's training scenes (1-3 objects, 3 object slots).
-        min_objects: 1,
-        max_objects: 3,
+        min_objects: objects.0,
+        max_objects: objects.1,
         ..sago_datasets::synth::SynthConfig::default()
     };
     let scene = sago_datasets::synth::generate_scene(seed, &cfg);
@@ -231,9 +240,10 @@ fn cached_scene(stem: &str, seed: u64, size: DemoSize) -> Result<PathBuf, String
     Ok(path)
 }
 
-/// The demo scene.
+/// The demo scene: 5-7 objects (the pipeline targets' scenes), within the bundled GOLD
+/// model's training scenes (3-7 objects, 7 object slots).
 fn demo_scene(size: DemoSize) -> Result<PathBuf, String> {
-    cached_scene("demo_scene_v2", 7, size)
+    cached_scene("demo_scene_v3", 7, size, (5, 7))
 }
 
 /// `--cross-scene`'s scenes: training scenes 2, 18 and 28 of the dataset that
@@ -512,7 +522,7 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
         .iter()
         .map(|&i| {
             let seed = scene_seed(CROSS_DATASET_SEED, sago_datasets::Split::Train, i);
-            cached_scene(&format!("demo_cross_train{i:05}_v1"), seed, size)
+            cached_scene(&format!("demo_cross_train{i:05}_v2"), seed, size, (1, 3))
         })
         .collect::<Result<_, _>>()?;
     if cli.supervision == "gold" {
