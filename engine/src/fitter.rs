@@ -259,6 +259,35 @@ impl<'c> Fitter<'c> {
         })
     }
 
+    /// The device context the fitter runs on.
+    pub fn context(&self) -> &'c Context {
+        self.ctx
+    }
+
+    /// Replaces view `v`'s mask codes (one per mask, as at construction): the feature
+    /// target of its next steps is built from them.
+    pub fn set_view_codes(&mut self, v: usize, codes: &[u32]) -> Result<()> {
+        let n = self.views.len();
+        let view = self
+            .views
+            .get(v)
+            .ok_or_else(|| Error::Invalid(format!("fitter: view {v} of {n}")))?;
+        if codes.len() != self.setup.masks_per_view {
+            return Err(Error::Invalid(format!(
+                "fitter: {} codes for view {v}, expected one for each of its {} masks",
+                codes.len(),
+                self.setup.masks_per_view
+            )));
+        }
+        if let Some(&c) = codes.iter().find(|&&c| c as usize >= self.setup.codes) {
+            return Err(Error::Invalid(format!(
+                "fitter: code {c} for view {v}, the codebook has {}",
+                self.setup.codes
+            )));
+        }
+        self.ctx.upload(&view.codes, 0, bytemuck::cast_slice(codes))
+    }
+
     /// Gaussians now.
     pub fn len(&self) -> usize {
         self.model.n

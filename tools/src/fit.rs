@@ -150,6 +150,15 @@ pub struct FitConfig {
     /// GOLD supervision: each pixel's target is the code of its most probable mask alone
     /// (false: the masks' blend of codes, SPEC §1.2's F* = Σ_k M_k f*_k).
     pub gold_hard_masks: bool,
+    /// GOLD supervision: at these fractions of the run, every view's masks take the code
+    /// the fit renders most over their pixels ([`consensus_codes`]): the labels' codes of
+    /// an object disagree between views, and the fit, seeing it from all of them, votes.
+    /// Empty: the labels' codes throughout. Default: four rounds, at 1/3, 1/2, 2/3 and 5/6
+    /// (the demo's 600 iterations with the bundled model's labels: FG-ARI 0.487 against
+    /// 0.267 without on a 5-object scene, 0.501 against 0.189 on a 4-object one; eight
+    /// rounds from 0.2 gave 0.318 on the first: early rounds fix codes the fit has not yet
+    /// made consistent).
+    pub gold_consensus: Vec<f64>,
     /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off). Default 0.02: SPEC's ratio
     /// λ_3D / λ_feature = 2 (Gaussian Grouping's), at the default λ_feature.
     pub lambda_3d: f64,
@@ -253,6 +262,7 @@ impl Default for FitConfig {
             opacity_reset_interval: 3000,
             max_gaussians: 0,
             gold_hard_masks: true,
+            gold_consensus: vec![0.33, 0.5, 0.67, 0.83],
             lambda_3d: 0.02,
             reg3d_interval: 5,
             reg3d_samples: 1000,
@@ -274,6 +284,10 @@ pub struct FitSummary {
     /// Gaussians at the start (after initialisation or the checkpoint).
     pub initial_gaussians: usize,
     pub densifications: u32,
+    /// GOLD consensus rounds ([`FitConfig::gold_consensus`]): (iteration, masks whose code
+    /// changed, the share of labelled pixels rendered with their mask's code before; a
+    /// round under [`CONSENSUS_MIN_AGREEMENT`] changes none).
+    pub consensus: Vec<(u32, usize, f64)>,
     pub fg_ari: Option<f64>,
     pub ari_a: Option<f64>,
     pub fg_ami: Option<f64>,
@@ -309,6 +323,7 @@ impl FitSummary {
             "num_gaussians": self.num_gaussians,
             "initial_gaussians": self.initial_gaussians,
             "densifications": self.densifications,
+            "consensus_changed": self.consensus,
             "views": scene.cameras.len(),
             "seconds": self.seconds,
             "iters_per_s": self.iters_per_s,
@@ -1255,6 +1270,7 @@ pub fn fit_with_stats(
         densify: densify_on,
     };
     let mut fitter = Fitter::new(ctx, setup, &g, &inputs).map_err(e)?;
+    let mut codes_now: Vec<Vec<u32>> = view_codes.iter().map(|c| c.to_vec()).collect();
     drop((inputs, view_codes));
     drop(oracle_masks);
     if let Some(ck) = resume {
@@ -1290,6 +1306,27 @@ pub fn fit_with_stats(
     };
     let mut last_measured = Instant::now();
     let mut last_psnr = f64::NAN;
+    let ids = ctx
+        .buffer("fit.ids", px as u64 * 4, MemoryLocation::Device)
+        .map_err(e)?;
+    let rounds = consensus_iterations(cfg, gold.is_some() && channels > 0)?;
+    let mut consensus_changed: Vec<(u32, usize, f64)> = vec![];
+    // The GOLD masks the votes are counted over (the oracle's are never relabelled).
+    let vote_masks: &[Vec<f32>] = match gold {
+        Some(_) if cfg.gold_hard_masks => &hard_masks,
+        Some(g) => &g.masks,
+        None => &[],
+    };
+    let mut vote = |fitter: &mut Fitter, codes_now: &mut Vec<Vec<u32>>, it: u32| {
+        let (changed, agreement) =
+            consensus_codes(fitter, &ids, vote_masks, masks_per_view, px, codes_now)?;
+        consensus_changed.push((it, changed, agreement));
+        Ok::<_, String>(())
+    };
+    // A resumed run past a round votes once before going on (the codes are not checkpointed).
+    if start > 1 && rounds.iter().any(|&r| r < start) {
+        vote(&mut fitter, &mut codes_now, start - 1)?;
+    }
     for it in start..=cfg.iterations {
         if stop.load(std::sync::atomic::Ordering::Relaxed) {
             break;
@@ -1361,6 +1398,9 @@ pub fn fit_with_stats(
                 fitter.reset_opacity(0.01).map_err(e)?;
             }
         }
+        if rounds.contains(&it) {
+            vote(&mut fitter, &mut codes_now, it)?;
+        }
         last_it = it;
         if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
             save(&fitter, it)?;
@@ -1413,9 +1453,6 @@ pub fn fit_with_stats(
         std::fs::create_dir_all(&labels_dir)
             .map_err(|x| format!("{}: {x}", labels_dir.display()))?;
     }
-    let ids = ctx
-        .buffer("fit.ids", px as u64 * 4, MemoryLocation::Device)
-        .map_err(e)?;
     let (mut psnr_sum, mut ssim_sum) = (0.0, 0.0);
     let mut lm = vec![];
     for (v, image) in scene.images.iter().enumerate() {
@@ -1462,6 +1499,7 @@ pub fn fit_with_stats(
         num_gaussians: n,
         initial_gaussians,
         densifications,
+        consensus: consensus_changed,
         seconds: t0.elapsed().as_secs_f64(),
         iters_per_s: (cfg.iterations + 1).saturating_sub(start) as f64 / train_s.max(1e-9),
         psnr: psnr_sum / views as f64,
@@ -1504,6 +1542,104 @@ pub fn fit_with_stats(
     Ok(summary)
 }
 
+/// The iterations of `gold_consensus` (each fraction of the run rounded, within 1..the last
+/// iteration); none unless `on` (GOLD supervision with identity channels).
+fn consensus_iterations(cfg: &FitConfig, on: bool) -> Result<Vec<u32>, String> {
+    if let Some(f) = cfg.gold_consensus.iter().find(|f| !(0.0..1.0).contains(*f)) {
+        return Err(format!(
+            "config gold_consensus: fractions of the run in [0, 1) expected, got {f}"
+        ));
+    }
+    if !on {
+        return Ok(vec![]);
+    }
+    Ok(cfg
+        .gold_consensus
+        .iter()
+        .map(|f| ((f * cfg.iterations as f64).round() as u32).clamp(1, cfg.iterations.max(1)))
+        .collect())
+}
+
+/// The least share of labelled pixels the fit must render with their mask's code for a
+/// consensus round to vote: below it the fit has not learned the labels yet, and votes
+/// would hand every mask the few codes it renders so far. Measured on lavapipe: the
+/// section-supervised fit test (48 px, 300 iterations) renders 0.408 at its first round,
+/// iteration 99, and voting there lost every object to one code (FG-ARI 0.000 against 0.914
+/// without); the demo renders 0.476 at its first round, iteration 198, and voting there
+/// gave FG-ARI 0.487 against 0.326 with that round skipped. Between the two, near neither.
+pub const CONSENSUS_MIN_AGREEMENT: f64 = 0.45;
+
+/// One consensus round: each view rendered, and when the fit renders at least
+/// [`CONSENSUS_MIN_AGREEMENT`] of the labelled pixels with their mask's code, each of its
+/// `k` masks given the code rendered most over the pixels it takes ([`mask_votes`]; a mask
+/// with no pixel or no rendered code keeps its own) and the new codes set in the fitter.
+/// Returns how many masks changed code and the agreement.
+fn consensus_codes(
+    fitter: &mut Fitter,
+    ids: &sago_engine::Buffer,
+    masks: &[Vec<f32>],
+    k: usize,
+    px: usize,
+    codes: &mut [Vec<u32>],
+) -> Result<(usize, f64), String> {
+    let e = |x: sago_engine::Error| x.to_string();
+    let mut proposed = Vec::with_capacity(masks.len());
+    let (mut agree, mut counted) = (0u64, 0u64);
+    for (v, (m, c)) in masks.iter().zip(codes.iter()).enumerate() {
+        fitter.render(v, Some(ids)).map_err(e)?;
+        let rendered: Vec<u32> = fitter.context().download_vec(ids, px).map_err(e)?;
+        let hard = harden(m, k, px);
+        for (p, &r) in rendered.iter().enumerate() {
+            if r == BACKGROUND_ID {
+                continue;
+            }
+            if let Some(j) = (0..k).find(|&j| hard[j * px + p] > 0.0) {
+                counted += 1;
+                agree += (c[j] == r) as u64;
+            }
+        }
+        proposed.push(mask_votes(m, k, px, &rendered, c));
+    }
+    let agreement = agree as f64 / counted.max(1) as f64;
+    if agreement < CONSENSUS_MIN_AGREEMENT {
+        return Ok((0, agreement));
+    }
+    let mut changed = 0;
+    for (v, (new, c)) in proposed.into_iter().zip(codes.iter_mut()).enumerate() {
+        changed += new.iter().zip(c.iter()).filter(|(a, b)| a != b).count();
+        fitter.set_view_codes(v, &new).map_err(e)?;
+        *c = new;
+    }
+    Ok((changed, agreement))
+}
+
+/// Each of `k` masks' most rendered code over the pixels it takes (argmax of the masks,
+/// [`harden`]); `rendered` per pixel, [`BACKGROUND_ID`] where no code is drawn (not a
+/// vote). Masks without votes keep `old`'s code; ties go to the smaller code.
+fn mask_votes(masks: &[f32], k: usize, px: usize, rendered: &[u32], old: &[u32]) -> Vec<u32> {
+    let hard = harden(masks, k, px);
+    let mut votes: Vec<std::collections::BTreeMap<u32, u64>> =
+        vec![std::collections::BTreeMap::new(); k];
+    for p in 0..px {
+        let c = rendered[p];
+        if c == BACKGROUND_ID {
+            continue;
+        }
+        if let Some(j) = (0..k).find(|&j| hard[j * px + p] > 0.0) {
+            *votes[j].entry(c).or_default() += 1;
+        }
+    }
+    votes
+        .iter()
+        .zip(old)
+        .map(|(vs, &o)| {
+            vs.iter()
+                .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+                .map_or(o, |(&c, _)| c)
+        })
+        .collect()
+}
+
 /// `k` soft masks of `px` pixels made one-hot: each pixel wholly to its most probable mask
 /// (the first of equals), none where every mask is 0.
 fn harden(masks: &[f32], k: usize, px: usize) -> Vec<f32> {
@@ -1524,11 +1660,51 @@ fn harden(masks: &[f32], k: usize, px: usize) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::{
-        auto_init_points, cap_initial_scales, colours_from_views, depth_in_view, harden,
-        look_at_point, random_points_in_views,
+        auto_init_points, cap_initial_scales, colours_from_views, consensus_iterations,
+        depth_in_view, harden, look_at_point, mask_votes, random_points_in_views, FitConfig,
     };
     use rand::SeedableRng;
     use sago_engine::raster::Camera;
+    use sago_engine::raster::BACKGROUND_ID;
+
+    #[test]
+    fn each_mask_takes_the_code_rendered_most_over_its_pixels() {
+        // Two masks of six pixels: mask 0 takes pixels 0-2 (rendered 4, 4, 7), mask 1
+        // pixels 3-5 (rendered 7, background, 2: a tie of 7 and 2 goes to 2). A third
+        // mask takes no pixel and keeps its code.
+        let m = [
+            0.9, 0.8, 0.6, 0.1, 0.2, 0.0, //
+            0.1, 0.2, 0.4, 0.9, 0.8, 1.0, //
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        ];
+        let rendered = [4, 4, 7, 7, BACKGROUND_ID, 2];
+        assert_eq!(mask_votes(&m, 3, 6, &rendered, &[1, 1, 5]), [4, 2, 5]);
+        // Nothing rendered: every mask keeps its code.
+        assert_eq!(
+            mask_votes(&m, 3, 6, &[BACKGROUND_ID; 6], &[1, 3, 5]),
+            [1, 3, 5]
+        );
+    }
+
+    #[test]
+    fn consensus_rounds_are_fractions_of_the_run() {
+        let cfg = FitConfig {
+            iterations: 600,
+            gold_consensus: vec![0.5, 0.75, 0.0],
+            ..FitConfig::default()
+        };
+        assert_eq!(consensus_iterations(&cfg, true).unwrap(), [300, 450, 1]);
+        assert!(consensus_iterations(&cfg, false).unwrap().is_empty());
+        let bad = FitConfig {
+            gold_consensus: vec![1.0],
+            ..cfg
+        };
+        let err = consensus_iterations(&bad, true).unwrap_err();
+        assert!(
+            err.contains("gold_consensus") && err.contains("[0, 1)"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn hardened_masks_give_each_pixel_to_its_most_probable_mask() {

@@ -348,8 +348,8 @@ fn fits_with_a_supervision_section() {
     let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let fg_ari = run["fg_ari"].as_f64().unwrap();
     eprintln!(
-        "section-supervised fit: FG-ARI {fg_ari:.3}, PSNR {}",
-        run["psnr"]
+        "section-supervised fit: FG-ARI {fg_ari:.3}, PSNR {}, consensus {}",
+        run["psnr"], run["consensus_changed"]
     );
     assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
     assert_eq!(run["supervision"], "gold");
@@ -358,6 +358,48 @@ fn fits_with_a_supervision_section() {
     assert_eq!(shape, vec![c, d]);
     let g = sago_tools::ply::read_ply(&out.join("point_cloud.ply")).unwrap();
     assert_eq!(g.channels, d);
+    // The default consensus rounds, at 1/3, 1/2, 2/3 and 5/6 of the run; the labels here
+    // agree between views, so the rounds keep the fit's identity.
+    let at: Vec<u64> = run["consensus_changed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r[0].as_u64().unwrap())
+        .collect();
+    assert_eq!(at, [99, 150, 201, 249], "{run}");
+
+    // Consensus rounds: the first object's code is wrong in two views; at half the run every
+    // mask takes the code the fit renders most over its pixels, which for those two is the
+    // other views' code again.
+    let sup = scene.supervision.as_mut().unwrap();
+    let class0 = scene.instance_classes[0] as usize % c;
+    for v in [0, 1] {
+        let l = &mut sup.logits[v * k * c..(v * k + 1) * c];
+        l[class0] = 0.0;
+        l[(class0 + 1) % c] = 5.0;
+    }
+    let noisy = dir.join("noisy.sago");
+    sago_datasets::write_scene(&noisy, &scene).unwrap();
+    let out = dir.join("run_consensus");
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
+        .arg(&noisy)
+        .args(["--out", out.to_str().unwrap(), "--iterations", "300"])
+        .args(["--supervision", "gold", "--identity", "span", "--json"])
+        .args(["--set", "gold_consensus=[0.5]"])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "sago-fit: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rounds = run["consensus_changed"].as_array().unwrap();
+    assert_eq!(rounds.len(), 1, "{run}");
+    assert_eq!(rounds[0][0], 150, "{run}");
+    assert!(rounds[0][1].as_u64().unwrap() >= 2, "{run}");
+    let fg_ari = run["fg_ari"].as_f64().unwrap();
+    assert!(fg_ari >= MIN_FG_ARI, "FG-ARI after consensus {fg_ari}");
 
     // A scene without the section asked for gold is a clear error.
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
