@@ -212,20 +212,12 @@ impl EffNetWeights {
         what: &str,
     ) -> Result<Self> {
         config.check()?;
-        let expected = config.expected_tensors();
-        super::check_expected(
+        let tensors = super::take_expected(
             all,
             "",
-            &expected,
+            config.expected_tensors(),
             &format!("{what}: not EfficientNet-Lite0 weights"),
         )?;
-        let tensors = expected
-            .into_iter()
-            .map(|(name, _)| {
-                let t = all[&name].clone();
-                (name, t)
-            })
-            .collect();
         Ok(EffNetWeights { config, tensors })
     }
 

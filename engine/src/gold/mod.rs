@@ -546,6 +546,24 @@ pub(crate) fn check_expected(
     Err(Error::Invalid(msg))
 }
 
+/// [`check_expected`], then the expected tensors of `all` copied out under their names
+/// without `prefix`: the weights a backbone keeps of a file that may hold more.
+pub(crate) fn take_expected(
+    all: &BTreeMap<String, HostTensor>,
+    prefix: &str,
+    expected: Vec<(String, Vec<usize>)>,
+    heading: &str,
+) -> Result<BTreeMap<String, HostTensor>> {
+    check_expected(all, prefix, &expected, heading)?;
+    Ok(expected
+        .into_iter()
+        .map(|(name, _)| {
+            let t = all[&format!("{prefix}{name}")].clone();
+            (name, t)
+        })
+        .collect())
+}
+
 /// GOLD weights on the host, checked against a configuration.
 #[derive(Clone, Debug)]
 pub struct GoldWeights {

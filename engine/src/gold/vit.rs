@@ -325,20 +325,12 @@ impl VitWeights {
             .find(|p| all.contains_key(&format!("{p}embeddings.cls_token")))
             .copied()
             .unwrap_or("");
-        let expected = config.expected_tensors();
-        super::check_expected(
+        let tensors = super::take_expected(
             all,
             prefix,
-            &expected,
+            config.expected_tensors(),
             &format!("{what}: ViT weights do not match the configuration"),
         )?;
-        let tensors = expected
-            .into_iter()
-            .map(|(name, _)| {
-                let t = all[&format!("{prefix}{name}")].clone();
-                (name, t)
-            })
-            .collect();
         Ok(VitWeights { config, tensors })
     }
 
