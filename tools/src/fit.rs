@@ -432,9 +432,7 @@ impl FitScene {
                             (0..k)
                                 .map(|j| {
                                     let l = &sup.logits[(v * k + j) * c..(v * k + j + 1) * c];
-                                    (0..c)
-                                        .max_by(|&a, &b| l[a].total_cmp(&l[b]).then(b.cmp(&a)))
-                                        .unwrap_or(0) as u32
+                                    crate::gold::argmax(l) as u32
                                 })
                                 .collect()
                         })
@@ -1222,13 +1220,15 @@ pub fn fit_with_stats(
         Some(g) if cfg.gold_hard_masks => g.masks.iter().map(|m| harden(m, g.k, px)).collect(),
         _ => vec![],
     };
+    // The GOLD masks the target is built from, and the consensus votes counted over.
+    let gold_masks: &[Vec<f32>] = match gold {
+        Some(_) if cfg.gold_hard_masks => &hard_masks,
+        Some(g) => &g.masks,
+        None => &[],
+    };
     let (view_masks, view_codes, masks_per_view): (&[Vec<f32>], Vec<&[u32]>, usize) = match gold {
         Some(g) => (
-            if cfg.gold_hard_masks {
-                &hard_masks
-            } else {
-                &g.masks
-            },
+            gold_masks,
             g.mask_codes.iter().map(Vec::as_slice).collect(),
             g.k,
         ),
@@ -1311,15 +1311,10 @@ pub fn fit_with_stats(
         .map_err(e)?;
     let rounds = consensus_iterations(cfg, gold.is_some() && channels > 0)?;
     let mut consensus_changed: Vec<(u32, usize, f64)> = vec![];
-    // The GOLD masks the votes are counted over (the oracle's are never relabelled).
-    let vote_masks: &[Vec<f32>] = match gold {
-        Some(_) if cfg.gold_hard_masks => &hard_masks,
-        Some(g) => &g.masks,
-        None => &[],
-    };
+    // Only GOLD masks are re-coded (the oracle's have no rounds: `rounds` is empty).
     let mut vote = |fitter: &mut Fitter, codes_now: &mut Vec<Vec<u32>>, it: u32| {
         let (changed, agreement) =
-            consensus_codes(fitter, &ids, vote_masks, masks_per_view, px, codes_now)?;
+            consensus_codes(fitter, &ids, gold_masks, masks_per_view, px, codes_now)?;
         consensus_changed.push((it, changed, agreement));
         Ok::<_, String>(())
     };
@@ -1588,17 +1583,14 @@ fn consensus_codes(
     for (v, (m, c)) in masks.iter().zip(codes.iter()).enumerate() {
         fitter.render(v, Some(ids)).map_err(e)?;
         let rendered: Vec<u32> = fitter.context().download_vec(ids, px).map_err(e)?;
-        let hard = harden(m, k, px);
-        for (p, &r) in rendered.iter().enumerate() {
-            if r == BACKGROUND_ID {
-                continue;
-            }
-            if let Some(j) = (0..k).find(|&j| hard[j * px + p] > 0.0) {
+        let owners = mask_owners(m, k, px);
+        for (&r, o) in rendered.iter().zip(&owners) {
+            if let (true, Some(j)) = (r != BACKGROUND_ID, *o) {
                 counted += 1;
                 agree += (c[j] == r) as u64;
             }
         }
-        proposed.push(mask_votes(m, k, px, &rendered, c));
+        proposed.push(mask_votes(&owners, k, &rendered, c));
     }
     let agreement = agree as f64 / counted.max(1) as f64;
     if agreement < CONSENSUS_MIN_AGREEMENT {
@@ -1613,19 +1605,14 @@ fn consensus_codes(
     Ok((changed, agreement))
 }
 
-/// Each of `k` masks' most rendered code over the pixels it takes (argmax of the masks,
-/// [`harden`]); `rendered` per pixel, [`BACKGROUND_ID`] where no code is drawn (not a
-/// vote). Masks without votes keep `old`'s code; ties go to the smaller code.
-fn mask_votes(masks: &[f32], k: usize, px: usize, rendered: &[u32], old: &[u32]) -> Vec<u32> {
-    let hard = harden(masks, k, px);
+/// Each of `k` masks' most rendered code over the pixels it takes (`owners`, per pixel,
+/// from [`mask_owners`]); `rendered` per pixel, [`BACKGROUND_ID`] where no code is drawn
+/// (not a vote). Masks without votes keep `old`'s code; ties go to the smaller code.
+fn mask_votes(owners: &[Option<usize>], k: usize, rendered: &[u32], old: &[u32]) -> Vec<u32> {
     let mut votes: Vec<std::collections::BTreeMap<u32, u64>> =
         vec![std::collections::BTreeMap::new(); k];
-    for p in 0..px {
-        let c = rendered[p];
-        if c == BACKGROUND_ID {
-            continue;
-        }
-        if let Some(j) = (0..k).find(|&j| hard[j * px + p] > 0.0) {
+    for (&c, o) in rendered.iter().zip(owners) {
+        if let (true, Some(j)) = (c != BACKGROUND_ID, *o) {
             *votes[j].entry(c).or_default() += 1;
         }
     }
@@ -1640,17 +1627,27 @@ fn mask_votes(masks: &[f32], k: usize, px: usize, rendered: &[u32], old: &[u32])
         .collect()
 }
 
-/// `k` soft masks of `px` pixels made one-hot: each pixel wholly to its most probable mask
-/// (the first of equals), none where every mask is 0.
+/// The mask each of `px` pixels belongs to, of `k` soft masks [K][P]: its most probable
+/// (the first of equals; the GOLD masks are u8, so equals are common), None where every
+/// mask is 0.
+fn mask_owners(masks: &[f32], k: usize, px: usize) -> Vec<Option<usize>> {
+    (0..px)
+        .map(|p| {
+            (0..k).fold(None, |b: Option<usize>, j| match b {
+                Some(i) if masks[i * px + p] >= masks[j * px + p] => Some(i),
+                _ if masks[j * px + p] > 0.0 => Some(j),
+                b => b,
+            })
+        })
+        .collect()
+}
+
+/// `k` soft masks of `px` pixels made one-hot: each pixel wholly to its [`mask_owners`]
+/// mask, none where every mask is 0.
 fn harden(masks: &[f32], k: usize, px: usize) -> Vec<f32> {
     let mut out = vec![0f32; k * px];
-    for p in 0..px {
-        let best = (0..k).fold(None, |b: Option<usize>, j| match b {
-            Some(i) if masks[i * px + p] >= masks[j * px + p] => Some(i),
-            _ if masks[j * px + p] > 0.0 => Some(j),
-            b => b,
-        });
-        if let Some(j) = best {
+    for (p, o) in mask_owners(masks, k, px).into_iter().enumerate() {
+        if let Some(j) = o {
             out[j * px + p] = 1.0;
         }
     }
@@ -1661,7 +1658,8 @@ fn harden(masks: &[f32], k: usize, px: usize) -> Vec<f32> {
 mod tests {
     use super::{
         auto_init_points, cap_initial_scales, colours_from_views, consensus_iterations,
-        depth_in_view, harden, look_at_point, mask_votes, random_points_in_views, FitConfig,
+        depth_in_view, harden, look_at_point, mask_owners, mask_votes, random_points_in_views,
+        FitConfig,
     };
     use rand::SeedableRng;
     use sago_engine::raster::Camera;
@@ -1678,10 +1676,11 @@ mod tests {
             0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
         ];
         let rendered = [4, 4, 7, 7, BACKGROUND_ID, 2];
-        assert_eq!(mask_votes(&m, 3, 6, &rendered, &[1, 1, 5]), [4, 2, 5]);
+        let owners = mask_owners(&m, 3, 6);
+        assert_eq!(mask_votes(&owners, 3, &rendered, &[1, 1, 5]), [4, 2, 5]);
         // Nothing rendered: every mask keeps its code.
         assert_eq!(
-            mask_votes(&m, 3, 6, &[BACKGROUND_ID; 6], &[1, 3, 5]),
+            mask_votes(&owners, 3, &[BACKGROUND_ID; 6], &[1, 3, 5]),
             [1, 3, 5]
         );
     }

@@ -344,16 +344,21 @@ impl Runner {
     }
 }
 
-/// Each pixel's slot: the argmax of `k` masks [K][P] (the first of equals).
+/// The index of the largest value (the first of equals; 0 for none): a code from its
+/// logits γ or cosines.
+pub fn argmax(v: &[f32]) -> usize {
+    (0..v.len())
+        .max_by(|&a, &b| v[a].total_cmp(&v[b]).then(b.cmp(&a)))
+        .unwrap_or(0)
+}
+
+/// Each pixel's slot: the argmax of `k` masks [K][P] (the last of equals, as the scores
+/// and overlays have always counted it).
 pub fn argmax_slots(masks: &[f32], k: usize, p: usize) -> Vec<u32> {
     (0..p)
         .map(|i| {
             (0..k)
-                .max_by(|&a, &b| {
-                    masks[a * p + i]
-                        .total_cmp(&masks[b * p + i])
-                        .then(b.cmp(&a))
-                })
+                .max_by(|&a, &b| masks[a * p + i].total_cmp(&masks[b * p + i]))
                 .unwrap_or(0) as u32
         })
         .collect()
@@ -401,9 +406,7 @@ pub fn prototype_codes(
             .chunks(width)
             .map(|row| row.iter().zip(&feat).map(|(a, b)| a * b).sum())
             .collect();
-        r.codes[s] = (0..c)
-            .max_by(|&a, &b| cos[a].total_cmp(&cos[b]).then(b.cmp(&a)))
-            .unwrap_or(0) as u32;
+        r.codes[s] = argmax(&cos) as u32;
         r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
     }
 }
@@ -1181,14 +1184,7 @@ fn instance_class(classes: &[u32], inst: u32) -> Option<u32> {
 /// The per-pixel argmax slot of `maps` [K][P] and its FG-ARI against `gt`.
 fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32>, Option<f64>)> {
     use sago_engine::metrics::{label_metrics, LabelOptions};
-    let p = gt.len();
-    let pred: Vec<u32> = (0..p)
-        .map(|i| {
-            (0..k)
-                .max_by(|&a, &b| maps[a * p + i].total_cmp(&maps[b * p + i]))
-                .unwrap_or(0) as u32
-        })
-        .collect();
+    let pred = argmax_slots(maps, k, gt.len());
     let lm =
         label_metrics(gt, &pred, &LabelOptions::default()).map_err(|e| format!("{what}: {e}"))?;
     Ok((pred, lm.fg_ari))

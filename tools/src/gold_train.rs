@@ -1044,11 +1044,7 @@ impl<'c> Trainer<'c> {
                 let c = cfg.num_cls;
                 let codes: Vec<u32> = gamma
                     .chunks(c)
-                    .map(|row| {
-                        (0..c)
-                            .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
-                            .unwrap_or(0) as u32
-                    })
+                    .map(|row| crate::gold::argmax(row) as u32)
                     .collect();
                 let gt: Vec<u32> = (0..w * h).map(|i| mask.get(i) as u32).collect();
                 scorer.add_view(&format!("{name}: view {v}"), &gt, &masks, &codes, &classes)?;

@@ -699,14 +699,14 @@ fn infer(
     let p = (width * height) as usize;
     let k = gm.config.num_slots;
     let mut overlay = vec![0u8; 3 * p];
-    for i in 0..p {
-        let best = (0..k)
-            .max_by(|&a, &b| r.masks[a * p + i].total_cmp(&r.masks[b * p + i]))
-            .unwrap_or(0);
+    for (i, &best) in sago_tools::gold::argmax_slots(&r.masks, k, p)
+        .iter()
+        .enumerate()
+    {
         let colour = if best == 0 {
             [0, 0, 0]
         } else {
-            sago_tools::palette(r.codes[best - 1])
+            sago_tools::palette(r.codes[best as usize - 1])
         };
         for c in 0..3 {
             overlay[3 * i + c] = ((rgb[3 * i + c] as u32 + colour[c] as u32) / 2) as u8;
