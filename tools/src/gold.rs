@@ -119,6 +119,13 @@ fn parse_model(bytes: &[u8], what: &str) -> Res<LoadedModel> {
                 st.width()
             ));
         }
+        if !st.objectness.is_empty() && st.objectness.len() != 2 * st.width() {
+            return Err(format!(
+                "{what}: metadata `{TARGET_STATS_KEY}` holds {} objectness values, expected a mean and an axis of {} channels",
+                st.objectness.len(),
+                st.width()
+            ));
+        }
     }
     Ok(LoadedModel { weights, id, stats })
 }
@@ -364,9 +371,66 @@ pub fn argmax_slots(masks: &[f32], k: usize, p: usize) -> Vec<u32> {
         .collect()
 }
 
+/// Where a cell's objectness starts to weigh, in spreads of the axis above the cells' mean
+/// ([`cell_objectness`]). On the 60 held-out views of seed 777 the axis ranks object cells
+/// above table and wall cells with AUC 0.966. Prototypes from one k-means seeding with
+/// offsets 0, 0.5 and 1 (each with [`OBJECT_SLOT_MIN`] 0.05–0.6) gave held-out
+/// identification accuracies of 0.50–0.81, 0.74–0.76 and 0.26–0.79 (pooling by pixels
+/// alone: 0.412).
+pub const OBJECTNESS_OFFSET: f32 = 0.0;
+
+/// The least mean objectness weight over a slot's pixels for it to give a point to the
+/// prototypes' k-means: background slots (wall, table) pool table features, and their
+/// points took centres from the objects (with one seeding, 0.05 gave held-out
+/// identification 0.503). With [`PROTOTYPE_KMEANS_RESTARTS`] 0.15, 0.3 and 0.45 (2 998,
+/// 2 955 and 2 909 of 4 175 training slots) gave 0.811, 0.808 and 0.808, and 0.824, 0.824
+/// and 0.821 on 60 views of a seed no choice had seen.
+pub const OBJECT_SLOT_MIN: f64 = 0.3;
+
+/// k-means seedings [`build_prototypes`] keeps the best of (least within-cluster sum of
+/// squares): one seeding gave held-out identification 0.717 to 0.808 as
+/// [`OBJECT_SLOT_MIN`] moved from 0.15 to 0.45, ten gave 0.808–0.811.
+pub const PROTOTYPE_KMEANS_RESTARTS: u32 = 10;
+
+/// Each cell's objectness weight (o − [`OBJECTNESS_OFFSET`])₊, o the projection of the cell's
+/// slot input `x` ([g²][width]) on `st`'s objectness axis ([`TargetStats::objectness`]);
+/// None when the statistics hold no axis.
+pub fn cell_objectness(st: &TargetStats, x: &[f32]) -> Option<Vec<f32>> {
+    let width = st.width();
+    if st.objectness.len() != 2 * width || width == 0 {
+        return None;
+    }
+    let (mean, axis) = st.objectness.split_at(width);
+    Some(
+        x.chunks_exact(width)
+            .map(|c| {
+                let o: f32 = c
+                    .iter()
+                    .zip(mean)
+                    .zip(axis)
+                    .map(|((v, m), a)| (v - m) * a)
+                    .sum();
+                (o - OBJECTNESS_OFFSET).max(0.0)
+            })
+            .collect(),
+    )
+}
+
+/// One slot's (or object's) pooled slot input.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pooled {
+    pub id: u32,
+    pub pixels: u64,
+    /// Σ over its pixels of their cell's weight (the pixels without weights).
+    pub weight: f64,
+    /// Unit length.
+    pub features: Vec<f32>,
+}
+
 /// Every object slot that takes pixels (argmax of the decoder masks `masks` [K][w·h]): its
-/// slot input `x` ([g²][width]) pooled over the cells of its pixels, unit length, as
-/// (slot, pixels, features).
+/// slot input `x` ([g²][width]) pooled over the cells of its pixels, each cell weighted by
+/// its pixels times `cell_weights` when given (a slot all of whose cells weigh 0 is pooled
+/// by its pixels alone).
 pub fn slot_pooled_features(
     masks: &[f32],
     k: usize,
@@ -374,14 +438,16 @@ pub fn slot_pooled_features(
     h: usize,
     g: usize,
     x: &[f32],
-) -> Vec<(u32, u64, Vec<f32>)> {
+    cell_weights: Option<&[f32]>,
+) -> Vec<Pooled> {
     let pred = argmax_slots(masks, k, w * h);
-    pooled_object_features(&pred, w, h, g, x)
+    pooled_object_features(&pred, w, h, g, x, cell_weights)
 }
 
 /// Replaces the codes (and γ) of `r`'s object slots by the nearest of `st`'s identity
-/// prototypes to each slot's pooled slot input (cosine; γ becomes the C cosines); slots
-/// that take no pixel keep theirs. Nothing changes without prototypes.
+/// prototypes to each slot's pooled slot input (cosine; γ becomes the C cosines), pooled by
+/// objectness when `st` has its axis; slots that take no pixel keep theirs. Nothing changes
+/// without prototypes.
 pub fn prototype_codes(
     r: &mut Inference,
     st: &TargetStats,
@@ -396,34 +462,110 @@ pub fn prototype_codes(
         return;
     }
     let c = st.prototypes.len() / width;
-    for (slot, _, feat) in slot_pooled_features(&r.masks, k, w, h, g, x) {
-        let s = slot as usize - 1;
-        if feat.len() != width || (s + 1) * c > r.logits.len() || s >= r.codes.len() {
+    let weights = cell_objectness(st, x);
+    for p in slot_pooled_features(&r.masks, k, w, h, g, x, weights.as_deref()) {
+        let s = p.id as usize - 1;
+        if p.features.len() != width || (s + 1) * c > r.logits.len() || s >= r.codes.len() {
             continue;
         }
         let cos: Vec<f32> = st
             .prototypes
             .chunks(width)
-            .map(|row| row.iter().zip(&feat).map(|(a, b)| a * b).sum())
+            .map(|row| row.iter().zip(&p.features).map(|(a, b)| a * b).sum())
             .collect();
         r.codes[s] = argmax(&cos) as u32;
         r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
     }
 }
 
-/// The identity prototypes of a model ([`TargetStats::prototypes`]): `model` (its
-/// statistics `stats`, whose own prototypes are ignored) run on every view of `scenes`,
-/// every object slot's pooled slot input ([`slot_pooled_features`]) one point, k-means
-/// into the model's C codes ([`kmeans`]; fewer with fewer points), each centre the mean of
-/// its points made unit length (a code no point falls to keeps a zero row). Returns
-/// the prototypes [C][width] and the points' count.
+/// The objectness axis ([`TargetStats::objectness`]) of the cells of `views` (each view's
+/// slot input [g²][width]): their mean, and their first principal axis over the spread of
+/// the projections, signed so the border cells' mean projects below the mean.
+pub fn objectness_axis<V: AsRef<[f32]>>(views: &[V], width: usize, g: usize) -> Res<Vec<f32>> {
+    let n = (views.len() * g * g) as f64;
+    if n == 0.0 || width == 0 {
+        return Err("no cells to find the objectness axis in".into());
+    }
+    let mut mean = vec![0f64; width];
+    for c in views.iter().flat_map(|x| x.as_ref().chunks_exact(width)) {
+        for (m, &v) in mean.iter_mut().zip(c) {
+            *m += v as f64 / n;
+        }
+    }
+    let mut cov = vec![0f64; width * width];
+    let mut border = vec![0f64; width];
+    let mut d = vec![0f64; width];
+    let mut nb = 0usize;
+    for x in views {
+        for (i, c) in x.as_ref().chunks_exact(width).enumerate() {
+            for ((dj, &v), m) in d.iter_mut().zip(c).zip(&mean) {
+                *dj = v as f64 - m;
+            }
+            for (a, &da) in d.iter().enumerate() {
+                let row = &mut cov[a * width..(a + 1) * width];
+                for (r, &db) in row[a..].iter_mut().zip(&d[a..]) {
+                    *r += da * db;
+                }
+            }
+            let (cx, cy) = (i % g, i / g);
+            if cx == 0 || cy == 0 || cx == g - 1 || cy == g - 1 {
+                nb += 1;
+                for (b, &dj) in border.iter_mut().zip(&d) {
+                    *b += dj;
+                }
+            }
+        }
+    }
+    for a in 0..width {
+        for b in 0..a {
+            cov[a * width + b] = cov[b * width + a];
+        }
+    }
+    for v in cov.iter_mut() {
+        *v /= n;
+    }
+    let (values, vectors) = crate::linalg::sym_eigen(&mut cov, width);
+    let spread = values[0].max(0.0).sqrt();
+    if spread <= 1e-12 {
+        return Err("the cells' slot input does not vary: no objectness axis".into());
+    }
+    let axis = &vectors[..width];
+    let border_side: f64 =
+        border.iter().zip(axis).map(|(b, a)| b * a).sum::<f64>() / nb.max(1) as f64;
+    let sign = if border_side > 0.0 { -1.0 } else { 1.0 };
+    Ok(mean
+        .iter()
+        .map(|&m| m as f32)
+        .chain(axis.iter().map(|&a| (sign * a / spread) as f32))
+        .collect())
+}
+
+/// What [`build_prototypes`] found.
+pub struct Prototypes {
+    /// [C][width] ([`TargetStats::prototypes`]).
+    pub rows: Vec<f32>,
+    /// [`TargetStats::objectness`].
+    pub objectness: Vec<f32>,
+    /// Slots that took pixels, and those of them k-means pooled (the object-like ones).
+    pub slots: usize,
+    pub points: usize,
+}
+
+/// The identity prototypes of a model ([`TargetStats::prototypes`]) and its objectness axis
+/// ([`TargetStats::objectness`]): the axis from the cells of every view of `scenes`
+/// ([`objectness_axis`]), then `model` (its statistics `stats`, whose own prototypes and
+/// axis are ignored) run on every view, every slot whose mean objectness weight reaches
+/// [`OBJECT_SLOT_MIN`] one point (its slot input pooled by objectness,
+/// [`slot_pooled_features`]; every slot that takes pixels when none does), k-means into
+/// the model's C codes ([`kmeans`]; fewer with fewer points), each centre the mean of its
+/// points made unit length (a code no point falls to keeps a zero row).
 pub fn build_prototypes(
     ctx: &Context,
     model: &GoldModel,
     stats: &TargetStats,
     scenes: &[PathBuf],
     mut on_view: impl FnMut(),
-) -> Res<(Vec<f32>, usize)> {
+) -> Res<Prototypes> {
     if !model.config.reads_features() {
         return Err(
             "identity prototypes pool the cached slot-input features: the model's slot input must be `features`"
@@ -432,36 +574,60 @@ pub fn build_prototypes(
     }
     let plain = TargetStats {
         prototypes: vec![],
+        objectness: vec![],
         ..stats.clone()
     };
     let grid = model.config.grid().map_err(|e| e.to_string())?;
     let k = model.config.num_slots;
-    let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
     let width = plain.width();
-    let mut points: Vec<f32> = Vec::new();
+    let mut targets: Vec<Vec<Vec<f32>>> = Vec::with_capacity(scenes.len());
     for path in scenes {
+        let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+        let x: Res<Vec<Vec<f32>>> = (0..f.num_views())
+            .map(|v| crate::gold_train::view_target(&f, &model.config, Some(&plain), v))
+            .collect();
+        targets.push(x.map_err(|e| format!("{}: {e}", path.display()))?);
+    }
+    let all: Vec<&[f32]> = targets.iter().flatten().map(Vec::as_slice).collect();
+    let axis = objectness_axis(&all, width, grid)?;
+    let with_axis = TargetStats {
+        objectness: axis.clone(),
+        ..plain.clone()
+    };
+    let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
+    // Every slot's point, and whether it is object-like.
+    let mut pooled: Vec<(bool, Vec<f32>)> = Vec::new();
+    for (path, xs) in scenes.iter().zip(&targets) {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let (w, h) = (f.width(), f.height());
         let runner = Runner::cached(&mut runners, ctx, model, Some(&plain), w, h)?;
         runner.check_scene(model, &f)?;
-        for v in 0..f.num_views() {
-            let x = crate::gold_train::view_target(&f, &model.config, Some(&plain), v)?;
+        for (v, x) in xs.iter().enumerate() {
             let r = runner
-                .run_features(ctx, f.image(v), &x)
+                .run_features(ctx, f.image(v), x)
                 .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
-            for (_, _, feat) in slot_pooled_features(&r.masks, k, w as usize, h as usize, grid, &x)
-            {
-                points.extend(feat);
+            let weights = cell_objectness(&with_axis, x);
+            let (w, h) = (w as usize, h as usize);
+            for p in slot_pooled_features(&r.masks, k, w, h, grid, x, weights.as_deref()) {
+                let object = p.weight / p.pixels.max(1) as f64 >= OBJECT_SLOT_MIN;
+                pooled.push((object, p.features));
             }
             on_view();
         }
     }
-    let n = points.len() / width.max(1);
-    let c = model.config.num_cls;
-    if n == 0 {
+    if pooled.is_empty() {
         return Err("no object slot took a pixel in these scenes: give other scenes".into());
     }
-    let labels = kmeans(&points, width, c);
+    let slots = pooled.len();
+    let any_object = pooled.iter().any(|p| p.0);
+    let points: Vec<f32> = pooled
+        .into_iter()
+        .filter(|p| p.0 || !any_object)
+        .flat_map(|p| p.1)
+        .collect();
+    let n = points.len() / width.max(1);
+    let c = model.config.num_cls;
+    let labels = kmeans_restarts(&points, width, c, PROTOTYPE_KMEANS_RESTARTS);
     let mut rows = vec![0f64; c * width];
     for (i, &l) in labels.iter().enumerate() {
         for (a, &b) in rows[l as usize * width..(l as usize + 1) * width]
@@ -480,7 +646,12 @@ pub fn build_prototypes(
             }
         }
     }
-    Ok((protos, n))
+    Ok(Prototypes {
+        rows: protos,
+        objectness: axis,
+        slots,
+        points: n,
+    })
 }
 
 /// The scene containers DATASET_OR_SPLIT names: a dataset root (both splits), a split
@@ -823,14 +994,17 @@ impl PooledPoints {
 }
 
 /// Each object's slot-input features `x` ([g²][width]) pooled over the cells its pixels
-/// fall in (`gt` instance ids of a w×h view), unit length: (instance, pixels, features).
+/// fall in (`gt` instance ids of a w×h view, 0 = background, skipped), each cell weighted
+/// by its pixels times `cell_weights` when given (an object all of whose cells weigh 0 is
+/// pooled by its pixels alone), unit length.
 fn pooled_object_features(
     gt: &[u32],
     w: usize,
     h: usize,
     g: usize,
     x: &[f32],
-) -> Vec<(u32, u64, Vec<f32>)> {
+    cell_weights: Option<&[f32]>,
+) -> Vec<Pooled> {
     let width = x.len() / (g * g).max(1);
     let mut cells: BTreeMap<u32, BTreeMap<usize, u64>> = BTreeMap::new();
     for (i, &inst) in gt.iter().enumerate() {
@@ -839,19 +1013,36 @@ fn pooled_object_features(
             *cells.entry(inst).or_default().entry(cell).or_default() += 1;
         }
     }
+    let pool = |counts: &BTreeMap<usize, u64>, cw: Option<&[f32]>| {
+        let mut v = vec![0.0f64; width];
+        let mut weight = 0.0;
+        for (&cell, &n) in counts {
+            let a = n as f64 * cw.map_or(1.0, |c| c.get(cell).copied().unwrap_or(0.0) as f64);
+            weight += a;
+            for (s, &b) in v.iter_mut().zip(&x[cell * width..(cell + 1) * width]) {
+                *s += a * b as f64;
+            }
+        }
+        (v, weight)
+    };
     cells
         .into_iter()
         .map(|(inst, counts)| {
-            let mut v = vec![0.0f64; width];
-            let mut pixels = 0;
-            for (cell, n) in counts {
-                pixels += n;
-                for (a, &b) in v.iter_mut().zip(&x[cell * width..(cell + 1) * width]) {
-                    *a += n as f64 * b as f64;
-                }
+            let pixels = counts.values().sum();
+            let (mut v, weight) = pool(&counts, cell_weights);
+            if weight <= 0.0 {
+                v = pool(&counts, None).0;
             }
             let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-12);
-            (inst, pixels, v.iter().map(|a| (a / norm) as f32).collect())
+            Pooled {
+                id: inst,
+                pixels,
+                weight: match cell_weights {
+                    Some(_) => weight,
+                    None => pixels as f64,
+                },
+                features: v.iter().map(|a| (a / norm) as f32).collect(),
+            }
         })
         .collect()
 }
@@ -939,12 +1130,28 @@ pub fn colour_kmeans(rgb: &[u8], w: usize, h: usize, g: usize, k: usize) -> Vec<
 /// seeding from a fixed seed (the first point first), then Lloyd iterations until no point
 /// moves or [`KMEANS_ITERATIONS`]; each point's cluster.
 pub fn kmeans(pts: &[f32], dim: usize, k: usize) -> Vec<u32> {
+    kmeans_seeded(pts, dim, k, 0).0
+}
+
+/// [`kmeans`] from `restarts` seedings (the first [`kmeans`]'s), keeping the clustering of
+/// the least within-cluster sum of squares.
+pub fn kmeans_restarts(pts: &[f32], dim: usize, k: usize, restarts: u32) -> Vec<u32> {
+    (0..restarts.max(1))
+        .map(|r| kmeans_seeded(pts, dim, k, r))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|r| r.0)
+        .unwrap_or_default()
+}
+
+/// One k-means run ([`kmeans`]) whose k-means++ draws come from `seed` (after the first
+/// point): the points' clusters and their within-cluster sum of squares.
+fn kmeans_seeded(pts: &[f32], dim: usize, k: usize, seed: u32) -> (Vec<u32>, f64) {
     let n = pts.len().checked_div(dim).unwrap_or(0);
     let pt = |i: usize| &pts[i * dim..(i + 1) * dim];
     let d2 =
         |a: &[f32], b: &[f32]| -> f32 { a.iter().zip(b).map(|(p, q)| (p - q) * (p - q)).sum() };
     let k = k.clamp(1, n.max(1));
-    let mut rng = sago_engine::nn::random::hash(0x6b6d_6561);
+    let mut rng = sago_engine::nn::random::hash(0x6b6d_6561 ^ seed.wrapping_mul(0x9e37_79b9));
     let mut next = || {
         rng = sago_engine::nn::random::hash(rng);
         rng as f64 / u32::MAX as f64
@@ -1006,7 +1213,12 @@ pub fn kmeans(pts: &[f32], dim: usize, k: usize) -> Vec<u32> {
             }
         }
     }
-    label
+    let inertia = label
+        .iter()
+        .enumerate()
+        .map(|(i, &l)| d2(pt(i), &centres[l as usize]) as f64)
+        .sum();
+    (label, inertia)
 }
 
 /// Scores decoder masks and codes view by view against the ground truth: FG-ARI of the
@@ -1266,17 +1478,19 @@ pub fn evaluate(
                 segment_sums.1 += total;
                 object_points.width = x.len() / (grid * grid).max(1);
                 slot_points.width = object_points.width;
-                for (inst, px, feat) in pooled_object_features(&gt, w, h, grid, &x) {
-                    if let Some(c) = class_of(inst) {
-                        object_points.votes.push((c, Some(object_points.len()), px));
-                        object_points.points.extend(feat);
+                for p in pooled_object_features(&gt, w, h, grid, &x, None) {
+                    if let Some(c) = class_of(p.id) {
+                        object_points
+                            .votes
+                            .push((c, Some(object_points.len()), p.pixels));
+                        object_points.points.extend(p.features);
                     }
                 }
                 // Each object pixel votes for its slot's point (None: the background slot).
                 let mut index = BTreeMap::new();
-                for (slot, _, feat) in pooled_object_features(&pred, w, h, grid, &x) {
-                    index.insert(slot, slot_points.len());
-                    slot_points.points.extend(feat);
+                for p in pooled_object_features(&pred, w, h, grid, &x, None) {
+                    index.insert(p.id, slot_points.len());
+                    slot_points.points.extend(p.features);
                 }
                 let mut votes: BTreeMap<(u32, Option<usize>), u64> = BTreeMap::new();
                 for (&g, sl) in gt.iter().zip(&pred) {
@@ -1348,6 +1562,7 @@ mod tests {
             cell_mean_rec: 0.0,
             // Three codes: +x, −y, and a zero row (no training point fell to it).
             prototypes: vec![1.0, 0.0, 0.0, -1.0, 0.0, 0.0],
+            objectness: vec![],
         };
         let mut r = Inference {
             masks: masks.to_vec(),
@@ -1375,6 +1590,29 @@ mod tests {
         };
         prototype_codes(&mut q, &plain, 4, 2, 2, 2, &x);
         assert_eq!((q.codes, q.logits), (vec![2, 2, 2], vec![9.0; 9]));
+
+        // With an objectness axis (mean 0, axis +y: cell weights (y)₊) slot 1 pools cell 1
+        // alone, (0, 1): +y, where its pixels alone pool (4, 1): +x. Slot 2's one cell
+        // weighs 0, so its pixels pool it: (0, −1), cosines (0, −1, 0), the first of equals.
+        let x = [4.0, 0.0, 0.0, 1.0, 0.0, -3.0, 5.0, 5.0];
+        let by_pixels = TargetStats {
+            prototypes: vec![1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+            ..plain
+        };
+        let by_objectness = TargetStats {
+            objectness: vec![0.0, 0.0, 0.0, 1.0],
+            ..by_pixels.clone()
+        };
+        for (st, want) in [(by_pixels, 0), (by_objectness, 1)] {
+            let mut r = Inference {
+                masks: masks.to_vec(),
+                logits: vec![9.0; 9],
+                codes: vec![2, 2, 2],
+            };
+            prototype_codes(&mut r, &st, 4, 2, 2, 2, &x);
+            assert_eq!(r.codes, [want, 0, 2], "{:?}", st.objectness);
+            assert_eq!(r.logits[3..6], [0.0, -1.0, 0.0]);
+        }
     }
 
     #[test]
@@ -1394,6 +1632,44 @@ mod tests {
         }
         assert!(l[0] != l[1] && l[1] != l[2] && l[0] != l[2], "{l:?}");
         assert_eq!(kmeans(&pts, 3, 3), l);
+        // Restarts keep the seeding of least within-cluster squares; one is `kmeans`.
+        let spread: Vec<f32> = (0..200u32)
+            .map(|i| (sago_engine::nn::random::hash(i) % 1000) as f32 / 100.0)
+            .collect();
+        let ss = |l: &[u32]| -> f64 {
+            let mut sum = [[0f64; 2]; 8];
+            let mut n = [0f64; 8];
+            for (p, &c) in spread.chunks(2).zip(l) {
+                sum[c as usize][0] += p[0] as f64;
+                sum[c as usize][1] += p[1] as f64;
+                n[c as usize] += 1.0;
+            }
+            let mean: Vec<[f64; 2]> = (0..8)
+                .map(|c| [sum[c][0] / n[c].max(1.0), sum[c][1] / n[c].max(1.0)])
+                .collect();
+            spread
+                .chunks(2)
+                .zip(l)
+                .map(|(p, &c)| {
+                    let m = mean[c as usize];
+                    (p[0] as f64 - m[0]).powi(2) + (p[1] as f64 - m[1]).powi(2)
+                })
+                .sum()
+        };
+        assert_eq!(
+            super::kmeans_restarts(&spread, 2, 8, 1),
+            kmeans(&spread, 2, 8)
+        );
+        let best = super::kmeans_restarts(&spread, 2, 8, 10);
+        let runs: Vec<f64> = (0..10)
+            .map(|r| ss(&super::kmeans_seeded(&spread, 2, 8, r).0))
+            .collect();
+        let least = runs.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(
+            (ss(&best) - least).abs() < 1e-9,
+            "{} vs {runs:?}",
+            ss(&best)
+        );
         // More clusters than points, and no points.
         assert_eq!(kmeans(&pts[..6], 3, 5).len(), 2);
         assert!(kmeans(&[], 3, 4).is_empty());
@@ -1406,17 +1682,83 @@ mod tests {
         gt[15] = 2;
         // Cell c holds features (c + 1, 0).
         let x = [1.0f32, 0.0, 2.0, 0.0, 3.0, 0.0, 4.0, 0.0];
-        let p = pooled_object_features(&gt, 4, 4, 2, &x);
+        let p = pooled_object_features(&gt, 4, 4, 2, &x, None);
         assert_eq!(p.len(), 2);
-        assert_eq!((p[0].0, p[0].1), (1, 4));
-        assert_eq!((p[1].0, p[1].1), (2, 1));
+        assert_eq!((p[0].id, p[0].pixels, p[0].weight), (1, 4, 4.0));
+        assert_eq!((p[1].id, p[1].pixels), (2, 1));
         // (3·1 + 1·2) / 4, scaled to unit length: (1, 0).
-        assert!((p[0].2[0] - 1.0).abs() < 1e-6 && p[0].2[1].abs() < 1e-6);
+        assert!((p[0].features[0] - 1.0).abs() < 1e-6 && p[0].features[1].abs() < 1e-6);
         let x = [1.0f32, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0];
-        let p = pooled_object_features(&gt, 4, 4, 2, &x);
+        let p = pooled_object_features(&gt, 4, 4, 2, &x, None);
         // (3·(1, 1) + (0, 2)) / 4 = (0.75, 1.25), unit length.
         let n = (0.75f32 * 0.75 + 1.25 * 1.25).sqrt();
-        assert!((p[0].2[0] - 0.75 / n).abs() < 1e-6 && (p[0].2[1] - 1.25 / n).abs() < 1e-6);
+        let f = &p[0].features;
+        assert!((f[0] - 0.75 / n).abs() < 1e-6 && (f[1] - 1.25 / n).abs() < 1e-6);
+        // Cell weights: cell 0 at 0 leaves cell 1's (0, 2) alone, weighed by its pixel and
+        // 0.5; object 2's only cell weighs 0, so it is pooled by its pixels.
+        let p = pooled_object_features(&gt, 4, 4, 2, &x, Some(&[0.0, 0.5, 1.0, 0.0]));
+        assert_eq!((p[0].weight, p[1].weight), (0.5, 0.0));
+        assert!(p[0].features[0].abs() < 1e-6 && (p[0].features[1] - 1.0).abs() < 1e-6);
+        assert_eq!(p[1].features, [0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_objectness_axis_ranks_the_minority_away_from_the_border_above_the_mean() {
+        // 4×4 grids of 2-d cells: background cells spread along y (the larger variance is
+        // the objects' along x, so the first axis is x); the objects sit in the middle
+        // four cells at x = +4 in one view and x = −4 in the other (the axis' own sign is
+        // arbitrary: the border decides it).
+        let g = 4;
+        let view = |obj: f32| -> Vec<f32> {
+            (0..g * g)
+                .flat_map(|i| {
+                    let (cx, cy) = (i % g, i / g);
+                    let inner = (1..3).contains(&cx) && (1..3).contains(&cy);
+                    match inner {
+                        true => [obj, 0.0],
+                        false => [0.0, if i % 2 == 0 { 0.5 } else { -0.5 }],
+                    }
+                })
+                .collect()
+        };
+        for obj in [4.0f32, -4.0] {
+            let views = [view(obj), view(obj)];
+            let axis = super::objectness_axis(&views, 2, g).unwrap();
+            let st = TargetStats {
+                mean: vec![0.0; 2],
+                std: vec![1.0; 2],
+                tokens: 0,
+                components: vec![],
+                explained: 0.0,
+                colour_mean: vec![],
+                colour_std: vec![],
+                colour_scale: 0.0,
+                features: String::new(),
+                cell_mean_rec: 0.0,
+                prototypes: vec![],
+                objectness: axis,
+            };
+            // The x spread is √(3·obj²/16) = √3: the 12 border cells project to −1/√3
+            // spreads, the 4 object cells to +√3.
+            let w = super::cell_objectness(&st, &views[0]).unwrap();
+            for (i, &wi) in w.iter().enumerate() {
+                let (cx, cy) = (i % g, i / g);
+                let inner = (1..3).contains(&cx) && (1..3).contains(&cy);
+                let want = if inner {
+                    (3f32.sqrt() - super::OBJECTNESS_OFFSET).max(0.0)
+                } else {
+                    0.0
+                };
+                assert!(
+                    (wi - want).abs() < 1e-4,
+                    "obj {obj} cell {i}: {wi} vs {want}"
+                );
+            }
+        }
+        // Cells that never vary have no axis; statistics without one give no weights.
+        assert!(super::objectness_axis(&[vec![1.0f32; 32]], 2, g).is_err());
+        let none: [Vec<f32>; 0] = [];
+        assert!(super::objectness_axis(&none, 2, g).is_err());
     }
 
     #[test]

@@ -299,6 +299,13 @@ pub struct TargetStats {
     /// ([`crate::gold::prototype_codes`]; made by `sago-gold prototypes`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub prototypes: Vec<f32>,
+    /// The slot input's objectness axis, made with the prototypes: its cells' mean
+    /// [`width`] then their first principal axis [`width`] divided by the spread of the
+    /// projections, signed so the image border (mostly table and wall) projects below the
+    /// mean (empty: none). Prototypes pool a slot's cells weighted by it
+    /// ([`crate::gold::cell_objectness`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub objectness: Vec<f32>,
 }
 
 impl TargetStats {
@@ -599,6 +606,7 @@ impl Moments {
             features: String::new(),
             cell_mean_rec: 0.0,
             prototypes: vec![],
+            objectness: vec![],
         }
     }
 }
@@ -1485,6 +1493,7 @@ mod tests {
             features: String::new(),
             cell_mean_rec: 0.0,
             prototypes: vec![],
+            objectness: vec![],
         };
         assert_eq!(st.width(), 5);
         let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]

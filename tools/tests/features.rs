@@ -481,6 +481,9 @@ fn features_are_cached_once_and_train_a_cached_model() {
         "{norms:?}"
     );
     assert!(norms.iter().any(|&n| n > 0.5), "{norms:?}");
+    // With the objectness axis: the cells' mean, then an axis of unit projection spread.
+    assert_eq!(pst.objectness.len(), 2 * width);
+    assert!(pst.objectness[width..].iter().any(|&a| a != 0.0));
     let inf_p = dir.join("inf_proto");
     ok(&[
         "infer",

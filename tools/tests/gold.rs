@@ -412,14 +412,15 @@ fn bundled_model_segments_held_out_scenes() {
 }
 
 /// Measured on lavapipe on these 6 views: FG-ARI 0.692 against colour k-means 0.464 (grid
-/// ceiling 0.865), identification accuracy 0.556 and NMI 0.537 with the model's identity
-/// prototypes (0.333 and 0.341 with argmax γ). On the 60 held-out views of the README:
-/// 0.730 against 0.503. The bounds leave room for other devices' rounding and catch a
-/// broken backbone, feature cache, model or prototype coding.
+/// ceiling 0.865), identification accuracy 0.926 and NMI 0.806 with the model's identity
+/// prototypes pooled by objectness (0.556 and 0.537 pooled by pixels alone, 0.333 and
+/// 0.341 with argmax γ). On the 60 held-out views of the README: 0.730 against 0.503,
+/// identification 0.808. The bounds leave room for other devices' rounding and catch a
+/// broken backbone, feature cache, model, prototype coding or objectness weighting.
 const BUNDLED_MIN_FG_ARI: f64 = 0.5;
 const BUNDLED_MIN_GAIN_OVER_COLOUR: f64 = 0.1;
-const BUNDLED_MIN_IDENT: f64 = 0.4;
-const BUNDLED_MIN_NMI: f64 = 0.4;
+const BUNDLED_MIN_IDENT: f64 = 0.7;
+const BUNDLED_MIN_NMI: f64 = 0.65;
 
 /// The `patch` model (the previous default, tools/models/gold_patch.safetensors) on
 /// held-out generated scenes (the seed and object counts of its held-out set in

@@ -131,10 +131,11 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Give a model identity prototypes: run it on every view of the scenes (a training
-    /// split), pool each object slot's cached slot-input features over the pixels it
-    /// takes, k-means them into the model's C codes and write the model with the centres
-    /// (a new model id). A model with prototypes codes each slot by the nearest of them
+    /// Give a model identity prototypes: find the objectness axis of the scenes' cached
+    /// slot-input cells (their first principal axis), run the model on every view of the
+    /// scenes (a training split), pool each object-like slot's cells over the pixels it
+    /// takes weighted by their objectness, k-means them into the model's C codes and write
+    /// the model with the centres and the axis (a new model id). A model with prototypes codes each slot by the nearest of them
     /// instead of argmax γ, in `label`, `eval` and `infer`.
     Prototypes {
         /// The model; default: the bundled one.
@@ -765,15 +766,18 @@ fn prototypes(model: Option<&Path>, data: &Path, out: &Path) -> Result<(), Strin
     });
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
-    let (protos, points) = built?;
+    let built = built?;
     let st = sago_tools::gold_train::TargetStats {
-        prototypes: protos,
+        prototypes: built.rows,
+        objectness: built.objectness,
         ..st
     };
     let id = write_model(out, &m.weights, Some(&st))?;
     println!(
-        "{} identity prototypes from {points} object slots of {views} views ({:.1} s): model {id} → {}",
+        "{} identity prototypes from {} object-like slots of {} ({views} views, {:.1} s): model {id} → {}",
         m.weights.config.num_cls,
+        built.points,
+        built.slots,
         t.elapsed().as_secs_f64(),
         out.display()
     );
