@@ -89,13 +89,17 @@ pub struct FitConfig {
     pub feature_dim: usize,
     /// C for the oracle codebook (at least the number of classes in the scene).
     pub codes: usize,
-    /// λ_feature (default 0.01, where SPEC's is 1). The feature loss is a squared error over
+    /// λ_feature (default 0.002, where SPEC's is 1). The feature loss is a squared error over
     /// D channels of codebook rows of squared norm ≈ 40, so at 1 it outweighs the colour loss
     /// (≈ 0.03) about a thousandfold in the gradients of the geometry the two share, and the
     /// fit draws the identity maps instead of the views: on a 4-object 128 px scene, 600
     /// iterations, oracle labels, PSNR 21.5 dB at 1, 25.3 at 0.1, 28.7 at 0.01, 28.9 with no
-    /// feature loss, FG-ARI 0.995 / 0.996 / 0.994. The features' own Adam steps do not
-    /// depend on λ (only this loss and the 3D term, scaled with it, reach them).
+    /// feature loss, FG-ARI 0.995 / 0.996 / 0.994. GOLD labels disagree between views where
+    /// the oracle's do not (a slot takes table around its object), and there the loss costs
+    /// more: on the demo scene (5 objects, bundled labels, the demo's 600 iterations) PSNR /
+    /// FG-ARI 26.41 / 0.910 at 0.01, 27.13 / 0.945 at 0.005, 27.34 / 0.954 at 0.002, 27.36 /
+    /// 0.956 at 0.001. The features' own Adam steps do not depend on λ (only this loss and
+    /// the 3D term, scaled with it, reach them).
     pub lambda_feature: f64,
     pub loss: LossWeights,
     pub adam: AdamConfig,
@@ -159,7 +163,7 @@ pub struct FitConfig {
     /// rounds from 0.2 gave 0.318 on the first: early rounds fix codes the fit has not yet
     /// made consistent).
     pub gold_consensus: Vec<f64>,
-    /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off). Default 0.02: SPEC's ratio
+    /// λ_3D of the 3D identity regulariser (SPEC §1.3; 0: off). Default 0.004: SPEC's ratio
     /// λ_3D / λ_feature = 2 (Gaussian Grouping's), at the default λ_feature.
     pub lambda_3d: f64,
     /// Iterations between regularised iterations.
@@ -229,7 +233,7 @@ impl Default for FitConfig {
             identity: Identity::Full,
             feature_dim: 122,
             codes: 11,
-            lambda_feature: 0.01,
+            lambda_feature: 0.002,
             loss: LossWeights::default(),
             adam: AdamConfig::default(),
             lr_position_init: 1.6e-4,
@@ -263,7 +267,7 @@ impl Default for FitConfig {
             max_gaussians: 0,
             gold_hard_masks: true,
             gold_consensus: vec![0.33, 0.5, 0.67, 0.83],
-            lambda_3d: 0.02,
+            lambda_3d: 0.004,
             reg3d_interval: 5,
             reg3d_samples: 1000,
             reg3d_k: 5,
@@ -1561,7 +1565,10 @@ fn consensus_iterations(cfg: &FitConfig, on: bool) -> Result<Vec<u32>, String> {
 /// section-supervised fit test (48 px, 300 iterations) renders 0.408 at its first round,
 /// iteration 99, and voting there lost every object to one code (FG-ARI 0.000 against 0.914
 /// without); the demo renders 0.476 at its first round, iteration 198, and voting there
-/// gave FG-ARI 0.487 against 0.326 with that round skipped. Between the two, near neither.
+/// gave FG-ARI 0.487 against 0.326 with that round skipped (labels from prototypes pooled
+/// by pixels, `lambda_feature` 0.01). Between the two, near neither. With the current
+/// labels and defaults the demo's four rounds see 0.26, 0.42, 0.58 and 0.69: the last two
+/// vote.
 pub const CONSENSUS_MIN_AGREEMENT: f64 = 0.45;
 
 /// One consensus round: each view rendered, and when the fit renders at least
