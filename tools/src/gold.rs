@@ -1553,16 +1553,9 @@ mod tests {
             mean: vec![0.0; 2],
             std: vec![1.0; 2],
             tokens: 4,
-            components: vec![],
-            explained: 0.0,
-            colour_mean: vec![],
-            colour_std: vec![],
-            colour_scale: 0.0,
-            features: String::new(),
-            cell_mean_rec: 0.0,
             // Three codes: +x, −y, and a zero row (no training point fell to it).
             prototypes: vec![1.0, 0.0, 0.0, -1.0, 0.0, 0.0],
-            objectness: vec![],
+            ..TargetStats::default()
         };
         let mut r = Inference {
             masks: masks.to_vec(),
@@ -1727,16 +1720,8 @@ mod tests {
             let st = TargetStats {
                 mean: vec![0.0; 2],
                 std: vec![1.0; 2],
-                tokens: 0,
-                components: vec![],
-                explained: 0.0,
-                colour_mean: vec![],
-                colour_std: vec![],
-                colour_scale: 0.0,
-                features: String::new(),
-                cell_mean_rec: 0.0,
-                prototypes: vec![],
                 objectness: axis,
+                ..TargetStats::default()
             };
             // The x spread is √(3·obj²/16) = √3: the 12 border cells project to −1/√3
             // spreads, the 4 object cells to +√3.

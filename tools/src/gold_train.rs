@@ -263,7 +263,7 @@ pub struct TrainState {
 
 /// Per-channel mean and standard deviation of the cached features of a training split,
 /// and with `target_pca` the leading principal axes of the standardised features.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TargetStats {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
@@ -600,13 +600,7 @@ impl Moments {
             tokens: self.n,
             components,
             explained,
-            colour_mean: vec![],
-            colour_std: vec![],
-            colour_scale: 0.0,
-            features: String::new(),
-            cell_mean_rec: 0.0,
-            prototypes: vec![],
-            objectness: vec![],
+            ..TargetStats::default()
         }
     }
 }
