@@ -478,66 +478,79 @@ pub fn prototype_codes(
     }
 }
 
-/// The objectness axis ([`TargetStats::objectness`]) of the cells of `views` (each view's
-/// slot input [g²][width]): their mean, and their first principal axis over the spread of
-/// the projections, signed so the border cells' mean projects below the mean.
-pub fn objectness_axis<V: AsRef<[f32]>>(views: &[V], width: usize, g: usize) -> Res<Vec<f32>> {
-    let n = (views.len() * g * g) as f64;
-    if n == 0.0 || width == 0 {
-        return Err("no cells to find the objectness axis in".into());
-    }
-    let mut mean = vec![0f64; width];
-    for c in views.iter().flat_map(|x| x.as_ref().chunks_exact(width)) {
-        for (m, &v) in mean.iter_mut().zip(c) {
-            *m += v as f64 / n;
+/// The sums [`objectness_axis`] needs, view by view: every cell's slot input, and the
+/// image-border cells' apart.
+pub struct ObjectnessMoments {
+    cells: crate::gold_train::Moments,
+    border: crate::gold_train::Moments,
+    g: usize,
+    row: Vec<f64>,
+}
+
+impl ObjectnessMoments {
+    /// For slot inputs of `width` channels on a g×g grid.
+    pub fn new(width: usize, g: usize) -> Self {
+        ObjectnessMoments {
+            cells: crate::gold_train::Moments::new(width, true),
+            border: crate::gold_train::Moments::new(width, false),
+            g,
+            row: vec![0.0; width],
         }
     }
-    let mut cov = vec![0f64; width * width];
-    let mut border = vec![0f64; width];
-    let mut d = vec![0f64; width];
-    let mut nb = 0usize;
-    for x in views {
-        for (i, c) in x.as_ref().chunks_exact(width).enumerate() {
-            for ((dj, &v), m) in d.iter_mut().zip(c).zip(&mean) {
-                *dj = v as f64 - m;
+
+    /// Adds one view's slot input [g²][width].
+    pub fn add_view(&mut self, x: &[f32]) {
+        let (g, width) = (self.g, self.cells.channels);
+        for (i, c) in x.chunks_exact(width.max(1)).enumerate() {
+            for (r, &v) in self.row.iter_mut().zip(c) {
+                *r = v as f64;
             }
-            for (a, &da) in d.iter().enumerate() {
-                let row = &mut cov[a * width..(a + 1) * width];
-                for (r, &db) in row[a..].iter_mut().zip(&d[a..]) {
-                    *r += da * db;
-                }
-            }
+            self.cells.add(&self.row);
             let (cx, cy) = (i % g, i / g);
-            if cx == 0 || cy == 0 || cx == g - 1 || cy == g - 1 {
-                nb += 1;
-                for (b, &dj) in border.iter_mut().zip(&d) {
-                    *b += dj;
-                }
+            if cx == 0 || cy == 0 || cx + 1 == g || cy + 1 == g {
+                self.border.add(&self.row);
             }
         }
     }
-    for a in 0..width {
-        for b in 0..a {
-            cov[a * width + b] = cov[b * width + a];
+
+    /// The cells' mean, and their first principal axis over the spread of the projections,
+    /// signed so the border cells' mean projects below the mean.
+    pub fn finish(&self) -> Res<Vec<f32>> {
+        let width = self.cells.channels;
+        if self.cells.count() == 0 || width == 0 {
+            return Err("no cells to find the objectness axis in".into());
         }
+        let (mean, mut cov) = self.cells.covariance();
+        let (values, vectors) = crate::linalg::sym_eigen(&mut cov, width);
+        let spread = values[0].max(0.0).sqrt();
+        if spread <= 1e-12 {
+            return Err("the cells' slot input does not vary: no objectness axis".into());
+        }
+        let axis = &vectors[..width];
+        let (border, _) = self.border.covariance();
+        let border_side: f64 = border
+            .iter()
+            .zip(&mean)
+            .zip(axis)
+            .map(|((b, m), a)| (b - m) * a)
+            .sum();
+        let sign = if border_side > 0.0 { -1.0 } else { 1.0 };
+        Ok(mean
+            .iter()
+            .map(|&m| m as f32)
+            .chain(axis.iter().map(|&a| (sign * a / spread) as f32))
+            .collect())
     }
-    for v in cov.iter_mut() {
-        *v /= n;
+}
+
+/// The objectness axis ([`TargetStats::objectness`]) of the cells of `views` (each view's
+/// slot input [g²][width]): [`ObjectnessMoments`] over them.
+pub fn objectness_axis<V: AsRef<[f32]>>(views: &[V], width: usize, g: usize) -> Res<Vec<f32>> {
+    let mut m = ObjectnessMoments::new(width, g);
+    for x in views {
+        m.add_view(x.as_ref());
     }
-    let (values, vectors) = crate::linalg::sym_eigen(&mut cov, width);
-    let spread = values[0].max(0.0).sqrt();
-    if spread <= 1e-12 {
-        return Err("the cells' slot input does not vary: no objectness axis".into());
-    }
-    let axis = &vectors[..width];
-    let border_side: f64 =
-        border.iter().zip(axis).map(|(b, a)| b * a).sum::<f64>() / nb.max(1) as f64;
-    let sign = if border_side > 0.0 { -1.0 } else { 1.0 };
-    Ok(mean
-        .iter()
-        .map(|&m| m as f32)
-        .chain(axis.iter().map(|&a| (sign * a / spread) as f32))
-        .collect())
+    m.finish()
 }
 
 /// What [`build_prototypes`] found.
@@ -580,16 +593,18 @@ pub fn build_prototypes(
     let grid = model.config.grid().map_err(|e| e.to_string())?;
     let k = model.config.num_slots;
     let width = plain.width();
-    let mut targets: Vec<Vec<Vec<f32>>> = Vec::with_capacity(scenes.len());
+    // The axis first, from every view's slot input (recomputed below: holding them all
+    // would take memory in proportion to the training split).
+    let mut moments = ObjectnessMoments::new(width, grid);
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
-        let x: Res<Vec<Vec<f32>>> = (0..f.num_views())
-            .map(|v| crate::gold_train::view_target(&f, &model.config, Some(&plain), v))
-            .collect();
-        targets.push(x.map_err(|e| format!("{}: {e}", path.display()))?);
+        for v in 0..f.num_views() {
+            let x = crate::gold_train::view_target(&f, &model.config, Some(&plain), v)
+                .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
+            moments.add_view(&x);
+        }
     }
-    let all: Vec<&[f32]> = targets.iter().flatten().map(Vec::as_slice).collect();
-    let axis = objectness_axis(&all, width, grid)?;
+    let axis = moments.finish()?;
     let with_axis = TargetStats {
         objectness: axis.clone(),
         ..plain.clone()
@@ -597,18 +612,19 @@ pub fn build_prototypes(
     let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
     // Every slot's point, and whether it is object-like.
     let mut pooled: Vec<(bool, Vec<f32>)> = Vec::new();
-    for (path, xs) in scenes.iter().zip(&targets) {
+    for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let (w, h) = (f.width(), f.height());
         let runner = Runner::cached(&mut runners, ctx, model, Some(&plain), w, h)?;
         runner.check_scene(model, &f)?;
-        for (v, x) in xs.iter().enumerate() {
+        for v in 0..f.num_views() {
+            let x = crate::gold_train::view_target(&f, &model.config, Some(&plain), v)?;
             let r = runner
-                .run_features(ctx, f.image(v), x)
+                .run_features(ctx, f.image(v), &x)
                 .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
-            let weights = cell_objectness(&with_axis, x);
+            let weights = cell_objectness(&with_axis, &x);
             let (w, h) = (w as usize, h as usize);
-            for p in slot_pooled_features(&r.masks, k, w, h, grid, x, weights.as_deref()) {
+            for p in slot_pooled_features(&r.masks, k, w, h, grid, &x, weights.as_deref()) {
                 let object = p.weight / p.pixels.max(1) as f64 >= OBJECT_SLOT_MIN;
                 pooled.push((object, p.features));
             }

@@ -558,6 +558,30 @@ impl Moments {
         self.n += 1;
     }
 
+    /// Rows added.
+    pub fn count(&self) -> u64 {
+        self.n
+    }
+
+    /// The mean per channel and the covariance matrix [c][c] (all zeros without the cross
+    /// moments).
+    pub fn covariance(&self) -> (Vec<f64>, Vec<f64>) {
+        let c = self.channels;
+        let nf = self.n.max(1) as f64;
+        let mean: Vec<f64> = self.s1.iter().map(|&a| a / nf).collect();
+        let mut cov = vec![0.0f64; c * c];
+        if !self.sxx.is_empty() {
+            for i in 0..c {
+                for j in i..c {
+                    let v = self.sxx[i * c + j] / nf - mean[i] * mean[j];
+                    cov[i * c + j] = v;
+                    cov[j * c + i] = v;
+                }
+            }
+        }
+        (mean, cov)
+    }
+
     /// Mean and std per channel (std 1 where a channel never varies) and, with `pca` > 0
     /// (which needs the cross moments), the `pca` leading eigenvectors of the
     /// correlation matrix.
@@ -579,13 +603,10 @@ impl Moments {
             .collect();
         let (mut components, mut explained) = (vec![], 0.0);
         if pca > 0 && !self.sxx.is_empty() {
-            let mut a = vec![0.0f64; c * c];
+            let (_, mut a) = self.covariance();
             for i in 0..c {
-                for j in i..c {
-                    let cov = self.sxx[i * c + j] / nf - mean[i] * mean[j];
-                    let r = cov / (std[i] * std[j]);
-                    a[i * c + j] = r;
-                    a[j * c + i] = r;
+                for j in 0..c {
+                    a[i * c + j] /= std[i] * std[j];
                 }
             }
             let total: f64 = (0..c).map(|i| a[i * c + i]).sum();

@@ -135,8 +135,9 @@ enum Cmd {
     /// slot-input cells (their first principal axis), run the model on every view of the
     /// scenes (a training split), pool each object-like slot's cells over the pixels it
     /// takes weighted by their objectness, k-means them into the model's C codes and write
-    /// the model with the centres and the axis (a new model id). A model with prototypes codes each slot by the nearest of them
-    /// instead of argmax γ, in `label`, `eval` and `infer`.
+    /// the model with the centres and the axis (a new model id). A model with prototypes
+    /// codes each slot by the nearest of them instead of argmax γ, in `label`, `eval` and
+    /// `infer`.
     Prototypes {
         /// The model; default: the bundled one.
         #[arg(long)]
