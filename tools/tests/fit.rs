@@ -7,12 +7,14 @@ use std::process::Command;
 /// Thresholds for this small fit (8 views of 48×48, 300 iterations, span identity,
 /// densified at 100, 150 and 200; measured on lavapipe: PSNR 23.08 dB, FG-ARI 0.986 with the
 /// span learning-rate scaling, 22.6 dB and 0.962 before it; 21.3 dB and 0.945 without
-/// densification), and for the fit on GT-derived GOLD labels (FG-ARI 0.914 at
-/// `lambda_feature` 0.01, 0.894–0.898 at the default 0.002, whose identity loss is five times
-/// weaker over the same 300 iterations). The full-size targets are checked by
-/// `fits_the_standard_scene_to_quality`.
+/// densification). The full-size targets are checked by `fits_the_standard_scene_to_quality`.
 const MIN_PSNR: f64 = 21.0;
-const MIN_FG_ARI: f64 = 0.85;
+const MIN_FG_ARI: f64 = 0.9;
+
+/// The same small fit on GT-derived GOLD labels (`fits_with_a_supervision_section`): FG-ARI
+/// 0.914 at `lambda_feature` 0.01, 0.894–0.898 at the default 0.002, whose identity loss is
+/// five times weaker over the same 300 iterations.
+const MIN_GOLD_FG_ARI: f64 = 0.85;
 
 /// An empty per-process scratch folder for one test.
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
@@ -354,7 +356,7 @@ fn fits_with_a_supervision_section() {
         "section-supervised fit: FG-ARI {fg_ari:.3}, PSNR {}, consensus {}",
         run["psnr"], run["consensus_changed"]
     );
-    assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
+    assert!(fg_ari >= MIN_GOLD_FG_ARI, "FG-ARI {fg_ari}");
     assert_eq!(run["supervision"], "gold");
     assert_eq!(run["supervision_producer"], "test-gt-derived");
     let (shape, _) = sago_tools::npy::read_f32(&out.join("codebook.npy")).unwrap();
@@ -402,7 +404,7 @@ fn fits_with_a_supervision_section() {
     assert_eq!(rounds[0][0], 150, "{run}");
     assert!(rounds[0][1].as_u64().unwrap() >= 2, "{run}");
     let fg_ari = run["fg_ari"].as_f64().unwrap();
-    assert!(fg_ari >= MIN_FG_ARI, "FG-ARI after consensus {fg_ari}");
+    assert!(fg_ari >= MIN_GOLD_FG_ARI, "FG-ARI after consensus {fg_ari}");
 
     // A scene without the section asked for gold is a clear error.
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
