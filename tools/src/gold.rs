@@ -488,12 +488,12 @@ pub struct ObjectnessMoments {
 }
 
 impl ObjectnessMoments {
-    /// For slot inputs of `width` channels on a g×g grid.
+    /// For slot inputs of `width` channels on a g×g grid (at least 1×1).
     pub fn new(width: usize, g: usize) -> Self {
         ObjectnessMoments {
             cells: crate::gold_train::Moments::new(width, true),
             border: crate::gold_train::Moments::new(width, false),
-            g,
+            g: g.max(1),
             row: vec![0.0; width],
         }
     }
@@ -1760,6 +1760,8 @@ mod tests {
         assert!(super::objectness_axis(&[vec![1.0f32; 32]], 2, g).is_err());
         let none: [Vec<f32>; 0] = [];
         assert!(super::objectness_axis(&none, 2, g).is_err());
+        // A grid of 0 is taken as 1×1 (every cell on the border), not a division by zero.
+        assert!(super::objectness_axis(&[vec![1.0f32, 2.0]], 2, 0).is_err());
     }
 
     #[test]
