@@ -1,8 +1,10 @@
 #version 450
 // Identity maps: one invocation per pixel (64 per workgroup). A pixel whose accumulated
 // opacity 1 − T is below 0.5 is background (0xffffffff); otherwise its id is the codebook
-// row nearest to its rendered feature, argmin_c ||F_u − e_c||² (ties: the lower c). The
-// codebook is read from global memory (C × D floats, shared by every pixel, cache-resident).
+// row nearest to its rendered feature, argmin_c ||F_u − e_c||² (ties: the lower c), unless
+// the zero feature is nearer still: the identity loss's target where no mask lies is 0, so
+// 0 is the background's code (ties go to the codebook row). The codebook is read from
+// global memory (C × D floats, shared by every pixel, cache-resident).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "features.glsl"
@@ -33,6 +35,11 @@ void main() {
         return;
     }
     uint D = pc.channels;
+    float zero_d = 0.0;
+    for (uint k = 0u; k < D; k++) {
+        float f = float(features.v[p * D + k]);
+        zero_d += f * f;
+    }
     uint best = 0u;
     float best_d = 1.0 / 0.0;
     for (uint c = 0u; c < pc.codes; c++) {
@@ -46,5 +53,5 @@ void main() {
             best = c;
         }
     }
-    ids.v[p] = best;
+    ids.v[p] = zero_d < best_d ? BACKGROUND : best;
 }

@@ -602,7 +602,7 @@ fn identity_maps_match_reference() {
         let frame = out.download(&ctx, 0).unwrap();
         let got: Vec<u32> = ctx.download_vec(&ids, (w * h) as usize).unwrap();
         let want = render_ids(&frame.features, &frame.t, &codebook, d);
-        let mut fg = 0;
+        let (mut fg, mut zero_bg) = (0, 0);
         for (p, (&gid, &(wid, best, second))) in got.iter().zip(&want).enumerate() {
             let near_tie = second - best <= 1e-5 * best.max(1e-6);
             assert!(
@@ -610,11 +610,17 @@ fn identity_maps_match_reference() {
                 "{w}x{h} pixel {p}: id {gid}, reference {wid}"
             );
             fg += (wid != BACKGROUND_ID) as usize;
+            // Opaque, yet nearer the zero feature than every code: the background code.
+            zero_bg += (wid == BACKGROUND_ID && 1.0 - frame.t[p] >= 0.5) as usize;
         }
         if w * h > 1000 {
             assert!(
                 fg > 0 && fg < got.len(),
                 "{w}x{h}: want both background and objects, got {fg} foreground"
+            );
+            assert!(
+                zero_bg > 0,
+                "{w}x{h}: no opaque pixel took the zero (background) code"
             );
         }
         drop((raster, out, buffers, cb, ids));

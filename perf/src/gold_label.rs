@@ -114,7 +114,7 @@ pub fn run(
         .as_ref()
         .map_or((0, 0), |b| (b.enc[0].chunks.len(), b.dec[1].chunks.len()));
     let t2 = Instant::now();
-    let runner = Runner::new(&ctx, &model, None, w, h)?;
+    let runner = Runner::new(&ctx, &model, None, &sago_tools::gold::MaskRules::OFF, w, h)?;
     let build_s = t2.elapsed().as_secs_f64();
     let mut rng = 0x2545_f491_4f6c_dd1du64;
     let rgb: Vec<u8> = (0..3 * w * h)

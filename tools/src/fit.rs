@@ -110,7 +110,25 @@ pub struct FitConfig {
     pub lr_opacity: f64,
     pub lr_scaling: f64,
     pub lr_rotation: f64,
+    /// The identity channels' own rate. Adam scales each parameter's steps by its own
+    /// gradients, so `lambda_feature` does not speed the features (only the identity loss
+    /// reaches them) and only sets how hard identity pulls on the geometry; this does. The
+    /// identity maps give a pixel the background where its feature is nearer 0 than every
+    /// code, so features short of half their code's length read as background. Demo scene,
+    /// GOLD labels with the pixel background rule, 600 iterations (PSNR / FG-ARI / ARI-A /
+    /// mIoU): 2.5e-3 (the 3DGS-style rate before) 27.34 / 0.551 / 0.620 / 0.525, 5e-3 27.33 /
+    /// 0.900 / 0.813 / 0.665, **1e-2 27.31 / 0.897 / 0.805 / 0.705**, 1.5e-2 27.34 / 0.869 /
+    /// 0.794 / 0.695, 3e-2 27.31 / 0.851 / 0.785 / 0.670; oracle labels 2.5e-3 27.39 / 0.972
+    /// / 0.966 / 0.936, 1e-2 27.48 / 0.983 / 0.972 / 0.943.
     pub lr_feature: f64,
+    /// The identity channels' rate at the end of the run: it goes from `lr_feature` to
+    /// this log-linearly, as the positions' does, so that a short fit's features still
+    /// reach their codes (the background is the nearer of them and 0) and a long one's
+    /// settle. 0: constant at `lr_feature`.
+    pub lr_feature_final: f64,
+    /// Start each Gaussian's identity at the mean of the labels' targets over the pixels it
+    /// projects to ([`identity_from_views`]), as its colour starts at theirs.
+    pub identity_init: bool,
     /// Learning-rate factor of the span coefficients (identity = span); 0: √(D / C), so
     /// that an Adam step moves F = Eᵀa as far as it moves the D features of `full`.
     pub span_lr_scale: f64,
@@ -243,7 +261,9 @@ impl Default for FitConfig {
             lr_opacity: 0.025,
             lr_scaling: 0.005,
             lr_rotation: 0.001,
-            lr_feature: 2.5e-3,
+            lr_feature: 1e-2,
+            lr_feature_final: 0.0,
+            identity_init: true,
             span_lr_scale: 0.0,
             sh_degree_max: 3,
             sh_degree_interval: 1000,
@@ -298,6 +318,8 @@ pub struct FitSummary {
     pub ami_a: Option<f64>,
     pub miou: Option<f64>,
     pub final_loss: f64,
+    /// The parts written under [`OBJECTS_DIR`]: code (None: the background) and Gaussians.
+    pub objects: Vec<(Option<u32>, usize)>,
     /// Device time per kernel of the training iterations alone (the final evaluation renders
     /// left out).
     #[serde(skip)]
@@ -339,6 +361,11 @@ impl FitSummary {
             "ami_a": self.ami_a,
             "miou": self.miou,
             "final_loss": self.final_loss,
+            "objects": self.objects.iter().map(|&(c, n)| serde_json::json!({
+                "code": c,
+                "gaussians": n,
+                "file": format!("{OBJECTS_DIR}/{}", object_file(c)),
+            })).collect::<Vec<_>>(),
             "instance_classes": scene.instance_classes_json(),
             "device": device,
         })
@@ -510,6 +537,57 @@ fn colours_from_views(pts: &[[f32; 3]], cams: &[Camera], images: &[Vec<u8>]) -> 
             }
         })
         .collect()
+}
+
+/// Each point's identity feature from the labels, as its colour comes from the pixels it
+/// projects to: the mean over the views that see it of the identity target there, Σ_k
+/// m_k e_{code_k} (`masks` [K][P] and `codes` per view, `codebook` [C][channels] in the
+/// rendered channels). A point on one object in every view starts at its code; one that
+/// falls on different objects or on the background in different views starts between
+/// them, nearer 0. Without it the features start near 0 and must grow to half their code's
+/// length before the identity maps show them, which a short fit does not give them.
+fn identity_from_views(
+    pts: &[[f32; 3]],
+    cams: &[Camera],
+    masks: &[&[f32]],
+    codes: &[&[u32]],
+    codebook: &[f32],
+    channels: usize,
+) -> Vec<f32> {
+    let n_codes = codebook.len().checked_div(channels).unwrap_or(0);
+    let mut out = vec![0f32; pts.len() * channels];
+    let mut weights = vec![0f32; n_codes];
+    for (i, &p) in pts.iter().enumerate() {
+        weights.iter_mut().for_each(|w| *w = 0.0);
+        let mut seen = 0u32;
+        for ((cam, m), c) in cams.iter().zip(masks).zip(codes) {
+            let Some((u, w, _)) = project_to_view(cam, p) else {
+                continue;
+            };
+            let px = (cam.width * cam.height) as usize;
+            let at = w as usize * cam.width as usize + u as usize;
+            seen += 1;
+            for (k, &code) in c.iter().enumerate() {
+                let v = m.get(k * px + at).copied().unwrap_or(0.0);
+                if v != 0.0 && (code as usize) < n_codes {
+                    weights[code as usize] += v;
+                }
+            }
+        }
+        if seen == 0 {
+            continue;
+        }
+        let f = &mut out[i * channels..(i + 1) * channels];
+        for (c, &wc) in weights.iter().enumerate() {
+            if wc != 0.0 {
+                let e = &codebook[c * channels..(c + 1) * channels];
+                for (fj, ej) in f.iter_mut().zip(e) {
+                    *fj += wc / seen as f32 * ej;
+                }
+            }
+        }
+    }
+    out
 }
 
 /// `n` points uniform in the cube of side `extent` around `centre`, kept only where at
@@ -881,15 +959,6 @@ impl Checkpoint {
 /// (37 dB one iteration before).
 pub const OPACITY_RECOVERY_ITERATIONS: u32 = 500;
 
-/// Whether iteration `it` resets the opacities: every `opacity_reset_interval`, before
-/// `densify_until`, and at least [`OPACITY_RECOVERY_ITERATIONS`] before the end.
-pub fn opacity_reset_due(cfg: &FitConfig, it: u32) -> bool {
-    cfg.opacity_reset_interval > 0
-        && it.is_multiple_of(cfg.opacity_reset_interval)
-        && it < cfg.densify_until
-        && it + OPACITY_RECOVERY_ITERATIONS <= cfg.iterations
-}
-
 /// A render in [0, 1] as RGB8.
 fn to_rgb8(rgb: &[f32]) -> Vec<u8> {
     rgb.iter()
@@ -978,7 +1047,10 @@ impl IterStats {
     }
 }
 
-/// [`fit`], reporting [`IterStats`] (loss and the training view's PSNR) now and then.
+/// [`fit`], reporting [`IterStats`] (loss and the training view's PSNR) now and then. Three
+/// parts, each alone: [`FitRun::set_up`] (targets, initial Gaussians, the fitter), the
+/// loop [`FitRun::train`] over one [`Schedule`], and [`FitRun::outputs`] (evaluation and
+/// files).
 pub fn fit_with_stats(
     ctx: &Context,
     scene: &FitScene,
@@ -986,128 +1058,851 @@ pub fn fit_with_stats(
     out: &Path,
     resume: Option<&Checkpoint>,
     stop: &std::sync::atomic::AtomicBool,
-    mut progress: impl FnMut(IterStats),
+    progress: impl FnMut(IterStats),
 ) -> Result<FitSummary, String> {
-    let e = |e: sago_engine::Error| e.to_string();
     let t0 = Instant::now();
     let perf0 = ctx.perf();
-    let views = scene.cameras.len();
-    if views == 0 {
-        return Err(format!("scene {}: no views", scene.name));
-    }
-    if !(cfg.span_lr_scale >= 0.0 && cfg.span_lr_scale.is_finite()) {
-        return Err(format!(
-            "config span_lr_scale: expected 0 (automatic) or a positive factor, got {}",
-            cfg.span_lr_scale
-        ));
-    }
-    if !(cfg.init_max_radius > 0.0 && cfg.init_max_radius.is_finite()) {
-        return Err(format!(
-            "config init_max_radius: expected a positive radius in pixels, got {}",
-            cfg.init_max_radius
-        ));
-    }
-    let (w, h) = (scene.width, scene.height);
-    let px = (w * h) as usize;
-    let rgb_only = cfg.supervision == Supervision::None;
-    let gold = match cfg.supervision {
-        Supervision::Gold => Some(scene.gold.as_ref().ok_or_else(|| {
-            format!(
-                "scene {}: has no supervision section; write one with `sago-gold label`, \
-                 or use supervision oracle",
-                scene.name
-            )
-        })?),
-        _ => None,
-    };
-    let no_instances: Vec<Vec<u32>>;
-    let instances = if rgb_only || (gold.is_some() && scene.instances.is_none()) {
-        // No GT masks: colour-only fits, or GOLD fits of scenes without GT (no ID metrics).
-        no_instances = vec![vec![0; px]; views];
-        &no_instances
-    } else {
-        scene.instances.as_ref().ok_or_else(|| {
-            format!(
-                "scene {}: oracle supervision needs GT instance masks, and it has none \
-                 (use supervision none for colour only)",
-                scene.name
-            )
-        })?
-    };
-    let k_inst = scene.instance_classes.len();
-    let max_class = scene.instance_classes.iter().copied().max().unwrap_or(0) as usize;
-    let (codes, d_full) = match gold {
-        Some(g) => (g.codes, g.dim),
-        None => (cfg.codes.max(max_class + 1), cfg.feature_dim),
-    };
-    let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.seed);
-    // The oracle codebook: fixed, random, C × D (SPEC: for testing the engine only); GOLD
-    // brings its own.
-    let codebook: Vec<f32> = match gold {
-        Some(g) => g.codebook.clone(),
-        None => {
-            let mut r = rand_pcg::Pcg64::seed_from_u64(0x5a60_c0de);
-            (0..codes * d_full)
-                .map(|_| r.gen_range(-1.0f32..1.0))
-                .collect()
+    let mut run = FitRun::set_up(ctx, scene, cfg, resume)?;
+    let schedule = Schedule::new(cfg, &run)?;
+    std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
+    let trained = run.train(&schedule, scene, out, resume, stop, progress)?;
+    let train_s = t0.elapsed().as_secs_f64();
+    let train_perf = ctx.perf().since(&perf0);
+    let mut summary = run.outputs(scene, out, &trained)?;
+    summary.seconds = t0.elapsed().as_secs_f64();
+    summary.iters_per_s = (cfg.iterations + 1).saturating_sub(run.start) as f64 / train_s.max(1e-9);
+    summary.train_perf = train_perf;
+    Ok(summary)
+}
+
+/// A fit once set up: the fitter on the device with its Gaussians and views, and what the
+/// loop and the outputs read of the targets.
+struct FitRun<'s> {
+    ctx: &'s Context,
+    cfg: &'s FitConfig,
+    fitter: Fitter<'s>,
+    /// The view order and the regulariser's draws continue the initialisation's stream.
+    rng: rand_pcg::Pcg64,
+    /// No identity: colour only.
+    rgb_only: bool,
+    /// GOLD supervision (the consensus rounds re-code its masks).
+    gold: bool,
+    /// Identity channels rendered (D for `full`, the span's rank for `span`, 0 colour only).
+    channels: usize,
+    sh_degree: u32,
+    codes: usize,
+    /// The codebook [codes][d_full] and, for `span`, the orthonormal basis of its rows.
+    d_full: usize,
+    codebook: Vec<f32>,
+    basis: Vec<Vec<f64>>,
+    /// GT instance ids per view (zeros where the scene has none: no ID metrics).
+    instances: std::borrow::Cow<'s, [Vec<u32>]>,
+    /// The GOLD masks the target is built from and the consensus votes are counted over.
+    gold_masks: std::borrow::Cow<'s, [Vec<f32>]>,
+    masks_per_view: usize,
+    /// Each view's mask codes as the consensus rounds leave them.
+    codes_now: Vec<Vec<u32>>,
+    /// The first iteration (after the checkpoint's, when resumed).
+    start: u32,
+    /// The cameras' spread: position learning rates and densification scales follow it.
+    extent: f32,
+    initial_gaussians: usize,
+    lr_feature: f64,
+    /// The identity map of a render, H·W u32.
+    ids: sago_engine::Buffer,
+    /// Pixels of a view.
+    px: usize,
+}
+
+/// What the loop leaves for the outputs.
+struct Trained {
+    last_loss: f64,
+    densifications: u32,
+    consensus: Vec<(u32, usize, f64)>,
+}
+
+impl<'s> FitRun<'s> {
+    /// Checks the configuration, builds the identity targets (oracle: GT masks and a fixed
+    /// random codebook; gold: the supervision section) and the initial Gaussians (the
+    /// scene's points, a random start, or the checkpoint's), and the fitter.
+    fn set_up(
+        ctx: &'s Context,
+        scene: &'s FitScene,
+        cfg: &'s FitConfig,
+        resume: Option<&Checkpoint>,
+    ) -> Result<Self, String> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let views = scene.cameras.len();
+        if views == 0 {
+            return Err(format!("scene {}: no views", scene.name));
         }
-    };
-    if codes == 0 || d_full == 0 || codebook.len() != codes * d_full {
-        return Err(format!(
-            "scene {}: codebook of {} values for {codes} codes of width {d_full}",
-            scene.name,
-            codebook.len()
-        ));
+        if !(cfg.span_lr_scale >= 0.0 && cfg.span_lr_scale.is_finite()) {
+            return Err(format!(
+                "config span_lr_scale: expected 0 (automatic) or a positive factor, got {}",
+                cfg.span_lr_scale
+            ));
+        }
+        if !(cfg.lr_feature_final >= 0.0 && cfg.lr_feature_final.is_finite())
+            || (cfg.lr_feature_final > 0.0 && (cfg.lr_feature <= 0.0 || cfg.lr_feature.is_nan()))
+        {
+            return Err(format!(
+                "config lr_feature_final: expected 0 (constant) or a positive rate with a positive lr_feature, got {} (lr_feature {})",
+                cfg.lr_feature_final, cfg.lr_feature
+            ));
+        }
+        if !(cfg.init_max_radius > 0.0 && cfg.init_max_radius.is_finite()) {
+            return Err(format!(
+                "config init_max_radius: expected a positive radius in pixels, got {}",
+                cfg.init_max_radius
+            ));
+        }
+        let (w, h) = (scene.width, scene.height);
+        let px = (w * h) as usize;
+        let rgb_only = cfg.supervision == Supervision::None;
+        let gold = match cfg.supervision {
+            Supervision::Gold => Some(scene.gold.as_ref().ok_or_else(|| {
+                format!(
+                    "scene {}: has no supervision section; write one with `sago-gold label`, \
+                     or use supervision oracle",
+                    scene.name
+                )
+            })?),
+            _ => None,
+        };
+        let instances: std::borrow::Cow<'s, [Vec<u32>]> =
+            if rgb_only || (gold.is_some() && scene.instances.is_none()) {
+                // No GT masks: colour-only fits, or GOLD fits of scenes without GT (no ID
+                // metrics).
+                vec![vec![0; px]; views].into()
+            } else {
+                scene
+                    .instances
+                    .as_deref()
+                    .ok_or_else(|| {
+                        format!(
+                            "scene {}: oracle supervision needs GT instance masks, and it has \
+                             none (use supervision none for colour only)",
+                            scene.name
+                        )
+                    })?
+                    .into()
+            };
+        let k_inst = scene.instance_classes.len();
+        let max_class = scene.instance_classes.iter().copied().max().unwrap_or(0) as usize;
+        let (codes, d_full) = match gold {
+            Some(g) => (g.codes, g.dim),
+            None => (cfg.codes.max(max_class + 1), cfg.feature_dim),
+        };
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(cfg.seed);
+        // The oracle codebook: fixed, random, C × D (SPEC: for testing the engine only); GOLD
+        // brings its own.
+        let codebook: Vec<f32> = match gold {
+            Some(g) => g.codebook.clone(),
+            None => {
+                let mut r = rand_pcg::Pcg64::seed_from_u64(0x5a60_c0de);
+                (0..codes * d_full)
+                    .map(|_| r.gen_range(-1.0f32..1.0))
+                    .collect()
+            }
+        };
+        if codes == 0 || d_full == 0 || codebook.len() != codes * d_full {
+            return Err(format!(
+                "scene {}: codebook of {} values for {codes} codes of width {d_full}",
+                scene.name,
+                codebook.len()
+            ));
+        }
+        let basis = span_basis(&codebook, codes, d_full);
+        let (channels, render_codebook): (usize, Vec<f32>) = match cfg.identity {
+            _ if rgb_only => (0, vec![0.0]),
+            Identity::Full => (d_full, codebook.clone()),
+            Identity::Span => {
+                let r = basis.len();
+                let mut a = vec![0f32; codes * r];
+                for c in 0..codes {
+                    for (j, b) in basis.iter().enumerate() {
+                        a[c * r + j] = (0..d_full)
+                            .map(|k| b[k] * codebook[c * d_full + k] as f64)
+                            .sum::<f64>() as f32;
+                    }
+                }
+                (r, a)
+            }
+        };
+        // Adam moves each coordinate by about the learning rate, so r span coefficients
+        // move F √(D / r) times less far per step than D full features at the same rate.
+        let lr_feature = match cfg.identity {
+            Identity::Span if channels > 0 && cfg.span_lr_scale > 0.0 => {
+                cfg.lr_feature * cfg.span_lr_scale
+            }
+            Identity::Span if channels > 0 => {
+                cfg.lr_feature * (d_full as f64 / channels as f64).sqrt()
+            }
+            _ => cfg.lr_feature,
+        };
+        let extent = camera_extent(&scene.cameras);
+        let (g, start) = initial_gaussians(scene, cfg, channels, extent, resume, &mut rng)?;
+        let sh_degree = g.sh_degree;
+
+        // Per view: the masks the target is built from and the code of each (GOLD's
+        // borrowed from the scene; the oracle's built here, one code list for every view).
+        let (oracle_masks, oracle_codes): (Vec<Vec<f32>>, Vec<u32>) = match gold {
+            Some(_) => (vec![], vec![]),
+            None => {
+                let k_masks = k_inst.max(1);
+                let m = instances
+                    .iter()
+                    .map(|inst| {
+                        let mut m = vec![0f32; k_masks * px];
+                        for (p, &id) in inst.iter().enumerate() {
+                            if id >= 1 && (id as usize) <= k_inst {
+                                m[(id as usize - 1) * px + p] = 1.0;
+                            }
+                        }
+                        m
+                    })
+                    .collect();
+                let codes = if k_inst == 0 {
+                    vec![0]
+                } else {
+                    scene.instance_classes.clone()
+                };
+                (m, codes)
+            }
+        };
+        let gold_masks: std::borrow::Cow<'s, [Vec<f32>]> = match gold {
+            Some(g) if cfg.gold_hard_masks => g
+                .masks
+                .iter()
+                .map(|m| harden(m, g.k, px))
+                .collect::<Vec<_>>()
+                .into(),
+            Some(g) => g.masks.as_slice().into(),
+            None => Vec::new().into(),
+        };
+        let (view_masks, view_codes, masks_per_view): (&[Vec<f32>], Vec<&[u32]>, usize) = match gold
+        {
+            Some(g) => (
+                &gold_masks,
+                g.mask_codes.iter().map(Vec::as_slice).collect(),
+                g.k,
+            ),
+            None => (
+                &oracle_masks,
+                vec![&oracle_codes; views],
+                oracle_codes.len(),
+            ),
+        };
+        let mut g = g;
+        if channels > 0 && resume.is_none() && cfg.identity_init {
+            let m: Vec<&[f32]> = view_masks.iter().map(Vec::as_slice).collect();
+            let f0 = identity_from_views(
+                &g.means,
+                &scene.cameras,
+                &m,
+                &view_codes,
+                &render_codebook,
+                channels,
+            );
+            for (f, a) in g.features.iter_mut().zip(f0) {
+                *f += a;
+            }
+        }
+        let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
+        let reg_on = channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0;
+        if reg_on && !(1..=sago_engine::reg3d::MAX_NEIGHBOURS as usize).contains(&cfg.reg3d_k) {
+            return Err(format!(
+                "reg3d_k is {}; the 3D regulariser takes 1 to {} neighbours",
+                cfg.reg3d_k,
+                sago_engine::reg3d::MAX_NEIGHBOURS
+            ));
+        }
+        let inputs: Vec<ViewInputs> = (0..views)
+            .map(|v| ViewInputs {
+                camera: scene.cameras[v].clone(),
+                image: &scene.images[v],
+                masks: &view_masks[v],
+                codes: view_codes[v],
+            })
+            .collect();
+        let setup = FitterSetup {
+            width: w,
+            height: h,
+            codebook: render_codebook,
+            codes,
+            masks_per_view,
+            loss: cfg.loss,
+            lambda_feature: cfg.lambda_feature as f32,
+            adam: cfg.adam,
+            selective_adam: cfg.selective_adam,
+            lambda_3d: cfg.lambda_3d as f32,
+            reg3d_k: cfg.reg3d_k,
+            densify: densify_on,
+        };
+        let mut fitter = Fitter::new(ctx, setup, &g, &inputs).map_err(e)?;
+        let codes_now: Vec<Vec<u32>> = view_codes.iter().map(|c| c.to_vec()).collect();
+        drop((inputs, view_codes));
+        drop(oracle_masks);
+        if let Some(ck) = resume {
+            fitter
+                .load_state(&|name| ck.array(name).ok())
+                .map_err(|x| format!("checkpoint: {x}"))?;
+        }
+        let ids = ctx
+            .buffer("fit.ids", px as u64 * 4, MemoryLocation::Device)
+            .map_err(e)?;
+        Ok(FitRun {
+            ctx,
+            cfg,
+            fitter,
+            rng,
+            rgb_only,
+            gold: gold.is_some(),
+            channels,
+            sh_degree,
+            codes,
+            d_full,
+            codebook,
+            basis,
+            instances,
+            gold_masks,
+            masks_per_view,
+            codes_now,
+            start,
+            extent,
+            initial_gaussians: g.len(),
+            lr_feature,
+            ids,
+            px,
+        })
     }
-    let basis = span_basis(&codebook, codes, d_full);
-    let (channels, render_codebook): (usize, Vec<f32>) = match cfg.identity {
-        _ if rgb_only => (0, vec![0.0]),
-        Identity::Full => (d_full, codebook.clone()),
-        Identity::Span => {
-            let r = basis.len();
-            let mut a = vec![0f32; codes * r];
-            for c in 0..codes {
-                for (j, b) in basis.iter().enumerate() {
-                    a[c * r + j] = (0..d_full)
-                        .map(|k| b[k] * codebook[c * d_full + k] as f64)
-                        .sum::<f64>() as f32;
+
+    /// The checkpoint of the fit at iteration `it`.
+    fn save(&self, out: &Path, it: u32) -> Result<(), String> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let mut ck = Checkpoint {
+            iteration: it,
+            gaussians: self.fitter.len(),
+            channels: self.channels,
+            sh_degree: self.sh_degree,
+            arrays: self.fitter.param_arrays().map_err(e)?,
+        };
+        ck.arrays.extend(self.fitter.state_arrays().map_err(e)?);
+        ck.write(&out.join(CHECKPOINT_FILE))
+    }
+
+    /// One consensus round at iteration `it`, recorded in `rounds`.
+    fn vote(&mut self, it: u32, rounds: &mut Vec<(u32, usize, f64)>) -> Result<(), String> {
+        let (changed, agreement) = consensus_codes(
+            &mut self.fitter,
+            &self.ids,
+            &self.gold_masks,
+            self.masks_per_view,
+            self.px,
+            &mut self.codes_now,
+        )?;
+        rounds.push((it, changed, agreement));
+        Ok(())
+    }
+
+    /// The iterations from `start` to the schedule's last: per iteration one view's step,
+    /// then whatever `schedule` asks of it (regulariser, update, densification, opacity
+    /// reset, consensus round, checkpoint); `progress` after each. Stops with the
+    /// checkpoint written when `stop` is set.
+    fn train(
+        &mut self,
+        schedule: &Schedule,
+        scene: &FitScene,
+        out: &Path,
+        resume: Option<&Checkpoint>,
+        stop: &std::sync::atomic::AtomicBool,
+        mut progress: impl FnMut(IterStats),
+    ) -> Result<Trained, String> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let cfg = self.cfg;
+        let views = scene.cameras.len();
+        let (w, h) = (scene.width, scene.height);
+        let mut order: Vec<usize> = vec![];
+        let mut trained = Trained {
+            last_loss: f64::NAN,
+            densifications: 0,
+            consensus: vec![],
+        };
+        let mut last_it = self.start.saturating_sub(1);
+        let mut last_saved: Option<u32> = resume.map(|c| c.iteration);
+        let kept = |at: Option<u32>| match at {
+            Some(i) => format!(
+                "the last good checkpoint, iteration {i}, is kept in {}",
+                out.join(CHECKPOINT_FILE).display()
+            ),
+            None => "no checkpoint was written yet".to_string(),
+        };
+        let mut last_measured = Instant::now();
+        let mut last_psnr = f64::NAN;
+        // A resumed run past a round votes once before going on (the codes are not
+        // checkpointed).
+        if schedule.rounds.iter().any(|&r| r < self.start) {
+            self.vote(self.start - 1, &mut trained.consensus)?;
+        }
+        for it in self.start..=cfg.iterations {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                break;
+            }
+            let it_start = Instant::now();
+            self.fitter
+                .set_sh_degree(schedule.sh_degree(it, self.sh_degree));
+            if order.is_empty() {
+                order = (0..views).collect();
+                order.shuffle(&mut self.rng);
+            }
+            let v = order.pop().expect("refilled above");
+            let step = self
+                .fitter
+                .view_step(v)
+                .map_err(|x| format!("iteration {it}: {x}"))?;
+            // The 3D regulariser adds its feature gradients before the update.
+            if schedule.regularise(it) {
+                let means = self.fitter.means().map_err(e)?;
+                let mut r = rand_pcg::Pcg64::seed_from_u64(
+                    cfg.seed ^ (it as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+                );
+                let idx = reg3d_neighbours(
+                    &means,
+                    cfg.reg3d_samples,
+                    cfg.reg3d_k,
+                    cfg.reg3d_max_points,
+                    &mut r,
+                )?;
+                self.fitter.regularise(&idx).map_err(e)?;
+            }
+            self.fitter
+                .optimiser_step(it, schedule.learning_rates(it))
+                .map_err(|x| format!("iteration {it}: {x}; stopping ({})", kept(last_saved)))?;
+            if let Some(p) = schedule.densify(it) {
+                let before = self.fitter.len();
+                self.fitter
+                    .densify(&p, cfg.max_gaussians)
+                    .map_err(|x| format!("iteration {it}: densifying {before} Gaussians: {x}"))?;
+                trained.densifications += 1;
+            }
+            if schedule.reset_opacity(it) {
+                self.fitter.reset_opacity(0.01).map_err(e)?;
+            }
+            if schedule.rounds.contains(&it) {
+                self.vote(it, &mut trained.consensus)?;
+            }
+            last_it = it;
+            if schedule.checkpoint(it) {
+                self.save(out, it)?;
+                last_saved = Some(it);
+            }
+            let on_curve = it % 50 == 0 || it == cfg.iterations;
+            let measure = on_curve || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
+            if measure {
+                last_measured = Instant::now();
+                let l = self.fitter.losses().map_err(e)?;
+                trained.last_loss = l.photometric + l.feature + l.reg3d;
+                if !trained.last_loss.is_finite() {
+                    return Err(format!(
+                        "iteration {it}: the loss is {}; stopping ({})",
+                        trained.last_loss,
+                        kept(last_saved)
+                    ));
+                }
+                let rgb = self.fitter.last_render().map_err(e)?;
+                last_psnr = psnr(&to_rgb8(&rgb), &scene.images[v]).map_err(|x| x.to_string())?;
+            }
+            progress(IterStats {
+                iteration: it,
+                loss: trained.last_loss,
+                psnr: last_psnr,
+                measured: measure,
+                on_curve,
+                seconds: it_start.elapsed().as_secs_f64(),
+                gaussians: self.fitter.len(),
+                intersections: step.intersections,
+                pixels: w * h,
+            });
+        }
+        self.save(out, last_it)?;
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(format!(
+                "interrupted after iteration {last_it}; the checkpoint in {} continues it (--resume)",
+                out.display()
+            ));
+        }
+        Ok(trained)
+    }
+
+    /// Evaluation on the training views (PSNR, SSIM, the label scores), the renders, the
+    /// label pairs for `sago-eval run`, the point cloud with its D identity features, the
+    /// codebook and the objects. The summary's times are the caller's.
+    fn outputs(
+        &mut self,
+        scene: &FitScene,
+        out: &Path,
+        trained: &Trained,
+    ) -> Result<FitSummary, String> {
+        let e = |e: sago_engine::Error| e.to_string();
+        let (cfg, ctx, rgb_only) = (self.cfg, self.ctx, self.rgb_only);
+        let (w, h) = (scene.width, scene.height);
+        let px = (w * h) as usize;
+        let views = scene.cameras.len();
+        let n = self.fitter.len();
+        std::fs::create_dir_all(out.join("renders"))
+            .map_err(|x| format!("{}: {x}", out.display()))?;
+        // Label pairs for `sago-eval run` (cross-scene identity), when the scene has GT masks.
+        let labels_dir = out.join(sago_engine::metrics::run::LABELS_DIR);
+        let write_labels = !rgb_only && scene.instances.is_some();
+        if write_labels {
+            std::fs::create_dir_all(&labels_dir)
+                .map_err(|x| format!("{}: {x}", labels_dir.display()))?;
+        }
+        let (mut psnr_sum, mut ssim_sum) = (0.0, 0.0);
+        let mut lm = vec![];
+        // The overview's views (evenly spaced), their renders and identity maps, and each
+        // GT instance's pixels per rendered code over every view.
+        let shown: Vec<usize> = (0..OVERVIEW_VIEWS.min(views))
+            .map(|i| i * views / OVERVIEW_VIEWS.min(views))
+            .collect();
+        let mut overview: Vec<(usize, Vec<u8>, Vec<u32>)> = vec![];
+        let mut instance_codes: std::collections::BTreeMap<(u32, u32), u64> = Default::default();
+        for (v, image) in scene.images.iter().enumerate() {
+            let rgb = self
+                .fitter
+                .render(v, (!rgb_only).then_some(&self.ids))
+                .map_err(e)?;
+            let rgb8 = to_rgb8(&rgb);
+            psnr_sum += psnr(&rgb8, image).map_err(|x| x.to_string())?;
+            ssim_sum += ssim(&rgb8, image, w as usize, h as usize, 3).map_err(|x| x.to_string())?;
+            let png = |name: String, data: &[u8]| {
+                sago_datasets::image_io::write_png(&out.join("renders").join(name), w, h, 3, data)
+                    .map_err(|x| x.to_string())
+            };
+            png(format!("rgb_{v:04}.png"), &rgb8)?;
+            if rgb_only {
+                if shown.contains(&v) {
+                    overview.push((v, rgb8, vec![]));
+                }
+                continue;
+            }
+            let id: Vec<u32> = ctx.download_vec(&self.ids, px).map_err(e)?;
+            for (&g, &c) in self.instances[v].iter().zip(&id) {
+                if g != 0 {
+                    *instance_codes.entry((g, c)).or_default() += 1;
                 }
             }
-            (r, a)
+            let pred: Vec<u32> = id
+                .iter()
+                .map(|&c| if c == BACKGROUND_ID { 0 } else { c + 1 })
+                .collect();
+            lm.push(
+                label_metrics(&self.instances[v], &pred, &LabelOptions::default())
+                    .map_err(|x| x.to_string())?,
+            );
+            let idc: Vec<u8> = id.iter().flat_map(|&c| crate::palette(c)).collect();
+            png(format!("id_{v:04}.png"), &idc)?;
+            if write_labels {
+                use sago_engine::metrics::run::{GT_SUFFIX, PRED_SUFFIX};
+                let u16s =
+                    |x: &[u32]| -> Vec<u16> { x.iter().map(|&v| v.min(65_535) as u16).collect() };
+                for (suffix, data) in [(GT_SUFFIX, &self.instances[v]), (PRED_SUFFIX, &pred)] {
+                    let path = labels_dir.join(format!("{v:04}{suffix}"));
+                    sago_datasets::image_io::write_png_u16(&path, w, h, &u16s(data))
+                        .map_err(|x| x.to_string())?;
+                }
+            }
+            if shown.contains(&v) {
+                overview.push((v, rgb8, id));
+            }
         }
-    };
-    // Adam moves each coordinate by about the learning rate, so r span coefficients move F
-    // √(D / r) times less far per step than D full features at the same rate.
-    let lr_feature = match cfg.identity {
-        Identity::Span if channels > 0 && cfg.span_lr_scale > 0.0 => {
-            cfg.lr_feature * cfg.span_lr_scale
+        // Each GT instance drawn in the colour of the code the fit renders most over it.
+        let mut majority: std::collections::BTreeMap<u32, (u32, u64)> = Default::default();
+        for (&(g, c), &n) in &instance_codes {
+            let best = majority.entry(g).or_insert((c, 0));
+            if n > best.1 {
+                *best = (c, n);
+            }
         }
-        Identity::Span if channels > 0 => cfg.lr_feature * (d_full as f64 / channels as f64).sqrt(),
-        _ => cfg.lr_feature,
-    };
+        let gt_colour = |g: u32| match g {
+            0 => crate::palette(BACKGROUND_ID),
+            g => crate::palette(majority.get(&g).map_or(BACKGROUND_ID, |b| b.0)),
+        };
+        let tile = |rgb: Vec<u8>| crate::report::SheetTile {
+            width: w,
+            height: h,
+            rgb,
+        };
+        let rows: Vec<crate::report::SheetRow> = overview
+            .into_iter()
+            .map(|(v, rgb8, id)| {
+                let mut tiles = vec![tile(scene.images[v].clone()), tile(rgb8)];
+                let mut text = format!("view {v}: view | render");
+                if !id.is_empty() {
+                    tiles.push(tile(id.iter().flat_map(|&c| crate::palette(c)).collect()));
+                    text += " | identity";
+                    if scene.instances.is_some() {
+                        let gt = &self.instances[v];
+                        tiles.push(tile(gt.iter().flat_map(|&g| gt_colour(g)).collect()));
+                        text += " | ground truth";
+                        if let Some(m) = lm.get(v) {
+                            text += &format!(
+                                " (FG-ARI {}, ARI-A {:.3})",
+                                m.fg_ari.map_or("n/a".into(), |a| format!("{a:.3}")),
+                                m.ari_a
+                            );
+                        }
+                    }
+                }
+                crate::report::SheetRow {
+                    label: vec![crate::report::LabelPart { text, swatch: None }],
+                    views: vec![tiles],
+                }
+            })
+            .collect();
+        crate::report::write_identity_sheet(&out.join(OVERVIEW_FILE), &rows)?;
+        let mean_opt = |f: &dyn Fn(&sago_engine::metrics::LabelMetrics) -> Option<f64>| {
+            let vals: Vec<f64> = lm.iter().filter_map(f).collect();
+            (!vals.is_empty()).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
+        };
 
-    // Initial Gaussians.
-    let centres: Vec<[f32; 3]> = scene
-        .cameras
+        // The point cloud, with the D-dimensional identity features.
+        let mut outg = self.fitter.download().map_err(e)?;
+        let feats = std::mem::take(&mut outg.features);
+        let (channels, d_full) = (self.channels, self.d_full);
+        outg.channels = if rgb_only { 0 } else { d_full };
+        outg.features = match cfg.identity {
+            _ if rgb_only => vec![],
+            Identity::Full => feats,
+            Identity::Span => {
+                let mut f = vec![0f32; n * d_full];
+                for i in 0..n {
+                    for (j, b) in self.basis.iter().enumerate() {
+                        let a = feats[i * channels + j] as f64;
+                        for kk in 0..d_full {
+                            f[i * d_full + kk] += (a * b[kk]) as f32;
+                        }
+                    }
+                }
+                f
+            }
+        };
+        crate::ply::write_ply(&out.join("point_cloud.ply"), &outg).map_err(|x| x.to_string())?;
+        let mut objects = vec![];
+        if !rgb_only {
+            crate::npy::write_f32(
+                &out.join("codebook.npy"),
+                &[self.codes, d_full],
+                &self.codebook,
+            )
+            .map_err(|x| x.to_string())?;
+            objects = write_objects(out, &outg, &self.codebook)?;
+        }
+        Ok(FitSummary {
+            iterations: cfg.iterations,
+            num_gaussians: n,
+            initial_gaussians: self.initial_gaussians,
+            densifications: trained.densifications,
+            consensus: trained.consensus.clone(),
+            seconds: 0.0,
+            iters_per_s: 0.0,
+            psnr: psnr_sum / views as f64,
+            ssim: ssim_sum / views as f64,
+            fg_ari: mean_opt(&|m| m.fg_ari),
+            ari_a: mean_opt(&|m| Some(m.ari_a)),
+            fg_ami: mean_opt(&|m| m.fg_ami),
+            ami_a: mean_opt(&|m| Some(m.ami_a)),
+            miou: mean_opt(&|m| m.miou),
+            final_loss: trained.last_loss,
+            train_perf: Default::default(),
+            objects,
+        })
+    }
+}
+
+/// Every schedule of a fit, fixed before its first iteration: what each iteration does
+/// besides its view step (SPEC §4).
+pub struct Schedule {
+    iterations: u32,
+    sh_degree_interval: u32,
+    /// Learning rates: position from `lr_position_init` to `lr_position_final`
+    /// log-linearly over the run, times the cameras' extent; the rest constant, in the
+    /// fitter's group order (means, log-scales, quaternions, opacity, SH DC, SH rest,
+    /// identity features).
+    lr_position: (f64, f64),
+    lr_rest: [f64; 5],
+    /// The identity features' rate at the first and the last iteration.
+    lr_feature: (f64, f64),
+    /// Densification (clone / split / prune) and its scales; None: off.
+    densify: Option<(u32, u32, u32, DensifyParams)>,
+    prune_size_after: u32,
+    opacity_reset: bool,
+    opacity: (u32, u32),
+    /// Every how many iterations the 3D regulariser runs (None: off).
+    reg3d_interval: Option<u32>,
+    /// The iterations of the GOLD consensus rounds.
+    pub rounds: Vec<u32>,
+    checkpoint_interval: u32,
+}
+
+impl Schedule {
+    fn new(cfg: &FitConfig, run: &FitRun) -> Result<Schedule, String> {
+        Schedule::from_config(cfg, run.extent, run.channels, run.gold, run.lr_feature)
+    }
+
+    /// The schedule of `cfg` for a scene of cameras' `extent`, `channels` identity
+    /// channels, GOLD supervision or not, identity features at `lr_feature`.
+    pub fn from_config(
+        cfg: &FitConfig,
+        extent: f32,
+        channels: usize,
+        gold: bool,
+        lr_feature: f64,
+    ) -> Result<Schedule, String> {
+        let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
+        let extent = extent as f64;
+        Ok(Schedule {
+            iterations: cfg.iterations,
+            sh_degree_interval: cfg.sh_degree_interval.max(1),
+            lr_position: (
+                cfg.lr_position_init * extent,
+                cfg.lr_position_final * extent,
+            ),
+            lr_rest: [
+                cfg.lr_scaling,
+                cfg.lr_rotation,
+                cfg.lr_opacity,
+                cfg.lr_sh_dc,
+                cfg.lr_sh_rest,
+            ],
+            // The span's scaling (`lr_feature` here) applies to the final rate alike.
+            lr_feature: match cfg.lr_feature_final {
+                f if f > 0.0 => (lr_feature, lr_feature * f / cfg.lr_feature),
+                _ => (lr_feature, lr_feature),
+            },
+            densify: densify_on.then_some((
+                cfg.densify_from,
+                cfg.densify_until,
+                cfg.densify_interval,
+                DensifyParams {
+                    grad_threshold: cfg.densify_grad_threshold as f32,
+                    clone_scale: (cfg.percent_dense * extent) as f32,
+                    min_opacity: cfg.prune_opacity as f32,
+                    size_tests: Some((
+                        cfg.prune_screen_radius,
+                        (cfg.prune_world_scale * extent) as f32,
+                    )),
+                    grow: true,
+                    seed: cfg.seed as u32,
+                },
+            )),
+            prune_size_after: cfg.prune_size_after,
+            opacity_reset: densify_on && cfg.opacity_reset_interval > 0,
+            opacity: (cfg.opacity_reset_interval, cfg.densify_until),
+            reg3d_interval: (channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0)
+                .then_some(cfg.reg3d_interval),
+            rounds: consensus_iterations(cfg, gold && channels > 0)?,
+            checkpoint_interval: cfg.checkpoint_interval,
+        })
+    }
+
+    /// The SH degree iteration `it` renders with, up to `max`.
+    pub fn sh_degree(&self, it: u32, max: u32) -> u32 {
+        (it / self.sh_degree_interval).min(max)
+    }
+
+    /// The learning rates of iteration `it`, in the fitter's group order.
+    pub fn learning_rates(&self, it: u32) -> [f32; 7] {
+        let s = (it - 1) as f64 / self.iterations.max(1) as f64;
+        let log_linear = |(a, b): (f64, f64)| (a.ln() * (1.0 - s) + b.ln() * s).exp();
+        let r = &self.lr_rest;
+        [
+            log_linear(self.lr_position),
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+            r[4],
+            log_linear(self.lr_feature),
+        ]
+        .map(|x| x as f32)
+    }
+
+    /// The densification after iteration `it`, if one is due: every interval after its
+    /// start and before its end, never at the last iteration (new Gaussians would go out
+    /// untrained); the size tests only after `prune_size_after`.
+    pub fn densify(&self, it: u32) -> Option<DensifyParams> {
+        let (from, until, interval, p) = self.densify?;
+        let due = it > from && it < until && it.is_multiple_of(interval) && it < self.iterations;
+        due.then(|| DensifyParams {
+            size_tests: p.size_tests.filter(|_| it > self.prune_size_after),
+            seed: p.seed ^ it.wrapping_mul(0x9e37_79b9),
+            ..p
+        })
+    }
+
+    /// Whether iteration `it` resets the opacities: every `opacity_reset_interval` while
+    /// densifying (before `densify_until`), and at least [`OPACITY_RECOVERY_ITERATIONS`]
+    /// before the end.
+    pub fn reset_opacity(&self, it: u32) -> bool {
+        let (interval, until) = self.opacity;
+        self.opacity_reset
+            && it < until
+            && it.is_multiple_of(interval)
+            && it + OPACITY_RECOVERY_ITERATIONS <= self.iterations
+    }
+
+    /// Whether the 3D regulariser runs at iteration `it`.
+    pub fn regularise(&self, it: u32) -> bool {
+        self.reg3d_interval.is_some_and(|k| it.is_multiple_of(k))
+    }
+
+    /// Whether a checkpoint is written after iteration `it` (the last one always is).
+    pub fn checkpoint(&self, it: u32) -> bool {
+        self.checkpoint_interval > 0 && it.is_multiple_of(self.checkpoint_interval)
+    }
+}
+
+/// How far the cameras spread: 1.1 times the largest distance of a camera centre from
+/// their mean (at least 1e-3).
+fn camera_extent(cams: &[Camera]) -> f32 {
+    let centres: Vec<[f32; 3]> = cams.iter().map(camera_centre).collect();
+    let n = centres.len().max(1) as f32;
+    let mean_c: [f32; 3] = std::array::from_fn(|k| centres.iter().map(|c| c[k]).sum::<f32>() / n);
+    1.1 * centres
         .iter()
         .map(|c| {
-            let v = &c.viewmat;
-            std::array::from_fn(|k| -(v[0][k] * v[0][3] + v[1][k] * v[1][3] + v[2][k] * v[2][3]))
+            (0..3)
+                .map(|k| (c[k] - mean_c[k]).powi(2))
+                .sum::<f32>()
+                .sqrt()
         })
-        .collect();
+        .fold(0.0f32, f32::max)
+        .max(1e-3)
+}
+
+/// A camera's centre in world coordinates.
+fn camera_centre(c: &Camera) -> [f32; 3] {
+    let v = &c.viewmat;
+    std::array::from_fn(|k| -(v[0][k] * v[0][3] + v[1][k] * v[1][3] + v[2][k] * v[2][3]))
+}
+
+/// The Gaussians a fit starts from, and its first iteration: the checkpoint's when resumed;
+/// else the scene's points (`init_points`) or a random start that suits the capture,
+/// coloured by the pixels they project to, with 3-NN scales capped at `init_max_radius`
+/// pixels of any view and small random identity features.
+fn initial_gaussians(
+    scene: &FitScene,
+    cfg: &FitConfig,
+    channels: usize,
+    extent: f32,
+    resume: Option<&Checkpoint>,
+    rng: &mut rand_pcg::Pcg64,
+) -> Result<(GaussiansHost, u32), String> {
+    let views = scene.cameras.len().max(1);
+    let centres: Vec<[f32; 3]> = scene.cameras.iter().map(camera_centre).collect();
     let mean_c: [f32; 3] =
         std::array::from_fn(|k| centres.iter().map(|c| c[k]).sum::<f32>() / views as f32);
-    let extent = 1.1
-        * centres
-            .iter()
-            .map(|c| {
-                (0..3)
-                    .map(|k| (c[k] - mean_c[k]).powi(2))
-                    .sum::<f32>()
-                    .sqrt()
-            })
-            .fold(0.0f32, f32::max)
-            .max(1e-3);
     let (xyz, rgb): (Vec<[f32; 3]>, Vec<[u8; 3]>) = match &scene.points {
         Some((x, c)) if !x.is_empty() && cfg.init_points => (x.clone(), c.clone()),
         _ => {
@@ -1124,7 +1919,7 @@ pub fn fit_with_stats(
                 .map(|(c, o)| (*o, [c.viewmat[2][0], c.viewmat[2][1], c.viewmat[2][2]]))
                 .collect();
             let centre = look_at_point(&axes).unwrap_or(mean_c);
-            let x = random_points_in_views(&scene.cameras, centre, extent, n, &mut rng);
+            let x = random_points_in_views(&scene.cameras, centre, extent, n, rng);
             let c = colours_from_views(&x, &scene.cameras, &scene.images);
             (x, c)
         }
@@ -1157,388 +1952,160 @@ pub fn fit_with_stats(
             g.sh[i * k * 3 + ch] = (v as f32 / 255.0 - 0.5) / SH_C0;
         }
     }
-    let start = match resume {
-        None => 1,
-        Some(ck) => {
-            if ck.channels != channels || ck.sh_degree != deg {
-                return Err(format!(
-                    "checkpoint has {} identity channels and SH degree {}; this configuration needs {channels} and {deg}",
-                    ck.channels, ck.sh_degree
-                ));
-            }
-            let nn = ck.gaussians;
-            let v3 = |a: &[f32]| {
-                a.chunks_exact(3)
-                    .map(|c| [c[0], c[1], c[2]])
-                    .collect::<Vec<_>>()
-            };
-            g.means = v3(ck.array("means")?);
-            g.log_scales = v3(ck.array("log_scales")?);
-            g.quats = ck
-                .array("quats")?
-                .chunks_exact(4)
-                .map(|c| [c[0], c[1], c[2], c[3]])
-                .collect();
-            g.opacity_logits = ck.array("opacity")?.to_vec();
-            g.sh = ck.array("sh")?.to_vec();
-            g.features = ck.array("features")?.to_vec();
-            if g.means.len() != nn {
-                return Err(format!(
-                    "checkpoint holds {} means for {nn} Gaussians",
-                    g.means.len()
-                ));
-            }
-            g.validate().map_err(|x| format!("checkpoint: {x}"))?;
-            ck.iteration + 1
-        }
+    let Some(ck) = resume else {
+        return Ok((g, 1));
     };
-    let n = g.len();
-
-    // Per view: the masks the target is built from and the code of each (GOLD's borrowed
-    // from the scene; the oracle's built here, one code list for every view).
-    let (oracle_masks, oracle_codes): (Vec<Vec<f32>>, Vec<u32>) = match gold {
-        Some(_) => (vec![], vec![]),
-        None => {
-            let k_masks = k_inst.max(1);
-            let m = instances
-                .iter()
-                .map(|inst| {
-                    let mut m = vec![0f32; k_masks * px];
-                    for (p, &id) in inst.iter().enumerate() {
-                        if id >= 1 && (id as usize) <= k_inst {
-                            m[(id as usize - 1) * px + p] = 1.0;
-                        }
-                    }
-                    m
-                })
-                .collect();
-            let codes = if k_inst == 0 {
-                vec![0]
-            } else {
-                scene.instance_classes.clone()
-            };
-            (m, codes)
-        }
-    };
-    let hard_masks: Vec<Vec<f32>> = match gold {
-        Some(g) if cfg.gold_hard_masks => g.masks.iter().map(|m| harden(m, g.k, px)).collect(),
-        _ => vec![],
-    };
-    // The GOLD masks the target is built from, and the consensus votes counted over.
-    let gold_masks: &[Vec<f32>] = match gold {
-        Some(_) if cfg.gold_hard_masks => &hard_masks,
-        Some(g) => &g.masks,
-        None => &[],
-    };
-    let (view_masks, view_codes, masks_per_view): (&[Vec<f32>], Vec<&[u32]>, usize) = match gold {
-        Some(g) => (
-            gold_masks,
-            g.mask_codes.iter().map(Vec::as_slice).collect(),
-            g.k,
-        ),
-        None => (
-            &oracle_masks,
-            vec![&oracle_codes; views],
-            oracle_codes.len(),
-        ),
-    };
-    let densify_on = cfg.densify_interval > 0 && cfg.densify_until > cfg.densify_from;
-    let reg_on = channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0;
-    if reg_on && !(1..=sago_engine::reg3d::MAX_NEIGHBOURS as usize).contains(&cfg.reg3d_k) {
+    if ck.channels != channels || ck.sh_degree != deg {
         return Err(format!(
-            "reg3d_k is {}; the 3D regulariser takes 1 to {} neighbours",
-            cfg.reg3d_k,
-            sago_engine::reg3d::MAX_NEIGHBOURS
+            "checkpoint has {} identity channels and SH degree {}; this configuration needs {channels} and {deg}",
+            ck.channels, ck.sh_degree
         ));
     }
-    let inputs: Vec<ViewInputs> = (0..views)
-        .map(|v| ViewInputs {
-            camera: scene.cameras[v].clone(),
-            image: &scene.images[v],
-            masks: &view_masks[v],
-            codes: view_codes[v],
-        })
+    let nn = ck.gaussians;
+    let v3 = |a: &[f32]| {
+        a.chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect::<Vec<_>>()
+    };
+    g.means = v3(ck.array("means")?);
+    g.log_scales = v3(ck.array("log_scales")?);
+    g.quats = ck
+        .array("quats")?
+        .chunks_exact(4)
+        .map(|c| [c[0], c[1], c[2], c[3]])
         .collect();
-    let setup = FitterSetup {
-        width: w,
-        height: h,
-        codebook: render_codebook,
-        codes,
-        masks_per_view,
-        loss: cfg.loss,
-        lambda_feature: cfg.lambda_feature as f32,
-        adam: cfg.adam,
-        selective_adam: cfg.selective_adam,
-        lambda_3d: cfg.lambda_3d as f32,
-        reg3d_k: cfg.reg3d_k,
-        densify: densify_on,
-    };
-    let mut fitter = Fitter::new(ctx, setup, &g, &inputs).map_err(e)?;
-    let mut codes_now: Vec<Vec<u32>> = view_codes.iter().map(|c| c.to_vec()).collect();
-    drop((inputs, view_codes));
-    drop(oracle_masks);
-    if let Some(ck) = resume {
-        fitter
-            .load_state(&|name| ck.array(name).ok())
-            .map_err(|x| format!("checkpoint: {x}"))?;
-    }
-
-    let mut order: Vec<usize> = vec![];
-    let mut last_loss = f64::NAN;
-    let mut densifications = 0u32;
-    let save = |fitter: &Fitter, it: u32| -> Result<(), String> {
-        let mut ck = Checkpoint {
-            iteration: it,
-            gaussians: fitter.len(),
-            channels,
-            sh_degree: deg,
-            arrays: fitter.param_arrays().map_err(e)?,
-        };
-        ck.arrays.extend(fitter.state_arrays().map_err(e)?);
-        ck.write(&out.join(CHECKPOINT_FILE))
-    };
-    std::fs::create_dir_all(out).map_err(|x| format!("{}: {x}", out.display()))?;
-    let initial_gaussians = n;
-    let mut last_it = start.saturating_sub(1);
-    let mut last_saved: Option<u32> = resume.map(|c| c.iteration);
-    let kept = |at: Option<u32>| match at {
-        Some(i) => format!(
-            "the last good checkpoint, iteration {i}, is kept in {}",
-            out.join(CHECKPOINT_FILE).display()
-        ),
-        None => "no checkpoint was written yet".to_string(),
-    };
-    let mut last_measured = Instant::now();
-    let mut last_psnr = f64::NAN;
-    let ids = ctx
-        .buffer("fit.ids", px as u64 * 4, MemoryLocation::Device)
-        .map_err(e)?;
-    let rounds = consensus_iterations(cfg, gold.is_some() && channels > 0)?;
-    let mut consensus_changed: Vec<(u32, usize, f64)> = vec![];
-    // Only GOLD masks are re-coded (the oracle's have no rounds: `rounds` is empty).
-    let mut vote = |fitter: &mut Fitter, codes_now: &mut Vec<Vec<u32>>, it: u32| {
-        let (changed, agreement) =
-            consensus_codes(fitter, &ids, gold_masks, masks_per_view, px, codes_now)?;
-        consensus_changed.push((it, changed, agreement));
-        Ok::<_, String>(())
-    };
-    // A resumed run past a round votes once before going on (the codes are not checkpointed).
-    if start > 1 && rounds.iter().any(|&r| r < start) {
-        vote(&mut fitter, &mut codes_now, start - 1)?;
-    }
-    for it in start..=cfg.iterations {
-        if stop.load(std::sync::atomic::Ordering::Relaxed) {
-            break;
-        }
-        let it_start = Instant::now();
-        fitter.set_sh_degree((it / cfg.sh_degree_interval.max(1)).min(deg));
-        if order.is_empty() {
-            order = (0..views).collect();
-            order.shuffle(&mut rng);
-        }
-        let v = order.pop().expect("refilled above");
-        let step = fitter
-            .view_step(v)
-            .map_err(|x| format!("iteration {it}: {x}"))?;
-        // The 3D regulariser adds its feature gradients before the update.
-        if reg_on && it % cfg.reg3d_interval == 0 {
-            let means = fitter.means().map_err(e)?;
-            let mut r = rand_pcg::Pcg64::seed_from_u64(
-                cfg.seed ^ (it as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
-            );
-            let idx = reg3d_neighbours(
-                &means,
-                cfg.reg3d_samples,
-                cfg.reg3d_k,
-                cfg.reg3d_max_points,
-                &mut r,
-            )?;
-            fitter.regularise(&idx).map_err(e)?;
-        }
-        // Learning rates: position decays log-linearly over the run, scaled by the extent.
-        let s = (it - 1) as f64 / cfg.iterations.max(1) as f64;
-        let lr_pos = (cfg.lr_position_init.ln() * (1.0 - s) + cfg.lr_position_final.ln() * s).exp()
-            * extent as f64;
-        let lrs = [
-            lr_pos,
-            cfg.lr_scaling,
-            cfg.lr_rotation,
-            cfg.lr_opacity,
-            cfg.lr_sh_dc,
-            cfg.lr_sh_rest,
-            lr_feature,
-        ]
-        .map(|x| x as f32);
-        fitter
-            .optimiser_step(it, lrs)
-            .map_err(|x| format!("iteration {it}: {x}; stopping ({})", kept(last_saved)))?;
-        // Adaptive density control and opacity reset (SPEC §4), both before densify_until.
-        if densify_on && it < cfg.densify_until {
-            // Never at the last iteration: new Gaussians would go out untrained.
-            if it > cfg.densify_from && it % cfg.densify_interval == 0 && it < cfg.iterations {
-                let p = DensifyParams {
-                    grad_threshold: cfg.densify_grad_threshold as f32,
-                    clone_scale: (cfg.percent_dense * extent as f64) as f32,
-                    min_opacity: cfg.prune_opacity as f32,
-                    size_tests: (it > cfg.prune_size_after).then_some((
-                        cfg.prune_screen_radius,
-                        (cfg.prune_world_scale * extent as f64) as f32,
-                    )),
-                    grow: true,
-                    seed: (cfg.seed as u32) ^ it.wrapping_mul(0x9e37_79b9),
-                };
-                let before = fitter.len();
-                fitter
-                    .densify(&p, cfg.max_gaussians)
-                    .map_err(|x| format!("iteration {it}: densifying {before} Gaussians: {x}"))?;
-                densifications += 1;
-            }
-            if opacity_reset_due(cfg, it) {
-                fitter.reset_opacity(0.01).map_err(e)?;
-            }
-        }
-        if rounds.contains(&it) {
-            vote(&mut fitter, &mut codes_now, it)?;
-        }
-        last_it = it;
-        if cfg.checkpoint_interval > 0 && it % cfg.checkpoint_interval == 0 {
-            save(&fitter, it)?;
-            last_saved = Some(it);
-        }
-        let on_curve = it % 50 == 0 || it == cfg.iterations;
-        let measure = on_curve || last_measured.elapsed().as_secs_f64() >= MEASURE_EVERY_S;
-        if measure {
-            last_measured = Instant::now();
-            let l = fitter.losses().map_err(e)?;
-            last_loss = l.photometric + l.feature + l.reg3d;
-            if !last_loss.is_finite() {
-                return Err(format!(
-                    "iteration {it}: the loss is {last_loss}; stopping ({})",
-                    kept(last_saved)
-                ));
-            }
-            let rgb = fitter.last_render().map_err(e)?;
-            last_psnr = psnr(&to_rgb8(&rgb), &scene.images[v]).map_err(|x| x.to_string())?;
-        }
-        progress(IterStats {
-            iteration: it,
-            loss: last_loss,
-            psnr: last_psnr,
-            measured: measure,
-            on_curve,
-            seconds: it_start.elapsed().as_secs_f64(),
-            gaussians: fitter.len(),
-            intersections: step.intersections,
-            pixels: w * h,
-        });
-    }
-    save(&fitter, last_it)?;
-    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+    g.opacity_logits = ck.array("opacity")?.to_vec();
+    g.sh = ck.array("sh")?.to_vec();
+    g.features = ck.array("features")?.to_vec();
+    if g.means.len() != nn {
         return Err(format!(
-            "interrupted after iteration {last_it}; the checkpoint in {} continues it (--resume)",
-            out.display()
+            "checkpoint holds {} means for {nn} Gaussians",
+            g.means.len()
         ));
     }
-    let n = fitter.len();
-    let train_s = t0.elapsed().as_secs_f64();
-    let train_perf = ctx.perf().since(&perf0);
+    g.validate().map_err(|x| format!("checkpoint: {x}"))?;
+    Ok((g, ck.iteration + 1))
+}
 
-    // Evaluation on the training views, and the outputs.
-    std::fs::create_dir_all(out.join("renders")).map_err(|x| format!("{}: {x}", out.display()))?;
-    // Label pairs for `sago-eval run` (cross-scene identity), when the scene has GT masks.
-    let labels_dir = out.join(sago_engine::metrics::run::LABELS_DIR);
-    let write_labels = !rgb_only && scene.instances.is_some();
-    if write_labels {
-        std::fs::create_dir_all(&labels_dir)
-            .map_err(|x| format!("{}: {x}", labels_dir.display()))?;
-    }
-    let (mut psnr_sum, mut ssim_sum) = (0.0, 0.0);
-    let mut lm = vec![];
-    for (v, image) in scene.images.iter().enumerate() {
-        let rgb = fitter.render(v, (!rgb_only).then_some(&ids)).map_err(e)?;
-        let rgb8 = to_rgb8(&rgb);
-        psnr_sum += psnr(&rgb8, image).map_err(|x| x.to_string())?;
-        ssim_sum += ssim(&rgb8, image, w as usize, h as usize, 3).map_err(|x| x.to_string())?;
-        let png = |name: String, data: &[u8]| {
-            sago_datasets::image_io::write_png(&out.join("renders").join(name), w, h, 3, data)
-                .map_err(|x| x.to_string())
-        };
-        png(format!("rgb_{v:04}.png"), &rgb8)?;
-        if rgb_only {
-            continue;
-        }
-        let id: Vec<u32> = ctx.download_vec(&ids, px).map_err(e)?;
-        let pred: Vec<u32> = id
-            .iter()
-            .map(|&c| if c == BACKGROUND_ID { 0 } else { c + 1 })
-            .collect();
-        lm.push(
-            label_metrics(&instances[v], &pred, &LabelOptions::default())
-                .map_err(|x| x.to_string())?,
-        );
-        let idc: Vec<u8> = id.iter().flat_map(|&c| crate::palette(c)).collect();
-        png(format!("id_{v:04}.png"), &idc)?;
-        if write_labels {
-            use sago_engine::metrics::run::{GT_SUFFIX, PRED_SUFFIX};
-            let u16s =
-                |x: &[u32]| -> Vec<u16> { x.iter().map(|&v| v.min(65_535) as u16).collect() };
-            for (suffix, data) in [(GT_SUFFIX, &instances[v]), (PRED_SUFFIX, &pred)] {
-                let path = labels_dir.join(format!("{v:04}{suffix}"));
-                sago_datasets::image_io::write_png_u16(&path, w, h, &u16s(data))
-                    .map_err(|x| x.to_string())?;
-            }
-        }
-    }
-    let mean_opt = |f: &dyn Fn(&sago_engine::metrics::LabelMetrics) -> Option<f64>| {
-        let vals: Vec<f64> = lm.iter().filter_map(f).collect();
-        (!vals.is_empty()).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
-    };
-    let summary = FitSummary {
-        iterations: cfg.iterations,
-        num_gaussians: n,
-        initial_gaussians,
-        densifications,
-        consensus: consensus_changed,
-        seconds: t0.elapsed().as_secs_f64(),
-        iters_per_s: (cfg.iterations + 1).saturating_sub(start) as f64 / train_s.max(1e-9),
-        psnr: psnr_sum / views as f64,
-        ssim: ssim_sum / views as f64,
-        fg_ari: mean_opt(&|m| m.fg_ari),
-        ari_a: mean_opt(&|m| Some(m.ari_a)),
-        fg_ami: mean_opt(&|m| m.fg_ami),
-        ami_a: mean_opt(&|m| Some(m.ami_a)),
-        miou: mean_opt(&|m| m.miou),
-        final_loss: last_loss,
-        train_perf,
-    };
+/// A run's overview picture: for a few views, the view, its render, its identity map and
+/// the ground truth, each instance in the colour of the code the fit renders most over it
+/// (the background in the background's): where the fit is right the last two agree.
+pub const OVERVIEW_FILE: &str = "overview.png";
 
-    // The point cloud, with the D-dimensional identity features.
-    let mut outg = fitter.download().map_err(e)?;
-    let feats = std::mem::take(&mut outg.features);
-    outg.channels = if rgb_only { 0 } else { d_full };
-    outg.features = match cfg.identity {
-        _ if rgb_only => vec![],
-        Identity::Full => feats,
-        Identity::Span => {
-            let mut f = vec![0f32; n * d_full];
-            for i in 0..n {
-                for (j, b) in basis.iter().enumerate() {
-                    let a = feats[i * channels + j] as f64;
-                    for kk in 0..d_full {
-                        f[i * d_full + kk] += (a * b[kk]) as f32;
-                    }
+/// Views in [`OVERVIEW_FILE`], evenly spaced.
+pub const OVERVIEW_VIEWS: usize = 3;
+
+/// Folder of a run's objects: one INRIA `.ply` per code (and the background) with the
+/// Gaussians of that code ([`gaussian_codes`]).
+pub const OBJECTS_DIR: &str = "objects";
+
+/// The point cloud coloured by identity: each Gaussian's colour is its code's palette
+/// colour (the background's for background Gaussians), no higher SH bands, no identity
+/// channels: any splat viewer shows it as the segmentation.
+pub const IDENTITY_PLY: &str = "point_cloud_identity.ply";
+
+/// Each Gaussian's code: the nearest of the `codebook` ([C][D]) rows to its identity
+/// features (`g.features`, D per Gaussian), or [`BACKGROUND_ID`] where the zero feature is
+/// nearer (ties go to the row), the rule the identity maps use per pixel.
+pub fn gaussian_codes(g: &GaussiansHost, codebook: &[f32]) -> Vec<u32> {
+    let d = g.channels;
+    if d == 0 {
+        return vec![BACKGROUND_ID; g.len()];
+    }
+    g.features
+        .chunks_exact(d)
+        .map(|f| {
+            let zero: f64 = f.iter().map(|&a| (a as f64).powi(2)).sum();
+            let mut best = (BACKGROUND_ID, zero);
+            for (c, e) in codebook.chunks_exact(d).enumerate() {
+                let dist: f64 = f
+                    .iter()
+                    .zip(e)
+                    .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
+                    .sum();
+                if dist <= best.1 {
+                    best = (c as u32, dist);
                 }
             }
-            f
-        }
-    };
-    crate::ply::write_ply(&out.join("point_cloud.ply"), &outg).map_err(|x| x.to_string())?;
-    if !rgb_only {
-        crate::npy::write_f32(&out.join("codebook.npy"), &[codes, d_full], &codebook)
-            .map_err(|x| x.to_string())?;
+            best.0
+        })
+        .collect()
+}
+
+/// The file of one code's Gaussians (None: the background's) in [`OBJECTS_DIR`].
+pub fn object_file(code: Option<u32>) -> String {
+    match code {
+        Some(c) => format!("code_{c:02}.ply"),
+        None => "background.ply".to_string(),
     }
-    drop((fitter, ids));
-    Ok(summary)
+}
+
+/// Writes `RUN/objects/` (each code's Gaussians as `code_CC.ply`, the background's as
+/// `background.ply`; the folder replaced whole, so no file of an earlier run stays) and
+/// `RUN/point_cloud_identity.ply`. Returns each part's code (None: the background) and
+/// Gaussian count.
+fn write_objects(
+    out: &Path,
+    g: &GaussiansHost,
+    codebook: &[f32],
+) -> Result<Vec<(Option<u32>, usize)>, String> {
+    let codes = gaussian_codes(g, codebook);
+    let mut parts: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for (i, &c) in codes.iter().enumerate() {
+        parts.entry(c).or_default().push(i);
+    }
+    let k = g.sh_coeffs();
+    let d = g.channels;
+    let select = |idx: &[usize]| GaussiansHost {
+        means: idx.iter().map(|&i| g.means[i]).collect(),
+        log_scales: idx.iter().map(|&i| g.log_scales[i]).collect(),
+        quats: idx.iter().map(|&i| g.quats[i]).collect(),
+        opacity_logits: idx.iter().map(|&i| g.opacity_logits[i]).collect(),
+        sh_degree: g.sh_degree,
+        sh: idx
+            .iter()
+            .flat_map(|&i| g.sh[i * k * 3..(i + 1) * k * 3].iter().copied())
+            .collect(),
+        channels: d,
+        features: idx
+            .iter()
+            .flat_map(|&i| g.features[i * d..(i + 1) * d].iter().copied())
+            .collect(),
+    };
+    let io = |p: &Path, x: std::io::Error| format!("{}: {x}", p.display());
+    let dir = out.join(OBJECTS_DIR);
+    let partial = out.join(format!("{OBJECTS_DIR}.partial"));
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|x| io(&partial, x))?;
+    }
+    std::fs::create_dir_all(&partial).map_err(|x| io(&partial, x))?;
+    let mut written = vec![];
+    for (&c, idx) in &parts {
+        let code = (c != BACKGROUND_ID).then_some(c);
+        crate::ply::write_ply(&partial.join(object_file(code)), &select(idx))
+            .map_err(|x| x.to_string())?;
+        written.push((code, idx.len()));
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|x| io(&dir, x))?;
+    }
+    std::fs::rename(&partial, &dir).map_err(|x| io(&dir, x))?;
+    // Identity colours: DC only, so every view shows the code's colour.
+    let mut coloured = GaussiansHost {
+        sh_degree: 0,
+        sh: Vec::with_capacity(g.len() * 3),
+        channels: 0,
+        features: vec![],
+        ..g.clone()
+    };
+    for &c in &codes {
+        let rgb = crate::palette(c);
+        coloured
+            .sh
+            .extend(rgb.map(|v| (v as f32 / 255.0 - 0.5) / SH_C0));
+    }
+    crate::ply::write_ply(&out.join(IDENTITY_PLY), &coloured).map_err(|x| x.to_string())?;
+    Ok(written)
 }
 
 /// The iterations of `gold_consensus` (each fraction of the run rounded, within 1..the last
@@ -1636,15 +2203,19 @@ fn mask_votes(owners: &[Option<usize>], k: usize, rendered: &[u32], old: &[u32])
 
 /// The mask each of `px` pixels belongs to, of `k` soft masks [K][P]: its most probable
 /// (the first of equals; the GOLD masks are u8, so equals are common), None where every
-/// mask is 0.
+/// mask is 0 or where the background, the share 1 − Σ masks that no mask takes, is more
+/// probable still (labels keep only the object slots' masks, so GOLD's background is what
+/// they leave).
 fn mask_owners(masks: &[f32], k: usize, px: usize) -> Vec<Option<usize>> {
     (0..px)
         .map(|p| {
-            (0..k).fold(None, |b: Option<usize>, j| match b {
+            let best = (0..k).fold(None, |b: Option<usize>, j| match b {
                 Some(i) if masks[i * px + p] >= masks[j * px + p] => Some(i),
                 _ if masks[j * px + p] > 0.0 => Some(j),
                 b => b,
-            })
+            });
+            let taken: f32 = (0..k).map(|j| masks[j * px + p]).sum();
+            best.filter(|&i| masks[i * px + p] >= 1.0 - taken)
         })
         .collect()
 }
@@ -1727,6 +2298,12 @@ mod tests {
             [1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         );
         assert!(harden(&[], 0, 0).is_empty());
+        // Masks that leave a share to the background: 0.3 + 0.1 leaves 0.6, more than
+        // either takes, so the pixel is background; 0.4 + 0.25 leaves 0.35, and the first
+        // mask keeps it.
+        let m = [0.3, 0.4, 0.1, 0.25];
+        assert_eq!(mask_owners(&m, 2, 2), [None, Some(0)]);
+        assert_eq!(harden(&m, 2, 2), [0.0, 1.0, 0.0, 0.0]);
     }
 
     /// A w×h camera at `centre` looking at the origin along −x (from +x) or +z.
@@ -1763,10 +2340,15 @@ mod tests {
 
     #[test]
     fn no_opacity_reset_near_the_end() {
-        use super::{opacity_reset_due, FitConfig};
+        use super::{FitConfig, Schedule};
         let cfg = |iterations| FitConfig {
             iterations,
             ..FitConfig::default()
+        };
+        let opacity_reset_due = |cfg: &FitConfig, it| {
+            Schedule::from_config(cfg, 1.0, 0, false, 0.01)
+                .unwrap()
+                .reset_opacity(it)
         };
         // The default schedule of a 30 000-iteration fit: every 3 000 before 15 000.
         let due: Vec<u32> = (1..=30_000)

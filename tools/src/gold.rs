@@ -183,13 +183,18 @@ pub struct Runner {
     logits: Tensor,
     codes: Tensor,
     prog: Program,
+    /// What is done to the masks after the forward.
+    background: MaskRules,
 }
 
 impl Runner {
+    /// A runner for w×h inputs; a model that reads cached features with an objectness axis
+    /// in `stats` gives its background by `background` ([`fold_background`]).
     pub fn new(
         ctx: &Context,
         model: &GoldModel,
         stats: Option<&TargetStats>,
+        background: &MaskRules,
         width: u32,
         height: u32,
     ) -> Res<Runner> {
@@ -229,6 +234,7 @@ impl Runner {
             logits: out.logits,
             codes: out.codes,
             prog,
+            background: *background,
         })
     }
 
@@ -238,13 +244,14 @@ impl Runner {
         ctx: &Context,
         model: &GoldModel,
         stats: Option<&TargetStats>,
+        background: &MaskRules,
         width: u32,
         height: u32,
     ) -> Res<&'r Runner> {
         Ok(match cache.entry((width, height)) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => {
-                e.insert(Runner::new(ctx, model, stats, width, height)?)
+                e.insert(Runner::new(ctx, model, stats, background, width, height)?)
             }
         })
     }
@@ -284,7 +291,9 @@ impl Runner {
         if let Some((_, Some(st))) = &self.features {
             let (w, h) = (self.width as usize, self.height as usize);
             prototype_codes(&mut r, st, self.slots, w, h, self.grid, x);
+            fold_background(&mut r, st, &self.background, self.slots, w, h, self.grid, x);
         }
+        self.guide(&mut r, rgb);
         Ok(r)
     }
 
@@ -328,7 +337,19 @@ impl Runner {
                     .into(),
             );
         }
-        self.run_uploaded(ctx, rgb)
+        let mut r = self.run_uploaded(ctx, rgb)?;
+        self.guide(&mut r, rgb);
+        Ok(r)
+    }
+
+    /// The rules' joint bilateral filter on `r`'s masks, guided by the image (last, so
+    /// that the background's edge follows the view's too).
+    fn guide(&self, r: &mut Inference, rgb: &[u8]) {
+        if let Some(g) = self.background.guide {
+            let (w, h) = (self.width as usize, self.height as usize);
+            let f = g.at(w, self.grid);
+            r.masks = guided_masks(&r.masks, self.slots, w, h, rgb, &f);
+        }
     }
 
     fn run_uploaded(&self, ctx: &Context, rgb: &[u8]) -> Res<Inference> {
@@ -396,6 +417,17 @@ pub const PROTOTYPE_KMEANS_RESTARTS: u32 = 10;
 /// slot input `x` ([g²][width]) on `st`'s objectness axis ([`TargetStats::objectness`]);
 /// None when the statistics hold no axis.
 pub fn cell_objectness(st: &TargetStats, x: &[f32]) -> Option<Vec<f32>> {
+    Some(
+        objectness_projection(st, x)?
+            .into_iter()
+            .map(|o| (o - OBJECTNESS_OFFSET).max(0.0))
+            .collect(),
+    )
+}
+
+/// Each cell's projection o on `st`'s objectness axis, in spreads above the training cells'
+/// mean (see [`cell_objectness`]); None when the statistics hold no axis.
+pub fn objectness_projection(st: &TargetStats, x: &[f32]) -> Option<Vec<f32>> {
     let width = st.width();
     if st.objectness.len() != 2 * width || width == 0 {
         return None;
@@ -404,16 +436,183 @@ pub fn cell_objectness(st: &TargetStats, x: &[f32]) -> Option<Vec<f32>> {
     Some(
         x.chunks_exact(width)
             .map(|c| {
-                let o: f32 = c
-                    .iter()
+                c.iter()
                     .zip(mean)
                     .zip(axis)
                     .map(|((v, m), a)| (v - m) * a)
-                    .sum();
-                (o - OBJECTNESS_OFFSET).max(0.0)
+                    .sum()
             })
             .collect(),
     )
+}
+
+/// What inference does to a model's decoder masks before they are labels: a model with an
+/// objectness axis tells the background from the objects ([`fold_background`]: GOLD's
+/// official background slot is off in the bundled model, so every table and wall pixel
+/// would otherwise take some object slot's code), and every model's masks are moved to the
+/// view's edges ([`guided_masks`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MaskRules {
+    /// An object slot whose pixels' mean objectness weight ([`cell_objectness`]) is below
+    /// this is background; 0: none is.
+    pub slot_min: f64,
+    /// A pixel whose objectness projection (its cells' projections drawn bilinearly at the
+    /// view) is below this is background, whatever slot takes it; None: no pixel rule.
+    pub pixel_min: Option<f32>,
+    /// The joint bilateral filter of the masks, its sizes in cells of the model's grid
+    /// (so that it scales with the view); None: off.
+    pub guide: Option<GuideCells>,
+}
+
+/// A [`GuideFilter`] sized in cells of the model's grid.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GuideCells {
+    pub radius: f32,
+    pub sigma_space: f32,
+    pub sigma_colour: f32,
+}
+
+impl GuideCells {
+    /// The filter at a view `width` pixels wide on a `grid`-cell grid.
+    pub fn at(&self, width: usize, grid: usize) -> GuideFilter {
+        let cell = width as f32 / grid.max(1) as f32;
+        GuideFilter {
+            radius: (self.radius * cell).round().max(0.0) as usize,
+            sigma_space: (self.sigma_space * cell).max(1e-3),
+            sigma_colour: self.sigma_colour.max(1e-3),
+        }
+    }
+}
+
+/// [`MaskRules::guide`] by default: a window of 1.5 cells, σ_s 0.75 cells, σ_c 0.05. The
+/// bundled model with the default background, 60 held-out views of seed 777 (FG-ARI /
+/// ARI-A / AMI-A / mIoU / identification; unguided 0.706 / 0.723 / 0.622 / 0.496 /
+/// 0.811), 128 px views on its 16×16 grid (8 px cells): guiding the masks before the
+/// background is folded in, radius 4 px σ 2 px σ_c 0.1 0.711 / 0.723 / 0.625 / 0.500;
+/// after it (the background's edge is guided too): 8 / 4 / 0.1 0.721 / 0.807 / 0.705 /
+/// 0.553 / 0.805, 8 / 4 / 0.05 0.725 / 0.806 / 0.705 / 0.553 / 0.808, **12 / 6 / 0.05 0.736
+/// / 0.824 / 0.727 / 0.570 / 0.799**, 12 / 6 / 0.1 0.728 / 0.819 / 0.720 / 0.566, 16 / 8 /
+/// 0.1 0.733 / 0.820 / 0.722 / 0.572 / 0.792. On 60 views of seed 9001, no choice made on
+/// them: 12 / 6 / 0.05 0.761 / 0.805 / 0.721 / 0.582 / 0.809 (unguided 0.728 / 0.706 /
+/// 0.619 / 0.505 / 0.821; 8 / 4 / 0.05 0.749 / 0.787 / 0.700 / 0.563). Labelling the 60
+/// views took 19 s against 15 s unguided.
+pub const GUIDE_DEFAULT: GuideCells = GuideCells {
+    radius: 1.5,
+    sigma_space: 0.75,
+    sigma_colour: 0.05,
+};
+
+impl MaskRules {
+    /// No background: every pixel keeps its slot.
+    pub const OFF: MaskRules = MaskRules {
+        slot_min: 0.0,
+        pixel_min: None,
+        guide: None,
+    };
+
+    /// The rule labels use unless told otherwise.
+    pub const DEFAULT: MaskRules = MaskRules {
+        slot_min: BACKGROUND_SLOT_MIN,
+        pixel_min: Some(BACKGROUND_PIXEL_MIN),
+        guide: Some(GUIDE_DEFAULT),
+    };
+
+    /// Whether no background rule applies (the guide aside).
+    pub fn is_off(&self) -> bool {
+        (self.slot_min <= 0.0 || self.slot_min.is_nan()) && self.pixel_min.is_none()
+    }
+
+    /// A short tag for labelling ids: labels made with other rules are other labels.
+    pub fn tag(&self) -> String {
+        let bg = match (self.slot_min > 0.0, self.pixel_min) {
+            (false, None) => "bg off".to_string(),
+            (true, None) => format!("bg slot {}", self.slot_min),
+            (false, Some(p)) => format!("bg pixel {p}"),
+            (true, Some(p)) => format!("bg slot {} pixel {p}", self.slot_min),
+        };
+        match self.guide {
+            None => bg,
+            Some(g) => format!(
+                "{bg} guide {} {} {}",
+                g.radius, g.sigma_space, g.sigma_colour
+            ),
+        }
+    }
+}
+
+/// [`MaskRules::slot_min`] by default: no slot rule. The bundled model's decoder
+/// masks on the 60 held-out views of seed 777 (FG-ARI / ARI-A / mIoU / identification;
+/// 0.730 / 0.167 / 0.326 / 0.808 without a background; the grid's ideal masks 0.893 /
+/// 0.918 / 0.850): slot rule 0.3 0.720 / 0.466 / 0.366 / 0.733, 0.5 0.711 / 0.470 / 0.362 /
+/// 0.717, 0.8 0.605 / 0.474 / 0.294 / 0.519; slot 0.3 with pixel 0 0.720 / 0.593 / 0.420 /
+/// 0.736. Whole slots are half object and half table, so sending them to the background
+/// loses objects; the pixel rule loses fewer.
+pub const BACKGROUND_SLOT_MIN: f64 = 0.0;
+
+/// [`MaskRules::pixel_min`] by default. Same views and scores as
+/// [`BACKGROUND_SLOT_MIN`], pixel rule alone: 0 0.730 / 0.464 / 0.415 / 0.814, 0.3 0.728 /
+/// 0.588 / 0.450, 0.5 0.720 / 0.662 / 0.475, 0.6 0.713 / 0.694 / 0.487, **0.7 0.706 / 0.723
+/// / 0.496 / 0.811**, 0.8 0.693 / 0.745 / 0.504, 1.0 0.637 / 0.760 / 0.501 / 0.786, 1.3 0.402
+/// / 0.625 / 0.409. On 60 views of seed 9001, which no choice used, 0.7 gives 0.728 / 0.706
+/// / 0.505 / 0.821 (without a background 0.748 / 0.155 / 0.331 / 0.824).
+pub const BACKGROUND_PIXEL_MIN: f32 = 0.7;
+
+/// Moves the masks of `r`'s background by `rule` into slot 0 (GOLD's background slot, which
+/// draws nothing in a model without one): whole object slots whose mean objectness weight
+/// is below the rule's, and every pixel whose own objectness is below its pixel threshold.
+/// The masks then still sum to 1 at each pixel, and labels (which keep the object slots
+/// only) leave the background without a mask, as the ground truth's oracle does. Nothing
+/// changes without an objectness axis or with [`MaskRules::OFF`].
+#[allow(clippy::too_many_arguments)]
+pub fn fold_background(
+    r: &mut Inference,
+    st: &TargetStats,
+    rule: &MaskRules,
+    k: usize,
+    w: usize,
+    h: usize,
+    g: usize,
+    x: &[f32],
+) {
+    let p = w * h;
+    if rule.is_off() || r.masks.len() != k * p || k < 2 {
+        return;
+    }
+    let Some(proj) = objectness_projection(st, x) else {
+        return;
+    };
+    if proj.len() != g * g {
+        return;
+    }
+    let weights: Vec<f32> = proj
+        .iter()
+        .map(|o| (o - OBJECTNESS_OFFSET).max(0.0))
+        .collect();
+    let mut to_background = vec![false; k];
+    if rule.slot_min > 0.0 {
+        for s in slot_pooled_features(&r.masks, k, w, h, g, x, Some(&weights)) {
+            let s_id = s.id as usize;
+            if s_id > 0 && s_id < k && s.weight / (s.pixels.max(1) as f64) < rule.slot_min {
+                to_background[s_id] = true;
+            }
+        }
+    }
+    let pixel_bg: Option<Vec<bool>> = rule.pixel_min.map(|t| {
+        sago_engine::reference::nn::resize(&proj, 1, g, g, h, w)
+            .iter()
+            .map(|&o| o < t)
+            .collect()
+    });
+    let (bg, objects) = r.masks.split_at_mut(p);
+    for (s, m) in objects.chunks_exact_mut(p).enumerate() {
+        let whole = to_background[s + 1];
+        for (i, v) in m.iter_mut().enumerate() {
+            if whole || pixel_bg.as_ref().is_some_and(|b| b[i]) {
+                bg[i] += *v;
+                *v = 0.0;
+            }
+        }
+    }
 }
 
 /// One slot's (or object's) pooled slot input.
@@ -476,6 +675,91 @@ pub fn prototype_codes(
         r.codes[s] = argmax(&cos) as u32;
         r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
     }
+}
+
+/// Joint bilateral refinement of `k` soft masks [K][w·h] guided by the view's colour `rgb`
+/// ([h][w][3]): each pixel's masks become the mean of its neighbours' within `radius`
+/// pixels, each weighted by exp(−d²/2σ_s²) for its distance d and by exp(−c²/2σ_c²) for its
+/// colour difference c (RGB in [0, 1], Euclidean). The masks are drawn from a coarse grid
+/// and bilinearly resized, so their edges fall between cells; the guide moves them to the
+/// view's own edges. The same weights serve every mask, so the masks still sum to what
+/// they summed to. `radius` 0 returns them unchanged.
+pub fn guided_masks(
+    masks: &[f32],
+    k: usize,
+    w: usize,
+    h: usize,
+    rgb: &[u8],
+    guide: &GuideFilter,
+) -> Vec<f32> {
+    let p = w * h;
+    let r = guide.radius as isize;
+    if r == 0 || masks.len() != k * p || rgb.len() != 3 * p {
+        return masks.to_vec();
+    }
+    let space: Vec<f32> = (-r..=r)
+        .flat_map(|dy| (-r..=r).map(move |dx| (dx, dy)))
+        .map(|(dx, dy)| {
+            let d2 = (dx * dx + dy * dy) as f32;
+            (-d2 / (2.0 * guide.sigma_space * guide.sigma_space)).exp()
+        })
+        .collect();
+    let colour_scale = 1.0 / (2.0 * guide.sigma_colour * guide.sigma_colour * 255.0 * 255.0);
+    let mut out = vec![0f32; k * p];
+    let mut acc = vec![0f32; k];
+    let side = (2 * r + 1) as usize;
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let i = (y as usize) * w + x as usize;
+            let ci = &rgb[3 * i..3 * i + 3];
+            acc.iter_mut().for_each(|a| *a = 0.0);
+            let mut total = 0f32;
+            for dy in -r..=r {
+                let yy = y + dy;
+                if yy < 0 || yy >= h as isize {
+                    continue;
+                }
+                for dx in -r..=r {
+                    let xx = x + dx;
+                    if xx < 0 || xx >= w as isize {
+                        continue;
+                    }
+                    let j = (yy as usize) * w + xx as usize;
+                    let cj = &rgb[3 * j..3 * j + 3];
+                    let c2: i32 = (0..3).map(|c| (ci[c] as i32 - cj[c] as i32).pow(2)).sum();
+                    let wgt = space[((dy + r) as usize) * side + (dx + r) as usize]
+                        * (-(c2 as f32) * colour_scale).exp();
+                    total += wgt;
+                    for (s, a) in acc.iter_mut().enumerate() {
+                        *a += wgt * masks[s * p + j];
+                    }
+                }
+            }
+            for (s, a) in acc.iter().enumerate() {
+                out[s * p + i] = a / total.max(1e-12);
+            }
+        }
+    }
+    out
+}
+
+/// The joint bilateral filter of [`guided_masks`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GuideFilter {
+    /// Window half-width in pixels (0: off).
+    pub radius: usize,
+    /// σ_s in pixels.
+    pub sigma_space: f32,
+    /// σ_c in RGB units of [0, 1].
+    pub sigma_colour: f32,
+}
+
+impl GuideFilter {
+    pub const OFF: GuideFilter = GuideFilter {
+        radius: 0,
+        sigma_space: 1.0,
+        sigma_colour: 1.0,
+    };
 }
 
 /// The sums [`objectness_axis`] needs, view by view: every cell's slot input, and the
@@ -615,7 +899,15 @@ pub fn build_prototypes(
     for path in scenes {
         let f = SceneFile::open(path).map_err(|e| e.to_string())?;
         let (w, h) = (f.width(), f.height());
-        let runner = Runner::cached(&mut runners, ctx, model, Some(&plain), w, h)?;
+        let runner = Runner::cached(
+            &mut runners,
+            ctx,
+            model,
+            Some(&plain),
+            &MaskRules::OFF,
+            w,
+            h,
+        )?;
         runner.check_scene(model, &f)?;
         for v in 0..f.num_views() {
             let x = crate::gold_train::view_target(&f, &model.config, Some(&plain), v)?;
@@ -721,23 +1013,42 @@ pub enum Labelled {
     },
 }
 
-/// Labels every view of one scene with `model` (id `id`) and writes the supervision into
-/// the container atomically; a container already labelled by `id` is left alone.
+/// The producer id of labels made by model `model_id`: a model with an objectness axis
+/// also names the background rule it applied ([`fold_background`]), so labels made with
+/// another rule are made again.
+pub fn labelling_id(model_id: &str, stats: Option<&TargetStats>, rules: &MaskRules) -> String {
+    let axis = stats.is_some_and(|s| !s.objectness.is_empty());
+    match (axis, rules.guide) {
+        (true, _) => format!("{model_id} {}", rules.tag()),
+        (false, Some(g)) => format!(
+            "{model_id} guide {} {} {}",
+            g.radius, g.sigma_space, g.sigma_colour
+        ),
+        (false, None) => model_id.to_string(),
+    }
+}
+
+/// Labels every view of one scene with `model` (id `model_id`, background by
+/// `background`) and writes the supervision into the container atomically; a container
+/// already labelled so ([`labelling_id`]) is left alone.
+#[allow(clippy::too_many_arguments)]
 pub fn label_scene(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
+    background: &MaskRules,
     runners: &mut BTreeMap<(u32, u32), Runner>,
-    id: &str,
+    model_id: &str,
     path: &Path,
     mut on_view: impl FnMut(),
 ) -> Res<Labelled> {
     let f = SceneFile::open(path).map_err(|e| e.to_string())?;
+    let id = labelling_id(model_id, stats, background);
     if f.supervision().is_some_and(|s| s.producer == id) {
         return Ok(Labelled::Unchanged);
     }
     let (w, h) = (f.width(), f.height());
-    let runner = Runner::cached(runners, ctx, model, stats, w, h)?;
+    let runner = Runner::cached(runners, ctx, model, stats, background, w, h)?;
     runner.check_scene(model, &f)?;
     let cfg = &model.config;
     let ko = cfg.num_slots - 1;
@@ -763,7 +1074,7 @@ pub fn label_scene(
         k: ko as u32,
         c: cfg.num_cls as u32,
         d: cfg.int_size as u32,
-        producer: id.to_string(),
+        producer: id,
         masks,
         logits,
         codebook,
@@ -943,6 +1254,13 @@ pub struct GoldEval {
     pub views: usize,
     /// Mean over views of the decoder-mask FG-ARI (views with at least one object).
     pub fg_ari: Option<f64>,
+    /// Mean over views of the decoder masks' ARI over every pixel (SPEC §7), the pixels the
+    /// background slot takes one segment.
+    pub ari_a: Option<f64>,
+    /// The same for AMI (arithmetic normalisation).
+    pub ami_a: Option<f64>,
+    /// Mean over views of the Hungarian-matched mIoU of the ground-truth objects.
+    pub miou: Option<f64>,
     /// The same for the last slot-attention maps (diagnostic: what the encoder separates,
     /// whether or not the decoder has learned to draw it).
     pub attn_fg_ari: Option<f64>,
@@ -951,6 +1269,10 @@ pub struct GoldEval {
     /// The mean FG-ARI of the best masks a model at this grid can draw (see
     /// [`grid_ideal_masks`]): what the decoder FG-ARI is to be read against.
     pub grid_ceiling_fg_ari: Option<f64>,
+    /// The same masks' ARI-A, AMI-A and mIoU: the ceilings of those scores at this grid.
+    pub grid_ceiling_ari_a: Option<f64>,
+    pub grid_ceiling_ami_a: Option<f64>,
+    pub grid_ceiling_miou: Option<f64>,
     /// The identity scores of those masks with every object's pixels given its class as
     /// the code (pixels they give the background count as code C): the purity a model at
     /// this grid can reach with perfect codes.
@@ -1245,9 +1567,49 @@ pub struct GoldScorer {
     codes: u32,
     tally: sago_engine::metrics::IdentificationTally,
     confusion: sago_engine::metrics::IdentityConfusion,
-    ari_sum: f64,
-    ari_n: usize,
+    scores: ScoreMeans,
     views: usize,
+}
+
+/// Means over views of the label scores of [`sago_engine::metrics::label_metrics`], each
+/// over the views that define it (FG scores: views with an object).
+#[derive(Clone, Debug, Default)]
+pub struct ScoreMeans {
+    /// FG-ARI, ARI-A, FG-AMI, AMI-A, mIoU.
+    sums: [f64; 5],
+    counts: [usize; 5],
+}
+
+impl ScoreMeans {
+    pub fn add(&mut self, m: &sago_engine::metrics::LabelMetrics) {
+        let vals = [m.fg_ari, Some(m.ari_a), m.fg_ami, Some(m.ami_a), m.miou];
+        for (i, v) in vals.into_iter().enumerate() {
+            if let Some(v) = v {
+                self.sums[i] += v;
+                self.counts[i] += 1;
+            }
+        }
+    }
+
+    fn mean(&self, i: usize) -> Option<f64> {
+        (self.counts[i] > 0).then(|| self.sums[i] / self.counts[i] as f64)
+    }
+
+    pub fn fg_ari(&self) -> Option<f64> {
+        self.mean(0)
+    }
+    pub fn ari_a(&self) -> Option<f64> {
+        self.mean(1)
+    }
+    pub fn fg_ami(&self) -> Option<f64> {
+        self.mean(2)
+    }
+    pub fn ami_a(&self) -> Option<f64> {
+        self.mean(3)
+    }
+    pub fn miou(&self) -> Option<f64> {
+        self.mean(4)
+    }
 }
 
 impl GoldScorer {
@@ -1258,8 +1620,7 @@ impl GoldScorer {
             codes: codes as u32,
             tally: Default::default(),
             confusion: Default::default(),
-            ari_sum: 0.0,
-            ari_n: 0,
+            scores: ScoreMeans::default(),
             views: 0,
         }
     }
@@ -1283,11 +1644,8 @@ impl GoldScorer {
                 masks.len()
             ));
         }
-        let (pred, fg_ari) = argmax_fg_ari(what, gt, masks, k)?;
-        if let Some(a) = fg_ari {
-            self.ari_sum += a;
-            self.ari_n += 1;
-        }
+        let (pred, lm) = argmax_scores(what, gt, masks, k)?;
+        self.scores.add(&lm);
         let class_of = |inst: u32| instance_class(classes, inst);
         let code_of = |slot: u32| match slot {
             0 => None,
@@ -1312,7 +1670,7 @@ impl GoldScorer {
         self.views
     }
 
-    /// Adds one view's FG-ARI only (the attention maps' diagnostic); see [`Self::add_view`].
+    /// Adds one view's label scores only (the attention maps' diagnostic); see [`Self::add_view`].
     pub fn add_fg_ari(&mut self, what: &str, gt: &[u32], maps: &[f32]) -> Res<()> {
         let (p, k) = (gt.len(), self.slots);
         if maps.len() != k * p {
@@ -1321,17 +1679,19 @@ impl GoldScorer {
                 maps.len()
             ));
         }
-        if let Some(a) = argmax_fg_ari(what, gt, maps, k)?.1 {
-            self.ari_sum += a;
-            self.ari_n += 1;
-        }
+        self.scores.add(&argmax_scores(what, gt, maps, k)?.1);
         self.views += 1;
         Ok(())
     }
 
     /// Mean FG-ARI over the views that define it.
     pub fn fg_ari(&self) -> Option<f64> {
-        (self.ari_n > 0).then(|| self.ari_sum / self.ari_n as f64)
+        self.scores.fg_ari()
+    }
+
+    /// The means of every label score (the background slot one segment).
+    pub fn scores(&self) -> &ScoreMeans {
+        &self.scores
     }
 
     pub fn ident_accuracy(&self) -> Option<f64> {
@@ -1346,16 +1706,16 @@ impl GoldScorer {
 /// The ideal masks of a `grid`×`grid` model on one view's instance ids `gt` [h][w]: each
 /// cell holds the fraction of its pixels that every instance (the background included)
 /// covers, resized to the view as the runner resizes the decoder masks, and each pixel
-/// takes the argmax. Returns that instance id per pixel and its FG-ARI (`None` when the
-/// view has no object). A model's masks live on the grid, so its scores cannot be expected
-/// above those of these masks.
+/// takes the argmax. Returns that instance id per pixel and its label scores (FG-ARI
+/// `None` when the view has no object). A model's masks live on the grid, so its scores
+/// cannot be expected above those of these masks.
 pub fn grid_ideal_masks(
     what: &str,
     gt: &[u32],
     w: usize,
     h: usize,
     grid: usize,
-) -> Res<(Vec<u32>, Option<f64>)> {
+) -> Res<(Vec<u32>, sago_engine::metrics::LabelMetrics)> {
     if gt.len() != w * h || grid == 0 {
         return Err(format!(
             "{what}: {} mask values for {w}x{h} pixels, grid {grid}",
@@ -1389,7 +1749,7 @@ pub fn grid_ideal_masks(
         }
     }
     let up = sago_engine::reference::nn::resize(&frac, planes, grid, grid, h, w);
-    let (pred, ari) = argmax_fg_ari(what, &dense, &up, planes)?;
+    let (pred, scores) = argmax_scores(what, &dense, &up, planes)?;
     let pred = pred
         .into_iter()
         .map(|p| match p {
@@ -1397,7 +1757,7 @@ pub fn grid_ideal_masks(
             p => ids[p as usize - 1],
         })
         .collect();
-    Ok((pred, ari))
+    Ok((pred, scores))
 }
 
 /// The class of instance `inst` (k + 1 is `classes[k]`); `None` for the background (0), an
@@ -1409,13 +1769,19 @@ fn instance_class(classes: &[u32], inst: u32) -> Option<u32> {
         .filter(|&c| c != u32::MAX)
 }
 
-/// The per-pixel argmax slot of `maps` [K][P] and its FG-ARI against `gt`.
-fn argmax_fg_ari(what: &str, gt: &[u32], maps: &[f32], k: usize) -> Res<(Vec<u32>, Option<f64>)> {
+/// The per-pixel argmax slot of `maps` [K][P] and its label scores against `gt` (slot 0,
+/// the background, one segment like every other).
+fn argmax_scores(
+    what: &str,
+    gt: &[u32],
+    maps: &[f32],
+    k: usize,
+) -> Res<(Vec<u32>, sago_engine::metrics::LabelMetrics)> {
     use sago_engine::metrics::{label_metrics, LabelOptions};
     let pred = argmax_slots(maps, k, gt.len());
     let lm =
         label_metrics(gt, &pred, &LabelOptions::default()).map_err(|e| format!("{what}: {e}"))?;
-    Ok((pred, lm.fg_ari))
+    Ok((pred, lm))
 }
 
 /// Runs `model` on every view (at most `max_views` per scene, 0: all) of `scenes` and
@@ -1424,6 +1790,7 @@ pub fn evaluate(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
+    background: &MaskRules,
     scenes: &[PathBuf],
     max_views: usize,
 ) -> Res<GoldEval> {
@@ -1431,7 +1798,7 @@ pub fn evaluate(
     let mut scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     let mut attn_scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
     let grid = model.config.grid().map_err(|e| e.to_string())?;
-    let (mut ceiling_sum, mut ceiling_n) = (0.0, 0usize);
+    let mut ceiling = ScoreMeans::default();
     let (mut kmeans_sum, mut kmeans_n) = (0.0, 0usize);
     let mut ideal_identity = sago_engine::metrics::IdentityConfusion::default();
     // The pooled features of every object, and of every object slot, of every view.
@@ -1445,7 +1812,7 @@ pub fn evaluate(
             .map(|c| c.to_vec())
             .ok_or_else(|| format!("{name}: no instance classes; evaluation needs ground truth"))?;
         let (w, h) = (f.width(), f.height());
-        let runner = Runner::cached(&mut runners, ctx, model, stats, w, h)?;
+        let runner = Runner::cached(&mut runners, ctx, model, stats, background, w, h)?;
         runner.check_scene(model, &f)?;
         let nv = match max_views {
             0 => f.num_views(),
@@ -1460,11 +1827,8 @@ pub fn evaluate(
                 .map_err(|e| format!("{name}: view {v}: {e}"))?;
             let gt: Vec<u32> = (0..(w * h) as usize).map(|i| mask.get(i) as u32).collect();
             let what = format!("{name}: view {v}");
-            let (ideal, ideal_ari) = grid_ideal_masks(&what, &gt, w as usize, h as usize, grid)?;
-            if let Some(c) = ideal_ari {
-                ceiling_sum += c;
-                ceiling_n += 1;
-            }
+            let (ideal, ideal_scores) = grid_ideal_masks(&what, &gt, w as usize, h as usize, grid)?;
+            ceiling.add(&ideal_scores);
             let mut objects: Vec<u32> = gt.iter().copied().filter(|&g| g != 0).collect();
             objects.sort_unstable();
             objects.dedup();
@@ -1537,9 +1901,15 @@ pub fn evaluate(
         slot_features_identity,
         views: scorer.views(),
         fg_ari: scorer.fg_ari(),
+        ari_a: scorer.scores().ari_a(),
+        ami_a: scorer.scores().ami_a(),
+        miou: scorer.scores().miou(),
         attn_fg_ari: attn_scorer.fg_ari(),
         ident_accuracy: scorer.ident_accuracy(),
-        grid_ceiling_fg_ari: (ceiling_n > 0).then(|| ceiling_sum / ceiling_n as f64),
+        grid_ceiling_fg_ari: ceiling.fg_ari(),
+        grid_ceiling_ari_a: ceiling.ari_a(),
+        grid_ceiling_ami_a: ceiling.ami_a(),
+        grid_ceiling_miou: ceiling.miou(),
         grid_ceiling_identity: ideal_identity.scores(),
         identity: scorer.identity(),
         colour_kmeans_fg_ari: (kmeans_n > 0).then(|| kmeans_sum / kmeans_n as f64),
@@ -1622,6 +1992,100 @@ mod tests {
             assert_eq!(r.codes, [want, 0, 2], "{:?}", st.objectness);
             assert_eq!(r.logits[3..6], [0.0, -1.0, 0.0]);
         }
+    }
+
+    #[test]
+    fn the_background_takes_low_objectness_pixels_and_slots() {
+        use super::{fold_background, MaskRules};
+        // A 2×2 view on a 2×2 grid (one pixel per cell), one channel, the axis +x about 0:
+        // the cells' objectness is their value. Slot 1 takes pixels 0-1, slot 2 pixels 2-3.
+        let masks = [
+            0.0, 0.0, 0.0, 0.0, // slot 0, the background (draws nothing)
+            0.9, 0.8, 0.1, 0.0, // slot 1
+            0.1, 0.2, 0.9, 1.0, // slot 2
+        ];
+        let x = [2.0, 0.1, 2.0, -1.0];
+        let st = TargetStats {
+            mean: vec![0.0],
+            std: vec![1.0],
+            tokens: 4,
+            objectness: vec![0.0, 1.0],
+            ..TargetStats::default()
+        };
+        let run = |rule: MaskRules, st: &TargetStats| {
+            let mut r = Inference {
+                masks: masks.to_vec(),
+                logits: vec![0.0; 2],
+                codes: vec![0, 1],
+            };
+            fold_background(&mut r, st, &rule, 3, 2, 2, 2, &x);
+            r.masks
+        };
+        // Pixels below 0.7 (1 and 3) go wholly to slot 0; the masks still sum to 1.
+        let pixel = MaskRules {
+            slot_min: 0.0,
+            pixel_min: Some(0.7),
+            guide: None,
+        };
+        assert_eq!(
+            run(pixel, &st),
+            [0.0, 1.0, 0.0, 1.0, 0.9, 0.0, 0.1, 0.0, 0.1, 0.0, 0.9, 0.0]
+        );
+        // Slot 1's pixels weigh (2 + 0.1) / 2, slot 2's (2 + 0) / 2: a minimum of 1.02
+        // sends slot 2, and only it, to the background.
+        let slot = MaskRules {
+            slot_min: 1.02,
+            pixel_min: None,
+            guide: None,
+        };
+        assert_eq!(
+            run(slot, &st),
+            [0.1, 0.2, 0.9, 1.0, 0.9, 0.8, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0]
+        );
+        // Off, or without an axis, nothing moves.
+        assert_eq!(run(MaskRules::OFF, &st), masks);
+        let no_axis = TargetStats {
+            objectness: vec![],
+            ..st
+        };
+        assert_eq!(run(pixel, &no_axis), masks);
+        assert_eq!(MaskRules::OFF.tag(), "bg off");
+        assert_eq!(pixel.tag(), "bg pixel 0.7");
+    }
+
+    #[test]
+    fn guided_masks_follow_the_views_edges() {
+        use super::{guided_masks, GuideFilter};
+        // An 8×1 view: black on the left 3 pixels, white on the right 5. Two masks split
+        // the view at x = 4 (one pixel off the colour edge), softly.
+        let (w, h) = (8, 1);
+        let rgb: Vec<u8> = (0..w)
+            .flat_map(|x| [if x < 3 { 0 } else { 255 }; 3])
+            .collect();
+        let a: Vec<f32> = (0..w).map(|x| if x < 4 { 0.8 } else { 0.2 }).collect();
+        let masks: Vec<f32> = a.iter().copied().chain(a.iter().map(|v| 1.0 - v)).collect();
+        let g = GuideFilter {
+            radius: 3,
+            sigma_space: 2.0,
+            sigma_colour: 0.1,
+        };
+        let out = guided_masks(&masks, 2, w, h, &rgb, &g);
+        // Pixel 3 is white: it takes its white neighbours' masks, so mask 1 now wins it.
+        assert!(out[8 + 3] > out[3], "{out:?}");
+        // Pixel 2 is black: it stays with the black pixels (mask 0).
+        assert!(out[2] > out[8 + 2], "{out:?}");
+        // The masks still sum to 1 at every pixel.
+        for i in 0..w {
+            assert!((out[i] + out[8 + i] - 1.0).abs() < 1e-5);
+        }
+        // Radius 0 changes nothing; a flat view only smooths.
+        assert_eq!(
+            guided_masks(&masks, 2, w, h, &rgb, &GuideFilter::OFF),
+            masks
+        );
+        let grey = vec![128u8; 3 * w];
+        let flat = guided_masks(&masks, 2, w, h, &grey, &g);
+        assert!(flat[3] < 0.8 && flat[3] > 0.5, "{flat:?}");
     }
 
     #[test]
@@ -1807,7 +2271,7 @@ mod tests {
         h: usize,
         grid: usize,
     ) -> Result<Option<f64>, String> {
-        grid_ideal_masks(what, gt, w, h, grid).map(|r| r.1)
+        grid_ideal_masks(what, gt, w, h, grid).map(|r| r.1.fg_ari)
     }
 
     /// An 8×8 view: instance 1 in the left half, 2 in the top of the right half, 3 below it.
@@ -1830,18 +2294,21 @@ mod tests {
         }
         // Sparse ids: a relabelling changes nothing, the background stays plane 0.
         let sparse: Vec<u32> = gt.iter().map(|&g| [0, 9, 400, 7][g as usize]).collect();
-        let (pred, ari) = grid_ideal_masks("v", &sparse, 8, 8, 2).unwrap();
-        assert_eq!((&pred, ari), (&sparse, Some(1.0)));
+        let (pred, m) = grid_ideal_masks("v", &sparse, 8, 8, 2).unwrap();
+        assert_eq!((&pred, m.fg_ari, m.ari_a), (&sparse, Some(1.0), 1.0));
+        assert_eq!(m.miou, Some(1.0));
     }
 
     #[test]
     fn objects_sharing_a_cell_cannot_be_told_apart() {
         // One cell for the view: instance 1 (32 pixels) takes every pixel, so the
-        // foreground is one cluster against three: ARI 0.
+        // foreground is one cluster against three: ARI 0, and mIoU (32/64 + 0 + 0) / 3.
         assert_eq!(
             grid_ceiling_fg_ari("v", &halves(), 8, 8, 1).unwrap(),
             Some(0.0)
         );
+        let m = grid_ideal_masks("v", &halves(), 8, 8, 1).unwrap().1;
+        assert_eq!((m.ari_a, m.miou), (0.0, Some(0.5 / 3.0)));
         // No object: FG-ARI is undefined.
         assert_eq!(grid_ceiling_fg_ari("v", &[0; 64], 8, 8, 2).unwrap(), None);
         let err = grid_ceiling_fg_ari("view 3", &[0; 63], 8, 8, 2).unwrap_err();

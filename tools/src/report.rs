@@ -197,6 +197,20 @@ pub fn write_batch_reports(run: &Path, plots: bool) -> Result<(), String> {
         .collect();
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let psnrs: Vec<f64> = rows.iter().filter_map(|r| num(&r.record, "psnr")).collect();
+    // The object-centric scores' means over the scenes that have them (SPEC §7).
+    let score_means: Vec<(&str, &str, Option<f64>)> = [
+        ("fg_ari", "FG-ARI"),
+        ("ari_a", "ARI-A"),
+        ("fg_ami", "FG-AMI"),
+        ("ami_a", "AMI-A"),
+        ("miou", "mIoU"),
+    ]
+    .into_iter()
+    .map(|(key, name)| {
+        let v: Vec<f64> = rows.iter().filter_map(|r| num(&r.record, key)).collect();
+        (key, name, mean(&v))
+    })
+    .collect();
     let mut md = format!(
         "# Batch report\n\n{} finished scene(s), {} failed. Fit time per scene: mean {} s \
          (total {:.1} s, i.e. {} scenes/hour of fitting). Mean PSNR {} dB.\n\n",
@@ -207,13 +221,20 @@ pub fn write_batch_reports(run: &Path, plots: bool) -> Result<(), String> {
         fmt(mean(&secs).map(|m| 3600.0 / m.max(1e-9)), 1),
         fmt(mean(&psnrs), 2)
     );
-    md += "| scene | iterations | Gaussians | seconds | it/s | final loss | PSNR | SSIM | FG-ARI | mIoU |\n";
-    md += "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
+    if score_means.iter().any(|m| m.2.is_some()) {
+        let parts: Vec<String> = score_means
+            .iter()
+            .map(|(_, name, v)| format!("{name} {}", fmt(*v, 4)))
+            .collect();
+        let _ = writeln!(md, "Mean scores: {}.\n", parts.join(", "));
+    }
+    md += "| scene | iterations | Gaussians | seconds | it/s | final loss | PSNR | SSIM | FG-ARI | ARI-A | AMI-A | mIoU |\n";
+    md += "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n";
     for r in &rows {
         let v = &r.record;
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.name,
             fmt(num(v, "iterations"), 0),
             fmt(num(v, "num_gaussians"), 0),
@@ -223,6 +244,8 @@ pub fn write_batch_reports(run: &Path, plots: bool) -> Result<(), String> {
             fmt(num(v, "psnr"), 2),
             fmt(num(v, "ssim"), 4),
             fmt(num(v, "fg_ari"), 4),
+            fmt(num(v, "ari_a"), 4),
+            fmt(num(v, "ami_a"), 4),
             fmt(num(v, "miou"), 4),
         );
     }
@@ -249,6 +272,8 @@ pub fn write_batch_reports(run: &Path, plots: bool) -> Result<(), String> {
         "failed": failures.len(),
         "fit_seconds": {"mean": mean(&secs), "total": secs.iter().sum::<f64>()},
         "psnr_mean": mean(&psnrs),
+        "scores_mean": score_means.iter().map(|(k, _, v)| (k.to_string(), json!(v)))
+            .collect::<serde_json::Map<_, _>>(),
     });
     let put = |name: &str, text: String| {
         let p = run.join(name);
@@ -682,14 +707,15 @@ pub struct LabelPart {
     pub swatch: Option<[u8; 3]>,
 }
 
-/// One row of an identity sheet: its label, then per view the RGB render and the identity
-/// code map side by side.
+/// One row of an identity sheet: its label, then per view its tiles side by side (the
+/// cross-scene sheet: the RGB render and the identity code map; a fit's overview: the
+/// view, the render, the identity map and the ground truth).
 pub struct SheetRow {
     pub label: Vec<LabelPart>,
-    pub views: Vec<(SheetTile, SheetTile)>,
+    pub views: Vec<Vec<SheetTile>>,
 }
 
-/// Space between the two tiles of a view.
+/// Space between the tiles of a view.
 pub const SHEET_PAIR_GAP: u32 = 2;
 /// Margin around and between views and rows.
 pub const SHEET_MARGIN: u32 = 8;
@@ -702,19 +728,26 @@ pub fn sheet_scale(h: u32) -> u32 {
     (128 / h.max(1)).max(1)
 }
 
-/// (width, height) of a sheet of `rows` rows of `views` views whose tiles are `tw`×`th`
-/// once scaled.
+/// (width, height) of a sheet of `rows` rows of `views` views of two tiles each, the
+/// tiles `tw`×`th` once scaled.
 pub fn identity_sheet_size(rows: u32, views: u32, tw: u32, th: u32) -> (u32, u32) {
+    sheet_size(rows, views, 2, tw, th)
+}
+
+/// (width, height) of a sheet of `rows` rows of `views` views of `tiles` tiles each, the
+/// tiles `tw`×`th` once scaled.
+pub fn sheet_size(rows: u32, views: u32, tiles: u32, tw: u32, th: u32) -> (u32, u32) {
+    let view_w = tiles * tw + tiles.saturating_sub(1) * SHEET_PAIR_GAP;
     (
-        views * (2 * tw + SHEET_PAIR_GAP) + (views + 1) * SHEET_MARGIN,
+        views * view_w + (views + 1) * SHEET_MARGIN,
         rows * (SHEET_LABEL_H + th) + (rows + 1) * SHEET_MARGIN,
     )
 }
 
-/// Writes the identity sheet atomically: one row per scene, its label above it, and per view
-/// the RGB render beside its identity code map, every tile enlarged by
-/// [`sheet_scale`]. Every tile must have one size and every row as many views. Returns the
-/// sheet's (width, height).
+/// Writes a sheet atomically: one row per scene (or view), its label above it, and per view
+/// its tiles side by side, every tile enlarged by [`sheet_scale`]. Every tile must have one
+/// size, every row as many views and every view as many tiles. Returns the sheet's
+/// (width, height).
 pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32), String> {
     let first = rows.first().and_then(|r| r.views.first()).ok_or_else(|| {
         format!(
@@ -722,8 +755,12 @@ pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32)
             path.display()
         )
     })?;
-    let (w0, h0) = (first.0.width, first.0.height);
+    let first = first
+        .first()
+        .ok_or_else(|| format!("{}: a sheet's views need at least one tile", path.display()))?;
+    let (w0, h0) = (first.width, first.height);
     let nv = rows[0].views.len();
+    let nt = rows[0].views[0].len();
     for (r, row) in rows.iter().enumerate() {
         if row.views.len() != nv {
             return Err(format!(
@@ -732,7 +769,14 @@ pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32)
                 row.views.len()
             ));
         }
-        for t in row.views.iter().flat_map(|(a, b)| [a, b]) {
+        if let Some(v) = row.views.iter().position(|v| v.len() != nt) {
+            return Err(format!(
+                "{}: row {r} view {v} has {} tiles, the first {nt}",
+                path.display(),
+                row.views[v].len()
+            ));
+        }
+        for t in row.views.iter().flatten() {
             if (t.width, t.height) != (w0, h0) || t.rgb.len() != (w0 * h0 * 3) as usize {
                 return Err(format!(
                     "{}: row {r} has a {}x{} tile of {} bytes; every tile must be {w0}x{h0} RGB",
@@ -746,7 +790,7 @@ pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32)
     }
     let s = sheet_scale(h0);
     let (tw, th) = (w0 * s, h0 * s);
-    let (w, h) = identity_sheet_size(rows.len() as u32, nv as u32, tw, th);
+    let (w, h) = sheet_size(rows.len() as u32, nv as u32, nt as u32, tw, th);
     let mut buf: Vec<u8> = SHEET_BACKGROUND
         .iter()
         .copied()
@@ -756,9 +800,11 @@ pub fn write_identity_sheet(path: &Path, rows: &[SheetRow]) -> Result<(u32, u32)
     let row_y = |r: usize| SHEET_MARGIN + r as u32 * (SHEET_LABEL_H + th + SHEET_MARGIN);
     for (r, row) in rows.iter().enumerate() {
         let y0 = row_y(r) + SHEET_LABEL_H;
-        for (v, (a, b)) in row.views.iter().enumerate() {
-            let x0 = SHEET_MARGIN + v as u32 * (2 * tw + SHEET_PAIR_GAP + SHEET_MARGIN);
-            for (t, x0) in [(a, x0), (b, x0 + tw + SHEET_PAIR_GAP)] {
+        let view_w = nt as u32 * (tw + SHEET_PAIR_GAP) - SHEET_PAIR_GAP;
+        for (v, tiles) in row.views.iter().enumerate() {
+            let x0 = SHEET_MARGIN + v as u32 * (view_w + SHEET_MARGIN);
+            for (i, t) in tiles.iter().enumerate() {
+                let x0 = x0 + i as u32 * (tw + SHEET_PAIR_GAP);
                 for y in 0..th {
                     for x in 0..tw {
                         let src = (((y / s) * w0 + x / s) * 3) as usize;

@@ -495,6 +495,8 @@ fn features_are_cached_once_and_train_a_cached_model() {
         "0",
         "--out",
         s(&inf_p),
+        // The masks as the model draws them: the axis's background rule is checked apart.
+        "--no-background",
     ]);
     let pc = read(&inf_p);
     for (code, logits) in pc["codes"]
@@ -582,7 +584,7 @@ fn features_are_cached_once_and_train_a_cached_model() {
     with_cache(&["label", "--model", s(&model), "--data", s(&fresh), "--json"]);
     let f = SceneFile::open(&fresh).unwrap();
     assert_eq!(f.features().unwrap().backbone, id);
-    assert_eq!(f.supervision().unwrap().producer, m.id);
+    assert!(f.supervision().unwrap().producer.starts_with(&m.id));
     assert_eq!(f.supervision().unwrap().masks.len(), 2 * 2 * 32 * 32);
     drop(f);
     std::fs::remove_dir_all(&dir).ok();

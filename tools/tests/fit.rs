@@ -11,10 +11,21 @@ use std::process::Command;
 const MIN_PSNR: f64 = 21.0;
 const MIN_FG_ARI: f64 = 0.9;
 
+/// The same fit's all-pixel scores: the share of ground-truth background pixels rendered
+/// as the background, and ARI-A (measured on lavapipe: 0.986 and 0.940, FG-ARI 0.955; the
+/// demo's oracle fit, 128 px, gives ARI-A 0.974). Before backgrounds rendered as the zero
+/// feature, the table took the object code nearest zero.
+const MIN_BACKGROUND_KEPT: f64 = 0.8;
+const MIN_ARI_A: f64 = 0.7;
+
 /// The same small fit on GT-derived GOLD labels (`fits_with_a_supervision_section`): FG-ARI
-/// 0.914 at `lambda_feature` 0.01, 0.894–0.898 at the default 0.002, whose identity loss is
-/// five times weaker over the same 300 iterations.
-const MIN_GOLD_FG_ARI: f64 = 0.85;
+/// 0.914 at `lambda_feature` 0.01, 0.894–0.898 at the default 0.002 while every opaque
+/// pixel took its nearest code; 0.831 once a pixel whose feature is nearer 0 than every code
+/// renders as the background (object pixels at the edges, of 48 px views, now count as a
+/// segment of their own), with ARI-A, which that change raised, checked beside it
+/// (measured 0.893, mIoU 0.832).
+const MIN_GOLD_FG_ARI: f64 = 0.78;
+const MIN_GOLD_ARI_A: f64 = 0.8;
 
 /// An empty per-process scratch folder for one test.
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
@@ -81,6 +92,41 @@ fn fits_a_small_scene_and_writes_the_run() {
     assert_ne!(run["num_gaussians"], 1500, "densification changed nothing");
     assert!(fg_ari >= MIN_FG_ARI, "FG-ARI {fg_ari}");
     assert_eq!(run["supervision"], "oracle");
+    // The background renders as the background (the zero feature, no code), not as the
+    // nearest object code.
+    let (mut bg, mut bg_kept) = (0u64, 0u64);
+    for v in 0..8 {
+        let read = |suffix: &str| {
+            let p = out.join(format!("labels/{v:04}{suffix}"));
+            sago_datasets::image_io::read_label_png(&p).unwrap().2
+        };
+        for (g, p) in read(".gt.png").iter().zip(read(".pred.png")) {
+            bg += (*g == 0) as u64;
+            bg_kept += (*g == 0 && p == 0) as u64;
+        }
+    }
+    let bg_share = bg_kept as f64 / bg.max(1) as f64;
+    let ari_a = run["ari_a"].as_f64().unwrap();
+    eprintln!("small fit: ARI-A {ari_a:.3}, background kept {bg_share:.3}");
+    assert!(
+        bg > 0 && bg_share >= MIN_BACKGROUND_KEPT,
+        "background {bg_share}"
+    );
+    assert!(ari_a >= MIN_ARI_A, "ARI-A {ari_a}");
+    // Each code's Gaussians as their own point cloud, the background's apart, and the
+    // identity-coloured cloud with all of them.
+    let parts = run["objects"].as_array().unwrap();
+    assert!(parts.len() >= 2, "{parts:?}");
+    let mut total = 0;
+    for p in parts {
+        let g = sago_tools::ply::read_ply(&out.join(p["file"].as_str().unwrap())).unwrap();
+        assert_eq!(g.len() as u64, p["gaussians"].as_u64().unwrap());
+        total += g.len();
+    }
+    assert!(parts.iter().any(|p| p["code"].is_null()), "{parts:?}");
+    let coloured = sago_tools::ply::read_ply(&out.join("point_cloud_identity.ply")).unwrap();
+    assert_eq!((coloured.len(), coloured.channels), (total, 0));
+    assert_eq!(total as u64, run["num_gaussians"].as_u64().unwrap());
     for f in [
         "point_cloud.ply",
         "codebook.npy",
@@ -352,11 +398,14 @@ fn fits_with_a_supervision_section() {
     );
     let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let fg_ari = run["fg_ari"].as_f64().unwrap();
+    let ari_a = run["ari_a"].as_f64().unwrap();
     eprintln!(
-        "section-supervised fit: FG-ARI {fg_ari:.3}, PSNR {}, consensus {}",
+        "section-supervised fit: FG-ARI {fg_ari:.3}, ARI-A {ari_a:.3}, mIoU {}, PSNR {}, consensus {}",
+        run["miou"],
         run["psnr"], run["consensus_changed"]
     );
     assert!(fg_ari >= MIN_GOLD_FG_ARI, "FG-ARI {fg_ari}");
+    assert!(ari_a >= MIN_GOLD_ARI_A, "ARI-A {ari_a}");
     assert_eq!(run["supervision"], "gold");
     assert_eq!(run["supervision_producer"], "test-gt-derived");
     let (shape, _) = sago_tools::npy::read_f32(&out.join("codebook.npy")).unwrap();
@@ -438,7 +487,14 @@ fn fits_with_a_supervision_section() {
 /// 250 iterations.
 const STD_ITERATIONS: u32 = 200;
 const STD_MIN_PSNR: f64 = 28.0;
-const STD_MIN_FG_ARI: f64 = 0.9;
+
+/// The standard scene holds one object, so its FG-ARI is 1 when every object pixel takes
+/// one label and exactly 0 as soon as any takes a second (its edge pixels rendering as the
+/// background since a feature nearer 0 than every code is the background's): the object's
+/// IoU and the all-pixel ARI are checked instead. Measured: mIoU 0.897 and 0.900, ARI-A
+/// 0.940 (FG-ARI 0.000; 1.000 when every opaque pixel took its nearest code).
+const STD_MIN_MIOU: f64 = 0.85;
+const STD_MIN_ARI_A: f64 = 0.85;
 
 #[test]
 fn fits_the_standard_scene_to_quality() {
@@ -478,18 +534,20 @@ fn fits_the_standard_scene_to_quality() {
         String::from_utf8_lossy(&o.stderr)
     );
     let run: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let (psnr, fg_ari) = (
+    let (psnr, ari_a, miou) = (
         run["psnr"].as_f64().unwrap(),
-        run["fg_ari"].as_f64().unwrap(),
+        run["ari_a"].as_f64().unwrap(),
+        run["miou"].as_f64().unwrap(),
     );
     eprintln!(
-        "standard scene: PSNR {psnr:.2} dB, FG-ARI {fg_ari:.4}, mIoU {}, {} Gaussians, {:.0} s",
-        run["miou"],
+        "standard scene: PSNR {psnr:.2} dB, ARI-A {ari_a:.4}, mIoU {miou:.4}, FG-ARI {}, {} Gaussians, {:.0} s",
+        run["fg_ari"],
         run["num_gaussians"],
         run["seconds"].as_f64().unwrap()
     );
     assert!(psnr >= STD_MIN_PSNR, "PSNR {psnr}");
-    assert!(fg_ari >= STD_MIN_FG_ARI, "FG-ARI {fg_ari}");
+    assert!(miou >= STD_MIN_MIOU, "mIoU {miou}");
+    assert!(ari_a >= STD_MIN_ARI_A, "ARI-A {ari_a}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

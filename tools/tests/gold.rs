@@ -97,7 +97,7 @@ fn init_import_label_rerun_infer() {
         let f = SceneFile::open(&scene).unwrap();
         let sup = f.supervision().unwrap();
         assert_eq!((sup.k, sup.c, sup.d), (2, 4, 5));
-        assert_eq!(sup.producer, id);
+        assert!(sup.producer.starts_with(id.as_str()), "{}", sup.producer);
         let (masks, logits) = f.supervision_view(1).unwrap();
         assert_eq!(masks.len(), 2 * 40 * 40);
         assert_eq!(logits.len(), 2 * 4);
@@ -348,7 +348,7 @@ fn dino_backbone_label_with_vit_file() {
         let f = SceneFile::open(&scene).unwrap();
         let sup = f.supervision().unwrap();
         assert_eq!((sup.k, sup.c, sup.d), (2, 4, 5));
-        assert_eq!(sup.producer, id);
+        assert!(sup.producer.starts_with(id), "{}", sup.producer);
         assert_eq!(f.supervision_view(1).unwrap().0.len(), 2 * 40 * 40);
     }
     let png = dir.join("view.png");
@@ -408,14 +408,42 @@ fn bundled_model_segments_held_out_scenes() {
     assert!(ari >= BUNDLED_MIN_FG_ARI, "{j}");
     assert!(ari >= colour + BUNDLED_MIN_GAIN_OVER_COLOUR, "{j}");
     assert!(ident >= BUNDLED_MIN_IDENT && nmi >= BUNDLED_MIN_NMI, "{j}");
+    // The background: table and wall pixels go to the background slot (the labels leave
+    // them without a mask), which the all-pixel score sees and FG-ARI does not.
+    let o = run(
+        env!("CARGO_BIN_EXE_sago-gold"),
+        &[
+            "eval",
+            "--data",
+            s(&data.join("test")),
+            "--no-background",
+            "--json",
+        ],
+    );
+    let plain: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (ari_a, plain_ari_a) = (f("ari_a"), plain["ari_a"].as_f64().unwrap_or(f64::NAN));
+    eprintln!("bundled: ARI-A {ari_a:.3} with the background, {plain_ari_a:.3} without");
+    assert!(ari_a >= BUNDLED_MIN_ARI_A, "{j}");
+    assert!(
+        ari_a >= plain_ari_a + BUNDLED_MIN_BACKGROUND_GAIN,
+        "{plain}"
+    );
+    assert!(f("grid_ceiling_ari_a") > ari_a && f("miou") > 0.0, "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Measured on lavapipe on these 6 views: FG-ARI 0.692 against colour k-means 0.464 (grid
-/// ceiling 0.865), identification accuracy 0.926 and NMI 0.806 with the model's identity
+/// Measured on lavapipe on the same 6 views: ARI-A 0.823 with the default background rule
+/// and guide (FG-ARI 0.699, mIoU 0.627; the grid's ideal masks 0.914), 0.158 with
+/// `--no-background` (FG-ARI 0.712, mIoU 0.349). Catches a background rule that moves
+/// nothing or moves everything.
+const BUNDLED_MIN_ARI_A: f64 = 0.55;
+const BUNDLED_MIN_BACKGROUND_GAIN: f64 = 0.3;
+
+/// Measured on lavapipe on these 6 views: FG-ARI 0.699 against colour k-means 0.464 (grid
+/// ceiling 0.865), identification accuracy 0.926 and NMI 0.808 with the model's identity
 /// prototypes pooled by objectness (0.556 and 0.537 pooled by pixels alone, 0.333 and
-/// 0.341 with argmax γ). On the 60 held-out views of the README: 0.730 against 0.503,
-/// identification 0.808. The bounds leave room for other devices' rounding and catch a
+/// 0.341 with argmax γ; before the background rule and the guide 0.692 and NMI 0.806).
+/// On the 60 held-out views of the README: 0.736 against 0.503, identification 0.799. The bounds leave room for other devices' rounding and catch a
 /// broken backbone, feature cache, model, prototype coding or objectness weighting.
 const BUNDLED_MIN_FG_ARI: f64 = 0.5;
 const BUNDLED_MIN_GAIN_OVER_COLOUR: f64 = 0.1;

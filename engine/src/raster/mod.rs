@@ -1070,12 +1070,14 @@ crate::push_constants! {
     }
 }
 
-/// Id of background pixels in identity maps (`BACKGROUND` in kernels/render_ids.comp).
+/// Id of background pixels in identity maps (`BACKGROUND` in kernels/render_ids.comp):
+/// transparent ones, and those whose feature is nearest the zero feature.
 pub const BACKGROUND_ID: u32 = u32::MAX;
 
 /// Records the identity map of a rendered frame: per pixel the nearest row of `codebook`
-/// ([C][D], f32) to its feature, or [`BACKGROUND_ID`] where 1 − T < 0.5. `ids` holds
-/// [H][W] u32.
+/// ([C][D], f32) to its feature, or [`BACKGROUND_ID`] where 1 − T < 0.5 or where the zero
+/// feature (the identity target of pixels no mask covers) is nearer than every row. `ids`
+/// holds [H][W] u32.
 pub fn record_render_ids(
     rec: &mut Recording,
     out: &FrameBuffers,

@@ -1,10 +1,14 @@
-//! CPU twin of `render_ids.comp` (f64): nearest codebook row per foreground pixel.
+//! CPU twin of `render_ids.comp` (f64): nearest codebook row per foreground pixel, the zero
+//! feature standing for the background code.
 
-/// Id of background pixels (accumulated opacity below 0.5).
+/// Id of background pixels (accumulated opacity below 0.5, or a feature nearer 0 than
+/// every codebook row).
 pub const BACKGROUND: u32 = u32::MAX;
 
-/// Per pixel: the nearest codebook row, with the squared distances to the best and the
-/// second-best row (to tell near-ties), or BACKGROUND.
+/// Per pixel: the nearest codebook row, or BACKGROUND where the zero feature is nearer than
+/// every row (ties go to the row), with the squared distances to the best and the
+/// second-best candidate, the zero feature included (to tell near-ties); BACKGROUND with
+/// two zeros where the pixel is transparent.
 pub fn render_ids(
     features: &[f32],
     t: &[f32],
@@ -33,7 +37,15 @@ pub fn render_ids(
                     best.2 = d;
                 }
             }
-            best
+            let zero: f64 = f.iter().map(|a| (*a as f64).powi(2)).sum();
+            if zero < best.1 {
+                (BACKGROUND, zero, best.1)
+            } else {
+                if zero < best.2 {
+                    best.2 = zero;
+                }
+                best
+            }
         })
         .collect()
 }

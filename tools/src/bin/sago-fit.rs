@@ -270,6 +270,7 @@ fn label_with_bundled(scenes: &[PathBuf]) -> Result<(), String> {
             &ctx,
             &gm,
             m.stats.as_ref(),
+            &sago_tools::gold::MaskRules::DEFAULT,
             &mut runners,
             &m.id,
             scene,
@@ -470,7 +471,7 @@ fn run(cli: &Cli) -> Result<(), String> {
         println!("{record}");
     } else {
         println!(
-            "fitted {} ({} views, {} Gaussians, {} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, mIoU {}",
+            "fitted {} ({} views, {} Gaussians, {} supervision) in {:.1} s ({:.1} it/s): PSNR {:.2} dB, SSIM {:.3}, FG-ARI {}, ARI-A {}, AMI-A {}, mIoU {}",
             name,
             scene.cameras.len(),
             summary.num_gaussians,
@@ -480,6 +481,8 @@ fn run(cli: &Cli) -> Result<(), String> {
             summary.psnr,
             summary.ssim,
             fmt_opt(summary.fg_ari),
+            fmt_opt(summary.ari_a),
+            fmt_opt(summary.ami_a),
             fmt_opt(summary.miou)
         );
         println!("outputs in {}", out.display());
@@ -642,17 +645,19 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
         let pairs = views
             .iter()
             .map(|v| {
-                Ok((
+                Ok(vec![
                     tile(format!("rgb_{v:04}.png"))?,
                     tile(format!("id_{v:04}.png"))?,
-                ))
+                ])
             })
             .collect::<Result<Vec<_>, String>>()?;
         let mut label = vec![LabelPart {
             text: format!(
-                "{}: FG-ARI {}, PSNR {:.1} dB;",
+                "{}: FG-ARI {}, ARI-A {}, mIoU {}, PSNR {:.1} dB;",
                 scene.name,
                 fmt_opt(summary.fg_ari),
+                fmt_opt(summary.ari_a),
+                fmt_opt(summary.miou),
                 summary.psnr
             ),
             swatch: None,
@@ -693,6 +698,9 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
                 "psnr": s.psnr,
                 "ssim": s.ssim,
                 "fg_ari": s.fg_ari,
+                "ari_a": s.ari_a,
+                "fg_ami": s.fg_ami,
+                "ami_a": s.ami_a,
                 "miou": s.miou,
                 "num_gaussians": s.num_gaussians,
                 "seconds": s.seconds,
@@ -734,11 +742,12 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
     }
     for ((scene, _), (s, classes, _)) in scenes.iter().zip(&fitted) {
         println!(
-            "{} ({}): PSNR {:.2} dB, FG-ARI {}, mIoU {}, {} Gaussians, {:.1} s",
+            "{} ({}): PSNR {:.2} dB, FG-ARI {}, ARI-A {}, mIoU {}, {} Gaussians, {:.1} s",
             scene.name,
             classes.join(", "),
             s.psnr,
             fmt_opt(s.fg_ari),
+            fmt_opt(s.ari_a),
             fmt_opt(s.miou),
             s.num_gaussians,
             s.seconds

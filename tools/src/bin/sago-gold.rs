@@ -14,8 +14,78 @@ use sago_engine::gold::vit::VitWeights;
 use sago_engine::gold::{safetensors, Backbone, GoldConfig, GoldWeights, ENC};
 use sago_tools::gold::{
     label_scene, load_vit, model_or_bundled, on_device, random_model, random_vit, records_features,
-    scene_paths, write_model, Labelled, Runner,
+    scene_paths, write_model, Labelled, MaskRules, Runner,
 };
+
+/// What is done to a model's masks (`label`, `eval`, `infer`): the background of a model
+/// with an objectness axis, and the masks' edges guided by the view.
+#[derive(clap::Args, Clone, Copy)]
+struct MaskArgs {
+    /// An object slot whose pixels' mean objectness weight is below this becomes
+    /// background (0: none does).
+    #[arg(long, default_value_t = sago_tools::gold::BACKGROUND_SLOT_MIN)]
+    background_slot_min: f64,
+    /// Every pixel whose objectness (its cells' projections on the axis, drawn
+    /// bilinearly, in spreads above the training cells' mean) is below this becomes
+    /// background.
+    #[arg(long, allow_negative_numbers = true, default_value_t = sago_tools::gold::BACKGROUND_PIXEL_MIN)]
+    background_pixel_min: f32,
+    /// No background: every pixel keeps its object slot (the labels before backgrounds).
+    #[arg(long, conflicts_with_all = ["background_slot_min", "background_pixel_min"])]
+    no_background: bool,
+    /// The joint bilateral filter that moves the masks' edges to the view's: its window
+    /// half-width in cells of the model's grid (σ_s half of it); 0: off.
+    #[arg(long, default_value_t = sago_tools::gold::GUIDE_DEFAULT.radius)]
+    guide_radius: f32,
+    /// The filter's colour σ (RGB in [0, 1]).
+    #[arg(long, default_value_t = sago_tools::gold::GUIDE_DEFAULT.sigma_colour)]
+    guide_sigma_colour: f32,
+}
+
+impl MaskArgs {
+    fn rule(&self) -> Result<MaskRules, String> {
+        if !(self.guide_radius >= 0.0 && self.guide_radius.is_finite()) {
+            return Err(format!(
+                "--guide-radius: expected 0 (off) or a positive number of cells, got {}",
+                self.guide_radius
+            ));
+        }
+        if !(self.guide_sigma_colour > 0.0 && self.guide_sigma_colour.is_finite()) {
+            return Err(format!(
+                "--guide-sigma-colour: expected a positive colour distance, got {}",
+                self.guide_sigma_colour
+            ));
+        }
+        let guide = (self.guide_radius > 0.0).then_some(sago_tools::gold::GuideCells {
+            radius: self.guide_radius,
+            sigma_space: self.guide_radius / 2.0,
+            sigma_colour: self.guide_sigma_colour,
+        });
+        if self.no_background {
+            return Ok(MaskRules {
+                guide,
+                ..MaskRules::OFF
+            });
+        }
+        if !(self.background_slot_min >= 0.0 && self.background_slot_min.is_finite()) {
+            return Err(format!(
+                "--background-slot-min: expected a weight of 0 or more, got {}",
+                self.background_slot_min
+            ));
+        }
+        if !self.background_pixel_min.is_finite() {
+            return Err(format!(
+                "--background-pixel-min: expected a finite objectness, got {}",
+                self.background_pixel_min
+            ));
+        }
+        Ok(MaskRules {
+            slot_min: self.background_slot_min,
+            pixel_min: Some(self.background_pixel_min),
+            guide,
+        })
+    }
+}
 
 #[derive(Parser)]
 #[command(
@@ -128,6 +198,8 @@ enum Cmd {
         /// Print the per-kernel time table (device timestamps) after labelling.
         #[arg(long)]
         perf: bool,
+        #[command(flatten)]
+        masks: MaskArgs,
         #[arg(long)]
         json: bool,
     },
@@ -196,6 +268,8 @@ enum Cmd {
         /// Views per scene (0: all).
         #[arg(long, default_value_t = 0)]
         views: usize,
+        #[command(flatten)]
+        masks: MaskArgs,
         #[arg(long)]
         json: bool,
     },
@@ -223,6 +297,8 @@ enum Cmd {
         /// The ViT's weights for a dino-vitb8 model (as for `label`).
         #[arg(long)]
         vit: Option<PathBuf>,
+        #[command(flatten)]
+        masks: MaskArgs,
     },
 }
 
@@ -345,6 +421,7 @@ fn label(
     model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
+    background: &MaskRules,
     show_perf: bool,
     json: bool,
 ) -> Result<(), String> {
@@ -352,11 +429,12 @@ fn label(
     let scenes = scene_paths(data)?;
     let (ctx, gm) = on_device(&m, vw)?;
     // A model that reads cached features gets them first, for the scenes it will label.
+    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background);
     if records_features(m.stats.as_ref()) {
         let mut unlabelled = Vec::new();
         for p in &scenes {
             let f = sago_datasets::SceneFile::open(p).map_err(|e| e.to_string())?;
-            if f.supervision().is_none_or(|s| s.producer != m.id) {
+            if f.supervision().is_none_or(|s| s.producer != id) {
                 unlabelled.push(p.clone());
             }
         }
@@ -378,7 +456,16 @@ fn label(
                 .map(|n| n.to_string_lossy().to_string())
                 .unwrap_or_default(),
         );
-        match label_scene(&ctx, &gm, m.stats.as_ref(), &mut runners, &m.id, p, || {})? {
+        match label_scene(
+            &ctx,
+            &gm,
+            m.stats.as_ref(),
+            background,
+            &mut runners,
+            &m.id,
+            p,
+            || {},
+        )? {
             Labelled::Unchanged => skipped += 1,
             Labelled::Written { views: v } => {
                 written += 1;
@@ -395,15 +482,14 @@ fn label(
     if json {
         println!(
             "{}",
-            serde_json::json!({"model_id": m.id, "scenes_written": written, "scenes_unchanged": skipped,
+            serde_json::json!({"model_id": m.id, "labelling_id": id, "scenes_written": written, "scenes_unchanged": skipped,
                 "views": views, "seconds": secs, "views_per_second": views as f64 / secs.max(1e-9),
                 "kernels": perf.json()})
         );
     } else {
         println!(
-            "labelled {written} scene(s) ({views} views, {:.2} views/s), {skipped} already labelled by {}",
+            "labelled {written} scene(s) ({views} views, {:.2} views/s), {skipped} already labelled by {id}",
             views as f64 / secs.max(1e-9),
-            m.id
         );
         if show_perf {
             println!("{}", perf.table());
@@ -570,6 +656,7 @@ fn eval(
     model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
+    background: &MaskRules,
     views: usize,
     json: bool,
 ) -> Result<(), String> {
@@ -583,27 +670,34 @@ fn eval(
         eprintln!("sago-gold: {l}")
     })?;
     let t = Instant::now();
-    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), &scenes, views)?;
+    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), background, &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
     let gm_codes = gm.config.num_cls;
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
     let mut v = serde_json::to_value(&r).map_err(|e| e.to_string())?;
     v["model_id"] = m.id.clone().into();
+    v["labelling_id"] = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background).into();
     v["seconds"] = secs.into();
     if json {
         println!("{v}");
     } else {
         let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
-            "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}; colour k-means baseline {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
-            m.id,
+            "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}; colour k-means baseline {}), ARI-A {} (ideal {}), AMI-A {} (ideal {}), mIoU {} (ideal {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
+            sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background),
             r.scenes,
             r.views,
             f(r.fg_ari),
             f(r.attn_fg_ari),
             f(r.grid_ceiling_fg_ari),
             f(r.colour_kmeans_fg_ari),
+            f(r.ari_a),
+            f(r.grid_ceiling_ari_a),
+            f(r.ami_a),
+            f(r.grid_ceiling_ami_a),
+            f(r.miou),
+            f(r.grid_ceiling_miou),
             f(r.ident_accuracy),
             f(r.identity.as_ref().map(|s| s.purity)),
             f(r.grid_ceiling_identity.as_ref().map(|s| s.purity)),
@@ -643,6 +737,7 @@ fn infer(
     input: InferInput,
     out: &Path,
     vit: Option<&Path>,
+    background: &MaskRules,
 ) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
     let (ctx, gm) = on_device(&m, vw)?;
@@ -650,7 +745,14 @@ fn infer(
         InferInput::Image(image) => {
             let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
             let rgb = img.to_rgb();
-            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), img.width, img.height)?;
+            let runner = Runner::new(
+                &ctx,
+                &gm,
+                m.stats.as_ref(),
+                background,
+                img.width,
+                img.height,
+            )?;
             let r = match m.stats.as_ref() {
                 // A model that records its features runs its backbone on the image first.
                 Some(st) if records_features(Some(st)) && gm.config.reads_features() => {
@@ -688,7 +790,14 @@ fn infer(
                     f.num_views()
                 ));
             }
-            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), f.width(), f.height())?;
+            let runner = Runner::new(
+                &ctx,
+                &gm,
+                m.stats.as_ref(),
+                background,
+                f.width(),
+                f.height(),
+            )?;
             runner.check_scene(&gm, &f)?;
             let r = runner
                 .run_view(&ctx, &gm, &f, v)
@@ -897,16 +1006,22 @@ fn main() -> ExitCode {
             data,
             vit,
             perf,
+            masks,
             json,
-        } => label(model.as_deref(), data, vit.as_deref(), *perf, *json),
+        } => masks
+            .rule()
+            .and_then(|bg| label(model.as_deref(), data, vit.as_deref(), &bg, *perf, *json)),
         Cmd::Prototypes { model, data, out } => prototypes(model.as_deref(), data, out),
         Cmd::Eval {
             model,
             data,
             vit,
             views,
+            masks,
             json,
-        } => eval(model.as_deref(), data, vit.as_deref(), *views, *json),
+        } => masks
+            .rule()
+            .and_then(|bg| eval(model.as_deref(), data, vit.as_deref(), &bg, *views, *json)),
         Cmd::Infer {
             model,
             image,
@@ -914,12 +1029,16 @@ fn main() -> ExitCode {
             view,
             out,
             vit,
+            masks,
         } => match (image, scene) {
             (Some(i), _) => Ok(InferInput::Image(i)),
             (None, Some(s)) => Ok(InferInput::View(s, *view)),
             (None, None) => Err("infer: give --image or --scene".to_string()),
         }
-        .and_then(|input| infer(model.as_deref(), input, out, vit.as_deref())),
+        .and_then(|input| {
+            let bg = masks.rule()?;
+            infer(model.as_deref(), input, out, vit.as_deref(), &bg)
+        }),
         Cmd::Train {
             data,
             val,
