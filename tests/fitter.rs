@@ -155,6 +155,56 @@ fn optimiser_steps_lower_the_loss_and_zero_rates_change_nothing() {
     finish(ctx);
 }
 
+/// Colour-only steps: the photometric loss and the colour gradients of an identity step
+/// (the same render), while the features and their Adam moments stay as they were; the
+/// colour falls as with identity steps.
+#[test]
+fn colour_steps_fit_colour_and_leave_the_features() {
+    let ctx = context();
+    let (w, h) = (24, 20);
+    let v = views(w, h);
+    let g = scene(200, 2, 0, 9);
+    let mut f = fitter(&ctx, &v, &g, w, h);
+    f.view_step(0).unwrap();
+    let with_identity = f.losses().unwrap().photometric;
+    f.colour_step(0).unwrap();
+    let colour_only = f.losses().unwrap().photometric;
+    assert!(
+        (with_identity - colour_only).abs() <= 1e-6 * with_identity.abs().max(1e-6),
+        "{with_identity} vs {colour_only}"
+    );
+    let state0 = f.state_arrays().unwrap();
+    let first = colour_only;
+    let rates = [0.0, 0.0, 0.0, 0.05, 0.05, 0.0, 0.01];
+    for t in 1..=30 {
+        f.colour_step(0).unwrap();
+        f.colour_optimiser_step(t, rates).unwrap();
+    }
+    let last = loss_of(&mut f, 0);
+    assert!(last < 0.9 * first, "loss {first} -> {last}");
+    let moved = f.download().unwrap();
+    assert_ne!(moved.sh, g.sh);
+    assert_eq!(
+        moved.features, g.features,
+        "a colour step moved the features"
+    );
+    let moments = |st: &[(String, Vec<f32>)]| -> Vec<Vec<f32>> {
+        st.iter()
+            .filter(|(n, _)| n.contains("features"))
+            .map(|(_, a)| a.clone())
+            .collect()
+    };
+    let before = moments(&state0);
+    assert!(!before.is_empty(), "no feature moments in the state");
+    assert_eq!(moments(&f.state_arrays().unwrap()), before);
+    // An identity step after them updates the features again.
+    f.view_step(0).unwrap();
+    f.optimiser_step(31, rates).unwrap();
+    assert_ne!(f.download().unwrap().features, g.features);
+    drop(f);
+    finish(ctx);
+}
+
 #[test]
 fn regulariser_adds_its_loss_and_densification_compacts_every_array() {
     let ctx = context();

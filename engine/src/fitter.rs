@@ -139,8 +139,11 @@ pub struct Fitter<'c> {
     stride: [usize; 6],
     hyper: AdamHyper,
     flags: Buffer,
+    /// Per view, the program with identity (index 2v + 1) and the colour-only one (2v).
     programs: Vec<Option<(Program, ReadBack)>>,
     adam: Option<Program>,
+    /// The Adam step of every group but the features ([`Self::colour_optimiser_step`]).
+    adam_colour: Option<Program>,
     reg: Option<(Reg3d, Program)>,
     reg_ran: bool,
 }
@@ -251,8 +254,9 @@ impl<'c> Fitter<'c> {
             stride,
             hyper: AdamHyper::new(ctx, 7)?,
             flags: ctx.buffer_from("fit.flags", &[0u32; 6])?,
-            programs: (0..nviews).map(|_| None).collect(),
+            programs: (0..2 * nviews).map(|_| None).collect(),
             adam: None,
+            adam_colour: None,
             reg: None,
             reg_ran: false,
             setup,
@@ -318,42 +322,58 @@ impl<'c> Fitter<'c> {
     fn drop_programs(&mut self) {
         self.programs.iter_mut().for_each(|p| *p = None);
         self.adam = None;
+        self.adam_colour = None;
     }
 
-    fn build_view(&self, v: usize) -> Result<(Program, ReadBack)> {
+    fn build_view(&self, v: usize, identity: bool) -> Result<(Program, ReadBack)> {
         let (dev, model, view, s) = (&self.dev, &self.model, &self.views[v], &self.setup);
         let mut rec = Recording::new();
         let cam = &view.camera;
-        let buffers = &model.buffers;
+        // Colour only: the same buffers seen without channels, so that neither raster
+        // kernel walks the features (most of an identity step's cost).
+        let identity = identity && self.channels > 0;
+        let plain = (
+            model.buffers.without_features(),
+            dev.out.without_features(),
+            dev.g2.without_features(),
+        );
+        let (buffers, out, g2) = if identity {
+            (&model.buffers, &dev.out, &dev.g2)
+        } else {
+            (&plain.0, &plain.1, &plain.2)
+        };
         dev.raster
-            .record_forward(&mut rec, buffers, cam, self.sh, [0.0; 3], &dev.out)?;
+            .record_forward(&mut rec, buffers, cam, self.sh, [0.0; 3], out)?;
         dev.photo
-            .record(&mut rec, &dev.out.rgb, &view.target, &dev.d_rgb, s.loss)?;
-        dev.feat.record(
-            &mut rec,
-            &dev.out.features,
-            buffers.precision == Precision::F16,
-            &view.masks,
-            &view.codes,
-            s.masks_per_view as u32,
-            &self.codebook,
-            &dev.d_feat,
-            s.lambda_feature,
-        )?;
+            .record(&mut rec, &out.rgb, &view.target, &dev.d_rgb, s.loss)?;
+        if identity {
+            dev.feat.record(
+                &mut rec,
+                &out.features,
+                buffers.precision == Precision::F16,
+                &view.masks,
+                &view.codes,
+                s.masks_per_view as u32,
+                &self.codebook,
+                &dev.d_feat,
+                s.lambda_feature,
+            )?;
+        }
+        // Every gradient zeroed, the features' too: a colour-only step leaves them 0.
         dev.g2.record_zero(&mut rec);
         dev.raster.record_backward(
             &mut rec,
             buffers,
             cam,
             [0.0; 3],
-            &dev.out,
+            out,
             &dev.d_rgb,
             &dev.d_feat,
-            &dev.g2,
+            g2,
             false,
         )?;
         dev.raster
-            .record_project_backward(&mut rec, buffers, cam, self.sh, &dev.g2, &dev.g3)?;
+            .record_project_backward(&mut rec, buffers, cam, self.sh, g2, &dev.g3)?;
         if s.densify {
             model.stats.record_update(
                 &mut rec,
@@ -372,6 +392,17 @@ impl<'c> Fitter<'c> {
     /// intersection lists overflow they grow (every program is rebuilt) and the view is
     /// redone.
     pub fn view_step(&mut self, v: usize) -> Result<ViewStep> {
+        self.step(v, true)
+    }
+
+    /// [`Self::view_step`] without the identity: forward, photometric loss and backward of
+    /// colour alone, the feature gradients left 0 (the caller gives the features no step:
+    /// a rate of 0), at the cost of a colour-only fit's step.
+    pub fn colour_step(&mut self, v: usize) -> Result<ViewStep> {
+        self.step(v, false)
+    }
+
+    fn step(&mut self, v: usize, identity: bool) -> Result<ViewStep> {
         if v >= self.views.len() {
             return Err(Error::Invalid(format!(
                 "fitter: view {v} of {}",
@@ -379,10 +410,11 @@ impl<'c> Fitter<'c> {
             )));
         }
         loop {
-            if self.programs[v].is_none() {
-                self.programs[v] = Some(self.build_view(v)?);
+            let i = 2 * v + identity as usize;
+            if self.programs[i].is_none() {
+                self.programs[i] = Some(self.build_view(v, identity)?);
             }
-            let (prog, rb) = self.programs[v].as_ref().expect("built above");
+            let (prog, rb) = self.programs[i].as_ref().expect("built above");
             self.ctx.run(prog)?;
             let t: Vec<u32> = prog.read_vec(*rb)?;
             if t[1] == 0 {
@@ -443,7 +475,7 @@ impl<'c> Fitter<'c> {
         Ok(())
     }
 
-    fn build_adam(&self) -> Result<Program> {
+    fn build_adam(&self, features: bool) -> Result<Program> {
         let (dev, model) = (&self.dev, &self.model);
         let mut rec = Recording::new();
         let params = model.params();
@@ -457,7 +489,7 @@ impl<'c> Fitter<'c> {
         ];
         let hyper_index = [0u32, 1, 2, 3, 4, 6];
         let k = self.stride[4] / 3;
-        for i in 0..6 {
+        for i in 0..if features { 6 } else { 5 } {
             let step = AdamStep {
                 params: params[i],
                 grads: grads[i],
@@ -495,9 +527,28 @@ impl<'c> Fitter<'c> {
             self.hyper.set(i as u32, *lr, t, &self.setup.adam)?;
         }
         if self.adam.is_none() {
-            self.adam = Some(self.build_adam()?);
+            self.adam = Some(self.build_adam(true)?);
         }
         self.ctx.run(self.adam.as_ref().expect("built above"))?;
+        self.check_flags()
+    }
+
+    /// [`Self::optimiser_step`] of every group but the identity features, which keep their
+    /// values and Adam moments: the update after a [`Self::colour_step`] (`lrs[6]` unused).
+    pub fn colour_optimiser_step(&mut self, t: u32, lrs: [f32; 7]) -> Result<()> {
+        for (i, lr) in lrs.iter().enumerate() {
+            self.hyper.set(i as u32, *lr, t, &self.setup.adam)?;
+        }
+        if self.adam_colour.is_none() {
+            self.adam_colour = Some(self.build_adam(false)?);
+        }
+        self.ctx
+            .run(self.adam_colour.as_ref().expect("built above"))?;
+        self.check_flags()
+    }
+
+    /// The NaN flags of the last Adam step: an error naming the first group they mark.
+    fn check_flags(&self) -> Result<()> {
         let f: Vec<u32> = self.ctx.download_vec(&self.flags, 6)?;
         if let Some(bad) = f.iter().position(|&x| x != 0) {
             return Err(Error::Invalid(format!(

@@ -129,6 +129,18 @@ pub struct FitConfig {
     /// Start each Gaussian's identity at the mean of the labels' targets over the pixels it
     /// projects to ([`identity_from_views`]), as its colour starts at theirs.
     pub identity_init: bool,
+    /// Every how many iterations the identity is fitted (its loss, its backward, its
+    /// update, the 3D regulariser; the iterations divisible by it); the others fit colour
+    /// alone at a colour-only step's cost, the features and their Adam moments untouched. 0
+    /// or 1: every iteration. The labels come from a 16×16 grid, so fewer identity steps
+    /// serve. `sago-bench fit --scaling`, 128 px, 30 000 Gaussians, per iteration against
+    /// colour only (lavapipe, 2 cores): 1: span 1.53×, full (D = 122) 5.57×; 2: 1.30×, 3.50×;
+    /// **3: 1.19×, 2.66×** (the bounds 1.3× and 3×). The demo scene, 600
+    /// iterations, oracle labels (PSNR / FG-ARI / ARI-A / mIoU, seconds): 1 27.60 / 0.984 /
+    /// 0.974 / 0.943, 50.5 s; 3 27.44 / 0.982 / 0.967 / 0.934, 37.6 s; at equal time, 3 with
+    /// 800 iterations 29.11 / 0.983 / 0.974 / 0.945, 55.5 s. GOLD labels: 1 27.30 / 0.893 /
+    /// 0.838 / 0.749; 3 27.33 / 0.910 / 0.832 / 0.737 in 41 s.
+    pub identity_interval: u32,
     /// Learning-rate factor of the span coefficients (identity = span); 0: √(D / C), so
     /// that an Adam step moves F = Eᵀa as far as it moves the D features of `full`.
     pub span_lr_scale: f64,
@@ -264,6 +276,7 @@ impl Default for FitConfig {
             lr_feature: 1e-2,
             lr_feature_final: 0.0,
             identity_init: true,
+            identity_interval: 3,
             span_lr_scale: 0.0,
             sh_degree_max: 3,
             sh_degree_interval: 1000,
@@ -1456,10 +1469,12 @@ impl<'s> FitRun<'s> {
                 order.shuffle(&mut self.rng);
             }
             let v = order.pop().expect("refilled above");
-            let step = self
-                .fitter
-                .view_step(v)
-                .map_err(|x| format!("iteration {it}: {x}"))?;
+            let identity = schedule.identity(it);
+            let step = match identity {
+                true => self.fitter.view_step(v),
+                false => self.fitter.colour_step(v),
+            }
+            .map_err(|x| format!("iteration {it}: {x}"))?;
             // The 3D regulariser adds its feature gradients before the update.
             if schedule.regularise(it) {
                 let means = self.fitter.means().map_err(e)?;
@@ -1475,9 +1490,12 @@ impl<'s> FitRun<'s> {
                 )?;
                 self.fitter.regularise(&idx).map_err(e)?;
             }
-            self.fitter
-                .optimiser_step(it, schedule.learning_rates(it))
-                .map_err(|x| format!("iteration {it}: {x}; stopping ({})", kept(last_saved)))?;
+            let lrs = schedule.learning_rates(it);
+            match identity {
+                true => self.fitter.optimiser_step(it, lrs),
+                false => self.fitter.colour_optimiser_step(it, lrs),
+            }
+            .map_err(|x| format!("iteration {it}: {x}; stopping ({})", kept(last_saved)))?;
             if let Some(p) = schedule.densify(it) {
                 let before = self.fitter.len();
                 self.fitter
@@ -1742,6 +1760,9 @@ pub struct Schedule {
     reg3d_interval: Option<u32>,
     /// The iterations of the GOLD consensus rounds.
     pub rounds: Vec<u32>,
+    /// Every how many iterations the identity is fitted (1: every one; identity channels
+    /// present).
+    identity_interval: u32,
     checkpoint_interval: u32,
 }
 
@@ -1802,6 +1823,7 @@ impl Schedule {
             reg3d_interval: (channels > 0 && cfg.lambda_3d > 0.0 && cfg.reg3d_interval > 0)
                 .then_some(cfg.reg3d_interval),
             rounds: consensus_iterations(cfg, gold && channels > 0)?,
+            identity_interval: cfg.identity_interval.max(1),
             checkpoint_interval: cfg.checkpoint_interval,
         })
     }
@@ -1852,9 +1874,14 @@ impl Schedule {
             && it + OPACITY_RECOVERY_ITERATIONS <= self.iterations
     }
 
-    /// Whether the 3D regulariser runs at iteration `it`.
+    /// Whether the 3D regulariser runs at iteration `it` (an identity iteration).
     pub fn regularise(&self, it: u32) -> bool {
-        self.reg3d_interval.is_some_and(|k| it.is_multiple_of(k))
+        self.identity(it) && self.reg3d_interval.is_some_and(|k| it.is_multiple_of(k))
+    }
+
+    /// Whether iteration `it` fits the identity (else colour alone, features unchanged).
+    pub fn identity(&self, it: u32) -> bool {
+        it.is_multiple_of(self.identity_interval)
     }
 
     /// Whether a checkpoint is written after iteration `it` (the last one always is).
@@ -2345,6 +2372,17 @@ mod tests {
             iterations,
             ..FitConfig::default()
         };
+        // The identity is fitted at the iterations divisible by its interval; 0 means 1.
+        for (k, want) in [(0, 6), (1, 6), (3, 2), (7, 0)] {
+            let c = FitConfig {
+                identity_interval: k,
+                ..cfg(6)
+            };
+            let sc = Schedule::from_config(&c, 1.0, 4, false, 0.01).unwrap();
+            assert_eq!((1..=6).filter(|&i| sc.identity(i)).count(), want, "{k}");
+            // The regulariser only where the identity is fitted.
+            assert!((1..=6).all(|i| !sc.regularise(i) || sc.identity(i)));
+        }
         let opacity_reset_due = |cfg: &FitConfig, it| {
             Schedule::from_config(cfg, 1.0, 0, false, 0.01)
                 .unwrap()

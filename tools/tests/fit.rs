@@ -27,6 +27,12 @@ const MIN_ARI_A: f64 = 0.7;
 const MIN_GOLD_FG_ARI: f64 = 0.78;
 const MIN_GOLD_ARI_A: f64 = 0.8;
 
+/// The CI-sized fits (100–300 iterations) fit the identity at every iteration: the default
+/// every third leaves them a third as many identity steps (the cross-scene test's first
+/// scene, 100 iterations: FG-ARI 0.792 at 3, 0.829 at 1; the demo's 600 iterations lose
+/// nothing, see `FitConfig::identity_interval`).
+const EVERY_ITERATION_IDENTITY: &str = "identity_interval=1";
+
 /// An empty per-process scratch folder for one test.
 fn fresh_dir(tag: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("sago-fit-{tag}-{}", std::process::id()));
@@ -63,6 +69,8 @@ fn fits_a_small_scene_and_writes_the_run() {
             "300",
             "--identity",
             "span",
+            "--set",
+            EVERY_ITERATION_IDENTITY,
             "--set",
             "densify_from=50",
             "--set",
@@ -389,6 +397,7 @@ fn fits_with_a_supervision_section() {
         .arg(&path)
         .args(["--out", out.to_str().unwrap(), "--iterations", "300"])
         .args(["--supervision", "gold", "--identity", "span", "--json"])
+        .args(["--set", EVERY_ITERATION_IDENTITY])
         .output()
         .unwrap();
     assert!(
@@ -440,6 +449,7 @@ fn fits_with_a_supervision_section() {
         .args(["--out", out.to_str().unwrap(), "--iterations", "300"])
         .args(["--supervision", "gold", "--identity", "span", "--json"])
         .args(["--set", "gold_consensus=[0.5]"])
+        .args(["--set", EVERY_ITERATION_IDENTITY])
         .output()
         .unwrap();
     assert!(
@@ -526,6 +536,7 @@ fn fits_the_standard_scene_to_quality() {
             "opacity_reset_interval=0",
         ])
         .args(["--set", "checkpoint_interval=0"])
+        .args(["--set", EVERY_ITERATION_IDENTITY])
         .output()
         .unwrap();
     assert!(
@@ -564,6 +575,7 @@ fn cross_scene_demo_shares_codes_across_scenes() {
     let o = Command::new(env!("CARGO_BIN_EXE_sago-fit"))
         .args(["--demo", "--cross-scene", "--demo-size", "4x32"])
         .args(["--supervision", "oracle"])
+        .args(["--set", EVERY_ITERATION_IDENTITY])
         .args([
             "--iterations",
             "100",

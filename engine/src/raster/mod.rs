@@ -350,6 +350,23 @@ pub struct GaussianBuffers {
     pub features: Buffer,
 }
 
+impl GaussianBuffers {
+    /// The same Gaussians (shared buffers) seen without identity channels: a frame
+    /// recorded with them renders and differentiates colour only, the features untouched.
+    pub fn without_features(&self) -> GaussianBuffers {
+        GaussianBuffers {
+            channels: 0,
+            means: self.means.clone(),
+            log_scales: self.log_scales.clone(),
+            quats: self.quats.clone(),
+            opacity_logits: self.opacity_logits.clone(),
+            sh: self.sh.clone(),
+            features: self.features.clone(),
+            ..*self
+        }
+    }
+}
+
 fn upload_or_word(ctx: &Context, name: &str, data: &[f32]) -> Result<Buffer> {
     if data.is_empty() {
         ctx.buffer(name, 4, MemoryLocation::Device)
@@ -817,6 +834,21 @@ impl GradBuffers {
         })
     }
 
+    /// The same buffers seen without identity channels (see
+    /// [`GaussianBuffers::without_features`]); their feature gradients are left as they are.
+    pub fn without_features(&self) -> GradBuffers {
+        GradBuffers {
+            len: self.len,
+            channels: 0,
+            xy: self.xy.clone(),
+            conic: self.conic.clone(),
+            opacity: self.opacity.clone(),
+            rgb: self.rgb.clone(),
+            xy_abs: self.xy_abs.clone(),
+            features: self.features.clone(),
+        }
+    }
+
     pub fn record_zero(&self, rec: &mut Recording) {
         for b in [
             &self.xy,
@@ -1131,6 +1163,20 @@ pub struct FrameBuffers {
 }
 
 impl FrameBuffers {
+    /// The same frame seen without identity channels (see
+    /// [`GaussianBuffers::without_features`]): its features keep the last frame's.
+    pub fn without_features(&self) -> FrameBuffers {
+        FrameBuffers {
+            channels: 0,
+            ranges: self.ranges.clone(),
+            rgb: self.rgb.clone(),
+            t: self.t.clone(),
+            last: self.last.clone(),
+            features: self.features.clone(),
+            ..*self
+        }
+    }
+
     pub fn new(
         ctx: &Context,
         width: u32,
