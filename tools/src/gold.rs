@@ -184,17 +184,18 @@ pub struct Runner {
     codes: Tensor,
     prog: Program,
     /// What is done to the masks after the forward.
-    background: MaskRules,
+    rules: MaskRules,
 }
 
 impl Runner {
     /// A runner for w×h inputs; a model that reads cached features with an objectness axis
-    /// in `stats` gives its background by `background` ([`fold_background`]).
+    /// in `stats` gives its background by `rules` ([`fold_background`]), and every model's
+    /// masks are guided by the view as they say ([`guided_masks`]).
     pub fn new(
         ctx: &Context,
         model: &GoldModel,
         stats: Option<&TargetStats>,
-        background: &MaskRules,
+        rules: &MaskRules,
         width: u32,
         height: u32,
     ) -> Res<Runner> {
@@ -234,7 +235,7 @@ impl Runner {
             logits: out.logits,
             codes: out.codes,
             prog,
-            background: *background,
+            rules: *rules,
         })
     }
 
@@ -291,7 +292,7 @@ impl Runner {
         if let Some((_, Some(st))) = &self.features {
             let (w, h) = (self.width as usize, self.height as usize);
             prototype_codes(&mut r, st, self.slots, w, h, self.grid, x);
-            fold_background(&mut r, st, &self.background, self.slots, w, h, self.grid, x);
+            fold_background(&mut r, st, &self.rules, self.slots, w, h, self.grid, x);
         }
         self.guide(&mut r, rgb);
         Ok(r)
@@ -345,7 +346,7 @@ impl Runner {
     /// The rules' joint bilateral filter on `r`'s masks, guided by the image (last, so
     /// that the background's edge follows the view's too).
     fn guide(&self, r: &mut Inference, rgb: &[u8]) {
-        if let Some(g) = self.background.guide {
+        if let Some(g) = self.rules.guide {
             let (w, h) = (self.width as usize, self.height as usize);
             let f = g.at(w, self.grid);
             r.masks = guided_masks(&r.masks, self.slots, w, h, rgb, &f);
