@@ -2033,29 +2033,15 @@ pub const IDENTITY_PLY: &str = "point_cloud_identity.ply";
 
 /// Each Gaussian's code: the nearest of the `codebook` ([C][D]) rows to its identity
 /// features (`g.features`, D per Gaussian), or [`BACKGROUND_ID`] where the zero feature is
-/// nearer (ties go to the row), the rule the identity maps use per pixel.
+/// nearer, by the identity maps' own rule (`render_ids`'s CPU twin, every Gaussian opaque).
 pub fn gaussian_codes(g: &GaussiansHost, codebook: &[f32]) -> Vec<u32> {
-    let d = g.channels;
-    if d == 0 {
+    if g.channels == 0 {
         return vec![BACKGROUND_ID; g.len()];
     }
-    g.features
-        .chunks_exact(d)
-        .map(|f| {
-            let zero: f64 = f.iter().map(|&a| (a as f64).powi(2)).sum();
-            let mut best = (BACKGROUND_ID, zero);
-            for (c, e) in codebook.chunks_exact(d).enumerate() {
-                let dist: f64 = f
-                    .iter()
-                    .zip(e)
-                    .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
-                    .sum();
-                if dist <= best.1 {
-                    best = (c as u32, dist);
-                }
-            }
-            best.0
-        })
+    let opaque = vec![0.0f32; g.len()];
+    sago_engine::reference::render_ids::render_ids(&g.features, &opaque, codebook, g.channels)
+        .into_iter()
+        .map(|(c, _, _)| c)
         .collect()
 }
 

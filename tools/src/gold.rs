@@ -245,14 +245,14 @@ impl Runner {
         ctx: &Context,
         model: &GoldModel,
         stats: Option<&TargetStats>,
-        background: &MaskRules,
+        rules: &MaskRules,
         width: u32,
         height: u32,
     ) -> Res<&'r Runner> {
         Ok(match cache.entry((width, height)) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => {
-                e.insert(Runner::new(ctx, model, stats, background, width, height)?)
+                e.insert(Runner::new(ctx, model, stats, rules, width, height)?)
             }
         })
     }
@@ -418,12 +418,14 @@ pub const PROTOTYPE_KMEANS_RESTARTS: u32 = 10;
 /// slot input `x` ([g²][width]) on `st`'s objectness axis ([`TargetStats::objectness`]);
 /// None when the statistics hold no axis.
 pub fn cell_objectness(st: &TargetStats, x: &[f32]) -> Option<Vec<f32>> {
-    Some(
-        objectness_projection(st, x)?
-            .into_iter()
-            .map(|o| (o - OBJECTNESS_OFFSET).max(0.0))
-            .collect(),
-    )
+    Some(objectness_weights(&objectness_projection(st, x)?))
+}
+
+/// The weights (o − [`OBJECTNESS_OFFSET`])₊ of cells of projections `proj`.
+fn objectness_weights(proj: &[f32]) -> Vec<f32> {
+    proj.iter()
+        .map(|o| (o - OBJECTNESS_OFFSET).max(0.0))
+        .collect()
 }
 
 /// Each cell's projection o on `st`'s objectness axis, in spreads above the training cells'
@@ -474,6 +476,24 @@ pub struct GuideCells {
 }
 
 impl GuideCells {
+    /// A window of `radius` cells with σ_s half of it (every setting measured below kept
+    /// that ratio), colour σ `sigma_colour`.
+    pub const fn new(radius: f32, sigma_colour: f32) -> GuideCells {
+        GuideCells {
+            radius,
+            sigma_space: radius / 2.0,
+            sigma_colour,
+        }
+    }
+
+    /// Its part of a labelling id.
+    fn tag(&self) -> String {
+        format!(
+            "guide {} {} {}",
+            self.radius, self.sigma_space, self.sigma_colour
+        )
+    }
+
     /// The filter at a view `width` pixels wide on a `grid`-cell grid.
     pub fn at(&self, width: usize, grid: usize) -> GuideFilter {
         let cell = width as f32 / grid.max(1) as f32;
@@ -497,11 +517,7 @@ impl GuideCells {
 /// them: 12 / 6 / 0.05 0.761 / 0.805 / 0.721 / 0.582 / 0.809 (unguided 0.728 / 0.706 /
 /// 0.619 / 0.505 / 0.821; 8 / 4 / 0.05 0.749 / 0.787 / 0.700 / 0.563). Labelling the 60
 /// views took 19 s against 15 s unguided.
-pub const GUIDE_DEFAULT: GuideCells = GuideCells {
-    radius: 1.5,
-    sigma_space: 0.75,
-    sigma_colour: 0.05,
-};
+pub const GUIDE_DEFAULT: GuideCells = GuideCells::new(1.5, 0.05);
 
 impl MaskRules {
     /// No background: every pixel keeps its slot.
@@ -533,10 +549,7 @@ impl MaskRules {
         };
         match self.guide {
             None => bg,
-            Some(g) => format!(
-                "{bg} guide {} {} {}",
-                g.radius, g.sigma_space, g.sigma_colour
-            ),
+            Some(g) => format!("{bg} {}", g.tag()),
         }
     }
 }
@@ -585,10 +598,7 @@ pub fn fold_background(
     if proj.len() != g * g {
         return;
     }
-    let weights: Vec<f32> = proj
-        .iter()
-        .map(|o| (o - OBJECTNESS_OFFSET).max(0.0))
-        .collect();
+    let weights = objectness_weights(&proj);
     let mut to_background = vec![false; k];
     if rule.slot_min > 0.0 {
         for s in slot_pooled_features(&r.masks, k, w, h, g, x, Some(&weights)) {
@@ -1014,42 +1024,39 @@ pub enum Labelled {
     },
 }
 
-/// The producer id of labels made by model `model_id`: a model with an objectness axis
-/// also names the background rule it applied ([`fold_background`]), so labels made with
-/// another rule are made again.
+/// The producer id of labels made by model `model_id`: it also names the mask rules applied
+/// (a model with an objectness axis: the background rule, [`fold_background`]; any model:
+/// the guide, [`guided_masks`]), so labels made with other rules are made again.
 pub fn labelling_id(model_id: &str, stats: Option<&TargetStats>, rules: &MaskRules) -> String {
     let axis = stats.is_some_and(|s| !s.objectness.is_empty());
     match (axis, rules.guide) {
         (true, _) => format!("{model_id} {}", rules.tag()),
-        (false, Some(g)) => format!(
-            "{model_id} guide {} {} {}",
-            g.radius, g.sigma_space, g.sigma_colour
-        ),
+        (false, Some(g)) => format!("{model_id} {}", g.tag()),
         (false, None) => model_id.to_string(),
     }
 }
 
-/// Labels every view of one scene with `model` (id `model_id`, background by
-/// `background`) and writes the supervision into the container atomically; a container
-/// already labelled so ([`labelling_id`]) is left alone.
+/// Labels every view of one scene with `model` (id `model_id`, its masks treated by
+/// `rules`) and writes the supervision into the container atomically; a container already
+/// labelled so ([`labelling_id`]) is left alone.
 #[allow(clippy::too_many_arguments)]
 pub fn label_scene(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
-    background: &MaskRules,
+    rules: &MaskRules,
     runners: &mut BTreeMap<(u32, u32), Runner>,
     model_id: &str,
     path: &Path,
     mut on_view: impl FnMut(),
 ) -> Res<Labelled> {
     let f = SceneFile::open(path).map_err(|e| e.to_string())?;
-    let id = labelling_id(model_id, stats, background);
+    let id = labelling_id(model_id, stats, rules);
     if f.supervision().is_some_and(|s| s.producer == id) {
         return Ok(Labelled::Unchanged);
     }
     let (w, h) = (f.width(), f.height());
-    let runner = Runner::cached(runners, ctx, model, stats, background, w, h)?;
+    let runner = Runner::cached(runners, ctx, model, stats, rules, w, h)?;
     runner.check_scene(model, &f)?;
     let cfg = &model.config;
     let ko = cfg.num_slots - 1;
@@ -1791,7 +1798,7 @@ pub fn evaluate(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
-    background: &MaskRules,
+    rules: &MaskRules,
     scenes: &[PathBuf],
     max_views: usize,
 ) -> Res<GoldEval> {
@@ -1813,7 +1820,7 @@ pub fn evaluate(
             .map(|c| c.to_vec())
             .ok_or_else(|| format!("{name}: no instance classes; evaluation needs ground truth"))?;
         let (w, h) = (f.width(), f.height());
-        let runner = Runner::cached(&mut runners, ctx, model, stats, background, w, h)?;
+        let runner = Runner::cached(&mut runners, ctx, model, stats, rules, w, h)?;
         runner.check_scene(model, &f)?;
         let nv = match max_views {
             0 => f.num_views(),

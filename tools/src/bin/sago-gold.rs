@@ -56,11 +56,10 @@ impl MaskArgs {
                 self.guide_sigma_colour
             ));
         }
-        let guide = (self.guide_radius > 0.0).then_some(sago_tools::gold::GuideCells {
-            radius: self.guide_radius,
-            sigma_space: self.guide_radius / 2.0,
-            sigma_colour: self.guide_sigma_colour,
-        });
+        let guide = (self.guide_radius > 0.0).then_some(sago_tools::gold::GuideCells::new(
+            self.guide_radius,
+            self.guide_sigma_colour,
+        ));
         if self.no_background {
             return Ok(MaskRules {
                 guide,
@@ -421,7 +420,7 @@ fn label(
     model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
-    background: &MaskRules,
+    rules: &MaskRules,
     show_perf: bool,
     json: bool,
 ) -> Result<(), String> {
@@ -429,7 +428,7 @@ fn label(
     let scenes = scene_paths(data)?;
     let (ctx, gm) = on_device(&m, vw)?;
     // A model that reads cached features gets them first, for the scenes it will label.
-    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background);
+    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules);
     if records_features(m.stats.as_ref()) {
         let mut unlabelled = Vec::new();
         for p in &scenes {
@@ -460,7 +459,7 @@ fn label(
             &ctx,
             &gm,
             m.stats.as_ref(),
-            background,
+            rules,
             &mut runners,
             &m.id,
             p,
@@ -656,7 +655,7 @@ fn eval(
     model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
-    background: &MaskRules,
+    rules: &MaskRules,
     views: usize,
     json: bool,
 ) -> Result<(), String> {
@@ -670,14 +669,14 @@ fn eval(
         eprintln!("sago-gold: {l}")
     })?;
     let t = Instant::now();
-    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), background, &scenes, views)?;
+    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), rules, &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
     let gm_codes = gm.config.num_cls;
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
     let mut v = serde_json::to_value(&r).map_err(|e| e.to_string())?;
     v["model_id"] = m.id.clone().into();
-    v["labelling_id"] = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background).into();
+    v["labelling_id"] = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules).into();
     v["seconds"] = secs.into();
     if json {
         println!("{v}");
@@ -685,7 +684,7 @@ fn eval(
         let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
             "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}; colour k-means baseline {}), ARI-A {} (ideal {}), AMI-A {} (ideal {}), mIoU {} (ideal {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
-            sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), background),
+            sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules),
             r.scenes,
             r.views,
             f(r.fg_ari),
@@ -737,7 +736,7 @@ fn infer(
     input: InferInput,
     out: &Path,
     vit: Option<&Path>,
-    background: &MaskRules,
+    rules: &MaskRules,
 ) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
     let (ctx, gm) = on_device(&m, vw)?;
@@ -745,14 +744,7 @@ fn infer(
         InferInput::Image(image) => {
             let img = sago_datasets::image_io::read_image(image).map_err(|e| e.to_string())?;
             let rgb = img.to_rgb();
-            let runner = Runner::new(
-                &ctx,
-                &gm,
-                m.stats.as_ref(),
-                background,
-                img.width,
-                img.height,
-            )?;
+            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), rules, img.width, img.height)?;
             let r = match m.stats.as_ref() {
                 // A model that records its features runs its backbone on the image first.
                 Some(st) if records_features(Some(st)) && gm.config.reads_features() => {
@@ -790,14 +782,7 @@ fn infer(
                     f.num_views()
                 ));
             }
-            let runner = Runner::new(
-                &ctx,
-                &gm,
-                m.stats.as_ref(),
-                background,
-                f.width(),
-                f.height(),
-            )?;
+            let runner = Runner::new(&ctx, &gm, m.stats.as_ref(), rules, f.width(), f.height())?;
             runner.check_scene(&gm, &f)?;
             let r = runner
                 .run_view(&ctx, &gm, &f, v)
