@@ -37,6 +37,11 @@ const GRU_BWD_TOL: f64 = 5e-6;
 /// Reparameterised samples: the f32 Box–Muller (log by a series near 1, cos) and one exp.
 /// Worst measured 3.2e-7; ×6.
 const REPARAM_TOL: f64 = 2e-6;
+/// The slot mixture and its gradients (kernels/nn_mix.comp) against the f32 twin with the
+/// same order of fused multiply-adds: sums of up to 384 products, so what differs is
+/// whether each step is fused, about √F · 2^-24 relative to max(1, max |value|).
+/// Worst measured 2.3e-7; ×4.3.
+const MIX_TOL: f64 = 1e-6;
 /// Convolution backward: GEMMs with k up to Cout·Ho·Wo, then col2im sums of ≤ 25 terms.
 /// Worst measured 1.6e-7; ×6.
 const CONV_BWD_TOL: f64 = 1e-6;
@@ -406,6 +411,74 @@ fn linear_backward_splits_row_blocks() {
     eprintln!("linear backward (5 row blocks, ReLU): {e:.2e}");
     assert!(e <= GEMM_BWD_TOL, "{e:.2e}");
     drop((tx, y, tdy, dx, grads, l));
+    finish(ctx);
+}
+
+#[test]
+fn mix_and_its_gradients_match_reference() {
+    use sago_engine::nn::backward::{MixMode, MixShape};
+    let ctx = context();
+    let mut rr = rng(31);
+    let mut worst = 0.0f64;
+    // (slots, n, f, ldx, off_w): one of everything, the GOLD decoder's (7 object slots of
+    // 256 patches, 384 features of rows of 385, masks from row 1), a workgroup ± 1, a
+    // hidden-state mixture (ldx = f), and a zero-width one that dispatches nothing.
+    for (slots, n, f, ldx, off_w) in [
+        (1usize, 1usize, 1usize, 1usize, 0usize),
+        (7, 256, 384, 385, 256),
+        (3, 255, 5, 8, 3),
+        (2, 257, 64, 64, 0),
+        (4, 9, 0, 2, 1),
+    ] {
+        let s = MixShape {
+            slots,
+            n,
+            f,
+            ldx,
+            off_w,
+        };
+        for mode in [MixMode::Mix, MixMode::SlotGrad, MixMode::WeightGrad] {
+            for acc in [false, true] {
+                let mut w = randv(&mut rr, off_w + slots * n);
+                let mut x = randv(&mut rr, slots * n * ldx);
+                let mut y = randv(&mut rr, (n * f).max(1));
+                let mut g = Graph::new(&ctx).unwrap();
+                let tw = g.input("w", &[w.len()], &w).unwrap();
+                let tx = g.input("x", &[x.len()], &x).unwrap();
+                let ty = g.input("y", &[y.len()], &y).unwrap();
+                g.mix("test", mode, &s, &tw, &tx, &ty, acc).unwrap();
+                run_graph(&ctx, g);
+                let (got_w, got_x, got_y) = (
+                    tw.download(&ctx).unwrap(),
+                    tx.download(&ctx).unwrap(),
+                    ty.download(&ctx).unwrap(),
+                );
+                rb::mix(mode, &s, &mut w, &mut x, &mut y, acc);
+                // Every buffer is compared: what a mode must not write stays as it was.
+                let e = rel_err(&got_w, &w)
+                    .max(rel_err(&got_x, &x))
+                    .max(rel_err(&got_y, &y));
+                assert!(e <= MIX_TOL, "{s:?} {mode:?} accumulate {acc}: {e:.2e}");
+                worst = worst.max(e);
+            }
+        }
+    }
+    // A shape its rows cannot hold is refused.
+    let mut g = Graph::new(&ctx).unwrap();
+    let t = g.input("t", &[8], &[0.0; 8]).unwrap();
+    let bad = MixShape {
+        slots: 1,
+        n: 2,
+        f: 3,
+        ldx: 2,
+        off_w: 0,
+    };
+    let err = g
+        .mix("bad", MixMode::Mix, &bad, &t, &t, &t, false)
+        .unwrap_err();
+    assert!(err.to_string().contains("cannot hold"), "{err}");
+    drop((g, t));
+    eprintln!("mix: worst {worst:.2e}");
     finish(ctx);
 }
 

@@ -336,6 +336,14 @@ impl GoldConfig {
                 "must be at least 2 (background + one object)".into(),
             );
         }
+        if self.decoder_hidden.is_empty() {
+            // The decoder's first and last layers are factorised (decoder_first_layer,
+            // train::OutputLayer), so they must be two layers.
+            return bad(
+                "decoder_hidden",
+                "must name at least one hidden layer".into(),
+            );
+        }
         for (f, v) in [
             ("num_cls", self.num_cls),
             ("int_size", self.int_size),
@@ -655,11 +663,13 @@ pub enum DecoderPos {
     Relative { weight: Tensor, grid: Tensor },
 }
 
-/// The object decoder's input and what its backward needs.
+/// The object decoder's input, kept factorised: the input of slot k at patch p is
+/// `slot[k] + pos[p]`, never formed as a [(K − 1) · N, F] tensor (see [`decoder_first_layer`]).
 pub struct DecoderInput {
-    /// [(K − 1) · N, F]: slot k's projection broadcast over the patches plus the position
-    /// term.
-    pub x: Tensor,
+    /// [K − 1, F]: slot k's projection, minus W_rel μ_k with relative positions.
+    pub slot: Tensor,
+    /// [N, F]: the position term (the table, or W_rel g_p).
+    pub pos: Tensor,
     /// Relative positions: the object slots' attention centres μ_k = Σ_p w_pk g_p, [K−1, 4].
     pub centres: Option<Tensor>,
 }
@@ -667,8 +677,7 @@ pub struct DecoderInput {
 /// Records the object decoder's input from the projected slots `zp` [K−1, F] and the last
 /// iteration's attention weights `w` [N, K] (normalised over patches). With relative
 /// positions W_rel (g_p − μ_k) = W_rel g_p − W_rel μ_k: a [N, F] table shared by all
-/// slots plus a per-slot shift folded into the projection, so the broadcast stays one
-/// elementwise pass.
+/// slots plus a per-slot shift folded into the projection.
 pub fn decoder_input(
     g: &mut Graph,
     pos: &DecoderPos,
@@ -732,27 +741,51 @@ pub fn decoder_input(
             (table, shifted, Some(centres))
         }
     };
-    let x = g.tensor("gold.dec.in", &[ko * n, f])?;
+    Ok(DecoderInput {
+        slot: shifted,
+        pos: table,
+        centres,
+    })
+}
+
+/// The object decoder's first layer on the factorised input: act(W (s_k + t_p) + b) =
+/// act(u_k + v_p) with u = s Wᵀ + b [K − 1, H] and v = t Wᵀ [N, H], broadcast into
+/// [(K − 1) · N, H]. Two products of K − 1 and N rows instead of one of (K − 1) · N rows
+/// of width F: the decoder's widest GEMM and its input's broadcast go. Returns (u, v, y).
+pub fn decoder_first_layer(
+    g: &mut Graph,
+    input: &DecoderInput,
+    l: &Linear,
+    act: Act,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (ko, n, h) = (input.slot.rows(), input.pos.rows(), l.out_features);
+    let u = g.linear("gold.decoder_obj.0.slot", &input.slot, l, Act::None)?;
+    let unbiased = Linear {
+        bias: None,
+        ..l.clone()
+    };
+    let v = g.linear("gold.decoder_obj.0.pos", &input.pos, &unbiased, Act::None)?;
+    let y = g.tensor("gold.decoder_obj.0", &[ko * n, h])?;
     g.eltwise(
-        "gold.dec.in",
-        ko * n * f,
+        "gold.decoder_obj.0",
+        ko * n * h,
         (
-            &shifted,
+            &u,
             Gather {
-                div: n * f,
-                stride: f,
-                modulo: f,
+                div: n * h,
+                stride: h,
+                modulo: h,
                 mstride: 1,
                 off: 0,
             },
             1.0,
         ),
-        Some((&table, Gather::periodic(n * f), 1.0)),
-        Act::None,
-        &x,
+        Some((&v, Gather::periodic(n * h), 1.0)),
+        act,
+        &y,
         0,
     )?;
-    Ok(DecoderInput { x, centres })
+    Ok((u, v, y))
 }
 
 /// The background slot's layers: encoder MLP on the flattened features, query

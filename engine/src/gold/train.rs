@@ -29,7 +29,7 @@ use super::{
     position_grid, DecoderInput, DecoderPos, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC,
 };
 use crate::error::{Error, Result};
-use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, Reparam};
+use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, MixMode, MixShape, Reparam};
 use crate::nn::{
     upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, GruOut, LayerNorm, Linear, NormOut,
     Scatter, SoftmaxMode, Tensor,
@@ -210,14 +210,19 @@ pub struct TrainActs {
     /// The extrinsic sample (posterior mean when deterministic), [K−1, ext].
     pub s_ext: Tensor,
     pub z: Tensor,
-    pub dec_in: Tensor,
-    /// The object slots' attention centres (relative decoder positions only), [K−1, 4].
-    pub centres: Option<Tensor>,
+    /// The object decoder's factorised input: per-slot term [K−1, F], position term
+    /// [N, F], and the relative positions' centres ([`super::DecoderInput`]).
+    pub dec_in: DecoderInput,
+    /// Each hidden decoder layer's output ([(K−1)·N, width]); the output layer's is
+    /// never formed ([`OutputLayer`]).
     pub dec: Vec<Tensor>,
     /// Background decoder output [N, F+1] (without a background, the constant
     /// [`GoldModel::bck_null`]).
     pub out_bck: Tensor,
-    pub out_obj: Tensor,
+    /// The last hidden layer's outputs mixed by the object slots' masks, Σ_k m_k h_k, [N, H].
+    pub mixed: Tensor,
+    /// The object slots' mask sum per patch, Σ_k m_k, [N].
+    pub mask_sum: Tensor,
     pub alpha: Tensor,
     pub masks: Tensor,
     pub recon: Tensor,
@@ -934,17 +939,18 @@ impl GoldModel {
         )?;
         let zp = g.linear("gold.slot_proj", &z, &m.slot_proj, Act::None)?;
         let last_w = &iters[iters.len() - 1].w;
-        let DecoderInput { x: dec_in, centres } =
-            super::decoder_input(g, &m.dec_pos, &zp, last_w, (ko, n, f))?;
-        let mut dec = vec![];
+        let dec_in = super::decoder_input(g, &m.dec_pos, &zp, last_w, (ko, n, f))?;
         let layers = m.decoder_obj.len();
-        let mut hcur = dec_in.clone();
-        for (i, l) in m.decoder_obj.iter().enumerate() {
-            let act = if i + 1 < layers { Act::Relu } else { Act::None };
-            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act)?;
+        let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
+        let first = m.decoder_obj.first().ok_or_else(|| {
+            Error::Invalid("GOLD config: the object decoder has no layers".into())
+        })?;
+        let (_, _, mut hcur) = super::decoder_first_layer(g, &dec_in, first, act_of(0))?;
+        let mut dec = vec![hcur.clone()];
+        for (i, l) in m.decoder_obj.iter().enumerate().take(layers - 1).skip(1) {
+            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act_of(i))?;
             dec.push(hcur.clone());
         }
-        let out_obj = hcur;
         let (bck, out_bck) = match (bck_lat, &m.bck_null) {
             (Some((b, enc, to_lat, s_bck)), _) => {
                 let dec = mlp2_fwd(g, "gold.decoder_bck", &s_bck, &b.dec)?;
@@ -979,15 +985,8 @@ impl GoldModel {
             &alpha,
             Scatter::contiguous(0),
         )?;
-        copy(
-            g,
-            "gold.alpha.obj",
-            &out_obj,
-            alpha_of,
-            ko * n,
-            &alpha,
-            Scatter::contiguous(n),
-        )?;
+        let out = OutputLayer::of(&m.decoder_obj[layers - 1], f)?;
+        out.alpha(g, &hcur, &alpha, n)?;
         let masks = g.softmax(
             "gold.masks",
             &alpha,
@@ -997,10 +996,20 @@ impl GoldModel {
                 gumbel: None,
             },
         )?;
-        let recon = g.tensor("gold.recon", &[n, f])?;
-        let (sb, so) = recon_shapes(n, f, ko);
-        g.gemm(&sb, &masks, &out_bck, None, &recon, "gold.recon.bck")?;
-        g.gemm(&so, &masks, &out_obj, None, &recon, "gold.recon.obj")?;
+        let (recon, mixed, mask_sum) = out.reconstruct(g, &hcur, &masks, (ko, n))?;
+        // Without a background slot 0 draws nothing (its features are 0).
+        if bck.is_some() {
+            let sb = recon_shape(1, n, f, 0);
+            g.mix(
+                "gold.recon.bck",
+                MixMode::Mix,
+                &sb,
+                &masks,
+                &out_bck,
+                &recon,
+                true,
+            )?;
+        }
         Ok(TrainActs {
             tau,
             seed,
@@ -1029,10 +1038,10 @@ impl GoldModel {
             s_ext: s_ext_s,
             z,
             dec_in,
-            centres,
             dec,
             out_bck,
-            out_obj,
+            mixed,
+            mask_sum,
             alpha,
             masks,
             recon,
@@ -1081,47 +1090,59 @@ impl GoldTrainable {
             &drecon,
             0,
         )?;
-        let dout_bck = g.tensor("gold.d.out_bck", &[n, f + 1])?;
-        let feat_of = Gather {
-            div: f,
-            stride: f + 1,
-            modulo: f,
-            mstride: 1,
-            off: 0,
+        let with_bck = m.bck.is_some();
+        // Without a background, out_bck is a constant and has no gradient.
+        let dout_bck = match with_bck {
+            true => Some(g.tensor("gold.d.out_bck", &[n, f + 1])?),
+            false => None,
         };
-        let breg = 2.0 * lw.beta_reg * scale;
-        g.eltwise_to(
-            "gold.d.reg",
-            n * f,
-            (&acts.out_bck, feat_of, breg),
-            Some((target, Gather::identity(), -breg)),
-            Act::None,
-            &dout_bck,
-            Scatter::columns(f, f + 1, 0),
-        )?;
-        let dout_obj = g.tensor("gold.d.out_obj", &[ko * n, f + 1])?;
         let dmasks = g.tensor("gold.d.masks", &[k, n])?;
-        let (sb, so) = recon_shapes(n, f, ko);
-        g.gemm_backward(
-            &sb,
-            &acts.masks,
-            &acts.out_bck,
-            &drecon,
-            Some((&dmasks, false)),
-            Some((&dout_bck, true)),
-            None,
-            "gold.d.recon.bck",
-        )?;
-        g.gemm_backward(
-            &so,
-            &acts.masks,
-            &acts.out_obj,
-            &drecon,
-            Some((&dmasks, false)),
-            Some((&dout_obj, false)),
-            None,
-            "gold.d.recon.obj",
-        )?;
+        if let Some(dout_bck) = &dout_bck {
+            let feat_of = Gather {
+                div: f,
+                stride: f + 1,
+                modulo: f,
+                mstride: 1,
+                off: 0,
+            };
+            let breg = 2.0 * lw.beta_reg * scale;
+            g.eltwise_to(
+                "gold.d.reg",
+                n * f,
+                (&acts.out_bck, feat_of, breg),
+                Some((target, Gather::identity(), -breg)),
+                Act::None,
+                dout_bck,
+                Scatter::columns(f, f + 1, 0),
+            )?;
+            let sb = recon_shape(1, n, f, 0);
+            let d = "gold.d.recon.bck";
+            g.mix(
+                d,
+                MixMode::WeightGrad,
+                &sb,
+                &dmasks,
+                &acts.out_bck,
+                &drecon,
+                false,
+            )?;
+            g.mix(
+                d,
+                MixMode::SlotGrad,
+                &sb,
+                &acts.masks,
+                dout_bck,
+                &drecon,
+                true,
+            )?;
+        } else {
+            // Slot 0 draws nothing: its mask's gradient is 0.
+            g.rec.fill(&dmasks.buf, 0);
+        }
+        let layers = m.decoder_obj.len();
+        let out = OutputLayer::of(&m.decoder_obj[layers - 1], f)?;
+        let h_last = &acts.dec[layers - 2];
+        let dmixed = out.backward_recon(g, acts, h_last, &drecon, &dmasks, grads)?;
         let dalpha = g.tensor("gold.d.alpha", &[k, n])?;
         g.softmax_backward(
             "gold.d.masks",
@@ -1140,28 +1161,21 @@ impl GoldTrainable {
             stride: f + 1,
             off: f,
         };
-        copy(
-            g,
-            "gold.d.alpha.bck",
-            &dalpha,
-            Gather::identity(),
-            n,
-            &dout_bck,
-            alpha_col,
-        )?;
-        copy(
-            g,
-            "gold.d.alpha.obj",
-            &dalpha,
-            tail(n),
-            ko * n,
-            &dout_obj,
-            alpha_col,
-        )?;
+        if let Some(dout_bck) = &dout_bck {
+            copy(
+                g,
+                "gold.d.alpha.bck",
+                &dalpha,
+                Gather::identity(),
+                n,
+                dout_bck,
+                alpha_col,
+            )?;
+        }
         // Background decoder and posterior (without a background, out_bck is a constant).
         let bkld = lw.beta_kld * scale;
-        let background = match (&m.bck, &acts.bck) {
-            (Some(b), Some(ba)) => {
+        let background = match (&m.bck, &acts.bck, &dout_bck) {
+            (Some(b), Some(ba), Some(dout_bck)) => {
                 let ds_bck = g.tensor("gold.d.s_bck", &ba.s_bck.shape)?;
                 let dob = dout_bck.reshape(&ba.dec.y.shape)?;
                 mlp2_bwd(g, &ba.dec, &b.dec, grads, &dob, Some((&ds_bck, false)))?;
@@ -1187,21 +1201,16 @@ impl GoldTrainable {
             }
             _ => None,
         };
-        // Object decoder.
-        let layers = m.decoder_obj.len();
-        let mut dy = dout_obj;
-        for i in (0..layers).rev() {
-            let x = if i == 0 {
-                &acts.dec_in
-            } else {
-                &acts.dec[i - 1]
-            };
-            let act = if i + 1 < layers { Act::Relu } else { Act::None };
+        // Object decoder, down to its first layer's pre-activation.
+        let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
+        let mut dy = out.backward_alpha(g, h_last, &acts.masks, &dmixed, &dalpha, grads, n)?;
+        for i in (1..layers - 1).rev() {
+            let x = &acts.dec[i - 1];
             let dx = g.tensor(&format!("gold.d.dec.{i}"), &x.shape)?;
             g.linear_backward(
                 x,
                 &m.decoder_obj[i],
-                act,
+                act_of(i),
                 Some(&acts.dec[i]),
                 &dy,
                 Some((&dx, false)),
@@ -1210,16 +1219,63 @@ impl GoldTrainable {
             )?;
             dy = dx;
         }
+        // The first layer on the factorised input (`decoder_first_layer`): its
+        // pre-activation u_k + v_p sends Σ_p to u (the slot term, with the bias) and Σ_k
+        // to v (the position term, without it).
+        let l0 = &m.decoder_obj[0];
+        let h = l0.out_features;
+        let dpre = if act_of(0) == Act::None {
+            dy
+        } else {
+            let t = g.tensor("gold.d.dec.0.pre", &dy.shape)?;
+            g.act_backward("gold.d.dec.0", &acts.dec[0], act_of(0), &dy, (&t, false))?;
+            t
+        };
+        let du = g.tensor("gold.d.dec.0.slot", &[ko, h])?;
+        g.sum_rows("gold.d.dec.0.slot", &dpre, ko, n, h, (&du, false))?;
+        let dv = g.tensor("gold.d.dec.0.pos", &[n, h])?;
+        g.sum_rows("gold.d.dec.0.pos", &dpre, 1, ko, n * h, (&dv, false))?;
         let dzp = g.tensor("gold.d.zp", &[ko, f])?;
-        g.sum_rows("gold.d.zp", &dy, ko, n, f, (&dzp, false))?;
+        let l0_grads = grads.linear(l0)?;
+        g.linear_backward(
+            &acts.dec_in.slot,
+            l0,
+            Act::None,
+            None,
+            &du,
+            Some((&dzp, false)),
+            &l0_grads,
+            true,
+        )?;
+        let unbiased = Linear {
+            bias: None,
+            ..l0.clone()
+        };
+        let weight_grads = LinearGrads {
+            bias: None,
+            ..l0_grads
+        };
+        // ∂L/∂ of the position term: the table's gradient itself, or W_rel's through it.
+        let dpos = match &m.dec_pos {
+            DecoderPos::Table(t) => grads.of(t)?,
+            DecoderPos::Relative { .. } => g.tensor("gold.d.dec.pos", &[n, f])?,
+        };
+        let acc_pos = matches!(m.dec_pos, DecoderPos::Table(_));
+        g.linear_backward(
+            &acts.dec_in.pos,
+            &unbiased,
+            Act::None,
+            None,
+            &dv,
+            Some((&dpos, acc_pos)),
+            &weight_grads,
+            true,
+        )?;
         // ∂L/∂w of the last iteration's attention through the centres (relative positions).
-        let dw_centres = match (&m.dec_pos, &acts.centres) {
-            (DecoderPos::Table(t), _) => {
-                g.sum_rows("gold.d.pos_embed", &dy, 1, ko, n * f, (&grads.of(t)?, true))?;
-                None
-            }
+        let dw_centres = match (&m.dec_pos, &acts.dec_in.centres) {
+            (DecoderPos::Table(_), _) => None,
             (DecoderPos::Relative { weight, grid }, Some(centres)) => {
-                Some(self.rel_pos_backward(g, grads, (weight, grid), centres, &dy, &dzp)?)
+                Some(self.rel_pos_backward(g, grads, (weight, grid), centres, &dpos, &dzp)?)
             }
             (DecoderPos::Relative { .. }, None) => {
                 return Err(Error::Invalid(
@@ -1637,9 +1693,9 @@ impl GoldTrainable {
 }
 
 impl GoldTrainable {
-    /// Backward of [`super::decoder_input`] with relative positions, given ∂L/∂x `dx`
-    /// [(K−1)·N, F] and its sum over patches `dzp` [K−1, F]: adds ∂L/∂W_rel =
-    /// (Σ_k ∂x_k)ᵀ gᵀ − ∂zpᵀ μ and returns ∂L/∂μ for all K slots, [K, 4] (row 0, the
+    /// Backward of [`super::decoder_input`] with relative positions, given ∂L/∂ of its
+    /// position term `dtable` [N, F] and of its slot term `dzp` [K−1, F]: adds ∂L/∂W_rel =
+    /// ∂tableᵀ gᵀ − ∂zpᵀ μ and returns ∂L/∂μ for all K slots, [K, 4] (row 0, the
     /// background, 0).
     fn rel_pos_backward(
         &self,
@@ -1647,17 +1703,15 @@ impl GoldTrainable {
         grads: &GoldGrads,
         (weight, grid): (&Tensor, &Tensor),
         centres: &Tensor,
-        dx: &Tensor,
+        dtable: &Tensor,
         dzp: &Tensor,
     ) -> Result<Tensor> {
         let cfg = &self.model.config;
         let (ko, n, f) = (cfg.num_slots - 1, cfg.patches()?, cfg.feat);
         let dw_rel = grads.of(weight)?;
-        let dtable = g.tensor("gold.d.dec.pos", &[n, f])?;
-        g.sum_rows("gold.d.dec.pos", dx, 1, ko, n * f, (&dtable, false))?;
         let mut s = GemmShape::dense(f, 4, n, true, true);
         s.accumulate = true;
-        g.gemm(&s, &dtable, grid, None, &dw_rel, "gold.d.rel_pos.table")?;
+        g.gemm(&s, dtable, grid, None, &dw_rel, "gold.d.rel_pos.table")?;
         let mut s = GemmShape::dense(f, 4, ko, true, false);
         s.accumulate = true;
         s.alpha = -1.0;
@@ -1811,26 +1865,217 @@ fn grads_gru(grads: &GoldGrads, g: &crate::nn::Gru) -> Result<crate::nn::backwar
     })
 }
 
-/// The two GEMMs of F̂[p] = Σ_k m[k, p] f_k[p] (background, then objects, accumulating):
-/// one 1×F product per patch (batch N).
-fn recon_shapes(n: usize, f: usize, ko: usize) -> (GemmShape, GemmShape) {
-    let mut sb = GemmShape::dense(1, f, 1, true, false);
-    sb.batch = n;
-    sb.lda = n;
-    sb.stride_a = 1;
-    sb.ldb = f + 1;
-    sb.stride_b = f + 1;
-    sb.stride_c = f;
-    let mut so = GemmShape::dense(1, f, ko, true, false);
-    so.batch = n;
-    so.lda = n;
-    so.off_a = n;
-    so.stride_a = 1;
-    so.ldb = n * (f + 1);
-    so.stride_b = f + 1;
-    so.stride_c = f;
-    so.accumulate = true;
-    (sb, so)
+/// The object decoder's output layer y = W h + b, W [F + 1, H] (F features, then the
+/// alpha logit), kept factorised. Only the alpha logits are per slot; the features enter
+/// the loss only through F̂ = Σ_k m_k (W_F h_k + b_F) = W_F (Σ_k m_k h_k) + (Σ_k m_k) b_F, so
+/// the masks mix the H-wide hidden states and one [N, H] × [H, F] product draws F̂: the
+/// [(K − 1) · N, F + 1] output, the decoder's largest product and its mixture never form.
+pub struct OutputLayer<'a> {
+    l: &'a Linear,
+    w: &'a Tensor,
+    b: &'a Tensor,
+    f: usize,
+    h: usize,
+}
+
+impl<'a> OutputLayer<'a> {
+    pub fn of(l: &'a Linear, f: usize) -> Result<Self> {
+        let err = |what: &str| {
+            Error::Invalid(format!(
+                "GOLD decoder output `{}`: {what} (it should be one [F + 1 = {}, H] block with a bias)",
+                l.name,
+                f + 1
+            ))
+        };
+        let [(0, w)] = l.chunks.as_slice() else {
+            return Err(err("its weight is split in row blocks"));
+        };
+        let b = l.bias.as_ref().ok_or_else(|| err("it has no bias"))?;
+        if l.out_features != f + 1 {
+            return Err(err(&format!("it has {} outputs", l.out_features)));
+        }
+        Ok(OutputLayer {
+            l,
+            w,
+            b,
+            f,
+            h: l.in_features,
+        })
+    }
+
+    /// The object slots' alpha logits W_α h + b_α into rows 1.. of `alpha` [K, N].
+    pub fn alpha(&self, g: &mut Graph, h: &Tensor, alpha: &Tensor, n: usize) -> Result<()> {
+        let (f, hw) = (self.f, self.h);
+        let mut s = GemmShape::dense(h.rows(), 1, hw, false, true);
+        s.off_b = f * hw;
+        s.off_c = n;
+        s.bias = Some(BiasAxis::Cols);
+        s.off_bias = f;
+        g.gemm(&s, h, self.w, Some(self.b), alpha, "gold.decoder_out.alpha")
+    }
+
+    /// F̂ [N, F] of the object slots, with the mixed hidden states [N, H] and mask sums
+    /// [N] its backward reads.
+    pub fn reconstruct(
+        &self,
+        g: &mut Graph,
+        h: &Tensor,
+        masks: &Tensor,
+        (ko, n): (usize, usize),
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (f, hw) = (self.f, self.h);
+        let mixed = g.tensor("gold.dec.mixed", &[n, hw])?;
+        let mix = recon_mix(ko, n, hw);
+        g.mix(
+            "gold.dec.mixed",
+            MixMode::Mix,
+            &mix,
+            masks,
+            h,
+            &mixed,
+            false,
+        )?;
+        let ones = g.input("gold.dec.ones", &[ko], &vec![1.0; ko])?;
+        let mask_sum = g.tensor("gold.dec.mask_sum", &[n])?;
+        let mut s = GemmShape::dense(1, n, ko, false, false);
+        s.off_b = n;
+        g.gemm(&s, &ones, masks, None, &mask_sum, "gold.dec.mask_sum")?;
+        let recon = g.tensor("gold.recon", &[n, f])?;
+        let s = GemmShape::dense(n, f, hw, false, true);
+        g.gemm(&s, &mixed, self.w, None, &recon, "gold.decoder_out")?;
+        let mut s = GemmShape::dense(n, f, 1, false, false);
+        s.accumulate = true;
+        g.gemm(&s, &mask_sum, self.b, None, &recon, "gold.decoder_out.bias")?;
+        Ok((recon, mixed, mask_sum))
+    }
+
+    /// ∂L/∂F̂ `drecon` [N, F] into the object slots' mask gradients (rows 1.. of `dmasks`
+    /// [K, N], written), the layer's parameter gradients (accumulated), and the mixture's
+    /// gradient ∂L/∂(Σ_k m_k h_k) [N, H], returned for [`Self::backward_alpha`].
+    pub fn backward_recon(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        h: &Tensor,
+        drecon: &Tensor,
+        dmasks: &Tensor,
+        grads: &GoldGrads,
+    ) -> Result<Tensor> {
+        let (f, hw) = (self.f, self.h);
+        let (ko, n) = (h.rows() / acts.mask_sum.numel(), acts.mask_sum.numel());
+        let lg = grads.linear(self.l)?;
+        let (dw, db) = (
+            &lg.weight[0],
+            lg.bias.as_ref().ok_or_else(|| {
+                Error::Invalid(format!(
+                    "GOLD decoder output `{}`: no bias gradient",
+                    self.l.name
+                ))
+            })?,
+        );
+        let d = "gold.d.decoder_out";
+        let dmixed = g.tensor("gold.d.dec.mixed", &[n, hw])?;
+        g.gemm(
+            &GemmShape::dense(n, hw, f, false, false),
+            drecon,
+            self.w,
+            None,
+            &dmixed,
+            d,
+        )?;
+        let mut s = GemmShape::dense(f, hw, n, true, false);
+        s.accumulate = true;
+        g.gemm(&s, drecon, &acts.mixed, None, dw, &format!("{d}.dW"))?;
+        let mut s = GemmShape::dense(f, 1, n, true, false);
+        s.accumulate = true;
+        g.gemm(&s, drecon, &acts.mask_sum, None, db, &format!("{d}.db"))?;
+        // ∂L/∂m_k = ⟨∂mixed, h_k⟩ + ⟨∂F̂, b_F⟩.
+        let dsum = g.tensor("gold.d.dec.mask_sum", &[n])?;
+        let s = GemmShape::dense(n, 1, f, false, false);
+        g.gemm(&s, drecon, self.b, None, &dsum, &format!("{d}.dsum"))?;
+        let mix = recon_mix(ko, n, hw);
+        g.mix(d, MixMode::WeightGrad, &mix, dmasks, h, &dmixed, false)?;
+        let ones = g.input("gold.d.dec.ones", &[ko], &vec![1.0; ko])?;
+        let mut s = GemmShape::dense(ko, n, 1, false, false);
+        s.off_c = n;
+        s.accumulate = true;
+        g.gemm(&s, &ones, &dsum, None, dmasks, &format!("{d}.dmasks"))?;
+        Ok(dmixed)
+    }
+
+    /// ∂L/∂h [(K − 1) · N, H] of the last hidden layer, written, from the mixture's
+    /// gradient and the alpha logits' (rows 1.. of `dalpha` [K, N]), with W_α's and b_α's
+    /// gradients accumulated.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_alpha(
+        &self,
+        g: &mut Graph,
+        h: &Tensor,
+        masks: &Tensor,
+        dmixed: &Tensor,
+        dalpha: &Tensor,
+        grads: &GoldGrads,
+        n: usize,
+    ) -> Result<Tensor> {
+        let (f, hw) = (self.f, self.h);
+        let rows = h.rows();
+        let ko = rows / n;
+        let lg = grads.linear(self.l)?;
+        let (dw, db) = (
+            &lg.weight[0],
+            lg.bias.as_ref().ok_or_else(|| {
+                Error::Invalid(format!(
+                    "GOLD decoder output `{}`: no bias gradient",
+                    self.l.name
+                ))
+            })?,
+        );
+        let d = "gold.d.decoder_out.alpha";
+        let dh = g.tensor("gold.d.dec.out", &h.shape)?;
+        let mix = recon_mix(ko, n, hw);
+        g.mix(d, MixMode::SlotGrad, &mix, masks, &dh, dmixed, false)?;
+        let mut s = GemmShape::dense(rows, hw, 1, false, false);
+        s.off_a = n;
+        s.off_b = f * hw;
+        s.accumulate = true;
+        g.gemm(&s, dalpha, self.w, None, &dh, &format!("{d}.dh"))?;
+        let mut s = GemmShape::dense(1, hw, rows, false, false);
+        s.off_a = n;
+        s.off_c = f * hw;
+        s.accumulate = true;
+        g.gemm(&s, dalpha, h, None, dw, &format!("{d}.dW"))?;
+        let ones = g.input("gold.d.dec.alpha_ones", &[rows], &vec![1.0; rows])?;
+        let mut s = GemmShape::dense(1, 1, rows, false, false);
+        s.off_a = n;
+        s.off_c = f;
+        s.accumulate = true;
+        g.gemm(&s, dalpha, &ones, None, db, &format!("{d}.db"))?;
+        Ok(dh)
+    }
+}
+
+/// The mixture of the object slots' hidden states [K − 1, N, H] by their masks (rows 1..
+/// of [K, N]).
+fn recon_mix(ko: usize, n: usize, h: usize) -> MixShape {
+    MixShape {
+        slots: ko,
+        n,
+        f: h,
+        ldx: h,
+        off_w: n,
+    }
+}
+
+/// F̂[p] = Σ_k m[k, p] f_k[p] over `slots` slots' decoder outputs [slots, N, F + 1] (the
+/// alpha logit last), their masks from element `off_w` of the masks [K, N].
+fn recon_shape(slots: usize, n: usize, f: usize, off_w: usize) -> MixShape {
+    MixShape {
+        slots,
+        n,
+        f,
+        ldx: f + 1,
+        off_w,
+    }
 }
 
 /// Gradient elements one `nn_clip` invocation reads (its constant of the same name).

@@ -15,9 +15,45 @@ use super::{
 use crate::error::{Error, Result};
 use crate::kernels::{
     NN_ACT_BWD, NN_AXPY, NN_COL2IM, NN_GRU_BWD, NN_KL, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD,
-    NN_REPARAM, NN_REPARAM_BWD, NN_SOFTMAX_BWD,
+    NN_MIX, NN_REPARAM, NN_REPARAM_BWD, NN_SOFTMAX_BWD,
 };
 use crate::recording::{grid, Dispatch};
+
+crate::push_constants! {
+    /// Mirror of `Push` in kernels/nn_mix.comp.
+    pub struct MixPush {
+        pub slots: u32,
+        pub n: u32,
+        pub f: u32,
+        pub ldx: u32,
+        pub off_w: u32,
+        pub mode: u32,
+        pub accumulate: u32,
+    }
+}
+
+/// What [`Graph::mix`] computes, for slot rows x [K, N, ldx] (the first F of each row
+/// mixed) and weights w [K, N]: kernels/nn_mix.comp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MixMode {
+    /// y [N, F] (+)= Σ_k w[k, p] x[k, p, ·].
+    Mix,
+    /// ∂x [K, N, ldx] (+)= w[k, p] ∂y[p, ·] (the columns past F untouched).
+    SlotGrad,
+    /// ∂w [K, N] (+)= Σ_j ∂y[p, j] x[k, p, j].
+    WeightGrad,
+}
+
+/// The shape of a [`Graph::mix`]: K slots of N rows, F mixed features of rows ldx apart,
+/// the weights from element `off_w` of their tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MixShape {
+    pub slots: usize,
+    pub n: usize,
+    pub f: usize,
+    pub ldx: usize,
+    pub off_w: usize,
+}
 
 crate::push_constants! {
     /// Mirror of `Push` in kernels/nn_act_bwd.comp.
@@ -815,6 +851,65 @@ impl<'c> Graph<'c> {
         };
         self.eltwise(name, dx.numel(), (dy, g, scale), None, Act::None, &dx, 0)?;
         Ok(dx)
+    }
+
+    /// The mixture of slot rows by weights, or one of its gradients ([`MixMode`]): `w` is
+    /// the weights (∂w for [`MixMode::WeightGrad`], written), `x` the rows (∂x for
+    /// [`MixMode::SlotGrad`], written), `y` the mixture (read as ∂y by both gradients,
+    /// written by [`MixMode::Mix`]). `accumulate` adds to the written tensor.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mix(
+        &mut self,
+        label: &str,
+        mode: MixMode,
+        s: &MixShape,
+        w: &Tensor,
+        x: &Tensor,
+        y: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        let op = format!("mix `{label}`");
+        if s.ldx < s.f {
+            return Err(Error::Invalid(format!(
+                "{op}: rows {} apart cannot hold {} features",
+                s.ldx, s.f
+            )));
+        }
+        Self::check_f32(w, &op)?;
+        Self::check_f32(x, &op)?;
+        Self::check_f32(y, &op)?;
+        Self::check_len(w, s.off_w + s.slots * s.n, &op)?;
+        Self::check_len(x, s.slots * s.n * s.ldx, &op)?;
+        Self::check_len(y, s.n * s.f, &op)?;
+        let items = match mode {
+            MixMode::Mix => s.n * s.f,
+            MixMode::SlotGrad => s.slots * s.n * s.f,
+            MixMode::WeightGrad => s.slots * s.n,
+        };
+        if items == 0 {
+            return Ok(());
+        }
+        // The extents above bound every index, so the u32 conversions of the sizes suffice.
+        u32_of("mix extent", s.slots * s.n * s.ldx)?;
+        self.rec.dispatch(
+            Dispatch::new(&NN_MIX)
+                .groups(grid(u32_of("groups", items.div_ceil(256))?))
+                .bind("w", &w.buf)
+                .bind("x", &x.buf)
+                .bind("y", &y.buf)
+                .push(&MixPush {
+                    slots: s.slots as u32,
+                    n: s.n as u32,
+                    f: s.f as u32,
+                    ldx: s.ldx as u32,
+                    off_w: u32_of("off_w", s.off_w)?,
+                    mode: mode as u32,
+                    accumulate: accumulate as u32,
+                })
+                .label(format!("nn_mix {label}"))
+                .items((s.slots * s.n * s.f) as u64),
+        );
+        Ok(())
     }
 
     /// y[off_y + i] += alpha · x[off_x + i], i < n, in place.

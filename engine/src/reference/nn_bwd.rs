@@ -415,3 +415,51 @@ pub fn reparam_backward(
         *d = (*d as f64 + g) as f32;
     }
 }
+
+/// CPU twin of [`crate::nn::Graph::mix`] (kernels/nn_mix.comp): the mixture y [N, F] of
+/// slot rows x [K, N, ldx] by weights w (from `off_w`), or a gradient, with the same
+/// summation order as the kernel.
+pub fn mix(
+    mode: crate::nn::backward::MixMode,
+    s: &crate::nn::backward::MixShape,
+    w: &mut [f32],
+    x: &mut [f32],
+    y: &mut [f32],
+    accumulate: bool,
+) {
+    use crate::nn::backward::MixMode;
+    let (k, n, f, ldx) = (s.slots, s.n, s.f, s.ldx);
+    match mode {
+        MixMode::Mix => {
+            for p in 0..n {
+                for j in 0..f {
+                    let mut acc = if accumulate { y[p * f + j] } else { 0.0 };
+                    for kk in 0..k {
+                        acc = w[s.off_w + kk * n + p].mul_add(x[(kk * n + p) * ldx + j], acc);
+                    }
+                    y[p * f + j] = acc;
+                }
+            }
+        }
+        MixMode::SlotGrad => {
+            for kp in 0..k * n {
+                for j in 0..f {
+                    let v = w[s.off_w + kp] * y[(kp % n) * f + j];
+                    let xi = kp * ldx + j;
+                    x[xi] = if accumulate { x[xi] + v } else { v };
+                }
+            }
+        }
+        MixMode::WeightGrad => {
+            for kp in 0..k * n {
+                let p = kp % n;
+                let mut acc = 0.0f32;
+                for j in 0..f {
+                    acc = y[p * f + j].mul_add(x[kp * ldx + j], acc);
+                }
+                let wi = s.off_w + kp;
+                w[wi] = if accumulate { w[wi] + acc } else { acc };
+            }
+        }
+    }
+}
