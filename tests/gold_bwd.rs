@@ -538,3 +538,123 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
     drop((opt, grads, params, model));
     finish(ctx);
 }
+
+/// A recorded batch step (`GoldStepper`, re-run while its setting holds) against the same
+/// step recorded per image (one graph and program per image, gradients accumulated, then
+/// the optimiser): the same kernels in the same order, so parameters and losses agree to
+/// the last bits the summation order leaves. Worst measured 0 (bit-equal); the bound
+/// leaves room for a reordered reduction.
+const STEP_TOL: f64 = 1e-6;
+
+#[test]
+fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
+    use sago_engine::gold::step::{GoldStepper, StepImage, StepSetting};
+    use sago_engine::gold::train::GoldOptimizer;
+    use sago_engine::optim::AdamConfig;
+    let ctx = context();
+    let cfg = train_config();
+    let w = random_weights(&cfg, 41);
+    let adam = AdamConfig {
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+    };
+    let new_parts = || {
+        let model = GoldTrainable::upload(&ctx, &w).unwrap();
+        let grads = model.grads(&ctx).unwrap();
+        let opt = GoldOptimizer::new(&ctx, &model, &grads, adam, Some(0.05)).unwrap();
+        (model, grads, opt)
+    };
+    let (m, g, o) = new_parts();
+    let mut stepper = GoldStepper::new(m, g, o);
+    let (model, grads, opt) = new_parts();
+    let s = cfg.image_size;
+    let mut rr = rng(42);
+    let lw = LossWeights::default();
+    let lr = (1e-3f32, 2e-3f32);
+    // Sampled and deterministic forwards and a fresh initial draw, as training mixes them.
+    let draws = vec![(Some(7u32), None), (None, Some(9u32)), (Some(11), None)];
+    for (t, tau) in [(1u32, 0.7f32), (2, 0.7), (3, 0.4)] {
+        let images: Vec<Vec<f32>> = (0..draws.len())
+            .map(|_| (0..3 * s * s).map(|_| rr.gen_range(0.0f32..1.0)).collect())
+            .collect();
+        let batch: Vec<StepImage> = images
+            .iter()
+            .map(|im| StepImage {
+                image: im,
+                h: s,
+                w: s,
+                target: None,
+            })
+            .collect();
+        let setting = StepSetting {
+            tau,
+            draws: draws.clone(),
+            loss: lw,
+        };
+        let got = stepper.step(&ctx, &batch, &setting, t, lr).unwrap();
+        // The same step one image at a time.
+        let scale = 1.0 / draws.len() as f32;
+        let mut want_losses = vec![];
+        for (b, (im, &(seed, init))) in images.iter().zip(&draws).enumerate() {
+            let mut gr = Graph::new(&ctx).unwrap();
+            if b == 0 {
+                grads.zero(&mut gr.rec);
+            }
+            let img = gr.input("img", &[1, 3, s, s], im).unwrap();
+            let acts = model
+                .forward_target(&mut gr, &img, None, tau, seed, init)
+                .unwrap();
+            let parts = model.backward(&mut gr, &acts, &grads, &lw, scale).unwrap();
+            let prog = ctx.build(&gr.rec).unwrap();
+            ctx.run(&prog).unwrap();
+            want_losses.push(parts.read(&ctx, &acts, &lw).unwrap());
+        }
+        let norm = opt.step(&ctx, t, lr).unwrap();
+        assert_eq!(got.grad_norm, norm, "step {t}: gradient norms");
+        for (a, b) in got.losses.iter().zip(&want_losses) {
+            let e = (a.total - b.total).abs() / b.total.abs().max(1.0);
+            assert!(
+                e <= STEP_TOL,
+                "step {t}: loss {} against {}",
+                a.total,
+                b.total
+            );
+        }
+        let mut worst = 0.0f64;
+        for (pa, pb) in stepper.opt.params.iter().zip(&opt.params) {
+            let (a, b) = (
+                pa.tensor.download(&ctx).unwrap(),
+                pb.tensor.download(&ctx).unwrap(),
+            );
+            for (x, y) in a.iter().zip(&b) {
+                worst = worst.max((*x as f64 - *y as f64).abs() / y.abs().max(1.0) as f64);
+            }
+        }
+        assert!(
+            worst <= STEP_TOL,
+            "step {t}: parameters differ by {worst:.2e}"
+        );
+        // Steps 1 and 2 share a setting: one recording; τ changes at step 3: a second.
+        let want_recordings = if t < 3 { 1 } else { 2 };
+        assert_eq!(stepper.recordings, want_recordings, "step {t}");
+    }
+    assert!(stepper.recorded_bytes() > 0);
+    // A batch whose images disagree with the noise draws is refused, not run.
+    let im = vec![0.5f32; 3 * s * s];
+    let one = [StepImage {
+        image: &im,
+        h: s,
+        w: s,
+        target: None,
+    }];
+    let setting = StepSetting {
+        tau: 0.7,
+        draws: draws.clone(),
+        loss: lw,
+    };
+    let err = stepper.step(&ctx, &one, &setting, 4, lr).unwrap_err();
+    assert!(err.to_string().contains("noise draws"), "{err}");
+    drop((stepper, opt, grads, model));
+    finish(ctx);
+}

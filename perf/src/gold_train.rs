@@ -66,6 +66,7 @@ fn by_kernel(p: &PerfCounters) -> PerfCounters {
 pub fn run(
     preset_name: &str,
     config: Option<&std::path::Path>,
+    options: Option<&std::path::Path>,
     steps: u32,
     batch: u32,
     labels: bool,
@@ -106,12 +107,21 @@ pub fn run(
         views
     };
     let ctx = Context::new()?;
+    // The device's FMA ceiling, measured in this run, for the GEMMs' share of it.
+    let fma_gflops = crate::raster::device_fma(&ctx)?;
+    let base: TrainOptions = match options {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?
+        }
+        None => TrainOptions::default(),
+    };
     let opts = TrainOptions {
         steps: steps + 1,
         batch,
-        ..TrainOptions::default()
+        ..base
     };
-    let (images, secs, first, last, perf) = {
+    let (images, secs, first, last, perf, recordings, step_bytes) = {
         let mut t = Trainer::new(&ctx, cfg.clone(), opts)?;
         // One step to create the pipelines, then the timed steps.
         let r0 = t.step(&views)?;
@@ -128,6 +138,8 @@ pub fn run(
             r0.loss,
             last,
             ctx.perf(),
+            t.stepper.recordings,
+            t.stepper.recorded_bytes(),
         )
     };
     ctx.close()?;
@@ -139,6 +151,16 @@ pub fn run(
         .iter()
         .map(|(_, s)| s.iter().product::<usize>())
         .sum::<usize>();
+    // The GEMMs' rate over their own device time (items are FLOPs), against the ceiling.
+    let (gemm_flops, gemm_ns) = perf
+        .kernels
+        .iter()
+        .filter(|(label, _)| label.starts_with("nn_gemm"))
+        .fold((0.0, 0.0), |(f, t), (_, c)| {
+            (f + c.items as f64, t + c.total_ns)
+        });
+    let gemm_gflops = gemm_flops / gemm_ns.max(1.0);
+    let gemm_share = gemm_ns / perf.total_ns().max(1.0);
     if !(last.is_finite() && first.is_finite()) {
         return Err(format!("non-finite loss: {first} → {last}").into());
     }
@@ -149,7 +171,10 @@ pub fn run(
                 "batch": views.len(), "steps": steps, "images": images, "seconds": secs,
                 "images_per_second": ips, "device_ms": device_ms,
                 "device_ms_per_image": device_ms / images.max(1) as f64,
-                "loss_first": first, "loss_last": last, "kernels": grouped.json()})
+                "loss_first": first, "loss_last": last, "fma_gflops": fma_gflops,
+                "gemm_gflops": gemm_gflops, "gemm_of_fma": gemm_gflops / fma_gflops,
+                "gemm_share_of_device_time": gemm_share, "recordings": recordings,
+                "step_program_bytes": step_bytes, "kernels": grouped.json()})
         );
     } else {
         let info = Context::new().ok().map(|c| {
@@ -164,6 +189,13 @@ pub fn run(
             info.unwrap_or_default(),
             views.len(),
             device_ms / images.max(1) as f64
+        );
+        println!(
+            "GEMMs {:.1}% of device time at {gemm_gflops:.1} GFLOP/s = {:.1}% of the FMA ceiling ({fma_gflops:.1} GFLOP/s, this run); step recorded {recordings}× for {} steps, its program {:.1} MB",
+            100.0 * gemm_share,
+            100.0 * gemm_gflops / fma_gflops,
+            steps + 1,
+            step_bytes as f64 / 1e6
         );
         print!("{}", grouped.table());
         if labels {

@@ -144,6 +144,11 @@ enum Cmd {
         /// replaces the preset.
         #[arg(long)]
         config: Option<std::path::PathBuf>,
+        /// Training options JSON (TrainOptions fields, as `sago-gold train --options`):
+        /// whether the forward is sampled and how τ moves decide how often the step is
+        /// recorded. Default: TrainOptions' defaults (sampled).
+        #[arg(long)]
+        options: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 4)]
         steps: u32,
         #[arg(long, default_value_t = 2)]
@@ -429,6 +434,7 @@ fn main() {
         Cmd::GoldTrain {
             preset,
             config,
+            options,
             steps,
             batch,
             labels,
@@ -436,6 +442,7 @@ fn main() {
         } => gold_train::run(
             &preset,
             config.as_deref(),
+            options.as_deref(),
             steps.max(1),
             batch.max(1),
             labels,

@@ -16,9 +16,9 @@ use rand::{Rng, SeedableRng};
 use sago_datasets::container::SceneFile;
 use sago_datasets::stream::SceneStream;
 use sago_engine::gold::safetensors::{self, HostTensor};
+use sago_engine::gold::step::{GoldStepper, StepImage, StepSetting};
 use sago_engine::gold::train::{
-    download_params, init_weights, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown,
-    LossWeights,
+    download_params, init_weights, GoldOptimizer, GoldTrainable, LossWeights,
 };
 use sago_engine::gold::{GoldConfig, GoldWeights, CONFIG_KEY};
 use sago_engine::nn::{Graph, Tensor};
@@ -787,13 +787,12 @@ fn e(err: sago_engine::Error) -> String {
     err.to_string()
 }
 
-/// The training session: device model, gradients, optimiser and state.
+/// The training session: the engine's recorded step (model, gradients, optimiser) and
+/// the run's state.
 pub struct Trainer<'c> {
     ctx: &'c Context,
     pub config: GoldConfig,
-    pub model: GoldTrainable,
-    grads: GoldGrads,
-    opt: GoldOptimizer,
+    pub stepper: GoldStepper,
     pub state: TrainState,
 }
 
@@ -866,9 +865,7 @@ impl<'c> Trainer<'c> {
         Ok(Trainer {
             ctx,
             config: w.config.clone(),
-            model,
-            grads,
-            opt,
+            stepper: GoldStepper::new(model, grads, opt),
             state: TrainState {
                 options,
                 step: 0,
@@ -911,7 +908,7 @@ impl<'c> Trainer<'c> {
     /// temperature at this step (what validation and training used), so that inference
     /// runs the model at the temperature it learned.
     pub fn weights(&self) -> Res<GoldWeights> {
-        let tensors = download_params(self.ctx, &self.opt.params).map_err(e)?;
+        let tensors = download_params(self.ctx, &self.stepper.opt.params).map_err(e)?;
         let mut cfg = self.config.clone();
         cfg.tau = self.state.options.tau(self.state.step);
         GoldWeights::new(cfg, tensors, "trained").map_err(e)
@@ -919,8 +916,8 @@ impl<'c> Trainer<'c> {
 
     /// Writes the checkpoint (weights, moments, state) atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Res<()> {
-        let mut tensors = download_params(self.ctx, &self.opt.params).map_err(e)?;
-        for (p, st) in self.opt.params.iter().zip(&self.opt.states) {
+        let mut tensors = download_params(self.ctx, &self.stepper.opt.params).map_err(e)?;
+        for (p, st) in self.stepper.opt.params.iter().zip(&self.stepper.opt.states) {
             for (kind, buf) in [("m", &st.m), ("v", &st.v)] {
                 let data: Vec<f32> = self.ctx.download_vec(buf, st.count as usize).map_err(e)?;
                 tensors.insert(
@@ -945,68 +942,44 @@ impl<'c> Trainer<'c> {
         crate::write_atomic(path, &bytes).map_err(|err| format!("{}: {err}", path.display()))
     }
 
-    /// Forward + backward of one image into the gradients (zeroed first when `first`);
-    /// returns its loss.
-    fn accumulate(
-        &self,
-        v: &PooledView,
-        first: bool,
-        tau: f32,
-        seed: Option<u32>,
-        init: Option<u32>,
-        scale: f32,
-    ) -> Res<LossBreakdown> {
-        let lw = self.state.options.loss_weights();
-        let mut g = Graph::new(self.ctx).map_err(e)?;
-        if first {
-            self.grads.zero(&mut g.rec);
-        }
-        let (img, target) = v.inputs(&mut g, "gold.train", self.config.feat)?;
-        let acts = self
-            .model
-            .forward_target(&mut g, &img, target.as_ref(), tau, seed, init)
-            .map_err(e)?;
-        let parts = self
-            .model
-            .backward(&mut g, &acts, &self.grads, &lw, scale)
-            .map_err(e)?;
-        let prog = self.ctx.build(&g.rec).map_err(e)?;
-        self.ctx.run(&prog).map_err(e)?;
-        parts.read(self.ctx, &acts, &lw).map_err(e)
-    }
-
-    /// One optimisation step on a batch of views.
+    /// One optimisation step on a batch of views (the engine's [`GoldStepper`]).
     pub fn step(&mut self, batch: &[PooledView]) -> Res<StepRecord> {
         let o = &self.state.options;
         let step = self.state.step;
         let tau = o.tau(step);
         let lrf = o.lr_factor(step);
         let (lr_e, lr_d) = (o.lr_encoder * lrf, o.lr_decoder * lrf);
-        let sampled = o.sampled;
         let base = (o.seed as u32) ^ step.wrapping_mul(0x9e37_79b9);
-        let scale = 1.0 / batch.len() as f32;
-        let mut sum = LossBreakdown::default();
-        for (b, v) in batch.iter().enumerate() {
-            let draw = sago_engine::nn::random::hash(base ^ b as u32);
-            let seed = sampled.then_some(draw);
-            // `check` allows init_noise only unsampled: a sampled forward draws its initial
-            // slots from its own seed.
-            let init = o.init_noise.then_some(draw ^ 0x1d17_5eed);
-            let l = self.accumulate(v, b == 0, tau, seed, init, scale)?;
-            sum.rec += l.rec * scale as f64;
-            sum.reg += l.reg * scale as f64;
-            sum.kl_ext += l.kl_ext * scale as f64;
-            sum.kl_bck += l.kl_bck * scale as f64;
-            sum.kl_gamma += l.kl_gamma * scale as f64;
-            sum.total += l.total * scale as f64;
-        }
-        if !sum.total.is_finite() {
-            return Err(format!(
-                "training step {step}: the loss is not finite ({:?})",
-                sum
-            ));
-        }
-        let grad_norm = self.opt.step(self.ctx, step + 1, (lr_e, lr_d)).map_err(e)?;
+        let draws = (0..batch.len())
+            .map(|b| {
+                let draw = sago_engine::nn::random::hash(base ^ b as u32);
+                // `check` allows init_noise only unsampled: a sampled forward draws its
+                // initial slots from its own seed.
+                (
+                    o.sampled.then_some(draw),
+                    o.init_noise.then_some(draw ^ 0x1d17_5eed),
+                )
+            })
+            .collect();
+        let setting = StepSetting {
+            tau,
+            draws,
+            loss: o.loss_weights(),
+        };
+        let images: Vec<StepImage> = batch
+            .iter()
+            .map(|v| StepImage {
+                image: &v.image,
+                h: v.h,
+                w: v.w,
+                target: v.target.as_deref(),
+            })
+            .collect();
+        let r = self
+            .stepper
+            .step(self.ctx, &images, &setting, step + 1, (lr_e, lr_d))
+            .map_err(|err| format!("training step {step}: {err}"))?;
+        let sum = r.mean;
         self.state.step += 1;
         let rec = StepRecord {
             step,
@@ -1014,7 +987,7 @@ impl<'c> Trainer<'c> {
             rec: sum.rec,
             kl: sum.kl_ext + sum.kl_bck + sum.kl_gamma,
             reg: sum.reg,
-            grad_norm,
+            grad_norm: r.grad_norm,
             lr_factor: lrf,
             tau,
             rec_vs_cell_mean: self
@@ -1055,6 +1028,7 @@ impl<'c> Trainer<'c> {
                 let mut g = Graph::new(self.ctx).map_err(e)?;
                 let (img, target) = pv.inputs(&mut g, "gold.val", cfg.feat)?;
                 let acts = self
+                    .stepper
                     .model
                     .forward_target(&mut g, &img, target.as_ref(), tau, None, None)
                     .map_err(e)?;

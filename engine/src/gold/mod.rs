@@ -34,6 +34,7 @@ pub fn init_seed(seed: Option<u32>) -> u32 {
 
 pub mod effnet;
 pub mod safetensors;
+pub mod step;
 pub mod train;
 pub mod vit;
 

@@ -275,37 +275,84 @@ impl LossBreakdown {
 impl LossParts {
     /// Reads the KL values and the reconstruction terms back (after the program ran).
     pub fn read(&self, ctx: &Context, acts: &TrainActs, lw: &LossWeights) -> Result<LossBreakdown> {
-        let sum =
-            |t: &Tensor| -> Result<f64> { Ok(t.download(ctx)?.iter().map(|&v| v as f64).sum()) };
         let target = acts.target()?.download(ctx)?;
         let recon = acts.recon.download(ctx)?;
-        let out_bck = acts.out_bck.download(ctx)?;
-        let f = acts.recon.cols();
-        let rec: f64 = recon
+        let out_bck = match acts.bck {
+            Some(_) => Some(acts.out_bck.download(ctx)?),
+            None => None,
+        };
+        let kl_bck = match &self.kl_bck {
+            Some(t) => Some(t.download(ctx)?),
+            None => None,
+        };
+        Ok(LossBreakdown::of_values(
+            &LossValues {
+                target: &target,
+                recon: &recon,
+                out_bck: out_bck.as_deref(),
+                kl: [
+                    &self.kl_ext.download(ctx)?,
+                    kl_bck.as_deref().unwrap_or(&[]),
+                    &self.kl_gamma.download(ctx)?,
+                ],
+            },
+            lw,
+        ))
+    }
+
+    /// The tensors [`LossBreakdown::of_values`] reads, in the order of [`LossValues`]:
+    /// the target, recon, the background output (with a background), the three KLs
+    /// (kl_bck only with a background).
+    pub fn tensors<'a>(&'a self, acts: &'a TrainActs) -> Result<Vec<&'a Tensor>> {
+        let mut v = vec![acts.target()?, &acts.recon];
+        if acts.bck.is_some() {
+            v.push(&acts.out_bck);
+        }
+        v.push(&self.kl_ext);
+        if let Some(t) = &self.kl_bck {
+            v.push(t);
+        }
+        v.push(&self.kl_gamma);
+        Ok(v)
+    }
+}
+
+/// What one image's loss is computed from on the host: the target [N, F], F̂ [N, F], the
+/// background decoder's output [N, F + 1] (None without a background) and the per-row
+/// KL values (extrinsic, background (empty without one), identity).
+pub struct LossValues<'a> {
+    pub target: &'a [f32],
+    pub recon: &'a [f32],
+    pub out_bck: Option<&'a [f32]>,
+    pub kl: [&'a [f32]; 3],
+}
+
+impl LossBreakdown {
+    /// The loss of one image from its values.
+    pub fn of_values(v: &LossValues, lw: &LossWeights) -> Self {
+        let rec: f64 = v
+            .recon
             .iter()
-            .zip(&target)
+            .zip(v.target)
             .map(|(&a, &b)| (a as f64 - b as f64).powi(2))
             .sum();
         // The background decoder's own reconstruction; without a background there is no
         // decoder to pull (its constant output has no parameters), so no term.
-        let reg: f64 = match acts.bck {
-            Some(_) => target
-                .iter()
-                .enumerate()
-                .map(|(i, &t)| (out_bck[(i / f) * (f + 1) + i % f] as f64 - t as f64).powi(2))
-                .sum(),
+        let reg: f64 = match v.out_bck {
+            Some(out) => {
+                // out_bck is [N, F + 1] and the target [N, F]: N = out − target.
+                let n = out.len().saturating_sub(v.target.len());
+                let f = v.target.len() / n.max(1);
+                v.target
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &t)| (out[(i / f) * (f + 1) + i % f] as f64 - t as f64).powi(2))
+                    .sum()
+            }
             None => 0.0,
         };
-        let kl_bck = match &self.kl_bck {
-            Some(t) => sum(t)?,
-            None => 0.0,
-        };
-        Ok(LossBreakdown::new(
-            rec,
-            [sum(&self.kl_ext)?, kl_bck, sum(&self.kl_gamma)?],
-            reg,
-            lw,
-        ))
+        let sum = |x: &[f32]| -> f64 { x.iter().map(|&a| a as f64).sum() };
+        LossBreakdown::new(rec, [sum(v.kl[0]), sum(v.kl[1]), sum(v.kl[2])], reg, lw)
     }
 }
 

@@ -123,6 +123,16 @@ pub struct Program {
 }
 
 impl Program {
+    /// Bytes of the distinct buffers the program binds or copies (its working memory).
+    pub fn kept_bytes(&self) -> u64 {
+        let mut seen = std::collections::HashSet::new();
+        self._keep
+            .iter()
+            .filter(|b| seen.insert(std::sync::Arc::as_ptr(&b.inner)))
+            .map(|b| b.size())
+            .sum()
+    }
+
     /// Bytes copied by read-back `rb` in the last run.
     pub fn read(&self, rb: ReadBack) -> Result<Vec<u8>> {
         let (buf, len) = self.readbacks.get(rb.0).ok_or_else(|| {

@@ -1,0 +1,255 @@
+//! One GOLD training step of a mini-batch, recorded once: every image's forward, loss and
+//! backward into the gradients, then ∞-norm clipping and Adam ([`GoldOptimizer`]), as
+//! [`crate::Fitter`] records a fit's view programs. The images and targets live in
+//! host-visible tensors that each step overwrites; the program is re-run as long as what
+//! its push constants hold is unchanged (the batch size, the Gumbel temperature τ, each
+//! image's noise seeds and the loss weights) and recorded anew when any changes: a
+//! schedule that anneals τ or a sampled forward records while they move. The bundled
+//! recipe (τ fixed, no sampling) records once.
+//!
+//! Memory: the program keeps every image's activations, so a batch of B holds B images'
+//! activations at once (one forward's activations each; `sago-bench gold-train` reports
+//! the size).
+
+use super::train::{
+    GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues, LossWeights,
+};
+use crate::error::{Error, Result};
+use crate::nn::{DType, Graph, Tensor};
+use crate::recording::ReadBack;
+use crate::vk::{Context, MemoryLocation, Program};
+
+/// One image of a batch: the image [3, H, W] in [0, 1] and, for backbone `cached`, its
+/// target [N, F].
+#[derive(Clone, Copy, Debug)]
+pub struct StepImage<'a> {
+    pub image: &'a [f32],
+    pub h: usize,
+    pub w: usize,
+    pub target: Option<&'a [f32]>,
+}
+
+/// What a recorded step's push constants hold besides the shapes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepSetting {
+    /// The Gumbel-softmax temperature.
+    pub tau: f32,
+    /// Per image: the noise seed (None: deterministic) and the initial slots' seed.
+    pub draws: Vec<(Option<u32>, Option<u32>)>,
+    pub loss: LossWeights,
+}
+
+/// The image side (H, W) and the target's rows × width of a batch's images.
+type Shapes = ((usize, usize), Option<(usize, usize)>);
+
+struct Recorded {
+    setting: StepSetting,
+    shapes: Shapes,
+    inputs: Vec<(Tensor, Option<Tensor>)>,
+    /// Per image: whether it has a background, and the read-backs of
+    /// [`LossParts::tensors`], which the program copies out as it ends.
+    reads: Vec<(bool, Vec<ReadBack>)>,
+    prog: Program,
+}
+
+/// The losses of a step and the gradients' ∞-norm before clipping.
+#[derive(Clone, Debug)]
+pub struct StepResult {
+    pub losses: Vec<LossBreakdown>,
+    /// The batch mean of every term.
+    pub mean: LossBreakdown,
+    pub grad_norm: f32,
+}
+
+/// The model, its gradients, the optimiser and the recorded step.
+pub struct GoldStepper {
+    pub model: GoldTrainable,
+    pub grads: GoldGrads,
+    pub opt: GoldOptimizer,
+    recorded: Option<Recorded>,
+    /// How many times a step was recorded (the benchmark reports it).
+    pub recordings: usize,
+}
+
+fn host_tensor(ctx: &Context, name: &str, shape: &[usize]) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    Ok(Tensor {
+        name: name.to_string(),
+        buf: ctx.buffer(name, (n * 4) as u64, MemoryLocation::Upload)?,
+        shape: shape.to_vec(),
+        dtype: DType::F32,
+    })
+}
+
+impl GoldStepper {
+    pub fn new(model: GoldTrainable, grads: GoldGrads, opt: GoldOptimizer) -> Self {
+        GoldStepper {
+            model,
+            grads,
+            opt,
+            recorded: None,
+            recordings: 0,
+        }
+    }
+
+    fn shapes(&self, batch: &[StepImage]) -> Result<Shapes> {
+        let first = batch
+            .first()
+            .ok_or_else(|| Error::Invalid("GOLD training step: an empty batch".into()))?;
+        let cfg = &self.model.model.config;
+        let f = cfg.feat;
+        let side = |img: &StepImage| -> Result<(usize, usize)> {
+            if img.image.len() != 3 * img.h * img.w || img.h * img.w == 0 {
+                return Err(Error::Invalid(format!(
+                    "GOLD training step: an image of {} values is not [3, {}, {}]",
+                    img.image.len(),
+                    img.h,
+                    img.w
+                )));
+            }
+            Ok((img.h, img.w))
+        };
+        let target = |img: &StepImage| -> Result<Option<(usize, usize)>> {
+            match img.target {
+                Some(t) if f == 0 || t.len() % f != 0 => Err(Error::Invalid(format!(
+                    "GOLD training step: a target of {} values is not rows of feat = {f}",
+                    t.len()
+                ))),
+                Some(t) => Ok(Some((t.len() / f, f))),
+                None => Ok(None),
+            }
+        };
+        let shapes = (side(first)?, target(first)?);
+        for img in batch {
+            if (side(img)?, target(img)?) != shapes {
+                return Err(Error::Invalid(
+                    "GOLD training step: the batch's images differ in size or target".into(),
+                ));
+            }
+        }
+        Ok(shapes)
+    }
+
+    fn record(&self, ctx: &Context, setting: &StepSetting, shapes: Shapes) -> Result<Recorded> {
+        let b = setting.draws.len();
+        let scale = 1.0 / b as f32;
+        let mut g = Graph::new(ctx)?;
+        self.grads.zero(&mut g.rec);
+        let ((h, w), target) = shapes;
+        let (mut inputs, mut reads) = (vec![], vec![]);
+        for (i, &(seed, init)) in setting.draws.iter().enumerate() {
+            let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
+            let tgt = match target {
+                Some((n, f)) => Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?),
+                None => None,
+            };
+            let a =
+                self.model
+                    .forward_target(&mut g, &img, tgt.as_ref(), setting.tau, seed, init)?;
+            let parts: LossParts =
+                self.model
+                    .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
+            let rb = parts
+                .tensors(&a)?
+                .iter()
+                .map(|t| g.rec.read_back(&t.buf.slice(0..4 * t.numel() as u64)))
+                .collect();
+            reads.push((a.bck.is_some(), rb));
+            inputs.push((img, tgt));
+        }
+        let prog = ctx.build(&g.rec)?;
+        Ok(Recorded {
+            setting: setting.clone(),
+            shapes,
+            inputs,
+            reads,
+            prog,
+        })
+    }
+
+    /// One optimisation step `t` (1-based) on `batch` at learning rates (encoder,
+    /// decoder): the gradients of the batch mean loss, then Adam. Records the step when
+    /// it has none for this setting. A non-finite loss is an error before the parameters
+    /// move.
+    pub fn step(
+        &mut self,
+        ctx: &Context,
+        batch: &[StepImage],
+        setting: &StepSetting,
+        t: u32,
+        lr: (f32, f32),
+    ) -> Result<StepResult> {
+        if setting.draws.len() != batch.len() {
+            return Err(Error::Invalid(format!(
+                "GOLD training step: {} images but {} noise draws",
+                batch.len(),
+                setting.draws.len()
+            )));
+        }
+        let shapes = self.shapes(batch)?;
+        let stale = match &self.recorded {
+            Some(r) => r.setting != *setting || r.shapes != shapes,
+            None => true,
+        };
+        if stale {
+            // Drop the old program (and its activations) before recording the next.
+            self.recorded = None;
+            self.recorded = Some(self.record(ctx, setting, shapes)?);
+            self.recordings += 1;
+        }
+        let r = self.recorded.as_ref().expect("recorded above");
+        for (img, (ti, tt)) in batch.iter().zip(&r.inputs) {
+            ti.buf.write_mapped(0, bytemuck::cast_slice(img.image))?;
+            if let (Some(t), Some(tt)) = (img.target, tt) {
+                tt.buf.write_mapped(0, bytemuck::cast_slice(t))?;
+            }
+        }
+        ctx.run(&r.prog)?;
+        let scale = 1.0 / batch.len() as f64;
+        let mut mean = LossBreakdown::default();
+        let mut losses = vec![];
+        for (with_bck, rb) in &r.reads {
+            let vals: Vec<Vec<f32>> = rb
+                .iter()
+                .map(|&b| Ok(bytemuck::pod_collect_to_vec(&r.prog.read(b)?)))
+                .collect::<Result<_>>()?;
+            let (out_bck, kl) = match with_bck {
+                true => (
+                    Some(vals[2].as_slice()),
+                    [&vals[3][..], &vals[4][..], &vals[5][..]],
+                ),
+                false => (None, [&vals[2][..], &[][..], &vals[3][..]]),
+            };
+            let values = LossValues {
+                target: &vals[0],
+                recon: &vals[1],
+                out_bck,
+                kl,
+            };
+            let l = LossBreakdown::of_values(&values, &setting.loss);
+            mean.rec += l.rec * scale;
+            mean.reg += l.reg * scale;
+            mean.kl_ext += l.kl_ext * scale;
+            mean.kl_bck += l.kl_bck * scale;
+            mean.kl_gamma += l.kl_gamma * scale;
+            mean.total += l.total * scale;
+            losses.push(l);
+        }
+        if !mean.total.is_finite() {
+            return Err(Error::Invalid(format!(
+                "GOLD training step {t}: the loss is not finite ({mean:?})"
+            )));
+        }
+        let grad_norm = self.opt.step(ctx, t, lr)?;
+        Ok(StepResult {
+            losses,
+            mean,
+            grad_norm,
+        })
+    }
+
+    /// Bytes of the recorded step's activations and inputs (0 before the first step).
+    pub fn recorded_bytes(&self) -> u64 {
+        self.recorded.as_ref().map_or(0, |r| r.prog.kept_bytes())
+    }
+}
