@@ -351,7 +351,7 @@ fn fd_check_target(
     let image: Vec<f32> = (0..3 * h * wd).map(|_| rr.gen_range(0.0f32..1.0)).collect();
     let model = GoldTrainable::upload(&ctx, &w).unwrap();
     let grads = model.grads(&ctx).unwrap();
-    let params = model.params();
+    let params = model.params().unwrap();
     for &(seed, coords) in modes {
         let mut g = Graph::new(&ctx).unwrap();
         grads.zero(&mut g.rec);
@@ -470,7 +470,7 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
     let w = random_weights(&cfg, 31);
     let model = GoldTrainable::upload(&ctx, &w).unwrap();
     let grads = model.grads(&ctx).unwrap();
-    let params = model.params();
+    let params = model.params().unwrap();
     // Random gradients with one large entry, so the clip engages (norm 3 → factor 0.05/3).
     // It is the last element of the largest tensor, past the first workgroup's span of
     // `nn_clip`, so an element the norm pass skips shows as a wrong norm.
@@ -656,5 +656,86 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
     let err = stepper.step(&ctx, &one, &setting, 4, lr).unwrap_err();
     assert!(err.to_string().contains("noise draws"), "{err}");
     drop((stepper, opt, grads, model));
+    finish(ctx);
+}
+
+/// The parameter table is the one list: for configurations that add and drop tensors
+/// (background, relative positions or the table, learned slots, cached features without
+/// the CNN), the trainable parameters are exactly its rows in its order, their row blocks
+/// tile each tensor, every device tensor the upload names is one of its rows, and
+/// `init_weights` starts each row as its initialiser says.
+#[test]
+fn parameters_and_initial_weights_follow_the_parameter_table() {
+    use sago_engine::gold::train::init_weights;
+    use sago_engine::gold::{Init, ParamGroup};
+    let ctx = context();
+    let base = train_config();
+    let configs = [
+        base.clone(),
+        GoldConfig {
+            background: false,
+            rel_pos: true,
+            ..base.clone()
+        },
+        GoldConfig {
+            learned_slots: true,
+            ..base.clone()
+        },
+        feature_input_config(base.clone()).0,
+    ];
+    for cfg in configs {
+        let table = cfg.param_table().unwrap();
+        let names: Vec<&str> = table.iter().map(|p| p.name.as_str()).collect();
+        let mut unique = names.clone();
+        unique.sort();
+        unique.dedup();
+        assert_eq!(unique.len(), names.len(), "names repeat");
+        let w = init_weights(&cfg, 5).unwrap();
+        assert_eq!(w.tensors.len(), table.len());
+        for p in &table {
+            let data = &w.tensors[&p.name].data;
+            assert_eq!(data.len(), p.shape.iter().product::<usize>(), "{}", p.name);
+            let group = match p.name.starts_with("ocl_encoder") {
+                true => ParamGroup::Encoder,
+                false => ParamGroup::Decoder,
+            };
+            assert_eq!(p.group, group, "{}", p.name);
+            match p.init {
+                Init::Const(v) => assert!(data.iter().all(|&x| x == v), "{}", p.name),
+                Init::Uniform { gain } => {
+                    let fan: usize = p.shape[1..].iter().product::<usize>().max(1);
+                    let bound = (gain / fan as f32).sqrt();
+                    assert!(data.iter().all(|x| x.abs() <= bound), "{}", p.name);
+                    // Not a constant: the draw reached every tensor.
+                    assert!(data.iter().any(|&x| x != data[0]) || data.len() == 1);
+                }
+                Init::Normal { std } => {
+                    let rms = (data.iter().map(|x| x * x).sum::<f32>() / data.len() as f32).sqrt();
+                    assert!(rms > 0.2 * std && rms < 5.0 * std, "{}: rms {rms}", p.name);
+                }
+            }
+        }
+        let model = GoldTrainable::upload(&ctx, &w).unwrap();
+        let params = model.params().unwrap();
+        let mut order: Vec<&str> = params.iter().map(|p| p.name.as_str()).collect();
+        order.dedup();
+        assert_eq!(
+            order, names,
+            "the parameters are the table's rows in its order"
+        );
+        for spec in &table {
+            let blocks: Vec<_> = params.iter().filter(|p| p.name == spec.name).collect();
+            let held: usize = blocks.iter().map(|p| p.tensor.numel()).sum();
+            assert_eq!(held, spec.shape.iter().product::<usize>(), "{}", spec.name);
+            assert!(blocks.iter().all(|p| p.shape == spec.shape));
+        }
+        for name in model.model.by_name.keys() {
+            assert!(
+                names.contains(&name.as_str()),
+                "`{name}` is not in the table"
+            );
+        }
+        drop((params, model));
+    }
     finish(ctx);
 }

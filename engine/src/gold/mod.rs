@@ -38,6 +38,7 @@ pub mod step;
 pub mod train;
 pub mod vit;
 
+use std::cell::RefCell;
 use std::collections::BTreeMap;
 
 use crate::error::{Error, Result};
@@ -412,8 +413,40 @@ impl GoldConfig {
         self.grid().map(|_| ())
     }
 
-    /// Every tensor the forward pass reads: official state_dict name and shape.
+    /// Every tensor the forward pass reads: official state_dict name and shape (the
+    /// parameter table's first two columns).
     pub fn expected_tensors(&self) -> Result<Vec<(String, Vec<usize>)>> {
+        Ok(self
+            .param_table()?
+            .into_iter()
+            .map(|p| (p.name, p.shape))
+            .collect())
+    }
+
+    /// The parameter table: every tensor of the model with its official name, shape,
+    /// initialiser and learning-rate group, in the official state_dict's order. The weight
+    /// files (`expected_tensors`), the initial weights (`train::init_weights`), the
+    /// trainable parameters and their checkpoint IO (`train::GoldTrainable::params`) all
+    /// read it.
+    pub fn param_table(&self) -> Result<Vec<ParamSpec>> {
+        let shapes = self.table_shapes()?;
+        let names: Vec<String> = shapes.iter().map(|(n, _)| n.clone()).collect();
+        Ok(shapes
+            .into_iter()
+            .map(|(name, shape)| ParamSpec {
+                init: Init::of(self, &name, &shape, &names),
+                group: if name.starts_with(ENC) {
+                    ParamGroup::Encoder
+                } else {
+                    ParamGroup::Decoder
+                },
+                name,
+                shape,
+            })
+            .collect())
+    }
+
+    fn table_shapes(&self) -> Result<Vec<(String, Vec<usize>)>> {
         self.check()?;
         let (f, h, c, int, ext, bck, slot) = (
             self.feat,
@@ -519,6 +552,65 @@ impl GoldConfig {
             add(format!("{DEC}.decoder_bck.2.bias"), &[n * (f + 1)]);
         }
         Ok(t)
+    }
+}
+
+/// One row of [`GoldConfig::param_table`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamSpec {
+    /// The official state_dict name.
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub init: Init,
+    pub group: ParamGroup,
+}
+
+/// Which learning rate a parameter takes (`lr_encoder`, `lr_decoder`): the official
+/// `ocl_encoder` / `ocl_decoder` split.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamGroup {
+    Encoder,
+    Decoder,
+}
+
+/// How a parameter starts (`train::init_weights`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Init {
+    /// U(±√(gain / fan_in)), fan_in the product of the shape past its first axis.
+    Uniform { gain: f32 },
+    /// N(0, std²).
+    Normal { std: f32 },
+    /// Every value this constant (0 for biases and the Gaussians' μ, 1 for LayerNorm
+    /// weights).
+    Const(f32),
+}
+
+impl Init {
+    /// The rules: LayerNorms (1, 0); the codebook N(0, 1) (the official randn); with
+    /// `learned_slots` each slot's μ N(0, 1) and log σ [`train::LEARNED_SLOT_LOG_SIGMA`];
+    /// the decoder's positional table N(0, 0.02²); other weights of two or more axes
+    /// U(±√(gain/fan_in)) with `train::init_gain`; the rest (biases, μ and log σ of the
+    /// shared Gaussians) 0. `names` is the whole table's, which the gains read.
+    fn of(cfg: &GoldConfig, name: &str, shape: &[usize], names: &[String]) -> Init {
+        let is_norm = name.contains("norm")
+            || name.ends_with("layer_norm.weight")
+            || name.ends_with("layer_norm.bias");
+        if is_norm {
+            Init::Const(if name.ends_with(".weight") { 1.0 } else { 0.0 })
+        } else if name.ends_with(".protos") || (cfg.learned_slots && name.ends_with("_mu")) {
+            // learned_slots: distinct starts, at the spread the shared Gaussian draws them.
+            Init::Normal { std: 1.0 }
+        } else if cfg.learned_slots && name.ends_with("_log_sigma") {
+            Init::Const(train::LEARNED_SLOT_LOG_SIGMA)
+        } else if name.ends_with("pos_embed") {
+            Init::Normal { std: 0.02 }
+        } else if shape.len() >= 2 && !name.contains("_mu") && !name.contains("log_sigma") {
+            Init::Uniform {
+                gain: train::init_gain(name, names),
+            }
+        } else {
+            Init::Const(0.0)
+        }
     }
 }
 
@@ -839,6 +931,9 @@ pub struct GoldModel {
     /// The 48×48 cell-averaging operator of a pooled `patch` target ([`cell_pool`];
     /// None: the raw target or a ViT one).
     pub target_pool: Option<Tensor>,
+    /// The device tensor(s) of each official tensor name: (first row, tensor) per row
+    /// block. The positional projection is here only when training uploads it.
+    pub by_name: BTreeMap<String, Vec<(usize, Tensor)>>,
 }
 
 /// The outputs of an inference forward, and every activation of it in `acts`.
@@ -924,10 +1019,28 @@ impl GoldModel {
                 .map(|t| t.shape.clone())
                 .unwrap_or_default()
         };
+        // Every device tensor under its official name (row blocks of split weights), from
+        // which training derives its parameters (`GoldConfig::param_table`).
+        let by_name: RefCell<BTreeMap<String, Vec<(usize, Tensor)>>> = RefCell::default();
+        let register = |name: String, row0: usize, t: &Tensor| {
+            by_name
+                .borrow_mut()
+                .entry(name)
+                .or_default()
+                .push((row0, t.clone()));
+        };
+        let register_linear = |l: &Linear, weight: String, bias: String| {
+            for (row0, t) in &l.chunks {
+                register(weight.clone(), *row0, t);
+            }
+            if let Some(b) = &l.bias {
+                register(bias, 0, b);
+            }
+        };
         let lin = |name: &str, bias: bool| -> Result<Linear> {
             let s = shape(&format!("{name}.weight"));
             let b = format!("{name}.bias");
-            upload_linear(
+            let l = upload_linear(
                 ctx,
                 name,
                 w.get(&format!("{name}.weight")),
@@ -936,9 +1049,15 @@ impl GoldModel {
                 s[1],
                 dtype,
                 range,
-            )
+            )?;
+            register_linear(&l, format!("{name}.weight"), b);
+            Ok(l)
         };
-        let f32t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
+        let f32t = |name: &str, shape: &[usize]| -> Result<Tensor> {
+            let t = upload(ctx, name, shape, w.get(name), DType::F32)?;
+            register(name.to_string(), 0, &t);
+            Ok(t)
+        };
         let ln = |name: &str| -> Result<LayerNorm> {
             let n = shape(&format!("{name}.weight"))[0];
             Ok(LayerNorm {
@@ -949,8 +1068,8 @@ impl GoldModel {
             })
         };
         let gru = |name: &str, hidden: usize| -> Result<Gru> {
-            let l = |part: &str| {
-                upload_linear(
+            let l = |part: &str| -> Result<Linear> {
+                let l = upload_linear(
                     ctx,
                     &format!("{name}.{part}"),
                     w.get(&format!("{name}.weight_{part}")),
@@ -959,7 +1078,13 @@ impl GoldModel {
                     hidden,
                     DType::F32,
                     range,
-                )
+                )?;
+                let (wn, bn) = (
+                    format!("{name}.weight_{part}"),
+                    format!("{name}.bias_{part}"),
+                );
+                register_linear(&l, wn, bn);
+                Ok(l)
             };
             Ok(Gru {
                 name: name.into(),
@@ -1028,7 +1153,7 @@ impl GoldModel {
         for i in 0..=cfg.decoder_hidden.len() {
             decoder_obj.push(lin(&format!("{DEC}.decoder_obj.{}", 2 * i), true)?);
         }
-        Ok(GoldModel {
+        let model = GoldModel {
             vit,
             cnn,
             pos,
@@ -1109,7 +1234,12 @@ impl GoldModel {
                 )?),
                 _ => None,
             },
+            by_name: BTreeMap::new(),
             config: cfg,
+        };
+        Ok(GoldModel {
+            by_name: by_name.into_inner(),
+            ..model
         })
     }
 

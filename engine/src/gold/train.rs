@@ -26,7 +26,7 @@
 use std::collections::BTreeMap;
 
 use super::{
-    position_grid, DecoderInput, DecoderPos, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, DEC, ENC,
+    position_grid, DecoderInput, DecoderPos, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, ENC,
 };
 use crate::error::{Error, Result};
 use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, MixMode, MixShape, Reparam};
@@ -90,8 +90,6 @@ pub struct EncoderPos {
     pub bias: Tensor,
     pub grid: Tensor,
 }
-
-type PushParam<'a> = dyn FnMut(String, Vec<usize>, usize, &Tensor) + 'a;
 
 /// Gradients of every [`Param`], by device tensor name.
 pub struct GoldGrads {
@@ -429,14 +427,19 @@ impl GoldTrainable {
                 cfg.feat
             )));
         }
-        let model = GoldModel::upload(ctx, w, DType::F32)?;
+        let mut model = GoldModel::upload(ctx, w, DType::F32)?;
         let grid = cfg.grid()?;
         let f = cfg.feat;
-        let t = |name: &str, shape: &[usize]| upload(ctx, name, shape, w.get(name), DType::F32);
+        // Inference folds the positional projection into a constant; training learns it.
+        let mut t = |name: String, shape: &[usize]| -> Result<Tensor> {
+            let t = upload(ctx, &name, shape, w.get(&name), DType::F32)?;
+            model.by_name.insert(name, vec![(0, t.clone())]);
+            Ok(t)
+        };
         let enc_pos = if cfg.uses_enc_pos() {
             Some(EncoderPos {
-                weight: t(&format!("{ENC}.pos.projection.weight"), &[f, 4])?,
-                bias: t(&format!("{ENC}.pos.projection.bias"), &[f])?,
+                weight: t(format!("{ENC}.pos.projection.weight"), &[f, 4])?,
+                bias: t(format!("{ENC}.pos.projection.bias"), &[f])?,
                 grid: upload(
                     ctx,
                     "gold.train.grid",
@@ -451,142 +454,37 @@ impl GoldTrainable {
         Ok(GoldTrainable { model, enc_pos })
     }
 
-    /// Every trainable tensor with its official name and shape.
-    pub fn params(&self) -> Vec<Param> {
-        let m = &self.model;
+    /// Every trainable tensor, in the parameter table's order
+    /// ([`super::GoldConfig::param_table`]): its official name, shape and group, and the
+    /// device tensor of each row block. A table row the upload left without a tensor is an
+    /// error naming it.
+    pub fn params(&self) -> Result<Vec<Param>> {
         let mut out = vec![];
-        let mut push = |name: String, shape: Vec<usize>, row0: usize, t: &Tensor| {
-            out.push(Param {
-                encoder: name.starts_with(ENC),
-                name,
-                shape,
-                row0,
-                tensor: t.clone(),
-            })
-        };
-        let lin = |push: &mut PushParam, l: &Linear, wname: String, bname: String| {
-            for (row0, t) in &l.chunks {
-                push(wname.clone(), vec![l.out_features, l.in_features], *row0, t);
-            }
-            if let Some(b) = &l.bias {
-                push(bname, vec![l.out_features], 0, b);
-            }
-        };
-        let sa = format!("{ENC}.savi");
-        for c in &m.cnn {
-            let k = c.kernel;
-            push(
-                format!("{}.weight", c.name),
-                vec![c.out_channels, c.in_channels, k, k],
-                0,
-                &c.weight,
-            );
-            if let Some(b) = &c.bias {
-                push(format!("{}.bias", c.name), vec![c.out_channels], 0, b);
+        for spec in self.model.config.param_table()? {
+            let blocks = self.model.by_name.get(&spec.name).ok_or_else(|| {
+                Error::Invalid(format!(
+                    "GOLD parameters: `{}` {:?} of the parameter table has no device tensor",
+                    spec.name, spec.shape
+                ))
+            })?;
+            for (row0, t) in blocks {
+                out.push(Param {
+                    name: spec.name.clone(),
+                    shape: spec.shape.clone(),
+                    row0: *row0,
+                    tensor: t.clone(),
+                    encoder: spec.group == super::ParamGroup::Encoder,
+                });
             }
         }
-        let f = m.config.feat;
-        if let Some(pos) = &self.enc_pos {
-            push(
-                format!("{ENC}.pos.projection.weight"),
-                vec![f, 4, 1, 1],
-                0,
-                &pos.weight,
-            );
-            push(format!("{ENC}.pos.projection.bias"), vec![f], 0, &pos.bias);
-        }
-        let (ext, c, rows) = (m.config.ext_size, m.config.num_cls, m.config.init_rows());
-        push(format!("{sa}.ext_mu"), vec![1, rows, ext], 0, &m.ext_mu);
-        push(
-            format!("{sa}.ext_log_sigma"),
-            vec![1, rows, ext],
-            0,
-            &self.model.ext_log_sigma,
-        );
-        push(format!("{sa}.int_mu"), vec![1, rows, c], 0, &m.int_mu);
-        push(
-            format!("{sa}.int_log_sigma"),
-            vec![1, rows, c],
-            0,
-            &self.model.int_log_sigma,
-        );
-        push(
-            format!("{ENC}.protos"),
-            vec![c, m.config.int_size],
-            0,
-            &m.protos,
-        );
-        let n = m.config.patches().unwrap_or(0);
-        match &m.dec_pos {
-            DecoderPos::Table(t) => push(format!("{DEC}.pos_embed"), vec![1, n, f], 0, t),
-            DecoderPos::Relative { weight, .. } => {
-                push(format!("{DEC}.rel_pos.weight"), vec![f, 4], 0, weight)
-            }
-        }
-        for l in [
-            &m.layer_norm,
-            &m.norm_inputs,
-            &m.norm_mlp_int,
-            &m.norm_mlp_ext,
-            &m.norm_protos,
-        ] {
-            push(
-                format!("{}.weight", l.name),
-                l.weight.shape.clone(),
-                0,
-                &l.weight,
-            );
-            push(format!("{}.bias", l.name), l.bias.shape.clone(), 0, &l.bias);
-        }
-        // In the order of the official state_dict's groups (the background's where it is).
-        let b = m.bck.as_ref();
-        let mut linears: Vec<&Linear> =
-            vec![&m.project_q, &m.project_k, &m.project_v, &m.project_p];
-        linears.extend(b.map(|b| &b.proj));
-        linears.push(&m.slot_proj);
-        let pairs = [
-            Some(&m.mlp),
-            Some(&m.mlp_int),
-            Some(&m.mlp_ext),
-            b.map(|b| &b.enc),
-            b.map(|b| &b.to_lat),
-            Some(&m.enc_ext),
-            b.map(|b| &b.dec),
-        ];
-        for pair in pairs.into_iter().flatten() {
-            linears.extend(pair.iter());
-        }
-        linears.extend(m.decoder_obj.iter());
-        for l in linears {
-            lin(
-                &mut push,
-                l,
-                format!("{}.weight", l.name),
-                format!("{}.bias", l.name),
-            );
-        }
-        for gru in [&m.gru_int, &m.gru_ext] {
-            lin(
-                &mut push,
-                &gru.ih,
-                format!("{}.weight_ih", gru.name),
-                format!("{}.bias_ih", gru.name),
-            );
-            lin(
-                &mut push,
-                &gru.hh,
-                format!("{}.weight_hh", gru.name),
-                format!("{}.bias_hh", gru.name),
-            );
-        }
-        out
+        Ok(out)
     }
 
     /// A gradient tensor for every parameter.
     pub fn grads(&self, ctx: &Context) -> Result<GoldGrads> {
         let g = Graph::new(ctx)?;
         let mut by_name = BTreeMap::new();
-        for p in self.params() {
+        for p in self.params()? {
             let t = g.tensor(&format!("grad.{}", p.tensor.name), &p.tensor.shape)?;
             by_name.insert(p.tensor.name.clone(), t);
         }
@@ -2161,7 +2059,7 @@ impl GoldOptimizer {
         use crate::kernels::NN_CLIP;
         use crate::optim::{record_adam, AdamHyper, AdamState, AdamStep};
         use crate::recording::{grid, Dispatch};
-        let params = model.params();
+        let params = model.params()?;
         let hyper = AdamHyper::new(ctx, 2)?;
         let count = params.len().max(1) as u64;
         let flags = ctx.buffer("gold.adam.flags", count * 4, crate::MemoryLocation::Device)?;
@@ -2271,43 +2169,34 @@ pub fn download_params(
     Ok(out)
 }
 
-/// Random initial weights of a configuration, from a counter hash of `seed` (no RNG state):
-/// linear and convolution weights U(±√(gain/fan_in)) (`init_gain`), biases 0,
-/// LayerNorms (1, 0), the codebook N(0, 1) (the official randn), the decoder's positional
-/// embedding N(0, 0.02²), the Gaussian initialisations' μ 0 and log σ 0.
+/// Random initial weights of a configuration by its parameter table's initialisers
+/// ([`super::Init`]), from a counter hash of `seed` and each tensor's place in the table
+/// (no RNG state).
 pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
-    use crate::nn::random::{hash, uniform};
+    use super::Init;
+    use crate::nn::random::{hash, normal, uniform};
     let mut tensors = BTreeMap::new();
-    let expected = cfg.expected_tensors()?;
-    let names: Vec<String> = expected.iter().map(|(n, _)| n.clone()).collect();
-    for (ti, (name, shape)) in expected.into_iter().enumerate() {
-        let n: usize = shape.iter().product();
-        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+    for (ti, p) in cfg.param_table()?.into_iter().enumerate() {
+        let n: usize = p.shape.iter().product();
+        let fan: usize = p.shape[1..].iter().product::<usize>().max(1);
         let s = hash(seed ^ hash(ti as u32));
-        let u = |i: usize| uniform(s, i as u32) as f32;
-        let normal = |i: usize| crate::nn::random::normal(s, i as u32) as f32;
-        let is_norm = name.contains("norm")
-            || name.ends_with("layer_norm.weight")
-            || name.ends_with("layer_norm.bias");
-        let data: Vec<f32> = if is_norm {
-            vec![if name.ends_with(".weight") { 1.0 } else { 0.0 }; n]
-        } else if name.ends_with(".protos") {
-            (0..n).map(normal).collect()
-        } else if cfg.learned_slots && name.ends_with("_mu") {
-            // Distinct starts, at the spread the shared Gaussian draws them with.
-            (0..n).map(normal).collect()
-        } else if cfg.learned_slots && name.ends_with("_log_sigma") {
-            vec![LEARNED_SLOT_LOG_SIGMA; n]
-        } else if name.ends_with("pos_embed") {
-            (0..n).map(|i| 0.02 * normal(i)).collect()
-        } else if shape.len() >= 2 && !name.contains("_mu") && !name.contains("log_sigma") {
-            // Variance-keeping scales inside the CNN and the MLPs (see `init_gain`).
-            let b = (init_gain(&name, &names) / fan as f32).sqrt();
-            (0..n).map(|i| b * (2.0 * u(i) - 1.0)).collect()
-        } else {
-            vec![0.0; n]
+        let data: Vec<f32> = match p.init {
+            Init::Const(v) => vec![v; n],
+            Init::Normal { std } => (0..n).map(|i| std * normal(s, i as u32) as f32).collect(),
+            Init::Uniform { gain } => {
+                let b = (gain / fan as f32).sqrt();
+                (0..n)
+                    .map(|i| b * (2.0 * uniform(s, i as u32) as f32 - 1.0))
+                    .collect()
+            }
         };
-        tensors.insert(name, super::HostTensor { shape, data });
+        tensors.insert(
+            p.name,
+            super::HostTensor {
+                shape: p.shape,
+                data,
+            },
+        );
     }
     GoldWeights::new(cfg.clone(), tensors, "init")
 }
@@ -2315,7 +2204,7 @@ pub fn init_weights(cfg: &super::GoldConfig, seed: u32) -> Result<GoldWeights> {
 /// Initial log σ of each slot's own Gaussian (`learned_slots`): σ ≈ 0.1, so the learned
 /// starts (spread 1) and not the noise tell the slots apart, while some noise remains for
 /// training to widen (BO-QSA's queries have none).
-const LEARNED_SLOT_LOG_SIGMA: f32 = -2.3;
+pub(crate) const LEARNED_SLOT_LOG_SIGMA: f32 = -2.3;
 
 /// Initial gain of the attention's query and key projections: each 5.2× the default scale,
 /// so the slot-attention logits start with a spread of ~7 instead of ~0.26 (estimated from
@@ -2339,7 +2228,7 @@ const REL_POS_INIT_GAIN: f32 = 12.0;
 /// the variance 3–6× (estimated: the image signal reaches the slot-attention input ~100×
 /// weaker than the positional embedding added to it), and training learnt to ignore the
 /// image: codes and masks the same for every input.
-fn init_gain(name: &str, names: &[String]) -> f32 {
+pub(crate) fn init_gain(name: &str, names: &[String]) -> f32 {
     let layer = |stem: &str| -> Option<(String, u32)> {
         let (prefix, idx) = stem.rsplit_once('.')?;
         Some((prefix.to_string(), idx.parse().ok()?))
