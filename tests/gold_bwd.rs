@@ -525,11 +525,14 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
         for (a, b) in got.iter().zip(&want) {
             worst = worst.max((*a as f64 - *b as f64).abs());
         }
-        // The step is ±lr (first Adam step), so the group's rate shows.
+        // The first Adam step is lr · g / (|g| + ε), nearly ±lr, so the group's rate shows
+        // (ε matters where the clipped gradient is within a few ε of 0).
         let moved = (got[0] as f64 - w.tensors[&p.name].data[0] as f64).abs();
+        let c = clipped[0].abs() as f64;
+        let step = lr as f64 * c / (c + 1e-8);
         assert!(
-            (moved - lr as f64).abs() < 1e-4 * lr as f64 + 1e-6,
-            "{}: moved {moved}",
+            (moved - step).abs() < 1e-4 * lr as f64 + 1e-6,
+            "{}: moved {moved}, expected {step}",
             p.name
         );
     }
