@@ -844,13 +844,14 @@ pub fn decoder_input(
 /// The object decoder's first layer on the factorised input: act(W (s_k + t_p) + b) =
 /// act(u_k + v_p) with u = s Wᵀ + b [K − 1, H] and v = t Wᵀ [N, H], broadcast into
 /// [(K − 1) · N, H]. Two products of K − 1 and N rows instead of one of (K − 1) · N rows
-/// of width F: the decoder's widest GEMM and its input's broadcast go. Returns (u, v, y).
+/// of width F: the decoder's widest GEMM and its input's broadcast go. Returns y (the
+/// backward reads the input's two terms, not u and v).
 pub fn decoder_first_layer(
     g: &mut Graph,
     input: &DecoderInput,
     l: &Linear,
     act: Act,
-) -> Result<(Tensor, Tensor, Tensor)> {
+) -> Result<Tensor> {
     let (ko, n, h) = (input.slot.rows(), input.pos.rows(), l.out_features);
     let u = g.linear("gold.decoder_obj.0.slot", &input.slot, l, Act::None)?;
     let unbiased = Linear {
@@ -878,7 +879,7 @@ pub fn decoder_first_layer(
         &y,
         0,
     )?;
-    Ok((u, v, y))
+    Ok(y)
 }
 
 /// The background slot's layers: encoder MLP on the flattened features, query

@@ -890,7 +890,7 @@ impl GoldModel {
         let first = m.decoder_obj.first().ok_or_else(|| {
             Error::Invalid("GOLD config: the object decoder has no layers".into())
         })?;
-        let (_, _, mut hcur) = super::decoder_first_layer(g, &dec_in, first, act_of(0))?;
+        let mut hcur = super::decoder_first_layer(g, &dec_in, first, act_of(0))?;
         let mut dec = vec![hcur.clone()];
         for (i, l) in m.decoder_obj.iter().enumerate().take(layers - 1).skip(1) {
             hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act_of(i))?;
@@ -1848,6 +1848,18 @@ impl<'a> OutputLayer<'a> {
         })
     }
 
+    /// The layer's weight and bias gradients (one block each, as [`Self::of`] checked).
+    fn param_grads(&self, grads: &GoldGrads) -> Result<(Tensor, Tensor)> {
+        let lg = grads.linear(self.l)?;
+        let db = lg.bias.ok_or_else(|| {
+            Error::Invalid(format!(
+                "GOLD decoder output `{}`: no bias gradient",
+                self.l.name
+            ))
+        })?;
+        Ok((lg.weight[0].clone(), db))
+    }
+
     /// The object slots' alpha logits W_α h + b_α into rows 1.. of `alpha` [K, N].
     pub fn alpha(&self, g: &mut Graph, h: &Tensor, alpha: &Tensor, n: usize) -> Result<()> {
         let (f, hw) = (self.f, self.h);
@@ -1908,16 +1920,8 @@ impl<'a> OutputLayer<'a> {
     ) -> Result<Tensor> {
         let (f, hw) = (self.f, self.h);
         let (ko, n) = (h.rows() / acts.mask_sum.numel(), acts.mask_sum.numel());
-        let lg = grads.linear(self.l)?;
-        let (dw, db) = (
-            &lg.weight[0],
-            lg.bias.as_ref().ok_or_else(|| {
-                Error::Invalid(format!(
-                    "GOLD decoder output `{}`: no bias gradient",
-                    self.l.name
-                ))
-            })?,
-        );
+        let (dw, db) = self.param_grads(grads)?;
+        let (dw, db) = (&dw, &db);
         let d = "gold.d.decoder_out";
         let dmixed = g.tensor("gold.d.dec.mixed", &[n, hw])?;
         g.gemm(
@@ -1965,16 +1969,8 @@ impl<'a> OutputLayer<'a> {
         let (f, hw) = (self.f, self.h);
         let rows = h.rows();
         let ko = rows / n;
-        let lg = grads.linear(self.l)?;
-        let (dw, db) = (
-            &lg.weight[0],
-            lg.bias.as_ref().ok_or_else(|| {
-                Error::Invalid(format!(
-                    "GOLD decoder output `{}`: no bias gradient",
-                    self.l.name
-                ))
-            })?,
-        );
+        let (dw, db) = self.param_grads(grads)?;
+        let (dw, db) = (&dw, &db);
         let d = "gold.d.decoder_out.alpha";
         let dh = g.tensor("gold.d.dec.out", &h.shape)?;
         let mix = recon_mix(ko, n, hw);
