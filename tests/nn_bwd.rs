@@ -195,6 +195,41 @@ fn pointwise_references_match_finite_differences() {
     assert!(worst <= FD_TOL, "{worst:.2e}");
 }
 
+/// The mixture's two gradient modes against finite differences of L = ⟨r, Mix(w, x)⟩: the
+/// slot gradient is ∂L/∂x (columns past F untouched, so 0), the weight gradient ∂L/∂w.
+#[test]
+fn mix_reference_gradients_match_finite_differences() {
+    use sago_engine::nn::backward::{MixMode, MixShape};
+    let mut rr = rng(33);
+    let s = MixShape {
+        slots: 3,
+        n: 4,
+        f: 5,
+        ldx: 7,
+        off_w: 2,
+    };
+    let mut w = randv(&mut rr, s.off_w + s.slots * s.n);
+    let mut x = randv(&mut rr, s.slots * s.n * s.ldx);
+    let r = randv(&mut rr, s.n * s.f);
+    let loss = |w: &[f32], x: &[f32]| -> f64 {
+        let (mut w, mut x, mut y) = (w.to_vec(), x.to_vec(), vec![0.0; s.n * s.f]);
+        rb::mix(MixMode::Mix, &s, &mut w, &mut x, &mut y, false);
+        dot(&r, &y)
+    };
+    // ∂L/∂x: the slot gradient of ∂y = r, into zeros (the skipped columns stay 0).
+    let (mut w1, mut dx, mut dy) = (w.clone(), vec![0.0; x.len()], r.clone());
+    rb::mix(MixMode::SlotGrad, &s, &mut w1, &mut dx, &mut dy, false);
+    let wc = w.clone();
+    let ex = fd_check(&mut x, &dx, |xv| loss(&wc, xv));
+    // ∂L/∂w: the weight gradient, into zeros (the rows before off_w stay 0).
+    let (mut dw, mut x1, mut dy) = (vec![0.0; w.len()], x.clone(), r.clone());
+    rb::mix(MixMode::WeightGrad, &s, &mut dw, &mut x1, &mut dy, false);
+    let xc = x.clone();
+    let ew = fd_check(&mut w, &dw, |wv| loss(wv, &xc));
+    eprintln!("mix reference vs finite differences: ∂x {ex:.2e}, ∂w {ew:.2e}");
+    assert!(ex <= FD_TOL && ew <= FD_TOL, "∂x {ex:.2e}, ∂w {ew:.2e}");
+}
+
 #[test]
 fn gru_and_conv_references_match_finite_differences() {
     let mut rr = rng(3);
