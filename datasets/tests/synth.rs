@@ -5,7 +5,7 @@ mod common;
 
 use common::temp_dir;
 use sago_datasets::dataset::{Dataset, Split};
-use sago_datasets::synth::{self, DatasetSpec, SynthConfig, NUM_CLASSES};
+use sago_datasets::synth::{self, DatasetSpec, Kinds, SynthConfig, ALL_KINDS, NUM_CLASSES};
 use sago_datasets::{Masks, SceneFile};
 
 fn small() -> SynthConfig {
@@ -98,6 +98,54 @@ fn scenes_are_consistent() {
         seen_classes.iter().filter(|&&x| x).count() >= 9,
         "classes seen: {seen_classes:?}"
     );
+}
+
+/// `--kinds`: novel scenes draw only the five novel kinds (class ids 11–15, every one of
+/// them visible), mixed scenes draw from all 16, and the standard scenes are unchanged by
+/// the option's existence (the same scene as a configuration without it names).
+#[test]
+fn novel_kinds_are_drawn_apart_from_the_standard_ones() {
+    let novel = SynthConfig {
+        kinds: Kinds::Novel,
+        max_objects: 5,
+        ..small()
+    };
+    let mut seen = [false; ALL_KINDS];
+    for seed in 0..8 {
+        let s = synth::generate_scene(seed, &novel);
+        assert_eq!(s.num_classes, Some(ALL_KINDS as u32));
+        let Some(Masks::U8(m)) = &s.masks else {
+            panic!("u8 masks expected")
+        };
+        for (i, &c) in s.instance_classes.iter().enumerate() {
+            assert!((NUM_CLASSES..ALL_KINDS).contains(&(c as usize)), "{c}");
+            assert_eq!(s.instance_names[i], synth::prototype(c as usize).name);
+            assert!(
+                m.contains(&(i as u8 + 1)),
+                "seed {seed}: instance {i} unseen"
+            );
+            seen[c as usize] = true;
+        }
+    }
+    assert!(seen[NUM_CLASSES..].iter().all(|&x| x), "{seen:?}");
+    let all = SynthConfig {
+        kinds: Kinds::All,
+        ..small()
+    };
+    let classes: Vec<u32> = (0..8)
+        .flat_map(|seed| synth::generate_scene(seed, &all).instance_classes)
+        .collect();
+    assert!(classes.iter().any(|&c| (c as usize) < NUM_CLASSES));
+    assert!(classes.iter().any(|&c| (c as usize) >= NUM_CLASSES));
+    let standard = synth::generate_scene(3, &small());
+    assert_eq!(standard.num_classes, Some(NUM_CLASSES as u32));
+    assert!(standard
+        .instance_classes
+        .iter()
+        .all(|&c| (c as usize) < NUM_CLASSES));
+    assert_eq!(Kinds::Novel.class_names().len(), ALL_KINDS);
+    assert_eq!(Kinds::Standard.class_names(), synth::class_names());
+    assert!("novel".parse::<Kinds>() == Ok(Kinds::Novel) && "x".parse::<Kinds>().is_err());
 }
 
 /// Depth and camera agree: back-projecting the centre pixel of an object and projecting it

@@ -12,6 +12,7 @@ use sago_engine::nn::{DType, Graph, Tensor};
 use sago_engine::{Context, Program};
 
 use crate::gold_train::TargetStats;
+use crate::open_codes::OpenCodebook;
 
 /// Metadata key of the model id recorded by `sago-gold import`.
 pub const MODEL_ID_KEY: &str = "sago_gold_model_id";
@@ -159,6 +160,7 @@ pub fn backbone_name(b: Backbone) -> &'static str {
 }
 
 /// One image's results, masks at the requested resolution.
+#[derive(Clone, Debug)]
 pub struct Inference {
     /// All K slots' decoder masks [K][H][W] (slot 0 background).
     pub masks: Vec<f32>,
@@ -166,6 +168,21 @@ pub struct Inference {
     pub logits: Vec<f32>,
     /// argmax γ per object slot.
     pub codes: Vec<u32>,
+    /// With prototypes: every object slot that takes pixels, its pooled slot input and
+    /// whether it is object-like (what the open codebook reads, [`crate::open_codes`]).
+    pub points: Vec<SlotPoint>,
+}
+
+/// One object slot's pooled slot input ([`prototype_codes`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SlotPoint {
+    /// Object slot index (slot − 1).
+    pub slot: usize,
+    /// Unit length.
+    pub features: Vec<f32>,
+    /// Its pixels' mean objectness weight reaches [`OBJECT_SLOT_MIN`] (always, without an
+    /// objectness axis).
+    pub object: bool,
 }
 
 /// A forward program for one input size, reused across images.
@@ -369,6 +386,7 @@ impl Runner {
                 .iter()
                 .map(|&c| c as u32)
                 .collect(),
+            points: vec![],
         })
     }
 }
@@ -685,6 +703,12 @@ pub fn prototype_codes(
             .collect();
         r.codes[s] = argmax(&cos) as u32;
         r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
+        let object = weights.is_none() || p.weight / p.pixels.max(1) as f64 >= OBJECT_SLOT_MIN;
+        r.points.push(SlotPoint {
+            slot: s,
+            features: p.features,
+            object,
+        });
     }
 }
 
@@ -857,6 +881,31 @@ pub struct Prototypes {
     /// Slots that took pixels, and those of them k-means pooled (the object-like ones).
     pub slots: usize,
     pub points: usize,
+    /// [`TargetStats::novelty`]: the `novelty_quantile` quantile of those points' cosines
+    /// to their nearest prototype.
+    pub novelty: f32,
+    /// The same cosines' quantiles at [`NOVELTY_REPORTED`] (to choose a quantile by).
+    pub nearest_quantiles: Vec<(f64, f32)>,
+}
+
+/// The open codebook's calibration ([`TargetStats::novelty`]): an object-like slot whose
+/// pooled input is farther from every prototype than all but this share of the training
+/// object slots opens a code of its own. Measured with the bundled model on 60 held-out
+/// views of known kinds (seed 777) and 60 of the five novel kinds (`sago-gen --kinds novel`,
+/// seed 4711); see `tools/models/README.md` ("New kinds of objects").
+pub const NOVELTY_QUANTILE: f64 = 0.2;
+
+/// Quantiles of the nearest cosines `sago-gold prototypes` reports.
+pub const NOVELTY_REPORTED: [f64; 8] = [0.01, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.5];
+
+/// The `q` quantile of `v` (nearest rank; sorts it).
+fn quantile(v: &mut [f32], q: f64) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f32::total_cmp);
+    let i = ((q * v.len() as f64).floor() as usize).min(v.len() - 1);
+    v[i]
 }
 
 /// The identity prototypes of a model ([`TargetStats::prototypes`]) and its objectness axis
@@ -866,14 +915,22 @@ pub struct Prototypes {
 /// [`OBJECT_SLOT_MIN`] one point (its slot input pooled by objectness,
 /// [`slot_pooled_features`]; every slot that takes pixels when none does), k-means into
 /// the model's C codes ([`kmeans`]; fewer with fewer points), each centre the mean of its
-/// points made unit length (a code no point falls to keeps a zero row).
+/// points made unit length (a code no point falls to keeps a zero row); the open
+/// codebook's threshold is the `novelty_quantile` quantile of the points' cosines to their
+/// nearest centre (0: none).
 pub fn build_prototypes(
     ctx: &Context,
     model: &GoldModel,
     stats: &TargetStats,
     scenes: &[PathBuf],
+    novelty_quantile: f64,
     mut on_view: impl FnMut(),
 ) -> Res<Prototypes> {
+    if !(0.0..1.0).contains(&novelty_quantile) {
+        return Err(format!(
+            "the novelty quantile must be in [0, 1) (0: no open codebook), got {novelty_quantile}"
+        ));
+    }
     if !model.config.reads_features() {
         return Err(
             "identity prototypes pool the cached slot-input features: the model's slot input must be `features`"
@@ -965,11 +1022,30 @@ pub fn build_prototypes(
             }
         }
     }
+    let mut nearest: Vec<f32> = points
+        .chunks(width.max(1))
+        .map(|x| {
+            protos
+                .chunks(width.max(1))
+                .map(|row| row.iter().zip(x).map(|(a, b)| a * b).sum::<f32>())
+                .fold(f32::NEG_INFINITY, f32::max)
+        })
+        .collect();
+    let nearest_quantiles = NOVELTY_REPORTED
+        .iter()
+        .map(|&q| (q, quantile(&mut nearest, q)))
+        .collect();
+    let novelty = match novelty_quantile > 0.0 {
+        true => quantile(&mut nearest, novelty_quantile),
+        false => 0.0,
+    };
     Ok(Prototypes {
         rows: protos,
         objectness: axis,
         slots,
         points: n,
+        novelty,
+        nearest_quantiles,
     })
 }
 
@@ -1027,32 +1103,48 @@ pub enum Labelled {
 /// The producer id of labels made by model `model_id`: it also names the mask rules applied
 /// (a model with an objectness axis: the background rule, [`fold_background`]; any model:
 /// the guide, [`guided_masks`]), so labels made with other rules are made again.
-pub fn labelling_id(model_id: &str, stats: Option<&TargetStats>, rules: &MaskRules) -> String {
+pub fn labelling_id(
+    model_id: &str,
+    stats: Option<&TargetStats>,
+    rules: &MaskRules,
+    open: Option<&OpenCodebook>,
+) -> String {
     let axis = stats.is_some_and(|s| !s.objectness.is_empty());
-    match (axis, rules.guide) {
+    let id = match (axis, rules.guide) {
         (true, _) => format!("{model_id} {}", rules.tag()),
         (false, Some(g)) => format!("{model_id} {}", g.tag()),
         (false, None) => model_id.to_string(),
+    };
+    match open {
+        Some(o) => format!("{id} open {}", o.threshold),
+        None => id,
     }
 }
 
 /// Labels every view of one scene with `model` (id `model_id`, its masks treated by
-/// `rules`) and writes the supervision into the container atomically; a container already
-/// labelled so ([`labelling_id`]) is left alone.
+/// `rules`, its codes by the open codebook `open` when given, which the scene's new kinds
+/// extend) and writes the supervision into the container atomically; a container already
+/// labelled so ([`labelling_id`], and with `open` only by codes it holds) is left alone.
 #[allow(clippy::too_many_arguments)]
 pub fn label_scene(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
     rules: &MaskRules,
+    open: Option<&mut OpenCodebook>,
     runners: &mut BTreeMap<(u32, u32), Runner>,
     model_id: &str,
     path: &Path,
     mut on_view: impl FnMut(),
 ) -> Res<Labelled> {
     let f = SceneFile::open(path).map_err(|e| e.to_string())?;
-    let id = labelling_id(model_id, stats, rules);
-    if f.supervision().is_some_and(|s| s.producer == id) {
+    let id = labelling_id(model_id, stats, rules, open.as_deref());
+    if f.supervision().is_some_and(|s| {
+        s.producer == id
+            && open
+                .as_deref()
+                .is_none_or(|o| o.holds(s.c as usize, s.codebook))
+    }) {
         return Ok(Labelled::Unchanged);
     }
     let (w, h) = (f.width(), f.height());
@@ -1061,26 +1153,41 @@ pub fn label_scene(
     let cfg = &model.config;
     let ko = cfg.num_slots - 1;
     let p = (w * h) as usize;
-    let mut masks = Vec::with_capacity(f.num_views() * ko * p);
-    let mut logits = Vec::with_capacity(f.num_views() * ko * cfg.num_cls);
+    let mut views = Vec::with_capacity(f.num_views());
     for v in 0..f.num_views() {
-        let r = runner
-            .run_view(ctx, model, &f, v)
-            .map_err(|e| format!("{}: view {v}: {e}", path.display()))?;
+        views.push(
+            runner
+                .run_view(ctx, model, &f, v)
+                .map_err(|e| format!("{}: view {v}: {e}", path.display()))?,
+        );
+        on_view();
+    }
+    let (codes, codebook) = match open {
+        Some(o) => {
+            o.meet_scene(&views);
+            o.code_views(&mut views);
+            (o.codes(), o.rows())
+        }
+        None => (
+            cfg.num_cls,
+            model.protos.download(ctx).map_err(|e| e.to_string())?,
+        ),
+    };
+    let mut masks = Vec::with_capacity(views.len() * ko * p);
+    let mut logits = Vec::with_capacity(views.len() * ko * codes);
+    for r in &views {
         masks.extend(
             r.masks[p..]
                 .iter()
                 .map(|&m| (m.clamp(0.0, 1.0) * 255.0).round() as u8),
         );
         logits.extend_from_slice(&r.logits);
-        on_view();
     }
-    let codebook = model.protos.download(ctx).map_err(|e| e.to_string())?;
-    let views = f.num_views();
+    let num_views = f.num_views();
     drop(f);
     let sup = Supervision {
         k: ko as u32,
-        c: cfg.num_cls as u32,
+        c: codes as u32,
         d: cfg.int_size as u32,
         producer: id,
         masks,
@@ -1088,7 +1195,37 @@ pub fn label_scene(
         codebook,
     };
     update_scene(path, |s| s.supervision = Some(sup)).map_err(|e| e.to_string())?;
-    Ok(Labelled::Written { views })
+    Ok(Labelled::Written { views: num_views })
+}
+
+/// The open codebook for labelling with `m` on `model` (its identity rows downloaded from
+/// the device), read from `path` when one is stored there; None when the model has no
+/// prototypes or threshold, or `novelty` (a threshold that replaces the model's) is 0.
+pub fn open_codebook(
+    ctx: &Context,
+    m: &LoadedModel,
+    model: &GoldModel,
+    novelty: Option<f32>,
+    path: Option<&Path>,
+) -> Res<Option<OpenCodebook>> {
+    let Some(st) = m.stats.as_ref() else {
+        return Ok(None);
+    };
+    let st = match novelty {
+        Some(n) => TargetStats {
+            novelty: n,
+            ..st.clone()
+        },
+        None => st.clone(),
+    };
+    let rows = model.protos.download(ctx).map_err(|e| e.to_string())?;
+    let Some(fresh) = OpenCodebook::new(&m.id, &st, &rows) else {
+        return Ok(None);
+    };
+    match path {
+        Some(p) => OpenCodebook::load_or(p, fresh).map(Some),
+        None => Ok(Some(fresh)),
+    }
 }
 
 /// The command that caches the features `id` names.
@@ -1286,7 +1423,7 @@ pub struct GoldEval {
     /// this grid can reach with perfect codes.
     pub grid_ceiling_identity: Option<sago_engine::metrics::identity::IdentityScores>,
     /// Cross-scene identity over object pixels: ground-truth class × the code of the pixel's
-    /// slot (a pixel taken by the background slot counts as code C, an impure vote).
+    /// slot (a pixel taken by the background slot counts as [`NO_CODE`], an impure vote).
     pub identity: Option<sago_engine::metrics::identity::IdentityScores>,
     /// The mean FG-ARI of the colour baseline on the model's grid ([`colour_kmeans`]): what
     /// a model that finds objects must beat by far.
@@ -1308,6 +1445,10 @@ pub struct GoldEval {
     /// rewards finding objects by that much at most: the rest varies inside the segments
     /// and a decoder must draw it from the cell's place and the slot.
     pub target_segment_share: Option<f64>,
+    /// With the open codebook: the codes it opened over these scenes (in the order
+    /// evaluated), and the slots each took.
+    pub open_codes: Option<usize>,
+    pub open_members: Option<Vec<u64>>,
 }
 
 /// Pooled features ([`pooled_object_features`], one point each) and the object pixels'
@@ -1338,6 +1479,10 @@ impl PooledPoints {
         conf.scores()
     }
 }
+
+/// The code of a pixel the background slot takes, in the identity scores (an impure vote:
+/// apart from every code, the open codebook's included).
+pub const NO_CODE: u32 = u32::MAX;
 
 /// Each object's slot-input features `x` ([g²][width]) pooled over the cells its pixels
 /// fall in (`gt` instance ids of a w×h view, 0 = background, skipped), each cell weighted
@@ -1572,7 +1717,6 @@ fn kmeans_seeded(pts: &[f32], dim: usize, k: usize, seed: u32) -> (Vec<u32>, f64
 /// pixels (a pixel taken by the background slot counts as code C, an impure vote).
 pub struct GoldScorer {
     slots: usize,
-    codes: u32,
     tally: sago_engine::metrics::IdentificationTally,
     confusion: sago_engine::metrics::IdentityConfusion,
     scores: ScoreMeans,
@@ -1621,11 +1765,10 @@ impl ScoreMeans {
 }
 
 impl GoldScorer {
-    /// For a model of `slots` slots (slot 0 the background) and `codes` codes.
-    pub fn new(slots: usize, codes: usize) -> Self {
+    /// For a model of `slots` slots (slot 0 the background).
+    pub fn new(slots: usize) -> Self {
         GoldScorer {
             slots,
-            codes: codes as u32,
             tally: Default::default(),
             confusion: Default::default(),
             scores: ScoreMeans::default(),
@@ -1664,7 +1807,7 @@ impl GoldScorer {
             .map_err(|e| format!("{what}: {e}"))?;
         let pixel_codes: Vec<u32> = pred
             .iter()
-            .map(|&s| code_of(s).unwrap_or(self.codes))
+            .map(|&s| code_of(s).unwrap_or(NO_CODE))
             .collect();
         self.confusion.add_view(
             gt.iter().map(|&g| if g == 0 { None } else { class_of(g) }),
@@ -1799,12 +1942,13 @@ pub fn evaluate(
     model: &GoldModel,
     stats: Option<&TargetStats>,
     rules: &MaskRules,
+    mut open: Option<OpenCodebook>,
     scenes: &[PathBuf],
     max_views: usize,
 ) -> Res<GoldEval> {
     let mut runners: BTreeMap<(u32, u32), Runner> = BTreeMap::new();
-    let mut scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
-    let mut attn_scorer = GoldScorer::new(model.config.num_slots, model.config.num_cls);
+    let mut scorer = GoldScorer::new(model.config.num_slots);
+    let mut attn_scorer = GoldScorer::new(model.config.num_slots);
     let grid = model.config.grid().map_err(|e| e.to_string())?;
     let mut ceiling = ScoreMeans::default();
     let (mut kmeans_sum, mut kmeans_n) = (0.0, 0usize);
@@ -1826,13 +1970,25 @@ pub fn evaluate(
             0 => f.num_views(),
             n => f.num_views().min(n),
         };
+        // The scene's views first (the open codebook codes a scene's views together).
+        let mut runs = Vec::with_capacity(nv);
+        let mut attention = Vec::with_capacity(nv);
         for v in 0..nv {
+            runs.push(
+                runner
+                    .run_view(ctx, model, &f, v)
+                    .map_err(|e| format!("{name}: view {v}: {e}"))?,
+            );
+            attention.push(runner.attention(ctx)?);
+        }
+        if let Some(o) = open.as_mut() {
+            o.meet_scene(&runs);
+            o.code_views(&mut runs);
+        }
+        for (v, (r, attn)) in runs.iter().zip(&attention).enumerate() {
             let mask = f.mask(v).ok_or_else(|| {
                 format!("{name}: view {v} has no instance mask; evaluation needs ground truth")
             })?;
-            let r = runner
-                .run_view(ctx, model, &f, v)
-                .map_err(|e| format!("{name}: view {v}: {e}"))?;
             let gt: Vec<u32> = (0..(w * h) as usize).map(|i| mask.get(i) as u32).collect();
             let what = format!("{name}: view {v}");
             let (ideal, ideal_scores) = grid_ideal_masks(&what, &gt, w as usize, h as usize, grid)?;
@@ -1890,11 +2046,7 @@ pub fn evaluate(
                     .votes
                     .extend(votes.into_iter().map(|((c, i), n)| (c, i, n)));
             }
-            attn_scorer.add_fg_ari(
-                &format!("{name}: view {v} (attention)"),
-                &gt,
-                &runner.attention(ctx)?,
-            )?;
+            attn_scorer.add_fg_ari(&format!("{name}: view {v} (attention)"), &gt, attn)?;
         }
     }
     let codes = model.config.num_cls;
@@ -1921,6 +2073,10 @@ pub fn evaluate(
         grid_ceiling_identity: ideal_identity.scores(),
         identity: scorer.identity(),
         colour_kmeans_fg_ari: (kmeans_n > 0).then(|| kmeans_sum / kmeans_n as f64),
+        open_codes: open.as_ref().map(|o| o.opened.len()),
+        open_members: open
+            .as_ref()
+            .map(|o| o.opened.iter().map(|c| c.members).collect()),
     })
 }
 
@@ -1955,6 +2111,7 @@ mod tests {
             masks: masks.to_vec(),
             logits: vec![9.0; 9],
             codes: vec![2, 2, 2],
+            points: vec![],
         };
         prototype_codes(&mut r, &st, 4, 2, 2, 2, &x);
         // Slot 1 pools (3, 1)/√10: nearest +x; slot 2 pools (0, −1): −y; slot 3 keeps its own.
@@ -1970,6 +2127,7 @@ mod tests {
             masks: masks.to_vec(),
             logits: vec![9.0; 9],
             codes: vec![2, 2, 2],
+            points: vec![],
         };
         let plain = TargetStats {
             prototypes: vec![],
@@ -1995,6 +2153,7 @@ mod tests {
                 masks: masks.to_vec(),
                 logits: vec![9.0; 9],
                 codes: vec![2, 2, 2],
+                points: vec![],
             };
             prototype_codes(&mut r, &st, 4, 2, 2, 2, &x);
             assert_eq!(r.codes, [want, 0, 2], "{:?}", st.objectness);
@@ -2025,6 +2184,7 @@ mod tests {
                 masks: masks.to_vec(),
                 logits: vec![0.0; 2],
                 codes: vec![0, 1],
+                points: vec![],
             };
             fold_background(&mut r, st, &rule, 3, 2, 2, 2, &x);
             r.masks

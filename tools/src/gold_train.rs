@@ -306,6 +306,17 @@ pub struct TargetStats {
     /// ([`crate::gold::cell_objectness`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub objectness: Vec<f32>,
+    /// The open codebook's threshold, made with the prototypes: an object-like slot whose
+    /// pooled input is below this cosine to every code is of a kind the prototypes do not
+    /// know and opens a code of its own ([`crate::open_codes`]). The
+    /// [`crate::gold::NOVELTY_QUANTILE`] quantile of the training object slots' cosines
+    /// to their nearest prototype (0: none, every slot takes the nearest prototype).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub novelty: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 impl TargetStats {
@@ -1006,7 +1017,7 @@ impl<'c> Trainer<'c> {
         let cfg = &self.config;
         let (k, grid) = (cfg.num_slots, cfg.grid().map_err(e)?);
         let tau = self.state.options.tau(self.state.step);
-        let mut scorer = crate::gold::GoldScorer::new(k, cfg.num_cls);
+        let mut scorer = crate::gold::GoldScorer::new(k);
         for item in SceneStream::open(scenes.to_vec()) {
             let item = item.map_err(|err| err.to_string())?;
             let f = &item.scene;
@@ -1483,6 +1494,7 @@ mod tests {
             cell_mean_rec: 0.0,
             prototypes: vec![],
             objectness: vec![],
+            novelty: 0.0,
         };
         assert_eq!(st.width(), 5);
         let bits: Vec<u16> = [3.0f32, 2.0, 1.0, -1.0]

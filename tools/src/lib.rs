@@ -10,6 +10,7 @@ pub mod gold;
 pub mod gold_train;
 pub mod linalg;
 pub mod npy;
+pub mod open_codes;
 pub mod ply;
 pub mod report;
 

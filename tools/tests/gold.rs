@@ -431,6 +431,101 @@ fn bundled_model_segments_held_out_scenes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Object kinds no training scene had (`sago-gen --kinds novel`): labelling with the
+/// bundled model's open codebook gives them codes of their own, beyond the 11 prototypes,
+/// stored beside the scenes and read back by a second run (a no-op); the scenes'
+/// supervision carries the opened codes' rows; and the codes are purer than the closed
+/// codebook's (`--novelty 0`), which can only give each new kind the nearest known
+/// class's code. Bounds: see `OPEN_MIN_PURITY_GAIN`.
+#[test]
+fn open_codebook_gives_new_kinds_codes_of_their_own() {
+    let dir = tmp("open");
+    let data = dir.join("novel");
+    generate(
+        &data,
+        [0, 3, 6, 128, 4716],
+        &["--objects", "3-5", "--kinds", "novel"],
+    );
+    let split = data.join("test");
+    let gold = env!("CARGO_BIN_EXE_sago-gold");
+    let o = run(gold, &["label", "--data", s(&split), "--json"]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let open = &j["open_codebook"];
+    eprintln!("open codebook: {open}");
+    let opened = open["opened"].as_u64().unwrap_or(0);
+    assert!(opened >= 1, "{j}");
+    assert_eq!(open["codes"].as_u64(), Some(11 + opened), "{j}");
+    let stored = split.join("open_codebook.json");
+    assert!(stored.is_file(), "{}", stored.display());
+    // Every scene's supervision: the codebook's rows so far, codes within them, and the
+    // labelling id naming the threshold.
+    let mut new_codes = 0usize;
+    for e in std::fs::read_dir(&split).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_none_or(|x| x != "sago") {
+            continue;
+        }
+        let f = SceneFile::open(&p).unwrap();
+        let sup = f.supervision().unwrap();
+        assert!(sup.producer.contains(" open "), "{}", sup.producer);
+        let c = sup.c as usize;
+        assert!((11..=11 + opened as usize).contains(&c));
+        assert_eq!(sup.codebook.len(), c * sup.d as usize);
+        assert_eq!(sup.logits.len(), f.num_views() * sup.k as usize * c);
+        for l in sup.logits.chunks(c) {
+            let code = (0..c).max_by(|&a, &b| l[a].total_cmp(&l[b])).unwrap();
+            new_codes += (code >= 11) as usize;
+        }
+    }
+    assert!(new_codes > 0);
+    // A second run: every scene already labelled by these codes.
+    let o = run(gold, &["label", "--data", s(&split), "--json"]);
+    let again: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(again["scenes_unchanged"].as_u64(), Some(3), "{again}");
+    assert_eq!(again["open_codebook"]["opened"], open["opened"], "{again}");
+    // Purer codes than the closed codebook's, with the same masks.
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--data", s(&split), "--json"];
+        args.extend_from_slice(extra);
+        let o = run(gold, &args);
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let (with, closed) = (eval(&[]), eval(&["--novelty", "0"]));
+    let purity = |v: &serde_json::Value| v["identity"]["purity"].as_f64().unwrap_or(0.0);
+    eprintln!(
+        "novel kinds: purity {:.3} open ({} codes opened), {:.3} closed; FG-ARI {:.3}",
+        purity(&with),
+        with["open_codes"],
+        purity(&closed),
+        with["fg_ari"].as_f64().unwrap_or(0.0)
+    );
+    assert_eq!(with["fg_ari"], closed["fg_ari"]);
+    assert!(
+        purity(&with) >= purity(&closed) + OPEN_MIN_PURITY_GAIN,
+        "{with}\n{closed}"
+    );
+    // A codebook another model made is refused by name.
+    std::fs::write(
+        &stored,
+        std::fs::read_to_string(&stored)
+            .unwrap()
+            .replace("gold-cached-", "gold-other-"),
+    )
+    .unwrap();
+    let o = std::process::Command::new(gold)
+        .args(["label", "--data", s(&split)])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("model_id"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Measured on lavapipe on these 18 views: purity 0.787 with the open codebook (3 codes
+/// opened) against 0.662 closed. Half the gain leaves room for other devices' rounding
+/// and catches an open codebook that opens nothing or codes nothing by it.
+const OPEN_MIN_PURITY_GAIN: f64 = 0.05;
+
 /// Measured on lavapipe on the same 6 views: ARI-A 0.826 with the default background rule
 /// and guide, 0.241 with `--no-background` (the 8 000-image model before it: 0.823 and
 /// 0.158). Catches a background rule that moves nothing or moves everything.

@@ -17,7 +17,7 @@ use crate::geom;
 use crate::rng::Rng;
 use math::V;
 use render::{random_layout, render_view, Layout, ViewCam};
-pub use shapes::PROTOTYPES;
+pub use shapes::{prototype, ALL_KINDS, NOVEL_PROTOTYPES, PROTOTYPES};
 
 /// Number of object classes of the synthetic dataset.
 pub const NUM_CLASSES: usize = 11;
@@ -25,6 +25,62 @@ pub const NUM_CLASSES: usize = 11;
 /// Class names in class-id order.
 pub fn class_names() -> Vec<String> {
     PROTOTYPES.iter().map(|p| p.name.to_string()).collect()
+}
+
+/// Which object kinds a scene draws its objects from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Kinds {
+    /// The 11 standard prototypes (class ids 0–10): every training and test set.
+    #[default]
+    Standard,
+    /// The 5 novel kinds (class ids 11–15) alone, which no standard scene holds.
+    Novel,
+    /// Both (class ids 0–15).
+    All,
+}
+
+impl Kinds {
+    /// The class ids scenes draw from.
+    pub fn classes(self) -> std::ops::Range<usize> {
+        match self {
+            Kinds::Standard => 0..PROTOTYPES.len(),
+            Kinds::Novel => PROTOTYPES.len()..ALL_KINDS,
+            Kinds::All => 0..ALL_KINDS,
+        }
+    }
+
+    /// The class names a dataset of these kinds lists (class ids index them): the standard
+    /// 11, or all 16 when novel kinds may appear.
+    pub fn class_names(self) -> Vec<String> {
+        match self {
+            Kinds::Standard => class_names(),
+            _ => (0..ALL_KINDS)
+                .map(|c| prototype(c).name.to_string())
+                .collect(),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kinds::Standard => "standard",
+            Kinds::Novel => "novel",
+            Kinds::All => "all",
+        }
+    }
+}
+
+impl std::str::FromStr for Kinds {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Kinds, String> {
+        match s {
+            "standard" => Ok(Kinds::Standard),
+            "novel" => Ok(Kinds::Novel),
+            "all" => Ok(Kinds::All),
+            other => Err(format!(
+                "`{other}`: expected `standard` (the 11 training kinds), `novel` (5 kinds no standard scene holds) or `all`"
+            )),
+        }
+    }
 }
 
 /// How scenes are generated.
@@ -44,6 +100,8 @@ pub struct SynthConfig {
     pub point_noise: f32,
     /// Worker threads for rendering (0: all available cores).
     pub threads: usize,
+    /// The object kinds objects are drawn from.
+    pub kinds: Kinds,
 }
 
 impl Default for SynthConfig {
@@ -58,6 +116,7 @@ impl Default for SynthConfig {
             points: 10_000,
             point_noise: 0.01,
             threads: 0,
+            kinds: Kinds::Standard,
         }
     }
 }
@@ -147,7 +206,12 @@ pub fn generate_scene(seed: u64, cfg: &SynthConfig) -> Scene {
 
 fn generate_named(name: String, seed: u64, cfg: &SynthConfig) -> Scene {
     let mut rng = Rng::derive(seed, 1);
-    let layout: Layout = random_layout(&mut rng, cfg.min_objects, cfg.max_objects);
+    let layout: Layout = random_layout(
+        &mut rng,
+        cfg.min_objects,
+        cfg.max_objects,
+        cfg.kinds.classes(),
+    );
     let cams = view_cams(&mut Rng::derive(seed, 2), cfg);
     let (w, h) = (cfg.width, cfg.height);
     let px = w as usize * h as usize;
@@ -193,9 +257,9 @@ fn generate_named(name: String, seed: u64, cfg: &SynthConfig) -> Scene {
     scene.instance_names = layout
         .objects
         .iter()
-        .map(|o| PROTOTYPES[o.class].name.to_string())
+        .map(|o| prototype(o.class).name.to_string())
         .collect();
-    scene.num_classes = Some(NUM_CLASSES as u32);
+    scene.num_classes = Some(cfg.kinds.class_names().len() as u32);
     scene.depth = Some(depth);
     scene
 }
@@ -273,7 +337,7 @@ pub fn write_dataset(
     let total = (spec.train + spec.test) as usize;
     let mut done = 0;
     let meta = DatasetMeta::new(
-        class_names(),
+        spec.scene.kinds.class_names(),
         spec.scene.width,
         spec.scene.height,
         serde_json::json!({
@@ -283,6 +347,7 @@ pub fn write_dataset(
             "views": spec.scene.views,
             "supersample": spec.scene.supersample,
             "objects": [spec.scene.min_objects, spec.scene.max_objects],
+            "kinds": spec.scene.kinds.name(),
             "points": spec.scene.points,
         }),
     );

@@ -7,7 +7,7 @@
 //! hemispheric ambient term; colours are averaged in linear RGB and gamma-encoded.
 
 use super::math::V;
-use super::shapes::{albedo, Hit, Prim, PROTOTYPES, T_EPS};
+use super::shapes::{albedo, prototype, Hit, Prim, T_EPS};
 use crate::rng::{hash3, Rng};
 
 pub const TABLE_HALF: f32 = 1.3;
@@ -31,7 +31,7 @@ pub struct Object {
 
 impl Object {
     pub fn new(class: usize, x: f32, y: f32, yaw: f32, scale: f32) -> Object {
-        let p = &PROTOTYPES[class];
+        let p = prototype(class);
         Object {
             class,
             pos: V(x, y, 0.0),
@@ -76,7 +76,7 @@ impl Object {
         let ol = self.to_local(o - self.pos);
         let dl = self.to_local(d);
         let mut best: Option<Hit> = None;
-        for (prim, part) in PROTOTYPES[self.class].prims {
+        for (prim, part) in prototype(self.class).prims {
             if let Some(h) = prim.intersect(ol, dl, *part) {
                 if h.t < t_max && best.is_none_or(|b| h.t < b.t) {
                     best = Some(h);
@@ -128,12 +128,18 @@ fn jitter_tint(rng: &mut Rng, base: [f32; 3], amount: f64) -> [f32; 3] {
     ]
 }
 
-/// Random layout of `min..=max` objects of distinct classes on the table.
-pub fn random_layout(rng: &mut Rng, min_objects: u32, max_objects: u32) -> Layout {
-    let max_objects = max_objects.clamp(1, PROTOTYPES.len() as u32);
+/// Random layout of `min..=max` objects of distinct classes, drawn from `kinds` (class ids),
+/// on the table.
+pub fn random_layout(
+    rng: &mut Rng,
+    min_objects: u32,
+    max_objects: u32,
+    kinds: std::ops::Range<usize>,
+) -> Layout {
+    let max_objects = max_objects.clamp(1, kinds.len().max(1) as u32);
     let min_objects = min_objects.clamp(1, max_objects);
     let n = min_objects + rng.below((max_objects - min_objects + 1) as u64) as u32;
-    let mut classes: Vec<usize> = (0..PROTOTYPES.len()).collect();
+    let mut classes: Vec<usize> = kinds.collect();
     for i in (1..classes.len()).rev() {
         let j = rng.below(i as u64 + 1) as usize;
         classes.swap(i, j);
@@ -142,13 +148,13 @@ pub fn random_layout(rng: &mut Rng, min_objects: u32, max_objects: u32) -> Layou
     for &class in classes.iter().take(n as usize) {
         let scale = rng.range(1.1, 1.4) as f32;
         let yaw = rng.range(0.0, std::f64::consts::TAU) as f32;
-        let foot = PROTOTYPES[class].footprint * scale;
+        let foot = prototype(class).footprint * scale;
         for _ in 0..200 {
             let r = (PLACEMENT_R - foot) * rng.f64().sqrt() as f32;
             let a = rng.range(0.0, std::f64::consts::TAU) as f32;
             let (x, y) = (r * a.cos(), r * a.sin());
             let free = objects.iter().all(|o| {
-                let f = PROTOTYPES[o.class].footprint * o.scale;
+                let f = prototype(o.class).footprint * o.scale;
                 let (dx, dy) = (o.pos.0 - x, o.pos.1 - y);
                 (dx * dx + dy * dy).sqrt() > f + foot + 0.03
             });

@@ -1,5 +1,6 @@
 //! Analytic primitives (local object frame, z up, resting on z = 0), the 11 object prototypes
-//! and their procedural materials.
+//! of the standard dataset, 5 novel ones that no standard scene holds (for measuring what a
+//! model does with object kinds it never saw), and their procedural materials.
 
 use super::math::V;
 use crate::rng::hash3;
@@ -534,6 +535,159 @@ pub const PROTOTYPES: [Prototype; 11] = [
     },
 ];
 
+/// Five object kinds that no standard scene holds (class ids 11 to 15), built from the same
+/// primitives but other silhouettes and materials: what `--kinds novel` scenes are made of.
+pub const NOVEL_PROTOTYPES: [Prototype; 5] = [
+    Prototype {
+        name: "lamp",
+        prims: &[
+            (
+                Prim::Cone {
+                    r: 0.17,
+                    z0: 0.17,
+                    h: 0.22,
+                },
+                0,
+            ),
+            (
+                Prim::CylZ {
+                    r: 0.03,
+                    z0: 0.0,
+                    z1: 0.2,
+                },
+                1,
+            ),
+            (
+                Prim::CylZ {
+                    r: 0.1,
+                    z0: 0.0,
+                    z1: 0.025,
+                },
+                1,
+            ),
+        ],
+        bound_z: 0.2,
+        bound_r: 0.27,
+        footprint: 0.17,
+    },
+    Prototype {
+        name: "snowman",
+        prims: &[
+            (
+                Prim::Sphere {
+                    c: v(0.0, 0.0, 0.14),
+                    r: 0.14,
+                },
+                0,
+            ),
+            (
+                Prim::Sphere {
+                    c: v(0.0, 0.0, 0.35),
+                    r: 0.095,
+                },
+                1,
+            ),
+        ],
+        bound_z: 0.22,
+        bound_r: 0.24,
+        footprint: 0.14,
+    },
+    Prototype {
+        name: "barrel",
+        prims: &[
+            (
+                Prim::CylZ {
+                    r: 0.14,
+                    z0: 0.0,
+                    z1: 0.3,
+                },
+                0,
+            ),
+            (
+                Prim::Torus {
+                    big: 0.14,
+                    small: 0.02,
+                    zc: 0.06,
+                },
+                1,
+            ),
+            (
+                Prim::Torus {
+                    big: 0.14,
+                    small: 0.02,
+                    zc: 0.24,
+                },
+                1,
+            ),
+        ],
+        bound_z: 0.15,
+        bound_r: 0.24,
+        footprint: 0.16,
+    },
+    Prototype {
+        name: "tower",
+        prims: &[
+            (
+                Prim::Box {
+                    lo: v(-0.15, -0.15, 0.0),
+                    hi: v(0.15, 0.15, 0.12),
+                },
+                0,
+            ),
+            (
+                Prim::Box {
+                    lo: v(-0.1, -0.1, 0.12),
+                    hi: v(0.1, 0.1, 0.25),
+                },
+                0,
+            ),
+            (
+                Prim::Box {
+                    lo: v(-0.05, -0.05, 0.25),
+                    hi: v(0.05, 0.05, 0.36),
+                },
+                0,
+            ),
+        ],
+        bound_z: 0.18,
+        bound_r: 0.28,
+        footprint: 0.22,
+    },
+    Prototype {
+        name: "ufo",
+        prims: &[
+            (
+                Prim::Ellipsoid {
+                    c: v(0.0, 0.0, 0.08),
+                    r: v(0.21, 0.21, 0.06),
+                },
+                0,
+            ),
+            (
+                Prim::Dome {
+                    c: v(0.0, 0.0, 0.12),
+                    r: 0.09,
+                },
+                1,
+            ),
+        ],
+        bound_z: 0.1,
+        bound_r: 0.23,
+        footprint: 0.21,
+    },
+];
+
+/// Every object kind: the standard prototypes, then the novel ones.
+pub const ALL_KINDS: usize = PROTOTYPES.len() + NOVEL_PROTOTYPES.len();
+
+/// The prototype of class id `class` (standard ids first, then the novel kinds).
+pub fn prototype(class: usize) -> &'static Prototype {
+    match class.checked_sub(PROTOTYPES.len()) {
+        None => &PROTOTYPES[class],
+        Some(i) => &NOVEL_PROTOTYPES[i],
+    }
+}
+
 fn checker3(p: V, f: f32) -> bool {
     ((p.0 * f).floor() as i32 + (p.1 * f).floor() as i32 + (p.2 * f).floor() as i32) & 1 == 0
 }
@@ -673,6 +827,59 @@ pub fn albedo(class: usize, part: u8, p: V, n: V) -> [f32; 3] {
                 [0.95, 0.95, 0.92]
             } else {
                 [0.75, 0.04, 0.03]
+            }
+        }
+        // lamp: teal shade with white vertical stripes, dark grey stem and foot
+        11 => {
+            if part == 1 {
+                [0.12, 0.12, 0.13]
+            } else if ((p.1.atan2(p.0) / std::f32::consts::TAU * 16.0).floor() as i32) & 1 == 0 {
+                [0.02, 0.45, 0.42]
+            } else {
+                [0.92, 0.92, 0.9]
+            }
+        }
+        // snowman: sky-blue body with navy zigzag bands, white head
+        12 => {
+            if part == 1 {
+                [0.93, 0.93, 0.95]
+            } else {
+                let zig = p.2 * 14.0 + 0.4 * (p.1.atan2(p.0) * 6.0).sin();
+                if zig.floor() as i32 & 1 == 0 {
+                    [0.35, 0.6, 0.9]
+                } else {
+                    [0.05, 0.08, 0.35]
+                }
+            }
+        }
+        // barrel: red and black vertical staves, silver hoops, black lid
+        13 => {
+            if part == 1 {
+                [0.7, 0.72, 0.75]
+            } else if n.2 > 0.5 {
+                [0.08, 0.06, 0.05]
+            } else if ((p.1.atan2(p.0) / std::f32::consts::TAU * 10.0).floor() as i32) & 1 == 0 {
+                [0.7, 0.03, 0.06]
+            } else {
+                [0.06, 0.05, 0.05]
+            }
+        }
+        // tower: lime and charcoal checker
+        14 => {
+            if checker3(p, 12.0) {
+                [0.45, 0.8, 0.05]
+            } else {
+                [0.1, 0.1, 0.1]
+            }
+        }
+        // ufo: silver saucer with yellow portholes, glassy blue dome
+        15 => {
+            if part == 1 {
+                [0.3, 0.55, 0.75]
+            } else if dots(p, 14.0, 0.25) {
+                [0.95, 0.85, 0.1]
+            } else {
+                [0.62, 0.63, 0.66]
             }
         }
         _ => WHITE,

@@ -256,14 +256,16 @@ const CROSS_SCENES: [u32; 3] = [2, 18, 28];
 const CROSS_DATASET_SEED: u64 = 0;
 
 /// Writes the bundled GOLD model's supervision into the demo scenes (once per model: a
-/// scene already labelled by it is left alone).
-fn label_with_bundled(scenes: &[PathBuf]) -> Result<(), String> {
+/// scene already labelled by it is left alone), their new kinds' codes shared through the
+/// open codebook stored at `codebook` (read when present).
+fn label_with_bundled(scenes: &[PathBuf], codebook: &Path) -> Result<(), String> {
     let m = sago_tools::gold::bundled_model()?;
     let (ctx, gm) = sago_tools::gold::on_device(&m, None)?;
     // A model that reads cached features gets them first (its backbone fetched if missing).
     sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), scenes, &mut |l| {
         eprintln!("sago-fit: {l}")
     })?;
+    let mut open = sago_tools::gold::open_codebook(&ctx, &m, &gm, None, Some(codebook))?;
     let mut runners = std::collections::BTreeMap::new();
     for scene in scenes {
         let done = sago_tools::gold::label_scene(
@@ -271,6 +273,7 @@ fn label_with_bundled(scenes: &[PathBuf]) -> Result<(), String> {
             &gm,
             m.stats.as_ref(),
             &sago_tools::gold::MaskRules::DEFAULT,
+            open.as_mut(),
             &mut runners,
             &m.id,
             scene,
@@ -285,7 +288,21 @@ fn label_with_bundled(scenes: &[PathBuf]) -> Result<(), String> {
                     .unwrap_or_default(),
                 m.id
             );
+            if let Some(o) = &open {
+                if let Some(dir) = codebook.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+                }
+                o.save(codebook)?;
+            }
         }
+    }
+    if let Some(o) = open.as_ref().filter(|o| !o.opened.is_empty()) {
+        eprintln!(
+            "open codebook {}: {} codes beyond the model's {} prototypes",
+            codebook.display(),
+            o.opened.len(),
+            o.base
+        );
     }
     drop((runners, gm));
     ctx.close().map_err(|e| e.to_string())
@@ -434,7 +451,10 @@ fn run(cli: &Cli) -> Result<(), String> {
     };
     let out = single_out(cli);
     if cli.demo && cli.supervision == "gold" {
-        label_with_bundled(std::slice::from_ref(&scene_path))?;
+        label_with_bundled(
+            std::slice::from_ref(&scene_path),
+            &out.join(sago_tools::open_codes::OPEN_CODEBOOK_FILE),
+        )?;
     }
     let file = sago_datasets::SceneFile::open(&scene_path).map_err(|e| e.to_string())?;
     let supervision = supervision(cli, &file, &scene_path)?;
@@ -529,7 +549,10 @@ fn cross_scene_main(cli: &Cli) -> Result<(), String> {
         })
         .collect::<Result<_, _>>()?;
     if cli.supervision == "gold" {
-        label_with_bundled(&paths)?;
+        label_with_bundled(
+            &paths,
+            &out.join(sago_tools::open_codes::OPEN_CODEBOOK_FILE),
+        )?;
     }
     let names = class_names();
     let class_name = |c: u32| {

@@ -10,13 +10,15 @@ use sago_datasets::synth::{self, DatasetSpec, SynthConfig};
 
 /// Generate a synthetic multi-object dataset: DIR/{train,test}/*.sago and DIR/dataset.json.
 ///
-/// Eleven object prototypes of distinct shape and texture, 1–7 per scene on a textured table,
-/// views on a 360° orbit with elevation jitter, 2×2 supersampling, GT instance masks, class ids,
-/// depth and initial points. The output depends only on the seed and the options.
+/// Eleven object prototypes of distinct shape and texture (or five novel kinds: --kinds), 1–7
+/// per scene on a textured table, views on a 360° orbit with elevation jitter, 2×2
+/// supersampling, GT instance masks, class ids, depth and initial points. The output depends
+/// only on the seed and the options.
 ///
 /// Examples:
 ///   sago-gen --out data/synth --train 3100 --test 100
 ///   sago-gen --out /tmp/tiny --train 4 --test 1 --views 24 --res 64 --preview
+///   sago-gen --out novel --train 0 --test 10 --views 6 --kinds novel --objects 2-5
 #[derive(Parser, Debug)]
 #[command(version, verbatim_doc_comment)]
 struct Args {
@@ -48,6 +50,11 @@ struct Args {
     /// Objects per scene, as MIN-MAX (or one number); at most the 11 prototypes.
     #[arg(long, default_value = "1-7", value_parser = parse_objects)]
     objects: (u32, u32),
+    /// Object kinds: `standard` (the 11 prototypes every training set uses), `novel` (5
+    /// kinds no standard scene holds: lamp, snowman, barrel, tower, ufo; class ids 11–15) or
+    /// `all` (both). Novel scenes measure what a model does with kinds it never saw.
+    #[arg(long, default_value = "standard")]
+    kinds: synth::Kinds,
     /// Initial points per scene.
     #[arg(long, default_value_t = 10_000)]
     points: u32,
@@ -126,8 +133,19 @@ fn main() -> ExitCode {
         max_objects: a.objects.1,
         points: a.points,
         threads: a.threads,
+        kinds: a.kinds,
         ..SynthConfig::default()
     };
+    let most = a.kinds.classes().len() as u32;
+    if scene.max_objects > most {
+        eprintln!(
+            "error: --objects {}-{}: --kinds {} has {most} kinds, and a scene holds each at most once",
+            scene.min_objects,
+            scene.max_objects,
+            a.kinds.name()
+        );
+        return ExitCode::FAILURE;
+    }
     if scene.views == 0 || scene.width == 0 || scene.height == 0 {
         eprintln!("error: --views, --res, --width and --height must be at least 1");
         return ExitCode::FAILURE;

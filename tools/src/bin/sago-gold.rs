@@ -42,6 +42,39 @@ struct MaskArgs {
     guide_sigma_colour: f32,
 }
 
+/// How slots are coded beyond the model's prototypes (`label`, `eval`).
+#[derive(clap::Args, Debug)]
+struct CodeArgs {
+    /// The open codebook's threshold: an object-like slot below this cosine to every code
+    /// (the prototypes and the codes opened so far) opens a code of its own, shared by every
+    /// scene labelled after it. Default: the model's calibrated threshold (`sago-gold
+    /// prototypes --novelty-quantile`); 0: no open codebook (every slot takes the nearest
+    /// prototype).
+    #[arg(long)]
+    novelty: Option<f32>,
+}
+
+impl CodeArgs {
+    fn check(&self) -> Result<Option<f32>, String> {
+        match self.novelty {
+            Some(n) if !(-1.0..=1.0).contains(&n) => Err(format!(
+                "--novelty: expected a cosine in [-1, 1] (0: no open codebook), got {n}"
+            )),
+            n => Ok(n),
+        }
+    }
+}
+
+/// Where `label --data DATA` keeps its open codebook by default: in DATA when it is a
+/// folder, else beside the scene file.
+fn default_codebook_path(data: &Path) -> PathBuf {
+    let dir = match data.is_dir() {
+        true => data,
+        false => data.parent().unwrap_or(Path::new(".")),
+    };
+    dir.join(sago_tools::open_codes::OPEN_CODEBOOK_FILE)
+}
+
 impl MaskArgs {
     fn rule(&self) -> Result<MaskRules, String> {
         if !(self.guide_radius >= 0.0 && self.guide_radius.is_finite()) {
@@ -199,6 +232,12 @@ enum Cmd {
         perf: bool,
         #[command(flatten)]
         masks: MaskArgs,
+        #[command(flatten)]
+        codes: CodeArgs,
+        /// The open codebook the scenes share (read when present, extended, written back
+        /// after each scene); default: `open_codebook.json` in DATA (beside it for a file).
+        #[arg(long)]
+        open_codebook: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -220,6 +259,11 @@ enum Cmd {
         /// The model file to write.
         #[arg(long)]
         out: PathBuf,
+        /// The open codebook's calibration: an object-like slot farther from every
+        /// prototype than all but this share of the training object slots opens a code of
+        /// its own in `label` and `eval` (0: no open codebook).
+        #[arg(long, default_value_t = sago_tools::gold::NOVELTY_QUANTILE)]
+        novelty_quantile: f64,
     },
     /// Train a model (SPEC §5 loss, Adam with encoder/decoder rates, warm-up then decay,
     /// ∞-norm clipping, Gumbel τ schedule). Writes OUT/last.safetensors (checkpoint),
@@ -269,6 +313,8 @@ enum Cmd {
         views: usize,
         #[command(flatten)]
         masks: MaskArgs,
+        #[command(flatten)]
+        codes: CodeArgs,
         #[arg(long)]
         json: bool,
     },
@@ -416,19 +462,25 @@ fn model_and_vit(
     Ok((m, vw))
 }
 
+/// `label`; `open` is the `--novelty` override and the open codebook's file.
 fn label(
     model: Option<&Path>,
     data: &Path,
     vit: Option<&Path>,
     rules: &MaskRules,
+    open: (Option<f32>, &Path),
     show_perf: bool,
     json: bool,
 ) -> Result<(), String> {
     let (m, vw) = model_and_vit(model, vit)?;
     let scenes = scene_paths(data)?;
     let (ctx, gm) = on_device(&m, vw)?;
+    let (novelty, codebook_path) = open;
+    let mut codebook =
+        sago_tools::gold::open_codebook(&ctx, &m, &gm, novelty, Some(codebook_path))?;
+    let opened_before = codebook.as_ref().map_or(0, |o| o.opened.len());
     // A model that reads cached features gets them first, for the scenes it will label.
-    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules);
+    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules, codebook.as_ref());
     if records_features(m.stats.as_ref()) {
         let mut unlabelled = Vec::new();
         for p in &scenes {
@@ -460,6 +512,7 @@ fn label(
             &gm,
             m.stats.as_ref(),
             rules,
+            codebook.as_mut(),
             &mut runners,
             &m.id,
             p,
@@ -469,6 +522,11 @@ fn label(
             Labelled::Written { views: v } => {
                 written += 1;
                 views += v;
+                // Stored after every scene, so that a run stopped part-way goes on with
+                // the codes its labelled scenes hold.
+                if let Some(o) = &codebook {
+                    o.save(codebook_path)?;
+                }
             }
         }
         bar.inc(1);
@@ -483,6 +541,10 @@ fn label(
             "{}",
             serde_json::json!({"model_id": m.id, "labelling_id": id, "scenes_written": written, "scenes_unchanged": skipped,
                 "views": views, "seconds": secs, "views_per_second": views as f64 / secs.max(1e-9),
+                "open_codebook": codebook.as_ref().map(|o| serde_json::json!({
+                    "path": codebook_path, "threshold": o.threshold, "codes": o.codes(),
+                    "opened": o.opened.len(), "opened_now": o.opened.len() - opened_before,
+                    "refused": o.refused})),
                 "kernels": perf.json()})
         );
     } else {
@@ -490,6 +552,17 @@ fn label(
             "labelled {written} scene(s) ({views} views, {:.2} views/s), {skipped} already labelled by {id}",
             views as f64 / secs.max(1e-9),
         );
+        if let Some(o) = &codebook {
+            println!(
+                "open codebook {}: {} codes ({} prototypes, {} opened, {} of them now; threshold {})",
+                codebook_path.display(),
+                o.codes(),
+                o.base,
+                o.opened.len(),
+                o.opened.len() - opened_before,
+                o.threshold
+            );
+        }
         if show_perf {
             println!("{}", perf.table());
         }
@@ -656,6 +729,7 @@ fn eval(
     data: &Path,
     vit: Option<&Path>,
     rules: &MaskRules,
+    novelty: Option<f32>,
     views: usize,
     json: bool,
 ) -> Result<(), String> {
@@ -668,15 +742,18 @@ fn eval(
     sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), &scenes, &mut |l| {
         eprintln!("sago-gold: {l}")
     })?;
+    // A fresh open codebook, met in the scenes' order (nothing is stored).
+    let open = sago_tools::gold::open_codebook(&ctx, &m, &gm, novelty, None)?;
+    let id = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules, open.as_ref());
     let t = Instant::now();
-    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), rules, &scenes, views)?;
+    let r = sago_tools::gold::evaluate(&ctx, &gm, m.stats.as_ref(), rules, open, &scenes, views)?;
     let secs = t.elapsed().as_secs_f64();
     let gm_codes = gm.config.num_cls;
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
     let mut v = serde_json::to_value(&r).map_err(|e| e.to_string())?;
     v["model_id"] = m.id.clone().into();
-    v["labelling_id"] = sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules).into();
+    v["labelling_id"] = id.clone().into();
     v["seconds"] = secs.into();
     if json {
         println!("{v}");
@@ -684,7 +761,7 @@ fn eval(
         let f = |x: Option<f64>| x.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into());
         println!(
             "{} on {} scene(s), {} views: decoder FG-ARI {} (attention {}; ideal masks on the model's grid {}; colour k-means baseline {}), ARI-A {} (ideal {}), AMI-A {} (ideal {}), mIoU {} (ideal {}), identification accuracy {}, identity purity {} (ideal masks with perfect codes {}), inverse purity {}, NMI {}",
-            sago_tools::gold::labelling_id(&m.id, m.stats.as_ref(), rules),
+            id,
             r.scenes,
             r.views,
             f(r.fg_ari),
@@ -713,6 +790,11 @@ fn eval(
             println!(
                 "  the same k-means on the model's own slots (each object slot's pooled features, its cluster as its code): purity {:.3}, inverse purity {:.3}, NMI {:.3}",
                 fi.purity, fi.inverse_purity, fi.nmi
+            );
+        }
+        if let (Some(n), Some(members)) = (r.open_codes, &r.open_members) {
+            println!(
+                "  open codebook: {n} codes opened beyond the {gm_codes} prototypes (slots each: {members:?})"
             );
         }
         if let Some(share) = r.target_segment_share {
@@ -838,7 +920,12 @@ fn infer(
     Ok(())
 }
 
-fn prototypes(model: Option<&Path>, data: &Path, out: &Path) -> Result<(), String> {
+fn prototypes(
+    model: Option<&Path>,
+    data: &Path,
+    out: &Path,
+    novelty_quantile: f64,
+) -> Result<(), String> {
     let m = model_or_bundled(model)?;
     let st = m.stats.clone().ok_or_else(|| {
         format!(
@@ -853,18 +940,20 @@ fn prototypes(model: Option<&Path>, data: &Path, out: &Path) -> Result<(), Strin
     })?;
     let t = Instant::now();
     let mut views = 0usize;
-    let built = sago_tools::gold::build_prototypes(&ctx, &gm, &st, &scenes, || {
-        views += 1;
-        if views.is_multiple_of(100) {
-            eprintln!("sago-gold: prototypes: {views} views");
-        }
-    });
+    let built =
+        sago_tools::gold::build_prototypes(&ctx, &gm, &st, &scenes, novelty_quantile, || {
+            views += 1;
+            if views.is_multiple_of(100) {
+                eprintln!("sago-gold: prototypes: {views} views");
+            }
+        });
     drop(gm);
     ctx.close().map_err(|e| e.to_string())?;
     let built = built?;
     let st = sago_tools::gold_train::TargetStats {
         prototypes: built.rows,
         objectness: built.objectness,
+        novelty: built.novelty,
         ..st
     };
     let id = write_model(out, &m.weights, Some(&st))?;
@@ -875,6 +964,16 @@ fn prototypes(model: Option<&Path>, data: &Path, out: &Path) -> Result<(), Strin
         built.slots,
         t.elapsed().as_secs_f64(),
         out.display()
+    );
+    let q: Vec<String> = built
+        .nearest_quantiles
+        .iter()
+        .map(|(q, c)| format!("{q}: {c:.3}"))
+        .collect();
+    println!(
+        "those slots' cosines to their nearest prototype by quantile: {}; open codebook threshold {:.4} (quantile {novelty_quantile})",
+        q.join(", "),
+        built.novelty
     );
     Ok(())
 }
@@ -992,21 +1091,50 @@ fn main() -> ExitCode {
             vit,
             perf,
             masks,
+            codes,
+            open_codebook,
             json,
-        } => masks
-            .rule()
-            .and_then(|bg| label(model.as_deref(), data, vit.as_deref(), &bg, *perf, *json)),
-        Cmd::Prototypes { model, data, out } => prototypes(model.as_deref(), data, out),
+        } => masks.rule().and_then(|bg| {
+            let codebook = open_codebook
+                .clone()
+                .unwrap_or_else(|| default_codebook_path(data));
+            let open = (codes.check()?, codebook.as_path());
+            label(
+                model.as_deref(),
+                data,
+                vit.as_deref(),
+                &bg,
+                open,
+                *perf,
+                *json,
+            )
+        }),
+        Cmd::Prototypes {
+            model,
+            data,
+            out,
+            novelty_quantile,
+        } => prototypes(model.as_deref(), data, out, *novelty_quantile),
         Cmd::Eval {
             model,
             data,
             vit,
             views,
             masks,
+            codes,
             json,
-        } => masks
-            .rule()
-            .and_then(|bg| eval(model.as_deref(), data, vit.as_deref(), &bg, *views, *json)),
+        } => masks.rule().and_then(|bg| {
+            let novelty = codes.check()?;
+            eval(
+                model.as_deref(),
+                data,
+                vit.as_deref(),
+                &bg,
+                novelty,
+                *views,
+                *json,
+            )
+        }),
         Cmd::Infer {
             model,
             image,
