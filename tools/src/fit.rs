@@ -853,7 +853,7 @@ pub fn reg3d_neighbours(
 }
 
 /// Orthonormal basis (rows) of the span of the codebook's rows, by Gram–Schmidt.
-fn span_basis(codebook: &[f32], c: usize, d: usize) -> Vec<Vec<f64>> {
+pub(crate) fn span_basis(codebook: &[f32], c: usize, d: usize) -> Vec<Vec<f64>> {
     let mut basis: Vec<Vec<f64>> = vec![];
     for r in 0..c {
         let mut v: Vec<f64> = codebook[r * d..(r + 1) * d]

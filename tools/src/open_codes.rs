@@ -255,7 +255,6 @@ impl OpenCodebook {
     fn next_row(&self) -> Option<Vec<f32>> {
         let d = self.dim;
         let rows = self.rows();
-        let prev: Vec<&[f32]> = rows.chunks(d).collect();
         let norm = (rows[..self.base * d]
             .iter()
             .map(|&a| a as f64 * a as f64)
@@ -264,19 +263,8 @@ impl OpenCodebook {
             .sqrt();
         let mut rng = sago_datasets::rng::Rng::derive(0x6f70_656e, self.codes() as u64);
         let mut v: Vec<f64> = (0..d).map(|_| rng.normal()).collect();
-        // Orthogonal to the span of the rows before it (an orthonormal basis of them first).
-        let mut basis: Vec<Vec<f64>> = Vec::new();
-        for r in prev {
-            let mut b: Vec<f64> = r.iter().map(|&a| a as f64).collect();
-            for q in &basis {
-                let p: f64 = b.iter().zip(q).map(|(a, c)| a * c).sum();
-                b.iter_mut().zip(q).for_each(|(a, c)| *a -= p * c);
-            }
-            let n = b.iter().map(|a| a * a).sum::<f64>().sqrt();
-            if n > 1e-6 {
-                basis.push(b.into_iter().map(|a| a / n).collect());
-            }
-        }
+        // Orthogonal to the span of the rows before it.
+        let basis = crate::fit::span_basis(&rows, self.codes(), d);
         for q in &basis {
             let p: f64 = v.iter().zip(q).map(|(a, c)| a * c).sum();
             v.iter_mut().zip(q).for_each(|(a, c)| *a -= p * c);
