@@ -11,6 +11,7 @@ mod fox;
 mod gemm;
 mod gold_label;
 mod gold_train;
+mod mix;
 mod raster;
 mod reg3d;
 
@@ -89,6 +90,14 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The nn_mix kernel (GOLD's decoder mixture and its two gradients) at GOLD's shapes,
+    /// in GB/s, against its CPU twin on the same data.
+    Mix {
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
         #[arg(long)]
         json: bool,
     },
@@ -400,6 +409,7 @@ fn main() {
         }),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
         Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
+        Cmd::Mix { reps, json } => mix::run(reps.max(1), json),
         Cmd::FitFox {
             data,
             max_size,
