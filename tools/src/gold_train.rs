@@ -889,8 +889,14 @@ impl<'c> Trainer<'c> {
         })
     }
 
-    /// Resumes from a `last.safetensors` checkpoint; `steps` may extend the run.
-    pub fn resume(ctx: &'c Context, path: &Path, steps: Option<u32>) -> Res<Self> {
+    /// Resumes from a `last.safetensors` checkpoint; `steps` may extend the run, `options`
+    /// replace its options (of the same batch).
+    pub fn resume(
+        ctx: &'c Context,
+        path: &Path,
+        steps: Option<u32>,
+        options: Option<TrainOptions>,
+    ) -> Res<Self> {
         let (tensors, meta) = safetensors::read(path).map_err(e)?;
         let what = path.display().to_string();
         let cfg_json = meta
@@ -903,6 +909,15 @@ impl<'c> Trainer<'c> {
         })?;
         let mut state: TrainState = serde_json::from_str(st_json)
             .map_err(|err| format!("{what}: metadata `{STATE_KEY}`: {err}"))?;
+        if let Some(o) = options {
+            if o.batch != state.options.batch {
+                return Err(format!(
+                    "{what}: the checkpoint trains batches of {}, the options give `batch` {}: a resumed run keeps its batch",
+                    state.options.batch, o.batch
+                ));
+            }
+            state.options = o;
+        }
         if let Some(s) = steps {
             state.options.steps = s;
         }
@@ -1099,8 +1114,13 @@ pub enum Start {
         options: TrainOptions,
     },
     /// Continue from `out/last.safetensors` (its configuration and options), optionally to
-    /// another total step count.
-    Resume { steps: Option<u32> },
+    /// another total step count, and with other options (the same batch: schedules are
+    /// fractions of the steps, so a longer run may keep its rate continuous with a longer
+    /// half-life).
+    Resume {
+        steps: Option<u32>,
+        options: Option<TrainOptions>,
+    },
 }
 
 /// Runs (or continues) a training run into `out`.
@@ -1122,11 +1142,11 @@ pub fn train(
     let ctx = Context::new().map_err(e)?;
     let summary = {
         let mut t = match start {
-            Start::Resume { steps } => {
+            Start::Resume { steps, options } => {
                 if !last.is_file() {
                     return Err(format!("{}: no checkpoint to resume from", last.display()));
                 }
-                Trainer::resume(&ctx, &last, steps)?
+                Trainer::resume(&ctx, &last, steps, options)?
             }
             Start::Fresh { config, options } => Trainer::new(&ctx, config, options)?,
         };

@@ -521,21 +521,21 @@ fn open_codebook_gives_new_kinds_codes_of_their_own() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Measured on lavapipe on these 18 views: purity 0.787 with the open codebook (3 codes
-/// opened) against 0.662 closed. Half the gain leaves room for other devices' rounding
+/// Measured on lavapipe on these 18 views: purity 0.782 with the open codebook (3 codes
+/// opened) against 0.666 closed (the 40 000-image model before it: 0.787 and 0.662). Half the gain leaves room for other devices' rounding
 /// and catches an open codebook that opens nothing or codes nothing by it.
 const OPEN_MIN_PURITY_GAIN: f64 = 0.05;
 
-/// Measured on lavapipe on the same 6 views: ARI-A 0.826 with the default background rule
-/// and guide, 0.241 with `--no-background` (the 8 000-image model before it: 0.823 and
-/// 0.158). Catches a background rule that moves nothing or moves everything.
+/// Measured on lavapipe on the same 6 views: ARI-A 0.829 with the default background rule
+/// and guide, 0.248 with `--no-background` (the 40 000-image model before it: 0.826 and
+/// 0.241). Catches a background rule that moves nothing or moves everything.
 const BUNDLED_MIN_ARI_A: f64 = 0.55;
 const BUNDLED_MIN_BACKGROUND_GAIN: f64 = 0.3;
 
-/// Measured on lavapipe on these 6 views: FG-ARI 0.800 against colour k-means 0.464 (grid
-/// ceiling 0.865), identification accuracy 0.926 and NMI 0.818 with the model's identity
-/// prototypes pooled by objectness (the 8 000-image model before it: 0.699, 0.926, 0.808).
-/// On the 60 held-out views of the README: 0.802 against 0.503, identification 0.855. The
+/// Measured on lavapipe on these 6 views: FG-ARI 0.760 against colour k-means 0.464 (grid
+/// ceiling 0.865), identification accuracy 0.963 and NMI 0.818 with the model's identity
+/// prototypes pooled by objectness (the 40 000-image model before it: 0.800, 0.926, 0.818).
+/// On the 60 held-out views of the README: 0.813 against 0.503, identification 0.849. The
 /// bounds leave room for other devices' rounding and catch a broken backbone, feature
 /// cache, model, prototype coding or objectness weighting.
 const BUNDLED_MIN_FG_ARI: f64 = 0.5;

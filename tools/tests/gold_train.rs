@@ -138,6 +138,20 @@ fn train_decreases_loss_and_resumes() {
         let ari = v["fg_ari"].as_f64().unwrap();
         assert!((-1.0..=1.0).contains(&ari));
     }
+    // Resuming under other options keeps the batch: another batch is refused by name.
+    let other = dir.join("other_batch.json");
+    std::fs::write(&other, r#"{"batch": 7}"#).unwrap();
+    let mut args = base[..7].to_vec();
+    args.extend(["--steps", "48", "--resume", "--options", s(&other)]);
+    let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))
+        .args(&args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("keeps its batch"),
+        "{err}"
+    );
     // Resuming without a checkpoint is an error naming the file.
     let empty = dir.join("empty");
     let o = Command::new(env!("CARGO_BIN_EXE_sago-gold"))

@@ -265,7 +265,15 @@ fn label_with_bundled(scenes: &[PathBuf], codebook: &Path) -> Result<(), String>
     sago_tools::gold::cache_model_features(&ctx, m.stats.as_ref(), scenes, &mut |l| {
         eprintln!("sago-fit: {l}")
     })?;
-    let mut open = sago_tools::gold::open_codebook(&ctx, &m, &gm, None, Some(codebook))?;
+    // The demo's run folder is its own: a codebook another model left there (an earlier
+    // version's demo) is replaced, not an error.
+    let mut open = match sago_tools::gold::open_codebook(&ctx, &m, &gm, None, Some(codebook)) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("sago-fit: {e}; the demo starts a fresh open codebook");
+            sago_tools::gold::open_codebook(&ctx, &m, &gm, None, None)?
+        }
+    };
     let mut runners = std::collections::BTreeMap::new();
     for scene in scenes {
         let done = sago_tools::gold::label_scene(

@@ -290,7 +290,8 @@ enum Cmd {
         batch: Option<u32>,
         #[arg(long)]
         seed: Option<u64>,
-        /// Continue from OUT/last.safetensors (weights, Adam moments, schedule position).
+        /// Continue from OUT/last.safetensors (weights, Adam moments, schedule position);
+        /// with --options, under those options instead of the checkpoint's (same batch).
         #[arg(long)]
         resume: bool,
         #[arg(long)]
@@ -683,13 +684,16 @@ fn train(a: TrainArgs) -> Result<(), String> {
     let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::Relaxed));
     let cfg = cfg.unwrap_or_default();
     let start = if a.resume {
-        if a.config.is_some() || a.options.is_some() || a.batch.is_some() || a.seed.is_some() {
+        if a.config.is_some() || a.batch.is_some() || a.seed.is_some() {
             return Err(
-                "--resume continues with the checkpoint's configuration and options; only --steps may change"
+                "--resume continues with the checkpoint's configuration, batch and seed; only --steps and --options (the schedule) may change"
                     .into(),
             );
         }
-        sago_tools::gold_train::Start::Resume { steps: a.steps }
+        sago_tools::gold_train::Start::Resume {
+            steps: a.steps,
+            options: a.options.is_some().then_some(opts),
+        }
     } else {
         sago_tools::gold_train::Start::Fresh {
             config: cfg,
