@@ -46,7 +46,7 @@ pub struct OpenCodebook {
     pub version: u32,
     /// The model it was made with (a codebook of another model is refused).
     pub model_id: String,
-    /// Cosine below which an object-like slot opens a code ([`TargetStats::novelty`]).
+    /// Cosine below which an object-like slot is far from a code ([`TargetStats::novelty`]).
     pub threshold: f32,
     /// The model's prototypes [C][width] (unit rows) and identity codebook [C][D].
     pub prototypes: Vec<f32>,
