@@ -621,7 +621,7 @@ pub fn fold_background(
     if rule.slot_min > 0.0 {
         for s in slot_pooled_features(&r.masks, k, w, h, g, x, Some(&weights)) {
             let s_id = s.id as usize;
-            if s_id > 0 && s_id < k && s.weight / (s.pixels.max(1) as f64) < rule.slot_min {
+            if s_id > 0 && s_id < k && s.mean_weight() < rule.slot_min {
                 to_background[s_id] = true;
             }
         }
@@ -653,6 +653,22 @@ pub struct Pooled {
     pub weight: f64,
     /// Unit length.
     pub features: Vec<f32>,
+}
+
+impl Pooled {
+    /// Its pixels' mean weight (1 without weights): what [`OBJECT_SLOT_MIN`] and
+    /// [`MaskRules::slot_min`] are read against.
+    pub fn mean_weight(&self) -> f64 {
+        self.weight / self.pixels.max(1) as f64
+    }
+}
+
+/// Cosines of the unit vector `x` to every unit row of `rows` ([C][width]): a pooled slot
+/// input's to the identity prototypes.
+pub fn prototype_cosines(rows: &[f32], width: usize, x: &[f32]) -> Vec<f32> {
+    rows.chunks(width.max(1))
+        .map(|row| row.iter().zip(x).map(|(a, b)| a * b).sum())
+        .collect()
 }
 
 /// Every object slot that takes pixels (argmax of the decoder masks `masks` [K][w·h]): its
@@ -696,18 +712,13 @@ pub fn prototype_codes(
         if p.features.len() != width || (s + 1) * c > r.logits.len() || s >= r.codes.len() {
             continue;
         }
-        let cos: Vec<f32> = st
-            .prototypes
-            .chunks(width)
-            .map(|row| row.iter().zip(&p.features).map(|(a, b)| a * b).sum())
-            .collect();
+        let cos = prototype_cosines(&st.prototypes, width, &p.features);
         r.codes[s] = argmax(&cos) as u32;
         r.logits[s * c..(s + 1) * c].copy_from_slice(&cos);
-        let object = weights.is_none() || p.weight / p.pixels.max(1) as f64 >= OBJECT_SLOT_MIN;
         r.points.push(SlotPoint {
             slot: s,
+            object: p.mean_weight() >= OBJECT_SLOT_MIN,
             features: p.features,
-            object,
         });
     }
 }
@@ -889,21 +900,21 @@ pub struct Prototypes {
 }
 
 /// The open codebook's calibration ([`TargetStats::novelty`]): an object-like slot whose
-/// pooled input is farther from every prototype than all but this share of the training
-/// object slots opens a code of its own. Measured with the bundled model on 60 held-out
-/// views of known kinds (seed 777) and 60 of the five novel kinds (`sago-gen --kinds novel`,
-/// seed 4711); see `tools/models/README.md` ("New kinds of objects").
+/// pooled input is farther from every code than all but this share of the training object
+/// slots are from their nearest prototype is far, and clusters of far slots open codes
+/// ([`crate::open_codes`]). Chosen with the 40 000-image model on 60 held-out views of
+/// known kinds (seed 777), 60 of the five novel kinds (`sago-gen --kinds novel`, seed 4711)
+/// and 60 of both (seed 4713); see `tools/models/README.md` ("New kinds of objects").
 pub const NOVELTY_QUANTILE: f64 = 0.2;
 
 /// Quantiles of the nearest cosines `sago-gold prototypes` reports.
 pub const NOVELTY_REPORTED: [f64; 8] = [0.01, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.5];
 
-/// The `q` quantile of `v` (nearest rank; sorts it).
-fn quantile(v: &mut [f32], q: f64) -> f32 {
+/// The `q` quantile of the ascending `v` (nearest rank).
+fn quantile(v: &[f32], q: f64) -> f32 {
     if v.is_empty() {
         return 0.0;
     }
-    v.sort_by(f32::total_cmp);
     let i = ((q * v.len() as f64).floor() as usize).min(v.len() - 1);
     v[i]
 }
@@ -985,8 +996,7 @@ pub fn build_prototypes(
             let weights = cell_objectness(&with_axis, &x);
             let (w, h) = (w as usize, h as usize);
             for p in slot_pooled_features(&r.masks, k, w, h, grid, &x, weights.as_deref()) {
-                let object = p.weight / p.pixels.max(1) as f64 >= OBJECT_SLOT_MIN;
-                pooled.push((object, p.features));
+                pooled.push((p.mean_weight() >= OBJECT_SLOT_MIN, p.features));
             }
             on_view();
         }
@@ -1025,18 +1035,18 @@ pub fn build_prototypes(
     let mut nearest: Vec<f32> = points
         .chunks(width.max(1))
         .map(|x| {
-            protos
-                .chunks(width.max(1))
-                .map(|row| row.iter().zip(x).map(|(a, b)| a * b).sum::<f32>())
+            prototype_cosines(&protos, width, x)
+                .into_iter()
                 .fold(f32::NEG_INFINITY, f32::max)
         })
         .collect();
+    nearest.sort_by(f32::total_cmp);
     let nearest_quantiles = NOVELTY_REPORTED
         .iter()
-        .map(|&q| (q, quantile(&mut nearest, q)))
+        .map(|&q| (q, quantile(&nearest, q)))
         .collect();
     let novelty = match novelty_quantile > 0.0 {
-        true => quantile(&mut nearest, novelty_quantile),
+        true => quantile(&nearest, novelty_quantile),
         false => 0.0,
     };
     Ok(Prototypes {
@@ -1123,15 +1133,16 @@ pub fn labelling_id(
 
 /// Labels every view of one scene with `model` (id `model_id`, its masks treated by
 /// `rules`, its codes by the open codebook `open` when given, which the scene's new kinds
-/// extend) and writes the supervision into the container atomically; a container already
-/// labelled so ([`labelling_id`], and with `open` only by codes it holds) is left alone.
+/// extend and which is then written where it is stored) and writes the supervision into
+/// the container atomically; a container already labelled so ([`labelling_id`], and with
+/// `open` only by codes it holds) is left alone.
 #[allow(clippy::too_many_arguments)]
 pub fn label_scene(
     ctx: &Context,
     model: &GoldModel,
     stats: Option<&TargetStats>,
     rules: &MaskRules,
-    open: Option<&mut OpenCodebook>,
+    mut open: Option<&mut OpenCodebook>,
     runners: &mut BTreeMap<(u32, u32), Runner>,
     model_id: &str,
     path: &Path,
@@ -1162,7 +1173,7 @@ pub fn label_scene(
         );
         on_view();
     }
-    let (codes, codebook) = match open {
+    let (codes, codebook) = match open.as_deref_mut() {
         Some(o) => {
             o.meet_scene(&views);
             o.code_views(&mut views);
@@ -1195,6 +1206,11 @@ pub fn label_scene(
         codebook,
     };
     update_scene(path, |s| s.supervision = Some(sup)).map_err(|e| e.to_string())?;
+    // After the scene, so that a run stopped part-way goes on with the codes its labelled
+    // scenes hold.
+    if let Some(o) = open {
+        o.store()?;
+    }
     Ok(Labelled::Written { views: num_views })
 }
 
@@ -1714,7 +1730,7 @@ fn kmeans_seeded(pts: &[f32], dim: usize, k: usize, seed: u32) -> (Vec<u32>, f64
 
 /// Scores decoder masks and codes view by view against the ground truth: FG-ARI of the
 /// per-pixel argmax slot, identification accuracy, and class × code counts over object
-/// pixels (a pixel taken by the background slot counts as code C, an impure vote).
+/// pixels (a pixel taken by the background slot counts as [`NO_CODE`], an impure vote).
 pub struct GoldScorer {
     slots: usize,
     tally: sago_engine::metrics::IdentificationTally,

@@ -307,8 +307,9 @@ pub struct TargetStats {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub objectness: Vec<f32>,
     /// The open codebook's threshold, made with the prototypes: an object-like slot whose
-    /// pooled input is below this cosine to every code is of a kind the prototypes do not
-    /// know and opens a code of its own ([`crate::open_codes`]). The
+    /// pooled input is below this cosine to every code is far, and a scene's clusters of
+    /// far slots whose centres are below it to every prototype are kinds the prototypes do
+    /// not know, which open codes of their own ([`crate::open_codes`]). The
     /// [`crate::gold::NOVELTY_QUANTILE`] quantile of the training object slots' cosines
     /// to their nearest prototype (0: none, every slot takes the nearest prototype).
     #[serde(default, skip_serializing_if = "is_zero")]

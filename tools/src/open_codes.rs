@@ -16,7 +16,7 @@
 //! them. It is stored as JSON beside what it labelled (`open_codebook.json`) and read back
 //! when labelling goes on.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::gold::{Inference, SlotPoint};
 use crate::gold_train::TargetStats;
@@ -61,6 +61,10 @@ pub struct OpenCodebook {
     /// identity width D holds at most D codes).
     #[serde(default)]
     pub refused: u64,
+    /// Where it is stored ([`Self::load_or`]); labelling writes it back after each scene
+    /// it labels ([`crate::gold::label_scene`]). None: kept in memory only (`eval`).
+    #[serde(skip)]
+    pub path: Option<PathBuf>,
 }
 
 /// Unit-length copy of `v` (zero stays zero).
@@ -162,19 +166,25 @@ impl OpenCodebook {
             width,
             opened: vec![],
             refused: 0,
+            path: None,
         })
     }
 
     /// The codebook stored at `path` if there is one (checked against a fresh one for the
-    /// same model: `fresh`), else `fresh`.
+    /// same model: `fresh`), else `fresh`; either is stored at `path` from then on.
     pub fn load_or(path: &Path, fresh: OpenCodebook) -> Res<OpenCodebook> {
         let text = match std::fs::read_to_string(path) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(fresh),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Ok(OpenCodebook {
+                    path: Some(path.to_path_buf()),
+                    ..fresh
+                })
+            }
             Err(e) => return Err(format!("{}: read: {e}", path.display())),
         };
         let what = path.display();
-        let cb: OpenCodebook = serde_json::from_str(&text)
+        let mut cb: OpenCodebook = serde_json::from_str(&text)
             .map_err(|e| format!("{what}: not an open codebook: {e}"))?;
         let field = |name: &str, got: String, want: String| {
             format!(
@@ -218,13 +228,25 @@ impl OpenCodebook {
                 ));
             }
         }
+        cb.path = Some(path.to_path_buf());
         Ok(cb)
     }
 
-    /// Writes it to `path` atomically.
+    /// Writes it to `path` atomically (its folder made when missing).
     pub fn save(&self, path: &Path) -> Res<()> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
         let text = serde_json::to_string(self).map_err(|e| e.to_string())?;
         crate::write_atomic(path, text.as_bytes()).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Writes it where it is stored, if anywhere.
+    pub fn store(&self) -> Res<()> {
+        match &self.path {
+            Some(p) => self.save(p),
+            None => Ok(()),
+        }
     }
 
     /// Every code: C + the opened ones.
@@ -241,11 +263,16 @@ impl OpenCodebook {
         r
     }
 
+    /// The opened codes' centres (their sums made unit length).
+    fn centres(&self) -> Vec<Vec<f32>> {
+        self.opened.iter().map(|o| unit(&o.sum)).collect()
+    }
+
     /// Cosines of a slot's pooled input `x` to every code: the prototypes' (its logits
-    /// `base_cos`, already computed) then the opened codes' centres.
-    fn cosines(&self, base_cos: &[f32], x: &[f32]) -> Vec<f32> {
+    /// `base_cos`, already computed) then the opened codes' `centres`.
+    fn cosines(base_cos: &[f32], centres: &[Vec<f32>], x: &[f32]) -> Vec<f32> {
         let mut c = base_cos.to_vec();
-        c.extend(self.opened.iter().map(|o| dot(&unit(&o.sum), x)));
+        c.extend(centres.iter().map(|o| dot(o, x)));
         c
     }
 
@@ -287,6 +314,7 @@ impl OpenCodebook {
     /// set afterwards by [`Self::code_views`].
     pub fn meet_scene(&mut self, views: &[Inference]) {
         let c = self.base;
+        let centres = self.centres();
         let mut far: Vec<&[f32]> = Vec::new();
         for r in views {
             for p in &r.points {
@@ -296,13 +324,12 @@ impl OpenCodebook {
                 let Some(base_cos) = r.logits.get(p.slot * c..(p.slot + 1) * c) else {
                     continue;
                 };
-                let cos = self.cosines(base_cos, &p.features);
+                let cos = Self::cosines(base_cos, &centres, &p.features);
                 if cos.iter().all(|&v| v < self.threshold) {
                     far.push(&p.features);
                 }
             }
         }
-        let prototypes = self.prototypes.clone();
         for members in average_linkage(&far, OPEN_PAIR_COS) {
             if members.len() < OPEN_MIN_SLOTS {
                 continue;
@@ -314,16 +341,16 @@ impl OpenCodebook {
                     .for_each(|(s, &a)| *s += a as f64);
             }
             let centre = unit(&sum);
-            if prototypes
-                .chunks(self.width)
-                .any(|row| dot(row, &centre) >= self.threshold)
+            if crate::gold::prototype_cosines(&self.prototypes, self.width, &centre)
+                .iter()
+                .any(|&v| v >= self.threshold)
             {
                 continue;
             }
             let nearest = self
-                .opened
+                .centres()
                 .iter()
-                .map(|o| dot(&unit(&o.sum), &centre))
+                .map(|o| dot(o, &centre))
                 .enumerate()
                 .max_by(|a, b| a.1.total_cmp(&b.1));
             match nearest {
@@ -350,19 +377,20 @@ impl OpenCodebook {
     /// logits, the opened codes below them).
     pub fn code_views(&self, views: &mut [Inference]) {
         let (c, n) = (self.base, self.codes());
+        let centres = self.centres();
         for r in views.iter_mut() {
             let slots = r.logits.len() / c.max(1);
             let mut logits = Vec::with_capacity(slots * n);
             for s in 0..slots {
                 let own = &r.logits[s * c..(s + 1) * c];
+                // Opened codes below every prototype: never the argmax.
+                let below = own.iter().copied().fold(f32::INFINITY, f32::min) - 1.0;
                 let point: Option<&SlotPoint> = r.points.iter().find(|p| p.slot == s);
                 match point.filter(|p| p.features.len() == self.width) {
                     Some(p) => {
-                        let mut cos = self.cosines(own, &p.features);
+                        let mut cos = Self::cosines(own, &centres, &p.features);
                         if !p.object {
-                            // Opened codes below every prototype: never the argmax.
-                            let floor = own.iter().copied().fold(f32::INFINITY, f32::min);
-                            cos[c..].iter_mut().for_each(|v| *v = floor - 1.0);
+                            cos[c..].iter_mut().for_each(|v| *v = below);
                         }
                         if let Some(code) = r.codes.get_mut(s) {
                             *code = crate::gold::argmax(&cos) as u32;
@@ -370,9 +398,8 @@ impl OpenCodebook {
                         logits.extend(cos);
                     }
                     None => {
-                        let floor = own.iter().copied().fold(f32::INFINITY, f32::min);
                         logits.extend_from_slice(own);
-                        logits.extend(std::iter::repeat_n(floor - 1.0, n - c));
+                        logits.extend(std::iter::repeat_n(below, n - c));
                     }
                 }
             }

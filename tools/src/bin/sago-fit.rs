@@ -271,7 +271,12 @@ fn label_with_bundled(scenes: &[PathBuf], codebook: &Path) -> Result<(), String>
         Ok(o) => o,
         Err(e) => {
             eprintln!("sago-fit: {e}; the demo starts a fresh open codebook");
-            sago_tools::gold::open_codebook(&ctx, &m, &gm, None, None)?
+            sago_tools::gold::open_codebook(&ctx, &m, &gm, None, None)?.map(|o| {
+                sago_tools::open_codes::OpenCodebook {
+                    path: Some(codebook.to_path_buf()),
+                    ..o
+                }
+            })
         }
     };
     let mut runners = std::collections::BTreeMap::new();
@@ -296,12 +301,6 @@ fn label_with_bundled(scenes: &[PathBuf], codebook: &Path) -> Result<(), String>
                     .unwrap_or_default(),
                 m.id
             );
-            if let Some(o) = &open {
-                if let Some(dir) = codebook.parent().filter(|d| !d.as_os_str().is_empty()) {
-                    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-                }
-                o.save(codebook)?;
-            }
         }
     }
     if let Some(o) = open.as_ref().filter(|o| !o.opened.is_empty()) {

@@ -45,9 +45,10 @@ struct MaskArgs {
 /// How slots are coded beyond the model's prototypes (`label`, `eval`).
 #[derive(clap::Args, Debug)]
 struct CodeArgs {
-    /// The open codebook's threshold: an object-like slot below this cosine to every code
-    /// (the prototypes and the codes opened so far) opens a code of its own, shared by every
-    /// scene labelled after it. Default: the model's calibrated threshold (`sago-gold
+    /// The open codebook's threshold: object-like slots below this cosine to every code
+    /// (the prototypes and the codes opened so far) are far, and a scene's clusters of at
+    /// least 3 far slots whose centre is below it to every prototype open codes of their
+    /// own, shared by every scene labelled after them. Default: the model's calibrated threshold (`sago-gold
     /// prototypes --novelty-quantile`); 0: no open codebook (every slot takes the nearest
     /// prototype).
     #[arg(long)]
@@ -259,9 +260,9 @@ enum Cmd {
         /// The model file to write.
         #[arg(long)]
         out: PathBuf,
-        /// The open codebook's calibration: an object-like slot farther from every
-        /// prototype than all but this share of the training object slots opens a code of
-        /// its own in `label` and `eval` (0: no open codebook).
+        /// The open codebook's calibration: its threshold (`label --novelty`) is this
+        /// quantile of the training object slots' cosines to their nearest prototype, so
+        /// that this share of them would count as far (0: no open codebook).
         #[arg(long, default_value_t = sago_tools::gold::NOVELTY_QUANTILE)]
         novelty_quantile: f64,
     },
@@ -523,11 +524,6 @@ fn label(
             Labelled::Written { views: v } => {
                 written += 1;
                 views += v;
-                // Stored after every scene, so that a run stopped part-way goes on with
-                // the codes its labelled scenes hold.
-                if let Some(o) = &codebook {
-                    o.save(codebook_path)?;
-                }
             }
         }
         bar.inc(1);
