@@ -1,8 +1,11 @@
-//! GOLD backward end to end at a tiny configuration: the device loss against the CPU
-//! reference loss, and the device gradient of every parameter tensor against central
-//! finite differences of the CPU reference loss (f64 sums of an f32 forward), in the
-//! sampled mode (Gumbel noise and reparameterised Gaussian samples from a seed, the same on
-//! both sides) and the deterministic one.
+//! GOLD backward end to end at a tiny configuration against central finite differences of
+//! the CPU reference loss (f64 sums of an f32 forward, `reference::gold`): an oracle
+//! independent of the analytic one (tests/gold_grad.rs, which checks every configuration
+//! over ten seeds) and kept where it adds to it: the base configuration, and the bi-level
+//! surrogate, whose definition only finite differences of the reference's own surrogate
+//! pin down. Also the optimiser, the recorded step and the parameter table. Sampled mode
+//! (Gumbel noise and reparameterised Gaussian samples from a seed, the same on both sides)
+//! and the deterministic one.
 
 use std::collections::BTreeMap;
 
@@ -26,8 +29,7 @@ const LOSS_TOL: f64 = 3e-7;
 /// forward's rounding (large steps) and ReLU kinks crossed by a step (small steps) limit
 /// it; the deterministic mode's initial slots (seed 0x5a600001) put an `mlp_ext` ReLU input
 /// 2.6e-4 from its kink, which needs the 1e-4 step. Worst measured 6.8e-3 sampled (a conv
-/// bias; median 4e-5) and 1.7e-2 deterministic; ×3. At the training-sized configuration:
-/// 3.0e-2 sampled (an MLP bias; median 2.3e-4), 6.6e-3 deterministic.
+/// bias; median 4e-5) and 1.7e-2 deterministic; ×3.
 const GRAD_TOL: f64 = 5e-2;
 /// A step whose error is under this ends the search for a better one: 1/50 of
 /// [`GRAD_TOL`], so it cannot change a verdict, and above the medians measured with all five
@@ -79,159 +81,6 @@ fn backward_matches_finite_differences_of_reference_loss() {
     );
 }
 
-/// The same with slot-relative decoder positions (`rel_pos`): the gradient also reaches
-/// the last iteration's attention through the slots' centres.
-#[test]
-fn backward_with_relative_positions_matches_finite_differences() {
-    let cfg = GoldConfig {
-        rel_pos: true,
-        ..train_config()
-    };
-    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 320usize), (None, 120)]);
-}
-
-/// The same with a CNN that downsamples once (`cnn_strides` [2, 1, 1, 1, 1, 1]: 20 px →
-/// 10 → 6×6 grid), slot-relative positions. At the 32 px input (a 12×12 grid) the median
-/// error was 1.4e-4 (seed 7: 8.5e-5) but the worst 5.9e-2 on `cnn.0.m.weight` (seed 7:
-/// 1.3e-1 on `cnn.2.m.bias[1]`, the bias the test without encoder positions finds at a ReLU
-/// kink): the encoder MLP and the decoder put ReLUs at every cell, each a kink the
-/// finite-difference step can cross, and 12×12 has 9× the cells of the other tests' 4×4
-/// grid, so the input is cut to 20 px. Measured
-/// there: worst 4.2e-3 deterministic, 2.7e-3 at seed 7 (medians 1.1e-4, 7.1e-5).
-#[test]
-fn backward_with_one_downsampling_matches_finite_differences() {
-    let cfg = GoldConfig {
-        rel_pos: true,
-        image_size: 20,
-        cnn_strides: vec![2, 1, 1, 1, 1, 1],
-        ..train_config()
-    };
-    assert_eq!(cfg.grid().unwrap(), 6);
-    fd_check(&cfg, (36, 40), 2, &[(None, 120usize), (Some(7u32), 120)]);
-}
-
-/// The same with backbone `cached`: the target is given (random features of an awkward
-/// width, 13 channels on the 4×4 grid, in [0, 1] like the patch target), the CNN produces
-/// that width, slot-relative positions. Sampled mode only, as for the other given target
-/// (the mean-colour test's note). Measured: worst 2.9e-2 (`cnn.0.m.weight`), median 2.2e-4.
-/// With targets in ±2 the larger residuals put more decoder units near their ReLU kinks:
-/// worst 6.4e-2 (`cnn.0.m.bias`, seed 7) and 1.1e-1 (a hidden decoder bias, seed 9),
-/// medians 2.6e-4 and 2.9e-4.
-#[test]
-fn backward_with_cached_target_matches_finite_differences() {
-    let cfg = GoldConfig {
-        backbone: sago_engine::gold::Backbone::Cached,
-        feat: 13,
-        rel_pos: true,
-        ..train_config()
-    };
-    let n = cfg.patches().unwrap();
-    let mut r = rng(31);
-    let target: Vec<f32> = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
-    fd_check_target(
-        &cfg,
-        (36, 40),
-        2,
-        &[(Some(7u32), 160usize)],
-        None,
-        Some(&target),
-    );
-}
-
-/// The same with the cached features as the slot input too (slot_input `features`, GOLD's
-/// GSO path): no CNN, so the gradient stops at the encoder's LayerNorm and the background
-/// encoder; 13 channels on a 5×5 grid (`feature_grid`), slot-relative positions.
-/// Measured: worst 8.3e-3 sampled, 2.4e-3 deterministic (`savi.ext_mu`), medians 2.5e-4
-/// and 1.6e-4.
-#[test]
-fn backward_with_feature_slot_input_matches_finite_differences() {
-    let cfg = GoldConfig {
-        backbone: sago_engine::gold::Backbone::Cached,
-        slot_input: sago_engine::gold::SlotInput::Features,
-        feature_grid: 5,
-        feat: 13,
-        rel_pos: true,
-        ..train_config()
-    };
-    let n = cfg.patches().unwrap();
-    assert_eq!(n, 25);
-    let mut r = rng(33);
-    let target: Vec<f32> = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
-    fd_check_target(
-        &cfg,
-        (36, 40),
-        2,
-        &[(Some(7u32), 160usize), (None, 100)],
-        None,
-        Some(&target),
-    );
-}
-
-/// The same without a background slot (`background` false): slot 0's query is 0 and its
-/// output constant, so no background layers take gradients and the CNN's gradient comes
-/// through the slot attention alone; slot-relative positions. Measured: worst 2.8e-2
-/// sampled (`cnn.2.m.bias`, a ReLU kink), 1.1e-2 deterministic, medians 3.8e-4 and 3.4e-4.
-#[test]
-fn backward_without_background_matches_finite_differences() {
-    let cfg = GoldConfig {
-        rel_pos: true,
-        background: false,
-        ..train_config()
-    };
-    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 200usize), (None, 120)]);
-}
-
-/// The same with the patch-mean-colour target (`target_cells` 1) and slot-relative
-/// positions: the device's pooled target must match the reference's for the losses to
-/// agree. The target is a constant of the backward, so only the sampled mode runs (the
-/// deterministic one met a CNN ReLU kink here: worst 7.3e-2 on `cnn.0.m.bias[2]`, 95th
-/// percentile 1.3e-3; the other tests cover that mode).
-#[test]
-fn backward_with_mean_colour_target_matches_finite_differences() {
-    let cfg = GoldConfig {
-        rel_pos: true,
-        target_cells: 1,
-        ..train_config()
-    };
-    fd_check(&cfg, (36, 40), 2, &[(Some(7u32), 160usize)]);
-}
-
-/// The same without the encoder's positional embedding (`enc_pos` false, with `rel_pos`):
-/// the CNN's output is the features, and the projection has no parameters to check.
-/// Measured: deterministic worst 2.9e-2 (median 3.4e-5), sampled seed 9 worst 3.5e-2
-/// (median 7.7e-5). `cnn.2.m.bias[1]`, which shifts every cell of a ReLU layer, is the
-/// worst coordinate at seeds 7 and 11: at seed 7 the reference loss sampled every 2e-3
-/// about its value has slopes from −3.9 to −0.27, −1.72 just below and −0.58 just above,
-/// so no step of the five matches the device's −0.520 better than 1.1e-1 (seed 11: 4.6e-2).
-#[test]
-fn backward_without_encoder_positions_matches_finite_differences() {
-    let cfg = GoldConfig {
-        rel_pos: true,
-        enc_pos: false,
-        ..train_config()
-    };
-    fd_check(&cfg, (36, 40), 2, &[(None, 120), (Some(9u32), 160usize)]);
-}
-
-/// Features as the slot input (as the test above) with each slot's own learned initial
-/// Gaussian (`learned_slots`): the gradients of μ and log σ [1, K, d] are per slot, not
-/// summed over the slots.
-#[test]
-fn backward_with_learned_slots_matches_finite_differences() {
-    let (cfg, target) = feature_input_config(GoldConfig {
-        learned_slots: true,
-        ..train_config()
-    });
-    fd_check_target(
-        &cfg,
-        (36, 40),
-        2,
-        &[(Some(7u32), 120usize), (None, 80)],
-        None,
-        Some(&target),
-    );
-}
-
 /// The bi-level gradient (`bilevel`, with learned slots and three iterations): only the
 /// last iteration's path, passed straight through to the initial slots, against finite
 /// differences of the reference's surrogate (`train_loss_bilevel`: the first two
@@ -270,46 +119,6 @@ fn feature_input_config(base: GoldConfig) -> (GoldConfig, Vec<f32>) {
     let mut r = rng(33);
     let target = (0..n * 13).map(|_| r.gen_range(0.0f32..1.0)).collect();
     (cfg, target)
-}
-
-/// The deterministic forward with its initial slots drawn from a seed of its own (the
-/// training option `init_noise`): the backward must use that draw, not the inference one
-/// (with the inference draw in the backward: worst 1.26 on `ext_log_sigma`). Draws
-/// 0x12345678 and 0x77770001 gave worst 1.2e-2 and 2.4e-2; 0x0bad5eed gave 7.4e-2 on a
-/// LayerNorm weight (95th percentile 1.5e-2), with its loss within 8e-10 of the reference's:
-/// most likely a ReLU kink of the residual MLP at that draw.
-#[test]
-fn backward_with_fresh_initial_slots_matches_finite_differences() {
-    fd_check_init(
-        &train_config(),
-        (36, 40),
-        2,
-        &[(None, 120)],
-        Some(0x1234_5678),
-    );
-}
-
-/// The same check at a training-sized configuration (48 px input, 144 target patches and 64
-/// CNN cells, hidden widths 65 and 129 across 64-wide GEMM tiles, eleven codes, four slots):
-/// every reduction spans more than one workgroup here, which the tiny configuration never
-/// exercises. One coordinate per tensor keeps it to a few minutes.
-#[test]
-fn backward_matches_finite_differences_at_training_size() {
-    let cfg = GoldConfig {
-        image_size: 48,
-        num_slots: 4,
-        num_cls: 11,
-        int_size: 32,
-        ext_size: 6,
-        bck_size: 8,
-        mlp_hidden: 65,
-        cnn_hidden: 16,
-        feat: 48,
-        decoder_hidden: vec![129, 72],
-        num_iterations: 2,
-        ..GoldConfig::default()
-    };
-    fd_check(&cfg, (64, 64), 1, &[(Some(9u32), 0usize), (None, 0)]);
 }
 
 /// Device gradients against finite differences of the reference loss: `per_tensor`

@@ -508,7 +508,13 @@ fn forward_core(
 
 /// 4×4 RGB patches of the image resized to 4·grid, [N][48], each value replaced by the
 /// mean of its cell when the patch is cut into `cells`×`cells` cells.
-fn patch_target(image: &[f32], h: usize, wd: usize, grid: usize, cells: usize) -> Vec<f32> {
+pub(crate) fn patch_target(
+    image: &[f32],
+    h: usize,
+    wd: usize,
+    grid: usize,
+    cells: usize,
+) -> Vec<f32> {
     let n = grid * grid;
     let small = r::resize(image, 3, h, wd, 4 * grid, 4 * grid);
     let side = 4 / cells.clamp(1, 4);
