@@ -351,6 +351,30 @@ fn device_gradient_matches_the_analytic_reference_at_training_size() {
     check(&cfg, (64, 64), None);
 }
 
+/// The bundled model's configuration (tools/models/gold_features384_block8.json: frozen
+/// 384-wide features on a 16×16 grid as the slot input, eight slots, three iterations, no
+/// background slot, τ = 0.1).
+#[test]
+fn device_gradient_matches_the_analytic_reference_at_the_bundled_configuration() {
+    let cfg = GoldConfig {
+        backbone: Backbone::Cached,
+        slot_input: SlotInput::Features,
+        feature_grid: 16,
+        num_slots: 8,
+        int_size: 32,
+        ext_size: 6,
+        bck_size: 8,
+        mlp_hidden: 64,
+        feat: 384,
+        decoder_hidden: vec![64, 64],
+        num_iterations: 3,
+        rel_pos: true,
+        background: false,
+        ..GoldConfig::default()
+    };
+    check(&cfg, (128, 128), None);
+}
+
 /// The tape against central differences of its own loss: a few coordinates of every
 /// tensor, at three seeds of two configurations, skipping coordinates whose step changes
 /// the ReLU sign pattern (counted; none may be more than a few).
