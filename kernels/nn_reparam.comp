@@ -4,6 +4,7 @@
 // and s at r · row_stride + j + ls_off: row_stride 0 broadcasts one (μ, log σ) row to every
 // row (a = 1: GOLD's s_ext⁰, γ⁰ priors), row_stride 2d with offsets 0 and d reads posterior
 // rows (μ, log σ²) (a = ½). One invocation per output, 256 per workgroup, 2D grid.
+// With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -18,18 +19,26 @@ layout(push_constant) uniform Push {
     uint ls_off;
     float a;
     uint seed;
+    uint word_at;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Mu { float v[]; } mu;
 layout(set = 0, binding = 1) readonly buffer Ls { float v[]; } ls;
 layout(set = 0, binding = 2) writeonly buffer Y { float v[]; } y;  // [rows][d]
+layout(set = 0, binding = 3) readonly buffer Words { uint v[]; } words;
+
+const uint NO_WORD = 0xffffffffu;
 
 void main() {
+    uint seed = pc.seed;
+    if (pc.word_at != NO_WORD) {
+        seed = words.v[pc.word_at];
+    }
     uint i = flat_workgroup_id() * 256u + gl_LocalInvocationID.x;
     if (i >= pc.rows * pc.d) {
         return;
     }
     uint r = i / pc.d, j = i - r * pc.d;
     uint base = r * pc.row_stride + j;
-    y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(pc.seed, i);
+    y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(seed, i);
 }

@@ -4,6 +4,7 @@
 // from the seed. Gather form: one invocation per gradient entry (d of them when
 // broadcasting, rows · d otherwise), 64 per workgroup; dμ and d s may be one buffer
 // (posterior rows), each entry written by one invocation. With `accumulate` both are added to.
+// With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -19,14 +20,22 @@ layout(push_constant) uniform Push {
     float a;
     uint seed;
     uint accumulate;
+    uint word_at;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Ls { float v[]; } ls;
 layout(set = 0, binding = 1) readonly buffer Dy { float v[]; } dy;  // [rows][d]
 layout(set = 0, binding = 2) buffer Dmu { float v[]; } dmu;
 layout(set = 0, binding = 3) buffer Dls { float v[]; } dls;
+layout(set = 0, binding = 4) readonly buffer Words { uint v[]; } words;
+
+const uint NO_WORD = 0xffffffffu;
 
 void main() {
+    uint seed = pc.seed;
+    if (pc.word_at != NO_WORD) {
+        seed = words.v[pc.word_at];
+    }
     uint t = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
     uint grows = pc.row_stride == 0u ? 1u : pc.rows;
     if (t >= grows * pc.d) {
@@ -41,7 +50,7 @@ void main() {
         uint i = r * pc.d + j;
         float g = dy.v[i];
         sm += g;
-        sl += g * scale * nn_normal(pc.seed, i);
+        sl += g * scale * nn_normal(seed, i);
     }
     if (pc.accumulate != 0u) {
         sm += dmu.v[base + pc.mu_off];

@@ -5,6 +5,9 @@
 // standard Gumbel noise from the counter hash of (seed, element index) when `gumbel` is
 // set (Gumbel-softmax with τ = 1/scale; g = 0 gives the deterministic softmax(x/τ));
 // 1 normalisation (x + eps) / Σ (x + eps) (slot attention's weighted mean). No shared memory.
+// With `word_at` set (not NO_WORD), scale and seed are words word_at and word_at + 1 of
+// the run-time table `words` (written before each run, so one recording serves every τ and
+// draw); read once, before any branch.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -20,20 +23,32 @@ layout(push_constant) uniform Push {
     float eps;
     uint gumbel;
     uint seed;
+    uint word_at;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer X { float v[]; } x;   // [outer][axis][inner]
 layout(set = 0, binding = 1) writeonly buffer Y { float v[]; } y;  // same shape
+layout(set = 0, binding = 2) readonly buffer Words { uint v[]; } words;
+
+const uint NO_WORD = 0xffffffffu;
+float g_scale;
+uint g_seed;
 
 float value(uint i) {
     float v = x.v[i];
     if (pc.gumbel != 0u) {
-        v += nn_gumbel(pc.seed, i);
+        v += nn_gumbel(g_seed, i);
     }
-    return pc.scale * v;
+    return g_scale * v;
 }
 
 void main() {
+    g_scale = pc.scale;
+    g_seed = pc.seed;
+    if (pc.word_at != NO_WORD) {
+        g_scale = uintBitsToFloat(words.v[pc.word_at]);
+        g_seed = words.v[pc.word_at + 1u];
+    }
     uint line = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
     if (line >= pc.outer * pc.inner) {
         return;

@@ -3,7 +3,8 @@
 // (64 per workgroup). Mode 0, y = softmax(scale · (x + g)) (g the forward's Gumbel noise,
 // which y already holds, so the sampled and deterministic modes share this):
 // dx = scale · y · (dy − Σ y dy). Mode 1, y = (x + eps)/s with s = Σ (x + eps):
-// dx = (dy − Σ y dy)/s, s recomputed from x. With `accumulate` dx is added to.
+// dx = (dy − Σ y dy)/s, s recomputed from x. With `accumulate` dx is added to. With
+// `word_at` set (not NO_WORD) scale is word word_at of the run-time table `words`.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -17,14 +18,22 @@ layout(push_constant) uniform Push {
     float scale;
     float eps;
     uint accumulate;
+    uint word_at;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer X { float v[]; } x;    // [outer][axis][inner], mode 1
 layout(set = 0, binding = 1) readonly buffer Y { float v[]; } y;    // forward output
 layout(set = 0, binding = 2) readonly buffer Dy { float v[]; } dy;  // same shape
 layout(set = 0, binding = 3) buffer Dx { float v[]; } dx;           // same shape
+layout(set = 0, binding = 4) readonly buffer Words { uint v[]; } words;
+
+const uint NO_WORD = 0xffffffffu;
 
 void main() {
+    float scale = pc.scale;
+    if (pc.word_at != NO_WORD) {
+        scale = uintBitsToFloat(words.v[pc.word_at]);
+    }
     uint line = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
     if (line >= pc.outer * pc.inner) {
         return;
@@ -41,7 +50,7 @@ void main() {
     }
     for (uint a = 0u; a < pc.axis; a++) {
         uint i = base + a * pc.inner;
-        float v = pc.mode == 1u ? (dy.v[i] - dot_) / s : pc.scale * y.v[i] * (dy.v[i] - dot_);
+        float v = pc.mode == 1u ? (dy.v[i] - dot_) / s : scale * y.v[i] * (dy.v[i] - dot_);
         if (pc.accumulate != 0u) {
             v += dx.v[i];
         }

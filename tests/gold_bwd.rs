@@ -359,7 +359,7 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
 const STEP_TOL: f64 = 1e-6;
 
 #[test]
-fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
+fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
     use sago_engine::gold::step::{GoldStepper, StepImage, StepSetting};
     use sago_engine::gold::train::GoldOptimizer;
     use sago_engine::optim::AdamConfig;
@@ -384,9 +384,27 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
     let mut rr = rng(42);
     let lw = LossWeights::default();
     let lr = (1e-3f32, 2e-3f32);
-    // Sampled and deterministic forwards and a fresh initial draw, as training mixes them.
-    let draws = vec![(Some(7u32), None), (None, Some(9u32)), (Some(11), None)];
-    for (t, tau) in [(1u32, 0.7f32), (2, 0.7), (3, 0.4)] {
+    // Sampled and deterministic forwards and a fresh initial draw, as training mixes them,
+    // new seeds at every step and a new τ at step 3 (run-time words: one recording), then
+    // another pattern of sampled images at step 4 (a second).
+    let at = |t: u32| {
+        vec![
+            (Some(7 + t), None),
+            (None, Some(9 + t)),
+            (Some(11 + t), None),
+        ]
+    };
+    let steps = [
+        (1u32, 0.7f32, at(1)),
+        (2, 0.7, at(2)),
+        (3, 0.4, at(3)),
+        (
+            4,
+            0.4,
+            vec![(None, None), (Some(5), None), (Some(13), Some(3))],
+        ),
+    ];
+    for (t, tau, draws) in steps {
         let images: Vec<Vec<f32>> = (0..draws.len())
             .map(|_| (0..3 * s * s).map(|_| rr.gen_range(0.0f32..1.0)).collect())
             .collect();
@@ -447,8 +465,7 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
             worst <= STEP_TOL,
             "step {t}: parameters differ by {worst:.2e}"
         );
-        // Steps 1 and 2 share a setting: one recording; τ changes at step 3: a second.
-        let want_recordings = if t < 3 { 1 } else { 2 };
+        let want_recordings = if t < 4 { 1 } else { 2 };
         assert_eq!(stepper.recordings, want_recordings, "step {t}");
     }
     assert!(stepper.recorded_bytes() > 0);
@@ -462,11 +479,19 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_setting() {
     }];
     let setting = StepSetting {
         tau: 0.7,
-        draws: draws.clone(),
+        draws: at(5),
         loss: lw,
     };
-    let err = stepper.step(&ctx, &one, &setting, 4, lr).unwrap_err();
+    let err = stepper.step(&ctx, &one, &setting, 5, lr).unwrap_err();
     assert!(err.to_string().contains("noise draws"), "{err}");
+    // So is a temperature that is not positive.
+    let zero_tau = StepSetting {
+        tau: 0.0,
+        draws: at(5)[..1].to_vec(),
+        loss: lw,
+    };
+    let err = stepper.step(&ctx, &one, &zero_tau, 5, lr).unwrap_err();
+    assert!(err.to_string().contains("temperature"), "{err}");
     drop((stepper, opt, grads, model));
     finish(ctx);
 }

@@ -1002,3 +1002,110 @@ fn gemv_rows_match_reference() {
     eprintln!("gemv: worst {worst:.2e}");
     finish(ctx);
 }
+
+/// Run-time words (`SoftmaxMode::SoftmaxAt`, `Reparam::at`): the Gumbel softmax, its
+/// backward, the reparameterised sample and its backward read τ and the seeds from the
+/// graph's word table when the program runs, and give exactly (bit for bit) what the same
+/// values fixed in the recording give; rewriting the table and re-running the program
+/// gives another draw's results without recording again. An op reading words beyond the
+/// table, or without one, is refused.
+#[test]
+fn run_time_words_give_what_fixed_values_give() {
+    use sago_engine::nn::backward::Reparam;
+    use sago_engine::MemoryLocation;
+    let ctx = context();
+    let mut rr = rng(19);
+    let (rows, cols) = (5usize, 7usize);
+    let x = randv(&mut rr, rows * cols);
+    let dy = randv(&mut rr, rows * cols);
+    let post = randv(&mut rr, 4 * 2 * 3);
+    let dpost = randv(&mut rr, 4 * 3);
+    let words = Tensor {
+        name: "words".into(),
+        buf: ctx.buffer("words", 12, MemoryLocation::Upload).unwrap(),
+        shape: vec![3],
+        dtype: DType::F32,
+    };
+    // Fixed: τ, Gumbel seed, posterior seed.
+    let fixed = |tau: f32, gumbel: u32, seed: u32| {
+        let mut g = Graph::new(&ctx).unwrap();
+        let tx = g.input("x", &[rows, cols], &x).unwrap();
+        let mode = SoftmaxMode::Softmax {
+            tau,
+            gumbel: Some(gumbel),
+        };
+        let y = g.softmax("y", &tx, 1, mode).unwrap();
+        let tdy = g.input("dy", &[rows, cols], &dy).unwrap();
+        let dx = g.tensor("dx", &[rows, cols]).unwrap();
+        g.softmax_backward("t", &tx, &y, 1, mode, &tdy, (&dx, false))
+            .unwrap();
+        let tp = g.input("post", &[post.len()], &post).unwrap();
+        let p = Reparam::posterior(4, 3, seed);
+        let s = g.reparam("s", &tp, &tp, p).unwrap();
+        let td = g.input("ds", &[dpost.len()], &dpost).unwrap();
+        let dp = g.tensor("dp", &[post.len()]).unwrap();
+        g.reparam_backward("t", &tp, p, &td, &dp, &dp, false)
+            .unwrap();
+        run_graph(&ctx, g);
+        [y, dx, s, dp].map(|t| t.download(&ctx).unwrap())
+    };
+    // The same through words 0 (1/τ), 1 (Gumbel seed), 2 (posterior seed), recorded once.
+    let mut g = Graph::new(&ctx).unwrap();
+    g.use_words(&words);
+    let tx = g.input("x", &[rows, cols], &x).unwrap();
+    let mode = SoftmaxMode::SoftmaxAt {
+        at: 0,
+        gumbel: true,
+    };
+    let y = g.softmax("y", &tx, 1, mode).unwrap();
+    let tdy = g.input("dy", &[rows, cols], &dy).unwrap();
+    let dx = g.tensor("dx", &[rows, cols]).unwrap();
+    g.softmax_backward("t", &tx, &y, 1, mode, &tdy, (&dx, false))
+        .unwrap();
+    let tp = g.input("post", &[post.len()], &post).unwrap();
+    let p = Reparam::posterior(4, 3, 0).at(2);
+    let s = g.reparam("s", &tp, &tp, p).unwrap();
+    let td = g.input("ds", &[dpost.len()], &dpost).unwrap();
+    let dp = g.tensor("dp", &[post.len()]).unwrap();
+    g.reparam_backward("t", &tp, p, &td, &dp, &dp, false)
+        .unwrap();
+    // Out of the table, and without one.
+    let beyond = g.softmax(
+        "z",
+        &tx,
+        1,
+        SoftmaxMode::SoftmaxAt {
+            at: 2,
+            gumbel: true,
+        },
+    );
+    assert!(beyond.unwrap_err().to_string().contains("beyond the table"));
+    let mut bare = Graph::new(&ctx).unwrap();
+    let bx = bare.input("x", &[2], &[0.0, 1.0]).unwrap();
+    let none = bare.softmax("z", &bx, 0, mode);
+    assert!(none.unwrap_err().to_string().contains("no word table"));
+    drop((bare, bx));
+    let prog = ctx.build(&g.rec).unwrap();
+    for (tau, gumbel, seed) in [(0.5f32, 5u32, 9u32), (0.8, 17, 3)] {
+        let w = [(1.0 / tau).to_bits(), gumbel, seed];
+        words.buf.write_mapped(0, bytemuck::cast_slice(&w)).unwrap();
+        ctx.run(&prog).unwrap();
+        let got = [&y, &dx, &s, &dp].map(|t| t.download(&ctx).unwrap());
+        assert_eq!(
+            got,
+            fixed(tau, gumbel, seed),
+            "τ {tau}, seeds {gumbel}, {seed}"
+        );
+        // The resolved modes are the fixed ones.
+        assert_eq!(
+            mode.resolved(&w),
+            SoftmaxMode::Softmax {
+                tau: 1.0 / (1.0 / tau),
+                gumbel: Some(gumbel)
+            }
+        );
+        assert_eq!(p.resolved(&w), Reparam::posterior(4, 3, seed));
+    }
+    drop((prog, g, tx, y, tdy, dx, tp, s, td, dp, words));
+    finish(ctx);
+}

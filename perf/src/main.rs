@@ -154,8 +154,8 @@ enum Cmd {
         #[arg(long)]
         config: Option<std::path::PathBuf>,
         /// Training options JSON (TrainOptions fields, as `sago-gold train --options`):
-        /// whether the forward is sampled and how τ moves decide how often the step is
-        /// recorded. Default: TrainOptions' defaults (sampled).
+        /// whether the forward is sampled and the batch (τ and the seeds are run-time words:
+        /// the step records once). Default: TrainOptions' defaults (sampled).
         #[arg(long)]
         options: Option<std::path::PathBuf>,
         #[arg(long, default_value_t = 4)]

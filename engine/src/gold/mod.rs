@@ -1280,7 +1280,12 @@ impl GoldModel {
         // The ViT's last hidden state (CLS dropped) or the cached features.
         let given = vit.as_ref().map(|v| &v.features).or(features);
         // Deterministic: posterior means, no Gumbel noise, the fixed initial-slot draw.
-        let acts = self.record(g, image, given, None, cfg.tau, None, None)?;
+        let draws = train::Draws::Fixed {
+            tau: cfg.tau,
+            seed: None,
+            init: None,
+        };
+        let acts = self.record(g, image, given, None, draws)?;
         let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
         let last = acts
             .iters

@@ -1,18 +1,19 @@
 //! One GOLD training step of a mini-batch, recorded once: every image's forward, loss and
 //! backward into the gradients, then ∞-norm clipping and Adam ([`GoldOptimizer`]), as
 //! [`crate::Fitter`] records a fit's view programs. The images and targets live in
-//! host-visible tensors that each step overwrites; the program is re-run as long as what
-//! its push constants hold is unchanged (the batch size, the Gumbel temperature τ, each
-//! image's noise seeds and the loss weights) and recorded anew when any changes: a
-//! schedule that anneals τ or a sampled forward records while they move. The bundled
-//! recipe (τ fixed, no sampling) records once.
+//! host-visible tensors that each step overwrites, and so do the Gumbel temperature τ and
+//! every image's noise seeds, in the run-time word table ([`Draws::Table`]). The program is
+//! re-run as long as its structure holds (the batch size, which images draw noise, the
+//! loss weights and the shapes) and recorded anew when that changes: annealed and sampled
+//! recipes record once.
 //!
 //! Memory: the program keeps every image's activations, so a batch of B holds B images'
 //! activations at once (one forward's activations each; `sago-bench gold-train` reports
 //! the size).
 
 use super::train::{
-    GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues, LossWeights,
+    Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
+    LossWeights,
 };
 use crate::error::{Error, Result};
 use crate::nn::{DType, Graph, Tensor};
@@ -29,7 +30,7 @@ pub struct StepImage<'a> {
     pub target: Option<&'a [f32]>,
 }
 
-/// What a recorded step's push constants hold besides the shapes.
+/// A step's temperature, noise and loss weights.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepSetting {
     /// The Gumbel-softmax temperature.
@@ -42,8 +43,27 @@ pub struct StepSetting {
 /// The image side (H, W) and the target's rows × width of a batch's images.
 type Shapes = ((usize, usize), Option<(usize, usize)>);
 
+/// What a recorded step depends on beyond the shapes: which images draw noise, and the
+/// loss weights (τ and the seeds are run-time words).
+#[derive(Clone, Debug, PartialEq)]
+struct Structure {
+    sampled: Vec<bool>,
+    loss: LossWeights,
+}
+
+impl StepSetting {
+    fn structure(&self) -> Structure {
+        Structure {
+            sampled: self.draws.iter().map(|d| d.0.is_some()).collect(),
+            loss: self.loss,
+        }
+    }
+}
+
 struct Recorded {
-    setting: StepSetting,
+    structure: Structure,
+    /// The run-time words: τ and every image's seeds ([`Draws::words`]).
+    words: Tensor,
     shapes: Shapes,
     inputs: Vec<(Tensor, Option<Tensor>)>,
     /// Per image: whether it has a background, and the read-backs of
@@ -133,19 +153,26 @@ impl GoldStepper {
     fn record(&self, ctx: &Context, setting: &StepSetting, shapes: Shapes) -> Result<Recorded> {
         let b = setting.draws.len();
         let scale = 1.0 / b as f32;
+        let per = Draws::len(self.model.model.config.num_iterations);
+        let words = host_tensor(ctx, "gold.step.words", &[b * per])?;
         let mut g = Graph::new(ctx)?;
+        g.use_words(&words);
         self.grads.zero(&mut g.rec);
         let ((h, w), target) = shapes;
         let (mut inputs, mut reads) = (vec![], vec![]);
-        for (i, &(seed, init)) in setting.draws.iter().enumerate() {
+        for (i, &(seed, _)) in setting.draws.iter().enumerate() {
             let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
             let tgt = match target {
                 Some((n, f)) => Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?),
                 None => None,
             };
-            let a =
-                self.model
-                    .forward_target(&mut g, &img, tgt.as_ref(), setting.tau, seed, init)?;
+            let draws = Draws::Table {
+                base: (i * per) as u32,
+                sampled: seed.is_some(),
+            };
+            let a = self
+                .model
+                .forward_drawn(&mut g, &img, tgt.as_ref(), draws)?;
             let parts: LossParts =
                 self.model
                     .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
@@ -159,7 +186,8 @@ impl GoldStepper {
         }
         let prog = ctx.build(&g.rec)?;
         Ok(Recorded {
-            setting: setting.clone(),
+            structure: setting.structure(),
+            words,
             shapes,
             inputs,
             reads,
@@ -186,9 +214,15 @@ impl GoldStepper {
                 setting.draws.len()
             )));
         }
+        if !(setting.tau > 0.0 && setting.tau.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "GOLD training step: temperature {} is not positive",
+                setting.tau
+            )));
+        }
         let shapes = self.shapes(batch)?;
         let stale = match &self.recorded {
-            Some(r) => r.setting != *setting || r.shapes != shapes,
+            Some(r) => r.structure != setting.structure() || r.shapes != shapes,
             None => true,
         };
         if stale {
@@ -198,6 +232,13 @@ impl GoldStepper {
             self.recordings += 1;
         }
         let r = self.recorded.as_ref().expect("recorded above");
+        let iterations = self.model.model.config.num_iterations;
+        let words: Vec<u32> = setting
+            .draws
+            .iter()
+            .flat_map(|&(seed, init)| Draws::words(setting.tau, seed, init, iterations))
+            .collect();
+        r.words.buf.write_mapped(0, bytemuck::cast_slice(&words))?;
         for (img, (ti, tt)) in batch.iter().zip(&r.inputs) {
             ti.buf.write_mapped(0, bytemuck::cast_slice(img.image))?;
             if let (Some(t), Some(tt)) = (img.target, tt) {

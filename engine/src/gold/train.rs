@@ -65,6 +65,97 @@ pub fn sample_seed(seed: u32, site: usize) -> u32 {
     gumbel_seed(seed, 1000 + site)
 }
 
+/// Where a training forward takes its temperature and noise: fixed when it is recorded,
+/// or read when the program runs from words `base..` of the graph's run-time table
+/// ([`Graph::use_words`], laid out by [`Draws::words`]), so that one recorded step serves
+/// every τ of an annealed recipe and every draw of a sampled one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Draws {
+    /// τ, the noise seed (None: deterministic, posterior means) and the initial slots'
+    /// seed (None: [`super::init_seed`]`(seed)`).
+    Fixed {
+        tau: f32,
+        seed: Option<u32>,
+        init: Option<u32>,
+    },
+    /// Words `base..base + Draws::len(iterations)`; `sampled`: Gumbel noise and posterior
+    /// samples (the seeds are the table's), else deterministic.
+    Table { base: u32, sampled: bool },
+}
+
+impl Draws {
+    /// Words per forward of a model with `iterations` slot-attention iterations: (1/τ, the
+    /// Gumbel seed) for each π softmax (the iterations', then the final one), then the
+    /// posterior seeds (extrinsic, background) and the initial slots' (s_ext⁰, γ⁰).
+    pub fn len(iterations: usize) -> usize {
+        2 * (iterations + 1) + 4
+    }
+
+    /// The words of [`Draws::Fixed`] `{ tau, seed, init }` in the table's layout.
+    pub fn words(tau: f32, seed: Option<u32>, init: Option<u32>, iterations: usize) -> Vec<u32> {
+        let sd = seed.unwrap_or(0);
+        let sd0 = init.unwrap_or_else(|| super::init_seed(seed));
+        let mut w = vec![];
+        for step in 0..=iterations {
+            w.extend([(1.0 / tau).to_bits(), gumbel_seed(sd, step)]);
+        }
+        w.extend([
+            sample_seed(sd, 2),
+            sample_seed(sd, 3),
+            sample_seed(sd0, 0),
+            sample_seed(sd0, 1),
+        ]);
+        w
+    }
+
+    /// Whether the forward draws noise.
+    pub fn sampled(&self) -> bool {
+        match *self {
+            Draws::Fixed { seed, .. } => seed.is_some(),
+            Draws::Table { sampled, .. } => sampled,
+        }
+    }
+
+    /// The `step`-th π softmax (0..iterations, then the final one).
+    pub fn pi(&self, step: usize) -> SoftmaxMode {
+        match *self {
+            Draws::Fixed { tau, seed, .. } => SoftmaxMode::Softmax {
+                tau,
+                gumbel: seed.map(|sd| gumbel_seed(sd, step)),
+            },
+            Draws::Table { base, sampled } => SoftmaxMode::SoftmaxAt {
+                at: base + 2 * step as u32,
+                gumbel: sampled,
+            },
+        }
+    }
+
+    /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background).
+    fn posterior(&self, rows: usize, d: usize, site: usize, iterations: usize) -> Reparam {
+        match *self {
+            Draws::Fixed { seed, .. } => {
+                Reparam::posterior(rows, d, sample_seed(seed.unwrap_or(0), site))
+            }
+            Draws::Table { base, .. } => {
+                Reparam::posterior(rows, d, 0).at(base + (2 * (iterations + 1) + site - 2) as u32)
+            }
+        }
+    }
+
+    /// The initial slots' draw of width d at site 0 (s_ext⁰) or 1 (γ⁰).
+    fn init(&self, cfg: &super::GoldConfig, d: usize, site: usize) -> Reparam {
+        match *self {
+            Draws::Fixed { seed, init, .. } => {
+                let sd0 = init.unwrap_or_else(|| super::init_seed(seed));
+                cfg.init_reparam(d, sample_seed(sd0, site))
+            }
+            Draws::Table { base, .. } => cfg
+                .init_reparam(d, 0)
+                .at(base + (2 * (cfg.num_iterations + 1) + 2 + site) as u32),
+        }
+    }
+}
+
 /// One trainable tensor: the official state_dict name and shape, the device tensor (a row
 /// block `row0..` of the official tensor for split linear weights) and its group.
 #[derive(Clone, Debug)]
@@ -145,7 +236,6 @@ pub struct Mlp2Acts {
 #[derive(Clone, Debug)]
 pub struct IterActs {
     pub logits_in: Tensor,
-    pub gumbel: Option<u32>,
     pub pi: Tensor,
     pub s_int: Tensor,
     pub slots: Tensor,
@@ -176,11 +266,8 @@ pub struct BackgroundActs {
 
 /// Every activation of a training forward pass.
 pub struct TrainActs {
-    pub tau: f32,
-    /// The forward's seed (None: deterministic).
-    pub seed: Option<u32>,
-    /// The seed of the initial-slot draw (s_ext⁰, γ⁰).
-    pub init_seed: u32,
+    /// Its temperature and noise.
+    pub draws: Draws,
     /// The reconstruction target [N, F] (None: a `cached` model with the CNN run without
     /// its features, which inference allows and the loss refuses).
     pub target: Option<Tensor>,
@@ -201,7 +288,6 @@ pub struct TrainActs {
     pub protos_hat: Tensor,
     pub iters: Vec<IterActs>,
     pub gamma: Tensor,
-    pub gumbel_final: Option<u32>,
     pub pi_f: Tensor,
     pub s_int_f: Tensor,
     pub enc_ext: Mlp2Acts,
@@ -528,13 +614,25 @@ impl GoldTrainable {
         seed: Option<u32>,
         init: Option<u32>,
     ) -> Result<TrainActs> {
+        let draws = Draws::Fixed { tau, seed, init };
+        self.forward_drawn(g, image, target, draws)
+    }
+
+    /// [`Self::forward_target`] with its temperature and noise from `draws`.
+    pub fn forward_drawn(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        target: Option<&Tensor>,
+        draws: Draws,
+    ) -> Result<TrainActs> {
         if self.model.config.backbone == crate::gold::Backbone::Cached && target.is_none() {
             return Err(Error::Invalid(
                 "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
             ));
         }
         self.model
-            .record(g, image, target, self.enc_pos.as_ref(), tau, seed, init)
+            .record(g, image, target, self.enc_pos.as_ref(), draws)
     }
 }
 
@@ -556,9 +654,7 @@ impl GoldModel {
         image: &Tensor,
         given: Option<&Tensor>,
         enc_pos: Option<&EncoderPos>,
-        tau: f32,
-        seed: Option<u32>,
-        init: Option<u32>,
+        draws: Draws,
     ) -> Result<TrainActs> {
         let m = self;
         let cfg = &m.config;
@@ -674,24 +770,22 @@ impl GoldModel {
         let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
         let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
         // The initial slots are always drawn (see `init_seed`).
-        let sd0 = init.unwrap_or_else(|| super::init_seed(seed));
         let mut s_ext = g.reparam(
             "gold.sa.ext0",
             &m.ext_mu,
             &m.ext_log_sigma,
-            cfg.init_reparam(ext, sample_seed(sd0, 0)),
+            draws.init(cfg, ext, 0),
         )?;
         let mut logits = g.reparam(
             "gold.sa.logits0",
             &m.int_mu,
             &m.int_log_sigma,
-            cfg.init_reparam(c, sample_seed(sd0, 1)),
+            draws.init(cfg, c, 1),
         )?;
         let mut iters = vec![];
         for it in 0..cfg.num_iterations {
             let p = |s: &str| format!("gold.sa.{it}.{s}");
-            let gumbel = seed.map(|sd| gumbel_seed(sd, it));
-            let pi = g.softmax(&p("pi"), &logits, 1, SoftmaxMode::Softmax { tau, gumbel })?;
+            let pi = g.softmax(&p("pi"), &logits, 1, draws.pi(it))?;
             let s_int = g.tensor(&p("s_int"), &[k, int])?;
             g.gemm(
                 &GemmShape::dense(k, int, c, false, false),
@@ -772,7 +866,6 @@ impl GoldModel {
             g.gemm(&sh, &h, &protos_hat, None, &logits_out, &p("logits"))?;
             iters.push(IterActs {
                 logits_in: logits.clone(),
-                gumbel,
                 pi,
                 s_int,
                 slots,
@@ -807,16 +900,7 @@ impl GoldModel {
             &gamma,
             Scatter::contiguous(0),
         )?;
-        let gumbel_final = seed.map(|sd| gumbel_seed(sd, cfg.num_iterations));
-        let pi_f = g.softmax(
-            "gold.pi",
-            &gamma,
-            1,
-            SoftmaxMode::Softmax {
-                tau,
-                gumbel: gumbel_final,
-            },
-        )?;
+        let pi_f = g.softmax("gold.pi", &gamma, 1, draws.pi(cfg.num_iterations))?;
         let s_int_f = g.tensor("gold.s_int", &[ko, int])?;
         g.gemm(
             &GemmShape::dense(ko, int, c, false, false),
@@ -837,27 +921,28 @@ impl GoldModel {
             Scatter::contiguous(0),
         )?;
         let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
-        let s_ext_s = match seed {
-            Some(sd) => g.reparam(
+        let iterations = cfg.num_iterations;
+        let s_ext_s = match draws.sampled() {
+            true => g.reparam(
                 "gold.s_ext",
                 &enc_ext.y,
                 &enc_ext.y,
-                Reparam::posterior(ko, ext, sample_seed(sd, 2)),
+                draws.posterior(ko, ext, 2, iterations),
             )?,
-            None => g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
+            false => g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
         };
         // The background latent: posterior MLP, sample or mean.
         let bck_lat = match (&m.bck, enc_bck) {
             (Some(b), Some(enc)) => {
                 let to_lat = mlp2_fwd(g, "gold.bck2lat", &enc.y, &b.to_lat)?;
-                let s_bck = match seed {
-                    Some(sd) => g.reparam(
+                let s_bck = match draws.sampled() {
+                    true => g.reparam(
                         "gold.s_bck",
                         &to_lat.y,
                         &to_lat.y,
-                        Reparam::posterior(1, cfg.bck_size, sample_seed(sd, 3)),
+                        draws.posterior(1, cfg.bck_size, 3, iterations),
                     )?,
-                    None => g.columns("gold.s_bck", &to_lat.y, 0, cfg.bck_size)?,
+                    false => g.columns("gold.s_bck", &to_lat.y, 0, cfg.bck_size)?,
                 };
                 Some((b, enc, to_lat, s_bck))
             }
@@ -956,9 +1041,7 @@ impl GoldModel {
             )?;
         }
         Ok(TrainActs {
-            tau,
-            seed,
-            init_seed: sd0,
+            draws,
             target,
             cnn_in,
             cnn_cols,
@@ -976,7 +1059,6 @@ impl GoldModel {
             protos_hat,
             iters,
             gamma,
-            gumbel_final,
             pi_f,
             s_int_f,
             enc_ext,
@@ -1278,10 +1360,7 @@ impl GoldTrainable {
             &acts.gamma,
             &acts.pi_f,
             1,
-            SoftmaxMode::Softmax {
-                tau: acts.tau,
-                gumbel: acts.gumbel_final,
-            },
+            acts.draws.pi(cfg.num_iterations),
             &dpi_f,
             (&dgamma, true),
         )?;
@@ -1430,10 +1509,7 @@ impl GoldTrainable {
                 &a.logits_in,
                 &a.pi,
                 1,
-                SoftmaxMode::Softmax {
-                    tau: acts.tau,
-                    gumbel: a.gumbel,
-                },
+                acts.draws.pi(it),
                 &dpi,
                 (&dlin, false),
             )?;
@@ -1445,11 +1521,10 @@ impl GoldTrainable {
                 break;
             }
         }
-        let sd0 = acts.init_seed;
         g.reparam_backward(
             "gold.d.logits0",
             &self.model.int_log_sigma,
-            cfg.init_reparam(c, sample_seed(sd0, 1)),
+            acts.draws.init(cfg, c, 1),
             &dlogits,
             &grads.of(&m.int_mu)?,
             &grads.of(&self.model.int_log_sigma)?,
@@ -1458,7 +1533,7 @@ impl GoldTrainable {
         g.reparam_backward(
             "gold.d.ext0",
             &self.model.ext_log_sigma,
-            cfg.init_reparam(ext, sample_seed(sd0, 0)),
+            acts.draws.init(cfg, ext, 0),
             &ds_ext,
             &grads.of(&m.ext_mu)?,
             &grads.of(&self.model.ext_log_sigma)?,
@@ -1684,13 +1759,14 @@ impl GoldTrainable {
         (d, site): (usize, usize),
         scale: f32,
     ) -> Result<(Tensor, Tensor)> {
-        match acts.seed {
-            Some(sd) => {
+        match acts.draws.sampled() {
+            true => {
                 let (dpost, kl) = g.kl(name, post, Kl::Gaussian, scale, None)?;
+                let iterations = self.model.config.num_iterations;
                 g.reparam_backward(
                     name,
                     post,
-                    Reparam::posterior(post.rows(), d, sample_seed(sd, site)),
+                    acts.draws.posterior(post.rows(), d, site, iterations),
                     dsample,
                     &dpost,
                     &dpost,
@@ -1698,7 +1774,7 @@ impl GoldTrainable {
                 )?;
                 Ok((dpost, kl))
             }
-            None => g.kl(name, post, Kl::Gaussian, scale, Some(dsample)),
+            false => g.kl(name, post, Kl::Gaussian, scale, Some(dsample)),
         }
     }
 }

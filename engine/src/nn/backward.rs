@@ -17,6 +17,7 @@ use crate::kernels::{
     NN_ACT_BWD, NN_AXPY, NN_COL2IM, NN_GRU_BWD, NN_KL, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD,
     NN_MIX, NN_REPARAM, NN_REPARAM_BWD, NN_SOFTMAX_BWD,
 };
+use crate::nn::NO_WORD;
 use crate::recording::{grid, Dispatch};
 
 crate::push_constants! {
@@ -93,6 +94,7 @@ crate::push_constants! {
         pub scale: f32,
         pub eps: f32,
         pub accumulate: u32,
+        pub word_at: u32,
     }
 }
 
@@ -153,6 +155,7 @@ crate::push_constants! {
         pub ls_off: u32,
         pub a: f32,
         pub seed: u32,
+        pub word_at: u32,
     }
 }
 
@@ -167,6 +170,7 @@ crate::push_constants! {
         pub a: f32,
         pub seed: u32,
         pub accumulate: u32,
+        pub word_at: u32,
     }
 }
 
@@ -181,9 +185,32 @@ pub struct Reparam {
     pub ls_off: usize,
     pub a: f32,
     pub seed: u32,
+    /// The seed read when the program runs, from this word of the graph's run-time table
+    /// ([`Graph::use_words`]), in place of `seed`.
+    pub seed_at: Option<u32>,
 }
 
 impl Reparam {
+    /// The same draw with its seed read at run time from word `at`.
+    pub fn at(self, at: u32) -> Self {
+        Reparam {
+            seed_at: Some(at),
+            ..self
+        }
+    }
+
+    /// The draw with its run-time seed read from `words`.
+    pub fn resolved(self, words: &[u32]) -> Self {
+        match self.seed_at {
+            Some(at) => Reparam {
+                seed: words[at as usize],
+                seed_at: None,
+                ..self
+            },
+            None => self,
+        }
+    }
+
     /// One (μ, log σ) row of d broadcast to `rows` samples (σ = exp(log σ)).
     pub fn prior(rows: usize, d: usize, seed: u32) -> Self {
         Reparam {
@@ -194,6 +221,7 @@ impl Reparam {
             ls_off: 0,
             a: 1.0,
             seed,
+            seed_at: None,
         }
     }
 
@@ -207,6 +235,7 @@ impl Reparam {
             ls_off: d,
             a: 0.5,
             seed,
+            seed_at: None,
         }
     }
 
@@ -627,16 +656,17 @@ impl<'c> Graph<'c> {
         for t in [y, dy, dx.0] {
             Self::check_len(t, x.numel(), &op)?;
         }
-        let (mode_code, scale, eps) = match mode {
+        let (mode_code, scale, eps, word_at) = match mode {
+            SoftmaxMode::SoftmaxAt { at, .. } => (0, 1.0, 0.0, at),
             SoftmaxMode::Softmax { tau, .. } => {
                 if !(tau > 0.0 && tau.is_finite()) {
                     return Err(Error::Invalid(format!(
                         "{op}: temperature {tau} is not positive"
                     )));
                 }
-                (0, 1.0 / tau, 0.0)
+                (0, 1.0 / tau, 0.0, NO_WORD)
             }
-            SoftmaxMode::Normalize { eps } => (1, 1.0, eps),
+            SoftmaxMode::Normalize { eps } => (1, 1.0, eps, NO_WORD),
         };
         let lines = outer * inner;
         if lines == 0 || len == 0 {
@@ -649,6 +679,7 @@ impl<'c> Graph<'c> {
                 .bind("y", &y.buf)
                 .bind("dy", &dy.buf)
                 .bind("dx", &dx.0.buf)
+                .bind("words", self.words_for(word_at, 1, &op)?)
                 .push(&SoftmaxBwdPush {
                     outer: u32_of("outer", outer)?,
                     axis: u32_of("axis", len)?,
@@ -657,6 +688,7 @@ impl<'c> Graph<'c> {
                     scale,
                     eps,
                     accumulate: dx.1 as u32,
+                    word_at,
                 })
                 .label(format!("nn_softmax_bwd {label}"))
                 .items(x.numel() as u64),
@@ -1038,6 +1070,10 @@ impl<'c> Graph<'c> {
                     .bind("mu", &mu.buf)
                     .bind("ls", &ls.buf)
                     .bind("y", &y.buf)
+                    .bind(
+                        "words",
+                        self.words_for(r.seed_at.unwrap_or(NO_WORD), 1, &op)?,
+                    )
                     .push(&ReparamPush {
                         rows: u32_of("rows", r.rows)?,
                         d: u32_of("d", r.d)?,
@@ -1046,6 +1082,7 @@ impl<'c> Graph<'c> {
                         ls_off: u32_of("ls_off", r.ls_off)?,
                         a: r.a,
                         seed: r.seed,
+                        word_at: r.seed_at.unwrap_or(NO_WORD),
                     })
                     .label(format!("nn_reparam {name}"))
                     .items(n as u64),
@@ -1084,6 +1121,10 @@ impl<'c> Graph<'c> {
                 .bind("dy", &dy.buf)
                 .bind("dmu", &dmu.buf)
                 .bind("dls", &dls.buf)
+                .bind(
+                    "words",
+                    self.words_for(r.seed_at.unwrap_or(NO_WORD), 1, &op)?,
+                )
                 .push(&ReparamBwdPush {
                     rows: u32_of("rows", r.rows)?,
                     d: u32_of("d", r.d)?,
@@ -1093,6 +1134,7 @@ impl<'c> Graph<'c> {
                     a: r.a,
                     seed: r.seed,
                     accumulate: accumulate as u32,
+                    word_at: r.seed_at.unwrap_or(NO_WORD),
                 })
                 .label(format!("nn_reparam_bwd {label}"))
                 .items((r.rows * r.d) as u64),

@@ -64,6 +64,7 @@ crate::push_constants! {
         pub eps: f32,
         pub gumbel: u32,
         pub seed: u32,
+        pub word_at: u32,
     }
 }
 
@@ -467,6 +468,26 @@ pub enum SoftmaxMode {
     Softmax { tau: f32, gumbel: Option<u32> },
     /// (x + eps) / Σ (x + eps).
     Normalize { eps: f32 },
+    /// softmax(x / τ) with 1/τ and the Gumbel seed read when the program runs, from words
+    /// `at` and `at + 1` of the graph's run-time table ([`Graph::use_words`]); `gumbel`:
+    /// whether the noise is added.
+    SoftmaxAt { at: u32, gumbel: bool },
+}
+
+/// `word_at` of a kernel that reads no run-time word.
+pub const NO_WORD: u32 = u32::MAX;
+
+impl SoftmaxMode {
+    /// The mode with its run-time words read from `words` (the table a program runs with).
+    pub fn resolved(self, words: &[u32]) -> Self {
+        match self {
+            SoftmaxMode::SoftmaxAt { at, gumbel } => SoftmaxMode::Softmax {
+                tau: 1.0 / f32::from_bits(words[at as usize]),
+                gumbel: gumbel.then(|| words[at as usize + 1]),
+            },
+            m => m,
+        }
+    }
 }
 
 /// Reductions of `nn_reduce`.
@@ -620,6 +641,8 @@ pub struct Graph<'c> {
     ctx: &'c Context,
     pub rec: Recording,
     dummy: Buffer,
+    /// The run-time words ([`Graph::use_words`]).
+    words: Option<Tensor>,
     /// The `direct` GEMM variants, resolved from a [`GemmKernel`] once.
     direct_gemm: bool,
     /// Whether `direct` f32 GEMMs of even shapes use the 64-bit-load `direct_p2`
@@ -692,6 +715,7 @@ impl<'c> Graph<'c> {
             ctx,
             rec: Recording::new(),
             dummy: ctx.buffer("nn.unused", 16, MemoryLocation::Device)?,
+            words: None,
             direct_gemm: Self::resolve_gemm(ctx, &tuning, GemmKernel::Auto),
             direct_pairs: Self::resolve_pairs(ctx, &tuning, GemmKernel::Auto),
             tuning,
@@ -700,6 +724,35 @@ impl<'c> Graph<'c> {
 
     pub fn ctx(&self) -> &'c Context {
         self.ctx
+    }
+
+    /// The table of u32 words that ops given a word index ([`SoftmaxMode::SoftmaxAt`],
+    /// [`backward::Reparam::seed_at`]) read when the program runs: its owner writes the
+    /// words before each run, so one recording serves every temperature and noise draw.
+    pub fn use_words(&mut self, words: &Tensor) {
+        self.words = Some(words.clone());
+    }
+
+    /// The buffer to bind as `words` for an op reading word `at` (the dummy for
+    /// [`NO_WORD`]); `len`: the words it reads from `at`.
+    pub(crate) fn words_for(&self, at: u32, len: u32, op: &str) -> Result<&Buffer> {
+        if at == NO_WORD {
+            return Ok(&self.dummy);
+        }
+        let t = self.words.as_ref().ok_or_else(|| {
+            Error::Invalid(format!(
+                "{op}: reads run-time word {at}, and the graph has no word table"
+            ))
+        })?;
+        if at as usize + len as usize > t.numel() {
+            return Err(Error::Invalid(format!(
+                "{op}: run-time words {at}..{} lie beyond the table `{}` of {}",
+                at + len,
+                t.name,
+                t.numel()
+            )));
+        }
+        Ok(&t.buf)
     }
 
     /// A new f32 device tensor (contents undefined until written).
@@ -1183,7 +1236,8 @@ impl<'c> Graph<'c> {
         Self::check_f32(x, &op)?;
         let (outer, len, inner) = axis_view(x, axis, &op)?;
         Self::check_len(y, x.numel(), &op)?;
-        let (mode_code, scale, eps, gumbel, seed) = match mode {
+        let (mode_code, scale, eps, gumbel, seed, word_at) = match mode {
+            SoftmaxMode::SoftmaxAt { at, gumbel } => (0, 1.0, 0.0, gumbel as u32, 0, at),
             SoftmaxMode::Softmax { tau, gumbel } => {
                 if !(tau > 0.0 && tau.is_finite()) {
                     return Err(Error::Invalid(format!(
@@ -1196,9 +1250,10 @@ impl<'c> Graph<'c> {
                     0.0,
                     gumbel.is_some() as u32,
                     gumbel.unwrap_or(0),
+                    NO_WORD,
                 )
             }
-            SoftmaxMode::Normalize { eps } => (1, 1.0, eps, 0, 0),
+            SoftmaxMode::Normalize { eps } => (1, 1.0, eps, 0, 0, NO_WORD),
         };
         let lines = outer * inner;
         if lines == 0 || len == 0 {
@@ -1209,6 +1264,7 @@ impl<'c> Graph<'c> {
                 .groups(grid(u32_of("lines", lines.div_ceil(64))?))
                 .bind("x", &x.buf)
                 .bind("y", &y.buf)
+                .bind("words", self.words_for(word_at, 2, &op)?)
                 .push(&SoftmaxPush {
                     outer: u32_of("outer", outer)?,
                     axis: u32_of("axis", len)?,
@@ -1218,6 +1274,7 @@ impl<'c> Graph<'c> {
                     eps,
                     gumbel,
                     seed,
+                    word_at,
                 })
                 .label(format!("nn_softmax {name}"))
                 .items(x.numel() as u64),

@@ -144,6 +144,9 @@ pub fn softmax(x: &[f32], outer: usize, axis: usize, inner: usize, mode: Softmax
         for i in 0..inner {
             let idx = |a: usize| (o * axis + a) * inner + i;
             match mode {
+                SoftmaxMode::SoftmaxAt { .. } => {
+                    panic!("the reference softmax takes resolved words (SoftmaxMode::resolved)")
+                }
                 SoftmaxMode::Normalize { eps } => {
                     let s: f64 = (0..axis).map(|a| x[idx(a)] as f64 + eps as f64).sum();
                     for a in 0..axis {
