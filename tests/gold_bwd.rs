@@ -7,15 +7,13 @@
 //! (Gumbel noise and reparameterised Gaussian samples from a seed, the same on both sides)
 //! and the deterministic one.
 
-use std::collections::BTreeMap;
-
 use rand::seq::SliceRandom;
 use rand::Rng;
 use sago_engine::gold::train::{GoldTrainable, LossWeights};
-use sago_engine::gold::{GoldConfig, GoldWeights, HostTensor};
+use sago_engine::gold::GoldConfig;
 use sago_engine::nn::Graph;
 use sago_engine::reference::gold as rg;
-use sago_tests::{context, finish, rng};
+use sago_tests::{context, finish, gold_train_config, random_gold_weights, rng};
 
 /// Device loss against the reference loss, relative: ~40 f32 layers each within ~1e-6.
 /// Worst measured 1.4e-8 with the raw target (sampled; the loss is dominated by
@@ -36,45 +34,10 @@ const GRAD_TOL: f64 = 5e-2;
 /// steps (4e-5 to 2.3e-4), which the logged medians may now exceed, up to this value.
 const FD_AGREE: f64 = 1e-3;
 
-fn train_config() -> GoldConfig {
-    GoldConfig {
-        feat: 48,
-        num_iterations: 2,
-        tau: 0.5,
-        ..GoldConfig::tiny()
-    }
-}
-
-fn random_weights(cfg: &GoldConfig, seed: u64) -> GoldWeights {
-    let mut r = rng(seed);
-    let mut out = BTreeMap::new();
-    for (name, shape) in cfg.expected_tensors().unwrap() {
-        let n: usize = shape.iter().product();
-        let fan: usize = shape[1..].iter().product::<usize>().max(1);
-        let scale = if shape.len() >= 2 && shape[0] > 1 {
-            1.5 / (fan as f32).sqrt()
-        } else {
-            0.5
-        };
-        let base = if name.contains("norm") && name.ends_with(".weight")
-            || name.contains("layer_norm.weight")
-        {
-            1.0
-        } else {
-            0.0
-        };
-        let data = (0..n)
-            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
-            .collect();
-        out.insert(name, HostTensor { shape, data });
-    }
-    GoldWeights::new(cfg.clone(), out, "random").unwrap()
-}
-
 #[test]
 fn backward_matches_finite_differences_of_reference_loss() {
     fd_check(
-        &train_config(),
+        &gold_train_config(),
         (36, 40),
         2,
         &[(Some(7u32), 320usize), (None, 120)],
@@ -92,7 +55,7 @@ fn bilevel_backward_matches_finite_differences_of_the_surrogate() {
         learned_slots: true,
         bilevel: true,
         num_iterations: 3,
-        ..train_config()
+        ..gold_train_config()
     });
     fd_check_target(
         &cfg,
@@ -154,7 +117,7 @@ fn fd_check_target(
 ) {
     let ctx = context();
     let cfg = cfg.clone();
-    let w = random_weights(&cfg, 21);
+    let w = random_gold_weights(&cfg, 21);
     let lw = LossWeights::default();
     let mut rr = rng(22);
     let image: Vec<f32> = (0..3 * h * wd).map(|_| rr.gen_range(0.0f32..1.0)).collect();
@@ -275,8 +238,8 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
     use sago_engine::gold::train::GoldOptimizer;
     use sago_engine::optim::AdamConfig;
     let ctx = context();
-    let cfg = train_config();
-    let w = random_weights(&cfg, 31);
+    let cfg = gold_train_config();
+    let w = random_gold_weights(&cfg, 31);
     let model = GoldTrainable::upload(&ctx, &w).unwrap();
     let grads = model.grads(&ctx).unwrap();
     let params = model.params().unwrap();
@@ -364,8 +327,8 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
     use sago_engine::gold::train::GoldOptimizer;
     use sago_engine::optim::AdamConfig;
     let ctx = context();
-    let cfg = train_config();
-    let w = random_weights(&cfg, 41);
+    let cfg = gold_train_config();
+    let w = random_gold_weights(&cfg, 41);
     let adam = AdamConfig {
         beta1: 0.9,
         beta2: 0.999,
@@ -506,7 +469,7 @@ fn parameters_and_initial_weights_follow_the_parameter_table() {
     use sago_engine::gold::train::init_weights;
     use sago_engine::gold::{Init, ParamGroup};
     let ctx = context();
-    let base = train_config();
+    let base = gold_train_config();
     let configs = [
         base.clone(),
         GoldConfig {

@@ -17,7 +17,7 @@ use sago_engine::nn::Graph;
 use sago_engine::reference::gold as rg;
 use sago_engine::reference::gold_grad::{train_gradient, GoldGradient};
 use sago_engine::Context;
-use sago_tests::{context, finish, rng};
+use sago_tests::{context, finish, gold_train_config, random_gold_weights, rng};
 
 /// Seeds per configuration and mode.
 const SEEDS: u64 = 10;
@@ -48,15 +48,6 @@ const FD_STEP: f64 = 1e-4;
 /// 4.1e-7 over 864 coordinates, none at a kink; ×25.
 const TAPE_FD_TOL: f64 = 1e-5;
 
-fn train_config() -> GoldConfig {
-    GoldConfig {
-        feat: 48,
-        num_iterations: 2,
-        tau: 0.5,
-        ..GoldConfig::tiny()
-    }
-}
-
 fn feature_input(base: GoldConfig) -> GoldConfig {
     GoldConfig {
         backbone: Backbone::Cached,
@@ -68,29 +59,6 @@ fn feature_input(base: GoldConfig) -> GoldConfig {
     }
 }
 
-/// Weights as tests/gold_bwd.rs draws them: uniform within ±1.5/√fan (±0.5 for vectors),
-/// around 1 for LayerNorm gains.
-fn random_weights(cfg: &GoldConfig, seed: u64) -> GoldWeights {
-    let mut r = rng(seed);
-    let mut out = BTreeMap::new();
-    for (name, shape) in cfg.expected_tensors().unwrap() {
-        let n: usize = shape.iter().product();
-        let fan: usize = shape[1..].iter().product::<usize>().max(1);
-        let scale = match shape.len() >= 2 && shape[0] > 1 {
-            true => 1.5 / (fan as f32).sqrt(),
-            false => 0.5,
-        };
-        let ln_gain = name.contains("norm") && name.ends_with(".weight")
-            || name.contains("layer_norm.weight");
-        let base = if ln_gain { 1.0 } else { 0.0 };
-        let data = (0..n)
-            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
-            .collect();
-        out.insert(name, HostTensor { shape, data });
-    }
-    GoldWeights::new(cfg.clone(), out, "random").unwrap()
-}
-
 /// One draw of a configuration: weights, image, target (backbone `cached`).
 struct Case {
     w: GoldWeights,
@@ -100,7 +68,7 @@ struct Case {
 }
 
 fn case(cfg: &GoldConfig, seed: u64, size: (usize, usize)) -> Case {
-    let w = random_weights(cfg, 1000 + seed);
+    let w = random_gold_weights(cfg, 1000 + seed);
     let mut r = rng(2000 + seed);
     let image = (0..3 * size.0 * size.1)
         .map(|_| r.gen_range(0.0f32..1.0))
@@ -238,7 +206,7 @@ fn check(cfg: &GoldConfig, size: (usize, usize), init: Option<u32>) -> f64 {
 
 #[test]
 fn device_gradient_matches_the_analytic_reference() {
-    check(&train_config(), (36, 40), None);
+    check(&gold_train_config(), (36, 40), None);
 }
 
 #[test]
@@ -246,7 +214,7 @@ fn device_gradient_matches_the_analytic_reference_with_relative_positions() {
     check(
         &GoldConfig {
             rel_pos: true,
-            ..train_config()
+            ..gold_train_config()
         },
         (36, 40),
         None,
@@ -259,7 +227,7 @@ fn device_gradient_matches_the_analytic_reference_with_one_downsampling() {
         rel_pos: true,
         image_size: 20,
         cnn_strides: vec![2, 1, 1, 1, 1, 1],
-        ..train_config()
+        ..gold_train_config()
     };
     check(&cfg, (36, 40), None);
 }
@@ -270,14 +238,14 @@ fn device_gradient_matches_the_analytic_reference_with_a_cached_target() {
         backbone: Backbone::Cached,
         feat: 13,
         rel_pos: true,
-        ..train_config()
+        ..gold_train_config()
     };
     check(&cfg, (36, 40), None);
 }
 
 #[test]
 fn device_gradient_matches_the_analytic_reference_with_feature_input() {
-    check(&feature_input(train_config()), (36, 40), None);
+    check(&feature_input(gold_train_config()), (36, 40), None);
 }
 
 #[test]
@@ -285,7 +253,7 @@ fn device_gradient_matches_the_analytic_reference_without_background() {
     let cfg = GoldConfig {
         rel_pos: true,
         background: false,
-        ..train_config()
+        ..gold_train_config()
     };
     check(&cfg, (36, 40), None);
 }
@@ -295,7 +263,7 @@ fn device_gradient_matches_the_analytic_reference_with_the_mean_colour_target() 
     let cfg = GoldConfig {
         rel_pos: true,
         target_cells: 1,
-        ..train_config()
+        ..gold_train_config()
     };
     check(&cfg, (36, 40), None);
 }
@@ -305,7 +273,7 @@ fn device_gradient_matches_the_analytic_reference_without_encoder_positions() {
     let cfg = GoldConfig {
         rel_pos: true,
         enc_pos: false,
-        ..train_config()
+        ..gold_train_config()
     };
     check(&cfg, (36, 40), None);
 }
@@ -314,7 +282,7 @@ fn device_gradient_matches_the_analytic_reference_without_encoder_positions() {
 fn device_gradient_matches_the_analytic_reference_with_learned_slots_and_fresh_draws() {
     let cfg = feature_input(GoldConfig {
         learned_slots: true,
-        ..train_config()
+        ..gold_train_config()
     });
     check(&cfg, (36, 40), None);
     check(&cfg, (36, 40), Some(0x1234_5678));
@@ -326,7 +294,7 @@ fn device_gradient_matches_the_analytic_reference_bilevel() {
         learned_slots: true,
         bilevel: true,
         num_iterations: 3,
-        ..train_config()
+        ..gold_train_config()
     });
     check(&cfg, (36, 40), None);
 }
@@ -384,11 +352,11 @@ fn analytic_reference_matches_its_own_finite_differences() {
     for cfg in [
         GoldConfig {
             rel_pos: true,
-            ..train_config()
+            ..gold_train_config()
         },
         feature_input(GoldConfig {
             learned_slots: true,
-            ..train_config()
+            ..gold_train_config()
         }),
     ] {
         let (mut checked, mut skipped, mut worst) = (0, 0, (0.0f64, String::new()));

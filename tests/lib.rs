@@ -214,3 +214,41 @@ pub fn pad_feature_rows(v: &[f32], d: usize, pad: f32) -> Vec<f32> {
         .flat_map(|row| row.iter().copied().chain(std::iter::repeat_n(pad, ds - d)))
         .collect()
 }
+
+/// The GOLD gradient tests' base configuration: the tiny model with a 48-channel target,
+/// two slot-attention iterations and τ = 0.5.
+pub fn gold_train_config() -> sago_engine::gold::GoldConfig {
+    sago_engine::gold::GoldConfig {
+        feat: 48,
+        num_iterations: 2,
+        tau: 0.5,
+        ..sago_engine::gold::GoldConfig::tiny()
+    }
+}
+
+/// Random GOLD weights for the gradient tests: uniform within ±1.5/√fan (±0.5 for vectors),
+/// around 1 for LayerNorm gains.
+pub fn random_gold_weights(
+    cfg: &sago_engine::gold::GoldConfig,
+    seed: u64,
+) -> sago_engine::gold::GoldWeights {
+    use rand::Rng;
+    let mut r = rng(seed);
+    let mut out = std::collections::BTreeMap::new();
+    for (name, shape) in cfg.expected_tensors().unwrap() {
+        let n: usize = shape.iter().product();
+        let fan: usize = shape[1..].iter().product::<usize>().max(1);
+        let scale = match shape.len() >= 2 && shape[0] > 1 {
+            true => 1.5 / (fan as f32).sqrt(),
+            false => 0.5,
+        };
+        let ln_gain = name.contains("norm") && name.ends_with(".weight")
+            || name.contains("layer_norm.weight");
+        let base = if ln_gain { 1.0 } else { 0.0 };
+        let data = (0..n)
+            .map(|_| base + scale * r.gen_range(-1.0f32..1.0))
+            .collect();
+        out.insert(name, sago_engine::gold::HostTensor { shape, data });
+    }
+    sago_engine::gold::GoldWeights::new(cfg.clone(), out, "random").unwrap()
+}

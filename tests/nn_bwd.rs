@@ -1026,49 +1026,42 @@ fn run_time_words_give_what_fixed_values_give() {
         shape: vec![3],
         dtype: DType::F32,
     };
-    // Fixed: τ, Gumbel seed, posterior seed.
-    let fixed = |tau: f32, gumbel: u32, seed: u32| {
-        let mut g = Graph::new(&ctx).unwrap();
+    // The softmax, its backward, the posterior sample and its backward.
+    let record = |g: &mut Graph, mode: SoftmaxMode, p: Reparam| {
         let tx = g.input("x", &[rows, cols], &x).unwrap();
-        let mode = SoftmaxMode::Softmax {
-            tau,
-            gumbel: Some(gumbel),
-        };
         let y = g.softmax("y", &tx, 1, mode).unwrap();
         let tdy = g.input("dy", &[rows, cols], &dy).unwrap();
         let dx = g.tensor("dx", &[rows, cols]).unwrap();
         g.softmax_backward("t", &tx, &y, 1, mode, &tdy, (&dx, false))
             .unwrap();
         let tp = g.input("post", &[post.len()], &post).unwrap();
-        let p = Reparam::posterior(4, 3, seed);
         let s = g.reparam("s", &tp, &tp, p).unwrap();
         let td = g.input("ds", &[dpost.len()], &dpost).unwrap();
         let dp = g.tensor("dp", &[post.len()]).unwrap();
         g.reparam_backward("t", &tp, p, &td, &dp, &dp, false)
             .unwrap();
+        (tx, [y, dx, s, dp])
+    };
+    // Fixed: τ, Gumbel seed, posterior seed.
+    let fixed = |tau: f32, gumbel: u32, seed: u32| {
+        let mut g = Graph::new(&ctx).unwrap();
+        let mode = SoftmaxMode::Softmax {
+            tau,
+            gumbel: Some(gumbel),
+        };
+        let (_, outs) = record(&mut g, mode, Reparam::posterior(4, 3, seed));
         run_graph(&ctx, g);
-        [y, dx, s, dp].map(|t| t.download(&ctx).unwrap())
+        outs.map(|t| t.download(&ctx).unwrap())
     };
     // The same through words 0 (1/τ), 1 (Gumbel seed), 2 (posterior seed), recorded once.
     let mut g = Graph::new(&ctx).unwrap();
     g.use_words(&words);
-    let tx = g.input("x", &[rows, cols], &x).unwrap();
     let mode = SoftmaxMode::SoftmaxAt {
         at: 0,
         gumbel: true,
     };
-    let y = g.softmax("y", &tx, 1, mode).unwrap();
-    let tdy = g.input("dy", &[rows, cols], &dy).unwrap();
-    let dx = g.tensor("dx", &[rows, cols]).unwrap();
-    g.softmax_backward("t", &tx, &y, 1, mode, &tdy, (&dx, false))
-        .unwrap();
-    let tp = g.input("post", &[post.len()], &post).unwrap();
     let p = Reparam::posterior(4, 3, 0).at(2);
-    let s = g.reparam("s", &tp, &tp, p).unwrap();
-    let td = g.input("ds", &[dpost.len()], &dpost).unwrap();
-    let dp = g.tensor("dp", &[post.len()]).unwrap();
-    g.reparam_backward("t", &tp, p, &td, &dp, &dp, false)
-        .unwrap();
+    let (tx, outs) = record(&mut g, mode, p);
     // Out of the table, and without one.
     let beyond = g.softmax(
         "z",
@@ -1090,7 +1083,7 @@ fn run_time_words_give_what_fixed_values_give() {
         let w = [(1.0 / tau).to_bits(), gumbel, seed];
         words.buf.write_mapped(0, bytemuck::cast_slice(&w)).unwrap();
         ctx.run(&prog).unwrap();
-        let got = [&y, &dx, &s, &dp].map(|t| t.download(&ctx).unwrap());
+        let got = outs.each_ref().map(|t| t.download(&ctx).unwrap());
         assert_eq!(
             got,
             fixed(tau, gumbel, seed),
@@ -1106,6 +1099,6 @@ fn run_time_words_give_what_fixed_values_give() {
         );
         assert_eq!(p.resolved(&w), Reparam::posterior(4, 3, seed));
     }
-    drop((prog, g, tx, y, tdy, dx, tp, s, td, dp, words));
+    drop((prog, g, tx, outs, words));
     finish(ctx);
 }
