@@ -13,7 +13,7 @@
 
 use super::train::{
     Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
-    LossWeights,
+    LossWeights, WideGrads,
 };
 use crate::error::{Error, Result};
 use crate::nn::{DType, Graph, Tensor};
@@ -158,6 +158,7 @@ impl GoldStepper {
         let mut g = Graph::new(ctx)?;
         g.use_words(&words);
         self.grads.zero(&mut g.rec);
+        let wide = WideGrads::new(&mut g, &self.model, b)?;
         let ((h, w), target) = shapes;
         let (mut inputs, mut reads) = (vec![], vec![]);
         for (i, &(seed, _)) in setting.draws.iter().enumerate() {
@@ -173,9 +174,15 @@ impl GoldStepper {
             let a = self
                 .model
                 .forward_drawn(&mut g, &img, tgt.as_ref(), draws)?;
-            let parts: LossParts =
-                self.model
-                    .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
+            let gather = wide.as_ref().map(|w| (w, i));
+            let parts: LossParts = self.model.backward_gathering(
+                &mut g,
+                &a,
+                &self.grads,
+                &setting.loss,
+                scale,
+                gather,
+            )?;
             let rb = parts
                 .tensors(&a)?
                 .iter()
@@ -183,6 +190,9 @@ impl GoldStepper {
                 .collect();
             reads.push((a.bck.is_some(), rb));
             inputs.push((img, tgt));
+        }
+        if let Some(w) = &wide {
+            w.finish(&mut g, &self.grads)?;
         }
         let prog = ctx.build(&g.rec)?;
         Ok(Recorded {

@@ -454,27 +454,110 @@ fn mlp2_bwd(
     dy: &Tensor,
     dx: Option<Grad>,
 ) -> Result<()> {
+    mlp2_bwd_gathering(g, acts, l, grads, dy, dx, [None, None])
+}
+
+/// [`mlp2_bwd`], with the weight gradient of layer j left to `gather[j]`: its input and
+/// pre-activation gradient rows are put in the batch ([`WideGrads::put`]).
+fn mlp2_bwd_gathering(
+    g: &mut Graph,
+    acts: &Mlp2Acts,
+    l: &[Linear; 2],
+    grads: &GoldGrads,
+    dy: &Tensor,
+    dx: Option<Grad>,
+    gather: [Option<(&WideLayer, usize)>; 2],
+) -> Result<()> {
     let dh = g.tensor(&format!("{}.dh", l[0].name), &acts.h.shape)?;
-    g.linear_backward(
-        &acts.h,
-        &l[1],
-        Act::None,
-        None,
-        dy,
-        Some((&dh, false)),
-        &grads.linear(&l[1])?,
-        true,
-    )?;
-    g.linear_backward(
-        &acts.x,
-        &l[0],
-        Act::Relu,
-        Some(&acts.h),
-        &dh,
-        dx,
-        &grads.linear(&l[0])?,
-        true,
-    )
+    let layer = |g: &mut Graph,
+                 j: usize,
+                 x: &Tensor,
+                 act: Act,
+                 pre: Option<&Tensor>,
+                 dy: &Tensor,
+                 dx: Option<Grad>|
+     -> Result<()> {
+        let lg = grads.linear(&l[j])?;
+        match gather[j] {
+            None => g.linear_backward(x, &l[j], act, pre, dy, dx, &lg, true),
+            Some((wide, row)) => {
+                let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, dx, &lg, true)?;
+                wide.put(g, row, x, &dpre)
+            }
+        }
+    };
+    layer(g, 1, &acts.h, Act::None, None, dy, Some((&dh, false)))?;
+    layer(g, 0, &acts.x, Act::Relu, Some(&acts.h), &dh, dx)
+}
+
+/// One wide layer's inputs X [B, in] and pre-activation gradients D [B, out] over a batch.
+pub struct WideLayer {
+    layer: Linear,
+    x: Tensor,
+    d: Tensor,
+}
+
+impl WideLayer {
+    fn new(g: &mut Graph, l: &Linear, batch: usize) -> Result<Self> {
+        let x = g.tensor(&format!("{}.batch_x", l.name), &[batch, l.in_features])?;
+        let d = g.tensor(&format!("{}.batch_d", l.name), &[batch, l.out_features])?;
+        g.rec.fill(&x.buf, 0);
+        g.rec.fill(&d.buf, 0);
+        Ok(WideLayer {
+            layer: l.clone(),
+            x,
+            d,
+        })
+    }
+
+    /// Puts image `row`'s input x [1, in] and pre-activation gradient d [1, out].
+    fn put(&self, g: &mut Graph, row: usize, x: &Tensor, d: &Tensor) -> Result<()> {
+        let (i, o) = (self.layer.in_features, self.layer.out_features);
+        g.axpy(&format!("{}.batch_x", self.layer.name), i, 1.0, x, 0, &self.x, row * i)?;
+        g.axpy(&format!("{}.batch_d", self.layer.name), o, 1.0, d, 0, &self.d, row * o)
+    }
+
+    /// dW += Dᵀ X, each row block of W from its columns of D.
+    fn finish(&self, g: &mut Graph, grads: &GoldGrads) -> Result<()> {
+        let lg = grads.linear(&self.layer)?;
+        let (b, i, o) = (self.x.rows(), self.layer.in_features, self.layer.out_features);
+        for ((row0, w), gw) in self.layer.chunks.iter().zip(&lg.weight) {
+            let mut s = GemmShape::dense(w.shape[0], i, b, true, false);
+            s.lda = o;
+            s.off_a = *row0;
+            s.accumulate = true;
+            g.gemm(&s, &self.d, &self.x, None, gw, &format!("{}.dW_batch", self.layer.name))?;
+        }
+        Ok(())
+    }
+}
+
+/// The weight gradients of the background slot's two wide layers, the encoder's first (F·N
+/// inputs) and the decoder's last (N·(F+1) outputs), gathered over a batch. Per image each
+/// is an outer product (k = 1) that reads and writes the whole gradient, tens of MB at the
+/// bundled sizes; gathered, it is one GEMM of k = B per batch.
+pub struct WideGrads {
+    enc: WideLayer,
+    dec: WideLayer,
+}
+
+impl WideGrads {
+    /// The batch's gatherers (None without a background slot), zeroed where recorded.
+    pub fn new(g: &mut Graph, model: &GoldTrainable, batch: usize) -> Result<Option<Self>> {
+        let Some(b) = &model.model.bck else {
+            return Ok(None);
+        };
+        Ok(Some(WideGrads {
+            enc: WideLayer::new(g, &b.enc[0], batch)?,
+            dec: WideLayer::new(g, &b.dec[1], batch)?,
+        }))
+    }
+
+    /// Records the gathered weight gradients, after every image's backward.
+    pub fn finish(&self, g: &mut Graph, grads: &GoldGrads) -> Result<()> {
+        self.enc.finish(g, grads)?;
+        self.dec.finish(g, grads)
+    }
 }
 
 fn copy(
@@ -1087,6 +1170,20 @@ impl GoldTrainable {
         lw: &LossWeights,
         scale: f32,
     ) -> Result<LossParts> {
+        self.backward_gathering(g, acts, grads, lw, scale, None)
+    }
+
+    /// [`Self::backward`] of image `row` of a batch whose wide background weight gradients
+    /// `wide` gathers (recorded by [`WideGrads::finish`] after the last image).
+    pub fn backward_gathering(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        grads: &GoldGrads,
+        lw: &LossWeights,
+        scale: f32,
+        wide: Option<(&WideGrads, usize)>,
+    ) -> Result<LossParts> {
         let m = &self.model;
         let cfg = &m.config;
         let (k, c, int, ext, slot) = (
@@ -1205,7 +1302,16 @@ impl GoldTrainable {
             (Some(b), Some(ba), Some(dout_bck)) => {
                 let ds_bck = g.tensor("gold.d.s_bck", &ba.s_bck.shape)?;
                 let dob = dout_bck.reshape(&ba.dec.y.shape)?;
-                mlp2_bwd(g, &ba.dec, &b.dec, grads, &dob, Some((&ds_bck, false)))?;
+                let gather = wide.map(|(w, row)| (&w.dec, row));
+                mlp2_bwd_gathering(
+                    g,
+                    &ba.dec,
+                    &b.dec,
+                    grads,
+                    &dob,
+                    Some((&ds_bck, false)),
+                    [None, gather],
+                )?;
                 let (dbck_post, kl_bck) = self.posterior_backward(
                     g,
                     acts,
@@ -1579,13 +1685,14 @@ impl GoldTrainable {
                 if cnn {
                     dflat = Some(g.tensor("gold.d.flat", &ba.enc.x.shape)?);
                 }
-                mlp2_bwd(
+                mlp2_bwd_gathering(
                     g,
                     &ba.enc,
                     &b.enc,
                     grads,
                     &ds_bck_raw,
                     dflat.as_ref().map(|t| (t, false)),
+                    [wide.map(|(w, row)| (&w.enc, row)), None],
                 )?;
                 Some(kl_bck)
             }

@@ -537,6 +537,41 @@ impl<'c> Graph<'c> {
         grads: &LinearGrads,
         acc_params: bool,
     ) -> Result<()> {
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, true)
+            .map(|_| ())
+    }
+
+    /// [`Graph::linear_backward`] without the weight gradient: dx and the bias gradient,
+    /// returning the gradient at the pre-activation, from which the caller forms the
+    /// weight gradient itself (over a whole batch at once, see `gold::train::WideGrads`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_backward_inputs(
+        &mut self,
+        x: &Tensor,
+        l: &Linear,
+        act: Act,
+        pre: Option<&Tensor>,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        grads: &LinearGrads,
+        acc_params: bool,
+    ) -> Result<Tensor> {
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, false)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn linear_backward_with(
+        &mut self,
+        x: &Tensor,
+        l: &Linear,
+        act: Act,
+        pre: Option<&Tensor>,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        grads: &LinearGrads,
+        acc_params: bool,
+        weights: bool,
+    ) -> Result<Tensor> {
         let m = x.rows();
         let dpre = if act == Act::None {
             dy.clone()
@@ -568,9 +603,10 @@ impl<'c> Graph<'c> {
             s.bias = l.bias.as_ref().map(|_| super::BiasAxis::Cols);
             let dxa = dx.map(|(t, acc)| (t, acc || ci > 0));
             let db = grads.bias.as_ref().map(|t| (t, acc_params));
-            self.gemm_backward(&s, x, w, &dpre, dxa, Some((gw, acc_params)), db, &l.name)?;
+            let dw = weights.then_some((gw, acc_params));
+            self.gemm_backward(&s, x, w, &dpre, dxa, dw, db, &l.name)?;
         }
-        Ok(())
+        Ok(dpre)
     }
 
     /// Backward of [`Graph::layer_norm`]: dx from x, the saved stats and dy; the affine
