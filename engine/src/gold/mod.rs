@@ -1285,7 +1285,7 @@ impl GoldModel {
             seed: None,
             init: None,
         };
-        let acts = self.record(g, image, given, None, draws)?;
+        let acts = self.record(g, image, given, None, draws, None)?;
         let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
         let last = acts
             .iters

@@ -171,10 +171,13 @@ impl GoldStepper {
                 base: (i * per) as u32,
                 sampled: seed.is_some(),
             };
+            let gather = wide.as_ref().map(|w| (w, i));
+            if let Some(w) = &wide {
+                w.begin(&g, i)?;
+            }
             let a = self
                 .model
-                .forward_drawn(&mut g, &img, tgt.as_ref(), draws)?;
-            let gather = wide.as_ref().map(|w| (w, i));
+                .forward_batched(&mut g, &img, tgt.as_ref(), draws, gather)?;
             let parts: LossParts = self.model.backward_gathering(
                 &mut g,
                 &a,
@@ -192,6 +195,7 @@ impl GoldStepper {
             inputs.push((img, tgt));
         }
         if let Some(w) = &wide {
+            w.assemble(&mut g)?;
             w.finish(&mut g, &self.grads)?;
         }
         let prog = ctx.build(&g.rec)?;

@@ -480,21 +480,132 @@ fn mlp2_bwd_gathering(
         let lg = grads.linear(&l[j])?;
         match gather[j] {
             None => g.linear_backward(x, &l[j], act, pre, dy, dx, &lg, true),
-            Some((wide, row)) => {
-                let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, dx, &lg, true)?;
-                wide.put(g, row, x, &dpre)
-            }
+            Some((wide, row)) => match (&wide.input_grad, dx) {
+                // dx = dpre W from the batch's product, after every image has put its rows.
+                (Some(p), Some((dxt, false))) => {
+                    let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, None, &lg, true)?;
+                    wide.put(g, row, x, &dpre)?;
+                    p.mark_and_read(g, row, dxt)
+                }
+                _ => {
+                    let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, dx, &lg, true)?;
+                    wide.put(g, row, x, &dpre)
+                }
+            },
         }
     };
     layer(g, 1, &acts.h, Act::None, None, dy, Some((&dh, false)))?;
     layer(g, 0, &acts.x, Act::Relu, Some(&acts.h), &dh, dx)
 }
 
-/// One wide layer's inputs X [B, in] and pre-activation gradients D [B, out] over a batch.
+/// One wide layer's inputs X [B, in] and pre-activation gradients D [B, out] over a batch,
+/// and, for the decoder's, the batch's input gradients D W ([`Product`]).
 pub struct WideLayer {
     layer: Linear,
     x: Tensor,
     d: Tensor,
+    input_grad: Option<Product>,
+}
+
+/// A product of every image's row with a wide weight, made once for the batch: each image
+/// puts its row into `x` (before a marker of the recording) and reads its result from `y`
+/// (after it); [`WideGrads::assemble`] moves each image's commands between markers into
+/// phases and puts the batched product between them.
+pub struct Product {
+    /// Forward y = act(x Wᵀ + b), or the input gradient y = x W.
+    forward: Option<Act>,
+    layer: Linear,
+    x: Tensor,
+    y: Tensor,
+    /// Per image, the command index of its marker.
+    marks: std::cell::RefCell<Vec<usize>>,
+}
+
+impl Product {
+    fn new(
+        g: &mut Graph,
+        l: &Linear,
+        forward: Option<Act>,
+        batch: usize,
+        name: &str,
+    ) -> Result<Self> {
+        let (xin, yout) = match forward {
+            Some(_) => (l.in_features, l.out_features),
+            None => (l.out_features, l.in_features),
+        };
+        let x = g.tensor(&format!("{name}.batch_in"), &[batch, xin])?;
+        let y = g.tensor(&format!("{name}.batch_out"), &[batch, yout])?;
+        g.rec.fill(&x.buf, 0);
+        Ok(Product {
+            forward,
+            layer: l.clone(),
+            x,
+            y,
+            marks: std::cell::RefCell::new(vec![]),
+        })
+    }
+
+    /// Image `row`'s result for its row x [1, ·]: puts x, marks, and reads the row back.
+    fn through(&self, g: &mut Graph, row: usize, x: &Tensor, name: &str) -> Result<Tensor> {
+        let n = self.x.cols();
+        g.axpy(&format!("{name}.put"), n, 1.0, x, 0, &self.x, row * n)?;
+        let y = g.tensor(name, &[1, self.y.cols()])?;
+        self.mark_and_read(g, row, &y)?;
+        Ok(y)
+    }
+
+    /// Marks image `row`'s place, then copies its result row into `y` (overwritten).
+    fn mark_and_read(&self, g: &mut Graph, row: usize, y: &Tensor) -> Result<()> {
+        let mut marks = self.marks.borrow_mut();
+        if marks.len() != row {
+            return Err(Error::Invalid(format!(
+                "GOLD batched product `{}`: image {row} after {} images",
+                self.layer.name,
+                marks.len()
+            )));
+        }
+        marks.push(g.rec.cmds.len());
+        let n = self.y.cols();
+        g.rec.fill(&y.buf, 0);
+        g.axpy(
+            &format!("{}.get", self.layer.name),
+            n,
+            1.0,
+            &self.y,
+            row * n,
+            y,
+            0,
+        )
+    }
+
+    /// Records the batched product.
+    fn record(&self, g: &mut Graph) -> Result<()> {
+        match self.forward {
+            Some(act) => g.linear_into(&self.x, &self.layer, act, &self.y, false),
+            None => {
+                let (b, o, i) = (
+                    self.x.rows(),
+                    self.layer.out_features,
+                    self.layer.in_features,
+                );
+                for (ci, (row0, w)) in self.layer.chunks.iter().enumerate() {
+                    let mut s = GemmShape::dense(b, i, w.shape[0], false, false);
+                    s.lda = o;
+                    s.off_a = *row0;
+                    s.accumulate = ci > 0;
+                    g.gemm(
+                        &s,
+                        &self.x,
+                        w,
+                        None,
+                        &self.y,
+                        &format!("{}.dx_batch", self.layer.name),
+                    )?;
+                }
+                Ok(())
+            }
+        }
+    }
 }
 
 impl WideLayer {
@@ -507,26 +618,54 @@ impl WideLayer {
             layer: l.clone(),
             x,
             d,
+            input_grad: None,
         })
     }
 
     /// Puts image `row`'s input x [1, in] and pre-activation gradient d [1, out].
     fn put(&self, g: &mut Graph, row: usize, x: &Tensor, d: &Tensor) -> Result<()> {
         let (i, o) = (self.layer.in_features, self.layer.out_features);
-        g.axpy(&format!("{}.batch_x", self.layer.name), i, 1.0, x, 0, &self.x, row * i)?;
-        g.axpy(&format!("{}.batch_d", self.layer.name), o, 1.0, d, 0, &self.d, row * o)
+        g.axpy(
+            &format!("{}.batch_x", self.layer.name),
+            i,
+            1.0,
+            x,
+            0,
+            &self.x,
+            row * i,
+        )?;
+        g.axpy(
+            &format!("{}.batch_d", self.layer.name),
+            o,
+            1.0,
+            d,
+            0,
+            &self.d,
+            row * o,
+        )
     }
 
     /// dW += Dᵀ X, each row block of W from its columns of D.
     fn finish(&self, g: &mut Graph, grads: &GoldGrads) -> Result<()> {
         let lg = grads.linear(&self.layer)?;
-        let (b, i, o) = (self.x.rows(), self.layer.in_features, self.layer.out_features);
+        let (b, i, o) = (
+            self.x.rows(),
+            self.layer.in_features,
+            self.layer.out_features,
+        );
         for ((row0, w), gw) in self.layer.chunks.iter().zip(&lg.weight) {
             let mut s = GemmShape::dense(w.shape[0], i, b, true, false);
             s.lda = o;
             s.off_a = *row0;
             s.accumulate = true;
-            g.gemm(&s, &self.d, &self.x, None, gw, &format!("{}.dW_batch", self.layer.name))?;
+            g.gemm(
+                &s,
+                &self.d,
+                &self.x,
+                None,
+                gw,
+                &format!("{}.dW_batch", self.layer.name),
+            )?;
         }
         Ok(())
     }
@@ -536,9 +675,16 @@ impl WideLayer {
 /// inputs) and the decoder's last (N·(F+1) outputs), gathered over a batch. Per image each
 /// is an outer product (k = 1) that reads and writes the whole gradient, tens of MB at the
 /// bundled sizes; gathered, it is one GEMM of k = B per batch.
+/// The same layers' per-image products are batched too ([`Product`]): the encoder's
+/// first layer and the decoder's last forward, and the decoder's last input gradient (which
+/// reads the rows the weight gradient gathers).
 pub struct WideGrads {
     enc: WideLayer,
     dec: WideLayer,
+    fwd_enc: Product,
+    fwd_dec: Product,
+    /// Per image, the command index where its forward starts.
+    starts: std::cell::RefCell<Vec<usize>>,
 }
 
 impl WideGrads {
@@ -547,10 +693,92 @@ impl WideGrads {
         let Some(b) = &model.model.bck else {
             return Ok(None);
         };
+        let mut dec = WideLayer::new(g, &b.dec[1], batch)?;
+        dec.input_grad = Some(Product {
+            forward: None,
+            layer: b.dec[1].clone(),
+            // The rows the weight gradient gathers are the product's input.
+            x: dec.d.clone(),
+            y: g.tensor(
+                "gold.decoder_bck.2.batch_dx",
+                &[batch, b.dec[1].in_features],
+            )?,
+            marks: std::cell::RefCell::new(vec![]),
+        });
         Ok(Some(WideGrads {
             enc: WideLayer::new(g, &b.enc[0], batch)?,
-            dec: WideLayer::new(g, &b.dec[1], batch)?,
+            fwd_enc: Product::new(g, &b.enc[0], Some(Act::Relu), batch, "gold.enc_bck.0")?,
+            fwd_dec: Product::new(g, &b.dec[1], Some(Act::None), batch, "gold.decoder_bck.2")?,
+            dec,
+            starts: std::cell::RefCell::new(vec![]),
         }))
+    }
+
+    /// Marks where image `row`'s commands start (before its forward).
+    pub fn begin(&self, g: &Graph, row: usize) -> Result<()> {
+        let mut starts = self.starts.borrow_mut();
+        if starts.len() != row {
+            return Err(Error::Invalid(format!(
+                "GOLD batched step: image {row} begins after {} images",
+                starts.len()
+            )));
+        }
+        starts.push(g.rec.cmds.len());
+        Ok(())
+    }
+
+    /// After every image's forward and backward: records the batched products and moves
+    /// the commands into phases. Each image's commands are cut at its markers (the
+    /// encoder's product, the decoder's, the decoder's input gradient, in the order every
+    /// image meets them); phase p runs every image's piece p, then product p. The images'
+    /// pieces are independent (their gradients only add up), so the order is free.
+    pub fn assemble(&self, g: &mut Graph) -> Result<()> {
+        let products: Vec<&Product> = [&self.fwd_enc, &self.fwd_dec]
+            .into_iter()
+            .chain(self.dec.input_grad.as_ref())
+            .collect();
+        let starts = self.starts.borrow().clone();
+        let images = starts.len();
+        let end = g.rec.cmds.len();
+        let marks: Vec<Vec<usize>> = products.iter().map(|p| p.marks.borrow().clone()).collect();
+        if marks.iter().any(|m| m.len() != images) {
+            return Err(Error::Invalid(
+                "GOLD batched step: an image missed a batched product".into(),
+            ));
+        }
+        // Per image, its cut points: start, the markers in recording order, its end.
+        let mut cuts = vec![];
+        for i in 0..images {
+            let mut c: Vec<usize> = marks.iter().map(|m| m[i]).collect();
+            c.sort_unstable();
+            let stop = starts.get(i + 1).copied().unwrap_or(end);
+            cuts.push((starts[i], c, stop));
+        }
+        // The products, in the order of the markers (the first image's).
+        let mut order: Vec<usize> = (0..products.len()).collect();
+        order.sort_by_key(|&p| marks[p].first().copied().unwrap_or(0));
+        let mut batched = vec![];
+        for &p in &order {
+            let before = g.rec.cmds.len();
+            products[p].record(g)?;
+            batched.push(g.rec.cmds.split_off(before));
+        }
+        let cmds = std::mem::take(&mut g.rec.cmds);
+        let first = starts.first().copied().unwrap_or(end);
+        let mut out: Vec<crate::recording::Command> = cmds[..first].to_vec();
+        for phase in 0..=products.len() {
+            for (start, c, stop) in &cuts {
+                let from = if phase == 0 { *start } else { c[phase - 1] };
+                let to = c.get(phase).copied().unwrap_or(*stop);
+                out.extend_from_slice(&cmds[from..to]);
+            }
+            if let Some(b) = batched.get(phase) {
+                out.extend_from_slice(b);
+            }
+        }
+        out.extend_from_slice(&cmds[end..]);
+        g.rec.cmds = out;
+        Ok(())
     }
 
     /// Records the gathered weight gradients, after every image's backward.
@@ -709,13 +937,26 @@ impl GoldTrainable {
         target: Option<&Tensor>,
         draws: Draws,
     ) -> Result<TrainActs> {
+        self.forward_batched(g, image, target, draws, None)
+    }
+
+    /// [`Self::forward_drawn`] of image `row` of a batch whose wide background products
+    /// `wide` batches ([`WideGrads`]).
+    pub fn forward_batched(
+        &self,
+        g: &mut Graph,
+        image: &Tensor,
+        target: Option<&Tensor>,
+        draws: Draws,
+        wide: Option<(&WideGrads, usize)>,
+    ) -> Result<TrainActs> {
         if self.model.config.backbone == crate::gold::Backbone::Cached && target.is_none() {
             return Err(Error::Invalid(
                 "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
             ));
         }
         self.model
-            .record(g, image, target, self.enc_pos.as_ref(), draws)
+            .record(g, image, target, self.enc_pos.as_ref(), draws, wide)
     }
 }
 
@@ -738,6 +979,7 @@ impl GoldModel {
         given: Option<&Tensor>,
         enc_pos: Option<&EncoderPos>,
         draws: Draws,
+        wide: Option<(&WideGrads, usize)>,
     ) -> Result<TrainActs> {
         let m = self;
         let cfg = &m.config;
@@ -824,7 +1066,19 @@ impl GoldModel {
         let (enc_bck, bck_q) = match &m.bck {
             Some(b) => {
                 let flat = feat.reshape(&[1, f * n])?;
-                let enc = mlp2_fwd(g, "gold.enc_bck", &flat, &b.enc)?;
+                let enc = match wide {
+                    Some((w, row)) => {
+                        // The wide first layer from the batch's product.
+                        let h = w.fwd_enc.through(g, row, &flat, "gold.enc_bck.0")?;
+                        let y = g.linear("gold.enc_bck.2", &h, &b.enc[1], Act::None)?;
+                        Mlp2Acts {
+                            x: flat.clone(),
+                            h,
+                            y,
+                        }
+                    }
+                    None => mlp2_fwd(g, "gold.enc_bck", &flat, &b.enc)?,
+                };
                 let q = g.linear("gold.bck_proj", &enc.y, &b.proj, Act::None)?;
                 (Some(enc), q)
             }
@@ -1066,7 +1320,19 @@ impl GoldModel {
         }
         let (bck, out_bck) = match (bck_lat, &m.bck_null) {
             (Some((b, enc, to_lat, s_bck)), _) => {
-                let dec = mlp2_fwd(g, "gold.decoder_bck", &s_bck, &b.dec)?;
+                let dec = match wide {
+                    Some((w, row)) => {
+                        // The wide last layer from the batch's product.
+                        let h = g.linear("gold.decoder_bck.0", &s_bck, &b.dec[0], Act::Relu)?;
+                        let y = w.fwd_dec.through(g, row, &h, "gold.decoder_bck.2")?;
+                        Mlp2Acts {
+                            x: s_bck.clone(),
+                            h,
+                            y,
+                        }
+                    }
+                    None => mlp2_fwd(g, "gold.decoder_bck", &s_bck, &b.dec)?,
+                };
                 let out = dec.y.reshape(&[n, f + 1])?;
                 let acts = BackgroundActs {
                     enc,
