@@ -161,6 +161,15 @@ pub fn run(
         });
     let gemm_gflops = gemm_flops / gemm_ns.max(1.0);
     let gemm_share = gemm_ns / perf.total_ns().max(1.0);
+    // The background slot's share: every dispatch whose label names it (`bck`: its
+    // encoder, posterior, decoder and mixture, and slot 0's copies and sums).
+    let bck_ns: f64 = perf
+        .kernels
+        .iter()
+        .filter(|(label, _)| label.contains("bck"))
+        .map(|(_, c)| c.total_ns)
+        .sum();
+    let bck_share = bck_ns / perf.total_ns().max(1.0);
     if !(last.is_finite() && first.is_finite()) {
         return Err(format!("non-finite loss: {first} → {last}").into());
     }
@@ -174,6 +183,7 @@ pub fn run(
                 "loss_first": first, "loss_last": last, "fma_gflops": fma_gflops,
                 "gemm_gflops": gemm_gflops, "gemm_of_fma": gemm_gflops / fma_gflops,
                 "gemm_share_of_device_time": gemm_share, "recordings": recordings,
+                "background_share_of_device_time": bck_share,
                 "step_program_bytes": step_bytes, "kernels": grouped.json()})
         );
     } else {
@@ -196,6 +206,15 @@ pub fn run(
             100.0 * gemm_gflops / fma_gflops,
             steps + 1,
             step_bytes as f64 / 1e6
+        );
+        println!(
+            "background slot {:.1}% of device time ({})",
+            100.0 * bck_share,
+            if cfg.background {
+                "on"
+            } else {
+                "off: slot 0's zero query and null output"
+            }
         );
         print!("{}", grouped.table());
         if labels {
