@@ -195,8 +195,7 @@ impl GoldStepper {
             inputs.push((img, tgt));
         }
         if let Some(w) = &wide {
-            w.assemble(&mut g)?;
-            w.finish(&mut g, &self.grads)?;
+            w.close(&mut g, &self.grads)?;
         }
         let prog = ctx.build(&g.rec)?;
         Ok(Recorded {

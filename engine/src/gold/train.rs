@@ -86,9 +86,15 @@ pub enum Draws {
 impl Draws {
     /// Words per forward of a model with `iterations` slot-attention iterations: (1/τ, the
     /// Gumbel seed) for each π softmax (the iterations', then the final one), then the
-    /// posterior seeds (extrinsic, background) and the initial slots' (s_ext⁰, γ⁰).
+    /// seed of each Gaussian sample site of [`sample_seed`] (0 s_ext⁰, 1 γ⁰, 2 extrinsic
+    /// posterior, 3 background posterior).
     pub fn len(iterations: usize) -> usize {
-        2 * (iterations + 1) + 4
+        Self::site_word(iterations, 4)
+    }
+
+    /// The word of sample site `site` within a forward's words.
+    fn site_word(iterations: usize, site: usize) -> usize {
+        2 * (iterations + 1) + site
     }
 
     /// The words of [`Draws::Fixed`] `{ tau, seed, init }` in the table's layout.
@@ -100,10 +106,10 @@ impl Draws {
             w.extend([(1.0 / tau).to_bits(), gumbel_seed(sd, step)]);
         }
         w.extend([
-            sample_seed(sd, 2),
-            sample_seed(sd, 3),
             sample_seed(sd0, 0),
             sample_seed(sd0, 1),
+            sample_seed(sd, 2),
+            sample_seed(sd, 3),
         ]);
         w
     }
@@ -131,14 +137,13 @@ impl Draws {
     }
 
     /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background).
-    fn posterior(&self, rows: usize, d: usize, site: usize, iterations: usize) -> Reparam {
+    fn posterior(&self, cfg: &super::GoldConfig, rows: usize, d: usize, site: usize) -> Reparam {
         match *self {
             Draws::Fixed { seed, .. } => {
                 Reparam::posterior(rows, d, sample_seed(seed.unwrap_or(0), site))
             }
-            Draws::Table { base, .. } => {
-                Reparam::posterior(rows, d, 0).at(base + (2 * (iterations + 1) + site - 2) as u32)
-            }
+            Draws::Table { base, .. } => Reparam::posterior(rows, d, 0)
+                .at(base + Self::site_word(cfg.num_iterations, site) as u32),
         }
     }
 
@@ -151,7 +156,7 @@ impl Draws {
             }
             Draws::Table { base, .. } => cfg
                 .init_reparam(d, 0)
-                .at(base + (2 * (cfg.num_iterations + 1) + 2 + site) as u32),
+                .at(base + Self::site_word(cfg.num_iterations, site) as u32),
         }
     }
 }
@@ -441,8 +446,27 @@ impl LossBreakdown {
 }
 
 pub(super) fn mlp2_fwd(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Mlp2Acts> {
-    let h = g.linear(&format!("{name}.0"), x, &l[0], Act::Relu)?;
-    let y = g.linear(&format!("{name}.2"), &h, &l[1], Act::None)?;
+    mlp2_fwd_through(g, name, x, l, [None, None])
+}
+
+/// [`mlp2_fwd`], with layer j taken from the batch's product `through[j]` for image `row`
+/// ([`Product::through`]).
+fn mlp2_fwd_through(
+    g: &mut Graph,
+    name: &str,
+    x: &Tensor,
+    l: &[Linear; 2],
+    through: [Option<(&Product, usize)>; 2],
+) -> Result<Mlp2Acts> {
+    let layer = |g: &mut Graph, j: usize, x: &Tensor, act: Act| {
+        let label = format!("{name}.{}", 2 * j);
+        match through[j] {
+            Some((p, row)) => p.through(g, row, x, &label),
+            None => g.linear(&label, x, &l[j], act),
+        }
+    };
+    let h = layer(g, 0, x, Act::Relu)?;
+    let y = layer(g, 1, &h, Act::None)?;
     Ok(Mlp2Acts { x: x.clone(), h, y })
 }
 
@@ -727,12 +751,19 @@ impl WideGrads {
         Ok(())
     }
 
-    /// After every image's forward and backward: records the batched products and moves
-    /// the commands into phases. Each image's commands are cut at its markers (the
+    /// After every image's forward and backward: the batched products, the commands moved
+    /// into phases ([`Self::assemble`]), then the gathered weight gradients.
+    pub fn close(&self, g: &mut Graph, grads: &GoldGrads) -> Result<()> {
+        self.assemble(g)?;
+        self.enc.finish(g, grads)?;
+        self.dec.finish(g, grads)
+    }
+
+    /// Records the batched products and moves the commands into phases. Each image's commands are cut at its markers (the
     /// encoder's product, the decoder's, the decoder's input gradient, in the order every
     /// image meets them); phase p runs every image's piece p, then product p. The images'
     /// pieces are independent (their gradients only add up), so the order is free.
-    pub fn assemble(&self, g: &mut Graph) -> Result<()> {
+    fn assemble(&self, g: &mut Graph) -> Result<()> {
         let products: Vec<&Product> = [&self.fwd_enc, &self.fwd_dec]
             .into_iter()
             .chain(self.dec.input_grad.as_ref())
@@ -779,12 +810,6 @@ impl WideGrads {
         out.extend_from_slice(&cmds[end..]);
         g.rec.cmds = out;
         Ok(())
-    }
-
-    /// Records the gathered weight gradients, after every image's backward.
-    pub fn finish(&self, g: &mut Graph, grads: &GoldGrads) -> Result<()> {
-        self.enc.finish(g, grads)?;
-        self.dec.finish(g, grads)
     }
 }
 
@@ -926,22 +951,11 @@ impl GoldTrainable {
         init: Option<u32>,
     ) -> Result<TrainActs> {
         let draws = Draws::Fixed { tau, seed, init };
-        self.forward_drawn(g, image, target, draws)
-    }
-
-    /// [`Self::forward_target`] with its temperature and noise from `draws`.
-    pub fn forward_drawn(
-        &self,
-        g: &mut Graph,
-        image: &Tensor,
-        target: Option<&Tensor>,
-        draws: Draws,
-    ) -> Result<TrainActs> {
         self.forward_batched(g, image, target, draws, None)
     }
 
-    /// [`Self::forward_drawn`] of image `row` of a batch whose wide background products
-    /// `wide` batches ([`WideGrads`]).
+    /// [`Self::forward_target`] with its temperature and noise from `draws`, as image
+    /// `row` of a batch whose wide background products `wide` batches ([`WideGrads`]).
     pub fn forward_batched(
         &self,
         g: &mut Graph,
@@ -1066,19 +1080,9 @@ impl GoldModel {
         let (enc_bck, bck_q) = match &m.bck {
             Some(b) => {
                 let flat = feat.reshape(&[1, f * n])?;
-                let enc = match wide {
-                    Some((w, row)) => {
-                        // The wide first layer from the batch's product.
-                        let h = w.fwd_enc.through(g, row, &flat, "gold.enc_bck.0")?;
-                        let y = g.linear("gold.enc_bck.2", &h, &b.enc[1], Act::None)?;
-                        Mlp2Acts {
-                            x: flat.clone(),
-                            h,
-                            y,
-                        }
-                    }
-                    None => mlp2_fwd(g, "gold.enc_bck", &flat, &b.enc)?,
-                };
+                // The wide first layer from the batch's product.
+                let through = [wide.map(|(w, row)| (&w.fwd_enc, row)), None];
+                let enc = mlp2_fwd_through(g, "gold.enc_bck", &flat, &b.enc, through)?;
                 let q = g.linear("gold.bck_proj", &enc.y, &b.proj, Act::None)?;
                 (Some(enc), q)
             }
@@ -1258,13 +1262,12 @@ impl GoldModel {
             Scatter::contiguous(0),
         )?;
         let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
-        let iterations = cfg.num_iterations;
         let s_ext_s = match draws.sampled() {
             true => g.reparam(
                 "gold.s_ext",
                 &enc_ext.y,
                 &enc_ext.y,
-                draws.posterior(ko, ext, 2, iterations),
+                draws.posterior(cfg, ko, ext, 2),
             )?,
             false => g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
         };
@@ -1277,7 +1280,7 @@ impl GoldModel {
                         "gold.s_bck",
                         &to_lat.y,
                         &to_lat.y,
-                        draws.posterior(1, cfg.bck_size, 3, iterations),
+                        draws.posterior(cfg, 1, cfg.bck_size, 3),
                     )?,
                     false => g.columns("gold.s_bck", &to_lat.y, 0, cfg.bck_size)?,
                 };
@@ -1320,19 +1323,9 @@ impl GoldModel {
         }
         let (bck, out_bck) = match (bck_lat, &m.bck_null) {
             (Some((b, enc, to_lat, s_bck)), _) => {
-                let dec = match wide {
-                    Some((w, row)) => {
-                        // The wide last layer from the batch's product.
-                        let h = g.linear("gold.decoder_bck.0", &s_bck, &b.dec[0], Act::Relu)?;
-                        let y = w.fwd_dec.through(g, row, &h, "gold.decoder_bck.2")?;
-                        Mlp2Acts {
-                            x: s_bck.clone(),
-                            h,
-                            y,
-                        }
-                    }
-                    None => mlp2_fwd(g, "gold.decoder_bck", &s_bck, &b.dec)?,
-                };
+                // The wide last layer from the batch's product.
+                let through = [None, wide.map(|(w, row)| (&w.fwd_dec, row))];
+                let dec = mlp2_fwd_through(g, "gold.decoder_bck", &s_bck, &b.dec, through)?;
                 let out = dec.y.reshape(&[n, f + 1])?;
                 let acts = BackgroundActs {
                     enc,
@@ -1440,7 +1433,7 @@ impl GoldTrainable {
     }
 
     /// [`Self::backward`] of image `row` of a batch whose wide background weight gradients
-    /// `wide` gathers (recorded by [`WideGrads::finish`] after the last image).
+    /// `wide` gathers (recorded by [`WideGrads::close`] after the last image).
     pub fn backward_gathering(
         &self,
         g: &mut Graph,
@@ -2135,11 +2128,11 @@ impl GoldTrainable {
         match acts.draws.sampled() {
             true => {
                 let (dpost, kl) = g.kl(name, post, Kl::Gaussian, scale, None)?;
-                let iterations = self.model.config.num_iterations;
                 g.reparam_backward(
                     name,
                     post,
-                    acts.draws.posterior(post.rows(), d, site, iterations),
+                    acts.draws
+                        .posterior(&self.model.config, post.rows(), d, site),
                     dsample,
                     &dpost,
                     &dpost,

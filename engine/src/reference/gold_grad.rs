@@ -40,13 +40,12 @@ pub fn train_gradient(
     let shift = match w.config.bilevel && w.config.num_iterations > 1 {
         true => {
             let mut f0 = Fwd::new(w);
-            Some(f0.run(image, h, wd, target, seed, init, None, lw).1)
+            Some(f0.run(image, h, wd, target, seed, init, None, lw).2)
         }
         false => None,
     };
     let mut f = Fwd::new(w);
-    let (loss, _) = f.run(image, h, wd, target, seed, init, shift.as_ref(), lw);
-    let total = f.total;
+    let (loss, total, _) = f.run(image, h, wd, target, seed, init, shift.as_ref(), lw);
     let g = f.t.grad(total);
     let grads =
         f.p.iter()
@@ -80,7 +79,6 @@ struct Fwd<'a> {
     w: &'a GoldWeights,
     t: Tape,
     p: BTreeMap<String, V>,
-    total: V,
 }
 
 impl<'a> Fwd<'a> {
@@ -91,8 +89,7 @@ impl<'a> Fwd<'a> {
             .iter()
             .map(|(name, ht)| (name.clone(), t.leaf_f32(&ht.data)))
             .collect();
-        let total = t.leaf(vec![0.0]);
-        Fwd { w, t, p, total }
+        Fwd { w, t, p }
     }
 
     fn p(&self, name: &str) -> V {
@@ -317,7 +314,8 @@ impl<'a> Fwd<'a> {
         self.t.add(x, pos)
     }
 
-    /// The forward and loss; `shift`: the bi-level surrogate's states at θ₀.
+    /// The forward and loss: the terms, the total on the tape and the slot states;
+    /// `shift`: the bi-level surrogate's states at θ₀.
     #[allow(clippy::too_many_arguments)]
     fn run(
         &mut self,
@@ -329,7 +327,7 @@ impl<'a> Fwd<'a> {
         init: Option<u32>,
         shift: Option<&States>,
         lw: &LossWeights,
-    ) -> (LossBreakdown, States) {
+    ) -> (LossBreakdown, V, States) {
         let cfg = self.w.config.clone();
         let gseed = |step: usize| seed.map(|s| gumbel_seed(s, step));
         let (k, c, int, ext, slot, f) = (
@@ -599,7 +597,6 @@ impl<'a> Fwd<'a> {
             let s = self.t.affine(r, b_reg, 0.0);
             total = self.t.add(total, s);
         }
-        self.total = total;
         let v = |f: &Self, x: Option<V>| x.map(|x| f.t.val(x)[0]).unwrap_or(0.0);
         let loss = LossBreakdown::new(
             v(self, Some(rec)),
@@ -613,6 +610,7 @@ impl<'a> Fwd<'a> {
         );
         (
             loss,
+            total,
             States {
                 init: init_state,
                 pre_last,
