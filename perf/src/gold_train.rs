@@ -107,6 +107,8 @@ pub fn run(
         views
     };
     let ctx = Context::new()?;
+    // The device and its driver (a lavapipe's speed depends on its Mesa release).
+    let device = format!("{} ({})", ctx.info().name, ctx.info().driver);
     // The device's FMA ceiling, measured in this run, for the GEMMs' share of it.
     let fma_gflops = crate::raster::device_fma(&ctx)?;
     let base: TrainOptions = match options {
@@ -176,7 +178,7 @@ pub fn run(
     if as_json {
         println!(
             "{}",
-            json!({"preset": preset_name, "image_size": cfg.image_size, "parameters": params,
+            json!({"preset": preset_name, "device": device, "image_size": cfg.image_size, "parameters": params,
                 "batch": views.len(), "steps": steps, "images": images, "seconds": secs,
                 "images_per_second": ips, "device_ms": device_ms,
                 "device_ms_per_image": device_ms / images.max(1) as f64,
@@ -187,16 +189,11 @@ pub fn run(
                 "step_program_bytes": step_bytes, "kernels": grouped.json()})
         );
     } else {
-        let info = Context::new().ok().map(|c| {
-            let n = c.info().name.clone();
-            let _ = c.close();
-            n
-        });
         println!(
             "gold-train `{preset_name}` ({}×{} input, {params} parameters) on {}: {steps} steps × {} images in {secs:.2} s = {ips:.2} images/s; device time {:.1} ms/image (loss {first:.3} → {last:.3})",
             cfg.image_size,
             cfg.image_size,
-            info.unwrap_or_default(),
+            device,
             views.len(),
             device_ms / images.max(1) as f64
         );

@@ -585,10 +585,11 @@ fn devices(as_json: bool) -> Res {
             d.max_workgroup_invocations
         );
         println!(
-            "    max storage range {} MiB, max allocation {} MiB, push constants {} B",
+            "    max storage range {} MiB, max allocation {} MiB, push constants {} B, driver version {:#x}",
             d.max_storage_buffer_range >> 20,
             d.max_allocation_size >> 20,
-            d.max_push_constants
+            d.max_push_constants,
+            d.driver_version
         );
         println!(
             "    fp16 arithmetic {}, 16-bit storage {}, int64 {}, f32 atomic add buffer/shared {}/{}, \

@@ -35,6 +35,7 @@ pub fn init_seed(seed: Option<u32>) -> u32 {
 pub mod effnet;
 pub mod safetensors;
 pub mod step;
+pub mod tape;
 pub mod train;
 pub mod vit;
 
@@ -773,6 +774,7 @@ pub struct DecoderInput {
 /// slots plus a per-slot shift folded into the projection.
 pub fn decoder_input(
     g: &mut Graph,
+    tp: &mut tape::Tape,
     pos: &DecoderPos,
     zp: &Tensor,
     w: &Tensor,
@@ -782,55 +784,31 @@ pub fn decoder_input(
         DecoderPos::Table(t) => (t.clone(), zp.clone(), None),
         DecoderPos::Relative { weight, grid } => {
             let k = ko + 1;
-            let table = g.tensor("gold.dec.pos", &[n, f])?;
-            g.gemm(
-                &GemmShape::dense(n, f, 4, true, true),
-                grid,
-                weight,
-                None,
-                &table,
-                "gold.dec.pos",
-            )?;
-            let all = g.tensor("gold.dec.centres_all", &[k, 4])?;
-            g.gemm(
-                &GemmShape::dense(k, 4, n, true, true),
-                w,
-                grid,
-                None,
-                &all,
-                "gold.dec.centres_all",
-            )?;
+            let s = GemmShape::dense(n, f, 4, true, true);
+            let table = tp.gemm_new(g, &s, grid, weight, None, &[n, f], "gold.dec.pos")?;
+            let s = GemmShape::dense(k, 4, n, true, true);
+            let all = tp.gemm_new(g, &s, w, grid, None, &[k, 4], "gold.dec.centres_all")?;
             let centres = g.tensor("gold.dec.centres", &[ko, 4])?;
-            g.eltwise(
+            let rows = Gather {
+                off: 4,
+                ..Gather::identity()
+            };
+            let to = crate::nn::Scatter::contiguous(0);
+            tp.copy(
+                g,
                 "gold.dec.centres",
+                (&all, rows, 1.0),
                 ko * 4,
-                (
-                    &all,
-                    Gather {
-                        off: 4,
-                        ..Gather::identity()
-                    },
-                    1.0,
-                ),
-                None,
-                Act::None,
                 &centres,
-                0,
+                to,
             )?;
             let shifted = g.tensor("gold.dec.zq", &[ko, f])?;
-            g.eltwise(
-                "gold.dec.zq",
-                ko * f,
-                (zp, Gather::identity(), 1.0),
-                None,
-                Act::None,
-                &shifted,
-                0,
-            )?;
+            let whole = Gather::identity();
+            tp.copy(g, "gold.dec.zq", (zp, whole, 1.0), ko * f, &shifted, to)?;
             let mut s = GemmShape::dense(ko, f, 4, false, true);
             s.alpha = -1.0;
             s.accumulate = true;
-            g.gemm(&s, &centres, weight, None, &shifted, "gold.dec.shift")?;
+            tp.gemm(g, &s, &centres, weight, None, &shifted, "gold.dec.shift")?;
             (table, shifted, Some(centres))
         }
     };
@@ -844,42 +822,27 @@ pub fn decoder_input(
 /// The object decoder's first layer on the factorised input: act(W (s_k + t_p) + b) =
 /// act(u_k + v_p) with u = s Wᵀ + b [K − 1, H] and v = t Wᵀ [N, H], broadcast into
 /// [(K − 1) · N, H]. Two products of K − 1 and N rows instead of one of (K − 1) · N rows
-/// of width F: the decoder's widest GEMM and its input's broadcast go. Returns y (the
-/// backward reads the input's two terms, not u and v).
+/// of width F: the decoder's widest GEMM and its input's broadcast go.
 pub fn decoder_first_layer(
     g: &mut Graph,
+    tp: &mut tape::Tape,
     input: &DecoderInput,
     l: &Linear,
     act: Act,
 ) -> Result<Tensor> {
-    let (ko, n, h) = (input.slot.rows(), input.pos.rows(), l.out_features);
-    let u = g.linear("gold.decoder_obj.0.slot", &input.slot, l, Act::None)?;
+    let u = tp.linear(g, "gold.decoder_obj.0.slot", &input.slot, l, Act::None)?;
     let unbiased = Linear {
         bias: None,
         ..l.clone()
     };
-    let v = g.linear("gold.decoder_obj.0.pos", &input.pos, &unbiased, Act::None)?;
-    let y = g.tensor("gold.decoder_obj.0", &[ko * n, h])?;
-    g.eltwise(
-        "gold.decoder_obj.0",
-        ko * n * h,
-        (
-            &u,
-            Gather {
-                div: n * h,
-                stride: h,
-                modulo: h,
-                mstride: 1,
-                off: 0,
-            },
-            1.0,
-        ),
-        Some((&v, Gather::periodic(n * h), 1.0)),
-        act,
-        &y,
-        0,
+    let v = tp.linear(
+        g,
+        "gold.decoder_obj.0.pos",
+        &input.pos,
+        &unbiased,
+        Act::None,
     )?;
-    Ok(y)
+    tp.broadcast_sum(g, "gold.decoder_obj.0", &u, &v, act)
 }
 
 /// The background slot's layers: encoder MLP on the flattened features, query
@@ -1285,16 +1248,12 @@ impl GoldModel {
             seed: None,
             init: None,
         };
-        let acts = self.record(g, image, given, None, draws, None)?;
+        let acts = self.record(g, image, given, None, draws, None, tape::Tape::off())?;
         let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
-        let last = acts
-            .iters
-            .last()
-            .ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
         Ok(GoldForward {
             vit,
             feat: acts.feat.clone(),
-            attn: last.a.clone(),
+            attn: acts.attn.clone(),
             logits: acts.gamma.clone(),
             codes,
             s_int: acts.s_int_f.clone(),

@@ -178,14 +178,9 @@ impl GoldStepper {
             let a = self
                 .model
                 .forward_batched(&mut g, &img, tgt.as_ref(), draws, gather)?;
-            let parts: LossParts = self.model.backward_gathering(
-                &mut g,
-                &a,
-                &self.grads,
-                &setting.loss,
-                scale,
-                gather,
-            )?;
+            let parts: LossParts =
+                self.model
+                    .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
             let rb = parts
                 .tensors(&a)?
                 .iter()

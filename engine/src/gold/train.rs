@@ -1,7 +1,9 @@
-//! GOLD training on the device: a forward pass that keeps every activation, the loss of
-//! SPEC §5 and an explicit backward pass, layer by layer on the ops of
-//! [`crate::nn::backward`] (no autograd). CPU twin of the loss:
-//! [`crate::reference::gold::train_loss`].
+//! GOLD training on the device: the forward of [`GoldModel::record`], whose ops keep their
+//! backward on a [`Tape`] (each a forward/backward pair of [`super::tape`] over the ops of
+//! [`crate::nn::backward`]), the loss of SPEC §5, and the backward pass: the loss's
+//! gradients seeded, then the tape run in reverse. CPU twins: the loss
+//! [`crate::reference::gold::train_loss`], its exact gradient
+//! [`crate::reference::gold_grad`].
 //!
 //! Loss of one image (a mini-batch averages them through `scale`):
 //!
@@ -24,15 +26,14 @@
 //! first image of a mini-batch.
 
 use std::collections::BTreeMap;
+use std::rc::Rc;
 
-use super::{
-    position_grid, DecoderInput, DecoderPos, GoldModel, GoldWeights, CNN_LAYERS, CNN_RELU, ENC,
-};
+use super::tape::Tape;
+use super::{position_grid, GoldModel, GoldWeights, CNN_RELU, ENC};
 use crate::error::{Error, Result};
-use crate::nn::backward::{Grad, Kl, LayerNormGrads, LinearGrads, MixMode, MixShape, Reparam};
+use crate::nn::backward::{Kl, LinearGrads, MixShape, Reparam};
 use crate::nn::{
-    upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, GruOut, LayerNorm, Linear, NormOut,
-    Scatter, SoftmaxMode, Tensor,
+    upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, Linear, Scatter, SoftmaxMode, Tensor,
 };
 use crate::recording::Recording;
 use crate::vk::Context;
@@ -214,13 +215,6 @@ impl GoldGrads {
         })
     }
 
-    fn ln(&self, l: &LayerNorm) -> Result<LayerNormGrads> {
-        Ok(LayerNormGrads {
-            weight: self.of(&l.weight)?,
-            bias: self.of(&l.bias)?,
-        })
-    }
-
     /// Appends zero fills of every gradient.
     pub fn zero(&self, rec: &mut Recording) {
         for t in self.by_name.values() {
@@ -229,92 +223,41 @@ impl GoldGrads {
     }
 }
 
-/// Activations of a two-layer MLP (Linear, ReLU, Linear).
-#[derive(Clone, Debug)]
-pub struct Mlp2Acts {
-    pub x: Tensor,
-    pub h: Tensor,
-    pub y: Tensor,
-}
-
-/// Activations of one slot-attention iteration.
-#[derive(Clone, Debug)]
-pub struct IterActs {
-    pub logits_in: Tensor,
-    pub pi: Tensor,
-    pub s_int: Tensor,
-    pub slots: Tensor,
-    pub q: Tensor,
-    pub a_logits: Tensor,
-    pub a: Tensor,
-    pub w: Tensor,
-    pub u_int: Tensor,
-    pub u_ext: Tensor,
-    pub s_ext_in: Tensor,
-    pub ge: GruOut,
-    pub ext_res: Option<(NormOut, Mlp2Acts)>,
-    pub gi: GruOut,
-    pub int_res: Option<(NormOut, Mlp2Acts)>,
-    pub h: Tensor,
-    pub s_ext_out: Tensor,
-    pub logits_out: Tensor,
-}
-
-/// Activations of the background slot: encoder MLP (its output s_bck_raw), posterior MLP,
-/// the background latent (sample or mean) [1, bck] and the decoder MLP.
+/// The background slot's posterior rows [1, 2·bck] (its KL's) and latent [1, bck].
 pub struct BackgroundActs {
-    pub enc: Mlp2Acts,
-    pub to_lat: Mlp2Acts,
+    pub post: Tensor,
     pub s_bck: Tensor,
-    pub dec: Mlp2Acts,
 }
 
-/// Every activation of a training forward pass.
+/// What a forward pass gives the loss, inference and the tools, and, when training, the
+/// tape of its backward ([`GoldTrainable::backward`]); every other activation lives in
+/// the tape, with the op that reads it.
 pub struct TrainActs {
     /// Its temperature and noise.
     pub draws: Draws,
     /// The reconstruction target [N, F] (None: a `cached` model with the CNN run without
     /// its features, which inference allows and the loss refuses).
     pub target: Option<Tensor>,
-    pub cnn_in: Vec<Tensor>,
-    pub cnn_cols: Vec<Tensor>,
-    pub cnn_out: Vec<Tensor>,
+    /// The slot attention's input features, [F, N].
     pub feat: Tensor,
-    /// The background slot's activations (None: `background: false`).
+    /// The background slot's (None: `background: false`).
     pub bck: Option<BackgroundActs>,
-    pub tokens: Tensor,
-    pub ln0: NormOut,
-    pub mlp: Mlp2Acts,
-    pub bck_q: Tensor,
-    pub inputs: NormOut,
-    pub ks: Tensor,
-    pub v: Tensor,
-    pub pn: NormOut,
-    pub protos_hat: Tensor,
-    pub iters: Vec<IterActs>,
+    /// The last iteration's attention [N, K].
+    pub attn: Tensor,
+    /// The object slots' identity logits γ [K−1, C].
     pub gamma: Tensor,
-    pub pi_f: Tensor,
     pub s_int_f: Tensor,
-    pub enc_ext: Mlp2Acts,
+    /// The extrinsic posterior rows [K−1, 2·ext] (its KL's).
+    pub post_ext: Tensor,
     /// The extrinsic sample (posterior mean when deterministic), [K−1, ext].
     pub s_ext: Tensor,
-    pub z: Tensor,
-    /// The object decoder's factorised input: per-slot term [K−1, F], position term
-    /// [N, F], and the relative positions' centres ([`super::DecoderInput`]).
-    pub dec_in: DecoderInput,
-    /// Each hidden decoder layer's output ([(K−1)·N, width]); the output layer's is
-    /// never formed ([`OutputLayer`]).
-    pub dec: Vec<Tensor>,
     /// Background decoder output [N, F+1] (without a background, the constant
     /// [`GoldModel::bck_null`]).
     pub out_bck: Tensor,
-    /// The last hidden layer's outputs mixed by the object slots' masks, Σ_k m_k h_k, [N, H].
-    pub mixed: Tensor,
-    /// The object slots' mask sum per patch, Σ_k m_k, [N].
-    pub mask_sum: Tensor,
-    pub alpha: Tensor,
     pub masks: Tensor,
     pub recon: Tensor,
+    /// The backward of this forward (None: inference, or its backward already recorded).
+    pub tape: std::cell::RefCell<Option<Tape>>,
 }
 
 impl TrainActs {
@@ -445,81 +388,28 @@ impl LossBreakdown {
     }
 }
 
-pub(super) fn mlp2_fwd(g: &mut Graph, name: &str, x: &Tensor, l: &[Linear; 2]) -> Result<Mlp2Acts> {
-    mlp2_fwd_through(g, name, x, l, [None, None])
-}
+/// A batched wide layer of one image: the batch's product, the layer's gathered weight
+/// gradient, the image's row ([`WideGrads`]).
+pub(super) type Through<'w> = (&'w Product, &'w Rc<WideLayer>, usize);
 
-/// [`mlp2_fwd`], with layer j taken from the batch's product `through[j]` for image `row`
-/// ([`Product::through`]).
-fn mlp2_fwd_through(
+/// Linear, ReLU, Linear; layer j through the batch's product `through[j]`.
+pub(super) fn mlp2(
     g: &mut Graph,
+    t: &mut Tape,
     name: &str,
     x: &Tensor,
     l: &[Linear; 2],
-    through: [Option<(&Product, usize)>; 2],
-) -> Result<Mlp2Acts> {
-    let layer = |g: &mut Graph, j: usize, x: &Tensor, act: Act| {
+    through: [Option<Through>; 2],
+) -> Result<Tensor> {
+    let mut layer = |g: &mut Graph, j: usize, x: &Tensor, act: Act| {
         let label = format!("{name}.{}", 2 * j);
         match through[j] {
-            Some((p, row)) => p.through(g, row, x, &label),
-            None => g.linear(&label, x, &l[j], act),
+            Some(b) => t.linear_batched(g, &label, x, &l[j], act, b),
+            None => t.linear(g, &label, x, &l[j], act),
         }
     };
     let h = layer(g, 0, x, Act::Relu)?;
-    let y = layer(g, 1, &h, Act::None)?;
-    Ok(Mlp2Acts { x: x.clone(), h, y })
-}
-
-fn mlp2_bwd(
-    g: &mut Graph,
-    acts: &Mlp2Acts,
-    l: &[Linear; 2],
-    grads: &GoldGrads,
-    dy: &Tensor,
-    dx: Option<Grad>,
-) -> Result<()> {
-    mlp2_bwd_gathering(g, acts, l, grads, dy, dx, [None, None])
-}
-
-/// [`mlp2_bwd`], with the weight gradient of layer j left to `gather[j]`: its input and
-/// pre-activation gradient rows are put in the batch ([`WideGrads::put`]).
-fn mlp2_bwd_gathering(
-    g: &mut Graph,
-    acts: &Mlp2Acts,
-    l: &[Linear; 2],
-    grads: &GoldGrads,
-    dy: &Tensor,
-    dx: Option<Grad>,
-    gather: [Option<(&WideLayer, usize)>; 2],
-) -> Result<()> {
-    let dh = g.tensor(&format!("{}.dh", l[0].name), &acts.h.shape)?;
-    let layer = |g: &mut Graph,
-                 j: usize,
-                 x: &Tensor,
-                 act: Act,
-                 pre: Option<&Tensor>,
-                 dy: &Tensor,
-                 dx: Option<Grad>|
-     -> Result<()> {
-        let lg = grads.linear(&l[j])?;
-        match gather[j] {
-            None => g.linear_backward(x, &l[j], act, pre, dy, dx, &lg, true),
-            Some((wide, row)) => match (&wide.input_grad, dx) {
-                // dx = dpre W from the batch's product, after every image has put its rows.
-                (Some(p), Some((dxt, false))) => {
-                    let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, None, &lg, true)?;
-                    wide.put(g, row, x, &dpre)?;
-                    p.mark_and_read(g, row, dxt)
-                }
-                _ => {
-                    let dpre = g.linear_backward_inputs(x, &l[j], act, pre, dy, dx, &lg, true)?;
-                    wide.put(g, row, x, &dpre)
-                }
-            },
-        }
-    };
-    layer(g, 1, &acts.h, Act::None, None, dy, Some((&dh, false)))?;
-    layer(g, 0, &acts.x, Act::Relu, Some(&acts.h), &dh, dx)
+    layer(g, 1, &h, Act::None)
 }
 
 /// One wide layer's inputs X [B, in] and pre-activation gradients D [B, out] over a batch,
@@ -570,7 +460,13 @@ impl Product {
     }
 
     /// Image `row`'s result for its row x [1, ·]: puts x, marks, and reads the row back.
-    fn through(&self, g: &mut Graph, row: usize, x: &Tensor, name: &str) -> Result<Tensor> {
+    pub(super) fn through(
+        &self,
+        g: &mut Graph,
+        row: usize,
+        x: &Tensor,
+        name: &str,
+    ) -> Result<Tensor> {
         let n = self.x.cols();
         g.axpy(&format!("{name}.put"), n, 1.0, x, 0, &self.x, row * n)?;
         let y = g.tensor(name, &[1, self.y.cols()])?;
@@ -579,7 +475,7 @@ impl Product {
     }
 
     /// Marks image `row`'s place, then copies its result row into `y` (overwritten).
-    fn mark_and_read(&self, g: &mut Graph, row: usize, y: &Tensor) -> Result<()> {
+    pub(super) fn mark_and_read(&self, g: &mut Graph, row: usize, y: &Tensor) -> Result<()> {
         let mut marks = self.marks.borrow_mut();
         if marks.len() != row {
             return Err(Error::Invalid(format!(
@@ -647,7 +543,12 @@ impl WideLayer {
     }
 
     /// Puts image `row`'s input x [1, in] and pre-activation gradient d [1, out].
-    fn put(&self, g: &mut Graph, row: usize, x: &Tensor, d: &Tensor) -> Result<()> {
+    /// The batched product of the input gradient D W, for the decoder's layer.
+    pub(super) fn input_grad(&self) -> Option<&Product> {
+        self.input_grad.as_ref()
+    }
+
+    pub(super) fn put(&self, g: &mut Graph, row: usize, x: &Tensor, d: &Tensor) -> Result<()> {
         let (i, o) = (self.layer.in_features, self.layer.out_features);
         g.axpy(
             &format!("{}.batch_x", self.layer.name),
@@ -703,8 +604,8 @@ impl WideLayer {
 /// first layer and the decoder's last forward, and the decoder's last input gradient (which
 /// reads the rows the weight gradient gathers).
 pub struct WideGrads {
-    enc: WideLayer,
-    dec: WideLayer,
+    enc: Rc<WideLayer>,
+    dec: Rc<WideLayer>,
     fwd_enc: Product,
     fwd_dec: Product,
     /// Per image, the command index where its forward starts.
@@ -730,12 +631,22 @@ impl WideGrads {
             marks: std::cell::RefCell::new(vec![]),
         });
         Ok(Some(WideGrads {
-            enc: WideLayer::new(g, &b.enc[0], batch)?,
+            enc: Rc::new(WideLayer::new(g, &b.enc[0], batch)?),
             fwd_enc: Product::new(g, &b.enc[0], Some(Act::Relu), batch, "gold.enc_bck.0")?,
             fwd_dec: Product::new(g, &b.dec[1], Some(Act::None), batch, "gold.decoder_bck.2")?,
-            dec,
+            dec: Rc::new(dec),
             starts: std::cell::RefCell::new(vec![]),
         }))
+    }
+
+    /// Image `row`'s background encoder's first layer.
+    pub(super) fn enc_first(&self, row: usize) -> Through<'_> {
+        (&self.fwd_enc, &self.enc, row)
+    }
+
+    /// Image `row`'s background decoder's last layer.
+    pub(super) fn dec_last(&self, row: usize) -> Through<'_> {
+        (&self.fwd_dec, &self.dec, row)
     }
 
     /// Marks where image `row`'s commands start (before its forward).
@@ -811,18 +722,6 @@ impl WideGrads {
         g.rec.cmds = out;
         Ok(())
     }
-}
-
-fn copy(
-    g: &mut Graph,
-    name: &str,
-    x: &Tensor,
-    gather: Gather,
-    n: usize,
-    y: &Tensor,
-    ys: Scatter,
-) -> Result<()> {
-    g.eltwise_to(name, n, (x, gather, 1.0), None, Act::None, y, ys)
 }
 
 fn tail(off: usize) -> Gather {
@@ -969,22 +868,23 @@ impl GoldTrainable {
                 "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
             ));
         }
+        let tape = Tape::training(&self.params()?);
         self.model
-            .record(g, image, target, self.enc_pos.as_ref(), draws, wide)
+            .record(g, image, target, self.enc_pos.as_ref(), draws, wide, tape)
     }
 }
 
 impl GoldModel {
     /// The one GOLD forward, which inference ([`GoldModel::forward`]) and training
-    /// ([`GoldTrainable::forward_target`]) both record: one image [1, 3, H, W] at
-    /// temperature τ, Gumbel noise and posterior samples from `seed` (None: deterministic,
-    /// posterior means), the initial slots from `init` (None: [`super::init_seed`]`(seed)`).
-    /// `given` is the frozen backbone's features [N, F] (`cached`, `dino-vitb8`): the target
-    /// and, without the CNN, the slot input; None for `patch`, which makes its target from
-    /// the image, or for a `cached` model with the CNN, which then has no target. With
-    /// `enc_pos` the positional embedding is projected from its parameters (training), else
-    /// the constant table of the upload is added. Every activation the backward reads is
-    /// returned.
+    /// ([`GoldTrainable::forward_target`]) both record: one image [1, 3, H, W] with its
+    /// temperature and noise from `draws`. `given` is the frozen backbone's features
+    /// [N, F] (`cached`, `dino-vitb8`): the target and, without the CNN, the slot input;
+    /// None for `patch`, which makes its target from the image, or for a `cached` model
+    /// with the CNN, which then has no target. With `enc_pos` the positional embedding is
+    /// projected from its parameters (training), else the constant table of the upload is
+    /// added. `wide` batches the background's wide layers as image `row` of a step
+    /// ([`WideGrads`]). Each op goes through `tape`, which keeps its backward when
+    /// training ([`Tape::training`]) and nothing for inference ([`Tape::off`]).
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -994,7 +894,9 @@ impl GoldModel {
         enc_pos: Option<&EncoderPos>,
         draws: Draws,
         wide: Option<(&WideGrads, usize)>,
+        mut tape: Tape,
     ) -> Result<TrainActs> {
+        let t = &mut tape;
         let m = self;
         let cfg = &m.config;
         let (k, c, int, ext, slot) = (
@@ -1012,6 +914,9 @@ impl GoldModel {
                 "GOLD forward: image `{}` {:?} should be [1, 3, H, W]",
                 image.name, image.shape
             )));
+        }
+        if cfg.num_iterations == 0 {
+            return Err(Error::Invalid("GOLD config: num_iterations is 0".into()));
         }
         let target = match (cfg.backbone, given) {
             (crate::gold::Backbone::Patch, None) => Some(crate::gold::patch_target(
@@ -1041,49 +946,49 @@ impl GoldModel {
             (_, None) => None,
         };
 
-        let (mut cnn_in, mut cnn_cols, mut cnn_out) = (vec![], vec![], vec![]);
         let (feat, tokens) = match &target {
-            Some(t) if !cfg.uses_cnn() => {
-                // The frozen features, [N, F], are the slot input; [F, N] for the background
-                // encoder's [C, H, W] flattening.
-                (g.transpose("gold.feat", t)?, t.clone())
-            }
+            // The frozen features, [N, F], are the slot input; [F, N] for the background
+            // encoder's [C, H, W] flattening.
+            Some(tg) if !cfg.uses_cnn() => (t.transpose(g, "gold.feat", tg)?, tg.clone()),
             _ => {
                 let s = cfg.image_size;
                 let mut x = g.resize("gold.image", image, s, s)?;
                 for (i, conv) in m.cnn.iter().enumerate() {
                     let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-                    let (cols, y) = g.conv2d(&format!("gold.cnn.{i}"), &x, conv, act)?;
-                    cnn_in.push(x);
-                    cnn_cols.push(cols);
-                    cnn_out.push(y.clone());
-                    x = y;
+                    x = t.conv2d(g, &format!("gold.cnn.{i}"), &x, conv, act)?;
                 }
                 // Positional embedding W_pos · grid + b, [F, N].
                 let x = x.reshape(&[f, n])?;
                 let feat = match (enc_pos, &m.pos) {
                     (Some(ep), _) if cfg.uses_enc_pos() => {
-                        let pos = g.tensor("gold.pos", &[f, n])?;
                         let mut ps = GemmShape::dense(f, n, 4, false, false);
                         ps.bias = Some(BiasAxis::Rows);
-                        g.gemm(&ps, &ep.weight, &ep.grid, Some(&ep.bias), &pos, "gold.pos")?;
-                        g.add("gold.feat", &x, &pos)?
+                        let pos = t.gemm_new(
+                            g,
+                            &ps,
+                            &ep.weight,
+                            &ep.grid,
+                            Some(&ep.bias),
+                            &[f, n],
+                            "gold.pos",
+                        )?;
+                        t.add(g, "gold.feat", &x, &pos)?
                     }
-                    (None, Some(table)) => g.add("gold.feat", &x, table)?,
+                    (None, Some(table)) => t.add(g, "gold.feat", &x, table)?,
                     _ => x,
                 };
-                let tokens = g.transpose("gold.tokens", &feat)?;
+                let tokens = t.transpose(g, "gold.tokens", &feat)?;
                 (feat, tokens)
             }
         };
-        // Background: flatten in PyTorch's [C, H, W] order.
+        // Background: flatten in PyTorch's [C, H, W] order; the wide first layer from the
+        // batch's product.
         let (enc_bck, bck_q) = match &m.bck {
             Some(b) => {
                 let flat = feat.reshape(&[1, f * n])?;
-                // The wide first layer from the batch's product.
-                let through = [wide.map(|(w, row)| (&w.fwd_enc, row)), None];
-                let enc = mlp2_fwd_through(g, "gold.enc_bck", &flat, &b.enc, through)?;
-                let q = g.linear("gold.bck_proj", &enc.y, &b.proj, Act::None)?;
+                let through = [wide.map(|(w, row)| w.enc_first(row)), None];
+                let enc = mlp2(g, t, "gold.enc_bck", &flat, &b.enc, through)?;
+                let q = t.linear(g, "gold.bck_proj", &enc, &b.proj, Act::None)?;
                 (Some(enc), q)
             }
             None => {
@@ -1092,248 +997,215 @@ impl GoldModel {
                 (None, q)
             }
         };
-        let ln0 = g.layer_norm("gold.layer_norm", &tokens, Some(&m.layer_norm), 0.0)?;
-        let mlp = mlp2_fwd(g, "gold.mlp", &ln0.y, &m.mlp)?;
-
-        let inputs = g.layer_norm("gold.sa.norm_inputs", &mlp.y, Some(&m.norm_inputs), 0.0)?;
-        let kk = g.linear("gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
-        let ks = g.tensor("gold.sa.k_scaled", &kk.shape)?;
-        g.eltwise(
-            "gold.sa.k_scaled",
-            kk.numel(),
-            (&kk, Gather::identity(), 1.0 / (slot as f32).sqrt()),
-            None,
-            Act::None,
-            &ks,
-            0,
-        )?;
-        let v = g.linear("gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
-        let pn = g.layer_norm("gold.sa.norm_protos", &m.protos, Some(&m.norm_protos), 0.0)?;
-        let protos_hat = g.linear("gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
+        let ln0 = t.layer_norm(g, "gold.layer_norm", &tokens, &m.layer_norm)?;
+        let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
+        let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
+        let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
+        let ks = t.scale(g, "gold.sa.k_scaled", &kk, 1.0 / (slot as f32).sqrt())?;
+        let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
+        let pn = t.layer_norm(g, "gold.sa.norm_protos", &m.protos, &m.norm_protos)?;
+        let protos_hat = t.linear(g, "gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
         // The initial slots are always drawn (see `init_seed`).
-        let mut s_ext = g.reparam(
+        let ext0 = t.reparam(
+            g,
             "gold.sa.ext0",
             &m.ext_mu,
             &m.ext_log_sigma,
             draws.init(cfg, ext, 0),
         )?;
-        let mut logits = g.reparam(
+        let logits0 = t.reparam(
+            g,
             "gold.sa.logits0",
             &m.int_mu,
             &m.int_log_sigma,
             draws.init(cfg, c, 1),
         )?;
-        let mut iters = vec![];
-        for it in 0..cfg.num_iterations {
+        let (mut s_ext, mut logits) = (ext0.clone(), logits0.clone());
+        let mut last_attn = None;
+        let iterations = cfg.num_iterations;
+        for it in 0..iterations {
+            let last = it + 1 == iterations;
+            // Bi-level: the earlier iterations are not differentiated, and the last one's
+            // inputs stand for the initial slots (straight through).
+            if cfg.bilevel && !last {
+                t.detach();
+            } else if cfg.bilevel && it > 0 {
+                t.attach();
+                t.straight(&logits0, &logits, "gold.sa.logits0");
+                t.straight(&ext0, &s_ext, "gold.sa.ext0");
+            }
             let p = |s: &str| format!("gold.sa.{it}.{s}");
-            let pi = g.softmax(&p("pi"), &logits, 1, draws.pi(it))?;
-            let s_int = g.tensor(&p("s_int"), &[k, int])?;
-            g.gemm(
+            let pi = t.softmax(g, &p("pi"), &logits, 1, draws.pi(it))?;
+            let s_int = t.gemm_new(
+                g,
                 &GemmShape::dense(k, int, c, false, false),
                 &pi,
                 &protos_hat,
                 None,
-                &s_int,
+                &[k, int],
                 &p("s_int"),
             )?;
             let slots = g.tensor(&p("slots"), &[k, slot])?;
-            copy(
+            let whole = Gather::identity();
+            t.copy(
                 g,
                 &p("slots.bck"),
-                &bck_q,
-                Gather::identity(),
+                (&bck_q, whole, 1.0),
                 slot,
                 &slots,
                 Scatter::contiguous(0),
             )?;
-            copy(
+            t.copy(
                 g,
                 &p("slots.int"),
-                &s_int,
-                tail(int),
+                (&s_int, tail(int), 1.0),
                 (k - 1) * int,
                 &slots,
                 Scatter::columns(int, slot, slot),
             )?;
-            copy(
+            t.copy(
                 g,
                 &p("slots.ext"),
-                &s_ext,
-                tail(ext),
+                (&s_ext, tail(ext), 1.0),
                 (k - 1) * ext,
                 &slots,
                 Scatter::columns(ext, slot, slot + int),
             )?;
-            let q = g.linear(&p("q"), &slots, &m.project_q, Act::None)?;
-            let a_logits = g.tensor(&p("attn_logits"), &[n, k])?;
-            g.gemm(
+            let q = t.linear(g, &p("q"), &slots, &m.project_q, Act::None)?;
+            let a_logits = t.gemm_new(
+                g,
                 &GemmShape::dense(n, k, slot, false, true),
                 &ks,
                 &q,
                 None,
-                &a_logits,
+                &[n, k],
                 &p("attn_logits"),
             )?;
-            let a = g.softmax(
-                &p("attn"),
-                &a_logits,
-                1,
-                SoftmaxMode::Softmax {
-                    tau: 1.0,
-                    gumbel: None,
-                },
-            )?;
-            let w = g.softmax(&p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
-            let upd = g.tensor(&p("updates"), &[k, slot])?;
-            g.gemm(
+            let unit = SoftmaxMode::Softmax {
+                tau: 1.0,
+                gumbel: None,
+            };
+            let a = t.softmax(g, &p("attn"), &a_logits, 1, unit)?;
+            let w = t.softmax(g, &p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
+            let upd = t.gemm_new(
+                g,
                 &GemmShape::dense(k, slot, n, true, false),
                 &w,
                 &v,
                 None,
-                &upd,
+                &[k, slot],
                 &p("updates"),
             )?;
-            let u_int = g.columns(&p("u_int"), &upd, 0, int)?;
-            let u_ext = g.columns(&p("u_ext"), &upd, int, ext)?;
-            let last = it + 1 == cfg.num_iterations;
-            let s_ext_in = s_ext.clone();
-            let ext_w = Stream::ext(m);
-            let (ge, ext_res, s_ext_new) = ext_w.forward(g, &p, &u_ext, &s_ext, last)?;
-            s_ext = s_ext_new;
-            let (gi, int_res, h) = Stream::int(m).forward(g, &p, &u_int, &s_int, last)?;
-            let logits_out = g.tensor(&p("logits"), &[k, c])?;
+            let u_int = t.columns(g, &p("u_int"), &upd, 0, int)?;
+            let u_ext = t.columns(g, &p("u_ext"), &upd, int, ext)?;
+            s_ext = Stream::ext(m).forward(g, t, &p, &u_ext, &s_ext, last)?;
+            let h = Stream::int(m).forward(g, t, &p, &u_int, &s_int, last)?;
             let mut sh = GemmShape::dense(k, c, int, false, true);
             sh.alpha = 1.0 / (int as f32).sqrt();
-            g.gemm(&sh, &h, &protos_hat, None, &logits_out, &p("logits"))?;
-            iters.push(IterActs {
-                logits_in: logits.clone(),
-                pi,
-                s_int,
-                slots,
-                q,
-                a_logits,
-                a,
-                w,
-                u_int,
-                u_ext,
-                s_ext_in,
-                ge,
-                ext_res,
-                gi,
-                int_res,
-                h,
-                s_ext_out: s_ext.clone(),
-                logits_out: logits_out.clone(),
-            });
-            logits = logits_out;
+            logits = t.gemm_new(g, &sh, &h, &protos_hat, None, &[k, c], &p("logits"))?;
+            last_attn = Some((a, w));
         }
-        if iters.is_empty() {
-            return Err(Error::Invalid("GOLD config: num_iterations is 0".into()));
-        }
+        t.attach();
+        let (attn, last_w) =
+            last_attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
         let ko = k - 1;
         let gamma = g.tensor("gold.logits", &[ko, c])?;
-        copy(
+        t.copy(
             g,
             "gold.logits",
-            &logits,
-            tail(c),
+            (&logits, tail(c), 1.0),
             ko * c,
             &gamma,
             Scatter::contiguous(0),
         )?;
-        let pi_f = g.softmax("gold.pi", &gamma, 1, draws.pi(cfg.num_iterations))?;
-        let s_int_f = g.tensor("gold.s_int", &[ko, int])?;
-        g.gemm(
+        let pi_f = t.softmax(g, "gold.pi", &gamma, 1, draws.pi(iterations))?;
+        let s_int_f = t.gemm_new(
+            g,
             &GemmShape::dense(ko, int, c, false, false),
             &pi_f,
             &m.protos,
             None,
-            &s_int_f,
+            &[ko, int],
             "gold.s_int",
         )?;
         let ext_obj = g.tensor("gold.ext_obj", &[ko, ext])?;
-        copy(
+        t.copy(
             g,
             "gold.ext_obj",
-            &s_ext,
-            tail(ext),
+            (&s_ext, tail(ext), 1.0),
             ko * ext,
             &ext_obj,
             Scatter::contiguous(0),
         )?;
-        let enc_ext = mlp2_fwd(g, "gold.enc_ext", &ext_obj, &m.enc_ext)?;
+        let post_ext = mlp2(g, t, "gold.enc_ext", &ext_obj, &m.enc_ext, [None, None])?;
         let s_ext_s = match draws.sampled() {
-            true => g.reparam(
+            true => t.reparam(
+                g,
                 "gold.s_ext",
-                &enc_ext.y,
-                &enc_ext.y,
+                &post_ext,
+                &post_ext,
                 draws.posterior(cfg, ko, ext, 2),
             )?,
-            false => g.columns("gold.s_ext", &enc_ext.y, 0, ext)?,
+            false => t.columns(g, "gold.s_ext", &post_ext, 0, ext)?,
         };
         // The background latent: posterior MLP, sample or mean.
-        let bck_lat = match (&m.bck, enc_bck) {
+        let bck = match (&m.bck, enc_bck) {
             (Some(b), Some(enc)) => {
-                let to_lat = mlp2_fwd(g, "gold.bck2lat", &enc.y, &b.to_lat)?;
+                let post = mlp2(g, t, "gold.bck2lat", &enc, &b.to_lat, [None, None])?;
                 let s_bck = match draws.sampled() {
-                    true => g.reparam(
+                    true => t.reparam(
+                        g,
                         "gold.s_bck",
-                        &to_lat.y,
-                        &to_lat.y,
+                        &post,
+                        &post,
                         draws.posterior(cfg, 1, cfg.bck_size, 3),
                     )?,
-                    false => g.columns("gold.s_bck", &to_lat.y, 0, cfg.bck_size)?,
+                    false => t.columns(g, "gold.s_bck", &post, 0, cfg.bck_size)?,
                 };
-                Some((b, enc, to_lat, s_bck))
+                Some((b, BackgroundActs { post, s_bck }))
             }
             _ => None,
         };
         let z = g.tensor("gold.z", &[ko, slot])?;
-        copy(
+        t.copy(
             g,
             "gold.z.int",
-            &s_int_f,
-            Gather::identity(),
+            (&s_int_f, Gather::identity(), 1.0),
             ko * int,
             &z,
             Scatter::columns(int, slot, 0),
         )?;
-        copy(
+        t.copy(
             g,
             "gold.z.ext",
-            &s_ext_s,
-            Gather::identity(),
+            (&s_ext_s, Gather::identity(), 1.0),
             ko * ext,
             &z,
             Scatter::columns(ext, slot, int),
         )?;
-        let zp = g.linear("gold.slot_proj", &z, &m.slot_proj, Act::None)?;
-        let last_w = &iters[iters.len() - 1].w;
-        let dec_in = super::decoder_input(g, &m.dec_pos, &zp, last_w, (ko, n, f))?;
+        let zp = t.linear(g, "gold.slot_proj", &z, &m.slot_proj, Act::None)?;
+        let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, &last_w, (ko, n, f))?;
         let layers = m.decoder_obj.len();
         let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
         let first = m.decoder_obj.first().ok_or_else(|| {
             Error::Invalid("GOLD config: the object decoder has no layers".into())
         })?;
-        let mut hcur = super::decoder_first_layer(g, &dec_in, first, act_of(0))?;
-        let mut dec = vec![hcur.clone()];
+        let mut hcur = super::decoder_first_layer(g, t, &dec_in, first, act_of(0))?;
         for (i, l) in m.decoder_obj.iter().enumerate().take(layers - 1).skip(1) {
-            hcur = g.linear(&format!("gold.decoder_obj.{}", 2 * i), &hcur, l, act_of(i))?;
-            dec.push(hcur.clone());
+            hcur = t.linear(
+                g,
+                &format!("gold.decoder_obj.{}", 2 * i),
+                &hcur,
+                l,
+                act_of(i),
+            )?;
         }
-        let (bck, out_bck) = match (bck_lat, &m.bck_null) {
-            (Some((b, enc, to_lat, s_bck)), _) => {
+        let (bck, out_bck) = match (bck, &m.bck_null) {
+            (Some((b, acts)), _) => {
                 // The wide last layer from the batch's product.
-                let through = [None, wide.map(|(w, row)| (&w.fwd_dec, row))];
-                let dec = mlp2_fwd_through(g, "gold.decoder_bck", &s_bck, &b.dec, through)?;
-                let out = dec.y.reshape(&[n, f + 1])?;
-                let acts = BackgroundActs {
-                    enc,
-                    to_lat,
-                    s_bck,
-                    dec,
-                };
-                (Some(acts), out)
+                let through = [None, wide.map(|(w, row)| w.dec_last(row))];
+                let y = mlp2(g, t, "gold.decoder_bck", &acts.s_bck, &b.dec, through)?;
+                (Some(acts), y.reshape(&[n, f + 1])?)
             }
             (None, Some(null)) => (None, null.clone()),
             (None, None) => {
@@ -1348,79 +1220,50 @@ impl GoldModel {
             off: f,
             ..Gather::identity()
         };
-        copy(
+        t.copy(
             g,
             "gold.alpha.bck",
-            &out_bck,
-            alpha_of,
+            (&out_bck, alpha_of, 1.0),
             n,
             &alpha,
             Scatter::contiguous(0),
         )?;
         let out = OutputLayer::of(&m.decoder_obj[layers - 1], f)?;
-        out.alpha(g, &hcur, &alpha, n)?;
-        let masks = g.softmax(
-            "gold.masks",
-            &alpha,
-            0,
-            SoftmaxMode::Softmax {
-                tau: 1.0,
-                gumbel: None,
-            },
-        )?;
-        let (recon, mixed, mask_sum) = out.reconstruct(g, &hcur, &masks, (ko, n))?;
+        out.alpha(g, t, &hcur, &alpha, n)?;
+        let unit = SoftmaxMode::Softmax {
+            tau: 1.0,
+            gumbel: None,
+        };
+        let masks = t.softmax(g, "gold.masks", &alpha, 0, unit)?;
+        let recon = out.reconstruct(g, t, &hcur, &masks, (ko, n))?;
         // Without a background slot 0 draws nothing (its features are 0).
         if bck.is_some() {
             let sb = recon_shape(1, n, f, 0);
-            g.mix(
-                "gold.recon.bck",
-                MixMode::Mix,
-                &sb,
-                &masks,
-                &out_bck,
-                &recon,
-                true,
-            )?;
+            t.mix(g, "gold.recon.bck", &sb, &masks, &out_bck, &recon, true)?;
         }
+        let tape = tape.is_training().then_some(tape);
         Ok(TrainActs {
             draws,
             target,
-            cnn_in,
-            cnn_cols,
-            cnn_out,
             feat,
             bck,
-            tokens,
-            ln0,
-            mlp,
-            bck_q,
-            inputs,
-            ks,
-            v,
-            pn,
-            protos_hat,
-            iters,
+            attn,
             gamma,
-            pi_f,
             s_int_f,
-            enc_ext,
+            post_ext,
             s_ext: s_ext_s,
-            z,
-            dec_in,
-            dec,
             out_bck,
-            mixed,
-            mask_sum,
-            alpha,
             masks,
             recon,
+            tape: std::cell::RefCell::new(tape),
         })
     }
 }
 
 impl GoldTrainable {
-    /// Records the loss head and the backward pass of `acts`, adding scale · ∂L/∂θ to
-    /// `grads` (scale = 1/batch for a mini-batch mean).
+    /// Records the loss head and the backward pass of `acts` (its tape, run in reverse),
+    /// adding scale · ∂L/∂θ to `grads` (scale = 1/batch for a mini-batch mean). A forward's
+    /// backward is recorded once.
     pub fn backward(
         &self,
         g: &mut Graph,
@@ -1429,41 +1272,17 @@ impl GoldTrainable {
         lw: &LossWeights,
         scale: f32,
     ) -> Result<LossParts> {
-        self.backward_gathering(g, acts, grads, lw, scale, None)
-    }
-
-    /// [`Self::backward`] of image `row` of a batch whose wide background weight gradients
-    /// `wide` gathers (recorded by [`WideGrads::close`] after the last image).
-    pub fn backward_gathering(
-        &self,
-        g: &mut Graph,
-        acts: &TrainActs,
-        grads: &GoldGrads,
-        lw: &LossWeights,
-        scale: f32,
-        wide: Option<(&WideGrads, usize)>,
-    ) -> Result<LossParts> {
-        let m = &self.model;
-        let cfg = &m.config;
-        let (k, c, int, ext, slot) = (
-            cfg.num_slots,
-            cfg.num_cls,
-            cfg.int_size,
-            cfg.ext_size,
-            cfg.slot_size(),
-        );
-        let grid = cfg.grid()?;
-        let n = grid * grid;
-        let f = cfg.feat;
-        let ko = k - 1;
-        let zeros = |g: &mut Graph, name: &str, shape: &[usize]| -> Result<Tensor> {
-            let t = g.tensor(name, shape)?;
-            g.rec.fill(&t.buf, 0);
-            Ok(t)
-        };
-        // Loss head: reconstruction, background reconstruction.
+        let tape = acts.tape.borrow_mut().take().ok_or_else(|| {
+            Error::Invalid(
+                "GOLD backward: the forward was not recorded for training, or its backward was already recorded"
+                    .into(),
+            )
+        })?;
+        let mut adj = tape.adjoints(&self.params()?, grads)?;
         let target = acts.target()?;
-        let drecon = g.tensor("gold.d.recon", &[n, f])?;
+        let (n, f) = (target.rows(), target.cols());
+        // Σ (F̂ − F)².
+        let drecon = g.tensor("gold.d.recon", &acts.recon.shape)?;
         g.eltwise(
             "gold.d.recon",
             n * f,
@@ -1473,675 +1292,65 @@ impl GoldTrainable {
             &drecon,
             0,
         )?;
-        let with_bck = m.bck.is_some();
-        // Without a background, out_bck is a constant and has no gradient.
-        let dout_bck = match with_bck {
-            true => Some(g.tensor("gold.d.out_bck", &[n, f + 1])?),
-            false => None,
-        };
-        let dmasks = g.tensor("gold.d.masks", &[k, n])?;
-        if let Some(dout_bck) = &dout_bck {
-            let feat_of = Gather {
-                div: f,
-                stride: f + 1,
-                modulo: f,
-                mstride: 1,
-                off: 0,
-            };
-            let breg = 2.0 * lw.beta_reg * scale;
-            g.eltwise_to(
-                "gold.d.reg",
-                n * f,
-                (&acts.out_bck, feat_of, breg),
-                Some((target, Gather::identity(), -breg)),
-                Act::None,
-                dout_bck,
-                Scatter::columns(f, f + 1, 0),
-            )?;
-            let sb = recon_shape(1, n, f, 0);
-            let d = "gold.d.recon.bck";
-            g.mix(
-                d,
-                MixMode::WeightGrad,
-                &sb,
-                &dmasks,
-                &acts.out_bck,
-                &drecon,
-                false,
-            )?;
-            g.mix(
-                d,
-                MixMode::SlotGrad,
-                &sb,
-                &acts.masks,
-                dout_bck,
-                &drecon,
-                true,
-            )?;
-        } else {
-            // Slot 0 draws nothing: its mask's gradient is 0.
-            g.rec.fill(&dmasks.buf, 0);
-        }
-        let layers = m.decoder_obj.len();
-        let out = OutputLayer::of(&m.decoder_obj[layers - 1], f)?;
-        let h_last = &acts.dec[layers - 2];
-        let dmixed = out.backward_recon(g, acts, h_last, &drecon, &dmasks, grads)?;
-        let dalpha = g.tensor("gold.d.alpha", &[k, n])?;
-        g.softmax_backward(
-            "gold.d.masks",
-            &acts.alpha,
-            &acts.masks,
-            0,
-            SoftmaxMode::Softmax {
-                tau: 1.0,
-                gumbel: None,
-            },
-            &dmasks,
-            (&dalpha, false),
-        )?;
-        let alpha_col = Scatter {
-            div: 1,
-            stride: f + 1,
-            off: f,
-        };
-        if let Some(dout_bck) = &dout_bck {
-            copy(
-                g,
-                "gold.d.alpha.bck",
-                &dalpha,
-                Gather::identity(),
-                n,
-                dout_bck,
-                alpha_col,
-            )?;
-        }
-        // Background decoder and posterior (without a background, out_bck is a constant).
+        adj.seed(g, "gold.d.recon", &acts.recon, drecon)?;
         let bkld = lw.beta_kld * scale;
-        let background = match (&m.bck, &acts.bck, &dout_bck) {
-            (Some(b), Some(ba), Some(dout_bck)) => {
-                let ds_bck = g.tensor("gold.d.s_bck", &ba.s_bck.shape)?;
-                let dob = dout_bck.reshape(&ba.dec.y.shape)?;
-                let gather = wide.map(|(w, row)| (&w.dec, row));
-                mlp2_bwd_gathering(
-                    g,
-                    &ba.dec,
-                    &b.dec,
-                    grads,
-                    &dob,
-                    Some((&ds_bck, false)),
-                    [None, gather],
-                )?;
-                let (dbck_post, kl_bck) = self.posterior_backward(
-                    g,
-                    acts,
-                    "gold.kl_bck",
-                    &ba.to_lat.y,
-                    &ds_bck,
-                    (cfg.bck_size, 3),
-                    bkld,
-                )?;
-                let ds_bck_raw = g.tensor("gold.d.s_bck_raw", &ba.enc.y.shape)?;
-                mlp2_bwd(
-                    g,
-                    &ba.to_lat,
-                    &b.to_lat,
-                    grads,
-                    &dbck_post,
-                    Some((&ds_bck_raw, false)),
-                )?;
-                Some((b, ba, ds_bck_raw, kl_bck))
-            }
-            _ => None,
-        };
-        // Object decoder, down to its first layer's pre-activation.
-        let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
-        let mut dy = out.backward_alpha(g, h_last, &acts.masks, &dmixed, &dalpha, grads, n)?;
-        for i in (1..layers - 1).rev() {
-            let x = &acts.dec[i - 1];
-            let dx = g.tensor(&format!("gold.d.dec.{i}"), &x.shape)?;
-            g.linear_backward(
-                x,
-                &m.decoder_obj[i],
-                act_of(i),
-                Some(&acts.dec[i]),
-                &dy,
-                Some((&dx, false)),
-                &grads.linear(&m.decoder_obj[i])?,
-                true,
-            )?;
-            dy = dx;
-        }
-        // The first layer on the factorised input (`decoder_first_layer`): its
-        // pre-activation u_k + v_p sends Σ_p to u (the slot term, with the bias) and Σ_k
-        // to v (the position term, without it).
-        let l0 = &m.decoder_obj[0];
-        let h = l0.out_features;
-        let dpre = if act_of(0) == Act::None {
-            dy
-        } else {
-            let t = g.tensor("gold.d.dec.0.pre", &dy.shape)?;
-            g.act_backward("gold.d.dec.0", &acts.dec[0], act_of(0), &dy, (&t, false))?;
-            t
-        };
-        let du = g.tensor("gold.d.dec.0.slot", &[ko, h])?;
-        g.sum_rows("gold.d.dec.0.slot", &dpre, ko, n, h, (&du, false))?;
-        let dv = g.tensor("gold.d.dec.0.pos", &[n, h])?;
-        g.sum_rows("gold.d.dec.0.pos", &dpre, 1, ko, n * h, (&dv, false))?;
-        let dzp = g.tensor("gold.d.zp", &[ko, f])?;
-        let l0_grads = grads.linear(l0)?;
-        g.linear_backward(
-            &acts.dec_in.slot,
-            l0,
-            Act::None,
-            None,
-            &du,
-            Some((&dzp, false)),
-            &l0_grads,
-            true,
-        )?;
-        let unbiased = Linear {
-            bias: None,
-            ..l0.clone()
-        };
-        let weight_grads = LinearGrads {
-            bias: None,
-            ..l0_grads
-        };
-        // ∂L/∂ of the position term: the table's gradient itself, or W_rel's through it.
-        let dpos = match &m.dec_pos {
-            DecoderPos::Table(t) => grads.of(t)?,
-            DecoderPos::Relative { .. } => g.tensor("gold.d.dec.pos", &[n, f])?,
-        };
-        let acc_pos = matches!(m.dec_pos, DecoderPos::Table(_));
-        g.linear_backward(
-            &acts.dec_in.pos,
-            &unbiased,
-            Act::None,
-            None,
-            &dv,
-            Some((&dpos, acc_pos)),
-            &weight_grads,
-            true,
-        )?;
-        // ∂L/∂w of the last iteration's attention through the centres (relative positions).
-        let dw_centres = match (&m.dec_pos, &acts.dec_in.centres) {
-            (DecoderPos::Table(_), _) => None,
-            (DecoderPos::Relative { weight, grid }, Some(centres)) => {
-                Some(self.rel_pos_backward(g, grads, (weight, grid), centres, &dpos, &dzp)?)
-            }
-            (DecoderPos::Relative { .. }, None) => {
-                return Err(Error::Invalid(
-                    "GOLD training backward: relative decoder positions without centres".into(),
-                ))
-            }
-        };
-        let dz = g.tensor("gold.d.z", &acts.z.shape)?;
-        g.linear_backward(
-            &acts.z,
-            &m.slot_proj,
-            Act::None,
-            None,
-            &dzp,
-            Some((&dz, false)),
-            &grads.linear(&m.slot_proj)?,
-            true,
-        )?;
-        let ds_int_f = g.columns("gold.d.s_int", &dz, 0, int)?;
-        let ds_ext_mu = g.columns("gold.d.s_ext", &dz, int, ext)?;
-        // Extrinsic posterior.
-        let (dext_post, kl_ext) = self.posterior_backward(
-            g,
-            acts,
-            "gold.kl_ext",
-            &acts.enc_ext.y,
-            &ds_ext_mu,
-            (ext, 2),
-            bkld,
-        )?;
-        let dext_obj = g.tensor("gold.d.ext_obj", &acts.enc_ext.x.shape)?;
-        mlp2_bwd(
-            g,
-            &acts.enc_ext,
-            &m.enc_ext,
-            grads,
-            &dext_post,
-            Some((&dext_obj, false)),
-        )?;
-        // Identities: s_int = π e_glo, π = softmax((γ + g)/τ), KL_γ.
-        let dpi_f = g.tensor("gold.d.pi", &acts.pi_f.shape)?;
-        g.gemm_backward(
-            &GemmShape::dense(ko, int, c, false, false),
-            &acts.pi_f,
-            &m.protos,
-            &ds_int_f,
-            Some((&dpi_f, false)),
-            Some((&grads.of(&m.protos)?, true)),
-            None,
-            "gold.d.s_int",
-        )?;
-        let (dgamma, kl_gamma) = g.kl("gold.kl_gamma", &acts.gamma, Kl::Categorical, bkld, None)?;
-        g.softmax_backward(
-            "gold.d.pi",
-            &acts.gamma,
-            &acts.pi_f,
-            1,
-            acts.draws.pi(cfg.num_iterations),
-            &dpi_f,
-            (&dgamma, true),
-        )?;
-        // Slot attention, last iteration first.
-        let mut dlogits = zeros(g, "gold.d.logits", &[k, c])?;
-        g.axpy("gold.d.logits", ko * c, 1.0, &dgamma, 0, &dlogits, c)?;
-        let mut ds_ext = zeros(g, "gold.d.ext", &[k, ext])?;
-        g.axpy("gold.d.ext", ko * ext, 1.0, &dext_obj, 0, &ds_ext, ext)?;
-        let dprotos_hat = zeros(g, "gold.d.protos_hat", &acts.protos_hat.shape)?;
-        let dks = zeros(g, "gold.d.ks", &acts.ks.shape)?;
-        let dv = zeros(g, "gold.d.v", &acts.v.shape)?;
-        let dbck_q = zeros(g, "gold.d.bck_q", &acts.bck_q.shape)?;
-        for (it, a) in acts.iters.iter().enumerate().rev() {
-            let p = |s: &str| format!("gold.d.sa.{it}.{s}");
-            let dh = g.tensor(&p("h"), &a.h.shape)?;
-            let mut sh = GemmShape::dense(k, c, int, false, true);
-            sh.alpha = 1.0 / (int as f32).sqrt();
-            g.gemm_backward(
-                &sh,
-                &a.h,
-                &acts.protos_hat,
-                &dlogits,
-                Some((&dh, false)),
-                Some((&dprotos_hat, true)),
-                None,
-                &p("logits"),
-            )?;
-            let (du_int, ds_int) = Stream::int(m).backward(
-                g,
-                grads,
-                &p,
-                (&a.u_int, &a.s_int),
-                (&a.gi, &a.int_res),
-                &dh,
-            )?;
-            let (du_ext, ds_ext_prev) = Stream::ext(m).backward(
-                g,
-                grads,
-                &p,
-                (&a.u_ext, &a.s_ext_in),
-                (&a.ge, &a.ext_res),
-                &ds_ext,
-            )?;
-            let dupd = g.tensor(&p("updates"), &[k, slot])?;
-            copy(
-                g,
-                &p("u_int.cols"),
-                &du_int,
-                Gather::identity(),
-                k * int,
-                &dupd,
-                Scatter::columns(int, slot, 0),
-            )?;
-            copy(
-                g,
-                &p("u_ext.cols"),
-                &du_ext,
-                Gather::identity(),
-                k * ext,
-                &dupd,
-                Scatter::columns(ext, slot, int),
-            )?;
-            let dw = g.tensor(&p("attn_w"), &a.w.shape)?;
-            g.gemm_backward(
-                &GemmShape::dense(k, slot, n, true, false),
-                &a.w,
-                &acts.v,
-                &dupd,
-                Some((&dw, false)),
-                Some((&dv, true)),
-                None,
-                &p("updates"),
-            )?;
-            if let (Some(dmu), DecoderPos::Relative { grid, .. }) = (&dw_centres, &m.dec_pos) {
-                if it + 1 == acts.iters.len() {
-                    // μ = wᵀ gᵀ: ∂L/∂w += gᵀ ∂L/∂μᵀ, [N, K] (row 0 of ∂L/∂μ is 0).
-                    let mut s = GemmShape::dense(n, k, 4, true, true);
-                    s.accumulate = true;
-                    g.gemm(&s, grid, dmu, None, &dw, &p("attn_w.centres"))?;
+        let kl_bck = match &acts.bck {
+            Some(b) => {
+                // β_reg Σ (f_0 − F)² on the background decoder's features (the alpha
+                // column has no such term).
+                if let Some(d) = adj.dest_part(g, &acts.out_bck)? {
+                    let feat_of = Gather {
+                        div: f,
+                        stride: f + 1,
+                        modulo: f,
+                        mstride: 1,
+                        off: 0,
+                    };
+                    let cols = Scatter::columns(f, f + 1, 0);
+                    let own = Gather {
+                        div: f,
+                        stride: f + 1,
+                        modulo: f,
+                        mstride: 1,
+                        off: 0,
+                    };
+                    let dreg = g.tensor("gold.d.reg", &[n, f])?;
+                    let breg = 2.0 * lw.beta_reg * scale;
+                    g.eltwise(
+                        "gold.d.reg",
+                        n * f,
+                        (&acts.out_bck, feat_of, breg),
+                        Some((target, Gather::identity(), -breg)),
+                        Act::None,
+                        &dreg,
+                        0,
+                    )?;
+                    g.eltwise_to(
+                        "gold.d.reg.cols",
+                        n * f,
+                        (&dreg, Gather::identity(), 1.0),
+                        Some((&d, own, 1.0)),
+                        Act::None,
+                        &d,
+                        cols,
+                    )?;
                 }
-            }
-            let da = g.tensor(&p("attn"), &a.a.shape)?;
-            g.softmax_backward(
-                &p("attn_w"),
-                &a.a,
-                &a.w,
-                0,
-                SoftmaxMode::Normalize { eps: 1e-8 },
-                &dw,
-                (&da, false),
-            )?;
-            let dal = g.tensor(&p("attn_logits"), &a.a_logits.shape)?;
-            g.softmax_backward(
-                &p("attn"),
-                &a.a_logits,
-                &a.a,
-                1,
-                SoftmaxMode::Softmax {
-                    tau: 1.0,
-                    gumbel: None,
-                },
-                &da,
-                (&dal, false),
-            )?;
-            let dq = g.tensor(&p("q"), &a.q.shape)?;
-            g.gemm_backward(
-                &GemmShape::dense(n, k, slot, false, true),
-                &acts.ks,
-                &a.q,
-                &dal,
-                Some((&dks, true)),
-                Some((&dq, false)),
-                None,
-                &p("attn_logits"),
-            )?;
-            let dslots = g.tensor(&p("slots"), &a.slots.shape)?;
-            g.linear_backward(
-                &a.slots,
-                &m.project_q,
-                Act::None,
-                None,
-                &dq,
-                Some((&dslots, false)),
-                &grads.linear(&m.project_q)?,
-                true,
-            )?;
-            g.axpy(&p("bck_q"), slot, 1.0, &dslots, 0, &dbck_q, 0)?;
-            let ci = g.columns(&p("slots.int"), &dslots, 0, int)?;
-            g.axpy(&p("slots.int"), ko * int, 1.0, &ci, int, &ds_int, int)?;
-            let ce = g.columns(&p("slots.ext"), &dslots, int, ext)?;
-            g.axpy(&p("slots.ext"), ko * ext, 1.0, &ce, ext, &ds_ext_prev, ext)?;
-            let dpi = g.tensor(&p("pi"), &a.pi.shape)?;
-            g.gemm_backward(
-                &GemmShape::dense(k, int, c, false, false),
-                &a.pi,
-                &acts.protos_hat,
-                &ds_int,
-                Some((&dpi, false)),
-                Some((&dprotos_hat, true)),
-                None,
-                &p("s_int"),
-            )?;
-            let dlin = g.tensor(&p("logits_in"), &a.logits_in.shape)?;
-            g.softmax_backward(
-                &p("pi"),
-                &a.logits_in,
-                &a.pi,
-                1,
-                acts.draws.pi(it),
-                &dpi,
-                (&dlin, false),
-            )?;
-            dlogits = dlin;
-            ds_ext = ds_ext_prev;
-            if cfg.bilevel {
-                // Straight through to the initial slots: the earlier iterations get no
-                // gradient.
-                break;
-            }
-        }
-        g.reparam_backward(
-            "gold.d.logits0",
-            &self.model.int_log_sigma,
-            acts.draws.init(cfg, c, 1),
-            &dlogits,
-            &grads.of(&m.int_mu)?,
-            &grads.of(&self.model.int_log_sigma)?,
-            true,
-        )?;
-        g.reparam_backward(
-            "gold.d.ext0",
-            &self.model.ext_log_sigma,
-            acts.draws.init(cfg, ext, 0),
-            &ds_ext,
-            &grads.of(&m.ext_mu)?,
-            &grads.of(&self.model.ext_log_sigma)?,
-            true,
-        )?;
-        // Codebook projection.
-        let dpn = g.tensor("gold.d.norm_protos", &acts.pn.y.shape)?;
-        g.linear_backward(
-            &acts.pn.y,
-            &m.project_p,
-            Act::None,
-            None,
-            &dprotos_hat,
-            Some((&dpn, false)),
-            &grads.linear(&m.project_p)?,
-            true,
-        )?;
-        g.layer_norm_backward(
-            "gold.d.norm_protos",
-            &m.protos,
-            &acts.pn.stats,
-            Some(&m.norm_protos),
-            &dpn,
-            Some((&grads.of(&m.protos)?, true)),
-            Some((&grads.ln(&m.norm_protos)?, true)),
-        )?;
-        // Background query and encoder. A frozen slot input (slot_input `features`) needs
-        // no input gradients.
-        let cnn = cfg.uses_cnn();
-        let mut dflat = None;
-        let kl_bck = match background {
-            Some((b, ba, ds_bck_raw, kl_bck)) => {
-                g.linear_backward(
-                    &ba.enc.y,
-                    &b.proj,
-                    Act::None,
-                    None,
-                    &dbck_q,
-                    Some((&ds_bck_raw, true)),
-                    &grads.linear(&b.proj)?,
-                    true,
-                )?;
-                if cnn {
-                    dflat = Some(g.tensor("gold.d.flat", &ba.enc.x.shape)?);
-                }
-                mlp2_bwd_gathering(
-                    g,
-                    &ba.enc,
-                    &b.enc,
-                    grads,
-                    &ds_bck_raw,
-                    dflat.as_ref().map(|t| (t, false)),
-                    [wide.map(|(w, row)| (&w.enc, row)), None],
-                )?;
-                Some(kl_bck)
+                let (dpost, kl) = g.kl("gold.kl_bck", &b.post, Kl::Gaussian, bkld, None)?;
+                adj.seed(g, "gold.d.kl_bck", &b.post, dpost)?;
+                Some(kl)
             }
             None => None,
         };
-        // Keys, values, input LayerNorms and MLP.
-        let dkk = g.tensor("gold.d.k", &acts.ks.shape)?;
-        g.eltwise(
-            "gold.d.k",
-            dkk.numel(),
-            (&dks, Gather::identity(), 1.0 / (slot as f32).sqrt()),
-            None,
-            Act::None,
-            &dkk,
-            0,
-        )?;
-        let dinp = g.tensor("gold.d.inputs", &acts.inputs.y.shape)?;
-        g.linear_backward(
-            &acts.inputs.y,
-            &m.project_k,
-            Act::None,
-            None,
-            &dkk,
-            Some((&dinp, false)),
-            &grads.linear(&m.project_k)?,
-            true,
-        )?;
-        g.linear_backward(
-            &acts.inputs.y,
-            &m.project_v,
-            Act::None,
-            None,
-            &dv,
-            Some((&dinp, true)),
-            &grads.linear(&m.project_v)?,
-            true,
-        )?;
-        let demb = g.tensor("gold.d.emb", &acts.mlp.y.shape)?;
-        g.layer_norm_backward(
-            "gold.d.norm_inputs",
-            &acts.mlp.y,
-            &acts.inputs.stats,
-            Some(&m.norm_inputs),
-            &dinp,
-            Some((&demb, false)),
-            Some((&grads.ln(&m.norm_inputs)?, true)),
-        )?;
-        let dln0 = g.tensor("gold.d.ln0", &acts.ln0.y.shape)?;
-        mlp2_bwd(g, &acts.mlp, &m.mlp, grads, &demb, Some((&dln0, false)))?;
-        let dtok = match cnn {
-            true => Some(g.tensor("gold.d.tokens", &acts.tokens.shape)?),
-            false => None,
-        };
-        g.layer_norm_backward(
-            "gold.d.layer_norm",
-            &acts.tokens,
-            &acts.ln0.stats,
-            Some(&m.layer_norm),
-            &dln0,
-            dtok.as_ref().map(|t| (t, false)),
-            Some((&grads.ln(&m.layer_norm)?, true)),
-        )?;
-        let parts = LossParts {
+        let (dpost, kl_ext) = g.kl("gold.kl_ext", &acts.post_ext, Kl::Gaussian, bkld, None)?;
+        adj.seed(g, "gold.d.kl_ext", &acts.post_ext, dpost)?;
+        let (dgamma, kl_gamma) = g.kl("gold.kl_gamma", &acts.gamma, Kl::Categorical, bkld, None)?;
+        adj.seed(g, "gold.d.kl_gamma", &acts.gamma, dgamma)?;
+        tape.backward(g, &mut adj)?;
+        Ok(LossParts {
             kl_ext,
             kl_bck,
             kl_gamma,
-        };
-        let Some(dtok) = dtok else {
-            return Ok(parts);
-        };
-        let dfeat = g.transpose("gold.d.feat", &dtok)?;
-        if let Some(dflat) = &dflat {
-            g.axpy("gold.d.feat", f * n, 1.0, dflat, 0, &dfeat, 0)?;
-        }
-        // Positional projection and the CNN.
-        if let Some(ep) = &self.enc_pos {
-            let mut ps = GemmShape::dense(f, n, 4, false, false);
-            ps.bias = Some(BiasAxis::Rows);
-            g.gemm_backward(
-                &ps,
-                &ep.weight,
-                &ep.grid,
-                &dfeat,
-                Some((&grads.of(&ep.weight)?, true)),
-                None,
-                Some((&grads.of(&ep.bias)?, true)),
-                "gold.d.pos",
-            )?;
-        }
-        let last = m.cnn.len() - 1;
-        let mut dy = dfeat.reshape(&acts.cnn_out[last].shape)?;
-        for i in (0..m.cnn.len()).rev() {
-            let conv = &m.cnn[i];
-            let act = if i < CNN_RELU { Act::Relu } else { Act::None };
-            let dx = if i > 0 {
-                Some(g.tensor(&format!("gold.d.cnn.{i}"), &acts.cnn_in[i].shape)?)
-            } else {
-                None
-            };
-            let cg = crate::nn::backward::Conv2dGrads {
-                weight: grads.of(&conv.weight)?,
-                bias: match &conv.bias {
-                    Some(b) => Some(grads.of(b)?),
-                    None => None,
-                },
-            };
-            g.conv2d_backward(
-                &acts.cnn_in[i],
-                conv,
-                act,
-                &acts.cnn_cols[i],
-                &acts.cnn_out[i],
-                &dy,
-                dx.as_ref().map(|t| (t, false)),
-                &cg,
-                true,
-            )?;
-            if let Some(t) = dx {
-                dy = t;
-            }
-        }
-        debug_assert_eq!(CNN_LAYERS.len(), m.cnn.len());
-        Ok(parts)
-    }
-}
-
-impl GoldTrainable {
-    /// Backward of [`super::decoder_input`] with relative positions, given ∂L/∂ of its
-    /// position term `dtable` [N, F] and of its slot term `dzp` [K−1, F]: adds ∂L/∂W_rel =
-    /// ∂tableᵀ gᵀ − ∂zpᵀ μ and returns ∂L/∂μ for all K slots, [K, 4] (row 0, the
-    /// background, 0).
-    fn rel_pos_backward(
-        &self,
-        g: &mut Graph,
-        grads: &GoldGrads,
-        (weight, grid): (&Tensor, &Tensor),
-        centres: &Tensor,
-        dtable: &Tensor,
-        dzp: &Tensor,
-    ) -> Result<Tensor> {
-        let cfg = &self.model.config;
-        let (ko, n, f) = (cfg.num_slots - 1, cfg.patches()?, cfg.feat);
-        let dw_rel = grads.of(weight)?;
-        let mut s = GemmShape::dense(f, 4, n, true, true);
-        s.accumulate = true;
-        g.gemm(&s, dtable, grid, None, &dw_rel, "gold.d.rel_pos.table")?;
-        let mut s = GemmShape::dense(f, 4, ko, true, false);
-        s.accumulate = true;
-        s.alpha = -1.0;
-        g.gemm(&s, dzp, centres, None, &dw_rel, "gold.d.rel_pos.shift")?;
-        let dmu = g.tensor("gold.d.dec.centres", &[ko + 1, 4])?;
-        g.rec.fill(&dmu.buf, 0);
-        let mut s = GemmShape::dense(ko, 4, f, false, false);
-        s.alpha = -1.0;
-        s.off_c = 4;
-        g.gemm(&s, dzp, weight, None, &dmu, "gold.d.dec.centres")?;
-        Ok(dmu)
-    }
-
-    /// KL of posterior rows [rows, 2d] with the gradient reaching their sample `dsample`
-    /// (through the reparameterisation when sampled, onto the means otherwise); `site`
-    /// names the sample's seed.
-    #[allow(clippy::too_many_arguments)]
-    fn posterior_backward(
-        &self,
-        g: &mut Graph,
-        acts: &TrainActs,
-        name: &str,
-        post: &Tensor,
-        dsample: &Tensor,
-        (d, site): (usize, usize),
-        scale: f32,
-    ) -> Result<(Tensor, Tensor)> {
-        match acts.draws.sampled() {
-            true => {
-                let (dpost, kl) = g.kl(name, post, Kl::Gaussian, scale, None)?;
-                g.reparam_backward(
-                    name,
-                    post,
-                    acts.draws
-                        .posterior(&self.model.config, post.rows(), d, site),
-                    dsample,
-                    &dpost,
-                    &dpost,
-                    true,
-                )?;
-                Ok((dpost, kl))
-            }
-            false => g.kl(name, post, Kl::Gaussian, scale, Some(dsample)),
-        }
+        })
     }
 }
 
@@ -2156,8 +1365,6 @@ pub(super) struct Stream<'a> {
     norm: &'a crate::nn::LayerNorm,
     mlp: &'a [Linear; 2],
 }
-
-pub(super) type Residual = Option<(NormOut, Mlp2Acts)>;
 
 impl<'a> Stream<'a> {
     pub(super) fn int(m: &'a super::GoldModel) -> Self {
@@ -2180,76 +1387,25 @@ impl<'a> Stream<'a> {
         }
     }
 
-    /// Returns the GRU's activations, the residual's (None on the last iteration) and the
-    /// new state.
+    /// The new state.
     pub(super) fn forward(
         &self,
         g: &mut Graph,
+        t: &mut Tape,
         p: &dyn Fn(&str) -> String,
         u: &Tensor,
         s: &Tensor,
         last: bool,
-    ) -> Result<(GruOut, Residual, Tensor)> {
+    ) -> Result<Tensor> {
         let x = self.name;
-        let go = g.gru(&p(&format!("gru_{x}")), u, s, self.gru)?;
+        let go = t.gru(g, &p(&format!("gru_{x}")), u, s, self.gru)?;
         if last {
-            let h = go.h.clone();
-            return Ok((go, None, h));
+            return Ok(go.h);
         }
-        let l = g.layer_norm(&p(&format!("norm_mlp_{x}")), &go.h, Some(self.norm), 0.0)?;
-        let r = mlp2_fwd(g, &p(&format!("mlp_{x}")), &l.y, self.mlp)?;
-        let h = g.add(&p(self.sum), &go.h, &r.y)?;
-        Ok((go, Some((l, r)), h))
+        let l = t.layer_norm(g, &p(&format!("norm_mlp_{x}")), &go.h, self.norm)?;
+        let r = mlp2(g, t, &p(&format!("mlp_{x}")), &l.y, self.mlp, [None, None])?;
+        t.add(g, &p(self.sum), &go.h, &r)
     }
-
-    /// From `dh`, ∂L/∂ of the new state (the residual path is added into it), returns
-    /// ∂L/∂ of the attention update and of the old state; parameter gradients accumulate.
-    fn backward(
-        &self,
-        g: &mut Graph,
-        grads: &GoldGrads,
-        p: &dyn Fn(&str) -> String,
-        (u, s): (&Tensor, &Tensor),
-        (go, res): (&GruOut, &Residual),
-        dh: &Tensor,
-    ) -> Result<(Tensor, Tensor)> {
-        let x = self.name;
-        if let Some((ln, mlp)) = res {
-            let dln = g.tensor(&p(&format!("ln_{x}")), &ln.y.shape)?;
-            mlp2_bwd(g, mlp, self.mlp, grads, dh, Some((&dln, false)))?;
-            g.layer_norm_backward(
-                &p(&format!("norm_mlp_{x}")),
-                &go.h,
-                &ln.stats,
-                Some(self.norm),
-                &dln,
-                Some((dh, true)),
-                Some((&grads.ln(self.norm)?, true)),
-            )?;
-        }
-        let du = g.tensor(&p(&format!("u_{x}")), &u.shape)?;
-        let ds = g.tensor(&p(&format!("s_{x}")), &s.shape)?;
-        g.gru_backward(
-            &p(&format!("gru_{x}")),
-            u,
-            s,
-            self.gru,
-            go,
-            dh,
-            Some((&du, false)),
-            (&ds, false),
-            &grads_gru(grads, self.gru)?,
-            true,
-        )?;
-        Ok((du, ds))
-    }
-}
-
-fn grads_gru(grads: &GoldGrads, g: &crate::nn::Gru) -> Result<crate::nn::backward::GruGrads> {
-    Ok(crate::nn::backward::GruGrads {
-        ih: grads.linear(&g.ih)?,
-        hh: grads.linear(&g.hh)?,
-    })
 }
 
 /// The object decoder's output layer y = W h + b, W [F + 1, H] (F features, then the
@@ -2258,7 +1414,6 @@ fn grads_gru(grads: &GoldGrads, g: &crate::nn::Gru) -> Result<crate::nn::backwar
 /// the masks mix the H-wide hidden states and one [N, H] × [H, F] product draws F̂: the
 /// [(K − 1) · N, F + 1] output, the decoder's largest product and its mixture never form.
 pub struct OutputLayer<'a> {
-    l: &'a Linear,
     w: &'a Tensor,
     b: &'a Tensor,
     f: usize,
@@ -2282,7 +1437,6 @@ impl<'a> OutputLayer<'a> {
             return Err(err(&format!("it has {} outputs", l.out_features)));
         }
         Ok(OutputLayer {
-            l,
             w,
             b,
             f,
@@ -2290,150 +1444,64 @@ impl<'a> OutputLayer<'a> {
         })
     }
 
-    /// The layer's weight and bias gradients (one block each, as [`Self::of`] checked).
-    fn param_grads(&self, grads: &GoldGrads) -> Result<(Tensor, Tensor)> {
-        let lg = grads.linear(self.l)?;
-        let db = lg.bias.ok_or_else(|| {
-            Error::Invalid(format!(
-                "GOLD decoder output `{}`: no bias gradient",
-                self.l.name
-            ))
-        })?;
-        Ok((lg.weight[0].clone(), db))
-    }
-
     /// The object slots' alpha logits W_α h + b_α into rows 1.. of `alpha` [K, N].
-    pub fn alpha(&self, g: &mut Graph, h: &Tensor, alpha: &Tensor, n: usize) -> Result<()> {
+    pub fn alpha(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        h: &Tensor,
+        alpha: &Tensor,
+        n: usize,
+    ) -> Result<()> {
         let (f, hw) = (self.f, self.h);
         let mut s = GemmShape::dense(h.rows(), 1, hw, false, true);
         s.off_b = f * hw;
         s.off_c = n;
         s.bias = Some(BiasAxis::Cols);
         s.off_bias = f;
-        g.gemm(&s, h, self.w, Some(self.b), alpha, "gold.decoder_out.alpha")
+        t.gemm(
+            g,
+            &s,
+            h,
+            self.w,
+            Some(self.b),
+            alpha,
+            "gold.decoder_out.alpha",
+        )
     }
 
-    /// F̂ [N, F] of the object slots, with the mixed hidden states [N, H] and mask sums
-    /// [N] its backward reads.
+    /// F̂ [N, F] of the object slots: the masks mix the hidden states, Σ_k m_k h_k
+    /// [N, H], and their sums Σ_k m_k [N] carry the bias.
     pub fn reconstruct(
         &self,
         g: &mut Graph,
+        t: &mut Tape,
         h: &Tensor,
         masks: &Tensor,
         (ko, n): (usize, usize),
-    ) -> Result<(Tensor, Tensor, Tensor)> {
+    ) -> Result<Tensor> {
         let (f, hw) = (self.f, self.h);
         let mixed = g.tensor("gold.dec.mixed", &[n, hw])?;
         let mix = recon_mix(ko, n, hw);
-        g.mix(
-            "gold.dec.mixed",
-            MixMode::Mix,
-            &mix,
-            masks,
-            h,
-            &mixed,
-            false,
-        )?;
+        t.mix(g, "gold.dec.mixed", &mix, masks, h, &mixed, false)?;
         let ones = g.input("gold.dec.ones", &[ko], &vec![1.0; ko])?;
-        let mask_sum = g.tensor("gold.dec.mask_sum", &[n])?;
         let mut s = GemmShape::dense(1, n, ko, false, false);
         s.off_b = n;
-        g.gemm(&s, &ones, masks, None, &mask_sum, "gold.dec.mask_sum")?;
-        let recon = g.tensor("gold.recon", &[n, f])?;
+        let mask_sum = t.gemm_new(g, &s, &ones, masks, None, &[n], "gold.dec.mask_sum")?;
         let s = GemmShape::dense(n, f, hw, false, true);
-        g.gemm(&s, &mixed, self.w, None, &recon, "gold.decoder_out")?;
+        let recon = t.gemm_new(g, &s, &mixed, self.w, None, &[n, f], "gold.decoder_out")?;
         let mut s = GemmShape::dense(n, f, 1, false, false);
         s.accumulate = true;
-        g.gemm(&s, &mask_sum, self.b, None, &recon, "gold.decoder_out.bias")?;
-        Ok((recon, mixed, mask_sum))
-    }
-
-    /// ∂L/∂F̂ `drecon` [N, F] into the object slots' mask gradients (rows 1.. of `dmasks`
-    /// [K, N], written), the layer's parameter gradients (accumulated), and the mixture's
-    /// gradient ∂L/∂(Σ_k m_k h_k) [N, H], returned for [`Self::backward_alpha`].
-    pub fn backward_recon(
-        &self,
-        g: &mut Graph,
-        acts: &TrainActs,
-        h: &Tensor,
-        drecon: &Tensor,
-        dmasks: &Tensor,
-        grads: &GoldGrads,
-    ) -> Result<Tensor> {
-        let (f, hw) = (self.f, self.h);
-        let (ko, n) = (h.rows() / acts.mask_sum.numel(), acts.mask_sum.numel());
-        let (dw, db) = self.param_grads(grads)?;
-        let (dw, db) = (&dw, &db);
-        let d = "gold.d.decoder_out";
-        let dmixed = g.tensor("gold.d.dec.mixed", &[n, hw])?;
-        g.gemm(
-            &GemmShape::dense(n, hw, f, false, false),
-            drecon,
-            self.w,
+        t.gemm(
+            g,
+            &s,
+            &mask_sum,
+            self.b,
             None,
-            &dmixed,
-            d,
+            &recon,
+            "gold.decoder_out.bias",
         )?;
-        let mut s = GemmShape::dense(f, hw, n, true, false);
-        s.accumulate = true;
-        g.gemm(&s, drecon, &acts.mixed, None, dw, &format!("{d}.dW"))?;
-        let mut s = GemmShape::dense(f, 1, n, true, false);
-        s.accumulate = true;
-        g.gemm(&s, drecon, &acts.mask_sum, None, db, &format!("{d}.db"))?;
-        // ∂L/∂m_k = ⟨∂mixed, h_k⟩ + ⟨∂F̂, b_F⟩.
-        let dsum = g.tensor("gold.d.dec.mask_sum", &[n])?;
-        let s = GemmShape::dense(n, 1, f, false, false);
-        g.gemm(&s, drecon, self.b, None, &dsum, &format!("{d}.dsum"))?;
-        let mix = recon_mix(ko, n, hw);
-        g.mix(d, MixMode::WeightGrad, &mix, dmasks, h, &dmixed, false)?;
-        let ones = g.input("gold.d.dec.ones", &[ko], &vec![1.0; ko])?;
-        let mut s = GemmShape::dense(ko, n, 1, false, false);
-        s.off_c = n;
-        s.accumulate = true;
-        g.gemm(&s, &ones, &dsum, None, dmasks, &format!("{d}.dmasks"))?;
-        Ok(dmixed)
-    }
-
-    /// ∂L/∂h [(K − 1) · N, H] of the last hidden layer, written, from the mixture's
-    /// gradient and the alpha logits' (rows 1.. of `dalpha` [K, N]), with W_α's and b_α's
-    /// gradients accumulated.
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward_alpha(
-        &self,
-        g: &mut Graph,
-        h: &Tensor,
-        masks: &Tensor,
-        dmixed: &Tensor,
-        dalpha: &Tensor,
-        grads: &GoldGrads,
-        n: usize,
-    ) -> Result<Tensor> {
-        let (f, hw) = (self.f, self.h);
-        let rows = h.rows();
-        let ko = rows / n;
-        let (dw, db) = self.param_grads(grads)?;
-        let (dw, db) = (&dw, &db);
-        let d = "gold.d.decoder_out.alpha";
-        let dh = g.tensor("gold.d.dec.out", &h.shape)?;
-        let mix = recon_mix(ko, n, hw);
-        g.mix(d, MixMode::SlotGrad, &mix, masks, &dh, dmixed, false)?;
-        let mut s = GemmShape::dense(rows, hw, 1, false, false);
-        s.off_a = n;
-        s.off_b = f * hw;
-        s.accumulate = true;
-        g.gemm(&s, dalpha, self.w, None, &dh, &format!("{d}.dh"))?;
-        let mut s = GemmShape::dense(1, hw, rows, false, false);
-        s.off_a = n;
-        s.off_c = f * hw;
-        s.accumulate = true;
-        g.gemm(&s, dalpha, h, None, dw, &format!("{d}.dW"))?;
-        let ones = g.input("gold.d.dec.alpha_ones", &[rows], &vec![1.0; rows])?;
-        let mut s = GemmShape::dense(1, 1, rows, false, false);
-        s.off_a = n;
-        s.off_c = f;
-        s.accumulate = true;
-        g.gemm(&s, dalpha, &ones, None, db, &format!("{d}.db"))?;
-        Ok(dh)
+        Ok(recon)
     }
 }
 

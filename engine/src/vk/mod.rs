@@ -35,6 +35,8 @@ pub struct DeviceInfo {
     pub kind: String,
     pub api_version: String,
     pub driver: String,
+    /// VkPhysicalDeviceProperties::driverVersion, in the vendor's packing.
+    pub driver_version: u32,
     pub subgroup_size: u32,
     pub min_subgroup_size: u32,
     pub max_subgroup_size: u32,
@@ -255,6 +257,9 @@ struct Candidate {
     info: DeviceInfo,
     queue_family: u32,
     rank: u32,
+    /// The raw API version: lavapipe reports driverVersion 1 in every release, and its
+    /// API version rises with them.
+    api: u32,
     features_ok: Result<(), String>,
 }
 
@@ -352,6 +357,7 @@ unsafe fn describe(
         )
         .trim()
         .to_string(),
+        driver_version: props.driver_version,
         subgroup_size: subgroup.subgroup_size,
         min_subgroup_size: if size_control {
             size_ctl.min_subgroup_size
@@ -395,6 +401,7 @@ unsafe fn describe(
     Some(Candidate {
         pd,
         rank: kind_rank(props.device_type),
+        api,
         info,
         queue_family,
         features_ok,
@@ -567,6 +574,14 @@ impl Context {
             })
             .collect();
         c.retain(|c| c.features_ok.is_ok());
+        // Two drivers for one device (a system lavapipe and the newer one `.ci/deps`
+        // registers beside it): the newer, whose code generation is the faster.
+        c.sort_by_key(|c| {
+            let newer = std::cmp::Reverse((c.api, c.info.driver_version));
+            (c.rank, newer, c.info.index)
+        });
+        let mut seen = std::collections::HashSet::new();
+        c.retain(|c| seen.insert((c.rank, c.info.name.clone())));
         c.sort_by_key(|c| (c.rank, c.info.index));
         match c.into_iter().next() {
             Some(best) => Ok((best.pd, best.info, best.queue_family)),
