@@ -119,6 +119,10 @@ void main() {
     uint my_start = min(start + sg * slice, end);
     uint my_end = min(my_start + slice, end);
     uint counters = sg * RADIX;
+    // Every subgroup walks the same number of rounds, the last block's short slices with
+    // idle lanes: Mesa 25's lavapipe gives wrong results when the subgroups of one
+    // workgroup leave a loop of subgroup barriers and ballots at different rounds.
+    uint rounds = slice / sgsize;
 
     if (nsg == 1u) {
         for (uint d = t; d < RADIX; d += wg) {
@@ -129,8 +133,8 @@ void main() {
             s_count[i] = 0u;
         }
         barrier();
-        for (uint base = my_start; base < my_end; base += sgsize) {
-            uint idx = base + lane;
+        for (uint r = 0u; r < rounds; r++) {
+            uint idx = my_start + r * sgsize + lane;
             bool valid = idx < my_end;
             uint d = valid ? digit_of(keys_in.v[idx], need_hi ? hi_key(idx) : 0u) : 0u;
             uvec4 peers = match_digit(d, valid, pc.bits);
@@ -150,8 +154,8 @@ void main() {
     }
     barrier();
 
-    for (uint base = my_start; base < my_end; base += sgsize) {
-        uint idx = base + lane;
+    for (uint r = 0u; r < rounds; r++) {
+        uint idx = my_start + r * sgsize + lane;
         bool valid = idx < my_end;
         uint key = valid ? keys_in.v[idx] : 0u;
         uint key_hi = valid ? hi_key(idx) : 0u;
