@@ -3,10 +3,19 @@
 // x̂ = (x − mean)/σ, g = dy · gamma (dy without affine), dx = (g − mean(g) − x̂ · mean(g x̂))/σ.
 // One workgroup (64 invocations) per row: two strided partial sums meet in shared memory
 // (64 floats), then the row is written. With `accumulate` dx is added to.
+// Variant `sub` (CPU devices): one workgroup is one subgroup whose lanes read consecutive
+// elements and sum by subgroupAdd, without shared memory or barriers (nn_layernorm.comp).
+// @variant sub: SUBGROUP_ROW=1
 #extension GL_GOOGLE_include_directive : require
+#extension GL_KHR_shader_subgroup_arithmetic : require
 #include "common.glsl"
 
+#ifdef SUBGROUP_ROW
+layout(local_size_x_id = 0) in;
+#else
 layout(local_size_x = 64) in;
+#endif
+const uint WG = gl_WorkGroupSize.x;
 
 layout(push_constant) uniform Push {
     uint rows;
@@ -21,8 +30,10 @@ layout(set = 0, binding = 2) readonly buffer Gamma { float v[]; } gamma;  // [n]
 layout(set = 0, binding = 3) readonly buffer Dy { float v[]; } dy;        // [rows][n]
 layout(set = 0, binding = 4) buffer Dx { float v[]; } dx;                 // [rows][n]
 
+#ifndef SUBGROUP_ROW
 shared float s_a[64];
 shared float s_b[64];
+#endif
 
 void main() {
     uint row = flat_workgroup_id();
@@ -33,11 +44,14 @@ void main() {
     uint base = row * pc.n;
     float mean = stats.v[2u * row], inv = stats.v[2u * row + 1u];
     float pa = 0.0, pb = 0.0;
-    for (uint i = t; i < pc.n; i += 64u) {
+    for (uint i = t; i < pc.n; i += WG) {
         float g = dy.v[base + i] * (pc.affine != 0u ? gamma.v[i] : 1.0);
         pa += g;
         pb += g * (x.v[base + i] - mean) * inv;
     }
+#ifdef SUBGROUP_ROW
+    float mg = subgroupAdd(pa) / float(pc.n), mgx = subgroupAdd(pb) / float(pc.n);
+#else
     s_a[t] = pa;
     s_b[t] = pb;
     barrier();
@@ -49,7 +63,8 @@ void main() {
         barrier();
     }
     float mg = s_a[0] / float(pc.n), mgx = s_b[0] / float(pc.n);
-    for (uint i = t; i < pc.n; i += 64u) {
+#endif
+    for (uint i = t; i < pc.n; i += WG) {
         float g = dy.v[base + i] * (pc.affine != 0u ? gamma.v[i] : 1.0);
         float xh = (x.v[base + i] - mean) * inv;
         float v = (g - mg - xh * mgx) * inv;

@@ -476,7 +476,7 @@ impl Tape {
         ys: Scatter,
     ) -> Result<()> {
         g.eltwise_to(name, n, (x, xs, alpha), None, Act::None, y, ys)?;
-        let (x2, y2, label) = (x.clone(), y.clone(), d_name(&name));
+        let (x2, y2, label) = (x.clone(), y.clone(), d_name(name));
         self.push(&[x], &[y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -496,7 +496,7 @@ impl Tape {
         cols: usize,
     ) -> Result<Tensor> {
         let y = g.columns(name, x, c0, cols)?;
-        let (x2, y2, label) = (x.clone(), y.clone(), d_name(&name));
+        let (x2, y2, label) = (x.clone(), y.clone(), d_name(name));
         let xs = Gather {
             div: cols.max(1),
             stride: x.cols(),
@@ -531,7 +531,7 @@ impl Tape {
     /// a + b (same shape).
     pub fn add(&mut self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor) -> Result<Tensor> {
         let y = g.add(name, a, b)?;
-        let (a2, b2, y2, label) = (a.clone(), b.clone(), y.clone(), d_name(&name));
+        let (a2, b2, y2, label) = (a.clone(), b.clone(), y.clone(), d_name(name));
         self.push(&[a, b], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -545,7 +545,7 @@ impl Tape {
     /// [R, C] → [C, R].
     pub fn transpose(&mut self, g: &mut Graph, name: &str, x: &Tensor) -> Result<Tensor> {
         let y = g.transpose(name, x)?;
-        let (x2, y2, label) = (x.clone(), y.clone(), d_name(&name));
+        let (x2, y2, label) = (x.clone(), y.clone(), d_name(name));
         self.push(&[x], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -564,7 +564,7 @@ impl Tape {
         ln: &LayerNorm,
     ) -> Result<NormOut> {
         let out = g.layer_norm(name, x, Some(ln), 0.0)?;
-        let (x2, ln2, o2, label) = (x.clone(), ln.clone(), out.clone(), d_name(&name));
+        let (x2, ln2, o2, label) = (x.clone(), ln.clone(), out.clone(), d_name(name));
         self.push(&[x, &ln.weight, &ln.bias], &[&out.y], move |g, adj| {
             let Some(dy) = adj.of(&o2.y)? else {
                 return Ok(());
@@ -594,7 +594,7 @@ impl Tape {
         mode: SoftmaxMode,
     ) -> Result<Tensor> {
         let y = g.softmax(name, x, axis, mode)?;
-        let (x2, y2, label) = (x.clone(), y.clone(), d_name(&name));
+        let (x2, y2, label) = (x.clone(), y.clone(), d_name(name));
         self.push(&[x], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -617,7 +617,7 @@ impl Tape {
         r: Reparam,
     ) -> Result<Tensor> {
         let y = g.reparam(name, mu, ls, r)?;
-        let (mu2, ls2, y2, label) = (mu.clone(), ls.clone(), y.clone(), d_name(&name));
+        let (mu2, ls2, y2, label) = (mu.clone(), ls.clone(), y.clone(), d_name(name));
         self.push(&[mu, ls], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -655,7 +655,7 @@ impl Tape {
             s.clone(),
             cell.clone(),
             out.clone(),
-            d_name(&name),
+            d_name(name),
         );
         let mut inputs = with_params(u, &cell.ih);
         inputs.push(s);
@@ -702,7 +702,7 @@ impl Tape {
         accumulate: bool,
     ) -> Result<()> {
         g.mix(name, MixMode::Mix, s, w, x, y, accumulate)?;
-        let (s2, w2, x2, y2, label) = (*s, w.clone(), x.clone(), y.clone(), d_name(&name));
+        let (s2, w2, x2, y2, label) = (*s, w.clone(), x.clone(), y.clone(), d_name(name));
         self.push(&[w, x], &[y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -747,7 +747,7 @@ impl Tape {
             &y,
             0,
         )?;
-        let (u2, v2, y2, label) = (u.clone(), v.clone(), y.clone(), d_name(&name));
+        let (u2, v2, y2, label) = (u.clone(), v.clone(), y.clone(), d_name(name));
         self.push(&[u, v], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -811,7 +811,7 @@ impl Tape {
     /// y is x from here on for the gradient: the backward adds y's gradient to x's
     /// (bi-level's straight-through link from the last iteration to the initial slots).
     pub fn straight(&mut self, x: &Tensor, y: &Tensor, label: &str) {
-        let (x2, y2, label) = (x.clone(), y.clone(), d_name(&label));
+        let (x2, y2, label) = (x.clone(), y.clone(), d_name(label));
         self.push(&[x], &[y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());

@@ -633,7 +633,7 @@ impl<'c> Graph<'c> {
         if let Some((dx, acc)) = dx {
             Self::check_len(dx, rows * n, &op)?;
             self.rec.dispatch(
-                Dispatch::new(&NN_LAYERNORM_BWD)
+                self.row_kernel(&NN_LAYERNORM_BWD, &crate::kernels::NN_LAYERNORM_BWD_SUB)
                     .groups(grid(u32_of("rows", rows)?))
                     .bind("x", &x.buf)
                     .bind("stats", &stats.buf)

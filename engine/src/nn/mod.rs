@@ -88,7 +88,35 @@ crate::push_constants! {
         pub sa: f32,
         pub sb: f32,
         pub act: u32,
+        /// [`fast_div`] multipliers of y_div, a_div, a_mod, b_div, b_mod.
+        pub y_div_m: u32,
+        pub a_div_m: u32,
+        pub a_mod_m: u32,
+        pub b_div_m: u32,
+        pub b_mod_m: u32,
+        /// Their shifts, 5 bits each, y_div's lowest.
+        pub shifts: u32,
     }
+}
+
+/// Division by a uniform d without an integer divide (which CPU devices run lane by lane):
+/// i / d = umulhi(i, m) >> s when m > 0, i >> s when m = 0 (d a power of two, or d ≥ 2^31,
+/// which no index reaches), exact for every i < 2^31. With l = ⌈log₂ d⌉ and m =
+/// ⌈2^(31+l) / d⌉ < 2^32, the rounding error m·d − 2^(31+l) < d ≤ 2^l keeps
+/// ⌊i·m / 2^(31+l)⌋ = ⌊i / d⌋ for i < 2^31. Returns (m, s).
+pub fn fast_div(d: u32) -> Result<(u32, u32)> {
+    if d == 0 {
+        return Err(Error::Invalid("a gather or scatter divides by 0".into()));
+    }
+    if d >= 1 << 31 {
+        return Ok((0, 31));
+    }
+    if d.is_power_of_two() {
+        return Ok((0, d.trailing_zeros()));
+    }
+    let l = 32 - (d - 1).leading_zeros();
+    let m = (1u64 << (31 + l)).div_ceil(d as u64);
+    Ok((m as u32, l - 1))
 }
 
 crate::push_constants! {
@@ -1063,6 +1091,19 @@ impl<'c> Graph<'c> {
             None => (&self.dummy, Gather::identity(), 0.0),
         };
         let c = Gather::clamp_u32;
+        if n >= 1 << 31 {
+            return Err(Error::Invalid(format!(
+                "{op}: {n} elements, at most 2^31 − 1"
+            )));
+        }
+        let divs = [ys.div, a.1.div, a.1.modulo, gb.div, gb.modulo].map(c);
+        let mut magic = [0u32; 5];
+        let mut shifts = 0u32;
+        for (j, &d) in divs.iter().enumerate() {
+            let (m, sh) = fast_div(d)?;
+            magic[j] = m;
+            shifts |= sh << (5 * j);
+        }
         let push = EltwisePush {
             n: u32_of("n", n)?,
             off_y: u32_of("off_y", ys.off)?,
@@ -1081,6 +1122,12 @@ impl<'c> Graph<'c> {
             sa: a.2,
             sb,
             act: act.code(),
+            y_div_m: magic[0],
+            a_div_m: magic[1],
+            a_mod_m: magic[2],
+            b_div_m: magic[3],
+            b_mod_m: magic[4],
+            shifts,
         };
         self.rec.dispatch(
             Dispatch::new(&NN_ELTWISE)
@@ -1191,7 +1238,7 @@ impl<'c> Graph<'c> {
         if rows > 0 && n > 0 {
             let eps = ln.map(|l| l.eps).unwrap_or(eps);
             self.rec.dispatch(
-                Dispatch::new(&NN_LAYERNORM)
+                self.row_kernel(&NN_LAYERNORM, &crate::kernels::NN_LAYERNORM_SUB)
                     .groups(grid(u32_of("rows", rows)?))
                     .bind("x", &x.buf)
                     .bind("gamma", ln.map(|l| &l.weight.buf).unwrap_or(&self.dummy))
@@ -1209,6 +1256,23 @@ impl<'c> Graph<'c> {
             );
         }
         Ok(NormOut { y, stats })
+    }
+
+    /// A per-row kernel's dispatch: on CPU devices its `sub` variant, one subgroup per row
+    /// (no shared memory or barriers), else the 64-invocation workgroup.
+    pub(crate) fn row_kernel(
+        &self,
+        wide: &'static crate::kernel::KernelInfo,
+        sub: &'static crate::kernel::KernelInfo,
+    ) -> Dispatch {
+        let info = self.ctx.info();
+        if info.is_cpu() {
+            Dispatch::new(sub)
+                .spec("local_size_x", info.subgroup_size)
+                .full_subgroups()
+        } else {
+            Dispatch::new(wide)
+        }
     }
 
     /// Softmax (or normalisation) of x along `axis`, into a new tensor.
@@ -1709,8 +1773,48 @@ pub fn upload_linear(
 
 #[cfg(test)]
 mod tests {
-    use super::GemmTuning;
+    use super::{fast_div, GemmTuning};
     use crate::vk::tuning_tests::{refusals, with};
+
+    /// The shader's division (nn_eltwise.comp `nn_div`), replayed on the host.
+    fn div(i: u32, d: u32) -> u32 {
+        let (m, s) = fast_div(d).unwrap();
+        if m == 0 {
+            i >> s
+        } else {
+            (((i as u64 * m as u64) >> 32) as u32) >> s
+        }
+    }
+
+    #[test]
+    fn fast_division_is_exact_below_2_pow_31() {
+        let top = (1u32 << 31) - 1;
+        let mut ds: Vec<u32> = (1..=4100).collect();
+        ds.extend([
+            6143,
+            49_152,
+            98_304,
+            1_000_003,
+            (1 << 30) + 1,
+            top,
+            1 << 31,
+            u32::MAX,
+        ]);
+        for &d in &ds {
+            // Every i near a multiple of d at the small end, and the largest indices.
+            let mut is: Vec<u32> = (0..3 * d.min(5000)).collect();
+            is.extend((0..64).map(|j| top - j));
+            for q in [1u32, 7, 1000, top / d.max(1)] {
+                let base = q.saturating_mul(d);
+                let near = (0..3).filter_map(|o| base.checked_add(o)?.checked_sub(1));
+                is.extend(near.filter(|&i| i <= top));
+            }
+            for &i in &is {
+                assert_eq!(div(i, d), i / d, "{i} / {d}");
+            }
+        }
+        assert!(fast_div(0).is_err());
+    }
 
     #[test]
     fn gemm_variables_are_refused_by_name() {
