@@ -275,17 +275,7 @@ impl Adjoints {
     }
 
     pub fn linear(&self, l: &Linear) -> Result<LinearGrads> {
-        Ok(LinearGrads {
-            weight: l
-                .chunks
-                .iter()
-                .map(|(_, w)| self.param(w))
-                .collect::<Result<_>>()?,
-            bias: match &l.bias {
-                Some(b) => Some(self.param(b)?),
-                None => None,
-            },
-        })
+        super::train::linear_grads(l, |t| self.param(t))
     }
 
     fn ln(&self, l: &LayerNorm) -> Result<LayerNormGrads> {

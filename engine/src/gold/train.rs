@@ -193,6 +193,17 @@ pub struct GoldGrads {
     pub by_name: BTreeMap<String, Tensor>,
 }
 
+/// A linear layer's gradients, each tensor's from `of`.
+pub(super) fn linear_grads(
+    l: &Linear,
+    of: impl Fn(&Tensor) -> Result<Tensor>,
+) -> Result<LinearGrads> {
+    Ok(LinearGrads {
+        weight: l.chunks.iter().map(|(_, w)| of(w)).collect::<Result<_>>()?,
+        bias: l.bias.as_ref().map(&of).transpose()?,
+    })
+}
+
 impl GoldGrads {
     fn of(&self, t: &Tensor) -> Result<Tensor> {
         self.by_name
@@ -202,17 +213,7 @@ impl GoldGrads {
     }
 
     fn linear(&self, l: &Linear) -> Result<LinearGrads> {
-        Ok(LinearGrads {
-            weight: l
-                .chunks
-                .iter()
-                .map(|(_, w)| self.of(w))
-                .collect::<Result<_>>()?,
-            bias: match &l.bias {
-                Some(b) => Some(self.of(b)?),
-                None => None,
-            },
-        })
+        linear_grads(l, |t| self.of(t))
     }
 
     /// Appends zero fills of every gradient.
@@ -1299,6 +1300,7 @@ impl GoldTrainable {
                 // β_reg Σ (f_0 − F)² on the background decoder's features (the alpha
                 // column has no such term).
                 if let Some(d) = adj.dest_part(g, &acts.out_bck)? {
+                    // The feature columns of [N, F + 1], read and written alike.
                     let feat_of = Gather {
                         div: f,
                         stride: f + 1,
@@ -1307,13 +1309,6 @@ impl GoldTrainable {
                         off: 0,
                     };
                     let cols = Scatter::columns(f, f + 1, 0);
-                    let own = Gather {
-                        div: f,
-                        stride: f + 1,
-                        modulo: f,
-                        mstride: 1,
-                        off: 0,
-                    };
                     let dreg = g.tensor("gold.d.reg", &[n, f])?;
                     let breg = 2.0 * lw.beta_reg * scale;
                     g.eltwise(
@@ -1329,7 +1324,7 @@ impl GoldTrainable {
                         "gold.d.reg.cols",
                         n * f,
                         (&dreg, Gather::identity(), 1.0),
-                        Some((&d, own, 1.0)),
+                        Some((&d, feat_of, 1.0)),
                         Act::None,
                         &d,
                         cols,
