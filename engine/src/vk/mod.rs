@@ -252,6 +252,33 @@ fn kind_rank(t: vk::PhysicalDeviceType) -> u32 {
     }
 }
 
+/// What the default choice of a device reads.
+struct DeviceKey {
+    rank: u32,
+    api: u32,
+    driver_version: u32,
+    index: usize,
+    name: String,
+}
+
+/// The default device among usable ones: the best kind (`kind_rank`), and of two drivers
+/// for one device (a system lavapipe and the newer one `.ci/deps` registers beside it) the
+/// newer, by API version and then driver version (lavapipe reports driverVersion 1 in
+/// every release); otherwise the first listed. Returns its position in `keys`.
+fn pick_device(keys: &[DeviceKey]) -> Option<usize> {
+    let newest = |k: &DeviceKey| {
+        !keys.iter().any(|o| {
+            o.rank == k.rank
+                && o.name == k.name
+                && (o.api, o.driver_version, std::cmp::Reverse(o.index))
+                    > (k.api, k.driver_version, std::cmp::Reverse(k.index))
+        })
+    };
+    (0..keys.len())
+        .filter(|&i| newest(&keys[i]))
+        .min_by_key(|&i| (keys[i].rank, keys[i].index))
+}
+
 struct Candidate {
     pd: vk::PhysicalDevice,
     info: DeviceInfo,
@@ -574,16 +601,17 @@ impl Context {
             })
             .collect();
         c.retain(|c| c.features_ok.is_ok());
-        // Two drivers for one device (a system lavapipe and the newer one `.ci/deps`
-        // registers beside it): the newer, whose code generation is the faster.
-        c.sort_by_key(|c| {
-            let newer = std::cmp::Reverse((c.api, c.info.driver_version));
-            (c.rank, newer, c.info.index)
-        });
-        let mut seen = std::collections::HashSet::new();
-        c.retain(|c| seen.insert((c.rank, c.info.name.clone())));
-        c.sort_by_key(|c| (c.rank, c.info.index));
-        match c.into_iter().next() {
+        let keys: Vec<DeviceKey> = c
+            .iter()
+            .map(|c| DeviceKey {
+                rank: c.rank,
+                api: c.api,
+                driver_version: c.info.driver_version,
+                index: c.info.index,
+                name: c.info.name.clone(),
+            })
+            .collect();
+        match pick_device(&keys).map(|i| c.swap_remove(i)) {
             Some(best) => Ok((best.pd, best.info, best.queue_family)),
             None => Err(Error::NoDevice(if reasons.is_empty() {
                 String::new()
@@ -824,8 +852,50 @@ pub(crate) mod tuning_tests {
 #[cfg(test)]
 mod tests {
     use super::tuning_tests::{refusals, with};
-    use super::Tuning;
+    use super::{pick_device, DeviceKey, Tuning};
     use std::env::VarError;
+
+    fn key(rank: u32, api: u32, index: usize, name: &str) -> DeviceKey {
+        DeviceKey {
+            rank,
+            api,
+            driver_version: 1,
+            index,
+            name: name.into(),
+        }
+    }
+
+    #[test]
+    fn the_newer_of_two_drivers_of_one_device_is_picked() {
+        let (old, new) = (
+            ash::vk::make_api_version(0, 1, 3, 230),
+            ash::vk::make_api_version(0, 1, 4, 305),
+        );
+        let lvp = "llvmpipe (LLVM 15.0.6, 256 bits)";
+        assert_eq!(
+            pick_device(&[key(3, old, 0, lvp), key(3, new, 1, lvp)]),
+            Some(1)
+        );
+        assert_eq!(
+            pick_device(&[key(3, new, 0, lvp), key(3, old, 1, lvp)]),
+            Some(0)
+        );
+        // Equal drivers: the first listed.
+        assert_eq!(
+            pick_device(&[key(3, old, 0, lvp), key(3, old, 1, lvp)]),
+            Some(0)
+        );
+        // A GPU before any CPU, whatever the versions; distinct devices in listed order.
+        assert_eq!(
+            pick_device(&[key(3, new, 0, lvp), key(0, old, 1, "gpu")]),
+            Some(1)
+        );
+        assert_eq!(
+            pick_device(&[key(0, old, 0, "a"), key(0, new, 1, "b")]),
+            Some(0)
+        );
+        assert_eq!(pick_device(&[]), None);
+    }
 
     #[test]
     fn context_variables_are_refused_by_name() {
