@@ -789,10 +789,7 @@ pub fn decoder_input(
             let s = GemmShape::dense(k, 4, n, true, true);
             let all = tp.gemm_new(g, &s, w, grid, None, &[k, 4], "gold.dec.centres_all")?;
             let centres = g.tensor("gold.dec.centres", &[ko, 4])?;
-            let rows = Gather {
-                off: 4,
-                ..Gather::identity()
-            };
+            let rows = Gather::offset(4);
             let to = crate::nn::Scatter::contiguous(0);
             tp.copy(
                 g,

@@ -17,7 +17,7 @@ use std::rc::Rc;
 
 use super::train::{GoldGrads, Param, Product, WideLayer};
 use crate::error::{Error, Result};
-use crate::nn::backward::{LayerNormGrads, LinearGrads, MixMode, MixShape, Reparam};
+use crate::nn::backward::{Conv2dGrads, LayerNormGrads, LinearGrads, MixMode, MixShape, Reparam};
 use crate::nn::{
     Act, Conv2d, Gather, GemmShape, Graph, Gru, GruOut, LayerNorm, Linear, NormOut, Scatter,
     SoftmaxMode, Tensor,
@@ -257,16 +257,12 @@ impl Adjoints {
             ))
         })?;
         let from = gather_of(ys);
-        let whole = n == x.numel();
-        match self.dest(g, x)? {
+        match self.dest_cover(g, x, n == x.numel())? {
             None => Ok(()),
-            Some((dx, false)) if whole => {
+            Some((dx, false)) => {
                 g.eltwise_to(label, n, (dy, from, alpha), None, Act::None, &dx, into)
             }
-            Some((dx, acc)) => {
-                if !acc {
-                    g.rec.fill(&dx.buf, 0);
-                }
+            Some((dx, true)) => {
                 // In place: element i reads and writes the same place of dx.
                 let own = (&dx, gather_of(into), 1.0);
                 g.eltwise_to(label, n, (dy, from, alpha), Some(own), Act::None, &dx, into)
@@ -275,26 +271,13 @@ impl Adjoints {
     }
 
     pub fn linear(&self, l: &Linear) -> Result<LinearGrads> {
-        super::train::linear_grads(l, |t| self.param(t))
-    }
-
-    fn ln(&self, l: &LayerNorm) -> Result<LayerNormGrads> {
-        Ok(LayerNormGrads {
-            weight: self.param(&l.weight)?,
-            bias: self.param(&l.bias)?,
-        })
+        LinearGrads::of(l, |t| self.param(t))
     }
 }
 
 /// The gather reading what `s` wrote: the same index for every i.
 fn gather_of(s: Scatter) -> Gather {
-    Gather {
-        div: s.div,
-        stride: s.stride,
-        modulo: s.div,
-        mstride: 1,
-        off: s.off,
-    }
+    Gather::columns(s.div, s.stride, s.off)
 }
 
 /// The scatter writing where `x` read, for i < n; None when x reads an element twice.
@@ -487,13 +470,7 @@ impl Tape {
     ) -> Result<Tensor> {
         let y = g.columns(name, x, c0, cols)?;
         let (x2, y2, label) = (x.clone(), y.clone(), d_name(name));
-        let xs = Gather {
-            div: cols.max(1),
-            stride: x.cols(),
-            modulo: cols.max(1),
-            mstride: 1,
-            off: c0,
-        };
+        let xs = Gather::columns(cols, x.cols(), c0);
         self.push(&[x], &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -559,7 +536,7 @@ impl Tape {
             let Some(dy) = adj.of(&o2.y)? else {
                 return Ok(());
             };
-            let lg = adj.ln(&ln2)?;
+            let lg = LayerNormGrads::of(&ln2, |t| adj.param(t))?;
             let dx = adj.dest(g, &x2)?;
             g.layer_norm_backward(
                 &label,
@@ -775,13 +752,7 @@ impl Tape {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
             };
-            let cg = crate::nn::backward::Conv2dGrads {
-                weight: adj.param(&c2.weight)?,
-                bias: match &c2.bias {
-                    Some(b) => Some(adj.param(b)?),
-                    None => None,
-                },
-            };
+            let cg = Conv2dGrads::of(&c2, |t| adj.param(t))?;
             let dx = adj.dest(g, &x2)?;
             g.conv2d_backward(
                 &x2,

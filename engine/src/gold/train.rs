@@ -193,17 +193,6 @@ pub struct GoldGrads {
     pub by_name: BTreeMap<String, Tensor>,
 }
 
-/// A linear layer's gradients, each tensor's from `of`.
-pub(super) fn linear_grads(
-    l: &Linear,
-    of: impl Fn(&Tensor) -> Result<Tensor>,
-) -> Result<LinearGrads> {
-    Ok(LinearGrads {
-        weight: l.chunks.iter().map(|(_, w)| of(w)).collect::<Result<_>>()?,
-        bias: l.bias.as_ref().map(&of).transpose()?,
-    })
-}
-
 impl GoldGrads {
     fn of(&self, t: &Tensor) -> Result<Tensor> {
         self.by_name
@@ -213,7 +202,7 @@ impl GoldGrads {
     }
 
     fn linear(&self, l: &Linear) -> Result<LinearGrads> {
-        linear_grads(l, |t| self.of(t))
+        LinearGrads::of(l, |t| self.of(t))
     }
 
     /// Appends zero fills of every gradient.
@@ -725,13 +714,6 @@ impl WideGrads {
     }
 }
 
-fn tail(off: usize) -> Gather {
-    Gather {
-        off,
-        ..Gather::identity()
-    }
-}
-
 impl GoldTrainable {
     /// Uploads f32 weights for training: the `patch` backbone (the training forward makes
     /// its target) or `cached` (the caller gives each view's cached features).
@@ -1059,7 +1041,7 @@ impl GoldModel {
             t.copy(
                 g,
                 &p("slots.int"),
-                (&s_int, tail(int), 1.0),
+                (&s_int, Gather::offset(int), 1.0),
                 (k - 1) * int,
                 &slots,
                 Scatter::columns(int, slot, slot),
@@ -1067,7 +1049,7 @@ impl GoldModel {
             t.copy(
                 g,
                 &p("slots.ext"),
-                (&s_ext, tail(ext), 1.0),
+                (&s_ext, Gather::offset(ext), 1.0),
                 (k - 1) * ext,
                 &slots,
                 Scatter::columns(ext, slot, slot + int),
@@ -1114,7 +1096,7 @@ impl GoldModel {
         t.copy(
             g,
             "gold.logits",
-            (&logits, tail(c), 1.0),
+            (&logits, Gather::offset(c), 1.0),
             ko * c,
             &gamma,
             Scatter::contiguous(0),
@@ -1133,7 +1115,7 @@ impl GoldModel {
         t.copy(
             g,
             "gold.ext_obj",
-            (&s_ext, tail(ext), 1.0),
+            (&s_ext, Gather::offset(ext), 1.0),
             ko * ext,
             &ext_obj,
             Scatter::contiguous(0),
@@ -1301,13 +1283,7 @@ impl GoldTrainable {
                 // column has no such term).
                 if let Some(d) = adj.dest_part(g, &acts.out_bck)? {
                     // The feature columns of [N, F + 1], read and written alike.
-                    let feat_of = Gather {
-                        div: f,
-                        stride: f + 1,
-                        modulo: f,
-                        mstride: 1,
-                        off: 0,
-                    };
+                    let feat_of = Gather::columns(f, f + 1, 0);
                     let cols = Scatter::columns(f, f + 1, 0);
                     let dreg = g.tensor("gold.d.reg", &[n, f])?;
                     let breg = 2.0 * lw.beta_reg * scale;

@@ -273,6 +273,16 @@ pub struct LinearGrads {
     pub bias: Option<Tensor>,
 }
 
+impl LinearGrads {
+    /// Each parameter's gradient from `of`: a new tensor, or one already held.
+    pub fn of(l: &Linear, of: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Self> {
+        Ok(LinearGrads {
+            weight: l.chunks.iter().map(|(_, w)| of(w)).collect::<Result<_>>()?,
+            bias: l.bias.as_ref().map(&of).transpose()?,
+        })
+    }
+}
+
 /// Gradients of a [`Gru`]'s two linear maps.
 #[derive(Clone, Debug)]
 pub struct GruGrads {
@@ -287,6 +297,16 @@ pub struct LayerNormGrads {
     pub bias: Tensor,
 }
 
+impl LayerNormGrads {
+    /// Each parameter's gradient from `of`.
+    pub fn of(ln: &LayerNorm, of: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Self> {
+        Ok(LayerNormGrads {
+            weight: of(&ln.weight)?,
+            bias: of(&ln.bias)?,
+        })
+    }
+}
+
 /// Gradients of a [`Conv2d`]'s parameters.
 #[derive(Clone, Debug)]
 pub struct Conv2dGrads {
@@ -294,19 +314,25 @@ pub struct Conv2dGrads {
     pub bias: Option<Tensor>,
 }
 
+impl Conv2dGrads {
+    /// Each parameter's gradient from `of`.
+    pub fn of(c: &Conv2d, of: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Self> {
+        Ok(Conv2dGrads {
+            weight: of(&c.weight)?,
+            bias: c.bias.as_ref().map(&of).transpose()?,
+        })
+    }
+}
+
 impl<'c> Graph<'c> {
     /// Gradient tensors shaped like a linear layer's parameters (contents undefined).
     pub fn linear_grads(&self, l: &Linear) -> Result<LinearGrads> {
-        let weight = l
-            .chunks
-            .iter()
-            .map(|(_, w)| self.tensor(&format!("grad.{}", w.name), &w.shape))
-            .collect::<Result<Vec<_>>>()?;
-        let bias = match &l.bias {
-            Some(b) => Some(self.tensor(&format!("grad.{}", b.name), &b.shape)?),
-            None => None,
-        };
-        Ok(LinearGrads { weight, bias })
+        LinearGrads::of(l, |t| self.grad_tensor(t))
+    }
+
+    /// A tensor shaped like the parameter t, for its gradient.
+    fn grad_tensor(&self, t: &Tensor) -> Result<Tensor> {
+        self.tensor(&format!("grad.{}", t.name), &t.shape)
     }
 
     pub fn gru_grads(&self, g: &Gru) -> Result<GruGrads> {
@@ -317,20 +343,11 @@ impl<'c> Graph<'c> {
     }
 
     pub fn layer_norm_grads(&self, ln: &LayerNorm) -> Result<LayerNormGrads> {
-        Ok(LayerNormGrads {
-            weight: self.tensor(&format!("grad.{}", ln.weight.name), &ln.weight.shape)?,
-            bias: self.tensor(&format!("grad.{}", ln.bias.name), &ln.bias.shape)?,
-        })
+        LayerNormGrads::of(ln, |t| self.grad_tensor(t))
     }
 
     pub fn conv2d_grads(&self, c: &Conv2d) -> Result<Conv2dGrads> {
-        Ok(Conv2dGrads {
-            weight: self.tensor(&format!("grad.{}", c.weight.name), &c.weight.shape)?,
-            bias: match &c.bias {
-                Some(b) => Some(self.tensor(&format!("grad.{}", b.name), &b.shape)?),
-                None => None,
-            },
-        })
+        Conv2dGrads::of(c, |t| self.grad_tensor(t))
     }
 
     /// Records GEMMs into `out` one batch entry at a time when the output's batch stride

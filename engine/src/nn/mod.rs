@@ -407,6 +407,26 @@ impl Gather {
         }
     }
 
+    /// Element i reads element off + i.
+    pub fn offset(off: usize) -> Self {
+        Gather {
+            off,
+            ..Self::identity()
+        }
+    }
+
+    /// Element i reads column off + i % cols of row i / cols, rows `width` wide: what
+    /// [`Scatter::columns`] writes.
+    pub fn columns(cols: usize, width: usize, off: usize) -> Self {
+        Gather {
+            div: cols.max(1),
+            stride: width,
+            modulo: cols.max(1),
+            mstride: 1,
+            off,
+        }
+    }
+
     /// Element i reads element i % period (a row vector broadcast over rows).
     pub fn periodic(period: usize) -> Self {
         Gather {
@@ -1155,13 +1175,7 @@ impl<'c> Graph<'c> {
             )));
         }
         let y = self.tensor(name, &[rows, cols])?;
-        let g = Gather {
-            div: cols.max(1),
-            stride: width,
-            modulo: cols.max(1),
-            mstride: 1,
-            off: c0,
-        };
+        let g = Gather::columns(cols, width, c0);
         self.eltwise(name, rows * cols, (x, g, 1.0), None, Act::None, &y, 0)?;
         Ok(y)
     }
