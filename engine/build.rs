@@ -276,7 +276,9 @@ fn reflect(words: &[u32]) -> Result<Reflected, String> {
                 .collect();
             let nw = member_decorations(&module, block, Decoration::NonWritable).len() as u32;
             let nr = member_decorations(&module, block, Decoration::NonReadable).len() as u32;
-            let access = if var_decos.contains(&Decoration::NonWritable)
+            // Uniform texel buffers (descriptor type 4) are read-only by definition.
+            let access = if info.ty.0 == 4
+                || var_decos.contains(&Decoration::NonWritable)
                 || (nmembers > 0 && nw == nmembers)
             {
                 "Access::Read"

@@ -21,6 +21,17 @@
 // Variants `direct_p2*` (f32 shapes with even k, leading dimensions and offsets): each
 // per-lane load fetches two floats as one uint64_t, with 2 or 4 (`_r4`) rows per lane;
 // one variant per transpose pair.
+// Variant `direct_texels` (the default on CPU devices for f32 shapes aligned to 4 floats,
+// `GemmShape::texels`): A and B are bound as uniform texel buffers of RGBA32F texels and
+// read four floats per texelFetch. llvmpipe fetches a texel for all lanes at once with
+// vector gathers, where a storage-buffer load is a loop over the lanes, so this kernel
+// reads 4 floats per lane for the cost of one 64-bit per-lane load. Spec constants choose
+// the transposes and the tile: TEX_R (1, 2 or 4) rows per lane, TEX_C (4 or 8) columns per
+// lane, a (8·TEX_R) × (8·TEX_C) tile per workgroup; A's rows broadcast as in `direct`.
+// Each lane owns 4 adjacent columns per 32. Variant `direct_texels_c4` (C and a column
+// bias 4-aligned too) also writes C and reads the bias as RGBA32F texels: llvmpipe stores
+// one texel per lane where a storage buffer stores each float lane by lane, which cost a
+// quarter of a short-k product.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -39,6 +50,8 @@
 // @variant direct_p2_tb_r4: DIRECT=1 PAIR=1 A_PAIR_M=0 B_PAIR_K=1 P2_ROWS_PER_LANE=4
 // @variant direct_p2_ta_tb: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1 P2_ROWS_PER_LANE=2
 // @variant direct_p2_ta_tb_r4: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1 P2_ROWS_PER_LANE=4
+// @variant direct_texels: DIRECT=1 TEX=1
+// @variant direct_texels_c4: DIRECT=1 TEX=1 TEX_C4=1
 
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
@@ -67,13 +80,21 @@ layout(local_size_x = 64) in;
 // One SIMD vector of a 256-bit CPU device per workgroup; the tile is DIRECT_ROWS rows ×
 // DIRECT_LANES · DIRECT_COLS columns (the host's `DIRECT_TILE_M` / `DIRECT_TILE_N`).
 const uint DIRECT_LANES = 8u;
-#ifdef PAIR
+#ifdef TEX
+layout(constant_id = 0) const uint TEX_TA = 0u; // op(A) = Aᵀ
+layout(constant_id = 1) const uint TEX_TB = 0u; // op(B) = Bᵀ
+layout(constant_id = 2) const uint TEX_R = 4u;  // rows per lane: 1, 2 or 4 (4 with TEX_TA)
+layout(constant_id = 3) const uint TEX_C = 8u;  // columns per lane: 4 or 8
+const uint DIRECT_ROWS = TEX_R * DIRECT_LANES;
+#elif defined(PAIR)
 const uint P2_RPL = P2_ROWS_PER_LANE;
 const uint DIRECT_ROWS = P2_RPL * DIRECT_LANES;
 #else
 const uint DIRECT_ROWS = 2u * DIRECT_LANES; // two A loads per lane and k step
 #endif
+#ifndef TEX
 const uint DIRECT_COLS = 4u;
+#endif
 layout(local_size_x = 8) in;
 #else
 layout(local_size_x = 16, local_size_y = 16) in;
@@ -106,17 +127,27 @@ layout(push_constant) uniform Push {
     float alpha;
 } pc;
 
+#ifdef TEX
+layout(set = 0, binding = 0) uniform samplerBuffer a;                // RGBA32F texels
+layout(set = 0, binding = 1) uniform samplerBuffer b;
+#else
 layout(set = 0, binding = 0) readonly buffer A { A_T v[]; } a;       // op(A): [batch][m][k]
 layout(set = 0, binding = 1) readonly buffer B { B_T v[]; } b;       // op(B): [batch][k][n]
+#endif
+#ifdef TEX_C4
+layout(set = 0, binding = 2) uniform samplerBuffer bias;
+layout(set = 0, binding = 3, rgba32f) uniform imageBuffer c;
+#else
 layout(set = 0, binding = 2) readonly buffer Bias { float v[]; } bias; // [n] or [m]
 layout(set = 0, binding = 3) buffer C { float v[]; } c;              // [batch][m][n]
+#endif
 
 #if !defined(GEMV) && !defined(DIRECT)
 shared float s_a[KT][TILE + 1u];
 shared float s_b[KT][TILE + 1u];
 #endif
 
-#ifndef DIRECT
+#if !defined(DIRECT)
 float load_a(uint base, uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
         return 0.0;
@@ -134,6 +165,7 @@ float load_b(uint base, uint kk, uint col) {
 }
 #endif
 
+#ifndef TEX_C4
 float epilogue(float acc, uint row, uint col, uint ci) {
     float v = pc.alpha * acc;
     if ((pc.flags & FLAG_BIAS_COL) != 0u) {
@@ -147,6 +179,7 @@ float epilogue(float acc, uint row, uint col, uint ci) {
     }
     return nn_act(v, pc.act);
 }
+#endif
 
 #ifdef GEMV
 void main() {
@@ -163,6 +196,144 @@ void main() {
     }
     uint ci = pc.off_c + batch * pc.stride_c + col;
     c.v[ci] = epilogue(acc, 0u, col, ci);
+}
+#elif defined(TEX)
+// A step covers KQ values of k: 4 when an operand is read along k (A untransposed, or B
+// transposed: one texel holds 4 k of one row or column; the host checks k % 4 == 0),
+// otherwise 1 (each texel holds 4 adjacent rows of Aᵀ or 4 adjacent columns of B).
+const uint KQ = (TEX_TA == 0u || TEX_TB == 1u) ? 4u : 1u;
+
+// Output column of the lane's column slot j: its 4 adjacent columns of each 32 (one
+// texel of an untransposed B or of C).
+uint tex_col(uint col0, uint lane, uint j) {
+    return col0 + 4u * DIRECT_LANES * (j / 4u) + 4u * lane + j % 4u;
+}
+
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint row0 = gl_WorkGroupID.y * DIRECT_ROWS;
+    uint col0 = gl_WorkGroupID.x * (DIRECT_LANES * TEX_C);
+    uint lane = gl_LocalInvocationID.x;
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    // Texel indices (float index / 4; the host checks every term is a multiple of 4).
+    // Out-of-range rows and columns read a clamped in-range texel and are never stored.
+    int ia[TEX_R];
+    for (uint r = 0u; r < TEX_R; r++) {
+        uint row = row0 + TEX_R * lane + r;
+        ia[r] = TEX_TA == 1u ? int((base_a + min(row, pc.m - 4u)) / 4u)
+                             : int((base_a + min(row, pc.m - 1u) * pc.lda) / 4u);
+    }
+    int ib[TEX_C];
+    for (uint j = 0u; j < TEX_C; j++) {
+        uint col = tex_col(col0, lane, j);
+        ib[j] = TEX_TB == 1u ? int((base_b + min(col, pc.n - 1u) * pc.ldb) / 4u)
+                             : int((base_b + min(col - col % 4u, pc.n - 4u)) / 4u);
+    }
+    int lda4 = int(pc.lda / 4u), ldb4 = int(pc.ldb / 4u);
+    float acc[DIRECT_ROWS][TEX_C];
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        for (uint j = 0u; j < TEX_C; j++) {
+            acc[i][j] = 0.0;
+        }
+    }
+    uint steps = pc.k / KQ;
+    for (uint q = 0u; q < steps; q++) {
+        // ak[t][r]: the lane's row r at k = KQ·q + t; bk[t][j]: its column slot j.
+        float ak[KQ][TEX_R], bk[KQ][TEX_C];
+        if (TEX_TA == 1u) {
+            for (uint t = 0u; t < KQ; t++) {
+                vec4 v = texelFetch(a, ia[0] + int(KQ * q + t) * lda4);
+                for (uint r = 0u; r < TEX_R; r++) {
+                    ak[t][r] = v[r];
+                }
+            }
+        } else {
+            for (uint r = 0u; r < TEX_R; r++) {
+                vec4 v = texelFetch(a, ia[r] + int(q));
+                for (uint t = 0u; t < KQ; t++) {
+                    ak[t][r] = v[t];
+                }
+            }
+        }
+        if (TEX_TB == 1u) {
+            for (uint j = 0u; j < TEX_C; j++) {
+                vec4 v = texelFetch(b, ib[j] + int(q));
+                for (uint t = 0u; t < KQ; t++) {
+                    bk[t][j] = v[t];
+                }
+            }
+        } else {
+            for (uint t = 0u; t < KQ; t++) {
+                for (uint h = 0u; h < TEX_C / 4u; h++) {
+                    vec4 v = texelFetch(b, ib[4u * h] + int(KQ * q + t) * ldb4);
+                    for (uint c4 = 0u; c4 < 4u; c4++) {
+                        bk[t][4u * h + c4] = v[c4];
+                    }
+                }
+            }
+        }
+        for (uint t = 0u; t < KQ; t++) {
+            // subgroupBroadcast needs a constant lane: one line per lane I.
+#define TEX_ROW(I)                                                     \
+            for (uint r = 0u; r < TEX_R; r++) {                        \
+                float av = subgroupBroadcast(ak[t][r], I);             \
+                for (uint j = 0u; j < TEX_C; j++) {                    \
+                    acc[TEX_R * I + r][j] = fma(av, bk[t][j], acc[TEX_R * I + r][j]); \
+                }                                                      \
+            }
+            TEX_ROW(0u) TEX_ROW(1u) TEX_ROW(2u) TEX_ROW(3u)
+            TEX_ROW(4u) TEX_ROW(5u) TEX_ROW(6u) TEX_ROW(7u)
+#undef TEX_ROW
+        }
+    }
+    uint base_c = pc.off_c + batch * pc.stride_c;
+#ifdef TEX_C4
+    // Rows are uniform across the lanes, so a row bias is one texel's component.
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        uint row = row0 + i;
+        if (row >= pc.m) {
+            continue;
+        }
+        float row_bias = 0.0;
+        if ((pc.flags & FLAG_BIAS_ROW) != 0u) {
+            uint bi = pc.off_bias + row;
+            row_bias = texelFetch(bias, int(bi / 4u))[bi % 4u];
+        }
+        for (uint h = 0u; h < TEX_C / 4u; h++) {
+            uint col = tex_col(col0, lane, 4u * h);
+            if (col >= pc.n) { // n % 4 == 0: the texel is in or out whole
+                continue;
+            }
+            vec4 v = pc.alpha * vec4(acc[i][4u * h], acc[i][4u * h + 1u],
+                                     acc[i][4u * h + 2u], acc[i][4u * h + 3u]) + row_bias;
+            if ((pc.flags & FLAG_BIAS_COL) != 0u) {
+                v += texelFetch(bias, int((pc.off_bias + col) / 4u));
+            }
+            int ci = int((base_c + row * pc.ldc + col) / 4u);
+            if ((pc.flags & FLAG_ACCUMULATE) != 0u) {
+                v += imageLoad(c, ci);
+            }
+            imageStore(c, ci, vec4(nn_act(v.x, pc.act), nn_act(v.y, pc.act),
+                                   nn_act(v.z, pc.act), nn_act(v.w, pc.act)));
+        }
+    }
+#else
+    for (uint i = 0u; i < DIRECT_ROWS; i++) {
+        uint row = row0 + i;
+        if (row >= pc.m) {
+            continue;
+        }
+        for (uint j = 0u; j < TEX_C; j++) {
+            uint col = tex_col(col0, lane, j);
+            if (col >= pc.n) {
+                continue;
+            }
+            uint ci = base_c + row * pc.ldc + col;
+            c.v[ci] = epilogue(acc[i][j], row, col, ci);
+        }
+    }
+#endif
 }
 #elif defined(PAIR)
 // The `direct` kernel reading its operands two floats per 64-bit load, for f32 shapes

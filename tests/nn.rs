@@ -48,6 +48,7 @@ fn check_gemm(ctx: &Context, s: &GemmShape, dtype: (DType, DType), seed: u64) ->
     [
         GemmKernel::Tiled,
         GemmKernel::Direct,
+        GemmKernel::DirectBuffers,
         GemmKernel::DirectScalar,
     ]
     .into_iter()
@@ -62,11 +63,31 @@ fn check_gemm_with(
     seed: u64,
     kernel: GemmKernel,
 ) -> f64 {
+    check_gemm_variant(ctx, s, dtype, seed, kernel, None)
+}
+
+/// [`check_gemm_with`], also asserting which variant ran when `want` names one.
+fn check_gemm_variant(
+    ctx: &Context,
+    s: &GemmShape,
+    dtype: (DType, DType),
+    seed: u64,
+    kernel: GemmKernel,
+    want: Option<&str>,
+) -> f64 {
     let mut rr = rng(seed);
     let (ea, eb, ec) = s.extents();
     let mut a = randv(&mut rr, ea.max(1));
     let mut b = randv(&mut rr, eb.max(1));
-    let bias = randv(&mut rr, s.m.max(s.n) + s.off_bias + 1);
+    // Exactly as long as the product reads: the texel variants' views end at a buffer's
+    // last whole texel, so a bias's tail must be within their reach.
+    let bias_len = s.off_bias
+        + match s.bias {
+            Some(BiasAxis::Cols) => s.n,
+            Some(BiasAxis::Rows) => s.m,
+            None => 0,
+        };
+    let bias = randv(&mut rr, bias_len.max(1));
     let c0 = randv(&mut rr, ec.max(1));
     if dtype.0 == DType::F16 {
         a = round_f16(&a);
@@ -81,6 +102,10 @@ fn check_gemm_with(
     let tbias = g.input("test.bias", &[bias.len()], &bias).unwrap();
     let tc = g.input("test.c", &[c0.len()], &c0).unwrap();
     let bias_t = s.bias.map(|_| &tbias);
+    if let Some(want) = want {
+        let got = g.gemm_kernel(s, &ta, &tb, bias_t, &tc).unwrap();
+        assert_eq!(got, want, "{s:?}");
+    }
     g.gemm(s, &ta, &tb, bias_t, &tc, "test").unwrap();
     run_graph(ctx, g);
     let got = tc.download(ctx).unwrap();
@@ -140,6 +165,135 @@ fn gemm_matches_reference() {
         }
     }
     eprintln!("gemm f32 worst {worst:.2e}");
+    finish(ctx);
+}
+
+/// The texel-buffer variants (`direct_texels*`, CPU devices): 4-aligned shapes ±1 around
+/// their tiles (8, 16 or 32 rows by 32 or 64 columns), every transpose pair, bias axis,
+/// accumulation, batches with strides and offsets, and C or the bias off the 4-float grid
+/// (the variant reading texels but storing floats).
+#[test]
+fn gemm_texels_match_reference() {
+    let ctx = context();
+    if !ctx.info().is_cpu() {
+        eprintln!("skipped: the texel GEMM runs on CPU devices only");
+        return finish(ctx);
+    }
+    let mut worst = 0.0f64;
+    let mut case = 5000u64;
+    for (m, n, k) in [
+        (4, 4, 4),
+        (8, 32, 4),
+        (12, 28, 8),
+        (16, 36, 12),
+        (20, 64, 4),
+        (32, 60, 16),
+        (36, 68, 8),
+        (64, 128, 132),
+        // m off the grid (untransposed A only): a row bias in the tail of its buffer.
+        (5, 64, 400),
+        (9, 8, 4),
+        (33, 36, 12),
+    ] {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            if ta && m % 4 != 0 {
+                continue;
+            }
+            for (bias, acc, act) in [
+                (None, false, Act::None),
+                (Some(BiasAxis::Cols), true, Act::Relu),
+                (Some(BiasAxis::Rows), false, Act::Gelu),
+            ] {
+                let mut s = GemmShape::dense(m, n, k, ta, tb);
+                s.bias = bias;
+                s.accumulate = acc;
+                s.act = act;
+                s.alpha = 0.75;
+                assert!(s.texels() && s.texels_c(), "{s:?}");
+                case += 1;
+                let dt = (DType::F32, DType::F32);
+                // A row bias of m % 4 floats ends in a partial texel: float stores.
+                let want = Some(if bias == Some(BiasAxis::Rows) && m % 4 != 0 {
+                    "nn_gemm_direct_texels"
+                } else {
+                    "nn_gemm_direct_texels_c4"
+                });
+                let e = check_gemm_variant(&ctx, &s, dt, case, GemmKernel::Direct, want);
+                assert!(
+                    e <= GEMM_RTOL,
+                    "{m}x{n}x{k} ta={ta} tb={tb} {bias:?}: {e:.2e}"
+                );
+                worst = worst.max(e);
+                // C one float off the texel grid: texel reads, float stores.
+                s.off_c = 1;
+                let want = Some("nn_gemm_direct_texels");
+                let e = check_gemm_variant(&ctx, &s, dt, case + 100, GemmKernel::Direct, want);
+                assert!(
+                    e <= GEMM_RTOL,
+                    "{m}x{n}x{k} ta={ta} tb={tb} off_c 1: {e:.2e}"
+                );
+                worst = worst.max(e);
+            }
+        }
+    }
+    // Batched, strided and offset operands on the texel grid, then a column bias off it.
+    let mut s = GemmShape::dense(33, 40, 8, false, true);
+    s.batch = 3;
+    s.lda = 3 * 8;
+    s.ldb = 3 * 8;
+    s.stride_a = 8;
+    s.stride_b = 8;
+    s.off_a = 4;
+    s.off_b = 8;
+    s.ldc = 44;
+    s.stride_c = 33 * 44;
+    s.off_c = 12;
+    s.bias = Some(BiasAxis::Cols);
+    s.off_bias = 4;
+    let dt = (DType::F32, DType::F32);
+    let e = check_gemm_variant(
+        &ctx,
+        &s,
+        dt,
+        7001,
+        GemmKernel::Direct,
+        Some("nn_gemm_direct_texels_c4"),
+    );
+    assert!(e <= GEMM_RTOL, "batched texels: {e:.2e}");
+    s.off_bias = 3;
+    let e = check_gemm_variant(
+        &ctx,
+        &s,
+        dt,
+        7002,
+        GemmKernel::Direct,
+        Some("nn_gemm_direct_texels"),
+    );
+    assert!(e <= GEMM_RTOL, "batched texels, bias off the grid: {e:.2e}");
+    // Off the grid in A (k = 6 along an untransposed A): the two-floats-per-load variant.
+    let s = GemmShape::dense(32, 64, 6, false, true);
+    assert!(!s.texels() && s.pairs());
+    let e = check_gemm_variant(
+        &ctx,
+        &s,
+        dt,
+        7003,
+        GemmKernel::Direct,
+        Some("nn_gemm_direct_p2_tb_r4"),
+    );
+    assert!(e <= GEMM_RTOL, "k = 6: {e:.2e}");
+    // The texel variants off: storage-buffer reads at a texel-aligned shape.
+    let s = GemmShape::dense(32, 64, 8, false, true);
+    let e = check_gemm_variant(
+        &ctx,
+        &s,
+        dt,
+        7004,
+        GemmKernel::DirectBuffers,
+        Some("nn_gemm_direct_p2_tb_r4"),
+    );
+    assert!(e <= GEMM_RTOL, "buffers: {e:.2e}");
+    eprintln!("gemm texels worst {worst:.2e}");
     finish(ctx);
 }
 

@@ -64,7 +64,7 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             ctx.info().name
         );
         println!(
-            "{:<22} {:>16} {:>8} {:>10} {:>8} {:>12}",
+            "{:<22} {:>16} {:>11} {:>10} {:>8} {:>12}",
             "shape", "m x n x k", "storage", "GFLOP/s", "% peak", "CPU GFLOP/s"
         );
     }
@@ -76,19 +76,31 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
         let want = cpu_gemm(&a, &b, m, n, k);
         let cpu_secs = t.elapsed().as_secs_f64();
         let flops = 2.0 * (m * n * k) as f64;
-        for (storage, da, db, scalar) in [
-            ("f32", DType::F32, DType::F32, false),
-            // The baseline of the 64-bit-load `direct_p2` kernels, where they apply.
-            ("f32 1/load", DType::F32, DType::F32, true),
-            ("f16", DType::F16, DType::F16, false),
-            ("f32/f16w", DType::F32, DType::F16, false),
+        for (storage, da, db, kernel) in [
+            ("f32", DType::F32, DType::F32, None),
+            // The baselines of the texel-buffer kernels (storage buffers, two floats per
+            // load) and of the 64-bit-load `direct_p2` ones, where they apply.
+            (
+                "f32 buffers",
+                DType::F32,
+                DType::F32,
+                Some(GemmKernel::DirectBuffers),
+            ),
+            (
+                "f32 1/load",
+                DType::F32,
+                DType::F32,
+                Some(GemmKernel::DirectScalar),
+            ),
+            ("f16", DType::F16, DType::F16, None),
+            ("f32/f16w", DType::F32, DType::F16, None),
         ] {
             let mut g = Graph::new(&ctx)?;
-            if scalar {
+            if let Some(kernel) = kernel {
                 if !ctx.info().is_cpu() {
                     continue;
                 }
-                g.set_gemm_kernel(GemmKernel::DirectScalar);
+                g.set_gemm_kernel(kernel);
             }
             let ta = upload(&ctx, "bench.a", &[m, k], &a, da)?;
             let tb = upload(&ctx, "bench.b", &[n, k], &b, db)?;
@@ -131,7 +143,7 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             let gf = flops / secs / 1e9;
             if !as_json {
                 println!(
-                    "{label:<22} {:>16} {storage:>8} {gf:>10.2} {:>7.1}% {:>12.2}",
+                    "{label:<22} {:>16} {storage:>11} {gf:>10.2} {:>7.1}% {:>12.2}",
                     format!("{m}x{n}x{k}"),
                     100.0 * gf / peak,
                     flops / cpu_secs / 1e9

@@ -11,15 +11,16 @@ pub mod backward;
 pub mod random;
 
 use crate::error::{Error, Result};
+use crate::kernel::KernelInfo;
 use crate::kernels::{
     NN_DEPTHWISE, NN_ELTWISE, NN_GEMM, NN_GEMM_DIRECT, NN_GEMM_DIRECT_F16, NN_GEMM_DIRECT_P2,
     NN_GEMM_DIRECT_P2_R4, NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_R4, NN_GEMM_DIRECT_P2_TA_TB,
-    NN_GEMM_DIRECT_P2_TA_TB_R4, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_P2_TB_R4, NN_GEMM_DIRECT_WF16,
-    NN_GEMM_F16, NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE,
-    NN_SOFTMAX,
+    NN_GEMM_DIRECT_P2_TA_TB_R4, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_P2_TB_R4,
+    NN_GEMM_DIRECT_TEXELS, NN_GEMM_DIRECT_TEXELS_C4, NN_GEMM_DIRECT_WF16, NN_GEMM_F16,
+    NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
 };
 use crate::recording::{grid, Dispatch, Recording};
-use crate::vk::{Buffer, Context, MemoryLocation};
+use crate::vk::{Buffer, Context, MemoryLocation, TEXEL_BYTES};
 
 crate::push_constants! {
     /// Mirror of `Push` in kernels/nn_gemm.comp.
@@ -320,6 +321,29 @@ impl GemmShape {
             && even(&[self.ldb, self.stride_b, self.off_b])
             && (!self.trans_a || self.m.is_multiple_of(2))
             && (self.trans_b || self.n.is_multiple_of(2))
+    }
+
+    /// Whether the `direct_texels` variant of nn_gemm.comp can run this shape: it reads A
+    /// and B as RGBA32F texels, so every texel it fetches must hold 4 floats of one row
+    /// or column. The leading dimensions, batch strides and offsets of A and B must be
+    /// multiples of 4, and so must the axis each reads along the texel: k for an
+    /// untransposed A or a transposed B, m for a transposed A, n for an untransposed B.
+    pub fn texels(&self) -> bool {
+        let four = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
+        self.k > 0
+            && four(&[self.lda, self.stride_a, self.off_a])
+            && four(&[self.ldb, self.stride_b, self.off_b])
+            && four(&[if self.trans_a { self.m } else { self.k }])
+            && four(&[if self.trans_b { self.k } else { self.n }])
+    }
+
+    /// Whether `direct_texels_c4` can also write C (and read a column bias) as RGBA32F
+    /// texels: C's leading dimension, batch stride, offset and n, and a column bias's
+    /// offset, multiples of 4, so that no texel straddles two rows.
+    pub fn texels_c(&self) -> bool {
+        let four = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
+        four(&[self.ldc, self.stride_c, self.off_c, self.n])
+            && (self.bias != Some(BiasAxis::Cols) || self.off_bias.is_multiple_of(4))
     }
 
     /// A single dense product op(A) [m×k] · op(B) [k×n] → C [m×n] with packed leading
@@ -696,6 +720,9 @@ pub struct Graph<'c> {
     /// Whether `direct` f32 GEMMs of even shapes use the 64-bit-load `direct_p2`
     /// variants (they need shaderInt64).
     direct_pairs: bool,
+    /// Whether `direct` f32 GEMMs of 4-aligned shapes read texel buffers
+    /// (`direct_texels`).
+    direct_texels: bool,
     tuning: GemmTuning,
 }
 
@@ -709,20 +736,33 @@ const GEMV_DIRECT_WORK: usize = 1 << 16;
 /// Invocations of one `direct` workgroup (`DIRECT_LANES`).
 const DIRECT_LANES: u32 = 8;
 
+/// A GEMM's kernel variant, output tile (rows, columns per workgroup) and
+/// specialization constants.
+struct GemmPlan {
+    kernel: &'static KernelInfo,
+    tile: (usize, usize),
+    spec: Vec<(&'static str, u32)>,
+}
+
 /// Which `nn_gemm` family a graph records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum GemmKernel {
-    /// `direct` on CPU devices, `tiled` on GPUs; `SAGO_GEMM=direct|tiled` overrides, and
-    /// `SAGO_GEMM_PAIRS=0` keeps `direct` at one float per load.
+    /// `direct` on CPU devices, `tiled` on GPUs; `SAGO_GEMM=direct|tiled` overrides,
+    /// `SAGO_GEMM_PAIRS=0` keeps `direct` at one float per load and
+    /// `SAGO_GEMM_TEXELS=0` off texel buffers.
     #[default]
     Auto,
     /// Shared-memory staging of 64×16 / 16×64 slabs (GPUs).
     Tiled,
-    /// Operands read straight from the buffers (CPU devices), two floats per load where
-    /// the shape is even ([`GemmShape::pairs`]).
+    /// Operands read straight from the buffers (CPU devices): as RGBA32F texels where the
+    /// shape is 4-aligned ([`GemmShape::texels`]), else two floats per load where it is
+    /// even ([`GemmShape::pairs`]).
     Direct,
     /// `direct` with one float per load at every shape (tests and benchmarks compare).
     DirectScalar,
+    /// `direct` reading storage buffers only (two floats per load where even): the
+    /// texel-buffer variant off (tests and benchmarks compare).
+    DirectBuffers,
 }
 
 /// The GEMM's tuning variables, read when a [`Graph`] is made; `None`: unset, the
@@ -734,6 +774,8 @@ pub struct GemmTuning {
     /// `SAGO_GEMM_PAIRS=0|1`: the direct GEMM's two-floats-per-load variants off or on
     /// (on where the device has shaderInt64).
     pub pairs: Option<bool>,
+    /// `SAGO_GEMM_TEXELS=0|1`: the direct GEMM's texel-buffer variant off or on (on).
+    pub texels: Option<bool>,
 }
 
 impl GemmTuning {
@@ -751,6 +793,7 @@ impl GemmTuning {
                 _ => None,
             })?,
             pairs: crate::tuning_var(var, "SAGO_GEMM_PAIRS", "0 or 1", &crate::flag_value)?,
+            texels: crate::tuning_var(var, "SAGO_GEMM_TEXELS", "0 or 1", &crate::flag_value)?,
         })
     }
 }
@@ -766,6 +809,7 @@ impl<'c> Graph<'c> {
             words: None,
             direct_gemm: Self::resolve_gemm(ctx, &tuning, GemmKernel::Auto),
             direct_pairs: Self::resolve_pairs(ctx, &tuning, GemmKernel::Auto),
+            direct_texels: Self::resolve_texels(&tuning, GemmKernel::Auto),
             tuning,
         })
     }
@@ -847,6 +891,16 @@ impl<'c> Graph<'c> {
     pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
         self.direct_gemm = Self::resolve_gemm(self.ctx, &self.tuning, k);
         self.direct_pairs = Self::resolve_pairs(self.ctx, &self.tuning, k);
+        self.direct_texels = Self::resolve_texels(&self.tuning, k);
+    }
+
+    /// Whether `direct` f32 GEMMs of 4-aligned shapes may use `direct_texels`
+    /// (RGBA32F uniform texel buffers are a format every Vulkan device supports).
+    fn resolve_texels(t: &GemmTuning, k: GemmKernel) -> bool {
+        match k {
+            GemmKernel::DirectScalar | GemmKernel::DirectBuffers => false,
+            _ => t.texels.unwrap_or(true),
+        }
     }
 
     /// Whether `direct` f32 GEMMs of even shapes may use the `direct_p2` variants.
@@ -865,33 +919,51 @@ impl<'c> Graph<'c> {
         let possible = ctx.info().subgroup_size >= DIRECT_LANES;
         possible
             && match k {
-                GemmKernel::Direct | GemmKernel::DirectScalar => true,
+                GemmKernel::Direct | GemmKernel::DirectScalar | GemmKernel::DirectBuffers => true,
                 GemmKernel::Tiled => false,
                 GemmKernel::Auto => t.direct.unwrap_or(ctx.info().is_cpu()),
             }
     }
 
-    /// Records one batched GEMM into existing tensors.
-    pub fn gemm(
-        &mut self,
+    /// The kernel variant [`Graph::gemm`] records for a product (tests check which).
+    pub fn gemm_kernel(
+        &self,
         s: &GemmShape,
         a: &Tensor,
         b: &Tensor,
         bias: Option<&Tensor>,
         c: &Tensor,
-        label: &str,
-    ) -> Result<()> {
-        let op = format!("gemm `{label}`");
-        let (ea, eb, ec) = s.extents();
-        if ec == 0 {
-            return Ok(());
-        }
-        Self::check_len(a, ea, &op)?;
-        Self::check_len(b, eb, &op)?;
-        Self::check_len(c, ec, &op)?;
-        Self::check_f32(c, &op)?;
+    ) -> Result<&'static str> {
+        Ok(self.gemm_plan(s, a, b, bias, c, "gemm")?.kernel.name)
+    }
+
+    /// Chooses the GEMM's kernel variant, its output tile and specialization.
+    fn gemm_plan(
+        &self,
+        s: &GemmShape,
+        a: &Tensor,
+        b: &Tensor,
+        bias: Option<&Tensor>,
+        c: &Tensor,
+        op: &str,
+    ) -> Result<GemmPlan> {
         let direct = self.direct_gemm;
         let f32s = a.dtype == DType::F32 && b.dtype == DType::F32;
+        // The texel-buffer variant (f32 only), where each buffer fits a view and the
+        // floats the product reads or writes lie in its whole texels (a view ends at the
+        // last whole one).
+        let max_texels = self.ctx.info().max_texel_buffer_elements;
+        let fits = |t: &Buffer, floats: usize| {
+            let texels = t.size() / TEXEL_BYTES;
+            texels <= max_texels && floats as u64 <= texels * (TEXEL_BYTES / 4)
+        };
+        let (ea, eb, ec) = s.extents();
+        let tex = direct
+            && f32s
+            && self.direct_texels
+            && s.texels()
+            && fits(&a.buf, ea)
+            && fits(&b.buf, eb);
         // The two-floats-per-load `direct_p2` variants (f32 only).
         let p2 = direct && f32s && self.direct_pairs && s.pairs();
         // A single f32 output row: the GEMV variant (one invocation per column), except
@@ -900,12 +972,35 @@ impl<'c> Graph<'c> {
         // on one CPU thread; the 16-row tile wastes 15 rows but loads 3 times per 4
         // useful FMAs: 3× faster there (`sago-bench gold-train --labels`), a little
         // slower on 64 × 64 products, hence the size threshold.
-        let gemv = s.m == 1 && f32s && !(p2 && s.n * s.k >= GEMV_DIRECT_WORK);
+        let gemv = s.m == 1 && f32s && !((tex || p2) && s.n * s.k >= GEMV_DIRECT_WORK);
+        let tex = tex && !gemv;
+        let bias_buf = bias.map(|t| &t.buf).unwrap_or(&self.dummy);
+        let bias_floats = s.off_bias
+            + match s.bias {
+                Some(BiasAxis::Cols) => s.n,
+                Some(BiasAxis::Rows) => s.m,
+                None => 0,
+            };
+        let tex_c = tex && s.texels_c() && fits(&c.buf, ec) && fits(bias_buf, bias_floats);
+        // `direct_texels`' tile: rows per lane (4 with a transposed A, whose texels hold
+        // 4 rows) and columns per lane. Fewer rows and columns waste less of short or
+        // narrow products; the largest tile was fastest at GOLD's wide ones (`sago-bench
+        // gemm`).
+        let tex_r = if s.trans_a || s.m > 16 {
+            4
+        } else if s.m > 8 {
+            2
+        } else {
+            1
+        };
+        let tex_cols = if s.n > 32 { 8 } else { 4 };
         // Four rows per lane halve the A loads per FMA again but waste half of a 32-row
         // tile on the short products (slots × features).
         let pair_rows = if s.m > DIRECT_TILE_M { 4 } else { 2 };
-        let kernel = match (a.dtype, b.dtype) {
+        let kernel: &'static KernelInfo = match (a.dtype, b.dtype) {
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
+            (DType::F32, DType::F32) if tex_c => &NN_GEMM_DIRECT_TEXELS_C4,
+            (DType::F32, DType::F32) if tex => &NN_GEMM_DIRECT_TEXELS,
             (DType::F32, DType::F32) if p2 => {
                 match (s.trans_a, s.trans_b, pair_rows == 4) {
                     (false, false, false) => &NN_GEMM_DIRECT_P2,
@@ -930,6 +1025,47 @@ impl<'c> Graph<'c> {
                 )))
             }
         };
+        let lanes = DIRECT_LANES as usize;
+        let (tile, spec) = if tex {
+            // The variant's DIRECT_ROWS and its columns.
+            let spec = vec![
+                ("TEX_TA", s.trans_a as u32),
+                ("TEX_TB", s.trans_b as u32),
+                ("TEX_R", tex_r as u32),
+                ("TEX_C", tex_cols as u32),
+            ];
+            ((tex_r * lanes, tex_cols * lanes), spec)
+        } else if direct && !gemv && p2 {
+            ((pair_rows * lanes, DIRECT_TILE_N), vec![])
+        } else if direct && !gemv {
+            ((DIRECT_TILE_M, DIRECT_TILE_N), vec![])
+        } else {
+            // `tiled`'s 64 × 64 tile; `gemv`'s 64 columns of one row.
+            ((64, 64), vec![])
+        };
+        Ok(GemmPlan { kernel, tile, spec })
+    }
+
+    /// Records one batched GEMM into existing tensors.
+    pub fn gemm(
+        &mut self,
+        s: &GemmShape,
+        a: &Tensor,
+        b: &Tensor,
+        bias: Option<&Tensor>,
+        c: &Tensor,
+        label: &str,
+    ) -> Result<()> {
+        let op = format!("gemm `{label}`");
+        let (ea, eb, ec) = s.extents();
+        if ec == 0 {
+            return Ok(());
+        }
+        Self::check_len(a, ea, &op)?;
+        Self::check_len(b, eb, &op)?;
+        Self::check_len(c, ec, &op)?;
+        Self::check_f32(c, &op)?;
+        let plan = self.gemm_plan(s, a, b, bias, c, &op)?;
         if s.bias.is_some() != bias.is_some() {
             return Err(Error::Invalid(format!(
                 "{op}: a bias axis needs a bias tensor and the reverse"
@@ -979,20 +1115,10 @@ impl<'c> Graph<'c> {
         u32_of("A extent", ea)?;
         u32_of("B extent", eb)?;
         u32_of("C extent", ec)?;
-        let (gx, gy) = if direct && !gemv {
-            let tile_m = if p2 {
-                pair_rows * DIRECT_LANES as usize // the variant's DIRECT_ROWS
-            } else {
-                DIRECT_TILE_M
-            };
-            (
-                s.n.div_ceil(DIRECT_TILE_N) as u32,
-                s.m.div_ceil(tile_m) as u32,
-            )
-        } else {
-            (s.n.div_ceil(64) as u32, s.m.div_ceil(64) as u32)
-        };
-        debug_assert!(!gemv || gy == 1);
+        let (gx, gy) = (
+            s.n.div_ceil(plan.tile.1) as u32,
+            s.m.div_ceil(plan.tile.0) as u32,
+        );
         let lim = self.ctx.info().max_workgroup_count;
         if gx > lim[0] || gy > lim[1] {
             return Err(Error::Invalid(format!(
@@ -1001,8 +1127,12 @@ impl<'c> Graph<'c> {
             )));
         }
         let bias_buf = bias.map(|t| &t.buf).unwrap_or(&self.dummy);
+        let mut dispatch = Dispatch::new(plan.kernel);
+        for (name, v) in plan.spec {
+            dispatch = dispatch.spec(name, v);
+        }
         self.rec.dispatch(
-            Dispatch::new(kernel)
+            dispatch
                 .groups([gx, gy, batch])
                 .bind("a", &a.buf)
                 .bind("b", &b.buf)

@@ -12,7 +12,7 @@ mod pipeline;
 mod program;
 
 pub use memory::{Buffer, BufferSlice, MemoryLocation};
-pub use program::Program;
+pub use program::{Program, TEXEL_BYTES};
 
 use std::collections::{BTreeMap, HashMap};
 use std::ffi::{c_void, CStr};
@@ -51,6 +51,9 @@ pub struct DeviceInfo {
     pub max_storage_buffer_range: u64,
     pub max_allocation_size: u64,
     pub min_storage_offset_alignment: u64,
+    /// maxTexelBufferElements: the texels one uniform texel buffer view may span.
+    pub max_texel_buffer_elements: u64,
+    pub min_texel_offset_alignment: u64,
     pub max_push_constants: u32,
     pub shader_float16: bool,
     pub storage_16bit: bool,
@@ -413,6 +416,8 @@ unsafe fn describe(
             m3.max_memory_allocation_size
         },
         min_storage_offset_alignment: limits.min_storage_buffer_offset_alignment,
+        max_texel_buffer_elements: limits.max_texel_buffer_elements as u64,
+        min_texel_offset_alignment: limits.min_texel_buffer_offset_alignment,
         max_push_constants: limits.max_push_constants_size,
         shader_float16: f12.shader_float16 == vk::TRUE,
         storage_16bit: f11.storage_buffer16_bit_access == vk::TRUE,

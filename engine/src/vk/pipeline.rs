@@ -58,7 +58,10 @@ pub(crate) fn resolve_spec(
 pub(crate) fn descriptor_type(k: &KernelInfo, t: u32) -> Result<vk::DescriptorType> {
     let t = vk::DescriptorType::from_raw(t as i32);
     match t {
-        vk::DescriptorType::STORAGE_BUFFER | vk::DescriptorType::UNIFORM_BUFFER => Ok(t),
+        vk::DescriptorType::STORAGE_BUFFER
+        | vk::DescriptorType::UNIFORM_BUFFER
+        | vk::DescriptorType::UNIFORM_TEXEL_BUFFER
+        | vk::DescriptorType::STORAGE_TEXEL_BUFFER => Ok(t),
         other => Err(kernel_err(
             k,
             format!("descriptor type {other:?} is not supported"),

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex};
 
 use ash::vk;
 
-use super::memory::{Buffer, MemoryLocation};
+use super::memory::{Buffer, BufferSlice, MemoryLocation};
 use super::pipeline::{self, resolve_spec, Key};
 use super::{Context, Shared};
 use crate::error::{Error, Result, VkResultExt};
@@ -119,10 +119,45 @@ pub struct Program {
     labels: Vec<(String, u64)>,
     readbacks: Vec<(Buffer, u64)>,
     _keep: Vec<Buffer>,
+    /// Views of the uniform texel buffers the dispatches bind, one per (buffer, range).
+    views: HashMap<(u64, u64, u64), vk::BufferView>,
     last_ns: Mutex<Vec<f64>>,
 }
 
+/// Bytes of one texel of a texel buffer: every one is viewed as RGBA32F, four floats
+/// per texelFetch or image load and store (nn_gemm.comp's `direct_texels`).
+pub const TEXEL_BYTES: u64 = 16;
+
+/// Whether a reflected descriptor type is a (uniform or storage) texel buffer.
+fn is_texel(ty: u32) -> bool {
+    let ty = vk::DescriptorType::from_raw(ty as i32);
+    ty == vk::DescriptorType::UNIFORM_TEXEL_BUFFER || ty == vk::DescriptorType::STORAGE_TEXEL_BUFFER
+}
+
 impl Program {
+    /// The RGBA32F view of a slice's whole texels, made once per program.
+    unsafe fn texel_view(&mut self, slice: &BufferSlice) -> Result<vk::BufferView> {
+        let range = slice.size / TEXEL_BYTES * TEXEL_BYTES;
+        let key = (slice.buffer.id(), slice.offset, range);
+        if let Some(v) = self.views.get(&key) {
+            return Ok(*v);
+        }
+        let v = self
+            .shared
+            .device
+            .create_buffer_view(
+                &vk::BufferViewCreateInfo::default()
+                    .buffer(slice.buffer.inner.raw)
+                    .format(vk::Format::R32G32B32A32_SFLOAT)
+                    .offset(slice.offset)
+                    .range(range),
+                None,
+            )
+            .vk("vkCreateBufferView")?;
+        self.views.insert(key, v);
+        Ok(v)
+    }
+
     /// Bytes of the distinct buffers the program binds or copies (its working memory).
     pub fn kept_bytes(&self) -> u64 {
         let mut seen = std::collections::HashSet::new();
@@ -176,6 +211,9 @@ impl Drop for Program {
             }
             d.destroy_fence(self.fence, None);
             d.destroy_descriptor_pool(self.desc_pool, None);
+            for v in self.views.values() {
+                d.destroy_buffer_view(*v, None);
+            }
             if self.query_pool != vk::QueryPool::null() {
                 d.destroy_query_pool(self.query_pool, None);
             }
@@ -195,6 +233,8 @@ impl Context {
         let mut pipelines = vec![];
         let mut n_storage = 0u32;
         let mut n_uniform = 0u32;
+        let mut n_texel = 0u32;
+        let mut n_storage_texel = 0u32;
         for c in &rec.cmds {
             let Command::Dispatch(disp) = c else { continue };
             let k = disp.kernel;
@@ -235,7 +275,26 @@ impl Context {
                         slice.buffer.name()
                     )));
                 }
-                if slice.size > info.max_storage_buffer_range {
+                let texels = is_texel(b.descriptor_type);
+                if texels {
+                    let n = slice.size / TEXEL_BYTES;
+                    if n == 0 || n > info.max_texel_buffer_elements {
+                        return Err(kerr(format!(
+                            "binding `{}`: {} bytes of `{}` make {n} texels of {TEXEL_BYTES} bytes; \
+                             a texel buffer holds 1 to the device's maxTexelBufferElements of {}",
+                            b.name,
+                            slice.size,
+                            slice.buffer.name(),
+                            info.max_texel_buffer_elements
+                        )));
+                    }
+                    if slice.offset % info.min_texel_offset_alignment.max(1) != 0 {
+                        return Err(kerr(format!(
+                            "binding `{}`: offset {} is not a multiple of minTexelBufferOffsetAlignment {}",
+                            b.name, slice.offset, info.min_texel_offset_alignment
+                        )));
+                    }
+                } else if slice.size > info.max_storage_buffer_range {
                     return Err(kerr(format!(
                         "binding `{}`: {} bytes of `{}` exceed the device's maxStorageBufferRange of {} bytes \
                          (split the data into windows of at most that size)",
@@ -245,7 +304,7 @@ impl Context {
                         info.max_storage_buffer_range
                     )));
                 }
-                if slice.offset % info.min_storage_offset_alignment != 0 {
+                if !texels && slice.offset % info.min_storage_offset_alignment != 0 {
                     return Err(kerr(format!(
                         "binding `{}`: offset {} is not a multiple of minStorageBufferOffsetAlignment {}",
                         b.name, slice.offset, info.min_storage_offset_alignment
@@ -253,6 +312,8 @@ impl Context {
                 }
                 match pipeline::descriptor_type(k, b.descriptor_type)? {
                     vk::DescriptorType::UNIFORM_BUFFER => n_uniform += 1,
+                    vk::DescriptorType::UNIFORM_TEXEL_BUFFER => n_texel += 1,
+                    vk::DescriptorType::STORAGE_TEXEL_BUFFER => n_storage_texel += 1,
                     _ => n_storage += 1,
                 }
             }
@@ -299,6 +360,17 @@ impl Context {
                     ty: vk::DescriptorType::UNIFORM_BUFFER,
                     descriptor_count: n_uniform,
                 });
+            }
+            for (ty, n) in [
+                (vk::DescriptorType::UNIFORM_TEXEL_BUFFER, n_texel),
+                (vk::DescriptorType::STORAGE_TEXEL_BUFFER, n_storage_texel),
+            ] {
+                if n > 0 {
+                    sizes.push(vk::DescriptorPoolSize {
+                        ty,
+                        descriptor_count: n,
+                    });
+                }
             }
             if sizes.is_empty() {
                 sizes.push(vk::DescriptorPoolSize {
@@ -368,6 +440,7 @@ impl Context {
                 labels: vec![],
                 readbacks: vec![],
                 _keep: vec![],
+                views: HashMap::new(),
                 last_ns: Mutex::new(vec![]),
             };
             self.record(rec, &pipelines, &mut prog)?;
@@ -520,6 +593,11 @@ impl Context {
                                 vk::AccessFlags::empty()
                             }),
                         });
+                        let view = if is_texel(b.descriptor_type) {
+                            Some([prog.texel_view(slice)?])
+                        } else {
+                            None
+                        };
                         infos.push((
                             b,
                             [vk::DescriptorBufferInfo {
@@ -527,6 +605,7 @@ impl Context {
                                 offset: slice.offset,
                                 range: slice.size,
                             }],
+                            view,
                         ));
                         prog._keep.push(slice.buffer.clone());
                     }
@@ -551,14 +630,17 @@ impl Context {
                         .vk("vkAllocateDescriptorSets")?[0];
                     let writes: Vec<vk::WriteDescriptorSet> = infos
                         .iter()
-                        .map(|(b, info)| {
-                            vk::WriteDescriptorSet::default()
+                        .map(|(b, info, view)| {
+                            let w = vk::WriteDescriptorSet::default()
                                 .dst_set(set)
                                 .dst_binding(b.binding)
                                 .descriptor_type(vk::DescriptorType::from_raw(
                                     b.descriptor_type as i32,
-                                ))
-                                .buffer_info(info)
+                                ));
+                            match view {
+                                Some(v) => w.texel_buffer_view(v),
+                                None => w.buffer_info(info),
+                            }
                         })
                         .collect();
                     d.update_descriptor_sets(&writes, &[]);
