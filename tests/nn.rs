@@ -114,6 +114,24 @@ fn check_gemm_variant(
     rel_err(&got, &want)
 }
 
+/// A product three ways: plain; a column bias, accumulation and ReLU; a row bias and
+/// GELU; each scaled by 0.75.
+fn epilogues(s: GemmShape) -> impl Iterator<Item = GemmShape> {
+    [
+        (None, false, Act::None),
+        (Some(BiasAxis::Cols), true, Act::Relu),
+        (Some(BiasAxis::Rows), false, Act::Gelu),
+    ]
+    .into_iter()
+    .map(move |(bias, accumulate, act)| GemmShape {
+        bias,
+        accumulate,
+        act,
+        alpha: 0.75,
+        ..s
+    })
+}
+
 #[test]
 fn gemm_matches_reference() {
     let ctx = context();
@@ -144,21 +162,13 @@ fn gemm_matches_reference() {
             if m % 2 == 0 && n % 2 == 0 && k % 2 == 0 && k > 0 {
                 assert!(GemmShape::dense(m, n, k, ta, tb).pairs(), "{m}x{n}x{k}");
             }
-            for (bias, acc, act) in [
-                (None, false, Act::None),
-                (Some(BiasAxis::Cols), true, Act::Relu),
-                (Some(BiasAxis::Rows), false, Act::Gelu),
-            ] {
-                let mut s = GemmShape::dense(m, n, k, ta, tb);
-                s.bias = bias;
-                s.accumulate = acc;
-                s.act = act;
-                s.alpha = 0.75;
+            for s in epilogues(GemmShape::dense(m, n, k, ta, tb)) {
                 case += 1;
                 let e = check_gemm(&ctx, &s, (DType::F32, DType::F32), case);
                 assert!(
                     e <= GEMM_RTOL,
-                    "{m}x{n}x{k} ta={ta} tb={tb} {bias:?}: {e:.2e}"
+                    "{m}x{n}x{k} ta={ta} tb={tb} {:?}: {e:.2e}",
+                    s.bias
                 );
                 worst = worst.max(e);
             }
@@ -199,16 +209,8 @@ fn gemm_texels_match_reference() {
             if ta && m % 4 != 0 {
                 continue;
             }
-            for (bias, acc, act) in [
-                (None, false, Act::None),
-                (Some(BiasAxis::Cols), true, Act::Relu),
-                (Some(BiasAxis::Rows), false, Act::Gelu),
-            ] {
-                let mut s = GemmShape::dense(m, n, k, ta, tb);
-                s.bias = bias;
-                s.accumulate = acc;
-                s.act = act;
-                s.alpha = 0.75;
+            for mut s in epilogues(GemmShape::dense(m, n, k, ta, tb)) {
+                let bias = s.bias;
                 assert!(s.texels() && s.texels_c(), "{s:?}");
                 case += 1;
                 let dt = (DType::F32, DType::F32);
