@@ -272,6 +272,25 @@ fn gemm_texels_match_reference() {
         Some("nn_gemm_direct_texels"),
     );
     assert!(e <= GEMM_RTOL, "batched texels, bias off the grid: {e:.2e}");
+    // One-row and one-column products read along their contiguous run
+    // (`GemmShape::contiguous`): texels instead of `gemv`'s one thread.
+    for (m, n, ta, tb, want) in [
+        (1, 64, true, false, "nn_gemm_direct_texels_c4"),
+        (1, 64, false, false, "nn_gemm_direct_texels_c4"),
+        (64, 1, false, false, "nn_gemm_direct_texels"),
+        (64, 1, true, true, "nn_gemm_direct_texels"),
+    ] {
+        for s in epilogues(GemmShape::dense(m, n, 1792, ta, tb)) {
+            // A one-float row bias ends in a partial texel: float stores.
+            let want = if s.bias == Some(BiasAxis::Rows) && m == 1 {
+                "nn_gemm_direct_texels"
+            } else {
+                want
+            };
+            let e = check_gemm_variant(&ctx, &s, dt, 7010, GemmKernel::Direct, Some(want));
+            assert!(e <= GEMM_RTOL, "{m}x{n}x1792 ta={ta} tb={tb}: {e:.2e}");
+        }
+    }
     // Off the grid in A (k = 6 along an untransposed A): the two-floats-per-load variant.
     let s = GemmShape::dense(32, 64, 6, false, true);
     assert!(!s.texels() && s.pairs());

@@ -373,6 +373,24 @@ impl GemmShape {
         }
     }
 
+    /// The same product with a one-row op(A) or a one-column op(B) read along its
+    /// contiguous run: a transposed A of one row with lda = 1 is A untransposed (lda = k),
+    /// an untransposed B of one column with ldb = 1 is B transposed (ldb = k). Both read
+    /// the same elements; the contiguous form is the one `texels` and `pairs` can take
+    /// (GOLD's one-row gradient products ran single-threaded in `gemv` otherwise).
+    pub fn contiguous(&self) -> GemmShape {
+        let mut s = *self;
+        if s.m == 1 && s.trans_a && s.lda == 1 {
+            s.trans_a = false;
+            s.lda = s.k;
+        }
+        if s.n == 1 && !s.trans_b && s.ldb == 1 {
+            s.trans_b = true;
+            s.ldb = s.k;
+        }
+        s
+    }
+
     /// One past the largest element index each operand touches: (A, B, C), 0 when empty.
     pub fn extents(&self) -> (usize, usize, usize) {
         if self.m == 0 || self.n == 0 || self.batch == 0 {
@@ -934,7 +952,10 @@ impl<'c> Graph<'c> {
         bias: Option<&Tensor>,
         c: &Tensor,
     ) -> Result<&'static str> {
-        Ok(self.gemm_plan(s, a, b, bias, c, "gemm")?.kernel.name)
+        Ok(self
+            .gemm_plan(&s.contiguous(), a, b, bias, c, "gemm")?
+            .kernel
+            .name)
     }
 
     /// Chooses the GEMM's kernel variant, its output tile and specialization.
@@ -1057,6 +1078,7 @@ impl<'c> Graph<'c> {
         label: &str,
     ) -> Result<()> {
         let op = format!("gemm `{label}`");
+        let s = &s.contiguous();
         let (ea, eb, ec) = s.extents();
         if ec == 0 {
             return Ok(());
