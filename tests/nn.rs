@@ -291,6 +291,14 @@ fn gemm_texels_match_reference() {
             assert!(e <= GEMM_RTOL, "{m}x{n}x1792 ta={ta} tb={tb}: {e:.2e}");
         }
     }
+    // Outer products (k = 1, lda = ldb = 1 where dense): one column of A times one row of B.
+    for (ta, tb) in [(false, false), (false, true), (true, true)] {
+        for s in epilogues(GemmShape::dense(256, 384, 1, ta, tb)) {
+            let want = "nn_gemm_direct_texels_c4";
+            let e = check_gemm_variant(&ctx, &s, dt, 7020, GemmKernel::Direct, Some(want));
+            assert!(e <= GEMM_RTOL, "outer product ta={ta} tb={tb}: {e:.2e}");
+        }
+    }
     // Off the grid in A (k = 6 along an untransposed A): the two-floats-per-load variant.
     let s = GemmShape::dense(32, 64, 6, false, true);
     assert!(!s.texels() && s.pairs());

@@ -373,20 +373,31 @@ impl GemmShape {
         }
     }
 
-    /// The same product with a one-row op(A) or a one-column op(B) read along its
-    /// contiguous run: a transposed A of one row with lda = 1 is A untransposed (lda = k),
-    /// an untransposed B of one column with ldb = 1 is B transposed (ldb = k). Both read
-    /// the same elements; the contiguous form is the one `texels` and `pairs` can take
-    /// (GOLD's one-row gradient products ran single-threaded in `gemv` otherwise).
+    /// The same product with each operand whose op is a single row or column of unit
+    /// leading dimension read along that contiguous run: a one-row transposed A (m = 1,
+    /// lda = 1) as untransposed, a one-column untransposed A (k = 1, lda = 1) as
+    /// transposed, and likewise for B (n = 1 or k = 1, ldb = 1). Both forms read the same
+    /// elements; the contiguous one is what `texels` and `pairs` can take (GOLD's one-row
+    /// gradient products ran single-threaded in `gemv`, its k = 1 products lane by lane).
     pub fn contiguous(&self) -> GemmShape {
         let mut s = *self;
-        if s.m == 1 && s.trans_a && s.lda == 1 {
-            s.trans_a = false;
-            s.lda = s.k;
+        if s.lda == 1 {
+            if s.m == 1 && s.trans_a {
+                s.trans_a = false;
+                s.lda = s.k;
+            } else if s.k == 1 && !s.trans_a {
+                s.trans_a = true;
+                s.lda = s.m;
+            }
         }
-        if s.n == 1 && !s.trans_b && s.ldb == 1 {
-            s.trans_b = true;
-            s.ldb = s.k;
+        if s.ldb == 1 {
+            if s.n == 1 && !s.trans_b {
+                s.trans_b = true;
+                s.ldb = s.k;
+            } else if s.k == 1 && s.trans_b {
+                s.trans_b = false;
+                s.ldb = s.n;
+            }
         }
         s
     }
