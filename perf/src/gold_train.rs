@@ -109,8 +109,10 @@ pub fn run(
     let ctx = Context::new()?;
     // The device and its driver (a lavapipe's speed depends on its Mesa release).
     let device = format!("{} ({})", ctx.info().name, ctx.info().driver);
-    // The device's FMA ceiling, measured in this run, for the GEMMs' share of it.
-    let fma_gflops = crate::raster::device_fma(&ctx)?;
+    // The device's FMA ceiling, measured in this run before and after the steps (the
+    // better of the two: on a shared machine one may land in a slow moment, which
+    // would flatter the GEMMs' share of it).
+    let fma_before = crate::raster::device_fma(&ctx)?;
     let base: TrainOptions = match options {
         Some(p) => {
             let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -144,6 +146,7 @@ pub fn run(
             t.stepper.recorded_bytes(),
         )
     };
+    let fma_gflops = fma_before.max(crate::raster::device_fma(&ctx)?);
     ctx.close()?;
     let grouped = by_kernel(&perf);
     let device_ms = perf.total_ns() / 1e6;
