@@ -185,8 +185,12 @@ fn gemm_matches_reference() {
 #[test]
 fn gemm_texels_match_reference() {
     let ctx = context();
-    if !ctx.info().is_cpu() {
-        eprintln!("skipped: the texel GEMM runs on CPU devices only");
+    if !Graph::new(&ctx).unwrap().gemm_texels() {
+        eprintln!(
+            "skipped: the texel GEMM is not this device's default ({}, {})",
+            ctx.info().name,
+            ctx.info().driver
+        );
         return finish(ctx);
     }
     let mut worst = 0.0f64;

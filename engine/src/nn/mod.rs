@@ -773,6 +773,19 @@ struct GemmPlan {
     spec: Vec<(&'static str, u32)>,
 }
 
+/// Whether the texel-buffer GEMM is the default on a driver (its `DeviceInfo::driver`
+/// string): lavapipe from Mesa 25 on. There it runs GOLD training 1.1–1.3× faster and
+/// compiles in milliseconds; Mesa 22.3's lavapipe compiles each of its pipelines for
+/// minutes (texel fetches inlined at every site), so the storage-buffer path stays.
+/// Other drivers were not measured. `SAGO_GEMM_TEXELS=1` overrides.
+pub fn texels_pay(driver: &str) -> bool {
+    let major = driver
+        .split_once("Mesa ")
+        .and_then(|(_, v)| v.split(['.', ' ', '-']).next())
+        .and_then(|v| v.parse::<u32>().ok());
+    driver.starts_with("llvmpipe") && major.is_some_and(|m| m >= 25)
+}
+
 /// Which `nn_gemm` family a graph records.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum GemmKernel {
@@ -838,7 +851,7 @@ impl<'c> Graph<'c> {
             words: None,
             direct_gemm: Self::resolve_gemm(ctx, &tuning, GemmKernel::Auto),
             direct_pairs: Self::resolve_pairs(ctx, &tuning, GemmKernel::Auto),
-            direct_texels: Self::resolve_texels(&tuning, GemmKernel::Auto),
+            direct_texels: Self::resolve_texels(ctx, &tuning, GemmKernel::Auto),
             tuning,
         })
     }
@@ -920,16 +933,22 @@ impl<'c> Graph<'c> {
     pub fn set_gemm_kernel(&mut self, k: GemmKernel) {
         self.direct_gemm = Self::resolve_gemm(self.ctx, &self.tuning, k);
         self.direct_pairs = Self::resolve_pairs(self.ctx, &self.tuning, k);
-        self.direct_texels = Self::resolve_texels(&self.tuning, k);
+        self.direct_texels = Self::resolve_texels(self.ctx, &self.tuning, k);
     }
 
     /// Whether `direct` f32 GEMMs of 4-aligned shapes may use `direct_texels`
-    /// (RGBA32F uniform texel buffers are a format every Vulkan device supports).
-    fn resolve_texels(t: &GemmTuning, k: GemmKernel) -> bool {
+    /// (RGBA32F uniform texel buffers are a format every Vulkan device supports); by
+    /// default only on drivers where they were measured to pay ([`texels_pay`]).
+    fn resolve_texels(ctx: &Context, t: &GemmTuning, k: GemmKernel) -> bool {
         match k {
             GemmKernel::DirectScalar | GemmKernel::DirectBuffers => false,
-            _ => t.texels.unwrap_or(true),
+            _ => t.texels.unwrap_or_else(|| texels_pay(&ctx.info().driver)),
         }
+    }
+
+    /// Whether this graph's `direct` GEMMs read texel buffers where shapes allow.
+    pub fn gemm_texels(&self) -> bool {
+        self.direct_gemm && self.direct_texels
     }
 
     /// Whether `direct` f32 GEMMs of even shapes may use the `direct_p2` variants.
@@ -1950,7 +1969,7 @@ pub fn upload_linear(
 
 #[cfg(test)]
 mod tests {
-    use super::{fast_div, GemmTuning};
+    use super::{fast_div, texels_pay, GemmTuning};
     use crate::vk::tuning_tests::{refusals, with};
 
     /// The shader's division (nn_eltwise.comp `nn_div`), replayed on the host.
@@ -1991,6 +2010,17 @@ mod tests {
             }
         }
         assert!(fast_div(0).is_err());
+    }
+
+    #[test]
+    fn texels_pay_on_lavapipe_from_mesa_25() {
+        assert!(texels_pay("llvmpipe Mesa 25.0.7-2~bpo12+1 (LLVM 15.0.6)"));
+        assert!(texels_pay("llvmpipe Mesa 26.1.0 (LLVM 19.1.0)"));
+        assert!(!texels_pay("llvmpipe Mesa 22.3.6 (LLVM 15.0.6)"));
+        assert!(!texels_pay("llvmpipe Mesa 24.2.8-1 (LLVM 17.0.6)"));
+        assert!(!texels_pay("SwiftShader driver 5.0.0"));
+        assert!(!texels_pay("NVIDIA 550.54"));
+        assert!(!texels_pay("llvmpipe"));
     }
 
     #[test]
