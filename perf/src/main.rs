@@ -6,6 +6,7 @@ mod backbone;
 mod bandwidth;
 mod batch;
 mod densify;
+mod dispatch;
 mod fit;
 mod fox;
 mod gemm;
@@ -90,6 +91,19 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The fixed cost of one dispatch: a chain of tiny dispatches (a barrier between each
+    /// two) and independent ones, wall-clock time against the time between timestamps.
+    Dispatch {
+        #[arg(long, default_value_t = 2000)]
+        n: usize,
+        /// Elements per dispatch (256: one workgroup).
+        #[arg(long, default_value_t = 256)]
+        elements: usize,
+        #[arg(long, default_value_t = 5)]
+        reps: usize,
         #[arg(long)]
         json: bool,
     },
@@ -410,6 +424,12 @@ fn main() {
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
         Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
         Cmd::Mix { reps, json } => mix::run(reps.max(1), json),
+        Cmd::Dispatch {
+            n,
+            elements,
+            reps,
+            json,
+        } => dispatch::run(n, elements.max(1), reps.max(1), json),
         Cmd::FitFox {
             data,
             max_size,
