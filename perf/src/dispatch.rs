@@ -12,7 +12,6 @@ use serde_json::json;
 
 type Res<T> = Result<T, Box<dyn std::error::Error>>;
 
-
 struct Row {
     name: &'static str,
     wall_us: f64,
@@ -63,7 +62,11 @@ fn measure(ctx: &Context, n: usize, elements: usize, chain: bool, reps: usize) -
     wall.sort_by(f64::total_cmp);
     dev.sort_by(f64::total_cmp);
     Ok(Row {
-        name: if chain { "chained (barriers)" } else { "independent" },
+        name: if chain {
+            "chained (barriers)"
+        } else {
+            "independent"
+        },
         wall_us: wall[reps / 2],
         device_us: dev[reps / 2],
     })
@@ -73,7 +76,8 @@ pub fn run(n: usize, elements: usize, reps: usize, as_json: bool) -> Res<()> {
     let ctx = Context::new()?;
     let device = format!("{} ({})", ctx.info().name, ctx.info().driver);
     let n = n.max(2);
-    let rows = [measure(&ctx, n, elements, true, reps)?,
+    let rows = [
+        measure(&ctx, n, elements, true, reps)?,
         measure(&ctx, n, elements, false, reps)?,
     ];
     ctx.close()?;
@@ -82,9 +86,14 @@ pub fn run(n: usize, elements: usize, reps: usize, as_json: bool) -> Res<()> {
             .iter()
             .map(|r| json!({"mode": r.name, "wall_us": r.wall_us, "device_us": r.device_us}))
             .collect();
-        println!("{}", json!({"bench": "dispatch", "device": device, "dispatches": n, "elements": elements, "rows": r}));
+        println!(
+            "{}",
+            json!({"bench": "dispatch", "device": device, "dispatches": n, "elements": elements, "rows": r})
+        );
     } else {
-        println!("dispatch cost on {device}: {n} dispatches of {elements} elements, median of {reps}");
+        println!(
+            "dispatch cost on {device}: {n} dispatches of {elements} elements, median of {reps}"
+        );
         for r in &rows {
             println!(
                 "  {:<20} {:>8.1} us wall, {:>8.1} us between its timestamps, {:>8.1} us outside",

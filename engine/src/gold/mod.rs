@@ -1249,7 +1249,9 @@ impl GoldModel {
         let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
         Ok(GoldForward {
             vit,
-            feat: acts.feat.clone(),
+            feat: acts.feat.clone().ok_or_else(|| {
+                Error::Invalid("GOLD forward: inference keeps the slot features".into())
+            })?,
             attn: acts.attn.clone(),
             logits: acts.gamma.clone(),
             codes,

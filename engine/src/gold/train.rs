@@ -228,8 +228,10 @@ pub struct TrainActs {
     /// The reconstruction target [N, F] (None: a `cached` model with the CNN run without
     /// its features, which inference allows and the loss refuses).
     pub target: Option<Tensor>,
-    /// The slot attention's input features, [F, N].
-    pub feat: Tensor,
+    /// The slot attention's input features, [F, N]: the background encoder's input and an
+    /// inference output (None when training frozen features without a background, which
+    /// never read them).
+    pub feat: Option<Tensor>,
     /// The background slot's (None: `background: false`).
     pub bck: Option<BackgroundActs>,
     /// The last iteration's attention [N, K].
@@ -932,7 +934,13 @@ impl GoldModel {
         let (feat, tokens) = match &target {
             // The frozen features, [N, F], are the slot input; [F, N] for the background
             // encoder's [C, H, W] flattening.
-            Some(tg) if !cfg.uses_cnn() => (t.transpose(g, "gold.feat", tg)?, tg.clone()),
+            Some(tg) if !cfg.uses_cnn() => {
+                let feat = match m.bck.is_some() || !t.is_training() {
+                    true => Some(t.transpose(g, "gold.feat", tg)?),
+                    false => None,
+                };
+                (feat, tg.clone())
+            }
             _ => {
                 let s = cfg.image_size;
                 let mut x = g.resize("gold.image", image, s, s)?;
@@ -961,13 +969,16 @@ impl GoldModel {
                     _ => x,
                 };
                 let tokens = t.transpose(g, "gold.tokens", &feat)?;
-                (feat, tokens)
+                (Some(feat), tokens)
             }
         };
         // Background: flatten in PyTorch's [C, H, W] order; the wide first layer from the
         // batch's product.
         let (enc_bck, bck_q) = match &m.bck {
             Some(b) => {
+                let feat = feat.as_ref().ok_or_else(|| {
+                    Error::Invalid("GOLD forward: the background encoder has no input".into())
+                })?;
                 let flat = feat.reshape(&[1, f * n])?;
                 let through = [wide.map(|(w, row)| w.enc_first(row)), None];
                 let enc = mlp2(g, t, "gold.enc_bck", &flat, &b.enc, through)?;
@@ -984,7 +995,6 @@ impl GoldModel {
         let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
         let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
         let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
-        let ks = t.scale(g, "gold.sa.k_scaled", &kk, 1.0 / (slot as f32).sqrt())?;
         let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
         let pn = t.layer_norm(g, "gold.sa.norm_protos", &m.protos, &m.norm_protos)?;
         let protos_hat = t.linear(g, "gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
@@ -1055,15 +1065,10 @@ impl GoldModel {
                 Scatter::columns(ext, slot, slot + int),
             )?;
             let q = t.linear(g, &p("q"), &slots, &m.project_q, Act::None)?;
-            let a_logits = t.gemm_new(
-                g,
-                &GemmShape::dense(n, k, slot, false, true),
-                &ks,
-                &q,
-                None,
-                &[n, k],
-                &p("attn_logits"),
-            )?;
+            // k qᵀ / √slot: the scale rides on the GEMM's alpha.
+            let mut ls = GemmShape::dense(n, k, slot, false, true);
+            ls.alpha = 1.0 / (slot as f32).sqrt();
+            let a_logits = t.gemm_new(g, &ls, &kk, &q, None, &[n, k], &p("attn_logits"))?;
             let unit = SoftmaxMode::Softmax {
                 tau: 1.0,
                 gumbel: None,
