@@ -1,5 +1,5 @@
-//! `sago-bench dispatch`: the fixed cost of one dispatch. A program of `n` one-workgroup
-//! element-wise dispatches runs as a dependent chain (each reads the last one's output, so
+//! `sago-bench dispatch`: the fixed cost of one dispatch. A program of `n` element-wise
+//! dispatches (`elements` wide, one workgroup by default) runs as a dependent chain (each reads the last one's output, so
 //! a barrier sits between every two) and as independent dispatches (distinct outputs, no
 //! barriers); the wall-clock time per dispatch is set beside the device time between each
 //! dispatch's own timestamps, so what a driver spends outside the kernels shows.
@@ -54,10 +54,9 @@ fn measure(ctx: &Context, n: usize, elements: usize, chain: bool, reps: usize) -
     }
     let got: Vec<f32> = bytemuck::pod_collect_to_vec(&prog.read(rb)?);
     let want = if chain { (n + 1) as f32 } else { 2.0 };
-    {
-        if got.iter().any(|&v| v != want) {
-            return Err(format!("dispatch chain of {n}: got {}, want {want}", got[0]).into());
-        }
+    if let Some(v) = got.iter().find(|&&v| v != want) {
+        let mode = if chain { "chain" } else { "independent run" };
+        return Err(format!("dispatch {mode} of {n}: got {v}, want {want}").into());
     }
     wall.sort_by(f64::total_cmp);
     dev.sort_by(f64::total_cmp);

@@ -308,6 +308,11 @@ pub struct GemmShape {
     pub alpha: f32,
 }
 
+/// Whether every value is a multiple of 4 (one RGBA32F texel's floats).
+fn four(v: &[usize]) -> bool {
+    v.iter().all(|x| x.is_multiple_of(4))
+}
+
 impl GemmShape {
     /// Whether the `direct_p2*` variants of nn_gemm.comp can run this shape: they read
     /// two floats per 64-bit load, so each pair must start on an 8-byte boundary and lie
@@ -329,7 +334,6 @@ impl GemmShape {
     /// multiples of 4, and so must the axis each reads along the texel: k for an
     /// untransposed A or a transposed B, m for a transposed A, n for an untransposed B.
     pub fn texels(&self) -> bool {
-        let four = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
         self.k > 0
             && four(&[self.lda, self.stride_a, self.off_a])
             && four(&[self.ldb, self.stride_b, self.off_b])
@@ -341,7 +345,6 @@ impl GemmShape {
     /// texels: C's leading dimension, batch stride, offset and n, and a column bias's
     /// offset, multiples of 4, so that no texel straddles two rows.
     pub fn texels_c(&self) -> bool {
-        let four = |v: &[usize]| v.iter().all(|x| x.is_multiple_of(4));
         four(&[self.ldc, self.stride_c, self.off_c, self.n])
             && (self.bias != Some(BiasAxis::Cols) || self.off_bias.is_multiple_of(4))
     }
