@@ -53,6 +53,11 @@
 // @variant direct_texels: DIRECT=1 TEX=1
 // @variant direct_texels_c4: DIRECT=1 TEX=1 TEX_C4=1
 
+#if defined(TEX) || defined(TEX_C4)
+// texelFetch on a textureBuffer: no sampler, so no OpTypeSampledImage of a buffer, which
+// SPIR-V 1.6 deprecates.
+#extension GL_EXT_samplerless_texture_functions : require
+#endif
 #if defined(A_F16) || defined(B_F16)
 #extension GL_EXT_shader_16bit_storage : require
 #extension GL_EXT_shader_explicit_arithmetic_types_float16 : require
@@ -128,14 +133,14 @@ layout(push_constant) uniform Push {
 } pc;
 
 #ifdef TEX
-layout(set = 0, binding = 0) uniform samplerBuffer a;                // RGBA32F texels
-layout(set = 0, binding = 1) uniform samplerBuffer b;
+layout(set = 0, binding = 0) uniform textureBuffer a;                // RGBA32F texels
+layout(set = 0, binding = 1) uniform textureBuffer b;
 #else
 layout(set = 0, binding = 0) readonly buffer A { A_T v[]; } a;       // op(A): [batch][m][k]
 layout(set = 0, binding = 1) readonly buffer B { B_T v[]; } b;       // op(B): [batch][k][n]
 #endif
 #ifdef TEX_C4
-layout(set = 0, binding = 2) uniform samplerBuffer bias;
+layout(set = 0, binding = 2) uniform textureBuffer bias;
 layout(set = 0, binding = 3, rgba32f) uniform imageBuffer c;
 #else
 layout(set = 0, binding = 2) readonly buffer Bias { float v[]; } bias; // [n] or [m]

@@ -316,28 +316,57 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
 
 /// A recorded batch step (`GoldStepper`, re-run while its setting holds) against the same
 /// step recorded per image (one graph and program per image, gradients accumulated, then
-/// the optimiser): the same kernels in the same order, so parameters and losses agree to
-/// the last bits the summation order leaves. Worst measured 0 (bit-equal); the bound
-/// leaves room for a reordered reduction.
+/// the optimiser), each step from the same parameters. The batch step forms each linear
+/// layer's parameter gradients once over all images' rows (`BatchWeights`), so those sums
+/// run in another order: gradients agree to f32 rounding of a reordered sum, relative to
+/// each tensor's largest entry. Worst measured 3.8e-7 over these steps.
+const STEP_GRAD_TOL: f64 = 1e-5;
+/// Losses, and parameters after Adam: worst measured 6e-8 (parameters; losses equal).
 const STEP_TOL: f64 = 1e-6;
-
 #[test]
 fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
+    let ctx = context();
+    // The CNN's slot input; cached features whose rows up to the keys and values the
+    // batch step records once for all images (4 × 4 cells of 12: every image's part
+    // starts on a binding boundary); and features it records per image (5 × 5 of 13).
+    let base = gold_train_config();
+    assert!(!check_recorded_step(&ctx, &base, None));
+    for (grid, feat, shared) in [(4, 12, true), (5, 13, false)] {
+        let cfg = GoldConfig {
+            feature_grid: grid,
+            feat,
+            ..feature_input_config(base.clone()).0
+        };
+        let got = check_recorded_step(&ctx, &cfg, Some(grid * grid * feat));
+        assert_eq!(
+            got, shared,
+            "{grid}×{grid} cells of {feat}: slot inputs shared"
+        );
+    }
+    finish(ctx);
+}
+
+/// One configuration of [`recorded_step_matches_per_image_steps_and_records_once_per_structure`]:
+/// `target` is each image's feature count (None: the model makes no target). Returns
+/// whether the step recorded the slot attention's inputs once for the batch.
+fn check_recorded_step(
+    ctx: &sago_engine::Context,
+    cfg: &GoldConfig,
+    target: Option<usize>,
+) -> bool {
     use sago_engine::gold::step::{GoldStepper, StepImage, StepSetting};
     use sago_engine::gold::train::GoldOptimizer;
     use sago_engine::optim::AdamConfig;
-    let ctx = context();
-    let cfg = gold_train_config();
-    let w = random_gold_weights(&cfg, 41);
+    let w = random_gold_weights(cfg, 41);
     let adam = AdamConfig {
         beta1: 0.9,
         beta2: 0.999,
         eps: 1e-8,
     };
     let new_parts = || {
-        let model = GoldTrainable::upload(&ctx, &w).unwrap();
-        let grads = model.grads(&ctx).unwrap();
-        let opt = GoldOptimizer::new(&ctx, &model, &grads, adam, Some(0.05)).unwrap();
+        let model = GoldTrainable::upload(ctx, &w).unwrap();
+        let grads = model.grads(ctx).unwrap();
+        let opt = GoldOptimizer::new(ctx, &model, &grads, adam, Some(0.05)).unwrap();
         (model, grads, opt)
     };
     let (m, g, o) = new_parts();
@@ -371,13 +400,21 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
         let images: Vec<Vec<f32>> = (0..draws.len())
             .map(|_| (0..3 * s * s).map(|_| rr.gen_range(0.0f32..1.0)).collect())
             .collect();
+        let targets: Vec<Vec<f32>> = (0..draws.len())
+            .map(|_| {
+                (0..target.unwrap_or(0))
+                    .map(|_| rr.gen_range(0.0f32..1.0))
+                    .collect()
+            })
+            .collect();
         let batch: Vec<StepImage> = images
             .iter()
-            .map(|im| StepImage {
+            .zip(&targets)
+            .map(|(im, tg)| StepImage {
                 image: im,
                 h: s,
                 w: s,
-                target: None,
+                target: target.map(|_| tg.as_slice()),
             })
             .collect();
         let setting = StepSetting {
@@ -385,26 +422,52 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
             draws: draws.clone(),
             loss: lw,
         };
-        let got = stepper.step(&ctx, &batch, &setting, t, lr).unwrap();
+        let got = stepper.step(ctx, &batch, &setting, t, lr).unwrap();
         // The same step one image at a time.
         let scale = 1.0 / draws.len() as f32;
         let mut want_losses = vec![];
         for (b, (im, &(seed, init))) in images.iter().zip(&draws).enumerate() {
-            let mut gr = Graph::new(&ctx).unwrap();
+            let mut gr = Graph::new(ctx).unwrap();
             if b == 0 {
                 grads.zero(&mut gr.rec);
             }
             let img = gr.input("img", &[1, 3, s, s], im).unwrap();
+            let tg = match target {
+                Some(_) => {
+                    let n = cfg.patches().unwrap();
+                    Some(gr.input("target", &[n, cfg.feat], &targets[b]).unwrap())
+                }
+                None => None,
+            };
             let acts = model
-                .forward_target(&mut gr, &img, None, tau, seed, init)
+                .forward_target(&mut gr, &img, tg.as_ref(), tau, seed, init)
                 .unwrap();
             let parts = model.backward(&mut gr, &acts, &grads, &lw, scale).unwrap();
             let prog = ctx.build(&gr.rec).unwrap();
             ctx.run(&prog).unwrap();
-            want_losses.push(parts.read(&ctx, &acts, &lw).unwrap());
+            want_losses.push(parts.read(ctx, &acts, &lw).unwrap());
         }
-        let norm = opt.step(&ctx, t, lr).unwrap();
-        assert_eq!(got.grad_norm, norm, "step {t}: gradient norms");
+        let mut worst_grad = 0.0f64;
+        for (name, gb) in &grads.by_name {
+            let a = stepper.grads.by_name[name].download(ctx).unwrap();
+            let b = gb.download(ctx).unwrap();
+            let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs() as f64));
+            for (x, y) in a.iter().zip(&b) {
+                worst_grad = worst_grad.max((*x as f64 - *y as f64).abs() / scale);
+            }
+        }
+        eprintln!("step {t}: worst gradient difference {worst_grad:.2e}");
+        assert!(
+            worst_grad <= STEP_GRAD_TOL,
+            "step {t}: gradients differ by {worst_grad:.2e}"
+        );
+        let norm = opt.step(ctx, t, lr).unwrap();
+        let e = (got.grad_norm as f64 - norm as f64).abs() / (norm as f64).max(1e-12);
+        assert!(
+            e <= STEP_GRAD_TOL,
+            "step {t}: gradient norms {} against {norm}",
+            got.grad_norm
+        );
         for (a, b) in got.losses.iter().zip(&want_losses) {
             let e = (a.total - b.total).abs() / b.total.abs().max(1.0);
             assert!(
@@ -417,35 +480,45 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
         let mut worst = 0.0f64;
         for (pa, pb) in stepper.opt.params.iter().zip(&opt.params) {
             let (a, b) = (
-                pa.tensor.download(&ctx).unwrap(),
-                pb.tensor.download(&ctx).unwrap(),
+                pa.tensor.download(ctx).unwrap(),
+                pb.tensor.download(ctx).unwrap(),
             );
             for (x, y) in a.iter().zip(&b) {
                 worst = worst.max((*x as f64 - *y as f64).abs() / y.abs().max(1.0) as f64);
             }
         }
+        eprintln!("step {t}: worst parameter difference {worst:.2e}");
         assert!(
             worst <= STEP_TOL,
             "step {t}: parameters differ by {worst:.2e}"
         );
+        // The next step starts both from the same parameters, so each step's comparison
+        // measures that step's summation order alone.
+        for (pa, pb) in stepper.opt.params.iter().zip(&opt.params) {
+            let a = pa.tensor.download(ctx).unwrap();
+            ctx.upload(&pb.tensor.buf, 0, bytemuck::cast_slice(&a))
+                .unwrap();
+        }
         let want_recordings = if t < 4 { 1 } else { 2 };
         assert_eq!(stepper.recordings, want_recordings, "step {t}");
     }
     assert!(stepper.recorded_bytes() > 0);
+    let shared = stepper.shares_slot_inputs();
     // A batch whose images disagree with the noise draws is refused, not run.
     let im = vec![0.5f32; 3 * s * s];
+    let tg = vec![0.5f32; target.unwrap_or(0)];
     let one = [StepImage {
         image: &im,
         h: s,
         w: s,
-        target: None,
+        target: target.map(|_| tg.as_slice()),
     }];
     let setting = StepSetting {
         tau: 0.7,
         draws: at(5),
         loss: lw,
     };
-    let err = stepper.step(&ctx, &one, &setting, 5, lr).unwrap_err();
+    let err = stepper.step(ctx, &one, &setting, 5, lr).unwrap_err();
     assert!(err.to_string().contains("noise draws"), "{err}");
     // So is a temperature that is not positive.
     let zero_tau = StepSetting {
@@ -453,10 +526,10 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
         draws: at(5)[..1].to_vec(),
         loss: lw,
     };
-    let err = stepper.step(&ctx, &one, &zero_tau, 5, lr).unwrap_err();
+    let err = stepper.step(ctx, &one, &zero_tau, 5, lr).unwrap_err();
     assert!(err.to_string().contains("temperature"), "{err}");
     drop((stepper, opt, grads, model));
-    finish(ctx);
+    shared
 }
 
 /// The parameter table is the one list: for configurations that add and drop tensors

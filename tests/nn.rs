@@ -943,3 +943,80 @@ fn bad_shapes_are_errors() {
     drop((g, x, l));
     finish(ctx);
 }
+
+/// Stacked tensors (`Graph::stack_begin`): image i's k-th tensor of a name is part i of one
+/// buffer, a view that kernels bind at its own offset, and consecutive parts read as one
+/// tensor (`stack::stacked`). GEMMs on the parts and on the whole against f64.
+#[test]
+fn stacked_parts_are_views_bound_at_their_offsets() {
+    use sago_engine::nn::stack::stacked;
+    use sago_engine::MemoryLocation;
+    let ctx = context();
+    // A view of a host buffer reads and writes its own range, and stays inside it.
+    let host = ctx.buffer("host", 64, MemoryLocation::Upload).unwrap();
+    let v = host.view(16, 16).unwrap();
+    v.write_mapped(0, bytemuck::cast_slice(&[1.0f32, 2.0, 3.0, 4.0]))
+        .unwrap();
+    let back: Vec<f32> = bytemuck::pod_collect_to_vec(&host.read_mapped(16, 16).unwrap());
+    assert_eq!(back, [1.0, 2.0, 3.0, 4.0]);
+    assert_eq!((v.size(), v.offset(), v.all().offset), (16, 16, 16));
+    assert!(v.write_mapped(4, &[0; 16]).is_err());
+    assert!(host.view(60, 8).is_err());
+    assert_ne!(v.key(), host.key());
+
+    let mut r = rng(77);
+    let (b, m, k, n) = (3, 5, 8, 4);
+    let w = randv(&mut r, k * n);
+    let mut g = Graph::new(&ctx).unwrap();
+    let wt = g.input("w", &[k, n], &w).unwrap();
+    let s = GemmShape::dense(m, n, k, false, false);
+    g.stack_begin(b).unwrap();
+    let (mut xs, mut ys, mut odd, mut z0) = (vec![], vec![], vec![], None);
+    for i in 0..b {
+        g.stack_image(i).unwrap();
+        let x = g.tensor("x", &[m, k]).unwrap();
+        let data = randv(&mut r, m * k);
+        ctx.upload(&x.buf, 0, bytemuck::cast_slice(&data)).unwrap();
+        let y = g.tensor("y", &[m, n]).unwrap();
+        g.gemm(&s, &x, &wt, None, &y, "y").unwrap();
+        // A second tensor of a name in one image is part of another buffer.
+        let again = g.tensor("y", &[m, n]).unwrap();
+        assert_ne!(again.buf.key().0, y.buf.key().0);
+        // A shape that differs from image 0's gets a buffer of its own.
+        let z = g.tensor("z", &[i + 1, 4]).unwrap();
+        match z0 {
+            None => z0 = Some(z.buf.key().0),
+            Some(root) => assert!(z.buf.key().0 != root && z.buf.offset() == 0),
+        }
+        odd.push(g.tensor("odd", &[3]).unwrap());
+        xs.push((x, data));
+        ys.push(y);
+    }
+    g.stack_end();
+    let xr: Vec<&Tensor> = xs.iter().map(|(x, _)| x).collect();
+    let all = stacked(&xr, k).expect("the parts of x tile one buffer");
+    assert_eq!(all.shape, [b * m, k]);
+    assert!(stacked(&[xr[1], xr[0]], k).is_none(), "out of order");
+    assert!(stacked(&xr, 3).is_none(), "rows of 3 do not divide a part");
+    // Parts of 3 floats tile only where the binding alignment allows 12-byte offsets.
+    let info = ctx.info();
+    let align = info
+        .min_storage_offset_alignment
+        .max(info.min_texel_offset_alignment);
+    let or: Vec<&Tensor> = odd.iter().collect();
+    assert_eq!(stacked(&or, 3).is_some(), 12 % align == 0);
+    let whole = g.tensor("whole", &[b * m, n]).unwrap();
+    let sw = GemmShape::dense(b * m, n, k, false, false);
+    g.gemm(&sw, &all, &wt, None, &whole, "whole").unwrap();
+    run_graph(&ctx, g);
+    let mut want_all = vec![];
+    for ((_, x), y) in xs.iter().zip(&ys) {
+        let mut want = vec![0.0; m * n];
+        r::gemm(&s, x, &w, None, &mut want);
+        assert!(rel_err(&y.download(&ctx).unwrap(), &want) <= GEMM_RTOL);
+        want_all.extend(want);
+    }
+    assert!(rel_err(&whole.download(&ctx).unwrap(), &want_all) <= GEMM_RTOL);
+    drop((xs, ys, odd, all, whole, wt, v, host));
+    finish(ctx);
+}

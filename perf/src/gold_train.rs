@@ -166,6 +166,9 @@ pub fn run(
         });
     let gemm_gflops = gemm_flops / gemm_ns.max(1.0);
     let gemm_share = gemm_ns / perf.total_ns().max(1.0);
+    // Dispatches per step: on lavapipe each costs a fixed ~0.1 ms beside its work
+    // (`sago-bench dispatch`).
+    let per_step = perf.kernels.values().map(|c| c.calls).sum::<u64>() / steps.max(1) as u64;
     // The background slot's share: every dispatch whose label names it (`bck`: its
     // encoder, posterior, decoder and mixture, and slot 0's copies and sums).
     let bck_ns: f64 = perf
@@ -188,6 +191,7 @@ pub fn run(
                 "loss_first": first, "loss_last": last, "fma_gflops": fma_gflops,
                 "gemm_gflops": gemm_gflops, "gemm_of_fma": gemm_gflops / fma_gflops,
                 "gemm_share_of_device_time": gemm_share, "recordings": recordings,
+                "dispatches_per_step": per_step,
                 "background_share_of_device_time": bck_share,
                 "step_program_bytes": step_bytes, "kernels": grouped.json()})
         );
@@ -201,7 +205,7 @@ pub fn run(
             device_ms / images.max(1) as f64
         );
         println!(
-            "GEMMs {:.1}% of device time at {gemm_gflops:.1} GFLOP/s = {:.1}% of the FMA ceiling ({fma_gflops:.1} GFLOP/s, this run); step recorded {recordings}× for {} steps, its program {:.1} MB",
+            "GEMMs {:.1}% of device time at {gemm_gflops:.1} GFLOP/s = {:.1}% of the FMA ceiling ({fma_gflops:.1} GFLOP/s, this run); step recorded {recordings}× for {} steps, {per_step} dispatches each, its program {:.1} MB",
             100.0 * gemm_share,
             100.0 * gemm_gflops / fma_gflops,
             steps + 1,

@@ -1245,7 +1245,7 @@ impl GoldModel {
             seed: None,
             init: None,
         };
-        let acts = self.record(g, image, given, None, draws, None, tape::Tape::off())?;
+        let acts = self.record(g, image, given, None, draws, None, None, tape::Tape::off())?;
         let codes = g.reduce("gold.codes", &acts.gamma, 1, ReduceOp::Argmax)?;
         Ok(GoldForward {
             vit,

@@ -9,11 +9,16 @@
 //!
 //! Memory: the program keeps every image's activations, so a batch of B holds B images'
 //! activations at once (one forward's activations each; `sago-bench gold-train` reports
-//! the size).
+//! the size). They are laid out side by side, image i's tensor as part i of one buffer
+//! per tensor ([`crate::nn::stack`]), so each linear layer's parameter gradients are
+//! formed once over the batch's rows ([`BatchWeights`]) instead of once per image.
 
+use std::rc::Rc;
+
+use super::tape::{BatchWeights, Tape};
 use super::train::{
-    Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
-    LossWeights, WideGrads,
+    BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
+    LossWeights, SlotInputs, WideGrads,
 };
 use crate::error::{Error, Result};
 use crate::nn::{DType, Graph, Tensor};
@@ -69,6 +74,8 @@ struct Recorded {
     /// Per image: whether it has a background, and the read-backs of
     /// [`LossParts::tensors`], which the program copies out as it ends.
     reads: Vec<(bool, Vec<ReadBack>)>,
+    /// Whether the slot attention's inputs are recorded once for the batch.
+    shared_inputs: bool,
     prog: Program,
 }
 
@@ -153,31 +160,92 @@ impl GoldStepper {
     fn record(&self, ctx: &Context, setting: &StepSetting, shapes: Shapes) -> Result<Recorded> {
         let b = setting.draws.len();
         let scale = 1.0 / b as f32;
-        let per = Draws::len(self.model.model.config.num_iterations);
+        let cfg = &self.model.model.config;
+        let per = Draws::len(cfg.num_iterations);
         let words = host_tensor(ctx, "gold.step.words", &[b * per])?;
         let mut g = Graph::new(ctx)?;
         g.use_words(&words);
         self.grads.zero(&mut g.rec);
         let wide = WideGrads::new(&mut g, &self.model, b)?;
+        let weights = Rc::new(BatchWeights::default());
+        let params = self.model.params()?;
         let ((h, w), target) = shapes;
+        // Frozen features as the slot input: the rows up to the slot attention's keys and
+        // values are recorded once for the batch's stacked targets [B · N, F], where each
+        // image's part starts on a binding boundary.
+        let info = ctx.info();
+        let align = (info
+            .min_storage_offset_alignment
+            .max(info.min_texel_offset_alignment)
+            / 4)
+        .max(1) as usize;
+        let stacked = match target {
+            Some((n, f))
+                if !cfg.uses_cnn()
+                    && (n * f).is_multiple_of(align)
+                    && (n * cfg.slot_size()).is_multiple_of(align) =>
+            {
+                Some((n, f))
+            }
+            _ => None,
+        };
+        let mut shared = None;
+        if let Some((n, f)) = stacked {
+            let all = host_tensor(ctx, "gold.step.targets", &[b * n, f])?;
+            let mut t = Tape::training(&params).batched(weights.clone());
+            let x = self.model.model.record_slot_inputs(&mut g, &mut t, &all)?;
+            let zero = |g: &mut Graph, like: &Tensor| -> Result<Tensor> {
+                let d = g.tensor(&format!("gold.d.{}", like.name), &like.shape)?;
+                g.rec.fill(&d.buf, 0);
+                Ok(d)
+            };
+            let dx = SlotInputs {
+                kk: zero(&mut g, &x.kk)?,
+                v: zero(&mut g, &x.v)?,
+                protos_hat: zero(&mut g, &x.protos_hat)?,
+            };
+            shared = Some((all, t, x, dx, n));
+        }
         let (mut inputs, mut reads) = (vec![], vec![]);
+        // Each image's activations are its part of one buffer per tensor, so the linear
+        // layers' parameter gradients are one GEMM per layer over the batch.
+        g.stack_begin(b)?;
         for (i, &(seed, _)) in setting.draws.iter().enumerate() {
+            g.stack_image(i)?;
             let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
-            let tgt = match target {
-                Some((n, f)) => Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?),
-                None => None,
+            let tgt = match (&shared, target) {
+                (Some((all, _, _, _, n)), _) => Some(all.rows_view(i * n, *n)?),
+                (None, Some((n, f))) => {
+                    Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?)
+                }
+                (None, None) => None,
             };
             let draws = Draws::Table {
                 base: (i * per) as u32,
                 sampled: seed.is_some(),
             };
-            let gather = wide.as_ref().map(|w| (w, i));
+            let part = |x: &SlotInputs, n: usize| -> Result<SlotInputs> {
+                Ok(SlotInputs {
+                    kk: x.kk.rows_view(i * n, n)?,
+                    v: x.v.rows_view(i * n, n)?,
+                    protos_hat: x.protos_hat.clone(),
+                })
+            };
+            let row = BatchRow {
+                row: i,
+                wide: wide.as_ref(),
+                weights: &weights,
+                inputs: match &shared {
+                    Some((_, _, x, dx, n)) => Some((part(x, *n)?, part(dx, *n)?)),
+                    None => None,
+                },
+            };
             if let Some(w) = &wide {
                 w.begin(&g, i)?;
             }
             let a = self
                 .model
-                .forward_batched(&mut g, &img, tgt.as_ref(), draws, gather)?;
+                .forward_batched(&mut g, &img, tgt.as_ref(), draws, Some(&row))?;
             let parts: LossParts =
                 self.model
                     .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
@@ -189,11 +257,23 @@ impl GoldStepper {
             reads.push((a.bck.is_some(), rb));
             inputs.push((img, tgt));
         }
+        g.stack_end();
+        if let Some((_, t, x, dx, _)) = shared {
+            // The batch's gradients of the keys, values and prototypes, back through the
+            // rows recorded once.
+            let mut adj = t.adjoints(&params, &self.grads)?;
+            adj.seed(&mut g, "gold.d.sa.k", &x.kk, dx.kk)?;
+            adj.seed(&mut g, "gold.d.sa.v", &x.v, dx.v)?;
+            adj.seed(&mut g, "gold.d.sa.protos_hat", &x.protos_hat, dx.protos_hat)?;
+            t.backward(&mut g, &mut adj)?;
+        }
+        weights.close(&mut g)?;
         if let Some(w) = &wide {
             w.close(&mut g, &self.grads)?;
         }
         let prog = ctx.build(&g.rec)?;
         Ok(Recorded {
+            shared_inputs: stacked.is_some(),
             structure: setting.structure(),
             words,
             shapes,
@@ -295,6 +375,13 @@ impl GoldStepper {
             mean,
             grad_norm,
         })
+    }
+
+    /// Whether the recorded step computes the slot attention's inputs (keys, values,
+    /// prototypes) once for the whole batch rather than per image: frozen features as the
+    /// slot input, each image's rows on a binding boundary.
+    pub fn shares_slot_inputs(&self) -> bool {
+        self.recorded.as_ref().is_some_and(|r| r.shared_inputs)
     }
 
     /// Bytes of the recorded step's activations and inputs (0 before the first step).

@@ -12,6 +12,7 @@
 //! producers read a parameter (the image, the frozen features, the target) carries no
 //! gradient, and the ops reading only such tensors are not pushed.
 
+use std::cell::RefCell;
 use std::collections::{HashMap, HashSet};
 use std::rc::Rc;
 
@@ -25,8 +26,13 @@ use crate::nn::{
 
 type Back = Box<dyn FnOnce(&mut Graph, &mut Adjoints) -> Result<()>>;
 
-fn id(t: &Tensor) -> u64 {
-    t.buf.id()
+/// What the tape tells tensors apart by: their buffer, or the byte range of a view of one
+/// (one image's part of a batch's activations), so reshapes share a gradient and views do
+/// not.
+type Key = (u64, u64, u64);
+
+fn id(t: &Tensor) -> Key {
+    t.buf.key()
 }
 
 /// The backward's name for a forward tensor or op: `gold.x` → `gold.d.x`.
@@ -37,12 +43,17 @@ fn d_name(name: &str) -> String {
 /// The recorded backward of one forward ([`Tape::off`] for inference).
 pub struct Tape {
     /// The parameters' buffers; None when not training.
-    params: Option<HashSet<u64>>,
+    params: Option<HashSet<Key>>,
     /// Buffers whose value depends on a parameter.
-    needs: HashSet<u64>,
+    needs: HashSet<Key>,
     /// While set, ops are recorded without their backward (bi-level's earlier iterations).
     detached: bool,
     ops: Vec<Back>,
+    /// Where linear layers leave their parameters' gradients for the whole batch (None:
+    /// each backward forms its own).
+    batch: Option<Rc<BatchWeights>>,
+    /// Inputs computed outside the tape, and their gradients ([`Self::with_inputs`]).
+    inputs: Vec<(Tensor, Tensor)>,
 }
 
 impl Tape {
@@ -53,7 +64,28 @@ impl Tape {
             needs: HashSet::new(),
             detached: false,
             ops: vec![],
+            batch: None,
+            inputs: vec![],
         }
+    }
+
+    /// This tape with `inputs` (x, dx) computed outside it (once for a whole batch): each
+    /// x carries a gradient, which the backward adds to dx as it does a parameter's.
+    pub fn with_inputs(mut self, inputs: &[(&Tensor, &Tensor)]) -> Self {
+        for (x, dx) in inputs {
+            if let Some(p) = self.params.as_mut() {
+                p.insert(id(x));
+            }
+            self.inputs.push(((*x).clone(), (*dx).clone()));
+        }
+        self
+    }
+
+    /// This tape with its linear layers' parameter gradients left to `batch`, which forms
+    /// them once for every image of a step ([`BatchWeights::close`]).
+    pub fn batched(mut self, batch: Rc<BatchWeights>) -> Self {
+        self.batch = Some(batch);
+        self
     }
 
     /// A training forward's tape over `params`.
@@ -122,6 +154,9 @@ impl Tape {
             })?;
             p.insert(id(&prm.tensor), d.clone());
         }
+        for (x, dx) in &self.inputs {
+            p.insert(id(x), dx.clone());
+        }
         Ok(Adjoints {
             params: p,
             needs: self.needs.clone(),
@@ -133,9 +168,9 @@ impl Tape {
 /// The gradients of one backward pass: the parameters' (added to) and each activation
 /// buffer's (created by its first contribution).
 pub struct Adjoints {
-    params: HashMap<u64, Tensor>,
-    needs: HashSet<u64>,
-    grads: HashMap<u64, Tensor>,
+    params: HashMap<Key, Tensor>,
+    needs: HashSet<Key>,
+    grads: HashMap<Key, Tensor>,
 }
 
 impl Adjoints {
@@ -275,6 +310,88 @@ impl Adjoints {
     }
 }
 
+/// The linear layers' parameter gradients over a batch: each image's backward leaves its
+/// layer input x and pre-activation gradient D here, and [`Self::close`] adds Dᵀ x and
+/// D's column sums over all images at once. While the step's graph stacks its tensors
+/// ([`crate::nn::stack`]), one layer's x and D of every image lie back to back, so each
+/// layer's weight and bias gradients are one GEMM each over the batch's rows (k = B · m)
+/// instead of B each; uses that do not line up are formed one by one.
+#[derive(Default)]
+pub struct BatchWeights {
+    /// Per layer, in first-use order.
+    layers: RefCell<Vec<LayerUses>>,
+}
+
+/// One layer's uses in a batch: its gradients, and every use's input x and
+/// pre-activation gradient D.
+struct LayerUses {
+    layer: Linear,
+    grads: LinearGrads,
+    uses: Vec<XD>,
+}
+
+/// A use's (x, D).
+type XD = (Tensor, Tensor);
+
+impl BatchWeights {
+    fn put(&self, l: &Linear, lg: LinearGrads, x: &Tensor, dpre: &Tensor) {
+        let mut layers = self.layers.borrow_mut();
+        let pair = (x.clone(), dpre.clone());
+        // The same weights with and without the bias (the decoder's factorised first
+        // layer) are two layers here.
+        let blocks = |l: &Linear| -> Vec<Key> { l.chunks.iter().map(|c| id(&c.1)).collect() };
+        let same = |u: &Linear| {
+            u.bias.as_ref().map(id) == l.bias.as_ref().map(id) && blocks(u) == blocks(l)
+        };
+        match layers.iter_mut().find(|u| same(&u.layer)) {
+            Some(u) => u.uses.push(pair),
+            None => layers.push(LayerUses {
+                layer: l.clone(),
+                grads: lg,
+                uses: vec![pair],
+            }),
+        }
+    }
+
+    /// Records every layer's parameter gradients (added to) after the batch's backward.
+    pub fn close(&self, g: &mut Graph) -> Result<()> {
+        for LayerUses {
+            layer: l,
+            grads: lg,
+            uses,
+        } in self.layers.take()
+        {
+            // Uses whose x and D share their buffers, in the order of x's place.
+            let mut groups: Vec<((u64, u64), Vec<XD>)> = vec![];
+            for (x, d) in uses {
+                let key = (x.buf.key().0, d.buf.key().0);
+                match groups.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, v)) => v.push((x, d)),
+                    None => groups.push((key, vec![(x, d)])),
+                }
+            }
+            for (_, mut v) in groups {
+                v.sort_by_key(|(x, _)| x.buf.offset());
+                let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
+                let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
+                let whole = crate::nn::stack::stacked(&xs, l.in_features)
+                    .zip(crate::nn::stack::stacked(&ds, l.out_features));
+                match whole {
+                    Some((x, d)) => {
+                        g.linear_backward(&x, &l, Act::None, None, &d, None, &lg, true)?
+                    }
+                    None => {
+                        for (x, d) in &v {
+                            g.linear_backward(x, &l, Act::None, None, d, None, &lg, true)?;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The gather reading what `s` wrote: the same index for every i.
 fn gather_of(s: Scatter) -> Gather {
     Gather::columns(s.div, s.stride, s.off)
@@ -313,7 +430,7 @@ impl Tape {
         act: Act,
     ) -> Result<Tensor> {
         let y = g.linear(name, x, l, act)?;
-        let (x2, l2, y2) = (x.clone(), l.clone(), y.clone());
+        let (x2, l2, y2, batch) = (x.clone(), l.clone(), y.clone(), self.batch.clone());
         self.push(&with_params(x, l), &[&y], move |g, adj| {
             let Some(dy) = adj.of(&y2)? else {
                 return Ok(());
@@ -321,7 +438,14 @@ impl Tape {
             let lg = adj.linear(&l2)?;
             let dx = adj.dest(g, &x2)?;
             let dx = dx.as_ref().map(|(t, a)| (t, *a));
-            g.linear_backward(&x2, &l2, act, Some(&y2), &dy, dx, &lg, true)
+            match batch {
+                Some(b) => {
+                    let dpre = g.linear_backward_dx(&x2, &l2, act, Some(&y2), &dy, dx, &lg)?;
+                    b.put(&l2, lg, &x2, &dpre);
+                    Ok(())
+                }
+                None => g.linear_backward(&x2, &l2, act, Some(&y2), &dy, dx, &lg, true),
+            }
         });
         Ok(y)
     }
@@ -624,6 +748,7 @@ impl Tape {
             out.clone(),
             d_name(name),
         );
+        let batch = self.batch.clone();
         let mut inputs = with_params(u, &cell.ih);
         inputs.push(s);
         self.push(&inputs, &[&out.h], move |g, adj| {
@@ -640,18 +765,18 @@ impl Tape {
                 // The old state carries no gradient: a scratch target.
                 None => (g.tensor(&format!("{label}.unused"), &s2.shape)?, false),
             };
-            g.gru_backward(
-                &label,
-                &u2,
-                &s2,
-                &c2,
-                &o2,
-                &dh,
-                du.as_ref().map(|(t, a)| (t, *a)),
-                (&ds.0, ds.1),
-                &gg,
-                true,
-            )
+            let du = du.as_ref().map(|(t, a)| (t, *a));
+            let ds = (&ds.0, ds.1);
+            match &batch {
+                Some(b) => {
+                    let (dgi, dgh) =
+                        g.gru_backward_dx(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg)?;
+                    b.put(&c2.ih, gg.ih, &u2, &dgi);
+                    b.put(&c2.hh, gg.hh, &s2, &dgh);
+                    Ok(())
+                }
+                None => g.gru_backward(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg, true),
+            }
         });
         Ok(out)
     }

@@ -28,7 +28,7 @@
 use std::collections::BTreeMap;
 use std::rc::Rc;
 
-use super::tape::Tape;
+use super::tape::{BatchWeights, Tape};
 use super::{position_grid, GoldModel, GoldWeights, CNN_RELU, ENC};
 use crate::error::{Error, Result};
 use crate::nn::backward::{Kl, LinearGrads, MixShape, Reparam};
@@ -839,24 +839,66 @@ impl GoldTrainable {
     }
 
     /// [`Self::forward_target`] with its temperature and noise from `draws`, as image
-    /// `row` of a batch whose wide background products `wide` batches ([`WideGrads`]).
+    /// `batch.row` of a recorded batch step ([`BatchRow`]).
     pub fn forward_batched(
         &self,
         g: &mut Graph,
         image: &Tensor,
         target: Option<&Tensor>,
         draws: Draws,
-        wide: Option<(&WideGrads, usize)>,
+        batch: Option<&BatchRow>,
     ) -> Result<TrainActs> {
         if self.model.config.backbone == crate::gold::Backbone::Cached && target.is_none() {
             return Err(Error::Invalid(
                 "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
             ));
         }
-        let tape = Tape::training(&self.params()?);
-        self.model
-            .record(g, image, target, self.enc_pos.as_ref(), draws, wide, tape)
+        let mut tape = Tape::training(&self.params()?);
+        let (mut wide, mut inputs) = (None, None);
+        if let Some(b) = batch {
+            tape = tape.batched(b.weights.clone());
+            wide = b.wide.map(|w| (w, b.row));
+            if let Some((x, dx)) = &b.inputs {
+                tape = tape.with_inputs(&[
+                    (&x.kk, &dx.kk),
+                    (&x.v, &dx.v),
+                    (&x.protos_hat, &dx.protos_hat),
+                ]);
+                inputs = Some(x);
+            }
+        }
+        self.model.record(
+            g,
+            image,
+            target,
+            self.enc_pos.as_ref(),
+            draws,
+            wide,
+            inputs,
+            tape,
+        )
     }
+}
+
+/// Image `row` of a recorded batch step, and what the step shares among its images.
+pub struct BatchRow<'a> {
+    pub row: usize,
+    /// The background's wide layers' products ([`WideGrads`]).
+    pub wide: Option<&'a WideGrads>,
+    /// Where the linear layers leave their parameter gradients ([`BatchWeights`]).
+    pub weights: &'a Rc<BatchWeights>,
+    /// The slot attention's inputs, recorded once for the whole batch: this image's
+    /// values, and where its backward adds their gradients.
+    pub inputs: Option<(SlotInputs, SlotInputs)>,
+}
+
+/// The slot attention's inputs: keys and values of the tokens [N, slot], and the
+/// projected prototypes [C, int] (the same for every image).
+#[derive(Clone, Debug)]
+pub struct SlotInputs {
+    pub kk: Tensor,
+    pub v: Tensor,
+    pub protos_hat: Tensor,
 }
 
 impl GoldModel {
@@ -879,6 +921,7 @@ impl GoldModel {
         enc_pos: Option<&EncoderPos>,
         draws: Draws,
         wide: Option<(&WideGrads, usize)>,
+        inputs: Option<&SlotInputs>,
         mut tape: Tape,
     ) -> Result<TrainActs> {
         let t = &mut tape;
@@ -991,13 +1034,16 @@ impl GoldModel {
                 (None, q)
             }
         };
-        let ln0 = t.layer_norm(g, "gold.layer_norm", &tokens, &m.layer_norm)?;
-        let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
-        let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
-        let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
-        let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
-        let pn = t.layer_norm(g, "gold.sa.norm_protos", &m.protos, &m.norm_protos)?;
-        let protos_hat = t.linear(g, "gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
+        let SlotInputs { kk, v, protos_hat } = match inputs {
+            Some(x) if x.kk.shape == [n, slot] && x.v.shape == [n, slot] => x.clone(),
+            Some(x) => {
+                return Err(Error::Invalid(format!(
+                    "GOLD forward: given slot inputs {:?} and {:?} should be [{n}, {slot}]",
+                    x.kk.shape, x.v.shape
+                )))
+            }
+            None => m.record_slot_inputs(g, t, &tokens)?,
+        };
         // The initial slots are always drawn (see `init_seed`).
         let ext0 = t.reparam(
             g,
@@ -1245,6 +1291,27 @@ impl GoldModel {
             recon,
             tape: std::cell::RefCell::new(tape),
         })
+    }
+}
+
+impl GoldModel {
+    /// The slot attention's inputs from tokens [R, F] (one image's N rows, or a batch's
+    /// B · N stacked: every op here is row-wise) and the prototypes.
+    pub(super) fn record_slot_inputs(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        tokens: &Tensor,
+    ) -> Result<SlotInputs> {
+        let m = self;
+        let ln0 = t.layer_norm(g, "gold.layer_norm", tokens, &m.layer_norm)?;
+        let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
+        let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
+        let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
+        let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
+        let pn = t.layer_norm(g, "gold.sa.norm_protos", &m.protos, &m.norm_protos)?;
+        let protos_hat = t.linear(g, "gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
+        Ok(SlotInputs { kk, v, protos_hat })
     }
 }
 

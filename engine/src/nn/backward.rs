@@ -554,7 +554,7 @@ impl<'c> Graph<'c> {
         grads: &LinearGrads,
         acc_params: bool,
     ) -> Result<()> {
-        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, true)
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, (true, true))
             .map(|_| ())
     }
 
@@ -573,7 +573,24 @@ impl<'c> Graph<'c> {
         grads: &LinearGrads,
         acc_params: bool,
     ) -> Result<Tensor> {
-        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, false)
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, (false, true))
+    }
+
+    /// [`Graph::linear_backward`] without the parameters' gradients: dx only, returning
+    /// the gradient at the pre-activation, from which the caller forms the weight and
+    /// bias gradients (over a batch's stacked rows, see `gold::tape::BatchWeights`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn linear_backward_dx(
+        &mut self,
+        x: &Tensor,
+        l: &Linear,
+        act: Act,
+        pre: Option<&Tensor>,
+        dy: &Tensor,
+        dx: Option<Grad>,
+        grads: &LinearGrads,
+    ) -> Result<Tensor> {
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, true, (false, false))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -587,7 +604,7 @@ impl<'c> Graph<'c> {
         dx: Option<Grad>,
         grads: &LinearGrads,
         acc_params: bool,
-        weights: bool,
+        (weights, bias): (bool, bool),
     ) -> Result<Tensor> {
         let m = x.rows();
         let dpre = if act == Act::None {
@@ -619,7 +636,11 @@ impl<'c> Graph<'c> {
             s.off_bias = *row0;
             s.bias = l.bias.as_ref().map(|_| super::BiasAxis::Cols);
             let dxa = dx.map(|(t, acc)| (t, acc || ci > 0));
-            let db = grads.bias.as_ref().map(|t| (t, acc_params));
+            let db = grads
+                .bias
+                .as_ref()
+                .filter(|_| bias)
+                .map(|t| (t, acc_params));
             let dw = weights.then_some((gw, acc_params));
             self.gemm_backward(&s, x, w, &dpre, dxa, dw, db, &l.name)?;
         }
@@ -765,6 +786,44 @@ impl<'c> Graph<'c> {
         grads: &GruGrads,
         acc_params: bool,
     ) -> Result<()> {
+        self.gru_backward_with(label, x, h, g, out, dout, dx, dh, grads, Some(acc_params))
+            .map(|_| ())
+    }
+
+    /// [`Graph::gru_backward`] without the parameters' gradients: dx and dh, returning the
+    /// gradients at the two linears' outputs (dgi, dgh), from which the caller forms the
+    /// parameters' gradients (over a batch's stacked rows, see `gold::tape::BatchWeights`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gru_backward_dx(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        h: &Tensor,
+        g: &Gru,
+        out: &GruOut,
+        dout: &Tensor,
+        dx: Option<Grad>,
+        dh: Grad,
+        grads: &GruGrads,
+    ) -> Result<(Tensor, Tensor)> {
+        self.gru_backward_with(label, x, h, g, out, dout, dx, dh, grads, None)
+    }
+
+    /// The GRU backward; the parameters' gradients only with `acc_params`.
+    #[allow(clippy::too_many_arguments)]
+    fn gru_backward_with(
+        &mut self,
+        label: &str,
+        x: &Tensor,
+        h: &Tensor,
+        g: &Gru,
+        out: &GruOut,
+        dout: &Tensor,
+        dx: Option<Grad>,
+        dh: Grad,
+        grads: &GruGrads,
+        acc_params: Option<bool>,
+    ) -> Result<(Tensor, Tensor)> {
         let op = format!("gru_backward `{label}`");
         let n = h.numel();
         Self::check_len(dout, n, &op)?;
@@ -791,17 +850,18 @@ impl<'c> Graph<'c> {
                     .items(n as u64),
             );
         }
-        self.linear_backward(x, &g.ih, Act::None, None, &dgi, dx, &grads.ih, acc_params)?;
-        self.linear_backward(
-            h,
-            &g.hh,
-            Act::None,
-            None,
-            &dgh,
-            Some((dh.0, true)),
-            &grads.hh,
-            acc_params,
-        )
+        let dh = Some((dh.0, true));
+        match acc_params {
+            Some(acc) => {
+                self.linear_backward(x, &g.ih, Act::None, None, &dgi, dx, &grads.ih, acc)?;
+                self.linear_backward(h, &g.hh, Act::None, None, &dgh, dh, &grads.hh, acc)?;
+            }
+            None => {
+                self.linear_backward_dx(x, &g.ih, Act::None, None, &dgi, dx, &grads.ih)?;
+                self.linear_backward_dx(h, &g.hh, Act::None, None, &dgh, dh, &grads.hh)?;
+            }
+        }
+        Ok((dgi, dgh))
     }
 
     /// col2im: the gradient of images [B, C, H, W] (`dx`, shape given by it) from the

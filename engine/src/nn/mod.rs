@@ -9,6 +9,7 @@
 
 pub mod backward;
 pub mod random;
+pub mod stack;
 
 use crate::error::{Error, Result};
 use crate::kernel::KernelInfo;
@@ -221,6 +222,29 @@ impl Tensor {
     /// Product of all but the last dimension.
     pub fn rows(&self) -> usize {
         self.numel() / self.cols().max(1)
+    }
+
+    /// Rows `start .. start + count` of a row-major tensor, as a tensor of their own on a
+    /// view of its buffer ([`Buffer::view`]).
+    pub fn rows_view(&self, start: usize, count: usize) -> Result<Tensor> {
+        let (cols, bytes) = (self.cols(), self.dtype.size());
+        if start + count > self.rows() {
+            return Err(Error::Invalid(format!(
+                "rows {start}..{} of `{}` {:?}: it has {} rows",
+                start + count,
+                self.name,
+                self.shape,
+                self.rows()
+            )));
+        }
+        Ok(Tensor {
+            name: self.name.clone(),
+            buf: self
+                .buf
+                .view((start * cols) as u64 * bytes, (count * cols) as u64 * bytes)?,
+            shape: vec![count, cols],
+            dtype: self.dtype,
+        })
     }
 
     /// The same buffer under another shape of the same element count.
@@ -756,6 +780,8 @@ pub struct Graph<'c> {
     /// (`direct_texels`).
     direct_texels: bool,
     tuning: GemmTuning,
+    /// While set, per-image tensors are parts of batch-wide buffers ([`stack`]).
+    stack: std::cell::RefCell<Option<stack::Stack>>,
 }
 
 /// Output tile of one `direct` GEMM workgroup (`DIRECT_ROWS` × `DIRECT_LANES · DIRECT_COLS`
@@ -856,6 +882,7 @@ impl<'c> Graph<'c> {
             direct_pairs: Self::resolve_pairs(ctx, &tuning, GemmKernel::Auto),
             direct_texels: Self::resolve_texels(ctx, &tuning, GemmKernel::Auto),
             tuning,
+            stack: std::cell::RefCell::new(None),
         })
     }
 
@@ -894,6 +921,9 @@ impl<'c> Graph<'c> {
 
     /// A new f32 device tensor (contents undefined until written).
     pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        if let Some(t) = self.stacked_part(name, shape)? {
+            return Ok(t);
+        }
         let n: usize = shape.iter().product();
         Ok(Tensor {
             name: name.to_string(),

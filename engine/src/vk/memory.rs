@@ -51,18 +51,22 @@ impl Drop for BufferInner {
     }
 }
 
-/// A named device buffer. Cloning shares it.
+/// A named device buffer, or a view of a byte range of one ([`Buffer::view`]). Cloning
+/// shares it.
 #[derive(Clone)]
 pub struct Buffer {
     pub(crate) inner: Arc<BufferInner>,
+    /// The view's first byte in the underlying buffer, and its length.
+    off: u64,
+    len: u64,
 }
 
 impl std::fmt::Debug for Buffer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "Buffer({:?}, {} bytes)",
-            self.inner.name, self.inner.size
+            "Buffer({:?}, {} bytes at {})",
+            self.inner.name, self.len, self.off
         )
     }
 }
@@ -80,7 +84,13 @@ impl Buffer {
         &self.inner.name
     }
 
+    /// The view's size in bytes (the whole buffer's for a buffer).
     pub fn size(&self) -> u64 {
+        self.len
+    }
+
+    /// The bytes of the underlying buffer, which every view of it shares.
+    pub(crate) fn allocated(&self) -> u64 {
         self.inner.size
     }
 
@@ -88,20 +98,59 @@ impl Buffer {
         self.inner.location
     }
 
+    /// The underlying buffer's id, which its views share: hazards are tracked per
+    /// underlying buffer.
     pub(crate) fn id(&self) -> u64 {
         self.inner.id
     }
 
-    /// The whole buffer.
-    pub fn all(&self) -> BufferSlice {
-        BufferSlice {
-            buffer: self.clone(),
-            offset: 0,
-            size: self.inner.size,
+    /// What tells views apart: the underlying buffer, the view's offset and its length.
+    pub fn key(&self) -> (u64, u64, u64) {
+        (self.inner.id, self.off, self.len)
+    }
+
+    /// The view's first byte in the underlying buffer (0 for a buffer).
+    pub fn offset(&self) -> u64 {
+        self.off
+    }
+
+    /// The underlying buffer, whole.
+    pub fn root(&self) -> Buffer {
+        Buffer {
+            inner: self.inner.clone(),
+            off: 0,
+            len: self.inner.size,
         }
     }
 
-    /// A byte range; panics only on a range outside the buffer (a programming error).
+    /// Bytes `offset .. offset + size` of this buffer (or view) as a buffer of its own,
+    /// sharing the memory. Kernels bind exactly the view's range, so its offset must meet
+    /// the device's binding alignments where it is bound.
+    pub fn view(&self, offset: u64, size: u64) -> Result<Buffer> {
+        if offset.checked_add(size).is_none_or(|e| e > self.len) {
+            return Err(Error::Invalid(format!(
+                "view {offset}..+{size} outside buffer `{}` of {} bytes",
+                self.inner.name, self.len
+            )));
+        }
+        Ok(Buffer {
+            inner: self.inner.clone(),
+            off: self.off + offset,
+            len: size,
+        })
+    }
+
+    /// The whole buffer (or view).
+    pub fn all(&self) -> BufferSlice {
+        BufferSlice {
+            buffer: self.root(),
+            offset: self.off,
+            size: self.len,
+        }
+    }
+
+    /// A byte range of the buffer (or view); panics only on a range outside it (a
+    /// programming error).
     pub fn slice(&self, range: impl RangeBounds<u64>) -> BufferSlice {
         let start = match range.start_bound() {
             Bound::Included(&s) => s,
@@ -111,17 +160,17 @@ impl Buffer {
         let end = match range.end_bound() {
             Bound::Included(&e) => e + 1,
             Bound::Excluded(&e) => e,
-            Bound::Unbounded => self.inner.size,
+            Bound::Unbounded => self.len,
         };
         assert!(
-            start <= end && end <= self.inner.size,
+            start <= end && end <= self.len,
             "slice {start}..{end} outside buffer `{}` of {} bytes",
             self.inner.name,
-            self.inner.size
+            self.len
         );
         BufferSlice {
-            buffer: self.clone(),
-            offset: start,
+            buffer: self.root(),
+            offset: self.off + start,
             size: end - start,
         }
     }
@@ -136,18 +185,18 @@ impl Buffer {
         let slice = a.as_ref().and_then(|a| a.mapped_ptr()).ok_or_else(|| {
             Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name))
         })?;
-        if offset + data.len() as u64 > self.inner.size {
+        if offset + data.len() as u64 > self.len {
             return Err(Error::Invalid(format!(
                 "write of {} bytes at {offset} overflows buffer `{}` of {} bytes",
                 data.len(),
                 self.inner.name,
-                self.inner.size
+                self.len
             )));
         }
         unsafe {
             std::ptr::copy_nonoverlapping(
                 data.as_ptr(),
-                (slice.as_ptr() as *mut u8).add(offset as usize),
+                (slice.as_ptr() as *mut u8).add((self.off + offset) as usize),
                 data.len(),
             );
         }
@@ -164,16 +213,16 @@ impl Buffer {
         let ptr = a.as_ref().and_then(|a| a.mapped_ptr()).ok_or_else(|| {
             Error::Invalid(format!("buffer `{}` is not host-visible", self.inner.name))
         })?;
-        if offset + len > self.inner.size {
+        if offset + len > self.len {
             return Err(Error::Invalid(format!(
                 "read of {len} bytes at {offset} overflows buffer `{}` of {} bytes",
-                self.inner.name, self.inner.size
+                self.inner.name, self.len
             )));
         }
         let mut out = vec![0u8; len as usize];
         unsafe {
             std::ptr::copy_nonoverlapping(
-                (ptr.as_ptr() as *const u8).add(offset as usize),
+                (ptr.as_ptr() as *const u8).add((self.off + offset) as usize),
                 out.as_mut_ptr(),
                 len as usize,
             );
@@ -275,6 +324,8 @@ impl Context {
                     name: name.to_string(),
                     location,
                 }),
+                off: 0,
+                len: size,
             })
         }
     }

@@ -164,7 +164,7 @@ impl Program {
         self._keep
             .iter()
             .filter(|b| seen.insert(std::sync::Arc::as_ptr(&b.inner)))
-            .map(|b| b.size())
+            .map(|b| b.allocated())
             .sum()
     }
 

@@ -1,0 +1,136 @@
+//! A batch's per-image tensors laid out side by side. While a graph stacks
+//! ([`Graph::stack_begin`]), the k-th tensor of a name that image i allocates is part i of
+//! one buffer holding that tensor for every image, so the same activation of all images
+//! forms one contiguous block that a single dispatch can read ([`stacked`]): a layer's
+//! weight gradient becomes one GEMM over the batch's rows instead of one per image. Each
+//! image still records its own ops on its own part; parts are views
+//! ([`crate::vk::Buffer::view`]) at offsets aligned for any binding.
+
+use std::collections::HashMap;
+
+use super::{DType, Graph, Tensor};
+use crate::error::{Error, Result};
+use crate::vk::MemoryLocation;
+
+pub(super) struct Stack {
+    batch: usize,
+    image: usize,
+    /// Elements a part's offset must be a multiple of.
+    align: usize,
+    /// Per name and occurrence within an image: the buffer, one part's elements (its
+    /// stride) and shape.
+    blocks: HashMap<(String, usize), (crate::vk::Buffer, usize, Vec<usize>)>,
+    /// How many tensors of each name the current image has allocated.
+    seen: HashMap<String, usize>,
+}
+
+impl Graph<'_> {
+    /// Starts laying out the next per-image tensors as parts of batch-wide buffers, for
+    /// `batch` images; image 0 first ([`Self::stack_image`]).
+    pub fn stack_begin(&mut self, batch: usize) -> Result<()> {
+        if batch == 0 {
+            return Err(Error::Invalid(
+                "stacked tensors: a batch of 0 images".into(),
+            ));
+        }
+        let info = self.ctx.info();
+        let bytes = info
+            .min_storage_offset_alignment
+            .max(info.min_texel_offset_alignment)
+            .max(4);
+        *self.stack.borrow_mut() = Some(Stack {
+            batch,
+            image: 0,
+            align: (bytes / 4) as usize,
+            blocks: HashMap::new(),
+            seen: HashMap::new(),
+        });
+        Ok(())
+    }
+
+    /// The image whose tensors are allocated next.
+    pub fn stack_image(&mut self, image: usize) -> Result<()> {
+        let mut st = self.stack.borrow_mut();
+        let st = st.as_mut().ok_or_else(|| {
+            Error::Invalid("stacked tensors: stack_image before stack_begin".into())
+        })?;
+        if image >= st.batch {
+            return Err(Error::Invalid(format!(
+                "stacked tensors: image {image} of a batch of {}",
+                st.batch
+            )));
+        }
+        st.image = image;
+        st.seen.clear();
+        Ok(())
+    }
+
+    /// Back to one buffer per tensor.
+    pub fn stack_end(&mut self) {
+        *self.stack.borrow_mut() = None;
+    }
+
+    /// The current image's part of `name`'s next block, None when not stacking. A tensor
+    /// whose shape differs from its block's (images recording different ops) gets a
+    /// buffer of its own.
+    pub(super) fn stacked_part(&self, name: &str, shape: &[usize]) -> Result<Option<Tensor>> {
+        let mut st = self.stack.borrow_mut();
+        let Some(st) = st.as_mut() else {
+            return Ok(None);
+        };
+        let n: usize = shape.iter().product();
+        let occ = st.seen.entry(name.to_string()).or_insert(0);
+        let key = (name.to_string(), *occ);
+        *occ += 1;
+        let stride = n.div_ceil(st.align).max(1) * st.align;
+        let block = match st.blocks.get(&key) {
+            Some(b) => b.clone(),
+            None => {
+                let buf = self.ctx.buffer(
+                    name,
+                    (stride * st.batch * 4) as u64,
+                    MemoryLocation::Device,
+                )?;
+                let b = (buf, stride, shape.to_vec());
+                st.blocks.insert(key, b.clone());
+                b
+            }
+        };
+        let (buf, stride, block_shape) = block;
+        if block_shape != shape {
+            return Ok(None);
+        }
+        Ok(Some(Tensor {
+            name: name.to_string(),
+            buf: buf.view((st.image * stride * 4) as u64, (n * 4) as u64)?,
+            shape: shape.to_vec(),
+            dtype: DType::F32,
+        }))
+    }
+}
+
+/// The parts as one tensor [Σ rows, cols], when they are consecutive, equally long f32
+/// parts of one buffer in order, each holding whole rows of `cols`; None otherwise.
+pub fn stacked(parts: &[&Tensor], cols: usize) -> Option<Tensor> {
+    let first = parts.first()?;
+    let len = first.buf.size();
+    if cols == 0 || first.numel() % cols != 0 || len != first.numel() as u64 * 4 {
+        return None;
+    }
+    let (root, off0) = (first.buf.key().0, first.buf.offset());
+    let tiles = parts.iter().enumerate().all(|(i, p)| {
+        p.dtype == DType::F32
+            && p.buf.key() == (root, off0 + i as u64 * len, len)
+            && p.numel() == first.numel()
+    });
+    if !tiles {
+        return None;
+    }
+    let buf = first.buf.root().view(off0, len * parts.len() as u64).ok()?;
+    Some(Tensor {
+        name: first.name.clone(),
+        buf,
+        shape: vec![first.numel() / cols * parts.len(), cols],
+        dtype: DType::F32,
+    })
+}
