@@ -319,7 +319,7 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
 /// the optimiser), each step from the same parameters. The batch step forms each linear
 /// layer's parameter gradients once over all images' rows (`BatchWeights`), so those sums
 /// run in another order: gradients agree to f32 rounding of a reordered sum, relative to
-/// each tensor's largest entry. Worst measured 3.8e-7 over these steps.
+/// each tensor's largest entry. Worst measured 8.4e-7 over these steps.
 const STEP_GRAD_TOL: f64 = 1e-5;
 /// Losses, and parameters after Adam: worst measured 6e-8 (parameters; losses equal).
 const STEP_TOL: f64 = 1e-6;

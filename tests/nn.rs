@@ -946,10 +946,10 @@ fn bad_shapes_are_errors() {
 
 /// Stacked tensors (`Graph::stack_begin`): image i's k-th tensor of a name is part i of one
 /// buffer, a view that kernels bind at its own offset, and consecutive parts read as one
-/// tensor (`stack::stacked`). GEMMs on the parts and on the whole against f64.
+/// tensor (`Graph::stacked`), parts too short for the binding alignment with zero rows
+/// between them. GEMMs on the parts and on the whole against f64.
 #[test]
 fn stacked_parts_are_views_bound_at_their_offsets() {
-    use sago_engine::nn::stack::stacked;
     use sago_engine::MemoryLocation;
     let ctx = context();
     // A view of a host buffer reads and writes its own range, and stays inside it.
@@ -988,35 +988,62 @@ fn stacked_parts_are_views_bound_at_their_offsets() {
             None => z0 = Some(z.buf.key().0),
             Some(root) => assert!(z.buf.key().0 != root && z.buf.offset() == 0),
         }
-        odd.push(g.tensor("odd", &[3]).unwrap());
+        let o = g.tensor("odd", &[1, 3]).unwrap();
+        let vals = [i as f32 + 1.0; 3];
+        ctx.upload(&o.buf, 0, bytemuck::cast_slice(&vals)).unwrap();
+        odd.push(o);
         xs.push((x, data));
         ys.push(y);
     }
     g.stack_end();
-    let xr: Vec<&Tensor> = xs.iter().map(|(x, _)| x).collect();
-    let all = stacked(&xr, k).expect("the parts of x tile one buffer");
-    assert_eq!(all.shape, [b * m, k]);
-    assert!(stacked(&[xr[1], xr[0]], k).is_none(), "out of order");
-    assert!(stacked(&xr, 3).is_none(), "rows of 3 do not divide a part");
-    // Parts of 3 floats tile only where the binding alignment allows 12-byte offsets.
+    // A part of r rows is followed by zero rows up to a multiple of the alignment in rows
+    // (one row of aligned width is not padded).
     let info = ctx.info();
-    let align = info
+    let align = (info
         .min_storage_offset_alignment
-        .max(info.min_texel_offset_alignment);
+        .max(info.min_texel_offset_alignment)
+        / 4)
+    .max(1) as usize;
+    let rows_of = |r: usize, cols: usize| match r.is_multiple_of(align)
+        || (r == 1 && cols.is_multiple_of(align))
+    {
+        true => r,
+        false => r.div_ceil(align) * align,
+    };
+    let xr: Vec<&Tensor> = xs.iter().map(|(x, _)| x).collect();
+    let all = g.stacked(&xr, k).expect("the parts of x read as rows");
+    let per = rows_of(m, k);
+    assert_eq!(all.shape, [per * (b - 1) + m, k]);
+    assert!(g.stacked(&[xr[1], xr[0]], k).is_none(), "out of order");
+    assert!(
+        g.stacked(&xr, 3).is_none(),
+        "rows of 3 do not divide a part"
+    );
+    // Rows of 3 floats: zero rows between the parts.
     let or: Vec<&Tensor> = odd.iter().collect();
-    assert_eq!(stacked(&or, 3).is_some(), 12 % align == 0);
-    let whole = g.tensor("whole", &[b * m, n]).unwrap();
-    let sw = GemmShape::dense(b * m, n, k, false, false);
+    let padded = g.stacked(&or, 3).expect("padded parts read as rows");
+    let rows_per = rows_of(1, 3);
+    assert_eq!(padded.shape, [rows_per * (b - 1) + 1, 3]);
+    let want_padded: Vec<f32> = (0..padded.numel())
+        .map(|e| match e % (3 * rows_per) < 3 {
+            true => (e / (3 * rows_per)) as f32 + 1.0,
+            false => 0.0,
+        })
+        .collect();
+    assert_eq!(padded.download(&ctx).unwrap(), want_padded);
+    // One GEMM over the stacked rows: each image's rows, and zeros from the padding.
+    let whole = g.tensor("whole", &[all.rows(), n]).unwrap();
+    let sw = GemmShape::dense(all.rows(), n, k, false, false);
     g.gemm(&sw, &all, &wt, None, &whole, "whole").unwrap();
     run_graph(&ctx, g);
-    let mut want_all = vec![];
-    for ((_, x), y) in xs.iter().zip(&ys) {
+    let mut want_all = vec![0.0; all.rows() * n];
+    for (i, ((_, x), y)) in xs.iter().zip(&ys).enumerate() {
         let mut want = vec![0.0; m * n];
         r::gemm(&s, x, &w, None, &mut want);
         assert!(rel_err(&y.download(&ctx).unwrap(), &want) <= GEMM_RTOL);
-        want_all.extend(want);
+        want_all[i * per * n..][..m * n].copy_from_slice(&want);
     }
     assert!(rel_err(&whole.download(&ctx).unwrap(), &want_all) <= GEMM_RTOL);
-    drop((xs, ys, odd, all, whole, wt, v, host));
+    drop((xs, ys, odd, padded, all, whole, wt, v, host));
     finish(ctx);
 }

@@ -10,12 +10,12 @@
 //! Memory: the program keeps every image's activations, so a batch of B holds B images'
 //! activations at once (one forward's activations each; `sago-bench gold-train` reports
 //! the size). They are laid out side by side, image i's tensor as part i of one buffer
-//! per tensor ([`crate::nn::stack`]), so each linear layer's parameter gradients are
+//! per tensor ([`crate::nn::stack`]), so each small layer's parameter gradients are
 //! formed once over the batch's rows ([`BatchWeights`]) instead of once per image.
 
 use std::rc::Rc;
 
-use super::tape::{BatchWeights, Tape};
+use super::tape::{BatchWeights, Tape, BATCH_MAX_BYTES};
 use super::train::{
     BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
     LossWeights, SlotInputs, WideGrads,
@@ -172,7 +172,8 @@ impl GoldStepper {
         let ((h, w), target) = shapes;
         // Frozen features as the slot input: the rows up to the slot attention's keys and
         // values are recorded once for the batch's stacked targets [B · N, F], where each
-        // image's part starts on a binding boundary.
+        // image's part starts on a binding boundary and is small enough that the batch's
+        // rows stay in cache from layer to layer (see BATCH_MAX_BYTES).
         let info = ctx.info();
         let align = (info
             .min_storage_offset_alignment
@@ -182,6 +183,7 @@ impl GoldStepper {
         let stacked = match target {
             Some((n, f))
                 if !cfg.uses_cnn()
+                    && n * f * 4 <= BATCH_MAX_BYTES
                     && (n * f).is_multiple_of(align)
                     && (n * cfg.slot_size()).is_multiple_of(align) =>
             {
@@ -258,6 +260,8 @@ impl GoldStepper {
             inputs.push((img, tgt));
         }
         g.stack_end();
+        // The images' deferred products first: some add to the shared inputs' gradients.
+        weights.close(&mut g)?;
         if let Some((_, t, x, dx, _)) = shared {
             // The batch's gradients of the keys, values and prototypes, back through the
             // rows recorded once.

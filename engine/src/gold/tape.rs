@@ -316,10 +316,44 @@ impl Adjoints {
 /// ([`crate::nn::stack`]), one layer's x and D of every image lie back to back, so each
 /// layer's weight and bias gradients are one GEMM each over the batch's rows (k = B · m)
 /// instead of B each; uses that do not line up are formed one by one.
+/// The most bytes of x and D together whose parameter gradients a batch forms at once.
+/// Larger uses stay per image, formed right after their backward while x and D are still
+/// in cache: their dispatches' fixed cost is small beside their work, and on lavapipe
+/// (2 cores, 1 MiB L2 each) re-reading 16 images' 256 × 384 activations at the end of the
+/// step cost more than the 15 dispatches it saved per layer.
+pub(super) const BATCH_MAX_BYTES: usize = 128 << 10;
+
 #[derive(Default)]
 pub struct BatchWeights {
     /// Per layer, in first-use order.
     layers: RefCell<Vec<LayerUses>>,
+    /// Per product whose B is a parameter (or a tape's given input), in first-use order.
+    gemms: RefCell<Vec<(GemmUse, Vec<XD>)>>,
+}
+
+/// A product C = op(A) op(B) (+ bias) whose B and bias gradients a batch forms at once:
+/// the shape of one image's, B, and where B's gradient and the bias's go.
+struct GemmUse {
+    label: String,
+    s: GemmShape,
+    b: Tensor,
+    db: Tensor,
+    /// The bias and its gradient.
+    bias: Option<(Tensor, Tensor)>,
+}
+
+impl GemmUse {
+    /// Whether two uses can be one product over their stacked rows.
+    fn joins(&self, o: &GemmUse) -> bool {
+        let (s, t) = (&self.s, &o.s);
+        let pair = |b: &Option<(Tensor, Tensor)>| b.as_ref().map(|b| (id(&b.0), id(&b.1)));
+        self.label == o.label
+            && (s.n, s.k, s.trans_b, s.ldb, s.off_b, s.bias.is_some())
+                == (t.n, t.k, t.trans_b, t.ldb, t.off_b, t.bias.is_some())
+            && (s.alpha, s.off_bias) == (t.alpha, t.off_bias)
+            && (id(&self.b), id(&self.db)) == (id(&o.b), id(&o.db))
+            && pair(&self.bias) == pair(&o.bias)
+    }
 }
 
 /// One layer's uses in a batch: its gradients, and every use's input x and
@@ -334,6 +368,11 @@ struct LayerUses {
 type XD = (Tensor, Tensor);
 
 impl BatchWeights {
+    /// Whether a use of x and D is formed with the batch's.
+    fn takes(x: &Tensor, d: &Tensor) -> bool {
+        (x.numel() + d.numel()) * 4 <= BATCH_MAX_BYTES
+    }
+
     fn put(&self, l: &Linear, lg: LinearGrads, x: &Tensor, dpre: &Tensor) {
         let mut layers = self.layers.borrow_mut();
         let pair = (x.clone(), dpre.clone());
@@ -353,29 +392,55 @@ impl BatchWeights {
         }
     }
 
-    /// Records every layer's parameter gradients (added to) after the batch's backward.
+    fn put_gemm(&self, u: GemmUse, a: &Tensor, dc: &Tensor) {
+        let mut gemms = self.gemms.borrow_mut();
+        let pair = (a.clone(), dc.clone());
+        match gemms.iter_mut().find(|(v, _)| v.joins(&u)) {
+            Some((_, uses)) => uses.push(pair),
+            None => gemms.push((u, vec![pair])),
+        }
+    }
+
+    /// Records the parameter gradients (added to) of every use put since the last close,
+    /// after the backward that put them.
     pub fn close(&self, g: &mut Graph) -> Result<()> {
+        for (u, uses) in self.gemms.take() {
+            let grads = |g: &mut Graph, s: &GemmShape, a: &Tensor, dc: &Tensor| {
+                let dbias = u.bias.as_ref().map(|(_, d)| (d, true));
+                g.gemm_backward(s, a, &u.b, dc, None, Some((&u.db, true)), dbias, &u.label)
+            };
+            for v in by_place(uses) {
+                let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
+                let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
+                let whole = g.stacked(&xs, u.s.k).zip(g.stacked(&ds, u.s.n));
+                // Padded alike, so that row r of one is row r of the other.
+                let whole = whole.filter(|(a, d)| a.rows() == d.rows());
+                match whole {
+                    Some((a, dc)) => {
+                        let s = GemmShape { m: a.rows(), ..u.s };
+                        grads(g, &s, &a, &dc)?
+                    }
+                    None => {
+                        for (a, dc) in &v {
+                            grads(g, &u.s, a, dc)?;
+                        }
+                    }
+                }
+            }
+        }
         for LayerUses {
             layer: l,
             grads: lg,
             uses,
         } in self.layers.take()
         {
-            // Uses whose x and D share their buffers, in the order of x's place.
-            let mut groups: Vec<((u64, u64), Vec<XD>)> = vec![];
-            for (x, d) in uses {
-                let key = (x.buf.key().0, d.buf.key().0);
-                match groups.iter_mut().find(|(k, _)| *k == key) {
-                    Some((_, v)) => v.push((x, d)),
-                    None => groups.push((key, vec![(x, d)])),
-                }
-            }
-            for (_, mut v) in groups {
-                v.sort_by_key(|(x, _)| x.buf.offset());
+            for v in by_place(uses) {
                 let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
                 let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
-                let whole = crate::nn::stack::stacked(&xs, l.in_features)
-                    .zip(crate::nn::stack::stacked(&ds, l.out_features));
+                let whole = g
+                    .stacked(&xs, l.in_features)
+                    .zip(g.stacked(&ds, l.out_features))
+                    .filter(|(x, d)| x.rows() == d.rows());
                 match whole {
                     Some((x, d)) => {
                         g.linear_backward(&x, &l, Act::None, None, &d, None, &lg, true)?
@@ -390,6 +455,25 @@ impl BatchWeights {
         }
         Ok(())
     }
+}
+
+/// Uses grouped by the buffers their x and D lie in, each group in the order of x's place.
+fn by_place(uses: Vec<XD>) -> Vec<Vec<XD>> {
+    let mut groups: Vec<((u64, u64), Vec<XD>)> = vec![];
+    for (x, d) in uses {
+        let key = (x.buf.key().0, d.buf.key().0);
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push((x, d)),
+            None => groups.push((key, vec![(x, d)])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(_, mut v)| {
+            v.sort_by_key(|(x, _)| x.buf.offset());
+            v
+        })
+        .collect()
 }
 
 /// The gather reading what `s` wrote: the same index for every i.
@@ -438,7 +522,7 @@ impl Tape {
             let lg = adj.linear(&l2)?;
             let dx = adj.dest(g, &x2)?;
             let dx = dx.as_ref().map(|(t, a)| (t, *a));
-            match batch {
+            match batch.filter(|_| BatchWeights::takes(&x2, &y2)) {
                 Some(b) => {
                     let dpre = g.linear_backward_dx(&x2, &l2, act, Some(&y2), &dy, dx, &lg)?;
                     b.put(&l2, lg, &x2, &dpre);
@@ -516,6 +600,7 @@ impl Tape {
         g.gemm(s, a, b, bias, c, label)?;
         let (s2, a2, b2, bias2, c2) = (*s, a.clone(), b.clone(), bias.cloned(), c.clone());
         let label = label.to_string();
+        let batch = self.batch.clone();
         let mut inputs = vec![a, b];
         inputs.extend(bias);
         self.push(&inputs, &[c], move |g, adj| {
@@ -525,6 +610,39 @@ impl Tape {
             let (ea, eb, _) = s2.extents();
             let whole = |t: &Tensor, off: usize, e: usize| off == 0 && e == t.numel();
             let da = adj.dest_cover(g, &a2, whole(&a2, s2.off_a, ea))?;
+            let da = da.as_ref().map(|(t, a)| (t, *a));
+            let label = d_name(&label);
+            // B a parameter (or an input given to the tape) of a plain product: its
+            // gradient, and the bias's, over the whole batch's rows at once.
+            let given = |t: &Tensor| adj.params.get(&id(t)).cloned();
+            let plain = s2.batch == 1
+                && !s2.trans_a
+                && (s2.off_a, s2.off_c) == (0, 0)
+                && (s2.lda, s2.ldc) == (s2.k, s2.n)
+                && a2.numel() == s2.m * s2.k
+                && dc.numel() == s2.m * s2.n
+                && matches!(s2.bias, None | Some(crate::nn::BiasAxis::Cols));
+            let dbias_given = match &bias2 {
+                Some(t) => given(t).map(|d| Some((t.clone(), d))),
+                None => Some(None),
+            };
+            let plain = plain && BatchWeights::takes(&a2, &dc);
+            if let (Some(b), true, Some(db), Some(bias)) = (&batch, plain, given(&b2), dbias_given)
+            {
+                g.gemm_backward(&s2, &a2, &b2, &dc, da, None, None, &label)?;
+                b.put_gemm(
+                    GemmUse {
+                        label,
+                        s: s2,
+                        b: b2.clone(),
+                        db,
+                        bias,
+                    },
+                    &a2,
+                    &dc,
+                );
+                return Ok(());
+            }
             let db = adj.dest_cover(g, &b2, whole(&b2, s2.off_b, eb))?;
             let dbias = match &bias2 {
                 Some(t) => adj.dest_part(g, t)?,
@@ -535,10 +653,10 @@ impl Tape {
                 &a2,
                 &b2,
                 &dc,
-                da.as_ref().map(|(t, a)| (t, *a)),
+                da,
                 db.as_ref().map(|(t, a)| (t, *a)),
                 dbias.as_ref().map(|t| (t, true)),
-                &d_name(&label),
+                &label,
             )
         });
         Ok(())
@@ -767,7 +885,7 @@ impl Tape {
             };
             let du = du.as_ref().map(|(t, a)| (t, *a));
             let ds = (&ds.0, ds.1);
-            match &batch {
+            match batch.as_ref().filter(|_| BatchWeights::takes(&u2, &o2.gi)) {
                 Some(b) => {
                     let (dgi, dgh) =
                         g.gru_backward_dx(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg)?;

@@ -782,6 +782,8 @@ pub struct Graph<'c> {
     tuning: GemmTuning,
     /// While set, per-image tensors are parts of batch-wide buffers ([`stack`]).
     stack: std::cell::RefCell<Option<stack::Stack>>,
+    /// Stacked blocks with padding rows ([`Graph::stacked`]).
+    padded: std::cell::RefCell<stack::Padded>,
 }
 
 /// Output tile of one `direct` GEMM workgroup (`DIRECT_ROWS` × `DIRECT_LANES · DIRECT_COLS`
@@ -883,6 +885,7 @@ impl<'c> Graph<'c> {
             direct_texels: Self::resolve_texels(ctx, &tuning, GemmKernel::Auto),
             tuning,
             stack: std::cell::RefCell::new(None),
+            padded: Default::default(),
         })
     }
 

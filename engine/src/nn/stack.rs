@@ -1,12 +1,15 @@
 //! A batch's per-image tensors laid out side by side. While a graph stacks
 //! ([`Graph::stack_begin`]), the k-th tensor of a name that image i allocates is part i of
 //! one buffer holding that tensor for every image, so the same activation of all images
-//! forms one contiguous block that a single dispatch can read ([`stacked`]): a layer's
+//! forms one block that a single dispatch can read ([`Graph::stacked`]): a layer's
 //! weight gradient becomes one GEMM over the batch's rows instead of one per image. Each
 //! image still records its own ops on its own part; parts are views
-//! ([`crate::vk::Buffer::view`]) at offsets aligned for any binding.
+//! ([`crate::vk::Buffer::view`]) at offsets aligned for any binding. A part whose size
+//! does not meet that alignment is followed by whole rows of padding, zeroed when the
+//! block is made and bound by no kernel, so the block still reads as rows: padding adds
+//! nothing to a sum over rows.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use super::{DType, Graph, Tensor};
 use crate::error::{Error, Result};
@@ -23,6 +26,9 @@ pub(super) struct Stack {
     /// How many tensors of each name the current image has allocated.
     seen: HashMap<String, usize>,
 }
+
+/// The buffers of blocks whose parts are followed by zero rows ([`Graph::stacked`]).
+pub(super) type Padded = HashSet<u64>;
 
 impl Graph<'_> {
     /// Starts laying out the next per-image tensors as parts of batch-wide buffers, for
@@ -82,7 +88,17 @@ impl Graph<'_> {
         let occ = st.seen.entry(name.to_string()).or_insert(0);
         let key = (name.to_string(), *occ);
         *occ += 1;
-        let stride = n.div_ceil(st.align).max(1) * st.align;
+        // Whole rows of `cols`: a multiple of the alignment in rows, so that tensors of
+        // as many rows are padded alike (a layer's input and output gradient line up row
+        // for row), except one aligned row.
+        let cols = shape.last().copied().unwrap_or(1).max(1);
+        let rows = n / cols;
+        let stride =
+            match rows.is_multiple_of(st.align) || (rows == 1 && cols.is_multiple_of(st.align)) {
+                true => n,
+                false => rows.div_ceil(st.align) * st.align * cols,
+            }
+            .max(st.align);
         let block = match st.blocks.get(&key) {
             Some(b) => b.clone(),
             None => {
@@ -91,6 +107,13 @@ impl Graph<'_> {
                     (stride * st.batch * 4) as u64,
                     MemoryLocation::Device,
                 )?;
+                if stride != n {
+                    // Zeroed once, now: no kernel binds the padding, so it stays zero in
+                    // every run of the program.
+                    let zeros = vec![0u8; stride * st.batch * 4];
+                    self.ctx.upload(&buf, 0, &zeros)?;
+                    self.padded.borrow_mut().insert(buf.key().0);
+                }
                 let b = (buf, stride, shape.to_vec());
                 st.blocks.insert(key, b.clone());
                 b
@@ -109,28 +132,42 @@ impl Graph<'_> {
     }
 }
 
-/// The parts as one tensor [Σ rows, cols], when they are consecutive, equally long f32
-/// parts of one buffer in order, each holding whole rows of `cols`; None otherwise.
-pub fn stacked(parts: &[&Tensor], cols: usize) -> Option<Tensor> {
-    let first = parts.first()?;
-    let len = first.buf.size();
-    if cols == 0 || first.numel() % cols != 0 || len != first.numel() as u64 * 4 {
-        return None;
+impl Graph<'_> {
+    /// The parts as one tensor [Σ rows, cols] when they are equally long f32 parts of one
+    /// buffer, in order, each of whole rows of `cols`, and either back to back or apart
+    /// by zero rows only (a padded block's); None otherwise.
+    pub fn stacked(&self, parts: &[&Tensor], cols: usize) -> Option<Tensor> {
+        let first = parts.first()?;
+        let len = first.buf.size();
+        if cols == 0 || first.numel() % cols != 0 || len != first.numel() as u64 * 4 {
+            return None;
+        }
+        let (root, off0) = (first.buf.key().0, first.buf.offset());
+        let step = match parts.get(1) {
+            Some(p) if p.buf.offset() > off0 => p.buf.offset() - off0,
+            Some(_) => return None,
+            None => len,
+        };
+        let padded = step != len;
+        if padded && (!self.padded.borrow().contains(&root) || step % (cols as u64 * 4) != 0) {
+            return None;
+        }
+        let tiles = parts.iter().enumerate().all(|(i, p)| {
+            p.dtype == DType::F32
+                && p.buf.key() == (root, off0 + i as u64 * step, len)
+                && p.numel() == first.numel()
+        });
+        if !tiles {
+            return None;
+        }
+        // The last part's padding is not needed.
+        let bytes = step * (parts.len() as u64 - 1) + len;
+        let buf = first.buf.root().view(off0, bytes).ok()?;
+        Some(Tensor {
+            name: first.name.clone(),
+            buf,
+            shape: vec![bytes as usize / 4 / cols, cols],
+            dtype: DType::F32,
+        })
     }
-    let (root, off0) = (first.buf.key().0, first.buf.offset());
-    let tiles = parts.iter().enumerate().all(|(i, p)| {
-        p.dtype == DType::F32
-            && p.buf.key() == (root, off0 + i as u64 * len, len)
-            && p.numel() == first.numel()
-    });
-    if !tiles {
-        return None;
-    }
-    let buf = first.buf.root().view(off0, len * parts.len() as u64).ok()?;
-    Some(Tensor {
-        name: first.name.clone(),
-        buf,
-        shape: vec![first.numel() / cols * parts.len(), cols],
-        dtype: DType::F32,
-    })
 }
