@@ -998,12 +998,7 @@ fn stacked_parts_are_views_bound_at_their_offsets() {
     g.stack_end();
     // A part of r rows is followed by zero rows up to a multiple of the alignment in rows
     // (one row of aligned width is not padded).
-    let info = ctx.info();
-    let align = (info
-        .min_storage_offset_alignment
-        .max(info.min_texel_offset_alignment)
-        / 4)
-    .max(1) as usize;
+    let align = g.part_alignment();
     let rows_of = |r: usize, cols: usize| match r.is_multiple_of(align)
         || (r == 1 && cols.is_multiple_of(align))
     {

@@ -716,7 +716,7 @@ fn gru_backward_matches_reference() {
             Some((&dx, false)),
             (&dh, false),
             &grads,
-            false,
+            Some(false),
         )
         .unwrap();
         run_graph(&ctx, g);

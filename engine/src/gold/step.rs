@@ -174,12 +174,7 @@ impl GoldStepper {
         // values are recorded once for the batch's stacked targets [B · N, F], where each
         // image's part starts on a binding boundary and is small enough that the batch's
         // rows stay in cache from layer to layer (see BATCH_MAX_BYTES).
-        let info = ctx.info();
-        let align = (info
-            .min_storage_offset_alignment
-            .max(info.min_texel_offset_alignment)
-            / 4)
-        .max(1) as usize;
+        let align = g.part_alignment();
         let stacked = match target {
             Some((n, f))
                 if !cfg.uses_cnn()

@@ -524,7 +524,8 @@ impl Tape {
             let dx = dx.as_ref().map(|(t, a)| (t, *a));
             match batch.filter(|_| BatchWeights::takes(&x2, &y2)) {
                 Some(b) => {
-                    let dpre = g.linear_backward_dx(&x2, &l2, act, Some(&y2), &dy, dx, &lg)?;
+                    let dpre =
+                        g.linear_backward_inputs(&x2, &l2, act, Some(&y2), &dy, dx, &lg, None)?;
                     b.put(&l2, lg, &x2, &dpre);
                     Ok(())
                 }
@@ -560,7 +561,7 @@ impl Tape {
                 (Some(ip), Some((dx, acc))) => {
                     // dx = dpre W from the batch's product, after every image put its row.
                     let dpre =
-                        g.linear_backward_inputs(&x2, &l2, act, pre, &dy, None, &lg, true)?;
+                        g.linear_backward_inputs(&x2, &l2, act, pre, &dy, None, &lg, Some(true))?;
                     wide.put(g, row, &x2, &dpre)?;
                     if acc {
                         let t = g.tensor(&format!("{}.dx", l2.name), &x2.shape)?;
@@ -572,7 +573,8 @@ impl Tape {
                 }
                 (_, dx) => {
                     let dx = dx.as_ref().map(|(t, a)| (t, *a));
-                    let dpre = g.linear_backward_inputs(&x2, &l2, act, pre, &dy, dx, &lg, true)?;
+                    let dpre =
+                        g.linear_backward_inputs(&x2, &l2, act, pre, &dy, dx, &lg, Some(true))?;
                     wide.put(g, row, &x2, &dpre)
                 }
             }
@@ -888,12 +890,14 @@ impl Tape {
             match batch.as_ref().filter(|_| BatchWeights::takes(&u2, &o2.gi)) {
                 Some(b) => {
                     let (dgi, dgh) =
-                        g.gru_backward_dx(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg)?;
+                        g.gru_backward(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg, None)?;
                     b.put(&c2.ih, gg.ih, &u2, &dgi);
                     b.put(&c2.hh, gg.hh, &s2, &dgh);
                     Ok(())
                 }
-                None => g.gru_backward(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg, true),
+                None => g
+                    .gru_backward(&label, &u2, &s2, &c2, &o2, &dh, du, ds, &gg, Some(true))
+                    .map(|_| ()),
             }
         });
         Ok(out)

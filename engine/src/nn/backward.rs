@@ -558,9 +558,10 @@ impl<'c> Graph<'c> {
             .map(|_| ())
     }
 
-    /// [`Graph::linear_backward`] without the weight gradient: dx and the bias gradient,
-    /// returning the gradient at the pre-activation, from which the caller forms the
-    /// weight gradient itself (over a whole batch at once, see `gold::train::WideGrads`).
+    /// [`Graph::linear_backward`] without the weight gradient: dx and, with `bias`, the
+    /// bias gradient (accumulated when it holds true), returning the gradient at the
+    /// pre-activation, from which the caller forms the weight gradient itself (over a
+    /// whole batch at once: `gold::train::WideGrads`, `gold::tape::BatchWeights`).
     #[allow(clippy::too_many_arguments)]
     pub fn linear_backward_inputs(
         &mut self,
@@ -571,26 +572,10 @@ impl<'c> Graph<'c> {
         dy: &Tensor,
         dx: Option<Grad>,
         grads: &LinearGrads,
-        acc_params: bool,
+        bias: Option<bool>,
     ) -> Result<Tensor> {
-        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc_params, (false, true))
-    }
-
-    /// [`Graph::linear_backward`] without the parameters' gradients: dx only, returning
-    /// the gradient at the pre-activation, from which the caller forms the weight and
-    /// bias gradients (over a batch's stacked rows, see `gold::tape::BatchWeights`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn linear_backward_dx(
-        &mut self,
-        x: &Tensor,
-        l: &Linear,
-        act: Act,
-        pre: Option<&Tensor>,
-        dy: &Tensor,
-        dx: Option<Grad>,
-        grads: &LinearGrads,
-    ) -> Result<Tensor> {
-        self.linear_backward_with(x, l, act, pre, dy, dx, grads, true, (false, false))
+        let acc = bias.unwrap_or(true);
+        self.linear_backward_with(x, l, act, pre, dy, dx, grads, acc, (false, bias.is_some()))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -770,48 +755,13 @@ impl<'c> Graph<'c> {
         Ok(())
     }
 
-    /// Backward of [`Graph::gru`] h' = GRU(x, h) given dh': dx (optional), dh and the
-    /// parameter gradients (accumulated with `acc_params`).
+    /// Backward of [`Graph::gru`] h' = GRU(x, h) given dh': dx (optional), dh and, with
+    /// `acc_params`, the parameter gradients (accumulated when it holds true). Returns the
+    /// gradients at the two linears' outputs (dgi, dgh), from which a caller passing None
+    /// forms the parameters' gradients itself (over a batch's stacked rows, see
+    /// `gold::tape::BatchWeights`).
     #[allow(clippy::too_many_arguments)]
     pub fn gru_backward(
-        &mut self,
-        label: &str,
-        x: &Tensor,
-        h: &Tensor,
-        g: &Gru,
-        out: &GruOut,
-        dout: &Tensor,
-        dx: Option<Grad>,
-        dh: Grad,
-        grads: &GruGrads,
-        acc_params: bool,
-    ) -> Result<()> {
-        self.gru_backward_with(label, x, h, g, out, dout, dx, dh, grads, Some(acc_params))
-            .map(|_| ())
-    }
-
-    /// [`Graph::gru_backward`] without the parameters' gradients: dx and dh, returning the
-    /// gradients at the two linears' outputs (dgi, dgh), from which the caller forms the
-    /// parameters' gradients (over a batch's stacked rows, see `gold::tape::BatchWeights`).
-    #[allow(clippy::too_many_arguments)]
-    pub fn gru_backward_dx(
-        &mut self,
-        label: &str,
-        x: &Tensor,
-        h: &Tensor,
-        g: &Gru,
-        out: &GruOut,
-        dout: &Tensor,
-        dx: Option<Grad>,
-        dh: Grad,
-        grads: &GruGrads,
-    ) -> Result<(Tensor, Tensor)> {
-        self.gru_backward_with(label, x, h, g, out, dout, dx, dh, grads, None)
-    }
-
-    /// The GRU backward; the parameters' gradients only with `acc_params`.
-    #[allow(clippy::too_many_arguments)]
-    fn gru_backward_with(
         &mut self,
         label: &str,
         x: &Tensor,
@@ -857,8 +807,9 @@ impl<'c> Graph<'c> {
                 self.linear_backward(h, &g.hh, Act::None, None, &dgh, dh, &grads.hh, acc)?;
             }
             None => {
-                self.linear_backward_dx(x, &g.ih, Act::None, None, &dgi, dx, &grads.ih)?;
-                self.linear_backward_dx(h, &g.hh, Act::None, None, &dgh, dh, &grads.hh)?;
+                let (ih, hh) = (&grads.ih, &grads.hh);
+                self.linear_backward_inputs(x, &g.ih, Act::None, None, &dgi, dx, ih, None)?;
+                self.linear_backward_inputs(h, &g.hh, Act::None, None, &dgh, dh, hh, None)?;
             }
         }
         Ok((dgi, dgh))

@@ -39,19 +39,24 @@ impl Graph<'_> {
                 "stacked tensors: a batch of 0 images".into(),
             ));
         }
-        let info = self.ctx.info();
-        let bytes = info
-            .min_storage_offset_alignment
-            .max(info.min_texel_offset_alignment)
-            .max(4);
         *self.stack.borrow_mut() = Some(Stack {
             batch,
             image: 0,
-            align: (bytes / 4) as usize,
+            align: self.part_alignment(),
             blocks: HashMap::new(),
             seen: HashMap::new(),
         });
         Ok(())
+    }
+
+    /// Floats a stacked part's offset is a multiple of: the device's storage and texel
+    /// buffer offset alignments, so that any kernel may bind a part.
+    pub fn part_alignment(&self) -> usize {
+        let info = self.ctx.info();
+        let bytes = info
+            .min_storage_offset_alignment
+            .max(info.min_texel_offset_alignment);
+        (bytes / 4).max(1) as usize
     }
 
     /// The image whose tensors are allocated next.
