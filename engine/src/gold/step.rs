@@ -45,6 +45,16 @@ pub struct StepSetting {
     pub loss: LossWeights,
 }
 
+/// The slot attention's inputs recorded once for a batch: the stacked targets [B · N, F],
+/// the tape of the rows up to the inputs, the inputs and their gradients, N.
+struct Shared {
+    targets: Tensor,
+    tape: Tape,
+    x: SlotInputs,
+    dx: SlotInputs,
+    rows: usize,
+}
+
 /// The image side (H, W) and the target's rows × width of a batch's images.
 type Shapes = ((usize, usize), Option<(usize, usize)>);
 
@@ -201,17 +211,23 @@ impl GoldStepper {
                 v: zero(&mut g, &x.v)?,
                 protos_hat: zero(&mut g, &x.protos_hat)?,
             };
-            shared = Some((all, t, x, dx, n));
+            shared = Some(Shared {
+                targets: all,
+                tape: t,
+                x,
+                dx,
+                rows: n,
+            });
         }
         let (mut inputs, mut reads) = (vec![], vec![]);
-        // Each image's activations are its part of one buffer per tensor, so the linear
+        // Each image's activations are its part of one buffer per tensor, so the small
         // layers' parameter gradients are one GEMM per layer over the batch.
         g.stack_begin(b)?;
         for (i, &(seed, _)) in setting.draws.iter().enumerate() {
             g.stack_image(i)?;
             let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
             let tgt = match (&shared, target) {
-                (Some((all, _, _, _, n)), _) => Some(all.rows_view(i * n, *n)?),
+                (Some(sh), _) => Some(sh.targets.rows_view(i * sh.rows, sh.rows)?),
                 (None, Some((n, f))) => {
                     Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?)
                 }
@@ -233,7 +249,7 @@ impl GoldStepper {
                 wide: wide.as_ref(),
                 weights: &weights,
                 inputs: match &shared {
-                    Some((_, _, x, dx, n)) => Some((part(x, *n)?, part(dx, *n)?)),
+                    Some(sh) => Some((part(&sh.x, sh.rows)?, part(&sh.dx, sh.rows)?)),
                     None => None,
                 },
             };
@@ -257,7 +273,7 @@ impl GoldStepper {
         g.stack_end();
         // The images' deferred products first: some add to the shared inputs' gradients.
         weights.close(&mut g)?;
-        if let Some((_, t, x, dx, _)) = shared {
+        if let Some(Shared { tape: t, x, dx, .. }) = shared {
             // The batch's gradients of the keys, values and prototypes, back through the
             // rows recorded once.
             let mut adj = t.adjoints(&params, &self.grads)?;

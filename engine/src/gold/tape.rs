@@ -310,12 +310,6 @@ impl Adjoints {
     }
 }
 
-/// The linear layers' parameter gradients over a batch: each image's backward leaves its
-/// layer input x and pre-activation gradient D here, and [`Self::close`] adds Dᵀ x and
-/// D's column sums over all images at once. While the step's graph stacks its tensors
-/// ([`crate::nn::stack`]), one layer's x and D of every image lie back to back, so each
-/// layer's weight and bias gradients are one GEMM each over the batch's rows (k = B · m)
-/// instead of B each; uses that do not line up are formed one by one.
 /// The most bytes of x and D together whose parameter gradients a batch forms at once.
 /// Larger uses stay per image, formed right after their backward while x and D are still
 /// in cache: their dispatches' fixed cost is small beside their work, and on lavapipe
@@ -323,6 +317,12 @@ impl Adjoints {
 /// step cost more than the 15 dispatches it saved per layer.
 pub(super) const BATCH_MAX_BYTES: usize = 128 << 10;
 
+/// The small layers' parameter gradients over a batch: each image's backward leaves its
+/// layer input x and pre-activation gradient D here, and [`Self::close`] adds Dᵀ x and
+/// D's column sums over all images at once. While the step's graph stacks its tensors
+/// ([`crate::nn::stack`]), one layer's x and D of every image lie back to back, so each
+/// layer's weight and bias gradients are one GEMM each over the batch's rows (k = B · m)
+/// instead of B each; uses that do not line up are formed one by one.
 #[derive(Default)]
 pub struct BatchWeights {
     /// Per layer, in first-use order.
@@ -405,28 +405,15 @@ impl BatchWeights {
     /// after the backward that put them.
     pub fn close(&self, g: &mut Graph) -> Result<()> {
         for (u, uses) in self.gemms.take() {
-            let grads = |g: &mut Graph, s: &GemmShape, a: &Tensor, dc: &Tensor| {
-                let dbias = u.bias.as_ref().map(|(_, d)| (d, true));
-                g.gemm_backward(s, a, &u.b, dc, None, Some((&u.db, true)), dbias, &u.label)
-            };
-            for v in by_place(uses) {
-                let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
-                let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
-                let whole = g.stacked(&xs, u.s.k).zip(g.stacked(&ds, u.s.n));
-                // Padded alike, so that row r of one is row r of the other.
-                let whole = whole.filter(|(a, d)| a.rows() == d.rows());
-                match whole {
-                    Some((a, dc)) => {
-                        let s = GemmShape { m: a.rows(), ..u.s };
-                        grads(g, &s, &a, &dc)?
-                    }
-                    None => {
-                        for (a, dc) in &v {
-                            grads(g, &u.s, a, dc)?;
-                        }
-                    }
-                }
-            }
+            let dbias = u.bias.as_ref().map(|(_, d)| (d, true));
+            over_rows(g, uses, (u.s.k, u.s.n), |g, a, dc| {
+                // One use's m, or the stacked rows' (a use's A may be a vector).
+                let s = GemmShape {
+                    m: a.numel() / u.s.k,
+                    ..u.s
+                };
+                g.gemm_backward(&s, a, &u.b, dc, None, Some((&u.db, true)), dbias, &u.label)
+            })?;
         }
         for LayerUses {
             layer: l,
@@ -434,27 +421,41 @@ impl BatchWeights {
             uses,
         } in self.layers.take()
         {
-            for v in by_place(uses) {
-                let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
-                let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
-                let whole = g
-                    .stacked(&xs, l.in_features)
-                    .zip(g.stacked(&ds, l.out_features))
-                    .filter(|(x, d)| x.rows() == d.rows());
-                match whole {
-                    Some((x, d)) => {
-                        g.linear_backward(&x, &l, Act::None, None, &d, None, &lg, true)?
-                    }
-                    None => {
-                        for (x, d) in &v {
-                            g.linear_backward(x, &l, Act::None, None, d, None, &lg, true)?;
-                        }
-                    }
-                }
-            }
+            let cols = (l.in_features, l.out_features);
+            over_rows(g, uses, cols, |g, x, d| {
+                g.linear_backward(x, &l, Act::None, None, d, None, &lg, true)
+            })?;
         }
         Ok(())
     }
+}
+
+/// Runs `f` on the uses' x and D, `cols` wide: once on each group that reads as one block
+/// of rows ([`Graph::stacked`], padded alike so that row r of x is row r of D), else once
+/// per use.
+fn over_rows(
+    g: &mut Graph,
+    uses: Vec<XD>,
+    (cx, cd): (usize, usize),
+    mut f: impl FnMut(&mut Graph, &Tensor, &Tensor) -> Result<()>,
+) -> Result<()> {
+    for v in by_place(uses) {
+        let xs: Vec<&Tensor> = v.iter().map(|(x, _)| x).collect();
+        let ds: Vec<&Tensor> = v.iter().map(|(_, d)| d).collect();
+        let whole = g
+            .stacked(&xs, cx)
+            .zip(g.stacked(&ds, cd))
+            .filter(|(x, d)| x.rows() == d.rows());
+        match whole {
+            Some((x, d)) => f(g, &x, &d)?,
+            None => {
+                for (x, d) in &v {
+                    f(g, x, d)?;
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Uses grouped by the buffers their x and D lie in, each group in the order of x's place.
@@ -618,17 +619,18 @@ impl Tape {
             // gradient, and the bias's, over the whole batch's rows at once.
             let given = |t: &Tensor| adj.params.get(&id(t)).cloned();
             let plain = s2.batch == 1
+                && s2.k > 0
                 && !s2.trans_a
                 && (s2.off_a, s2.off_c) == (0, 0)
                 && (s2.lda, s2.ldc) == (s2.k, s2.n)
                 && a2.numel() == s2.m * s2.k
                 && dc.numel() == s2.m * s2.n
-                && matches!(s2.bias, None | Some(crate::nn::BiasAxis::Cols));
+                && matches!(s2.bias, None | Some(crate::nn::BiasAxis::Cols))
+                && BatchWeights::takes(&a2, &dc);
             let dbias_given = match &bias2 {
                 Some(t) => given(t).map(|d| Some((t.clone(), d))),
                 None => Some(None),
             };
-            let plain = plain && BatchWeights::takes(&a2, &dc);
             if let (Some(b), true, Some(db), Some(bias)) = (&batch, plain, given(&b2), dbias_given)
             {
                 g.gemm_backward(&s2, &a2, &b2, &dc, da, None, None, &label)?;

@@ -885,7 +885,7 @@ pub struct BatchRow<'a> {
     pub row: usize,
     /// The background's wide layers' products ([`WideGrads`]).
     pub wide: Option<&'a WideGrads>,
-    /// Where the linear layers leave their parameter gradients ([`BatchWeights`]).
+    /// Where the small layers leave their parameter gradients ([`BatchWeights`]).
     pub weights: &'a Rc<BatchWeights>,
     /// The slot attention's inputs, recorded once for the whole batch: this image's
     /// values, and where its backward adds their gradients.
@@ -1292,9 +1292,7 @@ impl GoldModel {
             tape: std::cell::RefCell::new(tape),
         })
     }
-}
 
-impl GoldModel {
     /// The slot attention's inputs from tokens [R, F] (one image's N rows, or a batch's
     /// B · N stacked: every op here is row-wise) and the prototypes.
     pub(super) fn record_slot_inputs(

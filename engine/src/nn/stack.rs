@@ -93,20 +93,21 @@ impl Graph<'_> {
         let occ = st.seen.entry(name.to_string()).or_insert(0);
         let key = (name.to_string(), *occ);
         *occ += 1;
-        // Whole rows of `cols`: a multiple of the alignment in rows, so that tensors of
-        // as many rows are padded alike (a layer's input and output gradient line up row
-        // for row), except one aligned row.
-        let cols = shape.last().copied().unwrap_or(1).max(1);
-        let rows = n / cols;
-        let stride =
-            match rows.is_multiple_of(st.align) || (rows == 1 && cols.is_multiple_of(st.align)) {
-                true => n,
-                false => rows.div_ceil(st.align) * st.align * cols,
-            }
-            .max(st.align);
         let block = match st.blocks.get(&key) {
             Some(b) => b.clone(),
             None => {
+                // Whole rows of `cols`: a multiple of the alignment in rows, so that
+                // tensors of as many rows are padded alike (a layer's input and output
+                // gradient line up row for row), except one aligned row.
+                let cols = shape.last().copied().unwrap_or(1).max(1);
+                let rows = n / cols;
+                let aligned =
+                    rows.is_multiple_of(st.align) || (rows == 1 && cols.is_multiple_of(st.align));
+                let stride = match aligned {
+                    true => n,
+                    false => rows.div_ceil(st.align) * st.align * cols,
+                }
+                .max(st.align);
                 let buf = self.ctx.buffer(
                     name,
                     (stride * st.batch * 4) as u64,
@@ -135,9 +136,7 @@ impl Graph<'_> {
             dtype: DType::F32,
         }))
     }
-}
 
-impl Graph<'_> {
     /// The parts as one tensor [Σ rows, cols] when they are equally long f32 parts of one
     /// buffer, in order, each of whole rows of `cols`, and either back to back or apart
     /// by zero rows only (a padded block's); None otherwise.
