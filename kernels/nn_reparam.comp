@@ -5,6 +5,10 @@
 // row (a = 1: GOLD's s_ext⁰, γ⁰ priors), row_stride 2d with offsets 0 and d reads posterior
 // rows (μ, log σ²) (a = ½). One invocation per output, 256 per workgroup, 2D grid.
 // With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`.
+// A batch of `images` laid out slot-major (row r is image r % images' row r / images): the
+// images share (μ, s), each reads its seed `word_stride` words after the previous one's
+// and draws ε by its own element index, so the batch samples what its images would one by
+// one.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -20,6 +24,8 @@ layout(push_constant) uniform Push {
     float a;
     uint seed;
     uint word_at;
+    uint images;      // >= 1
+    uint word_stride;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Mu { float v[]; } mu;
@@ -31,7 +37,7 @@ const uint NO_WORD = 0xffffffffu;
 
 void main() {
     uint seed = pc.seed;
-    if (pc.word_at != NO_WORD) {
+    if (pc.word_at != NO_WORD && pc.images == 1u) {
         seed = words.v[pc.word_at];
     }
     uint i = flat_workgroup_id() * 256u + gl_LocalInvocationID.x;
@@ -39,6 +45,11 @@ void main() {
         return;
     }
     uint r = i / pc.d, j = i - r * pc.d;
-    uint base = r * pc.row_stride + j;
-    y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(seed, i);
+    // The image's own row: (μ, s) are shared by the batch's images.
+    uint lr = r / pc.images;
+    if (pc.word_at != NO_WORD && pc.images != 1u) {
+        seed = words.v[pc.word_at + (r - lr * pc.images) * pc.word_stride];
+    }
+    uint base = lr * pc.row_stride + j;
+    y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(seed, lr * pc.d + j);
 }

@@ -4,7 +4,8 @@
 // from the seed. Gather form: one invocation per gradient entry (d of them when
 // broadcasting, rows · d otherwise), 64 per workgroup; dμ and d s may be one buffer
 // (posterior rows), each entry written by one invocation. With `accumulate` both are added to.
-// With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`.
+// With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`;
+// a slot-major batch of `images` reads each image's seed and ε as nn_reparam does.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -21,6 +22,8 @@ layout(push_constant) uniform Push {
     uint seed;
     uint accumulate;
     uint word_at;
+    uint images;      // >= 1
+    uint word_stride;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Ls { float v[]; } ls;
@@ -33,11 +36,13 @@ const uint NO_WORD = 0xffffffffu;
 
 void main() {
     uint seed = pc.seed;
-    if (pc.word_at != NO_WORD) {
+    if (pc.word_at != NO_WORD && pc.images == 1u) {
         seed = words.v[pc.word_at];
     }
     uint t = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
-    uint grows = pc.row_stride == 0u ? 1u : pc.rows;
+    // Each image's own rows (a batch's images share μ and s).
+    uint lrows = pc.rows / pc.images;
+    uint grows = pc.row_stride == 0u ? 1u : lrows;
     if (t >= grows * pc.d) {
         return;
     }
@@ -45,12 +50,17 @@ void main() {
     uint base = r0 * pc.row_stride + j;
     float scale = pc.a * exp(pc.a * ls.v[base + pc.ls_off]);
     float sm = 0.0, sl = 0.0;
-    uint r1 = pc.row_stride == 0u ? pc.rows : r0 + 1u;
-    for (uint r = pc.row_stride == 0u ? 0u : r0; r < r1; r++) {
-        uint i = r * pc.d + j;
-        float g = dy.v[i];
-        sm += g;
-        sl += g * scale * nn_normal(seed, i);
+    uint r1 = pc.row_stride == 0u ? lrows : r0 + 1u;
+    for (uint lr = pc.row_stride == 0u ? 0u : r0; lr < r1; lr++) {
+        for (uint img = 0u; img < pc.images; img++) {
+            uint sd = seed;
+            if (pc.word_at != NO_WORD && pc.images != 1u) {
+                sd = words.v[pc.word_at + img * pc.word_stride];
+            }
+            float g = dy.v[(lr * pc.images + img) * pc.d + j];
+            sm += g;
+            sl += g * scale * nn_normal(sd, lr * pc.d + j);
+        }
     }
     if (pc.accumulate != 0u) {
         sm += dmu.v[base + pc.mu_off];

@@ -4,7 +4,8 @@
 // which y already holds, so the sampled and deterministic modes share this):
 // dx = scale · y · (dy − Σ y dy). Mode 1, y = (x + eps)/s with s = Σ (x + eps):
 // dx = (dy − Σ y dy)/s, s recomputed from x. With `accumulate` dx is added to. With
-// `word_at` set (not NO_WORD) scale is word word_at of the run-time table `words`.
+// `word_at` set (not NO_WORD) scale is word word_at of the run-time table `words`, in a
+// slot-major batch of `images` the word of outer row o's image o % images.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 
@@ -19,6 +20,8 @@ layout(push_constant) uniform Push {
     float eps;
     uint accumulate;
     uint word_at;
+    uint images;      // >= 1
+    uint word_stride;
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer X { float v[]; } x;    // [outer][axis][inner], mode 1
@@ -31,7 +34,7 @@ const uint NO_WORD = 0xffffffffu;
 
 void main() {
     float scale = pc.scale;
-    if (pc.word_at != NO_WORD) {
+    if (pc.word_at != NO_WORD && pc.images == 1u) {
         scale = uintBitsToFloat(words.v[pc.word_at]);
     }
     uint line = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
@@ -40,6 +43,9 @@ void main() {
     }
     uint o = line / pc.inner, in_ = line - o * pc.inner;
     uint base = o * pc.axis * pc.inner + in_;
+    if (pc.word_at != NO_WORD && pc.images != 1u) {
+        scale = uintBitsToFloat(words.v[pc.word_at + (o % pc.images) * pc.word_stride]);
+    }
     float dot_ = 0.0, s = 0.0;
     for (uint a = 0u; a < pc.axis; a++) {
         uint i = base + a * pc.inner;

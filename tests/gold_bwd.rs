@@ -326,34 +326,48 @@ const STEP_TOL: f64 = 1e-6;
 #[test]
 fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
     let ctx = context();
-    // The CNN's slot input; cached features whose rows up to the keys and values the
-    // batch step records once for all images (4 × 4 cells of 12: every image's part
-    // starts on a binding boundary); and features it records per image (5 × 5 of 13).
+    // Each configuration with and without a background slot: the CNN's slot input; cached
+    // features whose rows up to the keys and values the batch step records once for all
+    // images (4 × 4 cells of 12: every image's part starts on a binding boundary); and
+    // features it records per image (5 × 5 of 13). Without a background, the images whose
+    // keys and attention rows start on binding boundaries (8 × 8 and 4 × 4 cells, not
+    // 5 × 5) record their slot attention once for the batch, in lockstep, whenever every
+    // image draws noise or none does.
     let base = gold_train_config();
-    assert!(!check_recorded_step(&ctx, &base, None));
-    for (grid, feat, shared) in [(4, 12, true), (5, 13, false)] {
-        let cfg = GoldConfig {
-            feature_grid: grid,
-            feat,
-            ..feature_input_config(base.clone()).0
+    for background in [true, false] {
+        let cnn = GoldConfig {
+            background,
+            ..base.clone()
         };
-        let got = check_recorded_step(&ctx, &cfg, Some(grid * grid * feat));
-        assert_eq!(
-            got, shared,
-            "{grid}×{grid} cells of {feat}: slot inputs shared"
-        );
+        let (shared, lockstep) = check_recorded_step(&ctx, &cnn, None);
+        assert!(!shared);
+        assert_eq!(lockstep, !background, "CNN input, background {background}");
+        for (grid, feat, shares, tiles) in [(4, 12, true, true), (5, 13, false, false)] {
+            let cfg = GoldConfig {
+                feature_grid: grid,
+                feat,
+                background,
+                ..feature_input_config(base.clone()).0
+            };
+            let (shared, lockstep) = check_recorded_step(&ctx, &cfg, Some(grid * grid * feat));
+            let what = format!("{grid}×{grid} cells of {feat}, background {background}");
+            assert_eq!(shared, shares, "{what}: slot inputs shared");
+            assert_eq!(lockstep, tiles && !background, "{what}: lockstep");
+        }
     }
     finish(ctx);
 }
 
 /// One configuration of [`recorded_step_matches_per_image_steps_and_records_once_per_structure`]:
 /// `target` is each image's feature count (None: the model makes no target). Returns
-/// whether the step recorded the slot attention's inputs once for the batch.
+/// whether the step recorded the slot attention's inputs once for the batch, and whether
+/// it recorded the images in lockstep wherever their noise allows it (never for a batch
+/// mixing sampled and deterministic images).
 fn check_recorded_step(
     ctx: &sago_engine::Context,
     cfg: &GoldConfig,
     target: Option<usize>,
-) -> bool {
+) -> (bool, bool) {
     use sago_engine::gold::step::{GoldStepper, StepImage, StepSetting};
     use sago_engine::gold::train::GoldOptimizer;
     use sago_engine::optim::AdamConfig;
@@ -376,13 +390,14 @@ fn check_recorded_step(
     let mut rr = rng(42);
     let lw = LossWeights::default();
     let lr = (1e-3f32, 2e-3f32);
-    // Sampled and deterministic forwards and a fresh initial draw, as training mixes them,
-    // new seeds at every step and a new τ at step 3 (run-time words: one recording), then
-    // another pattern of sampled images at step 4 (a second).
+    // Sampled forwards, new seeds at every step and a new τ at step 3 (run-time words:
+    // one recording); sampled and deterministic forwards mixed at step 4 (a second), as
+    // evaluation-style steps mix them; deterministic ones with fresh initial draws at
+    // step 5 (a third).
     let at = |t: u32| {
         vec![
             (Some(7 + t), None),
-            (None, Some(9 + t)),
+            (Some(9 + t), None),
             (Some(11 + t), None),
         ]
     };
@@ -395,7 +410,9 @@ fn check_recorded_step(
             0.4,
             vec![(None, None), (Some(5), None), (Some(13), Some(3))],
         ),
+        (5, 0.4, vec![(None, Some(4)), (None, None), (None, Some(6))]),
     ];
+    let mut lockstep = vec![];
     for (t, tau, draws) in steps {
         let images: Vec<Vec<f32>> = (0..draws.len())
             .map(|_| (0..3 * s * s).map(|_| rr.gen_range(0.0f32..1.0)).collect())
@@ -499,9 +516,21 @@ fn check_recorded_step(
             ctx.upload(&pb.tensor.buf, 0, bytemuck::cast_slice(&a))
                 .unwrap();
         }
-        let want_recordings = if t < 4 { 1 } else { 2 };
+        let want_recordings = match t {
+            1..=3 => 1,
+            4 => 2,
+            _ => 3,
+        };
         assert_eq!(stepper.recordings, want_recordings, "step {t}");
+        lockstep.push(stepper.lockstep());
     }
+    // Lockstep at every step whose images agree on the noise, or at none.
+    let uniform = [true, true, true, false, true];
+    let locked = lockstep == uniform;
+    assert!(
+        locked || lockstep.iter().all(|l| !l),
+        "lockstep by step: {lockstep:?}"
+    );
     assert!(stepper.recorded_bytes() > 0);
     let shared = stepper.shares_slot_inputs();
     // A batch whose images disagree with the noise draws is refused, not run.
@@ -529,7 +558,7 @@ fn check_recorded_step(
     let err = stepper.step(ctx, &one, &zero_tau, 5, lr).unwrap_err();
     assert!(err.to_string().contains("temperature"), "{err}");
     drop((stepper, opt, grads, model));
-    shared
+    (shared, locked)
 }
 
 /// The parameter table is the one list: for configurations that add and drop tensors

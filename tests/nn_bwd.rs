@@ -5,8 +5,8 @@
 
 use rand::Rng;
 use sago_engine::nn::{
-    upload_linear, Act, BiasAxis, Conv2d, DType, GemmShape, Graph, Gru, LayerNorm, SoftmaxMode,
-    Tensor,
+    upload_linear, Act, BiasAxis, Conv2d, DType, GemmShape, Graph, Gru, ImageWords, LayerNorm,
+    SoftmaxMode, Tensor,
 };
 use sago_engine::reference::nn as r;
 use sago_engine::reference::nn_bwd as rb;
@@ -1059,6 +1059,7 @@ fn run_time_words_give_what_fixed_values_give() {
     let mode = SoftmaxMode::SoftmaxAt {
         at: 0,
         gumbel: true,
+        images: ImageWords::ONE,
     };
     let p = Reparam::posterior(4, 3, 0).at(2);
     let (tx, outs) = record(&mut g, mode, p);
@@ -1070,6 +1071,7 @@ fn run_time_words_give_what_fixed_values_give() {
         SoftmaxMode::SoftmaxAt {
             at: 2,
             gumbel: true,
+            images: ImageWords::ONE,
         },
     );
     assert!(beyond.unwrap_err().to_string().contains("beyond the table"));
@@ -1100,5 +1102,185 @@ fn run_time_words_give_what_fixed_values_give() {
         assert_eq!(p.resolved(&w), Reparam::posterior(4, 3, seed));
     }
     drop((prog, g, tx, outs, words));
+    finish(ctx);
+}
+
+/// Reordered f32 sums of a few hundred terms (a batch's reparameterisation gradient summed
+/// image by image against in one loop): observed ≤ 2e-7 relative to the largest entry.
+const BATCH_SUM_TOL: f64 = 1e-5;
+
+/// A slot-major batch of images with their own run-time words (`ImageWords`): the Gumbel
+/// softmax, its backward and the reparameterised prior sample give each image exactly
+/// (bit for bit) what that image's own op gives, at sizes around the workgroups (64 lines,
+/// 256 samples); the sample's backward, which sums over the batch's images, gives the sum
+/// of theirs. Rows that are not whole rows of every image, and a batch without words,
+/// are refused.
+#[test]
+fn batched_run_time_words_give_each_image_its_own_draw() {
+    use sago_engine::gold::train::Draws;
+    use sago_engine::nn::backward::Reparam;
+    use sago_engine::MemoryLocation;
+    let ctx = context();
+    let mut rr = rng(23);
+    let (per, c) = (5usize, 5usize);
+    for (images, k, learned) in [
+        (1usize, 7usize, false),
+        (3, 7, true),
+        (65, 1, false),
+        (2, 4, false),
+    ] {
+        let rows = k * images;
+        let x = randv(&mut rr, rows * c);
+        let dy = randv(&mut rr, rows * c);
+        let mu = randv(&mut rr, k * c);
+        let ls: Vec<f32> = randv(&mut rr, k * c).iter().map(|v| 0.3 * v).collect();
+        let words: Vec<u32> = (0..images)
+            .flat_map(|i| {
+                let tau = 0.5 + 0.1 * i as f32;
+                [
+                    (1.0 / tau).to_bits(),
+                    1000 + 7 * i as u32,
+                    31 + 3 * i as u32,
+                    0,
+                    0,
+                ]
+            })
+            .collect();
+        let table = Tensor {
+            name: "words".into(),
+            buf: ctx
+                .buffer("words", (words.len() * 4) as u64, MemoryLocation::Upload)
+                .unwrap(),
+            shape: vec![words.len()],
+            dtype: DType::F32,
+        };
+        table
+            .buf
+            .write_mapped(0, bytemuck::cast_slice(&words))
+            .unwrap();
+        let iw = ImageWords {
+            count: images as u32,
+            stride: per as u32,
+        };
+        let mode = SoftmaxMode::SoftmaxAt {
+            at: 0,
+            gumbel: true,
+            images: iw,
+        };
+        let mut prior = Reparam::prior(rows, c, 0).at(2).images(iw);
+        if learned {
+            prior.row_stride = c;
+        }
+        // The four ops over rows x [rows, c]: softmax, its backward, the sample, its backward.
+        let record = |g: &mut Graph, x: &[f32], dy: &[f32], mode: SoftmaxMode, p: Reparam| {
+            let r = x.len() / c;
+            let tx = g.input("x", &[r, c], x).unwrap();
+            let y = g.softmax("y", &tx, 1, mode).unwrap();
+            let tdy = g.input("dy", &[r, c], dy).unwrap();
+            let dx = g.tensor("dx", &[r, c]).unwrap();
+            g.softmax_backward("t", &tx, &y, 1, mode, &tdy, (&dx, false))
+                .unwrap();
+            let tmu = g.input("mu", &[mu.len()], &mu).unwrap();
+            let tls = g.input("ls", &[ls.len()], &ls).unwrap();
+            let s = g.reparam("s", &tmu, &tls, p).unwrap();
+            let dmu = g.tensor("dmu", &[mu.len()]).unwrap();
+            let dls = g.tensor("dls", &[ls.len()]).unwrap();
+            g.reparam_backward("t", &tls, p, &tdy, &dmu, &dls, false)
+                .unwrap();
+            [y, dx, s, dmu, dls]
+        };
+        let run = |x: &[f32], dy: &[f32], mode: SoftmaxMode, p: Reparam| {
+            let mut g = Graph::new(&ctx).unwrap();
+            g.use_words(&table);
+            let outs = record(&mut g, x, dy, mode, p);
+            run_graph(&ctx, g);
+            outs.map(|t| t.download(&ctx).unwrap())
+        };
+        let batch = run(&x, &dy, mode, prior);
+        // Image i's rows j · images + i of the batch.
+        let rows_of = |v: &[f32], i: usize| -> Vec<f32> {
+            (0..k)
+                .flat_map(|j| v[(j * images + i) * c..][..c].to_vec())
+                .collect()
+        };
+        let (mut dmu, mut dls) = (vec![0f64; k * c], vec![0f64; k * c]);
+        for i in 0..images {
+            let one = run(
+                &rows_of(&x, i),
+                &rows_of(&dy, i),
+                mode.image(i as u32),
+                prior.image(i as u32),
+            );
+            for o in 0..3 {
+                assert_eq!(
+                    rows_of(&batch[o], i),
+                    one[o],
+                    "{images} images of {k} rows: output {o} of image {i}"
+                );
+            }
+            for (acc, got) in [(&mut dmu, &one[3]), (&mut dls, &one[4])] {
+                let span = if learned { k * c } else { c };
+                for (a, g) in acc.iter_mut().zip(&got[..span]) {
+                    *a += *g as f64;
+                }
+            }
+        }
+        let span = if learned { k * c } else { c };
+        for (want, got, what) in [(&dmu, &batch[3], "dμ"), (&dls, &batch[4], "d log σ")] {
+            let big = want[..span].iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+            let worst = want[..span]
+                .iter()
+                .zip(got)
+                .map(|(w, g)| (w - *g as f64).abs() / big)
+                .fold(0.0, f64::max);
+            assert!(
+                worst <= BATCH_SUM_TOL,
+                "{images} images of {k} rows: {what} off by {worst:.2e}"
+            );
+        }
+        // One table per image layout: the words Draws reads for a batch's slot attention.
+        let d = Draws::Table {
+            base: 0,
+            sampled: true,
+            images: iw,
+        };
+        assert_eq!(
+            d.pi(1),
+            SoftmaxMode::SoftmaxAt {
+                at: 2,
+                gumbel: true,
+                images: iw
+            }
+        );
+        drop(table);
+    }
+    // Refusals: rows that do not split into the images, a batch without words.
+    let mut g = Graph::new(&ctx).unwrap();
+    let words = g.input("words", &[20], &[0.0; 20]).unwrap();
+    g.use_words(&words);
+    let x = g.input("x", &[5, 2], &[0.0; 10]).unwrap();
+    let three = ImageWords {
+        count: 3,
+        stride: 4,
+    };
+    let mode = SoftmaxMode::SoftmaxAt {
+        at: 0,
+        gumbel: true,
+        images: three,
+    };
+    let e = g.softmax("y", &x, 1, mode).unwrap_err().to_string();
+    assert!(e.contains("5 rows are not whole rows of 3 images"), "{e}");
+    let mu = g.input("mu", &[2], &[0.0; 2]).unwrap();
+    let e = g
+        .reparam("s", &mu, &mu, Reparam::prior(6, 2, 0).images(three))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("needs run-time words"), "{e}");
+    let e = g
+        .reparam("s", &mu, &mu, Reparam::prior(6, 2, 0).at(18).images(three))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("beyond the table"), "{e}");
+    drop((g, words, x, mu));
     finish(ctx);
 }

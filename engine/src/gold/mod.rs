@@ -249,6 +249,17 @@ impl GoldConfig {
         self.int_size + self.ext_size
     }
 
+    /// (slots K, codes C, int, ext, slot width) of the slot attention.
+    pub fn slot_dims(&self) -> (usize, usize, usize, usize, usize) {
+        (
+            self.num_slots,
+            self.num_cls,
+            self.int_size,
+            self.ext_size,
+            self.slot_size(),
+        )
+    }
+
     /// Whether the slot attention reads the CNN encoder.
     pub fn uses_cnn(&self) -> bool {
         match self.slot_input {

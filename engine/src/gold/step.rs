@@ -18,10 +18,10 @@ use std::rc::Rc;
 use super::tape::{BatchWeights, Tape, BATCH_MAX_BYTES};
 use super::train::{
     BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
-    LossWeights, SlotInputs, WideGrads,
+    LossWeights, Param, Prefix, SlotInputs, WideGrads,
 };
 use crate::error::{Error, Result};
-use crate::nn::{DType, Graph, Tensor};
+use crate::nn::{DType, Graph, ImageWords, Tensor};
 use crate::recording::ReadBack;
 use crate::vk::{Context, MemoryLocation, Program};
 
@@ -58,6 +58,22 @@ struct Shared {
 /// The image side (H, W) and the target's rows × width of a batch's images.
 type Shapes = ((usize, usize), Option<(usize, usize)>);
 
+/// Per image, its host-written inputs (image, target) and its background flag with the
+/// read-backs of its loss terms ([`LossParts::tensors`]).
+type Staged = (Vec<(Tensor, Option<Tensor>)>, Vec<(bool, Vec<ReadBack>)>);
+
+/// What a lockstep recording takes from its step's.
+struct Lockstep<'a> {
+    shapes: Shapes,
+    /// Run-time words per image.
+    per: usize,
+    sampled: bool,
+    /// 1 / batch.
+    scale: f32,
+    weights: &'a Rc<BatchWeights>,
+    params: &'a [Param],
+}
+
 /// What a recorded step depends on beyond the shapes: which images draw noise, and the
 /// loss weights (τ and the seeds are run-time words).
 #[derive(Clone, Debug, PartialEq)]
@@ -86,6 +102,8 @@ struct Recorded {
     reads: Vec<(bool, Vec<ReadBack>)>,
     /// Whether the slot attention's inputs are recorded once for the batch.
     shared_inputs: bool,
+    /// Whether the images were recorded in lockstep ([`GoldStepper::lockstep`]).
+    lockstep: bool,
     prog: Program,
 }
 
@@ -223,7 +241,36 @@ impl GoldStepper {
         // Each image's activations are its part of one buffer per tensor, so the small
         // layers' parameter gradients are one GEMM per layer over the batch.
         g.stack_begin(b)?;
+        let n = cfg.patches()?;
+        let sampled = setting
+            .draws
+            .iter()
+            .map(|d| d.0.is_some())
+            .collect::<Vec<_>>();
+        // Lockstep: every image's slot attention in one recording over the batch (see
+        // `record_lockstep`), where its tensors tile: no background (whose wide layers
+        // order each image's commands), one noise mode, the attention's per-image rows
+        // on binding boundaries.
+        let lockstep = b > 1
+            && self.model.model.bck.is_none()
+            && sampled.iter().all(|&x| x == sampled[0])
+            && (n * cfg.slot_size()).is_multiple_of(align)
+            && (n * cfg.num_slots).is_multiple_of(align);
+        if lockstep {
+            let lock = Lockstep {
+                shapes,
+                per,
+                sampled: sampled[0],
+                scale,
+                weights: &weights,
+                params: &params,
+            };
+            (inputs, reads) = self.record_lockstep(ctx, &mut g, setting, &lock, shared.as_ref())?;
+        }
         for (i, &(seed, _)) in setting.draws.iter().enumerate() {
+            if lockstep {
+                break;
+            }
             g.stack_image(i)?;
             let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
             let tgt = match (&shared, target) {
@@ -233,10 +280,7 @@ impl GoldStepper {
                 }
                 (None, None) => None,
             };
-            let draws = Draws::Table {
-                base: (i * per) as u32,
-                sampled: seed.is_some(),
-            };
+            let draws = Draws::table((i * per) as u32, seed.is_some());
             let part = |x: &SlotInputs, n: usize| -> Result<SlotInputs> {
                 Ok(SlotInputs {
                     kk: x.kk.rows_view(i * n, n)?,
@@ -259,15 +303,7 @@ impl GoldStepper {
             let a = self
                 .model
                 .forward_batched(&mut g, &img, tgt.as_ref(), draws, Some(&row))?;
-            let parts: LossParts =
-                self.model
-                    .backward(&mut g, &a, &self.grads, &setting.loss, scale)?;
-            let rb = parts
-                .tensors(&a)?
-                .iter()
-                .map(|t| g.rec.read_back(&t.buf.slice(0..4 * t.numel() as u64)))
-                .collect();
-            reads.push((a.bck.is_some(), rb));
+            reads.push(self.loss_and_backward(&mut g, &a, setting, scale)?);
             inputs.push((img, tgt));
         }
         g.stack_end();
@@ -289,6 +325,7 @@ impl GoldStepper {
         let prog = ctx.build(&g.rec)?;
         Ok(Recorded {
             shared_inputs: stacked.is_some(),
+            lockstep,
             structure: setting.structure(),
             words,
             shapes,
@@ -296,6 +333,179 @@ impl GoldStepper {
             reads,
             prog,
         })
+    }
+
+    /// One image's loss head and backward, and the read-backs of its loss terms (with its
+    /// background flag).
+    fn loss_and_backward(
+        &self,
+        g: &mut Graph,
+        a: &super::train::TrainActs,
+        setting: &StepSetting,
+        scale: f32,
+    ) -> Result<(bool, Vec<ReadBack>)> {
+        let parts: LossParts = self
+            .model
+            .backward(g, a, &self.grads, &setting.loss, scale)?;
+        let rb = parts
+            .tensors(a)?
+            .iter()
+            .map(|t| g.rec.read_back(&t.buf.slice(0..4 * t.numel() as u64)))
+            .collect();
+        Ok((a.bck.is_some(), rb))
+    }
+
+    /// Records every image's forward and backward in lockstep: each image's rows up to
+    /// the slot attention (its keys and values, parts of one block per tensor, or its
+    /// rows of the shared inputs), then the slot attention of all images at once
+    /// ([`GoldModel::record_slots`]: one dispatch per op over the batch's slots, where
+    /// per image it was one per op and image), then each image's decoder, loss and
+    /// backward, the slot attention's backward, and each image's rows before it. The
+    /// stages meet through gradient accumulators: an image's decoder adds into its rows of
+    /// the batch's logits, states and attention weights, and the slot attention into the
+    /// batch's keys and values, whose image parts seed the prefixes' backward.
+    fn record_lockstep(
+        &self,
+        ctx: &Context,
+        g: &mut Graph,
+        setting: &StepSetting,
+        lock: &Lockstep,
+        shared: Option<&Shared>,
+    ) -> Result<Staged> {
+        let model = &self.model.model;
+        let cfg = &model.config;
+        let b = setting.draws.len();
+        let n = cfg.patches()?;
+        let (slot, k) = (cfg.slot_size(), cfg.num_slots);
+        let ((h, w), target) = lock.shapes;
+        if cfg.backbone == crate::gold::Backbone::Cached && target.is_none() {
+            return Err(Error::Invalid(
+                "GOLD training step: backbone `cached` needs each view's cached features as the target".into(),
+            ));
+        }
+        let zero = |g: &mut Graph, name: &str, shape: &[usize]| -> Result<Tensor> {
+            let d = g.tensor(name, shape)?;
+            g.rec.fill(&d.buf, 0);
+            Ok(d)
+        };
+        // Each image's rows up to its keys and values.
+        let (mut inputs, mut prefixes) = (vec![], vec![]);
+        for i in 0..b {
+            g.stack_image(i)?;
+            let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
+            let tgt = match (shared, target) {
+                (Some(sh), _) => Some(sh.targets.rows_view(i * sh.rows, sh.rows)?),
+                (None, Some((n, f))) => {
+                    Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?)
+                }
+                (None, None) => None,
+            };
+            let given = match shared {
+                Some(sh) => Some(SlotInputs {
+                    kk: sh.x.kk.rows_view(i * n, n)?,
+                    v: sh.x.v.rows_view(i * n, n)?,
+                    protos_hat: sh.x.protos_hat.clone(),
+                }),
+                None => None,
+            };
+            let mut t = Tape::training(lock.params).batched(lock.weights.clone());
+            let pre = model.record_prefix(
+                g,
+                &mut t,
+                &img,
+                tgt.as_ref(),
+                self.model.enc_pos.as_ref(),
+                None,
+                given.as_ref(),
+            )?;
+            prefixes.push((pre, t));
+            inputs.push((img, tgt));
+        }
+        // The batch's slot attention, its tensors not parts of blocks.
+        g.stack_hold(true);
+        let (kk, v, dkk, dv) = match shared {
+            Some(sh) => (
+                sh.x.kk.clone(),
+                sh.x.v.clone(),
+                sh.dx.kk.clone(),
+                sh.dx.v.clone(),
+            ),
+            None => {
+                let block = |f: fn(&Prefix) -> &Tensor| {
+                    let parts: Vec<&Tensor> = prefixes.iter().map(|(p, _)| f(p)).collect();
+                    g.stacked(&parts, slot).ok_or_else(|| {
+                        Error::Invalid(
+                            "GOLD lockstep step: the images' keys or values do not tile one block"
+                                .into(),
+                        )
+                    })
+                };
+                let (kk, v) = (block(|p| &p.kk)?, block(|p| &p.v)?);
+                let dkk = zero(g, "gold.d.sa.k.batch", &kk.shape)?;
+                let dv = zero(g, "gold.d.sa.v.batch", &v.shape)?;
+                (kk, v, dkk, dv)
+            }
+        };
+        let mut lt = Tape::training(lock.params).with_inputs(&[(&kk, &dkk), (&v, &dv)]);
+        let protos_hat = match shared {
+            Some(sh) => {
+                lt = lt.with_inputs(&[(&sh.x.protos_hat, &sh.dx.protos_hat)]);
+                sh.x.protos_hat.clone()
+            }
+            None => model.record_protos(g, &mut lt)?,
+        };
+        let bck_q = zero(g, "gold.bck_q", &[b, slot])?;
+        let draws = Draws::Table {
+            base: 0,
+            sampled: lock.sampled,
+            images: ImageWords {
+                count: b as u32,
+                stride: lock.per as u32,
+            },
+        };
+        let so = model.record_slots(g, &mut lt, &kk, &v, &bck_q, &protos_hat, draws)?;
+        let dlogits = zero(g, "gold.d.sa.logits.batch", &so.logits.shape)?;
+        let ds_ext = zero(g, "gold.d.sa.s_ext.batch", &so.s_ext.shape)?;
+        let dw = zero(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
+        g.stack_hold(false);
+        // Each image's decoder, loss and backward, into its rows of the accumulators.
+        let mut reads = vec![];
+        let mut seeds = vec![];
+        for (i, (pre, pt)) in prefixes.into_iter().enumerate() {
+            g.stack_image(i)?;
+            let (attn, wi, dwi) = (
+                so.attn.rows_view(i * n, n)?,
+                so.w.rows_view(i * n, n)?,
+                dw.rows_view(i * n, n)?,
+            );
+            let rt = Tape::training(lock.params)
+                .batched(lock.weights.clone())
+                .with_inputs(&[(&so.logits, &dlogits), (&so.s_ext, &ds_ext), (&wi, &dwi)]);
+            seeds.push((pre.kk.clone(), pre.v.clone(), pt));
+            let draws = Draws::table((i * lock.per) as u32, lock.sampled);
+            let a = model.record_rest(g, pre, &so, (i, &attn, &wi), draws, None, rt)?;
+            reads.push(self.loss_and_backward(g, &a, setting, lock.scale)?);
+        }
+        // The slot attention's backward, once for the batch.
+        g.stack_hold(true);
+        let mut adj = lt.adjoints(lock.params, &self.grads)?;
+        adj.seed(g, "gold.d.sa.logits", &so.logits, dlogits)?;
+        adj.seed(g, "gold.d.sa.s_ext", &so.s_ext, ds_ext)?;
+        adj.seed(g, "gold.d.sa.attn_w", &so.w, dw)?;
+        lt.backward(g, &mut adj)?;
+        g.stack_hold(false);
+        // Each image's rows before it, from its parts of the keys' and values' gradients
+        // (with shared inputs, their tape's backward follows the step's).
+        if shared.is_none() {
+            for (i, (kk_i, v_i, pt)) in seeds.into_iter().enumerate() {
+                g.stack_image(i)?;
+                let mut adj = pt.adjoints(lock.params, &self.grads)?;
+                adj.seed(g, "gold.d.sa.k", &kk_i, dkk.rows_view(i * n, n)?)?;
+                adj.seed(g, "gold.d.sa.v", &v_i, dv.rows_view(i * n, n)?)?;
+                pt.backward(g, &mut adj)?;
+            }
+        }
+        Ok((inputs, reads))
     }
 
     /// One optimisation step `t` (1-based) on `batch` at learning rates (encoder,
@@ -397,6 +607,14 @@ impl GoldStepper {
     /// slot input, each image's rows on a binding boundary.
     pub fn shares_slot_inputs(&self) -> bool {
         self.recorded.as_ref().is_some_and(|r| r.shared_inputs)
+    }
+
+    /// Whether the recorded step runs the slot attention once for the whole batch (its
+    /// images in lockstep): without a background, every image drawing noise or none, and
+    /// each image's keys, values and attention on binding boundaries. Otherwise each image
+    /// records its whole forward in turn.
+    pub fn lockstep(&self) -> bool {
+        self.recorded.as_ref().is_some_and(|r| r.lockstep)
     }
 
     /// Bytes of the recorded step's activations and inputs (0 before the first step).

@@ -33,7 +33,8 @@ use super::{position_grid, GoldModel, GoldWeights, CNN_RELU, ENC};
 use crate::error::{Error, Result};
 use crate::nn::backward::{Kl, LinearGrads, MixShape, Reparam};
 use crate::nn::{
-    upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, Linear, Scatter, SoftmaxMode, Tensor,
+    upload, Act, BiasAxis, DType, Gather, GemmShape, Graph, ImageWords, Linear, Scatter,
+    SoftmaxMode, Tensor,
 };
 use crate::recording::Recording;
 use crate::vk::Context;
@@ -80,8 +81,14 @@ pub enum Draws {
         init: Option<u32>,
     },
     /// Words `base..base + Draws::len(iterations)`; `sampled`: Gumbel noise and posterior
-    /// samples (the seeds are the table's), else deterministic.
-    Table { base: u32, sampled: bool },
+    /// samples (the seeds are the table's), else deterministic. With `images` a batch's
+    /// slot attention ([`GoldModel::record_slots`]): image i's words lie `images.stride`
+    /// words after image i − 1's.
+    Table {
+        base: u32,
+        sampled: bool,
+        images: ImageWords,
+    },
 }
 
 impl Draws {
@@ -123,6 +130,23 @@ impl Draws {
         }
     }
 
+    /// One image's words of the run-time table: words `base..`.
+    pub fn table(base: u32, sampled: bool) -> Self {
+        Draws::Table {
+            base,
+            sampled,
+            images: ImageWords::ONE,
+        }
+    }
+
+    /// The images whose slot attention these draws serve (one but for a batch's).
+    pub fn images(&self) -> ImageWords {
+        match *self {
+            Draws::Table { images, .. } => images,
+            Draws::Fixed { .. } => ImageWords::ONE,
+        }
+    }
+
     /// The `step`-th π softmax (0..iterations, then the final one).
     pub fn pi(&self, step: usize) -> SoftmaxMode {
         match *self {
@@ -130,14 +154,20 @@ impl Draws {
                 tau,
                 gumbel: seed.map(|sd| gumbel_seed(sd, step)),
             },
-            Draws::Table { base, sampled } => SoftmaxMode::SoftmaxAt {
+            Draws::Table {
+                base,
+                sampled,
+                images,
+            } => SoftmaxMode::SoftmaxAt {
                 at: base + 2 * step as u32,
                 gumbel: sampled,
+                images,
             },
         }
     }
 
-    /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background).
+    /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background), one
+    /// image's (a batch's draws serve its slot attention only).
     fn posterior(&self, cfg: &super::GoldConfig, rows: usize, d: usize, site: usize) -> Reparam {
         match *self {
             Draws::Fixed { seed, .. } => {
@@ -155,9 +185,14 @@ impl Draws {
                 let sd0 = init.unwrap_or_else(|| super::init_seed(seed));
                 cfg.init_reparam(d, sample_seed(sd0, site))
             }
-            Draws::Table { base, .. } => cfg
-                .init_reparam(d, 0)
-                .at(base + Self::site_word(cfg.num_iterations, site) as u32),
+            Draws::Table { base, images, .. } => {
+                let mut r = cfg
+                    .init_reparam(d, 0)
+                    .at(base + Self::site_word(cfg.num_iterations, site) as u32)
+                    .images(images);
+                r.rows *= images.count as usize;
+                r
+            }
         }
     }
 }
@@ -892,6 +927,30 @@ pub struct BatchRow<'a> {
     pub inputs: Option<(SlotInputs, SlotInputs)>,
 }
 
+/// One image's rows before the slot attention ([`GoldModel::record_prefix`]).
+pub(super) struct Prefix {
+    pub target: Option<Tensor>,
+    pub feat: Option<Tensor>,
+    /// The background encoder's output (None without a background).
+    pub enc_bck: Option<Tensor>,
+    /// The background slot's query [1, slot] (zero without a background).
+    pub bck_q: Tensor,
+    /// Keys and values [N, slot].
+    pub kk: Tensor,
+    pub v: Tensor,
+}
+
+/// The slot attention's results over a batch of `images` ([`GoldModel::record_slots`]):
+/// the last logits [K · B, C] and extrinsic states [K · B, ext], slot-major (row j · B + b
+/// is image b's slot j), and the last attention and its weights [B · N, K], image-major.
+pub(super) struct SlotsOut {
+    pub logits: Tensor,
+    pub s_ext: Tensor,
+    pub attn: Tensor,
+    pub w: Tensor,
+    pub images: usize,
+}
+
 /// The slot attention's inputs: keys and values of the tokens [N, slot], and the
 /// projected prototypes [C, int] (the same for every image).
 #[derive(Clone, Debug)]
@@ -910,8 +969,11 @@ impl GoldModel {
     /// with the CNN, which then has no target. With `enc_pos` the positional embedding is
     /// projected from its parameters (training), else the constant table of the upload is
     /// added. `wide` batches the background's wide layers as image `row` of a step
-    /// ([`WideGrads`]). Each op goes through `tape`, which keeps its backward when
-    /// training ([`Tape::training`]) and nothing for inference ([`Tape::off`]).
+    /// ([`WideGrads`]); `inputs`, the slot attention's, recorded once for a batch. Each op
+    /// goes through `tape`, which keeps its backward when training ([`Tape::training`])
+    /// and nothing for inference ([`Tape::off`]). The three stages are the ones a batch
+    /// step records in lockstep ([`Self::record_prefix`], [`Self::record_slots`] over the
+    /// batch, [`Self::record_rest`]); here each runs for one image.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -925,15 +987,33 @@ impl GoldModel {
         mut tape: Tape,
     ) -> Result<TrainActs> {
         let t = &mut tape;
+        let pre = self.record_prefix(g, t, image, given, enc_pos, wide, inputs)?;
+        let protos_hat = match inputs {
+            Some(x) => x.protos_hat.clone(),
+            None => self.record_protos(g, t)?,
+        };
+        let so = self.record_slots(g, t, &pre.kk, &pre.v, &pre.bck_q, &protos_hat, draws)?;
+        let (attn, w) = (so.attn.clone(), so.w.clone());
+        self.record_rest(g, pre, &so, (0, &attn, &w), draws, wide, tape)
+    }
+
+    /// One image's rows before the slot attention: the target, the slot input's keys and
+    /// values (or `inputs`' given ones), and the background's encoding and query (a zero
+    /// query without a background).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn record_prefix(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        image: &Tensor,
+        given: Option<&Tensor>,
+        enc_pos: Option<&EncoderPos>,
+        wide: Option<(&WideGrads, usize)>,
+        inputs: Option<&SlotInputs>,
+    ) -> Result<Prefix> {
         let m = self;
         let cfg = &m.config;
-        let (k, c, int, ext, slot) = (
-            cfg.num_slots,
-            cfg.num_cls,
-            cfg.int_size,
-            cfg.ext_size,
-            cfg.slot_size(),
-        );
+        let slot = cfg.slot_size();
         let grid = cfg.grid()?;
         let n = grid * grid;
         let f = cfg.feat;
@@ -1034,16 +1114,66 @@ impl GoldModel {
                 (None, q)
             }
         };
-        let SlotInputs { kk, v, protos_hat } = match inputs {
-            Some(x) if x.kk.shape == [n, slot] && x.v.shape == [n, slot] => x.clone(),
+        let (kk, v) = match inputs {
+            Some(x) if x.kk.shape == [n, slot] && x.v.shape == [n, slot] => {
+                (x.kk.clone(), x.v.clone())
+            }
             Some(x) => {
                 return Err(Error::Invalid(format!(
                     "GOLD forward: given slot inputs {:?} and {:?} should be [{n}, {slot}]",
                     x.kk.shape, x.v.shape
                 )))
             }
-            None => m.record_slot_inputs(g, t, &tokens)?,
+            None => m.record_tokens(g, t, &tokens)?,
         };
+        Ok(Prefix {
+            target,
+            feat,
+            enc_bck,
+            bck_q,
+            kk,
+            v,
+        })
+    }
+
+    /// The projected prototypes [C, int] (the same for every image).
+    pub(super) fn record_protos(&self, g: &mut Graph, t: &mut Tape) -> Result<Tensor> {
+        let pn = t.layer_norm(g, "gold.sa.norm_protos", &self.protos, &self.norm_protos)?;
+        t.linear(g, "gold.sa.protos_hat", &pn.y, &self.project_p, Act::None)
+    }
+
+    /// The slot attention over a batch of B = `draws.images()` images at once: keys and
+    /// values [B · N, slot] (image-major), the background queries [B, slot] (zero without
+    /// a background), the prototypes. The slots are laid out slot-major, [K · B, ·] with
+    /// row j · B + b image b's slot j: slot 0 of every image is one block of rows, so the
+    /// slot assembly is three copies whatever B, and each image's rows of a per-image
+    /// product are a fixed stride apart. Every slot-wise op is one dispatch over the
+    /// batch's rows; the attention's two products are batched GEMMs (one per image in a
+    /// single dispatch), and each image draws its own noise ([`crate::nn::ImageWords`]).
+    /// With B = 1 this is one image's slot attention.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn record_slots(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        kk: &Tensor,
+        v: &Tensor,
+        bck_q: &Tensor,
+        protos_hat: &Tensor,
+        draws: Draws,
+    ) -> Result<SlotsOut> {
+        let m = self;
+        let cfg = &m.config;
+        let (k, c, int, ext, slot) = cfg.slot_dims();
+        let n = cfg.patches()?;
+        let b = draws.images().count as usize;
+        if kk.shape != [b * n, slot] || v.shape != [b * n, slot] || bck_q.shape != [b, slot] {
+            return Err(Error::Invalid(format!(
+                "GOLD slot attention over {b} images: keys {:?}, values {:?} and background queries {:?} should be [{}, {slot}], [{}, {slot}] and [{b}, {slot}]",
+                kk.shape, v.shape, bck_q.shape, b * n, b * n
+            )));
+        }
+        let rows = k * b;
         // The initial slots are always drawn (see `init_seed`).
         let ext0 = t.reparam(
             g,
@@ -1077,77 +1207,131 @@ impl GoldModel {
             let pi = t.softmax(g, &p("pi"), &logits, 1, draws.pi(it))?;
             let s_int = t.gemm_new(
                 g,
-                &GemmShape::dense(k, int, c, false, false),
+                &GemmShape::dense(rows, int, c, false, false),
                 &pi,
-                &protos_hat,
+                protos_hat,
                 None,
-                &[k, int],
+                &[rows, int],
                 &p("s_int"),
             )?;
-            let slots = g.tensor(&p("slots"), &[k, slot])?;
-            let whole = Gather::identity();
+            // Slot 0 (rows 0..B) is the background query, the object slots the
+            // intrinsic and extrinsic states side by side.
+            let slots = g.tensor(&p("slots"), &[rows, slot])?;
             t.copy(
                 g,
                 &p("slots.bck"),
-                (&bck_q, whole, 1.0),
-                slot,
+                (bck_q, Gather::identity(), 1.0),
+                b * slot,
                 &slots,
                 Scatter::contiguous(0),
             )?;
             t.copy(
                 g,
                 &p("slots.int"),
-                (&s_int, Gather::offset(int), 1.0),
-                (k - 1) * int,
+                (&s_int, Gather::offset(b * int), 1.0),
+                (rows - b) * int,
                 &slots,
-                Scatter::columns(int, slot, slot),
+                Scatter::columns(int, slot, b * slot),
             )?;
             t.copy(
                 g,
                 &p("slots.ext"),
-                (&s_ext, Gather::offset(ext), 1.0),
-                (k - 1) * ext,
+                (&s_ext, Gather::offset(b * ext), 1.0),
+                (rows - b) * ext,
                 &slots,
-                Scatter::columns(ext, slot, slot + int),
+                Scatter::columns(ext, slot, b * slot + int),
             )?;
             let q = t.linear(g, &p("q"), &slots, &m.project_q, Act::None)?;
-            // k qᵀ / √slot: the scale rides on the GEMM's alpha.
+            // k qᵀ / √slot per image: image b's queries are rows b, B + b, ..., so B · slot
+            // apart and slot from the next image's.
             let mut ls = GemmShape::dense(n, k, slot, false, true);
             ls.alpha = 1.0 / (slot as f32).sqrt();
-            let a_logits = t.gemm_new(g, &ls, &kk, &q, None, &[n, k], &p("attn_logits"))?;
+            ls.batch = b;
+            ls.ldb = b * slot;
+            (ls.stride_a, ls.stride_b, ls.stride_c) = (n * slot, slot, n * k);
+            let a_logits = t.gemm_new(g, &ls, kk, &q, None, &[b * n, k], &p("attn_logits"))?;
             let unit = SoftmaxMode::Softmax {
                 tau: 1.0,
                 gumbel: None,
             };
             let a = t.softmax(g, &p("attn"), &a_logits, 1, unit)?;
-            let w = t.softmax(g, &p("attn_w"), &a, 0, SoftmaxMode::Normalize { eps: 1e-8 })?;
-            let upd = t.gemm_new(
+            // Each image's attention normalised over its own tokens.
+            let w = t.softmax(
                 g,
-                &GemmShape::dense(k, slot, n, true, false),
-                &w,
-                &v,
-                None,
-                &[k, slot],
-                &p("updates"),
+                &p("attn_w"),
+                &a.reshape(&[b, n, k])?,
+                1,
+                SoftmaxMode::Normalize { eps: 1e-8 },
             )?;
+            let w = w.reshape(&[b * n, k])?;
+            let mut us = GemmShape::dense(k, slot, n, true, false);
+            us.batch = b;
+            us.ldc = b * slot;
+            (us.stride_a, us.stride_b, us.stride_c) = (n * k, n * slot, slot);
+            let upd = t.gemm_new(g, &us, &w, v, None, &[rows, slot], &p("updates"))?;
             let u_int = t.columns(g, &p("u_int"), &upd, 0, int)?;
             let u_ext = t.columns(g, &p("u_ext"), &upd, int, ext)?;
             s_ext = Stream::ext(m).forward(g, t, &p, &u_ext, &s_ext, last)?;
             let h = Stream::int(m).forward(g, t, &p, &u_int, &s_int, last)?;
-            let mut sh = GemmShape::dense(k, c, int, false, true);
+            let mut sh = GemmShape::dense(rows, c, int, false, true);
             sh.alpha = 1.0 / (int as f32).sqrt();
-            logits = t.gemm_new(g, &sh, &h, &protos_hat, None, &[k, c], &p("logits"))?;
+            logits = t.gemm_new(g, &sh, &h, protos_hat, None, &[rows, c], &p("logits"))?;
             last_attn = Some((a, w));
         }
         t.attach();
-        let (attn, last_w) =
+        let (attn, w) =
             last_attn.ok_or_else(|| Error::Invalid("GOLD config: num_iterations is 0".into()))?;
+        Ok(SlotsOut {
+            logits,
+            s_ext,
+            attn,
+            w,
+            images: b,
+        })
+    }
+
+    /// One image's rest of the forward after the slot attention: image `b` of `so`'s
+    /// batch, with its last attention and attention weights [N, K] (`so`'s rows of it, or
+    /// views of them), its own `draws`; `pre`, its [`Self::record_prefix`].
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn record_rest(
+        &self,
+        g: &mut Graph,
+        pre: Prefix,
+        so: &SlotsOut,
+        (b, attn, last_w): (usize, &Tensor, &Tensor),
+        draws: Draws,
+        wide: Option<(&WideGrads, usize)>,
+        mut tape: Tape,
+    ) -> Result<TrainActs> {
+        let t = &mut tape;
+        let m = self;
+        let cfg = &m.config;
+        let (k, c, int, ext, slot) = cfg.slot_dims();
+        let n = cfg.patches()?;
+        let f = cfg.feat;
+        let iterations = cfg.num_iterations;
+        let Prefix {
+            target,
+            feat,
+            enc_bck,
+            ..
+        } = pre;
+        let bs = so.images;
+        // Image b's object slots j = 1..K of the slot-major [K · B, w]: rows j · B + b.
+        let objects = |w: usize| Gather {
+            div: w,
+            stride: bs * w,
+            modulo: w,
+            mstride: 1,
+            off: (bs + b) * w,
+        };
         let ko = k - 1;
         let gamma = g.tensor("gold.logits", &[ko, c])?;
         t.copy(
             g,
             "gold.logits",
-            (&logits, Gather::offset(c), 1.0),
+            (&so.logits, objects(c), 1.0),
             ko * c,
             &gamma,
             Scatter::contiguous(0),
@@ -1166,7 +1350,7 @@ impl GoldModel {
         t.copy(
             g,
             "gold.ext_obj",
-            (&s_ext, Gather::offset(ext), 1.0),
+            (&so.s_ext, objects(ext), 1.0),
             ko * ext,
             &ext_obj,
             Scatter::contiguous(0),
@@ -1218,7 +1402,7 @@ impl GoldModel {
             Scatter::columns(ext, slot, int),
         )?;
         let zp = t.linear(g, "gold.slot_proj", &z, &m.slot_proj, Act::None)?;
-        let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, &last_w, (ko, n, f))?;
+        let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, last_w, (ko, n, f))?;
         let layers = m.decoder_obj.len();
         let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
         let first = m.decoder_obj.first().ok_or_else(|| {
@@ -1281,7 +1465,7 @@ impl GoldModel {
             target,
             feat,
             bck,
-            attn,
+            attn: attn.clone(),
             gamma,
             s_int_f,
             post_ext,
@@ -1301,15 +1485,25 @@ impl GoldModel {
         t: &mut Tape,
         tokens: &Tensor,
     ) -> Result<SlotInputs> {
+        let (kk, v) = self.record_tokens(g, t, tokens)?;
+        let protos_hat = self.record_protos(g, t)?;
+        Ok(SlotInputs { kk, v, protos_hat })
+    }
+
+    /// The keys and values [R, slot] of tokens [R, F].
+    fn record_tokens(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        tokens: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let m = self;
         let ln0 = t.layer_norm(g, "gold.layer_norm", tokens, &m.layer_norm)?;
         let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
         let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
         let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
         let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
-        let pn = t.layer_norm(g, "gold.sa.norm_protos", &m.protos, &m.norm_protos)?;
-        let protos_hat = t.linear(g, "gold.sa.protos_hat", &pn.y, &m.project_p, Act::None)?;
-        Ok(SlotInputs { kk, v, protos_hat })
+        Ok((kk, v))
     }
 }
 

@@ -17,7 +17,7 @@ use crate::kernels::{
     NN_ACT_BWD, NN_AXPY, NN_COL2IM, NN_GRU_BWD, NN_KL, NN_LAYERNORM_BWD, NN_LAYERNORM_PARAMS_BWD,
     NN_MIX, NN_REPARAM, NN_REPARAM_BWD, NN_SOFTMAX_BWD,
 };
-use crate::nn::NO_WORD;
+use crate::nn::{ImageWords, NO_WORD};
 use crate::recording::{grid, Dispatch};
 
 crate::push_constants! {
@@ -95,6 +95,8 @@ crate::push_constants! {
         pub eps: f32,
         pub accumulate: u32,
         pub word_at: u32,
+        pub images: u32,
+        pub word_stride: u32,
     }
 }
 
@@ -156,6 +158,8 @@ crate::push_constants! {
         pub a: f32,
         pub seed: u32,
         pub word_at: u32,
+        pub images: u32,
+        pub word_stride: u32,
     }
 }
 
@@ -171,11 +175,15 @@ crate::push_constants! {
         pub seed: u32,
         pub accumulate: u32,
         pub word_at: u32,
+        pub images: u32,
+        pub word_stride: u32,
     }
 }
 
 /// A reparameterised Gaussian sample y[r][j] = μ[r·row_stride + j + mu_off] +
 /// exp(a · s[r·row_stride + j + ls_off]) · ε(seed, r·d + j) (see kernels/nn_reparam.comp).
+/// Over a slot-major batch of `images`, r stands for image r % count's own row r / count:
+/// the images share μ and s, and each draws with its own seed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reparam {
     pub rows: usize,
@@ -188,6 +196,8 @@ pub struct Reparam {
     /// The seed read when the program runs, from this word of the graph's run-time table
     /// ([`Graph::use_words`]), in place of `seed`.
     pub seed_at: Option<u32>,
+    /// The batch's images, each with its own seed word ([`ImageWords`]).
+    pub images: ImageWords,
 }
 
 impl Reparam {
@@ -199,7 +209,23 @@ impl Reparam {
         }
     }
 
-    /// The draw with its run-time seed read from `words`.
+    /// The same draw over a slot-major batch of `images` (rows: the whole batch's).
+    pub fn images(self, images: ImageWords) -> Self {
+        Reparam { images, ..self }
+    }
+
+    /// Image i's draw of a batch's: its rows, its seed word.
+    pub fn image(self, i: u32) -> Self {
+        let c = self.images.count.max(1);
+        Reparam {
+            rows: self.rows / c as usize,
+            seed_at: self.seed_at.map(|at| at + i * self.images.stride),
+            images: ImageWords::ONE,
+            ..self
+        }
+    }
+
+    /// The draw with its run-time seed read from `words` (a batch's image 0's).
     pub fn resolved(self, words: &[u32]) -> Self {
         match self.seed_at {
             Some(at) => Reparam {
@@ -222,6 +248,7 @@ impl Reparam {
             a: 1.0,
             seed,
             seed_at: None,
+            images: ImageWords::ONE,
         }
     }
 
@@ -236,6 +263,7 @@ impl Reparam {
             a: 0.5,
             seed,
             seed_at: None,
+            images: ImageWords::ONE,
         }
     }
 
@@ -246,7 +274,7 @@ impl Reparam {
             (if self.row_stride == 0 {
                 0
             } else {
-                self.rows - 1
+                self.rows / self.images.count.max(1) as usize - 1
             }) * self.row_stride
                 + self.d
                 + off
@@ -727,6 +755,8 @@ impl<'c> Graph<'c> {
             }
             SoftmaxMode::Normalize { eps } => (1, 1.0, eps, NO_WORD),
         };
+        let images = mode.images();
+        images.check(outer, word_at, &op)?;
         let lines = outer * inner;
         if lines == 0 || len == 0 {
             return Ok(());
@@ -738,7 +768,7 @@ impl<'c> Graph<'c> {
                 .bind("y", &y.buf)
                 .bind("dy", &dy.buf)
                 .bind("dx", &dx.0.buf)
-                .bind("words", self.words_for(word_at, 1, &op)?)
+                .bind("words", self.words_for(word_at, images.span(1), &op)?)
                 .push(&SoftmaxBwdPush {
                     outer: u32_of("outer", outer)?,
                     axis: u32_of("axis", len)?,
@@ -748,6 +778,8 @@ impl<'c> Graph<'c> {
                     eps,
                     accumulate: dx.1 as u32,
                     word_at,
+                    images: images.count,
+                    word_stride: images.stride,
                 })
                 .label(format!("nn_softmax_bwd {label}"))
                 .items(x.numel() as u64),
@@ -1123,6 +1155,8 @@ impl<'c> Graph<'c> {
     /// Samples [`Reparam`] from μ and the log-scale s into a new tensor [rows, d].
     pub fn reparam(&mut self, name: &str, mu: &Tensor, ls: &Tensor, r: Reparam) -> Result<Tensor> {
         let op = format!("reparam `{name}`");
+        let word_at = r.seed_at.unwrap_or(NO_WORD);
+        r.images.check(r.rows, word_at, &op)?;
         Self::check_len(mu, r.extent(r.mu_off), &op)?;
         Self::check_len(ls, r.extent(r.ls_off), &op)?;
         let y = self.tensor(name, &[r.rows, r.d])?;
@@ -1134,10 +1168,7 @@ impl<'c> Graph<'c> {
                     .bind("mu", &mu.buf)
                     .bind("ls", &ls.buf)
                     .bind("y", &y.buf)
-                    .bind(
-                        "words",
-                        self.words_for(r.seed_at.unwrap_or(NO_WORD), 1, &op)?,
-                    )
+                    .bind("words", self.words_for(word_at, r.images.span(1), &op)?)
                     .push(&ReparamPush {
                         rows: u32_of("rows", r.rows)?,
                         d: u32_of("d", r.d)?,
@@ -1146,7 +1177,9 @@ impl<'c> Graph<'c> {
                         ls_off: u32_of("ls_off", r.ls_off)?,
                         a: r.a,
                         seed: r.seed,
-                        word_at: r.seed_at.unwrap_or(NO_WORD),
+                        word_at,
+                        images: r.images.count,
+                        word_stride: r.images.stride,
                     })
                     .label(format!("nn_reparam {name}"))
                     .items(n as u64),
@@ -1169,11 +1202,17 @@ impl<'c> Graph<'c> {
         accumulate: bool,
     ) -> Result<()> {
         let op = format!("reparam_backward `{label}`");
+        let word_at = r.seed_at.unwrap_or(NO_WORD);
+        r.images.check(r.rows, word_at, &op)?;
         Self::check_len(ls, r.extent(r.ls_off), &op)?;
         Self::check_len(dls, r.extent(r.ls_off), &op)?;
         Self::check_len(dmu, r.extent(r.mu_off), &op)?;
         Self::check_len(dy, r.rows * r.d, &op)?;
-        let grows = if r.row_stride == 0 { 1 } else { r.rows };
+        let grows = if r.row_stride == 0 {
+            1
+        } else {
+            r.rows / r.images.count as usize
+        };
         let n = grows * r.d;
         if n == 0 || r.rows == 0 {
             return Ok(());
@@ -1185,10 +1224,7 @@ impl<'c> Graph<'c> {
                 .bind("dy", &dy.buf)
                 .bind("dmu", &dmu.buf)
                 .bind("dls", &dls.buf)
-                .bind(
-                    "words",
-                    self.words_for(r.seed_at.unwrap_or(NO_WORD), 1, &op)?,
-                )
+                .bind("words", self.words_for(word_at, r.images.span(1), &op)?)
                 .push(&ReparamBwdPush {
                     rows: u32_of("rows", r.rows)?,
                     d: u32_of("d", r.d)?,
@@ -1198,7 +1234,9 @@ impl<'c> Graph<'c> {
                     a: r.a,
                     seed: r.seed,
                     accumulate: accumulate as u32,
-                    word_at: r.seed_at.unwrap_or(NO_WORD),
+                    word_at,
+                    images: r.images.count,
+                    word_stride: r.images.stride,
                 })
                 .label(format!("nn_reparam_bwd {label}"))
                 .items((r.rows * r.d) as u64),

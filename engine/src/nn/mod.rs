@@ -67,6 +67,8 @@ crate::push_constants! {
         pub gumbel: u32,
         pub seed: u32,
         pub word_at: u32,
+        pub images: u32,
+        pub word_stride: u32,
     }
 }
 
@@ -598,22 +600,93 @@ pub enum SoftmaxMode {
     Normalize { eps: f32 },
     /// softmax(x / τ) with 1/τ and the Gumbel seed read when the program runs, from words
     /// `at` and `at + 1` of the graph's run-time table ([`Graph::use_words`]); `gumbel`:
-    /// whether the noise is added.
-    SoftmaxAt { at: u32, gumbel: bool },
+    /// whether the noise is added; `images`: a batch's images, each with its own words
+    /// (rows: the lines along the axis' outer dimension).
+    SoftmaxAt {
+        at: u32,
+        gumbel: bool,
+        images: ImageWords,
+    },
 }
 
 /// `word_at` of a kernel that reads no run-time word.
 pub const NO_WORD: u32 = u32::MAX;
 
+/// The images of one op over a batch, each with its own run-time words: the op's rows are
+/// laid out slot-major (row r is row r / count of image r % count), and image i's words
+/// start i · stride words after the op's. Each image draws its noise by its own element
+/// indices, so the batch computes what its images would one by one. `count` 1: one image.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ImageWords {
+    pub count: u32,
+    pub stride: u32,
+}
+
+impl ImageWords {
+    pub const ONE: ImageWords = ImageWords {
+        count: 1,
+        stride: 0,
+    };
+
+    /// Words from the op's first that its images read, each reading `len`.
+    pub fn span(&self, len: u32) -> u32 {
+        (self.count.max(1) - 1) * self.stride + len
+    }
+
+    /// Refuses a batch whose `rows` are not whole rows of every image, or that reads no
+    /// run-time words (fixed seeds would give every image the same noise).
+    pub fn check(&self, rows: usize, word_at: u32, op: &str) -> Result<()> {
+        if self.count == 0 {
+            return Err(Error::Invalid(format!("{op}: a batch of 0 images")));
+        }
+        if self.count > 1 && word_at == NO_WORD {
+            return Err(Error::Invalid(format!(
+                "{op}: a batch of {} images needs run-time words (one seed each)",
+                self.count
+            )));
+        }
+        if !rows.is_multiple_of(self.count as usize) {
+            return Err(Error::Invalid(format!(
+                "{op}: {rows} rows are not whole rows of {} images",
+                self.count
+            )));
+        }
+        Ok(())
+    }
+}
+
 impl SoftmaxMode {
-    /// The mode with its run-time words read from `words` (the table a program runs with).
+    /// The mode with its run-time words read from `words` (the table a program runs with);
+    /// a batch's words are those of its image 0 ([`Self::image`] picks another).
     pub fn resolved(self, words: &[u32]) -> Self {
         match self {
-            SoftmaxMode::SoftmaxAt { at, gumbel } => SoftmaxMode::Softmax {
+            SoftmaxMode::SoftmaxAt { at, gumbel, .. } => SoftmaxMode::Softmax {
                 tau: 1.0 / f32::from_bits(words[at as usize]),
                 gumbel: gumbel.then(|| words[at as usize + 1]),
             },
             m => m,
+        }
+    }
+
+    /// Image i's mode of a batch's (the mode itself when it is not one).
+    pub fn image(self, i: u32) -> Self {
+        match self {
+            SoftmaxMode::SoftmaxAt { at, gumbel, images } if images.count > 1 => {
+                SoftmaxMode::SoftmaxAt {
+                    at: at + i * images.stride,
+                    gumbel,
+                    images: ImageWords::ONE,
+                }
+            }
+            m => m,
+        }
+    }
+
+    /// The batch's images (one unless run-time words per image).
+    pub fn images(&self) -> ImageWords {
+        match self {
+            SoftmaxMode::SoftmaxAt { images, .. } => *images,
+            _ => ImageWords::ONE,
         }
     }
 }
@@ -1533,7 +1606,7 @@ impl<'c> Graph<'c> {
         let (outer, len, inner) = axis_view(x, axis, &op)?;
         Self::check_len(y, x.numel(), &op)?;
         let (mode_code, scale, eps, gumbel, seed, word_at) = match mode {
-            SoftmaxMode::SoftmaxAt { at, gumbel } => (0, 1.0, 0.0, gumbel as u32, 0, at),
+            SoftmaxMode::SoftmaxAt { at, gumbel, .. } => (0, 1.0, 0.0, gumbel as u32, 0, at),
             SoftmaxMode::Softmax { tau, gumbel } => {
                 if !(tau > 0.0 && tau.is_finite()) {
                     return Err(Error::Invalid(format!(
@@ -1551,6 +1624,8 @@ impl<'c> Graph<'c> {
             }
             SoftmaxMode::Normalize { eps } => (1, 1.0, eps, 0, 0, NO_WORD),
         };
+        let images = mode.images();
+        images.check(outer, word_at, &op)?;
         let lines = outer * inner;
         if lines == 0 || len == 0 {
             return Ok(());
@@ -1560,7 +1635,7 @@ impl<'c> Graph<'c> {
                 .groups(grid(u32_of("lines", lines.div_ceil(64))?))
                 .bind("x", &x.buf)
                 .bind("y", &y.buf)
-                .bind("words", self.words_for(word_at, 2, &op)?)
+                .bind("words", self.words_for(word_at, images.span(2), &op)?)
                 .push(&SoftmaxPush {
                     outer: u32_of("outer", outer)?,
                     axis: u32_of("axis", len)?,
@@ -1571,6 +1646,8 @@ impl<'c> Graph<'c> {
                     gumbel,
                     seed,
                     word_at,
+                    images: images.count,
+                    word_stride: images.stride,
                 })
                 .label(format!("nn_softmax {name}"))
                 .items(x.numel() as u64),

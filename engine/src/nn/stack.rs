@@ -23,8 +23,12 @@ pub(super) struct Stack {
     /// Per name and occurrence within an image: the buffer, one part's elements (its
     /// stride) and shape.
     blocks: HashMap<(String, usize), (crate::vk::Buffer, usize, Vec<usize>)>,
-    /// How many tensors of each name the current image has allocated.
-    seen: HashMap<String, usize>,
+    /// How many tensors of each name each image has allocated: an image may record in
+    /// several stretches (a lockstep step's stages), its occurrences count on.
+    seen: HashMap<(usize, String), usize>,
+    /// While set, new tensors get buffers of their own (a stage recorded once for the
+    /// whole batch).
+    held: bool,
 }
 
 /// The buffers of blocks whose parts are followed by zero rows ([`Graph::stacked`]).
@@ -45,6 +49,7 @@ impl Graph<'_> {
             align: self.part_alignment(),
             blocks: HashMap::new(),
             seen: HashMap::new(),
+            held: false,
         });
         Ok(())
     }
@@ -72,8 +77,15 @@ impl Graph<'_> {
             )));
         }
         st.image = image;
-        st.seen.clear();
         Ok(())
+    }
+
+    /// While `held`, new tensors are not parts of blocks (a batch-wide stage between
+    /// per-image ones); the images' occurrence counts are kept.
+    pub fn stack_hold(&mut self, held: bool) {
+        if let Some(st) = self.stack.borrow_mut().as_mut() {
+            st.held = held;
+        }
     }
 
     /// Back to one buffer per tensor.
@@ -86,11 +98,11 @@ impl Graph<'_> {
     /// buffer of its own.
     pub(super) fn stacked_part(&self, name: &str, shape: &[usize]) -> Result<Option<Tensor>> {
         let mut st = self.stack.borrow_mut();
-        let Some(st) = st.as_mut() else {
+        let Some(st) = st.as_mut().filter(|st| !st.held) else {
             return Ok(None);
         };
         let n: usize = shape.iter().product();
-        let occ = st.seen.entry(name.to_string()).or_insert(0);
+        let occ = st.seen.entry((st.image, name.to_string())).or_insert(0);
         let key = (name.to_string(), *occ);
         *occ += 1;
         let block = match st.blocks.get(&key) {
