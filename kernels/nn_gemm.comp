@@ -32,6 +32,15 @@
 // bias 4-aligned too) also writes C and reads the bias as RGBA32F texels: llvmpipe stores
 // one texel per lane where a storage buffer stores each float lane by lane, which cost a
 // quarter of a short-k product.
+// Variants for one output row or column, where a 32 × 64 tile wastes all but one (CPU
+// devices, f32, one 8-lane workgroup):
+// `gemv_texels` (m = 1: column sums and vector-matrix products): one invocation walks k
+// for GEMV_QUADS texels of 4 adjacent output columns, A's element the same for every lane
+// and B's rows as texels; `rowdot_texels` (n = 1: matrix-vector products): one
+// invocation per output row of ROWDOT_ROWS, A's row 4 k per texel, B's column the same
+// for every lane. A k ≤ 4 variant of the same kind (B's values loaded once, one row's A
+// values per step) ran no faster than the tile one on outer products and slower on the
+// positional projection, so k = 1 products keep the tile kernel.
 #extension GL_GOOGLE_include_directive : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -52,6 +61,8 @@
 // @variant direct_p2_ta_tb_r4: DIRECT=1 PAIR=1 A_PAIR_M=1 B_PAIR_K=1 P2_ROWS_PER_LANE=4
 // @variant direct_texels: DIRECT=1 TEX=1
 // @variant direct_texels_c4: DIRECT=1 TEX=1 TEX_C4=1
+// @variant gemv_texels: TEXV=1 GEMV_TEX=1 TEX=1 A_BUF=1
+// @variant rowdot_texels: TEXV=1 ROWDOT=1 TEX=1 B_BUF=1
 
 #if defined(TEX) || defined(TEX_C4)
 // texelFetch on a textureBuffer: no sampler, so no OpTypeSampledImage of a buffer, which
@@ -79,7 +90,15 @@
 #endif
 #endif
 
-#ifdef GEMV
+#ifdef TEXV
+layout(local_size_x = 8) in; // one SIMD vector of a 256-bit CPU device
+// Work per workgroup (the host's tiles): llvmpipe pays a fixed cost per workgroup, which
+// an 8-lane one of a single texel per lane did not cover (slower than the tile kernel,
+// per label in `sago-bench gold-train --labels`). `gemv_texels`: GEMV_QUADS texels of columns per lane (256 columns);
+// `rowdot_texels`: ROWDOT_ROWS rows per lane (64 rows).
+const uint GEMV_QUADS = 8u;
+const uint ROWDOT_ROWS = 8u;
+#elif defined(GEMV)
 layout(local_size_x = 64) in;
 #elif defined(DIRECT)
 // One SIMD vector of a 256-bit CPU device per workgroup; the tile is DIRECT_ROWS rows ×
@@ -132,11 +151,16 @@ layout(push_constant) uniform Push {
     float alpha;
 } pc;
 
-#ifdef TEX
+// The degenerate variants read the operand whose element is the same for every lane from
+// a storage buffer (one load), the other as texels.
+#if defined(TEX) && !defined(A_BUF)
 layout(set = 0, binding = 0) uniform textureBuffer a;                // RGBA32F texels
-layout(set = 0, binding = 1) uniform textureBuffer b;
 #else
 layout(set = 0, binding = 0) readonly buffer A { A_T v[]; } a;       // op(A): [batch][m][k]
+#endif
+#if defined(TEX) && !defined(B_BUF)
+layout(set = 0, binding = 1) uniform textureBuffer b;
+#else
 layout(set = 0, binding = 1) readonly buffer B { B_T v[]; } b;       // op(B): [batch][k][n]
 #endif
 #ifdef TEX_C4
@@ -147,12 +171,12 @@ layout(set = 0, binding = 2) readonly buffer Bias { float v[]; } bias; // [n] or
 layout(set = 0, binding = 3) buffer C { float v[]; } c;              // [batch][m][n]
 #endif
 
-#if !defined(GEMV) && !defined(DIRECT)
+#if !defined(GEMV) && !defined(DIRECT) && !defined(TEXV)
 shared float s_a[KT][TILE + 1u];
 shared float s_b[KT][TILE + 1u];
 #endif
 
-#if !defined(DIRECT)
+#if !defined(DIRECT) && !defined(TEXV)
 float load_a(uint base, uint row, uint kk) {
     if (row >= pc.m || kk >= pc.k) {
         return 0.0;
@@ -186,7 +210,86 @@ float epilogue(float acc, uint row, uint col, uint ci) {
 }
 #endif
 
-#ifdef GEMV
+#ifdef TEXV
+// Element i of A, B (a texel operand's from the texel holding it).
+float a_at(uint i) {
+#ifdef A_BUF
+    return a.v[i];
+#else
+    return texelFetch(a, int(i / 4u))[i % 4u];
+#endif
+}
+
+float b_at(uint i) {
+#ifdef B_BUF
+    return b.v[i];
+#else
+    return texelFetch(b, int(i / 4u))[i % 4u];
+#endif
+}
+#endif
+
+#ifdef GEMV_TEX
+// m = 1. The host checks B untransposed with n, ldb, its offset and batch stride
+// multiples of 4.
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint col0 = gl_WorkGroupID.x * (32u * GEMV_QUADS) + 4u * gl_LocalInvocationID.x;
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    // A is [1][k], or [k][1] transposed.
+    uint sa = (pc.flags & FLAG_TRANS_A) != 0u ? pc.lda : 1u;
+    int ldb4 = int(pc.ldb / 4u);
+    vec4 acc[GEMV_QUADS];
+    for (uint q = 0u; q < GEMV_QUADS; q++) {
+        acc[q] = vec4(0.0);
+    }
+    // The lane's texels: columns col0 + 32 q, 4 each (n % 4 == 0: in or out whole).
+    uint quads = min(GEMV_QUADS, (pc.n + 31u - min(col0, pc.n + 31u)) / 32u);
+    int tb = int((base_b + col0) / 4u);
+    for (uint kk = 0u; kk < pc.k; kk++) {
+        float av = a_at(base_a + kk * sa);
+        int row = tb + int(kk) * ldb4;
+        for (uint q = 0u; q < quads; q++) {
+            acc[q] = fma(vec4(av), texelFetch(b, row + int(8u * q)), acc[q]);
+        }
+    }
+    uint base_c = pc.off_c + batch * pc.stride_c;
+    for (uint q = 0u; q < quads; q++) {
+        uint col = col0 + 32u * q;
+        for (uint j = 0u; j < 4u; j++) {
+            uint ci = base_c + col + j;
+            c.v[ci] = epilogue(acc[q][j], 0u, col + j, ci);
+        }
+    }
+}
+#elif defined(ROWDOT)
+// n = 1. The host checks A untransposed with k, lda, its offset and batch stride
+// multiples of 4.
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    uint base_a = pc.off_a + batch * pc.stride_a;
+    uint base_b = pc.off_b + batch * pc.stride_b;
+    // B's column: [k][1], or [1][k] transposed; the same for every lane.
+    uint sb = (pc.flags & FLAG_TRANS_B) != 0u ? 1u : pc.ldb;
+    uint base_c = pc.off_c + batch * pc.stride_c;
+    for (uint r = 0u; r < ROWDOT_ROWS; r++) {
+        uint row = (gl_WorkGroupID.y * ROWDOT_ROWS + r) * 8u + gl_LocalInvocationID.x;
+        if (row >= pc.m) {
+            break;
+        }
+        int ta = int((base_a + row * pc.lda) / 4u);
+        float acc = 0.0;
+        for (uint q = 0u; q < pc.k / 4u; q++) {
+            uint kb = base_b + 4u * q * sb;
+            vec4 bv = vec4(b_at(kb), b_at(kb + sb), b_at(kb + 2u * sb), b_at(kb + 3u * sb));
+            acc += dot(texelFetch(a, ta + int(q)), bv);
+        }
+        uint ci = base_c + row * pc.ldc;
+        c.v[ci] = epilogue(acc, row, 0u, ci);
+    }
+}
+#elif defined(GEMV)
 void main() {
     uint batch = gl_WorkGroupID.z;
     uint col = gl_WorkGroupID.x * 64u + gl_LocalInvocationID.x;

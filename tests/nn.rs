@@ -75,10 +75,24 @@ fn check_gemm_variant(
     kernel: GemmKernel,
     want: Option<&str>,
 ) -> f64 {
+    check_gemm_in(ctx, s, dtype, seed, kernel, want, 1)
+}
+
+/// [`check_gemm_variant`] with A and B in buffers of a multiple of `quantum` floats (a
+/// tensor's buffer is rarely exactly as long as a product reads).
+fn check_gemm_in(
+    ctx: &Context,
+    s: &GemmShape,
+    dtype: (DType, DType),
+    seed: u64,
+    kernel: GemmKernel,
+    want: Option<&str>,
+    quantum: usize,
+) -> f64 {
     let mut rr = rng(seed);
     let (ea, eb, ec) = s.extents();
-    let mut a = randv(&mut rr, ea.max(1));
-    let mut b = randv(&mut rr, eb.max(1));
+    let mut a = randv(&mut rr, ea.max(1).next_multiple_of(quantum));
+    let mut b = randv(&mut rr, eb.max(1).next_multiple_of(quantum));
     // Exactly as long as the product reads: the texel variants' views end at a buffer's
     // last whole texel, so a bias's tail must be within their reach.
     let bias_len = s.off_bias
@@ -277,20 +291,15 @@ fn gemm_texels_match_reference() {
     );
     assert!(e <= GEMM_RTOL, "batched texels, bias off the grid: {e:.2e}");
     // One-row and one-column products read along their contiguous run
-    // (`GemmShape::contiguous`): texels instead of `gemv`'s one thread.
+    // (`GemmShape::contiguous`): the vector variants, or the tile one for a transposed A
+    // of one column.
     for (m, n, ta, tb, want) in [
-        (1, 64, true, false, "nn_gemm_direct_texels_c4"),
-        (1, 64, false, false, "nn_gemm_direct_texels_c4"),
-        (64, 1, false, false, "nn_gemm_direct_texels"),
+        (1, 64, true, false, "nn_gemm_gemv_texels"),
+        (1, 64, false, false, "nn_gemm_gemv_texels"),
+        (64, 1, false, false, "nn_gemm_rowdot_texels"),
         (64, 1, true, true, "nn_gemm_direct_texels"),
     ] {
         for s in epilogues(GemmShape::dense(m, n, 1792, ta, tb)) {
-            // A one-float row bias ends in a partial texel: float stores.
-            let want = if s.bias == Some(BiasAxis::Rows) && m == 1 {
-                "nn_gemm_direct_texels"
-            } else {
-                want
-            };
             let e = check_gemm_variant(&ctx, &s, dt, 7010, GemmKernel::Direct, Some(want));
             assert!(e <= GEMM_RTOL, "{m}x{n}x1792 ta={ta} tb={tb}: {e:.2e}");
         }
@@ -327,6 +336,75 @@ fn gemm_texels_match_reference() {
     );
     assert!(e <= GEMM_RTOL, "buffers: {e:.2e}");
     eprintln!("gemm texels worst {worst:.2e}");
+    finish(ctx);
+}
+
+/// The vector variants (CPU devices): one output row (`gemv_texels`) and one output
+/// column (`rowdot_texels`), at sizes ±1 around their lanes and workgroups (4 and 256
+/// columns, 8 and 64 rows), every transpose they take, each epilogue, batches with
+/// strides, and operands off the texel grid where the variant allows it (A of
+/// `gemv_texels`, B of `rowdot_texels`, C of both).
+#[test]
+fn gemm_vector_texels_match_reference() {
+    let ctx = context();
+    if !Graph::new(&ctx).unwrap().gemm_texels() {
+        eprintln!("skipped: the texel GEMM is not this device's default");
+        return finish(ctx);
+    }
+    let dt = (DType::F32, DType::F32);
+    let mut worst = 0.0f64;
+    let mut case = 8000u64;
+    let mut check = |s: &GemmShape, want: &str| {
+        case += 1;
+        let e = check_gemm_in(&ctx, s, dt, case, GemmKernel::Direct, Some(want), 4);
+        // GEMM_RTOL's √k growth from its k = 257 (one sum per lane, k up to 2 049).
+        let tol = GEMM_RTOL * (s.k as f64 / 257.0).sqrt().max(1.0);
+        assert!(e <= tol, "{s:?}: {e:.2e}");
+        worst = worst.max(e);
+    };
+    // m = 1, from GEMV_TEXELS_WORK = 8 192 multiply-adds on.
+    for (n, k) in [
+        (4, 2049),
+        (28, 293),
+        (32, 257),
+        (36, 1793),
+        (252, 33),
+        (260, 35),
+        (16384, 7),
+    ] {
+        for ta in [false, true] {
+            for mut s in epilogues(GemmShape::dense(1, n, k, ta, false)) {
+                check(&s, "nn_gemm_gemv_texels");
+                // A and C off the grid; two batches of B 4-aligned apart.
+                (s.off_a, s.off_c, s.off_b) = (3, 1, 4);
+                s.batch = 2;
+                (s.stride_a, s.stride_b, s.stride_c) = (k + 1, n * k + 4, n + 3);
+                check(&s, "nn_gemm_gemv_texels");
+            }
+        }
+    }
+    // n = 1 (m = 1 too: a dot product).
+    for (m, k) in [(1, 1792), (7, 4), (9, 64), (63, 8), (65, 4), (1793, 8)] {
+        for tb in [false, true] {
+            for mut s in epilogues(GemmShape::dense(m, 1, k, false, tb)) {
+                check(&s, "nn_gemm_rowdot_texels");
+                // B and C off the grid; two batches of A 4-aligned apart.
+                (s.off_b, s.off_c, s.off_a) = (1, 3, 8);
+                s.batch = 2;
+                (s.stride_a, s.stride_b, s.stride_c) = (m * k + 4, k * s.ldb + 1, m * s.ldc + 1);
+                check(&s, "nn_gemm_rowdot_texels");
+            }
+        }
+    }
+    // One row with a transposed B (its columns are rows apart), or short: not the vector
+    // variant.
+    check(&GemmShape::dense(1, 64, 64, false, true), "nn_gemm_gemv");
+    check(&GemmShape::dense(1, 256, 7, false, false), "nn_gemm_gemv");
+    check(
+        &GemmShape::dense(1, 64, 1792, false, true),
+        "nn_gemm_direct_texels_c4",
+    );
+    eprintln!("gemm vector texels worst {worst:.2e}");
     finish(ctx);
 }
 

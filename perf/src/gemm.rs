@@ -1,6 +1,7 @@
 //! `sago-bench gemm`: the `nn_gemm` kernel (f32, f16 storage of both operands, f16 weights)
 //! at the shapes GOLD runs (decoder MLP rows × 1024 × 1024, ViT projections 785 × 768 ×
-//! 768, im2col convolutions 64 × 4096 × 1600) and square ones, beside the device's FMA
+//! 768, im2col convolutions 64 × 4096 × 1600, the slot decoder's one-row sums and
+//! one-column products, which the vector variants run) and square ones, beside the device's FMA
 //! ceiling (`fma_peak`), the host CPU's FMA peak on all cores, and a blocked single-thread
 //! CPU GEMM on the same data, all measured in the same run. Every GPU result is checked
 //! against the CPU product (sampled rows) before it is reported.
@@ -46,15 +47,21 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
     let ctx = Context::new()?;
     let peak = device_fma(&ctx)?;
     let (cpu, how) = cpu_peak();
-    let shapes: Vec<(&str, usize, usize, usize)> = if quick {
-        vec![("square 256", 256, 256, 256)]
+    // (label, m, n, k, B transposed: B [n][k] as a linear layer stores it, else [k][n]).
+    let shapes: Vec<(&str, usize, usize, usize, bool)> = if quick {
+        vec![("square 256", 256, 256, 256, true)]
     } else {
         vec![
-            ("square 256", 256, 256, 256),
-            ("square 1024", 1024, 1024, 1024),
-            ("decoder mlp (1 slot)", 784, 1024, 1024),
-            ("vit projection", 785, 768, 768),
-            ("conv 5x5 64ch", 4096, 64, 1600),
+            ("square 256", 256, 256, 256, true),
+            ("square 1024", 1024, 1024, 1024, true),
+            ("decoder mlp (1 slot)", 784, 1024, 1024, true),
+            ("vit projection", 785, 768, 768, true),
+            ("conv 5x5 64ch", 4096, 64, 1600, true),
+            // GOLD's decoder: the pixel sum over 7 slots, a bias gradient (column sums),
+            // the alpha logits (one column).
+            ("slot sum (m = 1)", 1, 16384, 7, false),
+            ("column sums (m = 1)", 1, 64, 1792, false),
+            ("alpha logits (n = 1)", 1792, 1, 64, true),
         ]
     };
     let mut rows = vec![];
@@ -69,9 +76,14 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
         );
     }
     let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
-    for (label, m, n, k) in shapes {
+    for (label, m, n, k, trans_b) in shapes {
         let a: Vec<f32> = (0..m * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
         let b: Vec<f32> = (0..n * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // The stored B: b itself ([n][k]), or its transpose.
+        let b_stored: Vec<f32> = match trans_b {
+            true => b.clone(),
+            false => (0..k * n).map(|i| b[(i % n) * k + i / n]).collect(),
+        };
         let t = Instant::now();
         let want = cpu_gemm(&a, &b, m, n, k);
         let cpu_secs = t.elapsed().as_secs_f64();
@@ -103,10 +115,10 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
                 g.set_gemm_kernel(kernel);
             }
             let ta = upload(&ctx, "bench.a", &[m, k], &a, da)?;
-            let tb = upload(&ctx, "bench.b", &[n, k], &b, db)?;
+            let tb = upload(&ctx, "bench.b", &[n * k], &b_stored, db)?;
             let tc = g.tensor("bench.c", &[m, n])?;
             g.gemm(
-                &GemmShape::dense(m, n, k, false, true),
+                &GemmShape::dense(m, n, k, false, trans_b),
                 &ta,
                 &tb,
                 None,

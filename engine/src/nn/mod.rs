@@ -18,7 +18,8 @@ use crate::kernels::{
     NN_GEMM_DIRECT_P2_R4, NN_GEMM_DIRECT_P2_TA, NN_GEMM_DIRECT_P2_TA_R4, NN_GEMM_DIRECT_P2_TA_TB,
     NN_GEMM_DIRECT_P2_TA_TB_R4, NN_GEMM_DIRECT_P2_TB, NN_GEMM_DIRECT_P2_TB_R4,
     NN_GEMM_DIRECT_TEXELS, NN_GEMM_DIRECT_TEXELS_C4, NN_GEMM_DIRECT_WF16, NN_GEMM_F16,
-    NN_GEMM_GEMV, NN_GEMM_WF16, NN_GRU, NN_IM2COL, NN_LAYERNORM, NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
+    NN_GEMM_GEMV, NN_GEMM_GEMV_TEXELS, NN_GEMM_ROWDOT_TEXELS, NN_GEMM_WF16, NN_GRU, NN_IM2COL,
+    NN_LAYERNORM, NN_REDUCE, NN_RESIZE, NN_SOFTMAX,
 };
 use crate::recording::{grid, Dispatch, Recording};
 use crate::vk::{Buffer, Context, MemoryLocation, TEXEL_BYTES};
@@ -868,6 +869,11 @@ const DIRECT_TILE_N: usize = 32;
 const GEMV_DIRECT_WORK: usize = 1 << 16;
 /// Invocations of one `direct` workgroup (`DIRECT_LANES`).
 const DIRECT_LANES: u32 = 8;
+/// `gemv_texels`' texels of columns and `rowdot_texels`' rows per lane (nn_gemm.comp).
+const GEMV_QUADS: usize = 8;
+const ROWDOT_ROWS: usize = 8;
+/// n · k · batch from which a one-row product runs `gemv_texels`.
+const GEMV_TEXELS_WORK: usize = 8192;
 
 /// A GEMM's kernel variant, output tile (rows, columns per workgroup) and
 /// specialization constants.
@@ -1142,6 +1148,30 @@ impl<'c> Graph<'c> {
                 None => 0,
             };
         let tex_c = tex && s.texels_c() && fits(&c.buf, ec) && fits(bias_buf, bias_floats);
+        // One output row or column (see nn_gemm.comp), where the tile kernels keep one of
+        // 32 rows or columns busy: the texel operand must fit a view. A row needs the
+        // work to cover more than a workgroup of `gemv`'s: `gemv_texels` gives each lane
+        // 32 columns, so a short one (the mask sums, n · k = 1 792) ran on one thread at
+        // 1.5x `gemv`'s time; from GEMV_TEXELS_WORK on it was 1.3-2.6x faster (per label,
+        // `sago-bench gold-train --labels`).
+        let texv = direct && f32s && self.direct_texels;
+        let batch4 = |stride: usize| s.batch == 1 || stride.is_multiple_of(4);
+        let gemv_tex = texv
+            && fits(&b.buf, eb)
+            && s.m == 1
+            && s.n * s.k * s.batch >= GEMV_TEXELS_WORK
+            && s.k > 0
+            && !s.trans_b
+            && four(&[s.n, s.ldb, s.off_b])
+            && batch4(s.stride_b);
+        let rowdot = texv
+            && fits(&a.buf, ea)
+            && !gemv_tex
+            && s.n == 1
+            && s.k > 0
+            && !s.trans_a
+            && four(&[s.k, s.lda, s.off_a])
+            && batch4(s.stride_a);
         // `direct_texels`' tile: rows per lane (4 with a transposed A, whose texels hold
         // 4 rows) and columns per lane. Fewer rows and columns waste less of short or
         // narrow products; the largest tile was fastest at GOLD's wide ones (`sago-bench
@@ -1158,6 +1188,8 @@ impl<'c> Graph<'c> {
         // tile on the short products (slots × features).
         let pair_rows = if s.m > DIRECT_TILE_M { 4 } else { 2 };
         let kernel: &'static KernelInfo = match (a.dtype, b.dtype) {
+            (DType::F32, DType::F32) if gemv_tex => &NN_GEMM_GEMV_TEXELS,
+            (DType::F32, DType::F32) if rowdot => &NN_GEMM_ROWDOT_TEXELS,
             (DType::F32, DType::F32) if gemv => &NN_GEMM_GEMV,
             (DType::F32, DType::F32) if tex_c => &NN_GEMM_DIRECT_TEXELS_C4,
             (DType::F32, DType::F32) if tex => &NN_GEMM_DIRECT_TEXELS,
@@ -1186,7 +1218,11 @@ impl<'c> Graph<'c> {
             }
         };
         let lanes = DIRECT_LANES as usize;
-        let (tile, spec) = if tex {
+        let (tile, spec) = if gemv_tex {
+            ((1, 4 * GEMV_QUADS * lanes), vec![])
+        } else if rowdot {
+            ((ROWDOT_ROWS * lanes, 1), vec![])
+        } else if tex {
             // The variant's DIRECT_ROWS and its columns.
             let spec = vec![
                 ("TEX_TA", s.trans_a as u32),
