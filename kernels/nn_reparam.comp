@@ -5,10 +5,11 @@
 // row (a = 1: GOLD's s_ext⁰, γ⁰ priors), row_stride 2d with offsets 0 and d reads posterior
 // rows (μ, log σ²) (a = ½). One invocation per output, 256 per workgroup, 2D grid.
 // With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`.
-// A batch of `images` laid out slot-major (row r is image r % images' row r / images): the
-// images share (μ, s), each reads its seed `word_stride` words after the previous one's
-// and draws ε by its own element index, so the batch samples what its images would one by
-// one.
+// A batch of `images` laid out slot-major (row r is image r % images' row r / images):
+// each image reads its seed `word_stride` words after the previous one's and draws ε by
+// its own element index, so the batch samples what its images would one by one. With
+// `shared` the images share (μ, s) (a prior: row r reads row r / images), else each row
+// reads its own (a posterior).
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -26,6 +27,7 @@ layout(push_constant) uniform Push {
     uint word_at;
     uint images;      // >= 1
     uint word_stride;
+    uint shared_mu; // the images share (μ, s)
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Mu { float v[]; } mu;
@@ -45,11 +47,11 @@ void main() {
         return;
     }
     uint r = i / pc.d, j = i - r * pc.d;
-    // The image's own row: (μ, s) are shared by the batch's images.
+    // The image's own row, and the row of (μ, s) it reads.
     uint lr = r / pc.images;
     if (pc.word_at != NO_WORD && pc.images != 1u) {
         seed = words.v[pc.word_at + (r - lr * pc.images) * pc.word_stride];
     }
-    uint base = lr * pc.row_stride + j;
+    uint base = (pc.shared_mu != 0u ? lr : r) * pc.row_stride + j;
     y.v[i] = mu.v[base + pc.mu_off] + exp(pc.a * ls.v[base + pc.ls_off]) * nn_normal(seed, lr * pc.d + j);
 }

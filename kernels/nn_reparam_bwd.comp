@@ -5,7 +5,8 @@
 // broadcasting, rows · d otherwise), 64 per workgroup; dμ and d s may be one buffer
 // (posterior rows), each entry written by one invocation. With `accumulate` both are added to.
 // With `word_at` set (not NO_WORD) the seed is word word_at of the run-time table `words`;
-// a slot-major batch of `images` reads each image's seed and ε as nn_reparam does.
+// a slot-major batch of `images` reads each image's seed and ε, and shares (μ, s) or not,
+// as nn_reparam does.
 #extension GL_GOOGLE_include_directive : require
 #include "common.glsl"
 #include "nn.glsl"
@@ -24,6 +25,7 @@ layout(push_constant) uniform Push {
     uint word_at;
     uint images;      // >= 1
     uint word_stride;
+    uint shared_mu; // the images share (μ, s)
 } pc;
 
 layout(set = 0, binding = 0) readonly buffer Ls { float v[]; } ls;
@@ -40,9 +42,8 @@ void main() {
         seed = words.v[pc.word_at];
     }
     uint t = flat_workgroup_id() * 64u + gl_LocalInvocationID.x;
-    // Each image's own rows (a batch's images share μ and s).
-    uint lrows = pc.rows / pc.images;
-    uint grows = pc.row_stride == 0u ? 1u : lrows;
+    // The entries: one row broadcast, each image's own rows (shared), or every row.
+    uint grows = pc.row_stride == 0u ? 1u : (pc.shared_mu != 0u ? pc.rows / pc.images : pc.rows);
     if (t >= grows * pc.d) {
         return;
     }
@@ -50,17 +51,19 @@ void main() {
     uint base = r0 * pc.row_stride + j;
     float scale = pc.a * exp(pc.a * ls.v[base + pc.ls_off]);
     float sm = 0.0, sl = 0.0;
-    uint r1 = pc.row_stride == 0u ? lrows : r0 + 1u;
-    for (uint lr = pc.row_stride == 0u ? 0u : r0; lr < r1; lr++) {
-        for (uint img = 0u; img < pc.images; img++) {
-            uint sd = seed;
-            if (pc.word_at != NO_WORD && pc.images != 1u) {
-                sd = words.v[pc.word_at + img * pc.word_stride];
-            }
-            float g = dy.v[(lr * pc.images + img) * pc.d + j];
-            sm += g;
-            sl += g * scale * nn_normal(sd, lr * pc.d + j);
+    // The outputs reading this entry: every row, local row r0 of every image (rows
+    // r0 · images.. of the slot-major batch), or row r0.
+    uint first = pc.row_stride == 0u ? 0u : (pc.shared_mu != 0u ? r0 * pc.images : r0);
+    uint count = pc.row_stride == 0u ? pc.rows : (pc.shared_mu != 0u ? pc.images : 1u);
+    for (uint r = first; r < first + count; r++) {
+        uint lr = r / pc.images;
+        uint sd = seed;
+        if (pc.word_at != NO_WORD && pc.images != 1u) {
+            sd = words.v[pc.word_at + (r - lr * pc.images) * pc.word_stride];
         }
+        float g = dy.v[r * pc.d + j];
+        sm += g;
+        sl += g * scale * nn_normal(sd, lr * pc.d + j);
     }
     if (pc.accumulate != 0u) {
         sm += dmu.v[base + pc.mu_off];

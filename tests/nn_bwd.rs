@@ -1110,10 +1110,10 @@ fn run_time_words_give_what_fixed_values_give() {
 const BATCH_SUM_TOL: f64 = 1e-5;
 
 /// A slot-major batch of images with their own run-time words (`ImageWords`): the Gumbel
-/// softmax, its backward and the reparameterised prior sample give each image exactly
-/// (bit for bit) what that image's own op gives, at sizes around the workgroups (64 lines,
-/// 256 samples); the sample's backward, which sums over the batch's images, gives the sum
-/// of theirs. Rows that are not whole rows of every image, and a batch without words,
+/// softmax, its backward, the reparameterised prior sample and the posterior sample and
+/// its backward give each image exactly (bit for bit) what that image's own op gives, at
+/// sizes around the workgroups (64 lines, 256 samples); the prior's backward, which sums
+/// over the batch's images, gives the sum of theirs. Rows that are not whole rows of every image, and a batch without words,
 /// are refused.
 #[test]
 fn batched_run_time_words_give_each_image_its_own_draw() {
@@ -1236,6 +1236,46 @@ fn batched_run_time_words_give_each_image_its_own_draw() {
             assert!(
                 worst <= BATCH_SUM_TOL,
                 "{images} images of {k} rows: {what} off by {worst:.2e}"
+            );
+        }
+        // Posterior rows, each its own (μ, log σ²): each image's rows of the sample and of
+        // their gradient are its own op's, bit for bit.
+        let post = randv(&mut rr, rows * 2 * c);
+        let dys = randv(&mut rr, rows * c);
+        let pb = Reparam::posterior(rows, c, 0).at(2).image_rows(iw);
+        let run_post = |post: &[f32], dys: &[f32], p: Reparam| {
+            let mut g = Graph::new(&ctx).unwrap();
+            g.use_words(&table);
+            let tp = g.input("post", &[post.len()], post).unwrap();
+            let s = g.reparam("s", &tp, &tp, p).unwrap();
+            let td = g.input("ds", &[dys.len()], dys).unwrap();
+            let dp = g.tensor("dp", &[post.len()]).unwrap();
+            g.reparam_backward("t", &tp, p, &td, &dp, &dp, false)
+                .unwrap();
+            run_graph(&ctx, g);
+            [s.download(&ctx).unwrap(), dp.download(&ctx).unwrap()]
+        };
+        let [sb, dpb] = run_post(&post, &dys, pb);
+        let rows_w = |v: &[f32], i: usize, w: usize| -> Vec<f32> {
+            (0..k)
+                .flat_map(|j| v[(j * images + i) * w..][..w].to_vec())
+                .collect()
+        };
+        for i in 0..images {
+            let [s1, dp1] = run_post(
+                &rows_w(&post, i, 2 * c),
+                &rows_w(&dys, i, c),
+                pb.image(i as u32),
+            );
+            assert_eq!(
+                rows_w(&sb, i, c),
+                s1,
+                "{images} images: posterior sample {i}"
+            );
+            assert_eq!(
+                rows_w(&dpb, i, 2 * c),
+                dp1,
+                "{images} images: posterior gradient {i}"
             );
         }
         // One table per image layout: the words Draws reads for a batch's slot attention.

@@ -59,8 +59,22 @@ struct Shared {
 type Shapes = ((usize, usize), Option<(usize, usize)>);
 
 /// Per image, its host-written inputs (image, target) and its background flag with the
-/// read-backs of its loss terms ([`LossParts::tensors`]).
-type Staged = (Vec<(Tensor, Option<Tensor>)>, Vec<(bool, Vec<ReadBack>)>);
+/// read-backs of its loss terms ([`LossParts::tensors`], or its target and F̂ in a
+/// lockstep step), and a lockstep step's per-slot KL values ([`BatchKl`]).
+type Staged = (
+    Vec<(Tensor, Option<Tensor>)>,
+    Vec<(bool, Vec<ReadBack>)>,
+    Option<BatchKl>,
+);
+
+/// A lockstep step's KL values per object slot of the batch (extrinsic, γ), slot-major:
+/// value j · B + b is image b's slot j + 1.
+type BatchKl = [ReadBack; 2];
+
+/// A read-back of the whole of t, when the program ends.
+fn read_all(g: &mut Graph, t: &Tensor) -> ReadBack {
+    g.rec.read_back(&t.buf.slice(0..4 * t.numel() as u64))
+}
 
 /// What a lockstep recording takes from its step's.
 struct Lockstep<'a> {
@@ -98,8 +112,11 @@ struct Recorded {
     shapes: Shapes,
     inputs: Vec<(Tensor, Option<Tensor>)>,
     /// Per image: whether it has a background, and the read-backs of
-    /// [`LossParts::tensors`], which the program copies out as it ends.
+    /// [`LossParts::tensors`] (in lockstep: of its target and F̂), which the program
+    /// copies out as it ends.
     reads: Vec<(bool, Vec<ReadBack>)>,
+    /// In lockstep, the batch's KL values ([`BatchKl`]).
+    batch_kl: Option<BatchKl>,
     /// Whether the slot attention's inputs are recorded once for the batch.
     shared_inputs: bool,
     /// Whether the images were recorded in lockstep ([`GoldStepper::lockstep`]).
@@ -237,7 +254,7 @@ impl GoldStepper {
                 rows: n,
             });
         }
-        let (mut inputs, mut reads) = (vec![], vec![]);
+        let (mut inputs, mut reads, mut batch_kl) = (vec![], vec![], None);
         // Each image's activations are its part of one buffer per tensor, so the small
         // layers' parameter gradients are one GEMM per layer over the batch.
         g.stack_begin(b)?;
@@ -265,7 +282,8 @@ impl GoldStepper {
                 weights: &weights,
                 params: &params,
             };
-            (inputs, reads) = self.record_lockstep(ctx, &mut g, setting, &lock, shared.as_ref())?;
+            (inputs, reads, batch_kl) =
+                self.record_lockstep(ctx, &mut g, setting, &lock, shared.as_ref())?;
         }
         for (i, &(seed, _)) in setting.draws.iter().enumerate() {
             if lockstep {
@@ -331,6 +349,7 @@ impl GoldStepper {
             shapes,
             inputs,
             reads,
+            batch_kl,
             prog,
         })
     }
@@ -347,11 +366,7 @@ impl GoldStepper {
         let parts: LossParts = self
             .model
             .backward(g, a, &self.grads, &setting.loss, scale)?;
-        let rb = parts
-            .tensors(a)?
-            .iter()
-            .map(|t| g.rec.read_back(&t.buf.slice(0..4 * t.numel() as u64)))
-            .collect();
+        let rb = parts.tensors(a)?.iter().map(|t| read_all(g, t)).collect();
         Ok((a.bck.is_some(), rb))
     }
 
@@ -464,8 +479,8 @@ impl GoldStepper {
             },
         };
         let so = model.record_slots(g, &mut lt, &kk, &v, &bck_q, &protos_hat, draws)?;
-        let dlogits = zero(g, "gold.d.sa.logits.batch", &so.logits.shape)?;
-        let ds_ext = zero(g, "gold.d.sa.s_ext.batch", &so.s_ext.shape)?;
+        let objs = model.record_objects(g, &mut lt, &so, draws)?;
+        let dzp = zero(g, "gold.d.slot_proj.batch", &objs.zp.shape)?;
         let dw = zero(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
         g.stack_hold(false);
         // Each image's decoder, loss and backward, into its rows of the accumulators.
@@ -480,18 +495,25 @@ impl GoldStepper {
             );
             let rt = Tape::training(lock.params)
                 .batched(lock.weights.clone())
-                .with_inputs(&[(&so.logits, &dlogits), (&so.s_ext, &ds_ext), (&wi, &dwi)]);
+                .with_inputs(&[(&objs.zp, &dzp), (&wi, &dwi)]);
             seeds.push((pre.kk.clone(), pre.v.clone(), pt));
             let draws = Draws::table((i * lock.per) as u32, lock.sampled);
-            let a = model.record_rest(g, pre, &so, (i, &attn, &wi), draws, None, rt)?;
-            reads.push(self.loss_and_backward(g, &a, setting, lock.scale)?);
+            let a = model.record_rest(g, pre, &objs, (i, &attn, &wi), draws, None, rt)?;
+            self.model
+                .backward_decoder(g, &a, &self.grads, &setting.loss, lock.scale)?;
+            let rb = [a.target()?, &a.recon].map(|t| read_all(g, t)).to_vec();
+            reads.push((false, rb));
         }
-        // The slot attention's backward, once for the batch.
+        // The slot attention's backward, once for the batch, with the object slots' KL
+        // terms over the batch's slots.
         g.stack_hold(true);
         let mut adj = lt.adjoints(lock.params, &self.grads)?;
-        adj.seed(g, "gold.d.sa.logits", &so.logits, dlogits)?;
-        adj.seed(g, "gold.d.sa.s_ext", &so.s_ext, ds_ext)?;
+        adj.seed(g, "gold.d.slot_proj", &objs.zp, dzp)?;
         adj.seed(g, "gold.d.sa.attn_w", &so.w, dw)?;
+        let bkld = setting.loss.beta_kld * lock.scale;
+        let (kl_ext, kl_gamma) =
+            GoldTrainable::seed_object_kl(g, &mut adj, (&objs.post_ext, &objs.gamma), bkld)?;
+        let kl = [read_all(g, &kl_ext), read_all(g, &kl_gamma)];
         lt.backward(g, &mut adj)?;
         g.stack_hold(false);
         // Each image's rows before it, from its parts of the keys' and values' gradients
@@ -505,7 +527,7 @@ impl GoldStepper {
                 pt.backward(g, &mut adj)?;
             }
         }
-        Ok((inputs, reads))
+        Ok((inputs, reads, Some(kl)))
     }
 
     /// One optimisation step `t` (1-based) on `batch` at learning rates (encoder,
@@ -562,11 +584,21 @@ impl GoldStepper {
         let scale = 1.0 / batch.len() as f64;
         let mut mean = LossBreakdown::default();
         let mut losses = vec![];
-        for (with_bck, rb) in &r.reads {
-            let vals: Vec<Vec<f32>> = rb
-                .iter()
-                .map(|&b| Ok(bytemuck::pod_collect_to_vec(&r.prog.read(b)?)))
-                .collect::<Result<_>>()?;
+        let read = |b: ReadBack| -> Result<Vec<f32>> {
+            Ok(bytemuck::pod_collect_to_vec(&r.prog.read(b)?))
+        };
+        // A lockstep step's KL values, slot-major over the batch's object slots.
+        let batch_kl = match r.batch_kl {
+            Some([e, g]) => Some((read(e)?, read(g)?)),
+            None => None,
+        };
+        let images = batch.len();
+        for (i, (with_bck, rb)) in r.reads.iter().enumerate() {
+            let mut vals: Vec<Vec<f32>> = rb.iter().map(|&b| read(b)).collect::<Result<_>>()?;
+            if let Some((e, g)) = &batch_kl {
+                let mine = |v: &[f32]| v.iter().skip(i).step_by(images).copied().collect();
+                vals.extend([mine(e), mine(g)]);
+            }
             let (out_bck, kl) = match with_bck {
                 true => (
                     Some(vals[2].as_slice()),

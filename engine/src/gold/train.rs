@@ -28,7 +28,7 @@
 use std::collections::BTreeMap;
 use std::rc::Rc;
 
-use super::tape::{BatchWeights, Tape};
+use super::tape::{Adjoints, BatchWeights, Tape};
 use super::{position_grid, GoldModel, GoldWeights, CNN_RELU, ENC};
 use crate::error::{Error, Result};
 use crate::nn::backward::{Kl, LinearGrads, MixShape, Reparam};
@@ -166,15 +166,16 @@ impl Draws {
         }
     }
 
-    /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background), one
-    /// image's (a batch's draws serve its slot attention only).
+    /// The posterior sample of `rows` rows of d at site 2 (extrinsic) or 3 (background),
+    /// over a batch's slot-major rows for a batch's draws.
     fn posterior(&self, cfg: &super::GoldConfig, rows: usize, d: usize, site: usize) -> Reparam {
         match *self {
             Draws::Fixed { seed, .. } => {
                 Reparam::posterior(rows, d, sample_seed(seed.unwrap_or(0), site))
             }
-            Draws::Table { base, .. } => Reparam::posterior(rows, d, 0)
-                .at(base + Self::site_word(cfg.num_iterations, site) as u32),
+            Draws::Table { base, images, .. } => Reparam::posterior(rows, d, 0)
+                .at(base + Self::site_word(cfg.num_iterations, site) as u32)
+                .image_rows(images),
         }
     }
 
@@ -271,7 +272,9 @@ pub struct TrainActs {
     pub bck: Option<BackgroundActs>,
     /// The last iteration's attention [N, K].
     pub attn: Tensor,
-    /// The object slots' identity logits γ [K−1, C].
+    /// The object slots' identity logits γ [K−1, C]. In a lockstep batch step these four
+    /// are the batch's ([`ObjectsOut`], [(K − 1) · B, ·]), whose KL terms the step forms
+    /// once ([`GoldTrainable::backward_decoder`]).
     pub gamma: Tensor,
     pub s_int_f: Tensor,
     /// The extrinsic posterior rows [K−1, 2·ext] (its KL's).
@@ -951,6 +954,20 @@ pub(super) struct SlotsOut {
     pub images: usize,
 }
 
+/// The object slots' latents over a batch of `images` ([`GoldModel::record_objects`]),
+/// slot-major: row j · B + b is image b's object slot j + 1.
+pub(super) struct ObjectsOut {
+    /// The identity logits γ [(K − 1) · B, C].
+    pub gamma: Tensor,
+    pub s_int_f: Tensor,
+    /// The extrinsic posterior rows [(K − 1) · B, 2 · ext] and their sample.
+    pub post_ext: Tensor,
+    pub s_ext: Tensor,
+    /// The decoder's slot projection [(K − 1) · B, D].
+    pub zp: Tensor,
+    pub images: usize,
+}
+
 /// The slot attention's inputs: keys and values of the tokens [N, slot], and the
 /// projected prototypes [C, int] (the same for every image).
 #[derive(Clone, Debug)]
@@ -971,9 +988,10 @@ impl GoldModel {
     /// added. `wide` batches the background's wide layers as image `row` of a step
     /// ([`WideGrads`]); `inputs`, the slot attention's, recorded once for a batch. Each op
     /// goes through `tape`, which keeps its backward when training ([`Tape::training`])
-    /// and nothing for inference ([`Tape::off`]). The three stages are the ones a batch
-    /// step records in lockstep ([`Self::record_prefix`], [`Self::record_slots`] over the
-    /// batch, [`Self::record_rest`]); here each runs for one image.
+    /// and nothing for inference ([`Tape::off`]). The four stages are the ones a batch
+    /// step records in lockstep ([`Self::record_prefix`] per image, [`Self::record_slots`]
+    /// and [`Self::record_objects`] over the batch, [`Self::record_rest`] per image); here
+    /// each runs for one image.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -993,8 +1011,8 @@ impl GoldModel {
             None => self.record_protos(g, t)?,
         };
         let so = self.record_slots(g, t, &pre.kk, &pre.v, &pre.bck_q, &protos_hat, draws)?;
-        let (attn, w) = (so.attn.clone(), so.w.clone());
-        self.record_rest(g, pre, &so, (0, &attn, &w), draws, wide, tape)
+        let objs = self.record_objects(g, t, &so, draws)?;
+        self.record_rest(g, pre, &objs, (0, &so.attn, &so.w), draws, wide, tape)
     }
 
     /// One image's rows before the slot attention: the target, the slot input's keys and
@@ -1290,15 +1308,100 @@ impl GoldModel {
         })
     }
 
-    /// One image's rest of the forward after the slot attention: image `b` of `so`'s
-    /// batch, with its last attention and attention weights [N, K] (`so`'s rows of it, or
-    /// views of them), its own `draws`; `pre`, its [`Self::record_prefix`].
+    /// The object slots' latents after the slot attention, over `so`'s batch and
+    /// slot-major as it is ([(K − 1) · B, ·], row j · B + b image b's object slot j + 1):
+    /// the identity logits γ, their code mixture, the extrinsic posterior and its sample,
+    /// and the decoder's slot projection. Every op is one dispatch over the batch's
+    /// objects; `draws` are the batch's.
+    pub(super) fn record_objects(
+        &self,
+        g: &mut Graph,
+        t: &mut Tape,
+        so: &SlotsOut,
+        draws: Draws,
+    ) -> Result<ObjectsOut> {
+        let m = self;
+        let cfg = &m.config;
+        let (k, c, int, ext, slot) = cfg.slot_dims();
+        let bs = so.images;
+        let rows = (k - 1) * bs;
+        // The object slots are rows B.. of the slot-major [K · B, ·].
+        let gamma = g.tensor("gold.logits", &[rows, c])?;
+        t.copy(
+            g,
+            "gold.logits",
+            (&so.logits, Gather::offset(bs * c), 1.0),
+            rows * c,
+            &gamma,
+            Scatter::contiguous(0),
+        )?;
+        let pi_f = t.softmax(g, "gold.pi", &gamma, 1, draws.pi(cfg.num_iterations))?;
+        let s_int_f = t.gemm_new(
+            g,
+            &GemmShape::dense(rows, int, c, false, false),
+            &pi_f,
+            &m.protos,
+            None,
+            &[rows, int],
+            "gold.s_int",
+        )?;
+        let ext_obj = g.tensor("gold.ext_obj", &[rows, ext])?;
+        t.copy(
+            g,
+            "gold.ext_obj",
+            (&so.s_ext, Gather::offset(bs * ext), 1.0),
+            rows * ext,
+            &ext_obj,
+            Scatter::contiguous(0),
+        )?;
+        let post_ext = mlp2(g, t, "gold.enc_ext", &ext_obj, &m.enc_ext, [None, None])?;
+        let s_ext = match draws.sampled() {
+            true => t.reparam(
+                g,
+                "gold.s_ext",
+                &post_ext,
+                &post_ext,
+                draws.posterior(cfg, rows, ext, 2),
+            )?,
+            false => t.columns(g, "gold.s_ext", &post_ext, 0, ext)?,
+        };
+        let z = g.tensor("gold.z", &[rows, slot])?;
+        t.copy(
+            g,
+            "gold.z.int",
+            (&s_int_f, Gather::identity(), 1.0),
+            rows * int,
+            &z,
+            Scatter::columns(int, slot, 0),
+        )?;
+        t.copy(
+            g,
+            "gold.z.ext",
+            (&s_ext, Gather::identity(), 1.0),
+            rows * ext,
+            &z,
+            Scatter::columns(ext, slot, int),
+        )?;
+        let zp = t.linear(g, "gold.slot_proj", &z, &m.slot_proj, Act::None)?;
+        Ok(ObjectsOut {
+            gamma,
+            s_int_f,
+            post_ext,
+            s_ext,
+            zp,
+            images: bs,
+        })
+    }
+
+    /// One image's rest of the forward: image `b` of `objs`' batch, with its last
+    /// attention and attention weights [N, K] (`so`'s rows of them, or views), its own
+    /// `draws`, its [`Self::record_prefix`]: the background's latent, and the decoder.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn record_rest(
         &self,
         g: &mut Graph,
         pre: Prefix,
-        so: &SlotsOut,
+        objs: &ObjectsOut,
         (b, attn, last_w): (usize, &Tensor, &Tensor),
         draws: Draws,
         wide: Option<(&WideGrads, usize)>,
@@ -1307,64 +1410,44 @@ impl GoldModel {
         let t = &mut tape;
         let m = self;
         let cfg = &m.config;
-        let (k, c, int, ext, slot) = cfg.slot_dims();
+        let k = cfg.num_slots;
         let n = cfg.patches()?;
         let f = cfg.feat;
-        let iterations = cfg.num_iterations;
         let Prefix {
             target,
             feat,
             enc_bck,
             ..
         } = pre;
-        let bs = so.images;
-        // Image b's object slots j = 1..K of the slot-major [K · B, w]: rows j · B + b.
-        let objects = |w: usize| Gather {
-            div: w,
-            stride: bs * w,
-            modulo: w,
-            mstride: 1,
-            off: (bs + b) * w,
-        };
-        let ko = k - 1;
-        let gamma = g.tensor("gold.logits", &[ko, c])?;
-        t.copy(
-            g,
-            "gold.logits",
-            (&so.logits, objects(c), 1.0),
-            ko * c,
-            &gamma,
-            Scatter::contiguous(0),
-        )?;
-        let pi_f = t.softmax(g, "gold.pi", &gamma, 1, draws.pi(iterations))?;
-        let s_int_f = t.gemm_new(
-            g,
-            &GemmShape::dense(ko, int, c, false, false),
-            &pi_f,
-            &m.protos,
-            None,
-            &[ko, int],
-            "gold.s_int",
-        )?;
-        let ext_obj = g.tensor("gold.ext_obj", &[ko, ext])?;
-        t.copy(
-            g,
-            "gold.ext_obj",
-            (&so.s_ext, objects(ext), 1.0),
-            ko * ext,
-            &ext_obj,
-            Scatter::contiguous(0),
-        )?;
-        let post_ext = mlp2(g, t, "gold.enc_ext", &ext_obj, &m.enc_ext, [None, None])?;
-        let s_ext_s = match draws.sampled() {
-            true => t.reparam(
-                g,
-                "gold.s_ext",
-                &post_ext,
-                &post_ext,
-                draws.posterior(cfg, ko, ext, 2),
-            )?,
-            false => t.columns(g, "gold.s_ext", &post_ext, 0, ext)?,
+        let (bs, ko) = (objs.images, k - 1);
+        if bs > 1 && m.bck.is_some() {
+            return Err(Error::Invalid(
+                "GOLD forward: a batch's object slots with a background slot (whose latent is per image)".into(),
+            ));
+        }
+        // Image b's rows j · B + b of the batch's slot projection.
+        let zp = match bs {
+            1 => objs.zp.clone(),
+            _ => {
+                let d = objs.zp.cols();
+                let zp = g.tensor("gold.slot_proj.image", &[ko, d])?;
+                let rows_of = Gather {
+                    div: d,
+                    stride: bs * d,
+                    modulo: d,
+                    mstride: 1,
+                    off: b * d,
+                };
+                t.copy(
+                    g,
+                    "gold.slot_proj.image",
+                    (&objs.zp, rows_of, 1.0),
+                    ko * d,
+                    &zp,
+                    Scatter::contiguous(0),
+                )?;
+                zp
+            }
         };
         // The background latent: posterior MLP, sample or mean.
         let bck = match (&m.bck, enc_bck) {
@@ -1384,24 +1467,6 @@ impl GoldModel {
             }
             _ => None,
         };
-        let z = g.tensor("gold.z", &[ko, slot])?;
-        t.copy(
-            g,
-            "gold.z.int",
-            (&s_int_f, Gather::identity(), 1.0),
-            ko * int,
-            &z,
-            Scatter::columns(int, slot, 0),
-        )?;
-        t.copy(
-            g,
-            "gold.z.ext",
-            (&s_ext_s, Gather::identity(), 1.0),
-            ko * ext,
-            &z,
-            Scatter::columns(ext, slot, int),
-        )?;
-        let zp = t.linear(g, "gold.slot_proj", &z, &m.slot_proj, Act::None)?;
         let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, last_w, (ko, n, f))?;
         let layers = m.decoder_obj.len();
         let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
@@ -1466,10 +1531,10 @@ impl GoldModel {
             feat,
             bck,
             attn: attn.clone(),
-            gamma,
-            s_int_f,
-            post_ext,
-            s_ext: s_ext_s,
+            gamma: objs.gamma.clone(),
+            s_int_f: objs.s_int_f.clone(),
+            post_ext: objs.post_ext.clone(),
+            s_ext: objs.s_ext.clone(),
             out_bck,
             masks,
             recon,
@@ -1519,6 +1584,50 @@ impl GoldTrainable {
         lw: &LossWeights,
         scale: f32,
     ) -> Result<LossParts> {
+        let ko = self.model.config.num_slots - 1;
+        if acts.gamma.rows() != ko {
+            return Err(Error::Invalid(format!(
+                "GOLD backward: {} object slots where one image has {ko} (a batch's, whose KL terms its step forms)",
+                acts.gamma.rows()
+            )));
+        }
+        let (kl, kl_bck) = self.backward_terms(g, acts, grads, lw, scale, true)?;
+        let (kl_ext, kl_gamma) =
+            kl.ok_or_else(|| Error::Invalid("GOLD backward: no KL terms".into()))?;
+        Ok(LossParts {
+            kl_ext,
+            kl_bck,
+            kl_gamma,
+        })
+    }
+
+    /// [`Self::backward`] without the object slots' KL terms: one image of a lockstep
+    /// batch step, whose step forms them once over the batch's slots.
+    pub fn backward_decoder(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        grads: &GoldGrads,
+        lw: &LossWeights,
+        scale: f32,
+    ) -> Result<()> {
+        self.backward_terms(g, acts, grads, lw, scale, false)?;
+        Ok(())
+    }
+
+    /// The loss head (the reconstruction, the background's terms and, with `objects`,
+    /// the object slots' KL terms) and the tape's backward: the KL values (ext, γ) and
+    /// the background's.
+    #[allow(clippy::type_complexity)]
+    fn backward_terms(
+        &self,
+        g: &mut Graph,
+        acts: &TrainActs,
+        grads: &GoldGrads,
+        lw: &LossWeights,
+        scale: f32,
+        objects: bool,
+    ) -> Result<(Option<(Tensor, Tensor)>, Option<Tensor>)> {
         let tape = acts.tape.borrow_mut().take().ok_or_else(|| {
             Error::Invalid(
                 "GOLD backward: the forward was not recorded for training, or its backward was already recorded"
@@ -1576,16 +1685,32 @@ impl GoldTrainable {
             }
             None => None,
         };
-        let (dpost, kl_ext) = g.kl("gold.kl_ext", &acts.post_ext, Kl::Gaussian, bkld, None)?;
-        adj.seed(g, "gold.d.kl_ext", &acts.post_ext, dpost)?;
-        let (dgamma, kl_gamma) = g.kl("gold.kl_gamma", &acts.gamma, Kl::Categorical, bkld, None)?;
-        adj.seed(g, "gold.d.kl_gamma", &acts.gamma, dgamma)?;
+        let kl = match objects {
+            true => Some(Self::seed_object_kl(
+                g,
+                &mut adj,
+                (&acts.post_ext, &acts.gamma),
+                bkld,
+            )?),
+            false => None,
+        };
         tape.backward(g, &mut adj)?;
-        Ok(LossParts {
-            kl_ext,
-            kl_bck,
-            kl_gamma,
-        })
+        Ok((kl, kl_bck))
+    }
+
+    /// The object slots' KL terms at weight `bkld` seeded into `adj`, for the extrinsic
+    /// posterior rows and the identity logits γ: their per-row values.
+    pub(super) fn seed_object_kl(
+        g: &mut Graph,
+        adj: &mut Adjoints,
+        (post_ext, gamma): (&Tensor, &Tensor),
+        bkld: f32,
+    ) -> Result<(Tensor, Tensor)> {
+        let (dpost, kl_ext) = g.kl("gold.kl_ext", post_ext, Kl::Gaussian, bkld, None)?;
+        adj.seed(g, "gold.d.kl_ext", post_ext, dpost)?;
+        let (dgamma, kl_gamma) = g.kl("gold.kl_gamma", gamma, Kl::Categorical, bkld, None)?;
+        adj.seed(g, "gold.d.kl_gamma", gamma, dgamma)?;
+        Ok((kl_ext, kl_gamma))
     }
 }
 

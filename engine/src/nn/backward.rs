@@ -160,6 +160,7 @@ crate::push_constants! {
         pub word_at: u32,
         pub images: u32,
         pub word_stride: u32,
+        pub shared_mu: u32,
     }
 }
 
@@ -177,13 +178,14 @@ crate::push_constants! {
         pub word_at: u32,
         pub images: u32,
         pub word_stride: u32,
+        pub shared_mu: u32,
     }
 }
 
 /// A reparameterised Gaussian sample y[r][j] = μ[r·row_stride + j + mu_off] +
 /// exp(a · s[r·row_stride + j + ls_off]) · ε(seed, r·d + j) (see kernels/nn_reparam.comp).
-/// Over a slot-major batch of `images`, r stands for image r % count's own row r / count:
-/// the images share μ and s, and each draws with its own seed.
+/// Over a slot-major batch of `images`, each image draws with its own seed by its own row
+/// r / count, and reads μ and s of that row (`shared`: a prior) or of row r (a posterior).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reparam {
     pub rows: usize,
@@ -198,6 +200,9 @@ pub struct Reparam {
     pub seed_at: Option<u32>,
     /// The batch's images, each with its own seed word ([`ImageWords`]).
     pub images: ImageWords,
+    /// Whether the batch's images share μ and s ([`Self::images`]) or each row reads its
+    /// own ([`Self::image_rows`]).
+    pub shared: bool,
 }
 
 impl Reparam {
@@ -209,12 +214,28 @@ impl Reparam {
         }
     }
 
-    /// The same draw over a slot-major batch of `images` (rows: the whole batch's).
+    /// The same draw over a slot-major batch of `images` sharing μ and s (rows: the whole
+    /// batch's).
     pub fn images(self, images: ImageWords) -> Self {
-        Reparam { images, ..self }
+        Reparam {
+            images,
+            shared: true,
+            ..self
+        }
     }
 
-    /// Image i's draw of a batch's: its rows, its seed word.
+    /// The draw over a slot-major batch of `images` whose rows each read their own μ and
+    /// s (posterior rows of the whole batch).
+    pub fn image_rows(self, images: ImageWords) -> Self {
+        Reparam {
+            images,
+            shared: false,
+            ..self
+        }
+    }
+
+    /// Image i's draw of a batch: its rows, its seed word (of a batch whose rows read
+    /// their own μ and s, the image's draw from the image's rows of them).
     pub fn image(self, i: u32) -> Self {
         let c = self.images.count.max(1);
         Reparam {
@@ -249,6 +270,7 @@ impl Reparam {
             seed,
             seed_at: None,
             images: ImageWords::ONE,
+            shared: true,
         }
     }
 
@@ -264,6 +286,7 @@ impl Reparam {
             seed,
             seed_at: None,
             images: ImageWords::ONE,
+            shared: true,
         }
     }
 
@@ -271,10 +294,10 @@ impl Reparam {
         if self.rows == 0 || self.d == 0 {
             0
         } else {
-            (if self.row_stride == 0 {
-                0
-            } else {
-                self.rows / self.images.count.max(1) as usize - 1
+            (match (self.row_stride, self.shared) {
+                (0, _) => 0,
+                (_, true) => self.rows / self.images.count.max(1) as usize - 1,
+                (_, false) => self.rows - 1,
             }) * self.row_stride
                 + self.d
                 + off
@@ -1180,6 +1203,7 @@ impl<'c> Graph<'c> {
                         word_at,
                         images: r.images.count,
                         word_stride: r.images.stride,
+                        shared_mu: r.shared as u32,
                     })
                     .label(format!("nn_reparam {name}"))
                     .items(n as u64),
@@ -1208,10 +1232,10 @@ impl<'c> Graph<'c> {
         Self::check_len(dls, r.extent(r.ls_off), &op)?;
         Self::check_len(dmu, r.extent(r.mu_off), &op)?;
         Self::check_len(dy, r.rows * r.d, &op)?;
-        let grows = if r.row_stride == 0 {
-            1
-        } else {
-            r.rows / r.images.count as usize
+        let grows = match (r.row_stride, r.shared) {
+            (0, _) => 1,
+            (_, true) => r.rows / r.images.count as usize,
+            (_, false) => r.rows,
         };
         let n = grows * r.d;
         if n == 0 || r.rows == 0 {
@@ -1237,6 +1261,7 @@ impl<'c> Graph<'c> {
                     word_at,
                     images: r.images.count,
                     word_stride: r.images.stride,
+                    shared_mu: r.shared as u32,
                 })
                 .label(format!("nn_reparam_bwd {label}"))
                 .items((r.rows * r.d) as u64),
