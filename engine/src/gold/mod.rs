@@ -862,6 +862,50 @@ pub struct BackgroundLayers {
     pub dec: [Linear; 2],
 }
 
+/// The slot attention's key and value projections as one weight [rows, F]: W_k in rows
+/// 0..slot, W_v in rows v0..v0 + slot, zero elsewhere, so that one product x Wᵀ makes the
+/// keys (columns 0..slot) and values (columns v0..) of every token, and every dimension
+/// the texel GEMM reads along (the weight's rows, the output's columns) is a multiple of
+/// 4. With slot = 38 the separate 38-wide products ran the storage-buffer GEMM at a third
+/// of the texel one's rate. The parameters W_k and W_v are views of its rows, so Adam,
+/// checkpoints and the parameter table see them as ever; their gradients are views of one
+/// gradient of the same layout ([`train::GoldTrainable::grads`]).
+#[derive(Clone, Debug)]
+pub struct KeyValues {
+    pub k: Linear,
+    pub v: Linear,
+    /// [rows, F], the zero rows included.
+    pub weight: Tensor,
+    /// The first row (and output column) of the values.
+    pub v0: usize,
+}
+
+/// [`KeyValues`]' rows: the values' first row (a multiple of 4 at least slot, whose byte
+/// offset meets the device's binding alignment) and the total.
+pub struct KvLayout {
+    pub v0: usize,
+    pub rows: usize,
+}
+
+impl KeyValues {
+    pub fn layout(slot: usize, fin: usize, dtype: DType, align: u64) -> KvLayout {
+        let row_bytes = fin as u64 * dtype.size();
+        let mut v0 = slot.next_multiple_of(4);
+        while !((v0 as u64 * row_bytes).is_multiple_of(align.max(1))) {
+            v0 += 4;
+        }
+        KvLayout {
+            v0,
+            rows: v0 + slot.next_multiple_of(4),
+        }
+    }
+
+    /// Output columns of the keys-and-values product.
+    pub fn width(&self) -> usize {
+        self.weight.shape[0]
+    }
+}
+
 /// Every layer of the model on the device.
 pub struct GoldModel {
     pub config: GoldConfig,
@@ -883,8 +927,12 @@ pub struct GoldModel {
     pub norm_mlp_ext: LayerNorm,
     pub norm_protos: LayerNorm,
     pub project_q: Linear,
+    /// The key and value projections, row views of [`Self::kv`].
     pub project_k: Linear,
     pub project_v: Linear,
+    /// W_k and W_v stacked in one weight ([`KeyValues`]): one product makes the keys and
+    /// values, 4-aligned for the texel GEMM.
+    pub kv: KeyValues,
     pub project_p: Linear,
     pub gru_int: Gru,
     pub gru_ext: Gru,
@@ -1121,6 +1169,49 @@ impl GoldModel {
                 lin(&format!("{name}.2"), true)?,
             ])
         };
+        let kv = {
+            let (slot, fin) = (cfg.slot_size(), cfg.feat);
+            let lay = KeyValues::layout(slot, fin, dtype, ctx.info().min_storage_offset_alignment);
+            let name = |x: &str| format!("{sa}.project_{x}");
+            let mut data = vec![0.0f32; lay.rows * fin];
+            for (row0, x) in [(0, "k"), (lay.v0, "v")] {
+                let src = w.get(&format!("{}.weight", name(x)));
+                if src.len() != slot * fin {
+                    return Err(Error::Invalid(format!(
+                        "GOLD weights: `{}.weight` holds {} values, [{slot}, {fin}] expected",
+                        name(x),
+                        src.len()
+                    )));
+                }
+                data[row0 * fin..][..slot * fin].copy_from_slice(src);
+            }
+            let all = upload(ctx, &name("kv.weight"), &[lay.rows, fin], &data, dtype)?;
+            let esize = dtype.size();
+            let part = |row0: usize, x: &str| -> Result<Linear> {
+                let t = Tensor {
+                    name: format!("{}.weight", name(x)),
+                    buf: all
+                        .buf
+                        .view((row0 * fin) as u64 * esize, (slot * fin) as u64 * esize)?,
+                    shape: vec![slot, fin],
+                    dtype,
+                };
+                register(format!("{}.weight", name(x)), 0, &t);
+                Ok(Linear {
+                    name: name(x),
+                    in_features: fin,
+                    out_features: slot,
+                    chunks: vec![(0, t)],
+                    bias: None,
+                })
+            };
+            KeyValues {
+                k: part(0, "k")?,
+                v: part(lay.v0, "v")?,
+                weight: all,
+                v0: lay.v0,
+            }
+        };
         let mut decoder_obj = vec![];
         for i in 0..=cfg.decoder_hidden.len() {
             decoder_obj.push(lin(&format!("{DEC}.decoder_obj.{}", 2 * i), true)?);
@@ -1146,8 +1237,9 @@ impl GoldModel {
             norm_mlp_ext: ln(&format!("{sa}.norm_mlp_ext"))?,
             norm_protos: ln(&format!("{sa}.norm_protos"))?,
             project_q: lin(&format!("{sa}.project_q"), false)?,
-            project_k: lin(&format!("{sa}.project_k"), false)?,
-            project_v: lin(&format!("{sa}.project_v"), false)?,
+            project_k: kv.k.clone(),
+            project_v: kv.v.clone(),
+            kv,
             project_p: lin(&format!("{sa}.project_p"), false)?,
             gru_int: gru(&format!("{sa}.gru_int"), cfg.int_size)?,
             gru_ext: gru(&format!("{sa}.gru_ext"), cfg.ext_size)?,

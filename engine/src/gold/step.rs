@@ -18,7 +18,7 @@ use std::rc::Rc;
 use super::tape::{BatchWeights, Tape, BATCH_MAX_BYTES};
 use super::train::{
     BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
-    LossWeights, Param, Prefix, SlotInputs, WideGrads,
+    LossWeights, Param, SlotInputs, WideGrads,
 };
 use crate::error::{Error, Result};
 use crate::nn::{DType, Graph, ImageWords, Tensor};
@@ -213,7 +213,7 @@ impl GoldStepper {
         self.grads.zero(&mut g.rec);
         let wide = WideGrads::new(&mut g, &self.model, b)?;
         let weights = Rc::new(BatchWeights::default());
-        let params = self.model.params()?;
+        let params = self.model.tape_params()?;
         let ((h, w), target) = shapes;
         // Frozen features as the slot input: the rows up to the slot attention's keys and
         // values are recorded once for the batch's stacked targets [B · N, F], where each
@@ -225,7 +225,7 @@ impl GoldStepper {
                 if !cfg.uses_cnn()
                     && n * f * 4 <= BATCH_MAX_BYTES
                     && (n * f).is_multiple_of(align)
-                    && (n * cfg.slot_size()).is_multiple_of(align) =>
+                    && (n * self.model.model.kv.width()).is_multiple_of(align) =>
             {
                 Some((n, f))
             }
@@ -242,8 +242,7 @@ impl GoldStepper {
                 Ok(d)
             };
             let dx = SlotInputs {
-                kk: zero(&mut g, &x.kk)?,
-                v: zero(&mut g, &x.v)?,
+                kv: zero(&mut g, &x.kv)?,
                 protos_hat: zero(&mut g, &x.protos_hat)?,
             };
             shared = Some(Shared {
@@ -271,7 +270,7 @@ impl GoldStepper {
         let lockstep = b > 1
             && self.model.model.bck.is_none()
             && sampled.iter().all(|&x| x == sampled[0])
-            && (n * cfg.slot_size()).is_multiple_of(align)
+            && (n * self.model.model.kv.width()).is_multiple_of(align)
             && (n * cfg.num_slots).is_multiple_of(align);
         if lockstep {
             let lock = Lockstep {
@@ -301,8 +300,7 @@ impl GoldStepper {
             let draws = Draws::table((i * per) as u32, seed.is_some());
             let part = |x: &SlotInputs, n: usize| -> Result<SlotInputs> {
                 Ok(SlotInputs {
-                    kk: x.kk.rows_view(i * n, n)?,
-                    v: x.v.rows_view(i * n, n)?,
+                    kv: x.kv.rows_view(i * n, n)?,
                     protos_hat: x.protos_hat.clone(),
                 })
             };
@@ -331,8 +329,7 @@ impl GoldStepper {
             // The batch's gradients of the keys, values and prototypes, back through the
             // rows recorded once.
             let mut adj = t.adjoints(&params, &self.grads)?;
-            adj.seed(&mut g, "gold.d.sa.k", &x.kk, dx.kk)?;
-            adj.seed(&mut g, "gold.d.sa.v", &x.v, dx.v)?;
+            adj.seed(&mut g, "gold.d.sa.kv", &x.kv, dx.kv)?;
             adj.seed(&mut g, "gold.d.sa.protos_hat", &x.protos_hat, dx.protos_hat)?;
             t.backward(&mut g, &mut adj)?;
         }
@@ -417,8 +414,7 @@ impl GoldStepper {
             };
             let given = match shared {
                 Some(sh) => Some(SlotInputs {
-                    kk: sh.x.kk.rows_view(i * n, n)?,
-                    v: sh.x.v.rows_view(i * n, n)?,
+                    kv: sh.x.kv.rows_view(i * n, n)?,
                     protos_hat: sh.x.protos_hat.clone(),
                 }),
                 None => None,
@@ -438,30 +434,21 @@ impl GoldStepper {
         }
         // The batch's slot attention, its tensors not parts of blocks.
         g.stack_hold(true);
-        let (kk, v, dkk, dv) = match shared {
-            Some(sh) => (
-                sh.x.kk.clone(),
-                sh.x.v.clone(),
-                sh.dx.kk.clone(),
-                sh.dx.v.clone(),
-            ),
+        let (kv, dkv) = match shared {
+            Some(sh) => (sh.x.kv.clone(), sh.dx.kv.clone()),
             None => {
-                let block = |f: fn(&Prefix) -> &Tensor| {
-                    let parts: Vec<&Tensor> = prefixes.iter().map(|(p, _)| f(p)).collect();
-                    g.stacked(&parts, slot).ok_or_else(|| {
-                        Error::Invalid(
-                            "GOLD lockstep step: the images' keys or values do not tile one block"
-                                .into(),
-                        )
-                    })
-                };
-                let (kk, v) = (block(|p| &p.kk)?, block(|p| &p.v)?);
-                let dkk = zero(g, "gold.d.sa.k.batch", &kk.shape)?;
-                let dv = zero(g, "gold.d.sa.v.batch", &v.shape)?;
-                (kk, v, dkk, dv)
+                let parts: Vec<&Tensor> = prefixes.iter().map(|(p, _)| &p.kv).collect();
+                let kv = g.stacked(&parts, model.kv.width()).ok_or_else(|| {
+                    Error::Invalid(
+                        "GOLD lockstep step: the images' keys and values do not tile one block"
+                            .into(),
+                    )
+                })?;
+                let dkv = zero(g, "gold.d.sa.kv.batch", &kv.shape)?;
+                (kv, dkv)
             }
         };
-        let mut lt = Tape::training(lock.params).with_inputs(&[(&kk, &dkk), (&v, &dv)]);
+        let mut lt = Tape::training(lock.params).with_inputs(&[(&kv, &dkv)]);
         let protos_hat = match shared {
             Some(sh) => {
                 lt = lt.with_inputs(&[(&sh.x.protos_hat, &sh.dx.protos_hat)]);
@@ -478,7 +465,7 @@ impl GoldStepper {
                 stride: lock.per as u32,
             },
         };
-        let so = model.record_slots(g, &mut lt, &kk, &v, &bck_q, &protos_hat, draws)?;
+        let so = model.record_slots(g, &mut lt, &kv, &bck_q, &protos_hat, draws)?;
         let objs = model.record_objects(g, &mut lt, &so, draws)?;
         let dzp = zero(g, "gold.d.slot_proj.batch", &objs.zp.shape)?;
         let dw = zero(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
@@ -496,7 +483,7 @@ impl GoldStepper {
             let rt = Tape::training(lock.params)
                 .batched(lock.weights.clone())
                 .with_inputs(&[(&objs.zp, &dzp), (&wi, &dwi)]);
-            seeds.push((pre.kk.clone(), pre.v.clone(), pt));
+            seeds.push((pre.kv.clone(), pt));
             let draws = Draws::table((i * lock.per) as u32, lock.sampled);
             let a = model.record_rest(g, pre, &objs, (i, &attn, &wi), draws, None, rt)?;
             self.model
@@ -519,11 +506,10 @@ impl GoldStepper {
         // Each image's rows before it, from its parts of the keys' and values' gradients
         // (with shared inputs, their tape's backward follows the step's).
         if shared.is_none() {
-            for (i, (kk_i, v_i, pt)) in seeds.into_iter().enumerate() {
+            for (i, (kv_i, pt)) in seeds.into_iter().enumerate() {
                 g.stack_image(i)?;
                 let mut adj = pt.adjoints(lock.params, &self.grads)?;
-                adj.seed(g, "gold.d.sa.k", &kk_i, dkk.rows_view(i * n, n)?)?;
-                adj.seed(g, "gold.d.sa.v", &v_i, dv.rows_view(i * n, n)?)?;
+                adj.seed(g, "gold.d.sa.kv", &kv_i, dkv.rows_view(i * n, n)?)?;
                 pt.backward(g, &mut adj)?;
             }
         }

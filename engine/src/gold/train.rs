@@ -828,11 +828,39 @@ impl GoldTrainable {
     pub fn grads(&self, ctx: &Context) -> Result<GoldGrads> {
         let g = Graph::new(ctx)?;
         let mut by_name = BTreeMap::new();
+        // The keys' and values' weights are views of one: so are their gradients.
+        let kv = &self.model.kv.weight;
+        let dkv = g.tensor(&format!("grad.{}", kv.name), &kv.shape)?;
         for p in self.params()? {
-            let t = g.tensor(&format!("grad.{}", p.tensor.name), &p.tensor.shape)?;
+            let t = match p.tensor.buf.key().0 == kv.buf.key().0 {
+                true => Tensor {
+                    name: format!("grad.{}", p.tensor.name),
+                    buf: dkv.buf.view(p.tensor.buf.offset(), p.tensor.buf.size())?,
+                    shape: p.tensor.shape.clone(),
+                    dtype: DType::F32,
+                },
+                false => g.tensor(&format!("grad.{}", p.tensor.name), &p.tensor.shape)?,
+            };
             by_name.insert(p.tensor.name.clone(), t);
         }
+        by_name.insert(kv.name.clone(), dkv);
         Ok(GoldGrads { by_name })
+    }
+
+    /// What a training tape differentiates: the parameters, and the keys' and values'
+    /// weight they are views of ([`super::KeyValues`], whose gradient [`Self::grads`]
+    /// holds under its name; the optimiser steps the views).
+    pub fn tape_params(&self) -> Result<Vec<Param>> {
+        let mut p = self.params()?;
+        let kv = &self.model.kv.weight;
+        p.push(Param {
+            name: kv.name.clone(),
+            shape: kv.shape.clone(),
+            row0: 0,
+            tensor: kv.clone(),
+            encoder: true,
+        });
+        Ok(p)
     }
 
     /// Records the training forward of one image [1, 3, H, W] at temperature τ, Gumbel
@@ -891,17 +919,13 @@ impl GoldTrainable {
                 "GOLD training forward: backbone `cached` needs the view's cached features as the target".into(),
             ));
         }
-        let mut tape = Tape::training(&self.params()?);
+        let mut tape = Tape::training(&self.tape_params()?);
         let (mut wide, mut inputs) = (None, None);
         if let Some(b) = batch {
             tape = tape.batched(b.weights.clone());
             wide = b.wide.map(|w| (w, b.row));
             if let Some((x, dx)) = &b.inputs {
-                tape = tape.with_inputs(&[
-                    (&x.kk, &dx.kk),
-                    (&x.v, &dx.v),
-                    (&x.protos_hat, &dx.protos_hat),
-                ]);
+                tape = tape.with_inputs(&[(&x.kv, &dx.kv), (&x.protos_hat, &dx.protos_hat)]);
                 inputs = Some(x);
             }
         }
@@ -938,9 +962,8 @@ pub(super) struct Prefix {
     pub enc_bck: Option<Tensor>,
     /// The background slot's query [1, slot] (zero without a background).
     pub bck_q: Tensor,
-    /// Keys and values [N, slot].
-    pub kk: Tensor,
-    pub v: Tensor,
+    /// Keys and values [N, width] ([`super::KeyValues`]).
+    pub kv: Tensor,
 }
 
 /// The slot attention's results over a batch of `images` ([`GoldModel::record_slots`]):
@@ -968,12 +991,12 @@ pub(super) struct ObjectsOut {
     pub images: usize,
 }
 
-/// The slot attention's inputs: keys and values of the tokens [N, slot], and the
-/// projected prototypes [C, int] (the same for every image).
+/// The slot attention's inputs: keys and values of the tokens [N, width] (one product,
+/// [`super::KeyValues`]), and the projected prototypes [C, int] (the same for every
+/// image).
 #[derive(Clone, Debug)]
 pub struct SlotInputs {
-    pub kk: Tensor,
-    pub v: Tensor,
+    pub kv: Tensor,
     pub protos_hat: Tensor,
 }
 
@@ -1010,7 +1033,7 @@ impl GoldModel {
             Some(x) => x.protos_hat.clone(),
             None => self.record_protos(g, t)?,
         };
-        let so = self.record_slots(g, t, &pre.kk, &pre.v, &pre.bck_q, &protos_hat, draws)?;
+        let so = self.record_slots(g, t, &pre.kv, &pre.bck_q, &protos_hat, draws)?;
         let objs = self.record_objects(g, t, &so, draws)?;
         self.record_rest(g, pre, &objs, (0, &so.attn, &so.w), draws, wide, tape)
     }
@@ -1132,14 +1155,13 @@ impl GoldModel {
                 (None, q)
             }
         };
-        let (kk, v) = match inputs {
-            Some(x) if x.kk.shape == [n, slot] && x.v.shape == [n, slot] => {
-                (x.kk.clone(), x.v.clone())
-            }
+        let kv = match inputs {
+            Some(x) if x.kv.shape == [n, m.kv.width()] => x.kv.clone(),
             Some(x) => {
                 return Err(Error::Invalid(format!(
-                    "GOLD forward: given slot inputs {:?} and {:?} should be [{n}, {slot}]",
-                    x.kk.shape, x.v.shape
+                    "GOLD forward: given keys and values {:?} should be [{n}, {}]",
+                    x.kv.shape,
+                    m.kv.width()
                 )))
             }
             None => m.record_tokens(g, t, &tokens)?,
@@ -1149,8 +1171,7 @@ impl GoldModel {
             feat,
             enc_bck,
             bck_q,
-            kk,
-            v,
+            kv,
         })
     }
 
@@ -1161,7 +1182,7 @@ impl GoldModel {
     }
 
     /// The slot attention over a batch of B = `draws.images()` images at once: keys and
-    /// values [B · N, slot] (image-major), the background queries [B, slot] (zero without
+    /// values [B · N, width] (image-major), the background queries [B, slot] (zero without
     /// a background), the prototypes. The slots are laid out slot-major, [K · B, ·] with
     /// row j · B + b image b's slot j: slot 0 of every image is one block of rows, so the
     /// slot assembly is three copies whatever B, and each image's rows of a per-image
@@ -1174,8 +1195,7 @@ impl GoldModel {
         &self,
         g: &mut Graph,
         t: &mut Tape,
-        kk: &Tensor,
-        v: &Tensor,
+        kv: &Tensor,
         bck_q: &Tensor,
         protos_hat: &Tensor,
         draws: Draws,
@@ -1185,10 +1205,11 @@ impl GoldModel {
         let (k, c, int, ext, slot) = cfg.slot_dims();
         let n = cfg.patches()?;
         let b = draws.images().count as usize;
-        if kk.shape != [b * n, slot] || v.shape != [b * n, slot] || bck_q.shape != [b, slot] {
+        let (width, v0) = (m.kv.width(), m.kv.v0);
+        if kv.shape != [b * n, width] || bck_q.shape != [b, slot] {
             return Err(Error::Invalid(format!(
-                "GOLD slot attention over {b} images: keys {:?}, values {:?} and background queries {:?} should be [{}, {slot}], [{}, {slot}] and [{b}, {slot}]",
-                kk.shape, v.shape, bck_q.shape, b * n, b * n
+                "GOLD slot attention over {b} images: keys and values {:?} and background queries {:?} should be [{}, {width}] and [{b}, {slot}]",
+                kv.shape, bck_q.shape, b * n
             )));
         }
         let rows = k * b;
@@ -1265,9 +1286,9 @@ impl GoldModel {
             let mut ls = GemmShape::dense(n, k, slot, false, true);
             ls.alpha = 1.0 / (slot as f32).sqrt();
             ls.batch = b;
-            ls.ldb = b * slot;
-            (ls.stride_a, ls.stride_b, ls.stride_c) = (n * slot, slot, n * k);
-            let a_logits = t.gemm_new(g, &ls, kk, &q, None, &[b * n, k], &p("attn_logits"))?;
+            (ls.lda, ls.ldb) = (width, b * slot);
+            (ls.stride_a, ls.stride_b, ls.stride_c) = (n * width, slot, n * k);
+            let a_logits = t.gemm_new(g, &ls, kv, &q, None, &[b * n, k], &p("attn_logits"))?;
             let unit = SoftmaxMode::Softmax {
                 tau: 1.0,
                 gumbel: None,
@@ -1284,9 +1305,9 @@ impl GoldModel {
             let w = w.reshape(&[b * n, k])?;
             let mut us = GemmShape::dense(k, slot, n, true, false);
             us.batch = b;
-            us.ldc = b * slot;
-            (us.stride_a, us.stride_b, us.stride_c) = (n * k, n * slot, slot);
-            let upd = t.gemm_new(g, &us, &w, v, None, &[rows, slot], &p("updates"))?;
+            (us.ldb, us.off_b, us.ldc) = (width, v0, b * slot);
+            (us.stride_a, us.stride_b, us.stride_c) = (n * k, n * width, slot);
+            let upd = t.gemm_new(g, &us, &w, kv, None, &[rows, slot], &p("updates"))?;
             let u_int = t.columns(g, &p("u_int"), &upd, 0, int)?;
             let u_ext = t.columns(g, &p("u_ext"), &upd, int, ext)?;
             s_ext = Stream::ext(m).forward(g, t, &p, &u_ext, &s_ext, last)?;
@@ -1550,25 +1571,21 @@ impl GoldModel {
         t: &mut Tape,
         tokens: &Tensor,
     ) -> Result<SlotInputs> {
-        let (kk, v) = self.record_tokens(g, t, tokens)?;
+        let kv = self.record_tokens(g, t, tokens)?;
         let protos_hat = self.record_protos(g, t)?;
-        Ok(SlotInputs { kk, v, protos_hat })
+        Ok(SlotInputs { kv, protos_hat })
     }
 
-    /// The keys and values [R, slot] of tokens [R, F].
-    fn record_tokens(
-        &self,
-        g: &mut Graph,
-        t: &mut Tape,
-        tokens: &Tensor,
-    ) -> Result<(Tensor, Tensor)> {
+    /// The keys and values of tokens [R, F]: one product with [`super::KeyValues`],
+    /// [R, width], keys in columns 0..slot and values from column v0.
+    fn record_tokens(&self, g: &mut Graph, t: &mut Tape, tokens: &Tensor) -> Result<Tensor> {
         let m = self;
         let ln0 = t.layer_norm(g, "gold.layer_norm", tokens, &m.layer_norm)?;
         let emb = mlp2(g, t, "gold.mlp", &ln0.y, &m.mlp, [None, None])?;
         let inputs = t.layer_norm(g, "gold.sa.norm_inputs", &emb, &m.norm_inputs)?;
-        let kk = t.linear(g, "gold.sa.k", &inputs.y, &m.project_k, Act::None)?;
-        let v = t.linear(g, "gold.sa.v", &inputs.y, &m.project_v, Act::None)?;
-        Ok((kk, v))
+        let (r, w) = (inputs.y.rows(), m.kv.width());
+        let s = GemmShape::dense(r, w, m.config.feat, false, true);
+        t.gemm_new(g, &s, &inputs.y, &m.kv.weight, None, &[r, w], "gold.sa.kv")
     }
 }
 
@@ -1634,7 +1651,7 @@ impl GoldTrainable {
                     .into(),
             )
         })?;
-        let mut adj = tape.adjoints(&self.params()?, grads)?;
+        let mut adj = tape.adjoints(&self.tape_params()?, grads)?;
         let target = acts.target()?;
         let (n, f) = (target.rows(), target.cols());
         // Σ (F̂ − F)².
