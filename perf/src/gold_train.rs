@@ -125,7 +125,7 @@ pub fn run(
         batch,
         ..base
     };
-    let (images, secs, first, last, perf, recordings, step_bytes) = {
+    let (images, secs, first, last, perf, recordings, step_bytes, lockstep) = {
         let mut t = Trainer::new(&ctx, cfg.clone(), opts)?;
         // One step to create the pipelines, then the timed steps.
         let r0 = t.step(&views)?;
@@ -144,6 +144,7 @@ pub fn run(
             ctx.perf(),
             t.stepper.recordings,
             t.stepper.recorded_bytes(),
+            t.stepper.lockstep(),
         )
     };
     let fma_gflops = fma_before.max(crate::raster::device_fma(&ctx)?);
@@ -191,7 +192,7 @@ pub fn run(
                 "loss_first": first, "loss_last": last, "fma_gflops": fma_gflops,
                 "gemm_gflops": gemm_gflops, "gemm_of_fma": gemm_gflops / fma_gflops,
                 "gemm_share_of_device_time": gemm_share, "recordings": recordings,
-                "dispatches_per_step": per_step,
+                "dispatches_per_step": per_step, "lockstep": lockstep,
                 "background_share_of_device_time": bck_share,
                 "step_program_bytes": step_bytes, "kernels": grouped.json()})
         );
@@ -205,10 +206,11 @@ pub fn run(
             device_ms / images.max(1) as f64
         );
         println!(
-            "GEMMs {:.1}% of device time at {gemm_gflops:.1} GFLOP/s = {:.1}% of the FMA ceiling ({fma_gflops:.1} GFLOP/s, this run); step recorded {recordings}× for {} steps, {per_step} dispatches each, its program {:.1} MB",
+            "GEMMs {:.1}% of device time at {gemm_gflops:.1} GFLOP/s = {:.1}% of the FMA ceiling ({fma_gflops:.1} GFLOP/s, this run); step recorded {recordings}× for {} steps ({}), {per_step} dispatches each, its program {:.1} MB",
             100.0 * gemm_share,
             100.0 * gemm_gflops / fma_gflops,
             steps + 1,
+            if lockstep { "images in lockstep" } else { "image by image" },
             step_bytes as f64 / 1e6
         );
         println!(
