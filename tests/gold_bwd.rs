@@ -321,8 +321,15 @@ fn optimiser_clips_by_inf_norm_then_steps_each_group() {
 /// run in another order: gradients agree to f32 rounding of a reordered sum, relative to
 /// each tensor's largest entry. Worst measured 8.4e-7 over these steps.
 const STEP_GRAD_TOL: f64 = 1e-5;
-/// Losses, and parameters after Adam: worst measured 6e-8 (parameters; losses equal).
+/// Losses: equal in every step measured.
 const STEP_TOL: f64 = 1e-6;
+/// Parameters after Adam, relative to max(|p|, 1), where their gradient stands above its
+/// tensor's rounding level: worst measured 6e-8. Below it Adam, which divides each entry
+/// by its own magnitude, amplifies the summation order: the decoder output's bias, a sum
+/// that cancels to 5e-7 of its tensor's largest entry, came out 4.9e-7 against 5.7e-7 when
+/// a lockstep batch decodes all its pixels in one product, and its parameter then
+/// differed by 1.2e-5 after one step and 5.6e-5 after two.
+const STEP_PARAM_TOL: f64 = 1e-6;
 #[test]
 fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
     let ctx = context();
@@ -332,7 +339,8 @@ fn recorded_step_matches_per_image_steps_and_records_once_per_structure() {
     // features it records per image (5 × 5 of 13). Without a background, the images whose
     // keys and attention rows start on binding boundaries (8 × 8 and 4 × 4 cells, not
     // 5 × 5) record their slot attention once for the batch, in lockstep, whenever every
-    // image draws noise or none does.
+    // image draws noise or none does; with the slot inputs shared (4 × 4 cells of 12),
+    // their decoder too.
     let base = gold_train_config();
     for background in [true, false] {
         let cnn = GoldConfig {
@@ -494,19 +502,31 @@ fn check_recorded_step(
                 b.total
             );
         }
+        // Every parameter entry whose gradient stands above its tensor's rounding level
+        // (the gradient check's STEP_GRAD_TOL of the tensor's largest entry); below it the
+        // gradient's sign is not defined at f32 precision, and Adam, which divides each
+        // entry by its own magnitude, moves it by any fraction of the learning rate.
         let mut worst = 0.0f64;
+        let mut noise = 0usize;
         for (pa, pb) in stepper.opt.params.iter().zip(&opt.params) {
             let (a, b) = (
                 pa.tensor.download(ctx).unwrap(),
                 pb.tensor.download(ctx).unwrap(),
             );
-            for (x, y) in a.iter().zip(&b) {
+            let g = grads.by_name[&pb.tensor.name].download(ctx).unwrap();
+            let scale = g.iter().fold(0.0f64, |m, v| m.max(v.abs() as f64));
+            for ((x, y), gi) in a.iter().zip(&b).zip(&g) {
+                if *gi != 0.0 && (gi.abs() as f64) <= STEP_GRAD_TOL * scale {
+                    noise += 1;
+                    continue;
+                }
                 worst = worst.max((*x as f64 - *y as f64).abs() / y.abs().max(1.0) as f64);
             }
         }
+        eprintln!("step {t}: {noise} parameter entries with gradients at the rounding level");
         eprintln!("step {t}: worst parameter difference {worst:.2e}");
         assert!(
-            worst <= STEP_TOL,
+            worst <= STEP_PARAM_TOL,
             "step {t}: parameters differ by {worst:.2e}"
         );
         // The next step starts both from the same parameters, so each step's comparison

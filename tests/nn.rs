@@ -408,6 +408,50 @@ fn gemm_vector_texels_match_reference() {
     finish(ctx);
 }
 
+/// A long-k weight-gradient product (Aᵀ, operands above 2 MiB) runs as consecutive
+/// products over parts of k, each added into C: the same result as one product, the
+/// bias added once, and a fused activation (which cannot be split) or a short k whole.
+#[test]
+fn gemm_split_k_matches_reference() {
+    let ctx = context();
+    if !Graph::new(&ctx).unwrap().gemm_texels() {
+        eprintln!("skipped: the texel GEMM is not this device's default");
+        return finish(ctx);
+    }
+    let dt = (DType::F32, DType::F32);
+    let mut case = 9000u64;
+    // (264 + 260) · 1 030 floats = 2.16 MB: parts of 500 values of k (1 MiB of operands
+    // each), the last one 30.
+    let (m, n) = (264, 260);
+    for (k, parts) in [(1030, 3), (1024, 3), (511, 1)] {
+        let epilogues = [
+            (None, false, Act::None),
+            (Some(BiasAxis::Cols), true, Act::None),
+            (Some(BiasAxis::Rows), false, Act::None),
+            (Some(BiasAxis::Cols), false, Act::Relu),
+        ];
+        for (bias, accumulate, act) in epilogues {
+            let s = GemmShape {
+                bias,
+                accumulate,
+                act,
+                alpha: 0.75,
+                ..GemmShape::dense(m, n, k, true, false)
+            };
+            case += 1;
+            ctx.reset_perf();
+            let e = check_gemm_in(&ctx, &s, dt, case, GemmKernel::Direct, None, 4);
+            // GEMM_RTOL's √k growth, as in the vector test; the parts add in another order.
+            let tol = GEMM_RTOL * (k as f64 / 257.0).sqrt();
+            assert!(e <= tol, "{s:?}: {e:.2e}");
+            let calls = ctx.perf().kernels.get("nn_gemm test").map(|c| c.calls);
+            let want = if s.act == Act::None { parts } else { 1 };
+            assert_eq!(calls, Some(want), "{s:?}: dispatches");
+        }
+    }
+    finish(ctx);
+}
+
 #[test]
 fn gemm_batched_strided_and_f16() {
     let ctx = context();

@@ -43,7 +43,7 @@ fn cpu_gemm(a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Vec<f32> {
     c
 }
 
-pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
+pub fn run(reps: usize, as_json: bool, quick: bool, only: Option<&str>) -> Res<()> {
     let ctx = Context::new()?;
     let peak = device_fma(&ctx)?;
     let (cpu, how) = cpu_peak();
@@ -62,6 +62,12 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
             ("slot sum (m = 1)", 1, 16384, 7, false),
             ("column sums (m = 1)", 1, 64, 1792, false),
             ("alpha logits (n = 1)", 1792, 1, 64, true),
+            // GOLD's slot encoder MLP at the bundled configuration (256 cells, 384 wide):
+            // forward (B a linear layer's weight), input gradient (B untransposed), weight
+            // gradient (Aᵀ: the output gradient stored [cells][out]).
+            ("encoder mlp", 256, 384, 384, true),
+            ("encoder mlp dA", 256, 384, 384, false),
+            ("encoder mlp dB (Aᵀ)", 384, 384, 256, false),
         ]
     };
     let mut rows = vec![];
@@ -76,8 +82,17 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
         );
     }
     let mut rng = rand_pcg::Pcg64::seed_from_u64(5);
+    let shapes = shapes
+        .into_iter()
+        .filter(|s| only.is_none_or(|o| s.0.contains(o)));
     for (label, m, n, k, trans_b) in shapes {
         let a: Vec<f32> = (0..m * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // A stored transposed ([k][m]) for the shapes labelled Aᵀ.
+        let trans_a = label.contains("Aᵀ");
+        let a_stored: Vec<f32> = match trans_a {
+            false => a.clone(),
+            true => (0..k * m).map(|i| a[(i % m) * k + i / m]).collect(),
+        };
         let b: Vec<f32> = (0..n * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
         // The stored B: b itself ([n][k]), or its transpose.
         let b_stored: Vec<f32> = match trans_b {
@@ -114,11 +129,11 @@ pub fn run(reps: usize, as_json: bool, quick: bool) -> Res<()> {
                 }
                 g.set_gemm_kernel(kernel);
             }
-            let ta = upload(&ctx, "bench.a", &[m, k], &a, da)?;
+            let ta = upload(&ctx, "bench.a", &[m, k], &a_stored, da)?;
             let tb = upload(&ctx, "bench.b", &[n * k], &b_stored, db)?;
             let tc = g.tensor("bench.c", &[m, n])?;
             g.gemm(
-                &GemmShape::dense(m, n, k, false, trans_b),
+                &GemmShape::dense(m, n, k, trans_a, trans_b),
                 &ta,
                 &tb,
                 None,

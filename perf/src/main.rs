@@ -91,6 +91,9 @@ enum Cmd {
         /// Only the 256³ product.
         #[arg(long)]
         quick: bool,
+        /// Only the shapes whose label contains this text (e.g. `encoder`).
+        #[arg(long)]
+        shape: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -422,7 +425,12 @@ fn main() {
             json,
         }),
         Cmd::Raster { reps, quick, json } => raster::run(reps, json, quick),
-        Cmd::Gemm { reps, quick, json } => gemm::run(reps.max(1), json, quick),
+        Cmd::Gemm {
+            reps,
+            quick,
+            shape,
+            json,
+        } => gemm::run(reps.max(1), json, quick, shape.as_deref()),
         Cmd::Mix { reps, json } => mix::run(reps.max(1), json),
         Cmd::Dispatch {
             n,

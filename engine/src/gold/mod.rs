@@ -782,38 +782,36 @@ pub struct DecoderInput {
 /// Records the object decoder's input from the projected slots `zp` [K−1, F] and the last
 /// iteration's attention weights `w` [N, K] (normalised over patches). With relative
 /// positions W_rel (g_p − μ_k) = W_rel g_p − W_rel μ_k: a [N, F] table shared by all
-/// slots plus a per-slot shift folded into the projection.
+/// slots plus a per-slot shift folded into the projection. Over a batch of `images`
+/// images (a lockstep step's decoder), `zp` is the batch's object slots slot-major,
+/// [(K−1) · B, F] with row j · B + b image b's slot j, and `w` the images' weights
+/// [B · N, K]: the centres come out in the slots' order, and the table is shared by all.
 pub fn decoder_input(
     g: &mut Graph,
     tp: &mut tape::Tape,
     pos: &DecoderPos,
     zp: &Tensor,
     w: &Tensor,
-    (ko, n, f): (usize, usize, usize),
+    (ko, n, f, images): (usize, usize, usize, usize),
 ) -> Result<DecoderInput> {
     let (table, shifted, centres) = match pos {
         DecoderPos::Table(t) => (t.clone(), zp.clone(), None),
         DecoderPos::Relative { weight, grid } => {
-            let k = ko + 1;
+            let (k, rows) = (ko + 1, ko * images);
             let s = GemmShape::dense(n, f, 4, true, true);
             let table = tp.gemm_new(g, &s, grid, weight, None, &[n, f], "gold.dec.pos")?;
-            let s = GemmShape::dense(k, 4, n, true, true);
-            let all = tp.gemm_new(g, &s, w, grid, None, &[k, 4], "gold.dec.centres_all")?;
-            let centres = g.tensor("gold.dec.centres", &[ko, 4])?;
-            let rows = Gather::offset(4);
-            let to = crate::nn::Scatter::contiguous(0);
-            tp.copy(
-                g,
-                "gold.dec.centres",
-                (&all, rows, 1.0),
-                ko * 4,
-                &centres,
-                to,
-            )?;
-            let shifted = g.tensor("gold.dec.zq", &[ko, f])?;
-            let whole = Gather::identity();
-            tp.copy(g, "gold.dec.zq", (zp, whole, 1.0), ko * f, &shifted, to)?;
-            let mut s = GemmShape::dense(ko, f, 4, false, true);
+            // μ_(j, b) = Σ_p w_b[p, 1 + j] g_p: per image (batch entry b) the object
+            // slots' columns of wᵀ times the grid, written to rows j · B + b.
+            let mut s = GemmShape::dense(ko, 4, n, true, true);
+            s.batch = images;
+            (s.lda, s.off_a, s.stride_a) = (k, 1, n * k);
+            (s.ldb, s.stride_b) = (n, 0);
+            (s.ldc, s.stride_c) = (4 * images, 4);
+            let centres = tp.gemm_new(g, &s, w, grid, None, &[rows, 4], "gold.dec.centres")?;
+            let shifted = g.tensor("gold.dec.zq", &[rows, f])?;
+            let (whole, to) = (Gather::identity(), crate::nn::Scatter::contiguous(0));
+            tp.copy(g, "gold.dec.zq", (zp, whole, 1.0), rows * f, &shifted, to)?;
+            let mut s = GemmShape::dense(rows, f, 4, false, true);
             s.alpha = -1.0;
             s.accumulate = true;
             tp.gemm(g, &s, &centres, weight, None, &shifted, "gold.dec.shift")?;

@@ -15,15 +15,23 @@
 
 use std::rc::Rc;
 
-use super::tape::{BatchWeights, Tape, BATCH_MAX_BYTES};
+use super::tape::{BatchWeights, Tape};
 use super::train::{
     BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
-    LossWeights, Param, SlotInputs, WideGrads,
+    LossWeights, Param, Prefix, SlotInputs, WideGrads,
 };
 use crate::error::{Error, Result};
 use crate::nn::{DType, Graph, ImageWords, Tensor};
 use crate::recording::ReadBack;
 use crate::vk::{Context, MemoryLocation, Program};
+
+/// The largest per-image target [N, F] whose rows up to the keys and values a batch step
+/// records once for the whole batch. At the bundled configuration (256 × 384, 393 KB per
+/// image) the encoder MLP's forward and input-gradient products ran 1.1–1.2× faster as one
+/// product over the batch's 4 096 rows than as 16 of 256, the step 1.14× (25.4–26.5
+/// against 21.4–23.5 images/s, alternating runs of `sago-bench gold-train`), its weight
+/// gradients split along k (`Graph::gemm`); larger targets were not measured.
+const STACKED_MAX_BYTES: usize = 512 << 10;
 
 /// One image of a batch: the image [3, H, W] in [0, 1] and, for backbone `cached`, its
 /// target [N, F].
@@ -217,13 +225,12 @@ impl GoldStepper {
         let ((h, w), target) = shapes;
         // Frozen features as the slot input: the rows up to the slot attention's keys and
         // values are recorded once for the batch's stacked targets [B · N, F], where each
-        // image's part starts on a binding boundary and is small enough that the batch's
-        // rows stay in cache from layer to layer (see BATCH_MAX_BYTES).
+        // image's part starts on a binding boundary and is at most STACKED_MAX_BYTES.
         let align = g.part_alignment();
         let stacked = match target {
             Some((n, f))
                 if !cfg.uses_cnn()
-                    && n * f * 4 <= BATCH_MAX_BYTES
+                    && n * f * 4 <= STACKED_MAX_BYTES
                     && (n * f).is_multiple_of(align)
                     && (n * self.model.model.kv.width()).is_multiple_of(align) =>
             {
@@ -469,10 +476,35 @@ impl GoldStepper {
         let objs = model.record_objects(g, &mut lt, &so, draws)?;
         let dzp = zero(g, "gold.d.slot_proj.batch", &objs.zp.shape)?;
         let dw = zero(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
-        g.stack_hold(false);
-        // Each image's decoder, loss and backward, into its rows of the accumulators.
         let mut reads = vec![];
         let mut seeds = vec![];
+        // With the batch's targets stacked, one decoder for the whole batch: its slots
+        // slot-major as the slot projection has them, its pixels image-major like the
+        // targets; each image's target and F̂ read back as its rows.
+        if let Some(sh) = shared {
+            let pre = Prefix {
+                target: Some(sh.targets.clone()),
+                feat: None,
+                enc_bck: None,
+                bck_q: bck_q.clone(),
+                kv: kv.clone(),
+            };
+            let rt = Tape::training(lock.params).with_inputs(&[(&objs.zp, &dzp), (&so.w, &dw)]);
+            let a = model.record_rest(g, pre, &objs, (None, &so.attn, &so.w), draws, None, rt)?;
+            self.model
+                .backward_decoder(g, &a, &self.grads, &setting.loss, lock.scale)?;
+            for i in 0..b {
+                let rows = |t: &Tensor| t.rows_view(i * n, n);
+                let rb = [rows(a.target()?)?, rows(&a.recon)?];
+                reads.push((false, rb.iter().map(|t| read_all(g, t)).collect()));
+            }
+            for (pre, pt) in std::mem::take(&mut prefixes) {
+                seeds.push((pre.kv, pt));
+            }
+        }
+        g.stack_hold(false);
+        // Otherwise each image's decoder, loss and backward, into its rows of the
+        // accumulators.
         for (i, (pre, pt)) in prefixes.into_iter().enumerate() {
             g.stack_image(i)?;
             let (attn, wi, dwi) = (
@@ -485,7 +517,7 @@ impl GoldStepper {
                 .with_inputs(&[(&objs.zp, &dzp), (&wi, &dwi)]);
             seeds.push((pre.kv.clone(), pt));
             let draws = Draws::table((i * lock.per) as u32, lock.sampled);
-            let a = model.record_rest(g, pre, &objs, (i, &attn, &wi), draws, None, rt)?;
+            let a = model.record_rest(g, pre, &objs, (Some(i), &attn, &wi), draws, None, rt)?;
             self.model
                 .backward_decoder(g, &a, &self.grads, &setting.loss, lock.scale)?;
             let rb = [a.target()?, &a.recon].map(|t| read_all(g, t)).to_vec();

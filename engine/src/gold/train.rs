@@ -1035,7 +1035,7 @@ impl GoldModel {
         };
         let so = self.record_slots(g, t, &pre.kv, &pre.bck_q, &protos_hat, draws)?;
         let objs = self.record_objects(g, t, &so, draws)?;
-        self.record_rest(g, pre, &objs, (0, &so.attn, &so.w), draws, wide, tape)
+        self.record_rest(g, pre, &objs, (Some(0), &so.attn, &so.w), draws, wide, tape)
     }
 
     /// One image's rows before the slot attention: the target, the slot input's keys and
@@ -1423,7 +1423,7 @@ impl GoldModel {
         g: &mut Graph,
         pre: Prefix,
         objs: &ObjectsOut,
-        (b, attn, last_w): (usize, &Tensor, &Tensor),
+        (image, attn, last_w): (Option<usize>, &Tensor, &Tensor),
         draws: Draws,
         wide: Option<(&WideGrads, usize)>,
         mut tape: Tape,
@@ -1432,7 +1432,6 @@ impl GoldModel {
         let m = self;
         let cfg = &m.config;
         let k = cfg.num_slots;
-        let n = cfg.patches()?;
         let f = cfg.feat;
         let Prefix {
             target,
@@ -1446,10 +1445,18 @@ impl GoldModel {
                 "GOLD forward: a batch's object slots with a background slot (whose latent is per image)".into(),
             ));
         }
-        // Image b's rows j · B + b of the batch's slot projection.
-        let zp = match bs {
-            1 => objs.zp.clone(),
-            _ => {
+        // One image's decoder (image b of the batch), or the whole batch's at once: its
+        // slots slot-major as they come, [(K − 1) · B] slots of N patches, so the masks'
+        // softmax, mixtures and sums run over B · N pixels, image-major like the stacked
+        // targets.
+        let (images, n) = match image {
+            Some(_) => (1, cfg.patches()?),
+            None => (bs, bs * cfg.patches()?),
+        };
+        let cells = cfg.patches()?;
+        let zp = match (image, bs) {
+            (None, _) | (_, 1) => objs.zp.clone(),
+            (Some(b), _) => {
                 let d = objs.zp.cols();
                 let zp = g.tensor("gold.slot_proj.image", &[ko, d])?;
                 let rows_of = Gather {
@@ -1488,7 +1495,7 @@ impl GoldModel {
             }
             _ => None,
         };
-        let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, last_w, (ko, n, f))?;
+        let dec_in = super::decoder_input(g, t, &m.dec_pos, &zp, last_w, (ko, cells, f, images))?;
         let layers = m.decoder_obj.len();
         let act_of = |i: usize| if i + 1 < layers { Act::Relu } else { Act::None };
         let first = m.decoder_obj.first().ok_or_else(|| {
@@ -1519,7 +1526,9 @@ impl GoldModel {
             }
         };
         let alpha = g.tensor("gold.alpha", &[k, n])?;
+        // Slot 0's alpha column, the same cells for every image of the batch.
         let alpha_of = Gather {
+            modulo: cells,
             mstride: f + 1,
             off: f,
             ..Gather::identity()

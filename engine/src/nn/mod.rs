@@ -872,6 +872,16 @@ const DIRECT_LANES: u32 = 8;
 /// `gemv_texels`' texels of columns and `rowdot_texels`' rows per lane (nn_gemm.comp).
 const GEMV_QUADS: usize = 8;
 const ROWDOT_ROWS: usize = 8;
+/// A texel GEMM with A transposed (a weight gradient, k the batch's rows) whose operands
+/// exceed GEMM_SPLIT_BYTES runs as consecutive products over parts of k whose operands
+/// take half that (at least GEMM_SPLIT_K values of k, a multiple of 4), added into C: each workgroup reads its rows of A and columns of B along all of k, a
+/// cache line per few texels of Aᵀ, and once the operands outgrow the cache every workgroup
+/// streams them from memory. A batch's stacked weight gradient (384 × 384 × 4 096, 12.6 MB)
+/// ran at 17–22 GFLOP/s whole and 29–33 as 16 products of k = 256 (per label in `sago-bench
+/// gold-train --labels`). Untransposed long-k products (`sago-bench gemm`'s 1024³, the 5 × 5
+/// convolution) showed no gain above the benchmark's noise and run whole.
+const GEMM_SPLIT_K: usize = 256;
+const GEMM_SPLIT_BYTES: usize = 2 << 20;
 /// n · k · batch from which a one-row product runs `gemv_texels`.
 const GEMV_TEXELS_WORK: usize = 8192;
 
@@ -928,6 +938,8 @@ pub struct GemmTuning {
     pub pairs: Option<bool>,
     /// `SAGO_GEMM_TEXELS=0|1`: the direct GEMM's texel-buffer variant off or on (on).
     pub texels: Option<bool>,
+    /// `SAGO_GEMM_SPLIT=0|1`: long-k texel GEMMs split along k (on; see `GEMM_SPLIT_K`).
+    pub split: Option<bool>,
 }
 
 impl GemmTuning {
@@ -946,6 +958,7 @@ impl GemmTuning {
             })?,
             pairs: crate::tuning_var(var, "SAGO_GEMM_PAIRS", "0 or 1", &crate::flag_value)?,
             texels: crate::tuning_var(var, "SAGO_GEMM_TEXELS", "0 or 1", &crate::flag_value)?,
+            split: crate::tuning_var(var, "SAGO_GEMM_SPLIT", "0 or 1", &crate::flag_value)?,
         })
     }
 }
@@ -1242,6 +1255,21 @@ impl<'c> Graph<'c> {
         Ok(GemmPlan { kernel, tile, spec })
     }
 
+    /// The k range per dispatch where a texel GEMM's k is split ([`GEMM_SPLIT_K`]), None
+    /// where it runs whole.
+    fn split_k(s: &GemmShape, plan: &GemmPlan) -> Option<usize> {
+        let texels = std::ptr::eq(plan.kernel, &NN_GEMM_DIRECT_TEXELS)
+            || std::ptr::eq(plan.kernel, &NN_GEMM_DIRECT_TEXELS_C4);
+        let operands = (s.m + s.n) * s.k * 4;
+        (texels
+            && s.trans_a
+            && s.batch == 1
+            && s.act == Act::None
+            && s.k >= 2 * GEMM_SPLIT_K
+            && operands > GEMM_SPLIT_BYTES)
+            .then(|| (GEMM_SPLIT_BYTES / 2 / ((s.m + s.n) * 4) / 4 * 4).max(GEMM_SPLIT_K))
+    }
+
     /// Records one batched GEMM into existing tensors.
     pub fn gemm(
         &mut self,
@@ -1263,6 +1291,23 @@ impl<'c> Graph<'c> {
         Self::check_len(c, ec, &op)?;
         Self::check_f32(c, &op)?;
         let plan = self.gemm_plan(s, a, b, bias, c, &op)?;
+        let split = self.tuning.split.unwrap_or(true);
+        if let Some(kc) = Self::split_k(s, &plan).filter(|_| split) {
+            // Consecutive k ranges, each added to C (the first as the product asks).
+            for k0 in (0..s.k).step_by(kc) {
+                let mut part = *s;
+                part.k = kc.min(s.k - k0);
+                part.off_a += if s.trans_a { k0 * s.lda } else { k0 };
+                part.off_b += if s.trans_b { k0 } else { k0 * s.ldb };
+                if k0 > 0 {
+                    part.accumulate = true;
+                    part.bias = None;
+                }
+                let bias = part.bias.and(bias);
+                self.gemm(&part, a, b, bias, c, label)?;
+            }
+            return Ok(());
+        }
         if s.bias.is_some() != bias.is_some() {
             return Err(Error::Invalid(format!(
                 "{op}: a bias axis needs a bias tensor and the reverse"
