@@ -498,9 +498,8 @@ impl GoldStepper {
                 let rb = [rows(a.target()?)?, rows(&a.recon)?];
                 reads.push((false, rb.iter().map(|t| read_all(g, t)).collect()));
             }
-            for (pre, pt) in std::mem::take(&mut prefixes) {
-                seeds.push((pre.kv, pt));
-            }
+            // The prefixes read the shared inputs, whose tape's backward follows the step's.
+            prefixes.clear();
         }
         g.stack_hold(false);
         // Otherwise each image's decoder, loss and backward, into its rows of the

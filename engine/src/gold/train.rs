@@ -1414,9 +1414,12 @@ impl GoldModel {
         })
     }
 
-    /// One image's rest of the forward: image `b` of `objs`' batch, with its last
+    /// One image's rest of the forward: image `Some(b)` of `objs`' batch, with its last
     /// attention and attention weights [N, K] (`so`'s rows of them, or views), its own
     /// `draws`, its [`Self::record_prefix`]: the background's latent, and the decoder.
+    /// `None`: the decoder of the whole batch at once (no background), from the batch's
+    /// attention and weights [B · N, K] and a prefix whose target is the stacked
+    /// [B · N, F]; F̂ and the masks come out over the B · N pixels, image-major.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn record_rest(
         &self,
