@@ -15,7 +15,7 @@
 
 use std::rc::Rc;
 
-use super::tape::{BatchWeights, Tape};
+use super::tape::{BatchWeights, Tape, BATCH_MAX_BYTES};
 use super::train::{
     BatchRow, Draws, GoldGrads, GoldOptimizer, GoldTrainable, LossBreakdown, LossParts, LossValues,
     LossWeights, Param, Prefix, SlotInputs, WideGrads,
@@ -25,12 +25,14 @@ use crate::nn::{DType, Graph, ImageWords, Tensor};
 use crate::recording::ReadBack;
 use crate::vk::{Context, MemoryLocation, Program};
 
-/// The largest per-image target [N, F] whose rows up to the keys and values a batch step
-/// records once for the whole batch. At the bundled configuration (256 × 384, 393 KB per
-/// image) the encoder MLP's forward and input-gradient products ran 1.1–1.2× faster as one
-/// product over the batch's 4 096 rows than as 16 of 256, the step 1.14× (25.4–26.5
-/// against 21.4–23.5 images/s, alternating runs of `sago-bench gold-train`), its weight
-/// gradients split along k (`Graph::gemm`); larger targets were not measured.
+/// The largest per-image target [N, F] whose rows up to the keys and values a lockstep
+/// batch step records once for the whole batch. At the bundled configuration (256 × 384,
+/// 393 KB per image) the encoder MLP's forward and input-gradient products ran 1.1–1.2×
+/// faster as one product over the batch's 4 096 rows than as 16 of 256, the step 1.14×
+/// (25.4–26.5 against 21.4–23.5 images/s, alternating runs of `sago-bench gold-train`),
+/// its weight gradients split along k (`Graph::gemm`); larger targets were not measured.
+/// Image by image (a background slot) the same stacking made the step slower (11.0–11.6
+/// against 13.2–14.8 images/s), so that path keeps `BATCH_MAX_BYTES`.
 const STACKED_MAX_BYTES: usize = 512 << 10;
 
 /// One image of a batch: the image [3, H, W] in [0, 1] and, for backbone `cached`, its
@@ -223,14 +225,36 @@ impl GoldStepper {
         let weights = Rc::new(BatchWeights::default());
         let params = self.model.tape_params()?;
         let ((h, w), target) = shapes;
+        let align = g.part_alignment();
+        let n = cfg.patches()?;
+        let sampled = setting
+            .draws
+            .iter()
+            .map(|d| d.0.is_some())
+            .collect::<Vec<_>>();
+        // Lockstep: every image's slot attention in one recording over the batch (see
+        // `record_lockstep`), where its tensors tile: no background (whose wide layers
+        // order each image's commands), one noise mode, the attention's per-image rows
+        // on binding boundaries.
+        let lockstep = b > 1
+            && self.model.model.bck.is_none()
+            && sampled.iter().all(|&x| x == sampled[0])
+            && (n * self.model.model.kv.width()).is_multiple_of(align)
+            && (n * cfg.num_slots).is_multiple_of(align);
         // Frozen features as the slot input: the rows up to the slot attention's keys and
         // values are recorded once for the batch's stacked targets [B · N, F], where each
-        // image's part starts on a binding boundary and is at most STACKED_MAX_BYTES.
-        let align = g.part_alignment();
+        // image's part starts on a binding boundary and is at most STACKED_MAX_BYTES in
+        // lockstep, BATCH_MAX_BYTES image by image (whose images' decoders run between the
+        // prefix and its backward, so large stacked rows go cold).
+        let most = if lockstep {
+            STACKED_MAX_BYTES
+        } else {
+            BATCH_MAX_BYTES
+        };
         let stacked = match target {
             Some((n, f))
                 if !cfg.uses_cnn()
-                    && n * f * 4 <= STACKED_MAX_BYTES
+                    && n * f * 4 <= most
                     && (n * f).is_multiple_of(align)
                     && (n * self.model.model.kv.width()).is_multiple_of(align) =>
             {
@@ -264,21 +288,6 @@ impl GoldStepper {
         // Each image's activations are its part of one buffer per tensor, so the small
         // layers' parameter gradients are one GEMM per layer over the batch.
         g.stack_begin(b)?;
-        let n = cfg.patches()?;
-        let sampled = setting
-            .draws
-            .iter()
-            .map(|d| d.0.is_some())
-            .collect::<Vec<_>>();
-        // Lockstep: every image's slot attention in one recording over the batch (see
-        // `record_lockstep`), where its tensors tile: no background (whose wide layers
-        // order each image's commands), one noise mode, the attention's per-image rows
-        // on binding boundaries.
-        let lockstep = b > 1
-            && self.model.model.bck.is_none()
-            && sampled.iter().all(|&x| x == sampled[0])
-            && (n * self.model.model.kv.width()).is_multiple_of(align)
-            && (n * cfg.num_slots).is_multiple_of(align);
         if lockstep {
             let lock = Lockstep {
                 shapes,
