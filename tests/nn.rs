@@ -192,6 +192,19 @@ fn gemm_matches_reference() {
     finish(ctx);
 }
 
+/// Whether the texel GEMM is this device's default; says so when a test skips.
+fn texels_default(ctx: &Context) -> bool {
+    let on = Graph::new(ctx).unwrap().gemm_texels();
+    if !on {
+        eprintln!(
+            "skipped: the texel GEMM is not this device's default ({}, {})",
+            ctx.info().name,
+            ctx.info().driver
+        );
+    }
+    on
+}
+
 /// The texel-buffer variants (`direct_texels*`, CPU devices): 4-aligned shapes ±1 around
 /// their tiles (8, 16 or 32 rows by 32 or 64 columns), every transpose pair, bias axis,
 /// accumulation, batches with strides and offsets, and C or the bias off the 4-float grid
@@ -199,12 +212,7 @@ fn gemm_matches_reference() {
 #[test]
 fn gemm_texels_match_reference() {
     let ctx = context();
-    if !Graph::new(&ctx).unwrap().gemm_texels() {
-        eprintln!(
-            "skipped: the texel GEMM is not this device's default ({}, {})",
-            ctx.info().name,
-            ctx.info().driver
-        );
+    if !texels_default(&ctx) {
         return finish(ctx);
     }
     let mut worst = 0.0f64;
@@ -347,8 +355,7 @@ fn gemm_texels_match_reference() {
 #[test]
 fn gemm_vector_texels_match_reference() {
     let ctx = context();
-    if !Graph::new(&ctx).unwrap().gemm_texels() {
-        eprintln!("skipped: the texel GEMM is not this device's default");
+    if !texels_default(&ctx) {
         return finish(ctx);
     }
     let dt = (DType::F32, DType::F32);
@@ -414,8 +421,7 @@ fn gemm_vector_texels_match_reference() {
 #[test]
 fn gemm_split_k_matches_reference() {
     let ctx = context();
-    if !Graph::new(&ctx).unwrap().gemm_texels() {
-        eprintln!("skipped: the texel GEMM is not this device's default");
+    if !texels_default(&ctx) {
         return finish(ctx);
     }
     let dt = (DType::F32, DType::F32);

@@ -163,6 +163,31 @@ fn host_tensor(ctx: &Context, name: &str, shape: &[usize]) -> Result<Tensor> {
     })
 }
 
+/// A device tensor the program zeroes where it is recorded (a gradient accumulator).
+fn zeroed(g: &mut Graph, name: &str, shape: &[usize]) -> Result<Tensor> {
+    let d = g.tensor(name, shape)?;
+    g.rec.fill(&d.buf, 0);
+    Ok(d)
+}
+
+/// Image i's host-written inputs: its image [1, 3, H, W] and target (its rows of the
+/// stacked targets, or its own [N, F], or none).
+fn image_inputs(
+    ctx: &Context,
+    i: usize,
+    (h, w): (usize, usize),
+    shared: Option<&Shared>,
+    target: Option<(usize, usize)>,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
+    let tgt = match (shared, target) {
+        (Some(sh), _) => Some(sh.targets.rows_view(i * sh.rows, sh.rows)?),
+        (None, Some((n, f))) => Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?),
+        (None, None) => None,
+    };
+    Ok((img, tgt))
+}
+
 impl GoldStepper {
     pub fn new(model: GoldTrainable, grads: GoldGrads, opt: GoldOptimizer) -> Self {
         GoldStepper {
@@ -267,10 +292,8 @@ impl GoldStepper {
             let all = host_tensor(ctx, "gold.step.targets", &[b * n, f])?;
             let mut t = Tape::training(&params).batched(weights.clone());
             let x = self.model.model.record_slot_inputs(&mut g, &mut t, &all)?;
-            let zero = |g: &mut Graph, like: &Tensor| -> Result<Tensor> {
-                let d = g.tensor(&format!("gold.d.{}", like.name), &like.shape)?;
-                g.rec.fill(&d.buf, 0);
-                Ok(d)
+            let zero = |g: &mut Graph, like: &Tensor| {
+                zeroed(g, &format!("gold.d.{}", like.name), &like.shape)
             };
             let dx = SlotInputs {
                 kv: zero(&mut g, &x.kv)?,
@@ -305,14 +328,7 @@ impl GoldStepper {
                 break;
             }
             g.stack_image(i)?;
-            let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
-            let tgt = match (&shared, target) {
-                (Some(sh), _) => Some(sh.targets.rows_view(i * sh.rows, sh.rows)?),
-                (None, Some((n, f))) => {
-                    Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?)
-                }
-                (None, None) => None,
-            };
+            let (img, tgt) = image_inputs(ctx, i, (h, w), shared.as_ref(), target)?;
             let draws = Draws::table((i * per) as u32, seed.is_some());
             let part = |x: &SlotInputs, n: usize| -> Result<SlotInputs> {
                 Ok(SlotInputs {
@@ -411,41 +427,25 @@ impl GoldStepper {
                 "GOLD training step: backbone `cached` needs each view's cached features as the target".into(),
             ));
         }
-        let zero = |g: &mut Graph, name: &str, shape: &[usize]| -> Result<Tensor> {
-            let d = g.tensor(name, shape)?;
-            g.rec.fill(&d.buf, 0);
-            Ok(d)
-        };
-        // Each image's rows up to its keys and values.
+        // Each image's rows up to its keys and values; with the slot inputs shared (frozen
+        // features, no background) they are the shared rows, and the decoder is the batch's.
         let (mut inputs, mut prefixes) = (vec![], vec![]);
         for i in 0..b {
             g.stack_image(i)?;
-            let img = host_tensor(ctx, &format!("gold.step.{i}.image"), &[1, 3, h, w])?;
-            let tgt = match (shared, target) {
-                (Some(sh), _) => Some(sh.targets.rows_view(i * sh.rows, sh.rows)?),
-                (None, Some((n, f))) => {
-                    Some(host_tensor(ctx, &format!("gold.step.{i}.target"), &[n, f])?)
-                }
-                (None, None) => None,
-            };
-            let given = match shared {
-                Some(sh) => Some(SlotInputs {
-                    kv: sh.x.kv.rows_view(i * n, n)?,
-                    protos_hat: sh.x.protos_hat.clone(),
-                }),
-                None => None,
-            };
-            let mut t = Tape::training(lock.params).batched(lock.weights.clone());
-            let pre = model.record_prefix(
-                g,
-                &mut t,
-                &img,
-                tgt.as_ref(),
-                self.model.enc_pos.as_ref(),
-                None,
-                given.as_ref(),
-            )?;
-            prefixes.push((pre, t));
+            let (img, tgt) = image_inputs(ctx, i, (h, w), shared, target)?;
+            if shared.is_none() {
+                let mut t = Tape::training(lock.params).batched(lock.weights.clone());
+                let pre = model.record_prefix(
+                    g,
+                    &mut t,
+                    &img,
+                    tgt.as_ref(),
+                    self.model.enc_pos.as_ref(),
+                    None,
+                    None,
+                )?;
+                prefixes.push((pre, t));
+            }
             inputs.push((img, tgt));
         }
         // The batch's slot attention, its tensors not parts of blocks.
@@ -460,7 +460,7 @@ impl GoldStepper {
                             .into(),
                     )
                 })?;
-                let dkv = zero(g, "gold.d.sa.kv.batch", &kv.shape)?;
+                let dkv = zeroed(g, "gold.d.sa.kv.batch", &kv.shape)?;
                 (kv, dkv)
             }
         };
@@ -472,7 +472,7 @@ impl GoldStepper {
             }
             None => model.record_protos(g, &mut lt)?,
         };
-        let bck_q = zero(g, "gold.bck_q", &[b, slot])?;
+        let bck_q = zeroed(g, "gold.bck_q", &[b, slot])?;
         let draws = Draws::Table {
             base: 0,
             sampled: lock.sampled,
@@ -483,8 +483,8 @@ impl GoldStepper {
         };
         let so = model.record_slots(g, &mut lt, &kv, &bck_q, &protos_hat, draws)?;
         let objs = model.record_objects(g, &mut lt, &so, draws)?;
-        let dzp = zero(g, "gold.d.slot_proj.batch", &objs.zp.shape)?;
-        let dw = zero(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
+        let dzp = zeroed(g, "gold.d.slot_proj.batch", &objs.zp.shape)?;
+        let dw = zeroed(g, "gold.d.sa.attn_w.batch", &[b * n, k])?;
         let mut reads = vec![];
         let mut seeds = vec![];
         // With the batch's targets stacked, one decoder for the whole batch: its slots
@@ -507,12 +507,10 @@ impl GoldStepper {
                 let rb = [rows(a.target()?)?, rows(&a.recon)?];
                 reads.push((false, rb.iter().map(|t| read_all(g, t)).collect()));
             }
-            // The prefixes read the shared inputs, whose tape's backward follows the step's.
-            prefixes.clear();
         }
         g.stack_hold(false);
         // Otherwise each image's decoder, loss and backward, into its rows of the
-        // accumulators.
+        // accumulators (no prefixes with shared inputs).
         for (i, (pre, pt)) in prefixes.into_iter().enumerate() {
             g.stack_image(i)?;
             let (attn, wi, dwi) = (

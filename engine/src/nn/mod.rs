@@ -874,12 +874,15 @@ const GEMV_QUADS: usize = 8;
 const ROWDOT_ROWS: usize = 8;
 /// A texel GEMM with A transposed (a weight gradient, k the batch's rows) whose operands
 /// exceed GEMM_SPLIT_BYTES runs as consecutive products over parts of k whose operands
-/// take half that (at least GEMM_SPLIT_K values of k, a multiple of 4), added into C: each workgroup reads its rows of A and columns of B along all of k, a
-/// cache line per few texels of Aᵀ, and once the operands outgrow the cache every workgroup
-/// streams them from memory. A batch's stacked weight gradient (384 × 384 × 4 096, 12.6 MB)
-/// ran at 17–22 GFLOP/s whole and 29–33 as 16 products of k = 256 (per label in `sago-bench
-/// gold-train --labels`). Untransposed long-k products (`sago-bench gemm`'s 1024³, the 5 × 5
-/// convolution) showed no gain above the benchmark's noise and run whole.
+/// take half that (at least GEMM_SPLIT_K values of k, a multiple of 4), added into C:
+/// each workgroup reads its rows of A and columns of B along all of k, a cache line per
+/// few texels of Aᵀ, and once the operands outgrow the cache every workgroup streams them
+/// from memory. A batch's stacked weight gradient (384 × 384 × 4 096, 12.6 MB) ran at
+/// 17–22 GFLOP/s whole, 29–33 as 16 products of k = 256 and 27–29 as the 13 parts of
+/// 1 MiB kept (per label in `sago-bench gold-train --labels`); parts by bytes rather than
+/// a fixed k keep the decoder's 64 × 64 × 28 672 weight gradients at 14 parts, not 112.
+/// Untransposed long-k products (`sago-bench gemm`'s 1024³, the 5 × 5 convolution)
+/// showed no gain above the benchmark's noise and run whole.
 const GEMM_SPLIT_K: usize = 256;
 const GEMM_SPLIT_BYTES: usize = 2 << 20;
 /// n · k · batch from which a one-row product runs `gemv_texels`.
@@ -1297,7 +1300,8 @@ impl<'c> Graph<'c> {
             for k0 in (0..s.k).step_by(kc) {
                 let mut part = *s;
                 part.k = kc.min(s.k - k0);
-                part.off_a += if s.trans_a { k0 * s.lda } else { k0 };
+                // Only Aᵀ products split: k is A's row.
+                part.off_a += k0 * s.lda;
                 part.off_b += if s.trans_b { k0 } else { k0 * s.ldb };
                 if k0 > 0 {
                     part.accumulate = true;
